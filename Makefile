@@ -1,0 +1,33 @@
+# One entry point for setting up, testing and running the demo.
+#   make test   install everything into .venv and run the whole test suite
+#   make demo   install and run the main demo
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.l4acados-installed
+PYTEST_ARGS ?=
+
+.PHONY: install test demo lint l4casadi clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml constraints.txt
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[all]"
+	@# comma-deps-acados also writes a slimmed casadi (built for CPython 3.12) into
+	@# site-packages/casadi: put the real casadi wheel back on top of it.
+	$(BIN)/python -m pip install --quiet --force-reinstall --no-deps -c constraints.txt casadi
+	touch $(STAMP)
+
+test: install
+	$(BIN)/python -m pytest -n 2 --dist loadfile $(PYTEST_ARGS)
+
+demo: install
+	$(BIN)/l4acados demo
+
+lint: install
+	$(BIN)/ruff check src tests benchmarks
+
+clean:
+	rm -rf .cache build dist outputs benchmarks/results

@@ -1,0 +1,88 @@
+"""Exceptions and warnings of l4acados.
+
+Every error is an :class:`L4acadosError` and, where it fits, also a built-in
+(``ValueError`` for wrong values and shapes, ``TypeError`` for wrong types,
+``RuntimeError`` for failures at run time), so ``except ValueError`` keeps working.
+Messages say what was expected and what came.
+"""
+
+from __future__ import annotations
+
+import enum
+
+
+class L4acadosError(Exception):
+    """Base class of all l4acados errors."""
+
+
+class L4acadosWarning(UserWarning):
+    """Base class of all l4acados warnings."""
+
+
+class ShapeError(L4acadosError, ValueError):
+    """An array has the wrong shape."""
+
+
+class ResidualShapeError(ShapeError):
+    """A residual model's input or output has the wrong shape."""
+
+
+class ResidualDtypeError(L4acadosError, TypeError):
+    """A residual model returned something that is not a real floating-point array."""
+
+
+class NonFiniteError(L4acadosError, ValueError):
+    """NaN or Inf where finite numbers are needed (caught before anything reaches acados)."""
+
+
+class UnsupportedOcpError(L4acadosError, ValueError):
+    """The OCP uses something the transformation cannot handle; nothing was changed."""
+
+
+class AcadosNotFoundError(L4acadosError, ImportError):
+    """acados (the ``comma-deps-acados`` package) or a working ``casadi`` is missing."""
+
+
+class BuildError(L4acadosError, RuntimeError):
+    """Generating or compiling a solver failed; the message carries the compiler output."""
+
+
+class AcadosStatus(enum.IntEnum):
+    """Return codes of acados solvers, with readable messages."""
+
+    SUCCESS = 0
+    NAN_DETECTED = 1
+    MAXITER = 2
+    MINSTEP = 3
+    QP_FAILURE = 4
+    READY = 5
+
+    @property
+    def message(self) -> str:
+        return _STATUS_MESSAGES[self]
+
+    @classmethod
+    def from_code(cls, code: int) -> AcadosStatus | int:
+        try:
+            return cls(int(code))
+        except ValueError:
+            return int(code)
+
+
+_STATUS_MESSAGES = {
+    AcadosStatus.SUCCESS: "success",
+    AcadosStatus.NAN_DETECTED: "NaN detected in the solver",
+    AcadosStatus.MAXITER: "maximum number of SQP iterations reached without convergence",
+    AcadosStatus.MINSTEP: "minimum step size reached in the globalization",
+    AcadosStatus.QP_FAILURE: "the QP solver failed",
+    AcadosStatus.READY: "solver ready (nothing solved yet)",
+}
+
+
+class SolverError(L4acadosError, RuntimeError):
+    """acados returned a non-zero status; ``.status`` holds it."""
+
+    def __init__(self, status: AcadosStatus | int, where: str = "solve"):
+        self.status = AcadosStatus.from_code(status)
+        msg = self.status.message if isinstance(self.status, AcadosStatus) else "unknown status"
+        super().__init__(f"acados {where} returned status {int(self.status)} ({msg})")

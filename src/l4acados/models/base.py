@@ -1,0 +1,136 @@
+r"""The residual-model contract.
+
+A residual model is the learned part :math:`g` of the dynamics
+
+.. math:: x_{k+1} = f(x_k, u_k) + B_d\, g(x_k, u_k) + w_k,
+
+evaluated once per SQP iteration for the whole horizon at the linearization points
+:math:`z_k = [\hat x_k, \hat u_k]`, :math:`k = 0, \dots, N-1`.
+
+Shapes (``N`` stages, ``nz = nx + nu`` inputs, ``ng`` outputs):
+
+- ``z``: ``(N, nz)``
+- ``value``: ``(N, ng)``, :math:`g(z_k)`
+- ``jacobian``: ``(N, ng, nz)``, :math:`\partial g / \partial z (z_k)`, or ``None``
+  meaning "use zero" (a custom Jacobian approximation, e.g. for black boxes)
+- ``covariance``: ``(N, ng, ng)``, the predictive covariance :math:`\Sigma^d(z_k)`, or ``None``
+
+Everything handed out is float64 numpy, C-contiguous and finite: the checks live in
+:meth:`ResidualModel.evaluate` so every implementation gets them.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+
+import numpy as np
+
+from l4acados.errors import NonFiniteError, ResidualDtypeError, ResidualShapeError
+
+__all__ = ["ResidualEvaluation", "ResidualModel", "as_batch"]
+
+
+@dataclass(frozen=True)
+class ResidualEvaluation:
+    """Result of one batched residual-model call (see module docstring for shapes)."""
+
+    value: np.ndarray
+    jacobian: np.ndarray | None = None
+    covariance: np.ndarray | None = None
+
+
+class ResidualModel(abc.ABC):
+    """Abstract residual model :math:`g: \\mathbb{R}^{n_z} \\to \\mathbb{R}^{n_g}`.
+
+    Implementations provide :meth:`_evaluate` (and may override the ``input_dim`` /
+    ``output_dim`` properties, ``None`` meaning "not known in advance"). Users and
+    controllers call :meth:`evaluate`, which validates input and output.
+    """
+
+    @property
+    def input_dim(self) -> int | None:
+        """Expected ``nz``, or ``None`` if any width is accepted."""
+        return None
+
+    @property
+    def output_dim(self) -> int | None:
+        """``ng``, or ``None`` if it is only known after the first call."""
+        return None
+
+    @abc.abstractmethod
+    def _evaluate(self, z: np.ndarray, *, jacobian: bool, covariance: bool) -> ResidualEvaluation:
+        """Evaluate on a validated float64 batch ``z`` of shape ``(N, nz)``."""
+
+    def evaluate(
+        self, z: np.ndarray, *, jacobian: bool = True, covariance: bool = False
+    ) -> ResidualEvaluation:
+        """Value (and Jacobian, covariance) of the residual at all rows of ``z``.
+
+        Raises :class:`ResidualShapeError`, :class:`ResidualDtypeError` or
+        :class:`NonFiniteError` on bad input or output.
+        """
+        z = as_batch(z, self.input_dim, name="residual model input z")
+        out = self._evaluate(z, jacobian=jacobian, covariance=covariance)
+        return _validated(out, z.shape[0], z.shape[1], self.output_dim, jacobian, covariance,
+                          type(self).__name__)
+
+    def value_and_jacobian(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(value (N, ng), jacobian (N, ng, nz) or None)``."""
+        ev = self.evaluate(z, jacobian=True, covariance=False)
+        return ev.value, ev.jacobian
+
+
+def as_batch(z: np.ndarray, width: int | None, *, name: str = "z") -> np.ndarray:
+    """Validate and convert ``z`` to a finite float64 C-contiguous ``(N, width)`` array."""
+    arr = np.asarray(z)
+    if arr.dtype.kind not in "fiu":
+        raise ResidualDtypeError(f"{name}: expected a real numeric array, got dtype {arr.dtype}")
+    if arr.ndim != 2 or (width is not None and arr.shape[1] != width):
+        expected = f"(N, {width})" if width is not None else "(N, nz)"
+        raise ResidualShapeError(f"{name}: expected shape {expected}, got {arr.shape}")
+    if arr.shape[0] == 0:
+        raise ResidualShapeError(f"{name}: expected at least one row, got shape {arr.shape}")
+    arr = np.ascontiguousarray(arr, dtype=np.float64)
+    if not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))[0]
+        raise NonFiniteError(f"{name}: expected finite values, got {arr[tuple(bad)]} at index "
+                             f"{tuple(int(i) for i in bad)}")
+    return arr
+
+
+def _check_array(arr, shape: tuple[int, ...], what: str, model: str) -> np.ndarray:
+    if arr is None:
+        raise ResidualShapeError(f"{model}: {what} expected shape {shape}, got None")
+    a = np.asarray(arr)
+    if a.dtype.kind not in "fiu":
+        raise ResidualDtypeError(f"{model}: {what} expected a real floating-point array, "
+                                 f"got dtype {a.dtype}")
+    if a.shape != shape:
+        raise ResidualShapeError(f"{model}: {what} expected shape {shape}, got {a.shape}")
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    if not np.all(np.isfinite(a)):
+        bad = np.argwhere(~np.isfinite(a))[0]
+        raise NonFiniteError(f"{model}: {what} contains {a[tuple(bad)]} at index "
+                             f"{tuple(int(i) for i in bad)}; expected finite values")
+    return a
+
+
+def _validated(out: ResidualEvaluation, n: int, nz: int, ng: int | None, want_jac: bool,
+               want_cov: bool, model: str) -> ResidualEvaluation:
+    if not isinstance(out, ResidualEvaluation):
+        raise ResidualDtypeError(f"{model}._evaluate must return a ResidualEvaluation, "
+                                 f"got {type(out).__name__}")
+    value = np.asarray(out.value)
+    if value.ndim != 2:
+        exp = f"({n}, {ng})" if ng is not None else f"({n}, ng)"
+        raise ResidualShapeError(f"{model}: value expected shape {exp}, got {value.shape}")
+    ng_out = value.shape[1] if ng is None else ng
+    value = _check_array(value, (n, ng_out), "value", model)
+    jac = None
+    if want_jac and out.jacobian is not None:
+        jac = _check_array(out.jacobian, (n, ng_out, nz), "jacobian", model)
+    cov = None
+    if want_cov:
+        cov = _check_array(out.covariance, (n, ng_out, ng_out), "covariance", model)
+    return ResidualEvaluation(value, jac, cov)
