@@ -1,0 +1,454 @@
+r"""Residual-learning MPC: acados SQP / SQP-RTI with an external residual model.
+
+Dynamics :math:`x_{k+1} = F(x_k, u_k) + B_d\, g(x_k, u_k)` with :math:`F` the nominal
+discretized model of an ordinary ``AcadosOcp`` and :math:`g` a :class:`ResidualModel`.
+Every SQP iteration (paper, Fig. 1):
+
+1. *preparation*: read the iterate :math:`\hat z_k = [\hat x_k, \hat u_k]`,
+   ``Z: (N, nz)``; call the residual model **once** for all stages,
+   ``value (N, ng)``, ``jacobian (N, ng, nz)``; write the numbers into the stage
+   parameters (see :mod:`l4acados.transform`); let acados linearize (``rti_phase 1``);
+   run the preparation hooks (e.g. covariance propagation and tightening);
+2. *feedback*: with :math:`\bar x_0` set, solve the QP and take the full step
+   (``rti_phase 2``).
+
+SQP_RTI performs one such iteration per :meth:`solve`; SQP repeats them until all KKT
+residuals are below the OCP's ``nlp_solver_tol_*`` or ``nlp_solver_max_iter`` is reached.
+Under a Gauss-Newton Hessian the iterates are those of acados on the same model.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import casadi as ca
+import numpy as np
+
+from l4acados._acados import acados_template, quiet
+from l4acados.build import BuildInfo, build_ocp_solver, build_sim_solver
+from l4acados.errors import (
+    AcadosStatus,
+    L4acadosWarning,
+    ResidualShapeError,
+    ShapeError,
+    SolverError,
+    UnsupportedOcpError,
+)
+from l4acados.models.base import ResidualEvaluation, ResidualModel
+from l4acados.transform import Linearization, NominalModel, ParameterLayout, transform_ocp
+
+__all__ = ["PreparationHook", "ResidualLearningMPC", "SolverStats"]
+
+logger = logging.getLogger(__name__)
+
+
+class PreparationHook(Protocol):
+    """Runs after acados' preparation phase and before the QP of every SQP iteration."""
+
+    needs_covariance: bool
+
+    def after_preparation(self, mpc: ResidualLearningMPC, Z: np.ndarray,
+                          evaluation: ResidualEvaluation | None) -> None: ...
+
+
+@dataclass
+class SolverStats:
+    """Statistics of the last :meth:`ResidualLearningMPC.solve` (or prepare/feedback)."""
+
+    sqp_iter: int = 0
+    status: int = 0
+    residuals: list[np.ndarray] = field(default_factory=list)  #: per iteration (stat, eq, ineq, comp)
+    time_residual_model: float = 0.0  #: s, batched model calls
+    time_parameters: float = 0.0  #: s, reading the iterate, packing and setting parameters
+    time_nominal: float = 0.0  #: s, nominal sensitivities outside acados (external mode)
+    time_preparation: float = 0.0  #: s, acados rti_phase 1 (linearization, condensing)
+    time_hooks: float = 0.0  #: s, preparation hooks (covariance propagation)
+    time_feedback: float = 0.0  #: s, acados rti_phase 2 (QP)
+
+    @property
+    def time_total(self) -> float:
+        return (self.time_residual_model + self.time_parameters + self.time_nominal
+                + self.time_preparation + self.time_hooks + self.time_feedback)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"sqp_iter": self.sqp_iter, "status": self.status,
+                "residuals": np.array(self.residuals).reshape(-1, 4),
+                "time_residual_model": self.time_residual_model,
+                "time_parameters": self.time_parameters, "time_nominal": self.time_nominal,
+                "time_preparation": self.time_preparation, "time_hooks": self.time_hooks,
+                "time_feedback": self.time_feedback, "time_total": self.time_total}
+
+
+_TOL_FIELDS = {"tol_stat": 0, "tol_eq": 1, "tol_ineq": 2, "tol_comp": 3}
+
+
+class ResidualLearningMPC:
+    """acados OCP solver for ``x⁺ = F(x, u) + B g(x, u)`` with an external residual ``g``.
+
+    Parameters
+    ----------
+    ocp:
+        An ordinary ``AcadosOcp`` for the nominal model (ERK / IRK continuous explicit or
+        implicit dynamics, or DISCRETE), with its own parameters, costs and constraints.
+        It is not modified.
+    B:
+        ``(nx, ng)`` map of the residual onto the state; default identity ``(nx, nx)``.
+    residual_model:
+        A :class:`ResidualModel` of ``z = [x, u]`` with ``ng`` outputs; ``None`` solves the
+        nominal problem.
+    linearization:
+        ``"embedded"`` (nominal model inside acados, residual linearization as parameters)
+        or ``"external"`` (affine dynamics ``A x + B u + c`` as parameters, nominal
+        sensitivities from an acados integrator per stage).
+    use_cython:
+        Cython solver interface (default) or ctypes.
+    cache_dir:
+        Where generated code and builds go; default per user, or ``$L4ACADOS_CACHE_DIR``.
+    hooks:
+        :class:`PreparationHook` objects run between preparation and feedback.
+    extra_files:
+        Extra sources for the code export directory (used for custom update functions).
+    """
+
+    def __init__(self, ocp: Any, B: np.ndarray | None = None,
+                 residual_model: ResidualModel | None = None, *,
+                 linearization: Linearization = "embedded", use_cython: bool = True,
+                 cache_dir: str | os.PathLike | None = None,
+                 hooks: Sequence[PreparationHook] = (),
+                 extra_files: Mapping[str, str] | None = None):
+        at = acados_template()
+        if not isinstance(ocp, at.AcadosOcp):
+            raise TypeError(f"ocp: expected an acados_template.AcadosOcp, got {type(ocp).__name__}")
+        if residual_model is not None and not isinstance(residual_model, ResidualModel):
+            raise TypeError(f"residual_model: expected a l4acados ResidualModel or None, got "
+                            f"{type(residual_model).__name__}")
+        if ocp.model.x is None or ocp.model.u is None:
+            raise UnsupportedOcpError("ocp.model.x and ocp.model.u must be set")
+        nx, nu = int(ocp.model.x.shape[0]), int(ocp.model.u.shape[0])
+        self.N: int = int(ocp.dims.N)
+        if self.N < 1:
+            raise UnsupportedOcpError(f"ocp.dims.N >= 1 expected, got {self.N}")
+        self.nx, self.nu = nx, nu
+        self.nz = nx + nu
+        self.residual_model = residual_model
+        self.B = self._check_B(B, nx, residual_model)
+        self.ng = 0 if self.B is None else self.B.shape[1]
+        self.linearization = linearization
+        self.hooks = tuple(hooks)
+        self._nlp_solver_type = ocp.solver_options.nlp_solver_type
+        so = ocp.solver_options
+        self._tol = np.array([so.nlp_solver_tol_stat, so.nlp_solver_tol_eq,
+                              so.nlp_solver_tol_ineq, so.nlp_solver_tol_comp], dtype=float)
+        self._max_iter = int(so.nlp_solver_max_iter)
+        if linearization == "external" and so.hessian_approx == "EXACT":
+            warnings.warn("linearization='external' with hessian_approx='EXACT': the affine "
+                          "dynamics carry no curvature, so the Hessian lacks the dynamics' "
+                          "second-order terms (iterates differ from plain acados)",
+                          L4acadosWarning, stacklevel=2)
+
+        t0 = time.perf_counter()
+        new_ocp, layout, nominal = transform_ocp(ocp, self.B, self.ng, linearization)
+        self.layout: ParameterLayout = layout
+        self.nominal: NominalModel = nominal
+        self.solver, self.build_info = build_ocp_solver(
+            new_ocp, use_cython=use_cython, cache_dir=cache_dir, extra_files=extra_files)
+        self.build_infos: list[BuildInfo] = [self.build_info]
+        self._sims: list[Any] = []
+        self._F_jac: ca.Function | None = None
+        if linearization == "external":
+            self._setup_nominal_sensitivities(ocp, nominal, use_cython, cache_dir)
+        logger.info("ResidualLearningMPC ready in %.2f s", time.perf_counter() - t0)
+
+        self._params = np.zeros((self.N + 1, layout.np_total))
+        self._params[:] = new_ocp.parameter_values
+        if layout.dt is not None:
+            self._params[: self.N, layout.dt] = nominal.time_steps[:, None]
+        for k in range(self.N + 1):
+            self.solver.set(k, "p", self._params[k])
+        self._Z = np.zeros((self.N, self.nz))
+        self._stats = SolverStats()
+        self._prepared = False
+        self._in_sqp = False
+        self.last_evaluation: ResidualEvaluation | None = None
+
+    # ------------------------------------------------------------------ setup
+    @staticmethod
+    def _check_B(B, nx: int, model: ResidualModel | None) -> np.ndarray | None:
+        if model is None:
+            if B is not None:
+                raise ValueError("B given without a residual_model")
+            return None
+        B = np.eye(nx) if B is None else np.asarray(B, dtype=float)
+        if B.ndim != 2 or B.shape[0] != nx or B.shape[1] < 1:
+            raise ShapeError(f"B: expected shape ({nx}, ng) with ng >= 1, got {B.shape}")
+        if not np.all(np.isfinite(B)):
+            raise ShapeError("B: expected finite entries")
+        ng = B.shape[1]
+        if model.output_dim is not None and model.output_dim != ng:
+            raise ResidualShapeError(f"residual_model has {model.output_dim} outputs, but B has "
+                                     f"{ng} columns: expected them equal")
+        return B
+
+    def _setup_nominal_sensitivities(self, ocp, nominal: NominalModel, use_cython, cache_dir):
+        if nominal.integrator == "DISCRETE":
+            x, u, p = nominal.x, nominal.u, nominal.p
+            dt = (ca.MX if isinstance(x, ca.MX) else ca.SX).sym("dt", 1)
+            Fx = nominal.F(x, u, p, dt)
+            jac = ca.jacobian(Fx, ca.vertcat(x, u))
+            f = ca.Function("F_jac", [x, u, p, dt], [Fx, jac])
+            self._F_jac = f.map(self.N)
+            return
+        at = acados_template()
+        steps = np.unique(nominal.time_steps)
+        for T in steps:
+            sim = at.AcadosSim()
+            sim.model = _copy_model_for_sim(ocp.model)
+            so = sim.solver_options
+            so.T = float(T)
+            so.integrator_type = nominal.integrator
+            so.num_stages = nominal.num_stages
+            so.num_steps = nominal.num_steps
+            so.newton_iter = ocp.solver_options.sim_method_newton_iter
+            so.sens_forw = True
+            so.sens_adj = False
+            so.sens_hess = False
+            so.sens_algebraic = False
+            if self.layout.np_user:
+                sim.parameter_values = np.zeros(self.layout.np_user)
+            solver, info = build_sim_solver(sim, use_cython=use_cython, cache_dir=cache_dir)
+            self._sims.append(solver)
+            self.build_infos.append(info)
+        index = {float(T): i for i, T in enumerate(steps)}
+        self._sim_of_stage = [self._sims[index[float(T)]] for T in nominal.time_steps]
+
+    # --------------------------------------------------------------- iteration
+    def _read_iterate(self) -> np.ndarray:
+        Z, get, nx = self._Z, self.solver.get, self.nx
+        for k in range(self.N):
+            Z[k, :nx] = get(k, "x")
+            Z[k, nx:] = get(k, "u")
+        return Z
+
+    def _nominal_sensitivities(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``F(ẑ_k)`` ``(N, nx)`` and ``∂F/∂z(ẑ_k)`` ``(N, nx, nz)`` outside acados."""
+        N, nx, nu = self.N, self.nx, self.nu
+        lay = self.layout
+        P = self._params[:N, lay.user]
+        if self._F_jac is not None:
+            F, J = self._F_jac(Z[:, :nx].T, Z[:, nx:].T, P.T, self.nominal.time_steps[None, :])
+            F = np.asarray(F).T
+            J = np.asarray(J).reshape(nx, N, nx + nu, order="F").transpose(1, 0, 2)
+            return F, J
+        F = np.empty((N, nx))
+        J = np.empty((N, nx, nx + nu))
+        for k in range(N):
+            sim = self._sim_of_stage[k]
+            sim.set("x", Z[k, :nx])
+            sim.set("u", Z[k, nx:])
+            if lay.np_user:
+                sim.set("p", P[k])
+            status = sim.solve()
+            if status != 0:
+                raise SolverError(status, where=f"integrator at stage {k}")
+            F[k] = sim.get("x")
+            J[k] = sim.get("S_forw")
+        return F, J
+
+    def _pack_and_set(self, Z: np.ndarray, ev: ResidualEvaluation | None) -> None:
+        lay, N, nx, P = self.layout, self.N, self.nx, self._params
+        if lay.mode == "embedded":
+            if ev is not None:
+                P[:N, lay.g] = ev.value
+                if ev.jacobian is not None:
+                    P[:N, lay.G] = ev.jacobian.reshape(N, -1)
+                else:
+                    P[:N, lay.G] = 0.0
+                P[:N, lay.zhat] = Z
+        else:
+            t0 = time.perf_counter()
+            F, J = self._nominal_sensitivities(Z)
+            self._stats.time_nominal += time.perf_counter() - t0
+            if ev is not None:
+                F = F + ev.value @ self.B.T
+                if ev.jacobian is not None:
+                    J = J + np.einsum("ij,njk->nik", self.B, ev.jacobian)
+            A, Bu = J[:, :, :nx], J[:, :, nx:]
+            c = F - np.einsum("nij,nj->ni", J, Z)
+            P[:N, lay.A] = A.reshape(N, -1)
+            P[:N, lay.B] = Bu.reshape(N, -1)
+            P[:N, lay.c] = c
+        s = self.solver.set
+        for k in range(N):
+            s(k, "p", P[k])
+
+    def preparation(self) -> None:
+        """Residual call, parameter update and acados' preparation phase (+ hooks)."""
+        if not self._in_sqp:
+            self._stats = SolverStats()
+        st = self._stats
+        t0 = time.perf_counter()
+        Z = self._read_iterate()
+        t1 = time.perf_counter()
+        ev = None
+        if self.residual_model is not None:
+            cov = any(h.needs_covariance for h in self.hooks)
+            ev = self.residual_model.evaluate(Z, jacobian=True, covariance=cov)
+        t2 = time.perf_counter()
+        self._pack_and_set(Z, ev)
+        t3 = time.perf_counter()
+        self.solver.options_set("rti_phase", 1)
+        status = self.solver.solve()
+        t4 = time.perf_counter()
+        self.last_evaluation = ev
+        for h in self.hooks:
+            h.after_preparation(self, Z, ev)
+        t5 = time.perf_counter()
+        st.time_residual_model += t2 - t1
+        st.time_parameters += (t1 - t0) + (t3 - t2)
+        st.time_preparation += t4 - t3
+        st.time_hooks += t5 - t4
+        self._prepared = True
+        if status not in (0, AcadosStatus.READY):
+            raise SolverError(status, where="preparation")
+
+    def feedback(self, *, raise_on_failure: bool = True) -> int:
+        """QP solve and step (``rti_phase 2``); returns the acados status."""
+        if not self._prepared:
+            raise RuntimeError("feedback() called before preparation()")
+        t0 = time.perf_counter()
+        self.solver.options_set("rti_phase", 2)
+        status = int(self.solver.solve())
+        self._stats.time_feedback += time.perf_counter() - t0
+        self._stats.sqp_iter += 1
+        self._stats.status = status
+        self._prepared = False
+        if status != 0 and raise_on_failure:
+            raise SolverError(status, where="feedback")
+        return status
+
+    def _residuals(self) -> np.ndarray:
+        return np.asarray(self.solver.get_residuals(recompute=True), dtype=float).ravel()
+
+    def solve(self, *, raise_on_failure: bool = True) -> int:
+        """SQP_RTI: one iteration (preparation, if not done yet, and feedback).
+
+        SQP: iterate until all KKT residuals are below tolerance (status 0) or
+        ``nlp_solver_max_iter`` is reached (status 2, MAXITER).
+        """
+        if self._nlp_solver_type == "SQP_RTI":
+            if not self._prepared:
+                self.preparation()
+            return self.feedback(raise_on_failure=raise_on_failure)
+        self._stats = SolverStats()
+        status = int(AcadosStatus.MAXITER)
+        self._in_sqp = True
+        try:
+            status = self._sqp_loop()
+        finally:
+            self._in_sqp = False
+        self._prepared = False
+        self._stats.status = status
+        if status != 0 and raise_on_failure:
+            raise SolverError(status, where="SQP")
+        return status
+
+    def _sqp_loop(self) -> int:
+        status = int(AcadosStatus.MAXITER)
+        for _ in range(self._max_iter + 1):
+            if not self._prepared:
+                self.preparation()
+            res = self._residuals()
+            self._stats.residuals.append(res)
+            if np.all(res <= self._tol):
+                status = 0
+                break
+            if self._stats.sqp_iter >= self._max_iter:
+                break
+            st = self.feedback(raise_on_failure=False)
+            if st != 0:
+                return st
+        return status
+
+    def solve_for_x0(self, x0: np.ndarray, *, raise_on_failure: bool = True) -> np.ndarray:
+        """Fix the initial state to ``x0`` (nx,), solve, and return ``u0`` (nu,)."""
+        x0 = np.asarray(x0, dtype=float).ravel()
+        if x0.shape != (self.nx,):
+            raise ShapeError(f"x0: expected shape ({self.nx},), got {x0.shape}")
+        if not np.all(np.isfinite(x0)):
+            raise ShapeError(f"x0: expected finite values, got {x0}")
+        self.solver.set(0, "lbx", x0)
+        self.solver.set(0, "ubx", x0)
+        self.solve(raise_on_failure=raise_on_failure)
+        return self.solver.get(0, "u")
+
+    # ------------------------------------------------------------ pass-through
+    def get(self, stage: int, field_: str) -> np.ndarray:
+        """Like ``AcadosOcpSolver.get``; ``"p"`` returns the user's own parameters."""
+        if field_ == "p":
+            return self._params[stage, self.layout.user].copy()
+        return self.solver.get(stage, field_)
+
+    def set(self, stage: int, field_: str, value) -> None:
+        """Like ``AcadosOcpSolver.set``; ``"p"`` sets the user's own parameters only."""
+        if field_ == "p":
+            v = np.asarray(value, dtype=float).ravel()
+            if v.shape != (self.layout.np_user,):
+                raise ShapeError(f"p at stage {stage}: expected shape ({self.layout.np_user},), "
+                                 f"got {v.shape}")
+            self._params[stage, self.layout.user] = v
+            self.solver.set(stage, "p", self._params[stage])
+            return
+        self.solver.set(stage, field_, value)
+
+    def get_solution(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(X (N+1, nx), U (N, nu))`` of the current iterate."""
+        X = np.array([self.solver.get(k, "x") for k in range(self.N + 1)])
+        U = np.array([self.solver.get(k, "u") for k in range(self.N)]).reshape(self.N, self.nu)
+        return X, U
+
+    def cost_set(self, stage: int, field_: str, value) -> None:
+        self.solver.cost_set(stage, field_, value)
+
+    def constraints_set(self, stage: int, field_: str, value) -> None:
+        self.solver.constraints_set(stage, field_, value)
+
+    def options_set(self, field_: str, value) -> None:
+        """acados options, plus ``tol_*`` / ``max_iter`` of our SQP loop."""
+        if field_ == "rti_phase":
+            raise ValueError("rti_phase is managed by ResidualLearningMPC: call preparation() "
+                             "and feedback()")
+        if field_ in _TOL_FIELDS:
+            self._tol[_TOL_FIELDS[field_]] = float(value)
+            return
+        if field_ in ("max_iter", "nlp_solver_max_iter"):
+            self._max_iter = int(value)
+            return
+        self.solver.options_set(field_, value)
+
+    def get_stats(self) -> dict[str, Any]:
+        """SQP iterations, KKT residuals per iteration, and the time split [s] of the
+        last solve (or preparation + feedback)."""
+        return self._stats.as_dict()
+
+    def reset_stats(self) -> None:
+        self._stats = SolverStats()
+
+    def get_residuals(self) -> np.ndarray:
+        """KKT residuals ``(stat, eq, ineq, comp)`` at the current iterate."""
+        with quiet():
+            return self._residuals()
+
+
+def _copy_model_for_sim(model):
+    at = acados_template()
+    m = at.AcadosModel()
+    m.name = f"{model.name}_nominal"
+    for attr in ("x", "u", "p", "xdot", "z", "f_expl_expr", "f_impl_expr"):
+        setattr(m, attr, getattr(model, attr))
+    return m

@@ -1,0 +1,1 @@
+"""Pendulum on a cart: the small closed-loop demo of residual learning."""

@@ -1,0 +1,107 @@
+r"""Pendulum on a cart (cart-pole) as an acados OCP.
+
+State ``x = (p, θ, v, ω)`` (cart position, pole angle from upright, their rates), input
+``u = F`` (force on the cart). With cart mass ``M``, pole mass ``m``, pole length ``l``:
+
+.. math::
+   \dot v = \frac{-m l \sin θ\, ω^2 + m g \cos θ \sin θ + F}{M + m - m \cos^2 θ},\qquad
+   \dot ω = \frac{-m l \cos θ \sin θ\, ω^2 + F \cos θ + (M + m) g \sin θ}{l (M + m - m\cos^2θ)}.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from l4acados._acados import acados_template
+
+
+@dataclass(frozen=True)
+class CartPoleParameters:
+    cart_mass: float = 1.0  # M [kg]
+    pole_mass: float = 0.1  # m [kg]
+    pole_length: float = 0.8  # l [m]
+    gravity: float = 9.81
+
+
+def cartpole_ode(x, u, par: CartPoleParameters):
+    """Right-hand side ``ẋ = f_c(x, u)`` as a CasADi expression (works for SX and MX)."""
+    M, m, l, g = par.cart_mass, par.pole_mass, par.pole_length, par.gravity
+    theta, v, omega = x[1], x[2], x[3]
+    F = u[0]
+    s, c = ca.sin(theta), ca.cos(theta)
+    den = M + m - m * c * c
+    vdot = (-m * l * s * omega**2 + m * g * c * s + F) / den
+    wdot = (-m * l * c * s * omega**2 + F * c + (M + m) * g * s) / (l * den)
+    return ca.vertcat(v, omega, vdot, wdot)
+
+
+def cartpole_rk4(x: np.ndarray, u: np.ndarray, dt: float, par: CartPoleParameters) -> np.ndarray:
+    """One RK4 step of the true dynamics in numpy (for simulation)."""
+    f = ca.Function("f", [xs := ca.SX.sym("x", 4), us := ca.SX.sym("u", 1)],
+                    [cartpole_ode(xs, us, par)])
+    k1 = f(x, u)
+    k2 = f(x + dt / 2 * k1, u)
+    k3 = f(x + dt / 2 * k2, u)
+    k4 = f(x + dt * k3, u)
+    return np.asarray(x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)).ravel()
+
+
+def cartpole_ocp(par: CartPoleParameters = CartPoleParameters(), *, N: int = 20,
+                 tf: float = 1.0, fmax: float = 40.0, nlp_solver_type: str = "SQP_RTI",
+                 name: str = "cartpole", with_nonlinear_constraint: bool = True,
+                 integrator: str = "ERK"):
+    """A swing-up/stabilisation OCP: LINEAR_LS cost, input bounds and (optionally) a
+    nonlinear path constraint on the pole tip height plus a terminal one."""
+    at = acados_template()
+    ocp = at.AcadosOcp()
+    model = at.AcadosModel()
+    model.name = name
+    x = ca.SX.sym("x", 4)
+    u = ca.SX.sym("u", 1)
+    xdot = ca.SX.sym("xdot", 4)
+    f = cartpole_ode(x, u, par)
+    model.x, model.u, model.xdot = x, u, xdot
+    model.f_expl_expr = f
+    model.f_impl_expr = xdot - f
+    ocp.model = model
+    ocp.dims.N = N
+    nx, nu = 4, 1
+    Q = np.diag([2e3, 2e3, 1e-2, 1e-2])
+    R = np.diag([1e-2])
+    ocp.cost.cost_type = "LINEAR_LS"
+    ocp.cost.cost_type_e = "LINEAR_LS"
+    ocp.cost.W = np.block([[Q, np.zeros((nx, nu))], [np.zeros((nu, nx)), R]])
+    ocp.cost.W_e = Q
+    ocp.cost.Vx = np.vstack([np.eye(nx), np.zeros((nu, nx))])
+    ocp.cost.Vu = np.vstack([np.zeros((nx, nu)), np.eye(nu)])
+    ocp.cost.Vx_e = np.eye(nx)
+    ocp.cost.yref = np.zeros(nx + nu)
+    ocp.cost.yref_e = np.zeros(nx)
+    ocp.constraints.lbu = np.array([-fmax])
+    ocp.constraints.ubu = np.array([fmax])
+    ocp.constraints.idxbu = np.array([0])
+    ocp.constraints.x0 = np.array([0.0, np.pi / 6, 0.0, 0.0])
+    if with_nonlinear_constraint:
+        # keep the cart within |p + l sin θ| <= 2 (tip position), stage and terminal
+        tip = x[0] + par.pole_length * ca.sin(x[1])
+        model.con_h_expr = tip
+        ocp.constraints.lh = np.array([-2.0])
+        ocp.constraints.uh = np.array([2.0])
+        model.con_h_expr_e = tip
+        ocp.constraints.lh_e = np.array([-2.0])
+        ocp.constraints.uh_e = np.array([2.0])
+    so = ocp.solver_options
+    so.tf = tf
+    so.qp_solver = "PARTIAL_CONDENSING_HPIPM"
+    so.hessian_approx = "GAUSS_NEWTON"
+    so.integrator_type = integrator
+    so.sim_method_num_stages = 4
+    so.sim_method_num_steps = 1
+    so.nlp_solver_type = nlp_solver_type
+    so.nlp_solver_max_iter = 50
+    so.tol = 1e-8
+    so.qp_solver_iter_max = 100
+    return ocp
