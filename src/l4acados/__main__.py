@@ -1,0 +1,3 @@
+from l4acados.cli import main
+
+raise SystemExit(main())
