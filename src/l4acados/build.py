@@ -136,6 +136,7 @@ def _cached_build(obj: Any, *, kind: Literal["ocp", "sim"], use_cython: bool,
     directory = solvers / f"{name}_{kind}_{interface}"
     marker = directory / _MARKER
     t0 = time.perf_counter()
+    obj.code_export_directory = str(directory)
     if marker.exists():
         obj.model.name = name
         return BuildInfo(directory, key, name, True, time.perf_counter() - t0)
@@ -151,7 +152,6 @@ def _cached_build(obj: Any, *, kind: Literal["ocp", "sim"], use_cython: bool,
         directory.mkdir(parents=True)
         for fname, text in extra_files.items():
             (directory / fname).write_text(text)
-        obj.code_export_directory = str(directory)
         if kind == "ocp":
             obj.acados_include_path = str(inst.root / "include")
             obj.acados_lib_path = str(inst.root / "lib")

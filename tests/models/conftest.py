@@ -186,6 +186,13 @@ if _gp is not None:
     NONFINITE_MODEL_FACTORIES += list(getattr(_gp, "GP_NONFINITE_FACTORIES", []))
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    # torch's forward-mode AD loads its decompositions with torch.jit.script on first use
+    # (torch 2.13): a deprecation inside torch, not in l4acados.
+    config.addinivalue_line(
+        "filterwarnings", r"ignore:`torch\.jit\.script` is deprecated:DeprecationWarning")
+
+
 # --- parametrization --------------------------------------------------------------------------
 
 
@@ -208,6 +215,18 @@ def contract_case(request: pytest.FixtureRequest) -> tuple[ResidualModel, int, i
 def nonfinite_case(request: pytest.FixtureRequest) -> tuple[ResidualModel, int]:
     """``(model, nz)`` for a model whose output is non-finite."""
     return request.param()
+
+
+@pytest.fixture
+def torch_mlp() -> Callable[..., object]:
+    """:func:`make_torch_mlp`, for test modules (they do not import conftest)."""
+    return make_torch_mlp
+
+
+@pytest.fixture
+def jax_mlp() -> Callable[..., object]:
+    """:func:`make_jax_mlp`, for test modules."""
+    return make_jax_mlp
 
 
 @pytest.fixture

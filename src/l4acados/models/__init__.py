@@ -15,6 +15,7 @@ from l4acados.models.callable import CallableResidualModel as CallableResidualMo
 from l4acados.models.callable import (
     FiniteDifferenceResidualModel as FiniteDifferenceResidualModel,
 )
+from l4acados.models.features import FeatureSelector as FeatureSelector
 
 _LAZY = {
     "PyTorchResidualModel": "l4acados.models.pytorch",

@@ -10,6 +10,7 @@ State ``x = (p, θ, v, ω)`` (cart position, pole angle from upright, their rate
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import casadi as ca
@@ -26,9 +27,11 @@ class CartPoleParameters:
     gravity: float = 9.81
 
 
-def cartpole_ode(x, u, par: CartPoleParameters):
+def cartpole_ode(x, u, par: CartPoleParameters, *, pole_mass=None):
     """Right-hand side ``ẋ = f_c(x, u)`` as a CasADi expression (works for SX and MX)."""
     M, m, l, g = par.cart_mass, par.pole_mass, par.pole_length, par.gravity
+    if pole_mass is not None:
+        m = pole_mass
     theta, v, omega = x[1], x[2], x[3]
     F = u[0]
     s, c = ca.sin(theta), ca.cos(theta)
@@ -38,23 +41,35 @@ def cartpole_ode(x, u, par: CartPoleParameters):
     return ca.vertcat(v, omega, vdot, wdot)
 
 
+@functools.lru_cache(maxsize=16)
+def _rk4_function(par: CartPoleParameters, dt: float) -> ca.Function:
+    xs, us = ca.SX.sym("x", 4), ca.SX.sym("u", 1)
+    fc = ca.Function("fc", [xs, us], [cartpole_ode(xs, us, par)])
+    k1 = fc(xs, us)
+    k2 = fc(xs + dt / 2 * k1, us)
+    k3 = fc(xs + dt / 2 * k2, us)
+    k4 = fc(xs + dt * k3, us)
+    return ca.Function("rk4", [xs, us], [xs + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+
+
 def cartpole_rk4(x: np.ndarray, u: np.ndarray, dt: float, par: CartPoleParameters) -> np.ndarray:
-    """One RK4 step of the true dynamics in numpy (for simulation)."""
-    f = ca.Function("f", [xs := ca.SX.sym("x", 4), us := ca.SX.sym("u", 1)],
-                    [cartpole_ode(xs, us, par)])
-    k1 = f(x, u)
-    k2 = f(x + dt / 2 * k1, u)
-    k3 = f(x + dt / 2 * k2, u)
-    k4 = f(x + dt * k3, u)
-    return np.asarray(x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)).ravel()
+    """One RK4 step of the cart-pole with parameters ``par`` (numpy in, numpy out)."""
+    return np.asarray(_rk4_function(par, float(dt))(x, u)).ravel()
 
 
 def cartpole_ocp(par: CartPoleParameters = CartPoleParameters(), *, N: int = 20,
                  tf: float = 1.0, fmax: float = 40.0, nlp_solver_type: str = "SQP_RTI",
                  name: str = "cartpole", with_nonlinear_constraint: bool = True,
-                 integrator: str = "ERK"):
-    """A swing-up/stabilisation OCP: LINEAR_LS cost, input bounds and (optionally) a
-    nonlinear path constraint on the pole tip height plus a terminal one."""
+                 integrator: str = "ERK", cost: str = "LINEAR_LS",
+                 pole_mass_parameter: bool = False):
+    """A stabilisation OCP for the cart-pole.
+
+    Input bounds ``|F| <= fmax``, optionally a nonlinear path and terminal constraint
+    on the pole tip position ``|p + l sin θ| <= 2``. ``cost`` is ``"LINEAR_LS"``,
+    ``"NONLINEAR_LS"`` (same weights, ``y = (x, u)`` as an expression) or ``"EXTERNAL"``
+    (the same quadratic written as an expression). With ``pole_mass_parameter`` the pole
+    mass is the OCP parameter ``p`` (default value ``par.pole_mass``).
+    """
     at = acados_template()
     ocp = at.AcadosOcp()
     model = at.AcadosModel()
@@ -62,7 +77,13 @@ def cartpole_ocp(par: CartPoleParameters = CartPoleParameters(), *, N: int = 20,
     x = ca.SX.sym("x", 4)
     u = ca.SX.sym("u", 1)
     xdot = ca.SX.sym("xdot", 4)
-    f = cartpole_ode(x, u, par)
+    if pole_mass_parameter:
+        pm = ca.SX.sym("pole_mass", 1)
+        model.p = pm
+        ocp.parameter_values = np.array([par.pole_mass])
+        f = cartpole_ode(x, u, par, pole_mass=pm)
+    else:
+        f = cartpole_ode(x, u, par)
     model.x, model.u, model.xdot = x, u, xdot
     model.f_expl_expr = f
     model.f_impl_expr = xdot - f
@@ -71,15 +92,31 @@ def cartpole_ocp(par: CartPoleParameters = CartPoleParameters(), *, N: int = 20,
     nx, nu = 4, 1
     Q = np.diag([2e3, 2e3, 1e-2, 1e-2])
     R = np.diag([1e-2])
-    ocp.cost.cost_type = "LINEAR_LS"
-    ocp.cost.cost_type_e = "LINEAR_LS"
-    ocp.cost.W = np.block([[Q, np.zeros((nx, nu))], [np.zeros((nu, nx)), R]])
-    ocp.cost.W_e = Q
-    ocp.cost.Vx = np.vstack([np.eye(nx), np.zeros((nu, nx))])
-    ocp.cost.Vu = np.vstack([np.zeros((nx, nu)), np.eye(nu)])
-    ocp.cost.Vx_e = np.eye(nx)
-    ocp.cost.yref = np.zeros(nx + nu)
-    ocp.cost.yref_e = np.zeros(nx)
+    W = np.block([[Q, np.zeros((nx, nu))], [np.zeros((nu, nx)), R]])
+    if cost == "LINEAR_LS":
+        ocp.cost.cost_type = "LINEAR_LS"
+        ocp.cost.cost_type_e = "LINEAR_LS"
+        ocp.cost.Vx = np.vstack([np.eye(nx), np.zeros((nu, nx))])
+        ocp.cost.Vu = np.vstack([np.zeros((nx, nu)), np.eye(nu)])
+        ocp.cost.Vx_e = np.eye(nx)
+    elif cost == "NONLINEAR_LS":
+        ocp.cost.cost_type = "NONLINEAR_LS"
+        ocp.cost.cost_type_e = "NONLINEAR_LS"
+        model.cost_y_expr = ca.vertcat(x, u)
+        model.cost_y_expr_e = x
+    elif cost == "EXTERNAL":
+        ocp.cost.cost_type = "EXTERNAL"
+        ocp.cost.cost_type_e = "EXTERNAL"
+        z = ca.vertcat(x, u)
+        model.cost_expr_ext_cost = 0.5 * ca.mtimes([z.T, ca.DM(W), z])
+        model.cost_expr_ext_cost_e = 0.5 * ca.mtimes([x.T, ca.DM(Q), x])
+    else:
+        raise ValueError(f"cost must be LINEAR_LS, NONLINEAR_LS or EXTERNAL, got {cost!r}")
+    if cost != "EXTERNAL":
+        ocp.cost.W = W
+        ocp.cost.W_e = Q
+        ocp.cost.yref = np.zeros(nx + nu)
+        ocp.cost.yref_e = np.zeros(nx)
     ocp.constraints.lbu = np.array([-fmax])
     ocp.constraints.ubu = np.array([fmax])
     ocp.constraints.idxbu = np.array([0])

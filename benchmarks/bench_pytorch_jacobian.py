@@ -1,0 +1,103 @@
+"""Time one value + Jacobian call of PyTorchResidualModel: jacrev vs jacfwd.
+
+MLP with ``--width`` neurons per hidden layer (tanh), ``--layers`` hidden layers,
+input 3, output 2, batches of N stages; torch runs on ``--threads`` threads. Each
+configuration is timed over ``--repeats`` calls after ``--warmup`` calls; the table
+shows the median and the best time per call. Results go to
+``benchmarks/results/bench_pytorch_jacobian-<time>.json`` (git-ignored).
+
+    python benchmarks/bench_pytorch_jacobian.py            # layers 1,10,20 x N 10,30,100
+    python benchmarks/bench_pytorch_jacobian.py --quick    # a few seconds
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from l4acados.models.pytorch import PyTorchResidualModel
+
+NX_IN, NG_OUT = 3, 2
+
+
+def make_mlp(layers: int, width: int, dtype: torch.dtype) -> torch.nn.Module:
+    sizes = [NX_IN] + [width] * layers + [NG_OUT]
+    mods: list[torch.nn.Module] = []
+    for i in range(len(sizes) - 1):
+        mods += [torch.nn.Linear(sizes[i], sizes[i + 1]), torch.nn.Tanh()]
+    return torch.nn.Sequential(*mods[:-1]).to(dtype).eval()
+
+
+def time_calls(model: PyTorchResidualModel, z: np.ndarray, warmup: int,
+               repeats: int) -> list[float]:
+    for _ in range(warmup):
+        model.value_and_jacobian(z)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        model.value_and_jacobian(z)
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--layers", type=int, nargs="+", default=[1, 10, 20])
+    parser.add_argument("--batch", "-N", type=int, nargs="+", default=[10, 30, 100])
+    parser.add_argument("--width", type=int, default=512)
+    parser.add_argument("--modes", nargs="+", choices=["rev", "fwd"], default=["rev", "fwd"])
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--quick", action="store_true",
+                        help="layers 1 and 10, N 10 and 30, 5 repeats")
+    parser.add_argument("--out", type=Path,
+                        default=Path(__file__).resolve().parent / "results")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.layers, args.batch, args.warmup, args.repeats = [1, 10], [10, 30], 1, 5
+
+    torch.set_num_threads(args.threads)  # a benchmark script may set global state
+    dtype = getattr(torch, args.dtype)
+    rng = np.random.default_rng(0)
+    rows = []
+    header = f"{'layers':>6} {'N':>5} {'mode':>4} {'median ms':>10} {'best ms':>9}"
+    print(f"torch {torch.__version__}, {args.device}, {args.dtype}, "
+          f"{args.threads} thread(s), width {args.width}")
+    print(header)
+    print("-" * len(header))
+    for layers in args.layers:
+        torch.manual_seed(layers)
+        mlp = make_mlp(layers, args.width, dtype).to(args.device)
+        for n in args.batch:
+            z = rng.standard_normal((n, NX_IN))
+            for mode in args.modes:
+                model = PyTorchResidualModel(mlp, jacobian=mode)
+                times = time_calls(model, z, args.warmup, args.repeats)
+                med, best = statistics.median(times), min(times)
+                rows.append({"layers": layers, "N": n, "mode": mode, "median_s": med,
+                             "best_s": best, "times_s": times})
+                print(f"{layers:>6} {n:>5} {mode:>4} {1e3 * med:>10.3f} {1e3 * best:>9.3f}")
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / f"bench_pytorch_jacobian-{time.strftime('%Y%m%d-%H%M%S')}.json"
+    meta = {"torch": torch.__version__, "device": args.device, "dtype": args.dtype,
+            "threads": args.threads, "width": args.width, "input": NX_IN,
+            "output": NG_OUT, "warmup": args.warmup, "repeats": args.repeats,
+            "machine": platform.platform(), "processor": platform.processor()}
+    path.write_text(json.dumps({"meta": meta, "results": rows}, indent=2))
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
