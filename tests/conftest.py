@@ -26,10 +26,13 @@ def cache_dir() -> Path:
 
 
 @pytest.fixture(autouse=True)
-def _keep_cwd_clean(tmp_path, monkeypatch):
-    """Run every test from an empty temporary directory: nothing may land in the cwd."""
-    monkeypatch.chdir(tmp_path)
+def _keep_cwd_clean(tmp_path_factory, monkeypatch):
+    """Run every test from an empty directory of its own: nothing may land in the cwd.
+
+    (Tests write their outputs into ``tmp_path``, which is a different directory.)
+    """
+    cwd = tmp_path_factory.mktemp("cwd")
+    monkeypatch.chdir(cwd)
     yield
-    leftovers = sorted(p.name for p in tmp_path.iterdir())
-    assert not leftovers or all(n.startswith("pytest-out") for n in leftovers), (
-        f"test left files in the working directory: {leftovers}")
+    leftovers = sorted(p.name for p in cwd.iterdir())
+    assert not leftovers, f"test left files in the working directory: {leftovers}"

@@ -243,7 +243,7 @@ class ResidualLearningMPC:
         if self._F_jac is not None:
             F, J = self._F_jac(Z[:, :nx].T, Z[:, nx:].T, P.T, self.nominal.time_steps[None, :])
             F = np.asarray(F).T
-            J = np.asarray(J).reshape(nx, N, nx + nu, order="F").transpose(1, 0, 2)
+            J = np.asarray(J).reshape(nx, N, nx + nu).transpose(1, 0, 2)  # horzcat of blocks
             return F, J
         F = np.empty((N, nx))
         J = np.empty((N, nx, nx + nu))
@@ -259,6 +259,20 @@ class ResidualLearningMPC:
             F[k] = sim.get("x")
             J[k] = sim.get("S_forw")
         return F, J
+
+    def _check_shapes(self, ev: ResidualEvaluation) -> None:
+        """The model validated finiteness; here: the shapes this controller needs."""
+        N, ng, nz = self.N, self.ng, self.nz
+        name = type(self.residual_model).__name__
+        if ev.value.shape != (N, ng):
+            raise ResidualShapeError(f"{name}: value expected shape ({N}, {ng}) (N, ng with ng "
+                                     f"= B.shape[1]), got {ev.value.shape}")
+        if ev.jacobian is not None and ev.jacobian.shape != (N, ng, nz):
+            raise ResidualShapeError(f"{name}: jacobian expected shape ({N}, {ng}, {nz}), got "
+                                     f"{ev.jacobian.shape}")
+        if ev.covariance is not None and ev.covariance.shape != (N, ng, ng):
+            raise ResidualShapeError(f"{name}: covariance expected shape ({N}, {ng}, {ng}), "
+                                     f"got {ev.covariance.shape}")
 
     def _pack_and_set(self, Z: np.ndarray, ev: ResidualEvaluation | None) -> None:
         lay, N, nx, P = self.layout, self.N, self.nx, self._params
@@ -299,6 +313,7 @@ class ResidualLearningMPC:
         if self.residual_model is not None:
             cov = any(h.needs_covariance for h in self.hooks)
             ev = self.residual_model.evaluate(Z, jacobian=True, covariance=cov)
+            self._check_shapes(ev)
         t2 = time.perf_counter()
         self._pack_and_set(Z, ev)
         t3 = time.perf_counter()

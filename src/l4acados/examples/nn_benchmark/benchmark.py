@@ -1,0 +1,279 @@
+r"""NN-residual benchmark against L4CasADi and the original per-stage loop (paper, Fig. 2).
+
+``l4acados bench nn [--quick] [--out DIR] ...`` measures the time per SQP-RTI iteration
+(preparation + feedback) of the double integrator with a zero-weight MLP residual
+(:mod:`.problem`: ``nx = 2``, ``nu = 1``, 512 neurons per hidden layer) for every
+``#layers`` ``L`` and horizon ``N`` of the grid and every thread configuration
+(``CPU-T1``, ``CPU-T2``: ``torch.set_num_threads``; ``GPU-T1`` when CUDA is available),
+averaged over ``--steps`` closed-loop steps after ``--warmup`` steps, for
+
+- ``l4casadi``: the real ``l4casadi`` package, network inside the acados model;
+- ``ours-embedded``, ``ours-external``: :class:`~l4acados.ResidualLearningMPC` with a
+  :class:`~l4acados.models.pytorch.PyTorchResidualModel`;
+- ``original``: a replica of the paper's original per-stage loop (:mod:`.original`),
+
+all built with the same acados options (QP solver ``FULL_CONDENSING_HPIPM`` unless
+``--qp-solver`` says otherwise). All closed loops of one horizon must agree to ``--atol``
+(they solve the same problem; the network is zero): otherwise
+:class:`~.tools.TrajectoryMismatchError` is raised. Then the targets of :mod:`.targets` are
+printed with PASS/MISS.
+
+Outputs in ``--out`` (default ``./outputs/nn_benchmark``): ``results.json`` (every
+per-iteration time, the time splits, floors, speedups, targets), ``fig2.png`` (top: time vs
+``N`` per ``L`` and tool, log-log; bottom: speedups of ours) and ``table.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["BenchmarkOptions", "main", "run_benchmark"]
+
+FULL_LAYERS = (1, 10, 20)
+FULL_HORIZONS = (1, 3, 5, 10, 22, 47, 100, 216)
+QUICK_LAYERS = (1,)
+QUICK_HORIZONS = (1, 10)
+ALL_TOOLS = ("l4casadi", "original", "ours-embedded", "ours-external")
+
+
+@dataclass
+class BenchmarkOptions:
+    """What to run (the CLI's options)."""
+
+    layers: tuple[int, ...] = FULL_LAYERS
+    horizons: tuple[int, ...] = FULL_HORIZONS
+    threads: tuple[int, ...] = (1, 2)
+    cuda: bool = True  #: add GPU-T1 when CUDA is available
+    tools: tuple[str, ...] = ALL_TOOLS
+    steps: int = 100
+    warmup: int = 10
+    hidden_size: int = 512
+    qp_solver: str = "FULL_CONDENSING_HPIPM"
+    jacobian: str = "auto"
+    atol: float = 1e-6
+    floor_repeats: int = 50
+    cache_dir: str | None = None
+    progress: bool = True
+    skipped: dict[str, str] = field(default_factory=dict)  #: tool -> why it did not run
+
+
+def _configs(opts: BenchmarkOptions) -> list[tuple[str, str, int]]:
+    import torch
+
+    out = [(f"CPU-T{t}", "cpu", t) for t in opts.threads]
+    if opts.cuda and torch.cuda.is_available():
+        out.append(("GPU-T1", "cuda", 1))
+    return out
+
+
+def _build_tools(problem, L: int, device: str, opts: BenchmarkOptions) -> list[Any]:
+    from .tools import L4CasADiTool, OriginalTool, OursTool, l4casadi_available
+
+    kw = {"hidden_size": opts.hidden_size, "device": device, "cache_dir": opts.cache_dir}
+    tools: list[Any] = []
+    for name in opts.tools:
+        if name == "l4casadi":
+            reason = l4casadi_available()
+            if reason is None and device != "cpu":
+                reason = "the installed l4casadi is built against a CPU-only libtorch"
+            if reason is not None:
+                opts.skipped.setdefault(f"l4casadi@{device}", reason)
+                continue
+            tools.append(L4CasADiTool(problem, L, **kw))
+        elif name == "original":
+            tools.append(OriginalTool(problem, L, jacobian=opts.jacobian, **kw))
+        elif name in ("ours-embedded", "ours-external"):
+            tools.append(OursTool(problem, L, name.split("-")[1], jacobian=opts.jacobian, **kw))
+        else:
+            raise ValueError(f"tool: expected one of {ALL_TOOLS}, got {name!r}")
+    return tools
+
+
+def _stats(times_s: np.ndarray) -> dict[str, Any]:
+    ms = 1e3 * np.asarray(times_s)
+    return {"mean_ms": float(ms.mean()), "median_ms": float(np.median(ms)),
+            "std_ms": float(ms.std()), "min_ms": float(ms.min()),
+            "times_ms": [round(float(v), 5) for v in ms]}
+
+
+def run_benchmark(opts: BenchmarkOptions) -> dict[str, Any]:
+    """Run the grid; returns the JSON-able result (see module docstring)."""
+    import torch
+    from tqdm import tqdm
+
+    from .problem import DoubleIntegratorProblem
+    from .targets import evaluate_targets
+    from .tools import OursTool, check_trajectories, measure_floor, run_closed_loops
+
+    configs = _configs(opts)
+    devices = sorted({d for _, d, _ in configs})
+    n_loops = len(opts.horizons) * len(opts.layers) * len(configs)
+    records: list[dict[str, Any]] = []
+    floors: list[dict[str, Any]] = []
+    checks: list[dict[str, Any]] = []
+    threads_before = torch.get_num_threads()
+    bar = tqdm(total=n_loops * (opts.steps + opts.warmup), desc="nn benchmark", unit="step",
+               disable=not opts.progress, file=sys.stderr)
+    try:
+        for N in opts.horizons:
+            problem = DoubleIntegratorProblem(N=N, qp_solver=opts.qp_solver)
+            reference = None  # every loop of this horizon must equal the first one
+            for L in opts.layers:
+                for device in devices:
+                    bar.set_postfix_str(f"N={N} L={L} {device}: building")
+                    tools = _build_tools(problem, L, device, opts)
+                    for cfg, dev, nthreads in configs:
+                        if dev != device:
+                            continue
+                        torch.set_num_threads(nthreads)
+                        bar.set_postfix_str(f"N={N} L={L} {cfg}")
+                        res = run_closed_loops(tools, problem, steps=opts.steps,
+                                               warmup=opts.warmup, progress=bar)
+                        where = f"N={N}, L={L}, {cfg}"
+                        both = dict(res) if reference is None else {"reference": reference,
+                                                                    **res}
+                        dev_max = check_trajectories(both, atol=opts.atol, where=where)
+                        if reference is None:
+                            reference = next(iter(res.values()))
+                        checks.append({"config": cfg, "N": N, "L": L,
+                                       "tools": list(res), "max_deviation": dev_max})
+                        for tool in tools:
+                            r = res[tool.name]
+                            rec = {"config": cfg, "N": N, "L": L, "tool": tool.name,
+                                   **_stats(r.measured)}
+                            if isinstance(tool, OursTool):
+                                split = tool.splits[opts.warmup:]
+                                rec["split_ms"] = {k: 1e3 * float(np.mean([s[k] for s in split]))
+                                                   for k in split[0]}
+                                fl = measure_floor(tool, repeats=opts.floor_repeats)
+                                floors.append({"config": cfg, "N": N, "L": L, "tool": tool.name,
+                                               **{f"{k}_ms": 1e3 * v for k, v in fl.items()}})
+                            records.append(rec)
+                    del tools
+    finally:
+        bar.close()
+        torch.set_num_threads(threads_before)
+
+    targets = {}
+    for cfg, _, _ in configs:
+        t = {(r["tool"], r["N"], r["L"]): r["mean_ms"] for r in records if r["config"] == cfg}
+        f = {(r["N"], r["L"]): r["floor_ms"] for r in floors
+             if r["config"] == cfg and r["tool"] == "ours-embedded"}
+        targets[cfg] = [tg.as_dict() for tg in evaluate_targets(t, f)]
+    return {"meta": _meta(opts, configs), "records": records, "floors": floors,
+            "speedups": _speedups(records), "trajectory_checks": checks, "targets": targets,
+            "skipped": dict(opts.skipped)}
+
+
+def _speedups(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    t = {(r["config"], r["tool"], r["N"], r["L"]): r["mean_ms"] for r in records}
+    out = []
+    for (cfg, tool, N, L), v in t.items():
+        if not tool.startswith("ours-"):
+            continue
+        for other in ("l4casadi", "original"):
+            if (cfg, other, N, L) in t:
+                out.append({"config": cfg, "N": N, "L": L, "ours": tool, "over": other,
+                            "speedup": t[(cfg, other, N, L)] / v})
+    return out
+
+
+def _meta(opts: BenchmarkOptions, configs) -> dict[str, Any]:
+    import importlib.metadata as md
+
+    import torch
+
+    def version(dist: str) -> str | None:
+        try:
+            return md.version(dist)
+        except md.PackageNotFoundError:
+            return None
+
+    return {"created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "python": sys.version.split()[0],
+            "platform": platform.platform(), "processor": platform.processor(),
+            "torch": torch.__version__, "l4casadi": version("l4casadi"),
+            "acados": version("comma-deps-acados"), "casadi": version("casadi"),
+            "configs": [c for c, _, _ in configs], "layers": list(opts.layers),
+            "horizons": list(opts.horizons), "tools": list(opts.tools), "steps": opts.steps,
+            "warmup": opts.warmup, "hidden_size": opts.hidden_size,
+            "qp_solver": opts.qp_solver, "jacobian": opts.jacobian, "atol": opts.atol,
+            "statistic": "mean over the steps after the warm-up"}
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="l4acados bench nn", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("outputs") / "nn_benchmark",
+                   help="output folder (default: ./outputs/nn_benchmark)")
+    p.add_argument("--quick", action="store_true",
+                   help=f"CI grid: L in {QUICK_LAYERS}, N in {QUICK_HORIZONS}, one thread, "
+                        "30 steps after 5 warm-up steps (options given explicitly win)")
+    p.add_argument("--layers", type=int, nargs="+", help=f"#hidden layers (default {FULL_LAYERS})")
+    p.add_argument("--horizons", type=int, nargs="+", help=f"N (default {FULL_HORIZONS})")
+    p.add_argument("--threads", type=int, nargs="+", help="torch CPU threads (default 1 2)")
+    p.add_argument("--no-cuda", action="store_true", help="skip GPU-T1 even if CUDA is there")
+    p.add_argument("--tools", nargs="+", choices=ALL_TOOLS, help="tools (default: all)")
+    p.add_argument("--steps", type=int, help="timed closed-loop steps (default 100)")
+    p.add_argument("--warmup", type=int, help="untimed steps before (default 10)")
+    p.add_argument("--hidden-size", type=int, default=512)
+    p.add_argument("--qp-solver", default="FULL_CONDENSING_HPIPM")
+    p.add_argument("--jacobian", default="auto", help="PyTorchResidualModel jacobian mode")
+    p.add_argument("--atol", type=float, default=1e-6,
+                   help="max. trajectory difference between tools (default 1e-6)")
+    p.add_argument("--floor-repeats", type=int, default=None)
+    p.add_argument("--cache-dir", default=None, help="solver build cache (default per user)")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--fail-on-miss", action="store_true",
+                   help="exit with status 1 when a CPU-T1 target is missed")
+    return p
+
+
+def options_from_args(args: argparse.Namespace) -> BenchmarkOptions:
+    quick = args.quick
+
+    def pick(value, full, quick_value):
+        return tuple(value) if value else (quick_value if quick else full)
+
+    steps = args.steps if args.steps is not None else (30 if quick else 100)
+    warmup = args.warmup if args.warmup is not None else (5 if quick else 10)
+    if steps < 1 or warmup < 0:
+        raise SystemExit(f"--steps >= 1 and --warmup >= 0 expected, got {steps}, {warmup}")
+    if not quick and steps < 100:
+        print(f"note: {steps} steps; the benchmark asks for >= 100 for its numbers")
+    return BenchmarkOptions(
+        layers=pick(args.layers, FULL_LAYERS, QUICK_LAYERS),
+        horizons=pick(args.horizons, FULL_HORIZONS, QUICK_HORIZONS),
+        threads=pick(args.threads, (1, 2), (1,)), cuda=not args.no_cuda,
+        tools=pick(args.tools, ALL_TOOLS, ALL_TOOLS), steps=steps, warmup=warmup,
+        hidden_size=args.hidden_size, qp_solver=args.qp_solver, jacobian=args.jacobian,
+        atol=args.atol,
+        floor_repeats=args.floor_repeats if args.floor_repeats else (10 if quick else 50),
+        cache_dir=args.cache_dir, progress=not args.no_progress)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .report import write_outputs
+
+    args = _parser().parse_args(argv)
+    opts = options_from_args(args)
+    result = run_benchmark(opts)
+    paths, text = write_outputs(result, args.out)
+    print(text)
+    for tool, why in result["skipped"].items():
+        print(f"skipped {tool}: {why}")
+    print("wrote " + ", ".join(str(p) for p in paths))
+    missed = [t for t in result["targets"].get("CPU-T1", []) if not t["passed"]]
+    return 1 if (args.fail_on_miss and missed) else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,121 @@
+"""Outputs of the NN benchmark: ``results.json``, ``table.md`` and ``fig2.png``.
+
+The figure mirrors the paper's Fig. 2: one column per thread configuration; top row the
+mean time per RTI iteration [ms] over ``N`` (log-log), one colour per ``#layers``, one
+marker/line style per tool; bottom row the speedup of ``ours-embedded`` over L4CasADi
+(solid) and over the original per-stage loop (dashed), with the line ``speedup = 1``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+__all__ = ["markdown_table", "plot_figure", "write_outputs"]
+
+_STYLE = {"l4casadi": ("o", "-"), "original": ("s", ":"), "ours-embedded": ("^", "-"),
+          "ours-external": ("v", "--")}
+
+
+def markdown_table(result: dict[str, Any]) -> str:
+    """Per configuration: mean ms per iteration of every tool, the floor, speedups."""
+    recs = result["records"]
+    floor = {(f["config"], f["N"], f["L"]): f["floor_ms"] for f in result["floors"]
+             if f["tool"] == "ours-embedded"}
+    tools = [t for t in ("l4casadi", "original", "ours-embedded", "ours-external")
+             if any(r["tool"] == t for r in recs)]
+    t = {(r["config"], r["tool"], r["N"], r["L"]): r["mean_ms"] for r in recs}
+    lines: list[str] = []
+    for cfg in result["meta"]["configs"]:
+        pts = sorted({(r["L"], r["N"]) for r in recs if r["config"] == cfg})
+        if not pts:
+            continue
+        lines += [f"### {cfg} (mean ms per RTI iteration, {result['meta']['steps']} steps)", ""]
+        head = ["L", "N", *tools, "floor (emb.)", "emb. vs L4CasADi", "emb. vs original",
+                "ext. vs L4CasADi"]
+        lines.append("| " + " | ".join(head) + " |")
+        lines.append("|" + "---|" * len(head))
+        for L, N in pts:
+            row = [str(L), str(N)]
+            row += [f"{t[(cfg, tool, N, L)]:.3f}" if (cfg, tool, N, L) in t else "–"
+                    for tool in tools]
+            row.append(f"{floor[(cfg, N, L)]:.3f}" if (cfg, N, L) in floor else "–")
+            for ours, other in (("ours-embedded", "l4casadi"), ("ours-embedded", "original"),
+                                ("ours-external", "l4casadi")):
+                a, b = (cfg, other, N, L), (cfg, ours, N, L)
+                row.append(f"{t[a] / t[b]:.2f}x" if a in t and b in t else "–")
+            lines.append("| " + " | ".join(row) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _targets_text(result: dict[str, Any]) -> str:
+    from .targets import Target, format_targets
+
+    out = []
+    for cfg, items in result["targets"].items():
+        tg = [Target(d["name"], d["required"], d["achieved"], d["kind"]) for d in items]
+        note = " (the paper's targets)" if cfg == "CPU-T1" else " (informative)"
+        out += [f"targets, {cfg}{note}:", format_targets(tg), ""]
+    return "\n".join(out)
+
+
+def plot_figure(result: dict[str, Any], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    recs = result["records"]
+    configs = [c for c in result["meta"]["configs"] if any(r["config"] == c for r in recs)]
+    layers = sorted({r["L"] for r in recs})
+    colors = {L: plt.cm.viridis(i / max(1, len(layers) - 1) * 0.85) for i, L in
+              enumerate(layers)}
+    ncol = max(1, len(configs))
+    fig, axes = plt.subplots(2, ncol, figsize=(4.2 * ncol, 7.0), squeeze=False, sharex=True)
+    for j, cfg in enumerate(configs):
+        top, bot = axes[0, j], axes[1, j]
+        for tool, (marker, ls) in _STYLE.items():
+            for L in layers:
+                pts = sorted((r["N"], r["mean_ms"]) for r in recs
+                             if r["config"] == cfg and r["tool"] == tool and r["L"] == L)
+                if pts:
+                    top.plot(*zip(*pts, strict=True), marker=marker, ls=ls, color=colors[L],
+                             ms=4, label=f"{tool}, L={L}")
+        for sp in (("l4casadi", "-"), ("original", "--")):
+            for L in layers:
+                pts = sorted((s["N"], s["speedup"]) for s in result["speedups"]
+                             if s["config"] == cfg and s["L"] == L and s["over"] == sp[0]
+                             and s["ours"] == "ours-embedded")
+                if pts:
+                    bot.plot(*zip(*pts, strict=True), ls=sp[1], marker="o", ms=3,
+                             color=colors[L], label=f"vs {sp[0]}, L={L}")
+        bot.axhline(1.0, color="k", lw=0.8)
+        top.set(xscale="log", yscale="log", title=cfg)
+        bot.set(xscale="log", yscale="log", xlabel="horizon N")
+        top.grid(True, which="both", alpha=0.3)
+        bot.grid(True, which="both", alpha=0.3)
+        if j == 0:
+            top.set_ylabel("time per RTI iteration [ms]")
+            bot.set_ylabel("speedup of ours-embedded")
+    axes[0, -1].legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    axes[1, -1].legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def write_outputs(result: dict[str, Any], out_dir: Path) -> tuple[list[Path], str]:
+    """Write JSON, markdown and PNG into ``out_dir``; return the paths and the text shown."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    table = markdown_table(result)
+    targets = _targets_text(result)
+    js = out_dir / "results.json"
+    js.write_text(json.dumps(result, indent=1))
+    md = out_dir / "table.md"
+    md.write_text(f"# NN residual benchmark (paper Fig. 2)\n\n{table}\n```\n{targets}```\n")
+    png = plot_figure(result, out_dir / "fig2.png")
+    return [js, md, png], f"{table}\n{targets}"

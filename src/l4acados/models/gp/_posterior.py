@@ -1,0 +1,223 @@
+r"""Closed-form GP posteriors: exact (with online point changes) and subset of regressors.
+
+``ng`` independent GPs share the training inputs :math:`X: (n, n_f)`; output ``j`` has
+targets :math:`y_j`, constant prior mean :math:`m_j`, kernel :math:`k_j` and noise
+:math:`\sigma_j^2`. With :math:`r_j = y_j - m_j`:
+
+**Exact** (cached upper factor :math:`U_j^\top U_j = K_j + \sigma_j^2 I`,
+:math:`\alpha_j = (K_j + \sigma_j^2 I)^{-1} r_j`):
+
+.. math::
+   \mu_j(x_*) = m_j + k_j(x_*, X)\,\alpha_j, \qquad
+   \sigma^2_j(x_*) = k_j(x_*, x_*) - \lVert U_j^{-\top} k_j(X, x_*) \rVert^2 .
+
+Only the cross-covariances and one triangular solve with ``N`` right-hand sides are
+computed per call; adding or replacing a training point changes :math:`U_j` in
+:math:`O(n^2)` (:mod:`l4acados.models.gp._cholesky`).
+
+**Subset of regressors** (Rasmussen & Williams 2006, Sec. 8.3.1; Quiñonero-Candela &
+Rasmussen 2005) with ``M`` inducing inputs :math:`Z`: with
+:math:`A_j = \sigma_j^2 K_{j,ZZ} + K_{j,ZX} K_{j,XZ}`,
+
+.. math::
+   \mu_j(x_*) = m_j + k_j(x_*, Z)\, A_j^{-1} K_{j,ZX}\, r_j, \qquad
+   \sigma^2_j(x_*) = \sigma_j^2\, k_j(x_*, Z)\, A_j^{-1} k_j(Z, x_*).
+
+:math:`A_j` is factored stably as :math:`R_j R_j^\top` with :math:`R_j = L_{Z} L_B`,
+:math:`L_Z L_Z^\top = K_{ZZ} + \epsilon\sigma_f^2 I` and
+:math:`L_B L_B^\top = \sigma^2 I + V V^\top`, :math:`V = L_Z^{-1} K_{ZX}`
+(:math:`O(M^2 n)`; the small jitter :math:`\epsilon` keeps coinciding inducing points
+harmless).
+
+Predictions return ``mean (ng, N)``, mean gradient ``(ng, N, nf)``, latent variance
+``(ng, N)``, clamped below at ``min_variance`` as GPyTorch does.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import solve_triangular
+
+from l4acados.errors import L4acadosWarning
+from l4acados.models.gp._cholesky import (
+    cholesky_append,
+    cholesky_delete,
+    cholesky_replace_,
+    solve_lower,
+    solve_upper,
+)
+from l4acados.models.gp._kernels import StationaryKernel
+
+__all__ = ["ExactPosterior", "SoRPosterior", "trajectory_points"]
+
+Prediction = tuple[np.ndarray, np.ndarray | None, np.ndarray | None]
+
+
+def _upper_cholesky(a: np.ndarray, jitters: tuple[float, ...]) -> np.ndarray:
+    """Upper factors of ``a: (B, n, n)``; on failure adds jitter as GPyTorch's psd_safe_cholesky."""
+    eye = np.eye(a.shape[-1])
+    for j, jitter in enumerate((0.0, *jitters)):
+        try:
+            lower = np.linalg.cholesky(a + jitter * eye if jitter else a)
+        except np.linalg.LinAlgError:
+            if j == len(jitters):
+                raise
+            continue
+        if jitter:
+            warnings.warn(f"kernel matrix not positive definite, added jitter {jitter:.1e} to "
+                          "its diagonal", L4acadosWarning, stacklevel=4)
+        return np.ascontiguousarray(lower.transpose(0, 2, 1))
+    raise AssertionError("unreachable")
+
+
+@dataclass
+class ExactPosterior:
+    """Exact GP posterior with a cached factor, changed point by point (module docstring)."""
+
+    kernel: StationaryKernel
+    mean: np.ndarray  # (ng,)
+    noise: np.ndarray  # (ng,)
+    x: np.ndarray  # (n, nf)
+    y: np.ndarray  # (n, ng)
+    u: np.ndarray  # (ng, n, n) upper factor
+    alpha: np.ndarray  # (ng, n)
+    min_variance: float = 0.0
+
+    @classmethod
+    def fit(cls, kernel: StationaryKernel, mean: np.ndarray, noise: np.ndarray, x: np.ndarray,
+            y: np.ndarray, *, jitters: tuple[float, ...] = (), min_variance: float = 0.0
+            ) -> ExactPosterior:
+        ng, n = mean.shape[0], x.shape[0]
+        if n:
+            k = kernel.gram(x)
+            k[:, np.arange(n), np.arange(n)] += noise[:, None]
+            u = _upper_cholesky(k, jitters)
+        else:
+            u = np.zeros((ng, 0, 0))
+        post = cls(kernel, mean, noise, x, y, u, np.zeros((ng, n)), min_variance)
+        post._update_alpha()
+        return post
+
+    @property
+    def n(self) -> int:
+        return self.x.shape[0]
+
+    def _update_alpha(self) -> None:
+        if self.n == 0:
+            self.alpha = np.zeros((self.mean.shape[0], 0))
+            return
+        r = self.y.T - self.mean[:, None]
+        self.alpha = solve_upper(self.u, solve_lower(self.u, r))
+
+    def _kappa(self) -> np.ndarray:
+        return self.kernel.prior_variance(1)[:, 0] + self.noise
+
+    def append(self, x_new: np.ndarray, y_new: np.ndarray) -> None:
+        """Add the point ``x_new: (nf,)`` with targets ``y_new: (ng,)`` (``O(n^2)``)."""
+        k = self.kernel.gram(x_new[None, :], self.x)[:, 0, :] if self.n else \
+            np.zeros((self.mean.shape[0], 0))
+        self.u = cholesky_append(self.u, k, self._kappa())
+        self.x = np.concatenate([self.x, x_new[None, :]])
+        self.y = np.concatenate([self.y, y_new[None, :]])
+        self._update_alpha()
+
+    def remove(self, i: int) -> None:
+        """Remove training point ``i`` (``O(n^2)``)."""
+        self.u = cholesky_delete(self.u, i)
+        self.x = np.delete(self.x, i, axis=0)
+        self.y = np.delete(self.y, i, axis=0)
+        self._update_alpha()
+
+    def replace(self, i: int, x_new: np.ndarray, y_new: np.ndarray) -> None:
+        """Remove point ``i`` and append a new one, in place (``O(n^2)``, no refactorization)."""
+        if not 0 <= i < self.n:
+            raise IndexError(f"replace: expected an index in [0, {self.n}), got {i}")
+        x = np.delete(self.x, i, axis=0)
+        k = self.kernel.gram(x_new[None, :], x)[:, 0, :]
+        cholesky_replace_(self.u, i, k, self._kappa())
+        self.x = np.concatenate([x, x_new[None, :]])
+        self.y = np.concatenate([np.delete(self.y, i, axis=0), y_new[None, :]])
+        self._update_alpha()
+
+    def predict(self, xs: np.ndarray, *, jacobian: bool, variance: bool) -> Prediction:
+        ng, nn = self.mean.shape[0], xs.shape[0]
+        if self.n == 0:
+            grad = np.zeros((ng, nn, xs.shape[1])) if jacobian else None
+            var = self.kernel.prior_variance(nn) if variance else None
+            return np.repeat(self.mean[:, None], nn, axis=1), grad, var
+        kxs, grad = self.kernel.cross(xs, self.x, self.alpha, gradient=jacobian)
+        mu = self.mean[:, None] + np.einsum("gNn,gn->gN", kxs, self.alpha)
+        var = None
+        if variance:
+            v = solve_lower(self.u, kxs.transpose(0, 2, 1))  # (ng, n, N)
+            var = self.kernel.prior_variance(nn) - np.einsum("gnN,gnN->gN", v, v)
+            np.maximum(var, self.min_variance, out=var)
+        return mu, grad, var
+
+
+@dataclass(frozen=True)
+class SoRPosterior:
+    """Subset-of-regressors posterior for the inducing inputs ``z: (M, nf)`` (module docstring)."""
+
+    kernel: StationaryKernel
+    mean: np.ndarray  # (ng,)
+    noise: np.ndarray  # (ng,)
+    z: np.ndarray  # (M, nf)
+    r: np.ndarray  # (ng, M, M) lower, R R^T = A
+    alpha: np.ndarray  # (ng, M)
+    min_variance: float = 0.0
+
+    @classmethod
+    def fit(cls, kernel: StationaryKernel, mean: np.ndarray, noise: np.ndarray, x: np.ndarray,
+            y: np.ndarray, z: np.ndarray, *, jitter: float = 1e-8, min_variance: float = 0.0
+            ) -> SoRPosterior:
+        ng, m = mean.shape[0], z.shape[0]
+        kzz = kernel.gram(z)
+        kzz[:, np.arange(m), np.arange(m)] += jitter * kernel.outputscale[:, None]
+        lz = np.linalg.cholesky(kzz)  # (ng, M, M)
+        eye = np.eye(m)
+        if x.shape[0]:
+            kzx = kernel.gram(z, x)  # (ng, M, n)
+            v = np.stack([solve_triangular(lz[j], kzx[j], lower=True, check_finite=False)
+                          for j in range(ng)])
+            b = noise[:, None, None] * eye + v @ v.transpose(0, 2, 1)
+            c = np.einsum("gmn,gn->gm", kzx, y.T - mean[:, None])
+        else:
+            b = noise[:, None, None] * np.broadcast_to(eye, (ng, m, m))
+            c = np.zeros((ng, m))
+        r = lz @ np.linalg.cholesky(b)
+        alpha = np.stack([solve_triangular(r[j], solve_triangular(r[j], c[j], lower=True,
+                                                                  check_finite=False),
+                                           lower=True, trans="T", check_finite=False)
+                          for j in range(ng)])
+        return cls(kernel, mean, noise, z, r, alpha, min_variance)
+
+    def predict(self, xs: np.ndarray, *, jacobian: bool, variance: bool) -> Prediction:
+        kxz, grad = self.kernel.cross(xs, self.z, self.alpha, gradient=jacobian)
+        mu = self.mean[:, None] + np.einsum("gNm,gm->gN", kxz, self.alpha)
+        var = None
+        if variance:
+            w = np.stack([solve_triangular(self.r[j], kxz[j].T, lower=True, check_finite=False)
+                          for j in range(self.mean.shape[0])])
+            var = self.noise[:, None] * np.einsum("gmN,gmN->gN", w, w)
+            np.maximum(var, self.min_variance, out=var)
+        return mu, grad, var
+
+
+def trajectory_points(features: np.ndarray, m: int) -> np.ndarray:
+    """``m`` points spread evenly (by stage index) along the trajectory ``features: (N, nf)``.
+
+    Linear interpolation between consecutive stages, first and last stage included; for
+    ``N >= m`` with ``(N - 1) / (m - 1)`` integral these are stages of the trajectory.
+    """
+    n = features.shape[0]
+    if m == 1:
+        return features[[n // 2]].copy()
+    s = np.linspace(0.0, n - 1.0, m)
+    lo = np.minimum(np.floor(s).astype(np.intp), n - 1)
+    hi = np.minimum(lo + 1, n - 1)
+    frac = (s - lo)[:, None]
+    return features[lo] + frac * (features[hi] - features[lo])

@@ -1,0 +1,426 @@
+r"""What a user's GPyTorch model looks like, read once and on every change.
+
+:class:`GPyTorchGP` accepts the usual ways of writing ``ng`` independent GPs in GPyTorch:
+
+=============  ===================================================  ==========================
+layout         model                                                targets
+=============  ===================================================  ==========================
+``multitask``  one ``ExactGP`` returning a ``MultitaskMultivariate``  ``(n, ng)``
+               ``Normal.from_batch_mvn(...)`` (batch ``[ng]`` mean
+               and kernel), ``MultitaskGaussianLikelihood`` rank 0
+``batch``      one ``ExactGP`` with batch ``[ng]``, batched           ``(ng, n)``
+               ``GaussianLikelihood(batch_shape=[ng])``
+``single``     one single-output ``ExactGP``, ``GaussianLikelihood``  ``(n,)``
+``list``       ``IndependentModelList`` or a list of single-output   ``(n,)`` each
+               ``ExactGP`` (likelihoods: ``LikelihoodList``, list,
+               or each model's own)
+=============  ===================================================  ==========================
+
+It provides the training data as float64 numpy ``X: (n, nf)``, ``Y: (n, ng)`` (when all
+outputs share their training inputs), the closed-form description of mean, kernel and
+noise when they are covered (:class:`ClosedForm`, else :class:`Unsupported` with the
+reason), a cheap change fingerprint, and GPyTorch's own posterior with an autograd mean
+Jacobian (the generic path).
+
+The closed form is trusted only after a probe: the prior mean and covariance (and the
+likelihood noise) that GPyTorch's ``forward`` gives at a few points must equal the ones
+computed from the extracted hyperparameters; a ``forward`` that does anything else
+(warped inputs, extra kernels) then falls back to the generic path.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import gpytorch
+import numpy as np
+import torch
+from gpytorch.kernels import MaternKernel, RBFKernel, ScaleKernel
+from gpytorch.likelihoods import (
+    GaussianLikelihood,
+    LikelihoodList,
+    MultitaskGaussianLikelihood,
+)
+from gpytorch.likelihoods.noise_models import HomoskedasticNoise
+from gpytorch.means import ConstantMean, ZeroMean
+from gpytorch.models import ExactGP, IndependentModelList
+
+from l4acados.models.gp._kernels import KernelFamily, StationaryKernel
+
+__all__ = ["ClosedForm", "GPyTorchGP", "Unsupported"]
+
+Layout = Literal["multitask", "batch", "single", "list"]
+
+
+class Unsupported(Exception):  # noqa: N818 (internal signal, never reaches the user as is)
+    """The closed-form path does not cover this model; ``str(self)`` says why."""
+
+
+@dataclass(frozen=True)
+class ClosedForm:
+    """Constant prior mean ``(ng,)``, kernels, and noise variances ``(ng,)``."""
+
+    mean: np.ndarray
+    kernel: StationaryKernel
+    noise: np.ndarray
+
+
+class GPyTorchGP:
+    """``ng`` independent GPyTorch GPs (see module docstring for the accepted layouts)."""
+
+    def __init__(self, gp_model: Any, likelihood: Any = None):
+        if isinstance(gp_model, IndependentModelList | Sequence) and not isinstance(
+                gp_model, ExactGP):
+            models = list(gp_model.models if isinstance(gp_model, IndependentModelList)
+                          else gp_model)
+            if not models:
+                raise TypeError("gp_model: expected at least one GP in the model list, got none")
+            for i, m in enumerate(models):
+                if not isinstance(m, ExactGP):
+                    raise TypeError(f"gp_model[{i}]: expected a gpytorch.models.ExactGP, "
+                                    f"got {type(m).__name__}")
+            if likelihood is None:
+                liks = [m.likelihood for m in models]
+            elif isinstance(likelihood, LikelihoodList):
+                liks = list(likelihood.likelihoods)
+            elif isinstance(likelihood, Sequence):
+                liks = list(likelihood)
+            else:
+                raise TypeError("likelihood: expected None, a LikelihoodList or a list of "
+                                f"likelihoods for a model list, got {type(likelihood).__name__}")
+            if len(liks) != len(models):
+                raise ValueError(f"likelihood: expected {len(models)} likelihoods (one per "
+                                 f"model), got {len(liks)}")
+            self.layout: Layout = "list"
+            self.models, self.likelihoods = models, liks
+            self.ng = len(models)
+            self._roots = [gp_model] if isinstance(gp_model, torch.nn.Module) else list(models)
+            self._roots += liks
+        elif isinstance(gp_model, ExactGP):
+            lik = gp_model.likelihood if likelihood is None else likelihood
+            if isinstance(lik, MultitaskGaussianLikelihood):
+                self.layout, self.ng = "multitask", int(lik.num_tasks)
+            elif isinstance(lik, gpytorch.likelihoods.Likelihood):
+                targets = gp_model.train_targets
+                batch = _likelihood_batch(lik)
+                if batch:
+                    self.layout, self.ng = "batch", batch
+                elif targets is not None and targets.dim() == 2:  # batched targets (ng, n)
+                    self.layout, self.ng = "batch", int(targets.shape[0])
+                else:
+                    self.layout, self.ng = "single", 1
+            else:
+                raise TypeError("likelihood: expected a gpytorch likelihood, got "
+                                f"{type(lik).__name__}")
+            self.models, self.likelihoods = [gp_model], [lik]
+            self._roots = [gp_model, lik]
+        else:
+            raise TypeError("gp_model: expected a gpytorch ExactGP, an IndependentModelList "
+                            f"or a list of ExactGPs, got {type(gp_model).__name__}")
+        for m in self.models:
+            if m.train_inputs is not None and len(m.train_inputs) != 1:
+                raise TypeError(f"{type(m).__name__}: expected one training-input tensor, got "
+                                f"{len(m.train_inputs)}")
+        self.dtype = next((p.dtype for r in self._roots for p in r.parameters()), torch.float64)
+
+    # --- change detection -----------------------------------------------------------------
+
+    def parameters(self) -> list[torch.Tensor]:
+        seen: dict[int, torch.Tensor] = {}
+        for r in self._roots:
+            for p in r.parameters():
+                seen.setdefault(id(p), p)
+        return list(seen.values())
+
+    def parameter_snapshot(self) -> torch.Tensor:
+        """All hyperparameter values, flattened (compared by value: robust to ``.data`` writes)."""
+        params = self.parameters()
+        if not params:
+            return torch.zeros(0, dtype=torch.float64)
+        return torch.cat([p.detach().reshape(-1).to(torch.float64) for p in params])
+
+    def data_fingerprint(self) -> tuple:
+        """Identity, storage, version counter and shape of every training tensor."""
+
+        def tag(t: torch.Tensor | None) -> tuple | None:
+            if t is None:
+                return None
+            return (id(t), t.data_ptr(), t._version, tuple(t.shape))
+
+        out = []
+        for m in self.models:
+            inputs = m.train_inputs
+            out.append((None if inputs is None else tuple(tag(t) for t in inputs),
+                        tag(m.train_targets)))
+        return tuple(out)
+
+    def reset_gpytorch_caches(self) -> None:
+        for m in self.models:
+            m.prediction_strategy = None
+
+    def eval(self) -> None:
+        for r in self._roots:
+            if r.training:
+                r.eval()
+
+    # --- training data --------------------------------------------------------------------
+
+    def shared_train_data(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``X: (n, nf)``, ``Y: (n, ng)`` float64, ``None`` without data.
+
+        Raises :class:`Unsupported` if the outputs do not share their training inputs.
+        """
+        def as_np(t: torch.Tensor) -> np.ndarray:
+            return np.array(t.detach().cpu().to(torch.float64).numpy())
+
+        if self.layout == "list":
+            if any(m.train_inputs is None for m in self.models):
+                if all(m.train_inputs is None for m in self.models):
+                    return None
+                raise Unsupported("some GPs in the model list have training data, some not")
+            xs = [m.train_inputs[0] for m in self.models]
+            for j, x in enumerate(xs[1:], 1):
+                if x.shape != xs[0].shape or not torch.equal(x, xs[0]):
+                    raise Unsupported(f"model {j} has other training inputs than model 0 "
+                                      "(the closed-form path needs inputs shared by all outputs)")
+            if xs[0].dim() != 2:
+                raise Unsupported(f"expected training inputs of shape (n, nf), got "
+                                  f"{tuple(xs[0].shape)}")
+            y = np.stack([as_np(m.train_targets).reshape(-1) for m in self.models], axis=1)
+            return as_np(xs[0]), y
+        m = self.models[0]
+        if m.train_inputs is None or m.train_targets is None:
+            return None
+        x, y = m.train_inputs[0], m.train_targets
+        if self.layout == "batch" and x.dim() == 3:
+            if x.shape[0] != self.ng or not all(torch.equal(x[0], x[j]) for j in range(self.ng)):
+                raise Unsupported("the batched GP has other training inputs per output (the "
+                                  "closed-form path needs inputs shared by all outputs)")
+            x = x[0]
+        if x.dim() != 2:
+            raise Unsupported(f"expected training inputs of shape (n, nf), got {tuple(x.shape)}")
+        yn = as_np(y)
+        if self.layout == "batch":
+            yn = yn.reshape(self.ng, -1).T
+        elif self.layout == "single":
+            yn = yn.reshape(-1, 1)
+        return as_np(x), np.ascontiguousarray(yn)
+
+    def set_train_data(self, x: np.ndarray, y: np.ndarray) -> None:
+        """Write ``X: (n, nf)``, ``Y: (n, ng)`` back into the GPyTorch model(s)."""
+        xt = torch.as_tensor(x, dtype=self.dtype)
+        yt = torch.as_tensor(y, dtype=self.dtype)
+        if self.layout == "list":
+            for j, m in enumerate(self.models):
+                m.set_train_data(xt, yt[:, j].contiguous(), strict=False)
+            return
+        m = self.models[0]
+        if self.layout == "multitask":
+            m.set_train_data(xt, yt, strict=False)
+        elif self.layout == "single":
+            m.set_train_data(xt, yt[:, 0].contiguous(), strict=False)
+        else:
+            old = m.train_inputs
+            if old is not None and old[0].dim() == 3:
+                xt = xt.expand(self.ng, *xt.shape)
+            m.set_train_data(xt, yt.T.contiguous(), strict=False)
+
+    # --- closed form ----------------------------------------------------------------------
+
+    def closed_form(self, nf: int) -> ClosedForm:
+        """Mean, kernels and noise as arrays; raises :class:`Unsupported` if not covered."""
+        means, kernels, noises = [], [], []
+        for m, lik in zip(self.models, self.likelihoods, strict=True):
+            k_out = self.ng if self.layout != "list" else 1
+            if not hasattr(m, "mean_module") or not hasattr(m, "covar_module"):
+                raise Unsupported(f"{type(m).__name__} has no mean_module / covar_module")
+            means.append(_constant_mean(m.mean_module, k_out))
+            kernels.append(_kernel_params(m.covar_module, k_out, nf))
+            noises.append(_noise(lik, k_out))
+        families = {k[0] for k in kernels}
+        if len(families) != 1:
+            raise Unsupported(f"the outputs use different kernel families {sorted(families)}")
+        ads = [k[3] for k in kernels]
+        if any((a is None) != (ads[0] is None) or (a is not None and not np.array_equal(a, ads[0]))
+               for a in ads):
+            raise Unsupported("the outputs use different active_dims")
+        kernel = StationaryKernel(family=kernels[0][0],
+                                  lengthscale=np.concatenate([k[1] for k in kernels]),
+                                  outputscale=np.concatenate([k[2] for k in kernels]),
+                                  active_dims=ads[0])
+        return ClosedForm(np.concatenate(means), kernel, np.concatenate(noises))
+
+    def check_closed_form(self, cf: ClosedForm, x: np.ndarray) -> None:
+        """Compare GPyTorch's prior and noise at the probe points ``x: (P, nf)`` with ``cf``."""
+        xt = torch.as_tensor(x, dtype=self.dtype)
+        mean_g, cov_g, noise_g = self._prior(xt)
+        cov = cf.kernel.gram(x)
+        mean = np.repeat(cf.mean[:, None], x.shape[0], axis=1)
+        tol = 1e-9 if self.dtype == torch.float64 else 1e-4
+        scale = max(1.0, float(np.max(np.abs(cov))), float(np.max(np.abs(mean))))
+        for what, ours, theirs in (("prior mean", mean, mean_g), ("prior covariance", cov, cov_g),
+                                   ("likelihood noise", cf.noise, noise_g)):
+            if ours.shape != theirs.shape or not np.allclose(ours, theirs, rtol=tol,
+                                                             atol=tol * scale):
+                raise Unsupported(f"GPyTorch's {what} differs from the closed form (the "
+                                  "model's forward does more than mean_module and covar_module)")
+
+    def _prior(self, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """GPyTorch's prior mean ``(ng, P)``, covariance ``(ng, P, P)``, noise ``(ng,)``."""
+        means, covs, noises = [], [], []
+        with torch.no_grad(), gpytorch.settings.lazily_evaluate_kernels(False):
+            for m, lik in zip(self.models, self.likelihoods, strict=True):
+                xin = x
+                if self.layout == "batch" and m.train_inputs is not None \
+                        and m.train_inputs[0].dim() == 3:
+                    xin = x.expand(self.ng, *x.shape)
+                prior = m.forward(xin)
+                noisy = lik(prior)
+                mean = prior.mean.to(torch.float64)
+                cov = prior.covariance_matrix.to(torch.float64)
+                dvar = (noisy.variance - prior.variance).to(torch.float64)
+                p = x.shape[0]
+                if self.layout == "multitask":
+                    g = self.ng
+                    if getattr(prior, "_interleaved", True):
+                        blocks = cov.reshape(p, g, p, g).permute(1, 3, 0, 2)
+                    else:
+                        blocks = cov.reshape(g, p, g, p).permute(0, 2, 1, 3)
+                    off = blocks.clone()
+                    off[range(g), range(g)] = 0.0
+                    if torch.any(off != 0):
+                        raise Unsupported("the multitask prior couples the outputs")
+                    means.append(mean.T)
+                    covs.append(blocks[range(g), range(g)])
+                    noises.append(dvar.mean(0))
+                else:
+                    means.append(mean.reshape(-1, p))
+                    covs.append(cov.reshape(-1, p, p))
+                    noises.append(dvar.reshape(-1, p).mean(1))
+        mean = torch.cat(means).numpy()
+        cov = torch.cat(covs).numpy()
+        noise = torch.cat(noises).numpy()
+        n_out = self.ng
+        return (np.broadcast_to(mean, (n_out, x.shape[0])), np.broadcast_to(cov, (n_out,) +
+                cov.shape[1:]), np.broadcast_to(noise, (n_out,)))
+
+    # --- GPyTorch's own posterior (the generic path) ----------------------------------------
+
+    def posterior(self, feats: np.ndarray, *, jacobian: bool, variance: bool,
+                  include_noise: bool, max_cholesky_size: int
+                  ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """Mean ``(N, ng)``, mean Jacobian ``(N, ng, nf)``, variance ``(N, ng)``, float64."""
+        self.eval()
+        means, jacs, variances = [], [], []
+        with (gpytorch.settings.fast_pred_var(False),
+              gpytorch.settings.skip_posterior_variances(False),
+              gpytorch.settings.max_cholesky_size(max_cholesky_size),
+              torch.set_grad_enabled(jacobian)):
+            for m, lik in zip(self.models, self.likelihoods, strict=True):
+                x = torch.tensor(feats, dtype=self.dtype, requires_grad=jacobian)
+                xin = x
+                if self.layout == "batch" and m.train_inputs is not None \
+                        and m.train_inputs[0].dim() == 3:
+                    xin = x.expand(self.ng, *x.shape)
+                out = m(xin)
+                mean = self._columns(out.mean)
+                means.append(mean.detach())
+                if variance:
+                    dist = lik(out) if include_noise else out
+                    variances.append(self._columns(dist.variance).detach())
+                if jacobian:
+                    k = mean.shape[1]
+                    jacs.append(torch.stack([
+                        torch.autograd.grad(mean[:, j].sum(), x, retain_graph=j < k - 1)[0]
+                        for j in range(k)], dim=1))
+        def cat(parts: list[torch.Tensor]) -> np.ndarray:
+            return torch.cat(parts, dim=1).to(torch.float64).numpy()
+
+        return (cat(means), cat(jacs) if jacobian else None,
+                cat(variances) if variance else None)
+
+    def _columns(self, t: torch.Tensor) -> torch.Tensor:
+        """A mean or variance as ``(N, outputs of this model)``."""
+        if self.layout == "multitask":
+            return t
+        if self.layout == "batch":
+            return t.reshape(self.ng, -1).T
+        return t.reshape(-1, 1)
+
+
+# --- extraction helpers ---------------------------------------------------------------------
+
+
+def _likelihood_batch(lik: Any) -> int:
+    noise = getattr(lik, "noise", None)
+    if isinstance(noise, torch.Tensor) and noise.dim() >= 2 and noise.shape[0] > 1:
+        return int(noise.shape[0])
+    return 0
+
+
+def _per_output(t: torch.Tensor, k: int, what: str) -> np.ndarray:
+    """A hyperparameter of batch shape ``()``, ``(1,)`` or ``(k,)`` as ``(k,)`` float64."""
+    a = t.detach().cpu().to(torch.float64).numpy().reshape(-1)
+    if a.size == 1:
+        return np.repeat(a, k)
+    if a.size != k:
+        raise Unsupported(f"{what}: expected 1 or {k} values, got shape {tuple(t.shape)}")
+    return a
+
+
+def _constant_mean(mean: Any, k: int) -> np.ndarray:
+    if type(mean) is ZeroMean:
+        return np.zeros(k)
+    if type(mean) is ConstantMean:
+        return _per_output(mean.constant, k, "ConstantMean.constant")
+    raise Unsupported(f"mean {type(mean).__name__} is not ConstantMean or ZeroMean")
+
+
+def _kernel_params(kernel: Any, k: int, nf: int
+                   ) -> tuple[KernelFamily, np.ndarray, np.ndarray, np.ndarray | None]:
+    outputscale = np.ones(k)
+    if type(kernel) is ScaleKernel:
+        if kernel.active_dims is not None:
+            raise Unsupported("ScaleKernel with active_dims")
+        outputscale = _per_output(kernel.outputscale, k, "ScaleKernel.outputscale")
+        kernel = kernel.base_kernel
+    if type(kernel) is RBFKernel:
+        family: KernelFamily = "rbf"
+    elif type(kernel) is MaternKernel and float(kernel.nu) in (0.5, 1.5, 2.5):
+        family = {0.5: "matern12", 1.5: "matern32", 2.5: "matern52"}[float(kernel.nu)]
+    else:
+        raise Unsupported(f"kernel {type(kernel).__name__} is not RBFKernel or MaternKernel "
+                          "(nu 1/2, 3/2, 5/2), optionally inside a ScaleKernel")
+    ad = None
+    d = nf
+    if kernel.active_dims is not None:
+        ad = kernel.active_dims.detach().cpu().numpy().astype(np.intp)
+        if ad.ndim != 1 or np.any(ad < 0) or np.any(ad >= nf):
+            raise Unsupported(f"active_dims {ad.tolist()} do not fit nf={nf} features")
+        d = ad.size
+    ls = kernel.lengthscale.detach().cpu().to(torch.float64).numpy()
+    ls = ls.reshape(-1, ls.shape[-1])  # (batch, d or 1)
+    if ls.shape[-1] not in (1, d):
+        raise Unsupported(f"lengthscale of shape {tuple(kernel.lengthscale.shape)} does not fit "
+                          f"{d} kernel inputs")
+    if ls.shape[0] not in (1, k):
+        raise Unsupported(f"lengthscale batch {ls.shape[0]} does not fit {k} outputs")
+    return family, np.broadcast_to(ls, (k, d)).copy(), outputscale, ad
+
+
+def _noise(lik: Any, k: int) -> np.ndarray:
+    if isinstance(lik, MultitaskGaussianLikelihood):
+        if lik.rank != 0:
+            raise Unsupported("MultitaskGaussianLikelihood with rank > 0 couples the outputs")
+        total = np.zeros(k)
+        if lik.has_task_noise:
+            total = total + _per_output(lik.task_noises, k, "task_noises")
+        if lik.has_global_noise:
+            total = total + _per_output(lik.noise, k, "noise")
+        return total
+    if type(lik) is GaussianLikelihood and type(lik.noise_covar) is HomoskedasticNoise:
+        return _per_output(lik.noise, k, "GaussianLikelihood.noise")
+    raise Unsupported(f"likelihood {type(lik).__name__} is not a homoskedastic "
+                      "GaussianLikelihood or a rank-0 MultitaskGaussianLikelihood")

@@ -1,0 +1,538 @@
+r"""Residual models from GPyTorch Gaussian processes (exact, inducing-point, online).
+
+:class:`GPyTorchResidualModel` wraps ``ng`` *independent* GPs, trained as usual in GPyTorch
+(a batch-independent multitask ``ExactGP`` with batch shape ``[ng]``, a batched
+``ExactGP`` with ``GaussianLikelihood(batch_shape=[ng])``, a single-output ``ExactGP``,
+or an ``IndependentModelList`` / list of single-output ``ExactGP``), as the residual
+:math:`g` in :math:`x_{k+1} = f(x_k, u_k) + B_d\, g(x_k, u_k)`. With a feature selector
+:math:`S` the GPs see the features :math:`f_k = S z_k` and
+
+.. math::
+   g(z) = \mu(S z), \qquad \frac{\partial g}{\partial z} = \frac{\partial \mu}{\partial f} S,
+   \qquad \Sigma^d(z) = \operatorname{diag}\big(\sigma_1^2(Sz), \dots, \sigma_{n_g}^2(Sz)\big).
+
+One call returns, for all ``N`` stages at once,
+
+- ``value (N, ng)``: the posterior mean :math:`\mu_j(f_k)`;
+- ``jacobian (N, ng, nz)``: the Jacobian of the posterior mean;
+- ``covariance (N, ng, ng)``: the predictive covariance, diagonal (independent outputs).
+  By default this is the posterior covariance of the *latent* :math:`g` (the paper's
+  :math:`\Sigma^d` in zoGPMPC); ``include_likelihood_noise=True`` adds the likelihood
+  noise :math:`\sigma_{n,j}^2`, i.e. the covariance of a noisy measurement of ``g``.
+
+**Paths.** ``path="fast"``: closed-form mean, analytic mean Jacobian and variance in
+float64 numpy, batched over stages and outputs, for RBF and Matérn (:math:`\nu` = 1/2, 3/2,
+5/2) kernels with or without ARD and ``ScaleKernel``, ``ConstantMean`` / ``ZeroMean``, and a
+homoskedastic ``GaussianLikelihood`` or rank-0 ``MultitaskGaussianLikelihood``, when all
+outputs share their training inputs (maths in :mod:`l4acados.models.gp._posterior`).
+``path="generic"``: GPyTorch's own posterior (``model(x)``, exact Cholesky, no fast
+predictive variances) with the mean Jacobian by autograd, for every other model.
+``path="auto"`` (default) takes the fast path when it covers the model, checked by
+comparing GPyTorch's prior at a few points with the closed form, and the generic path
+otherwise. Both agree to about 1e-10 where both apply.
+
+**Caching.** The factorization of :math:`K + \sigma_n^2 I` (fast path) or GPyTorch's
+prediction caches (generic path) are reused between calls until the data or the
+hyperparameters change. Before each call the model compares all hyperparameter *values*
+(a flat copy, so ``.data`` writes and optimizer steps are seen) and the training tensors'
+identity, ``data_ptr`` and ``_version`` (``set_train_data`` and in-place changes of the
+tensors are seen); on a change it refactorizes. :meth:`GPyTorchResidualModel.reset_cache`
+forces this. The GPyTorch modules are put in ``eval()`` mode.
+
+**Inducing points** (``approximation=SubsetOfRegressors(num_inducing=10)``): the subset
+of regressors approximation with ``M`` inducing points placed along a predicted feature
+trajectory (:func:`~l4acados.models.gp._posterior.trajectory_points`). At the first call
+they are placed along that call's features; afterwards they move only when told:
+:meth:`~GPyTorchResidualModel.on_new_sampling_time` (the controller calls it at the
+start of every sampling time) moves them along the features of the last evaluated
+trajectory, the one predicted at the previous sampling time;
+:meth:`~GPyTorchResidualModel.redistribute_inducing_points` places them along any given
+trajectory. Each move refactors the small ``M x M`` system (:math:`O(M^2 D)`).
+
+**Online learning** (``data_strategy=OnlineLearningStrategy(max_points)``): new
+measurements are passed with :meth:`~GPyTorchResidualModel.record_datapoint` (targets
+of Eq. (2)) or :meth:`~GPyTorchResidualModel.process`; the exact fast path changes its
+Cholesky factors by one row and column per point (:math:`O(D^2)`, never refactorizing)
+and the new training set is written back into the GPyTorch model with
+``set_train_data``. On the generic path GPyTorch refactorizes after each change.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import gpytorch
+import numpy as np
+import torch
+
+from l4acados.errors import L4acadosError, NonFiniteError, ResidualShapeError
+from l4acados.models.base import ResidualEvaluation, ResidualModel, as_batch
+from l4acados.models.features import FeatureSelector
+from l4acados.models.gp._posterior import ExactPosterior, SoRPosterior, trajectory_points
+from l4acados.models.gp._structure import ClosedForm, GPyTorchGP, Unsupported
+from l4acados.models.gp.data import (
+    VOID_DATA_STRATEGY,
+    DataStrategy,
+    OnlineLearningStrategy,
+    RecordDataStrategy,
+    TrainingSetEditor,
+    VoidDataStrategy,
+    load_records,
+    residual_targets,
+)
+
+__all__ = [
+    "VOID_DATA_STRATEGY",
+    "DataStrategy",
+    "GPyTorchResidualModel",
+    "OnlineLearningStrategy",
+    "RecordDataStrategy",
+    "SubsetOfRegressors",
+    "TrainingSetEditor",
+    "UnsupportedGPModelError",
+    "VoidDataStrategy",
+    "load_records",
+    "residual_targets",
+]
+
+_log = logging.getLogger(__name__)
+
+GPPath = Literal["auto", "fast", "generic"]
+
+
+class UnsupportedGPModelError(L4acadosError, TypeError):
+    """The requested path or approximation does not cover this GPyTorch model."""
+
+
+@dataclass(frozen=True)
+class SubsetOfRegressors:
+    """Subset-of-regressors approximation with ``num_inducing`` inducing points.
+
+    ``jitter`` (relative to each output scale) is added to the inducing-point kernel
+    matrix; ``redistribute=False`` makes :meth:`GPyTorchResidualModel.on_new_sampling_time`
+    keep the inducing points where they are.
+    """
+
+    num_inducing: int = 10
+    jitter: float = 1e-8
+    redistribute: bool = True
+
+    def __post_init__(self) -> None:
+        if isinstance(self.num_inducing, bool) or not isinstance(self.num_inducing, int) \
+                or self.num_inducing < 1:
+            raise ValueError(f"num_inducing: expected a positive integer, got "
+                             f"{self.num_inducing!r}")
+        if not (np.isfinite(self.jitter) and self.jitter >= 0):
+            raise ValueError(f"jitter: expected a finite number >= 0, got {self.jitter!r}")
+
+
+class GPyTorchResidualModel(ResidualModel):
+    """Residual model from ``ng`` independent GPyTorch GPs (see module docstring).
+
+    Parameters
+    ----------
+    gp_model:
+        A ``gpytorch.models.ExactGP`` (multitask, batched or single-output), an
+        ``IndependentModelList`` or a list of single-output ``ExactGP``.
+    likelihood:
+        Its likelihood (``LikelihoodList`` or list for model lists); ``None``: the
+        models' own ``.likelihood``.
+    feature_selector:
+        Map from ``z`` to the GP inputs, or ``None`` for ``features = z``.
+    path:
+        ``"auto"``, ``"fast"`` (raise :class:`UnsupportedGPModelError` if not covered) or
+        ``"generic"``.
+    approximation:
+        ``None`` (exact GP) or :class:`SubsetOfRegressors` (fast path only).
+    data_strategy:
+        A :class:`DataStrategy` or a sequence of them, run in order on every
+        :meth:`process` / :meth:`record_datapoint`; default :data:`VOID_DATA_STRATEGY`.
+    include_likelihood_noise:
+        Add the likelihood noise to the returned covariance (default ``False``: latent).
+    max_cholesky_size:
+        GPyTorch's ``max_cholesky_size`` on the generic path (the default keeps GPyTorch
+        from switching to conjugate gradients, so it is exact).
+    input_dim:
+        ``nz`` without feature selector; default: the width of the training inputs.
+    """
+
+    def __init__(self, gp_model: Any, likelihood: Any = None, *,
+                 feature_selector: FeatureSelector | None = None, path: GPPath = "auto",
+                 approximation: SubsetOfRegressors | None = None,
+                 data_strategy: DataStrategy | Sequence[DataStrategy] = VOID_DATA_STRATEGY,
+                 include_likelihood_noise: bool = False, max_cholesky_size: int = 10**9,
+                 input_dim: int | None = None):
+        if feature_selector is not None and not isinstance(feature_selector, FeatureSelector):
+            raise TypeError("feature_selector: expected a FeatureSelector or None, got "
+                            f"{type(feature_selector).__name__}")
+        if path not in ("auto", "fast", "generic"):
+            raise ValueError(f"path: expected 'auto', 'fast' or 'generic', got {path!r}")
+        if approximation is not None and not isinstance(approximation, SubsetOfRegressors):
+            raise TypeError("approximation: expected None or SubsetOfRegressors, got "
+                            f"{type(approximation).__name__}")
+        if approximation is not None and path == "generic":
+            raise UnsupportedGPModelError("approximation=SubsetOfRegressors needs the fast "
+                                          "path: expected path='auto' or 'fast', got 'generic'")
+        strategies = (data_strategy,) if isinstance(data_strategy, DataStrategy) \
+            else tuple(data_strategy)
+        for s in strategies:
+            if not isinstance(s, DataStrategy):
+                raise TypeError(f"data_strategy: expected DataStrategy instances, got "
+                                f"{type(s).__name__}")
+        if feature_selector is not None and input_dim not in (None, feature_selector.nz):
+            raise ValueError(f"input_dim={input_dim} contradicts the feature selector's "
+                             f"nz={feature_selector.nz}")
+        self._gp = GPyTorchGP(gp_model, likelihood)
+        self._gp.eval()
+        self._selector = feature_selector
+        self._path_requested: GPPath = path
+        self._approx = approximation
+        self._strategies = strategies
+        self._include_noise = bool(include_likelihood_noise)
+        self._max_cholesky_size = int(max_cholesky_size)
+        self._input_dim = feature_selector.nz if feature_selector is not None else input_dim
+        self._editor = _Editor(self)
+        # state, rebuilt by _refresh when the GPyTorch model changes
+        self._params: torch.Tensor | None = None
+        self._fingerprint: tuple | None = None
+        self._x: np.ndarray | None = None  # (n, nf) training inputs (shared), None: unknown
+        self._y: np.ndarray | None = None  # (n, ng)
+        self._nf: int | None = None
+        self._path: Literal["fast", "generic"] | None = None
+        self._cf: ClosedForm | None = None
+        self._exact: ExactPosterior | None = None
+        self._sor: SoRPosterior | None = None
+        self._inducing: np.ndarray | None = None
+        self._last_features: np.ndarray | None = None
+        if self._input_dim is None:
+            data = self._read_data_or_none()
+            if data is not None and self._selector is None:
+                self._input_dim = data[0].shape[1]
+
+    # --- properties ---------------------------------------------------------------------
+
+    @property
+    def input_dim(self) -> int | None:
+        return self._input_dim
+
+    @property
+    def output_dim(self) -> int:
+        return self._gp.ng
+
+    @property
+    def feature_selector(self) -> FeatureSelector | None:
+        return self._selector
+
+    @property
+    def path(self) -> Literal["fast", "generic"] | None:
+        """The path in use (``None`` until the first call or after a change)."""
+        return self._path
+
+    @property
+    def inducing_points(self) -> np.ndarray | None:
+        """The current inducing inputs ``(M, nf)`` (``None``: not placed yet, or exact GP)."""
+        return None if self._inducing is None else self._inducing.copy()
+
+    @property
+    def training_data(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the training set ``(X (n, nf), Y (n, ng))`` the model predicts with."""
+        self._refresh(self._nf)
+        if self._x is None:
+            nf = self._nf if self._nf is not None else 0
+            return np.zeros((0, nf)), np.zeros((0, self._gp.ng))
+        return self._x.copy(), self._y.copy()
+
+    @property
+    def data_strategies(self) -> tuple[DataStrategy, ...]:
+        return self._strategies
+
+    # --- change detection ---------------------------------------------------------------
+
+    def reset_cache(self) -> None:
+        """Forget every factorization; the next call re-reads the GPyTorch model."""
+        self._params = None
+        self._fingerprint = None
+
+    def _read_data_or_none(self) -> tuple[np.ndarray, np.ndarray] | None:
+        try:
+            return self._gp.shared_train_data()
+        except Unsupported:
+            return None
+
+    def _refresh(self, nf: int | None) -> None:
+        """Rebuild the state if hyperparameters or training data changed since last time."""
+        params = self._gp.parameter_snapshot()
+        fingerprint = self._gp.data_fingerprint()
+        if (self._params is not None and self._fingerprint == fingerprint
+                and torch.equal(params, self._params)):
+            if self._nf is None and nf is not None:  # first width seen (no training data)
+                self._nf = nf
+                self._rebuild()
+            return
+        self._params, self._fingerprint = params, fingerprint
+        self._gp.reset_gpytorch_caches()
+        reason = None
+        try:
+            data = self._gp.shared_train_data()
+        except Unsupported as err:
+            data, reason = None, str(err)
+        if data is not None:
+            self._x, self._y = data
+            self._nf = data[0].shape[1]
+        else:
+            self._x = self._y = None
+            if self._nf is None:
+                self._nf = nf if nf is not None else (
+                    self._selector.nf if self._selector is not None else None)
+        self._rebuild(reason)
+
+    def _rebuild(self, reason: str | None = None) -> None:
+        self._exact = self._sor = None
+        self._cf = None
+        if self._path_requested == "generic":
+            self._path = "generic"
+            return
+        if reason is None and self._nf is None:
+            self._path = None  # no data and no width yet: decided at the first call
+            return
+        if reason is None:
+            try:
+                cf = self._gp.closed_form(self._nf)
+                self._gp.check_closed_form(cf, self._probe_points(cf))
+            except Unsupported as err:
+                reason = str(err)
+        if reason is not None:
+            if self._path_requested == "fast" or self._approx is not None:
+                what = "path='fast'" if self._approx is None else "SubsetOfRegressors"
+                raise UnsupportedGPModelError(f"{what} does not cover this model: {reason}; "
+                                              "expected the forms listed in "
+                                              "l4acados.models.gpytorch")
+            if self._path != "generic":
+                _log.info("GPyTorchResidualModel: generic GPyTorch path (%s)", reason)
+            self._path = "generic"
+            return
+        self._cf = cf
+        self._path = "fast"
+        if self._approx is None:
+            self._exact = ExactPosterior.fit(cf.kernel, cf.mean, cf.noise, *self._xy(),
+                                             jitters=self._jitters(),
+                                             min_variance=self._min_variance())
+
+    def _xy(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._x is None:
+            return np.zeros((0, self._nf)), np.zeros((0, self._gp.ng))
+        return self._x, self._y
+
+    def _probe_points(self, cf: ClosedForm) -> np.ndarray:
+        x, _ = self._xy()
+        rng = np.random.default_rng(0)
+        scale = np.ones(self._nf)
+        if cf.kernel.active_dims is None:
+            scale = np.min(cf.kernel.lengthscale, axis=0)
+        centre = x.mean(axis=0) if x.shape[0] else np.zeros(self._nf)
+        extra = centre + 0.7 * scale * rng.standard_normal((2, self._nf))
+        return np.concatenate([x[:3], extra])
+
+    @staticmethod
+    def _min_variance() -> float:
+        return float(gpytorch.settings.min_variance.value(torch.float64))
+
+    @staticmethod
+    def _jitters() -> tuple[float, ...]:
+        j = float(gpytorch.settings.cholesky_jitter.value(torch.float64))
+        return (j, 10 * j, 100 * j)
+
+    # --- evaluation ---------------------------------------------------------------------
+
+    def _features(self, z: np.ndarray) -> np.ndarray:
+        return self._selector.select(z) if self._selector is not None else z
+
+    def _evaluate(self, z, *, jacobian, covariance):
+        feats = np.ascontiguousarray(self._features(z))
+        self._refresh(feats.shape[1])
+        if self._nf is not None and feats.shape[1] != self._nf:
+            raise ResidualShapeError(f"GPyTorchResidualModel: expected {self._nf} GP input "
+                                     f"features, got {feats.shape[1]}")
+        ng, n = self._gp.ng, feats.shape[0]
+        if self._path == "generic":
+            mean, jac_f, var = self._gp.posterior(
+                feats, jacobian=jacobian, variance=covariance,
+                include_noise=self._include_noise, max_cholesky_size=self._max_cholesky_size)
+        else:
+            post = self._exact if self._approx is None else self._current_sor(feats)
+            mu, grad, var_g = post.predict(feats, jacobian=jacobian, variance=covariance)
+            mean = mu.T
+            jac_f = grad.transpose(1, 0, 2) if jacobian else None
+            var = None
+            if covariance:
+                var = var_g.T
+                if self._include_noise:
+                    var = var + self._cf.noise[None, :]
+        self._last_features = feats.copy()
+        jac = None
+        if jacobian:
+            jac = self._selector.chain(jac_f) if self._selector is not None else jac_f
+        cov = None
+        if covariance:
+            cov = np.zeros((n, ng, ng))
+            idx = np.arange(ng)
+            cov[:, idx, idx] = var
+        return ResidualEvaluation(mean, jac, cov)
+
+    # --- inducing points ------------------------------------------------------------------
+
+    def _current_sor(self, feats: np.ndarray) -> SoRPosterior:
+        if self._inducing is None:
+            self._inducing = trajectory_points(feats, self._approx.num_inducing)
+        if self._sor is None or self._sor.z is not self._inducing:
+            cf = self._cf
+            self._sor = SoRPosterior.fit(cf.kernel, cf.mean, cf.noise, *self._xy(),
+                                         self._inducing, jitter=self._approx.jitter,
+                                         min_variance=self._min_variance())
+        return self._sor
+
+    def redistribute_inducing_points(self, features_or_z: np.ndarray, *,
+                                     space: Literal["auto", "z", "features"] = "auto") -> None:
+        """Place the inducing points along the trajectory ``features_or_z: (N, nz | nf)``.
+
+        ``space="auto"`` reads a width of ``nz`` as stage inputs ``z`` (passed through the
+        feature selector) and ``nf`` as features; with ``nz == nf`` it means ``z``.
+        Refactors the subset-of-regressors system now. Needs ``approximation``.
+        """
+        if self._approx is None:
+            raise UnsupportedGPModelError("redistribute_inducing_points needs "
+                                          "approximation=SubsetOfRegressors(...)")
+        if space not in ("auto", "z", "features"):
+            raise ValueError(f"space: expected 'auto', 'z' or 'features', got {space!r}")
+        arr = np.asarray(features_or_z, dtype=np.float64)
+        if arr.ndim != 2 or arr.shape[0] == 0:
+            raise ResidualShapeError(f"trajectory: expected shape (N, nz) or (N, nf), got "
+                                     f"{arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise NonFiniteError("trajectory: expected finite values, got NaN or Inf")
+        nz = self._selector.nz if self._selector is not None else self._input_dim
+        nf = self._selector.nf if self._selector is not None else self._nf
+        if space == "auto":
+            space = "z" if (self._selector is not None and arr.shape[1] == nz) else "features"
+        if space == "z":
+            if nz is not None and arr.shape[1] != nz:
+                raise ResidualShapeError(f"trajectory z: expected shape (N, {nz}), got "
+                                         f"{arr.shape}")
+            arr = self._features(arr)
+        self._refresh(arr.shape[1])
+        nf = self._nf if self._nf is not None else nf
+        if nf is not None and arr.shape[1] != nf:
+            raise ResidualShapeError(f"trajectory features: expected shape (N, {nf}), got "
+                                     f"{arr.shape}")
+        self._inducing = trajectory_points(np.ascontiguousarray(arr), self._approx.num_inducing)
+        self._current_sor(arr)
+
+    def on_new_sampling_time(self) -> None:
+        """Hook for the controller, called once at the start of every sampling time.
+
+        With :class:`SubsetOfRegressors` (and ``redistribute=True``) this moves the
+        inducing points along the features of the last evaluated trajectory (the one
+        predicted at the previous sampling time). Otherwise it does nothing.
+        """
+        if self._approx is not None and self._approx.redistribute \
+                and self._last_features is not None:
+            self.redistribute_inducing_points(self._last_features, space="features")
+
+    # --- data -----------------------------------------------------------------------------
+
+    def record_datapoint(self, z: np.ndarray, x_next: np.ndarray, f_xu: np.ndarray,
+                         B_d: np.ndarray) -> np.ndarray:  # noqa: N803
+        """Targets ``y = B_d^+ (x_next - f_xu)`` of Eq. (2), passed on to :meth:`process`.
+
+        ``z: (nz,)`` or ``(n, nz)``; ``x_next``, ``f_xu``: ``(nx,)`` or ``(n, nx)``;
+        ``B_d: (nx, ng)``. Returns the targets ``(n, ng)``.
+        """
+        y = np.atleast_2d(residual_targets(x_next, f_xu, B_d))
+        self.process(z, y)
+        return y
+
+    def process(self, z: np.ndarray, y: np.ndarray) -> None:
+        """Hand the pairs ``(z (n, nz) or (nz,), y (n, ng) or (ng,))`` to the data strategies."""
+        zz = np.asarray(z, dtype=np.float64)
+        yy = np.asarray(y, dtype=np.float64)
+        zz = zz[None, :] if zz.ndim == 1 else zz
+        yy = yy[None, :] if yy.ndim == 1 else yy
+        zz = as_batch(zz, self.input_dim, name="process: z")
+        yy = as_batch(yy, self._gp.ng, name="process: y")
+        if zz.shape[0] != yy.shape[0]:
+            raise ResidualShapeError(f"process: expected as many targets as inputs, got "
+                                     f"{yy.shape[0]} and {zz.shape[0]}")
+        feats = np.ascontiguousarray(self._features(zz))
+        for s in self._strategies:
+            s.process(feats, yy, self._editor)
+
+    # --- training-set edits (through _Editor) ---------------------------------------------
+
+    def _edit(self, op: str, index: int | None, feats: np.ndarray | None,
+              targets: np.ndarray | None) -> None:
+        nf = None if feats is None else feats.shape[0]
+        self._refresh(nf)
+        if self._nf is not None and feats is not None and feats.shape[0] != self._nf:
+            raise ResidualShapeError(f"training point: expected {self._nf} features, got "
+                                     f"{feats.shape[0]}")
+        if self._x is None:
+            try:
+                if self._gp.shared_train_data() is None:
+                    self._x, self._y = self._xy()
+            except Unsupported as err:
+                raise UnsupportedGPModelError(f"online learning needs training inputs shared "
+                                              f"by all outputs: {err}") from None
+        x, y = self._x, self._y
+        n = x.shape[0]
+        if index is not None and not 0 <= index < n:
+            raise IndexError(f"training point index: expected a value in [0, {n}), got {index}")
+        if op == "append":
+            x, y = np.concatenate([x, feats[None]]), np.concatenate([y, targets[None]])
+        elif op == "remove":
+            x, y = np.delete(x, index, axis=0), np.delete(y, index, axis=0)
+        else:
+            x = np.concatenate([np.delete(x, index, axis=0), feats[None]])
+            y = np.concatenate([np.delete(y, index, axis=0), targets[None]])
+        if self._exact is not None:
+            if op == "append":
+                self._exact.append(feats, targets)
+            elif op == "remove":
+                self._exact.remove(index)
+            else:
+                self._exact.replace(index, feats, targets)
+        self._sor = None
+        self._x, self._y = x, y
+        self._gp.set_train_data(x, y)
+        self._fingerprint = self._gp.data_fingerprint()
+        if self._path is None or (self._path == "fast" and self._exact is None
+                                  and self._approx is None):
+            self._rebuild()
+
+
+class _Editor(TrainingSetEditor):
+    """The model's training set as the data strategies see it."""
+
+    def __init__(self, model: GPyTorchResidualModel):
+        self._model = model
+
+    @property
+    def size(self) -> int:
+        m = self._model
+        m._refresh(m._nf)
+        return 0 if m._x is None else m._x.shape[0]
+
+    def append(self, features: np.ndarray, targets: np.ndarray) -> None:
+        self._model._edit("append", None, _row(features), _row(targets))
+
+    def remove(self, index: int) -> None:
+        self._model._edit("remove", int(index), None, None)
+
+    def replace(self, index: int, features: np.ndarray, targets: np.ndarray) -> None:
+        self._model._edit("replace", int(index), _row(features), _row(targets))
+
+
+def _row(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64).reshape(-1)

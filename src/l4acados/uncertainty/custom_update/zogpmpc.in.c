@@ -1,0 +1,337 @@
+/*
+ * Zero-order GP-MPC custom update of l4acados, rendered for one problem:
+ * N = {{ N }}, nx = {{ nx }}, nu = {{ nu }}, nd = {{ nd }} (residual outputs),
+ * ng = {{ ng }}, nh = {{ nh }}, ng_e = {{ ng_e }}, nh_e = {{ nh_e }}; structure tag {{ tag }}.
+ *
+ * Called between acados' rti_phase 1 (QP matrices linearized at the current iterate) and
+ * rti_phase 2 (QP solve). With A_k, B_k the QP's dynamics Jacobians,
+ *
+ *   Sigma_0     = P0,
+ *   Sigma_{k+1} = (A_k + B_k K) Sigma_k (A_k + B_k K)^T + B_d Sigma^d_k B_d^T + W,
+ *
+ * W = G Sigma_w G^T, and every selected bound is moved inwards by
+ *   beta_j = gamma_j sqrt((C_j + D_j K) Sigma_k (C_j + D_j K)^T),
+ * with C_j, D_j the QP's constraint Jacobians (unit rows for bounds).
+ *
+ * data protocol (double array; matrices row-major):
+ *   data[0] = 1 (configure): [1, status, K, W, B_d, gamma, nominal bounds]     length {{ cfg_len }}
+ *   data[0] = 2 (update):    [2, status, P0, Sigma^d, out Sigma, out beta]      length {{ upd_len }}
+ * data[1] receives the status: 0 ok, -1 wrong length, -2 not configured, -3 unknown command.
+ */
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "acados_c/ocp_nlp_interface.h"
+#include "blasfeo_d_aux.h"
+#include "blasfeo_d_blasfeo_api.h"
+
+#include "{{ header }}"
+
+#define L4A_N {{ N }}
+#define L4A_NX {{ nx }}
+#define L4A_NU {{ nu }}
+#define L4A_ND {{ nd }}
+#define L4A_NC {{ nc }}          /* rows of the QP's C, D at stages 0..N-1 (ng + nh) */
+#define L4A_NC_E {{ nc_e }}      /* rows of the QP's C at stage N (ng_e + nh_e) */
+#define L4A_NC_MAX {{ nc_max }}
+#define L4A_BOUND_MAX {{ bound_max }}
+#define L4A_BUF {{ buf_len }}
+
+#define L4A_CFG_LEN {{ cfg_len }}
+#define L4A_CFG_K {{ cfg_K }}
+#define L4A_CFG_W {{ cfg_W }}
+#define L4A_CFG_BD {{ cfg_Bd }}
+#define L4A_CFG_GAMMA {{ cfg_gamma }}
+#define L4A_CFG_NOMINAL {{ cfg_nominal }}
+#define L4A_NGAMMA {{ n_gamma }}
+#define L4A_NNOMINAL {{ n_nominal }}
+
+#define L4A_UPD_LEN {{ upd_len }}
+#define L4A_UPD_P0 {{ upd_P0 }}
+#define L4A_UPD_SD {{ upd_Sd }}
+#define L4A_UPD_SIGMA {{ upd_Sigma }}
+#define L4A_UPD_BETA {{ upd_beta }}
+
+typedef struct
+{
+    int configured;
+    void *raw;
+    struct blasfeo_dmat Sigma[L4A_N + 1];  /* nx x nx */
+    struct blasfeo_dmat A, AK, T, W;        /* nx x nx */
+    struct blasfeo_dmat B;                  /* nx x nu */
+    struct blasfeo_dmat K, KS;              /* nu x nx */
+    struct blasfeo_dmat KSK;                /* nu x nu */
+    struct blasfeo_dmat Bd, BdSd;           /* nx x nd */
+    struct blasfeo_dmat Sd;                 /* nd x nd */
+    struct blasfeo_dmat CK, CKS;            /* nc_max x nx */
+    struct blasfeo_dmat Dm;                 /* nc_max x nu */
+    struct blasfeo_dmat V;                  /* nc_max x nc_max */
+    double *buf;                            /* column-major matrices from the QP */
+    double *gamma;
+    double *nominal;
+    double *bound;
+} l4a_memory;
+
+static int l4a_max1(int n) { return n > 0 ? n : 1; }
+
+static size_t l4a_matsize(int m, int n)
+{
+    size_t s = blasfeo_memsize_dmat(l4a_max1(m), l4a_max1(n));
+    return (s + 63) / 64 * 64;
+}
+
+static void l4a_create(int m, int n, struct blasfeo_dmat *M, char **ptr)
+{
+    blasfeo_create_dmat(l4a_max1(m), l4a_max1(n), M, *ptr);
+    *ptr += l4a_matsize(m, n);
+    blasfeo_dgese(l4a_max1(m), l4a_max1(n), 0.0, M, 0, 0);
+}
+
+int l4a_zogpmpc_{{ tag }}_init(ocp_nlp_config *config, ocp_nlp_dims *dims, ocp_nlp_in *in,
+                               ocp_nlp_solver *solver, void **memory)
+{
+    (void) config; (void) dims; (void) in; (void) solver;
+    const int nx = L4A_NX, nu = L4A_NU, nd = L4A_ND, nc = L4A_NC_MAX;
+    size_t size = 0;
+    size += (L4A_N + 1 + 4) * l4a_matsize(nx, nx);
+    size += l4a_matsize(nx, nu) + 2 * l4a_matsize(nu, nx) + l4a_matsize(nu, nu);
+    size += 2 * l4a_matsize(nx, nd) + l4a_matsize(nd, nd);
+    size += 2 * l4a_matsize(nc, nx) + l4a_matsize(nc, nu) + l4a_matsize(nc, nc);
+    size_t ndouble = L4A_BUF + L4A_NGAMMA + L4A_NNOMINAL + L4A_BOUND_MAX + 3;
+    size += ndouble * sizeof(double);
+
+    l4a_memory *mem = (l4a_memory *) calloc(1, sizeof(l4a_memory));
+    if (mem == NULL) { *memory = NULL; return -1; }
+    mem->raw = calloc(1, size + 64);
+    if (mem->raw == NULL) { free(mem); *memory = NULL; return -1; }
+    char *ptr = (char *) (((uintptr_t) mem->raw + 63) & ~((uintptr_t) 63));
+
+    for (int k = 0; k <= L4A_N; k++)
+        l4a_create(nx, nx, &mem->Sigma[k], &ptr);
+    l4a_create(nx, nx, &mem->A, &ptr);
+    l4a_create(nx, nx, &mem->AK, &ptr);
+    l4a_create(nx, nx, &mem->T, &ptr);
+    l4a_create(nx, nx, &mem->W, &ptr);
+    l4a_create(nx, nu, &mem->B, &ptr);
+    l4a_create(nu, nx, &mem->K, &ptr);
+    l4a_create(nu, nx, &mem->KS, &ptr);
+    l4a_create(nu, nu, &mem->KSK, &ptr);
+    l4a_create(nx, nd, &mem->Bd, &ptr);
+    l4a_create(nx, nd, &mem->BdSd, &ptr);
+    l4a_create(nd, nd, &mem->Sd, &ptr);
+    l4a_create(nc, nx, &mem->CK, &ptr);
+    l4a_create(nc, nx, &mem->CKS, &ptr);
+    l4a_create(nc, nu, &mem->Dm, &ptr);
+    l4a_create(nc, nc, &mem->V, &ptr);
+    double *d = (double *) ptr;
+    mem->buf = d;
+    d += L4A_BUF + 1;
+    mem->gamma = d;
+    d += L4A_NGAMMA + 1;
+    mem->nominal = d;
+    d += L4A_NNOMINAL + 1;
+    mem->bound = d;
+    mem->configured = 0;
+    *memory = mem;
+    return 0;
+}
+
+int l4a_zogpmpc_{{ tag }}_free(void *memory)
+{
+    l4a_memory *mem = (l4a_memory *) memory;
+    if (mem != NULL)
+    {
+        free(mem->raw);
+        free(mem);
+    }
+    return 0;
+}
+
+static void l4a_configure(l4a_memory *mem, const double *data)
+{
+    /* row-major (r x c) == column-major transpose: pack_tran(c, r, ., ld = c) */
+    blasfeo_pack_tran_dmat(L4A_NX, L4A_NU, (double *) data + L4A_CFG_K, L4A_NX, &mem->K, 0, 0);
+    blasfeo_pack_tran_dmat(L4A_NX, L4A_NX, (double *) data + L4A_CFG_W, L4A_NX, &mem->W, 0, 0);
+{%- if nd > 0 %}
+    blasfeo_pack_tran_dmat(L4A_ND, L4A_NX, (double *) data + L4A_CFG_BD, L4A_ND, &mem->Bd, 0, 0);
+{%- endif %}
+    memcpy(mem->gamma, data + L4A_CFG_GAMMA, L4A_NGAMMA * sizeof(double));
+    memcpy(mem->nominal, data + L4A_CFG_NOMINAL, L4A_NNOMINAL * sizeof(double));
+    mem->configured = 1;
+}
+
+{#- one tightened field at stage `k`; `var` is the matrix whose diagonal holds the variances #}
+{%- macro tighten(f, var) %}
+    {   /* {{ f.key }}: {{ "raise" if f.lower else "lower" }} entries {{ f.idx | list }} of "{{ f.field }}" */
+        static const int idx[{{ f.n }}] = { {{ f.idx | join(", ") }} };
+        static const int row[{{ f.n }}] = { {{ f.rows | join(", ") }} };
+        const int s = k - {{ f.stages[0] }};
+        const double *nominal = mem->nominal + {{ f.nominal_offset }} + s * {{ f.size }};
+        double *beta = data + L4A_UPD_BETA + {{ f.beta_offset }} + s * {{ f.n }};
+        memcpy(mem->bound, nominal, {{ f.size }} * sizeof(double));
+        for (int j = 0; j < {{ f.n }}; j++)
+        {
+            double v = blasfeo_dgeex1({{ var }}, row[j], row[j]);
+            double b = mem->gamma[{{ f.gamma_offset }} + j] * sqrt(v > 0.0 ? v : 0.0);
+            beta[j] = b;
+            mem->bound[idx[j]] {{ "+=" if f.lower else "-=" }} b;
+        }
+        ocp_nlp_constraints_model_set(config, dims, in, k, "{{ f.field }}", mem->bound);
+    }
+{%- endmacro %}
+
+{%- macro var_of(f) -%}
+{%- if f.kind == "x" -%} Sig {%- elif f.kind == "u" -%} &mem->KSK {%- else -%} &mem->V {%- endif -%}
+{%- endmacro %}
+
+/* K Sigma K^T into KSK */
+static void l4a_input_variance(l4a_memory *mem, struct blasfeo_dmat *Sig)
+{
+    blasfeo_dgemm_nn(L4A_NU, L4A_NX, L4A_NX, 1.0, &mem->K, 0, 0, Sig, 0, 0, 0.0,
+                     &mem->KS, 0, 0, &mem->KS, 0, 0);
+    blasfeo_dgemm_nt(L4A_NU, L4A_NU, L4A_NX, 1.0, &mem->KS, 0, 0, &mem->K, 0, 0, 0.0,
+                     &mem->KSK, 0, 0, &mem->KSK, 0, 0);
+}
+
+/* (C + D K) Sigma (C + D K)^T into V, C and D of the QP at stage k (D skipped if nu_k = 0) */
+static void l4a_constraint_variance(ocp_nlp_config *config, ocp_nlp_dims *dims,
+                                    ocp_nlp_solver *solver, l4a_memory *mem, int k, int nc,
+                                    int with_D, struct blasfeo_dmat *Sig)
+{
+    ocp_nlp_get_at_stage(config, dims, solver, k, "C", mem->buf);
+    blasfeo_pack_dmat(nc, L4A_NX, mem->buf, nc, &mem->CK, 0, 0);
+    if (with_D)
+    {
+        ocp_nlp_get_at_stage(config, dims, solver, k, "D", mem->buf);
+        blasfeo_pack_dmat(nc, L4A_NU, mem->buf, nc, &mem->Dm, 0, 0);
+        blasfeo_dgemm_nn(nc, L4A_NX, L4A_NU, 1.0, &mem->Dm, 0, 0, &mem->K, 0, 0, 1.0,
+                         &mem->CK, 0, 0, &mem->CK, 0, 0);
+    }
+    blasfeo_dgemm_nn(nc, L4A_NX, L4A_NX, 1.0, &mem->CK, 0, 0, Sig, 0, 0, 0.0,
+                     &mem->CKS, 0, 0, &mem->CKS, 0, 0);
+    blasfeo_dgemm_nt(nc, nc, L4A_NX, 1.0, &mem->CKS, 0, 0, &mem->CK, 0, 0, 0.0,
+                     &mem->V, 0, 0, &mem->V, 0, 0);
+}
+
+/* stage 0: input bounds only (the state is fixed to the measured x0) */
+static void l4a_tighten_first(ocp_nlp_config *config, ocp_nlp_dims *dims, ocp_nlp_in *in,
+                              l4a_memory *mem, double *data)
+{
+    (void) config; (void) dims; (void) in; (void) data;
+{%- if first %}
+    const int k = 0;
+    struct blasfeo_dmat *Sig = &mem->Sigma[0];
+    (void) Sig;
+    l4a_input_variance(mem, &mem->Sigma[0]);
+{%- for f in first %}{{ tighten(f, var_of(f)) }}{% endfor %}
+{%- else %}
+    (void) mem;
+{%- endif %}
+}
+
+/* stages 1..N-1 */
+static void l4a_tighten_path(ocp_nlp_config *config, ocp_nlp_dims *dims, ocp_nlp_in *in,
+                             ocp_nlp_solver *solver, l4a_memory *mem, int k, double *data)
+{
+    (void) config; (void) dims; (void) in; (void) solver; (void) data;
+{%- if path %}
+    struct blasfeo_dmat *Sig = &mem->Sigma[k];
+    (void) Sig;
+{%- if path_u %}
+    l4a_input_variance(mem, Sig);
+{%- endif %}
+{%- if path_gh %}
+    l4a_constraint_variance(config, dims, solver, mem, k, L4A_NC, 1, Sig);
+{%- endif %}
+{%- for f in path %}{{ tighten(f, var_of(f)) }}{% endfor %}
+{%- else %}
+    (void) mem; (void) k;
+{%- endif %}
+}
+
+/* stage N */
+static void l4a_tighten_terminal(ocp_nlp_config *config, ocp_nlp_dims *dims, ocp_nlp_in *in,
+                                 ocp_nlp_solver *solver, l4a_memory *mem, double *data)
+{
+    (void) config; (void) dims; (void) in; (void) solver; (void) data;
+{%- if terminal %}
+    const int k = L4A_N;
+    struct blasfeo_dmat *Sig = &mem->Sigma[L4A_N];
+    (void) Sig;
+{%- if terminal_gh %}
+    l4a_constraint_variance(config, dims, solver, mem, k, L4A_NC_E, 0, Sig);
+{%- endif %}
+{%- for f in terminal %}{{ tighten(f, var_of(f)) }}{% endfor %}
+{%- else %}
+    (void) mem;
+{%- endif %}
+}
+
+static void l4a_propagate_and_tighten(ocp_nlp_config *config, ocp_nlp_dims *dims,
+                                      ocp_nlp_in *in, ocp_nlp_solver *solver,
+                                      l4a_memory *mem, double *data)
+{
+    const int nx = L4A_NX, nu = L4A_NU;
+    blasfeo_pack_tran_dmat(nx, nx, data + L4A_UPD_P0, nx, &mem->Sigma[0], 0, 0);
+    l4a_tighten_first(config, dims, in, mem, data);
+    for (int k = 0; k < L4A_N; k++)
+    {
+        ocp_nlp_get_at_stage(config, dims, solver, k, "A", mem->buf);
+        blasfeo_pack_dmat(nx, nx, mem->buf, nx, &mem->A, 0, 0);
+        ocp_nlp_get_at_stage(config, dims, solver, k, "B", mem->buf);
+        blasfeo_pack_dmat(nx, nu, mem->buf, nx, &mem->B, 0, 0);
+        /* AK = A + B K */
+        blasfeo_dgemm_nn(nx, nx, nu, 1.0, &mem->B, 0, 0, &mem->K, 0, 0, 1.0,
+                         &mem->A, 0, 0, &mem->AK, 0, 0);
+        /* Sigma_{k+1} = AK Sigma_k AK^T + W */
+        blasfeo_dgemm_nn(nx, nx, nx, 1.0, &mem->AK, 0, 0, &mem->Sigma[k], 0, 0, 0.0,
+                         &mem->T, 0, 0, &mem->T, 0, 0);
+        blasfeo_dgemm_nt(nx, nx, nx, 1.0, &mem->T, 0, 0, &mem->AK, 0, 0, 1.0,
+                         &mem->W, 0, 0, &mem->Sigma[k + 1], 0, 0);
+{%- if nd > 0 %}
+        /* + B_d Sigma^d_k B_d^T */
+        blasfeo_pack_tran_dmat(L4A_ND, L4A_ND, data + L4A_UPD_SD + k * L4A_ND * L4A_ND, L4A_ND,
+                               &mem->Sd, 0, 0);
+        blasfeo_dgemm_nn(nx, L4A_ND, L4A_ND, 1.0, &mem->Bd, 0, 0, &mem->Sd, 0, 0, 0.0,
+                         &mem->BdSd, 0, 0, &mem->BdSd, 0, 0);
+        blasfeo_dgemm_nt(nx, nx, L4A_ND, 1.0, &mem->BdSd, 0, 0, &mem->Bd, 0, 0, 1.0,
+                         &mem->Sigma[k + 1], 0, 0, &mem->Sigma[k + 1], 0, 0);
+{%- endif %}
+        if (k + 1 < L4A_N)
+            l4a_tighten_path(config, dims, in, solver, mem, k + 1, data);
+    }
+    l4a_tighten_terminal(config, dims, in, solver, mem, data);
+    for (int k = 0; k <= L4A_N; k++)
+        blasfeo_unpack_tran_dmat(nx, nx, &mem->Sigma[k], 0, 0,
+                                 data + L4A_UPD_SIGMA + k * nx * nx, nx);
+}
+
+int l4a_zogpmpc_{{ tag }}_update(ocp_nlp_config *config, ocp_nlp_dims *dims, ocp_nlp_in *in,
+                                 ocp_nlp_solver *solver, void *memory, double *data,
+                                 int data_len)
+{
+    l4a_memory *mem = (l4a_memory *) memory;
+    if (data_len < 2 || mem == NULL)
+        return -1;
+    int command = (int) data[0];
+    if (command == 1)
+    {
+        if (data_len != L4A_CFG_LEN) { data[1] = -1.0; return -1; }
+        l4a_configure(mem, data);
+    }
+    else if (command == 2)
+    {
+        if (data_len != L4A_UPD_LEN) { data[1] = -1.0; return -1; }
+        if (!mem->configured) { data[1] = -2.0; return -2; }
+        l4a_propagate_and_tighten(config, dims, in, solver, mem, data);
+    }
+    else
+    {
+        data[1] = -3.0;
+        return -3;
+    }
+    data[1] = 0.0;
+    return 0;
+}

@@ -1,0 +1,420 @@
+r"""Which constraints are tightened, where, and how the numbers travel to the C side.
+
+A :class:`TighteningLayout` is the *structure* of the tightening, read from the nominal
+``AcadosOcp`` and its ``ZoroDescription`` (index lists ``idx_lbx_t, idx_ubx_t, idx_lbu_t,
+idx_ubu_t, idx_lg_t, idx_ug_t, idx_lh_t, idx_uh_t`` and the terminal ``*_e_t`` ones): it
+fixes the compiled custom update. :class:`UncertaintySettings` holds the *numbers*
+(``K``, :math:`G\Sigma_w G^\top`, :math:`B_d`, :math:`P_0`, :math:`\gamma_j`, nominal bounds)
+that can change at run time without recompiling.
+
+Stages at which each kind of constraint is tightened (acados' stage-0 state bounds hold
+the fixed initial state :math:`\bar x_0` and are never tightened; as in acados' zoRO, the
+stage-0 linear and nonlinear constraints are not tightened either):
+
+========================  =============  =============================================
+field                     stages         row :math:`C_j + D_j K`
+========================  =============  =============================================
+``lbu, ubu``              0 .. N-1       :math:`K_{i}`, ``i = idxbu[j]``
+``lbx, ubx``              1 .. N-1       :math:`e_i^\top`, ``i = idxbx[j]``
+``lg, ug``                1 .. N-1       :math:`C_j + D_j K` (linear constraint ``j``)
+``lh, uh``                1 .. N-1       :math:`\partial h_j/\partial x + \partial h_j/\partial u\,K`
+``lbx_e, ubx_e``          N              :math:`e_i^\top`, ``i = idxbx_e[j]``
+``lg_e, ug_e``            N              :math:`C^e_j`
+``lh_e, uh_e``            N              :math:`\partial h^e_j/\partial x`
+========================  =============  =============================================
+
+Lower bounds are raised by :math:`\beta_j`, upper bounds lowered by it.
+
+Data exchanged with the compiled update (one ``float64`` array, see
+:mod:`l4acados.uncertainty.custom_update`):
+
+- configure: ``[1, status, K (nu·nx), GΣ_wGᵀ (nx·nx), B_d (nx·nd), γ (all tightened rows),
+  nominal bounds (per field: stages × full bound vector)]``
+- update: ``[2, status, P0 (nx·nx), Σ^d (N·nd·nd), out Σ ((N+1)·nx·nx),
+  out β (per field: stages × tightened rows)]``
+
+all matrices row-major; ``nd`` is the residual model's output dimension.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from l4acados.errors import L4acadosError, ShapeError
+from l4acados.uncertainty.propagate import gamma_from_probability, process_noise_covariance
+
+__all__ = ["CMD_CONFIGURE", "CMD_UPDATE", "FIELD_KEYS", "TightenedField", "TighteningLayout",
+           "UncertaintySettings", "ZoroDescriptionError", "tightening_layout",
+           "uncertainty_settings"]
+
+CMD_CONFIGURE = 1
+CMD_UPDATE = 2
+
+Kind = Literal["x", "u", "g", "h"]
+
+#: key -> (kind, lower?, terminal?, acados bound array, acados index array or None)
+_FIELDS: dict[str, tuple[Kind, bool, bool, str, str | None]] = {
+    "lbu": ("u", True, False, "lbu", "idxbu"),
+    "ubu": ("u", False, False, "ubu", "idxbu"),
+    "lbx": ("x", True, False, "lbx", "idxbx"),
+    "ubx": ("x", False, False, "ubx", "idxbx"),
+    "lg": ("g", True, False, "lg", None),
+    "ug": ("g", False, False, "ug", None),
+    "lh": ("h", True, False, "lh", None),
+    "uh": ("h", False, False, "uh", None),
+    "lbx_e": ("x", True, True, "lbx_e", "idxbx_e"),
+    "ubx_e": ("x", False, True, "ubx_e", "idxbx_e"),
+    "lg_e": ("g", True, True, "lg_e", None),
+    "ug_e": ("g", False, True, "ug_e", None),
+    "lh_e": ("h", True, True, "lh_e", None),
+    "uh_e": ("h", False, True, "uh_e", None),
+}
+#: the tightenable fields, in the order used everywhere (data layout, C code)
+FIELD_KEYS: tuple[str, ...] = tuple(_FIELDS)
+
+
+class ZoroDescriptionError(L4acadosError, ValueError):
+    """The ``ZoroDescription`` (or a setting derived from it) does not fit the OCP."""
+
+
+@dataclass(frozen=True)
+class TightenedField:
+    """One tightened bound field (e.g. ``"ubx"``) and where its numbers live."""
+
+    key: str  #: ZoroDescription name without ``idx_``/``_t``: ``"ubx"``, ``"lh_e"``, ...
+    field: str  #: acados constraints field at its stages: ``"ubx"``, ``"lh"``, ...
+    kind: Kind
+    lower: bool  #: lower bound (raised by β) or upper bound (lowered by β)
+    stages: tuple[int, ...]
+    size: int  #: length of the full bound vector at these stages
+    idx: tuple[int, ...]  #: tightened entries of the bound vector
+    rows: tuple[int, ...]  #: state / input index (x, u) or row of the QP's C, D (g, h)
+    gamma_offset: int
+    nominal_offset: int
+    beta_offset: int
+
+    @property
+    def n(self) -> int:
+        return len(self.idx)
+
+
+@dataclass(frozen=True)
+class TighteningLayout:
+    """Structure of the tightening for one OCP (what the compiled update depends on)."""
+
+    N: int
+    nx: int
+    nu: int
+    nd: int  #: residual output dimension (0: no GP term)
+    ng: int  #: linear constraints per stage 0..N-1
+    nh: int  #: nonlinear constraints per stage 0..N-1
+    ng_e: int
+    nh_e: int
+    fields: tuple[TightenedField, ...]
+    n_gamma: int
+    n_nominal: int
+    n_beta: int
+
+    # ----- data layout
+    @property
+    def configure_len(self) -> int:
+        return self.cfg_nominal + self.n_nominal
+
+    @property
+    def cfg_K(self) -> int:
+        return 2
+
+    @property
+    def cfg_W(self) -> int:
+        return self.cfg_K + self.nu * self.nx
+
+    @property
+    def cfg_Bd(self) -> int:
+        return self.cfg_W + self.nx * self.nx
+
+    @property
+    def cfg_gamma(self) -> int:
+        return self.cfg_Bd + self.nx * self.nd
+
+    @property
+    def cfg_nominal(self) -> int:
+        return self.cfg_gamma + self.n_gamma
+
+    @property
+    def upd_P0(self) -> int:
+        return 2
+
+    @property
+    def upd_Sd(self) -> int:
+        return self.upd_P0 + self.nx * self.nx
+
+    @property
+    def upd_Sigma(self) -> int:
+        return self.upd_Sd + self.N * self.nd * self.nd
+
+    @property
+    def upd_beta(self) -> int:
+        return self.upd_Sigma + (self.N + 1) * self.nx * self.nx
+
+    @property
+    def update_len(self) -> int:
+        return self.upd_beta + self.n_beta
+
+    def field(self, key: str) -> TightenedField | None:
+        for f in self.fields:
+            if f.key == key:
+                return f
+        return None
+
+    def key_at(self, stage: int, acados_field: str) -> str | None:
+        """The tightened field that ``constraints_set(stage, acados_field)`` writes, if any."""
+        for f in self.fields:
+            if f.field == acados_field and stage in f.stages:
+                return f.key
+        return None
+
+    def tag(self) -> str:
+        """Short hash of the structure (symbol suffix of the compiled update)."""
+        desc = {k: v for k, v in self.__dict__.items() if k != "fields"}
+        desc["fields"] = [f.__dict__ for f in self.fields]
+        return hashlib.sha256(json.dumps(desc, sort_keys=True).encode()).hexdigest()[:12]
+
+
+@dataclass
+class UncertaintySettings:
+    """The run-time numbers of the tightening (changeable without recompiling)."""
+
+    K: np.ndarray  #: (nu, nx) ancillary feedback, u = û + K (x − x̂)
+    W: np.ndarray  #: (nx, nx) G Σ_w Gᵀ
+    B_d: np.ndarray  #: (nx, nd)
+    P0: np.ndarray  #: (nx, nx)
+    gamma: dict[str, np.ndarray] = field(default_factory=dict)  #: key -> (n,)
+    nominal: dict[str, np.ndarray] = field(default_factory=dict)  #: key -> (stages, size)
+
+    def pack_configure(self, layout: TighteningLayout, out: np.ndarray | None = None
+                       ) -> np.ndarray:
+        data = np.zeros(layout.configure_len) if out is None else out
+        data[0], data[1] = CMD_CONFIGURE, 0.0
+        data[layout.cfg_K:layout.cfg_W] = self.K.ravel()
+        data[layout.cfg_W:layout.cfg_Bd] = self.W.ravel()
+        data[layout.cfg_Bd:layout.cfg_gamma] = self.B_d.ravel()
+        for f in layout.fields:
+            g0 = layout.cfg_gamma + f.gamma_offset
+            data[g0:g0 + f.n] = self.gamma[f.key]
+            n0 = layout.cfg_nominal + f.nominal_offset
+            data[n0:n0 + len(f.stages) * f.size] = self.nominal[f.key].ravel()
+        return data
+
+
+# --------------------------------------------------------------------------- reading
+def _get(desc: Any, name: str, default=None):
+    if isinstance(desc, Mapping):
+        return desc.get(name, default)
+    return getattr(desc, name, default)
+
+
+def _arr(obj, name: str) -> np.ndarray:
+    return np.atleast_1d(np.asarray(getattr(obj, name), dtype=float)).ravel()
+
+
+def _idx_list(desc, key: str, size: int) -> tuple[int, ...]:
+    raw = _get(desc, f"idx_{key}_t", None)
+    if raw is None:
+        return ()
+    arr = np.atleast_1d(np.asarray(raw))
+    if arr.size == 0:
+        return ()
+    integral = arr.dtype.kind in "iu" or (arr.dtype.kind == "f" and np.all(np.mod(arr, 1) == 0))
+    if arr.ndim != 1 or not integral:
+        raise ZoroDescriptionError(f"idx_{key}_t: expected a list of integers, got {raw!r}")
+    arr = arr.astype(int)
+    if size == 0:
+        raise ZoroDescriptionError(f"idx_{key}_t = {arr.tolist()}: expected no entries, as the "
+                                   f"OCP has no {key} constraints")
+    if np.any(arr < 0) or np.any(arr >= size):
+        raise ZoroDescriptionError(f"idx_{key}_t: expected indices in [0, {size}) into the "
+                                   f"{key} vector, got {arr.tolist()}")
+    if len(set(arr.tolist())) != arr.size:
+        raise ZoroDescriptionError(f"idx_{key}_t: expected unique indices, got {arr.tolist()}")
+    return tuple(int(i) for i in arr)
+
+
+def _bound_sizes(ocp) -> dict[str, int]:
+    c = ocp.constraints
+
+    def n(name):
+        return int(np.size(getattr(c, name)))
+
+    return {"lbu": n("idxbu"), "ubu": n("idxbu"), "lbx": n("idxbx"), "ubx": n("idxbx"),
+            "lg": n("lg"), "ug": n("ug"), "lh": n("lh"), "uh": n("uh"),
+            "lbx_e": n("idxbx_e"), "ubx_e": n("idxbx_e"), "lg_e": n("lg_e"), "ug_e": n("ug_e"),
+            "lh_e": n("lh_e"), "uh_e": n("uh_e")}
+
+
+def tightening_layout(ocp, description: Any, nd: int) -> TighteningLayout:
+    """Validate the index lists of ``description`` against ``ocp`` and lay out the data."""
+    N = int(ocp.dims.N)
+    nx, nu = int(ocp.model.x.shape[0]), int(ocp.model.u.shape[0])
+    if ocp.constraints.constr_type != "BGH" or getattr(ocp.constraints, "constr_type_e",
+                                                       "BGH") != "BGH":
+        raise ZoroDescriptionError(f"constraint tightening needs constr_type 'BGH', got "
+                                   f"{ocp.constraints.constr_type!r}")
+    sizes = _bound_sizes(ocp)
+    ng, nh = sizes["lg"], sizes["lh"]
+    ng_e, nh_e = sizes["lg_e"], sizes["lh_e"]
+    c = ocp.constraints
+    fields: list[TightenedField] = []
+    og = on = ob = 0
+    for key, (kind, lower, terminal, _bounds, idx_name) in _FIELDS.items():
+        idx = _idx_list(description, key, sizes[key])
+        if not idx:
+            continue
+        if terminal:
+            stages: tuple[int, ...] = (N,)
+        elif kind == "u":
+            stages = tuple(range(N))
+        else:
+            stages = tuple(range(1, N))
+        if kind in ("x", "u"):
+            index = np.atleast_1d(np.asarray(getattr(c, idx_name), dtype=int))
+            rows = tuple(int(index[i]) for i in idx)
+        elif kind == "g":
+            rows = idx
+        else:
+            rows = tuple((ng_e if terminal else ng) + i for i in idx)
+        acados_field = key[:-2] if terminal else key
+        f = TightenedField(key=key, field=acados_field, kind=kind, lower=lower, stages=stages,
+                           size=sizes[key], idx=idx, rows=rows, gamma_offset=og,
+                           nominal_offset=on, beta_offset=ob)
+        fields.append(f)
+        og += f.n
+        on += len(stages) * f.size
+        ob += len(stages) * f.n
+    return TighteningLayout(N=N, nx=nx, nu=nu, nd=int(nd), ng=ng, nh=nh, ng_e=ng_e, nh_e=nh_e,
+                            fields=tuple(fields), n_gamma=og, n_nominal=on, n_beta=ob)
+
+
+def _psd(M: np.ndarray, name: str) -> np.ndarray:
+    if not np.all(np.isfinite(M)):
+        raise ZoroDescriptionError(f"{name}: expected finite entries")
+    scale = max(1.0, float(np.max(np.abs(M))) if M.size else 1.0)
+    if not np.allclose(M, M.T, rtol=0, atol=1e-12 * scale):
+        raise ZoroDescriptionError(f"{name}: expected a symmetric matrix, got asymmetry "
+                                   f"{float(np.max(np.abs(M - M.T))):.3g}")
+    if M.size and float(np.min(np.linalg.eigvalsh(0.5 * (M + M.T)))) < -1e-10 * scale:
+        raise ZoroDescriptionError(f"{name}: expected a positive semi-definite matrix, got "
+                                   f"smallest eigenvalue "
+                                   f"{float(np.min(np.linalg.eigvalsh(M))):.3g}")
+    return 0.5 * (M + M.T)
+
+
+def check_matrix(value, shape: tuple[int, int], name: str, *, psd: bool = False) -> np.ndarray:
+    """Float ``shape`` matrix (``ShapeError`` otherwise), optionally symmetric PSD."""
+    M = np.asarray(value, dtype=float)
+    if M.ndim == 1 and shape[0] == 1:
+        M = M.reshape(shape) if M.size == shape[0] * shape[1] else M
+    if M.shape != shape:
+        raise ShapeError(f"{name}: expected shape {shape}, got {M.shape}")
+    if not np.all(np.isfinite(M)):
+        raise ZoroDescriptionError(f"{name}: expected finite entries")
+    return _psd(M, name) if psd else M.copy()
+
+
+def noise_matrix(W, G, nx: int) -> np.ndarray:
+    """Validated :math:`G \\Sigma_w G^\\top` ``(nx, nx)``; ``G=None``: identity."""
+    if W is None:
+        raise ZoroDescriptionError("W_mat: expected the (nw, nw) process-noise covariance, "
+                                   "got None")
+    W = np.asarray(W, dtype=float)
+    if W.ndim != 2 or W.shape[0] != W.shape[1]:
+        raise ShapeError(f"W_mat: expected a square (nw, nw) matrix, got shape {W.shape}")
+    W = _psd(W, "W_mat")
+    nw = W.shape[0]
+    if G is None:
+        if nw != nx:
+            raise ShapeError(f"W_mat: without unc_jac_G_mat expected shape ({nx}, {nx}), got "
+                             f"{W.shape}")
+    else:
+        G = check_matrix(G, (nx, nw), "unc_jac_G_mat")
+    return process_noise_covariance(W, G)
+
+
+def gammas(layout: TighteningLayout, common: float,
+           probability: float | Mapping[str, float | Sequence[float]] | None
+           ) -> dict[str, np.ndarray]:
+    r"""Per-field :math:`\gamma_j`: from ``probability`` (:math:`\Phi^{-1}(p_j)`) where given,
+    ``common`` elsewhere."""
+    if not np.isfinite(common):
+        raise ZoroDescriptionError(f"backoff_scaling_gamma: expected a finite number, got "
+                                   f"{common!r}")
+    out = {f.key: np.full(f.n, float(common)) for f in layout.fields}
+    if probability is None:
+        return out
+    if not isinstance(probability, Mapping):
+        g = gamma_from_probability(probability)
+        if np.ndim(g) != 0:
+            raise ZoroDescriptionError(f"probability: expected a number in (0, 1) or a mapping "
+                                       f"field -> probabilities, got {probability!r}")
+        return {k: np.full_like(v, g) for k, v in out.items()}
+    for key, p in probability.items():
+        if key not in _FIELDS:
+            raise ZoroDescriptionError(f"probability: expected keys among {list(FIELD_KEYS)}, "
+                                       f"got {key!r}")
+        f = layout.field(key)
+        if f is None:
+            raise ZoroDescriptionError(f"probability[{key!r}] given, but idx_{key}_t of the "
+                                       f"ZoroDescription is empty: expected a tightened field")
+        g = np.atleast_1d(gamma_from_probability(p))
+        if g.shape not in ((1,), (f.n,)):
+            raise ShapeError(f"probability[{key!r}]: expected a number or {f.n} values (one per "
+                             f"entry of idx_{key}_t), got {np.size(p)}")
+        out[key] = np.broadcast_to(g, (f.n,)).astype(float)
+    return out
+
+
+def nominal_bounds(ocp, layout: TighteningLayout) -> dict[str, np.ndarray]:
+    """Nominal bound vectors of every tightened field at its stages, ``(stages, size)``."""
+    c = ocp.constraints
+    out = {}
+    for f in layout.fields:
+        vec = _arr(c, _FIELDS[f.key][3])
+        out[f.key] = np.tile(vec, (len(f.stages), 1))
+    return out
+
+
+def uncertainty_settings(ocp, description: Any, layout: TighteningLayout,
+                         B_d: np.ndarray | None, *,
+                         probability=None, backoff_scaling_gamma: float | None = None
+                         ) -> UncertaintySettings:
+    """Validate the numbers of ``description`` and collect them."""
+    nx, nu, nd = layout.nx, layout.nu, layout.nd
+    W = noise_matrix(_get(description, "W_mat"), _get(description, "unc_jac_G_mat"), nx)
+    P0 = _get(description, "P0_mat")
+    P0 = np.zeros((nx, nx)) if P0 is None else check_matrix(P0, (nx, nx), "P0_mat", psd=True)
+    K = _get(description, "fdbk_K_mat")
+    K = np.zeros((nu, nx)) if K is None else check_matrix(K, (nu, nx), "fdbk_K_mat")
+    Bd = np.zeros((nx, nd)) if B_d is None else np.asarray(B_d, dtype=float).reshape(nx, nd)
+    common = backoff_scaling_gamma
+    if common is None:
+        common = _get(description, "backoff_scaling_gamma", 1.0)
+        common = 1.0 if common is None else common
+        if probability is not None and not isinstance(probability, Mapping):
+            common = 1.0  # replaced by the scalar probability below
+    elif probability is not None and not isinstance(probability, Mapping):
+        raise ZoroDescriptionError("give either backoff_scaling_gamma or a single probability, "
+                                   "not both (a mapping of probabilities per field may be "
+                                   "combined with backoff_scaling_gamma for the other fields)")
+    try:
+        common = float(common)
+    except (TypeError, ValueError) as exc:
+        raise ZoroDescriptionError(f"backoff_scaling_gamma: expected a number, got "
+                                   f"{common!r}") from exc
+    g = gammas(layout, common, probability)
+    return UncertaintySettings(K=K, W=W, B_d=Bd, P0=P0, gamma=g,
+                               nominal=nominal_bounds(ocp, layout))

@@ -1,0 +1,137 @@
+"""Bad input gets a clear error before anything reaches acados (foundation issue, Sec. 4)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from l4acados import ResidualLearningMPC
+from l4acados.errors import (
+    AcadosStatus,
+    L4acadosError,
+    NonFiniteError,
+    ResidualDtypeError,
+    ResidualShapeError,
+    ShapeError,
+    SolverError,
+)
+from l4acados.examples.pendulum.model import cartpole_ocp
+from l4acados.models import CallableResidualModel
+
+X0 = np.array([0.0, np.pi / 8, 0.0, 0.0])
+
+
+class Switchable:
+    """A residual whose output can be swapped for a bad one between calls."""
+
+    def __init__(self):
+        self.bad = None
+
+    def __call__(self, z):
+        if self.bad is not None:
+            return self.bad(z)
+        return np.zeros((z.shape[0], 4))
+
+
+@pytest.fixture(scope="module")
+def mpc_and_fun():
+    fun = Switchable()
+    mpc = ResidualLearningMPC(cartpole_ocp(nlp_solver_type="SQP"),
+                              residual_model=CallableResidualModel(fun))
+    return mpc, fun
+
+
+@pytest.mark.parametrize("bad,error,match", [
+    (lambda z: np.zeros((z.shape[0], 3)), ResidualShapeError, r"expected shape \(20, 4\)"),
+    (lambda z: np.zeros((z.shape[0] - 1, 4)), ResidualShapeError, r"got \(19, 4\)"),
+    (lambda z: np.zeros(z.shape[0] * 4), ResidualShapeError, "value expected shape"),
+    (lambda z: np.full((z.shape[0], 4), "a"), ResidualDtypeError, "dtype"),
+    (lambda z: np.zeros((z.shape[0], 4), dtype=complex), ResidualDtypeError, "complex"),
+    (lambda z: np.where(np.arange(4) == 2, np.nan, 0.0) * np.ones((z.shape[0], 1)),
+     NonFiniteError, "nan"),
+    (lambda z: np.full((z.shape[0], 4), np.inf), NonFiniteError, "inf"),
+])
+def test_bad_residual_output_raises_before_acados(mpc_and_fun, bad, error, match):
+    mpc, fun = mpc_and_fun
+    fun.bad = None
+    mpc.solve_for_x0(X0)
+    params_before = mpc._params.copy()
+    X_before, _ = mpc.get_solution()
+    fun.bad = bad
+    try:
+        with pytest.raises(error, match=match) as info:
+            mpc.solve_for_x0(X0)
+    finally:
+        fun.bad = None
+    assert isinstance(info.value, L4acadosError)
+    # nothing reached acados: parameters and iterate are untouched
+    np.testing.assert_array_equal(mpc._params, params_before)
+    np.testing.assert_array_equal(mpc.get_solution()[0], X_before)
+
+
+def test_wrong_B_shape():
+    model = CallableResidualModel(lambda z: np.zeros((z.shape[0], 2)))
+    with pytest.raises(ShapeError, match=r"expected shape \(4, ng\).*got \(3, 2\)"):
+        ResidualLearningMPC(cartpole_ocp(), np.zeros((3, 2)), model)
+    with pytest.raises(ShapeError, match="got \\(4,\\)"):
+        ResidualLearningMPC(cartpole_ocp(), np.zeros(4), model)
+
+
+def test_B_and_model_output_dim_must_agree():
+    model = CallableResidualModel(lambda z: np.zeros((z.shape[0], 3)), output_dim=3)
+    with pytest.raises(ResidualShapeError, match="3 outputs.*2 columns"):
+        ResidualLearningMPC(cartpole_ocp(), np.zeros((4, 2)), model)
+
+
+def test_not_an_ocp_or_model():
+    with pytest.raises(TypeError, match="AcadosOcp"):
+        ResidualLearningMPC(object())
+    with pytest.raises(TypeError, match="ResidualModel"):
+        ResidualLearningMPC(cartpole_ocp(), residual_model=lambda z: z)
+
+
+def test_bad_x0(mpc_and_fun):
+    mpc, _ = mpc_and_fun
+    with pytest.raises(ShapeError, match=r"expected shape \(4,\), got \(3,\)"):
+        mpc.solve_for_x0(np.zeros(3))
+    with pytest.raises(ShapeError, match="finite"):
+        mpc.solve_for_x0(np.array([0.0, np.nan, 0.0, 0.0]))
+
+
+def test_bad_user_parameter_shape(mpc_and_fun):
+    mpc, _ = mpc_and_fun
+    with pytest.raises(ShapeError, match=r"expected shape \(0,\), got \(2,\)"):
+        mpc.set(0, "p", np.zeros(2))
+
+
+def test_nonzero_status_raises_or_is_returned(mpc_and_fun):
+    mpc, fun = mpc_and_fun
+    fun.bad = None
+    mpc.options_set("max_iter", 1)
+    mpc.options_set("tol_stat", 1e-14)
+    try:
+        for k in range(mpc.N + 1):  # cold start: one iteration cannot converge
+            mpc.set(k, "x", np.zeros(4))
+        with pytest.raises(SolverError, match="status 2") as info:
+            mpc.solve_for_x0(X0)
+        assert info.value.status is AcadosStatus.MAXITER
+        assert "maximum number of SQP iterations" in str(info.value)
+        for k in range(mpc.N + 1):
+            mpc.set(k, "x", np.zeros(4))
+        mpc.solve_for_x0(X0, raise_on_failure=False)
+        assert mpc.get_stats()["status"] == AcadosStatus.MAXITER
+    finally:
+        mpc.options_set("max_iter", 50)
+        mpc.options_set("tol_stat", 1e-8)
+
+
+def test_rti_phase_is_not_user_settable(mpc_and_fun):
+    mpc, _ = mpc_and_fun
+    with pytest.raises(ValueError, match="rti_phase"):
+        mpc.options_set("rti_phase", 1)
+
+
+def test_feedback_before_preparation():
+    mpc = ResidualLearningMPC(cartpole_ocp())
+    with pytest.raises(RuntimeError, match="before preparation"):
+        mpc.feedback()
