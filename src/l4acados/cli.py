@@ -10,7 +10,8 @@ import importlib
 import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("l4acados.examples.pendulum.demo", "cart-pole closed loop with a residual model"),
+    "demo": ("l4acados.examples.pendulum.demo", "the main demo (see README)"),
+    "pendulum": ("l4acados.examples.pendulum.demo", "cart-pole: a residual corrects a wrong mass"),
     "race": ("l4acados.examples.race_car.simulate", "MPCC race car with zoGPMPC (Table I)"),
     "lane-change": ("l4acados.examples.lane_change.simulate", "ISO 3888-1 double lane change"),
     "bench-nn": ("l4acados.examples.nn_benchmark.benchmark", "NN residual vs L4CasADi (Fig. 2)"),

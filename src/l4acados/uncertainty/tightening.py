@@ -17,10 +17,10 @@ field                     stages         row :math:`C_j + D_j K`
 ``lbu, ubu``              0 .. N-1       :math:`K_{i}`, ``i = idxbu[j]``
 ``lbx, ubx``              1 .. N-1       :math:`e_i^\top`, ``i = idxbx[j]``
 ``lg, ug``                1 .. N-1       :math:`C_j + D_j K` (linear constraint ``j``)
-``lh, uh``                1 .. N-1       :math:`\partial h_j/\partial x + \partial h_j/\partial u\,K`
+``lh, uh``                1 .. N-1       :math:`h_{x,j} + h_{u,j} K` (Jacobian rows of h)
 ``lbx_e, ubx_e``          N              :math:`e_i^\top`, ``i = idxbx_e[j]``
 ``lg_e, ug_e``            N              :math:`C^e_j`
-``lh_e, uh_e``            N              :math:`\partial h^e_j/\partial x`
+``lh_e, uh_e``            N              :math:`h^e_{x,j}`
 ========================  =============  =============================================
 
 Lower bounds are raised by :math:`\beta_j`, upper bounds lowered by it.

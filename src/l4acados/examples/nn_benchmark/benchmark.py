@@ -76,9 +76,13 @@ def _configs(opts: BenchmarkOptions) -> list[tuple[str, str, int]]:
 
 
 def _build_tools(problem, L: int, device: str, opts: BenchmarkOptions) -> list[Any]:
-    from .tools import L4CasADiTool, OriginalTool, OursTool, l4casadi_available
+    from .tools import (L4CasADiTool, OriginalTool, OursTool, l4casadi_available,
+                        mlp_residual_model)
 
-    kw = {"hidden_size": opts.hidden_size, "device": device, "cache_dir": opts.cache_dir}
+    def model():  # every tool gets its own copy of the network
+        return mlp_residual_model(L, hidden_size=opts.hidden_size, device=device,
+                                  jacobian=opts.jacobian)
+
     tools: list[Any] = []
     for name in opts.tools:
         if name == "l4casadi":
@@ -88,11 +92,13 @@ def _build_tools(problem, L: int, device: str, opts: BenchmarkOptions) -> list[A
             if reason is not None:
                 opts.skipped.setdefault(f"l4casadi@{device}", reason)
                 continue
-            tools.append(L4CasADiTool(problem, L, **kw))
+            tools.append(L4CasADiTool(problem, L, hidden_size=opts.hidden_size, device=device,
+                                      cache_dir=opts.cache_dir))
         elif name == "original":
-            tools.append(OriginalTool(problem, L, jacobian=opts.jacobian, **kw))
+            tools.append(OriginalTool(problem, model(), cache_dir=opts.cache_dir))
         elif name in ("ours-embedded", "ours-external"):
-            tools.append(OursTool(problem, L, name.split("-")[1], jacobian=opts.jacobian, **kw))
+            tools.append(OursTool(problem, model(), name.split("-")[1],
+                                  cache_dir=opts.cache_dir))
         else:
             raise ValueError(f"tool: expected one of {ALL_TOOLS}, got {name!r}")
     return tools
@@ -150,10 +156,11 @@ def run_benchmark(opts: BenchmarkOptions) -> dict[str, Any]:
                             r = res[tool.name]
                             rec = {"config": cfg, "N": N, "L": L, "tool": tool.name,
                                    **_stats(r.measured)}
-                            if isinstance(tool, OursTool):
-                                split = tool.splits[opts.warmup:]
+                            split = getattr(tool, "splits", [])[opts.warmup:]
+                            if split:
                                 rec["split_ms"] = {k: 1e3 * float(np.mean([s[k] for s in split]))
                                                    for k in split[0]}
+                            if isinstance(tool, OursTool):
                                 fl = measure_floor(tool, repeats=opts.floor_repeats)
                                 floors.append({"config": cfg, "N": N, "L": L, "tool": tool.name,
                                                **{f"{k}_ms": 1e3 * v for k, v in fl.items()}})

@@ -24,6 +24,7 @@ that description; it is not part of the library API.
 from __future__ import annotations
 
 import os
+import time
 from typing import Any
 
 import numpy as np
@@ -82,6 +83,10 @@ class OriginalLoopMPC:
         self.u_hat = np.zeros((N, nu))
         self.z_hat = np.zeros((N, nx + nu))
         self.p_hat = np.zeros((N + 1, self.layout.np_total))
+        #: seconds spent in the residual model / in acados' ``solve`` (both phases) during
+        #: the last preparation + feedback (the rest is the loop's glue and the integrator)
+        self.time_model = 0.0
+        self.time_acados = 0.0
 
     def preparation(self) -> None:
         solver, sim, N, nx, B = self.solver, self.sim, self.N, self.nx, self.B
@@ -91,7 +96,9 @@ class OriginalLoopMPC:
             self.u_hat[k, :] = solver.get(k, "u")
             self.z_hat[k, :] = np.hstack((self.x_hat[k, :], self.u_hat[k, :]))
         self.x_hat[N, :] = solver.get(N, "x")
+        t0 = time.perf_counter()
         g, G = self.residual_model.value_and_jacobian(self.z_hat)
+        self.time_model = time.perf_counter() - t0
         for k in range(N):
             sim.set("x", self.x_hat[k, :])
             sim.set("u", self.u_hat[k, :])
@@ -106,13 +113,17 @@ class OriginalLoopMPC:
             solver.set(k, "p", self.p_hat[k, :])
         self.p_hat[N, :] = self.p_hat[N - 1, :]  # unused by the terminal stage
         solver.set(N, "p", self.p_hat[N, :])
+        t0 = time.perf_counter()
         status = solver.solve()
+        self.time_acados = time.perf_counter() - t0
         if status not in (0, 5):
             raise SolverError(status, where="preparation")
 
     def feedback(self) -> int:
         self.solver.options_set("rti_phase", 2)
+        t0 = time.perf_counter()
         status = int(self.solver.solve())
+        self.time_acados += time.perf_counter() - t0
         if status != 0:
             raise SolverError(status, where="feedback")
         return status

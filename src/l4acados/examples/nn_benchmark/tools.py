@@ -33,13 +33,14 @@ import numpy as np
 from l4acados._acados import cache_root
 from l4acados.build import build_ocp_solver
 from l4acados.errors import L4acadosError, SolverError
+from l4acados.models.base import ResidualModel
 
 from .original import OriginalLoopMPC
 from .problem import DoubleIntegratorProblem, ZeroMLP, double_integrator_ocp
 
 __all__ = ["L4CasADiTool", "LoopResult", "OriginalTool", "OursTool", "Tool",
            "TrajectoryMismatchError", "check_trajectories", "l4casadi_available",
-           "measure_floor", "run_closed_loops"]
+           "measure_floor", "mlp_residual_model", "run_closed_loops"]
 
 
 class TrajectoryMismatchError(L4acadosError, RuntimeError):
@@ -132,7 +133,10 @@ class L4CasADiTool:
         return self.solver.get(0, "u")
 
 
-def _residual_model(hidden_layers: int, hidden_size: int, device: str, jacobian: str):
+def mlp_residual_model(hidden_layers: int, *, hidden_size: int = 512, device: str = "cpu",
+                       jacobian: str = "auto"):
+    """The benchmark network as a :class:`PyTorchResidualModel` of ``z = (x, u)``:
+    ``g(z) = NN(x)``, ``(N, 3) -> (N, 1)``."""
     from l4acados.models.features import FeatureSelector
     from l4acados.models.pytorch import PyTorchResidualModel
 
@@ -146,16 +150,16 @@ def _residual_model(hidden_layers: int, hidden_size: int, device: str, jacobian:
 class OursTool:
     """:class:`ResidualLearningMPC` (``linearization="embedded"`` or ``"external"``)."""
 
-    def __init__(self, problem: DoubleIntegratorProblem, hidden_layers: int, mode: str, *,
-                 hidden_size: int = 512, device: str = "cpu", jacobian: str = "auto",
+    def __init__(self, problem: DoubleIntegratorProblem, model: ResidualModel, mode: str, *,
                  cache_dir: str | os.PathLike | None = None):
         from l4acados.controllers.residual_learning_mpc import ResidualLearningMPC
 
         self.name = f"ours-{mode}"
-        self.model = _residual_model(hidden_layers, hidden_size, device, jacobian)
+        self.model = model
         ocp = double_integrator_ocp(problem, name="di_nominal")
-        self.mpc = ResidualLearningMPC(ocp, problem.B_d, self.model, linearization=mode,
+        self.mpc = ResidualLearningMPC(ocp, problem.B_d, model, linearization=mode,
                                        cache_dir=cache_dir)
+        #: per iteration: the ``time_*`` fields of ``get_stats()`` [s]
         self.splits: list[dict[str, float]] = []
 
     def reset(self) -> None:
@@ -184,15 +188,16 @@ class OriginalTool:
 
     name = "original"
 
-    def __init__(self, problem: DoubleIntegratorProblem, hidden_layers: int, *,
-                 hidden_size: int = 512, device: str = "cpu", jacobian: str = "auto",
+    def __init__(self, problem: DoubleIntegratorProblem, model: ResidualModel, *,
                  cache_dir: str | os.PathLike | None = None):
-        model = _residual_model(hidden_layers, hidden_size, device, jacobian)
         ocp = double_integrator_ocp(problem, name="di_nominal")
         self.mpc = OriginalLoopMPC(ocp, problem.B_d, model, cache_dir=cache_dir)
+        #: per iteration: seconds in the model and in acados' OCP solver
+        self.splits: list[dict[str, float]] = []
 
     def reset(self) -> None:
         self.mpc.solver.reset()
+        self.splits = []
 
     def set_reference(self, yref: np.ndarray) -> None:
         _set_stage_references(self.mpc.solver, yref)
@@ -204,6 +209,8 @@ class OriginalTool:
     def iterate(self) -> None:
         self.mpc.preparation()
         self.mpc.feedback()
+        self.splits.append({"time_residual_model": self.mpc.time_model,
+                            "time_acados": self.mpc.time_acados})
 
     def u0(self) -> np.ndarray:
         return self.mpc.solver.get(0, "u")

@@ -57,6 +57,18 @@ def cartpole_rk4(x: np.ndarray, u: np.ndarray, dt: float, par: CartPoleParameter
     return np.asarray(_rk4_function(par, float(dt))(x, u)).ravel()
 
 
+@functools.lru_cache(maxsize=64)
+def _rk4_map(par: CartPoleParameters, dt: float, n: int) -> ca.Function:
+    return _rk4_function(par, dt).map(n)
+
+
+def cartpole_rk4_batch(X: np.ndarray, U: np.ndarray, dt: float,
+                       par: CartPoleParameters) -> np.ndarray:
+    """RK4 steps for a batch: ``X (n, 4)``, ``U (n, 1)`` -> ``(n, 4)``, one CasADi call."""
+    out = _rk4_map(par, float(dt), X.shape[0])(X.T, U.T)
+    return np.asarray(out).T
+
+
 def cartpole_ocp(par: CartPoleParameters = CartPoleParameters(), *, N: int = 20,
                  tf: float = 1.0, fmax: float = 40.0, nlp_solver_type: str = "SQP_RTI",
                  name: str = "cartpole", with_nonlinear_constraint: bool = True,

@@ -74,6 +74,9 @@ class MPCCConfig:
     dtheta_max: float = 5.0  #: [m/s]
     tol: float = 1e-4  #: SQP tolerance on all KKT residuals
     max_iter: int = 30  #: SQP iterations
+    #: Hessian regularization λ I of the full-step (RTI) iterations: without it the
+    #: Gauss-Newton steps overshoot in the uncosted states (heading, yaw rate) and diverge
+    levenberg_marquardt: float = 1e-2
 
     @property
     def tf(self) -> float:
@@ -169,6 +172,7 @@ def mpcc_ocp(track: Track, cfg: MPCCConfig = MPCCConfig(), *,
     so.tol = cfg.tol
     so.qp_solver_iter_max = 50
     so.qp_solver_warm_start = 1
+    so.levenberg_marquardt = cfg.levenberg_marquardt
     return ocp
 
 
@@ -192,3 +196,38 @@ def zoro_description(cfg: MPCCConfig, *, noise_std=(0.01, 0.01, 0.1), prob: floa
     desc.idx_lh_e_t = [0]
     desc.idx_uh_e_t = [0]
     return desc
+
+
+def initial_guess(track: Track, cfg: MPCCConfig, x0: np.ndarray, params: CarParameters,
+                  *, lookahead: float = 0.4) -> tuple[np.ndarray, np.ndarray]:
+    """A dynamically consistent warm start ``(X (N+1, 9), U (N, 3))`` from ``x0`` (9,).
+
+    Full-step SQP does not converge from an arbitrary guess; a rollout of the controller's
+    own discretized model under a pure-pursuit steering law, a constant drive command and
+    the progress of the projected position is feasible for the dynamics and close to a
+    slow solution, from which the (real-time) iterations converge.
+    """
+    from l4acados.examples.race_car.model import rk4_function
+
+    F = rk4_function(cfg.dt, cfg.num_steps, params, name="car_guess")
+    p = params.vector()
+    wheelbase = params.lf + params.lr
+    X = np.zeros((cfg.N + 1, 9))
+    U = np.zeros((cfg.N, 3))
+    X[0] = x0
+    for k in range(cfg.N):
+        x = X[k]
+        target = track.centerline(x[8] + lookahead)[0]
+        d = target - x[:2]
+        alpha = np.arctan2(d[1], d[0]) - x[2]
+        alpha = np.arctan2(np.sin(alpha), np.cos(alpha))
+        delta_des = np.clip(np.arctan(2 * wheelbase * np.sin(alpha) / lookahead),
+                            -cfg.delta_max, cfg.delta_max)
+        ddelta = np.clip((delta_des - x[7]) / cfg.dt, -cfg.ddelta_max, cfg.ddelta_max)
+        dT = np.clip((0.3 - x[6]) / cfg.dt, -cfg.dT_max, cfg.dT_max)
+        xn = np.asarray(F(x, np.array([dT, ddelta, 0.0]), p)).ravel()
+        theta_n = track.project(xn[:2], x[8])
+        dtheta = float(np.clip((theta_n - x[8]) / cfg.dt, 0.0, cfg.dtheta_max))
+        U[k] = (dT, ddelta, dtheta)
+        X[k + 1] = np.asarray(F(x, U[k], p)).ravel()
+    return X, U

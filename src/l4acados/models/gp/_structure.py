@@ -272,11 +272,7 @@ class GPyTorchGP:
         means, covs, noises = [], [], []
         with torch.no_grad(), gpytorch.settings.lazily_evaluate_kernels(False):
             for m, lik in zip(self.models, self.likelihoods, strict=True):
-                xin = x
-                if self.layout == "batch" and m.train_inputs is not None \
-                        and m.train_inputs[0].dim() == 3:
-                    xin = x.expand(self.ng, *x.shape)
-                prior = m.forward(xin)
+                prior = m.forward(self._model_input(m, x))
                 noisy = lik(prior)
                 mean = prior.mean.to(torch.float64)
                 cov = prior.covariance_matrix.to(torch.float64)
@@ -311,35 +307,43 @@ class GPyTorchGP:
     def posterior(self, feats: np.ndarray, *, jacobian: bool, variance: bool,
                   include_noise: bool, max_cholesky_size: int
                   ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-        """Mean ``(N, ng)``, mean Jacobian ``(N, ng, nf)``, variance ``(N, ng)``, float64."""
+        """Mean ``(N, ng)``, mean Jacobian ``(N, ng, nf)``, variance ``(N, ng)``, float64.
+
+        Values, variances and GPyTorch's caches come from a pass without autograd: with
+        inputs that require grad GPyTorch does not zero the self-distances on the kernel
+        diagonal, which costs ~1e-8 for kernels that are not smooth at zero distance
+        (Matérn 1/2). The Jacobian comes from a second pass that skips the variances.
+        """
         self.eval()
         means, jacs, variances = [], [], []
         with (gpytorch.settings.fast_pred_var(False),
-              gpytorch.settings.skip_posterior_variances(False),
-              gpytorch.settings.max_cholesky_size(max_cholesky_size),
-              torch.set_grad_enabled(jacobian)):
+              gpytorch.settings.max_cholesky_size(max_cholesky_size)):
             for m, lik in zip(self.models, self.likelihoods, strict=True):
-                x = torch.tensor(feats, dtype=self.dtype, requires_grad=jacobian)
-                xin = x
-                if self.layout == "batch" and m.train_inputs is not None \
-                        and m.train_inputs[0].dim() == 3:
-                    xin = x.expand(self.ng, *x.shape)
-                out = m(xin)
-                mean = self._columns(out.mean)
-                means.append(mean.detach())
-                if variance:
-                    dist = lik(out) if include_noise else out
-                    variances.append(self._columns(dist.variance).detach())
+                with torch.no_grad(), gpytorch.settings.skip_posterior_variances(not variance):
+                    out = m(self._model_input(m, torch.tensor(feats, dtype=self.dtype)))
+                    means.append(self._columns(out.mean))
+                    if variance:
+                        dist = lik(out) if include_noise else out
+                        variances.append(self._columns(dist.variance))
                 if jacobian:
-                    k = mean.shape[1]
-                    jacs.append(torch.stack([
-                        torch.autograd.grad(mean[:, j].sum(), x, retain_graph=j < k - 1)[0]
-                        for j in range(k)], dim=1))
+                    with torch.enable_grad(), gpytorch.settings.skip_posterior_variances(True):
+                        x = torch.tensor(feats, dtype=self.dtype, requires_grad=True)
+                        mean = self._columns(m(self._model_input(m, x)).mean)
+                        k = mean.shape[1]
+                        jacs.append(torch.stack([
+                            torch.autograd.grad(mean[:, j].sum(), x, retain_graph=j < k - 1)[0]
+                            for j in range(k)], dim=1))
+
         def cat(parts: list[torch.Tensor]) -> np.ndarray:
-            return torch.cat(parts, dim=1).to(torch.float64).numpy()
+            return torch.cat(parts, dim=1).detach().to(torch.float64).numpy()
 
         return (cat(means), cat(jacs) if jacobian else None,
                 cat(variances) if variance else None)
+
+    def _model_input(self, m: ExactGP, x: torch.Tensor) -> torch.Tensor:
+        if self.layout == "batch" and m.train_inputs is not None and m.train_inputs[0].dim() == 3:
+            return x.expand(self.ng, *x.shape)
+        return x
 
     def _columns(self, t: torch.Tensor) -> torch.Tensor:
         """A mean or variance as ``(N, outputs of this model)``."""

@@ -1,0 +1,118 @@
+r"""The GP residual of the lane change: ``ng = 4`` independent exact GPs on six features.
+
+Data ``(Z (D, nz), Y (D, 4))`` come from :func:`.closed_loop.gp_training_data`. "Basic
+data preprocessing" (paper): features and targets are standardized,
+
+.. math::
+   f = S z,\quad S = \operatorname{diag}(1/s_f)\,E,\qquad
+   y = B_d\, \operatorname{diag}(s_y)\, \tilde g(f),
+
+with :math:`E` (6 × 13) selecting :math:`(v, β, ω, δ, δ_{des}, a_x)` out of ``z = [x, u]``,
+:math:`s_f` the feature standard deviations and :math:`s_y` the target standard
+deviations of the data. The GPs :math:`\tilde g_j` (constant mean, ARD squared-exponential
+kernel with output scale, Gaussian likelihood, one per residual state) see unit-scale
+inputs and outputs; the stationary kernel makes subtracting the feature means unnecessary,
+and the output scaling lives in the residual map ``B = B_d diag(s_y)`` handed to the
+controller (the predictive covariance is mapped by the same ``B``). Hyperparameters by
+maximizing the exact marginal likelihood (Adam).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from l4acados.examples.lane_change.model import NU, NX, gp_input_indices, residual_matrix
+
+__all__ = ["FittedResidualGP", "fit_residual_gp"]
+
+
+@dataclass
+class FittedResidualGP:
+    """A trained GP residual, ready for the controller."""
+
+    model: object  #: l4acados GPyTorchResidualModel
+    B: np.ndarray  #: (nx, 4) residual map B_d diag(s_y)
+    feature_scale: np.ndarray  #: s_f (6,)
+    target_scale: np.ndarray  #: s_y (4,)
+    train_seconds: float
+    final_loss: float
+    hyperparameters: dict[str, list]
+
+
+def fit_residual_gp(Z: np.ndarray, Y: np.ndarray, *, iterations: int = 200, lr: float = 0.1,
+                    min_noise: float = 1e-6, seed: int = 0,
+                    feature_indices: np.ndarray | None = None,
+                    mean: str = "constant") -> FittedResidualGP:
+    """Fit the GPs on ``Z (D, nz)``, ``Y (D, 4)``; ``min_noise`` bounds the standardized
+    noise variance from below. ``feature_indices``: indices into ``z`` (default: the
+    paper's six GP inputs)."""
+    import time
+
+    import gpytorch
+    import torch
+
+    from l4acados.models.features import FeatureSelector
+    from l4acados.models.gpytorch import GPyTorchResidualModel
+
+    Z, Y = np.asarray(Z, dtype=float), np.asarray(Y, dtype=float)
+    nz, ng = NX + NU, 4
+    if Z.ndim != 2 or Z.shape[1] != nz or Y.shape != (Z.shape[0], ng):
+        raise ValueError(f"Z, Y: expected shapes (D, {nz}) and (D, {ng}), got {Z.shape} and "
+                         f"{Y.shape}")
+    idx = gp_input_indices() if feature_indices is None else np.asarray(feature_indices)
+    s_f = Z[:, idx].std(axis=0)
+    s_f = np.where(s_f > 1e-12, s_f, 1.0)
+    s_y = Y.std(axis=0)
+    s_y = np.where(s_y > 1e-12, s_y, 1.0)
+    S = np.zeros((idx.size, nz))
+    S[np.arange(idx.size), idx] = 1.0 / s_f
+    torch.manual_seed(seed)
+    batch = torch.Size([ng])
+    train_x = torch.as_tensor(Z @ S.T, dtype=torch.float64)
+    train_y = torch.as_tensor((Y / s_y).T.copy(), dtype=torch.float64)  # (ng, D)
+
+    class _BatchGP(gpytorch.models.ExactGP):
+        def __init__(self, x, y, likelihood):
+            super().__init__(x, y, likelihood)
+            self.mean_module = (gpytorch.means.ConstantMean(batch_shape=batch)
+                                if mean == "constant"
+                                else gpytorch.means.ZeroMean(batch_shape=batch))
+            self.covar_module = gpytorch.kernels.ScaleKernel(
+                gpytorch.kernels.RBFKernel(ard_num_dims=idx.size, batch_shape=batch),
+                batch_shape=batch)
+
+        def forward(self, x):
+            return gpytorch.distributions.MultivariateNormal(self.mean_module(x),
+                                                             self.covar_module(x))
+
+    likelihood = gpytorch.likelihoods.GaussianLikelihood(
+        batch_shape=batch, noise_constraint=gpytorch.constraints.GreaterThan(min_noise))
+    xb = train_x.unsqueeze(0).expand(ng, -1, -1)
+    gp = _BatchGP(xb, train_y, likelihood).double()
+    likelihood.double()
+    gp.train()
+    likelihood.train()
+    opt = torch.optim.Adam(gp.parameters(), lr=lr)
+    mll = gpytorch.mlls.ExactMarginalLogLikelihood(likelihood, gp)
+    t0 = time.perf_counter()
+    loss = torch.tensor(np.nan)
+    for _ in range(iterations):
+        opt.zero_grad()
+        loss = -mll(gp(xb), train_y).sum()
+        loss.backward()
+        opt.step()
+    seconds = time.perf_counter() - t0
+    gp.eval()
+    likelihood.eval()
+    hyper = {
+        "lengthscale": gp.covar_module.base_kernel.lengthscale.detach().squeeze(1).tolist(),
+        "outputscale": gp.covar_module.outputscale.detach().tolist(),
+        "noise": likelihood.noise.detach().squeeze(-1).tolist(),
+        "mean": (gp.mean_module.constant.detach().reshape(-1).tolist()
+                 if mean == "constant" else [0.0] * ng),
+    }
+    model = GPyTorchResidualModel(gp, likelihood, feature_selector=FeatureSelector.from_matrix(S))
+    B = residual_matrix() * s_y[None, :]
+    return FittedResidualGP(model, B, s_f, s_y, seconds, float(loss.detach()), hyper)

@@ -1,0 +1,74 @@
+r"""The compiled (BLASFEO) covariance propagation and tightening, as an acados custom update.
+
+:func:`render_custom_update` renders this project's C template (``zogpmpc.in.c``,
+``zogpmpc.in.h``, jinja2) for one :class:`~l4acados.uncertainty.tightening.TighteningLayout`.
+The sources go into the solver's code export directory (``build_ocp_solver(extra_files=…)``)
+and are named in ``solver_options.custom_update_filename`` /
+``custom_update_header_filename`` with ``custom_update_copy = False``; acados' Makefile
+compiles them into the solver library, and ``solver.custom_update(data)`` calls
+
+.. math::
+   \Sigma_{k+1} = (A_k + B_k K)\Sigma_k(A_k + B_k K)^\top + B_d\Sigma^d_k B_d^\top
+                  + G\Sigma_w G^\top,\qquad
+   \beta_j = \gamma_j\sqrt{(C_j + D_j K)\Sigma_k(C_j + D_j K)^\top},
+
+reading :math:`A_k, B_k, C_k, D_k` from the QP (``ocp_nlp_get_at_stage``) and writing the
+tightened bounds with ``ocp_nlp_constraints_model_set``: call it after ``rti_phase 1`` and
+before ``rti_phase 2``. The data protocol is in :mod:`l4acados.uncertainty.tightening`; the
+C side writes :math:`\Sigma_0..\Sigma_N` and all :math:`\beta_j` back into the same array.
+
+The generated functions are reached through macros in the header, so the C code needs no
+model-specific capsule type: the sources do not depend on the (hash-derived) model name.
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+
+from l4acados.uncertainty.tightening import TighteningLayout
+
+__all__ = ["CUSTOM_UPDATE_FILENAME", "CUSTOM_UPDATE_HEADER_FILENAME", "render_custom_update"]
+
+CUSTOM_UPDATE_FILENAME = "l4a_zogpmpc_update.c"
+CUSTOM_UPDATE_HEADER_FILENAME = "l4a_zogpmpc_update.h"
+
+
+def _template(name: str) -> str:
+    return resources.files(__name__).joinpath(name).read_text()
+
+
+def render_custom_update(layout: TighteningLayout) -> dict[str, str]:
+    """``{filename: C source}`` of the custom update for ``layout``."""
+    import jinja2
+
+    env = jinja2.Environment(undefined=jinja2.StrictUndefined, keep_trailing_newline=True,
+                             autoescape=False)
+    nc, nc_e = layout.ng + layout.nh, layout.ng_e + layout.nh_e
+    nc_max = max(nc, nc_e, 1)
+    nx, nu = layout.nx, layout.nu
+    fields = layout.fields
+    first = [f for f in fields if f.kind == "u"]
+    path = [f for f in fields if f.stages and f.stages[-1] < layout.N]
+    terminal = [f for f in fields if f.stages == (layout.N,)]
+    ctx = {
+        "tag": layout.tag(), "header": CUSTOM_UPDATE_HEADER_FILENAME,
+        "N": layout.N, "nx": nx, "nu": nu, "nd": layout.nd,
+        "ng": layout.ng, "nh": layout.nh, "ng_e": layout.ng_e, "nh_e": layout.nh_e,
+        "nc": nc, "nc_e": nc_e, "nc_max": nc_max,
+        "bound_max": max([f.size for f in fields] + [1]),
+        "buf_len": max(nx * nx, nx * nu, nc_max * nx, nc_max * nu, 1),
+        "cfg_len": layout.configure_len, "cfg_K": layout.cfg_K, "cfg_W": layout.cfg_W,
+        "cfg_Bd": layout.cfg_Bd, "cfg_gamma": layout.cfg_gamma,
+        "cfg_nominal": layout.cfg_nominal, "n_gamma": layout.n_gamma,
+        "n_nominal": layout.n_nominal,
+        "upd_len": layout.update_len, "upd_P0": layout.upd_P0, "upd_Sd": layout.upd_Sd,
+        "upd_Sigma": layout.upd_Sigma, "upd_beta": layout.upd_beta,
+        "first": first, "path": path, "terminal": terminal,
+        "path_u": any(f.kind == "u" for f in path),
+        "path_gh": any(f.kind in ("g", "h") for f in path),
+        "terminal_gh": any(f.kind in ("g", "h") for f in terminal),
+    }
+    return {
+        CUSTOM_UPDATE_FILENAME: env.from_string(_template("zogpmpc.in.c")).render(**ctx),
+        CUSTOM_UPDATE_HEADER_FILENAME: env.from_string(_template("zogpmpc.in.h")).render(**ctx),
+    }
