@@ -315,8 +315,10 @@ class ResidualLearningMPC:
             ev = self.residual_model.evaluate(Z, jacobian=True, covariance=cov)
             self._check_shapes(ev)
         t2 = time.perf_counter()
-        self._pack_and_set(Z, ev)
+        nominal_before = st.time_nominal
+        self._pack_and_set(Z, ev)  # adds the nominal sensitivities to st.time_nominal
         t3 = time.perf_counter()
+        t3_glue = t3 - (st.time_nominal - nominal_before)
         self.solver.options_set("rti_phase", 1)
         status = self.solver.solve()
         t4 = time.perf_counter()
@@ -325,7 +327,7 @@ class ResidualLearningMPC:
             h.after_preparation(self, Z, ev)
         t5 = time.perf_counter()
         st.time_residual_model += t2 - t1
-        st.time_parameters += (t1 - t0) + (t3 - t2)
+        st.time_parameters += (t1 - t0) + (t3_glue - t2)
         st.time_preparation += t4 - t3
         st.time_hooks += t5 - t4
         self._prepared = True
