@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from l4acados._acados import acados, acados_template, build_env, cache_root, make_executable, quiet
+from l4acados._exchange import MODEL_NAME_PLACEHOLDER
 from l4acados.errors import BuildError
 
 __all__ = ["BuildInfo", "build_ocp_solver", "build_sim_solver", "problem_key"]
@@ -151,7 +152,7 @@ def _cached_build(obj: Any, *, kind: Literal["ocp", "sim"], use_cython: bool,
             shutil.rmtree(directory)
         directory.mkdir(parents=True)
         for fname, text in extra_files.items():
-            (directory / fname).write_text(text)
+            (directory / fname).write_text(text.replace(MODEL_NAME_PLACEHOLDER, name))
         if kind == "ocp":
             obj.acados_include_path = str(inst.root / "include")
             obj.acados_lib_path = str(inst.root / "lib")
@@ -183,7 +184,8 @@ def build_ocp_solver(ocp: Any, *, use_cython: bool = True,
 
     ``ocp`` is deep-copied; the caller's object is not modified. ``extra_files`` maps file
     names to sources written into the code export directory before generation (e.g. a
-    custom update function); they enter the cache key.
+    custom update function); they enter the cache key as given, and the placeholder
+    ``@L4A_MODEL_NAME@`` in them is replaced by the final (hash-suffixed) model name.
     Returns ``(solver, info)``: an ``AcadosOcpSolverCython`` or ``AcadosOcpSolver``.
     """
     at = acados_template()

@@ -31,6 +31,13 @@ import casadi as ca
 import numpy as np
 
 from l4acados._acados import acados_template, quiet
+from l4acados._exchange import (
+    CMD_READ_ITERATE,
+    CMD_SET_PARAMS,
+    EXCHANGE_HEADER,
+    EXCHANGE_SOURCE,
+    exchange_sources,
+)
 from l4acados.build import BuildInfo, build_ocp_solver, build_sim_solver
 from l4acados.errors import (
     AcadosStatus,
@@ -156,8 +163,9 @@ class ResidualLearningMPC:
         new_ocp, layout, nominal = transform_ocp(ocp, self.B, self.ng, linearization)
         self.layout: ParameterLayout = layout
         self.nominal: NominalModel = nominal
+        files = _with_exchange(new_ocp, layout, self.N, dict(extra_files or {}))
         self.solver, self.build_info = build_ocp_solver(
-            new_ocp, use_cython=use_cython, cache_dir=cache_dir, extra_files=extra_files)
+            new_ocp, use_cython=use_cython, cache_dir=cache_dir, extra_files=files)
         self.build_infos: list[BuildInfo] = [self.build_info]
         self._sims: list[Any] = []
         self._F_jac: ca.Function | None = None
@@ -165,13 +173,15 @@ class ResidualLearningMPC:
             self._setup_nominal_sensitivities(ocp, nominal, use_cython, cache_dir)
         logger.info("ResidualLearningMPC ready in %.2f s", time.perf_counter() - t0)
 
-        self._params = np.zeros((self.N + 1, layout.np_total))
+        # shared buffers of the C exchange (see l4acados._exchange): [command, status, data]
+        self._zbuf = np.zeros(2 + self.N * self.nz)
+        self._pbuf = np.zeros(2 + (self.N + 1) * layout.np_total)
+        self._params = self._pbuf[2:].reshape(self.N + 1, layout.np_total)
         self._params[:] = new_ocp.parameter_values
         if layout.dt is not None:
             self._params[: self.N, layout.dt] = nominal.time_steps[:, None]
         for k in range(self.N + 1):
             self.solver.set(k, "p", self._params[k])
-        self._Z = np.zeros((self.N, self.nz))
         self._stats = SolverStats()
         self._prepared = False
         self._in_sqp = False
@@ -228,12 +238,17 @@ class ResidualLearningMPC:
         self._sim_of_stage = [self._sims[index[float(T)]] for T in nominal.time_steps]
 
     # --------------------------------------------------------------- iteration
+    def _exchange(self, buf: np.ndarray, command: float) -> None:
+        buf[0], buf[1] = command, 1.0
+        self.solver.custom_update(buf)
+        if buf[1] != 0.0:
+            raise RuntimeError(f"l4acados exchange command {command} failed with status "
+                               f"{buf[1]} (buffer of {buf.size} entries)")
+
     def _read_iterate(self) -> np.ndarray:
-        Z, get, nx = self._Z, self.solver.get, self.nx
-        for k in range(self.N):
-            Z[k, :nx] = get(k, "x")
-            Z[k, nx:] = get(k, "u")
-        return Z
+        """The iterate ``Z = [x_k, u_k]_{k<N}`` ``(N, nz)``, one C call for all stages."""
+        self._exchange(self._zbuf, CMD_READ_ITERATE)
+        return self._zbuf[2:].reshape(self.N, self.nz).copy()
 
     def _nominal_sensitivities(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``F(ẑ_k)`` ``(N, nx)`` and ``∂F/∂z(ẑ_k)`` ``(N, nx, nz)`` outside acados."""
@@ -297,9 +312,8 @@ class ResidualLearningMPC:
             P[:N, lay.A] = A.reshape(N, -1)
             P[:N, lay.B] = Bu.reshape(N, -1)
             P[:N, lay.c] = c
-        s = self.solver.set
-        for k in range(N):
-            s(k, "p", P[k])
+        if self.layout.np_total:
+            self._exchange(self._pbuf, CMD_SET_PARAMS)  # stages 0..N-1, one C call
 
     def preparation(self) -> None:
         """Residual call, parameter update and acados' preparation phase (+ hooks)."""
@@ -460,6 +474,33 @@ class ResidualLearningMPC:
         """KKT residuals ``(stat, eq, ineq, comp)`` at the current iterate."""
         with quiet():
             return self._residuals()
+
+
+def _with_exchange(ocp, layout: ParameterLayout, N: int,
+                   files: dict[str, str]) -> dict[str, str]:
+    """Install the batched C exchange as the solver's custom update, forwarding to a custom
+    update the OCP already has (e.g. zero-order GP-MPC's)."""
+    so = ocp.solver_options
+    inner = None
+    if so.custom_update_filename:
+        src, hdr = so.custom_update_filename, so.custom_update_header_filename
+        if not hdr:
+            raise UnsupportedOcpError("a custom update needs custom_update_header_filename too")
+        for fname in (src, hdr):
+            base = os.path.basename(fname)
+            if base not in files:
+                if not os.path.isfile(fname):
+                    raise UnsupportedOcpError(
+                        f"custom update file {fname!r}: expected it in extra_files or on disk")
+                with open(fname) as fh:
+                    files[base] = fh.read()
+        inner = (os.path.basename(src), os.path.basename(hdr))
+    files.update(exchange_sources(N=N, nx=layout.nx, nu=layout.nu, np_=layout.np_total,
+                                  inner=inner))
+    so.custom_update_filename = EXCHANGE_SOURCE
+    so.custom_update_header_filename = EXCHANGE_HEADER
+    so.custom_update_copy = False
+    return files
 
 
 def _copy_model_for_sim(model):
