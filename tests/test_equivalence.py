@@ -41,7 +41,7 @@ def g_numpy(z):
 
 
 def g_jac(z):
-    th, v, w, F = z[:, 1], z[:, 2], z[:, 3], z[:, 4]
+    th, w, F = z[:, 1], z[:, 3], z[:, 4]
     J = np.zeros((z.shape[0], 2, 5))
     J[:, 0, 1] = A_ * w * np.cos(th)
     J[:, 0, 3] = A_ * np.sin(th)

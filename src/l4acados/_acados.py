@@ -92,7 +92,8 @@ def _check_casadi() -> str:
     if not hasattr(casadi, "Function") or not version:
         raise AcadosNotFoundError(
             f"the casadi found at {getattr(casadi, '__file__', '?')} is incomplete (version "
-            f"{version!r}); reinstall it: `python -m pip install --force-reinstall --no-deps casadi`"
+            f"{version!r}); reinstall it: "
+            "`python -m pip install --force-reinstall --no-deps casadi`"
         )
     return version
 

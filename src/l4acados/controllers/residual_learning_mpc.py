@@ -70,7 +70,8 @@ class SolverStats:
 
     sqp_iter: int = 0
     status: int = 0
-    residuals: list[np.ndarray] = field(default_factory=list)  #: per iteration (stat, eq, ineq, comp)
+    #: KKT residuals (stat, eq, ineq, comp) per iteration
+    residuals: list[np.ndarray] = field(default_factory=list)
     time_residual_model: float = 0.0  #: s, batched model calls
     time_parameters: float = 0.0  #: s, reading the iterate, packing and setting parameters
     time_nominal: float = 0.0  #: s, nominal sensitivities outside acados (external mode)
