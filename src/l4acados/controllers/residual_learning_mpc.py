@@ -318,8 +318,10 @@ class ResidualLearningMPC:
 
     def preparation(self) -> None:
         """Residual call, parameter update and acados' preparation phase (+ hooks)."""
-        if not self._in_sqp:
+        if not self._in_sqp:  # an RTI preparation starts a new sampling time
             self._stats = SolverStats()
+            if self.residual_model is not None:
+                self.residual_model.on_new_sampling_time()
         st = self._stats
         t0 = time.perf_counter()
         Z = self._read_iterate()
@@ -378,6 +380,8 @@ class ResidualLearningMPC:
                 self.preparation()
             return self.feedback(raise_on_failure=raise_on_failure)
         self._stats = SolverStats()
+        if self.residual_model is not None and not self._prepared:
+            self.residual_model.on_new_sampling_time()
         status = int(AcadosStatus.MAXITER)
         self._in_sqp = True
         try:

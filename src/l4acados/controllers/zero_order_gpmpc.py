@@ -22,7 +22,9 @@ mean and Jacobian, and each selected constraint is tightened by (Eq. 6)
 The uncertainty is described by an acados ``ZoroDescription`` on the nominal OCP
 (``ocp.zoro_description``): ``P0_mat`` :math:`P_0`, ``W_mat`` :math:`\Sigma_w`,
 ``unc_jac_G_mat`` :math:`G` (default identity), ``fdbk_K_mat`` :math:`K` (default zero;
-note the sign convention :math:`A + BK`), ``backoff_scaling_gamma`` and the index lists
+sign convention :math:`u = \hat u + K (x - \hat x)`, i.e. :math:`A + BK`: acados' own zoRO
+template propagates with :math:`A - BK`, so negate a gain taken from there),
+``backoff_scaling_gamma`` and the index lists
 ``idx_lbx_t, idx_ubx_t, idx_lbu_t, idx_ubu_t, idx_lg_t, idx_ug_t, idx_lh_t, idx_uh_t`` plus
 their terminal ``*_e_t`` versions (indices into the respective bound vectors; see
 :mod:`l4acados.uncertainty.tightening` for the stages each applies to).
@@ -39,8 +41,11 @@ prediction), and keeps them while the OCP is solved to convergence. For SQP-RTI 
 coincide.
 
 After each update :meth:`~ZeroOrderGPMPC.get_covariances` ``(N+1, nx, nx)`` and
-:meth:`~ZeroOrderGPMPC.get_backoffs` return what was used; with the C backend they are
-read from the array the C code wrote them into (no recomputation).
+:meth:`~ZeroOrderGPMPC.get_backoffs` return what was used. With the C backend nothing is
+recomputed: the back-offs are written by the C code into the array passed to the update,
+and the covariances, kept in the solver's custom-update memory, are copied out by one
+extra C call when :meth:`~ZeroOrderGPMPC.get_covariances` is called (so the SQP loop
+does not pay for copying ``(N+1)·nx²`` numbers it does not need).
 """
 
 from __future__ import annotations
@@ -65,6 +70,7 @@ from l4acados.uncertainty.custom_update import (
 )
 from l4acados.uncertainty.propagate import constraint_backoffs, propagate_covariances
 from l4acados.uncertainty.tightening import (
+    CMD_READ,
     CMD_UPDATE,
     TighteningLayout,
     UncertaintySettings,
@@ -84,7 +90,7 @@ CovarianceUpdate = Literal["zero-order", "fixed"]
 Backend = Literal["c", "numpy"]
 _BOUND_FIELDS = ("lbx", "ubx", "lbu", "ubu", "lg", "ug", "lh", "uh")
 _STATUS = {-1: "data array of the wrong length", -2: "update before configuration",
-           -3: "unknown command"}
+           -3: "unknown command", -4: "the solver has no QP memory"}
 
 
 class PropagationError(L4acadosError, RuntimeError):
@@ -133,7 +139,8 @@ class ZeroOrderGPMPC:
     covariance_update:
         ``"zero-order"`` (every SQP iteration) or ``"fixed"`` (once per solve).
     backend:
-        ``"c"`` (compiled custom update, default) or ``"numpy"`` (reference).
+        ``"c"`` (compiled custom update, default) or ``"numpy"`` (reference). Both run on
+        the same compiled solver; the attribute ``backend`` may be switched between solves.
     use_residual_covariance:
         ``False`` drops the :math:`B_d \\Sigma^d B_d^\\top` term (no covariance is requested
         from the model), e.g. for models without predictive covariance.
@@ -141,6 +148,14 @@ class ZeroOrderGPMPC:
         As for :class:`ResidualLearningMPC`; ``hooks`` run after the tightening.
     zoro_description:
         Overrides ``ocp.zoro_description``.
+
+    Attributes: ``mpc`` (the inner :class:`ResidualLearningMPC`), ``tightening`` (the
+    :class:`~l4acados.uncertainty.tightening.TighteningLayout`: fields, stages, indices),
+    ``settings`` (the current ``K``, ``G Σ_w Gᵀ``, ``B_d``, ``P0``, ``γ`` and nominal
+    bounds), and those of the inner controller (``solver, N, nx, nu, nz, ng, B, layout,
+    last_evaluation``). Change the numbers with :meth:`set_initial_covariance`,
+    :meth:`set_process_noise`, :meth:`set_feedback_gain`, :meth:`set_backoff_scaling` and
+    nominal bounds with :meth:`constraints_set`; none of them recompiles.
     """
 
     def __init__(self, ocp, B: np.ndarray | None = None,
@@ -210,6 +225,12 @@ class ZeroOrderGPMPC:
         self._cfg = np.zeros(lay.configure_len)
         self._upd = np.zeros(lay.update_len)
         self._upd[0] = CMD_UPDATE
+        self._upd_P0 = self._upd[lay.upd_P0:lay.upd_Sd].reshape(lay.nx, lay.nx)
+        self._upd_Sd = self._upd[lay.upd_Sd:lay.upd_beta].reshape(lay.N, lay.nd, lay.nd)
+        self._upd_P0[:] = self.settings.P0
+        self._read = np.zeros(lay.read_len)
+        self._Sigma: np.ndarray | None = None  # numpy backend's result
+        self._last_backend: Backend | None = None
         self._Sd_zero = np.zeros((lay.N, lay.nd, lay.nd))
         self.mpc = ResidualLearningMPC(inner, Bd, residual_model, linearization=linearization,
                                        use_cython=use_cython, cache_dir=cache_dir,
@@ -296,6 +317,7 @@ class ZeroOrderGPMPC:
     def set_initial_covariance(self, P0: np.ndarray) -> None:
         """:math:`\\Sigma_0` ``(nx, nx)`` for the next updates (e.g. from an estimator)."""
         self.settings.P0 = check_matrix(P0, (self.nx, self.nx), "P0", psd=True)
+        self._upd_P0[:] = self.settings.P0
 
     def set_feedback_gain(self, K: np.ndarray | None) -> None:
         """Ancillary feedback ``K`` ``(nu, nx)`` (``u = û + K (x − x̂)``); ``None``: zero."""
@@ -335,8 +357,13 @@ class ZeroOrderGPMPC:
         last update (with the C backend as written back by the C code)."""
         self._require_result()
         lay = self.tightening
-        sl = slice(lay.upd_Sigma, lay.upd_beta)
-        return self._upd[sl].reshape(lay.N + 1, lay.nx, lay.nx).copy()
+        if self._last_backend == "numpy":
+            return self._Sigma.copy()
+        d = self._read
+        d[0], d[1] = CMD_READ, 1.0
+        self.mpc.solver.custom_update(d)
+        self._check_status(d, "read")
+        return d[2:].reshape(lay.N + 1, lay.nx, lay.nx).copy()
 
     def get_backoffs(self) -> dict[str, np.ndarray]:
         """Back-offs :math:`\\beta_j` of the last update per tightened field.
@@ -428,18 +455,19 @@ class ZeroOrderGPMPC:
             self._update_c(Sd)
         else:
             self._update_numpy(Sd)
+        self._last_backend = self.backend
         self._n_updates += 1
         self._have_result = True
 
     def _update_c(self, Sd: np.ndarray) -> None:
         if self._dirty:
             self._configure()
-        lay, d = self.tightening, self._upd
-        d[0], d[1] = CMD_UPDATE, 1.0
-        d[lay.upd_P0:lay.upd_Sd] = self.settings.P0.ravel()
-        d[lay.upd_Sd:lay.upd_Sigma] = Sd.ravel()
+        d = self._upd
+        d[1] = 1.0
+        self._upd_Sd[:] = Sd
         self.mpc.solver.custom_update(d)
-        self._check_status(d, "update")
+        if d[1] != 0.0:
+            self._check_status(d, "update")
 
     def _qp_matrices(self) -> tuple[np.ndarray, np.ndarray]:
         N, nx, nu = self.N, self.nx, self.nu
@@ -457,9 +485,8 @@ class ZeroOrderGPMPC:
         Sigma = propagate_covariances(A, Bm, st.K, Sd if lay.nd else None,
                                       st.B_d if lay.nd else None, st.W, None, st.P0)
         d = self._upd
-        d[lay.upd_P0:lay.upd_Sd] = st.P0.ravel()
-        d[lay.upd_Sd:lay.upd_Sigma] = Sd.ravel()
-        d[lay.upd_Sigma:lay.upd_beta] = Sigma.ravel()
+        self._upd_Sd[:] = Sd
+        self._Sigma = Sigma
         CD: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}
         KSK = None
         for f in lay.fields:

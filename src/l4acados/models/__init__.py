@@ -21,6 +21,12 @@ _LAZY = {
     "PyTorchResidualModel": "l4acados.models.pytorch",
     "PyTorchFeatureSelector": "l4acados.models.pytorch",
     "GPyTorchResidualModel": "l4acados.models.gpytorch",
+    "SubsetOfRegressors": "l4acados.models.gpytorch",
+    "VoidDataStrategy": "l4acados.models.gpytorch",
+    "VOID_DATA_STRATEGY": "l4acados.models.gpytorch",
+    "RecordDataStrategy": "l4acados.models.gpytorch",
+    "OnlineLearningStrategy": "l4acados.models.gpytorch",
+    "residual_targets": "l4acados.models.gpytorch",
     "JAXResidualModel": "l4acados.models.jax",
 }
 

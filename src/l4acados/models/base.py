@@ -75,6 +75,11 @@ class ResidualModel(abc.ABC):
         return _validated(out, z.shape[0], z.shape[1], self.output_dim, jacobian, covariance,
                           type(self).__name__)
 
+    def on_new_sampling_time(self) -> None:
+        """Called by the controllers once per sampling time, before its first evaluation
+        (e.g. to re-distribute inducing points along the last prediction). No-op here."""
+        return None
+
     def value_and_jacobian(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """``(value (N, ng), jacobian (N, ng, nz) or None)``."""
         ev = self.evaluate(z, jacobian=True, covariance=False)

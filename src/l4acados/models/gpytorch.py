@@ -55,6 +55,12 @@ of Eq. (2)) or :meth:`~GPyTorchResidualModel.process`; the exact fast path chang
 Cholesky factors by one row and column per point (:math:`O(D^2)`, never refactorizing)
 and the new training set is written back into the GPyTorch model with
 ``set_train_data``. On the generic path GPyTorch refactorizes after each change.
+:attr:`~GPyTorchResidualModel.training_set` gives the same edits to custom strategies.
+
+**Per sampling time**, a controller calls ``model.on_new_sampling_time()`` once before
+the first evaluation (it moves inducing points; a no-op otherwise), and, once
+:math:`x_{k+1}` is measured, ``model.record_datapoint(z_k, x_next, f_xu, B_d)``
+(a no-op with the default :data:`VOID_DATA_STRATEGY`).
 """
 
 from __future__ import annotations
@@ -196,7 +202,7 @@ class GPyTorchResidualModel(ResidualModel):
         self._input_dim = feature_selector.nz if feature_selector is not None else input_dim
         self._editor = _Editor(self)
         # state, rebuilt by _refresh when the GPyTorch model changes
-        self._params: torch.Tensor | None = None
+        self._params: list[torch.Tensor] | None = None
         self._fingerprint: tuple | None = None
         self._x: np.ndarray | None = None  # (n, nf) training inputs (shared), None: unknown
         self._y: np.ndarray | None = None  # (n, ng)
@@ -249,6 +255,12 @@ class GPyTorchResidualModel(ResidualModel):
     def data_strategies(self) -> tuple[DataStrategy, ...]:
         return self._strategies
 
+    @property
+    def training_set(self) -> TrainingSetEditor:
+        """The training set as the data strategies change it (``size``, ``append``,
+        ``remove``, ``replace``; each change is written back into the GPyTorch model)."""
+        return self._editor
+
     # --- change detection ---------------------------------------------------------------
 
     def reset_cache(self) -> None:
@@ -264,15 +276,13 @@ class GPyTorchResidualModel(ResidualModel):
 
     def _refresh(self, nf: int | None) -> None:
         """Rebuild the state if hyperparameters or training data changed since last time."""
-        params = self._gp.parameter_snapshot()
         fingerprint = self._gp.data_fingerprint()
-        if (self._params is not None and self._fingerprint == fingerprint
-                and torch.equal(params, self._params)):
+        if self._fingerprint == fingerprint and self._gp.parameters_equal(self._params):
             if self._nf is None and nf is not None:  # first width seen (no training data)
                 self._nf = nf
                 self._rebuild()
             return
-        self._params, self._fingerprint = params, fingerprint
+        self._params, self._fingerprint = self._gp.parameter_snapshot(), fingerprint
         self._gp.reset_gpytorch_caches()
         reason = None
         try:
@@ -287,11 +297,17 @@ class GPyTorchResidualModel(ResidualModel):
             if self._nf is None:
                 self._nf = nf if nf is not None else (
                     self._selector.nf if self._selector is not None else None)
-        self._rebuild(reason)
+        try:
+            self._rebuild(reason)
+        except BaseException:
+            self.reset_cache()  # retried (and raised again) on the next call
+            raise
 
     def _rebuild(self, reason: str | None = None) -> None:
         self._exact = self._sor = None
         self._cf = None
+        if self._selector is None and self._input_dim is None and self._nf is not None:
+            self._input_dim = self._nf  # the first width seen is the width from now on
         if self._path_requested == "generic":
             self._path = "generic"
             return

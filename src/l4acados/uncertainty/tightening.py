@@ -30,8 +30,10 @@ Data exchanged with the compiled update (one ``float64`` array, see
 
 - configure: ``[1, status, K (nu·nx), GΣ_wGᵀ (nx·nx), B_d (nx·nd), γ (all tightened rows),
   nominal bounds (per field: stages × full bound vector)]``
-- update: ``[2, status, P0 (nx·nx), Σ^d (N·nd·nd), out Σ ((N+1)·nx·nx),
-  out β (per field: stages × tightened rows)]``
+- update: ``[2, status, P0 (nx·nx), Σ^d (N·nd·nd), out β (per field: stages × tightened
+  rows)]``
+- read: ``[3, status, out Σ_0..Σ_N ((N+1)·nx·nx)]`` (the covariances of the last update,
+  kept in the C memory; copied out only on request)
 
 all matrices row-major; ``nd`` is the residual model's output dimension.
 """
@@ -49,12 +51,13 @@ import numpy as np
 from l4acados.errors import L4acadosError, ShapeError
 from l4acados.uncertainty.propagate import gamma_from_probability, process_noise_covariance
 
-__all__ = ["CMD_CONFIGURE", "CMD_UPDATE", "FIELD_KEYS", "TightenedField", "TighteningLayout",
-           "UncertaintySettings", "ZoroDescriptionError", "tightening_layout",
-           "uncertainty_settings"]
+__all__ = ["CMD_CONFIGURE", "CMD_READ", "CMD_UPDATE", "FIELD_KEYS", "TightenedField",
+           "TighteningLayout", "UncertaintySettings", "ZoroDescriptionError",
+           "tightening_layout", "uncertainty_settings"]
 
 CMD_CONFIGURE = 1
 CMD_UPDATE = 2
+CMD_READ = 3
 
 Kind = Literal["x", "u", "g", "h"]
 
@@ -155,16 +158,16 @@ class TighteningLayout:
         return self.upd_P0 + self.nx * self.nx
 
     @property
-    def upd_Sigma(self) -> int:
-        return self.upd_Sd + self.N * self.nd * self.nd
-
-    @property
     def upd_beta(self) -> int:
-        return self.upd_Sigma + (self.N + 1) * self.nx * self.nx
+        return self.upd_Sd + self.N * self.nd * self.nd
 
     @property
     def update_len(self) -> int:
         return self.upd_beta + self.n_beta
+
+    @property
+    def read_len(self) -> int:
+        return 2 + (self.N + 1) * self.nx * self.nx
 
     def field(self, key: str) -> TightenedField | None:
         for f in self.fields:

@@ -33,9 +33,29 @@ with :math:`M_{jj} = d_j`, :math:`M_{ij} = p_i \beta_j` (:math:`i > j`), where
 
 .. math:: U'_{j,:} = U_{j,:} / d_j + \beta_j\, a_j, \qquad a_j = \sum_{i \ge j} p_i U_{i,:},
 
-computed bottom-up with a running sum :math:`a_j` restricted to the columns ``>= j``:
-one triangular solve and three vector operations per row, batched over ``B`` (all
-outputs share the training inputs, so they change the same row at the same time).
+computed bottom-up, in blocks of ``b = 16`` rows ``J``: with the running sum
+:math:`a = \sum_{i \ge j_1} p_i U_{i,:}` of the rows below the block,
+
+.. math:: U'_{J,:} = G_J\, U_{J,:} + \beta_J a^\top, \qquad
+   G_J = \operatorname{diag}(d_J) + \operatorname{diag}(\beta_J)\, T\, \operatorname{diag}(p_J),
+
+:math:`T` the strictly upper triangular matrix of ones; then :math:`a \mathrel{+}= p_J^\top
+U_{J,:}`. One triangular solve and a few batched matrix products per block, over all ``B``
+outputs at once (they share the training inputs, so they change the same row together).
+
+**Right-hand sides carried along.** The GP keeps :math:`w = U^{-\top} r` (then
+:math:`\alpha = U^{-1} w`). An update maps it to :math:`U'^{-\top} U^\top w = M^{-1} w`,
+and :math:`M^{-1} b` has the closed form
+:math:`y_j = \big(b_j - p_j C_j / s_j\big) / d_j` with
+:math:`C_j = \sum_{i<j} p_i b_i` (one cumulative sum, :math:`O(n)`). After deleting
+point ``i``, :math:`w' = [w_1;\; M^{-1}(w_3 + p\, w_2)]`; after appending,
+:math:`w'_{n} = (r_{new} - u^\top w)/\delta`.
+
+**Replace** (delete ``i``, append a new point) streams the factor only once: one
+triangular solve with the *old* factor and the two right-hand sides
+:math:`[0; 0; u_{23}]` (giving :math:`p`) and :math:`[k_1; 0; k_3]` (giving
+:math:`y_1, y_2, y_3`) yields the new column
+:math:`u = [y_1;\; M^{-1}(y_3 + p\, y_2)]`.
 
 The factor is changed in place where the name ends in ``_``; the others return new arrays.
 """
@@ -44,6 +64,8 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.linalg import solve_triangular
+
+_BLOCK = 16
 
 __all__ = [
     "cholesky_append",
@@ -67,32 +89,57 @@ def solve_upper(U: np.ndarray, b: np.ndarray) -> np.ndarray:
                      for j in range(U.shape[0])])
 
 
-def cholesky_update_(U: np.ndarray, x: np.ndarray) -> None:
-    """In place: ``U[j]^T U[j] += x[j] x[j]^T``; ``U: (B, m, m)`` upper (rows contiguous)."""
-    nb, m = x.shape
-    if m == 0:
-        return
-    p = solve_lower(U, x)
+def _coefficients(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``s (B, m+1)``, ``d (B, m)``, ``beta (B, m)`` of the factor ``M`` (module docstring)."""
+    nb, m = p.shape
     s = np.empty((nb, m + 1))
     s[:, 0] = 1.0
     np.cumsum(p * p, axis=1, out=s[:, 1:])
     s[:, 1:] += 1.0
-    inv_d = np.sqrt(s[:, :-1] / s[:, 1:])[:, :, None]
-    beta = (p / np.sqrt(s[:, 1:] * s[:, :-1]))[:, :, None]
-    pc = p[:, :, None]
-    acc = np.zeros((nb, m))
-    tmp = np.empty((nb, m))
-    for j in range(m - 1, -1, -1):
-        row, a, t = U[:, j, j:], acc[:, j:], tmp[:, j:]
-        np.multiply(row, pc[:, j], out=t)
-        a += t
-        row *= inv_d[:, j]
-        np.multiply(a, beta[:, j], out=t)
-        row += t
+    return s, np.sqrt(s[:, 1:] / s[:, :-1]), p / np.sqrt(s[:, 1:] * s[:, :-1])
+
+
+def cholesky_update_(U: np.ndarray, x: np.ndarray, *, p: np.ndarray | None = None,
+                     rhs: np.ndarray | None = None) -> np.ndarray | None:
+    """In place: ``U[j]^T U[j] += x[j] x[j]^T``; ``U: (B, m, m)`` upper (rows contiguous).
+
+    ``p = U^{-T} x`` if already known. With ``rhs: (B, m)`` or ``(B, m, c)`` returns
+    ``U'^{-T} U^T rhs`` of the same shape.
+    """
+    nb, m = x.shape
+    if m == 0:
+        return None if rhs is None else rhs.copy()
+    if p is None:
+        p = solve_lower(U, x)
+    s, d, beta = _coefficients(p)
+    acc = np.zeros((nb, 1, m))
+    work = np.empty((nb, _BLOCK, m))
+    strict = np.triu(np.ones((_BLOCK, _BLOCK)), 1)
+    for j1 in range(m, 0, -_BLOCK):
+        j0 = max(0, j1 - _BLOCK)
+        nr = j1 - j0
+        pj, bj = p[:, j0:j1], beta[:, j0:j1]
+        g = bj[:, :, None] * strict[:nr, :nr] * pj[:, None, :]
+        g[:, np.arange(nr), np.arange(nr)] = d[:, j0:j1]
+        blk = U[:, j0:j1, j0:]
+        a = acc[:, :, j0:]
+        new = work[:, :nr, :m - j0]
+        np.matmul(g, blk, out=new)
+        new += bj[:, :, None] * a  # a is zero in the block's own columns (U upper)
+        a += pj[:, None, :] @ blk
+        blk[...] = new
+    if rhs is None:
+        return None
+    b = rhs if rhs.ndim == 3 else rhs[:, :, None]
+    pp, ss, dd = p[:, :, None], s[:, :-1, None], d[:, :, None]
+    c = np.zeros(b.shape)
+    np.cumsum((pp * b)[:, :-1], axis=1, out=c[:, 1:])
+    y = (b - pp * c / ss) / dd
+    return y if rhs.ndim == 3 else y[:, :, 0]
 
 
 def _new_column(U: np.ndarray, k: np.ndarray, kappa: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``u = U^{-T} k`` and ``delta`` of the appended point; ``U`` may be the leading block."""
+    """``u = U^{-T} k`` and ``delta`` of the appended point."""
     u = solve_lower(U, k) if U.shape[1] else np.zeros((U.shape[0], 0))
     delta2 = kappa - np.einsum("bi,bi->b", u, u)
     if not np.all(delta2 > 0.0):
@@ -102,10 +149,20 @@ def _new_column(U: np.ndarray, k: np.ndarray, kappa: np.ndarray) -> tuple[np.nda
     return u, np.sqrt(delta2)
 
 
-def cholesky_append(U: np.ndarray, k: np.ndarray, kappa: np.ndarray) -> np.ndarray:
+def _appended_rhs(w: np.ndarray, u: np.ndarray, delta: np.ndarray, r_new: np.ndarray
+                  ) -> np.ndarray:
+    last = (r_new - np.einsum("bi,bi->b", u, w)) / delta
+    return np.concatenate([w, last[:, None]], axis=1)
+
+
+def cholesky_append(U: np.ndarray, k: np.ndarray, kappa: np.ndarray, *,
+                    w: np.ndarray | None = None, r_new: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray | None]:
     """Factor ``(B, n+1, n+1)`` with one point appended; ``k: (B, n)``, ``kappa: (B,)``.
 
-    Raises ``numpy.linalg.LinAlgError`` if the new matrix is not positive definite.
+    With ``w = U^{-T} r: (B, n)`` and the new point's ``r_new: (B,)`` also returns
+    ``w' (B, n+1)``. Raises ``numpy.linalg.LinAlgError`` if the new matrix is not
+    positive definite.
     """
     nb, n = k.shape
     u, delta = _new_column(U, k, kappa)
@@ -113,42 +170,71 @@ def cholesky_append(U: np.ndarray, k: np.ndarray, kappa: np.ndarray) -> np.ndarr
     out[:, :n, :n] = U
     out[:, :n, n] = u
     out[:, n, n] = delta
-    return out
+    return out, (None if w is None else _appended_rhs(w, u, delta, r_new))
 
 
-def cholesky_delete(U: np.ndarray, i: int) -> np.ndarray:
-    """Factor ``(B, n-1, n-1)`` of the kernel matrix with row and column ``i`` removed."""
+def _trailing_p(U: np.ndarray, i: int) -> np.ndarray:
+    """``U33^{-T} u23`` for deleting point ``i``, solved with the whole contiguous factor
+    (the zero leading right-hand side keeps the leading unknowns zero; no block copy)."""
+    rhs = np.zeros(U.shape[:2])
+    rhs[:, i + 1:] = U[:, i, i + 1:]
+    return solve_lower(U, rhs)[:, i + 1:]
+
+
+def cholesky_delete(U: np.ndarray, i: int, *, w: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray | None]:
+    """Factor ``(B, n-1, n-1)`` with row and column ``i`` removed (and ``w'`` for ``w``)."""
     n = U.shape[1]
     if not 0 <= i < n:
         raise IndexError(f"Cholesky delete: expected an index in [0, {n}), got {i}")
+    p = _trailing_p(U, i)
     out = np.zeros((U.shape[0], n - 1, n - 1))
     out[:, :i, :i] = U[:, :i, :i]
     out[:, :i, i:] = U[:, :i, i + 1:]
     out[:, i:, i:] = U[:, i + 1:, i + 1:]
-    cholesky_update_(out[:, i:, i:], U[:, i, i + 1:])
-    return out
+    rhs = None if w is None else w[:, i + 1:] + p * w[:, i:i + 1]
+    w3 = cholesky_update_(out[:, i:, i:], U[:, i, i + 1:], p=p, rhs=rhs)
+    return out, (None if w is None else np.concatenate([w[:, :i], w3], axis=1))
 
 
-def cholesky_replace_(U: np.ndarray, i: int, k: np.ndarray, kappa: np.ndarray) -> None:
+def cholesky_replace_(U: np.ndarray, i: int, k: np.ndarray, kappa: np.ndarray, *,
+                      w: np.ndarray | None = None, r_new: np.ndarray | None = None
+                      ) -> np.ndarray | None:
     """In place: delete point ``i``, then append a new point as the last one.
 
     ``k: (B, n-1)`` are the new point's cross-covariances with the remaining points in
-    their new order (old order with ``i`` removed). No memory is allocated beyond ``O(n)``.
+    their new order (old order with ``i`` removed). With ``w = U^{-T} r`` and ``r_new``
+    returns the new ``w``. Allocates only ``O(n)`` memory; one solve with the old factor
+    (module docstring).
     """
     nb, n, _ = U.shape
     if not 0 <= i < n:
         raise IndexError(f"Cholesky replace: expected an index in [0, {n}), got {i}")
+    rhs = np.zeros((nb, n, 2))
+    rhs[:, i + 1:, 0] = U[:, i, i + 1:]
+    rhs[:, :i, 1] = k[:, :i]
+    rhs[:, i + 1:, 1] = k[:, i:]
+    sol = solve_lower(U, rhs)
+    p = sol[:, i + 1:, 0]
+    y1, y2, y3 = sol[:, :i, 1], sol[:, i:i + 1, 1], sol[:, i + 1:, 1]
     x = U[:, i, i + 1:].copy()
-    U[:, :i, i:n - 1] = U[:, :i, i + 1:].copy()
-    U[:, i:n - 1, i:n - 1] = U[:, i + 1:, i + 1:].copy()
-    cholesky_update_(U[:, i:n - 1, i:n - 1], x)
-    # the leading (n-1) block solves through the full, contiguous factor: a unit last row
-    # and column decouple the last unknown, which comes out as zero
+    carried = [y3 + p * y2]
+    if w is not None:
+        carried.append(w[:, i + 1:] + p * w[:, i:i + 1])
+    U[:, :i, i:n - 1] = U[:, :i, i + 1:]  # columns > i move left (rows above i)
+    for row in range(i, n - 1):  # the trailing block moves up and left by one
+        U[:, row, row:n - 1] = U[:, row + 1, row + 1:]
+    out = cholesky_update_(U[:, i:n - 1, i:n - 1], x, p=p, rhs=np.stack(carried, axis=2))
+    u = np.concatenate([y1, out[:, :, 0]], axis=1)
+    delta2 = kappa - np.einsum("bi,bi->b", u, u)
+    if not np.all(delta2 > 0.0):
+        raise np.linalg.LinAlgError(
+            "Cholesky replace: expected a positive definite kernel matrix, got Schur "
+            f"complement {float(np.min(delta2)):.3e} (a duplicated input with zero noise?)")
     U[:, n - 1, :] = 0.0
-    U[:, :, n - 1] = 0.0
-    U[:, n - 1, n - 1] = 1.0
-    kk = np.zeros((nb, n))
-    kk[:, :n - 1] = k
-    u, delta = _new_column(U, kk, kappa)
-    U[:, :n - 1, n - 1] = u[:, :n - 1]
-    U[:, n - 1, n - 1] = delta
+    U[:, :n - 1, n - 1] = u
+    U[:, n - 1, n - 1] = np.sqrt(delta2)
+    if w is None:
+        return None
+    w_kept = np.concatenate([w[:, :i], out[:, :, 1]], axis=1)
+    return _appended_rhs(w_kept, u, np.sqrt(delta2), r_new)

@@ -75,7 +75,12 @@ def _upper_cholesky(a: np.ndarray, jitters: tuple[float, ...]) -> np.ndarray:
 
 @dataclass
 class ExactPosterior:
-    """Exact GP posterior with a cached factor, changed point by point (module docstring)."""
+    """Exact GP posterior with a cached factor, changed point by point (module docstring).
+
+    Besides ``u`` it keeps ``w = U^{-T} r`` (``alpha = U^{-1} w``), carried through every
+    change in ``O(n)`` (:mod:`l4acados.models.gp._cholesky`), so a change costs one
+    back-substitution for ``alpha`` on top of the factor update.
+    """
 
     kernel: StationaryKernel
     mean: np.ndarray  # (ng,)
@@ -83,6 +88,7 @@ class ExactPosterior:
     x: np.ndarray  # (n, nf)
     y: np.ndarray  # (n, ng)
     u: np.ndarray  # (ng, n, n) upper factor
+    w: np.ndarray  # (ng, n) U^{-T} (y - mean)
     alpha: np.ndarray  # (ng, n)
     min_variance: float = 0.0
 
@@ -95,9 +101,10 @@ class ExactPosterior:
             k = kernel.gram(x)
             k[:, np.arange(n), np.arange(n)] += noise[:, None]
             u = _upper_cholesky(k, jitters)
+            w = solve_lower(u, y.T - mean[:, None])
         else:
-            u = np.zeros((ng, 0, 0))
-        post = cls(kernel, mean, noise, x, y, u, np.zeros((ng, n)), min_variance)
+            u, w = np.zeros((ng, 0, 0)), np.zeros((ng, 0))
+        post = cls(kernel, mean, noise, x, y, u, w, np.zeros((ng, n)), min_variance)
         post._update_alpha()
         return post
 
@@ -106,11 +113,7 @@ class ExactPosterior:
         return self.x.shape[0]
 
     def _update_alpha(self) -> None:
-        if self.n == 0:
-            self.alpha = np.zeros((self.mean.shape[0], 0))
-            return
-        r = self.y.T - self.mean[:, None]
-        self.alpha = solve_upper(self.u, solve_lower(self.u, r))
+        self.alpha = solve_upper(self.u, self.w) if self.n else np.zeros((self.mean.shape[0], 0))
 
     def _kappa(self) -> np.ndarray:
         return self.kernel.prior_variance(1)[:, 0] + self.noise
@@ -119,14 +122,15 @@ class ExactPosterior:
         """Add the point ``x_new: (nf,)`` with targets ``y_new: (ng,)`` (``O(n^2)``)."""
         k = self.kernel.gram(x_new[None, :], self.x)[:, 0, :] if self.n else \
             np.zeros((self.mean.shape[0], 0))
-        self.u = cholesky_append(self.u, k, self._kappa())
+        self.u, self.w = cholesky_append(self.u, k, self._kappa(), w=self.w,
+                                         r_new=y_new - self.mean)
         self.x = np.concatenate([self.x, x_new[None, :]])
         self.y = np.concatenate([self.y, y_new[None, :]])
         self._update_alpha()
 
     def remove(self, i: int) -> None:
         """Remove training point ``i`` (``O(n^2)``)."""
-        self.u = cholesky_delete(self.u, i)
+        self.u, self.w = cholesky_delete(self.u, i, w=self.w)
         self.x = np.delete(self.x, i, axis=0)
         self.y = np.delete(self.y, i, axis=0)
         self._update_alpha()
@@ -137,7 +141,8 @@ class ExactPosterior:
             raise IndexError(f"replace: expected an index in [0, {self.n}), got {i}")
         x = np.delete(self.x, i, axis=0)
         k = self.kernel.gram(x_new[None, :], x)[:, 0, :]
-        cholesky_replace_(self.u, i, k, self._kappa())
+        self.w = cholesky_replace_(self.u, i, k, self._kappa(), w=self.w,
+                                   r_new=y_new - self.mean)
         self.x = np.concatenate([x, x_new[None, :]])
         self.y = np.concatenate([np.delete(self.y, i, axis=0), y_new[None, :]])
         self._update_alpha()

@@ -134,12 +134,18 @@ class GPyTorchGP:
                 seen.setdefault(id(p), p)
         return list(seen.values())
 
-    def parameter_snapshot(self) -> torch.Tensor:
-        """All hyperparameter values, flattened (compared by value: robust to ``.data`` writes)."""
+    def parameter_snapshot(self) -> list[torch.Tensor]:
+        """Copies of all hyperparameter values (compared by value: ``.data`` writes count)."""
+        return [p.detach().clone() for p in self.parameters()]
+
+    def parameters_equal(self, snapshot: list[torch.Tensor] | None) -> bool:
+        """Whether the hyperparameters still have the values in ``snapshot``."""
+        if snapshot is None:
+            return False
         params = self.parameters()
-        if not params:
-            return torch.zeros(0, dtype=torch.float64)
-        return torch.cat([p.detach().reshape(-1).to(torch.float64) for p in params])
+        return len(params) == len(snapshot) and all(
+            p.shape == q.shape and torch.equal(p.detach(), q)
+            for p, q in zip(params, snapshot, strict=True))
 
     def data_fingerprint(self) -> tuple:
         """Identity, storage, version counter and shape of every training tensor."""
@@ -255,7 +261,12 @@ class GPyTorchGP:
     def check_closed_form(self, cf: ClosedForm, x: np.ndarray) -> None:
         """Compare GPyTorch's prior and noise at the probe points ``x: (P, nf)`` with ``cf``."""
         xt = torch.as_tensor(x, dtype=self.dtype)
-        mean_g, cov_g, noise_g = self._prior(xt)
+        try:
+            mean_g, cov_g, noise_g = self._prior(xt)
+        except Unsupported:
+            raise
+        except Exception as err:  # a forward the probe cannot read is not the closed form
+            raise Unsupported(f"GPyTorch's prior could not be compared ({err!r})") from err
         cov = cf.kernel.gram(x)
         mean = np.repeat(cf.mean[:, None], x.shape[0], axis=1)
         tol = 1e-9 if self.dtype == torch.float64 else 1e-4
@@ -295,9 +306,9 @@ class GPyTorchGP:
                     means.append(mean.reshape(-1, p))
                     covs.append(cov.reshape(-1, p, p))
                     noises.append(dvar.reshape(-1, p).mean(1))
-        mean = torch.cat(means).numpy()
-        cov = torch.cat(covs).numpy()
-        noise = torch.cat(noises).numpy()
+        mean = torch.cat(means).detach().numpy()
+        cov = torch.cat(covs).detach().numpy()
+        noise = torch.cat(noises).detach().numpy()
         n_out = self.ng
         return (np.broadcast_to(mean, (n_out, x.shape[0])), np.broadcast_to(cov, (n_out,) +
                 cov.shape[1:]), np.broadcast_to(noise, (n_out,)))
@@ -331,7 +342,8 @@ class GPyTorchGP:
                         mean = self._columns(m(self._model_input(m, x)).mean)
                         k = mean.shape[1]
                         jacs.append(torch.stack([
-                            torch.autograd.grad(mean[:, j].sum(), x, retain_graph=j < k - 1)[0]
+                            torch.autograd.grad(mean[:, j].sum(), x, retain_graph=j < k - 1,
+                                                allow_unused=True, materialize_grads=True)[0]
                             for j in range(k)], dim=1))
 
         def cat(parts: list[torch.Tensor]) -> np.ndarray:
@@ -385,9 +397,10 @@ def _constant_mean(mean: Any, k: int) -> np.ndarray:
 def _kernel_params(kernel: Any, k: int, nf: int
                    ) -> tuple[KernelFamily, np.ndarray, np.ndarray, np.ndarray | None]:
     outputscale = np.ones(k)
+    active = kernel.active_dims
     if type(kernel) is ScaleKernel:
-        if kernel.active_dims is not None:
-            raise Unsupported("ScaleKernel with active_dims")
+        # ScaleKernel copies the base kernel's active_dims, selects the inputs itself and
+        # calls base_kernel.forward (which does not select again)
         outputscale = _per_output(kernel.outputscale, k, "ScaleKernel.outputscale")
         kernel = kernel.base_kernel
     if type(kernel) is RBFKernel:
@@ -399,8 +412,8 @@ def _kernel_params(kernel: Any, k: int, nf: int
                           "(nu 1/2, 3/2, 5/2), optionally inside a ScaleKernel")
     ad = None
     d = nf
-    if kernel.active_dims is not None:
-        ad = kernel.active_dims.detach().cpu().numpy().astype(np.intp)
+    if active is not None:
+        ad = active.detach().cpu().numpy().astype(np.intp)
         if ad.ndim != 1 or np.any(ad < 0) or np.any(ad >= nf):
             raise Unsupported(f"active_dims {ad.tolist()} do not fit nf={nf} features")
         d = ad.size

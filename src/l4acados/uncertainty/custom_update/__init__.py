@@ -12,10 +12,12 @@ compiles them into the solver library, and ``solver.custom_update(data)`` calls
                   + G\Sigma_w G^\top,\qquad
    \beta_j = \gamma_j\sqrt{(C_j + D_j K)\Sigma_k(C_j + D_j K)^\top},
 
-reading :math:`A_k, B_k, C_k, D_k` from the QP (``ocp_nlp_get_at_stage``) and writing the
+reading :math:`A_k, B_k, C_k, D_k` from the QP (the ``BAbt``, ``DCt`` blocks of acados'
+``qp_in``, which ``ocp_nlp_get_at_stage`` also reads) and writing the
 tightened bounds with ``ocp_nlp_constraints_model_set``: call it after ``rti_phase 1`` and
 before ``rti_phase 2``. The data protocol is in :mod:`l4acados.uncertainty.tightening`; the
-C side writes :math:`\Sigma_0..\Sigma_N` and all :math:`\beta_j` back into the same array.
+C side writes all :math:`\beta_j` back into the same array and keeps
+:math:`\Sigma_0..\Sigma_N` in its memory, copied out by a separate (cheap) read command.
 
 The generated functions are reached through macros in the header, so the C code needs no
 model-specific capsule type: the sources do not depend on the (hash-derived) model name.
@@ -45,24 +47,23 @@ def render_custom_update(layout: TighteningLayout) -> dict[str, str]:
                              autoescape=False)
     nc, nc_e = layout.ng + layout.nh, layout.ng_e + layout.nh_e
     nc_max = max(nc, nc_e, 1)
-    nx, nu = layout.nx, layout.nu
+    nx = layout.nx
     fields = layout.fields
     first = [f for f in fields if f.kind == "u"]
     path = [f for f in fields if f.stages and f.stages[-1] < layout.N]
     terminal = [f for f in fields if f.stages == (layout.N,)]
     ctx = {
         "tag": layout.tag(), "header": CUSTOM_UPDATE_HEADER_FILENAME,
-        "N": layout.N, "nx": nx, "nu": nu, "nd": layout.nd,
+        "N": layout.N, "nx": nx, "nu": layout.nu, "nd": layout.nd,
         "ng": layout.ng, "nh": layout.nh, "ng_e": layout.ng_e, "nh_e": layout.nh_e,
         "nc": nc, "nc_e": nc_e, "nc_max": nc_max,
         "bound_max": max([f.size for f in fields] + [1]),
-        "buf_len": max(nx * nx, nx * nu, nc_max * nx, nc_max * nu, 1),
         "cfg_len": layout.configure_len, "cfg_K": layout.cfg_K, "cfg_W": layout.cfg_W,
         "cfg_Bd": layout.cfg_Bd, "cfg_gamma": layout.cfg_gamma,
         "cfg_nominal": layout.cfg_nominal, "n_gamma": layout.n_gamma,
         "n_nominal": layout.n_nominal,
         "upd_len": layout.update_len, "upd_P0": layout.upd_P0, "upd_Sd": layout.upd_Sd,
-        "upd_Sigma": layout.upd_Sigma, "upd_beta": layout.upd_beta,
+        "upd_beta": layout.upd_beta, "read_len": layout.read_len,
         "first": first, "path": path, "terminal": terminal,
         "path_u": any(f.kind == "u" for f in path),
         "path_gh": any(f.kind in ("g", "h") for f in path),

@@ -4,19 +4,25 @@
  * ng = {{ ng }}, nh = {{ nh }}, ng_e = {{ ng_e }}, nh_e = {{ nh_e }}; structure tag {{ tag }}.
  *
  * Called between acados' rti_phase 1 (QP matrices linearized at the current iterate) and
- * rti_phase 2 (QP solve). With A_k, B_k the QP's dynamics Jacobians,
+ * rti_phase 2 (QP solve). With A_k, B_k the QP's dynamics Jacobians (read from the QP's
+ * BAbt = [B^T; A^T; b^T] blocks, as ocp_nlp_get_at_stage does, without its per-call
+ * overhead),
  *
  *   Sigma_0     = P0,
  *   Sigma_{k+1} = (A_k + B_k K) Sigma_k (A_k + B_k K)^T + B_d Sigma^d_k B_d^T + W,
  *
  * W = G Sigma_w G^T, and every selected bound is moved inwards by
  *   beta_j = gamma_j sqrt((C_j + D_j K) Sigma_k (C_j + D_j K)^T),
- * with C_j, D_j the QP's constraint Jacobians (unit rows for bounds).
+ * with C_j, D_j the QP's constraint Jacobians (DCt = [D^T; C^T]; unit rows for bounds).
+ * The tightened bounds are written with ocp_nlp_constraints_model_set and enter the QP of
+ * rti_phase 2.
  *
  * data protocol (double array; matrices row-major):
  *   data[0] = 1 (configure): [1, status, K, W, B_d, gamma, nominal bounds]     length {{ cfg_len }}
- *   data[0] = 2 (update):    [2, status, P0, Sigma^d, out Sigma, out beta]      length {{ upd_len }}
- * data[1] receives the status: 0 ok, -1 wrong length, -2 not configured, -3 unknown command.
+ *   data[0] = 2 (update):    [2, status, P0, Sigma^d, out beta]                 length {{ upd_len }}
+ *   data[0] = 3 (read):      [3, status, out Sigma_0..Sigma_N]                  length {{ read_len }}
+ * data[1] receives the status: 0 ok, -1 wrong length, -2 not configured / nothing computed,
+ * -3 unknown command, -4 no QP memory in the solver.
  */
 #include <math.h>
 #include <stdint.h>
@@ -37,7 +43,6 @@
 #define L4A_NC_E {{ nc_e }}      /* rows of the QP's C at stage N (ng_e + nh_e) */
 #define L4A_NC_MAX {{ nc_max }}
 #define L4A_BOUND_MAX {{ bound_max }}
-#define L4A_BUF {{ buf_len }}
 
 #define L4A_CFG_LEN {{ cfg_len }}
 #define L4A_CFG_K {{ cfg_K }}
@@ -51,24 +56,24 @@
 #define L4A_UPD_LEN {{ upd_len }}
 #define L4A_UPD_P0 {{ upd_P0 }}
 #define L4A_UPD_SD {{ upd_Sd }}
-#define L4A_UPD_SIGMA {{ upd_Sigma }}
 #define L4A_UPD_BETA {{ upd_beta }}
+#define L4A_READ_LEN {{ read_len }}
 
 typedef struct
 {
     int configured;
+    int computed;
     void *raw;
     struct blasfeo_dmat Sigma[L4A_N + 1];  /* nx x nx */
-    struct blasfeo_dmat A, AK, T, W;        /* nx x nx */
-    struct blasfeo_dmat B;                  /* nx x nu */
+    struct blasfeo_dmat AK, T, W;           /* nx x nx */
+    struct blasfeo_dmat BA;                 /* nx x (nu + nx): [B, A] */
     struct blasfeo_dmat K, KS;              /* nu x nx */
     struct blasfeo_dmat KSK;                /* nu x nu */
     struct blasfeo_dmat Bd, BdSd;           /* nx x nd */
     struct blasfeo_dmat Sd;                 /* nd x nd */
     struct blasfeo_dmat CK, CKS;            /* nc_max x nx */
-    struct blasfeo_dmat Dm;                 /* nc_max x nu */
+    struct blasfeo_dmat DC;                 /* nc_max x (nu + nx): [D, C] */
     struct blasfeo_dmat V;                  /* nc_max x nc_max */
-    double *buf;                            /* column-major matrices from the QP */
     double *gamma;
     double *nominal;
     double *bound;
@@ -95,11 +100,11 @@ int l4a_zogpmpc_{{ tag }}_init(ocp_nlp_config *config, ocp_nlp_dims *dims, ocp_n
     (void) config; (void) dims; (void) in; (void) solver;
     const int nx = L4A_NX, nu = L4A_NU, nd = L4A_ND, nc = L4A_NC_MAX;
     size_t size = 0;
-    size += (L4A_N + 1 + 4) * l4a_matsize(nx, nx);
-    size += l4a_matsize(nx, nu) + 2 * l4a_matsize(nu, nx) + l4a_matsize(nu, nu);
+    size += (L4A_N + 1 + 3) * l4a_matsize(nx, nx);
+    size += l4a_matsize(nx, nu + nx) + 2 * l4a_matsize(nu, nx) + l4a_matsize(nu, nu);
     size += 2 * l4a_matsize(nx, nd) + l4a_matsize(nd, nd);
-    size += 2 * l4a_matsize(nc, nx) + l4a_matsize(nc, nu) + l4a_matsize(nc, nc);
-    size_t ndouble = L4A_BUF + L4A_NGAMMA + L4A_NNOMINAL + L4A_BOUND_MAX + 3;
+    size += 2 * l4a_matsize(nc, nx) + l4a_matsize(nc, nu + nx) + l4a_matsize(nc, nc);
+    size_t ndouble = L4A_NGAMMA + L4A_NNOMINAL + L4A_BOUND_MAX + 3;
     size += ndouble * sizeof(double);
 
     l4a_memory *mem = (l4a_memory *) calloc(1, sizeof(l4a_memory));
@@ -110,11 +115,10 @@ int l4a_zogpmpc_{{ tag }}_init(ocp_nlp_config *config, ocp_nlp_dims *dims, ocp_n
 
     for (int k = 0; k <= L4A_N; k++)
         l4a_create(nx, nx, &mem->Sigma[k], &ptr);
-    l4a_create(nx, nx, &mem->A, &ptr);
     l4a_create(nx, nx, &mem->AK, &ptr);
     l4a_create(nx, nx, &mem->T, &ptr);
     l4a_create(nx, nx, &mem->W, &ptr);
-    l4a_create(nx, nu, &mem->B, &ptr);
+    l4a_create(nx, nu + nx, &mem->BA, &ptr);
     l4a_create(nu, nx, &mem->K, &ptr);
     l4a_create(nu, nx, &mem->KS, &ptr);
     l4a_create(nu, nu, &mem->KSK, &ptr);
@@ -123,17 +127,16 @@ int l4a_zogpmpc_{{ tag }}_init(ocp_nlp_config *config, ocp_nlp_dims *dims, ocp_n
     l4a_create(nd, nd, &mem->Sd, &ptr);
     l4a_create(nc, nx, &mem->CK, &ptr);
     l4a_create(nc, nx, &mem->CKS, &ptr);
-    l4a_create(nc, nu, &mem->Dm, &ptr);
+    l4a_create(nc, nu + nx, &mem->DC, &ptr);
     l4a_create(nc, nc, &mem->V, &ptr);
     double *d = (double *) ptr;
-    mem->buf = d;
-    d += L4A_BUF + 1;
     mem->gamma = d;
     d += L4A_NGAMMA + 1;
     mem->nominal = d;
     d += L4A_NNOMINAL + 1;
     mem->bound = d;
     mem->configured = 0;
+    mem->computed = 0;
     *memory = mem;
     return 0;
 }
@@ -195,19 +198,20 @@ static void l4a_input_variance(l4a_memory *mem, struct blasfeo_dmat *Sig)
                      &mem->KSK, 0, 0, &mem->KSK, 0, 0);
 }
 
-/* (C + D K) Sigma (C + D K)^T into V, C and D of the QP at stage k (D skipped if nu_k = 0) */
-static void l4a_constraint_variance(ocp_nlp_config *config, ocp_nlp_dims *dims,
-                                    ocp_nlp_solver *solver, l4a_memory *mem, int k, int nc,
-                                    int with_D, struct blasfeo_dmat *Sig)
+/* (C + D K) Sigma (C + D K)^T into V, from the QP's DCt at stage k (nu_k = 0: C only) */
+static void l4a_constraint_variance(ocp_qp_in *qp, l4a_memory *mem, int k, int nc, int nu_k,
+                                    struct blasfeo_dmat *Sig)
 {
-    ocp_nlp_get_at_stage(config, dims, solver, k, "C", mem->buf);
-    blasfeo_pack_dmat(nc, L4A_NX, mem->buf, nc, &mem->CK, 0, 0);
-    if (with_D)
+    /* DC = DCt^T = [D, C] */
+    blasfeo_dgetr(nu_k + L4A_NX, nc, qp->DCt + k, 0, 0, &mem->DC, 0, 0);
+    if (nu_k > 0)
     {
-        ocp_nlp_get_at_stage(config, dims, solver, k, "D", mem->buf);
-        blasfeo_pack_dmat(nc, L4A_NU, mem->buf, nc, &mem->Dm, 0, 0);
-        blasfeo_dgemm_nn(nc, L4A_NX, L4A_NU, 1.0, &mem->Dm, 0, 0, &mem->K, 0, 0, 1.0,
-                         &mem->CK, 0, 0, &mem->CK, 0, 0);
+        blasfeo_dgemm_nn(nc, L4A_NX, nu_k, 1.0, &mem->DC, 0, 0, &mem->K, 0, 0, 1.0,
+                         &mem->DC, 0, nu_k, &mem->CK, 0, 0);
+    }
+    else
+    {
+        blasfeo_dgecp(nc, L4A_NX, &mem->DC, 0, 0, &mem->CK, 0, 0);
     }
     blasfeo_dgemm_nn(nc, L4A_NX, L4A_NX, 1.0, &mem->CK, 0, 0, Sig, 0, 0, 0.0,
                      &mem->CKS, 0, 0, &mem->CKS, 0, 0);
@@ -233,9 +237,9 @@ static void l4a_tighten_first(ocp_nlp_config *config, ocp_nlp_dims *dims, ocp_nl
 
 /* stages 1..N-1 */
 static void l4a_tighten_path(ocp_nlp_config *config, ocp_nlp_dims *dims, ocp_nlp_in *in,
-                             ocp_nlp_solver *solver, l4a_memory *mem, int k, double *data)
+                             ocp_qp_in *qp, l4a_memory *mem, int k, double *data)
 {
-    (void) config; (void) dims; (void) in; (void) solver; (void) data;
+    (void) config; (void) dims; (void) in; (void) qp; (void) data;
 {%- if path %}
     struct blasfeo_dmat *Sig = &mem->Sigma[k];
     (void) Sig;
@@ -243,7 +247,7 @@ static void l4a_tighten_path(ocp_nlp_config *config, ocp_nlp_dims *dims, ocp_nlp
     l4a_input_variance(mem, Sig);
 {%- endif %}
 {%- if path_gh %}
-    l4a_constraint_variance(config, dims, solver, mem, k, L4A_NC, 1, Sig);
+    l4a_constraint_variance(qp, mem, k, L4A_NC, L4A_NU, Sig);
 {%- endif %}
 {%- for f in path %}{{ tighten(f, var_of(f)) }}{% endfor %}
 {%- else %}
@@ -253,15 +257,15 @@ static void l4a_tighten_path(ocp_nlp_config *config, ocp_nlp_dims *dims, ocp_nlp
 
 /* stage N */
 static void l4a_tighten_terminal(ocp_nlp_config *config, ocp_nlp_dims *dims, ocp_nlp_in *in,
-                                 ocp_nlp_solver *solver, l4a_memory *mem, double *data)
+                                 ocp_qp_in *qp, l4a_memory *mem, double *data)
 {
-    (void) config; (void) dims; (void) in; (void) solver; (void) data;
+    (void) config; (void) dims; (void) in; (void) qp; (void) data;
 {%- if terminal %}
     const int k = L4A_N;
     struct blasfeo_dmat *Sig = &mem->Sigma[L4A_N];
     (void) Sig;
 {%- if terminal_gh %}
-    l4a_constraint_variance(config, dims, solver, mem, k, L4A_NC_E, 0, Sig);
+    l4a_constraint_variance(qp, mem, k, L4A_NC_E, 0, Sig);
 {%- endif %}
 {%- for f in terminal %}{{ tighten(f, var_of(f)) }}{% endfor %}
 {%- else %}
@@ -269,22 +273,24 @@ static void l4a_tighten_terminal(ocp_nlp_config *config, ocp_nlp_dims *dims, ocp
 {%- endif %}
 }
 
-static void l4a_propagate_and_tighten(ocp_nlp_config *config, ocp_nlp_dims *dims,
-                                      ocp_nlp_in *in, ocp_nlp_solver *solver,
-                                      l4a_memory *mem, double *data)
+static int l4a_propagate_and_tighten(ocp_nlp_config *config, ocp_nlp_dims *dims,
+                                     ocp_nlp_in *in, ocp_nlp_solver *solver,
+                                     l4a_memory *mem, double *data)
 {
     const int nx = L4A_NX, nu = L4A_NU;
+    ocp_nlp_memory *nlp_mem = NULL;
+    ocp_nlp_get(config, solver, "nlp_mem", &nlp_mem);
+    if (nlp_mem == NULL || nlp_mem->qp_in == NULL)
+        return -4;
+    ocp_qp_in *qp = nlp_mem->qp_in;
     blasfeo_pack_tran_dmat(nx, nx, data + L4A_UPD_P0, nx, &mem->Sigma[0], 0, 0);
     l4a_tighten_first(config, dims, in, mem, data);
     for (int k = 0; k < L4A_N; k++)
     {
-        ocp_nlp_get_at_stage(config, dims, solver, k, "A", mem->buf);
-        blasfeo_pack_dmat(nx, nx, mem->buf, nx, &mem->A, 0, 0);
-        ocp_nlp_get_at_stage(config, dims, solver, k, "B", mem->buf);
-        blasfeo_pack_dmat(nx, nu, mem->buf, nx, &mem->B, 0, 0);
-        /* AK = A + B K */
-        blasfeo_dgemm_nn(nx, nx, nu, 1.0, &mem->B, 0, 0, &mem->K, 0, 0, 1.0,
-                         &mem->A, 0, 0, &mem->AK, 0, 0);
+        /* BA = BAbt^T (first nu + nx rows) = [B, A];  AK = A + B K */
+        blasfeo_dgetr(nu + nx, nx, qp->BAbt + k, 0, 0, &mem->BA, 0, 0);
+        blasfeo_dgemm_nn(nx, nx, nu, 1.0, &mem->BA, 0, 0, &mem->K, 0, 0, 1.0,
+                         &mem->BA, 0, nu, &mem->AK, 0, 0);
         /* Sigma_{k+1} = AK Sigma_k AK^T + W */
         blasfeo_dgemm_nn(nx, nx, nx, 1.0, &mem->AK, 0, 0, &mem->Sigma[k], 0, 0, 0.0,
                          &mem->T, 0, 0, &mem->T, 0, 0);
@@ -300,12 +306,18 @@ static void l4a_propagate_and_tighten(ocp_nlp_config *config, ocp_nlp_dims *dims
                          &mem->Sigma[k + 1], 0, 0, &mem->Sigma[k + 1], 0, 0);
 {%- endif %}
         if (k + 1 < L4A_N)
-            l4a_tighten_path(config, dims, in, solver, mem, k + 1, data);
+            l4a_tighten_path(config, dims, in, qp, mem, k + 1, data);
     }
-    l4a_tighten_terminal(config, dims, in, solver, mem, data);
+    l4a_tighten_terminal(config, dims, in, qp, mem, data);
+    mem->computed = 1;
+    return 0;
+}
+
+static void l4a_read(l4a_memory *mem, double *data)
+{
     for (int k = 0; k <= L4A_N; k++)
-        blasfeo_unpack_tran_dmat(nx, nx, &mem->Sigma[k], 0, 0,
-                                 data + L4A_UPD_SIGMA + k * nx * nx, nx);
+        blasfeo_unpack_tran_dmat(L4A_NX, L4A_NX, &mem->Sigma[k], 0, 0,
+                                 data + 2 + k * L4A_NX * L4A_NX, L4A_NX);
 }
 
 int l4a_zogpmpc_{{ tag }}_update(ocp_nlp_config *config, ocp_nlp_dims *dims, ocp_nlp_in *in,
@@ -325,7 +337,14 @@ int l4a_zogpmpc_{{ tag }}_update(ocp_nlp_config *config, ocp_nlp_dims *dims, ocp
     {
         if (data_len != L4A_UPD_LEN) { data[1] = -1.0; return -1; }
         if (!mem->configured) { data[1] = -2.0; return -2; }
-        l4a_propagate_and_tighten(config, dims, in, solver, mem, data);
+        int status = l4a_propagate_and_tighten(config, dims, in, solver, mem, data);
+        if (status != 0) { data[1] = (double) status; return status; }
+    }
+    else if (command == 3)
+    {
+        if (data_len != L4A_READ_LEN) { data[1] = -1.0; return -1; }
+        if (!mem->computed) { data[1] = -2.0; return -2; }
+        l4a_read(mem, data);
     }
     else
     {

@@ -1,0 +1,327 @@
+"""Benchmark of the GPyTorch residual model: fast path, generic path, online, inducing points.
+
+Times one call ``evaluate(z, jacobian=True, covariance=True)`` (posterior mean, mean
+Jacobian and covariance at ``N`` stages) of ``ng = 3`` independent GPs on ``nf = 5`` inputs
+(a batch-independent multitask ``ExactGP`` with ``MultitaskGaussianLikelihood``, the usual
+GPyTorch form, or ``--layout batch``), for
+
+1. the exact GP, ``D`` training points, fast closed-form path vs GPyTorch + autograd;
+2. the online exact GP at its capacity ``D``: one new point (replacing a random one,
+   rank-one Cholesky up/downdate) plus one evaluation, per sampling time;
+3. at ``D = 400``: subset of regressors with ``M = 10`` inducing points (redistribution at
+   every sampling time + one evaluation) vs the exact GP (one evaluation).
+
+Prints a markdown table with ratios and the targets (PASS/MISS), writes
+``benchmarks/results/bench_gp[_quick].json`` and ``.png``. BLAS and torch run with
+``--threads`` threads (default 1: stable numbers on a shared machine). Each entry is the
+median wall-clock time per call and, in ``*_cpu_s``, the median CPU time of the calling
+thread (with one thread, what the call costs on an otherwise idle core; on a loaded
+machine wall-clock time also counts waiting for a core). Targets are judged on both.
+
+    python benchmarks/bench_gp.py            # full: D in {100, 400, 1000, 2000}, N in {10, 30, 100}
+    python benchmarks/bench_gp.py --quick    # D in {100, 400}, N in {10, 30}
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results"
+NF, NG = 5, 3
+
+
+def _parse(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="small sizes, few repetitions")
+    p.add_argument("--threads", type=int, default=1, help="BLAS / torch threads (default 1)")
+    p.add_argument("--layout", choices=["multitask", "batch"], default="multitask")
+    p.add_argument("--min-time", type=float, default=None,
+                   help="seconds of repetitions per measurement (default 0.3, quick 0.1)")
+    p.add_argument("--only", nargs="+", choices=["exact", "online", "inducing"], default=None,
+                   help="run only these sections (results go to bench_gp_<sections>.json)")
+    p.add_argument("--out", type=Path, default=None, help="JSON path (PNG next to it)")
+    p.add_argument("--no-plot", action="store_true")
+    return p.parse_args(argv)
+
+
+def _set_threads(n: int) -> None:
+    # before numpy / torch are imported, so that the BLAS thread pools start with n threads
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(n)
+
+
+def _model(d: int, layout: str, seed: int = 0):
+    import gpytorch
+    import numpy as np
+    import torch
+
+    rng = np.random.default_rng(seed)
+    x = torch.from_numpy(rng.uniform(-2, 2, (d, NF)))
+    y = torch.from_numpy(np.stack([np.sin(x[:, 0].numpy() + j) * np.cos(x[:, 1].numpy())
+                                   for j in range(NG)], 1) + 0.05 * rng.standard_normal((d, NG)))
+    batch = torch.Size([NG])
+
+    class GP(gpytorch.models.ExactGP):
+        def __init__(self, x, y, lik):
+            super().__init__(x, y, lik)
+            self.mean_module = gpytorch.means.ConstantMean(batch_shape=batch)
+            self.covar_module = gpytorch.kernels.ScaleKernel(
+                gpytorch.kernels.RBFKernel(batch_shape=batch, ard_num_dims=NF),
+                batch_shape=batch)
+
+        def forward(self, x):
+            mvn = gpytorch.distributions.MultivariateNormal(self.mean_module(x),
+                                                            self.covar_module(x))
+            if layout == "multitask":
+                return gpytorch.distributions.MultitaskMultivariateNormal.from_batch_mvn(mvn)
+            return mvn
+
+    if layout == "multitask":
+        lik = gpytorch.likelihoods.MultitaskGaussianLikelihood(num_tasks=NG)
+        model = GP(x, y, lik)
+    else:
+        lik = gpytorch.likelihoods.GaussianLikelihood(batch_shape=batch)
+        model = GP(x, y.T.contiguous(), lik)
+    model.double()
+    lik.double()
+    model.covar_module.base_kernel.lengthscale = torch.from_numpy(
+        rng.uniform(1.0, 2.0, (NG, 1, NF)))
+    model.covar_module.outputscale = torch.tensor([1.0, 0.7, 1.3], dtype=torch.float64)
+    lik.noise = 1e-2
+    model.eval()
+    lik.eval()
+    return model, lik
+
+
+def _time(fn, min_time: float, max_reps: int = 200) -> tuple[float, float]:
+    """Median wall-clock and calling-thread CPU seconds per call (after one warm-up call)."""
+    import numpy as np
+
+    fn()
+    wall: list[float] = []
+    cpu: list[float] = []
+    start = time.perf_counter()
+    while len(wall) < 3 or (time.perf_counter() - start < min_time and len(wall) < max_reps):
+        t0, c0 = time.perf_counter(), time.thread_time()
+        fn()
+        cpu.append(time.thread_time() - c0)
+        wall.append(time.perf_counter() - t0)
+    return float(np.median(wall)), float(np.median(cpu))
+
+
+def _z(n: int, seed: int = 1):
+    import numpy as np
+
+    # a smooth trajectory through the data region
+    steps = 0.15 * np.random.default_rng(seed).standard_normal((n, NF))
+    return np.clip(np.cumsum(steps, axis=0), -2, 2)
+
+
+def run(args: argparse.Namespace) -> dict:
+    import numpy as np
+    import torch
+    from tqdm import tqdm
+
+    from l4acados.models.gpytorch import (
+        GPyTorchResidualModel,
+        OnlineLearningStrategy,
+        SubsetOfRegressors,
+    )
+
+    torch.set_num_threads(args.threads)
+    quick = args.quick
+    min_time = args.min_time if args.min_time is not None else (0.1 if quick else 0.3)
+    ds = [100, 400] if quick else [100, 400, 1000, 2000]
+    ns = [10, 30] if quick else [10, 30, 100]
+    online_ds = [100, 400, 1000] if quick else [100, 400, 1000, 2000]
+    out: dict = {"exact": [], "online": [], "inducing": {}}
+    sections = set(args.only or ["exact", "online", "inducing"])
+
+    for d in tqdm(ds if "exact" in sections else [], desc="exact GP", file=sys.stderr):
+        model, lik = _model(d, args.layout)
+        fast = GPyTorchResidualModel(model, lik, path="fast")
+        generic = GPyTorchResidualModel(model, lik, path="generic")
+        for n in ns:
+            z = _z(n)
+            a = fast.evaluate(z, covariance=True)
+            b = generic.evaluate(z, covariance=True)
+            err = max(float(np.abs(a.value - b.value).max()),
+                      float(np.abs(a.jacobian - b.jacobian).max()),
+                      float(np.abs(a.covariance - b.covariance).max()))
+            t_fast, c_fast = _time(lambda m=fast, z=z: m.evaluate(z, covariance=True),
+                                   min_time)
+            t_gen, c_gen = _time(lambda m=generic, z=z: m.evaluate(z, covariance=True),
+                                 min_time, max_reps=20)
+            out["exact"].append({"D": d, "N": n, "fast_s": t_fast, "generic_s": t_gen,
+                                 "fast_cpu_s": c_fast, "generic_cpu_s": c_gen,
+                                 "max_abs_diff": err})
+
+    rng = np.random.default_rng(3)
+    for d in tqdm(online_ds if "online" in sections else [], desc="online GP", file=sys.stderr):
+        model, lik = _model(d, args.layout, seed=2)
+        gp = GPyTorchResidualModel(model, lik, data_strategy=OnlineLearningStrategy(d, seed=0))
+        z = _z(30)
+
+        def step(gp=gp, z=z):
+            x_new = rng.uniform(-2, 2, NF)
+            gp.process(x_new, np.sin(x_new[:NG]))
+            return gp.evaluate(z, covariance=True)
+
+        def update_only(gp=gp):
+            x_new = rng.uniform(-2, 2, NF)
+            gp.process(x_new, np.sin(x_new[:NG]))
+
+        t_step, c_step = _time(step, min_time, max_reps=50)
+        t_update, c_update = _time(update_only, min_time, max_reps=50)
+        out["online"].append({"D": d, "N": 30, "update_and_eval_s": t_step,
+                              "update_s": t_update, "update_and_eval_cpu_s": c_step,
+                              "update_cpu_s": c_update})
+
+    if "inducing" not in sections:
+        return out
+    model, lik = _model(400, args.layout, seed=4)
+    exact = GPyTorchResidualModel(model, lik)
+    sor = GPyTorchResidualModel(model, lik, approximation=SubsetOfRegressors(num_inducing=10))
+    z = _z(30)
+    sor.evaluate(z, covariance=True)
+
+    def sor_step():
+        sor.on_new_sampling_time()
+        return sor.evaluate(z, covariance=True)
+
+    t_exact, c_exact = _time(lambda: exact.evaluate(z, covariance=True), min_time)
+    t_ind, c_ind = _time(sor_step, min_time)
+    out["inducing"] = {"D": 400, "N": 30, "M": 10, "exact_s": t_exact, "inducing_s": t_ind,
+                       "exact_cpu_s": c_exact, "inducing_cpu_s": c_ind}
+    return out
+
+
+def _targets(res: dict) -> list[tuple[str, str, bool, bool]]:
+    """``(target, measured (wall | cpu), pass on wall time, pass on CPU time)``."""
+    rows = []
+    e = next((r for r in res["exact"] if r["D"] == 400 and r["N"] == 30), None)
+    if e is not None:
+        rw, rc = e["generic_s"] / e["fast_s"], e["generic_cpu_s"] / e["fast_cpu_s"]
+        rows.append(("fast path >= 5x faster than generic (D=400, N=30)",
+                     f"{rw:.1f}x \\| {rc:.1f}x", rw >= 5.0, rc >= 5.0))
+    ind = res["inducing"]
+    if ind:
+        rows.append(("inducing (M=10) not slower than exact (D=400, N=30)",
+                     f"{1e3 * ind['inducing_s']:.2f} vs {1e3 * ind['exact_s']:.2f} ms \\| "
+                     f"{1e3 * ind['inducing_cpu_s']:.2f} vs {1e3 * ind['exact_cpu_s']:.2f} ms",
+                     ind["inducing_s"] <= ind["exact_s"],
+                     ind["inducing_cpu_s"] <= ind["exact_cpu_s"]))
+    o = next((r for r in res["online"] if r["D"] == 1000), None)
+    if o is not None:
+        mw, mc = 1e3 * o["update_and_eval_s"], 1e3 * o["update_and_eval_cpu_s"]
+        rows.append(("online update + evaluation (D=1000, N=30) well below 33 ms "
+                     "(<= 16.5 ms)", f"{mw:.1f} ms \\| {mc:.1f} ms", mw <= 16.5, mc <= 16.5))
+    return rows
+
+
+def _ms(r: dict, key: str, digits: int = 2) -> str:
+    return f"{1e3 * r[key + '_s']:.{digits}f} \\| {1e3 * r[key + '_cpu_s']:.{digits}f}"
+
+
+def _markdown(res: dict) -> str:
+    meta = res.get("meta", {})
+    lines = [f"Times in ms, `wall \\| cpu` (median; {meta.get('threads', 1)} thread(s), load "
+             f"average at the end {meta.get('load_average', ['?'])[0]:.1f} on "
+             f"{meta.get('cpu_count', '?')} cores).", "",
+             "### Exact GP, one call (value + Jacobian + covariance)", "",
+             "| D | N | fast | generic | generic / fast (wall, cpu) | max abs diff |",
+             "|---:|---:|---:|---:|---:|---:|"]
+    for r in res["exact"]:
+        lines.append(f"| {r['D']} | {r['N']} | {_ms(r, 'fast', 3)} | {_ms(r, 'generic', 1)} | "
+                     f"{r['generic_s'] / r['fast_s']:.0f}x, "
+                     f"{r['generic_cpu_s'] / r['fast_cpu_s']:.0f}x | "
+                     f"{r['max_abs_diff']:.1e} |")
+    lines += ["", "### Online exact GP at capacity D (one new point replaces a random one; "
+              "N = 30)", "", "| D | update | update + evaluation |", "|---:|---:|---:|"]
+    for r in res["online"]:
+        lines.append(f"| {r['D']} | {_ms(r, 'update')} | {_ms(r, 'update_and_eval')} |")
+    ind = res["inducing"] or {"M": 10, "D": 400, "N": 30, "exact_s": float("nan"),
+                              "exact_cpu_s": float("nan"), "inducing_s": float("nan"),
+                              "inducing_cpu_s": float("nan")}
+    lines += ["", f"### Inducing points (M = {ind['M']}) vs exact, D = {ind['D']}, "
+              f"N = {ind['N']}", "",
+              "| model | per sampling time | ratio (wall, cpu) |", "|---|---:|---:|",
+              f"| exact (cached Cholesky) | {_ms(ind, 'exact', 3)} | 1, 1 |",
+              f"| inducing (redistribute + evaluate) | {_ms(ind, 'inducing', 3)} | "
+              f"{ind['inducing_s'] / ind['exact_s']:.2f}, "
+              f"{ind['inducing_cpu_s'] / ind['exact_cpu_s']:.2f} |",
+              "", "### Targets", "", "| target | measured (wall \\| cpu) | wall | cpu |",
+              "|---|---|---|---|"]
+    for name, measured, ok_w, ok_c in _targets(res):
+        lines.append(f"| {name} | {measured} | {'PASS' if ok_w else 'MISS'} | "
+                     f"{'PASS' if ok_c else 'MISS'} |")
+    return "\n".join(lines)
+
+
+def _plot(res: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    ns = sorted({r["N"] for r in res["exact"]})
+    for n in ns:
+        rows = [r for r in res["exact"] if r["N"] == n]
+        d = [r["D"] for r in rows]
+        axes[0].loglog(d, [1e3 * r["fast_s"] for r in rows], "o-", label=f"fast, N={n}")
+        axes[0].loglog(d, [1e3 * r["generic_s"] for r in rows], "s--", label=f"generic, N={n}")
+    axes[0].set(xlabel="training points D", ylabel="ms per call", title="exact GP")
+    axes[0].legend(fontsize=7)
+    d = [r["D"] for r in res["online"]]
+    axes[1].loglog(d, [1e3 * r["update_s"] for r in res["online"]], "o-", label="update")
+    axes[1].loglog(d, [1e3 * r["update_and_eval_s"] for r in res["online"]], "s-",
+                   label="update + evaluation (N=30)")
+    axes[1].axhline(33.0, color="k", lw=0.8, ls=":", label="33 ms")
+    axes[1].set(xlabel="capacity D", ylabel="ms per sampling time", title="online GP")
+    axes[1].legend(fontsize=7)
+    ind = res["inducing"]
+    axes[2].bar(["exact", f"inducing M={ind['M']}"],
+                [1e3 * ind["exact_s"], 1e3 * ind["inducing_s"]])
+    axes[2].set(ylabel="ms per sampling time", title=f"D={ind['D']}, N={ind['N']}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parse(argv)
+    _set_threads(args.threads)
+    import numpy as np
+    import torch
+
+    res = run(args)
+    res["meta"] = {"quick": args.quick, "threads": args.threads, "layout": args.layout,
+                   "nf": NF, "ng": NG, "python": platform.python_version(),
+                   "numpy": np.__version__, "torch": torch.__version__,
+                   "machine": platform.machine(), "processor": platform.processor(),
+                   "cpu_count": os.cpu_count(), "load_average": list(os.getloadavg()),
+                   "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    res["targets"] = [{"target": n, "measured_wall_cpu": m, "pass_wall": w, "pass_cpu": c}
+                      for n, m, w, c in _targets(res)]
+    name = "bench_gp" + ("_" + "_".join(args.only) if args.only else "") + \
+        ("_quick" if args.quick else "")
+    out = args.out or RESULTS / f"{name}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=2))
+    print(_markdown(res))
+    print(f"\nresults: {out}")
+    if not args.no_plot and not args.only:
+        _plot(res, out.with_suffix(".png"))
+        print(f"plot: {out.with_suffix('.png')}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,139 @@
+"""Subset-of-regressors GP residual model: dense reference, inducing-point placement."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+gpytorch = pytest.importorskip("gpytorch")
+
+from l4acados.models.features import FeatureSelector  # noqa: E402
+from l4acados.models.gp._posterior import trajectory_points  # noqa: E402
+from l4acados.models.gpytorch import (  # noqa: E402
+    GPyTorchResidualModel,
+    SubsetOfRegressors,
+    UnsupportedGPModelError,
+)
+
+_spec = importlib.util.spec_from_file_location(
+    "gp_factories_for_test_inducing", Path(__file__).with_name("_gp_factories.py"))
+F = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(F)
+
+
+def _dense_sor(gp, z_ind, xs, jitter):
+    """Rasmussen & Williams (8.26)/(8.27) with explicit inverses, output by output."""
+    cf = gp._cf
+    x, y = gp.training_data
+    kzz = cf.kernel.gram(z_ind) + jitter * cf.kernel.outputscale[:, None, None] * np.eye(
+        z_ind.shape[0])
+    kzx, ksz = cf.kernel.gram(z_ind, x), cf.kernel.gram(xs, z_ind)
+    means, variances = [], []
+    for j in range(cf.mean.shape[0]):
+        a = cf.noise[j] * kzz[j] + kzx[j] @ kzx[j].T
+        means.append(cf.mean[j] + ksz[j] @ np.linalg.solve(a, kzx[j] @ (y[:, j] - cf.mean[j])))
+        variances.append(cf.noise[j] * np.einsum("nm,mn->n", ksz[j],
+                                                 np.linalg.solve(a, ksz[j].T)))
+    return np.stack(means, 1), np.stack(variances, 1)
+
+
+@pytest.mark.parametrize("kernel", ["rbf", "matern32"])
+def test_sor_matches_dense_reference(kernel):
+    model, lik = F.make_gp("multitask", kernel, n=40)
+    gp = GPyTorchResidualModel(model, lik, approximation=SubsetOfRegressors(num_inducing=7))
+    rng = np.random.default_rng(0)
+    traj = np.cumsum(0.3 * rng.standard_normal((12, 3)), axis=0)
+    ev = gp.evaluate(traj, covariance=True)
+    np.testing.assert_allclose(gp.inducing_points, trajectory_points(traj, 7), atol=0)
+    xs = rng.uniform(-2, 2, (5, 3))
+    ev = gp.evaluate(xs, covariance=True)
+    mean, var = _dense_sor(gp, gp.inducing_points, xs, 1e-8)
+    np.testing.assert_allclose(ev.value, mean, atol=1e-8)
+    np.testing.assert_allclose(np.diagonal(ev.covariance, axis1=1, axis2=2), var, atol=1e-8)
+    h = 1e-6
+    for j in range(3):
+        e = np.zeros(3)
+        e[j] = h
+        fd = (gp.evaluate(xs + e).value - gp.evaluate(xs - e).value) / (2 * h)
+        np.testing.assert_allclose(ev.jacobian[:, :, j], fd, rtol=1e-6, atol=1e-6)
+
+
+def test_sor_with_training_inputs_as_inducing_points_has_the_exact_mean():
+    model, lik = F.make_gp("batch", "matern52", n=9)
+    exact = GPyTorchResidualModel(model, lik)
+    gp = GPyTorchResidualModel(model, lik, approximation=SubsetOfRegressors(9, jitter=0.0))
+    x_train, _ = exact.training_data
+    gp.redistribute_inducing_points(x_train, space="features")
+    np.testing.assert_allclose(gp.inducing_points, x_train)
+    xs = np.random.default_rng(1).uniform(-2, 2, (4, 3))
+    np.testing.assert_allclose(gp.evaluate(xs).value, exact.evaluate(xs).value, atol=1e-8)
+
+
+def test_inducing_points_follow_the_previous_trajectory():
+    model, lik = F.make_gp("multitask", "rbf", n=30)
+    sel = FeatureSelector([0, 2, 4], nz=5)
+    gp = GPyTorchResidualModel(model, lik, feature_selector=sel,
+                               approximation=SubsetOfRegressors())
+    rng = np.random.default_rng(2)
+    z1, z2 = rng.standard_normal((20, 5)), rng.standard_normal((20, 5))
+    gp.evaluate(z1)
+    first = gp.inducing_points
+    assert first.shape == (10, 3)
+    np.testing.assert_allclose(first, trajectory_points(sel.select(z1), 10))
+    gp.evaluate(z2)  # SQP iterations within a sampling time: the points stay
+    np.testing.assert_array_equal(gp.inducing_points, first)
+    gp.on_new_sampling_time()  # now along the last trajectory (z2)
+    np.testing.assert_allclose(gp.inducing_points, trajectory_points(sel.select(z2), 10))
+    gp.redistribute_inducing_points(z1)  # width nz: read as z
+    np.testing.assert_allclose(gp.inducing_points, first)
+    still = GPyTorchResidualModel(model, lik, approximation=SubsetOfRegressors(
+        redistribute=False))
+    still.evaluate(z1[:, :3])
+    kept = still.inducing_points
+    still.evaluate(z2[:, :3])
+    still.on_new_sampling_time()
+    np.testing.assert_array_equal(still.inducing_points, kept)
+
+
+def test_trajectory_points():
+    f = np.arange(10.0)[:, None] * np.array([[1.0, -1.0]])
+    np.testing.assert_allclose(trajectory_points(f, 4), f[[0, 3, 6, 9]])
+    np.testing.assert_allclose(trajectory_points(f[:3], 5)[:, 0], [0, 0.5, 1, 1.5, 2])
+    np.testing.assert_allclose(trajectory_points(f[:1], 3), np.zeros((3, 2)))
+
+
+def test_sor_errors():
+    model, lik = F.make_gp("multitask", "periodic")
+    with pytest.raises(UnsupportedGPModelError, match="SubsetOfRegressors"):
+        GPyTorchResidualModel(model, lik, approximation=SubsetOfRegressors()).evaluate(
+            np.zeros((2, 3)))
+    with pytest.raises(UnsupportedGPModelError, match="fast path"):
+        GPyTorchResidualModel(model, lik, path="generic", approximation=SubsetOfRegressors())
+    with pytest.raises(ValueError, match="num_inducing"):
+        SubsetOfRegressors(num_inducing=0)
+    exact = GPyTorchResidualModel(*F.make_gp("multitask", "rbf"))
+    with pytest.raises(UnsupportedGPModelError, match="approximation"):
+        exact.redistribute_inducing_points(np.zeros((3, 3)))
+    exact.on_new_sampling_time()  # no-op for the exact GP
+
+
+def test_sor_with_online_data():
+    from l4acados.models.gpytorch import OnlineLearningStrategy
+
+    model, lik = F.make_gp("multitask", "rbf", n=15)
+    gp = GPyTorchResidualModel(model, lik, approximation=SubsetOfRegressors(5),
+                               data_strategy=OnlineLearningStrategy(16, seed=0))
+    rng = np.random.default_rng(3)
+    xs = rng.uniform(-2, 2, (4, 3))
+    gp.evaluate(xs)
+    for x in rng.uniform(-2, 2, (3, 3)):
+        gp.process(x, F.target_function(x[None], 2)[0])
+    assert gp.training_data[0].shape == (16, 3)
+    ev = gp.evaluate(xs, covariance=True)
+    mean, var = _dense_sor(gp, gp.inducing_points, xs, 1e-8)
+    np.testing.assert_allclose(ev.value, mean, atol=1e-8)
+    np.testing.assert_allclose(np.diagonal(ev.covariance, axis1=1, axis2=2), var, atol=1e-8)
