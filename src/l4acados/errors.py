@@ -86,3 +86,15 @@ class SolverError(L4acadosError, RuntimeError):
         self.status = AcadosStatus.from_code(status)
         msg = self.status.message if isinstance(self.status, AcadosStatus) else "unknown status"
         super().__init__(f"acados {where} returned status {int(self.status)} ({msg})")
+
+
+class PropagationError(L4acadosError, RuntimeError):
+    """The covariance propagation could not run or has no result yet."""
+
+
+class ZoroDescriptionError(L4acadosError, ValueError):
+    """The ``ZoroDescription`` (or a setting derived from it) does not fit the OCP."""
+
+
+class UnsupportedGPModelError(L4acadosError, TypeError):
+    """The requested path or approximation does not cover this GPyTorch model."""

@@ -60,7 +60,7 @@ import numpy as np
 
 from l4acados._acados import acados_template
 from l4acados.controllers.residual_learning_mpc import PreparationHook, ResidualLearningMPC
-from l4acados.errors import L4acadosError, ShapeError
+from l4acados.errors import PropagationError, ShapeError
 from l4acados.models.base import ResidualEvaluation, ResidualModel
 from l4acados.transform import Linearization
 from l4acados.uncertainty.custom_update import (
@@ -91,10 +91,6 @@ Backend = Literal["c", "numpy"]
 _BOUND_FIELDS = ("lbx", "ubx", "lbu", "ubu", "lg", "ug", "lh", "uh")
 _STATUS = {-1: "data array of the wrong length", -2: "update before configuration",
            -3: "unknown command", -4: "the solver has no QP memory"}
-
-
-class PropagationError(L4acadosError, RuntimeError):
-    """The covariance propagation could not run or has no result yet."""
 
 
 class _Hook:

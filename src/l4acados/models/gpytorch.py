@@ -74,7 +74,11 @@ import gpytorch
 import numpy as np
 import torch
 
-from l4acados.errors import L4acadosError, NonFiniteError, ResidualShapeError
+from l4acados.errors import (
+    NonFiniteError,
+    ResidualShapeError,
+    UnsupportedGPModelError,
+)
 from l4acados.models.base import ResidualEvaluation, ResidualModel, as_batch
 from l4acados.models.features import FeatureSelector
 from l4acados.models.gp._posterior import ExactPosterior, SoRPosterior, trajectory_points
@@ -107,10 +111,6 @@ __all__ = [
 _log = logging.getLogger(__name__)
 
 GPPath = Literal["auto", "fast", "generic"]
-
-
-class UnsupportedGPModelError(L4acadosError, TypeError):
-    """The requested path or approximation does not cover this GPyTorch model."""
 
 
 @dataclass(frozen=True)

@@ -48,7 +48,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from l4acados.errors import L4acadosError, ShapeError
+from l4acados.errors import ShapeError, ZoroDescriptionError
 from l4acados.uncertainty.propagate import gamma_from_probability, process_noise_covariance
 
 __all__ = ["CMD_CONFIGURE", "CMD_READ", "CMD_UPDATE", "FIELD_KEYS", "TightenedField",
@@ -80,10 +80,6 @@ _FIELDS: dict[str, tuple[Kind, bool, bool, str, str | None]] = {
 }
 #: the tightenable fields, in the order used everywhere (data layout, C code)
 FIELD_KEYS: tuple[str, ...] = tuple(_FIELDS)
-
-
-class ZoroDescriptionError(L4acadosError, ValueError):
-    """The ``ZoroDescription`` (or a setting derived from it) does not fit the OCP."""
 
 
 @dataclass(frozen=True)
