@@ -48,15 +48,19 @@ class ResidualModel(abc.ABC):
     controllers call :meth:`evaluate`, which validates input and output.
     """
 
+    #: set by implementations that know their dimensions (``None``: not known in advance)
+    _input_dim: int | None = None
+    _output_dim: int | None = None
+
     @property
     def input_dim(self) -> int | None:
         """Expected ``nz``, or ``None`` if any width is accepted."""
-        return None
+        return self._input_dim
 
     @property
     def output_dim(self) -> int | None:
         """``ng``, or ``None`` if it is only known after the first call."""
-        return None
+        return self._output_dim
 
     @abc.abstractmethod
     def _evaluate(self, z: np.ndarray, *, jacobian: bool, covariance: bool) -> ResidualEvaluation:

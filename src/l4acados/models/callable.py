@@ -39,14 +39,6 @@ class CallableResidualModel(ResidualModel):
         self._fun, self._jac, self._cov = fun, jac, covariance
         self._input_dim, self._output_dim = input_dim, output_dim
 
-    @property
-    def input_dim(self) -> int | None:
-        return self._input_dim
-
-    @property
-    def output_dim(self) -> int | None:
-        return self._output_dim
-
     def _evaluate(self, z, *, jacobian, covariance):
         value = self._fun(z)
         jac = self._jac(z) if (jacobian and self._jac is not None) else None
@@ -75,14 +67,6 @@ class FiniteDifferenceResidualModel(ResidualModel):
             raise ValueError(f"scheme must be 'central' or 'forward', got {scheme!r}")
         self._fun, self._step, self._scheme = fun, float(step), scheme
         self._input_dim, self._output_dim = input_dim, output_dim
-
-    @property
-    def input_dim(self) -> int | None:
-        return self._input_dim
-
-    @property
-    def output_dim(self) -> int | None:
-        return self._output_dim
 
     def _evaluate(self, z, *, jacobian, covariance):
         if covariance:

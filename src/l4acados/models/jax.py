@@ -87,15 +87,6 @@ class JAXResidualModel(ResidualModel):
         self._ng_for_nf: dict[int, int] = {}
 
     @property
-    def input_dim(self) -> int | None:
-        return self._input_dim
-
-    @property
-    def output_dim(self) -> int | None:
-        """``ng``; known after the first call if not given."""
-        return self._output_dim
-
-    @property
     def feature_selector(self) -> FeatureSelector | None:
         return self._selector
 

@@ -107,15 +107,6 @@ class PyTorchResidualModel(ResidualModel):
     # --- properties ---------------------------------------------------------------------
 
     @property
-    def input_dim(self) -> int | None:
-        return self._input_dim
-
-    @property
-    def output_dim(self) -> int | None:
-        """``ng``; known after the first call."""
-        return self._output_dim
-
-    @property
     def module(self) -> torch.nn.Module:
         return self._model
 
