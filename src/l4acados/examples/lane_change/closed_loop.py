@@ -30,6 +30,15 @@ discrete model :math:`F` over the model step :math:`Δt = 0.1` s,
 with :math:`\bar u_i` the mean of the inputs applied during :math:`[t_i, t_i + Δt]` (for
 the rate inputs this reproduces :math:`δ_{des}` and :math:`a_x` at :math:`t_i + Δt`
 exactly). Inputs of the GP: :math:`(v, β, ω, δ, δ_{des}, a_x)` at :math:`t_i`.
+
+Identification run (:class:`InputExcitation`): the simulation is noise-free, so a plain
+closed-loop run of the nominal MPC moves along one curve in the GP's input space, on
+which :math:`β, ω, δ, δ_{des}` (and :math:`δ_{des} - δ` with :math:`\dot δ_{des}`) are
+almost collinear: the GP then fits the data but its mean Jacobian across that curve,
+which zoGPMPC uses in the prediction model, is arbitrary. The experiment therefore also
+records a run with a small piecewise-constant random excitation of the applied input
+rates (held for one model step), the standard remedy of system identification (on a
+real car, road and driver disturbances play this part).
 """
 
 from __future__ import annotations
@@ -52,8 +61,8 @@ from l4acados.examples.lane_change.model import (
     vehicle_step_function,
 )
 
-__all__ = ["ClosedLoopLog", "compute_metrics", "gp_training_data", "run_closed_loop",
-           "start_state"]
+__all__ = ["ClosedLoopLog", "InputExcitation", "compute_metrics", "gp_training_data",
+           "run_closed_loop", "start_state"]
 
 
 @dataclass
@@ -70,10 +79,52 @@ class ClosedLoopLog:
     X_pred: np.ndarray  #: (m, N+1, nx) predicted states
     pos_cov: np.ndarray | None = None  #: (m, N+1, 2, 2) predicted (p_x, p_y) covariance
     time_split: dict[str, np.ndarray] = field(default_factory=dict)  #: per-cycle stats [s]
+    aborted: str | None = None  #: why the run stopped early (None: reached the end)
 
     @property
     def t(self) -> np.ndarray:
         return self.dt * np.arange(self.X.shape[0])
+
+
+class InputExcitation:
+    r"""A controller whose applied inputs carry a random excitation (identification runs).
+
+    Every ``hold_cycles`` cycles a new offset :math:`d \sim U([-a, a])` (``a =
+    amplitude`` (nu,)) is drawn; the applied input is ``clip(u + d, lower, upper)``.
+    It wraps a :class:`.controller.LaneChangeMPC` and passes ``mpc`` and the failure
+    counters through, so :func:`run_closed_loop` takes it as a controller.
+    """
+
+    def __init__(self, controller: Any, amplitude: np.ndarray, *, hold_cycles: int = 5,
+                 seed: int = 0, lower: np.ndarray | None = None,
+                 upper: np.ndarray | None = None):
+        amp = np.asarray(amplitude, dtype=float).ravel()
+        if amp.shape != (NU,) or np.any(amp < 0):
+            raise ValueError(f"amplitude: expected {NU} non-negative values, got {amplitude}")
+        if hold_cycles < 1:
+            raise ValueError(f"hold_cycles: expected >= 1, got {hold_cycles}")
+        self.controller = controller
+        self.amplitude = amp
+        self.hold_cycles = int(hold_cycles)
+        self.lower = np.full(NU, -np.inf) if lower is None else np.asarray(lower, dtype=float)
+        self.upper = np.full(NU, np.inf) if upper is None else np.asarray(upper, dtype=float)
+        self._rng = np.random.default_rng(seed)
+        self._offset = np.zeros(NU)
+        self._cycle = 0
+
+    mpc = property(lambda self: self.controller.mpc)
+    failures = property(lambda self: self.controller.failures)
+    consecutive_failures = property(lambda self: self.controller.consecutive_failures)
+
+    def initialize(self, x0: np.ndarray, warmup_iterations: int = 10) -> None:
+        self.controller.initialize(x0, warmup_iterations)
+
+    def step(self, x: np.ndarray) -> tuple[np.ndarray, float, int]:
+        u, elapsed, status = self.controller.step(x)
+        if self._cycle % self.hold_cycles == 0:
+            self._offset = self._rng.uniform(-1.0, 1.0, NU) * self.amplitude
+        self._cycle += 1
+        return np.clip(u + self._offset, self.lower, self.upper), elapsed, status
 
 
 def start_state(course: IsoDoubleLaneChange, v0: float, px0: float | None = None) -> np.ndarray:
@@ -90,8 +141,10 @@ def start_state(course: IsoDoubleLaneChange, v0: float, px0: float | None = None
 def run_closed_loop(controller: Any, truth: VehicleParameters, x0: np.ndarray, *,
                     name: str, dt: float = 0.02, px_end: float = 115.0,
                     max_steps: int = 2000, prediction_every: int = 5,
-                    covariances: bool = False, progress: bool = False) -> ClosedLoopLog:
-    """Simulate until the CoG passes ``px_end`` (or ``max_steps`` cycles).
+                    covariances: bool = False, max_consecutive_failures: int = 25,
+                    progress: bool = False) -> ClosedLoopLog:
+    """Simulate until the CoG passes ``px_end`` (or ``max_steps`` cycles, or the
+    controller failed ``max_consecutive_failures`` cycles in a row).
 
     ``controller`` is a :class:`.controller.LaneChangeMPC`; with ``covariances`` its MPC
     must provide ``get_covariances() -> (N+1, nx, nx)``.
@@ -103,10 +156,14 @@ def run_closed_loop(controller: Any, truth: VehicleParameters, x0: np.ndarray, *
     Xs, Us, T, S = [], [], [], []
     split: dict[str, list[float]] = {}
     pred_steps, preds, covs = [], [], []
+    aborted = None
     bar = tqdm(total=max(px_end - x[IX["px"]], 0.0), desc=name, unit="m", disable=not progress,
                leave=False)
     for k in range(max_steps):
         if x[IX["px"]] >= px_end:
+            break
+        if controller.consecutive_failures >= max_consecutive_failures:
+            aborted = f"{controller.consecutive_failures} consecutive solver failures"
             break
         u, elapsed, status = controller.step(x)
         stats = controller.mpc.get_stats()
@@ -117,7 +174,7 @@ def run_closed_loop(controller: Any, truth: VehicleParameters, x0: np.ndarray, *
         Us.append(u)
         T.append(elapsed)
         S.append(status)
-        if k % prediction_every == 0:
+        if k % prediction_every == 0 and status == 0:
             Xp, _ = controller.mpc.get_solution()
             pred_steps.append(k)
             preds.append(Xp)
@@ -127,16 +184,19 @@ def run_closed_loop(controller: Any, truth: VehicleParameters, x0: np.ndarray, *
         px_before = x[IX["px"]]
         x_next = np.asarray(step(x, u), dtype=float).ravel()
         if not np.all(np.isfinite(x_next)):
+            aborted = "non-finite vehicle state"
             break
         x = x_next
         bar.update(max(x[IX["px"]] - px_before, 0.0))
+    else:
+        aborted = f"not at px = {px_end} m after {max_steps} cycles"
     bar.close()
     return ClosedLoopLog(
         name=name, dt=dt, X=np.array(Xs), U=np.array(Us).reshape(-1, NU),
         solve_time=np.array(T), status=np.array(S, dtype=int),
         prediction_steps=np.array(pred_steps, dtype=int), X_pred=np.array(preds),
         pos_cov=np.array(covs) if covariances else None,
-        time_split={k: np.array(v) for k, v in split.items()})
+        time_split={k: np.array(v) for k, v in split.items()}, aborted=aborted)
 
 
 def _lateral_acceleration(X: np.ndarray, U: np.ndarray, par: VehicleParameters) -> np.ndarray:
@@ -147,41 +207,50 @@ def _lateral_acceleration(X: np.ndarray, U: np.ndarray, par: VehicleParameters) 
 
 
 def compute_metrics(log: ClosedLoopLog, course: IsoDoubleLaneChange,
-                    truth: VehicleParameters) -> dict[str, float]:
+                    truth: VehicleParameters, v_ref: float = 30.0 / 3.6) -> dict[str, Any]:
     """Tracking, boundary, effort, comfort and timing metrics (module docstring)."""
     X, U = log.X, log.U
-    on_course = (X[:, IX["px"]] >= 0.0) & (X[:, IX["px"]] <= course.length)
-    lat = course.lateral_errors(X[:, IX["px"]], X[:, IX["py"]])
-    ec, margin = lat["e_c"][on_course], lat["margin"][on_course]
-    a_y = _lateral_acceleration(X, U, truth)
-    jerk = np.gradient(a_y, log.dt)[on_course]
-    t_ms = 1e3 * log.solve_time
-    completed = bool(X[-1, IX["px"]] >= course.length)
+    n = X.shape[0]
+    on_course = (X[:, IX["px"]] >= 0.0) & (X[:, IX["px"]] <= course.length) if n else \
+        np.zeros(0, dtype=bool)
+    completed = log.aborted is None and n > 0 and bool(X[-1, IX["px"]] >= course.length)
 
     def rms(a):
         return float(np.sqrt(np.mean(np.square(a)))) if a.size else math.nan
 
+    def amax(a):
+        return float(np.max(a)) if a.size else math.nan
+
+    if on_course.any():
+        lat = course.lateral_errors(X[:, IX["px"]], X[:, IX["py"]])
+        ec, margin = lat["e_c"][on_course], lat["margin"][on_course]
+        a_y = _lateral_acceleration(X, U, truth)
+        jerk = np.gradient(a_y, log.dt)[on_course] if n > 1 else np.zeros(0)
+    else:
+        ec = margin = jerk = np.zeros(0)
+    t_ms = 1e3 * log.solve_time
     out = {
         "completed": completed,
-        "cycles": int(X.shape[0]),
+        "aborted": log.aborted,
+        "cycles": int(n),
         "lateral_error_rms_m": rms(ec),
-        "lateral_error_max_m": float(np.max(np.abs(ec))),
+        "lateral_error_max_m": amax(np.abs(ec)),
         "boundary_violations": int(np.sum(margin < 0.0)),
-        "boundary_violation_max_m": float(max(0.0, -float(np.min(margin)))),
-        "min_margin_m": float(np.min(margin)),
+        "boundary_violation_max_m": max(0.0, amax(-margin)) if margin.size else math.nan,
+        "min_margin_m": -amax(-margin) if margin.size else math.nan,
         "jerk_rms_m_s3": rms(U[on_course, 0]),
         "steer_rate_rms_rad_s": rms(U[on_course, 1]),
         "lateral_jerk_rms_m_s3": rms(jerk),
-        "speed_error_rms_m_s": rms(X[on_course, IX["v"]] - 30.0 / 3.6),
-        "time_mean_ms": float(np.mean(t_ms)),
-        "time_std_ms": float(np.std(t_ms)),
-        "time_max_ms": float(np.max(t_ms)),
-        "time_p99_ms": float(np.percentile(t_ms, 99)),
-        "failed_qps": int(np.sum(log.status != 0)),
+        "speed_error_rms_m_s": rms(X[on_course, IX["v"]] - v_ref),
+        "time_mean_ms": float(np.mean(t_ms)) if t_ms.size else math.nan,
+        "time_std_ms": float(np.std(t_ms)) if t_ms.size else math.nan,
+        "time_max_ms": amax(t_ms),
+        "time_p99_ms": float(np.percentile(t_ms, 99)) if t_ms.size else math.nan,
+        "solver_failures": int(np.sum(log.status != 0)),
     }
     for key, val in log.time_split.items():
         if key != "time_total":
-            out[f"{key}_mean_ms"] = float(1e3 * np.mean(val))
+            out[f"{key}_mean_ms"] = float(1e3 * np.mean(val)) if val.size else math.nan
     return out
 
 

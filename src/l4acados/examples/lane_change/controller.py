@@ -28,6 +28,7 @@ process noise ``Σ_w`` on the same states.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -35,6 +36,7 @@ import casadi as ca
 import numpy as np
 
 from l4acados._acados import acados_template
+from l4acados.errors import SolverError
 from l4acados.examples.lane_change.course import IsoDoubleLaneChange
 from l4acados.examples.lane_change.model import (
     IX,
@@ -45,7 +47,8 @@ from l4acados.examples.lane_change.model import (
     vehicle_ode,
 )
 
-__all__ = ["CostWeights", "MpcSettings", "LaneChangeMPC", "lane_change_ocp"]
+__all__ = ["CostWeights", "LaneChangeMPC", "MpcSettings", "lane_change_ocp", "make_nominal_mpc",
+           "make_zogpmpc", "process_noise", "straight_guess"]
 
 #: state-box indices and bounds of the paper
 BOX_STATES = ("v", "beta", "delta", "delta_des", "a_x")
@@ -173,26 +176,81 @@ class LaneChangeMPC:
 
     ``mpc`` is a :class:`~l4acados.controllers.residual_learning_mpc.ResidualLearningMPC`
     (nominal) or a ``ZeroOrderGPMPC``; anything with ``solver``, ``solve_for_x0``,
-    ``get_solution`` and ``get_stats``.
+    ``get_solution`` and ``get_stats``. When acados fails (QP failure, NaN) the cycle
+    applies the fallback input (hold steering set-point and acceleration request, progress
+    at the current speed) and the iterate is re-initialized from the measured state;
+    ``failures`` counts these cycles.
     """
 
     def __init__(self, mpc: Any, settings: MpcSettings):
         self.mpc = mpc
         self.settings = settings
+        self.failures = 0
+        self.consecutive_failures = 0
 
-    def initialize(self, x0: np.ndarray, warmup_iterations: int = 10) -> None:
+    def reset_iterate(self, x0: np.ndarray) -> None:
+        """Set the straight-line initial guess (:func:`straight_guess`) from ``x0``."""
         X, U = straight_guess(x0, self.settings)
         for k in range(self.settings.N + 1):
             self.mpc.solver.set(k, "x", X[k])
         for k in range(self.settings.N):
             self.mpc.solver.set(k, "u", U[k])
+
+    def initialize(self, x0: np.ndarray, warmup_iterations: int = 10) -> None:
+        """Initial guess and ``warmup_iterations`` RTI iterations at ``x0`` (not timed)."""
+        self.reset_iterate(x0)
         for _ in range(warmup_iterations):
-            self.mpc.solve_for_x0(x0, raise_on_failure=False)
+            self.step(x0)
+        self.failures = self.consecutive_failures = 0
 
     def step(self, x: np.ndarray) -> tuple[np.ndarray, float, int]:
         """``(u0 (nu,), wall time [s], acados status)`` of one RTI iteration at state ``x``."""
         t0 = time.perf_counter()
-        u0 = self.mpc.solve_for_x0(x, raise_on_failure=False)
+        try:
+            u0 = np.asarray(self.mpc.solve_for_x0(x, raise_on_failure=False), dtype=float)
+            status = int(self.mpc.get_stats()["status"])
+        except SolverError as err:
+            u0, status = None, int(err.status)
         elapsed = time.perf_counter() - t0
-        status = int(self.mpc.get_stats()["status"])
-        return np.asarray(u0, dtype=float).copy(), elapsed, status
+        if status == 0 and u0 is not None and np.all(np.isfinite(u0)):
+            self.consecutive_failures = 0
+            return u0.copy(), elapsed, status
+        self.failures += 1
+        self.consecutive_failures += 1
+        self.reset_iterate(x)
+        return np.array([0.0, 0.0, max(float(x[IX["v"]]), 0.0)]), elapsed, max(status, 1)
+
+
+def make_nominal_mpc(course: IsoDoubleLaneChange, settings: MpcSettings, *,
+                     par: VehicleParameters | None = None, cache_dir=None) -> Any:
+    """The nominal SQP-RTI controller (a ResidualLearningMPC without residual)."""
+    from l4acados.controllers.residual_learning_mpc import ResidualLearningMPC
+
+    return ResidualLearningMPC(lane_change_ocp(course, par, settings), cache_dir=cache_dir)
+
+
+def process_noise(std: Sequence[float] = (0.0, 0.0, 0.0, 0.0)) -> np.ndarray:
+    """``Σ_w`` (nx, nx): independent noise of std ``(v, β, ω, δ)`` per model step."""
+    W = np.zeros((NX, NX))
+    for name, s in zip(("v", "beta", "omega", "delta"), std, strict=True):
+        W[IX[name], IX[name]] = float(s) ** 2
+    return W
+
+
+def make_zogpmpc(course: IsoDoubleLaneChange, settings: MpcSettings, B: np.ndarray,
+                 residual_model: Any, *, probability: float = 0.95,
+                 W: np.ndarray | None = None, par: VehicleParameters | None = None,
+                 cache_dir=None) -> Any:
+    """zoGPMPC: the same OCP, GP residual ``B g``, the track-boundary rows (stages 1..N)
+    tightened for satisfaction probability ``probability``; ``Σ_0 = 0``, ``Σ_w = W``."""
+    from l4acados.controllers.zero_order_gpmpc import ZeroOrderGPMPC
+
+    at = acados_template()
+    ocp = lane_change_ocp(course, par, settings, name="lane_change_zogp")
+    desc = at.ZoroDescription()
+    desc.P0_mat = np.zeros((NX, NX))
+    desc.W_mat = np.zeros((NX, NX)) if W is None else np.asarray(W, dtype=float)
+    desc.idx_uh_t = [0, 1]
+    desc.idx_uh_e_t = [0, 1]
+    ocp.zoro_description = desc
+    return ZeroOrderGPMPC(ocp, B, residual_model, probability=probability, cache_dir=cache_dir)

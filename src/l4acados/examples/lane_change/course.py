@@ -39,7 +39,7 @@ locally parallel to the path; the body's yaw relative to the path is neglected):
    -b_r(θ) \le e^c \le b_l(θ),\qquad
    b_l = (y_l - y_c)\cos φ - \tfrac{w}{2},\quad b_r = (y_c - y_r)\cos φ - \tfrac{w}{2}.
 
-:math:`θ` differs from the arc length by at most 3 % (path slope ≤ 0.24).
+:math:`θ` advances up to 4 % faster than the arc length (path slope ≤ 0.27, in section 4).
 """
 
 from __future__ import annotations

@@ -23,9 +23,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from l4acados.examples.lane_change.model import NU, NX, gp_input_indices, residual_matrix
+from l4acados.examples.lane_change.model import (
+    NU,
+    NX,
+    VehicleParameters,
+    gp_input_indices,
+    residual_matrix,
+    vehicle_step_function,
+)
 
-__all__ = ["FittedResidualGP", "fit_residual_gp"]
+__all__ = ["FittedResidualGP", "fit_residual_gp", "linear_explained_variance",
+           "spectral_radius"]
 
 
 @dataclass
@@ -92,6 +100,10 @@ def fit_residual_gp(Z: np.ndarray, Y: np.ndarray, *, iterations: int = 200, lr: 
     xb = train_x.unsqueeze(0).expand(ng, -1, -1)
     gp = _BatchGP(xb, train_y, likelihood).double()
     likelihood.double()
+    if mean == "constant":  # start at the data mean (Adam moves it by ~lr per step)
+        with torch.no_grad():
+            gp.mean_module.constant.copy_(train_y.mean(dim=1).reshape(
+                gp.mean_module.constant.shape))
     gp.train()
     likelihood.train()
     opt = torch.optim.Adam(gp.parameters(), lr=lr)
@@ -116,3 +128,35 @@ def fit_residual_gp(Z: np.ndarray, Y: np.ndarray, *, iterations: int = 200, lr: 
     model = GPyTorchResidualModel(gp, likelihood, feature_selector=FeatureSelector.from_matrix(S))
     B = residual_matrix() * s_y[None, :]
     return FittedResidualGP(model, B, s_f, s_y, seconds, float(loss.detach()), hyper)
+
+
+def linear_explained_variance(Z: np.ndarray, Y: np.ndarray,
+                              feature_indices: np.ndarray) -> np.ndarray:
+    """R² (4,) of an affine least-squares fit of each target on ``Z[:, feature_indices]``.
+
+    A diagnostic of the input set: how much of each residual a smooth function of these
+    inputs can explain at all (1: all of it).
+    """
+    A = np.hstack([np.asarray(Z)[:, feature_indices], np.ones((Z.shape[0], 1))])
+    coef, *_ = np.linalg.lstsq(A, Y, rcond=None)
+    res = Y - A @ coef
+    var = np.var(Y, axis=0)
+    return 1.0 - np.var(res, axis=0) / np.where(var > 0, var, 1.0)
+
+
+def spectral_radius(par: VehicleParameters, z: np.ndarray, dt: float,
+                    fit: FittedResidualGP | None = None) -> float:
+    """Spectral radius of ``∂x⁺/∂x`` at ``z = [x, u]`` (nz,) of the RK4 model of ``par``,
+    plus the GP residual ``B ∂g/∂x`` when ``fit`` is given (the prediction model of the
+    MPC); > 1 means the linearized prediction model is unstable there."""
+    import casadi as ca
+
+    F = vehicle_step_function(par, dt, 1)
+    xs, us = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+    jac = ca.Function("J", [xs, us], [ca.jacobian(F(xs, us), xs)])
+    z = np.asarray(z, dtype=float).ravel()
+    A = np.asarray(jac(z[:NX], z[NX:]))
+    if fit is not None:
+        ev = fit.model.evaluate(z[None, :], jacobian=True)
+        A = A + fit.B @ ev.jacobian[0][:, :NX]
+    return float(np.max(np.abs(np.linalg.eigvals(A))))

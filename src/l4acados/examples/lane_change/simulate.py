@@ -1,0 +1,398 @@
+r"""ISO 3888-1 double lane change at 30 km/h: nominal SQP-RTI vs zoGPMPC (paper, Fig. 6).
+
+The experiment, following the paper's Sec. IV-C:
+
+1. *nominal*: SQP-RTI MPC on the basic nominal model (:func:`.model.nominal_vehicle`),
+   driving the "real" vehicle (:func:`.model.true_vehicle`) through the course;
+2. GP data, ``D = 136`` points equally spaced along a driven path
+   (:func:`.closed_loop.gp_training_data`), from one of two runs (``--datasets``):
+   ``plain``, the nominal run itself (the paper's protocol), or ``excited``, the same
+   nominal controller with a small random excitation on the applied input rates
+   (:class:`.closed_loop.InputExcitation`, ``--excitation``, ``--seeds``): the
+   simulation is noise-free, and without excitation the GP inputs of one closed-loop run
+   are nearly collinear (see :mod:`.closed_loop`); an exact GP is trained on the
+   residual of :math:`(v, β, ω, δ)` (``B_d = [0_{3×4}; I_4; 0_{3×4}]``, :mod:`.gp`) with
+   the paper's inputs :math:`(v, β, ω, δ, δ_{des}, a_x)` (``--gp-features paper``) or
+   these plus the input rates :math:`(\dot a_x, \dot δ_{des})` (``paper+rates``);
+3. *zoGPMPC*: the same nominal model plus the GP, SQP-RTI, with the track-boundary
+   constraint tightened for :math:`p = 95\,\%`, on the same course.
+
+With ``--exact-reference`` (default outside ``--quick``) an MPC on the true model is run
+too. Writes ``results.md`` (table and diagnostics: how well the GP inputs explain the
+targets, the spectral radius of each linearized prediction model at the start, the
+predicted position uncertainty, the excitation-seed study), ``results.json`` (all metrics,
+settings, GP hyperparameters), ``lane_change.png`` (Fig. 6) and ``signals.png`` into
+``--out``.
+
+``--quick`` (the test suite's mode) skips the exact-model reference (one solver build
+less) and runs one excitation seed instead of five; course, controllers, GP training and
+the closed-loop runs are the full ones (they take seconds; an under-trained GP changes
+the outcome).
+
+Usage: ``l4acados lane-change [--out DIR] [--quick] [--datasets excited,plain]
+[--gp-features paper,paper+rates] [--seeds 0,1,2]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import platform
+import sys
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from l4acados.examples.lane_change.closed_loop import (
+    ClosedLoopLog,
+    InputExcitation,
+    compute_metrics,
+    gp_training_data,
+    run_closed_loop,
+    start_state,
+)
+from l4acados.examples.lane_change.controller import (
+    LaneChangeMPC,
+    MpcSettings,
+    make_nominal_mpc,
+    make_zogpmpc,
+)
+from l4acados.examples.lane_change.course import IsoDoubleLaneChange
+from l4acados.examples.lane_change.model import (
+    INPUT_NAMES,
+    NX,
+    STATE_NAMES,
+    gp_input_indices,
+    nominal_vehicle,
+    true_vehicle,
+)
+
+__all__ = ["GP_FEATURE_SETS", "label", "main", "run_experiment"]
+
+logger = logging.getLogger(__name__)
+
+#: name -> indices into z = [x, u] of the GP inputs
+GP_FEATURE_SETS: dict[str, np.ndarray] = {
+    "paper": gp_input_indices(),
+    "paper+rates": np.concatenate([gp_input_indices(), [NX + 0, NX + 1]]),
+}
+
+def _limit_threads(n: int) -> None:
+    """One thread for torch and BLAS: small matrices, a shared machine, stable timings."""
+    import scipy.linalg  # noqa: F401  (load scipy's BLAS before limiting it)
+    import torch
+
+    torch.set_num_threads(n)
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # optional: without it BLAS keeps its default thread count
+        return
+    threadpool_limits(n)
+
+
+def run_experiment(*, quick: bool = False, features: tuple[str, ...] = ("paper",),
+                   datasets: tuple[str, ...] = ("excited", "plain"),
+                   excitation: float = 0.05, seeds: tuple[int, ...] | None = None,
+                   n_points: int = 136, probability: float = 0.95,
+                   gp_iterations: int = 200, min_noise: float = 1e-6,
+                   exact_reference: bool | None = None, cache_dir: str | os.PathLike | None = None,
+                   progress: bool = False) -> dict[str, Any]:
+    """Run the controllers; returns ``{"logs": [...], "metrics": {...}, "gp": {...}, ...}``.
+
+    ``datasets``: where the GP data come from: ``"plain"`` the nominal run itself (the
+    paper's protocol), ``"excited"`` a second nominal run whose applied rates carry a
+    random excitation of ``excitation`` rad/s on δ̇_des and ``10 * excitation`` m/s³ on
+    ȧ_x (:class:`.closed_loop.InputExcitation`). One zoGPMPC run per (features, dataset);
+    for the excited dataset one per excitation seed in ``seeds`` (default ``(0,)`` with
+    ``quick``, else ``(0, 1, 2, 3, 4)``): the first seed's run goes into the table and the
+    figures, all of them into ``result["robustness"]``.
+    """
+    for f in features:
+        if f not in GP_FEATURE_SETS:
+            raise ValueError(f"features: expected names in {sorted(GP_FEATURE_SETS)}, got {f!r}")
+    for d in datasets:
+        if d not in ("plain", "excited"):
+            raise ValueError(f"datasets: expected 'plain' or 'excited', got {d!r}")
+    if "excited" in datasets and not excitation > 0:
+        raise ValueError(f"excitation: expected > 0 for the excited dataset, got {excitation}")
+    from l4acados.examples.lane_change.controller import INPUT_LOWER, INPUT_UPPER
+    from l4acados.examples.lane_change.gp import (
+        fit_residual_gp,
+        linear_explained_variance,
+        spectral_radius,
+    )
+
+    exact_reference = (not quick) if exact_reference is None else exact_reference
+    seeds = ((0,) if quick else (0, 1, 2, 3, 4)) if seeds is None else tuple(seeds)
+    if not seeds:
+        raise ValueError("seeds: expected at least one excitation seed")
+    course = IsoDoubleLaneChange(vehicle_width=true_vehicle().width)
+    settings = MpcSettings()
+    truth, nominal = true_vehicle(), nominal_vehicle()
+    x0 = start_state(course, settings.v_ref)
+    logs: list[ClosedLoopLog] = []
+    metrics: dict[str, dict[str, Any]] = {}
+
+    robustness: dict[str, list[dict[str, Any]]] = {}
+
+    def run(name: str, ctl: Any, covariances: bool = False, record: bool = True):
+        ctl.initialize(x0)
+        log = run_closed_loop(ctl, truth, x0, name=name, covariances=covariances,
+                              progress=progress)
+        if record:
+            logs.append(log)
+            metrics[name] = compute_metrics(log, course, truth, settings.v_ref)
+            logger.info("%s: %s", name, metrics[name])
+        return log
+
+    if exact_reference:
+        run("MPC on the true model (reference)", LaneChangeMPC(
+            make_nominal_mpc(course, settings, par=truth, cache_dir=cache_dir), settings))
+    nominal_mpc = make_nominal_mpc(course, settings, cache_dir=cache_dir)
+    plain = run("nominal SQP-RTI", LaneChangeMPC(nominal_mpc, settings))
+    runs: list[tuple[str, int | None, ClosedLoopLog]] = []
+    if "excited" in datasets:
+        amplitude = np.array([10.0 * excitation, excitation, 0.0])
+        hold = int(round(settings.dt / plain.dt))
+        for seed in seeds:
+            ctl = InputExcitation(LaneChangeMPC(nominal_mpc, settings), amplitude,
+                                  hold_cycles=hold, seed=seed, lower=INPUT_LOWER,
+                                  upper=INPUT_UPPER)
+            runs.append(("excited", seed, run(f"identification run (seed {seed})", ctl,
+                                              record=False)))
+    if "plain" in datasets:
+        runs.append(("plain", None, plain))
+    z0 = np.concatenate([x0, [0.0, 0.0, settings.v_ref]])
+    gp_info: dict[str, Any] = {
+        "data_points": n_points, "excitation": excitation, "seeds": list(seeds),
+        "min_noise": min_noise,
+        "spectral_radius_at_start": {"true model": spectral_radius(truth, z0, settings.dt),
+                                     "nominal model": spectral_radius(nominal, z0,
+                                                                      settings.dt)}}
+    for d, seed, log in runs:
+        if log.aborted is not None:
+            raise RuntimeError(f"the {d} data run stopped early ({log.aborted}): no GP data")
+        Z, Y = gp_training_data(log, nominal, n_points=n_points, model_dt=settings.dt)
+        first = seed is None or seed == seeds[0]
+        for f in features:
+            key = f"{f}/{d}" + ("" if seed is None else f"/seed{seed}")
+            fit = fit_residual_gp(Z, Y, iterations=gp_iterations, min_noise=min_noise,
+                                  feature_indices=GP_FEATURE_SETS[f])
+            names = [(STATE_NAMES + INPUT_NAMES)[i] for i in GP_FEATURE_SETS[f]]
+            rho = spectral_radius(nominal, z0, settings.dt, fit)
+            gp_info[key] = {
+                "inputs": names, "dataset": d, "seed": seed, "train_seconds": fit.train_seconds,
+                "final_loss": fit.final_loss, "hyperparameters": fit.hyperparameters,
+                "feature_scale": fit.feature_scale.tolist(),
+                "target_scale": fit.target_scale.tolist(),
+                "linear_r2_of_targets": linear_explained_variance(
+                    Z, Y, GP_FEATURE_SETS[f]).tolist()}
+            if first:
+                gp_info["spectral_radius_at_start"][f"nominal + GP ({key})"] = rho
+            mpc = make_zogpmpc(course, settings, fit.B, fit.model, probability=probability,
+                               cache_dir=cache_dir)
+            name = label(f, d)
+            log_zo = run(name if first else f"{name} seed {seed}", LaneChangeMPC(mpc, settings),
+                         covariances=True, record=first)
+            m = metrics[name] if first else compute_metrics(log_zo, course, truth,
+                                                             settings.v_ref)
+            robustness.setdefault(name, []).append(
+                {"seed": seed, "spectral_radius_at_start": rho, **m})
+    return {"course": course, "settings": settings, "logs": logs, "metrics": metrics,
+            "robustness": robustness, "gp": gp_info, "probability": probability,
+            "gp_iterations": gp_iterations}
+
+
+def label(features: str, dataset: str) -> str:
+    """Table name of the zoGPMPC run with GP ``features`` trained on ``dataset``."""
+    inputs = {"paper": "paper GP inputs", "paper+rates": "GP inputs + ȧ_x, δ̇_des"}[features]
+    data = {"excited": "data: excited run", "plain": "data: nominal run"}[dataset]
+    return f"zoGPMPC ({inputs}; {data})"
+
+
+def _fmt(v: Any, digits: int = 3) -> str:
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return "–" if math.isnan(v) else f"{v:.{digits}f}"
+    return str(v)
+
+
+def results_table(metrics: dict[str, dict[str, Any]]) -> str:
+    """Markdown table of the metrics of each controller."""
+    head = ("| controller | reached the end | e_c RMS [m] | e_c max [m] | boundary violations "
+            "[cycles] | max violation [m] | RMS ȧ_x [m/s³] | RMS δ̇_des [rad/s] | "
+            "RMS lateral jerk [m/s³] | RMS v − v_ref [m/s] | time/cycle [ms] | max [ms] | "
+            "solver failures |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for name, m in metrics.items():
+        t = f"{_fmt(m['time_mean_ms'], 2)} ± {_fmt(m['time_std_ms'], 2)}"
+        lines.append(
+            f"| {name} | {_fmt(m['completed'])} | {_fmt(m['lateral_error_rms_m'])} | "
+            f"{_fmt(m['lateral_error_max_m'])} | {m['boundary_violations']} | "
+            f"{_fmt(m['boundary_violation_max_m'])} | {_fmt(m['jerk_rms_m_s3'])} | "
+            f"{_fmt(m['steer_rate_rms_rad_s'])} | {_fmt(m['lateral_jerk_rms_m_s3'])} | "
+            f"{_fmt(m['speed_error_rms_m_s'])} | {t} | {_fmt(m['time_max_ms'], 2)} | "
+            f"{m['solver_failures']} |")
+    return "\n".join(lines) + "\n"
+
+
+def _json_ready(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_ready(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _json_ready(obj.tolist())
+    if isinstance(obj, (np.floating, float)):
+        return None if not math.isfinite(float(obj)) else float(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
+def _load_note() -> str:
+    try:
+        return f", load average {os.getloadavg()[0]:.1f} at the end"
+    except OSError:
+        return ""
+
+
+def _diagnostics(result: dict[str, Any]) -> list[str]:
+    gp = result["gp"]
+    lines = ["", "## Diagnostics", "",
+             "R² of an affine least-squares fit of the GP targets (residuals of v, β, ω, δ "
+             "over one model step) on the GP inputs:", "",
+             "| GP inputs (data) | v | β | ω | δ |", "|---|---|---|---|---|"]
+    for info in gp.values():
+        if isinstance(info, dict) and "linear_r2_of_targets" in info:
+            r2 = " | ".join(f"{v:.3f}" for v in info["linear_r2_of_targets"])
+            seed = "" if info["seed"] is None else f", seed {info['seed']}"
+            lines.append(f"| {', '.join(info['inputs'])} ({info['dataset']} data{seed}) | "
+                         f"{r2} |")
+    lines += ["", "Spectral radius of the linearized prediction model ∂x⁺/∂x at the start "
+              "state (straight driving at v_ref; > 1: unstable):", ""]
+    for name, rho in gp["spectral_radius_at_start"].items():
+        lines.append(f"- {name}: {rho:.3f}")
+    lines += ["", "Largest predicted lateral-position standard deviation (any stage, any "
+              "cycle):", ""]
+    for log in result["logs"]:
+        if log.pos_cov is not None and log.pos_cov.size:
+            sd = np.sqrt(np.max(log.pos_cov[:, :, 1, 1]))
+            lines.append(f"- {log.name}: {sd:.3g} m")
+    rob = {k: v for k, v in result["robustness"].items() if len(v) > 1}
+    for name, rows in rob.items():
+        lines += ["", f"Excitation seeds, {name} (first row: the table's run):", "",
+                  "| seed | ρ at start | reached the end | solver failures | e_c RMS [m] | "
+                  "e_c max [m] | boundary violations | RMS ȧ_x [m/s³] | RMS δ̇_des [rad/s] | "
+                  "RMS lateral jerk [m/s³] |", "|" + "---|" * 10]
+        for r in rows:
+            lines.append(
+                f"| {r['seed']} | {r['spectral_radius_at_start']:.3f} | {_fmt(r['completed'])} "
+                f"| {r['solver_failures']} | {_fmt(r['lateral_error_rms_m'])} | "
+                f"{_fmt(r['lateral_error_max_m'])} | {r['boundary_violations']} | "
+                f"{_fmt(r['jerk_rms_m_s3'])} | {_fmt(r['steer_rate_rms_rad_s'])} | "
+                f"{_fmt(r['lateral_jerk_rms_m_s3'])} |")
+    return lines + [""]
+
+
+def write_outputs(result: dict[str, Any], out: Path, *, quick: bool) -> dict[str, Path]:
+    """``results.md``, ``results.json``, ``lane_change.png``, ``signals.png`` in ``out``."""
+    from l4acados.examples.lane_change.plots import plot_lane_change, plot_signals
+
+    out.mkdir(parents=True, exist_ok=True)
+    course, settings = result["course"], result["settings"]
+    table = results_table(result["metrics"])
+    md = ["# ISO 3888-1 double lane change at 30 km/h: nominal SQP-RTI vs zoGPMPC", "",
+          f"Control cycle {1e3 * result['logs'][0].dt:.0f} ms, N = {settings.N}, "
+          f"model step {settings.dt} s, track constraint p = {result['probability']:.0%}, "
+          f"GP data D = {result['gp']['data_points']}"
+          f"{' (quick mode)' if quick else ''}. Machine: {platform.processor() or 'cpu'}, "
+          f"{os.cpu_count()} logical CPUs, 1 thread"
+          f"{_load_note()}.", "", table, *_diagnostics(result)]
+    paths = {"markdown": out / "results.md", "json": out / "results.json",
+             "figure": out / "lane_change.png", "signals": out / "signals.png"}
+    paths["markdown"].write_text("\n".join(md))
+    payload = {
+        "metrics": result["metrics"], "robustness": result["robustness"],
+        "gp": result["gp"], "quick": quick,
+        "probability": result["probability"], "gp_iterations": result["gp_iterations"],
+        "settings": asdict(settings), "course": asdict(course),
+        "lane_widths_m": list(course.lane_widths),
+        "vehicle_true": asdict(true_vehicle()), "vehicle_nominal": asdict(nominal_vehicle()),
+        "machine": {"platform": platform.platform(), "python": sys.version.split()[0],
+                    "cpus": os.cpu_count()},
+    }
+    paths["json"].write_text(json.dumps(_json_ready(payload), indent=2))
+    plot_lane_change(result["logs"], course, paths["figure"])
+    plot_signals(result["logs"], course, paths["signals"])
+    return paths
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="l4acados lane-change",
+                                     description="ISO 3888-1 double lane change: nominal "
+                                                 "SQP-RTI vs zoGPMPC (paper, Fig. 6)")
+    parser.add_argument("--out", type=Path, default=Path("outputs") / "lane_change",
+                        help="output folder (default: ./outputs/lane_change)")
+    parser.add_argument("--quick", action="store_true",
+                        help="no exact-model reference (one solver build less; for tests)")
+    parser.add_argument("--gp-features", default="paper",
+                        help="comma-separated GP input sets: paper, paper+rates "
+                             "(default: paper)")
+    parser.add_argument("--datasets", default="excited,plain",
+                        help="comma-separated GP data sources: excited (identification run "
+                             "with input excitation), plain (the nominal run itself)")
+    parser.add_argument("--excitation", type=float, default=0.05,
+                        help="excitation amplitude on δ̇_des [rad/s] (ȧ_x: 10x [m/s³])")
+    parser.add_argument("--seeds", default=None,
+                        help="comma-separated excitation seeds (default: 0 with --quick, "
+                             "else 0,1,2,3,4)")
+    parser.add_argument("--min-noise", type=float, default=1e-6,
+                        help="lower bound of the GP noise variance (standardized targets)")
+    parser.add_argument("--data-points", type=int, default=136, help="GP data points D")
+    parser.add_argument("--probability", type=float, default=0.95,
+                        help="satisfaction probability of the track constraint")
+    parser.add_argument("--gp-iterations", type=int, default=200,
+                        help="Adam iterations of the GP hyperparameter fit")
+    parser.add_argument("--exact-reference", action=argparse.BooleanOptionalAction,
+                        default=None, help="also run an MPC on the true model")
+    parser.add_argument("--cache-dir", default=None, help="solver build cache")
+    parser.add_argument("--threads", type=int, default=1, help="torch / BLAS threads")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    args = parser.parse_args(argv)
+    features = tuple(f.strip() for f in args.gp_features.split(",") if f.strip())
+    bad = [f for f in features if f not in GP_FEATURE_SETS]
+    if bad or not features:
+        parser.error(f"--gp-features: expected names in {sorted(GP_FEATURE_SETS)}, got {bad}")
+    datasets = tuple(d.strip() for d in args.datasets.split(",") if d.strip())
+    if not datasets or any(d not in ("excited", "plain") for d in datasets):
+        parser.error(f"--datasets: expected names in ['excited', 'plain'], got {datasets}")
+    if "excited" in datasets and not args.excitation > 0:
+        parser.error(f"--excitation: expected > 0, got {args.excitation}")
+    if not 0.5 <= args.probability < 1.0:
+        parser.error(f"--probability: expected a value in [0.5, 1), got {args.probability}")
+    _limit_threads(args.threads)
+    try:
+        seeds = None if args.seeds is None else tuple(int(v) for v in args.seeds.split(","))
+    except ValueError:
+        parser.error(f"--seeds: expected comma-separated integers, got {args.seeds!r}")
+    result = run_experiment(quick=args.quick, features=features, datasets=datasets, seeds=seeds,
+                            excitation=args.excitation, n_points=args.data_points,
+                            probability=args.probability, gp_iterations=args.gp_iterations,
+                            min_noise=args.min_noise,
+                            exact_reference=args.exact_reference, cache_dir=args.cache_dir,
+                            progress=not args.no_progress)
+    paths = write_outputs(result, args.out, quick=args.quick)
+    sys.stdout.write(results_table(result["metrics"]))
+    sys.stdout.write(f"\nwritten: {', '.join(str(p) for p in paths.values())}\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

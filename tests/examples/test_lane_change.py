@@ -1,0 +1,317 @@
+"""ISO 3888-1 double lane change example: course, vehicle model, data, metrics, and the
+quick closed-loop experiment (nominal SQP-RTI vs zoGPMPC)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from l4acados.examples.lane_change.closed_loop import (
+    ClosedLoopLog,
+    compute_metrics,
+    gp_training_data,
+    start_state,
+)
+from l4acados.examples.lane_change.course import IsoDoubleLaneChange, smoothstep
+from l4acados.examples.lane_change.model import (
+    IX,
+    NU,
+    NX,
+    gp_input_indices,
+    nominal_vehicle,
+    residual_matrix,
+    true_vehicle,
+    vehicle_ode,
+    vehicle_step_function,
+)
+
+V_REF = 30.0 / 3.6
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    """Small matrices on a shared 2-core machine: BLAS/torch threads only slow them down."""
+    import contextlib
+
+    import scipy.linalg  # noqa: F401  (load scipy's BLAS so that the limit covers it)
+
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # optional
+        threadpool_limits = None
+    try:
+        import torch
+    except ImportError:
+        torch = None
+    before = torch.get_num_threads() if torch is not None else None
+    if torch is not None:
+        torch.set_num_threads(1)
+    ctx = threadpool_limits(1) if threadpool_limits is not None else contextlib.nullcontext()
+    with ctx:
+        yield
+    if torch is not None:
+        torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def course() -> IsoDoubleLaneChange:
+    return IsoDoubleLaneChange(vehicle_width=1.85)
+
+
+# ----------------------------------------------------------------------------- course
+def test_iso_lane_widths_and_sections(course):
+    w = 1.85
+    assert course.lane_widths == pytest.approx((1.1 * w + 0.25, w + 1.0, 1.3 * w + 0.25))
+    np.testing.assert_allclose(course.section_starts, [0, 15, 45, 70, 95, 110])
+    wide = IsoDoubleLaneChange(vehicle_width=2.2)
+    assert wide.lane_widths[2] == pytest.approx(3.0)  # the standard caps section 5 at 3 m
+
+
+def test_path_through_lane_centres_with_constant_corridor_in_lanes(course):
+    w1, w3, w5 = course.lane_widths
+    half = 0.5 * course.vehicle_width
+    for lo, hi, centre, width in [(0, 15, w1 / 2, w1), (45, 70, 3.5 + w3 / 2, w3),
+                                  (95, 110, w5 / 2, w5)]:
+        d = course.evaluate(np.linspace(lo, hi, 7))
+        np.testing.assert_allclose(d["y_c"], centre, atol=1e-12)
+        np.testing.assert_allclose(d["phi"], 0.0, atol=1e-12)
+        np.testing.assert_allclose(d["b_left"], width / 2 - half, atol=1e-12)
+        np.testing.assert_allclose(d["b_right"], width / 2 - half, atol=1e-12)
+    # the corridor never widens beyond the neighbouring lanes in the free sections
+    d = course.evaluate(np.linspace(15, 95, 200))
+    assert np.all(d["y_left"] - d["y_right"] <= max(w1, w3, w5) + 1e-12)
+    assert np.all(d["b_left"] > 0) and np.all(d["b_right"] > 0)
+
+
+def test_path_is_curvature_continuous(course):
+    th = ca.SX.sym("th")
+    _, yc, _ = course.edges(th)
+    d1 = ca.jacobian(yc, th)
+    d2 = ca.jacobian(d1, th)
+    f = ca.Function("f", [th], [yc, d1, d2])
+    for s in course.section_starts[1:5]:  # slope and curvature vanish at the section joints
+        for t in (s - 1e-9, s + 1e-9):
+            _, a, b = (float(v) for v in f(t))
+            assert abs(a) < 1e-6 and abs(b) < 1e-6
+    assert smoothstep(0.5) == pytest.approx(0.5)
+    slope = np.array([float(f(t)[1]) for t in np.linspace(15, 95, 161)])
+    assert np.max(np.abs(slope)) < 0.28
+
+
+def test_contouring_and_lag_errors(course):
+    px, py, th = ca.SX.sym("px"), ca.SX.sym("py"), ca.SX.sym("th")
+    ec, el = course.errors(px, py, th)
+    f = ca.Function("e", [px, py, th], [ec, el])
+    for t in (5.0, 30.0, 60.0, 82.0):
+        d = course.evaluate(np.array([t]))
+        phi, yc = d["phi"][0], d["y_c"][0]
+        n = np.array([-np.sin(phi), np.cos(phi)])
+        p = np.array([t, yc]) + 0.3 * n  # 0.3 m to the left of the reference point
+        e_c, e_l = (float(v) for v in f(p[0], p[1], t))
+        assert e_c == pytest.approx(0.3, abs=1e-12)
+        assert e_l == pytest.approx(0.0, abs=1e-12)
+        assert course.project(p[0], p[1]) == pytest.approx(t, abs=1e-6)
+    lat = course.lateral_errors(np.array([60.0, 60.0]), np.array([4.925, 4.925 + 0.6]))
+    assert lat["margin"][0] == pytest.approx(0.5)
+    assert lat["margin"][1] < 0  # body outside the corridor
+
+
+# ----------------------------------------------------------------------------- model
+def _ode(par):
+    x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+    return ca.Function("f", [x, u], [vehicle_ode(x, u, par)])
+
+
+def test_straight_driving_nominal_holds_speed_truth_loses_it():
+    x = np.zeros(NX)
+    x[IX["v"]] = V_REF
+    u = np.array([0.0, 0.0, V_REF])
+    fn = np.asarray(_ode(nominal_vehicle())(x, u)).ravel()
+    ft = np.asarray(_ode(true_vehicle())(x, u)).ravel()
+    assert fn[IX["px"]] == pytest.approx(V_REF) and fn[IX["v"]] == 0.0
+    assert ft[IX["v"]] < -0.1  # rolling resistance and drag the nominal model ignores
+    np.testing.assert_allclose(ft[[IX["beta"], IX["omega"]]], 0.0, atol=1e-12)
+
+
+def test_model_mirror_symmetry_and_steering_lag():
+    par = true_vehicle()
+    f = _ode(par)
+    x = np.zeros(NX)
+    x[[IX["v"], IX["beta"], IX["omega"], IX["delta"], IX["delta_des"]]] = [8.0, 0.01, 0.1,
+                                                                           0.05, 0.08]
+    mirror = np.ones(NX)
+    mirror[[IX["py"], IX["psi"], IX["beta"], IX["omega"], IX["delta"], IX["delta_des"]]] = -1
+    u = np.array([0.3, 0.1, 8.0])
+    um = u * np.array([1, -1, 1])
+    np.testing.assert_allclose(np.asarray(f(mirror * x, um)).ravel(),
+                               mirror * np.asarray(f(x, u)).ravel(), atol=1e-12)
+    ddot = float(f(x, u)[IX["delta"]])
+    assert ddot == pytest.approx((par.steer_gain * 0.08 - 0.05) / par.steer_time_constant)
+
+
+def test_residual_map_and_gp_inputs():
+    B = residual_matrix()
+    assert B.shape == (NX, 4)
+    np.testing.assert_array_equal(np.argmax(B, axis=0),
+                                  [IX["v"], IX["beta"], IX["omega"], IX["delta"]])
+    assert [int(i) for i in gp_input_indices()] == [IX[n] for n in
+                                                     ("v", "beta", "omega", "delta",
+                                                      "delta_des", "a_x")]
+
+
+# ----------------------------------------------------------------------------- data
+def _open_loop_log(par, dt: float, n: int) -> ClosedLoopLog:
+    step = vehicle_step_function(par, dt, 1)
+    x = np.zeros(NX)
+    x[IX["v"]] = V_REF
+    rng = np.random.default_rng(1)
+    X, U = [], []
+    for _ in range(n):
+        u = np.array([rng.uniform(-1, 1), rng.uniform(-0.2, 0.2), V_REF])
+        X.append(x.copy())
+        U.append(u)
+        x = np.asarray(step(x, u)).ravel()
+    return ClosedLoopLog("open loop", dt, np.array(X), np.array(U), np.zeros(n),
+                         np.zeros(n, dtype=int), np.zeros(0, dtype=int), np.zeros((0, 21, NX)))
+
+
+def test_gp_targets_are_the_one_step_residual():
+    nom, tru = nominal_vehicle(), true_vehicle()
+    Z, Y = gp_training_data(_open_loop_log(nom, 0.1, 60), nom, n_points=20, model_dt=0.1)
+    assert Z.shape == (20, NX + NU) and Y.shape == (20, 4)
+    np.testing.assert_allclose(Y, 0.0, atol=1e-12)  # the nominal vehicle has no residual
+    log = _open_loop_log(tru, 0.1, 60)
+    Z, Y = gp_training_data(log, nom, n_points=20, model_dt=0.1)
+    Ft = vehicle_step_function(tru, 0.1, 1)
+    Fn = vehicle_step_function(nom, 0.1, 1)
+    for z, y in zip(Z, Y, strict=True):
+        x, u = z[:NX], z[NX:]
+        np.testing.assert_allclose(y, (np.asarray(Ft(x, u) - Fn(x, u)).ravel()) @ residual_matrix(),
+                                   atol=1e-12)
+    gaps = np.hypot(*np.diff(Z[:, :2], axis=0).T)  # equally spaced, up to one sample
+    sample = np.max(np.hypot(*np.diff(log.X[:, :2], axis=0).T))
+    assert np.all(np.abs(gaps - gaps.mean()) <= sample + 1e-9)
+    with pytest.raises(ValueError, match="expected at most"):
+        gp_training_data(log, nom, n_points=200, model_dt=0.1)
+    with pytest.raises(ValueError, match="integer"):
+        gp_training_data(log, nom, n_points=10, model_dt=0.15)
+
+
+def test_metrics_of_a_straight_offset_run(course):
+    n = 600
+    X = np.zeros((n, NX))
+    X[:, IX["px"]] = np.linspace(-5, 115, n)
+    offset = 0.3  # beyond the 0.2175 m lane-1 margin, inside lane 3's 0.5 m
+    X[:, IX["py"]] = np.asarray(course.edges(X[:, IX["px"]])[1]) + offset
+    X[:, IX["v"]] = V_REF
+    U = np.zeros((n, NU))
+    U[:, 1] = 0.1
+    log = ClosedLoopLog("offset", 0.02, X, U, np.full(n, 1e-3), np.zeros(n, dtype=int),
+                        np.zeros(0, dtype=int), np.zeros((0, 21, NX)))
+    m = compute_metrics(log, course, true_vehicle())
+    in_lanes = (X[:, 0] >= 0) & (X[:, 0] <= 15)
+    assert m["boundary_violations"] >= in_lanes.sum()
+    assert m["boundary_violation_max_m"] == pytest.approx(offset - 0.2175, abs=1e-3)
+    assert m["steer_rate_rms_rad_s"] == pytest.approx(0.1)
+    assert m["time_mean_ms"] == pytest.approx(1.0)
+    assert m["completed"] is True
+    assert 0.25 < m["lateral_error_rms_m"] < 0.31  # ~0.3 in the lanes, less in the changes
+
+
+def test_start_state_on_lane_one(course):
+    x0 = start_state(course, V_REF)
+    assert x0[IX["py"]] == pytest.approx(course.lane_widths[0] / 2)
+    assert x0[IX["theta"]] == x0[IX["px"]] < 0
+
+
+# ----------------------------------------------------------------------------- GP fit
+def test_fit_residual_gp_scales_and_interpolates():
+    pytest.importorskip("gpytorch")
+    from l4acados.examples.lane_change.gp import fit_residual_gp
+
+    rng = np.random.default_rng(0)
+    Z = rng.standard_normal((60, NX + NU)) * 0.1
+    Z[:, IX["v"]] += V_REF
+    f = Z[:, gp_input_indices()]
+    Y = np.stack([0.02 * f[:, 0], np.sin(10 * f[:, 1]), f[:, 2] ** 2, 0.5 * f[:, 3]], axis=1)
+    fit = fit_residual_gp(Z, Y, iterations=100)
+    np.testing.assert_allclose(fit.B, residual_matrix() * Y.std(axis=0))
+    ev = fit.model.evaluate(Z[:10], jacobian=True, covariance=True)
+    np.testing.assert_allclose(ev.value, Y[:10] / fit.target_scale, atol=0.05)
+    assert ev.jacobian.shape == (10, 4, NX + NU) and ev.covariance.shape == (10, 4, 4)
+    assert np.all(ev.jacobian[:, :, [IX["px"], IX["theta"]]] == 0.0)
+    with pytest.raises(ValueError, match="expected shapes"):
+        fit_residual_gp(Z[:, :5], Y)
+
+
+# ----------------------------------------------------------------------------- experiment
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    pytest.importorskip("gpytorch")
+    from l4acados.examples.lane_change.simulate import main
+
+    out = tmp_path_factory.mktemp("lane_change")
+    assert main(["--quick", "--out", str(out), "--no-progress"]) == 0
+    return out, json.loads((out / "results.json").read_text())
+
+
+@pytest.mark.slow
+def test_quick_experiment_writes_outputs(quick_run):
+    out, res = quick_run
+    for name in ("results.md", "results.json", "lane_change.png", "signals.png"):
+        assert (out / name).stat().st_size > 0
+    table = (out / "results.md").read_text()
+    assert "nominal SQP-RTI" in table and "zoGPMPC" in table
+    assert res["gp"]["data_points"] == 136
+    assert res["gp"]["paper/excited/seed0"]["inputs"] == ["v", "beta", "omega", "delta",
+                                                          "delta_des", "a_x"]
+    assert "Diagnostics" in table
+
+
+@pytest.mark.slow
+def test_nominal_mpc_tracks_poorly(quick_run):
+    nominal = quick_run[1]["metrics"]["nominal SQP-RTI"]
+    assert nominal["completed"]
+    assert nominal["boundary_violations"] > 0
+    assert nominal["lateral_error_max_m"] > 0.5
+
+
+@pytest.mark.slow
+def test_zogpmpc_improves_on_nominal(quick_run):
+    """The paper's finding, with GP data from the excited identification run (seed 0).
+
+    It depends on the data: with other excitation seeds the GP can come out with an
+    unstable linearization (see the seed study of the full run), and the plain nominal
+    run gives none that works (next test)."""
+    from l4acados.examples.lane_change.simulate import label
+
+    m = quick_run[1]["metrics"]
+    nominal, zo = m["nominal SQP-RTI"], m[label("paper", "excited")]
+    assert zo["completed"] and zo["solver_failures"] == 0
+    assert zo["boundary_violations"] == 0
+    assert zo["lateral_error_rms_m"] < 0.7 * nominal["lateral_error_rms_m"]
+    assert zo["lateral_error_max_m"] < 0.7 * nominal["lateral_error_max_m"]
+    assert zo["jerk_rms_m_s3"] < nominal["jerk_rms_m_s3"]
+    assert zo["steer_rate_rms_rad_s"] < nominal["steer_rate_rms_rad_s"]
+    assert zo["lateral_jerk_rms_m_s3"] < nominal["lateral_jerk_rms_m_s3"]
+    # "well within the 20 ms control cycle" (a loaded CI machine can only make it slower)
+    for res in (nominal, zo):
+        assert res["time_mean_ms"] < 20.0 and math.isfinite(res["time_std_ms"])
+
+
+@pytest.mark.slow
+def test_gp_from_the_plain_nominal_run_is_unstable(quick_run):
+    """Investigated non-reproduction: GP data from the noise-free nominal run alone give a
+    GP whose mean Jacobian makes the prediction model unstable at straight driving."""
+    from l4acados.examples.lane_change.simulate import label
+
+    res = quick_run[1]
+    rho = res["gp"]["spectral_radius_at_start"]
+    assert rho["true model"] == pytest.approx(1.0, abs=1e-3)
+    assert rho["nominal + GP (paper/plain)"] > 1.2
+    assert rho["nominal + GP (paper/excited/seed0)"] < 1.01
+    assert res["metrics"][label("paper", "plain")]["solver_failures"] > 0
