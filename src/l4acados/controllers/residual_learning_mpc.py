@@ -318,12 +318,14 @@ class ResidualLearningMPC:
 
     def preparation(self) -> None:
         """Residual call, parameter update and acados' preparation phase (+ hooks)."""
+        t_start = time.perf_counter()
         if not self._in_sqp:  # an RTI preparation starts a new sampling time
             self._stats = SolverStats()
             if self.residual_model is not None:
                 self.residual_model.on_new_sampling_time()
         st = self._stats
         t0 = time.perf_counter()
+        st.time_residual_model += t0 - t_start
         Z = self._read_iterate()
         t1 = time.perf_counter()
         ev = None
@@ -348,7 +350,9 @@ class ResidualLearningMPC:
         st.time_preparation += t4 - t3
         st.time_hooks += t5 - t4
         self._prepared = True
-        if status not in (0, AcadosStatus.READY):
+        # acados keeps reporting the status of the last QP from the preparation phase
+        # (e.g. 4 after a failed QP), so only a NaN in the linearization counts here
+        if status == AcadosStatus.NAN_DETECTED:
             raise SolverError(status, where="preparation")
 
     def feedback(self, *, raise_on_failure: bool = True) -> int:
@@ -381,7 +385,9 @@ class ResidualLearningMPC:
             return self.feedback(raise_on_failure=raise_on_failure)
         self._stats = SolverStats()
         if self.residual_model is not None and not self._prepared:
+            t0 = time.perf_counter()
             self.residual_model.on_new_sampling_time()
+            self._stats.time_residual_model += time.perf_counter() - t0
         status = int(AcadosStatus.MAXITER)
         self._in_sqp = True
         try:

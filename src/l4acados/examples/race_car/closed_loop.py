@@ -20,11 +20,12 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from l4acados.errors import SolverError
 from l4acados.examples.race_car.controller import MPCCConfig, initial_guess, stage_cost
 from l4acados.examples.race_car.model import CarParameters, CarSimulator
 from l4acados.examples.race_car.track import Track
@@ -48,7 +49,8 @@ class ClosedLoopResult:
     track_width: float
     track_length: float
     cost: float  #: mean stage cost (1/n) Σ l(x(k), u(k))
-    snapshots: dict[int, dict[str, np.ndarray]] = field(default_factory=dict)
+    #: one step's prediction (``step``, ``x``, ``X``, ``U`` and what ``snapshot`` added)
+    snapshot: dict[str, Any] | None = None
     failures: int = 0  #: steps whose solver status was not 0
 
     @property
@@ -95,13 +97,21 @@ def _set_iterate(mpc, X: np.ndarray, U: np.ndarray) -> None:
     mpc.set(len(U), "x", X[-1])
 
 
+def _reset(mpc, track: Track, cfg: MPCCConfig, x: np.ndarray,
+           model_params: CarParameters) -> None:
+    """Clear acados' memory after a failed QP and warm-start from a rollout."""
+    mpc.solver.reset()
+    _set_iterate(mpc, *initial_guess(track, cfg, x, model_params))
+
+
 def run_closed_loop(mpc, track: Track, cfg: MPCCConfig, simulator: CarSimulator,
                     model_params: CarParameters, *, n_steps: int, optimizer: str,
                     x0: np.ndarray | None = None, warmup_iterations: int = 30,
                     on_step: Callable[[int, np.ndarray, np.ndarray, np.ndarray], float]
                     | None = None,
-                    snapshot_steps: tuple[int, ...] = (),
-                    snapshot: Callable[[Any], dict[str, np.ndarray]] | None = None,
+                    before_step: Callable[[], None] | None = None,
+                    snapshot_when: Callable[[int, np.ndarray], bool] | None = None,
+                    snapshot: Callable[[Any], dict[str, Any]] | None = None,
                     progress: bool = False, desc: str = "") -> ClosedLoopResult:
     """Run ``n_steps`` closed-loop steps (module docstring).
 
@@ -110,14 +120,15 @@ def run_closed_loop(mpc, track: Track, cfg: MPCCConfig, simulator: CarSimulator,
     ``model_params`` the car parameters of its model (for the warm start);
     ``optimizer`` ``"SQP-RTI"`` or ``"SQP"``. ``on_step(k, x, u, x_next)`` is called after
     every step (e.g. online learning) and returns the seconds it spent, which count as
-    preparation time of the next step. ``snapshot(mpc)`` is called after the feedback of
-    the steps in ``snapshot_steps``.
+    preparation time of the next step. ``before_step()`` runs at the start of every
+    sampling time (e.g. moving inducing points), timed as preparation. At the first step
+    ``k`` with ``snapshot_when(k, x)`` the prediction is stored, with ``snapshot(mpc)``
+    (e.g. covariances) added.
     """
     if optimizer not in ("SQP-RTI", "SQP"):
         raise ValueError(f"optimizer: expected 'SQP-RTI' or 'SQP', got {optimizer!r}")
     from tqdm.auto import tqdm
 
-    N = cfg.N
     if x0 is None:
         x0 = np.zeros(9)
         x0[:2] = track.centerline(0.0)[0]
@@ -139,15 +150,27 @@ def run_closed_loop(mpc, track: Track, cfg: MPCCConfig, simulator: CarSimulator,
     Xs, Xn, Us = np.zeros((n + 1, 9)), np.zeros((n, 9)), np.zeros((n, 3))
     dist = np.zeros(n + 1)
     t_prep, t_fbk = np.zeros(n), np.zeros(n)
-    iters, status = np.zeros(n, dtype=int), np.zeros(n, dtype=int)
-    snaps: dict[int, dict[str, np.ndarray]] = {}
+    iters, status = np.zeros(n, dtype=int), np.zeros(n, dtype=int)  # QPs per step
+    snap: dict[str, Any] | None = None
     extra_prep = 0.0
     failures = 0
+    failed = False
     U_prev = Ug
     for k in tqdm(range(n), desc=desc or optimizer, disable=not progress, leave=False):
         t0 = time.perf_counter()
-        mpc.preparation()
-        prep0 = time.perf_counter() - t0
+        if before_step is not None:
+            before_step()
+        t_before = time.perf_counter() - t0
+        if failed:  # acados' QP memory after a failed QP: start afresh from a rollout
+            _reset(mpc, track, cfg, x, model_params)
+        try:
+            mpc.preparation()
+        except SolverError as err:
+            # acados reports the status of the last (failed) QP also after a completed
+            # preparation phase; the linearization is in place, so go on to the feedback
+            if not failed:
+                raise
+            del err
         st_prep = mpc.get_stats()
         x[8] = track.project(x[:2], float(x[8]))
         mpc.set(0, "lbx", x)
@@ -162,23 +185,25 @@ def run_closed_loop(mpc, track: Track, cfg: MPCCConfig, simulator: CarSimulator,
             p1, f1 = _times(stats)
             prep = sum(_times(st_prep))
             fbk = p1 + f1
-            it = stats["sqp_iter"] + 1
-        del prep0
-        t_prep[k], t_fbk[k] = prep + extra_prep, fbk
+            it = stats["sqp_iter"]
+        t_prep[k], t_fbk[k] = prep + extra_prep + t_before, fbk
         iters[k], status[k] = it, st
         Xs[k] = x
         ec, _ = track.errors(x[:2], x[8])
         dist[k] = ec[0]
         X_pred, U_pred = mpc.get_solution()
-        if st != 0 or not (np.all(np.isfinite(X_pred)) and np.all(np.isfinite(U_pred))):
+        # SQP stopping at the iteration limit (status 2) still returns a usable iterate
+        failed = st not in (0, 2) or not (np.all(np.isfinite(X_pred))
+                                          and np.all(np.isfinite(U_pred)))
+        if failed:
             failures += 1
             u = U_prev[1] if len(U_prev) > 1 else np.zeros(3)
             X_pred, U_pred = initial_guess(track, cfg, x, model_params)
         else:
             u = U_pred[0]
-        if k in snapshot_steps and snapshot is not None:
-            snaps[k] = {"X": X_pred.copy(), "U": U_pred.copy(), "x": x.copy(),
-                        **snapshot(mpc)}
+        if snap is None and not failed and snapshot_when is not None and snapshot_when(k, x):
+            snap = {"step": k, "x": x.copy(), "X": X_pred.copy(), "U": U_pred.copy(),
+                    **(snapshot(mpc) if snapshot is not None else {})}
         Us[k] = u
         x_next = simulator.step(x, u)
         x_next[8] = x[8] + cfg.dt * u[2]
@@ -197,4 +222,4 @@ def run_closed_loop(mpc, track: Track, cfg: MPCCConfig, simulator: CarSimulator,
     return ClosedLoopResult(X=Xs, U=Us, dist=dist, time_total=t_prep + t_fbk, time_prep=t_prep,
                             time_fbk=t_fbk, sqp_iter=iters, status=status, X_next=Xn,
                             track_width=track.width, track_length=track.length, cost=cost,
-                            snapshots=snaps, failures=failures)
+                            snapshot=snap, failures=failures)

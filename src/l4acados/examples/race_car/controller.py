@@ -22,7 +22,10 @@ below by 0. With :math:`\bar v` above the car's top speed, the cross term
 :math:`\tfrac12 \lVert y\rVert^2_W`; we hand it :math:`W = 2Q`.)
 
 Constraints: input bounds on :math:`\dot T, \dot\delta, \dot\theta`, state bounds on
-:math:`T, \delta`, and the track constraint on the signed distance to the centerline
+:math:`T, \delta`, soft bounds :math:`|\alpha_f|, |\alpha_r| \le \alpha_{max}` on the slip
+angles (the plan stays where the tires grip, as in Liniger et al.: without them the MPCC
+plans drifts at large body slip), and the track constraint on the signed distance to the
+centerline
 
 .. math:: -r \le e^c(X, Y, \theta) \le r,\qquad r = w/2 - m_{\text{safe}},
 
@@ -32,6 +35,9 @@ Constraints: input bounds on :math:`\dot T, \dot\delta, \dot\theta`, state bound
 :math:`\gamma\sqrt{C\Sigma_k C^\top}`, :math:`C = \partial e^c/\partial x`.
 
 Discretization: 30 Hz, :math:`N = 30` (a 1 s horizon), RK4 with ``num_steps`` substeps.
+Solver: Gauss-Newton Hessian plus a Levenberg-Marquardt term :math:`\lambda I`
+(``levenberg_marquardt``; full steps diverge without it), HPIPM with partial condensing;
+SQP stops when all KKT residuals are below ``tol = 1e-4`` or after ``max_iter = 30``.
 The car parameters that differ between the ground truth and the nominal model are the
 acados parameters ``p`` (:data:`~l4acados.examples.race_car.model.PARAMETER_NAMES`).
 """
@@ -44,7 +50,12 @@ import casadi as ca
 import numpy as np
 
 from l4acados._acados import acados_template
-from l4acados.examples.race_car.model import CarParameters, car_ode, true_parameters
+from l4acados.examples.race_car.model import (
+    CarParameters,
+    car_ode,
+    slip_angles,
+    true_parameters,
+)
 from l4acados.examples.race_car.track import Track
 
 __all__ = ["MPCCConfig", "mpcc_ocp", "stage_cost", "cost_matrix", "zoro_description"]
@@ -64,10 +75,13 @@ class MPCCConfig:
     q_theta: float = 0.1  #: progress weight [s^2/m^2]
     v_ref: float = 5.0  #: progress reference speed v̄ (above the top speed) [m/s]
     eps_theta: float = 1e-2  #: makes Q_θ definite [m^2/s^2]
-    safety_margin: float = 0.05  #: controller's track bound is w/2 - this [m]
+    safety_margin: float = 0.04  #: controller's track bound is w/2 - this [m]
+    #: bound on the slip angles |α_f|, |α_r| [rad]: keeps the plan in the tires' identified,
+    #: gripping range (no drifting; Liniger et al. 2015 bound the tires likewise)
+    alpha_max: float = 0.3
     slack_l1: float = 50.0  #: L1 penalty of the track-constraint slack [1/m]
     slack_l2: float = 1000.0  #: L2 penalty [1/m^2]
-    T_bounds: tuple[float, float] = (-0.1, 1.0)
+    T_bounds: tuple[float, float] = (-0.1, 1.0)  #: drive command (duty cycle; -0.1: brake)
     delta_max: float = 0.35  #: [rad]
     dT_max: float = 10.0  #: [1/s]
     ddelta_max: float = 4.0  #: [rad/s]
@@ -125,7 +139,8 @@ def mpcc_ocp(track: Track, cfg: MPCCConfig = MPCCConfig(), *,
     ec, el = track.casadi_errors(x[0], x[1], x[8])
     model.cost_y_expr = ca.vertcat(ec, el, u, 1.0)
     model.cost_y_expr_e = ca.vertcat(ec, el)
-    model.con_h_expr = ec
+    alpha_f, alpha_r = slip_angles(x, fixed)
+    model.con_h_expr = ca.vertcat(ec, alpha_f, alpha_r)
     model.con_h_expr_e = ec
     ocp.model = model
     ocp.dims.N = cfg.N
@@ -148,14 +163,14 @@ def mpcc_ocp(track: Track, cfg: MPCCConfig = MPCCConfig(), *,
     c.ubx = np.array([cfg.T_bounds[1], cfg.delta_max])
     c.idxbx_e = np.array([6, 7])
     c.lbx_e, c.ubx_e = c.lbx.copy(), c.ubx.copy()
-    r = cfg.track_bound(track)
-    c.lh, c.uh = np.array([-r]), np.array([r])
+    r, a = cfg.track_bound(track), cfg.alpha_max
+    c.lh, c.uh = np.array([-r, -a, -a]), np.array([r, a, a])
     c.lh_e, c.uh_e = np.array([-r]), np.array([r])
-    c.idxsh = np.array([0])
+    c.idxsh = np.array([0, 1, 2])
     c.idxsh_e = np.array([0])
     cost = ocp.cost
-    cost.zl = cost.zu = np.array([cfg.slack_l1])
-    cost.Zl = cost.Zu = np.array([cfg.slack_l2])
+    cost.zl = cost.zu = np.full(3, cfg.slack_l1)
+    cost.Zl = cost.Zu = np.full(3, cfg.slack_l2)
     cost.zl_e = cost.zu_e = np.array([cfg.slack_l1])
     cost.Zl_e = cost.Zu_e = np.array([cfg.slack_l2])
 

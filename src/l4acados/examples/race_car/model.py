@@ -33,10 +33,11 @@ resistance uses :math:`\tanh` instead of a sign.
 *Parameters*: mass, inertia, axle distances, drivetrain and Pacejka coefficients of the
 Kyosho dNano 1:43 car identified in A. Liniger, A. Domahidi, M. Morari,
 "Optimization-based autonomous racing of 1:43 scale RC cars", Optim. Control Appl. Meth.
-36(5), 2015 (the values of its public MPCC implementation). They are the *ground truth*
-here, with four-wheel drive. The *nominal* model of the controller (paper, Sec. IV-B)
-assumes rear-wheel drive and over-estimates the grip (peak tire forces :math:`D_f, D_r`
-scaled by ``grip_factor``).
+36(5), 2015 (the values published with the open-source MPCC implementation of that work).
+They are the *ground truth* here, with a four-wheel-drive split :math:`\gamma = 1/2` (as
+the paper's 4WD Mini-Z; the dNano itself is rear-driven). The *nominal* model of the
+controller (paper, Sec. IV-B) assumes rear-wheel drive and over-estimates the grip (peak
+tire forces :math:`D_f, D_r` scaled by 1.3 by default, see :func:`nominal_parameters`).
 
 The parameters that differ between the two are an acados parameter vector ``p``
 (:data:`PARAMETER_NAMES`), so one compiled solver serves the exact and the nominal model.
@@ -50,7 +51,7 @@ import casadi as ca
 import numpy as np
 
 __all__ = ["CarParameters", "PARAMETER_NAMES", "STATE_NAMES", "INPUT_NAMES", "CarSimulator",
-           "car_ode", "true_parameters", "nominal_parameters", "VELOCITY_STATES"]
+           "car_ode", "slip_angles", "true_parameters", "nominal_parameters", "VELOCITY_STATES"]
 
 STATE_NAMES = ("X", "Y", "psi", "vx", "vy", "omega", "T", "delta", "theta")
 INPUT_NAMES = ("dT", "ddelta", "dtheta")
@@ -93,9 +94,11 @@ def true_parameters() -> CarParameters:
     return CarParameters()
 
 
-def nominal_parameters(grip_factor: float = 1.25) -> CarParameters:
-    """The controller's nominal model: rear-wheel drive, peak tire forces over-estimated by
-    ``grip_factor``."""
+def nominal_parameters(grip_factor: float = 1.3) -> CarParameters:
+    """The controller's nominal model: rear-wheel drive, and the grip over-estimated: the
+    peak tire forces ``D_f, D_r`` (hence the lateral force at every slip angle) scaled by
+    ``grip_factor``. It expects to corner faster than the car can, brakes too late and
+    runs wide."""
     p = true_parameters()
     return replace(p, gamma=0.0, Df=p.Df * grip_factor, Dr=p.Dr * grip_factor)
 
@@ -104,15 +107,21 @@ def _smooth_max(a, b, eps):
     return 0.5 * (a + b + ca.sqrt((a - b) ** 2 + eps**2))
 
 
+def slip_angles(x, fixed: CarParameters = CarParameters()):
+    """Front and rear slip angles ``(α_f, α_r)`` [rad] of state ``x`` (CasADi or numpy)."""
+    vx, vy, om, delta = x[3], x[4], x[5], x[7]
+    vxs = _smooth_max(vx, fixed.v_min, fixed.v_eps)
+    return (delta - ca.atan((vy + fixed.lf * om) / vxs),
+            ca.atan((fixed.lr * om - vy) / vxs))
+
+
 def car_ode(x, u, p, fixed: CarParameters = CarParameters()):
     """``ẋ = f_c(x, u; p)`` as a CasADi expression; ``p`` ordered as :data:`PARAMETER_NAMES`
     (a CasADi symbol or a numeric vector); mass, inertia, geometry from ``fixed``."""
     Bf, Cf, Df, Br, Cr, Dr, Cm1, Cm2, Cr0, Cr2, gamma = (p[i] for i in range(11))
     m, Iz, lf, lr = fixed.m, fixed.Iz, fixed.lf, fixed.lr
     psi, vx, vy, om, T, delta = x[2], x[3], x[4], x[5], x[6], x[7]
-    vxs = _smooth_max(vx, fixed.v_min, fixed.v_eps)
-    alpha_f = delta - ca.atan((vy + lf * om) / vxs)
-    alpha_r = ca.atan((lr * om - vy) / vxs)
+    alpha_f, alpha_r = slip_angles(x, fixed)
     Ffy = Df * ca.sin(Cf * ca.atan(Bf * alpha_f))
     Fry = Dr * ca.sin(Cr * ca.atan(Br * alpha_r))
     Fx = (Cm1 - Cm2 * vx) * T - Cr0 * ca.tanh(vx / fixed.v_eps) - Cr2 * vx * vx

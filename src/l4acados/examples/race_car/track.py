@@ -283,23 +283,23 @@ class Track:
 
 
 def default_track(*, width: float = 0.4, harmonics: int = 60) -> Track:
-    """The circuit of this example: lap ≈ 11.6 m, a 2.7 m main straight, fast (0.8 m),
-    medium (0.4-0.6 m) and tight (0.3 m) corners and a right-right S through the infield."""
+    """The circuit of this example: lap ≈ 10 m, a 3 m main straight, corners of radius
+    0.25 to 0.5 m and a right-right S through the infield."""
     S, A = Segment.straight, Segment.arc
     layout = [
         S(free=True),  # main straight, heading east
-        A(0.6, 90),  # left, heading north
+        A(0.4, 90),  # left, heading north
+        S(0.6),
+        A(0.3, 90),  # left, heading west
         S(0.5),
-        A(0.4, 90),  # left, heading west
-        S(0.4),
-        A(0.3, 90),  # tight left, heading south
-        A(0.35, -90),  # right, heading west
-        A(0.35, -90),  # right, heading north
+        A(0.25, 90),  # tight left, heading south
+        A(0.3, -90),  # right, heading west
+        A(0.3, -90),  # right, heading north
         S(0.3),
-        A(0.5, 90),  # left, heading west
-        S(1.0),  # back straight
-        A(0.8, 90),  # fast left, heading south
+        A(0.35, 90),  # left, heading west
+        S(1.2),  # back straight
+        A(0.5, 90),  # left, heading south
         S(free=True),
-        A(0.8, 90),  # fast left onto the main straight
+        A(0.5, 90),  # left onto the main straight
     ]
     return Track(layout, width=width, harmonics=harmonics, name="l4a_circuit")

@@ -1,0 +1,425 @@
+r"""Autonomous miniature racing with zoGPMPC: the study of the paper's Sec. IV-B, Table I.
+
+Rows (``--rows``, keys below), all measured in one command on this machine:
+
+=====================  ==============================================================
+key                    controller
+=====================  ==============================================================
+``exact-rti``          MPCC with the exact (ground-truth) model, SQP-RTI
+``nominal-rti``        MPCC with the nominal model (RWD, over-estimated grip), SQP-RTI
+``zo-d0-rti``          zoGPMPC, exact GP without data (the prior), SQP-RTI
+``zo-d400-rti``        zoGPMPC, exact GP, 400 random points of the ``zo-d0-rti`` run
+``zo-ind400-rti``      zoGPMPC, subset-of-regressors GP (10 inducing points), same data
+``zo-online100-rti``   zoGPMPC, exact GP learning online, at most 100 points
+``exact-sqp``          as ``exact-rti`` with SQP (tol 1e-4, at most 30 iterations)
+``nominal-sqp``        as ``nominal-rti`` with SQP
+``zo-d0-sqp``          as ``zo-d0-rti`` with SQP (zero-order covariance updates)
+``zo-d400-sqp``        as ``zo-d400-rti`` with SQP
+``cautious-d400-sqp``  cautious GP-MPC: covariances fixed per sampling time, SQP
+=====================  ==============================================================
+
+Pipeline: the GP hyperparameters are fitted (GPyTorch, exact marginal likelihood) on the
+transitions of the ``nominal-rti`` run; the ``D = 400`` rows use 400 random transitions
+of the ``zo-d0-rti`` run, as in the paper. Runs a requested row depends on are run
+even if not requested (and then not shown in the table).
+
+Columns: computation time per sampling time, total / preparation / feedback, mean ± std
+[ms] (preparation: everything before the state is measured: residual model, parameters,
+acados linearization, covariance propagation, data updates; feedback: the QP, for SQP all
+further iterations), mean closed-loop stage cost, laps in ``--steps`` steps at 30 Hz,
+crashed (``|e_c| > w/2`` at some step), and extra columns: SQP iterations, max ``|e_c|``.
+
+Outputs in ``--out`` (default ``./outputs/race_car``): ``table.md``, ``table.json``,
+``fig4_distance.png``, ``fig5_trajectories.png``, ``tube.png``.
+
+Usage::
+
+    l4acados race --demo                      # representative subset, a few minutes
+    l4acados race                             # all rows, N_sim = 3000 (long)
+    l4acados race --quick --out /tmp/race     # the test suite's short run
+    l4acados race --rows exact-rti,zo-d0-rti --steps 600
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from l4acados.examples.race_car.closed_loop import ClosedLoopResult, run_closed_loop
+from l4acados.examples.race_car.controller import MPCCConfig, mpcc_ocp, zoro_description
+from l4acados.examples.race_car.model import (
+    CarParameters,
+    CarSimulator,
+    nominal_parameters,
+    rk4_function,
+    true_parameters,
+)
+from l4acados.examples.race_car.track import Track, default_track
+
+__all__ = ["ROWS", "Row", "StudyConfig", "main", "run_study"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Row:
+    """One configuration of Table I."""
+
+    key: str
+    name: str
+    optimizer: Literal["SQP-RTI", "SQP"]
+    model: Literal["exact", "nominal"] = "nominal"
+    gp: Literal["exact", "inducing", "exact/online"] | None = None
+    D: int | None = None  #: training points (online: the maximum)
+    covariance: Literal["zero-order", "fixed"] | None = None
+
+
+ROWS: dict[str, Row] = {r.key: r for r in [
+    Row("exact-rti", "Exact model", "SQP-RTI", model="exact"),
+    Row("nominal-rti", "Nominal model", "SQP-RTI"),
+    Row("zo-d0-rti", "zoGPMPC", "SQP-RTI", gp="exact", D=0, covariance="zero-order"),
+    Row("zo-d400-rti", "zoGPMPC", "SQP-RTI", gp="exact", D=400, covariance="zero-order"),
+    Row("zo-ind400-rti", "zoGPMPC", "SQP-RTI", gp="inducing", D=400, covariance="zero-order"),
+    Row("zo-online100-rti", "zoGPMPC", "SQP-RTI", gp="exact/online", D=100,
+        covariance="zero-order"),
+    Row("exact-sqp", "Exact model", "SQP", model="exact"),
+    Row("nominal-sqp", "Nominal model", "SQP"),
+    Row("zo-d0-sqp", "zoGPMPC", "SQP", gp="exact", D=0, covariance="zero-order"),
+    Row("zo-d400-sqp", "zoGPMPC", "SQP", gp="exact", D=400, covariance="zero-order"),
+    Row("cautious-d400-sqp", "Cautious GPMPC", "SQP", gp="exact", D=400, covariance="fixed"),
+]}
+QUICK_ROWS = ("exact-rti", "nominal-rti", "zo-d0-rti", "zo-d400-rti", "zo-ind400-rti",
+              "zo-online100-rti", "exact-sqp")
+DEMO_ROWS = ("exact-rti", "nominal-rti", "zo-d0-rti", "zo-d400-rti", "zo-online100-rti",
+             "exact-sqp")
+# rows whose runs feed others: hyperparameters from the nominal run, D=400 from D=0
+_DEPENDS = {"hyper": "nominal-rti", "d400": "zo-d0-rti"}
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """Settings shared by all rows."""
+
+    steps: int = 3000  #: N_sim
+    seed: int = 0  #: process noise and data selection
+    probability: float = 0.99  #: per-stage satisfaction probability of the track bound
+    grip_factor: float = 1.3  #: nominal model's grip over-estimate
+    noise_std: tuple[float, float, float] = (0.01, 0.01, 0.1)  #: w on (v_x, v_y, ω)
+    gp_iterations: int = 100
+    gp_fit_points: int = 300
+    progress: bool = True
+    use_cython: bool = True
+
+
+def _needed(keys: Sequence[str]) -> list[str]:
+    """``keys`` plus the runs they depend on, in execution order."""
+    order = list(ROWS)
+    need = set(keys)
+    if any(ROWS[k].gp is not None for k in keys):
+        need.add(_DEPENDS["hyper"])
+    if any(ROWS[k].D == 400 for k in keys):
+        need.add(_DEPENDS["d400"])
+    return [k for k in order if k in need]
+
+
+class _Study:
+    """Runs rows, sharing the track, the configuration, the data and the hyperparameters."""
+
+    def __init__(self, cfg: StudyConfig, mpcc: MPCCConfig, track: Track,
+                 cache_dir: str | os.PathLike | None):
+        self.cfg, self.mpcc, self.track, self.cache_dir = cfg, mpcc, track, cache_dir
+        self.true = true_parameters()
+        self.nominal = nominal_parameters(cfg.grip_factor)
+        self.results: dict[str, ClosedLoopResult] = {}
+        self.hyper = None
+        self.fit_seconds = 0.0
+
+    # --------------------------------------------------------------- controllers
+    def _ocp(self, row: Row):
+        kind = "SQP_RTI" if row.optimizer == "SQP-RTI" else "SQP"
+        return mpcc_ocp(self.track, self.mpcc, nlp_solver_type=kind)
+
+    def _set_params(self, mpc, params: CarParameters) -> None:
+        for k in range(self.mpcc.N + 1):
+            mpc.set(k, "p", params.vector())
+
+    def _controller(self, row: Row):
+        from l4acados.controllers.residual_learning_mpc import ResidualLearningMPC
+
+        kw = {"use_cython": self.cfg.use_cython, "cache_dir": self.cache_dir}
+        if row.gp is None:
+            mpc = ResidualLearningMPC(self._ocp(row), **kw)
+            params = self.true if row.model == "exact" else self.nominal
+            self._set_params(mpc, params)
+            return mpc, None, params
+        from l4acados.controllers.zero_order_gpmpc import ZeroOrderGPMPC
+        from l4acados.examples.race_car import gp
+
+        model = self._residual_model(row)
+        ocp = self._ocp(row)
+        ocp.zoro_description = zoro_description(self.mpcc, noise_std=self.cfg.noise_std)
+        mpc = ZeroOrderGPMPC(ocp, gp.B_D, model, probability=self.cfg.probability,
+                             covariance_update=row.covariance, **kw)
+        self._set_params(mpc, self.nominal)
+        return mpc, model, self.nominal
+
+    def _residual_model(self, row: Row):
+        from l4acados.examples.race_car import gp
+
+        if self.hyper is None:
+            self._fit_hyperparameters()
+        if row.gp == "exact/online":
+            return gp.residual_model(self.hyper, online=row.D, seed=self.cfg.seed)
+        if row.D == 0:
+            return gp.residual_model(self.hyper)
+        feats, targets = self._data(self.results[_DEPENDS["d400"]])
+        rng = np.random.default_rng(self.cfg.seed)
+        idx = rng.choice(len(feats), size=min(row.D, len(feats)), replace=False)
+        inducing = 10 if row.gp == "inducing" else None
+        return gp.residual_model(self.hyper, feats[idx], targets[idx], inducing=inducing)
+
+    def _data(self, res: ClosedLoopResult) -> tuple[np.ndarray, np.ndarray]:
+        from l4acados.examples.race_car import gp
+
+        targets = gp.transition_targets(res.X[:-1], res.U, res.X_next, self.nominal,
+                                        self.mpcc.dt, self.mpcc.num_steps)
+        return res.X[:-1][:, list(gp.FEATURE_INDICES)], targets
+
+    def _fit_hyperparameters(self) -> None:
+        from l4acados.examples.race_car import gp
+
+        t0 = time.perf_counter()
+        feats, targets = self._data(self.results[_DEPENDS["hyper"]])
+        self.hyper = gp.fit_gp(feats, targets, iterations=self.cfg.gp_iterations,
+                               max_points=self.cfg.gp_fit_points, seed=self.cfg.seed)
+        self.fit_seconds = time.perf_counter() - t0
+        logger.info("GP hyperparameters fitted in %.1f s: %s", self.fit_seconds,
+                    self.hyper.as_dict())
+
+    # --------------------------------------------------------------- one row
+    def run(self, row: Row) -> ClosedLoopResult:
+        mpc, model, params = self._controller(row)
+        sim = CarSimulator(dt=self.mpcc.dt, noise_std=self.cfg.noise_std, rng=self.cfg.seed)
+        on_step = before = None
+        if row.gp == "exact/online":
+            from l4acados.examples.race_car import gp
+
+            F = rk4_function(self.mpcc.dt, self.mpcc.num_steps, params, name="car_online")
+            p = params.vector()
+
+            def on_step(k, x, u, x_next):
+                t0 = time.perf_counter()
+                model.record_datapoint(np.concatenate([x, u]), x_next,
+                                       np.asarray(F(x, u, p)).ravel(), gp.B_D)
+                return time.perf_counter() - t0
+        # the controller itself calls model.on_new_sampling_time() (inducing points)
+        snapshot = None
+        if row.gp is not None:
+            def snapshot(m):
+                return {"covariances": m.get_covariances(),
+                        "backoffs": m.get_backoffs()["uh"][:, 0],
+                        "backoff_e": float(m.get_backoffs()["uh_e"][0])}
+        L = self.track.length
+        res = run_closed_loop(
+            mpc, self.track, self.mpcc, sim, params, n_steps=self.cfg.steps,
+            optimizer=row.optimizer, on_step=on_step, before_step=before,
+            snapshot_when=_tube_step(L, self.cfg.steps), snapshot=snapshot,
+            progress=self.cfg.progress, desc=row.key)
+        self.results[row.key] = res
+        return res
+
+
+def _tube_step(L: float, steps: int):
+    """Snapshot at the entry of the tight left-right section on the second lap (or at
+    the last step of a shorter run)."""
+    def when(k: int, x: np.ndarray) -> bool:
+        return (x[8] >= L + 3.3) or k == steps - 1
+    return when
+
+
+def run_study(keys: Sequence[str], cfg: StudyConfig | None = None,
+              mpcc: MPCCConfig | None = None, *, track: Track | None = None,
+              cache_dir: str | os.PathLike | None = None) -> dict[str, Any]:
+    """Run the rows ``keys`` (and what they depend on); returns
+    ``{"rows": {key: summary}, "results": {key: ClosedLoopResult}, ...}``."""
+    cfg = cfg or StudyConfig()
+    mpcc = mpcc or MPCCConfig()
+    unknown = [k for k in keys if k not in ROWS]
+    if unknown:
+        raise ValueError(f"rows: expected keys from {list(ROWS)}, got {unknown}")
+    if any(ROWS[k].gp is not None for k in _needed(keys)):
+        try:
+            import torch
+
+            import l4acados.models.gpytorch  # noqa: F401  (loads scipy.linalg's BLAS too)
+        except ImportError as exc:
+            raise ImportError(
+                f"the GP rows need PyTorch and GPyTorch ({exc}): `pip install "
+                f"l4acados[gpytorch]`, or choose rows without GP, e.g. --rows "
+                f"exact-rti,nominal-rti,exact-sqp,nominal-sqp") from exc
+        torch.set_num_threads(1)
+    # one BLAS thread (the paper's CPU-T1): with several, OpenBLAS spins on a loaded
+    # machine and the GP's triangular solves take ~10x longer. threadpoolctl limits the
+    # libraries loaded so far, hence after the imports above.
+    import scipy.linalg  # noqa: F401
+
+    try:
+        from threadpoolctl import threadpool_limits
+
+        limits = threadpool_limits(1)
+    except ImportError:  # pragma: no cover - threadpoolctl is optional
+        limits = None
+    study = _Study(cfg, mpcc, track or default_track(), cache_dir)
+    t0 = time.perf_counter()
+    try:
+        for key in _needed(keys):
+            study.run(ROWS[key])
+    finally:
+        if limits is not None:
+            limits.restore_original_limits()
+    rows = {k: {**asdict(ROWS[k]), **study.results[k].summary()} for k in keys}
+    return {
+        "rows": rows, "results": study.results, "requested": list(keys),
+        "hyperparameters": None if study.hyper is None else study.hyper.as_dict(),
+        "gp_fit_seconds": study.fit_seconds, "wall_seconds": time.perf_counter() - t0,
+        "config": {**asdict(cfg), "mpcc": asdict(mpcc)},
+        "track": {"length": study.track.length, "width": study.track.width,
+                  "soft_bound": mpcc.track_bound(study.track)},
+        "machine": {"platform": platform.platform(), "python": platform.python_version(),
+                    "cpus": os.cpu_count()},
+    }
+
+
+# ------------------------------------------------------------------------- table
+def _pm(v: Sequence[float]) -> str:
+    return f"{v[0]:.2f} ± {v[1]:.2f}"
+
+
+def table_markdown(rows: dict[str, dict[str, Any]]) -> str:
+    """Table I as markdown (times in ms)."""
+    head = ["Name", "Covariance", "Optimizer", "GP model", "D", "Time, total", "Time, prep",
+            "Time, fdbk", "Cost", "Laps", "Crashed", "SQP iter.", "max abs(e_c) [m]"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows.values():
+        cells = [r["name"], r["covariance"] or "-", r["optimizer"], r["gp"] or "-",
+                 "-" if r["D"] is None else str(r["D"]), _pm(r["time_total_ms"]),
+                 _pm(r["time_prep_ms"]), _pm(r["time_fbk_ms"]), f"{r['cost']:.3f}",
+                 f"{r['laps']:.2f}", "✗" if r["crashed"] else "",
+                 f"{r['sqp_iter_mean']:.1f}", f"{r['max_abs_dist']:.3f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def write_outputs(study: dict[str, Any], out: Path, *, plots: bool = True,
+                  track: Track | None = None, mpcc: MPCCConfig | None = None) -> list[Path]:
+    """Write ``table.md``, ``table.json`` and the figures into ``out``."""
+    mpcc = mpcc or MPCCConfig()
+    out.mkdir(parents=True, exist_ok=True)
+    files = [out / "table.md", out / "table.json"]
+    md = table_markdown(study["rows"])
+    steps = study["config"]["steps"]
+    files[0].write_text(f"# Table I: autonomous miniature racing ({steps} steps at 30 Hz)\n\n"
+                        + md)
+    data = {k: v for k, v in study.items() if k != "results"}
+    files[1].write_text(json.dumps(_jsonable(data), indent=2))
+    if plots:
+        from l4acados.examples.race_car import plots as P
+
+        tr = track or default_track()
+        res = {k: study["results"][k] for k in study["requested"]}
+        files += [P.plot_trajectories(res, tr, out / "fig5_trajectories.png"),
+                  P.plot_distance(res, tr, mpcc, out / "fig4_distance.png")]
+        tube = next((k for k in ("zo-d400-rti", "zo-online100-rti", "zo-d0-rti")
+                     if k in res and res[k].snapshot is not None), None)
+        if tube is not None:
+            files.append(P.plot_tube(res[tube], tr, mpcc, study["config"]["probability"],
+                                     out / "tube.png", title=tube))
+    return files
+
+
+# ------------------------------------------------------------------------- CLI
+def _parse(argv: list[str] | None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(
+        prog="l4acados race",
+        description="MPCC race car with zoGPMPC: closed-loop study of Table I (paper "
+                    "Sec. IV-B). Writes table.md/.json and figures into --out.")
+    ap.add_argument("--out", type=Path, default=Path("outputs") / "race_car",
+                    help="output folder (default: ./outputs/race_car)")
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--quick", action="store_true",
+                      help=f"short run ({_QUICK_STEPS} steps) of the key rows (tests)")
+    mode.add_argument("--demo", action="store_true",
+                      help=f"representative subset, {_DEMO_STEPS} steps (a few minutes)")
+    ap.add_argument("--rows", default=None,
+                    help="comma-separated row keys or 'all' (default: all; with --quick / "
+                         f"--demo their subsets); keys: {', '.join(ROWS)}")
+    ap.add_argument("--steps", type=int, default=None,
+                    help="closed-loop steps per row (default 3000; --quick "
+                         f"{_QUICK_STEPS}, --demo {_DEMO_STEPS})")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--probability", type=float, default=StudyConfig.probability,
+                    help="per-stage probability of the tightened track constraint")
+    ap.add_argument("--grip-factor", type=float, default=StudyConfig.grip_factor,
+                    help="grip over-estimate of the nominal model")
+    ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bars")
+    ap.add_argument("--ctypes", action="store_true", help="ctypes instead of Cython solvers")
+    return ap.parse_args(argv)
+
+
+_QUICK_STEPS = 450
+_DEMO_STEPS = 1500
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parse(argv)
+    if args.rows in (None, ""):
+        keys = list(QUICK_ROWS if args.quick else DEMO_ROWS if args.demo else ROWS)
+    elif args.rows == "all":
+        keys = list(ROWS)
+    else:
+        keys = [k.strip() for k in args.rows.split(",") if k.strip()]
+    unknown = [k for k in keys if k not in ROWS]
+    if unknown:
+        raise SystemExit(f"l4acados race: unknown rows {unknown}; expected keys from "
+                         f"{', '.join(ROWS)}")
+    steps = args.steps or (_QUICK_STEPS if args.quick else _DEMO_STEPS if args.demo else 3000)
+    if steps < 2:
+        raise SystemExit(f"l4acados race: --steps: expected at least 2, got {steps}")
+    if not 0.5 < args.probability < 1.0:
+        raise SystemExit(f"l4acados race: --probability: expected a value in (0.5, 1), got "
+                         f"{args.probability}")
+    cfg = StudyConfig(steps=steps, seed=args.seed, probability=args.probability,
+                      grip_factor=args.grip_factor, progress=not args.no_progress,
+                      use_cython=not args.ctypes)
+    study = run_study(keys, cfg)
+    files = write_outputs(study, args.out, plots=not args.no_plots)
+    print(table_markdown(study["rows"]))
+    print(f"wrote {', '.join(str(f) for f in files)} ({study['wall_seconds']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

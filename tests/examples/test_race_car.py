@@ -1,0 +1,206 @@
+"""The racing example (paper Sec. IV-B, Table I): geometry, model, cost, and the findings
+of the study in its quick mode (450 closed-loop steps of the key rows)."""
+
+from __future__ import annotations
+
+import json
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from l4acados.examples.race_car.controller import MPCCConfig, cost_matrix, stage_cost
+from l4acados.examples.race_car.model import (
+    CarSimulator,
+    car_ode,
+    nominal_parameters,
+    rk4_function,
+    slip_angles,
+    true_parameters,
+)
+from l4acados.examples.race_car.track import Segment, Track, default_track
+
+
+@pytest.fixture(scope="module")
+def track() -> Track:
+    return default_track()
+
+
+# ------------------------------------------------------------------ track
+def test_track_is_closed_smooth_and_arc_length_parameterised(track):
+    th = np.linspace(0.0, track.length, 3000)
+    speed = np.linalg.norm(track.derivative(th), axis=1)
+    np.testing.assert_allclose(speed, 1.0, atol=1e-3)
+    np.testing.assert_allclose(track.centerline(track.length), track.centerline(0.0),
+                               atol=1e-12)
+    kappa = track.curvature(th)
+    # corners of radius 0.25..0.5 m (smoothing keeps the peaks a little below 1/0.25)
+    assert 2.5 < np.max(np.abs(kappa)) < 4.5
+    # continuous curvature: |dκ/dθ| bounded (a raw arc-straight layout would jump)
+    assert np.max(np.abs(np.diff(kappa) / np.diff(th))) < 50.0
+    # the total turning of a simple closed curve is 2π
+    phi = np.unwrap(track.tangent_angle(th))
+    assert abs(phi[-1] - phi[0] - 2 * np.pi) < 1e-2
+
+
+def test_track_projection_and_errors(track):
+    rng = np.random.default_rng(1)
+    for theta in rng.uniform(0, track.length, 20):
+        phi = track.tangent_angle(theta)[0]
+        normal_right = np.array([np.sin(phi), -np.cos(phi)])
+        offset = rng.uniform(-0.15, 0.15)
+        p = track.centerline(theta)[0] + offset * normal_right
+        th = track.project(p, theta + 0.1)
+        assert abs(th - theta) < 1e-6
+        ec, el = track.errors(p, th)
+        assert ec[0] == pytest.approx(offset, abs=1e-8)  # e_c > 0: right of the centerline
+        assert abs(el[0]) < 1e-8
+    # laps are not wrapped
+    assert track.project(track.centerline(0.2)[0], track.length + 0.1) == pytest.approx(
+        track.length + 0.2, abs=1e-6)
+
+
+def test_track_casadi_matches_numpy(track):
+    X, Y, T = ca.SX.sym("X"), ca.SX.sym("Y"), ca.SX.sym("T")
+    f = ca.Function("e", [X, Y, T], list(track.casadi_errors(X, Y, T)))
+    p, theta = np.array([1.0, 0.3]), 7.3
+    ec, el = track.errors(p, theta)
+    out = f(p[0], p[1], theta)
+    assert float(out[0]) == pytest.approx(ec[0], abs=1e-12)
+    assert float(out[1]) == pytest.approx(el[0], abs=1e-12)
+
+
+def test_track_layout_errors():
+    S, A = Segment.straight, Segment.arc
+    with pytest.raises(ValueError, match="360"):
+        Track([S(free=True), A(0.5, 90), S(free=True)])
+    with pytest.raises(ValueError, match="two free straights"):
+        Track([S(1.0), A(0.5, 180), S(1.0), A(0.5, 180)])
+    with pytest.raises(ValueError, match="width"):
+        Track([S(free=True), A(0.5, 180), S(free=True), A(0.5, 180)], width=0.0)
+
+
+# ------------------------------------------------------------------ model and cost
+def test_model_is_defined_at_standstill_and_reversing():
+    x, u = ca.SX.sym("x", 9), ca.SX.sym("u", 3)
+    p = true_parameters()
+    f = ca.Function("f", [x, u], [car_ode(x, u, p.vector(), p)])
+    jac = ca.Function("J", [x, u], [ca.jacobian(car_ode(x, u, p.vector(), p), x)])
+    for vx in (-0.5, 0.0, 0.05, 1.0):
+        xs = np.array([0, 0, 0, vx, 0.1, 2.0, 0.5, 0.3, 0])
+        assert np.all(np.isfinite(np.asarray(f(xs, np.zeros(3)))))
+        assert np.all(np.isfinite(np.asarray(jac(xs, np.zeros(3)))))
+    af, ar = slip_angles(np.array([0, 0, 0, 0.0, 0.0, 0.0, 0, 0.2, 0]), p)
+    assert float(af) == pytest.approx(0.2) and float(ar) == pytest.approx(0.0)
+
+
+def test_simulator_and_nominal_model():
+    truth, nominal = true_parameters(), nominal_parameters()
+    assert nominal.gamma == 0.0 and truth.gamma == 0.5  # RWD vs 4WD
+    assert nominal.Df > truth.Df and nominal.Dr > truth.Dr  # over-estimated grip
+    sim = CarSimulator(dt=1 / 30, noise_std=(0, 0, 0))
+    x = np.array([0, 0, 0, 2.0, 0, 0, 0.5, 0.2, 0])
+    xn = sim.step(x, np.zeros(3))
+    # the controller's 3-step RK4 of the true model is close to the 10-substep truth
+    F = rk4_function(1 / 30, 3, truth)
+    np.testing.assert_allclose(np.asarray(F(x, np.zeros(3), truth.vector())).ravel(), xn,
+                               atol=1e-3)
+    assert xn[5] > 0.5  # it turns left
+
+
+def test_cost_is_bounded_below_and_rewards_progress(track):
+    cfg = MPCCConfig()
+    Q = cost_matrix(cfg)
+    assert np.min(np.linalg.eigvalsh(Q)) > 0
+    x = np.zeros((2, 9))
+    x[:, :2] = track.centerline(np.array([1.0, 1.0]))
+    x[:, 8] = 1.0
+    u = np.array([[0, 0, 1.0], [0, 0, 3.0]])
+    cost = stage_cost(track, cfg, x, u)
+    assert np.all(cost > 0) and cost[1] < cost[0]
+
+
+def test_gp_targets_vanish_for_a_perfect_model():
+    pytest.importorskip("gpytorch")
+    from l4acados.examples.race_car import gp
+
+    truth = true_parameters()
+    sim = CarSimulator(truth, dt=1 / 30, substeps=3, noise_std=(0, 0, 0))
+    rng = np.random.default_rng(0)
+    X = np.column_stack([rng.normal(size=(5, 3)), rng.uniform(1, 3, 5),
+                         rng.normal(0, 0.1, (5, 2)), rng.uniform(0, 1, 5),
+                         rng.uniform(-0.3, 0.3, 5), rng.uniform(0, 5, 5)])
+    U = rng.normal(size=(5, 3))
+    Xn = np.array([sim.step(x, u) for x, u in zip(X, U, strict=True)])
+    Y = gp.transition_targets(X, U, Xn, truth, 1 / 30, 3)
+    assert Y.shape == (5, 3)
+    np.testing.assert_allclose(Y, 0.0, atol=1e-12)
+    assert gp.B_D.shape == (9, 3) and np.all(gp.B_D[[3, 4, 5], [0, 1, 2]] == 1)
+
+
+# ------------------------------------------------------------------ CLI
+def test_cli_rejects_unknown_rows(tmp_path):
+    from l4acados.examples.race_car.simulate import main
+
+    with pytest.raises(SystemExit, match="unknown rows"):
+        main(["--rows", "exact-rti,warp-drive", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="probability"):
+        main(["--probability", "1.5", "--out", str(tmp_path)])
+
+
+def test_dependencies_are_run_first():
+    from l4acados.examples.race_car.simulate import _needed
+
+    assert _needed(["zo-d400-rti"]) == ["nominal-rti", "zo-d0-rti", "zo-d400-rti"]
+    assert _needed(["exact-sqp"]) == ["exact-sqp"]
+
+
+# ------------------------------------------------------------------ the study
+@pytest.fixture(scope="module")
+def quick_study(tmp_path_factory):
+    """``l4acados race --quick``: 450 steps of the key rows, with plots."""
+    pytest.importorskip("gpytorch")
+    from l4acados.examples.race_car.simulate import main
+
+    out = tmp_path_factory.mktemp("race_quick")
+    assert main(["--quick", "--out", str(out), "--no-progress"]) == 0
+    return out, json.loads((out / "table.json").read_text())
+
+
+def test_quick_study_writes_table_and_figures(quick_study):
+    out, data = quick_study
+    for name in ("table.md", "table.json", "fig4_distance.png", "fig5_trajectories.png",
+                 "tube.png"):
+        assert (out / name).stat().st_size > 0, name
+    md = (out / "table.md").read_text()
+    assert md.count("\n| ") == 1 + len(data["rows"])  # header + one line per row
+    for row in data["rows"].values():
+        assert row["failures"] == 0
+        total, prep, fbk = (row[k][0] for k in ("time_total_ms", "time_prep_ms",
+                                                  "time_fbk_ms"))
+        assert total == pytest.approx(prep + fbk, rel=1e-9) and total > 0
+
+
+def test_finding_nominal_crashes_exact_does_not(quick_study):
+    rows = quick_study[1]["rows"]
+    assert rows["nominal-rti"]["crashed"]
+    assert not rows["exact-rti"]["crashed"]
+    assert not rows["exact-sqp"]["crashed"]
+
+
+def test_finding_prior_gp_is_cautious(quick_study):
+    rows = quick_study[1]["rows"]
+    d0, exact = rows["zo-d0-rti"], rows["exact-rti"]
+    assert not d0["crashed"]
+    assert d0["laps"] < exact["laps"] - 0.2
+    assert d0["mean_abs_dist"] < exact["mean_abs_dist"]  # closer to the centerline
+
+
+def test_finding_data_improves_the_gp(quick_study):
+    rows = quick_study[1]["rows"]
+    d0, exact = rows["zo-d0-rti"]["laps"], rows["exact-rti"]["laps"]
+    for key in ("zo-d400-rti", "zo-ind400-rti", "zo-online100-rti"):
+        row = rows[key]
+        assert not row["crashed"], key
+        assert row["laps"] > d0 + 0.15, key  # clearly more than without data
+        assert row["laps"] > exact - 0.2, key  # close to the exact model
