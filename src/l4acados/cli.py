@@ -10,7 +10,8 @@ import importlib
 import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("l4acados.examples.pendulum.demo", "the main demo (see README)"),
+    "demo": ("l4acados.examples.race_car.simulate",
+             "the main demo: `race --demo` (representative Table I rows, plots)"),
     "pendulum": ("l4acados.examples.pendulum.demo", "cart-pole: a residual corrects a wrong mass"),
     "race": ("l4acados.examples.race_car.simulate", "MPCC race car with zoGPMPC (Table I)"),
     "lane-change": ("l4acados.examples.lane_change.simulate", "ISO 3888-1 double lane change"),
@@ -37,6 +38,8 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f"unknown command {name!r}\n\n{_usage()}\n")
         return 2
     module = importlib.import_module(COMMANDS[name][0])
+    if name == "demo":
+        rest = ["--demo", *rest]
     return int(module.main(rest) or 0)
 
 
