@@ -1,5 +1,5 @@
 # One entry point for setting up, testing and running the demo.
-#   make test   install everything into .venv and run the whole test suite
+#   make test   install everything (L4CasADi too) into .venv and run the whole test suite
 #   make demo   install and run the main demo
 PYTHON ?= python3
 VENV ?= .venv
@@ -20,11 +20,16 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install --quiet --force-reinstall --no-deps -c constraints.txt casadi
 	touch $(STAMP)
 
-test: install
+test: install l4casadi
 	$(BIN)/python -m pytest -n 2 --dist loadfile $(PYTEST_ARGS)
 
 demo: install
 	$(BIN)/l4acados demo
+
+# L4CasADi, the comparison peer of `l4acados bench nn` (builds against the installed CPU torch;
+# about a minute). Without it the NN benchmark and its test leave L4CasADi out.
+l4casadi: install
+	scripts/install_l4casadi.sh $(BIN)/python
 
 lint: install
 	$(BIN)/ruff check src tests benchmarks

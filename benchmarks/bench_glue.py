@@ -62,8 +62,12 @@ def sim_time_per_call(sim, nx: int, nu: int, repeats: int = 300) -> float:
 
 def run(horizons, steps: int, warmup: int, cache_dir) -> dict:
     from l4acados.examples.nn_benchmark.problem import DoubleIntegratorProblem
-    from l4acados.examples.nn_benchmark.tools import (OriginalTool, OursTool,
-                                                      check_trajectories, run_closed_loops)
+    from l4acados.examples.nn_benchmark.tools import (
+        OriginalTool,
+        OursTool,
+        check_trajectories,
+        run_closed_loops,
+    )
 
     rows = []
     for N in horizons:
@@ -79,56 +83,62 @@ def run(horizons, steps: int, warmup: int, cache_dir) -> dict:
             wall = res[tool.name].measured
             split = tool.splits[warmup:]
 
-            def mean(key, split=split):
-                return float(np.mean([s.get(key, 0.0) for s in split]))
+            def col(key, split=split):
+                return np.array([s.get(key, 0.0) for s in split])
 
-            t = float(np.mean(wall))
-            model = mean("time_residual_model")
+            model = col("time_residual_model")
             if tool.name == "original":
-                acados_ocp = mean("time_acados")
-                params = nominal = prep = fb = float("nan")
+                acados_ocp = col("time_acados")
+                params = nominal = prep = fb = np.full(len(split), np.nan)
             else:
-                params, nominal = mean("time_parameters"), mean("time_nominal")
-                prep, fb = mean("time_preparation"), mean("time_feedback")
+                params, nominal = col("time_parameters"), col("time_nominal")
+                prep, fb = col("time_preparation"), col("time_feedback")
                 acados_ocp = prep + fb
             sim_total = N * t_sim.get(tool.name, 0.0)
-            glue = (t - model - acados_ocp - sim_total) / N
-            rows.append({"N": N, "tool": tool.name, "wall_us": 1e6 * t,
-                         "median_wall_us": 1e6 * float(np.median(wall)),
-                         "model_us": 1e6 * model, "parameters_us": 1e6 * params,
-                         "nominal_us": 1e6 * nominal, "preparation_us": 1e6 * prep,
-                         "feedback_us": 1e6 * fb, "acados_ocp_us": 1e6 * acados_ocp,
-                         "acados_sim_us": 1e6 * sim_total, "glue_per_stage_us": 1e6 * glue,
-                         "max_trajectory_deviation": dev})
+            glue = (wall - model - acados_ocp - sim_total) / N  # per iteration
+            row = {"N": N, "tool": tool.name, "max_trajectory_deviation": dev,
+                   "acados_sim_us": 1e6 * sim_total}
+            for key, v in (("wall", wall), ("model", model), ("parameters", params),
+                           ("nominal", nominal), ("preparation", prep), ("feedback", fb),
+                           ("acados_ocp", acados_ocp), ("glue_per_stage", glue)):
+                row[f"{key}_us"] = 1e6 * float(np.mean(v))
+                row[f"{key}_median_us"] = 1e6 * float(np.median(v))
+                row[f"{key}_min_us"] = 1e6 * float(np.min(v)) if np.all(v == v) else np.nan
+            rows.append(row)
         del tools
     return {"rows": rows, "target_glue_per_stage_us": GLUE_TARGET_US, "steps": steps,
             "warmup": warmup, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
 
 
 def format_rows(result: dict) -> str:
+    """Markdown table of the medians (robust to load spikes on a shared machine; the
+    means are in the JSON) and the PASS/MISS lines."""
     head = ("| N | tool | wall µs | model µs | params µs | nominal µs | acados prep µs | "
-            "acados QP µs | acados sim µs | glue/stage µs |")
-    lines = [head, "|" + "---|" * 10]
+            "acados QP µs | acados sim µs | glue/stage µs (median) | glue/stage µs (mean) | "
+            "glue/stage µs (best iteration) |")
+    lines = [head, "|" + "---|" * 12]
 
     def f(v):
         return "–" if v != v else f"{v:.1f}"  # NaN: not split for the original loop
 
     for r in result["rows"]:
-        lines.append(f"| {r['N']} | {r['tool']} | {f(r['wall_us'])} | {f(r['model_us'])} | "
-                     f"{f(r['parameters_us'])} | {f(r['nominal_us'])} | "
-                     f"{f(r['preparation_us'])} | {f(r['feedback_us'])} | "
-                     f"{f(r['acados_sim_us'])} | {f(r['glue_per_stage_us'])} |")
+        cells = [f(r[f"{k}_median_us"]) for k in ("wall", "model", "parameters", "nominal",
+                                                 "preparation", "feedback")]
+        lines.append(f"| {r['N']} | {r['tool']} | " + " | ".join(cells)
+                     + f" | {f(r['acados_sim_us'])} | {f(r['glue_per_stage_median_us'])} | "
+                     f"{f(r['glue_per_stage_us'])} | {f(r['glue_per_stage_min_us'])} |")
     lines.append("")
     for r in result["rows"]:
         if not r["tool"].startswith("ours-"):
             continue
-        g = r["glue_per_stage_us"]
+        g = r["glue_per_stage_median_us"]
         ok = g <= GLUE_TARGET_US
-        orig = next(o["glue_per_stage_us"] for o in result["rows"]
+        orig = next(o["glue_per_stage_median_us"] for o in result["rows"]
                     if o["N"] == r["N"] and o["tool"] == "original")
         verdict = "PASS" if ok else f"MISS by {100 * (g / GLUE_TARGET_US - 1):.0f}%"
-        lines.append(f"[{verdict}] glue per stage {r['tool']}, N={r['N']}: {g:.2f} µs "
-                     f"(target <= {GLUE_TARGET_US:.1f} µs; original loop: {orig:.1f} µs, "
+        lines.append(f"[{verdict}] glue per stage (median) {r['tool']}, N={r['N']}: "
+                     f"{g:.2f} µs (best iteration {r['glue_per_stage_min_us']:.2f} µs; target "
+                     f"<= {GLUE_TARGET_US:.1f} µs; original loop: {orig:.1f} µs, "
                      f"{orig / max(g, 1e-9):.0f}x more)")
     return "\n".join(lines)
 

@@ -52,7 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--layers", type=int, nargs="+", default=[1, 10, 20])
     parser.add_argument("--batch", "-N", type=int, nargs="+", default=[10, 30, 100])
     parser.add_argument("--width", type=int, default=512)
-    parser.add_argument("--modes", nargs="+", choices=["rev", "fwd"], default=["rev", "fwd"])
+    parser.add_argument("--modes", nargs="+", choices=["batched", "rev", "fwd"],
+                        default=["batched", "rev", "fwd"])
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     parser.add_argument("--device", default="cpu")

@@ -131,6 +131,7 @@ CONTRACT_MODEL_FACTORIES: list[tuple[str, ContractFactory]] = [
     ("torch-fwd-mask", _torch(2, 2, FeatureSelector([True, False, True]), "fwd")),
     ("torch-rev-indices", _torch(3, 2, FeatureSelector([3, 0, 3], nz=5), "rev")),
     ("torch-rev-matrix", _torch(2, 3, FeatureSelector(_MATRIX), "rev")),
+    ("torch-batched-indices", _torch(3, 2, FeatureSelector([4, 1, 1], nz=5), "batched")),
     ("jax-auto", _jax(3, 2, input_dim=3)),
     ("jax-rev-indices", _jax(2, 3, FeatureSelector([2, 0], nz=4), "rev")),
     ("jax-fwd-matrix", _jax(2, 2, FeatureSelector(_MATRIX), "fwd")),

@@ -35,8 +35,8 @@ def test_value_matches_module(torch_mlp):
     np.testing.assert_allclose(ev.value, expected, rtol=1e-14, atol=1e-14)
 
 
-@pytest.mark.parametrize(("nf", "ng", "expected"), [(3, 2, "rev"), (3, 3, "rev"),
-                                                    (2, 4, "fwd")])
+@pytest.mark.parametrize(("nf", "ng", "expected"), [(3, 2, "batched"), (3, 3, "batched"),
+                                                    (2, 4, "jacfwd")])
 def test_auto_mode_choice_and_modes_agree(monkeypatch, nf, ng, expected, torch_mlp):
     used = []
 
@@ -46,12 +46,15 @@ def test_auto_mode_choice_and_modes_agree(monkeypatch, nf, ng, expected, torch_m
 
     monkeypatch.setattr(pytorch_module, "jacrev", spy("jacrev"))
     monkeypatch.setattr(pytorch_module, "jacfwd", spy("jacfwd"))
+    real_batched = PyTorchResidualModel._batched_jacobian
+    monkeypatch.setattr(PyTorchResidualModel, "_batched_jacobian",
+                        lambda self, f: used.append("batched") or real_batched(self, f))
     mlp = torch_mlp(nf, ng)
     z = _z(nf)
     auto = PyTorchResidualModel(mlp).evaluate(z)
-    assert used == ["jac" + expected]
+    assert used == [expected]
     assert PyTorchResidualModel(mlp).output_dim is None
-    for mode in ("rev", "fwd"):
+    for mode in ("batched", "rev", "fwd"):
         other = PyTorchResidualModel(mlp, jacobian=mode).evaluate(z)
         np.testing.assert_allclose(other.value, auto.value, rtol=1e-13, atol=1e-14)
         np.testing.assert_allclose(other.jacobian, auto.jacobian, rtol=1e-12, atol=1e-13)
@@ -151,7 +154,7 @@ def test_bad_arguments(torch_mlp):
     mlp = torch_mlp(3, 2)
     with pytest.raises(TypeError, match="torch.nn.Module"):
         PyTorchResidualModel(lambda x: x)
-    with pytest.raises(ValueError, match="'auto', 'rev' or 'fwd'"):
+    with pytest.raises(ValueError, match="'auto', 'batched', 'rev' or 'fwd'"):
         PyTorchResidualModel(mlp, jacobian="central")
     with pytest.raises(TypeError, match="floating-point"):
         PyTorchResidualModel(mlp, dtype=torch.int64)

@@ -26,7 +26,6 @@ per-iteration time, the time splits, floors, speedups, targets), ``fig2.png`` (t
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
@@ -43,6 +42,8 @@ FULL_HORIZONS = (1, 3, 5, 10, 22, 47, 100, 216)
 QUICK_LAYERS = (1,)
 QUICK_HORIZONS = (1, 10)
 ALL_TOOLS = ("l4casadi", "original", "ours-embedded", "ours-external")
+#: on request only: ours-embedded with a batched-reverse-mode model (see tools.py)
+EXTRA_TOOLS = ("ours-autograd",)
 
 
 @dataclass
@@ -76,8 +77,15 @@ def _configs(opts: BenchmarkOptions) -> list[tuple[str, str, int]]:
 
 
 def _build_tools(problem, L: int, device: str, opts: BenchmarkOptions) -> list[Any]:
-    from .tools import (L4CasADiTool, OriginalTool, OursTool, l4casadi_available,
-                        mlp_residual_model)
+    from .problem import ZeroMLP
+    from .tools import (
+        BatchedReverseMLPResidual,
+        L4CasADiTool,
+        OriginalTool,
+        OursTool,
+        l4casadi_available,
+        mlp_residual_model,
+    )
 
     def model():  # every tool gets its own copy of the network
         return mlp_residual_model(L, hidden_size=opts.hidden_size, device=device,
@@ -99,8 +107,12 @@ def _build_tools(problem, L: int, device: str, opts: BenchmarkOptions) -> list[A
         elif name in ("ours-embedded", "ours-external"):
             tools.append(OursTool(problem, model(), name.split("-")[1],
                                   cache_dir=opts.cache_dir))
+        elif name == "ours-autograd":
+            net = ZeroMLP(L, opts.hidden_size)
+            tools.append(OursTool(problem, BatchedReverseMLPResidual(net, device=device),
+                                  "embedded", cache_dir=opts.cache_dir, name=name))
         else:
-            raise ValueError(f"tool: expected one of {ALL_TOOLS}, got {name!r}")
+            raise ValueError(f"tool: expected one of {ALL_TOOLS + EXTRA_TOOLS}, got {name!r}")
     return tools
 
 
@@ -170,12 +182,15 @@ def run_benchmark(opts: BenchmarkOptions) -> dict[str, Any]:
         bar.close()
         torch.set_num_threads(threads_before)
 
-    targets = {}
+    targets: dict[str, list[dict[str, Any]]] = {}
+    ours_tools = [t for t in opts.tools if t.startswith("ours-")]
     for cfg, _, _ in configs:
         t = {(r["tool"], r["N"], r["L"]): r["mean_ms"] for r in records if r["config"] == cfg}
-        f = {(r["N"], r["L"]): r["floor_ms"] for r in floors
-             if r["config"] == cfg and r["tool"] == "ours-embedded"}
-        targets[cfg] = [tg.as_dict() for tg in evaluate_targets(t, f)]
+        targets[cfg] = []
+        for ours in ours_tools:
+            f = {(r["N"], r["L"]): r["floor_ms"] for r in floors
+                 if r["config"] == cfg and r["tool"] == ours}
+            targets[cfg] += [tg.as_dict() for tg in evaluate_targets(t, f, ours=ours)]
     return {"meta": _meta(opts, configs), "records": records, "floors": floors,
             "speedups": _speedups(records), "trajectory_checks": checks, "targets": targets,
             "skipped": dict(opts.skipped)}
@@ -228,7 +243,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--horizons", type=int, nargs="+", help=f"N (default {FULL_HORIZONS})")
     p.add_argument("--threads", type=int, nargs="+", help="torch CPU threads (default 1 2)")
     p.add_argument("--no-cuda", action="store_true", help="skip GPU-T1 even if CUDA is there")
-    p.add_argument("--tools", nargs="+", choices=ALL_TOOLS, help="tools (default: all)")
+    p.add_argument("--tools", nargs="+", choices=ALL_TOOLS + EXTRA_TOOLS,
+                   help=f"tools (default: {' '.join(ALL_TOOLS)}; ours-autograd: ours-embedded "
+                        "with a batched reverse-mode model, a what-if)")
     p.add_argument("--steps", type=int, help="timed closed-loop steps (default 100)")
     p.add_argument("--warmup", type=int, help="untimed steps before (default 10)")
     p.add_argument("--hidden-size", type=int, default=512)

@@ -118,8 +118,8 @@ def residual_map(problem: DoubleIntegratorProblem) -> np.ndarray:
 
 
 def double_integrator_ocp(problem: DoubleIntegratorProblem, *, name: str,
-                          learned: object | None = None, external_lib: tuple[str, str] | None = None,
-                          symbolics: str = "SX"):
+                          learned: object | None = None,
+                          external_lib: tuple[str, str] | None = None, symbolics: str = "SX"):
     """The benchmark ``AcadosOcp``.
 
     ``learned``, if given, is a CasADi-callable network ``(1, 2) -> (1, 1)`` (e.g. an

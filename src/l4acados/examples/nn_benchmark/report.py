@@ -15,7 +15,7 @@ from typing import Any
 __all__ = ["markdown_table", "plot_figure", "write_outputs"]
 
 _STYLE = {"l4casadi": ("o", "-"), "original": ("s", ":"), "ours-embedded": ("^", "-"),
-          "ours-external": ("v", "--")}
+          "ours-external": ("v", "--"), "ours-autograd": ("D", "-.")}
 
 
 def markdown_table(result: dict[str, Any]) -> str:
@@ -23,8 +23,10 @@ def markdown_table(result: dict[str, Any]) -> str:
     recs = result["records"]
     floor = {(f["config"], f["N"], f["L"]): f["floor_ms"] for f in result["floors"]
              if f["tool"] == "ours-embedded"}
-    tools = [t for t in ("l4casadi", "original", "ours-embedded", "ours-external")
-             if any(r["tool"] == t for r in recs)]
+    tools = [t for t in _STYLE if any(r["tool"] == t for r in recs)]
+    ours = [t for t in tools if t.startswith("ours-")]
+    pairs = [(o, other) for o in ours for other in ("l4casadi", "original")
+             if other in tools]
     t = {(r["config"], r["tool"], r["N"], r["L"]): r["mean_ms"] for r in recs}
     lines: list[str] = []
     for cfg in result["meta"]["configs"]:
@@ -32,8 +34,8 @@ def markdown_table(result: dict[str, Any]) -> str:
         if not pts:
             continue
         lines += [f"### {cfg} (mean ms per RTI iteration, {result['meta']['steps']} steps)", ""]
-        head = ["L", "N", *tools, "floor (emb.)", "emb. vs L4CasADi", "emb. vs original",
-                "ext. vs L4CasADi"]
+        head = ["L", "N", *tools, "floor (emb.)",
+                *[f"{o[5:]} vs {'L4CasADi' if b == 'l4casadi' else b}" for o, b in pairs]]
         lines.append("| " + " | ".join(head) + " |")
         lines.append("|" + "---|" * len(head))
         for L, N in pts:
@@ -41,9 +43,8 @@ def markdown_table(result: dict[str, Any]) -> str:
             row += [f"{t[(cfg, tool, N, L)]:.3f}" if (cfg, tool, N, L) in t else "–"
                     for tool in tools]
             row.append(f"{floor[(cfg, N, L)]:.3f}" if (cfg, N, L) in floor else "–")
-            for ours, other in (("ours-embedded", "l4casadi"), ("ours-embedded", "original"),
-                                ("ours-external", "l4casadi")):
-                a, b = (cfg, other, N, L), (cfg, ours, N, L)
+            for o, other in pairs:
+                a, b = (cfg, other, N, L), (cfg, o, N, L)
                 row.append(f"{t[a] / t[b]:.2f}x" if a in t and b in t else "–")
             lines.append("| " + " | ".join(row) + " |")
         lines.append("")

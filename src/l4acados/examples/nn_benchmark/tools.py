@@ -14,7 +14,9 @@ Tools (``name``):
   solver links the library L4CasADi generated (its own acados examples' way);
 - ``ours-embedded`` / ``ours-external``: :class:`ResidualLearningMPC` with a
   :class:`PyTorchResidualModel`;
-- ``original``: :class:`.original.OriginalLoopMPC`, the paper's per-stage loop.
+- ``original``: :class:`.original.OriginalLoopMPC`, the paper's per-stage loop;
+- ``ours-autograd`` (only on request): ``ours-embedded`` with
+  :class:`BatchedReverseMLPResidual`, a what-if for a faster PyTorch Jacobian.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import dataclasses
 import functools
 import os
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Protocol
@@ -38,13 +41,17 @@ from l4acados.models.base import ResidualModel
 from .original import OriginalLoopMPC
 from .problem import DoubleIntegratorProblem, ZeroMLP, double_integrator_ocp
 
-__all__ = ["L4CasADiTool", "LoopResult", "OriginalTool", "OursTool", "Tool",
-           "TrajectoryMismatchError", "check_trajectories", "l4casadi_available",
-           "measure_floor", "mlp_residual_model", "run_closed_loops"]
+__all__ = ["BatchedReverseMLPResidual", "L4CasADiTool", "LoopResult", "OriginalTool",
+           "OursTool", "PeerMissingError", "Tool", "TrajectoryMismatchError", "check_trajectories",
+           "l4casadi_available", "measure_floor", "mlp_residual_model", "run_closed_loops"]
 
 
 class TrajectoryMismatchError(L4acadosError, RuntimeError):
     """Two tools produced different closed-loop trajectories for the same problem."""
+
+
+class PeerMissingError(L4acadosError, ImportError):
+    """A comparison peer (``l4casadi``) is not installed."""
 
 
 class Tool(Protocol):
@@ -54,6 +61,7 @@ class Tool(Protocol):
     def set_reference(self, yref: np.ndarray) -> None: ...
     def set_x0(self, x0: np.ndarray) -> None: ...
     def iterate(self) -> None: ...
+    def record(self) -> None: ...
     def u0(self) -> np.ndarray: ...
 
 
@@ -83,7 +91,11 @@ def _l4casadi_function(hidden_layers: int, hidden_size: int, device: str, build_
     name = f"l4c_mlp{hidden_layers}x{hidden_size}_{device.replace(':', '')}"
     net = ZeroMLP(hidden_layers, hidden_size)
     fun = l4c.L4CasADi(net, name=name, device=device, build_dir=str(Path(build_dir) / name))
-    fun(ca.MX.sym("x", 1, 2))  # builds the library (TorchScript traces + C++ wrapper)
+    with warnings.catch_warnings():
+        # L4CasADi's TorchScript export triggers torch.jit deprecation notes: not ours to fix
+        warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.jit")
+        warnings.filterwarnings("ignore", message="The TorchScript type system")
+        fun(ca.MX.sym("x", 1, 2))  # builds the library (TorchScript traces + C++ wrapper)
     lib = Path(fun.shared_lib_dir) / f"lib{name}.so"
     # the generated acados solver links it by soname; load it first so the loader finds it
     ctypes.CDLL(str(lib), mode=ctypes.RTLD_GLOBAL)
@@ -100,7 +112,7 @@ class L4CasADiTool:
                  cache_dir: str | os.PathLike | None = None):
         reason = l4casadi_available()
         if reason is not None:
-            raise ImportError(reason)
+            raise PeerMissingError(reason)
         build_dir = cache_root(cache_dir) / "l4casadi"
         fun = _l4casadi_function(hidden_layers, hidden_size, device, str(build_dir))
         ocp = double_integrator_ocp(problem, name=f"di_l4c{hidden_layers}",
@@ -117,6 +129,9 @@ class L4CasADiTool:
     def set_x0(self, x0: np.ndarray) -> None:
         self.solver.constraints_set(0, "lbx", x0)
         self.solver.constraints_set(0, "ubx", x0)
+
+    def record(self) -> None:
+        pass
 
     def iterate(self) -> None:
         s = self.solver
@@ -147,14 +162,61 @@ def mlp_residual_model(hidden_layers: int, *, hidden_size: int = 512, device: st
                                 jacobian=jacobian)
 
 
+class BatchedReverseMLPResidual(ResidualModel):
+    """What-if model for the benchmark network: ``g(z) = NN(z[:, :2])`` with the Jacobian
+    from ``ng`` reverse passes over the whole batch (``torch.autograd.grad`` of
+    ``sum_k NN(x_k)_i``; rows do not interact, so row ``k`` of the gradient is
+    ``∂NN_i/∂x (x_k)``) instead of ``vmap(jacrev)``. It stands for a change proposed for
+    :class:`PyTorchResidualModel`; not a library class."""
+
+    def __init__(self, net, *, device: str = "cpu"):
+        import torch
+
+        self._torch = torch
+        self._net = net.to(device)
+        self._device = torch.device(device)
+        self._dtype = next(net.parameters()).dtype
+
+    @property
+    def input_dim(self) -> int:
+        return 3
+
+    @property
+    def output_dim(self) -> int:
+        return 1
+
+    def _evaluate(self, z, *, jacobian, covariance):
+        from l4acados.models.base import ResidualEvaluation
+
+        torch = self._torch
+        if covariance:
+            raise TypeError("BatchedReverseMLPResidual has no predictive covariance")
+        f = torch.from_numpy(z[:, :2]).to(device=self._device, dtype=self._dtype)
+        if not jacobian:
+            with torch.no_grad():
+                y = self._net(f)
+            return ResidualEvaluation(y.to("cpu", torch.float64).numpy())
+        f.requires_grad_(True)
+        with torch.enable_grad():
+            y = self._net(f)
+            ng = y.shape[1]
+            rows = [torch.autograd.grad(y[:, i].sum(), f, retain_graph=i < ng - 1)[0]
+                    for i in range(ng)]
+        out = torch.cat([y.detach().unsqueeze(2), torch.stack(rows, 1)], 2)
+        out = out.to("cpu", torch.float64).numpy()  # (N, ng, 1 + nf), one transfer
+        J = np.zeros((z.shape[0], ng, 3))
+        J[:, :, :2] = out[:, :, 1:]
+        return ResidualEvaluation(np.ascontiguousarray(out[:, :, 0]), J)
+
+
 class OursTool:
     """:class:`ResidualLearningMPC` (``linearization="embedded"`` or ``"external"``)."""
 
     def __init__(self, problem: DoubleIntegratorProblem, model: ResidualModel, mode: str, *,
-                 cache_dir: str | os.PathLike | None = None):
+                 cache_dir: str | os.PathLike | None = None, name: str | None = None):
         from l4acados.controllers.residual_learning_mpc import ResidualLearningMPC
 
-        self.name = f"ours-{mode}"
+        self.name = name or f"ours-{mode}"
         self.model = model
         ocp = double_integrator_ocp(problem, name="di_nominal")
         self.mpc = ResidualLearningMPC(ocp, problem.B_d, model, linearization=mode,
@@ -176,6 +238,8 @@ class OursTool:
     def iterate(self) -> None:
         self.mpc.preparation()
         self.mpc.feedback()
+
+    def record(self) -> None:
         st = self.mpc.get_stats()
         self.splits.append({k: float(v) for k, v in st.items() if k.startswith("time_")})
 
@@ -209,6 +273,8 @@ class OriginalTool:
     def iterate(self) -> None:
         self.mpc.preparation()
         self.mpc.feedback()
+
+    def record(self) -> None:
         self.splits.append({"time_residual_model": self.mpc.time_model,
                             "time_acados": self.mpc.time_acados})
 
@@ -253,6 +319,7 @@ def run_closed_loops(tools: Sequence[Tool], problem: DoubleIntegratorProblem, *,
             t0 = clock()
             t.iterate()
             T[t.name][i] = clock() - t0
+            t.record()  # time splits, outside the timed region
             u = t.u0()
             U[t.name][i] = u
             X[t.name][i + 1] = problem.plant(x, u)
