@@ -6,14 +6,13 @@ predictions are taken with exact Cholesky settings.
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 gpytorch = pytest.importorskip("gpytorch")
+
+import _gp_factories as F  # noqa: E402  (sibling module; pytest puts tests/models on sys.path)
 
 from l4acados.errors import NonFiniteError, ResidualShapeError  # noqa: E402
 from l4acados.models.features import FeatureSelector  # noqa: E402
@@ -21,11 +20,6 @@ from l4acados.models.gpytorch import (  # noqa: E402
     GPyTorchResidualModel,
     UnsupportedGPModelError,
 )
-
-_spec = importlib.util.spec_from_file_location(
-    "gp_factories_for_test_gpytorch", Path(__file__).with_name("_gp_factories.py"))
-F = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(F)
 
 TOL = 1e-8
 

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 gpytorch = pytest.importorskip("gpytorch")
+
+import _gp_factories as F  # noqa: E402  (sibling module; pytest puts tests/models on sys.path)
 
 from l4acados.models.features import FeatureSelector  # noqa: E402
 from l4acados.models.gp._posterior import trajectory_points  # noqa: E402
@@ -18,11 +17,6 @@ from l4acados.models.gpytorch import (  # noqa: E402
     SubsetOfRegressors,
     UnsupportedGPModelError,
 )
-
-_spec = importlib.util.spec_from_file_location(
-    "gp_factories_for_test_inducing", Path(__file__).with_name("_gp_factories.py"))
-F = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(F)
 
 
 def _dense_sor(gp, z_ind, xs, jitter):

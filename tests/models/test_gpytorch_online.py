@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import os
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 gpytorch = pytest.importorskip("gpytorch")
+
+import _gp_factories as F  # noqa: E402  (sibling module; pytest puts tests/models on sys.path)
 
 from l4acados.errors import ShapeError  # noqa: E402
 from l4acados.models.gp import _cholesky as chol  # noqa: E402
@@ -25,11 +25,6 @@ from l4acados.models.gpytorch import (  # noqa: E402
     load_records,
     residual_targets,
 )
-
-_spec = importlib.util.spec_from_file_location(
-    "gp_factories_for_test_online", Path(__file__).with_name("_gp_factories.py"))
-F = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(F)
 
 TOL = 1e-8
 
