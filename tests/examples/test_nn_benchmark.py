@@ -26,7 +26,6 @@ from l4acados.examples.nn_benchmark.targets import (  # noqa: E402
     paper_speedup,
 )
 from l4acados.examples.nn_benchmark.tools import (  # noqa: E402
-    BatchedReverseMLPResidual,
     LoopResult,
     OriginalTool,
     OursTool,
@@ -45,7 +44,7 @@ N_TEST = 10
 def quick_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("nn_benchmark")
     tools = [t for t in benchmark.ALL_TOOLS if t != "l4casadi" or L4CASADI_MISSING is None]
-    tools.append("ours-autograd")  # shares the ours-embedded solver: no extra build
+    tools.append("ours-vmap")  # shares the ours-embedded solver: no extra build
     argv = ["--quick", "--horizons", str(N_TEST), "--steps", "12", "--warmup", "3",
             "--floor-repeats", "3", "--no-progress", "--no-cuda", "--out", str(out),
             "--tools", *tools]
@@ -60,21 +59,6 @@ def test_zero_mlp_is_zero_and_sized():
     x = torch.randn(7, 2)
     assert torch.all(net(x) == 0)
     assert not any(p.requires_grad for p in net.parameters())
-
-
-def test_batched_reverse_model_matches_pytorch_residual_model():
-    from l4acados.models.features import FeatureSelector
-    from l4acados.models.pytorch import PyTorchResidualModel
-
-    torch.manual_seed(0)
-    net = torch.nn.Sequential(torch.nn.Linear(2, 16), torch.nn.Tanh(), torch.nn.Linear(16, 1))
-    z = np.random.default_rng(0).normal(size=(6, 3))
-    ref = PyTorchResidualModel(net, feature_selector=FeatureSelector(np.array([0, 1]), nz=3))
-    ev_ref = ref.evaluate(z)
-    ev = BatchedReverseMLPResidual(net).evaluate(z)
-    np.testing.assert_allclose(ev.value, ev_ref.value, rtol=1e-6, atol=1e-7)
-    np.testing.assert_allclose(ev.jacobian, ev_ref.jacobian, rtol=1e-5, atol=1e-6)
-    assert np.all(ev.jacobian[:, :, 2] == 0) and np.any(ev.jacobian[:, :, :2] != 0)
 
 
 def test_paper_speedups_interpolate_between_anchors():
@@ -116,7 +100,7 @@ def test_quick_run_outputs_and_agreement(quick_run):
     assert {p.name for p in out.iterdir()} >= {"results.json", "table.md", "fig2.png"}
     assert (out / "fig2.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     tools = {r["tool"] for r in res["records"]}
-    assert {"original", "ours-embedded", "ours-external", "ours-autograd"} <= tools
+    assert {"original", "ours-embedded", "ours-external", "ours-vmap"} <= tools
     for r in res["records"]:
         assert r["N"] == N_TEST and r["L"] == 1 and r["config"] == "CPU-T1"
         assert len(r["times_ms"]) == 12 and r["mean_ms"] > 0

@@ -43,7 +43,7 @@ QUICK_LAYERS = (1,)
 QUICK_HORIZONS = (1, 10)
 ALL_TOOLS = ("l4casadi", "original", "ours-embedded", "ours-external")
 #: on request only: ours-embedded with a batched-reverse-mode model (see tools.py)
-EXTRA_TOOLS = ("ours-autograd",)
+EXTRA_TOOLS = ("ours-vmap",)
 
 
 @dataclass
@@ -77,9 +77,7 @@ def _configs(opts: BenchmarkOptions) -> list[tuple[str, str, int]]:
 
 
 def _build_tools(problem, L: int, device: str, opts: BenchmarkOptions) -> list[Any]:
-    from .problem import ZeroMLP
     from .tools import (
-        BatchedReverseMLPResidual,
         L4CasADiTool,
         OriginalTool,
         OursTool,
@@ -107,10 +105,11 @@ def _build_tools(problem, L: int, device: str, opts: BenchmarkOptions) -> list[A
         elif name in ("ours-embedded", "ours-external"):
             tools.append(OursTool(problem, model(), name.split("-")[1],
                                   cache_dir=opts.cache_dir))
-        elif name == "ours-autograd":
-            net = ZeroMLP(L, opts.hidden_size)
-            tools.append(OursTool(problem, BatchedReverseMLPResidual(net, device=device),
-                                  "embedded", cache_dir=opts.cache_dir, name=name))
+        elif name == "ours-vmap":
+            vmap_model = mlp_residual_model(L, hidden_size=opts.hidden_size, device=device,
+                                            jacobian="rev")
+            tools.append(OursTool(problem, vmap_model, "embedded", cache_dir=opts.cache_dir,
+                                  name=name))
         else:
             raise ValueError(f"tool: expected one of {ALL_TOOLS + EXTRA_TOOLS}, got {name!r}")
     return tools
@@ -244,8 +243,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, nargs="+", help="torch CPU threads (default 1 2)")
     p.add_argument("--no-cuda", action="store_true", help="skip GPU-T1 even if CUDA is there")
     p.add_argument("--tools", nargs="+", choices=ALL_TOOLS + EXTRA_TOOLS,
-                   help=f"tools (default: {' '.join(ALL_TOOLS)}; ours-autograd: ours-embedded "
-                        "with a batched reverse-mode model, a what-if)")
+                   help=f"tools (default: {' '.join(ALL_TOOLS)}; ours-vmap: ours-embedded "
+                        "with the vmap(jacrev) Jacobian instead of the batched one)")
     p.add_argument("--steps", type=int, help="timed closed-loop steps (default 100)")
     p.add_argument("--warmup", type=int, help="untimed steps before (default 10)")
     p.add_argument("--hidden-size", type=int, default=512)

@@ -15,7 +15,7 @@ from typing import Any
 __all__ = ["markdown_table", "plot_figure", "write_outputs"]
 
 _STYLE = {"l4casadi": ("o", "-"), "original": ("s", ":"), "ours-embedded": ("^", "-"),
-          "ours-external": ("v", "--"), "ours-autograd": ("D", "-.")}
+          "ours-external": ("v", "--"), "ours-vmap": ("D", "-.")}
 
 
 def markdown_table(result: dict[str, Any]) -> str:

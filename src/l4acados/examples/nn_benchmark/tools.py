@@ -15,8 +15,8 @@ Tools (``name``):
 - ``ours-embedded`` / ``ours-external``: :class:`ResidualLearningMPC` with a
   :class:`PyTorchResidualModel`;
 - ``original``: :class:`.original.OriginalLoopMPC`, the paper's per-stage loop;
-- ``ours-autograd`` (only on request): ``ours-embedded`` with
-  :class:`BatchedReverseMLPResidual`, a what-if for a faster PyTorch Jacobian.
+- ``ours-vmap`` (only on request): ``ours-embedded`` with the model's Jacobian from
+  ``vmap(jacrev)`` instead of the default batch-wide reverse mode, to show that choice.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ from l4acados.models.base import ResidualModel
 from .original import OriginalLoopMPC
 from .problem import DoubleIntegratorProblem, ZeroMLP, double_integrator_ocp
 
-__all__ = ["BatchedReverseMLPResidual", "L4CasADiTool", "LoopResult", "OriginalTool",
+__all__ = ["L4CasADiTool", "LoopResult", "OriginalTool",
            "OursTool", "PeerMissingError", "Tool", "TrajectoryMismatchError", "check_trajectories",
            "l4casadi_available", "measure_floor", "mlp_residual_model", "run_closed_loops"]
 
@@ -160,53 +160,6 @@ def mlp_residual_model(hidden_layers: int, *, hidden_size: int = 512, device: st
     selector = FeatureSelector(np.array([0, 1]), nz=3)
     return PyTorchResidualModel(net, feature_selector=selector, device=device,
                                 jacobian=jacobian)
-
-
-class BatchedReverseMLPResidual(ResidualModel):
-    """What-if model for the benchmark network: ``g(z) = NN(z[:, :2])`` with the Jacobian
-    from ``ng`` reverse passes over the whole batch (``torch.autograd.grad`` of
-    ``sum_k NN(x_k)_i``; rows do not interact, so row ``k`` of the gradient is
-    ``∂NN_i/∂x (x_k)``) instead of ``vmap(jacrev)``. It stands for a change proposed for
-    :class:`PyTorchResidualModel`; not a library class."""
-
-    def __init__(self, net, *, device: str = "cpu"):
-        import torch
-
-        self._torch = torch
-        self._net = net.to(device)
-        self._device = torch.device(device)
-        self._dtype = next(net.parameters()).dtype
-
-    @property
-    def input_dim(self) -> int:
-        return 3
-
-    @property
-    def output_dim(self) -> int:
-        return 1
-
-    def _evaluate(self, z, *, jacobian, covariance):
-        from l4acados.models.base import ResidualEvaluation
-
-        torch = self._torch
-        if covariance:
-            raise TypeError("BatchedReverseMLPResidual has no predictive covariance")
-        f = torch.from_numpy(z[:, :2]).to(device=self._device, dtype=self._dtype)
-        if not jacobian:
-            with torch.no_grad():
-                y = self._net(f)
-            return ResidualEvaluation(y.to("cpu", torch.float64).numpy())
-        f.requires_grad_(True)
-        with torch.enable_grad():
-            y = self._net(f)
-            ng = y.shape[1]
-            rows = [torch.autograd.grad(y[:, i].sum(), f, retain_graph=i < ng - 1)[0]
-                    for i in range(ng)]
-        out = torch.cat([y.detach().unsqueeze(2), torch.stack(rows, 1)], 2)
-        out = out.to("cpu", torch.float64).numpy()  # (N, ng, 1 + nf), one transfer
-        J = np.zeros((z.shape[0], ng, 3))
-        J[:, :, :2] = out[:, :, 1:]
-        return ResidualEvaluation(np.ascontiguousarray(out[:, :, 0]), J)
 
 
 class OursTool:
