@@ -74,7 +74,9 @@ def run(horizons, steps: int, warmup: int, cache_dir) -> dict:
         problem = DoubleIntegratorProblem(N=N)
         tools = [OursTool(problem, cheap_residual(), "embedded", cache_dir=cache_dir),
                  OursTool(problem, cheap_residual(), "external", cache_dir=cache_dir),
-                 OriginalTool(problem, cheap_residual(), cache_dir=cache_dir)]
+                 OriginalTool(problem, cheap_residual(), cache_dir=cache_dir),
+                 OursTool(problem, cheap_residual(), "external", cache_dir=cache_dir,
+                          name="ours-external-casadi", nominal_sensitivities="casadi")]
         res = run_closed_loops(tools, problem, steps=steps, warmup=warmup)
         dev = check_trajectories(res, where=f"glue benchmark N={N}")
         t_sim = {"ours-external": sim_time_per_call(tools[1].mpc._sims[0], 2, 1),

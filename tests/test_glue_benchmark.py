@@ -29,14 +29,16 @@ def test_glue_split_and_json(bench_glue, tmp_path):
                             "--out", str(tmp_path)]) == 0
     result = json.loads((tmp_path / "glue.json").read_text())
     rows = {r["tool"]: r for r in result["rows"]}
-    assert set(rows) == {"ours-embedded", "ours-external", "original"}
+    assert set(rows) == {"ours-embedded", "ours-external", "ours-external-casadi", "original"}
     for r in rows.values():
         assert r["N"] == 10 and r["wall_us"] > 0 and r["model_us"] > 0
         assert r["max_trajectory_deviation"] <= 1e-6
     emb, ext, orig = rows["ours-embedded"], rows["ours-external"], rows["original"]
+    cas = rows["ours-external-casadi"]
     assert emb["nominal_us"] == 0 and ext["nominal_us"] > 0 and ext["acados_sim_us"] > 0
+    assert cas["nominal_us"] > 0 and cas["acados_sim_us"] == 0  # one mapped CasADi call
     # the split adds up: model + parameters + nominal + acados <= wall time
-    for r in (emb, ext):
+    for r in (emb, ext, cas):
         parts = r["model_us"] + r["parameters_us"] + r["nominal_us"] + r["acados_ocp_us"]
         assert parts <= r["wall_us"] * 1.001
     assert emb["glue_per_stage_median_us"] < orig["glue_per_stage_median_us"] / 3

@@ -49,6 +49,26 @@ def test_irk_integrator_external_mode():
     compare(ocp, "external", steps=6)
 
 
+def test_external_mode_with_casadi_nominal_sensitivities():
+    ocp = cartpole_ocp(PAR, name="cp_ext_casadi")
+    ref = build_ocp_solver(ocp, use_cython=False)[0]
+    mpc = ResidualLearningMPC(ocp, linearization="external", nominal_sensitivities="casadi")
+    assert mpc._sims == []  # no integrator: one mapped CasADi call per iteration
+    x = np.array([0.0, np.pi / 8, 0.0, 0.0])
+    for _ in range(8):
+        u_ref = ref.solve_for_x0(x)
+        u = mpc.solve_for_x0(x)
+        Xr = np.array([ref.get(k, "x") for k in range(mpc.N + 1)])
+        np.testing.assert_allclose(mpc.get_solution()[0], Xr, atol=1e-8, rtol=0)
+        np.testing.assert_allclose(u, u_ref, atol=1e-8, rtol=0)
+        x = cartpole_rk4(x, u_ref, DT, PAR)
+    with pytest.raises(UnsupportedOcpError, match="ERK or DISCRETE"):
+        ResidualLearningMPC(cartpole_ocp(PAR, integrator="IRK", name="cp_irk"),
+                            linearization="external", nominal_sensitivities="casadi")
+    with pytest.raises(ValueError, match="nominal_sensitivities"):
+        ResidualLearningMPC(ocp, linearization="external", nominal_sensitivities="sim")
+
+
 def test_irk_embedded_is_refused_at_construction():
     ocp = cartpole_ocp(PAR, integrator="IRK", name="cp_irk")
     with pytest.raises(UnsupportedOcpError, match="external"):

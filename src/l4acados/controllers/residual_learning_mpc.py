@@ -25,7 +25,7 @@ import time
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import casadi as ca
 import numpy as np
@@ -122,6 +122,11 @@ class ResidualLearningMPC:
         :class:`PreparationHook` objects run between preparation and feedback.
     extra_files:
         Extra sources for the code export directory (used for custom update functions).
+    nominal_sensitivities:
+        External mode only: ``"integrator"`` (an ``AcadosSimSolver`` call per stage, as in
+        the paper) or ``"casadi"`` (the same ERK scheme as one CasADi function mapped over
+        all stages: one call per iteration; ERK and DISCRETE models). DISCRETE models
+        always use the CasADi path.
     """
 
     def __init__(self, ocp: Any, B: np.ndarray | None = None,
@@ -129,7 +134,8 @@ class ResidualLearningMPC:
                  linearization: Linearization = "embedded", use_cython: bool = True,
                  cache_dir: str | os.PathLike | None = None,
                  hooks: Sequence[PreparationHook] = (),
-                 extra_files: Mapping[str, str] | None = None):
+                 extra_files: Mapping[str, str] | None = None,
+                 nominal_sensitivities: Literal["integrator", "casadi"] = "integrator"):
         at = acados_template()
         if not isinstance(ocp, at.AcadosOcp):
             raise TypeError(f"ocp: expected an acados_template.AcadosOcp, got {type(ocp).__name__}")
@@ -170,8 +176,12 @@ class ResidualLearningMPC:
         self.build_infos: list[BuildInfo] = [self.build_info]
         self._sims: list[Any] = []
         self._F_jac: ca.Function | None = None
+        if nominal_sensitivities not in ("integrator", "casadi"):
+            raise ValueError("nominal_sensitivities must be 'integrator' or 'casadi', got "
+                             f"{nominal_sensitivities!r}")
         if linearization == "external":
-            self._setup_nominal_sensitivities(ocp, nominal, use_cython, cache_dir)
+            self._setup_nominal_sensitivities(ocp, nominal, use_cython, cache_dir,
+                                              nominal_sensitivities)
         logger.info("ResidualLearningMPC ready in %.2f s", time.perf_counter() - t0)
 
         # shared buffers of the C exchange (see l4acados._exchange): [command, status, data]
@@ -206,8 +216,13 @@ class ResidualLearningMPC:
                                      f"{ng} columns: expected them equal")
         return B
 
-    def _setup_nominal_sensitivities(self, ocp, nominal: NominalModel, use_cython, cache_dir):
-        if nominal.integrator == "DISCRETE":
+    def _setup_nominal_sensitivities(self, ocp, nominal: NominalModel, use_cython, cache_dir,
+                                     how: str):
+        if how == "casadi" and nominal.F is None:
+            raise UnsupportedOcpError(
+                f"nominal_sensitivities='casadi' needs an ERK or DISCRETE model, got "
+                f"integrator_type {nominal.integrator}: use 'integrator'")
+        if nominal.integrator == "DISCRETE" or how == "casadi":
             x, u, p = nominal.x, nominal.u, nominal.p
             dt = (ca.MX if isinstance(x, ca.MX) else ca.SX).sym("dt", 1)
             Fx = nominal.F(x, u, p, dt)

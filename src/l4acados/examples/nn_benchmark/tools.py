@@ -166,14 +166,16 @@ class OursTool:
     """:class:`ResidualLearningMPC` (``linearization="embedded"`` or ``"external"``)."""
 
     def __init__(self, problem: DoubleIntegratorProblem, model: ResidualModel, mode: str, *,
-                 cache_dir: str | os.PathLike | None = None, name: str | None = None):
+                 cache_dir: str | os.PathLike | None = None, name: str | None = None,
+                 nominal_sensitivities: str = "integrator"):
         from l4acados.controllers.residual_learning_mpc import ResidualLearningMPC
 
         self.name = name or f"ours-{mode}"
         self.model = model
         ocp = double_integrator_ocp(problem, name="di_nominal")
         self.mpc = ResidualLearningMPC(ocp, problem.B_d, model, linearization=mode,
-                                       cache_dir=cache_dir)
+                                       cache_dir=cache_dir,
+                                       nominal_sensitivities=nominal_sensitivities)
         #: per iteration: the ``time_*`` fields of ``get_stats()`` [s]
         self.splits: list[dict[str, float]] = []
 
