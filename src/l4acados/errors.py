@@ -98,3 +98,7 @@ class ZoroDescriptionError(L4acadosError, ValueError):
 
 class UnsupportedGPModelError(L4acadosError, TypeError):
     """The requested path or approximation does not cover this GPyTorch model."""
+
+
+class ExchangeError(L4acadosError, RuntimeError):
+    """The batched C exchange with the solver reported a failure (a bug, not bad input)."""

@@ -41,6 +41,7 @@ from l4acados._exchange import (
 from l4acados.build import BuildInfo, build_ocp_solver, build_sim_solver
 from l4acados.errors import (
     AcadosStatus,
+    ExchangeError,
     L4acadosWarning,
     ResidualShapeError,
     ShapeError,
@@ -166,6 +167,10 @@ class ResidualLearningMPC:
                           "second-order terms (iterates differ from plain acados)",
                           L4acadosWarning, stacklevel=2)
 
+        if nominal_sensitivities not in ("integrator", "casadi"):
+            raise ValueError("nominal_sensitivities must be 'integrator' or 'casadi', got "
+                             f"{nominal_sensitivities!r}")
+
         t0 = time.perf_counter()
         new_ocp, layout, nominal = transform_ocp(ocp, self.B, self.ng, linearization)
         self.layout: ParameterLayout = layout
@@ -176,9 +181,6 @@ class ResidualLearningMPC:
         self.build_infos: list[BuildInfo] = [self.build_info]
         self._sims: list[Any] = []
         self._F_jac: ca.Function | None = None
-        if nominal_sensitivities not in ("integrator", "casadi"):
-            raise ValueError("nominal_sensitivities must be 'integrator' or 'casadi', got "
-                             f"{nominal_sensitivities!r}")
         if linearization == "external":
             self._setup_nominal_sensitivities(ocp, nominal, use_cython, cache_dir,
                                               nominal_sensitivities)
@@ -258,8 +260,8 @@ class ResidualLearningMPC:
         buf[0], buf[1] = command, 1.0
         self.solver.custom_update(buf)
         if buf[1] != 0.0:
-            raise RuntimeError(f"l4acados exchange command {command} failed with status "
-                               f"{buf[1]} (buffer of {buf.size} entries)")
+            raise ExchangeError(f"l4acados exchange command {command} failed with status "
+                                f"{buf[1]} (buffer of {buf.size} entries)")
 
     def _read_iterate(self) -> np.ndarray:
         """The iterate ``Z = [x_k, u_k]_{k<N}`` ``(N, nz)``, one C call for all stages."""
