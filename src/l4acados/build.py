@@ -58,7 +58,7 @@ def _dumpable(obj: Any) -> Any:
         return at.utils.make_object_json_dumpable(obj)
     except TypeError:
         if hasattr(obj, "__dict__"):
-            return {k: v for k, v in vars(obj).items()}
+            return dict(vars(obj))
         return repr(obj)
 
 
@@ -160,8 +160,6 @@ def _cached_build(obj: Any, *, kind: Literal["ocp", "sim"], use_cython: bool,
         try:
             with _restore_cwd(), quiet():
                 generate(obj, str(json_file))
-        except BuildError:
-            raise
         except Exception as exc:
             raise BuildError(f"acados code generation failed for model {base_name!r}: "
                              f"{type(exc).__name__}: {exc}") from exc
