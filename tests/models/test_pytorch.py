@@ -92,7 +92,7 @@ def test_parameters_untouched_and_no_graph_over_them(torch_mlp):
     assert all(not t.requires_grad for t in model._params.values())
 
 
-def test_inplace_parameter_updates_are_seen_and_converted_copies_need_sync(torch_mlp):
+def test_inplace_parameter_updates_are_seen_also_by_converted_copies(torch_mlp):
     mlp = torch_mlp(3, 2)
     model = PyTorchResidualModel(mlp)
     converted = PyTorchResidualModel(mlp, dtype=torch.float32)
@@ -101,9 +101,10 @@ def test_inplace_parameter_updates_are_seen_and_converted_copies_need_sync(torch
     with torch.no_grad():
         mlp[-1].bias.add_(1.0)  # like an optimizer step
     np.testing.assert_allclose(model.evaluate(z).value, before + 1.0, rtol=1e-12)
-    np.testing.assert_allclose(converted.evaluate(z).value, before32)
-    converted.sync_parameters()
+    # the float32 copy is refreshed because the parameter's version counter moved
     np.testing.assert_allclose(converted.evaluate(z).value, before32 + 1.0, rtol=1e-6)
+    np.testing.assert_allclose(converted.evaluate(z, jacobian=False).value, before32 + 1.0,
+                               rtol=1e-6)
 
 
 def test_buffers_are_used():

@@ -195,6 +195,7 @@ class ResidualLearningMPC:
             self._params[: self.N, layout.dt] = nominal.time_steps[:, None]
         for k in range(self.N + 1):
             self.solver.set(k, "p", self._params[k])
+        self._hot_path_views()
         self._stats = SolverStats()
         self._prepared = False
         self._in_sqp = False
@@ -256,6 +257,22 @@ class ResidualLearningMPC:
         self._sim_of_stage = [self._sims[index[float(T)]] for T in nominal.time_steps]
 
     # --------------------------------------------------------------- iteration
+    def _hot_path_views(self) -> None:
+        """Views into the exchange buffers and the expected shapes, made once, so that an
+        iteration neither slices nor reshapes (the hot path of :meth:`preparation`)."""
+        N, nz, ng, lay = self.N, self.nz, self.ng, self.layout
+        self._Zview = self._zbuf[2:].reshape(N, nz)  # the iterate, as the C call wrote it
+        self._shape_value, self._shape_jac = (N, ng), (N, ng, nz)
+        self._shape_cov = (N, ng, ng)
+        self._P_g = self._P_G = self._P_zhat = None
+        if lay.mode == "embedded" and ng:
+            P = self._params
+            self._P_g = P[:N, lay.g]  # (N, ng) view
+            self._P_G = P[:N, lay.G].reshape(N, ng, nz)  # (N, ng, nz) view, row-major
+            self._P_zhat = P[:N, lay.zhat]  # (N, nz) view
+            if not (np.shares_memory(self._P_G, P) and np.shares_memory(self._P_g, P)):
+                raise AssertionError("parameter views must not be copies")  # layout bug
+
     def _exchange(self, buf: np.ndarray, command: float) -> None:
         buf[0], buf[1] = command, 1.0
         self.solver.custom_update(buf)
@@ -265,8 +282,14 @@ class ResidualLearningMPC:
 
     def _read_iterate(self) -> np.ndarray:
         """The iterate ``Z = [x_k, u_k]_{k<N}`` ``(N, nz)``, one C call for all stages."""
-        self._exchange(self._zbuf, CMD_READ_ITERATE)
-        return self._zbuf[2:].reshape(self.N, self.nz).copy()
+        buf = self._zbuf
+        buf[0] = CMD_READ_ITERATE
+        buf[1] = 1.0
+        self.solver.custom_update(buf)
+        if buf[1] != 0.0:
+            raise ExchangeError(f"l4acados exchange command {CMD_READ_ITERATE} failed with "
+                                f"status {buf[1]} (buffer of {buf.size} entries)")
+        return self._Zview.copy()  # float64, C-contiguous: the model takes it as it is
 
     def _nominal_sensitivities(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``F(ẑ_k)`` ``(N, nx)`` and ``∂F/∂z(ẑ_k)`` ``(N, nx, nz)`` outside acados."""
@@ -294,7 +317,12 @@ class ResidualLearningMPC:
         return F, J
 
     def _check_shapes(self, ev: ResidualEvaluation) -> None:
-        """The model validated finiteness; here: the shapes this controller needs."""
+        """The model validated finiteness; here: the shapes this controller needs (three
+        tuple comparisons in the common case)."""
+        if (ev.value.shape == self._shape_value
+                and (ev.jacobian is None or ev.jacobian.shape == self._shape_jac)
+                and (ev.covariance is None or ev.covariance.shape == self._shape_cov)):
+            return
         N, ng, nz = self.N, self.ng, self.nz
         name = type(self.residual_model).__name__
         if ev.value.shape != (N, ng):
@@ -303,20 +331,19 @@ class ResidualLearningMPC:
         if ev.jacobian is not None and ev.jacobian.shape != (N, ng, nz):
             raise ResidualShapeError(f"{name}: jacobian expected shape ({N}, {ng}, {nz}), got "
                                      f"{ev.jacobian.shape}")
-        if ev.covariance is not None and ev.covariance.shape != (N, ng, ng):
-            raise ResidualShapeError(f"{name}: covariance expected shape ({N}, {ng}, {ng}), "
-                                     f"got {ev.covariance.shape}")
+        raise ResidualShapeError(f"{name}: covariance expected shape ({N}, {ng}, {ng}), "
+                                 f"got {ev.covariance.shape}")
 
     def _pack_and_set(self, Z: np.ndarray, ev: ResidualEvaluation | None) -> None:
         lay, N, nx, P = self.layout, self.N, self.nx, self._params
         if lay.mode == "embedded":
-            if ev is not None:
-                P[:N, lay.g] = ev.value
+            if ev is not None:  # three strided copies into precomputed views
+                self._P_g[...] = ev.value
                 if ev.jacobian is not None:
-                    P[:N, lay.G] = ev.jacobian.reshape(N, -1)
+                    self._P_G[...] = ev.jacobian
                 else:
-                    P[:N, lay.G] = 0.0
-                P[:N, lay.zhat] = Z
+                    self._P_G[...] = 0.0
+                self._P_zhat[...] = Z
         else:
             t0 = time.perf_counter()
             F, J = self._nominal_sensitivities(Z)
@@ -330,40 +357,49 @@ class ResidualLearningMPC:
             P[:N, lay.A] = A.reshape(N, -1)
             P[:N, lay.B] = Bu.reshape(N, -1)
             P[:N, lay.c] = c
-        if self.layout.np_total:
-            self._exchange(self._pbuf, CMD_SET_PARAMS)  # stages 0..N-1, one C call
+        if lay.np_total:  # stages 0..N-1, one C call
+            buf = self._pbuf
+            buf[0] = CMD_SET_PARAMS
+            buf[1] = 1.0
+            self.solver.custom_update(buf)
+            if buf[1] != 0.0:
+                raise ExchangeError(f"l4acados exchange command {CMD_SET_PARAMS} failed with "
+                                    f"status {buf[1]} (buffer of {buf.size} entries)")
 
     def preparation(self) -> None:
         """Residual call, parameter update and acados' preparation phase (+ hooks)."""
-        t_start = time.perf_counter()
+        clock = time.perf_counter
+        t_start = clock()
+        model = self.residual_model
         if not self._in_sqp:  # an RTI preparation starts a new sampling time
-            self._stats = SolverStats()
-            if self.residual_model is not None:
-                self.residual_model.on_new_sampling_time()
-        st = self._stats
-        t0 = time.perf_counter()
-        st.time_residual_model += t0 - t_start
+            st = self._stats = SolverStats()
+            if model is not None:
+                model.on_new_sampling_time()
+        else:
+            st = self._stats
+        t0 = clock()
         Z = self._read_iterate()
-        t1 = time.perf_counter()
+        t1 = clock()
         ev = None
-        if self.residual_model is not None:
-            cov = any(h.needs_covariance for h in self.hooks)
-            ev = self.residual_model.evaluate(Z, jacobian=True, covariance=cov)
+        if model is not None:
+            hooks = self.hooks
+            cov = bool(hooks) and any(h.needs_covariance for h in hooks)
+            ev = model.evaluate(Z, jacobian=True, covariance=cov)
             self._check_shapes(ev)
-        t2 = time.perf_counter()
+        t2 = clock()
         nominal_before = st.time_nominal
         self._pack_and_set(Z, ev)  # adds the nominal sensitivities to st.time_nominal
-        t3 = time.perf_counter()
-        t3_glue = t3 - (st.time_nominal - nominal_before)
-        self.solver.options_set("rti_phase", 1)
-        status = self.solver.solve()
-        t4 = time.perf_counter()
+        t3 = clock()
+        solver = self.solver
+        solver.options_set("rti_phase", 1)
+        status = solver.solve()
+        t4 = clock()
         self.last_evaluation = ev
         for h in self.hooks:
             h.after_preparation(self, Z, ev)
-        t5 = time.perf_counter()
-        st.time_residual_model += t2 - t1
-        st.time_parameters += (t1 - t0) + (t3_glue - t2)
+        t5 = clock()
+        st.time_residual_model += (t0 - t_start) + (t2 - t1)
+        st.time_parameters += (t1 - t0) + (t3 - t2) - (st.time_nominal - nominal_before)
         st.time_preparation += t4 - t3
         st.time_hooks += t5 - t4
         self._prepared = True
@@ -377,11 +413,13 @@ class ResidualLearningMPC:
         if not self._prepared:
             raise RuntimeError("feedback() called before preparation()")
         t0 = time.perf_counter()
-        self.solver.options_set("rti_phase", 2)
-        status = int(self.solver.solve())
-        self._stats.time_feedback += time.perf_counter() - t0
-        self._stats.sqp_iter += 1
-        self._stats.status = status
+        solver = self.solver
+        solver.options_set("rti_phase", 2)
+        status = int(solver.solve())
+        st = self._stats
+        st.time_feedback += time.perf_counter() - t0
+        st.sqp_iter += 1
+        st.status = status
         self._prepared = False
         if status != 0 and raise_on_failure:
             raise SolverError(status, where="feedback")

@@ -40,6 +40,13 @@ class ResidualEvaluation:
     covariance: np.ndarray | None = None
 
 
+@dataclass(frozen=True)
+class _PrecheckedEvaluation(ResidualEvaluation):
+    """A result its model already guarantees to be what :meth:`ResidualModel.evaluate`
+    hands out (float64, C-contiguous, finite, shapes ``(N, output_dim)`` and
+    ``(N, output_dim, nz)``, no covariance): returned without a second pass over it."""
+
+
 class ResidualModel(abc.ABC):
     """Abstract residual model :math:`g: \\mathbb{R}^{n_z} \\to \\mathbb{R}^{n_g}`.
 
@@ -76,6 +83,8 @@ class ResidualModel(abc.ABC):
         """
         z = as_batch(z, self.input_dim, name="residual model input z")
         out = self._evaluate(z, jacobian=jacobian, covariance=covariance)
+        if type(out) is _PrecheckedEvaluation and jacobian and not covariance:
+            return out
         return _validated(out, z.shape[0], z.shape[1], self.output_dim, jacobian, covariance,
                           type(self).__name__)
 
@@ -90,8 +99,28 @@ class ResidualModel(abc.ABC):
         return ev.value, ev.jacobian
 
 
+_F64 = np.dtype(np.float64)
+
+
+def _all_finite(a: np.ndarray) -> bool:
+    """Exact "every entry is finite", in one reduction for the common case: a finite sum
+    proves it; a non-finite sum (an Inf/NaN, or an overflow of finite entries) is settled
+    entry by entry."""
+    s = a.sum()
+    return bool(s - s == 0) or bool(np.isfinite(a).all())
+
+
 def as_batch(z: np.ndarray, width: int | None, *, name: str = "z") -> np.ndarray:
-    """Validate and convert ``z`` to a finite float64 C-contiguous ``(N, width)`` array."""
+    """Validate and convert ``z`` to a finite float64 C-contiguous ``(N, width)`` array.
+
+    An array that already is one is returned as it is (no copy), at the cost of a flag
+    test and one reduction for the finiteness check.
+    """
+    if (type(z) is np.ndarray and z.dtype is _F64 and z.ndim == 2 and z.flags.c_contiguous
+            and z.shape[0] > 0 and (width is None or z.shape[1] == width)):
+        s = z.sum()
+        if s - s == 0:
+            return z
     arr = np.asarray(z)
     if arr.dtype.kind not in "fiu":
         raise ResidualDtypeError(f"{name}: expected a real numeric array, got dtype {arr.dtype}")
@@ -101,7 +130,7 @@ def as_batch(z: np.ndarray, width: int | None, *, name: str = "z") -> np.ndarray
     if arr.shape[0] == 0:
         raise ResidualShapeError(f"{name}: expected at least one row, got shape {arr.shape}")
     arr = np.ascontiguousarray(arr, dtype=np.float64)
-    if not np.all(np.isfinite(arr)):
+    if not _all_finite(arr):
         bad = np.argwhere(~np.isfinite(arr))[0]
         raise NonFiniteError(f"{name}: expected finite values, got {arr[tuple(bad)]} at index "
                              f"{tuple(int(i) for i in bad)}")
@@ -109,6 +138,11 @@ def as_batch(z: np.ndarray, width: int | None, *, name: str = "z") -> np.ndarray
 
 
 def _check_array(arr, shape: tuple[int, ...], what: str, model: str) -> np.ndarray:
+    if (type(arr) is np.ndarray and arr.dtype is _F64 and arr.shape == shape
+            and arr.flags.c_contiguous):
+        s = arr.sum()
+        if s - s == 0:  # already what is handed out: no copy, no second pass
+            return arr
     if arr is None:
         raise ResidualShapeError(f"{model}: {what} expected shape {shape}, got None")
     a = np.asarray(arr)
@@ -118,7 +152,7 @@ def _check_array(arr, shape: tuple[int, ...], what: str, model: str) -> np.ndarr
     if a.shape != shape:
         raise ResidualShapeError(f"{model}: {what} expected shape {shape}, got {a.shape}")
     a = np.ascontiguousarray(a, dtype=np.float64)
-    if not np.all(np.isfinite(a)):
+    if not _all_finite(a):
         bad = np.argwhere(~np.isfinite(a))[0]
         raise NonFiniteError(f"{model}: {what} contains {a[tuple(bad)]} at index "
                              f"{tuple(int(i) for i in bad)}; expected finite values")
@@ -130,7 +164,9 @@ def _validated(out: ResidualEvaluation, n: int, nz: int, ng: int | None, want_ja
     if not isinstance(out, ResidualEvaluation):
         raise ResidualDtypeError(f"{model}._evaluate must return a ResidualEvaluation, "
                                  f"got {type(out).__name__}")
-    value = np.asarray(out.value)
+    value = out.value
+    if type(value) is not np.ndarray:
+        value = np.asarray(value)
     if value.ndim != 2:
         exp = f"({n}, {ng})" if ng is not None else f"({n}, ng)"
         raise ResidualShapeError(f"{model}: value expected shape {exp}, got {value.shape}")
@@ -142,4 +178,6 @@ def _validated(out: ResidualEvaluation, n: int, nz: int, ng: int | None, want_ja
     cov = None
     if want_cov:
         cov = _check_array(out.covariance, (n, ng_out, ng_out), "covariance", model)
+    if value is out.value and jac is out.jacobian and cov is out.covariance:
+        return out  # nothing converted: hand out the model's own result object
     return ResidualEvaluation(value, jac, cov)

@@ -23,6 +23,21 @@ One call computes value and Jacobian for all stages together:
   the auxiliary output of the same pass.
 
 ``"auto"`` picks ``"batched"`` when ``ng <= nf`` and ``"fwd"`` otherwise.
+
+**Compiled path** (``compile="auto"``, the default): the batched value-and-Jacobian
+function above, feature selection and chain rule included, is traced once per batch size
+``N`` into one graph of ATen operations and compiled with TorchScript
+(:mod:`l4acados.models._torch_trace`): ``z (N, nz)`` float64 in, one flat float64 buffer
+out, of which value ``(N, ng)`` and Jacobian ``(N, ng, nz)`` are views. The parameters are
+inputs of the graph, so in-place changes are seen at the next call without a rebuild;
+converted copies (other ``dtype``/``device`` than the module's) are refreshed when a
+parameter's version counter or storage changes; :meth:`PyTorchResidualModel.sync_parameters`
+re-reads the module and drops the graphs (rebuilt at the next call). A module that cannot be
+traced (data-dependent Python control flow, ``.item()``, ...) or whose graph disagrees with
+the eager path on the call that built it falls back to the eager path below, with the reason
+logged (``compile="trace"`` raises :class:`~l4acados.models._torch_trace.TraceError`
+instead; ``compile="eager"`` never traces). A graph whose output has another ``ng`` than
+earlier calls raises :class:`~l4acados.errors.ResidualShapeError`.
 The features go to the device in one transfer and value and Jacobian come back stacked
 in one ``(N, ng, 1 + nf)`` tensor; the selection and the chain rule run on the host.
 
@@ -30,8 +45,10 @@ The parameters are used through ``torch.func.functional_call`` as detached tenso
 no autograd graph over them is built and their ``.grad`` is never touched. When the
 module already has the requested ``device`` and ``dtype`` these tensors share storage
 with the module, and in-place changes (an optimizer step, ``load_state_dict``) are seen
-at once; otherwise they are converted copies made at construction: call
-:meth:`PyTorchResidualModel.sync_parameters` after changing the module. Modules with
+at once; otherwise they are converted copies, refreshed at the next call whenever a
+parameter's version counter or storage address has changed (a check of a few hundred
+nanoseconds per tensor). Replacing a parameter object (``layer.weight = Parameter(...)``)
+is not tracked: call :meth:`PyTorchResidualModel.sync_parameters` after that. Modules with
 dropout or batch normalization should be in ``eval()`` mode (``vmap`` refuses random
 operations).
 
@@ -41,13 +58,20 @@ float32, then the result is converted).
 
 from __future__ import annotations
 
-from typing import Literal
+import logging
+from typing import Any, Literal
 
+import numpy as np
 import torch
 from torch.func import functional_call, jacfwd, jacrev, vmap
 
 from l4acados.errors import ResidualShapeError
-from l4acados.models.base import ResidualEvaluation, ResidualModel
+from l4acados.models._torch_trace import (
+    TraceError,
+    selection_tensors,
+    trace_value_and_jacobian,
+)
+from l4acados.models.base import ResidualEvaluation, ResidualModel, _PrecheckedEvaluation
 from l4acados.models.features import FeatureSelector
 
 __all__ = ["PyTorchFeatureSelector", "PyTorchResidualModel"]
@@ -58,6 +82,9 @@ __all__ = ["PyTorchFeatureSelector", "PyTorchResidualModel"]
 PyTorchFeatureSelector = FeatureSelector
 
 JacobianMode = Literal["auto", "batched", "rev", "fwd"]
+CompileMode = Literal["auto", "trace", "eager"]
+
+logger = logging.getLogger(__name__)
 
 
 class PyTorchResidualModel(ResidualModel):
@@ -82,11 +109,16 @@ class PyTorchResidualModel(ResidualModel):
     input_dim:
         ``nz`` when there is no feature selector (checked on every call); with a selector
         it is the selector's ``nz``.
+    compile:
+        ``"auto"``: traced value-and-Jacobian graphs (see module docstring), eager when the
+        module cannot be traced (reason logged at WARNING); ``"trace"``: the same but a
+        module that cannot be traced raises :class:`TraceError`; ``"eager"``: never trace.
     """
 
     def __init__(self, model: torch.nn.Module, *, feature_selector: FeatureSelector | None = None,
                  device: torch.device | str | None = None, dtype: torch.dtype | None = None,
-                 jacobian: JacobianMode = "auto", input_dim: int | None = None):
+                 jacobian: JacobianMode = "auto", input_dim: int | None = None,
+                 compile: CompileMode = "auto"):  # noqa: A002 (the option's natural name)
         if not isinstance(model, torch.nn.Module):
             raise TypeError(f"model must be a torch.nn.Module, got {type(model).__name__}")
         if feature_selector is not None and not isinstance(feature_selector, FeatureSelector):
@@ -95,6 +127,8 @@ class PyTorchResidualModel(ResidualModel):
         if jacobian not in ("auto", "batched", "rev", "fwd"):
             raise ValueError("jacobian must be 'auto', 'batched', 'rev' or 'fwd', got "
                              f"{jacobian!r}")
+        if compile not in ("auto", "trace", "eager"):
+            raise ValueError(f"compile must be 'auto', 'trace' or 'eager', got {compile!r}")
         if dtype is not None and (not isinstance(dtype, torch.dtype)
                                   or not dtype.is_floating_point):
             raise TypeError(f"dtype must be a floating-point torch.dtype, got {dtype!r}")
@@ -111,6 +145,10 @@ class PyTorchResidualModel(ResidualModel):
         self._mode: JacobianMode = jacobian
         self._input_dim = feature_selector.nz if feature_selector is not None else input_dim
         self._output_dim: int | None = None
+        self._compile: CompileMode = compile
+        #: why the compiled path is off (``None`` while it is on or not yet tried)
+        self.compile_fallback_reason: str | None = None
+        self._graphs: dict[int, Any] = {}
         self.sync_parameters()
 
     # --- properties ---------------------------------------------------------------------
@@ -131,8 +169,15 @@ class PyTorchResidualModel(ResidualModel):
     def dtype(self) -> torch.dtype:
         return self._dtype
 
+    @property
+    def compiled(self) -> bool:
+        """Whether value-and-Jacobian calls run traced graphs (``False`` before the first
+        call, with ``compile="eager"`` and after a fallback)."""
+        return bool(self._graphs) and self.compile_fallback_reason is None
+
     def sync_parameters(self) -> None:
-        """Re-read the module's parameters and buffers (detached, on device and dtype)."""
+        """Re-read the module's parameters and buffers (detached, on device and dtype) and
+        drop the traced graphs (rebuilt at the next call)."""
 
         def convert(t: torch.Tensor) -> torch.Tensor:
             t = t.detach()
@@ -140,8 +185,36 @@ class PyTorchResidualModel(ResidualModel):
                 return t.to(device=self._device, dtype=self._dtype)
             return t.to(device=self._device)
 
-        self._params = {k: convert(v) for k, v in self._model.named_parameters()}
-        self._buffers = {k: convert(v) for k, v in self._model.named_buffers()}
+        named_p = list(self._model.named_parameters())
+        named_b = list(self._model.named_buffers())
+        self._params = {k: convert(v) for k, v in named_p}
+        self._buffers = {k: convert(v) for k, v in named_b}
+        self._originals = [v for _, v in named_p] + [v for _, v in named_b]
+        self._names = [k for k, _ in named_p] + [k for k, _ in named_b]
+        self._n_params = len(named_p)
+        self._tensors = list(self._params.values()) + list(self._buffers.values())
+        sel = self._selector
+        self._sel_tensors = selection_tensors(None if sel is None else sel.matrix,
+                                              None if sel is None else sel.indices,
+                                              self._device)
+        self._graph_args = self._sel_tensors + self._tensors
+        self._stamp = self._parameter_stamp()
+        self._graphs = {}
+
+    def _parameter_stamp(self) -> list[tuple[int, int]]:
+        """Version counter and storage address of every parameter and buffer: changes with
+        any in-place update (optimizer step, ``load_state_dict``) or ``.data`` swap."""
+        return [(t._version, t.data_ptr()) for t in self._originals]
+
+    def _refresh_if_changed(self) -> None:
+        stamp = self._parameter_stamp()
+        if stamp == self._stamp:
+            return
+        shapes = [t.shape for t in self._tensors]
+        graphs = self._graphs
+        self.sync_parameters()  # converted copies and detached aliases of the new data
+        if [t.shape for t in self._tensors] == shapes:
+            self._graphs = graphs  # parameters are graph inputs: the graphs stay valid
 
     # --- evaluation ---------------------------------------------------------------------
 
@@ -186,6 +259,13 @@ class PyTorchResidualModel(ResidualModel):
         if covariance:
             raise TypeError("PyTorchResidualModel has no predictive covariance: a neural "
                             "network gives a point prediction (use a GPyTorchResidualModel)")
+        self._refresh_if_changed()
+        if jacobian and self._compile != "eager" and self.compile_fallback_reason is None:
+            graph = self._graphs.get(z.shape[0])
+            if graph is None:
+                graph = self._build_graph(z)
+            if graph is not None:
+                return self._run_graph(graph, z)
         feats_np = self._selector.select(z) if self._selector is not None else z
         # the one host -> device transfer (dtype converted in the same copy)
         feats = torch.from_numpy(feats_np).to(device=self._device, dtype=self._dtype)
@@ -214,3 +294,84 @@ class PyTorchResidualModel(ResidualModel):
         # set once: later calls are checked against it by ResidualModel.evaluate
         if self._output_dim is None:
             self._output_dim = int(ng)
+
+    # --- compiled path --------------------------------------------------------------------
+
+    def _run_graph(self, graph: Any, z: np.ndarray) -> ResidualEvaluation:
+        n = z.shape[0]
+        zt = torch.from_numpy(z)  # no copy; the graph converts to the module's dtype
+        if self._device.type != "cpu":
+            flat = graph(zt.to(self._device), *self._graph_args).cpu()
+        else:
+            flat = graph(zt, *self._graph_args)
+        out = flat.numpy()
+        ng = self._output_dim
+        if out.shape[0] != n * ng * (1 + z.shape[1]):  # e.g. a stateful module
+            raise ResidualShapeError(f"{type(self._model).__name__}: compiled graph for N={n} "
+                                     f"returned {out.shape[0]} numbers, expected "
+                                     f"{n * ng * (1 + z.shape[1])} (N ng (1 + nz), ng={ng})")
+        k = n * ng
+        value, jac = out[:k].reshape(n, ng), out[k:].reshape(n, ng, z.shape[1])
+        s = out.sum()
+        if s - s == 0:  # all finite (one reduction); shapes and dtype hold by construction
+            return _PrecheckedEvaluation(value, jac)
+        return ResidualEvaluation(value, jac)  # ResidualModel.evaluate says where
+
+    def _build_graph(self, z: np.ndarray) -> Any:
+        """Trace the graph for batch size ``N = len(z)``, check it against the eager path
+        on ``z`` and remember it; ``None`` (after logging why) when the eager path must
+        serve this model from now on."""
+        n, nz = z.shape
+        feats = torch.from_numpy(self._selector.select(z) if self._selector is not None else z)
+        mode = self._resolve_mode(feats.to(device=self._device, dtype=self._dtype))
+        try:
+            graph = trace_value_and_jacobian(
+                self._model, self._names, self._n_params, self._graph_args, n=n, nz=nz,
+                n_sel=len(self._sel_tensors), forward_mode=mode == "fwd",
+                device=self._device, dtype=self._dtype)
+            ref = self._eager(z)
+            if self._output_dim is None:
+                self._remember_output_dim(ref.value.shape[1])
+            if ref.value.shape[1] != self._output_dim:
+                raise ResidualShapeError(
+                    f"{type(self._model).__name__}: expected {self._output_dim} outputs "
+                    f"(as in earlier calls), got {ref.value.shape[1]} for N={n}")
+            got = self._run_graph(graph, z)
+            self._check_against_eager(got, ref)
+        except TraceError as exc:
+            return self._fall_back(str(exc))
+        self._graphs[n] = graph
+        return graph
+
+    def _check_against_eager(self, got: ResidualEvaluation, ref: ResidualEvaluation) -> None:
+        """The graph must reproduce the eager path on the call that built it (up to the
+        rounding of the module's dtype), else it does not represent the module."""
+        eps = float(torch.finfo(self._dtype).eps)
+        for what, a, b in (("value", got.value, ref.value), ("jacobian", got.jacobian,
+                                                            ref.jacobian)):
+            scale = float(np.max(np.abs(b[np.isfinite(b)]), initial=0.0))
+            tol = 64 * eps * (1.0 + scale)
+            if a.shape != b.shape or not np.allclose(a, b, rtol=0.0, atol=tol,
+                                                     equal_nan=True):
+                diff = (float(np.max(np.abs(a - b))) if a.shape == b.shape
+                        else f"shape {a.shape} vs {b.shape}")
+                raise TraceError(f"the traced graph of {type(self._model).__name__} disagrees "
+                                 f"with the eager path ({what}: max |difference| {diff}, "
+                                 f"tolerance {tol:.2g}): the module is random, stateful or "
+                                 f"not traceable")
+
+    def _fall_back(self, reason: str) -> None:
+        if self._compile == "trace":
+            raise TraceError(reason)
+        self.compile_fallback_reason = reason
+        self._graphs = {}
+        logger.warning("PyTorchResidualModel: using the eager path for %s (%s)",
+                       type(self._model).__name__, reason)
+        return None
+
+    def _eager(self, z: np.ndarray) -> ResidualEvaluation:
+        mode, self._compile = self._compile, "eager"
+        try:
+            return self._evaluate(z, jacobian=True, covariance=False)
+        finally:
+            self._compile = mode
