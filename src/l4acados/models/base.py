@@ -102,24 +102,15 @@ class ResidualModel(abc.ABC):
 _F64 = np.dtype(np.float64)
 
 
-def _all_finite(a: np.ndarray) -> bool:
-    """Exact "every entry is finite", in one reduction for the common case: a finite sum
-    proves it; a non-finite sum (an Inf/NaN, or an overflow of finite entries) is settled
-    entry by entry."""
-    s = a.sum()
-    return bool(s - s == 0) or bool(np.isfinite(a).all())
-
-
 def as_batch(z: np.ndarray, width: int | None, *, name: str = "z") -> np.ndarray:
     """Validate and convert ``z`` to a finite float64 C-contiguous ``(N, width)`` array.
 
     An array that already is one is returned as it is (no copy), at the cost of a flag
-    test and one reduction for the finiteness check.
+    test and the finiteness check.
     """
     if (type(z) is np.ndarray and z.dtype is _F64 and z.ndim == 2 and z.flags.c_contiguous
             and z.shape[0] > 0 and (width is None or z.shape[1] == width)):
-        s = z.sum()
-        if s - s == 0:
+        if np.isfinite(z).all():
             return z
     arr = np.asarray(z)
     if arr.dtype.kind not in "fiu":
@@ -130,7 +121,7 @@ def as_batch(z: np.ndarray, width: int | None, *, name: str = "z") -> np.ndarray
     if arr.shape[0] == 0:
         raise ResidualShapeError(f"{name}: expected at least one row, got shape {arr.shape}")
     arr = np.ascontiguousarray(arr, dtype=np.float64)
-    if not _all_finite(arr):
+    if not np.all(np.isfinite(arr)):
         bad = np.argwhere(~np.isfinite(arr))[0]
         raise NonFiniteError(f"{name}: expected finite values, got {arr[tuple(bad)]} at index "
                              f"{tuple(int(i) for i in bad)}")
@@ -140,8 +131,7 @@ def as_batch(z: np.ndarray, width: int | None, *, name: str = "z") -> np.ndarray
 def _check_array(arr, shape: tuple[int, ...], what: str, model: str) -> np.ndarray:
     if (type(arr) is np.ndarray and arr.dtype is _F64 and arr.shape == shape
             and arr.flags.c_contiguous):
-        s = arr.sum()
-        if s - s == 0:  # already what is handed out: no copy, no second pass
+        if np.isfinite(arr).all():  # already what is handed out: no copy, no second pass
             return arr
     if arr is None:
         raise ResidualShapeError(f"{model}: {what} expected shape {shape}, got None")
@@ -152,7 +142,7 @@ def _check_array(arr, shape: tuple[int, ...], what: str, model: str) -> np.ndarr
     if a.shape != shape:
         raise ResidualShapeError(f"{model}: {what} expected shape {shape}, got {a.shape}")
     a = np.ascontiguousarray(a, dtype=np.float64)
-    if not _all_finite(a):
+    if not np.all(np.isfinite(a)):
         bad = np.argwhere(~np.isfinite(a))[0]
         raise NonFiniteError(f"{model}: {what} contains {a[tuple(bad)]} at index "
                              f"{tuple(int(i) for i in bad)}; expected finite values")

@@ -312,8 +312,7 @@ class PyTorchResidualModel(ResidualModel):
                                      f"{n * ng * (1 + z.shape[1])} (N ng (1 + nz), ng={ng})")
         k = n * ng
         value, jac = out[:k].reshape(n, ng), out[k:].reshape(n, ng, z.shape[1])
-        s = out.sum()
-        if s - s == 0:  # all finite (one reduction); shapes and dtype hold by construction
+        if np.isfinite(out).all():  # one pass; shapes and dtype hold by construction
             return _PrecheckedEvaluation(value, jac)
         return ResidualEvaluation(value, jac)  # ResidualModel.evaluate says where
 
