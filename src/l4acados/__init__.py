@@ -2,6 +2,17 @@
 
 Nothing heavy happens at import time: acados is located, prepared and loaded on the
 first solver build (see :mod:`l4acados._acados`).
+
+Which acados: the one ``ACADOS_SOURCE_DIR`` names (built from source, acados' own
+convention), else the PyPI build ``comma-deps-acados``. :func:`acados_template` returns
+that acados' Python interface, so one OCP script runs on either::
+
+    import l4acados
+    at = l4acados.acados_template()
+    ocp = at.AcadosOcp()
+
+:func:`acados_installation` tells which acados is in use (kind, version, where, OpenMP,
+renderer); ``l4acados info`` prints it.
 """
 
 from __future__ import annotations
@@ -20,6 +31,22 @@ _LAZY = {
     "ResidualLearningMPC": "l4acados.controllers.residual_learning_mpc",
     "ZeroOrderGPMPC": "l4acados.controllers.zero_order_gpmpc",
 }
+
+
+
+
+def acados_template() -> Any:
+    """The ``acados_template`` module of the acados in use (prepared on first call)."""
+    from l4acados._acados import acados_template as _at
+
+    return _at()
+
+
+def acados_installation() -> Any:
+    """The :class:`~l4acados._acados.AcadosInstallation` in use (located on first call)."""
+    from l4acados._acados import acados
+
+    return acados()
 
 
 def __getattr__(name: str) -> Any:

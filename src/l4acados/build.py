@@ -23,79 +23,54 @@ import logging
 import os
 import shutil
 import subprocess
+import sys
 import time
+import warnings
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from l4acados._acados import acados, acados_template, build_env, cache_root, make_executable, quiet
+from l4acados import _compat
+from l4acados._acados import acados, build_env, cache_root, make_executable, quiet
 from l4acados._exchange import MODEL_NAME_PLACEHOLDER
-from l4acados.errors import BuildError
+from l4acados.errors import BuildError, L4acadosWarning
 
-__all__ = ["BuildInfo", "build_ocp_solver", "build_sim_solver", "problem_key"]
+__all__ = ["BuildInfo", "build_ocp_solver", "build_sim_solver", "clear_cache", "problem_key"]
 
 logger = logging.getLogger(__name__)
 
 _MARKER = "l4acados_build.json"
-_FORMAT = "1"  # bump when the build procedure changes
+_FORMAT = "2"  # bump when the build procedure changes
 
 
 @dataclass(frozen=True)
 class BuildInfo:
-    """Where a solver was built and whether it came from the cache."""
+    """Where a solver was built, with which acados, and whether it came from the cache."""
 
     directory: Path
     key: str
     model_name: str
     cached: bool
     seconds: float
-
-
-def _dumpable(obj: Any) -> Any:
-    at = acados_template()
-    try:
-        return at.utils.make_object_json_dumpable(obj)
-    except TypeError:
-        if hasattr(obj, "__dict__"):
-            return dict(vars(obj))
-        return repr(obj)
-
-
-_PATH_FIELDS = {"code_export_directory", "json_file", "acados_include_path", "acados_lib_path",
-                "cython_include_dirs", "shared_lib_ext"}
-
-
-def _description(obj: Any, layout: Mapping[str, Any]) -> dict[str, Any]:
-    """acados' dict view of an ``AcadosOcp``/``AcadosSim`` (as its JSON dump builds it)."""
-    at = acados_template()
-    d = dict(obj.__dict__)
-    for struct, v in layout.items():
-        if isinstance(v, dict) and hasattr(obj, struct):
-            d[struct] = dict(getattr(obj, struct).__dict__)
-    d = at.utils.format_class_dict(d)
-    return {k: v for k, v in d.items() if k not in _PATH_FIELDS}
+    #: the acados it was built with (``AcadosInstallation.as_dict()``: kind, version, root,
+    #: OpenMP, renderer, fingerprint, ...)
+    acados: Mapping[str, Any] = field(default_factory=dict)
 
 
 def problem_key(obj: Any, *, kind: Literal["ocp", "sim"], interface: str,
                 extra: Mapping[str, str] | None = None) -> str:
-    """SHA-256 over the problem description, the acados version and ``extra`` sources."""
-    at = acados_template()
-    layout = at.utils.get_ocp_nlp_layout() if kind == "ocp" else _sim_layout()
-    desc = _description(obj, layout)
+    """SHA-256 over the problem description, the acados installation (its fingerprint),
+    casadi, the interpreter and ``extra`` sources."""
+    desc = _compat.problem_description(obj, kind)
     h = hashlib.sha256()
-    h.update(json.dumps(desc, default=_dumpable, sort_keys=True).encode())
+    h.update(json.dumps(desc, default=_compat.json_default, sort_keys=True).encode())
     inst = acados()
-    h.update(f"|{kind}|{interface}|{inst.version}|{inst.casadi_version}|{_FORMAT}".encode())
+    h.update(f"|{kind}|{interface}|{inst.kind}|{inst.fingerprint}|{inst.casadi_version}|"
+             f"{sys.implementation.cache_tag}|{_FORMAT}".encode())
     for name in sorted(extra or {}):
         h.update(f"|{name}|".encode() + extra[name].encode())
     return h.hexdigest()
-
-
-def _sim_layout() -> dict[str, Any]:
-    at = acados_template()
-    path = Path(at.__file__).parent / "acados_sim_layout.json"
-    return json.loads(path.read_text())
 
 
 @contextlib.contextmanager
@@ -117,62 +92,154 @@ def _run_make(directory: Path, target: str) -> None:
 
 
 def _load_extension(path: Path, module_name: str):
+    if not path.is_file():
+        raise ImportError(f"the compiled interface {path} is missing")
     spec = importlib.util.spec_from_file_location(module_name, path)
     if spec is None or spec.loader is None:
-        raise BuildError(f"cannot load the compiled interface {path}")
+        raise ImportError(f"cannot load the compiled interface {path}")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
 
 
-def _cached_build(obj: Any, *, kind: Literal["ocp", "sim"], use_cython: bool,
-                  cache_dir: str | os.PathLike | None, extra_files: Mapping[str, str],
-                  generate) -> BuildInfo:
-    inst = acados()
-    interface = "cython" if use_cython else "ctypes"
-    key = problem_key(obj, kind=kind, interface=interface, extra=extra_files)
-    base_name = obj.model.name
-    name = f"{base_name}_{key[:10]}"
-    solvers = cache_root(cache_dir) / "solvers"
-    directory = solvers / f"{name}_{kind}_{interface}"
-    marker = directory / _MARKER
+@dataclass
+class _Entry:
+    """One cache entry being built or loaded."""
+
+    obj: Any
+    kind: Literal["ocp", "sim"]
+    use_cython: bool
+    key: str
+    name: str
+    directory: Path
+    extra_files: dict[str, str]
+
+    @property
+    def marker(self) -> Path:
+        return self.directory / _MARKER
+
+    @property
+    def json_file(self) -> Path:
+        return self.directory / f"acados_{self.kind}.json"
+
+    def info(self, cached: bool, seconds: float) -> BuildInfo:
+        return BuildInfo(self.directory, self.key, self.name, cached, seconds,
+                         acados().as_dict())
+
+
+def _marker_ok(entry: _Entry) -> bool:
+    """A finished build of this key with this acados (the marker is written last)."""
+    try:
+        meta = json.loads(entry.marker.read_text())
+    except (OSError, ValueError):
+        return False
+    return meta.get("key") == entry.key and meta.get("acados_fingerprint") == \
+        acados().fingerprint
+
+
+def _build_into(entry: _Entry) -> float:
+    """Generate and compile ``entry`` into its (emptied) directory; call under its lock."""
     t0 = time.perf_counter()
-    obj.code_export_directory = str(directory)
-    if marker.exists():
-        obj.model.name = name
-        return BuildInfo(directory, key, name, True, time.perf_counter() - t0)
+    directory, obj = entry.directory, entry.obj
+    if directory.exists():
+        shutil.rmtree(directory)
+    directory.mkdir(parents=True)
+    for fname, text in entry.extra_files.items():
+        (directory / fname).write_text(text.replace(MODEL_NAME_PLACEHOLDER, entry.name))
+    if entry.kind == "ocp":
+        _compat.set_acados_paths(obj)
+    try:
+        with _restore_cwd(), quiet():
+            _compat.generate(obj, entry.kind, entry.json_file)
+    except Exception as exc:
+        raise BuildError(f"acados code generation failed for model {entry.name!r}: "
+                         f"{type(exc).__name__}: {exc}") from exc
+    target = f"{entry.kind}_cython" if entry.use_cython else f"{entry.kind}_shared_lib"
+    _run_make(directory, target)
+    elapsed = time.perf_counter() - t0
+    inst = acados()
+    meta = {"key": entry.key, "kind": entry.kind, "use_cython": entry.use_cython,
+            "model": entry.name, "acados": inst.as_dict(),
+            "acados_fingerprint": inst.fingerprint, "python": sys.implementation.cache_tag,
+            "seconds": elapsed}
+    tmp = directory / (_MARKER + ".tmp")
+    tmp.write_text(json.dumps(meta, indent=2))
+    tmp.replace(entry.marker)
+    logger.info("built %s solver %s in %.1f s", entry.kind, entry.name, elapsed)
+    return elapsed
+
+
+def _cached_build(obj: Any, *, kind: Literal["ocp", "sim"], use_cython: bool,
+                  cache_dir: str | os.PathLike | None,
+                  extra_files: Mapping[str, str]) -> tuple[_Entry, BuildInfo]:
+    interface = "cython" if use_cython else "ctypes"
+    files = dict(extra_files)
+    key = problem_key(obj, kind=kind, interface=interface, extra=files)
+    name = f"{obj.model.name}_{key[:10]}"
+    solvers = cache_root(cache_dir) / "solvers"
+    entry = _Entry(obj, kind, use_cython, key, name, solvers / f"{name}_{kind}_{interface}",
+                   files)
+    t0 = time.perf_counter()
+    _compat.set_problem_name(obj, name)
+    _compat.set_export_paths(obj, entry.directory, entry.json_file)
+    if _marker_ok(entry):
+        return entry, entry.info(True, time.perf_counter() - t0)
     import filelock
 
     solvers.mkdir(parents=True, exist_ok=True)
-    with filelock.FileLock(str(directory) + ".lock"):
-        obj.model.name = name
-        if marker.exists():  # built by another process while we waited
-            return BuildInfo(directory, key, name, True, time.perf_counter() - t0)
-        if directory.exists():
-            shutil.rmtree(directory)
-        directory.mkdir(parents=True)
-        for fname, text in extra_files.items():
-            (directory / fname).write_text(text.replace(MODEL_NAME_PLACEHOLDER, name))
-        if kind == "ocp":
-            obj.acados_include_path = str(inst.root / "include")
-            obj.acados_lib_path = str(inst.root / "lib")
-        json_file = directory / f"acados_{kind}.json"
-        try:
-            with _restore_cwd(), quiet():
-                generate(obj, str(json_file))
-        except Exception as exc:
-            raise BuildError(f"acados code generation failed for model {base_name!r}: "
+    with filelock.FileLock(str(entry.directory) + ".lock"):
+        if _marker_ok(entry):  # built by another process while we waited
+            return entry, entry.info(True, time.perf_counter() - t0)
+        _build_into(entry)
+    return entry, entry.info(False, time.perf_counter() - t0)
+
+
+def _build_and_load(obj: Any, *, kind: Literal["ocp", "sim"], use_cython: bool,
+                    cache_dir: str | os.PathLike | None, extra_files: Mapping[str, str],
+                    load) -> tuple[Any, BuildInfo]:
+    """Build (or reuse) and load; a cache entry that fails to load is rebuilt once."""
+    entry, info = _cached_build(obj, kind=kind, use_cython=use_cython, cache_dir=cache_dir,
+                                extra_files=extra_files)
+    try:
+        return load(entry), info
+    except Exception as exc:  # a corrupted, truncated or foreign entry
+        if not info.cached:
+            raise BuildError(f"the freshly built solver in {entry.directory} does not load: "
                              f"{type(exc).__name__}: {exc}") from exc
-        target = f"{kind}_cython" if use_cython else f"{kind}_shared_lib"
-        _run_make(directory, target)
-        elapsed = time.perf_counter() - t0
-        meta = {"key": key, "kind": kind, "interface": interface, "model": name,
-                "acados": inst.version, "seconds": elapsed}
-        tmp = directory / (_MARKER + ".tmp")
-        tmp.write_text(json.dumps(meta, indent=2))
-        tmp.replace(marker)
-        logger.info("built %s solver %s in %.1f s", kind, name, elapsed)
-        return BuildInfo(directory, key, name, False, elapsed)
+        first = exc
+    warnings.warn(f"cached solver {entry.directory.name} failed to load "
+                  f"({type(first).__name__}: {first}); removing and rebuilding it",
+                  L4acadosWarning, stacklevel=3)
+    import filelock
+
+    t0 = time.perf_counter()
+    with filelock.FileLock(str(entry.directory) + ".lock"):
+        _build_into(entry)
+    info = entry.info(False, time.perf_counter() - t0)
+    try:
+        return load(entry), info
+    except Exception as exc:
+        raise BuildError(f"cache entry {entry.directory} was rebuilt after failing to load "
+                         f"({type(first).__name__}: {first}) and still does not load: "
+                         f"{type(exc).__name__}: {exc}") from exc
+
+
+def _load_ocp(entry: _Entry) -> Any:
+    with quiet():
+        if entry.use_cython:
+            mod = _load_extension(entry.directory / "acados_ocp_solver_pyx.so",
+                                  "acados_ocp_solver_pyx")
+            return _compat.load_cython_solver(mod, entry.obj, "ocp", entry.name)
+        return _compat.load_ctypes_solver(entry.obj, "ocp", entry.json_file)
+
+
+def _load_sim(entry: _Entry) -> Any:
+    with quiet():
+        if entry.use_cython:
+            mod = _load_extension(entry.directory / "acados_sim_solver_pyx.so",
+                                  "acados_sim_solver_pyx")
+            return _compat.load_cython_solver(mod, entry.obj, "sim", entry.name)
+        return _compat.load_ctypes_solver(entry.obj, "sim", entry.json_file)
 
 
 def build_ocp_solver(ocp: Any, *, use_cython: bool = True,
@@ -183,51 +250,49 @@ def build_ocp_solver(ocp: Any, *, use_cython: bool = True,
     ``ocp`` is deep-copied; the caller's object is not modified. ``extra_files`` maps file
     names to sources written into the code export directory before generation (e.g. a
     custom update function); they enter the cache key as given, and the placeholder
-    ``@L4A_MODEL_NAME@`` in them is replaced by the final (hash-suffixed) model name.
-    Returns ``(solver, info)``: an ``AcadosOcpSolverCython`` or ``AcadosOcpSolver``.
+    ``@L4A_MODEL_NAME@`` in them is replaced by the final (hash-suffixed) problem name.
+    The header :data:`l4acados._compat.C_COMPAT_HEADER` (the acados C API as macros) is
+    always there. A cache entry that fails to load is removed and rebuilt once, with a
+    warning. Returns ``(solver, info)``: an ``AcadosOcpSolverCython`` or
+    ``AcadosOcpSolver``.
     """
-    at = acados_template()
     ocp = copy.deepcopy(ocp)
-    with quiet():
-        at.acados_ocp_solver.make_ocp_dims_consistent(ocp)
-
-    def generate(obj, json_file):
-        at.AcadosOcpSolver.generate(obj, json_file=json_file)
-
-    info = _cached_build(ocp, kind="ocp", use_cython=use_cython, cache_dir=cache_dir,
-                         extra_files=dict(extra_files or {}), generate=generate)
-    with quiet():
-        if use_cython:
-            mod = _load_extension(info.directory / "acados_ocp_solver_pyx.so",
-                                  "acados_ocp_solver_pyx")
-            solver = mod.AcadosOcpSolverCython(info.model_name,
-                                               ocp.solver_options.nlp_solver_type, ocp.dims.N)
-        else:
-            solver = at.AcadosOcpSolver(ocp, json_file=str(info.directory / "acados_ocp.json"),
-                                        build=False, generate=False)
-    return solver, info
+    _compat.make_consistent(ocp, "ocp")
+    files = {_compat.C_COMPAT_HEADER: _compat.c_compat_header(), **dict(extra_files or {})}
+    return _build_and_load(ocp, kind="ocp", use_cython=use_cython, cache_dir=cache_dir,
+                           extra_files=files, load=_load_ocp)
 
 
 def build_sim_solver(sim: Any, *, use_cython: bool = True,
                      cache_dir: str | os.PathLike | None = None) -> tuple[Any, BuildInfo]:
     """Generate, compile (or reuse) and load an acados integrator for ``sim``."""
-    at = acados_template()
     sim = copy.deepcopy(sim)
-
-    def generate(obj, json_file):
-        at.AcadosSimSolver.generate(obj, json_file=json_file)
-
     # dims are made consistent inside generate; do it first so they enter the key
-    with quiet():
-        at.acados_sim_solver.make_sim_dims_consistent(sim)
-    info = _cached_build(sim, kind="sim", use_cython=use_cython, cache_dir=cache_dir,
-                         extra_files={}, generate=generate)
-    with quiet():
-        if use_cython:
-            mod = _load_extension(info.directory / "acados_sim_solver_pyx.so",
-                                  "acados_sim_solver_pyx")
-            solver = mod.AcadosSimSolverCython(info.model_name)
-        else:
-            solver = at.AcadosSimSolver(sim, json_file=str(info.directory / "acados_sim.json"),
-                                        build=False, generate=False)
-    return solver, info
+    _compat.make_consistent(sim, "sim")
+    return _build_and_load(sim, kind="sim", use_cython=use_cython, cache_dir=cache_dir,
+                           extra_files={}, load=_load_sim)
+
+
+def cache_size(cache_dir: str | os.PathLike | None = None) -> tuple[int, int]:
+    """``(number of solver entries, bytes)`` in the build cache."""
+    solvers = cache_root(cache_dir) / "solvers"
+    if not solvers.is_dir():
+        return 0, 0
+    entries = [p for p in solvers.iterdir() if p.is_dir()]
+    size = sum(f.stat().st_size for p in entries for f in p.rglob("*") if f.is_file())
+    return len(entries), size
+
+
+def clear_cache(cache_dir: str | os.PathLike | None = None) -> int:
+    """Remove every built solver from the cache; returns how many entries were removed."""
+    solvers = cache_root(cache_dir) / "solvers"
+    if not solvers.is_dir():
+        return 0
+    n = 0
+    for p in sorted(solvers.iterdir()):
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+            n += 1
+        elif p.suffix == ".lock":
+            p.unlink(missing_ok=True)
+    return n

@@ -16,6 +16,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "race": ("l4acados.examples.race_car.simulate", "MPCC race car with zoGPMPC (Table I)"),
     "lane-change": ("l4acados.examples.lane_change.simulate", "ISO 3888-1 double lane change"),
     "bench-nn": ("l4acados.examples.nn_benchmark.benchmark", "NN residual vs L4CasADi (Fig. 2)"),
+    "info": ("l4acados.info", "versions and locations of acados, casadi, torch, ... (--json)"),
+    "cache": ("l4acados.info:cache_main", "the solver build cache: `cache clear`, `cache info`"),
 }
 
 
@@ -37,10 +39,11 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         sys.stderr.write(f"unknown command {name!r}\n\n{_usage()}\n")
         return 2
-    module = importlib.import_module(COMMANDS[name][0])
+    module_name, _, func = COMMANDS[name][0].partition(":")
+    module = importlib.import_module(module_name)
     if name == "demo":
         rest = ["--demo", *rest]
-    return int(module.main(rest) or 0)
+    return int(getattr(module, func or "main")(rest) or 0)
 
 
 if __name__ == "__main__":

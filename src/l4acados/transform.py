@@ -31,6 +31,7 @@ from typing import Any, Literal
 import casadi as ca
 import numpy as np
 
+from l4acados._compat import horizon
 from l4acados.errors import ShapeError, UnsupportedOcpError
 
 __all__ = ["Linearization", "NominalModel", "ParameterLayout", "transform_ocp", "erk_step",
@@ -118,7 +119,7 @@ def _sym_like(expr, name: str, n: int):
 
 def _time_steps(ocp) -> np.ndarray:
     so = ocp.solver_options
-    N = ocp.dims.N
+    N = horizon(ocp)
     ts = getattr(so, "time_steps", None)
     if ts is not None and np.size(ts) > 0:
         ts = np.asarray(ts, dtype=float).ravel()

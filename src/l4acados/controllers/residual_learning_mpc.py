@@ -31,6 +31,7 @@ import casadi as ca
 import numpy as np
 
 from l4acados._acados import acados_template, quiet
+from l4acados._compat import horizon
 from l4acados._exchange import (
     CMD_READ_ITERATE,
     CMD_SET_PARAMS,
@@ -146,9 +147,13 @@ class ResidualLearningMPC:
         if ocp.model.x is None or ocp.model.u is None:
             raise UnsupportedOcpError("ocp.model.x and ocp.model.u must be set")
         nx, nu = int(ocp.model.x.shape[0]), int(ocp.model.u.shape[0])
-        self.N: int = int(ocp.dims.N)
+        try:
+            self.N: int = horizon(ocp)
+        except ValueError as exc:
+            raise UnsupportedOcpError(str(exc)) from None
         if self.N < 1:
-            raise UnsupportedOcpError(f"ocp.dims.N >= 1 expected, got {self.N}")
+            raise UnsupportedOcpError(f"a horizon N >= 1 expected (solver_options.N_horizon "
+                                      f"or dims.N), got {self.N}")
         self.nx, self.nu = nx, nu
         self.nz = nx + nu
         self.residual_model = residual_model

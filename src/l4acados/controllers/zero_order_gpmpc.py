@@ -59,6 +59,7 @@ from typing import Any, Literal
 import numpy as np
 
 from l4acados._acados import acados_template
+from l4acados._compat import without_zoro_description
 from l4acados.controllers.residual_learning_mpc import PreparationHook, ResidualLearningMPC
 from l4acados.errors import PropagationError, ShapeError
 from l4acados.models.base import ResidualEvaluation, ResidualModel
@@ -203,8 +204,7 @@ class ZeroOrderGPMPC:
             ocp, desc, self.tightening, Bd if use_cov else None, probability=probability,
             backoff_scaling_gamma=backoff_scaling_gamma)
 
-        inner = copy.copy(ocp)
-        inner.__dict__.pop("zoro_description", None)  # not part of acados' JSON dump
+        inner = without_zoro_description(ocp)
         inner.solver_options = copy.deepcopy(ocp.solver_options)
         so = inner.solver_options
         so.custom_update_filename = CUSTOM_UPDATE_FILENAME

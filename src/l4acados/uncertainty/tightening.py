@@ -48,6 +48,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from l4acados._compat import horizon
 from l4acados.errors import ShapeError, ZoroDescriptionError
 from l4acados.uncertainty.propagate import gamma_from_probability, process_noise_covariance
 
@@ -258,7 +259,7 @@ def _bound_sizes(ocp) -> dict[str, int]:
 
 def tightening_layout(ocp, description: Any, nd: int) -> TighteningLayout:
     """Validate the index lists of ``description`` against ``ocp`` and lay out the data."""
-    N = int(ocp.dims.N)
+    N = horizon(ocp)
     nx, nu = int(ocp.model.x.shape[0]), int(ocp.model.u.shape[0])
     if ocp.constraints.constr_type != "BGH" or getattr(ocp.constraints, "constr_type_e",
                                                        "BGH") != "BGH":

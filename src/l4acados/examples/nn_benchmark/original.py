@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from l4acados._acados import acados_template
+from l4acados._compat import horizon
 from l4acados.build import build_ocp_solver, build_sim_solver
 from l4acados.errors import SolverError
 from l4acados.models.base import ResidualModel
@@ -49,7 +50,7 @@ class OriginalLoopMPC:
     def __init__(self, ocp: Any, B: np.ndarray, residual_model: ResidualModel, *,
                  cache_dir: str | os.PathLike | None = None):
         at = acados_template()
-        self.N = int(ocp.dims.N)
+        self.N = horizon(ocp)
         self.nx = int(ocp.model.x.shape[0])
         self.nu = int(ocp.model.u.shape[0])
         self.B = np.asarray(B, dtype=float)

@@ -30,6 +30,7 @@
 #include <string.h>
 
 #include "acados_c/ocp_nlp_interface.h"
+#include "l4a_acados_compat.h"
 #include "blasfeo_d_aux.h"
 #include "blasfeo_d_blasfeo_api.h"
 
@@ -77,6 +78,7 @@ typedef struct
     double *gamma;
     double *nominal;
     double *bound;
+    ocp_nlp_out *out;                       /* the iterate (acados >= 0.4 sets bounds with it) */
 } l4a_memory;
 
 static int l4a_max1(int n) { return n > 0 ? n : 1; }
@@ -181,7 +183,7 @@ static void l4a_configure(l4a_memory *mem, const double *data)
             beta[j] = b;
             mem->bound[idx[j]] {{ "+=" if f.lower else "-=" }} b;
         }
-        ocp_nlp_constraints_model_set(config, dims, in, k, "{{ f.field }}", mem->bound);
+        L4A_CONSTRAINTS_MODEL_SET(config, dims, in, mem->out, k, "{{ f.field }}", mem->bound);
     }
 {%- endmacro %}
 
@@ -279,7 +281,7 @@ static int l4a_propagate_and_tighten(ocp_nlp_config *config, ocp_nlp_dims *dims,
 {
     const int nx = L4A_NX, nu = L4A_NU;
     ocp_nlp_memory *nlp_mem = NULL;
-    ocp_nlp_get(config, solver, "nlp_mem", &nlp_mem);
+    L4A_NLP_GET(config, solver, "nlp_mem", &nlp_mem);
     if (nlp_mem == NULL || nlp_mem->qp_in == NULL)
         return -4;
     ocp_qp_in *qp = nlp_mem->qp_in;
@@ -321,12 +323,13 @@ static void l4a_read(l4a_memory *mem, double *data)
 }
 
 int l4a_zogpmpc_{{ tag }}_update(ocp_nlp_config *config, ocp_nlp_dims *dims, ocp_nlp_in *in,
-                                 ocp_nlp_solver *solver, void *memory, double *data,
-                                 int data_len)
+                                 ocp_nlp_out *out, ocp_nlp_solver *solver, void *memory,
+                                 double *data, int data_len)
 {
     l4a_memory *mem = (l4a_memory *) memory;
     if (data_len < 2 || mem == NULL)
         return -1;
+    mem->out = out;
     int command = (int) data[0];
     if (command == 1)
     {

@@ -15,8 +15,8 @@
 int l4a_zogpmpc_{{ tag }}_init(ocp_nlp_config *config, ocp_nlp_dims *dims, ocp_nlp_in *in,
                                ocp_nlp_solver *solver, void **memory);
 int l4a_zogpmpc_{{ tag }}_update(ocp_nlp_config *config, ocp_nlp_dims *dims, ocp_nlp_in *in,
-                                 ocp_nlp_solver *solver, void *memory, double *data,
-                                 int data_len);
+                                 ocp_nlp_out *out, ocp_nlp_solver *solver, void *memory,
+                                 double *data, int data_len);
 int l4a_zogpmpc_{{ tag }}_free(void *memory);
 
 #define custom_update_init_function(capsule)                                              \
@@ -25,8 +25,9 @@ int l4a_zogpmpc_{{ tag }}_free(void *memory);
                                &((capsule)->custom_update_memory))
 #define custom_update_function(capsule, data, data_len)                                   \
     l4a_zogpmpc_{{ tag }}_update((capsule)->nlp_config, (capsule)->nlp_dims,                  \
-                                 (capsule)->nlp_in, (capsule)->nlp_solver,                    \
-                                 (capsule)->custom_update_memory, (data), (data_len))
+                                 (capsule)->nlp_in, (capsule)->nlp_out,                       \
+                                 (capsule)->nlp_solver, (capsule)->custom_update_memory,      \
+                                 (data), (data_len))
 #define custom_update_terminate_function(capsule)                                         \
     l4a_zogpmpc_{{ tag }}_free((capsule)->custom_update_memory)
 

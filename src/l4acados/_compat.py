@@ -1,0 +1,280 @@
+"""Every difference between the acados versions l4acados runs on, in one place.
+
+Two generations of acados' Python interface are supported (PyPI build: acados < 0.4;
+source: acados >= 0.4, 0.6.0 tested):
+
+- horizon: ``ocp.dims.N`` | ``ocp.solver_options.N_horizon``;
+- names of generated code and C symbols: ``model.name`` | ``ocp.name`` / ``sim.name``;
+- code export dir, json file, acados paths: attributes of the OCP/sim |
+  ``obj.code_gen_options``;
+- code generation: ``generate(obj, json_file=...)`` | ``generate(obj)``;
+- dims made consistent: ``make_ocp_dims_consistent`` | ``obj.make_consistent()``;
+- JSON view of the problem: ``format_class_dict`` + layout | ``obj.to_dict()``;
+- ctypes solver from a built folder: ``json_file=`` argument | ``code_gen_options.json_file``;
+- ``zoro_description``: plain attribute | property (acados then renders its own zoRO code);
+- C: ``ocp_nlp_constraints_model_set(config, dims, in, k, ...)`` |
+  ``(config, dims, in, out, k, ...)``; ``ocp_nlp_get(config, solver, ...)`` |
+  ``(solver, ...)``;
+- batch solver: absent | ``AcadosOcpBatchSolver`` (OpenMP).
+
+Which generation is present is *detected* (attributes of ``acados_template``, signatures in
+the installed C headers), never read from a version number: the ``acados_template`` of
+0.6.0 still calls itself 0.5.1. Nothing else in l4acados asks which acados it talks to;
+controllers, the build cache, the C exchange and the zero-order GP-MPC template call the
+functions here.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import re
+import warnings
+from pathlib import Path
+from typing import Any, Literal
+
+from l4acados._acados import acados, acados_template, quiet
+
+__all__ = [
+    "C_COMPAT_HEADER", "c_compat_header", "export_directory", "generate", "has_batch_solver",
+    "horizon", "load_cython_solver", "load_ctypes_solver", "make_consistent",
+    "problem_description", "set_acados_paths", "set_export_paths", "set_horizon",
+    "set_problem_name", "without_zoro_description",
+]
+
+Kind = Literal["ocp", "sim"]
+
+#: name of the generated header that maps the C API differences onto ``L4A_*`` macros
+C_COMPAT_HEADER = "l4a_acados_compat.h"
+
+_PATH_FIELDS = {"code_export_directory", "json_file", "acados_include_path", "acados_lib_path",
+                "cython_include_dirs", "shared_lib_ext", "acados_link_libs", "os"}
+
+
+def _new_interface() -> bool:
+    """acados >= 0.4: code generation options live in ``obj.code_gen_options``."""
+    at = acados_template()
+    return hasattr(at, "AcadosCodeGenOptions") or hasattr(at.AcadosOcp(), "code_gen_options")
+
+
+@functools.cache
+def _has_code_gen_options() -> bool:
+    with quiet(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return _new_interface()
+
+
+# ------------------------------------------------------------------------- the horizon
+def horizon(ocp: Any) -> int:
+    """The number of shooting intervals ``N`` of ``ocp``, however the user set it.
+
+    ``ocp.solver_options.N_horizon`` (acados >= 0.4) wins where it is set; else
+    ``ocp.dims.N``. Raises ``ValueError`` when neither is set or they disagree.
+    """
+    so_N = getattr(ocp.solver_options, "N_horizon", None)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        dims_N = getattr(ocp.dims, "N", None)
+    if so_N is not None and dims_N is not None and int(so_N) != int(dims_N):
+        raise ValueError(f"inconsistent horizon: solver_options.N_horizon = {so_N}, "
+                         f"dims.N = {dims_N}: set one of them")
+    value = so_N if so_N is not None else dims_N
+    if value is None:
+        raise ValueError("the OCP has no horizon: set ocp.solver_options.N_horizon (acados "
+                         ">= 0.4) or ocp.dims.N")
+    return int(value)
+
+
+def set_horizon(ocp: Any, N: int) -> None:
+    """Set the horizon in the attribute(s) this acados reads (on an OCP l4acados owns)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        if _has_code_gen_options():
+            ocp.solver_options.N_horizon = int(N)
+        else:
+            # an OCP written for acados >= 0.4 carries N_horizon as a stray attribute here
+            vars(ocp.solver_options).pop("N_horizon", None)
+        ocp.dims.N = int(N)
+
+
+# --------------------------------------------------------------------- code generation
+def make_consistent(obj: Any, kind: Kind) -> None:
+    """Detect dimensions and check the problem, as acados does before generating code."""
+    at = acados_template()
+    with quiet(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        if kind == "ocp":
+            if hasattr(obj, "make_consistent"):
+                set_horizon(obj, horizon(obj))
+                obj.make_consistent()
+            else:
+                at.acados_ocp_solver.make_ocp_dims_consistent(obj)
+        elif hasattr(obj, "make_consistent"):
+            obj.make_consistent()
+        else:
+            at.acados_sim_solver.make_sim_dims_consistent(obj)
+
+
+def _drop_paths(d: Any) -> Any:
+    if isinstance(d, dict):
+        return {k: _drop_paths(v) for k, v in d.items() if k not in _PATH_FIELDS}
+    return d
+
+
+def problem_description(obj: Any, kind: Kind) -> dict[str, Any]:
+    """acados' own dict view of an ``AcadosOcp``/``AcadosSim`` (what its JSON dump holds),
+    without paths and names that do not change the generated code's maths."""
+    at = acados_template()
+    with quiet(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        if hasattr(obj, "to_dict"):
+            d = obj.to_dict()
+            d.pop("name", None)
+            d.pop("hash", None)
+            return _drop_paths(d)
+        if kind == "ocp":
+            layout = at.utils.get_ocp_nlp_layout()
+        else:
+            import json
+
+            layout = json.loads((Path(at.__file__).parent / "acados_sim_layout.json")
+                                .read_text())
+        d = dict(obj.__dict__)
+        for struct, v in layout.items():
+            if isinstance(v, dict) and hasattr(obj, struct):
+                d[struct] = dict(getattr(obj, struct).__dict__)
+        return _drop_paths(at.utils.format_class_dict(d))
+
+
+def json_default(obj: Any) -> Any:
+    """``json.dumps(default=…)`` for what acados' problem descriptions hold."""
+    at = acados_template()
+    try:
+        return at.utils.make_object_json_dumpable(obj)
+    except TypeError:
+        if hasattr(obj, "__dict__"):
+            return dict(vars(obj))
+        return repr(obj)
+
+
+def set_problem_name(obj: Any, name: str) -> None:
+    """Name the generated code (headers, libraries, C symbols) ``name``."""
+    obj.model.name = name
+    if _has_code_gen_options():
+        obj.name = name
+
+
+def set_export_paths(obj: Any, directory: Path, json_file: Path) -> None:
+    """Where generated code and the problem's JSON go."""
+    if _has_code_gen_options():
+        obj.code_gen_options.code_export_directory = str(directory)
+        obj.code_gen_options.json_file = str(json_file)
+    else:
+        obj.code_export_directory = str(directory)
+        obj.json_file = str(json_file)
+
+
+def export_directory(obj: Any) -> Path:
+    if _has_code_gen_options():
+        return Path(obj.code_gen_options.code_export_directory)
+    return Path(obj.code_export_directory)
+
+
+def set_acados_paths(obj: Any) -> None:
+    """Point the generated Makefile at the acados in use."""
+    inst = acados()
+    include, lib = str(inst.root / "include"), str(inst.lib_dir)
+    if _has_code_gen_options():
+        obj.code_gen_options.acados_include_path = include
+        obj.code_gen_options.acados_lib_path = lib
+    else:
+        obj.acados_include_path = include
+        obj.acados_lib_path = lib
+
+
+def generate(obj: Any, kind: Kind, json_file: Path) -> None:
+    """Generate the C code of ``obj`` into its export directory (no compilation)."""
+    at = acados_template()
+    cls = at.AcadosOcpSolver if kind == "ocp" else at.AcadosSimSolver
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        if _has_code_gen_options():
+            cls.generate(obj, verbose=False)
+        else:
+            cls.generate(obj, json_file=str(json_file))
+
+
+# ------------------------------------------------------------------- loading solvers
+def load_cython_solver(module: Any, obj: Any, kind: Kind, name: str) -> Any:
+    """The Cython solver object of a built extension ``module``."""
+    if kind == "ocp":
+        return module.AcadosOcpSolverCython(name, obj.solver_options.nlp_solver_type,
+                                            horizon(obj))
+    return module.AcadosSimSolverCython(name)
+
+
+def load_ctypes_solver(obj: Any, kind: Kind, json_file: Path) -> Any:
+    """The ctypes solver object of ``obj``, built already in its export directory."""
+    at = acados_template()
+    cls = at.AcadosOcpSolver if kind == "ocp" else at.AcadosSimSolver
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        if _has_code_gen_options():
+            obj.code_gen_options.json_file = str(json_file)
+            return cls(obj, build=False, generate=False, verbose=False,
+                       check_reuse_possible=False)
+        return cls(obj, json_file=str(json_file), build=False, generate=False)
+
+
+def without_zoro_description(ocp: Any) -> Any:
+    """A shallow copy of ``ocp`` without its ``zoro_description`` (which would make acados
+    generate its own zoRO custom update; l4acados renders its own)."""
+    out = copy.copy(ocp)
+    if "zoro_description" in vars(out):  # a plain attribute before acados 0.4
+        vars(out).pop("zoro_description")
+    elif getattr(out, "zoro_description", None) is not None:
+        out.zoro_description = None  # a property from acados 0.4 on
+    return out
+
+
+def has_batch_solver() -> bool:
+    """Whether this acados has ``AcadosOcpBatchSolver`` (acados >= 0.4 built with OpenMP
+    solves its instances in parallel; without OpenMP it solves them one after another)."""
+    return hasattr(acados_template(), "AcadosOcpBatchSolver")
+
+
+# ------------------------------------------------------------------------------- C API
+@functools.cache
+def _c_signatures() -> tuple[bool, bool]:
+    """(constraints_model_set takes ``out``, ocp_nlp_get takes ``config``), read from the
+    installed ``ocp_nlp_interface.h``."""
+    header = acados().include_dir / "acados_c" / "ocp_nlp_interface.h"
+    text = re.sub(r"\s+", " ", header.read_text())
+    m = re.search(r"int ocp_nlp_constraints_model_set\(([^)]*)\)", text)
+    n = re.search(r"void ocp_nlp_get\(([^)]*)\)", text)
+    if m is None or n is None:
+        raise RuntimeError(f"{header}: expected declarations of ocp_nlp_constraints_model_set "
+                           "and ocp_nlp_get")
+    with_out = "ocp_nlp_out" in m.group(1)
+    get_with_config = "ocp_nlp_config" in n.group(1)
+    return with_out, get_with_config
+
+
+def c_compat_header() -> str:
+    """``l4a_acados_compat.h``: the acados C calls l4acados' custom updates make, as macros
+    with one signature for every acados version."""
+    with_out, get_with_config = _c_signatures()
+    set_call = ("ocp_nlp_constraints_model_set(config, dims, in, out, stage, field, value)"
+                if with_out else
+                "ocp_nlp_constraints_model_set(config, dims, in, stage, field, value)")
+    get_call = ("ocp_nlp_get(config, solver, field, value)" if get_with_config
+                else "ocp_nlp_get(solver, field, value)")
+    return (
+        "/* l4acados: acados C API differences, generated for the installed acados. */\n"
+        "#ifndef L4A_ACADOS_COMPAT_H_\n#define L4A_ACADOS_COMPAT_H_\n"
+        '#include "acados_c/ocp_nlp_interface.h"\n'
+        "#define L4A_CONSTRAINTS_MODEL_SET(config, dims, in, out, stage, field, value) \\\n"
+        f"    {set_call}\n"
+        "#define L4A_NLP_GET(config, solver, field, value) \\\n"
+        f"    {get_call}\n"
+        "#endif\n")
