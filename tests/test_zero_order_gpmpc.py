@@ -276,7 +276,7 @@ def test_results_before_first_update(residual, cache_dir):
 
 # ------------------------------------------------------------- validation (no build)
 @pytest.mark.parametrize("mutate, error, match", [
-    (lambda o: o.__dict__.pop("zoro_description"), ZoroDescriptionError, "zoro_description"),
+    (lambda o: setattr(o, "zoro_description", None), ZoroDescriptionError, "zoro_description"),
     (lambda o: setattr(o.zoro_description, "idx_ubx_t", [1]), ZoroDescriptionError,
      r"indices in \[0, 1\)"),
     (lambda o: setattr(o.zoro_description, "idx_ubx_t", [0, 0]), ZoroDescriptionError,
