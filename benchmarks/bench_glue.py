@@ -1,23 +1,28 @@
-r"""Framework glue of :class:`~l4acados.ResidualLearningMPC` per stage, vs the original loop.
+r"""Framework glue of :class:`~l4acados.ResidualLearningMPC` per iteration, vs the original loop.
 
-``python benchmarks/bench_glue.py [--horizons 10 30 100] [--steps 200] [--out DIR]``
+``python benchmarks/bench_glue.py [--horizons 1 10 30 100] [--steps 200] [--out DIR]``
 
 Problem: the double integrator of :mod:`l4acados.examples.nn_benchmark.problem` with a
 cheap analytic residual :math:`g(z) = a \sin(s)`, ``(N, 3) -> (N, 1)``, Jacobian
 :math:`(a\cos s, 0, 0)`, as a :class:`~l4acados.models.CallableResidualModel`. Per RTI
-iteration (preparation + feedback, mean over ``--steps`` closed-loop steps) the wall time
-:math:`t` is split with ``get_stats()`` into the residual model :math:`t_g`, reading the
-iterate and packing/setting parameters :math:`t_p`, nominal sensitivities outside acados
-:math:`t_F` (external mode), acados' preparation :math:`t_{prep}` and QP :math:`t_{fb}`.
-The *glue per stage* is everything that is neither the residual model nor acados' own work,
+iteration (preparation + feedback, over ``--steps`` closed-loop steps) the wall time
+:math:`t` is split with ``get_stats()`` into the residual model :math:`t_g` (the whole
+``evaluate`` call), reading the iterate and packing/setting parameters :math:`t_p`, nominal
+sensitivities outside acados :math:`t_F` (external mode), acados' preparation
+:math:`t_{prep}` and QP :math:`t_{fb}`. The *glue* of one iteration is everything that is
+neither the residual model nor acados' own work,
 
-.. math:: \text{glue} = \big(t - t_g - t_{prep} - t_{fb} - N\, t_{sim}\big) / N,
+.. math:: \text{glue}(N) = t - t_g - t_{prep} - t_{fb} - N\, t_{sim},
 
 with :math:`t_{sim}` acados' own time of one integrator call (its ``time_tot``; external
-mode and the original loop only). The replica of the paper's original per-stage loop
-(:mod:`l4acados.examples.nn_benchmark.original`, ctypes interfaces) runs in the same closed
-loops, interleaved step by step. Target: glue <= 2 µs per stage for ours; the original
-spends ≈ 45–50 µs per stage. Writes ``glue.json`` into ``--out``.
+mode and the original loop only). Over the horizons, the medians are fitted as
+:math:`\text{glue}(N) \approx a + b N` (least squares): :math:`a` is the fixed cost per
+iteration, :math:`b` the cost per stage. Targets (issue 12) for the default configuration
+``ours-embedded``: :math:`a \le 10` µs and :math:`b \le 1` µs; the other tools' fits are
+printed for comparison (external mode adds the assembly of :math:`A, B, c` in numpy, the
+original loop ≈ 45–50 µs per stage in the paper's profile). The ctypes replica of the
+paper's per-stage loop (:mod:`l4acados.examples.nn_benchmark.original`) runs in the same
+closed loops, interleaved step by step. Writes ``glue.json`` into ``--out``.
 """
 
 from __future__ import annotations
@@ -30,7 +35,10 @@ from pathlib import Path
 
 import numpy as np
 
-GLUE_TARGET_US = 2.0
+#: targets of the default configuration (ours-embedded): fixed µs per iteration, µs per stage
+FIXED_TARGET_US = 10.0
+PER_STAGE_TARGET_US = 1.0
+TARGET_TOOL = "ours-embedded"
 AMPLITUDE = 0.1
 
 
@@ -80,7 +88,7 @@ def run(horizons, steps: int, warmup: int, cache_dir) -> dict:
         res = run_closed_loops(tools, problem, steps=steps, warmup=warmup)
         dev = check_trajectories(res, where=f"glue benchmark N={N}")
         t_sim = {"ours-external": sim_time_per_call(tools[1].mpc._sims[0], 2, 1),
-                 "original": sim_time_per_call(tools[2].mpc.sim, 2, 1)}
+                 "original-replica": sim_time_per_call(tools[2].mpc.sim, 2, 1)}
         for tool in tools:
             wall = res[tool.name].measured
             split = tool.splits[warmup:]
@@ -89,7 +97,7 @@ def run(horizons, steps: int, warmup: int, cache_dir) -> dict:
                 return np.array([s.get(key, 0.0) for s in split])
 
             model = col("time_residual_model")
-            if tool.name == "original":
+            if tool.name == "original-replica":
                 acados_ocp = col("time_acados")
                 params = nominal = prep = fb = np.full(len(split), np.nan)
             else:
@@ -97,19 +105,39 @@ def run(horizons, steps: int, warmup: int, cache_dir) -> dict:
                 prep, fb = col("time_preparation"), col("time_feedback")
                 acados_ocp = prep + fb
             sim_total = N * t_sim.get(tool.name, 0.0)
-            glue = (wall - model - acados_ocp - sim_total) / N  # per iteration
+            glue_it = wall - model - acados_ocp - sim_total  # per iteration
+            glue = glue_it / N
             row = {"N": N, "tool": tool.name, "max_trajectory_deviation": dev,
                    "acados_sim_us": 1e6 * sim_total}
             for key, v in (("wall", wall), ("model", model), ("parameters", params),
                            ("nominal", nominal), ("preparation", prep), ("feedback", fb),
-                           ("acados_ocp", acados_ocp), ("glue_per_stage", glue)):
+                           ("acados_ocp", acados_ocp), ("glue_per_stage", glue),
+                           ("glue", glue_it)):
                 row[f"{key}_us"] = 1e6 * float(np.mean(v))
                 row[f"{key}_median_us"] = 1e6 * float(np.median(v))
                 row[f"{key}_min_us"] = 1e6 * float(np.min(v)) if np.all(v == v) else np.nan
             rows.append(row)
         del tools
-    return {"rows": rows, "target_glue_per_stage_us": GLUE_TARGET_US, "steps": steps,
-            "warmup": warmup, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    return {"rows": rows, "fits": fit_glue(rows), "target_fixed_us": FIXED_TARGET_US,
+            "target_per_stage_us": PER_STAGE_TARGET_US, "target_tool": TARGET_TOOL,
+            "steps": steps, "warmup": warmup, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+
+
+def fit_glue(rows: list[dict]) -> dict[str, dict[str, float]]:
+    """Per tool: least-squares ``glue(N) = a + b N`` over the horizons (median glue per
+    iteration, µs); with one horizon only ``a`` (``b`` NaN)."""
+    fits = {}
+    for tool in dict.fromkeys(r["tool"] for r in rows):
+        pts = sorted((r["N"], r["glue_median_us"]) for r in rows if r["tool"] == tool)
+        Ns = np.array([p[0] for p in pts], dtype=float)
+        g = np.array([p[1] for p in pts])
+        if len(set(Ns)) >= 2:
+            b, a = np.polyfit(Ns, g, 1)
+        else:
+            a, b = float(g[0]), float("nan")
+        fits[tool] = {"fixed_us": float(a), "per_stage_us": float(b),
+                      "horizons": [int(n) for n in Ns]}
+    return fits
 
 
 def format_rows(result: dict) -> str:
@@ -130,24 +158,27 @@ def format_rows(result: dict) -> str:
                      + f" | {f(r['acados_sim_us'])} | {f(r['glue_per_stage_median_us'])} | "
                      f"{f(r['glue_per_stage_us'])} | {f(r['glue_per_stage_min_us'])} |")
     lines.append("")
-    for r in result["rows"]:
-        if not r["tool"].startswith("ours-"):
+    lines.append("glue(N) = a + b N, least squares over the horizons (median per iteration):")
+    for tool, fit in result["fits"].items():
+        a, b = fit["fixed_us"], fit["per_stage_us"]
+        text = f"{tool}: a = {a:.1f} µs per iteration, b = {b:.2f} µs per stage"
+        if tool != TARGET_TOOL:
+            lines.append(f"  {text}")
             continue
-        g = r["glue_per_stage_median_us"]
-        ok = g <= GLUE_TARGET_US
-        orig = next(o["glue_per_stage_median_us"] for o in result["rows"]
-                    if o["N"] == r["N"] and o["tool"] == "original")
-        verdict = "PASS" if ok else f"MISS by {100 * (g / GLUE_TARGET_US - 1):.0f}%"
-        lines.append(f"[{verdict}] glue per stage (median) {r['tool']}, N={r['N']}: "
-                     f"{g:.2f} µs (best iteration {r['glue_per_stage_min_us']:.2f} µs; target "
-                     f"<= {GLUE_TARGET_US:.1f} µs; original loop: {orig:.1f} µs, "
-                     f"{orig / max(g, 1e-9):.0f}x more)")
+        for what, v, req in (("fixed cost a", a, FIXED_TARGET_US),
+                             ("per-stage cost b", b, PER_STAGE_TARGET_US)):
+            if v != v:
+                lines.append(f"[MISS] {what} of {tool}: not fitted (needs two horizons)")
+                continue
+            verdict = "PASS" if v <= req else f"MISS by {100 * (v / req - 1):.0f}%"
+            lines.append(f"[{verdict}] {what} of {tool}: {v:.2f} µs (target <= {req:.0f} µs)")
+        lines.append(f"  ({text})")
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--horizons", type=int, nargs="+", default=[10, 30, 100])
+    p.add_argument("--horizons", type=int, nargs="+", default=[1, 10, 30, 100])
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--warmup", type=int, default=20)
     p.add_argument("--out", type=Path, default=Path("outputs") / "bench_glue")

@@ -25,15 +25,16 @@ def bench_glue():
 
 
 def test_glue_split_and_json(bench_glue, tmp_path):
-    assert bench_glue.main(["--horizons", "10", "--steps", "30", "--warmup", "3",
+    assert bench_glue.main(["--horizons", "2", "10", "--steps", "30", "--warmup", "3",
                             "--out", str(tmp_path)]) == 0
     result = json.loads((tmp_path / "glue.json").read_text())
-    rows = {r["tool"]: r for r in result["rows"]}
-    assert set(rows) == {"ours-embedded", "ours-external", "ours-external-casadi", "original"}
+    rows = {r["tool"]: r for r in result["rows"] if r["N"] == 10}
+    assert set(rows) == {"ours-embedded", "ours-external", "ours-external-casadi",
+                         "original-replica"}
     for r in rows.values():
         assert r["N"] == 10 and r["wall_us"] > 0 and r["model_us"] > 0
         assert r["max_trajectory_deviation"] <= 1e-6
-    emb, ext, orig = rows["ours-embedded"], rows["ours-external"], rows["original"]
+    emb, ext, orig = rows["ours-embedded"], rows["ours-external"], rows["original-replica"]
     cas = rows["ours-external-casadi"]
     assert emb["nominal_us"] == 0 and ext["nominal_us"] > 0 and ext["acados_sim_us"] > 0
     assert cas["nominal_us"] > 0 and cas["acados_sim_us"] == 0  # one mapped CasADi call
@@ -42,3 +43,12 @@ def test_glue_split_and_json(bench_glue, tmp_path):
         parts = r["model_us"] + r["parameters_us"] + r["nominal_us"] + r["acados_ocp_us"]
         assert parts <= r["wall_us"] * 1.001
     assert emb["glue_per_stage_median_us"] < orig["glue_per_stage_median_us"] / 3
+    # the fit glue(N) = a + b N goes through the two horizons' medians
+    fits = result["fits"]
+    assert set(fits) == set(rows)
+    for tool, fit in fits.items():
+        assert fit["horizons"] == [2, 10]
+        g = {r["N"]: r["glue_median_us"] for r in result["rows"] if r["tool"] == tool}
+        assert fit["fixed_us"] + 10 * fit["per_stage_us"] == pytest.approx(g[10], abs=1e-6)
+    # the original loop's cost per stage (~9 ctypes calls) is far above ours
+    assert fits["ours-embedded"]["per_stage_us"] < fits["original-replica"]["per_stage_us"] / 3

@@ -15,13 +15,16 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from l4acados.examples.nn_benchmark import benchmark  # noqa: E402
+from l4acados.examples.nn_benchmark.original_paper import (  # noqa: E402
+    original_paper_available,
+)
 from l4acados.examples.nn_benchmark.problem import (  # noqa: E402
     DoubleIntegratorProblem,
     ZeroMLP,
 )
 from l4acados.examples.nn_benchmark.targets import (  # noqa: E402
     PAPER_SPEEDUPS,
-    Target,
+    TARGETS,
     evaluate_targets,
     paper_speedup,
 )
@@ -37,6 +40,7 @@ from l4acados.examples.nn_benchmark.tools import (  # noqa: E402
 from l4acados.models import CallableResidualModel  # noqa: E402
 
 L4CASADI_MISSING = l4casadi_available()
+ORIGINAL_PAPER_MISSING = original_paper_available()
 N_TEST = 10
 
 
@@ -44,7 +48,7 @@ N_TEST = 10
 def quick_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("nn_benchmark")
     tools = [t for t in benchmark.ALL_TOOLS if t != "l4casadi" or L4CASADI_MISSING is None]
-    tools.append("ours-vmap")  # shares the ours-embedded solver: no extra build
+    tools += ["ours-vmap", "ours-eager"]  # share the ours-embedded solver: no extra build
     argv = ["--quick", "--horizons", str(N_TEST), "--steps", "12", "--warmup", "3",
             "--floor-repeats", "3", "--no-progress", "--no-cuda", "--out", str(out),
             "--tools", *tools]
@@ -73,15 +77,41 @@ def test_paper_speedups_interpolate_between_anchors():
 
 def test_targets_pass_and_miss_with_margin():
     times = {("ours-embedded", 10, 1): 1.0, ("l4casadi", 10, 1): 2.0,
-             ("original", 10, 1): 4.0, ("ours-embedded", 1, 1): 1.0, ("l4casadi", 1, 1): 1.5}
-    tg = {t.name: t for t in evaluate_targets(times, {})}
+             ("original-paper", 10, 1): 4.0, ("original-replica", 10, 1): 9.0,
+             ("ours-embedded", 1, 1): 1.0, ("l4casadi", 1, 1): 1.5,
+             ("ours-embedded", 100, 1): 1.0, ("original-paper", 100, 1): 2.9}
+    tg = {t.name: t for t in evaluate_targets(times, {(100, 1): 0.7})}
     miss = next(t for n, t in tg.items() if "L4CasADi, N=10" in n)
     assert not miss.passed and miss.shortfall == pytest.approx(1 - 2.0 / 3.5)
     assert "MISS" in miss.line() and "43%" in miss.line()
     assert next(t for n, t in tg.items() if "L4CasADi, N=1," in n).passed
-    assert next(t for n, t in tg.items() if "original" in n).passed
-    floor = Target("floor", 1.5, 2.0, kind="floor")
-    assert not floor.passed and floor.shortfall == pytest.approx(2.0 / 1.5 - 1)
+    assert next(t for n, t in tg.items() if "original code, N=10" in n).passed  # 4 >= 1.5
+    assert not next(t for n, t in tg.items() if "original code, N=100" in n).passed  # 2.9 < 3
+    assert not any("replica" in n for n in tg)  # the replica gets no target
+    floor = next(t for n, t in tg.items() if "floor" in n)
+    assert floor.required == 1.3 and not floor.passed  # 1.0 / 0.7 = 1.43 > 1.3
+    assert set(TARGETS) >= {("l4casadi", 1, 20), ("l4casadi", 100, 20),
+                            ("original-paper", 100, 1)}
+
+
+def test_block_interleaving_gives_the_same_loops():
+    problem = DoubleIntegratorProblem(N=5)
+
+    def model():
+        return CallableResidualModel(lambda z: 0.1 * np.sin(z[:, :1]),
+                                     lambda z: np.stack([0.1 * np.cos(z[:, :1]),
+                                                         np.zeros((len(z), 1)),
+                                                         np.zeros((len(z), 1))], axis=2))
+
+    tools = [OriginalTool(problem, model()), OursTool(problem, model(), "embedded")]
+    a = run_closed_loops(tools, problem, steps=7, warmup=2)
+    b = run_closed_loops(tools, problem, steps=7, warmup=2, block=4)
+    for name in a:
+        np.testing.assert_array_equal(a[name].X, b[name].X)
+        np.testing.assert_array_equal(a[name].U, b[name].U)
+    check_trajectories(b, where="block")
+    with pytest.raises(ValueError, match="block"):
+        run_closed_loops(tools, problem, steps=1, warmup=0, block=0)
 
 
 def test_trajectory_mismatch_raises_on_synthetic_loops():
@@ -100,14 +130,18 @@ def test_quick_run_outputs_and_agreement(quick_run):
     assert {p.name for p in out.iterdir()} >= {"results.json", "table.md", "fig2.png"}
     assert (out / "fig2.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     tools = {r["tool"] for r in res["records"]}
-    assert {"original", "ours-embedded", "ours-external", "ours-vmap"} <= tools
+    assert {"original-replica", "ours-embedded", "ours-external", "ours-vmap",
+            "ours-eager"} <= tools
+    assert ("original-paper" in tools) == (ORIGINAL_PAPER_MISSING is None)
+    if ORIGINAL_PAPER_MISSING is not None:  # says why, instead of a silent gap
+        assert "original-paper" in res["skipped"]
     for r in res["records"]:
         assert r["N"] == N_TEST and r["L"] == 1 and r["config"] == "CPU-T1"
         assert len(r["times_ms"]) == 12 and r["mean_ms"] > 0
     for c in res["trajectory_checks"]:
         assert c["max_deviation"] <= 1e-6
     overs = {(s["ours"], s["over"]) for s in res["speedups"]}
-    assert ("ours-embedded", "original") in overs
+    assert ("ours-embedded", "original-replica") in overs
     floors = [f for f in res["floors"] if f["tool"] == "ours-embedded"]
     assert floors and floors[0]["floor_ms"] > floors[0]["model_ms"] > 0
     assert "CPU-T1" in (out / "table.md").read_text()
@@ -134,3 +168,20 @@ def test_different_problems_fail_loudly(quick_run):
     res = run_closed_loops(tools, problem, steps=4, warmup=0)
     with pytest.raises(TrajectoryMismatchError, match="do not solve the same problem"):
         check_trajectories(res, where="test")
+
+
+def test_quick_run_original_paper(quick_run):
+    """The paper's own code (Cython) runs next to ours when acados >= 0.4 is in use, on the
+    same problem (its closed loop agrees with ours to --atol)."""
+    if ORIGINAL_PAPER_MISSING is not None:
+        pytest.skip(ORIGINAL_PAPER_MISSING)
+    _, res = quick_run
+    rec = [r for r in res["records"] if r["tool"] == "original-paper"]
+    assert rec and rec[0]["median_ms"] > 0
+    assert "original-paper" in res["trajectory_checks"][0]["tools"]
+    assert any("original code" in t["name"] for t in res["targets"]["CPU-T1"])
+
+
+def test_original_paper_unavailable_says_why(tmp_path):
+    reason = original_paper_available(tmp_path)
+    assert reason is not None and "l4acados_original" in reason

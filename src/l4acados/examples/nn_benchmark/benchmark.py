@@ -10,10 +10,17 @@ averaged over ``--steps`` closed-loop steps after ``--warmup`` steps, for
 - ``l4casadi``: the real ``l4casadi`` package, network inside the acados model;
 - ``ours-embedded``, ``ours-external``: :class:`~l4acados.ResidualLearningMPC` with a
   :class:`~l4acados.models.pytorch.PyTorchResidualModel`;
-- ``original``: a replica of the paper's original per-stage loop (:mod:`.original`),
+- ``original-paper``: the paper's own code (:mod:`.original_paper`, Cython interfaces, as
+  the paper timed it), loaded at run time from ``--original-path`` (default: the snapshot
+  in ``../shared/vendor/l4acados-original``) when it is there and the acados in use has
+  what it needs (acados >= 0.4, e.g. v0.6.0 via ``ACADOS_SOURCE_DIR``); skipped with the
+  reason otherwise;
+- ``original-replica``: a ctypes replica of the paper's per-stage loop (:mod:`.original`),
 
 all built with the same acados options (QP solver ``FULL_CONDENSING_HPIPM`` unless
-``--qp-solver`` says otherwise). All closed loops of one horizon must agree to ``--atol``
+``--qp-solver`` says otherwise). Every statistic is per RTI iteration; targets and
+speedups use ``--statistic`` (default the median, robust to the load spikes of a shared
+machine; the mean is in the JSON too). All closed loops of one horizon must agree to ``--atol``
 (they solve the same problem; the network is zero): otherwise
 :class:`~.tools.TrajectoryMismatchError` is raised. Then the targets of :mod:`.targets` are
 printed with PASS/MISS.
@@ -41,9 +48,10 @@ FULL_LAYERS = (1, 10, 20)
 FULL_HORIZONS = (1, 3, 5, 10, 22, 47, 100, 216)
 QUICK_LAYERS = (1,)
 QUICK_HORIZONS = (1, 10)
-ALL_TOOLS = ("l4casadi", "original", "ours-embedded", "ours-external")
+ALL_TOOLS = ("l4casadi", "original-paper", "original-replica", "ours-embedded",
+             "ours-external")
 #: on request only: ours-embedded with a batched-reverse-mode model (see tools.py)
-EXTRA_TOOLS = ("ours-vmap",)
+EXTRA_TOOLS = ("ours-vmap", "ours-eager")
 
 
 @dataclass
@@ -63,6 +71,9 @@ class BenchmarkOptions:
     atol: float = 1e-6
     floor_repeats: int = 50
     cache_dir: str | None = None
+    original_path: str | None = None  #: checkout of the paper's code (None: the snapshot)
+    statistic: str = "median"  #: "median" or "mean" per iteration, for targets and speedups
+    block: int = 1  #: closed-loop steps a tool runs before the next tool's turn
     progress: bool = True
     skipped: dict[str, str] = field(default_factory=dict)  #: tool -> why it did not run
 
@@ -100,15 +111,26 @@ def _build_tools(problem, L: int, device: str, opts: BenchmarkOptions) -> list[A
                 continue
             tools.append(L4CasADiTool(problem, L, hidden_size=opts.hidden_size, device=device,
                                       cache_dir=opts.cache_dir))
-        elif name == "original":
+        elif name == "original-paper":
+            from .original_paper import OriginalPaperTool, original_paper_available
+
+            reason = original_paper_available(opts.original_path)
+            if reason is not None:
+                opts.skipped.setdefault("original-paper", reason)
+                continue
+            tools.append(OriginalPaperTool(problem, L, hidden_size=opts.hidden_size,
+                                           device=device, original_path=opts.original_path,
+                                           cache_dir=opts.cache_dir))
+        elif name == "original-replica":
             tools.append(OriginalTool(problem, model(), cache_dir=opts.cache_dir))
         elif name in ("ours-embedded", "ours-external"):
             tools.append(OursTool(problem, model(), name.split("-")[1],
                                   cache_dir=opts.cache_dir))
-        elif name == "ours-vmap":
-            vmap_model = mlp_residual_model(L, hidden_size=opts.hidden_size, device=device,
-                                            jacobian="rev")
-            tools.append(OursTool(problem, vmap_model, "embedded", cache_dir=opts.cache_dir,
+        elif name in ("ours-vmap", "ours-eager"):
+            other = mlp_residual_model(L, hidden_size=opts.hidden_size, device=device,
+                                       jacobian="rev" if name == "ours-vmap" else "batched",
+                                       compile="eager")
+            tools.append(OursTool(problem, other, "embedded", cache_dir=opts.cache_dir,
                                   name=name))
         else:
             raise ValueError(f"tool: expected one of {ALL_TOOLS + EXTRA_TOOLS}, got {name!r}")
@@ -154,7 +176,8 @@ def run_benchmark(opts: BenchmarkOptions) -> dict[str, Any]:
                         torch.set_num_threads(nthreads)
                         bar.set_postfix_str(f"N={N} L={L} {cfg}")
                         res = run_closed_loops(tools, problem, steps=opts.steps,
-                                               warmup=opts.warmup, progress=bar)
+                                               warmup=opts.warmup, progress=bar,
+                                               block=opts.block)
                         where = f"N={N}, L={L}, {cfg}"
                         both = dict(res) if reference is None else {"reference": reference,
                                                                     **res}
@@ -171,6 +194,9 @@ def run_benchmark(opts: BenchmarkOptions) -> dict[str, Any]:
                             if split:
                                 rec["split_ms"] = {k: 1e3 * float(np.mean([s[k] for s in split]))
                                                    for k in split[0]}
+                                rec["split_median_ms"] = {
+                                    k: 1e3 * float(np.median([s[k] for s in split]))
+                                    for k in split[0]}
                             if isinstance(tool, OursTool):
                                 fl = measure_floor(tool, repeats=opts.floor_repeats)
                                 floors.append({"config": cfg, "N": N, "L": L, "tool": tool.name,
@@ -182,26 +208,29 @@ def run_benchmark(opts: BenchmarkOptions) -> dict[str, Any]:
         torch.set_num_threads(threads_before)
 
     targets: dict[str, list[dict[str, Any]]] = {}
-    ours_tools = [t for t in opts.tools if t.startswith("ours-")]
+    # the targets are those of the default configuration; other "ours-*" tools are shown
+    # in the table and the speedups only
+    ours_tools = [t for t in opts.tools if t == "ours-embedded"]
+    key = f"{opts.statistic}_ms"
     for cfg, _, _ in configs:
-        t = {(r["tool"], r["N"], r["L"]): r["mean_ms"] for r in records if r["config"] == cfg}
+        t = {(r["tool"], r["N"], r["L"]): r[key] for r in records if r["config"] == cfg}
         targets[cfg] = []
         for ours in ours_tools:
-            f = {(r["N"], r["L"]): r["floor_ms"] for r in floors
+            f = {(r["N"], r["L"]): r[f"floor_{opts.statistic}_ms"] for r in floors
                  if r["config"] == cfg and r["tool"] == ours}
             targets[cfg] += [tg.as_dict() for tg in evaluate_targets(t, f, ours=ours)]
     return {"meta": _meta(opts, configs), "records": records, "floors": floors,
-            "speedups": _speedups(records), "trajectory_checks": checks, "targets": targets,
+            "speedups": _speedups(records, key), "trajectory_checks": checks, "targets": targets,
             "skipped": dict(opts.skipped)}
 
 
-def _speedups(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    t = {(r["config"], r["tool"], r["N"], r["L"]): r["mean_ms"] for r in records}
+def _speedups(records: list[dict[str, Any]], key: str) -> list[dict[str, Any]]:
+    t = {(r["config"], r["tool"], r["N"], r["L"]): r[key] for r in records}
     out = []
     for (cfg, tool, N, L), v in t.items():
         if not tool.startswith("ours-"):
             continue
-        for other in ("l4casadi", "original"):
+        for other in ("l4casadi", "original-paper", "original-replica"):
             if (cfg, other, N, L) in t:
                 out.append({"config": cfg, "N": N, "L": L, "ours": tool, "over": other,
                             "speedup": t[(cfg, other, N, L)] / v})
@@ -227,7 +256,32 @@ def _meta(opts: BenchmarkOptions, configs) -> dict[str, Any]:
             "horizons": list(opts.horizons), "tools": list(opts.tools), "steps": opts.steps,
             "warmup": opts.warmup, "hidden_size": opts.hidden_size,
             "qp_solver": opts.qp_solver, "jacobian": opts.jacobian, "atol": opts.atol,
-            "statistic": "mean over the steps after the warm-up"}
+            "block": opts.block,
+            "statistic": f"{opts.statistic} over the steps after the warm-up",
+            "statistic_key": f"{opts.statistic}_ms", "acados_template": _acados_where(),
+            "machine": _machine()}
+
+
+def _acados_where() -> str:
+    from l4acados._acados import acados_template
+
+    return str(Path(acados_template().__file__).parent)
+
+
+def _machine() -> str:
+    """CPU model and core count (Linux), for the README's machine description."""
+    import os
+
+    model = platform.processor() or "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{model}, {os.cpu_count()} logical cores visible"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -243,8 +297,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, nargs="+", help="torch CPU threads (default 1 2)")
     p.add_argument("--no-cuda", action="store_true", help="skip GPU-T1 even if CUDA is there")
     p.add_argument("--tools", nargs="+", choices=ALL_TOOLS + EXTRA_TOOLS,
-                   help=f"tools (default: {' '.join(ALL_TOOLS)}; ours-vmap: ours-embedded "
-                        "with the vmap(jacrev) Jacobian instead of the batched one)")
+                   help=f"tools (default: {' '.join(ALL_TOOLS)}; ours-vmap / ours-eager: "
+                        "ours-embedded with the eager vmap(jacrev) / batched Jacobian instead "
+                        "of the compiled one)")
     p.add_argument("--steps", type=int, help="timed closed-loop steps (default 100)")
     p.add_argument("--warmup", type=int, help="untimed steps before (default 10)")
     p.add_argument("--hidden-size", type=int, default=512)
@@ -254,6 +309,15 @@ def _parser() -> argparse.ArgumentParser:
                    help="max. trajectory difference between tools (default 1e-6)")
     p.add_argument("--floor-repeats", type=int, default=None)
     p.add_argument("--cache-dir", default=None, help="solver build cache (default per user)")
+    p.add_argument("--original-path", default=None,
+                   help="checkout holding the paper's package l4acados_original (default: "
+                        "../shared/vendor/l4acados-original beside this repository)")
+    p.add_argument("--statistic", choices=("median", "mean"), default="median",
+                   help="per-iteration statistic for speedups and targets (default median)")
+    p.add_argument("--block", type=int, default=1,
+                   help="steps each tool runs before the next one's turn (default 1: strict "
+                        "lockstep; larger blocks keep each tool's caches warm, as when a "
+                        "controller runs alone)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--fail-on-miss", action="store_true",
                    help="exit with status 1 when a CPU-T1 target is missed")
@@ -280,7 +344,8 @@ def options_from_args(args: argparse.Namespace) -> BenchmarkOptions:
         hidden_size=args.hidden_size, qp_solver=args.qp_solver, jacobian=args.jacobian,
         atol=args.atol,
         floor_repeats=args.floor_repeats if args.floor_repeats else (10 if quick else 50),
-        cache_dir=args.cache_dir, progress=not args.no_progress)
+        cache_dir=args.cache_dir, original_path=args.original_path,
+        statistic=args.statistic, block=args.block, progress=not args.no_progress)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -44,6 +44,7 @@ import casadi as ca
 import numpy as np
 
 from l4acados._acados import acados_template
+from l4acados._compat import set_horizon
 
 __all__ = ["DoubleIntegratorProblem", "ZeroMLP", "double_integrator_ocp", "residual_map"]
 
@@ -144,7 +145,7 @@ def double_integrator_ocp(problem: DoubleIntegratorProblem, *, name: str,
 
     ocp = at.AcadosOcp()
     ocp.model = model
-    ocp.dims.N = problem.N
+    set_horizon(ocp, problem.N)
     ocp.cost.cost_type = "LINEAR_LS"
     ocp.cost.cost_type_e = "LINEAR_LS"
     ocp.cost.W = np.diag([1.0, problem.input_weight])

@@ -1,9 +1,10 @@
 """Outputs of the NN benchmark: ``results.json``, ``table.md`` and ``fig2.png``.
 
 The figure mirrors the paper's Fig. 2: one column per thread configuration; top row the
-mean time per RTI iteration [ms] over ``N`` (log-log), one colour per ``#layers``, one
-marker/line style per tool; bottom row the speedup of ``ours-embedded`` over L4CasADi
-(solid) and over the original per-stage loop (dashed), with the line ``speedup = 1``.
+time per RTI iteration [ms] (the benchmark's statistic, median by default) over ``N``
+(log-log), one colour per ``#layers``, one marker/line style per tool; bottom row the
+speedup of ``ours-embedded`` over L4CasADi (solid), the paper's original code (dashed) and
+its ctypes replica (dotted), with the line ``speedup = 1``.
 """
 
 from __future__ import annotations
@@ -14,26 +15,35 @@ from typing import Any
 
 __all__ = ["markdown_table", "plot_figure", "write_outputs"]
 
-_STYLE = {"l4casadi": ("o", "-"), "original": ("s", ":"), "ours-embedded": ("^", "-"),
-          "ours-external": ("v", "--"), "ours-vmap": ("D", "-.")}
+_STYLE = {"l4casadi": ("o", "-"), "original-paper": ("P", ":"),
+          "original-replica": ("s", ":"), "ours-embedded": ("^", "-"),
+          "ours-external": ("v", "--"), "ours-vmap": ("D", "-."), "ours-eager": ("x", "-.")}
+_PEERS = ("l4casadi", "original-paper", "original-replica")
+
+
+def _stat(result: dict[str, Any]) -> str:
+    return result["meta"].get("statistic_key", "mean_ms")
 
 
 def markdown_table(result: dict[str, Any]) -> str:
-    """Per configuration: mean ms per iteration of every tool, the floor, speedups."""
+    """Per configuration: ms per iteration of every tool (the chosen statistic), the floor,
+    speedups."""
     recs = result["records"]
-    floor = {(f["config"], f["N"], f["L"]): f["floor_ms"] for f in result["floors"]
+    fkey = "floor_" + _stat(result)
+    floor = {(f["config"], f["N"], f["L"]): f.get(fkey, f["floor_ms"]) for f in result["floors"]
              if f["tool"] == "ours-embedded"}
     tools = [t for t in _STYLE if any(r["tool"] == t for r in recs)]
     ours = [t for t in tools if t.startswith("ours-")]
-    pairs = [(o, other) for o in ours for other in ("l4casadi", "original")
-             if other in tools]
-    t = {(r["config"], r["tool"], r["N"], r["L"]): r["mean_ms"] for r in recs}
+    pairs = [(o, other) for o in ours for other in _PEERS if other in tools]
+    key = _stat(result)
+    t = {(r["config"], r["tool"], r["N"], r["L"]): r[key] for r in recs}
     lines: list[str] = []
     for cfg in result["meta"]["configs"]:
         pts = sorted({(r["L"], r["N"]) for r in recs if r["config"] == cfg})
         if not pts:
             continue
-        lines += [f"### {cfg} (mean ms per RTI iteration, {result['meta']['steps']} steps)", ""]
+        lines += [f"### {cfg} ({key.split('_')[0]} ms per RTI iteration, "
+                  f"{result['meta']['steps']} steps)", ""]
         head = ["L", "N", *tools, "floor (emb.)",
                 *[f"{o[5:]} vs {'L4CasADi' if b == 'l4casadi' else b}" for o, b in pairs]]
         lines.append("| " + " | ".join(head) + " |")
@@ -79,12 +89,12 @@ def plot_figure(result: dict[str, Any], path: Path) -> Path:
         top, bot = axes[0, j], axes[1, j]
         for tool, (marker, ls) in _STYLE.items():
             for L in layers:
-                pts = sorted((r["N"], r["mean_ms"]) for r in recs
+                pts = sorted((r["N"], r[_stat(result)]) for r in recs
                              if r["config"] == cfg and r["tool"] == tool and r["L"] == L)
                 if pts:
                     top.plot(*zip(*pts, strict=True), marker=marker, ls=ls, color=colors[L],
                              ms=4, label=f"{tool}, L={L}")
-        for sp in (("l4casadi", "-"), ("original", "--")):
+        for sp in (("l4casadi", "-"), ("original-paper", "--"), ("original-replica", ":")):
             for L in layers:
                 pts = sorted((s["N"], s["speedup"]) for s in result["speedups"]
                              if s["config"] == cfg and s["L"] == L and s["over"] == sp[0]

@@ -1,18 +1,21 @@
-r"""Speed targets of the NN benchmark (paper, Fig. 2, CPU-T1) and their evaluation.
+r"""Speed targets of the NN benchmark (issue 12; paper, Fig. 2, CPU-T1) and their evaluation.
 
-With :math:`t_\mathrm{tool}(N, L)` the mean time per RTI iteration for horizon ``N`` and
-``L`` hidden layers, the speedup of ours over a tool is
-:math:`s = t_\mathrm{tool} / t_\mathrm{ours}`. Targets:
+With :math:`t_\mathrm{tool}(N, L)` the time per RTI iteration (the benchmark's statistic)
+for horizon ``N`` and ``L`` hidden layers, the speedup of ours over a peer is
+:math:`s = t_\mathrm{peer} / t_\mathrm{ours}`, measured side by side in one run. Targets
+(:data:`TARGETS`):
 
-- vs L4CasADi, every ``N >= 10``: :math:`s \ge s^\star(N, L)`, with the paper's values
-  :math:`s^\star(10, 1) = 3.5`, :math:`s^\star(10, 20) = 9`, :math:`s^\star(100, 1) = 7.4`,
-  :math:`s^\star(100, 20) = 30`, interpolated linearly in :math:`(\log N, \log L)` between
-  them, constant for ``N > 100`` and clamped to ``1 <= L <= 20``;
-- vs L4CasADi at ``N = 1``: :math:`s \ge 1` (not slower);
-- vs the original per-stage loop: :math:`s \ge 3` at ``L = 1, N = 100`` and :math:`s \ge 1`
-  everywhere;
-- floor: :math:`t_\mathrm{ours}(100, 1) \le 1.5\,(t_\mathrm{model} + t_\mathrm{acados})`, the
-  batched model call and acados' own preparation and QP measured separately.
+- vs L4CasADi: :math:`s \ge 1` at ``N = 1`` (``L = 1`` and ``L = 20``), :math:`s \ge 3.5`
+  at ``N = 10, L = 1``, :math:`s \ge 7.4` at ``N = 100, L = 1``, :math:`s \ge 9` at
+  ``N = 100, L = 20``;
+- vs the paper's own code (``original-paper``, Cython, as the paper timed it):
+  :math:`s \ge 1.5` at ``N = 10, L = 1`` and :math:`s \ge 3` at ``N = 100, L = 1``;
+- floor: :math:`t_\mathrm{ours}(100, 1) \le 1.3\,(t_\mathrm{model} + t_\mathrm{acados})`,
+  the batched model call and acados' own preparation and QP measured separately.
+
+The ctypes replica of the original loop (``original-replica``) gets no target: its
+speedups are printed for comparison. :func:`paper_speedup` interpolates the paper's
+reported speedups over L4CasADi for other grid points (informative).
 """
 
 from __future__ import annotations
@@ -22,7 +25,16 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-__all__ = ["PAPER_SPEEDUPS", "Target", "evaluate_targets", "paper_speedup", "format_targets"]
+__all__ = ["FLOOR_TARGET", "PAPER_SPEEDUPS", "TARGETS", "Target", "evaluate_targets",
+           "format_targets", "paper_speedup"]
+
+#: (peer, N, L) -> the speedup of ours over the peer asked for
+TARGETS: dict[tuple[str, int, int], float] = {
+    ("l4casadi", 1, 1): 1.0, ("l4casadi", 1, 20): 1.0, ("l4casadi", 10, 1): 3.5,
+    ("l4casadi", 100, 1): 7.4, ("l4casadi", 100, 20): 9.0,
+    ("original-paper", 10, 1): 1.5, ("original-paper", 100, 1): 3.0}
+#: ((N, L), bound): ours / (model + acados) at that point
+FLOOR_TARGET: tuple[tuple[int, int], float] = ((100, 1), 1.3)
 
 #: (N, L) -> speedup of L4acados over L4CasADi in the paper (CPU-T1)
 PAPER_SPEEDUPS: dict[tuple[int, int], float] = {(10, 1): 3.5, (10, 20): 9.0,
@@ -77,26 +89,19 @@ class Target:
 def evaluate_targets(times: Mapping[tuple[str, int, int], float],
                      floors: Mapping[tuple[int, int], float], *,
                      ours: str = "ours-embedded") -> list[Target]:
-    """``times[(tool, N, L)]`` mean seconds per iteration (one configuration),
+    """``times[(tool, N, L)]`` seconds per iteration (one configuration),
     ``floors[(N, L)]`` the measured floor of ``ours``. Targets whose points are not in the
-    grid are left out."""
+    grid (or whose peer did not run) are left out."""
     out: list[Target] = []
-    points = sorted({(N, L) for (tool, N, L) in times if tool == ours})
-    for N, L in points:
-        t = times[(ours, N, L)]
-        if ("l4casadi", N, L) in times:
-            s = times[("l4casadi", N, L)] / t
-            req = 1.0 if N == 1 else (paper_speedup(N, L) if N >= 10 else None)
-            if req is not None:
-                label = "not slower" if N == 1 else "paper's speedup"
-                out.append(Target(f"{ours} vs L4CasADi, N={N}, L={L} ({label})", req, s))
-        if ("original", N, L) in times:
-            s = times[("original", N, L)] / t
-            req = 3.0 if (N, L) == (100, 1) else 1.0
-            out.append(Target(f"{ours} vs original loop, N={N}, L={L}", req, s))
-        if (N, L) == (100, 1) and (N, L) in floors:
-            out.append(Target(f"{ours} time / floor (model + acados), N=100, L=1", 1.5,
-                              t / floors[(N, L)], kind="floor"))
+    labels = {"l4casadi": "L4CasADi", "original-paper": "the paper's original code"}
+    for (peer, N, L), req in TARGETS.items():
+        if (ours, N, L) in times and (peer, N, L) in times:
+            s = times[(peer, N, L)] / times[(ours, N, L)]
+            out.append(Target(f"{ours} vs {labels[peer]}, N={N}, L={L}", req, s))
+    (N, L), bound = FLOOR_TARGET
+    if (ours, N, L) in times and (N, L) in floors:
+        out.append(Target(f"{ours} time / floor (model + acados), N={N}, L={L}", bound,
+                          times[(ours, N, L)] / floors[(N, L)], kind="floor"))
     return out
 
 

@@ -14,9 +14,12 @@ Tools (``name``):
   solver links the library L4CasADi generated (its own acados examples' way);
 - ``ours-embedded`` / ``ours-external``: :class:`ResidualLearningMPC` with a
   :class:`PyTorchResidualModel`;
-- ``original``: :class:`.original.OriginalLoopMPC`, the paper's per-stage loop;
+- ``original-replica``: :class:`.original.OriginalLoopMPC`, a ctypes replica of the paper's
+  per-stage loop (the paper's own code is ``original-paper``, :mod:`.original_paper`);
 - ``ours-vmap`` (only on request): ``ours-embedded`` with the model's Jacobian from
-  ``vmap(jacrev)`` instead of the default batch-wide reverse mode, to show that choice.
+  ``vmap(jacrev)`` (eager) instead of the default compiled batch-wide reverse mode;
+- ``ours-eager`` (only on request): ``ours-embedded`` with the eager batch-wide reverse
+  mode (``compile="eager"``), to show what the compiled path gains.
 """
 
 from __future__ import annotations
@@ -149,7 +152,7 @@ class L4CasADiTool:
 
 
 def mlp_residual_model(hidden_layers: int, *, hidden_size: int = 512, device: str = "cpu",
-                       jacobian: str = "auto"):
+                       jacobian: str = "auto", compile: str = "auto"):  # noqa: A002
     """The benchmark network as a :class:`PyTorchResidualModel` of ``z = (x, u)``:
     ``g(z) = NN(x)``, ``(N, 3) -> (N, 1)``."""
     from l4acados.models.features import FeatureSelector
@@ -159,7 +162,7 @@ def mlp_residual_model(hidden_layers: int, *, hidden_size: int = 512, device: st
     # the network sees the state x = z[:2] only
     selector = FeatureSelector(np.array([0, 1]), nz=3)
     return PyTorchResidualModel(net, feature_selector=selector, device=device,
-                                jacobian=jacobian)
+                                jacobian=jacobian, compile=compile)
 
 
 class OursTool:
@@ -205,7 +208,7 @@ class OursTool:
 class OriginalTool:
     """The paper's original per-stage loop (:class:`.original.OriginalLoopMPC`)."""
 
-    name = "original"
+    name = "original-replica"
 
     def __init__(self, problem: DoubleIntegratorProblem, model: ResidualModel, *,
                  cache_dir: str | os.PathLike | None = None):
@@ -254,8 +257,13 @@ class LoopResult:
 
 
 def run_closed_loops(tools: Sequence[Tool], problem: DoubleIntegratorProblem, *, steps: int,
-                     warmup: int, progress=None) -> dict[str, LoopResult]:
-    """Closed loops of all ``tools`` in lockstep (see module docstring)."""
+                     warmup: int, progress=None, block: int = 1) -> dict[str, LoopResult]:
+    """Closed loops of all ``tools`` in lockstep (see module docstring); with ``block > 1``
+    each tool runs ``block`` consecutive steps before the next tool's turn (the same steps,
+    references and results; only the order of the work differs, so that a tool's data stay
+    in the caches between its own iterations, as for a controller that runs alone)."""
+    if block < 1:
+        raise ValueError(f"block: expected >= 1, got {block}")
     n = warmup + steps
     nx = 2
     X = {t.name: np.zeros((n + 1, nx)) for t in tools}
@@ -265,21 +273,23 @@ def run_closed_loops(tools: Sequence[Tool], problem: DoubleIntegratorProblem, *,
         t.reset()
         X[t.name][0] = problem.x_init
     clock = time.perf_counter
-    for i in range(n):
-        yref = problem.reference(i)
+    refs = [problem.reference(i) for i in range(n)]
+    for start in range(0, n, block):
+        stop = min(start + block, n)
         for t in tools:
-            x = X[t.name][i]
-            t.set_reference(yref)
-            t.set_x0(x)
-            t0 = clock()
-            t.iterate()
-            T[t.name][i] = clock() - t0
-            t.record()  # time splits, outside the timed region
-            u = t.u0()
-            U[t.name][i] = u
-            X[t.name][i + 1] = problem.plant(x, u)
+            for i in range(start, stop):
+                x = X[t.name][i]
+                t.set_reference(refs[i])
+                t.set_x0(x)
+                t0 = clock()
+                t.iterate()
+                T[t.name][i] = clock() - t0
+                t.record()  # time splits, outside the timed region
+                u = t.u0()
+                U[t.name][i] = u
+                X[t.name][i + 1] = problem.plant(x, u)
         if progress is not None:
-            progress.update(1)
+            progress.update(stop - start)
     return {t.name: LoopResult(t.name, T[t.name], X[t.name], U[t.name], warmup) for t in tools}
 
 
@@ -313,7 +323,7 @@ def check_trajectories(results: dict[str, LoopResult], *, atol: float = 1e-6,
 def measure_floor(tool: OursTool, *, repeats: int) -> dict[str, float]:
     """The floor of one iteration of ``tool``, measured apart from it: the batched model
     call alone (on the current iterate) plus acados' own preparation and QP (on the same
-    solver, parameters already set). Means in seconds."""
+    solver, parameters already set). Means and medians in seconds."""
     mpc = tool.mpc
     X, U = mpc.get_solution()
     Z = np.hstack([X[:-1], U])
@@ -331,7 +341,11 @@ def measure_floor(tool: OursTool, *, repeats: int) -> dict[str, float]:
         s.solve()
         t_acados[i] = clock() - t1
         t_model[i] = t1 - t0
-    return {"model": float(np.mean(t_model)), "acados": float(np.mean(t_acados)),
-            "floor": float(np.mean(t_model) + np.mean(t_acados)),
-            "model_median": float(np.median(t_model)),
-            "acados_median": float(np.median(t_acados))}
+    out = {}
+    for stat, f in (("mean", np.mean), ("median", np.median)):
+        out[f"model_{stat}"] = float(f(t_model))
+        out[f"acados_{stat}"] = float(f(t_acados))
+        out[f"floor_{stat}"] = out[f"model_{stat}"] + out[f"acados_{stat}"]
+    # the plain names are the means (as before)
+    out.update(model=out["model_mean"], acados=out["acados_mean"], floor=out["floor_mean"])
+    return out
