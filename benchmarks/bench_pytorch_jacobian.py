@@ -1,4 +1,5 @@
-"""Time one value + Jacobian call of PyTorchResidualModel: jacrev vs jacfwd.
+"""Time one value + Jacobian call of PyTorchResidualModel: eager modes (batch-wide reverse,
+vmap(jacrev), vmap(jacfwd)) and the compiled (traced) path.
 
 MLP with ``--width`` neurons per hidden layer (tanh), ``--layers`` hidden layers,
 input 3, output 2, batches of N stages; torch runs on ``--threads`` threads. Each
@@ -52,8 +53,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--layers", type=int, nargs="+", default=[1, 10, 20])
     parser.add_argument("--batch", "-N", type=int, nargs="+", default=[10, 30, 100])
     parser.add_argument("--width", type=int, default=512)
-    parser.add_argument("--modes", nargs="+", choices=["batched", "rev", "fwd"],
-                        default=["batched", "rev", "fwd"])
+    parser.add_argument("--modes", nargs="+", choices=["batched", "rev", "fwd", "compiled"],
+                        default=["batched", "rev", "fwd", "compiled"],
+                        help="eager Jacobian modes, and 'compiled' (the traced graph, auto mode)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     parser.add_argument("--device", default="cpu")
@@ -71,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     dtype = getattr(torch, args.dtype)
     rng = np.random.default_rng(0)
     rows = []
-    header = f"{'layers':>6} {'N':>5} {'mode':>4} {'median ms':>10} {'best ms':>9}"
+    header = f"{'layers':>6} {'N':>5} {'mode':>8} {'median ms':>10} {'best ms':>9}"
     print(f"torch {torch.__version__}, {args.device}, {args.dtype}, "
           f"{args.threads} thread(s), width {args.width}")
     print(header)
@@ -82,12 +84,13 @@ def main(argv: list[str] | None = None) -> int:
         for n in args.batch:
             z = rng.standard_normal((n, NX_IN))
             for mode in args.modes:
-                model = PyTorchResidualModel(mlp, jacobian=mode)
+                model = (PyTorchResidualModel(mlp) if mode == "compiled" else
+                         PyTorchResidualModel(mlp, jacobian=mode, compile="eager"))
                 times = time_calls(model, z, args.warmup, args.repeats)
                 med, best = statistics.median(times), min(times)
                 rows.append({"layers": layers, "N": n, "mode": mode, "median_s": med,
                              "best_s": best, "times_s": times})
-                print(f"{layers:>6} {n:>5} {mode:>4} {1e3 * med:>10.3f} {1e3 * best:>9.3f}")
+                print(f"{layers:>6} {n:>5} {mode:>8} {1e3 * med:>10.3f} {1e3 * best:>9.3f}")
 
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / f"bench_pytorch_jacobian-{time.strftime('%Y%m%d-%H%M%S')}.json"

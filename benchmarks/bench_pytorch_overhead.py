@@ -1,0 +1,130 @@
+r"""What :meth:`PyTorchResidualModel.evaluate` costs beyond the torch arithmetic.
+
+``python benchmarks/bench_pytorch_overhead.py [--layers 1 20] [--batch 1 10 30 100]``
+
+Network: the NN benchmark's MLP (:func:`~l4acados.examples.nn_benchmark.problem.ZeroMLP`,
+512 tanh neurons per hidden layer, random weights here) on the features ``x = z[:, :2]`` of
+``z = (x, u)``, ``(N, 3) -> (N, 1)``, one torch thread. Timed side by side, interleaved call
+by call (medians over ``--repeats`` rounds), per call:
+
+- ``raw``: the torch work written by hand, eager: one forward pass over the batch and one
+  batch-wide backward pass (``torch.autograd.grad``) on the float32 features, no checks,
+  no conversions (the issue's "raw torch forward + backward");
+- ``graph``: the traced value-and-Jacobian graph of the compiled path called directly;
+- ``evaluate``: ``PyTorchResidualModel.evaluate(z)`` (compiled path: input checks,
+  ``z`` -> tensor, graph, views, finiteness check);
+- ``eager``: the same with ``compile="eager"``.
+
+Overhead of ``evaluate`` = ``evaluate - raw`` (target <= 30 µs, issue 12) and, stricter,
+``evaluate - graph`` (everything that is not the graph's own work). Writes
+``overhead.json`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+
+OVERHEAD_TARGET_US = 30.0
+
+
+def _raw(net, f32):
+    """Forward + one batch-wide backward pass, eager, nothing else."""
+    import torch
+
+    with torch.enable_grad():
+        f = f32.detach().requires_grad_(True)
+        y = net(f)
+        (g,) = torch.autograd.grad(y[:, 0].sum(), f)
+    return y.detach(), g
+
+
+def run(layers, batches, repeats: int) -> list[dict]:
+    import torch
+
+    from l4acados.examples.nn_benchmark.problem import ZeroMLP
+    from l4acados.models.features import FeatureSelector
+    from l4acados.models.pytorch import PyTorchResidualModel
+
+    torch.set_num_threads(1)
+    rows = []
+    for L in layers:
+        net = ZeroMLP(L)
+        gen = torch.Generator().manual_seed(0)
+        with torch.no_grad():
+            for p in net.parameters():
+                p.copy_(0.05 * torch.randn(p.shape, generator=gen))
+        sel = FeatureSelector(np.array([0, 1]), nz=3)
+        compiled = PyTorchResidualModel(net, feature_selector=sel)
+        eager = PyTorchResidualModel(net, feature_selector=sel, compile="eager")
+        for N in batches:
+            z = np.random.default_rng(N).standard_normal((N, 3))
+            f32 = torch.from_numpy(z[:, :2].astype(np.float32))
+            compiled.evaluate(z)
+            if not compiled.compiled:
+                raise RuntimeError(f"not compiled: {compiled.compile_fallback_reason}")
+            graph, args, zt = compiled._graphs[N], compiled._graph_args, torch.from_numpy(z)
+
+            calls = {"raw": partial(_raw, net, f32), "graph": partial(graph, zt, *args),
+                     "evaluate": partial(compiled.evaluate, z),
+                     "eager": partial(eager.evaluate, z)}
+            times = {k: np.empty(repeats) for k in calls}
+            clock = time.perf_counter
+            for _ in range(5):
+                for fn in calls.values():
+                    fn()
+            for i in range(repeats):
+                for k, fn in calls.items():
+                    t0 = clock()
+                    fn()
+                    times[k][i] = clock() - t0
+            med = {k: 1e6 * float(np.median(v)) for k, v in times.items()}
+            rows.append({"L": L, "N": N, **{f"{k}_us": v for k, v in med.items()},
+                         "overhead_vs_raw_us": med["evaluate"] - med["raw"],
+                         "overhead_vs_graph_us": med["evaluate"] - med["graph"]})
+    return rows
+
+
+def format_rows(rows: list[dict]) -> str:
+    lines = ["| L | N | raw µs | graph µs | evaluate µs | eager µs | evaluate − raw µs | "
+             "evaluate − graph µs |", "|" + "---|" * 8]
+    for r in rows:
+        lines.append(f"| {r['L']} | {r['N']} | {r['raw_us']:.1f} | {r['graph_us']:.1f} | "
+                     f"{r['evaluate_us']:.1f} | {r['eager_us']:.1f} | "
+                     f"{r['overhead_vs_raw_us']:.1f} | {r['overhead_vs_graph_us']:.1f} |")
+    lines.append("")
+    for r in rows:
+        for what, v in (("evaluate - raw", r["overhead_vs_raw_us"]),
+                        ("evaluate - graph", r["overhead_vs_graph_us"])):
+            verdict = "PASS" if v <= OVERHEAD_TARGET_US else "MISS"
+            lines.append(f"[{verdict}] {what}, L={r['L']}, N={r['N']}: {v:.1f} µs (target "
+                         f"<= {OVERHEAD_TARGET_US:.0f} µs)")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--layers", type=int, nargs="+", default=[1, 20])
+    p.add_argument("--batch", "-N", type=int, nargs="+", default=[1, 10, 30, 100])
+    p.add_argument("--repeats", type=int, default=300)
+    p.add_argument("--out", type=Path, default=Path("outputs") / "bench_pytorch_overhead")
+    args = p.parse_args(argv)
+    rows = run(args.layers, args.batch, args.repeats)
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / "overhead.json"
+    path.write_text(json.dumps({"rows": rows, "target_us": OVERHEAD_TARGET_US,
+                                "repeats": args.repeats,
+                                "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}, indent=1))
+    print(format_rows(rows))
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,28 @@
+"""benchmarks/bench_pytorch_overhead.py: structure of a tiny run (timings are not asserted:
+a loaded machine makes them noisy; the benchmark prints PASS/MISS itself)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("torch")
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_pytorch_overhead.py"
+
+
+def test_overhead_rows_and_json(tmp_path, capsys):
+    spec = importlib.util.spec_from_file_location("bench_pytorch_overhead", BENCH)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.main(["--layers", "1", "--batch", "1", "3", "--repeats", "5",
+                        "--out", str(tmp_path)]) == 0
+    rows = json.loads((tmp_path / "overhead.json").read_text())["rows"]
+    assert [(r["L"], r["N"]) for r in rows] == [(1, 1), (1, 3)]
+    for r in rows:
+        assert min(r["raw_us"], r["graph_us"], r["evaluate_us"], r["eager_us"]) > 0
+        assert r["overhead_vs_graph_us"] == pytest.approx(r["evaluate_us"] - r["graph_us"])
+    out = capsys.readouterr().out
+    assert "evaluate - raw, L=1, N=3" in out and ("[PASS]" in out or "[MISS]" in out)
