@@ -36,7 +36,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
-from torch.func import functional_call, jvp, vjp
+from torch.func import functional_call, jvp, vjp, vmap
 
 __all__ = ["TraceError", "selection_tensors", "trace_value_and_jacobian"]
 
@@ -85,14 +85,17 @@ def trace_value_and_jacobian(module: torch.nn.Module, names: Sequence[str], n_pa
         else:
             f = z.to(dtype) @ sel[0].to(dtype).T
         if forward_mode:
-            cols = []
-            y = None
-            for j in range(f.shape[1]):
-                tangent = torch.zeros_like(f)
-                tangent[:, j] = 1.0
-                y, col = jvp(g, (f,), (tangent,))
-                cols.append(col)
-            jac_f = torch.stack(cols, dim=2)  # (n, ng, nf)
+            # all nf tangents at once (vmap), the primal once: every layer's weights are
+            # read for the primal and, right after, for the stacked tangents
+            nf = f.shape[1]
+            tangents = torch.eye(nf, dtype=f.dtype, device=f.device)[:, None, :].expand(
+                nf, f.shape[0], nf)
+
+            def push(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                return jvp(g, (f,), (t,))
+
+            y, cols = vmap(push, out_dims=(None, 0))(tangents)  # cols: (nf, n, ng)
+            jac_f = cols.permute(1, 2, 0)  # (n, ng, nf)
         else:
             y, pull = vjp(g, f)
             if y.ndim != 2 or y.shape[0] != f.shape[0]:
