@@ -72,7 +72,7 @@ class BenchmarkOptions:
     floor_repeats: int = 50
     cache_dir: str | None = None
     original_path: str | None = None  #: checkout of the paper's code (None: the snapshot)
-    statistic: str = "median"  #: "median" or "mean" per iteration, for targets and speedups
+    statistic: str = "median"  #: "median", "mean" or "min" per iteration (targets, speedups)
     block: int = 1  #: closed-loop steps a tool runs before the next tool's turn
     progress: bool = True
     skipped: dict[str, str] = field(default_factory=dict)  #: tool -> why it did not run
@@ -150,7 +150,6 @@ def run_benchmark(opts: BenchmarkOptions) -> dict[str, Any]:
     from tqdm import tqdm
 
     from .problem import DoubleIntegratorProblem
-    from .targets import evaluate_targets
     from .tools import OursTool, check_trajectories, measure_floor, run_closed_loops
 
     configs = _configs(opts)
@@ -207,21 +206,39 @@ def run_benchmark(opts: BenchmarkOptions) -> dict[str, Any]:
         bar.close()
         torch.set_num_threads(threads_before)
 
-    targets: dict[str, list[dict[str, Any]]] = {}
-    # the targets are those of the default configuration; other "ours-*" tools are shown
-    # in the table and the speedups only
-    ours_tools = [t for t in opts.tools if t == "ours-embedded"]
     key = f"{opts.statistic}_ms"
-    for cfg, _, _ in configs:
-        t = {(r["tool"], r["N"], r["L"]): r[key] for r in records if r["config"] == cfg}
-        targets[cfg] = []
-        for ours in ours_tools:
-            f = {(r["N"], r["L"]): r[f"floor_{opts.statistic}_ms"] for r in floors
-                 if r["config"] == cfg and r["tool"] == ours}
-            targets[cfg] += [tg.as_dict() for tg in evaluate_targets(t, f, ours=ours)]
+    configs_names = [c for c, _, _ in configs]
     return {"meta": _meta(opts, configs), "records": records, "floors": floors,
-            "speedups": _speedups(records, key), "trajectory_checks": checks, "targets": targets,
+            "speedups": _speedups(records, key), "trajectory_checks": checks,
+            "targets": _targets(records, floors, configs_names, opts.statistic),
             "skipped": dict(opts.skipped)}
+
+
+def _targets(records, floors, configs: list[str], statistic: str) -> dict[str, list[dict]]:
+    """Per configuration: the targets of ``ours-embedded`` (the default configuration;
+    other ``ours-*`` tools are shown in the table and the speedups only)."""
+    from .targets import evaluate_targets
+
+    key, ours = f"{statistic}_ms", "ours-embedded"
+    out: dict[str, list[dict[str, Any]]] = {}
+    for cfg in configs:
+        t = {(r["tool"], r["N"], r["L"]): r[key] for r in records if r["config"] == cfg}
+        f = {(r["N"], r["L"]): r[f"floor_{key}"] for r in floors
+             if r["config"] == cfg and r["tool"] == ours and f"floor_{key}" in r}
+        out[cfg] = [tg.as_dict() for tg in evaluate_targets(t, f, ours=ours)]
+    return out
+
+
+def restatistic(result: dict[str, Any], statistic: str) -> dict[str, Any]:
+    """The same measurements with speedups and targets of another per-iteration
+    ``statistic`` (``"median"``, ``"mean"`` or ``"min"``), e.g. from a saved
+    ``results.json`` (``--from-json``)."""
+    key = f"{statistic}_ms"
+    meta = {**result["meta"], "statistic": f"{statistic} over the steps after the warm-up",
+            "statistic_key": key}
+    return {**result, "meta": meta, "speedups": _speedups(result["records"], key),
+            "targets": _targets(result["records"], result["floors"], meta["configs"],
+                                statistic)}
 
 
 def _speedups(records: list[dict[str, Any]], key: str) -> list[dict[str, Any]]:
@@ -312,8 +329,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--original-path", default=None,
                    help="checkout holding the paper's package l4acados_original (default: "
                         "../shared/vendor/l4acados-original beside this repository)")
-    p.add_argument("--statistic", choices=("median", "mean"), default="median",
-                   help="per-iteration statistic for speedups and targets (default median)")
+    p.add_argument("--statistic", choices=("median", "mean", "min"), default="median",
+                   help="per-iteration statistic for speedups and targets (default median; "
+                        "min: the intrinsic cost, least disturbed by other processes)")
+    p.add_argument("--from-json", type=Path, default=None,
+                   help="no new measurements: re-evaluate a saved results.json with "
+                        "--statistic and write the outputs to --out")
     p.add_argument("--block", type=int, default=1,
                    help="steps each tool runs before the next one's turn (default 1: strict "
                         "lockstep; larger blocks keep each tool's caches warm, as when a "
@@ -352,8 +373,12 @@ def main(argv: list[str] | None = None) -> int:
     from .report import write_outputs
 
     args = _parser().parse_args(argv)
-    opts = options_from_args(args)
-    result = run_benchmark(opts)
+    if args.from_json is not None:
+        import json
+
+        result = restatistic(json.loads(args.from_json.read_text()), args.statistic)
+    else:
+        result = run_benchmark(options_from_args(args))
     paths, text = write_outputs(result, args.out)
     print(text)
     for tool, why in result["skipped"].items():

@@ -323,7 +323,7 @@ def check_trajectories(results: dict[str, LoopResult], *, atol: float = 1e-6,
 def measure_floor(tool: OursTool, *, repeats: int) -> dict[str, float]:
     """The floor of one iteration of ``tool``, measured apart from it: the batched model
     call alone (on the current iterate) plus acados' own preparation and QP (on the same
-    solver, parameters already set). Means and medians in seconds."""
+    solver, parameters already set). Means, medians and minima in seconds."""
     mpc = tool.mpc
     X, U = mpc.get_solution()
     Z = np.hstack([X[:-1], U])
@@ -342,7 +342,7 @@ def measure_floor(tool: OursTool, *, repeats: int) -> dict[str, float]:
         t_acados[i] = clock() - t1
         t_model[i] = t1 - t0
     out = {}
-    for stat, f in (("mean", np.mean), ("median", np.median)):
+    for stat, f in (("mean", np.mean), ("median", np.median), ("min", np.min)):
         out[f"model_{stat}"] = float(f(t_model))
         out[f"acados_{stat}"] = float(f(t_acados))
         out[f"floor_{stat}"] = out[f"model_{stat}"] + out[f"acados_{stat}"]
