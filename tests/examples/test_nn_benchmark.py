@@ -185,3 +185,24 @@ def test_quick_run_original_paper(quick_run):
 def test_original_paper_unavailable_says_why(tmp_path):
     reason = original_paper_available(tmp_path)
     assert reason is not None and "l4acados_original" in reason
+
+
+def test_random_weights_are_fixed_and_nonzero():
+    a, b = ZeroMLP(2, 16, weights="random"), ZeroMLP(2, 16, weights="random")
+    x = torch.randn(5, 2)
+    assert torch.equal(a(x), b(x)) and torch.any(a(x) != 0)
+    with pytest.raises(ValueError, match="weights"):
+        ZeroMLP(1, weights="ones")
+
+
+def test_restatistic_from_saved_json(quick_run, tmp_path):
+    out, res = quick_run
+    assert benchmark.main(["--from-json", str(out / "results.json"), "--statistic", "min",
+                           "--out", str(tmp_path)]) == 0
+    again = json.loads((tmp_path / "results.json").read_text())
+    assert again["records"] == res["records"] and again["meta"]["statistic_key"] == "min_ms"
+    t = {(r["tool"], r["N"], r["L"]): r["min_ms"] for r in res["records"]}
+    for s in again["speedups"]:
+        expected = t[(s["over"], s["N"], s["L"])] / t[(s["ours"], s["N"], s["L"])]
+        assert s["speedup"] == pytest.approx(expected)
+    assert "min ms per RTI iteration" in (tmp_path / "table.md").read_text()

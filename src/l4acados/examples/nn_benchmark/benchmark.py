@@ -74,6 +74,7 @@ class BenchmarkOptions:
     original_path: str | None = None  #: checkout of the paper's code (None: the snapshot)
     statistic: str = "median"  #: "median", "mean" or "min" per iteration (targets, speedups)
     block: int = 1  #: closed-loop steps a tool runs before the next tool's turn
+    weights: str = "zero"  #: the network's weights: "zero" (the paper's) or "random"
     progress: bool = True
     skipped: dict[str, str] = field(default_factory=dict)  #: tool -> why it did not run
 
@@ -98,7 +99,7 @@ def _build_tools(problem, L: int, device: str, opts: BenchmarkOptions) -> list[A
 
     def model():  # every tool gets its own copy of the network
         return mlp_residual_model(L, hidden_size=opts.hidden_size, device=device,
-                                  jacobian=opts.jacobian)
+                                  jacobian=opts.jacobian, weights=opts.weights)
 
     tools: list[Any] = []
     for name in opts.tools:
@@ -129,7 +130,7 @@ def _build_tools(problem, L: int, device: str, opts: BenchmarkOptions) -> list[A
         elif name in ("ours-vmap", "ours-eager"):
             other = mlp_residual_model(L, hidden_size=opts.hidden_size, device=device,
                                        jacobian="rev" if name == "ours-vmap" else "batched",
-                                       compile="eager")
+                                       compile="eager", weights=opts.weights)
             tools.append(OursTool(problem, other, "embedded", cache_dir=opts.cache_dir,
                                   name=name))
         else:
@@ -163,7 +164,8 @@ def run_benchmark(opts: BenchmarkOptions) -> dict[str, Any]:
                disable=not opts.progress, file=sys.stderr)
     try:
         for N in opts.horizons:
-            problem = DoubleIntegratorProblem(N=N, qp_solver=opts.qp_solver)
+            problem = DoubleIntegratorProblem(N=N, qp_solver=opts.qp_solver,
+                                              weights=opts.weights)
             reference = None  # every loop of this horizon must equal the first one
             for L in opts.layers:
                 for device in devices:
@@ -273,7 +275,7 @@ def _meta(opts: BenchmarkOptions, configs) -> dict[str, Any]:
             "horizons": list(opts.horizons), "tools": list(opts.tools), "steps": opts.steps,
             "warmup": opts.warmup, "hidden_size": opts.hidden_size,
             "qp_solver": opts.qp_solver, "jacobian": opts.jacobian, "atol": opts.atol,
-            "block": opts.block,
+            "block": opts.block, "weights": opts.weights,
             "statistic": f"{opts.statistic} over the steps after the warm-up",
             "statistic_key": f"{opts.statistic}_ms", "acados_template": _acados_where(),
             "machine": _machine()}
@@ -332,6 +334,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--statistic", choices=("median", "mean", "min"), default="median",
                    help="per-iteration statistic for speedups and targets (default median; "
                         "min: the intrinsic cost, least disturbed by other processes)")
+    p.add_argument("--weights", choices=("zero", "random"), default="zero",
+                   help="the network's weights: zero (the paper's setup) or fixed random ones "
+                        "(compiled code may take shortcuts on zero weights)")
     p.add_argument("--from-json", type=Path, default=None,
                    help="no new measurements: re-evaluate a saved results.json with "
                         "--statistic and write the outputs to --out")
@@ -366,7 +371,8 @@ def options_from_args(args: argparse.Namespace) -> BenchmarkOptions:
         atol=args.atol,
         floor_repeats=args.floor_repeats if args.floor_repeats else (10 if quick else 50),
         cache_dir=args.cache_dir, original_path=args.original_path,
-        statistic=args.statistic, block=args.block, progress=not args.no_progress)
+        statistic=args.statistic, block=args.block, weights=args.weights,
+        progress=not args.no_progress)
 
 
 def main(argv: list[str] | None = None) -> int:

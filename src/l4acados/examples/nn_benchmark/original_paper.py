@@ -108,9 +108,11 @@ class OriginalPaperTool:
             raise ImportError(reason)
         orig = _load(str(path))
         tag = f"n{problem.N}_l{hidden_layers}_h{hidden_size}_{device.replace(':', '')}"
+        if problem.weights != "zero":
+            tag += f"_{problem.weights}"
         # a model name of its own: the generated libraries are found by soname
         ocp = double_integrator_ocp(problem, name=f"di_paper_{tag}")
-        net = ZeroMLP(hidden_layers, hidden_size).to(device)
+        net = ZeroMLP(hidden_layers, hidden_size, weights=problem.weights).to(device)
         selector = orig.models.PyTorchFeatureSelector([1, 1, 0], device=device)
         self.model = orig.models.PyTorchResidualModel(net, selector)
         build_dir = cache_root(cache_dir) / "original-paper" / tag

@@ -14,7 +14,9 @@ with :math:`\mathrm{NN}: \mathbb{R}^2 \to \mathbb{R}` a multi-layer perceptron o
 whose weights and biases are **all zero**: :math:`\mathrm{NN} \equiv 0` and
 :math:`\partial \mathrm{NN}/\partial x \equiv 0`, so the MPC solution does not depend on
 the network while its evaluation cost grows with the number of layers (dense products cost
-the same whatever the numbers are).
+the same whatever the numbers are, for eager kernels; compiled code that folds constant
+weights need not: ``weights="random"`` gives every tool the same fixed random network, the
+plant stays the nominal Euler step, and the tools still solve one and the same problem).
 
 Discretization: one explicit Euler step (acados ERK, one stage) of length
 :math:`\Delta t = T_f / N`, :math:`T_f = 1\,\mathrm{s}`:
@@ -60,12 +62,18 @@ def _torch():
 
 
 def ZeroMLP(hidden_layers: int, hidden_size: int = 512, n_inputs: int = NX,  # noqa: N802
-            n_outputs: int = 1):
+            n_outputs: int = 1, *, weights: str = "zero"):
     """The benchmark MLP ``(batch, n_inputs) -> (batch, n_outputs)``, all weights zero.
 
     A plain ``torch.nn.Sequential`` (input layer, ``hidden_layers`` × (Linear, tanh),
     output layer), in ``eval()`` mode, float32 like a freshly built module.
+    ``weights="random"``: the same network with fixed pseudo-random weights (numpy seed 0,
+    normal with standard deviation ``0.5 / sqrt(fan_in)``, output layer scaled by 0.1), the
+    same for every call, so that tools whose compiled code exploits zero weights are timed
+    on a network that computes something.
     """
+    if weights not in ("zero", "random"):
+        raise ValueError(f"weights: expected 'zero' or 'random', got {weights!r}")
     torch = _torch()
     if hidden_layers < 1:
         raise ValueError(f"hidden_layers: expected >= 1, got {hidden_layers}")
@@ -74,9 +82,16 @@ def ZeroMLP(hidden_layers: int, hidden_size: int = 512, n_inputs: int = NX,  # n
         layers += [torch.nn.Linear(hidden_size, hidden_size), torch.nn.Tanh()]
     layers.append(torch.nn.Linear(hidden_size, n_outputs))
     net = torch.nn.Sequential(*layers)
+    rng = np.random.default_rng(0)
     with torch.no_grad():
-        for p in net.parameters():
-            p.zero_()
+        for i, p in enumerate(net.parameters()):
+            if weights == "zero":
+                p.zero_()
+                continue
+            fan_in = p.shape[1] if p.ndim == 2 else p.shape[0]
+            gain = 0.1 if i >= len(list(net.parameters())) - 2 else 1.0
+            p.copy_(torch.from_numpy(gain * 0.5 / np.sqrt(fan_in)
+                                     * rng.standard_normal(tuple(p.shape))))
     net.eval()
     for p in net.parameters():
         p.requires_grad_(False)
@@ -93,6 +108,8 @@ class DoubleIntegratorProblem:
     input_weight: float = 1e-3
     qp_solver: str = "FULL_CONDENSING_HPIPM"
     x_init: tuple[float, float] = (1.0, 0.0)
+    #: the network's weights, ``"zero"`` (the paper's setup) or ``"random"`` (see ZeroMLP)
+    weights: str = "zero"
 
     @property
     def dt(self) -> float:

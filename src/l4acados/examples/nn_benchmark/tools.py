@@ -85,14 +85,17 @@ def l4casadi_available() -> str | None:
 
 
 @functools.cache
-def _l4casadi_function(hidden_layers: int, hidden_size: int, device: str, build_dir: str):
+def _l4casadi_function(hidden_layers: int, hidden_size: int, device: str, build_dir: str,
+                       weights: str = "zero"):
     """One built ``L4CasADi`` network per (layers, device) and process (its library has a
     fixed name and must be loaded once)."""
     import casadi as ca
     import l4casadi as l4c
 
     name = f"l4c_mlp{hidden_layers}x{hidden_size}_{device.replace(':', '')}"
-    net = ZeroMLP(hidden_layers, hidden_size)
+    if weights != "zero":
+        name += f"_{weights}"
+    net = ZeroMLP(hidden_layers, hidden_size, weights=weights)
     fun = l4c.L4CasADi(net, name=name, device=device, build_dir=str(Path(build_dir) / name))
     with warnings.catch_warnings():
         # L4CasADi's TorchScript export triggers torch.jit deprecation notes: not ours to fix
@@ -117,7 +120,8 @@ class L4CasADiTool:
         if reason is not None:
             raise PeerMissingError(reason)
         build_dir = cache_root(cache_dir) / "l4casadi"
-        fun = _l4casadi_function(hidden_layers, hidden_size, device, str(build_dir))
+        fun = _l4casadi_function(hidden_layers, hidden_size, device, str(build_dir),
+                                 problem.weights)
         ocp = double_integrator_ocp(problem, name=f"di_l4c{hidden_layers}",
                                     learned=fun, external_lib=(fun.shared_lib_dir, fun.name))
         self.solver, self.build_info = build_ocp_solver(ocp, use_cython=True,
@@ -152,13 +156,14 @@ class L4CasADiTool:
 
 
 def mlp_residual_model(hidden_layers: int, *, hidden_size: int = 512, device: str = "cpu",
-                       jacobian: str = "auto", compile: str = "auto"):  # noqa: A002
+                       jacobian: str = "auto", compile: str = "auto",  # noqa: A002
+                       weights: str = "zero"):
     """The benchmark network as a :class:`PyTorchResidualModel` of ``z = (x, u)``:
     ``g(z) = NN(x)``, ``(N, 3) -> (N, 1)``."""
     from l4acados.models.features import FeatureSelector
     from l4acados.models.pytorch import PyTorchResidualModel
 
-    net = ZeroMLP(hidden_layers, hidden_size).to(device)
+    net = ZeroMLP(hidden_layers, hidden_size, weights=weights).to(device)
     # the network sees the state x = z[:2] only
     selector = FeatureSelector(np.array([0, 1]), nz=3)
     return PyTorchResidualModel(net, feature_selector=selector, device=device,
