@@ -168,6 +168,8 @@ def run_benchmark(opts: BenchmarkOptions) -> dict[str, Any]:
                                               weights=opts.weights)
             reference = None  # every loop of this horizon must equal the first one
             for L in opts.layers:
+                if opts.weights != "zero":  # another network for every L: another problem
+                    reference = None
                 for device in devices:
                     bar.set_postfix_str(f"N={N} L={L} {device}: building")
                     tools = _build_tools(problem, L, device, opts)
