@@ -12,10 +12,14 @@ sensitivities outside acados :math:`t_F` (external mode), acados' preparation
 :math:`t_{prep}` and QP :math:`t_{fb}`. The *glue* of one iteration is everything that is
 neither the residual model nor acados' own work,
 
-.. math:: \text{glue}(N) = t - t_g - t_{prep} - t_{fb} - N\, t_{sim},
+.. math:: \text{glue}(N) = t - t_g^{raw} - t_{prep} - t_{fb} - N\, t_{sim},
 
-with :math:`t_{sim}` acados' own time of one integrator call (its ``time_tot``; external
-mode and the original loop only). Over the horizons, the medians are fitted as
+with :math:`t_g^{raw}` the residual's own arithmetic (its two numpy functions called
+directly, median of a tight loop: what the model wrapper adds, conversions and checks,
+counts as glue, as in issue 12) and :math:`t_{sim}` acados' own time of one integrator call
+(its ``time_tot``; external mode and the original loop only); the table's per-stage column
+and ``fits_outside_model_call`` subtract the whole model call :math:`t_g` instead. Over the
+horizons, the medians are fitted as
 :math:`\text{glue}(N) \approx a + b N` (least squares): :math:`a` is the fixed cost per
 iteration, :math:`b` the cost per stage. Targets (issue 12) for the default configuration
 ``ours-embedded``: :math:`a \le 10` µs and :math:`b \le 1` µs; the other tools' fits are
@@ -42,18 +46,33 @@ TARGET_TOOL = "ours-embedded"
 AMPLITUDE = 0.1
 
 
+def _fun(z):
+    return AMPLITUDE * np.sin(z[:, :1])
+
+
+def _jac(z):
+    J = np.zeros((z.shape[0], 1, 3))
+    J[:, 0, 0] = AMPLITUDE * np.cos(z[:, 0])
+    return J
+
+
 def cheap_residual():
     from l4acados.models import CallableResidualModel
 
-    def fun(z):
-        return AMPLITUDE * np.sin(z[:, :1])
+    return CallableResidualModel(_fun, _jac, input_dim=3, output_dim=1)
 
-    def jac(z):
-        J = np.zeros((z.shape[0], 1, 3))
-        J[:, 0, 0] = AMPLITUDE * np.cos(z[:, 0])
-        return J
 
-    return CallableResidualModel(fun, jac, input_dim=3, output_dim=1)
+def raw_model_time(N: int, repeats: int = 500) -> float:
+    """Median time [s] of the residual's own arithmetic (``fun`` and ``jac`` called
+    directly, no wrapper, no checks) on an ``(N, 3)`` batch."""
+    z = np.random.default_rng(N).standard_normal((N, 3))
+    t = np.empty(repeats)
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        _fun(z)
+        _jac(z)
+        t[i] = time.perf_counter() - t0
+    return float(np.median(t))
 
 
 def sim_time_per_call(sim, nx: int, nu: int, repeats: int = 300) -> float:
@@ -89,6 +108,7 @@ def run(horizons, steps: int, warmup: int, cache_dir) -> dict:
         dev = check_trajectories(res, where=f"glue benchmark N={N}")
         t_sim = {"ours-external": sim_time_per_call(tools[1].mpc._sims[0], 2, 1),
                  "original-replica": sim_time_per_call(tools[2].mpc.sim, 2, 1)}
+        t_raw = raw_model_time(N)
         for tool in tools:
             wall = res[tool.name].measured
             split = tool.splits[warmup:]
@@ -106,29 +126,34 @@ def run(horizons, steps: int, warmup: int, cache_dir) -> dict:
                 acados_ocp = prep + fb
             sim_total = N * t_sim.get(tool.name, 0.0)
             glue_it = wall - model - acados_ocp - sim_total  # per iteration
+            # the issue's definition: everything but acados and the model's own arithmetic
+            # (the model wrapper's conversions and checks count as glue)
+            glue_raw = wall - t_raw - acados_ocp - sim_total
             glue = glue_it / N
             row = {"N": N, "tool": tool.name, "max_trajectory_deviation": dev,
-                   "acados_sim_us": 1e6 * sim_total}
+                   "acados_sim_us": 1e6 * sim_total, "raw_model_us": 1e6 * t_raw}
             for key, v in (("wall", wall), ("model", model), ("parameters", params),
                            ("nominal", nominal), ("preparation", prep), ("feedback", fb),
                            ("acados_ocp", acados_ocp), ("glue_per_stage", glue),
-                           ("glue", glue_it)):
+                           ("glue", glue_it), ("glue_beyond_raw_model", glue_raw)):
                 row[f"{key}_us"] = 1e6 * float(np.mean(v))
                 row[f"{key}_median_us"] = 1e6 * float(np.median(v))
                 row[f"{key}_min_us"] = 1e6 * float(np.min(v)) if np.all(v == v) else np.nan
             rows.append(row)
         del tools
-    return {"rows": rows, "fits": fit_glue(rows), "target_fixed_us": FIXED_TARGET_US,
+    return {"rows": rows, "fits": fit_glue(rows),
+            "fits_outside_model_call": fit_glue(rows, "glue"), "target_fixed_us": FIXED_TARGET_US,
             "target_per_stage_us": PER_STAGE_TARGET_US, "target_tool": TARGET_TOOL,
             "steps": steps, "warmup": warmup, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
 
 
-def fit_glue(rows: list[dict]) -> dict[str, dict[str, float]]:
-    """Per tool: least-squares ``glue(N) = a + b N`` over the horizons (median glue per
-    iteration, µs); with one horizon only ``a`` (``b`` NaN)."""
+def fit_glue(rows: list[dict], key: str = "glue_beyond_raw_model") -> dict[str, dict[str, float]]:
+    """Per tool: least-squares ``glue(N) = a + b N`` over the horizons (median of ``key``
+    per iteration, µs; default: everything but acados and the raw model arithmetic, the
+    issue's definition); with one horizon only ``a`` (``b`` NaN)."""
     fits = {}
     for tool in dict.fromkeys(r["tool"] for r in rows):
-        pts = sorted((r["N"], r["glue_median_us"]) for r in rows if r["tool"] == tool)
+        pts = sorted((r["N"], r[f"{key}_median_us"]) for r in rows if r["tool"] == tool)
         Ns = np.array([p[0] for p in pts], dtype=float)
         g = np.array([p[1] for p in pts])
         if len(set(Ns)) >= 2:
@@ -158,7 +183,8 @@ def format_rows(result: dict) -> str:
                      + f" | {f(r['acados_sim_us'])} | {f(r['glue_per_stage_median_us'])} | "
                      f"{f(r['glue_per_stage_us'])} | {f(r['glue_per_stage_min_us'])} |")
     lines.append("")
-    lines.append("glue(N) = a + b N, least squares over the horizons (median per iteration):")
+    lines.append("glue(N) = a + b N, least squares over the horizons (median per iteration), "
+                 "glue = wall - acados - the model's raw arithmetic (issue 12's definition):")
     for tool, fit in result["fits"].items():
         a, b = fit["fixed_us"], fit["per_stage_us"]
         text = f"{tool}: a = {a:.1f} µs per iteration, b = {b:.2f} µs per stage"
@@ -173,6 +199,10 @@ def format_rows(result: dict) -> str:
             verdict = "PASS" if v <= req else f"MISS by {100 * (v / req - 1):.0f}%"
             lines.append(f"[{verdict}] {what} of {tool}: {v:.2f} µs (target <= {req:.0f} µs)")
         lines.append(f"  ({text})")
+    inner = result["fits_outside_model_call"]
+    lines.append("not counting the model wrapper (glue = wall - acados - whole evaluate call): "
+                 + "; ".join(f"{t}: a = {f['fixed_us']:.1f}, b = {f['per_stage_us']:.2f}"
+                             for t, f in inner.items()))
     return "\n".join(lines)
 
 

@@ -45,10 +45,11 @@ def test_glue_split_and_json(bench_glue, tmp_path):
     assert emb["glue_per_stage_median_us"] < orig["glue_per_stage_median_us"] / 3
     # the fit glue(N) = a + b N goes through the two horizons' medians
     fits = result["fits"]
-    assert set(fits) == set(rows)
+    assert set(fits) == set(rows) == set(result["fits_outside_model_call"])
     for tool, fit in fits.items():
         assert fit["horizons"] == [2, 10]
-        g = {r["N"]: r["glue_median_us"] for r in result["rows"] if r["tool"] == tool}
+        g = {r["N"]: r["glue_beyond_raw_model_median_us"] for r in result["rows"]
+             if r["tool"] == tool}
         assert fit["fixed_us"] + 10 * fit["per_stage_us"] == pytest.approx(g[10], abs=1e-6)
     # the original loop's cost per stage (~9 ctypes calls) is far above ours
     assert fits["ours-embedded"]["per_stage_us"] < fits["original-replica"]["per_stage_us"] / 3
