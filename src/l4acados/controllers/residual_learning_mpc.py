@@ -12,9 +12,13 @@ Every SQP iteration (paper, Fig. 1):
 2. *feedback*: with :math:`\bar x_0` set, solve the QP and take the full step
    (``rti_phase 2``).
 
-SQP_RTI performs one such iteration per :meth:`solve`; SQP repeats them until all KKT
-residuals are below the OCP's ``nlp_solver_tol_*`` or ``nlp_solver_max_iter`` is reached.
-Under a Gauss-Newton Hessian the iterates are those of acados on the same model.
+SQP_RTI performs one such iteration per :meth:`solve`; SQP repeats them as acados' own SQP
+does (see :mod:`l4acados.controllers._sqp_options` for what it hands to the QP solver and the
+table of supported ``solver_options``): at the start of iteration :math:`i` the KKT residuals
+``(stat, eq, ineq, comp)`` of :math:`w_i` are tested against ``nlp_solver_tol_*`` (status 0),
+after ``nlp_solver_max_iter`` QPs it stops with status 2, on a failed QP with status 4. Under
+a Gauss-Newton Hessian the iterates, iteration counts and statuses are those of acados on the
+same model.
 """
 
 from __future__ import annotations
@@ -39,6 +43,14 @@ from l4acados._exchange import (
     exchange_sources,
 )
 from l4acados.build import BuildInfo, build_ocp_solver, build_sim_solver
+from l4acados.controllers._sqp_options import (
+    TOL_NAMES,
+    SqpOptions,
+    check_max_iter,
+    check_tolerance,
+    check_warm_start,
+    sqp_options,
+)
 from l4acados.errors import (
     AcadosStatus,
     ExchangeError,
@@ -67,12 +79,23 @@ class PreparationHook(Protocol):
 
 @dataclass
 class SolverStats:
-    """Statistics of the last :meth:`ResidualLearningMPC.solve` (or prepare/feedback)."""
+    """Statistics of the last :meth:`ResidualLearningMPC.solve` (or prepare/feedback).
+
+    acados' fields (``sqp_iter``, residuals per iteration, QP status and iterations per SQP
+    iteration) next to our time split. :meth:`as_dict` adds ``statistics``, laid out as
+    acados' ``get_stats("statistics")`` of an SQP solver: ``(8, sqp_iter + 1)``, rows
+    ``iter, res_stat, res_eq, res_ineq, res_comp, qp_status, qp_iter, alpha``; column ``j``
+    holds the residuals of iterate ``j`` (NaN where the loop did not evaluate them, e.g. the
+    last iterate after ``max_iter`` QPs) and the QP that led to it (zeros in column 0).
+    """
 
     sqp_iter: int = 0
     status: int = 0
     #: KKT residuals (stat, eq, ineq, comp) per iteration
     residuals: list[np.ndarray] = field(default_factory=list)
+    qp_status: list[int] = field(default_factory=list)  #: per QP solved (SQP mode)
+    qp_iter: list[int] = field(default_factory=list)  #: per QP solved (SQP mode)
+    step_length: float = 1.0  #: alpha of every (FIXED_STEP) iteration
     time_residual_model: float = 0.0  #: s, batched model calls
     time_parameters: float = 0.0  #: s, reading the iterate, packing and setting parameters
     time_nominal: float = 0.0  #: s, nominal sensitivities outside acados (external mode)
@@ -85,16 +108,34 @@ class SolverStats:
         return (self.time_residual_model + self.time_parameters + self.time_nominal
                 + self.time_preparation + self.time_hooks + self.time_feedback)
 
+    def statistics(self) -> np.ndarray:
+        """acados' SQP statistics table ``(8, sqp_iter + 1)`` (see the class docstring)."""
+        n = self.sqp_iter + 1
+        S = np.zeros((8, n))
+        S[0] = np.arange(n)
+        S[1:5] = np.nan
+        res = np.array(self.residuals).reshape(-1, 4)[:n]
+        S[1:5, : res.shape[0]] = res.T
+        m = min(len(self.qp_status), n - 1)
+        S[5, 1 : m + 1] = self.qp_status[:m]
+        S[6, 1 : m + 1] = self.qp_iter[:m]
+        S[7, 1 : m + 1] = self.step_length
+        return S
+
     def as_dict(self) -> dict[str, Any]:
         return {"sqp_iter": self.sqp_iter, "status": self.status,
                 "residuals": np.array(self.residuals).reshape(-1, 4),
+                "qp_status": np.array(self.qp_status, dtype=int),
+                "qp_iter": np.array(self.qp_iter, dtype=int),
+                "statistics": self.statistics(),
                 "time_residual_model": self.time_residual_model,
                 "time_parameters": self.time_parameters, "time_nominal": self.time_nominal,
                 "time_preparation": self.time_preparation, "time_hooks": self.time_hooks,
                 "time_feedback": self.time_feedback, "time_total": self.time_total}
 
 
-_TOL_FIELDS = {"tol_stat": 0, "tol_eq": 1, "tol_ineq": 2, "tol_comp": 3}
+_TOL_FIELDS = {f"tol_{n}": i for i, n in enumerate(TOL_NAMES)}
+_QP_TOL_FIELDS = {f"qp_tol_{n}": i for i, n in enumerate(TOL_NAMES)}
 
 
 class ResidualLearningMPC:
@@ -158,9 +199,10 @@ class ResidualLearningMPC:
         self.hooks = tuple(hooks)
         self._nlp_solver_type = ocp.solver_options.nlp_solver_type
         so = ocp.solver_options
-        self._tol = np.array([so.nlp_solver_tol_stat, so.nlp_solver_tol_eq,
-                              so.nlp_solver_tol_ineq, so.nlp_solver_tol_comp], dtype=float)
-        self._max_iter = int(so.nlp_solver_max_iter)
+        # every option the loop cannot honour is refused here, before anything is built
+        self._sqp: SqpOptions = sqp_options(so)
+        self._qp_warm_state: int | None = None  # warm start the QP solver holds (None: unknown)
+        self._warm_first_set = False
         if linearization == "external" and so.hessian_approx == "EXACT":
             warnings.warn("linearization='external' with hessian_approx='EXACT': the affine "
                           "dynamics carry no curvature, so the Hessian lacks the dynamics' "
@@ -195,6 +237,8 @@ class ResidualLearningMPC:
             self._params[: self.N, layout.dt] = nominal.time_steps[:, None]
         for k in range(self.N + 1):
             self.solver.set(k, "p", self._params[k])
+        if self._nlp_solver_type == "SQP":
+            self._apply_qp_tolerances()
         self._stats = SolverStats()
         self._prepared = False
         self._in_sqp = False
@@ -393,18 +437,21 @@ class ResidualLearningMPC:
     def solve(self, *, raise_on_failure: bool = True) -> int:
         """SQP_RTI: one iteration (preparation, if not done yet, and feedback).
 
-        SQP: iterate until all KKT residuals are below tolerance (status 0) or
-        ``nlp_solver_max_iter`` is reached (status 2, MAXITER).
+        SQP: iterate as acados' SQP (module docstring): status 0 when all KKT residuals are
+        below tolerance, 2 (MAXITER) after ``nlp_solver_max_iter`` QPs, 4 (QP_FAILURE) when
+        a QP fails, 1 on a NaN residual.
         """
         if self._nlp_solver_type == "SQP_RTI":
             if not self._prepared:
                 self.preparation()
             return self.feedback(raise_on_failure=raise_on_failure)
-        self._stats = SolverStats()
+        self._stats = SolverStats(step_length=self._sqp.step_length)
         if self.residual_model is not None and not self._prepared:
             t0 = time.perf_counter()
             self.residual_model.on_new_sampling_time()
             self._stats.time_residual_model += time.perf_counter() - t0
+        if self._sqp.changed_qp_tol:
+            self._apply_qp_tolerances()
         status = int(AcadosStatus.MAXITER)
         self._in_sqp = True
         try:
@@ -418,21 +465,56 @@ class ResidualLearningMPC:
         return status
 
     def _sqp_loop(self) -> int:
-        status = int(AcadosStatus.MAXITER)
-        for _ in range(self._max_iter + 1):
-            if not self._prepared:
-                self.preparation()
-            res = self._residuals()
-            self._stats.residuals.append(res)
-            if np.all(res <= self._tol):
-                status = 0
-                break
-            if self._stats.sqp_iter >= self._max_iter:
-                break
-            st = self.feedback(raise_on_failure=False)
-            if st != 0:
-                return st
-        return status
+        """acados' ``ocp_nlp_sqp`` loop, the QP steps taken through ``rti_phase`` 1/2."""
+        opts, st = self._sqp, self._stats
+        res = np.full(4, np.nan)
+        for it in range(opts.max_iter + 1):
+            last = it >= opts.max_iter
+            if not last or opts.eval_residual_at_max_iter:
+                if not self._prepared:
+                    self.preparation()
+                res = self._residuals()
+                st.residuals.append(res)
+                if np.isnan(res).any():
+                    return int(AcadosStatus.NAN_DETECTED)
+            elif last:
+                return int(AcadosStatus.MAXITER)
+            if np.all(res < opts.tol):
+                return int(AcadosStatus.SUCCESS)
+            if last:
+                return int(AcadosStatus.MAXITER)
+            # acados cold-starts the first QP of a solve, warm-starts the later ones
+            self._set_qp_warm_start(0 if it == 0 else opts.qp_warm_start)
+            status = self.feedback(raise_on_failure=False)
+            qp_status, qp_iter = self._last_qp_info()
+            st.qp_status.append(qp_status)
+            st.qp_iter.append(qp_iter)
+            if status != 0:  # QP failure (the RTI step reports QP MAXITER as success)
+                return status
+        return int(AcadosStatus.MAXITER)
+
+    # ------------------------------------------------ QP options of the SQP loop
+    def _apply_qp_tolerances(self) -> None:
+        """Hand the QP solver the tolerances acados' SQP would give it."""
+        for name, value in zip(TOL_NAMES, self._sqp.qp_tol, strict=True):
+            self.solver.options_set(f"qp_tol_{name}", float(value))
+        self._sqp.changed_qp_tol = False
+
+    def _set_qp_warm_start(self, warm: int) -> None:
+        if warm == self._qp_warm_state:
+            return
+        if warm and not self._warm_first_set:
+            # without it the RTI step of the older acados forces a cold start on every call;
+            # acados 0.6 reads it only on its very first call, which is over by now
+            self.solver.options_set("warm_start_first_qp", 1)
+            self._warm_first_set = True
+        self.solver.options_set("qp_warm_start", int(warm))
+        self._qp_warm_state = warm
+
+    def _last_qp_info(self) -> tuple[int, int]:
+        """``(qp_status, qp_iter)`` of the QP of the last feedback."""
+        S = self.solver.get_stats("statistics")
+        return int(S[1, -1]), int(S[2, -1])
 
     def solve_for_x0(self, x0: np.ndarray, *, raise_on_failure: bool = True) -> np.ndarray:
         """Fix the initial state to ``x0`` (nx,), solve, and return ``u0`` (nu,)."""
@@ -478,25 +560,68 @@ class ResidualLearningMPC:
         self.solver.constraints_set(stage, field_, value)
 
     def options_set(self, field_: str, value) -> None:
-        """acados options, plus ``tol_*`` / ``max_iter`` of our SQP loop."""
+        """acados options; in SQP mode ``tol_*``, ``qp_tol_*``, ``max_iter`` and
+        ``qp_warm_start`` act on our SQP loop as they act on acados' SQP.
+
+        ``tol_X`` sets the NLP tolerance and, as in acados, the QP tolerance ``X``;
+        ``qp_tol_X`` the QP tolerance only. Tolerances must be positive finite numbers.
+        """
         if field_ == "rti_phase":
             raise ValueError("rti_phase is managed by ResidualLearningMPC: call preparation() "
                              "and feedback()")
+        sqp = self._nlp_solver_type == "SQP"
         if field_ in _TOL_FIELDS:
-            self._tol[_TOL_FIELDS[field_]] = float(value)
+            v = check_tolerance(field_, value)
+            i = _TOL_FIELDS[field_]
+            self._sqp.tol[i] = v
+            if sqp:
+                self._sqp.qp_tol[i] = v
+                self._sqp.changed_qp_tol = True
+            return
+        if field_ in _QP_TOL_FIELDS:
+            v = check_tolerance(field_, value)
+            if sqp:
+                self._sqp.qp_tol[_QP_TOL_FIELDS[field_]] = v
+                self._sqp.changed_qp_tol = True
+            else:
+                self.solver.options_set(field_, v)
             return
         if field_ in ("max_iter", "nlp_solver_max_iter"):
-            self._max_iter = int(value)
+            self._sqp.max_iter = check_max_iter(field_, value)
             return
+        if field_ == "qp_warm_start":
+            w = check_warm_start(field_, value)
+            self._sqp.qp_warm_start = w
+            if sqp:
+                self._qp_warm_state = None  # set again before the next QP
+            else:
+                self.solver.options_set(field_, w)
+            return
+        if sqp and field_ == "warm_start_first_qp":
+            if value:
+                raise UnsupportedOcpError("warm_start_first_qp is not supported in SQP mode: "
+                                          "the loop cold-starts the first QP of each solve")
+            return
+        if field_ == "globalization" and value != "FIXED_STEP":
+            raise UnsupportedOcpError(f"globalization FIXED_STEP expected (full SQP steps, as "
+                                      f"the residual model is evaluated per iteration), got "
+                                      f"{value!r}")
+        if sqp and field_ == "initialize_t_slacks" and value:
+            raise UnsupportedOcpError("initialize_t_slacks is not supported in SQP mode: the "
+                                      "loop does not initialize the slacks t at each solve")
+        if field_ == "step_length":
+            self._sqp.step_length = float(value)
         self.solver.options_set(field_, value)
 
     def get_stats(self) -> dict[str, Any]:
-        """SQP iterations, KKT residuals per iteration, and the time split [s] of the
-        last solve (or preparation + feedback)."""
+        """Statistics of the last solve (or preparation + feedback): ``sqp_iter``,
+        ``status``, ``residuals`` ``(n, 4)`` per evaluated iterate, ``qp_status`` and
+        ``qp_iter`` per QP (SQP mode), ``statistics`` (acados' SQP table, see
+        :class:`SolverStats`) and the time split [s]."""
         return self._stats.as_dict()
 
     def reset_stats(self) -> None:
-        self._stats = SolverStats()
+        self._stats = SolverStats(step_length=self._sqp.step_length)
 
     def get_residuals(self) -> np.ndarray:
         """KKT residuals ``(stat, eq, ineq, comp)`` at the current iterate."""

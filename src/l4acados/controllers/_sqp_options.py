@@ -1,0 +1,185 @@
+r"""What acados' own SQP hands to its QP solver, and which ``solver_options`` our loop honours.
+
+:class:`~l4acados.controllers.residual_learning_mpc.ResidualLearningMPC` drives an
+``SQP_RTI`` solver through ``rti_phase`` 1/2 in a Python loop. acados' ``SQP`` does more than
+repeat that pair: read from its C source (``ocp_nlp_sqp.c`` and ``ocp_nlp_common.c`` of the
+PyPI build's era and of v0.6.0), per solve it
+
+- gives the QP solver the NLP tolerances: ``qp_tol_X = tol_X`` at creation and at every
+  ``options_set("tol_X")``, then the explicit ``qp_solver_tol_X`` where one is given (and
+  later ``options_set("qp_tol_X")``), for ``X`` in stat, eq, ineq, comp;
+- cold-starts the first QP of a solve and warm-starts the QPs of iterations ``i ≥ 1`` with
+  ``qp_solver_warm_start``;
+- tests convergence at the start of iteration ``i`` (after linearizing at the iterate
+  :math:`w_i`): status 0 when ``res_stat < tol_stat``, ``res_eq < tol_eq``,
+  ``res_ineq < tol_ineq`` and ``res_comp < tol_comp`` (strict), status 1 on a NaN residual;
+  after ``max_iter`` QPs it stops with status 2 without linearizing again (unless
+  ``eval_residual_at_max_iter``); a QP status other than 0 (success) or 2 (QP maximum
+  iterations) stops with status 4, the failed QP counted in ``sqp_iter``.
+
+The SQP_RTI solver we drive gets none of the SQP-only settings from its generated code, so the
+loop applies them itself; what it cannot reproduce is refused. ``solver_options`` in SQP mode:
+
+=====================================================  ==========================================
+option                                                 in the loop
+=====================================================  ==========================================
+``nlp_solver_tol_stat/eq/ineq/comp`` (``tol``)         convergence test as acados'; QP tolerances
+``qp_solver_tol_stat/eq/ineq/comp``                    QP tolerances (override the NLP ones)
+``nlp_solver_max_iter``                                iteration limit, status 2 as acados
+``qp_solver_warm_start`` (0, 1, 2)                     cold first QP, warm from iteration 1
+``eval_residual_at_max_iter`` (acados 0.6)             residual test after the last QP too
+``qp_solver_iter_max``, ``qp_solver``, ``hpipm_mode``,  passed to the QP solver unchanged (acados'
+``qp_solver_cond_N``, ``*_ric_alg``, ``qp_solver_mu0``,  code generation gives them to SQP_RTI as
+``hessian_approx``, ``regularize_method``,              to SQP)
+``levenberg_marquardt``, integrator options,
+step length (``FIXED_STEP``), ``print_level``
+``globalization`` other than ``FIXED_STEP``            refused (UnsupportedOcpError)
+``nlp_solver_warm_start_first_qp[_from_nlp]``          refused when true
+``initialize_t_slacks``, ``nlp_solver_ext_qp_res``     refused when not 0
+``nlp_solver_tol_min_step_norm`` (0.6)                 refused when > 0
+``timeout_max_time`` (0.6)                             refused when > 0
+``nlp_qp_tol_strategy`` (0.6)                          refused unless ``FIXED_QP_TOL``
+``qpscaling_scale_objective/constraints`` (0.6)        refused unless ``NO_*_SCALING``
+``with_adaptive_levenberg_marquardt``,                 refused when true
+``with_anderson_acceleration``, ``store_iterates``,
+``log_primal_step_norm``, ``log_dual_step_norm`` (0.6)
+``as_rti_level`` ≠ 4, ``as_rti_iter`` ≠ 0,              refused in both modes (the loop runs
+``rti_log_residuals`` (0.6)                            plain RTI phases)
+=====================================================  ==========================================
+
+``options_set`` on the controller: ``tol_X`` (NLP and QP tolerance, as acados), ``qp_tol_X``
+(QP only), ``max_iter`` / ``nlp_solver_max_iter``, ``qp_warm_start``; tolerances must be
+positive finite numbers. acados' ``ocp_nlp_sqp`` also tests a cost value against
+``tol_unbounded`` (-1e10), which ``FIXED_STEP`` never updates; the loop does not.
+
+Everything here is pure: no acados call, nothing built.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from l4acados.errors import UnsupportedOcpError
+
+__all__ = ["TOL_NAMES", "SqpOptions", "check_loop_options", "check_max_iter", "check_tolerance",
+           "check_warm_start", "sqp_options"]
+
+#: residual / tolerance order of acados: stationarity, equalities, inequalities, complementarity
+TOL_NAMES = ("stat", "eq", "ineq", "comp")
+
+_MISSING = object()
+
+
+def check_tolerance(name: str, value: Any) -> float:
+    """``value`` as a float if it is a positive finite number, else a ``ValueError``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name}: expected a positive finite number, got {value!r} "
+                         f"({type(value).__name__})")
+    v = float(value)
+    if not (math.isfinite(v) and v > 0.0):
+        raise ValueError(f"{name}: expected a positive finite number, got {value!r}")
+    return v
+
+
+def check_max_iter(name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+        raise ValueError(f"{name}: expected a non-negative integer, got {value!r}")
+    return int(value)
+
+
+def check_warm_start(name: str, value: Any) -> int:
+    if (isinstance(value, bool) or not isinstance(value, (int, np.integer))
+            or value not in (0, 1, 2)):
+        raise ValueError(f"{name}: expected 0 (cold), 1 (warm) or 2 (hot), got {value!r}")
+    return int(value)
+
+
+@dataclass
+class SqpOptions:
+    """The SQP settings the loop applies, as acados' SQP would hold them."""
+
+    tol: np.ndarray  #: (4,) NLP tolerances (stat, eq, ineq, comp)
+    qp_tol: np.ndarray  #: (4,) QP solver tolerances
+    max_iter: int
+    qp_warm_start: int = 0
+    eval_residual_at_max_iter: bool = False
+    step_length: float = 1.0
+    changed_qp_tol: bool = field(default=True, repr=False)  #: to be handed to the QP solver
+
+
+def _get(so, name: str, default: Any = _MISSING) -> Any:
+    return getattr(so, name, default)
+
+
+# (option, is-default predicate, what acados would do that the loop cannot)
+_REFUSED_SQP: tuple[tuple[str, Any, str], ...] = (
+    ("nlp_solver_warm_start_first_qp", lambda v: not v,
+     "warm-starting the first QP of each SQP solve"),
+    ("nlp_solver_warm_start_first_qp_from_nlp", lambda v: not v,
+     "initializing the first QP from the NLP iterate"),
+    ("initialize_t_slacks", lambda v: not v, "initializing the slacks t at each solve"),
+    ("nlp_solver_ext_qp_res", lambda v: not v, "external QP residuals in the statistics"),
+    ("nlp_solver_tol_min_step_norm", lambda v: v is None or v == 0.0,
+     "the minimum-step termination test (status 3)"),
+    ("timeout_max_time", lambda v: v is None or v == 0.0, "the timeout test"),
+    ("nlp_qp_tol_strategy", lambda v: v in (None, "FIXED_QP_TOL"),
+     "adapting the QP tolerances per iteration"),
+    ("qpscaling_scale_objective", lambda v: v in (None, "NO_OBJECTIVE_SCALING"),
+     "QP objective scaling"),
+    ("qpscaling_scale_constraints", lambda v: v in (None, "NO_CONSTRAINT_SCALING"),
+     "QP constraint scaling"),
+    ("with_adaptive_levenberg_marquardt", lambda v: not v,
+     "the adaptive Levenberg-Marquardt term"),
+    ("with_anderson_acceleration", lambda v: not v, "Anderson acceleration"),
+    ("store_iterates", lambda v: not v, "storing the iterates"),
+    ("log_primal_step_norm", lambda v: not v, "logging primal step norms"),
+    ("log_dual_step_norm", lambda v: not v, "logging dual step norms"),
+)
+
+_REFUSED_BOTH: tuple[tuple[str, Any, str], ...] = (
+    ("as_rti_level", lambda v: v in (None, 4), "advanced-step RTI"),
+    ("as_rti_iter", lambda v: v in (None, 0), "advanced-step RTI iterations"),
+    ("rti_log_residuals", lambda v: not v, "RTI residual logging"),
+)
+
+
+def check_loop_options(so, nlp_solver_type: str) -> None:
+    """Refuse ``solver_options`` the loop cannot honour (:class:`UnsupportedOcpError`)."""
+    table = _REFUSED_BOTH + (_REFUSED_SQP if nlp_solver_type == "SQP" else ())
+    for name, is_default, what in table:
+        value = _get(so, name)
+        if value is _MISSING:  # this acados has no such option
+            continue
+        if not is_default(value):
+            raise UnsupportedOcpError(
+                f"solver_options.{name} = {value!r} is not supported by ResidualLearningMPC "
+                f"({nlp_solver_type}): acados would do {what}, which the rti_phase loop cannot "
+                f"reproduce; leave it at its default")
+
+
+def sqp_options(so) -> SqpOptions:
+    """Validated SQP settings from an ``AcadosOcp.solver_options`` (nothing is built)."""
+    typ = _get(so, "nlp_solver_type", "SQP_RTI")
+    check_loop_options(so, typ)
+    tol = np.array([check_tolerance(f"solver_options.nlp_solver_tol_{n}",
+                                    _get(so, f"nlp_solver_tol_{n}")) for n in TOL_NAMES])
+    qp_tol = tol.copy()
+    for i, n in enumerate(TOL_NAMES):
+        v = _get(so, f"qp_solver_tol_{n}", None)
+        if v is None:  # not given: the QP solver keeps the NLP tolerance
+            continue
+        qp_tol[i] = check_tolerance(f"solver_options.qp_solver_tol_{n}", v)
+    max_iter = check_max_iter("solver_options.nlp_solver_max_iter",
+                              _get(so, "nlp_solver_max_iter", 20))
+    ws = check_warm_start("solver_options.qp_solver_warm_start",
+                          _get(so, "qp_solver_warm_start", 0) or 0)
+    ev = bool(_get(so, "eval_residual_at_max_iter", False) or False)
+    step = _get(so, "globalization_fixed_step_length", _MISSING)
+    if step is _MISSING:
+        step = _get(so, "nlp_solver_step_length", 1.0)
+    return SqpOptions(tol=tol, qp_tol=qp_tol, max_iter=max_iter, qp_warm_start=ws,
+                      eval_residual_at_max_iter=ev, step_length=float(step))
