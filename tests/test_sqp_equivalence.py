@@ -302,3 +302,43 @@ def test_qp_failure_status_as_acados(solvers):
     stats = mpc.get_stats()
     assert stats["sqp_iter"] == ref.get_stats("sqp_iter")
     assert stats["qp_status"][-1] == ref.get_stats("statistics")[5, -1] != 0
+
+
+@pytest.mark.parametrize("warm", [1, 2])
+@pytest.mark.parametrize("name", ["bounds", "soft"])
+def test_qp_warm_start_as_acados(solvers, name, warm):
+    """qp_warm_start set at run time: acados cold-starts the first QP of each solve and
+    warm-starts the later ones; so does the loop."""
+    ref, mpc = solvers(name, "SQP")
+    for s in (ref, mpc):
+        _set_tol(s, 1e-10)
+        s.options_set("qp_warm_start", warm)
+    closed_loop(ref, mpc, CASES[name], "SQP")
+
+
+def test_qp_tolerances_set_separately_as_acados(solvers):
+    """qp_tol_X after tol_X: the QP gets its own tolerance, as in acados."""
+    ref, mpc = solvers("bounds", "SQP")
+    for s in (ref, mpc):
+        _set_tol(s, 1e-10)
+        s.options_set("qp_tol_stat", 1e-11)
+        s.options_set("qp_tol_comp", 1e-12)
+    closed_loop(ref, mpc, CASES["bounds"], "SQP")
+
+
+def test_options_from_solver_options_as_acados():
+    """The issue's case, everything from solver_options: tol 1e-10, a QP tolerance of its
+    own and warm-started QPs, on input bounds with an active nonlinear path constraint."""
+    def ocp():
+        o = bounds_ocp("SQP")
+        o.model.name = "sqpeq_opts"
+        so = o.solver_options
+        so.tol = 1e-10
+        so.qp_solver_tol_ineq = 1e-11
+        so.qp_solver_warm_start = 1
+        return o
+
+    ref = build_ocp_solver(ocp())[0]
+    mpc = ResidualLearningMPC(ocp())
+    iters, _ = closed_loop(ref, mpc, CASES["bounds"], "SQP")
+    assert all(i < 200 for i in iters)  # converged, as acados
