@@ -54,7 +54,7 @@ __all__ = ["AcadosInstallation", "acados", "acados_template", "cache_root", "qui
 logger = logging.getLogger(__name__)
 
 _LIBS = ("libblasfeo.so", "libhpipm.so", "libqpOASES_e.so", "libacados.so")
-_REQUIRED_LIBS = ("libblasfeo.so", "libhpipm.so", "libacados.so")
+_REQUIRED_LIBS = ("libacados.so", "libblasfeo.so", "libhpipm.so")
 _RENDERER_TIMEOUT_S = 20.0
 #: set next to ACADOS_SOURCE_DIR when that names the root prepared around the PyPI build, so
 #: that child processes (which inherit both) keep using the PyPI build

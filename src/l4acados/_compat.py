@@ -104,8 +104,8 @@ def make_consistent(obj: Any, kind: Kind) -> None:
     with quiet(), warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         if kind == "ocp":
+            set_horizon(obj, horizon(obj))
             if hasattr(obj, "make_consistent"):
-                set_horizon(obj, horizon(obj))
                 obj.make_consistent()
             else:
                 at.acados_ocp_solver.make_ocp_dims_consistent(obj)

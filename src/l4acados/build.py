@@ -1,15 +1,19 @@
 """Code generation and compilation of acados solvers into a hashed, locked cache.
 
-The only module of l4acados that writes to disk. A solver lives in
+The only module of l4acados that writes solvers to disk. A solver lives in
 ``<cache>/solvers/<name>_<key>/`` where ``key`` hashes the full generated problem
 description (acados' own JSON view of the OCP, with the CasADi expressions serialized),
-the acados version and the interface. Hence
+the acados installation in use (its fingerprint: which acados, its libraries, its
+``acados_template`` and renderer), casadi, the interpreter and the interface. Hence
 
 - constructing the same problem again, in this or a new process, reuses the build;
 - two different problems with the same model name never collide (the C symbols carry
   the key too: the model is renamed ``<name>_<key[:10]>`` before generation);
 - two processes building the same key at once serialize on a file lock, and a build
-  counts as present only once its marker file was written last.
+  counts as present only once its marker file was written last;
+- an entry that fails to load (a corrupted or truncated library, a missing file, a marker
+  of another acados or interpreter) is removed and rebuilt once, with a warning naming it;
+  only a second failure raises :class:`~l4acados.errors.BuildError`.
 """
 
 from __future__ import annotations
@@ -127,14 +131,39 @@ class _Entry:
                          acados().as_dict())
 
 
-def _marker_ok(entry: _Entry) -> bool:
-    """A finished build of this key with this acados (the marker is written last)."""
+def _marker_ok(entry: _Entry, *, warn: bool = False) -> bool:
+    """A finished build of this key with this acados (the marker is written last). A
+    marker of another acados or interpreter counts as no build (with ``warn``, says so)."""
     try:
         meta = json.loads(entry.marker.read_text())
-    except (OSError, ValueError):
+    except FileNotFoundError:
         return False
-    return meta.get("key") == entry.key and meta.get("acados_fingerprint") == \
-        acados().fingerprint
+    except (OSError, ValueError) as exc:
+        if warn:
+            warnings.warn(f"cache entry {entry.directory.name} has an unreadable marker "
+                          f"({exc}); removing and rebuilding it", L4acadosWarning, stacklevel=4)
+        return False
+    libs = meta.get("libraries", {})
+    for fname, size in libs.items():  # a truncated library would crash dlopen (SIGBUS)
+        path = entry.directory / fname
+        actual = path.stat().st_size if path.is_file() else None
+        if actual != size:
+            if warn:
+                warnings.warn(f"cache entry {entry.directory.name}: {fname} is "
+                              f"{'missing' if actual is None else f'{actual} bytes'}, was "
+                              f"built with {size}; removing and rebuilding it",
+                              L4acadosWarning, stacklevel=4)
+            return False
+    mine = (entry.key, acados().fingerprint, sys.implementation.cache_tag)
+    theirs = (meta.get("key"), meta.get("acados_fingerprint"), meta.get("python"))
+    if theirs != mine:
+        if warn:
+            warnings.warn(f"cache entry {entry.directory.name} was built with another acados "
+                          f"or interpreter ({meta.get('acados_fingerprint')}, "
+                          f"{meta.get('python')}; this is {mine[1]}, {mine[2]}); removing and "
+                          "rebuilding it", L4acadosWarning, stacklevel=4)
+        return False
+    return True
 
 
 def _build_into(entry: _Entry) -> float:
@@ -161,7 +190,8 @@ def _build_into(entry: _Entry) -> float:
     meta = {"key": entry.key, "kind": entry.kind, "use_cython": entry.use_cython,
             "model": entry.name, "acados": inst.as_dict(),
             "acados_fingerprint": inst.fingerprint, "python": sys.implementation.cache_tag,
-            "seconds": elapsed}
+            "seconds": elapsed,
+            "libraries": {p.name: p.stat().st_size for p in sorted(directory.glob("*.so"))}}
     tmp = directory / (_MARKER + ".tmp")
     tmp.write_text(json.dumps(meta, indent=2))
     tmp.replace(entry.marker)
@@ -186,9 +216,11 @@ def _cached_build(obj: Any, *, kind: Literal["ocp", "sim"], use_cython: bool,
         return entry, entry.info(True, time.perf_counter() - t0)
     import filelock
 
+
     solvers.mkdir(parents=True, exist_ok=True)
     with filelock.FileLock(str(entry.directory) + ".lock"):
-        if _marker_ok(entry):  # built by another process while we waited
+        # built by another process while we waited?
+        if _marker_ok(entry, warn=entry.marker.exists()):
             return entry, entry.info(True, time.perf_counter() - t0)
         _build_into(entry)
     return entry, entry.info(False, time.perf_counter() - t0)
