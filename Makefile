@@ -1,13 +1,15 @@
 # One entry point for setting up, testing and running the demo.
 #   make test   install everything (L4CasADi too) into .venv and run the whole test suite
 #   make demo   install and run the main demo
+#   make test-acados-source   the whole suite on acados built from source ($ACADOS_SOURCE_DIR,
+#               else ../shared/vendor/acados v0.6.0 where present, else it says it skips)
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.l4acados-installed
 PYTEST_ARGS ?=
 
-.PHONY: install test demo lint l4casadi clean
+.PHONY: install test test-acados-source demo lint l4casadi clean
 
 install: $(STAMP)
 
@@ -23,6 +25,9 @@ $(STAMP): pyproject.toml constraints.txt
 test: install l4casadi
 	$(BIN)/python -m pytest -n 2 --dist loadfile $(PYTEST_ARGS)
 
+test-acados-source:
+	PYTHON=$(PYTHON) scripts/test_acados_source.sh $(PYTEST_ARGS)
+
 demo: install
 	$(BIN)/l4acados demo
 
@@ -35,4 +40,4 @@ lint: install
 	$(BIN)/ruff check src tests benchmarks
 
 clean:
-	rm -rf .cache build dist outputs benchmarks/results
+	rm -rf .cache build dist outputs benchmarks/results .venv-acados-source
