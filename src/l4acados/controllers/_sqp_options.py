@@ -43,8 +43,8 @@ step length (``FIXED_STEP``), ``print_level``
 ``with_adaptive_levenberg_marquardt``,                 refused when true
 ``with_anderson_acceleration``, ``store_iterates``,
 ``log_primal_step_norm``, ``log_dual_step_norm`` (0.6)
-``as_rti_level`` ≠ 4, ``as_rti_iter`` ≠ 0,              refused in both modes (the loop runs
-``rti_log_residuals`` (0.6)                            plain RTI phases)
+``as_rti_level`` ≠ 4, ``rti_log_residuals`` (0.6)      refused in both modes (the loop runs
+                                                       plain RTI phases)
 =====================================================  ==========================================
 
 ``options_set`` on the controller: ``tol_X`` (NLP and QP tolerance, as acados), ``qp_tol_X``
@@ -142,7 +142,6 @@ _REFUSED_SQP: tuple[tuple[str, Any, str], ...] = (
 
 _REFUSED_BOTH: tuple[tuple[str, Any, str], ...] = (
     ("as_rti_level", lambda v: v in (None, 4), "advanced-step RTI"),
-    ("as_rti_iter", lambda v: v in (None, 0), "advanced-step RTI iterations"),
     ("rti_log_residuals", lambda v: not v, "RTI residual logging"),
 )
 
