@@ -219,6 +219,10 @@ def closed_loop(ref, mpc, case, typ):
         np.testing.assert_allclose(U, Ur, atol=ATOL, rtol=0)
         if typ == "SQP":
             assert stats["sqp_iter"] == ref.get_stats("sqp_iter")
+        elif step == 0:  # the QP of the RTI iteration, as acados' RTI statistics give it
+            S = ref.get_stats("statistics")
+            assert stats["sqp_iter"] == 1
+            assert (stats["qp_status"][0], stats["qp_iter"][0]) == (S[1, -1], S[2, -1])
         if typ == "SQP" and step == 0:
             # from the same cold start the QPs agree to round-off: the same QP iterations and
             # statuses, the same residuals. (Later steps start at a converged iterate, where

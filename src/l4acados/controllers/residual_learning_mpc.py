@@ -94,8 +94,8 @@ class SolverStats:
     status: int = 0
     #: KKT residuals (stat, eq, ineq, comp) per iteration
     residuals: list[np.ndarray] = field(default_factory=list)
-    qp_status: list[int] = field(default_factory=list)  #: per QP solved (SQP mode)
-    qp_iter: list[int] = field(default_factory=list)  #: per QP solved (SQP mode)
+    qp_status: list[int] = field(default_factory=list)  #: per QP solved
+    qp_iter: list[int] = field(default_factory=list)  #: per QP solved
     step_length: float = 1.0  #: alpha of every (FIXED_STEP) iteration
     time_residual_model: float = 0.0  #: s, batched model calls
     time_parameters: float = 0.0  #: s, reading the iterate, packing and setting parameters
@@ -482,7 +482,7 @@ class ResidualLearningMPC:
                 st.residuals.append(res)
                 if np.isnan(res).any():
                     return int(AcadosStatus.NAN_DETECTED)
-            elif last:
+            else:  # acados stops after max_iter QPs without linearizing again
                 return int(AcadosStatus.MAXITER)
             if np.all(res < opts.tol):
                 return int(AcadosStatus.SUCCESS)
@@ -621,9 +621,14 @@ class ResidualLearningMPC:
     def get_stats(self) -> dict[str, Any]:
         """Statistics of the last solve (or preparation + feedback): ``sqp_iter``,
         ``status``, ``residuals`` ``(n, 4)`` per evaluated iterate, ``qp_status`` and
-        ``qp_iter`` per QP (SQP mode), ``statistics`` (acados' SQP table, see
-        :class:`SolverStats`) and the time split [s]."""
-        return self._stats.as_dict()
+        ``qp_iter`` per QP, ``statistics`` (acados' SQP table, see :class:`SolverStats`)
+        and the time split [s]."""
+        st = self._stats
+        if self._nlp_solver_type == "SQP_RTI" and st.sqp_iter == 1 and not st.qp_iter:
+            qp_status, qp_iter = self._last_qp_info()  # the one QP of this RTI iteration
+            st.qp_status.append(qp_status)
+            st.qp_iter.append(qp_iter)
+        return st.as_dict()
 
     def reset_stats(self) -> None:
         self._stats = SolverStats(step_length=self._sqp.step_length)
