@@ -92,6 +92,7 @@ class MpcSettings:
     box_l1: float = 1e2
     box_l2: float = 1e3
     qp_iter_max: int = 50
+    hpipm_mode: str = "ROBUST"
 
 
 def lane_change_ocp(course: IsoDoubleLaneChange, par: VehicleParameters | None = None,
@@ -156,6 +157,7 @@ def lane_change_ocp(course: IsoDoubleLaneChange, par: VehicleParameters | None =
     so.hessian_approx = "GAUSS_NEWTON"
     so.qp_solver = "PARTIAL_CONDENSING_HPIPM"
     so.qp_solver_iter_max = st.qp_iter_max
+    so.hpipm_mode = st.hpipm_mode
     so.nlp_solver_max_iter = 1
     return ocp
 
