@@ -338,3 +338,27 @@ def test_cache_clear(healing_cache):
 
     assert main(["cache", "clear", "--cache-dir", str(cache)]) == 0
     assert not [p for p in (cache / "solvers").iterdir() if p.is_dir()]
+
+
+def test_acados_libraries_do_not_replace_torchs_blas(cache_dir):
+    """The PyPI build's libqpOASES_e exports dgemm_/dpotrf_: loaded globally it replaced
+    the BLAS of a torch imported later, and GPyTorch's Cholesky crashed (SIGSEGV)."""
+    pytest.importorskip("torch")
+    code = f"""
+    import numpy as np
+    from l4acados.controllers.residual_learning_mpc import ResidualLearningMPC
+    from l4acados.examples.pendulum.model import cartpole_ocp
+    mpc = ResidualLearningMPC(cartpole_ocp(N=5, name="cp_blas"), cache_dir={str(cache_dir)!r})
+    mpc.solve_for_x0(np.array([0.0, 0.3, 0.0, 0.0]))
+    mpc2 = ResidualLearningMPC(cartpole_ocp(N=5, name="cp_blas"), use_cython=False,
+                               cache_dir={str(cache_dir)!r})
+    mpc2.solve_for_x0(np.array([0.0, 0.3, 0.0, 0.0]))
+    import torch
+    A = torch.randn(600, 600, dtype=torch.float64)
+    A = A @ A.T + 600 * torch.eye(600, dtype=torch.float64)
+    L = torch.linalg.cholesky(A)
+    print(float((L @ L.T - A).abs().max()))
+    """
+    proc = _run(code, {})
+    assert proc.returncode == 0, f"exit {proc.returncode}: {proc.stderr[-2000:]}"
+    assert float(proc.stdout.strip().splitlines()[-1]) < 1e-8

@@ -15,10 +15,11 @@ not set (the PyPI build ``comma-deps-acados``, Python package ``acados``)
     ``$(INCLUDE_PATH)/../interfaces/...``: a root of that shape is prepared once per user
     (a real ``include/`` folder of symlinks, so that ``include/..`` is the root itself).
 
-Either way :func:`acados` loads the shared libraries with ``RTLD_GLOBAL`` (generated solvers
-do not find e.g. ``libqpOASES_e.so.3.1`` on their own, so no ``LD_LIBRARY_PATH`` is
-needed), makes ``cython`` findable for the Makefiles, sets the variables acados_template
-reads (inside this process only) and imports ``acados_template``. All of it happens on
+Either way :func:`acados` loads the shared libraries first (``RTLD_LOCAL``: generated
+solvers do not find e.g. ``libqpOASES_e.so.3.1`` on their own, but find an already loaded
+one by its soname, so no ``LD_LIBRARY_PATH`` is needed), makes ``cython`` findable for
+the Makefiles, sets the variables acados_template reads (inside this process only) and
+imports ``acados_template``. All of it happens on
 first use, never at ``import l4acados``. What differs between acados versions beyond
 *where* things are lives in :mod:`l4acados._compat`.
 """
@@ -202,7 +203,7 @@ def _version_tuple(text: str) -> tuple[int, ...]:
 
 def _lib_has_openmp(lib: Path) -> bool:
     try:
-        handle = ctypes.CDLL(str(lib), mode=ctypes.RTLD_GLOBAL)
+        handle = ctypes.CDLL(str(lib), mode=ctypes.RTLD_LOCAL)
         return hasattr(handle, "omp_get_thread_num") or hasattr(handle, "omp_get_max_threads")
     except OSError:
         return False
@@ -217,11 +218,18 @@ def _file_hash(path: Path) -> str:
 
 
 def _load_libs(lib_dir: Path) -> None:
+    """Load acados' libraries so that generated solvers find them by soname.
+
+    Locally (``RTLD_LOCAL``), not globally: a solver library resolves them as its own
+    dependencies anyway, and global symbols would leak into everything loaded later (the
+    PyPI build's ``libqpOASES_e`` exports ``dgemm_``/``dpotrf_``; made global, they replace
+    the BLAS of a torch imported afterwards, and its Cholesky crashes).
+    """
     for name in _LIBS:
         path = lib_dir / name
         if path.exists():
             try:
-                ctypes.CDLL(str(path), mode=ctypes.RTLD_GLOBAL)
+                ctypes.CDLL(str(path), mode=ctypes.RTLD_LOCAL)
             except OSError as exc:
                 raise AcadosNotFoundError(f"cannot load {path}: {exc}") from exc
 
