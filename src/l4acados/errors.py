@@ -102,3 +102,12 @@ class UnsupportedGPModelError(L4acadosError, TypeError):
 
 class ExchangeError(L4acadosError, RuntimeError):
     """The batched C exchange with the solver reported a failure (a bug, not bad input)."""
+
+
+class StudyError(L4acadosError, ValueError):
+    """A study's task list or output folder is inconsistent (duplicate ids, unknown
+    dependencies, a ``--resume`` whose recorded settings differ from the requested ones)."""
+
+
+class OptionalDependencyError(L4acadosError, ImportError):
+    """An optional extra (e.g. ``l4acados[ray]``) is needed for what was asked."""

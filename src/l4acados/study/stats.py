@@ -1,0 +1,67 @@
+r"""Summaries over seeds: mean ± std with a Student-t confidence interval, and rates.
+
+For values :math:`v_1..v_S` (one per seed):
+
+.. math:: \bar v = \tfrac1S \sum_s v_s,\qquad
+   s_v = \sqrt{\tfrac{1}{S-1}\sum_s (v_s - \bar v)^2},\qquad
+   \bar v \pm t_{S-1,\,(1+c)/2}\, s_v / \sqrt S,
+
+the interval for the mean at confidence :math:`c` (default 95 %); with one seed the
+standard deviation is 0 and the interval is undefined (``None``).
+
+Violation rates are computed per seed (violating steps / steps) and summarised like any
+other value: the steps of one closed-loop run are correlated in time, so a binomial
+interval over all pooled steps would be too narrow; the seeds are independent.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+__all__ = ["Summary", "summarize"]
+
+
+@dataclass(frozen=True)
+class Summary:
+    """Mean, sample standard deviation and confidence interval of ``n`` values."""
+
+    mean: float
+    std: float
+    n: int
+    ci_low: float | None
+    ci_high: float | None
+    confidence: float
+
+    def as_dict(self) -> dict[str, float | int | None]:
+        return {"mean": self.mean, "std": self.std, "n": self.n, "ci_low": self.ci_low,
+                "ci_high": self.ci_high, "confidence": self.confidence}
+
+    def format(self, digits: int = 2, *, scale: float = 1.0, ci: bool = True) -> str:
+        """``"m ± s [lo, hi]"`` (one value: ``"m"``), values multiplied by ``scale``."""
+        m = f"{scale * self.mean:.{digits}f}"
+        if self.n < 2:
+            return m
+        out = f"{m} ± {scale * self.std:.{digits}f}"
+        if ci and self.ci_low is not None:
+            out += f" [{scale * self.ci_low:.{digits}f}, {scale * self.ci_high:.{digits}f}]"
+        return out
+
+
+def summarize(values: Sequence[float], confidence: float = 0.95) -> Summary:
+    """:class:`Summary` of ``values`` (module docstring); NaNs are left out."""
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence: expected a value in (0, 1), got {confidence}")
+    v = [float(x) for x in values if not math.isnan(float(x))]
+    n = len(v)
+    if n == 0:
+        return Summary(math.nan, math.nan, 0, None, None, confidence)
+    mean = math.fsum(v) / n
+    if n == 1:
+        return Summary(mean, 0.0, 1, None, None, confidence)
+    std = math.sqrt(math.fsum((x - mean) ** 2 for x in v) / (n - 1))
+    from scipy.stats import t
+
+    half = float(t.ppf(0.5 * (1.0 + confidence), n - 1)) * std / math.sqrt(n)
+    return Summary(mean, std, n, mean - half, mean + half, confidence)
