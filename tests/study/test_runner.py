@@ -51,7 +51,9 @@ def test_serial_run_records_every_task_at_once(serial_run):
     out, run = serial_run
     assert run.summary() == "6 tasks: 6 finished, 0 failed"
     lines = _lines(out)
-    assert [d["id"] for d in lines] == [t.id for t in _study()]
+    # tasks that others depend on first, then the list's order; the dependent one last
+    assert [d["id"] for d in lines] == ["mc/seed0", "mc/seed3", "mc/seed1", "mc/seed2",
+                                        "mc/seed4", "sum"]
     res = run.results()
     # the dependent task saw its inputs
     assert res["sum"]["inputs"] == ["mc/seed0", "mc/seed3"]
@@ -61,6 +63,8 @@ def test_serial_run_records_every_task_at_once(serial_run):
     assert res["mc/seed2"]["mean"] == float(x.mean())
     assert {d["status"] for d in lines} == {"ok"} and all(d["pid"] == os.getpid()
                                                           for d in lines)
+    log = (out / "study.log").read_text().splitlines()
+    assert sum("finished in" in v for v in log) == 6 and "[5/6] mc/seed4" in log[4]
 
 
 def test_local_workers_give_identical_results(serial_run, tmp_path):

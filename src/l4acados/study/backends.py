@@ -62,6 +62,7 @@ class SerialBackend:
     """Runs each task in this process when :meth:`wait` is called (in submission order)."""
 
     name = "serial"
+    slots = 1
 
     def __init__(self) -> None:
         self._queue: collections.deque[tuple[str, Payload]] = collections.deque()
@@ -91,7 +92,7 @@ class ProcessBackend:
         if start_method not in ("spawn", "forkserver"):
             raise ValueError(f"start_method: expected 'spawn' or 'forkserver', got "
                              f"{start_method!r} (fork is unsafe with acados and torch)")
-        self.workers = int(workers)
+        self.workers = self.slots = int(workers)
         self._ctx = multiprocessing.get_context(start_method)
         self._pool = self._new_pool()
         self._queue: collections.deque[tuple[str, Payload]] = collections.deque()
@@ -199,6 +200,9 @@ class RayBackend:
         self._remote = ray.remote(num_cpus=1, max_retries=0)(execute)
         self._running: dict[Any, str] = {}
         resources = ray.cluster_resources()
+        #: tasks handed to Ray at a time (the cluster's CPUs): the runner keeps the rest,
+        #: so that tasks others depend on can go first
+        self.slots = max(1, int(resources.get("CPU", 1)))
         logger.info("Ray %s: %s CPUs in the cluster", "local" if local else address,
                     resources.get("CPU"))
 

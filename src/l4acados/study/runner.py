@@ -15,7 +15,8 @@ and the ids of the tasks whose results it needs (``deps``; they arrive as
   path (the serial one too), and a task's randomness must come from its settings (e.g. a
   seed in them, or :func:`task_seed` of its id), never from the worker.
 
-Progress: one ``tqdm`` bar over all tasks; one log line (``logging``) per finished task.
+Progress: one ``tqdm`` bar over all tasks; one log line (``logging``, logger
+``l4acados.study``) per finished task, also written to ``out/study.log``.
 """
 
 from __future__ import annotations
@@ -34,13 +35,15 @@ import numpy as np
 
 from l4acados.errors import StudyError
 
-__all__ = ["RESULTS_FILE", "StudyRun", "Task", "TaskRecord", "load_records", "run_tasks",
-           "task_seed"]
+__all__ = ["LOG_FILE", "RESULTS_FILE", "StudyRun", "Task", "TaskRecord", "load_records",
+           "run_tasks", "task_seed"]
 
 logger = logging.getLogger(__name__)
 
 #: the JSON-lines file in the output folder
 RESULTS_FILE = "tasks.jsonl"
+#: the log file in the output folder (one line per finished task)
+LOG_FILE = "study.log"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,14 +148,22 @@ def _check(tasks: list[Task]) -> None:
             raise StudyError(f"task {t.id!r}: depends on {missing}, which are not in the study")
         if not callable(t.fn):
             raise StudyError(f"task {t.id!r}: fn: expected a function, got {t.fn!r}")
+    _topological(tasks)
+
+
+def _topological(tasks: list[Task]) -> list[str]:
+    """Task ids, every task after its dependencies (Kahn); a cycle is an error."""
     deps = {t.id: set(t.deps) for t in tasks}
-    done: set[str] = set()
-    while len(done) < len(deps):  # Kahn: every task's dependencies finish first
-        ready = [i for i, d in deps.items() if i not in done and d <= done]
+    done: list[str] = []
+    seen: set[str] = set()
+    while len(done) < len(deps):
+        ready = [i for i, d in deps.items() if i not in seen and d <= seen]
         if not ready:
-            cycle = sorted(i for i in deps if i not in done)
+            cycle = sorted(i for i in deps if i not in seen)
             raise StudyError(f"task dependencies: expected no cycles, got one among {cycle}")
-        done.update(ready)
+        done += ready
+        seen.update(ready)
+    return done
 
 
 def load_records(out: str | os.PathLike) -> dict[str, TaskRecord]:
@@ -229,6 +240,14 @@ def run_tasks(tasks: Iterable[Task], *, out: str | os.PathLike | None = None,
             logger.info("moved the records of an earlier run to %s", old)
     from tqdm.auto import tqdm
 
+    log = logging.getLogger("l4acados.study")
+    level, handler = log.level, None
+    if path is not None:  # one line per task in out/study.log, whatever the console shows
+        handler = logging.FileHandler(path.with_name(LOG_FILE), encoding="utf-8")
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+        log.addHandler(handler)
+        if log.getEffectiveLevel() > logging.INFO:
+            log.setLevel(logging.INFO)
     n = len(tasks)
     bar = tqdm(total=n, initial=len(records), desc=desc, unit="task", disable=not progress)
     waiting = [t for t in tasks if t.id not in records]
@@ -262,6 +281,17 @@ def run_tasks(tasks: Iterable[Task], *, out: str | os.PathLike | None = None,
             logger.warning("[%d/%d] %s failed%s: %s", len(records), n, task_id, where,
                            rec.error)
 
+    # tasks that others wait for go first (critical path): count the transitive dependents
+    children: dict[str, list[str]] = {t.id: [] for t in tasks}
+    for t in tasks:
+        for d in t.deps:
+            children[d].append(t.id)
+    below: dict[str, set[str]] = {}
+    for t in reversed(_topological(tasks)):
+        below[t] = set(children[t]).union(*(below[c] for c in children[t]))
+    order = {t.id: i for i, t in enumerate(tasks)}
+    ready: list[Task] = []
+
     def submit_ready() -> None:
         changed = True
         while changed:
@@ -277,8 +307,12 @@ def run_tasks(tasks: Iterable[Task], *, out: str | os.PathLike | None = None,
 
                     record(t.id, failed(f"not run: the tasks it depends on failed ({bad})"))
                 else:
-                    inputs = {d: records[d].result for d in t.deps}
-                    backend.submit(t.id, (t.fn, settings[t.id], inputs))
+                    ready.append(t)
+        ready.sort(key=lambda t: (-len(below[t.id]), order[t.id]))
+        while ready and backend.pending() < backend.slots:
+            t = ready.pop(0)
+            inputs = {d: records[d].result for d in t.deps}
+            backend.submit(t.id, (t.fn, settings[t.id], inputs))
 
     try:
         if backend is not None:
@@ -287,13 +321,18 @@ def run_tasks(tasks: Iterable[Task], *, out: str | os.PathLike | None = None,
                 for task_id, outcome in backend.wait():
                     record(task_id, outcome)
                 submit_ready()
+        run = StudyRun(records={t.id: records[t.id] for t in tasks},
+                       out=None if out is None else Path(out),
+                       backend="none" if backend is None else backend.name)
+        logger.info("%s (%s)", run.summary(), run.backend)
     finally:
         bar.close()
         if backend is not None:
             backend.close()
         if sink is not None:
             sink.close()
-    run = StudyRun(records={t.id: records[t.id] for t in tasks}, out=None if out is None
-                   else Path(out), backend="none" if backend is None else backend.name)
-    logger.info("%s (%s)", run.summary(), run.backend)
+        if handler is not None:
+            log.removeHandler(handler)
+            handler.close()
+            log.setLevel(level)
     return run

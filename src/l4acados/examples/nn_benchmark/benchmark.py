@@ -29,13 +29,13 @@ import argparse
 import platform
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["BenchmarkOptions", "main", "run_benchmark"]
+__all__ = ["BenchmarkOptions", "horizon_task", "main", "run_benchmark"]
 
 FULL_LAYERS = (1, 10, 20)
 FULL_HORIZONS = (1, 3, 5, 10, 22, 47, 100, 216)
@@ -122,65 +122,88 @@ def _stats(times_s: np.ndarray) -> dict[str, Any]:
             "times_ms": [round(float(v), 5) for v in ms]}
 
 
-def run_benchmark(opts: BenchmarkOptions) -> dict[str, Any]:
-    """Run the grid; returns the JSON-able result (see module docstring)."""
+def horizon_task(settings: dict[str, Any], inputs: dict[str, Any]) -> dict[str, Any]:
+    """One task of the benchmark's grid (:mod:`l4acados.study`): every ``L``, device and
+    thread configuration of the horizon ``settings["N"]``; the closed loops of the horizon
+    must all agree (else :class:`~.tools.TrajectoryMismatchError`)."""
     import torch
-    from tqdm import tqdm
 
     from .problem import DoubleIntegratorProblem
-    from .targets import evaluate_targets
     from .tools import OursTool, check_trajectories, measure_floor, run_closed_loops
 
+    N = int(settings["N"])
+    opts = BenchmarkOptions(**{k: tuple(v) if isinstance(v, list) else v
+                               for k, v in settings["options"].items()}, progress=False)
     configs = _configs(opts)
     devices = sorted({d for _, d, _ in configs})
-    n_loops = len(opts.horizons) * len(opts.layers) * len(configs)
     records: list[dict[str, Any]] = []
     floors: list[dict[str, Any]] = []
     checks: list[dict[str, Any]] = []
     threads_before = torch.get_num_threads()
-    bar = tqdm(total=n_loops * (opts.steps + opts.warmup), desc="nn benchmark", unit="step",
-               disable=not opts.progress, file=sys.stderr)
     try:
-        for N in opts.horizons:
-            problem = DoubleIntegratorProblem(N=N, qp_solver=opts.qp_solver)
-            reference = None  # every loop of this horizon must equal the first one
-            for L in opts.layers:
-                for device in devices:
-                    bar.set_postfix_str(f"N={N} L={L} {device}: building")
-                    tools = _build_tools(problem, L, device, opts)
-                    for cfg, dev, nthreads in configs:
-                        if dev != device:
-                            continue
-                        torch.set_num_threads(nthreads)
-                        bar.set_postfix_str(f"N={N} L={L} {cfg}")
-                        res = run_closed_loops(tools, problem, steps=opts.steps,
-                                               warmup=opts.warmup, progress=bar)
-                        where = f"N={N}, L={L}, {cfg}"
-                        both = dict(res) if reference is None else {"reference": reference,
-                                                                    **res}
-                        dev_max = check_trajectories(both, atol=opts.atol, where=where)
-                        if reference is None:
-                            reference = next(iter(res.values()))
-                        checks.append({"config": cfg, "N": N, "L": L,
-                                       "tools": list(res), "max_deviation": dev_max})
-                        for tool in tools:
-                            r = res[tool.name]
-                            rec = {"config": cfg, "N": N, "L": L, "tool": tool.name,
-                                   **_stats(r.measured)}
-                            split = getattr(tool, "splits", [])[opts.warmup:]
-                            if split:
-                                rec["split_ms"] = {k: 1e3 * float(np.mean([s[k] for s in split]))
-                                                   for k in split[0]}
-                            if isinstance(tool, OursTool):
-                                fl = measure_floor(tool, repeats=opts.floor_repeats)
-                                floors.append({"config": cfg, "N": N, "L": L, "tool": tool.name,
-                                               **{f"{k}_ms": 1e3 * v for k, v in fl.items()}})
-                            records.append(rec)
-                    del tools
+        problem = DoubleIntegratorProblem(N=N, qp_solver=opts.qp_solver)
+        reference = None  # every loop of this horizon must equal the first one
+        for L in opts.layers:
+            for device in devices:
+                tools = _build_tools(problem, L, device, opts)
+                for cfg, dev, nthreads in configs:
+                    if dev != device:
+                        continue
+                    torch.set_num_threads(nthreads)
+                    res = run_closed_loops(tools, problem, steps=opts.steps,
+                                           warmup=opts.warmup, progress=None)
+                    where = f"N={N}, L={L}, {cfg}"
+                    both = dict(res) if reference is None else {"reference": reference, **res}
+                    dev_max = check_trajectories(both, atol=opts.atol, where=where)
+                    if reference is None:
+                        reference = next(iter(res.values()))
+                    checks.append({"config": cfg, "N": N, "L": L,
+                                   "tools": list(res), "max_deviation": dev_max})
+                    for tool in tools:
+                        r = res[tool.name]
+                        rec = {"config": cfg, "N": N, "L": L, "tool": tool.name,
+                               **_stats(r.measured)}
+                        split = getattr(tool, "splits", [])[opts.warmup:]
+                        if split:
+                            rec["split_ms"] = {k: 1e3 * float(np.mean([s[k] for s in split]))
+                                               for k in split[0]}
+                        if isinstance(tool, OursTool):
+                            fl = measure_floor(tool, repeats=opts.floor_repeats)
+                            floors.append({"config": cfg, "N": N, "L": L, "tool": tool.name,
+                                           **{f"{k}_ms": 1e3 * v for k, v in fl.items()}})
+                        records.append(rec)
+                del tools
     finally:
-        bar.close()
         torch.set_num_threads(threads_before)
+    return {"records": records, "floors": floors, "checks": checks,
+            "skipped": dict(opts.skipped)}
 
+
+def run_benchmark(opts: BenchmarkOptions, *, out: str | Path | None = None, workers: int = 1,
+                  ray: str | None = None, resume: bool = False) -> dict[str, Any]:
+    """Run the grid, one task per horizon through :func:`l4acados.study.run_tasks` (serial
+    by default: tasks running side by side share the CPU and distort each other's timings;
+    ``workers``/``ray`` are for checking the grid, not for the numbers); returns the
+    JSON-able result (see module docstring), ``"tasks"`` with the failed ones."""
+    from l4acados.study import Task, run_tasks
+
+    from .targets import evaluate_targets
+
+    configs = _configs(opts)
+    options = {k: v for k, v in asdict(opts).items() if k not in ("progress", "skipped")}
+    tasks = [Task(f"N={N}", horizon_task, {"N": int(N), "options": options})
+             for N in opts.horizons]
+    run = run_tasks(tasks, out=out, workers=workers, ray=ray, resume=resume,
+                    progress=opts.progress, desc="nn benchmark")
+    records: list[dict[str, Any]] = []
+    floors: list[dict[str, Any]] = []
+    checks: list[dict[str, Any]] = []
+    for res in run.results().values():
+        records += res["records"]
+        floors += res["floors"]
+        checks += res["checks"]
+        for k, v in res["skipped"].items():
+            opts.skipped.setdefault(k, v)
     targets: dict[str, list[dict[str, Any]]] = {}
     ours_tools = [t for t in opts.tools if t.startswith("ours-")]
     for cfg, _, _ in configs:
@@ -192,7 +215,9 @@ def run_benchmark(opts: BenchmarkOptions) -> dict[str, Any]:
             targets[cfg] += [tg.as_dict() for tg in evaluate_targets(t, f, ours=ours)]
     return {"meta": _meta(opts, configs), "records": records, "floors": floors,
             "speedups": _speedups(records), "trajectory_checks": checks, "targets": targets,
-            "skipped": dict(opts.skipped)}
+            "skipped": dict(opts.skipped),
+            "tasks": {"total": len(run.records), "failed": len(run.failed),
+                      "errors": {r.id: r.error for r in run.failed}}}
 
 
 def _speedups(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -257,6 +282,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--fail-on-miss", action="store_true",
                    help="exit with status 1 when a CPU-T1 target is missed")
+    from l4acados.study.cli import add_study_arguments
+
+    add_study_arguments(p, seeds=False)  # one task per horizon; serial keeps timings clean
     return p
 
 
@@ -288,14 +316,19 @@ def main(argv: list[str] | None = None) -> int:
 
     args = _parser().parse_args(argv)
     opts = options_from_args(args)
-    result = run_benchmark(opts)
+    from l4acados.study.cli import runner_options
+
+    result = run_benchmark(opts, out=args.out, **runner_options(args))
     paths, text = write_outputs(result, args.out)
     print(text)
     for tool, why in result["skipped"].items():
         print(f"skipped {tool}: {why}")
+    tasks = result["tasks"]
+    print(f"tasks: {tasks['total']}, {tasks['failed']} failed"
+          + "".join(f"\n- failed: {k}: {v}" for k, v in tasks["errors"].items()))
     print("wrote " + ", ".join(str(p) for p in paths))
     missed = [t for t in result["targets"].get("CPU-T1", []) if not t["passed"]]
-    return 1 if (args.fail_on_miss and missed) else 0
+    return 1 if (args.fail_on_miss and missed) or tasks["failed"] else 0
 
 
 if __name__ == "__main__":

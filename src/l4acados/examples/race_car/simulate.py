@@ -43,12 +43,13 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
 import platform
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -207,7 +208,7 @@ class _Study:
                     self.hyper.as_dict())
 
     # --------------------------------------------------------------- one row
-    def run(self, row: Row) -> ClosedLoopResult:
+    def run(self, row: Row, x0: np.ndarray | None = None) -> ClosedLoopResult:
         mpc, model, params = self._controller(row)
         sim = CarSimulator(dt=self.mpcc.dt, noise_std=self.cfg.noise_std, rng=self.cfg.seed)
         on_step = before = None
@@ -231,7 +232,7 @@ class _Study:
                         "backoff_e": float(m.get_backoffs()["uh_e"][0])}
         L = self.track.length
         res = run_closed_loop(
-            mpc, self.track, self.mpcc, sim, params, n_steps=self.cfg.steps,
+            mpc, self.track, self.mpcc, sim, params, n_steps=self.cfg.steps, x0=x0,
             optimizer=row.optimizer, on_step=on_step, before_step=before,
             snapshot_when=_tube_step(L, self.cfg.steps), snapshot=snapshot,
             progress=self.cfg.progress, desc=row.key)
@@ -247,17 +248,11 @@ def _tube_step(L: float, steps: int):
     return when
 
 
-def run_study(keys: Sequence[str], cfg: StudyConfig | None = None,
-              mpcc: MPCCConfig | None = None, *, track: Track | None = None,
-              cache_dir: str | os.PathLike | None = None) -> dict[str, Any]:
-    """Run the rows ``keys`` (and what they depend on); returns
-    ``{"rows": {key: summary}, "results": {key: ClosedLoopResult}, ...}``."""
-    cfg = cfg or StudyConfig()
-    mpcc = mpcc or MPCCConfig()
-    unknown = [k for k in keys if k not in ROWS]
-    if unknown:
-        raise ValueError(f"rows: expected keys from {list(ROWS)}, got {unknown}")
-    if any(ROWS[k].gp is not None for k in _needed(keys)):
+@contextlib.contextmanager
+def _single_thread(*, gp: bool) -> Iterator[None]:
+    """One torch and BLAS thread (the paper's CPU-T1) while the block runs; ``gp``: the
+    rows need PyTorch and GPyTorch (clear error if missing)."""
+    if gp:
         try:
             import torch
 
@@ -268,9 +263,9 @@ def run_study(keys: Sequence[str], cfg: StudyConfig | None = None,
                 f"l4acados[gpytorch]`, or choose rows without GP, e.g. --rows "
                 f"exact-rti,nominal-rti,exact-sqp,nominal-sqp") from exc
         torch.set_num_threads(1)
-    # one BLAS thread (the paper's CPU-T1): with several, OpenBLAS spins on a loaded
-    # machine and the GP's triangular solves take ~10x longer. threadpoolctl limits the
-    # libraries loaded so far, hence after the imports above.
+    # one BLAS thread: with several, OpenBLAS spins on a loaded machine and the GP's
+    # triangular solves take ~10x longer. threadpoolctl limits the libraries loaded so
+    # far, hence after the imports above.
     import scipy.linalg  # noqa: F401
 
     try:
@@ -279,14 +274,28 @@ def run_study(keys: Sequence[str], cfg: StudyConfig | None = None,
         limits = threadpool_limits(1)
     except ImportError:  # pragma: no cover - threadpoolctl is optional
         limits = None
-    study = _Study(cfg, mpcc, track or default_track(), cache_dir)
-    t0 = time.perf_counter()
     try:
-        for key in _needed(keys):
-            study.run(ROWS[key])
+        yield
     finally:
         if limits is not None:
             limits.restore_original_limits()
+
+
+def run_study(keys: Sequence[str], cfg: StudyConfig | None = None,
+              mpcc: MPCCConfig | None = None, *, track: Track | None = None,
+              cache_dir: str | os.PathLike | None = None) -> dict[str, Any]:
+    """Run the rows ``keys`` (and what they depend on); returns
+    ``{"rows": {key: summary}, "results": {key: ClosedLoopResult}, ...}``."""
+    cfg = cfg or StudyConfig()
+    mpcc = mpcc or MPCCConfig()
+    unknown = [k for k in keys if k not in ROWS]
+    if unknown:
+        raise ValueError(f"rows: expected keys from {list(ROWS)}, got {unknown}")
+    study = _Study(cfg, mpcc, track or default_track(), cache_dir)
+    t0 = time.perf_counter()
+    with _single_thread(gp=any(ROWS[k].gp is not None for k in _needed(keys))):
+        for key in _needed(keys):
+            study.run(ROWS[key])
     rows = {k: {**asdict(ROWS[k]), **study.results[k].summary()} for k in keys}
     return {
         "rows": rows, "results": study.results, "requested": list(keys),
@@ -306,9 +315,14 @@ def _pm(v: Sequence[float]) -> str:
 
 
 def table_markdown(rows: dict[str, dict[str, Any]]) -> str:
-    """Table I as markdown (times in ms)."""
+    """Table I as markdown (times in ms); rows with ``violations`` (the study runner's)
+    get the violation rates of both sides of the tightened track constraint and, for
+    zoGPMPC rows, the target ``1 - p`` (``violation_target``)."""
     head = ["Name", "Covariance", "Optimizer", "GP model", "D", "Time, total", "Time, prep",
             "Time, fdbk", "Cost", "Laps", "Crashed", "SQP iter.", "max abs(e_c) [m]"]
+    viol = all("violations" in r for r in rows.values())
+    if viol:
+        head += ["viol. e_c > r [%]", "viol. e_c < -r [%]", "target 1-p [%]"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows.values():
         cells = [r["name"], r["covariance"] or "-", r["optimizer"], r["gp"] or "-",
@@ -316,6 +330,10 @@ def table_markdown(rows: dict[str, dict[str, Any]]) -> str:
                  _pm(r["time_prep_ms"]), _pm(r["time_fbk_ms"]), f"{r['cost']:.3f}",
                  f"{r['laps']:.2f}", "✗" if r["crashed"] else "",
                  f"{r['sqp_iter_mean']:.1f}", f"{r['max_abs_dist']:.3f}"]
+        if viol:
+            target = r.get("violation_target")
+            cells += [f"{100 * r['violations'][side]['rate']:.1f}" for side in ("upper", "lower")]
+            cells.append("-" if target is None else f"{100 * target:.1f}")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -361,10 +379,12 @@ def write_outputs(study: dict[str, Any], out: Path, *, plots: bool = True,
 
 # ------------------------------------------------------------------------- CLI
 def _parse(argv: list[str] | None) -> argparse.Namespace:
+    from l4acados.study.cli import add_study_arguments
+
     ap = argparse.ArgumentParser(
         prog="l4acados race",
         description="MPCC race car with zoGPMPC: closed-loop study of Table I (paper "
-                    "Sec. IV-B). Writes table.md/.json and figures into --out.")
+                    "Sec. IV-B). Writes table.md/.json, tasks.jsonl and figures into --out.")
     ap.add_argument("--out", type=Path, default=Path("outputs") / "race_car",
                     help="output folder (default: ./outputs/race_car)")
     mode = ap.add_mutually_exclusive_group()
@@ -378,14 +398,20 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--steps", type=int, default=None,
                     help="closed-loop steps per row (default 3000; --quick "
                          f"{_QUICK_STEPS}, --demo {_DEMO_STEPS})")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0,
+                    help="the first seed (process noise, data selection); --seeds S runs "
+                         "seed, seed+1, ..., seed+S-1")
+    ap.add_argument("--x0-spread", type=float, default=0.0, metavar="M",
+                    help="random initial lateral offset U(-M, M) [m] per seed (default 0: "
+                         "every run starts on the centerline)")
     ap.add_argument("--probability", type=float, default=StudyConfig.probability,
                     help="per-stage probability of the tightened track constraint")
     ap.add_argument("--grip-factor", type=float, default=StudyConfig.grip_factor,
                     help="grip over-estimate of the nominal model")
     ap.add_argument("--no-plots", action="store_true")
-    ap.add_argument("--no-progress", action="store_true", help="no progress bars")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--ctypes", action="store_true", help="ctypes instead of Cython solvers")
+    add_study_arguments(ap)
     return ap.parse_args(argv)
 
 
@@ -393,7 +419,60 @@ _QUICK_STEPS = 450
 _DEMO_STEPS = 1500
 
 
+def write_study_outputs(rows: dict[str, dict[str, Any]], meta: dict[str, Any], out: Path,
+                        *, trajectories: dict[str, ClosedLoopResult], plots: bool = True,
+                        mpcc: MPCCConfig | None = None) -> tuple[list[Path], str]:
+    """``table.md`` and ``table.json`` of a study run by :func:`main`, and the figures of
+    the first seed's runs (``trajectories``); returns the files and the markdown."""
+    from l4acados.examples.race_car.tasks import table_markdown_seeds
+
+    mpcc = mpcc or MPCCConfig()
+    out.mkdir(parents=True, exist_ok=True)
+    seeds, tasks = meta["seeds"], meta["tasks"]
+    steps = meta["config"]["steps"]
+    if len(seeds) == 1:
+        first = {k: {**r, **r["per_seed"][str(seeds[0])], "violation_target":
+                     r["violation_target"]} for k, r in rows.items() if r["per_seed"]}
+        md = table_markdown(first) if first else ""
+        note = f"seed {seeds[0]}"
+    else:
+        md = table_markdown_seeds(rows, len(seeds))
+        note = (f"{len(seeds)} seeds {seeds[0]}..{seeds[-1]}: mean ± std over seeds "
+                "[95 % confidence interval of the mean]")
+    p = meta["config"]["probability"]
+    text = (f"# Table I: autonomous miniature racing ({steps} steps at 30 Hz, {note})\n\n"
+            + md + f"\nviol.: fraction of closed-loop steps with the measured e_c beyond the "
+            f"controller's track bound r = {meta['track']['soft_bound']:.3f} m (each side a "
+            f"tightened constraint of the zoGPMPC rows, target 1 - p = {100 * (1 - p):.1f} %)."
+            f"\n\nTasks: {tasks['total']}, {tasks['finished']} finished, {tasks['failed']} "
+            f"failed ({meta['runner']}).\n")
+    for tid, err in tasks["errors"].items():
+        text += f"- failed: {tid}: {err}\n"
+    files = [out / "table.md", out / "table.json"]
+    files[0].write_text(text)
+    first_rows = {k: {**asdict(ROWS[k]), **r["per_seed"][str(seeds[0])]}
+                  for k, r in rows.items() if str(seeds[0]) in r["per_seed"]}
+    files[1].write_text(json.dumps(_jsonable({"rows": first_rows, "study": rows, **meta}),
+                                   indent=2))
+    if plots and trajectories:
+        from l4acados.examples.race_car import plots as P
+
+        tr = default_track()
+        files += [P.plot_trajectories(trajectories, tr, out / "fig5_trajectories.png"),
+                  P.plot_distance(trajectories, tr, mpcc, out / "fig4_distance.png")]
+        tube = next((k for k in ("zo-d400-rti", "zo-online100-rti", "zo-d0-rti")
+                     if k in trajectories and trajectories[k].snapshot is not None), None)
+        if tube is not None:
+            files.append(P.plot_tube(trajectories[tube], tr, mpcc, p, out / "tube.png",
+                                     title=tube))
+    return files, text
+
+
 def main(argv: list[str] | None = None) -> int:
+    from l4acados.examples.race_car.tasks import _result, aggregate, study_tasks
+    from l4acados.study import run_tasks
+    from l4acados.study.cli import runner_options
+
     args = _parse(argv)
     if args.rows in (None, ""):
         keys = list(QUICK_ROWS if args.quick else DEMO_ROWS if args.demo else ROWS)
@@ -411,14 +490,48 @@ def main(argv: list[str] | None = None) -> int:
     if not 0.5 < args.probability < 1.0:
         raise SystemExit(f"l4acados race: --probability: expected a value in (0.5, 1), got "
                          f"{args.probability}")
+    if args.x0_spread < 0:
+        raise SystemExit(f"l4acados race: --x0-spread: expected >= 0, got {args.x0_spread}")
     cfg = StudyConfig(steps=steps, seed=args.seed, probability=args.probability,
-                      grip_factor=args.grip_factor, progress=not args.no_progress,
+                      grip_factor=args.grip_factor, progress=False,
                       use_cython=not args.ctypes)
-    study = run_study(keys, cfg)
-    files = write_outputs(study, args.out, plots=not args.no_plots)
-    print(table_markdown(study["rows"]))
-    print(f"wrote {', '.join(str(f) for f in files)} ({study['wall_seconds']:.0f} s)")
-    return 0
+    mpcc = MPCCConfig()
+    if any(ROWS[k].gp is not None for k in _needed(keys)):
+        with _single_thread(gp=True):  # a missing GPyTorch fails here, before any task
+            pass
+    seeds = [args.seed + i for i in range(args.seeds)]
+    tasks = study_tasks(keys, cfg, mpcc, seeds, x0_spread=args.x0_spread)
+    t0 = time.perf_counter()
+    opts = runner_options(args)
+    run = run_tasks(tasks, out=args.out, progress=not args.no_progress, desc="race",
+                    **opts)
+    rows = aggregate(run, keys, seeds, args.probability)
+    hyper = {tid.split("/seed")[1]: rec.result["hyperparameters"]
+             for tid, rec in run.records.items() if tid.startswith("hyperparameters/")
+             and rec.ok}
+    track = default_track()
+    runner = ("Ray " + (opts["ray"] if opts["ray"] != "local" else "(local)")
+              if opts["ray"] else f"{opts['workers']} worker processes"
+              if opts["workers"] > 1 else "serial")
+    meta = {
+        "requested": keys, "seeds": seeds, "runner": runner,
+        "tasks": {"total": len(run.records), "finished": len(run.records) - len(run.failed),
+                  "failed": len(run.failed), "resumed": run.resumed,
+                  "errors": {r.id: r.error for r in run.failed}},
+        "hyperparameters": hyper, "wall_seconds": time.perf_counter() - t0,
+        "config": {**asdict(cfg), "x0_spread": args.x0_spread, "mpcc": asdict(mpcc)},
+        "track": {"length": track.length, "width": track.width,
+                  "soft_bound": mpcc.track_bound(track)},
+        "machine": {"platform": platform.platform(), "python": platform.python_version(),
+                    "cpus": os.cpu_count()}}
+    first = {k: _result(run.records[f"{k}/seed{seeds[0]}"].result["trajectory"])
+             for k in keys if run.records[f"{k}/seed{seeds[0]}"].ok}
+    files, text = write_study_outputs(rows, meta, args.out, trajectories=first,
+                                      plots=not args.no_plots, mpcc=mpcc)
+    print(text)
+    print(f"wrote {', '.join(str(f) for f in files)}, {args.out / 'tasks.jsonl'} "
+          f"({meta['wall_seconds']:.0f} s)")
+    return 1 if run.failed else 0
 
 
 if __name__ == "__main__":

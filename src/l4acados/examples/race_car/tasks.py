@@ -1,0 +1,210 @@
+r"""Table I as a study of tasks (row × seed) for :mod:`l4acados.study`, and its multi-seed table.
+
+Tasks of seed ``s`` (the ``--seed``, ``--seed + 1``, ...; process noise ``w``, the GP data
+selection, the online GP's replacements and, with ``x0_spread > 0``, the initial lateral
+offset are drawn from it):
+
+- ``<row>/seed<s>`` for every row needed (:func:`~.simulate._needed`);
+- ``hyperparameters/seed<s>``: the GP fit on the transitions of ``nominal-rti/seed<s>``,
+  which every GP row of that seed depends on; the ``D = 400`` rows also depend on
+  ``zo-d0-rti/seed<s>`` (their data).
+
+A row task returns its :meth:`~.closed_loop.ClosedLoopResult.summary`, the violations of
+the tightened constraint and, for the first seed and for runs other tasks need, the whole
+closed-loop result (exact JSON round trip, :mod:`l4acados.study.encoding`).
+
+Violations: the controller's track constraint :math:`-r \le e^c \le r` is tightened on
+both sides for zoGPMPC (per-stage probability :math:`p`), so each side is one tightened
+constraint with target violation probability :math:`1 - p`. Its empirical rate in one run
+is the fraction of closed-loop steps :math:`k = 1..n` whose measured state has
+:math:`e^c_k > r` (``upper``) or :math:`e^c_k < -r` (``lower``); over seeds the table gives
+mean ± std [95 % CI] of the per-seed rates (:mod:`l4acados.study.stats`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from l4acados.study import StudyRun, Task, from_jsonable, summarize, to_jsonable
+
+__all__ = ["aggregate", "hyperparameters_task", "row_task", "study_tasks",
+           "table_markdown_seeds"]
+
+#: summary fields averaged over seeds (the first element of [mean, std] pairs)
+_METRICS = ("time_total_ms", "time_prep_ms", "time_fbk_ms", "cost", "laps", "max_abs_dist",
+            "mean_abs_dist", "sqp_iter_mean", "mean_speed")
+
+
+def _configs(settings: dict[str, Any]):
+    from l4acados.examples.race_car.controller import MPCCConfig
+    from l4acados.examples.race_car.simulate import StudyConfig
+
+    cfg = dict(settings["config"])
+    cfg["noise_std"] = tuple(cfg["noise_std"])
+    mpcc = dict(settings["mpcc"])
+    mpcc["T_bounds"] = tuple(mpcc["T_bounds"])
+    return StudyConfig(**cfg, progress=False), MPCCConfig(**mpcc)
+
+
+def _result(d: dict[str, Any]):
+    from l4acados.examples.race_car.closed_loop import ClosedLoopResult
+
+    return ClosedLoopResult(**from_jsonable(d))
+
+
+def initial_state(track, seed: int, spread: float) -> np.ndarray | None:
+    """The start on the centerline at ``θ = 0`` (``None``: the closed loop's default) moved
+    sideways by ``U(-spread, spread)`` [m] drawn from ``seed``'s own stream."""
+    if spread <= 0.0:
+        return None
+    x0 = np.zeros(9)
+    x0[:2] = track.centerline(0.0)[0]
+    phi = track.tangent_angle(0.0)[0]
+    x0[2], x0[3] = phi, 1.0
+    offset = np.random.default_rng([seed, 1]).uniform(-spread, spread)
+    x0[:2] += offset * np.array([np.sin(phi), -np.cos(phi)])
+    return x0
+
+
+def hyperparameters_task(settings: dict[str, Any], inputs: dict[str, Any]) -> dict[str, Any]:
+    """Fit the GP hyperparameters on the nominal run of this seed."""
+    from l4acados.examples.race_car.simulate import _DEPENDS, _single_thread, _Study
+    from l4acados.examples.race_car.track import default_track
+
+    cfg, mpcc = _configs(settings)
+    study = _Study(cfg, mpcc, default_track(), None)
+    study.results[_DEPENDS["hyper"]] = _result(inputs[settings["data"]]["trajectory"])
+    with _single_thread(gp=True):
+        study._fit_hyperparameters()
+    return {"hyperparameters": study.hyper.as_dict(), "seconds": study.fit_seconds}
+
+
+def row_task(settings: dict[str, Any], inputs: dict[str, Any]) -> dict[str, Any]:
+    """One closed-loop run of one row for one seed."""
+    from l4acados.examples.race_car.gp import GPHyperparameters
+    from l4acados.examples.race_car.simulate import _DEPENDS, ROWS, _single_thread, _Study
+    from l4acados.examples.race_car.track import default_track
+
+    cfg, mpcc = _configs(settings)
+    row = ROWS[settings["row"]]
+    track = default_track()
+    study = _Study(cfg, mpcc, track, None)
+    if "hyperparameters" in settings:
+        h = inputs[settings["hyperparameters"]]
+        study.hyper = GPHyperparameters(**{k: np.asarray(v, dtype=float)
+                                           for k, v in h["hyperparameters"].items()})
+        study.fit_seconds = h["seconds"]
+    if "data" in settings:
+        study.results[_DEPENDS["d400"]] = _result(inputs[settings["data"]]["trajectory"])
+    with _single_thread(gp=row.gp is not None):
+        res = study.run(row, x0=initial_state(track, cfg.seed, settings["x0_spread"]))
+    r = mpcc.track_bound(track)
+    ec = res.dist[1:]
+    viol = {side: {"count": int(np.sum(mask)), "steps": int(ec.size),
+                   "rate": float(np.mean(mask)) if ec.size else float("nan")}
+            for side, mask in (("upper", ec > r), ("lower", ec < -r))}
+    out: dict[str, Any] = {"summary": res.summary(), "violations": viol, "bound": r}
+    if settings["trajectory"]:
+        out["trajectory"] = to_jsonable(res)
+    return out
+
+
+def _task_id(key: str, seed: int) -> str:
+    return f"{key}/seed{seed}"
+
+
+def study_tasks(keys: Sequence[str], cfg, mpcc, seeds: Sequence[int], *,
+                x0_spread: float = 0.0) -> list[Task]:
+    """The tasks of rows ``keys`` (and what they depend on) for every seed in ``seeds``."""
+    from l4acados.examples.race_car.simulate import _DEPENDS, ROWS, _needed
+
+    needed = _needed(keys)
+    feeds = {_DEPENDS["hyper"]} | ({_DEPENDS["d400"]} if any(ROWS[k].D == 400 for k in needed)
+                                   else set())
+    base_cfg = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "progress"}
+    tasks: list[Task] = []
+    for i, seed in enumerate(seeds):
+        common = {"config": {**base_cfg, "seed": int(seed)}, "mpcc": dataclasses.asdict(mpcc)}
+        hyper_id = _task_id("hyperparameters", seed)
+        for key in needed:
+            row = ROWS[key]
+            s = {**common, "row": key, "x0_spread": float(x0_spread),
+                 "trajectory": (i == 0 and key in keys) or key in feeds}
+            deps: list[str] = []
+            if row.gp is not None:
+                s["hyperparameters"] = hyper_id
+                deps.append(hyper_id)
+                if row.D == 400 and row.gp != "exact/online":
+                    s["data"] = _task_id(_DEPENDS["d400"], seed)
+                    deps.append(s["data"])
+            tasks.append(Task(_task_id(key, seed), row_task, s, tuple(deps)))
+            if key == _DEPENDS["hyper"] and any(ROWS[k].gp is not None for k in needed):
+                data = _task_id(key, seed)
+                tasks.append(Task(hyper_id, hyperparameters_task, {**common, "data": data},
+                                  (data,)))
+    return tasks
+
+
+def aggregate(run: StudyRun, keys: Sequence[str], seeds: Sequence[int],
+              probability: float) -> dict[str, Any]:
+    """Per row: the per-seed results and their summaries over the finished seeds."""
+    from l4acados.examples.race_car.simulate import ROWS
+
+    rows: dict[str, Any] = {}
+    for key in keys:
+        recs = [run.records[_task_id(key, s)] for s in seeds]
+        done = [(s, r.result) for s, r in zip(seeds, recs, strict=True) if r.ok]
+        per_seed = {str(s): {**res["summary"], "violations": res["violations"]}
+                    for s, res in done}
+        agg: dict[str, Any] = {}
+        for m in _METRICS:
+            vals = [v[m][0] if isinstance(v[m], list) else v[m] for v in per_seed.values()]
+            agg[m] = summarize(vals).as_dict()
+        for side in ("upper", "lower"):
+            agg[f"violation_rate_{side}"] = summarize(
+                [v["violations"][side]["rate"] for v in per_seed.values()]).as_dict()
+        tightened = ROWS[key].covariance is not None
+        rows[key] = {
+            **dataclasses.asdict(ROWS[key]), "seeds": [int(s) for s, _ in done],
+            "failed_seeds": {str(s): r.error for s, r in zip(seeds, recs, strict=True)
+                             if not r.ok},
+            "crashed": sum(v["crashed"] for v in per_seed.values()),
+            "solver_failures": sum(v["failures"] for v in per_seed.values()),
+            "violation_target": (1.0 - probability) if tightened else None,
+            "bound": done[0][1]["bound"] if done else None,
+            "summary": agg, "per_seed": per_seed}
+    return rows
+
+
+def _cell(s: dict[str, Any], digits: int = 2, scale: float = 1.0) -> str:
+    from l4acados.study import Summary
+
+    if s["n"] == 0:
+        return "failed"
+    return Summary(**s).format(digits, scale=scale)
+
+
+def table_markdown_seeds(rows: dict[str, dict[str, Any]], n_seeds: int) -> str:
+    """Table I over seeds: mean ± std [95 % CI] per column, crashes as ``k/S``, and the
+    empirical violation rate of each side of the tightened track constraint."""
+    head = ["Name", "Covariance", "Optimizer", "GP model", "D", "Time, total [ms]",
+            "Time, prep [ms]", "Time, fdbk [ms]", "Cost", "Laps", "Crashed",
+            "max abs(e_c) [m]", "viol. e_c > r [%]", "viol. e_c < -r [%]", "target 1-p [%]",
+            "seeds"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows.values():
+        s = r["summary"]
+        n = len(r["seeds"])
+        target = "-" if r["violation_target"] is None else f"{100 * r['violation_target']:.1f}"
+        cells = [r["name"], r["covariance"] or "-", r["optimizer"], r["gp"] or "-",
+                 "-" if r["D"] is None else str(r["D"]), _cell(s["time_total_ms"]),
+                 _cell(s["time_prep_ms"]), _cell(s["time_fbk_ms"]), _cell(s["cost"], 3),
+                 _cell(s["laps"]), f"{r['crashed']}/{n}", _cell(s["max_abs_dist"], 3),
+                 _cell(s["violation_rate_upper"], 1, 100.0),
+                 _cell(s["violation_rate_lower"], 1, 100.0), target, f"{n}/{n_seeds}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
