@@ -351,8 +351,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--excitation", type=float, default=0.05,
                         help="excitation amplitude on δ̇_des [rad/s] (ȧ_x: 10x [m/s³])")
     parser.add_argument("--seeds", default=None,
-                        help="comma-separated excitation seeds (default: 0 with --quick, "
-                             "else 0,1,2,3,4)")
+                        help="excitation seeds: a count S (seeds 0..S-1) or a comma-separated "
+                             "list (default: 1 with --quick, else 5); with several, "
+                             "results.md adds mean ± std [95%% CI] over seeds")
     parser.add_argument("--min-noise", type=float, default=1e-6,
                         help="lower bound of the GP noise variance (standardized targets)")
     parser.add_argument("--data-points", type=int, default=136, help="GP data points D")
@@ -364,7 +365,10 @@ def main(argv: list[str] | None = None) -> int:
                         default=None, help="also run an MPC on the true model")
     parser.add_argument("--cache-dir", default=None, help="solver build cache")
     parser.add_argument("--threads", type=int, default=1, help="torch / BLAS threads")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from l4acados.study.cli import add_study_arguments, runner_options
+
+    add_study_arguments(parser, seeds=False)
     args = parser.parse_args(argv)
     features = tuple(f.strip() for f in args.gp_features.split(",") if f.strip())
     bad = [f for f in features if f not in GP_FEATURE_SETS]
@@ -379,19 +383,53 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--probability: expected a value in [0.5, 1), got {args.probability}")
     _limit_threads(args.threads)
     try:
-        seeds = None if args.seeds is None else tuple(int(v) for v in args.seeds.split(","))
+        if args.seeds is None:
+            seeds: tuple[int, ...] = (0,) if args.quick else (0, 1, 2, 3, 4)
+        elif "," in args.seeds:
+            seeds = tuple(int(v) for v in args.seeds.split(",") if v.strip())
+        else:
+            seeds = tuple(range(int(args.seeds)))
     except ValueError:
-        parser.error(f"--seeds: expected comma-separated integers, got {args.seeds!r}")
-    result = run_experiment(quick=args.quick, features=features, datasets=datasets, seeds=seeds,
-                            excitation=args.excitation, n_points=args.data_points,
-                            probability=args.probability, gp_iterations=args.gp_iterations,
-                            min_noise=args.min_noise,
-                            exact_reference=args.exact_reference, cache_dir=args.cache_dir,
-                            progress=not args.no_progress)
+        parser.error(f"--seeds: expected a count or comma-separated integers, got "
+                     f"{args.seeds!r}")
+    if not seeds or len(set(seeds)) != len(seeds):
+        parser.error(f"--seeds: expected at least one seed, each once, got {args.seeds!r}")
+    from l4acados.examples.lane_change.tasks import assemble, seed_table, study_tasks
+    from l4acados.study import run_tasks
+
+    tasks = study_tasks(quick=args.quick, features=features, datasets=datasets, seeds=seeds,
+                        excitation=args.excitation, n_points=args.data_points,
+                        probability=args.probability, gp_iterations=args.gp_iterations,
+                        min_noise=args.min_noise, exact_reference=args.exact_reference,
+                        threads=args.threads)
+    run = run_tasks(tasks, out=args.out, progress=not args.no_progress, desc="lane change",
+                    **runner_options(args))
+    if not run.records["base"].ok:
+        sys.stdout.write(f"the nominal runs failed: {run.records['base'].error}\n")
+        return 1
+    result = assemble(run, seeds, args.probability, args.gp_iterations)
     paths = write_outputs(result, args.out, quick=args.quick)
+    tasks_line = (f"Tasks: {result['tasks']['total']}, {result['tasks']['failed']} failed"
+                  + "".join(f"\n- failed: {k}: {v}" for k, v in
+                            result["tasks"]["errors"].items()) + "\n")
+    extra = ["", tasks_line]
+    data = json.loads(paths["json"].read_text())
+    data["tasks"] = result["tasks"]
+    if len(seeds) > 1 and result["per_seed"]:
+        table, numbers = seed_table(result["per_seed"], len(seeds), args.probability)
+        extra = ["", f"## Over {len(seeds)} excitation seeds ({', '.join(map(str, seeds))}): "
+                 "mean ± std [95 % confidence interval of the mean]", "",
+                 "Boundary violations: share of the control cycles on the course in which "
+                 "the vehicle body left the corridor (the tightened constraint).", "",
+                 table, tasks_line]
+        data["over_seeds"] = numbers
+    paths["json"].write_text(json.dumps(_json_ready(data), indent=2))
+    with paths["markdown"].open("a") as f:
+        f.write("\n".join(extra))
     sys.stdout.write(results_table(result["metrics"]))
+    sys.stdout.write("\n" + "\n".join(extra[1:]))
     sys.stdout.write(f"\nwritten: {', '.join(str(p) for p in paths.values())}\n")
-    return 0
+    return 1 if run.failed else 0
 
 
 if __name__ == "__main__":
