@@ -29,8 +29,14 @@ less) and runs one excitation seed instead of five; course, controllers, GP trai
 the closed-loop runs are the full ones (they take seconds; an under-trained GP changes
 the outcome).
 
+The runs are a study (:mod:`l4acados.study`, tasks in :mod:`.tasks`): one task for the
+seed-free runs and one per excitation seed, on local processes with ``--workers K`` or on
+Ray with ``--ray [ADDRESS]``, each finished task written at once to ``--out/tasks.jsonl``
+(``--resume`` continues). With several seeds ``results.md`` adds mean ± std [95 % CI] over
+seeds of the excited-data zoGPMPC rows and their boundary-violation rate next to 1 - p.
+
 Usage: ``l4acados lane-change [--out DIR] [--quick] [--datasets excited,plain]
-[--gp-features paper,paper+rates] [--seeds 0,1,2]``.
+[--gp-features paper,paper+rates] [--seeds 5 | --seeds 0,1,2] [--workers K] [--ray]``.
 """
 
 from __future__ import annotations

@@ -49,6 +49,11 @@ def experiment_task(settings: dict[str, Any], inputs: dict[str, Any]) -> dict[st
     _limit_threads(settings["threads"])
     kw = dict(settings["experiment"])
     seeds = settings.get("seeds")
+    import torch
+
+    # GPyTorch's fit draws from torch's global generator: seed it per task, else results
+    # differ from process to process
+    torch.manual_seed(0 if seeds is None else int(seeds[0]))
     res = run_experiment(**kw, seeds=None if seeds is None else tuple(seeds))
     keep = set(settings["rows"]) if "rows" in settings else None
 

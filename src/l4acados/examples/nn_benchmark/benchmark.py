@@ -18,6 +18,13 @@ all built with the same acados options (QP solver ``FULL_CONDENSING_HPIPM`` unle
 :class:`~.tools.TrajectoryMismatchError` is raised. Then the targets of :mod:`.targets` are
 printed with PASS/MISS.
 
+The grid runs as a study (:mod:`l4acados.study`), one task per horizon ``N``, serially by
+default. ``--workers K`` / ``--ray`` run the horizons side by side, which checks the grid
+(builds, trajectory agreement) faster but distorts the timings (the tasks share CPUs,
+caches and memory bandwidth): benchmark numbers come from a serial run on an idle machine.
+``--resume`` continues an interrupted grid (finished horizons are read from
+``tasks.jsonl``).
+
 Outputs in ``--out`` (default ``./outputs/nn_benchmark``): ``results.json`` (every
 per-iteration time, the time splits, floors, speedups, targets), ``fig2.png`` (top: time vs
 ``N`` per ``L`` and tool, log-log; bottom: speedups of ours) and ``table.md``.
@@ -284,7 +291,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="exit with status 1 when a CPU-T1 target is missed")
     from l4acados.study.cli import add_study_arguments
 
-    add_study_arguments(p, seeds=False)  # one task per horizon; serial keeps timings clean
+    # one task per horizon; serial (the default) keeps the timings clean
+    add_study_arguments(p, seeds=False)
     return p
 
 

@@ -30,7 +30,18 @@ further iterations), mean closed-loop stage cost, laps in ``--steps`` steps at 3
 crashed (``|e_c| > w/2`` at some step), and extra columns: SQP iterations, max ``|e_c|``.
 
 Outputs in ``--out`` (default ``./outputs/race_car``): ``table.md``, ``table.json``,
-``fig4_distance.png``, ``fig5_trajectories.png``, ``tube.png``.
+``fig4_distance.png``, ``fig5_trajectories.png``, ``tube.png`` (the first seed's runs),
+``tasks.jsonl`` (every finished task, written at once) and ``study.log``.
+
+The rows run as a study (:mod:`l4acados.study`, tasks in :mod:`.tasks`): ``--seeds S``
+repeats every row over the seeds ``--seed .. --seed + S - 1`` (process noise, data
+selection, with ``--x0-spread`` the initial lateral offset) and the table then gives
+mean ± std [95 % confidence interval] over seeds, crashes as ``k/S`` and, next to the
+target ``1 - p``, the empirical violation rate of each side of the tightened track
+constraint. ``--workers K`` runs the tasks on K local processes, ``--ray [ADDRESS]`` on Ray;
+the results (timings aside) are the same however they run. With several tasks side by
+side on few cores the timing columns are slower than a serial run's: take timings from a
+serial run (the default) on an idle machine. ``--resume`` continues an interrupted study.
 
 Usage::
 
@@ -38,6 +49,8 @@ Usage::
     l4acados race                             # all rows, N_sim = 3000 (long)
     l4acados race --quick --out /tmp/race     # the test suite's short run
     l4acados race --rows exact-rti,zo-d0-rti --steps 600
+    l4acados race --seeds 20 --workers 8      # Monte Carlo over 20 seeds, 8 processes
+    l4acados race --seeds 20 --ray auto       # the same on a running Ray cluster
 """
 
 from __future__ import annotations

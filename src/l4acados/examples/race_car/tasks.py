@@ -70,6 +70,14 @@ def initial_state(track, seed: int, spread: float) -> np.ndarray | None:
     return x0
 
 
+def _seed_torch(seed: int) -> None:
+    """GPyTorch draws random numbers from torch's global generator (the hyperparameter fit
+    does); without a seed the results differ from process to process."""
+    import torch
+
+    torch.manual_seed(int(seed))
+
+
 def hyperparameters_task(settings: dict[str, Any], inputs: dict[str, Any]) -> dict[str, Any]:
     """Fit the GP hyperparameters on the nominal run of this seed."""
     from l4acados.examples.race_car.simulate import _DEPENDS, _single_thread, _Study
@@ -79,6 +87,7 @@ def hyperparameters_task(settings: dict[str, Any], inputs: dict[str, Any]) -> di
     study = _Study(cfg, mpcc, default_track(), None)
     study.results[_DEPENDS["hyper"]] = _result(inputs[settings["data"]]["trajectory"])
     with _single_thread(gp=True):
+        _seed_torch(cfg.seed)
         study._fit_hyperparameters()
     return {"hyperparameters": study.hyper.as_dict(), "seconds": study.fit_seconds}
 
@@ -101,6 +110,8 @@ def row_task(settings: dict[str, Any], inputs: dict[str, Any]) -> dict[str, Any]
     if "data" in settings:
         study.results[_DEPENDS["d400"]] = _result(inputs[settings["data"]]["trajectory"])
     with _single_thread(gp=row.gp is not None):
+        if row.gp is not None:
+            _seed_torch(cfg.seed)
         res = study.run(row, x0=initial_state(track, cfg.seed, settings["x0_spread"]))
     r = mpcc.track_bound(track)
     ec = res.dist[1:]
