@@ -46,7 +46,7 @@ def test_serial_workers_and_ray_give_the_same_table(runs):
     for name in ("workers", "ray"):
         assert _table(runs[name][1]) == _table(md), name
         assert _deterministic(runs[name][2]) == _deterministic(data), name
-    assert data["tasks"] == {"total": 6, "finished": 6, "failed": 0, "resumed": 0,
+    assert data["tasks"] == {"total": 8, "finished": 8, "failed": 0, "resumed": 0,
                              "errors": {}}
     assert runs["ray"][2]["runner"] == "Ray (local)"
 
@@ -55,7 +55,7 @@ def test_table_has_confidence_intervals_and_violation_rates(runs):
     _, md, data = runs["serial"]
     header, *rows = _table(md)
     assert "viol. e_c > r [%]" in header and "target 1-p [%]" in header
-    assert len(rows) == 2 and "Tasks: 6, 6 finished, 0 failed" in md
+    assert len(rows) == 2 and "Tasks: 8, 8 finished, 0 failed" in md
     zo = dict(zip(header, rows[1], strict=True))
     assert zo["target 1-p [%]"] == "1.0" and zo["seeds"] == "2/2"
     assert "±" in zo["Cost"] and "[" in zo["Cost"]  # mean ± std [CI]
@@ -75,6 +75,6 @@ def test_resume_reuses_every_finished_task(runs):
     d, md, data = runs["serial"]
     assert main([*ARGS, "--out", str(d), "--resume"]) == 0
     again = json.loads((d / "table.json").read_text())
-    assert again["tasks"]["resumed"] == 6
+    assert again["tasks"]["resumed"] == 8
     assert (d / "table.md").read_text().split("Tasks:")[0] == md.split("Tasks:")[0]
     assert again["study"] == data["study"]

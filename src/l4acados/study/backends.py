@@ -191,7 +191,8 @@ class RayBackend:
         elif local:
             # workers see this process's import path, as local worker processes do
             path = os.pathsep.join(p for p in sys.path if p and os.path.isdir(p))
-            ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False,
+            ray.init(address="local", num_cpus=num_cpus or os.cpu_count(),
+                     include_dashboard=False,
                      log_to_driver=False, runtime_env={"env_vars": {"PYTHONPATH": path}})
             self._owned = True
         else:

@@ -249,10 +249,8 @@ def run_tasks(tasks: Iterable[Task], *, out: str | os.PathLike | None = None,
         if log.getEffectiveLevel() > logging.INFO:
             log.setLevel(logging.INFO)
     n = len(tasks)
-    bar = tqdm(total=n, initial=len(records), desc=desc, unit="task", disable=not progress)
     waiting = [t for t in tasks if t.id not in records]
-    backend = _make_backend(workers, ray, start_method) if waiting else None
-    sink = path.open("a", encoding="utf-8") if path is not None and waiting else None
+    bar = backend = sink = None
 
     def record(task_id: str, outcome: dict[str, Any]) -> None:
         rec = TaskRecord(id=task_id, settings=settings[task_id], deps=list(by_id[task_id].deps),
@@ -315,7 +313,11 @@ def run_tasks(tasks: Iterable[Task], *, out: str | os.PathLike | None = None,
             backend.submit(t.id, (t.fn, settings[t.id], inputs))
 
     try:
-        if backend is not None:
+        bar = tqdm(total=n, initial=len(records), desc=desc, unit="task",
+                   disable=not progress)
+        if waiting:
+            backend = _make_backend(workers, ray, start_method)
+            sink = path.open("a", encoding="utf-8") if path is not None else None
             submit_ready()
             while backend.pending():
                 for task_id, outcome in backend.wait():
@@ -326,7 +328,8 @@ def run_tasks(tasks: Iterable[Task], *, out: str | os.PathLike | None = None,
                        backend="none" if backend is None else backend.name)
         logger.info("%s (%s)", run.summary(), run.backend)
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
         if backend is not None:
             backend.close()
         if sink is not None:
