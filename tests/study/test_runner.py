@@ -217,3 +217,5 @@ def test_summary_confidence_interval():
     assert (s.ci_low, s.ci_high) == pytest.approx((2.5 - half, 2.5 + half))
     assert summarize([7.0]).format() == "7.00" and summarize([7.0]).ci_low is None
     assert summarize([1.0, 3.0]).format(1, ci=False) == "2.0 ± 1.4"
+    rate = summarize([0.0, 0.01, 0.0], bounds=(0.0, 1.0))
+    assert rate.ci_low == 0.0 and rate.ci_high > rate.mean

@@ -49,8 +49,11 @@ class Summary:
         return out
 
 
-def summarize(values: Sequence[float], confidence: float = 0.95) -> Summary:
-    """:class:`Summary` of ``values`` (module docstring); NaNs are left out."""
+def summarize(values: Sequence[float], confidence: float = 0.95, *,
+              bounds: tuple[float, float] | None = None) -> Summary:
+    """:class:`Summary` of ``values`` (module docstring); NaNs are left out. ``bounds``:
+    the range the quantity lives in (e.g. ``(0, 1)`` for rates), to which the interval is
+    clipped."""
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"confidence: expected a value in (0, 1), got {confidence}")
     v = [float(x) for x in values if not math.isnan(float(x))]
@@ -64,4 +67,7 @@ def summarize(values: Sequence[float], confidence: float = 0.95) -> Summary:
     from scipy.stats import t
 
     half = float(t.ppf(0.5 * (1.0 + confidence), n - 1)) * std / math.sqrt(n)
-    return Summary(mean, std, n, mean - half, mean + half, confidence)
+    lo, hi = mean - half, mean + half
+    if bounds is not None:
+        lo, hi = max(lo, bounds[0]), min(hi, bounds[1])
+    return Summary(mean, std, n, lo, hi, confidence)

@@ -159,7 +159,7 @@ def seed_table(per_seed: dict[str, dict[str, dict[str, Any]]], n_seeds: int,
     for name, runs in per_seed.items():
         ms = list(runs.values())
         summ = {key: summarize([m[key] for m in ms]) for key, *_ in cols}
-        rate = summarize([m["violations"]["rate"] for m in ms])
+        rate = summarize([m["violations"]["rate"] for m in ms], bounds=(0.0, 1.0))
         numbers[name] = {**{k: v.as_dict() for k, v in summ.items()},
                          "violation_rate": rate.as_dict(),
                          "violation_target": 1.0 - probability,

@@ -70,6 +70,22 @@ def initial_state(track, seed: int, spread: float) -> np.ndarray | None:
     return x0
 
 
+def _torch_first() -> None:
+    """Import PyTorch before any acados solver is loaded in this (worker) process.
+
+    acados' ``libqpOASES_e`` exports its own ``dpotrf_``/``dgemm_`` and is loaded with
+    ``RTLD_GLOBAL``; a torch loaded after it resolves its LAPACK calls to those and
+    crashes in the GP's Cholesky factorization. A worker may run a row without GP (acados
+    only) before one with GP, so every task of the study imports torch first.
+    """
+    try:
+        import torch  # noqa: F401
+
+        import l4acados.models.gpytorch  # noqa: F401
+    except ImportError:  # rows without GP need neither
+        pass
+
+
 def _seed_torch(seed: int) -> None:
     """GPyTorch draws random numbers from torch's global generator (the hyperparameter fit
     does); without a seed the results differ from process to process."""
@@ -80,6 +96,7 @@ def _seed_torch(seed: int) -> None:
 
 def hyperparameters_task(settings: dict[str, Any], inputs: dict[str, Any]) -> dict[str, Any]:
     """Fit the GP hyperparameters on the nominal run of this seed."""
+    _torch_first()
     from l4acados.examples.race_car.simulate import _DEPENDS, _single_thread, _Study
     from l4acados.examples.race_car.track import default_track
 
@@ -94,6 +111,7 @@ def hyperparameters_task(settings: dict[str, Any], inputs: dict[str, Any]) -> di
 
 def row_task(settings: dict[str, Any], inputs: dict[str, Any]) -> dict[str, Any]:
     """One closed-loop run of one row for one seed."""
+    _torch_first()
     from l4acados.examples.race_car.gp import GPHyperparameters
     from l4acados.examples.race_car.simulate import _DEPENDS, ROWS, _single_thread, _Study
     from l4acados.examples.race_car.track import default_track
@@ -177,7 +195,8 @@ def aggregate(run: StudyRun, keys: Sequence[str], seeds: Sequence[int],
             agg[m] = summarize(vals).as_dict()
         for side in ("upper", "lower"):
             agg[f"violation_rate_{side}"] = summarize(
-                [v["violations"][side]["rate"] for v in per_seed.values()]).as_dict()
+                [v["violations"][side]["rate"] for v in per_seed.values()],
+                bounds=(0.0, 1.0)).as_dict()
         tightened = ROWS[key].covariance is not None
         rows[key] = {
             **dataclasses.asdict(ROWS[key]), "seeds": [int(s) for s, _ in done],
