@@ -219,3 +219,29 @@ def test_summary_confidence_interval():
     assert summarize([1.0, 3.0]).format(1, ci=False) == "2.0 ± 1.4"
     rate = summarize([0.0, 0.01, 0.0], bounds=(0.0, 1.0))
     assert rate.ci_low == 0.0 and rate.ci_high > rate.mean
+
+
+def test_cli_options_and_the_missing_ray_message(monkeypatch):
+    import argparse
+    import builtins
+
+    from l4acados.study.cli import add_study_arguments, runner_options
+
+    p = argparse.ArgumentParser()
+    add_study_arguments(p)
+    a = p.parse_args(["--workers", "3", "--seeds", "4", "--resume"])
+    assert runner_options(a) == {"workers": 3, "ray": None, "resume": True} and a.seeds == 4
+    assert p.parse_args(["--ray"]).ray == "local"
+    assert p.parse_args(["--ray", "auto"]).ray == "auto"
+    with pytest.raises(SystemExit):
+        p.parse_args(["--workers", "0"])
+    real = builtins.__import__
+
+    def no_ray(name, *args, **kwargs):
+        if name == "ray":
+            raise ImportError("No module named 'ray'")
+        return real(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_ray)
+    with pytest.raises(SystemExit, match=r"pip install 'l4acados\[ray\]'"):
+        runner_options(p.parse_args(["--ray", "auto"]))

@@ -40,5 +40,14 @@ def add_study_arguments(parser: argparse.ArgumentParser, *, seeds: bool = True,
 
 
 def runner_options(args: argparse.Namespace) -> dict[str, Any]:
-    """Keyword arguments of :func:`~l4acados.study.run_tasks` from parsed options."""
+    """Keyword arguments of :func:`~l4acados.study.run_tasks` from parsed options; exits
+    with the install command when ``--ray`` is asked for without Ray."""
+    if args.ray is not None:
+        from l4acados.errors import OptionalDependencyError
+        from l4acados.study.backends import import_ray
+
+        try:
+            import_ray()
+        except OptionalDependencyError as exc:
+            raise SystemExit(str(exc)) from None
     return {"workers": args.workers or 1, "ray": args.ray, "resume": args.resume}
