@@ -113,8 +113,12 @@ def test_online_updates_equal_refit(layout, selection, monkeypatch):
     monkeypatch.undo()
     ref = _refit(gp)
     np.testing.assert_allclose(gp._exact.u, ref.u, atol=1e-10)
+    # the inverse factor carried through the edits (never refactorized) is U^{-T}
+    np.testing.assert_allclose(gp._exact.linv, ref.linv, atol=1e-10)
+    np.testing.assert_allclose(gp._exact.linv @ gp._exact.u.transpose(0, 2, 1),
+                               np.broadcast_to(np.eye(35), (2, 35, 35)), atol=1e-10)
     ev = gp.evaluate(z, covariance=True)
-    mu, grad, var = ref.predict(z, jacobian=True, variance=True)
+    mu, grad, var = ref.predict_reference(z, jacobian=True, variance=True)
     np.testing.assert_allclose(ev.value, mu.T, atol=TOL)
     np.testing.assert_allclose(ev.jacobian, grad.transpose(1, 0, 2), atol=TOL)
     np.testing.assert_allclose(np.diagonal(ev.covariance, axis1=1, axis2=2), var.T, atol=TOL)
@@ -145,8 +149,8 @@ def test_online_from_no_data_and_shrinking_start():
     assert gp.training_data[0].shape == (4, 3)
     ref = _refit(gp)
     z = xs[:3] + 0.1
-    np.testing.assert_allclose(gp.evaluate(z).value, ref.predict(z, jacobian=False,
-                                                                 variance=False)[0].T, atol=TOL)
+    mean_ref = ref.predict_reference(z, jacobian=False, variance=False)[0]
+    np.testing.assert_allclose(gp.evaluate(z).value, mean_ref.T, atol=TOL)
     big, blik = F.make_gp("multitask", "rbf", n=20)
     shrink = GPyTorchResidualModel(big, blik, data_strategy=OnlineLearningStrategy(10, seed=0))
     shrink.process(xs[0], np.zeros(2))

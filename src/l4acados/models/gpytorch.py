@@ -83,6 +83,7 @@ from l4acados.models.base import ResidualEvaluation, ResidualModel, as_batch
 from l4acados.models.features import FeatureSelector
 from l4acados.models.gp._posterior import ExactPosterior, SoRPosterior, trajectory_points
 from l4acados.models.gp._structure import ClosedForm, GPyTorchGP, Unsupported
+from l4acados.models.gp._threads import ThreadLimit
 from l4acados.models.gp.data import (
     VOID_DATA_STRATEGY,
     DataStrategy,
@@ -163,6 +164,13 @@ class GPyTorchResidualModel(ResidualModel):
         from switching to conjugate gradients, so it is exact).
     input_dim:
         ``nz`` without feature selector; default: the width of the training inputs.
+    threads:
+        Number of BLAS threads (and torch threads on the generic path) inside every call
+        of :meth:`evaluate`, :meth:`process` / :meth:`record_datapoint` and
+        :meth:`redistribute_inducing_points`, set with ``threadpoolctl`` on entry and
+        restored on exit (all BLAS libraries loaded at the model's first call: numpy's
+        and scipy's). ``None`` (default): leave the process' settings alone. One thread
+        is usually fastest for the small solves of MPC on a shared machine.
     """
 
     def __init__(self, gp_model: Any, likelihood: Any = None, *,
@@ -170,7 +178,7 @@ class GPyTorchResidualModel(ResidualModel):
                  approximation: SubsetOfRegressors | None = None,
                  data_strategy: DataStrategy | Sequence[DataStrategy] = VOID_DATA_STRATEGY,
                  include_likelihood_noise: bool = False, max_cholesky_size: int = 10**9,
-                 input_dim: int | None = None):
+                 input_dim: int | None = None, threads: int | None = None):
         if feature_selector is not None and not isinstance(feature_selector, FeatureSelector):
             raise TypeError("feature_selector: expected a FeatureSelector or None, got "
                             f"{type(feature_selector).__name__}")
@@ -201,6 +209,7 @@ class GPyTorchResidualModel(ResidualModel):
         self._max_cholesky_size = int(max_cholesky_size)
         self._input_dim = feature_selector.nz if feature_selector is not None else input_dim
         self._editor = _Editor(self)
+        self._threads = ThreadLimit(threads)
         # state, rebuilt by _refresh when the GPyTorch model changes
         self._params: list[torch.Tensor] | None = None
         self._fingerprint: tuple | None = None
@@ -231,6 +240,11 @@ class GPyTorchResidualModel(ResidualModel):
     @property
     def feature_selector(self) -> FeatureSelector | None:
         return self._selector
+
+    @property
+    def threads(self) -> int | None:
+        """BLAS threads inside each call (``None``: the process' setting)."""
+        return self._threads.n
 
     @property
     def path(self) -> Literal["fast", "generic"] | None:
@@ -310,6 +324,7 @@ class GPyTorchResidualModel(ResidualModel):
             self._input_dim = self._nf  # the first width seen is the width from now on
         if self._path_requested == "generic":
             self._path = "generic"
+            self._threads.torch = True
             return
         if reason is None and self._nf is None:
             self._path = None  # no data and no width yet: decided at the first call
@@ -329,9 +344,11 @@ class GPyTorchResidualModel(ResidualModel):
             if self._path != "generic":
                 _log.info("GPyTorchResidualModel: generic GPyTorch path (%s)", reason)
             self._path = "generic"
+            self._threads.torch = True
             return
         self._cf = cf
         self._path = "fast"
+        self._threads.torch = False
         if self._approx is None:
             self._exact = ExactPosterior.fit(cf.kernel, cf.mean, cf.noise, *self._xy(),
                                              jitters=self._jitters(),
@@ -367,6 +384,11 @@ class GPyTorchResidualModel(ResidualModel):
         return self._selector.select(z) if self._selector is not None else z
 
     def _evaluate(self, z, *, jacobian, covariance):
+        with self._threads:
+            return self._evaluate_unlimited(z, jacobian, covariance)
+
+    def _evaluate_unlimited(self, z: np.ndarray, jacobian: bool, covariance: bool
+                            ) -> ResidualEvaluation:
         feats = np.ascontiguousarray(self._features(z))
         self._refresh(feats.shape[1])
         if self._nf is not None and feats.shape[1] != self._nf:
@@ -379,23 +401,18 @@ class GPyTorchResidualModel(ResidualModel):
                 include_noise=self._include_noise, max_cholesky_size=self._max_cholesky_size)
         else:
             post = self._exact if self._approx is None else self._current_sor(feats)
-            mu, grad, var_g = post.predict(feats, jacobian=jacobian, variance=covariance)
-            mean = mu.T
-            jac_f = grad.transpose(1, 0, 2) if jacobian else None
-            var = None
-            if covariance:
-                var = var_g.T
-                if self._include_noise:
-                    var = var + self._cf.noise[None, :]
-        self._last_features = feats.copy()
+            mean, jac_f, var = post.predict(feats, jacobian=jacobian, variance=covariance)
+            if covariance and self._include_noise:
+                var += self._cf.noise[None, :]
+        # kept for on_new_sampling_time; a copy only where it may be the caller's array
+        self._last_features = feats.copy() if np.may_share_memory(feats, z) else feats
         jac = None
         if jacobian:
             jac = self._selector.chain(jac_f) if self._selector is not None else jac_f
         cov = None
         if covariance:
             cov = np.zeros((n, ng, ng))
-            idx = np.arange(ng)
-            cov[:, idx, idx] = var
+            cov.reshape(n, ng * ng)[:, ::ng + 1] = var
         return ResidualEvaluation(mean, jac, cov)
 
     # --- inducing points ------------------------------------------------------------------
@@ -444,7 +461,8 @@ class GPyTorchResidualModel(ResidualModel):
             raise ResidualShapeError(f"trajectory features: expected shape (N, {nf}), got "
                                      f"{arr.shape}")
         self._inducing = trajectory_points(np.ascontiguousarray(arr), self._approx.num_inducing)
-        self._current_sor(arr)
+        with self._threads:
+            self._current_sor(arr)
 
     def on_new_sampling_time(self) -> None:
         """Hook for the controller, called once at the start of every sampling time.
@@ -482,8 +500,9 @@ class GPyTorchResidualModel(ResidualModel):
             raise ResidualShapeError(f"process: expected as many targets as inputs, got "
                                      f"{yy.shape[0]} and {zz.shape[0]}")
         feats = np.ascontiguousarray(self._features(zz))
-        for s in self._strategies:
-            s.process(feats, yy, self._editor)
+        with self._threads:
+            for s in self._strategies:
+                s.process(feats, yy, self._editor)
 
     # --- training-set edits (through _Editor) ---------------------------------------------
 

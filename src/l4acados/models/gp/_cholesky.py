@@ -57,6 +57,10 @@ triangular solve with the *old* factor and the two right-hand sides
 :math:`y_1, y_2, y_3`) yields the new column
 :math:`u = [y_1;\; M^{-1}(y_3 + p\, y_2)]`.
 
+The GP also carries its inverse factor :math:`U^{-\top}` this way (the right-hand sides
+:math:`r = I`, ``c = n`` columns): :math:`O(n^2)` per change like the factor itself, so
+predictions need a triangular *product* instead of a triangular solve.
+
 The factor is changed in place where the name ends in ``_``; the others return new arrays.
 """
 
@@ -151,8 +155,19 @@ def _new_column(U: np.ndarray, k: np.ndarray, kappa: np.ndarray) -> tuple[np.nda
 
 def _appended_rhs(w: np.ndarray, u: np.ndarray, delta: np.ndarray, r_new: np.ndarray
                   ) -> np.ndarray:
+    """``w: (B, n)`` or ``(B, n, c)`` (``r_new: (B,)`` or ``(B, c)``) with its new last row."""
+    if w.ndim == 3:
+        last = (r_new - np.einsum("bi,bic->bc", u, w)) / delta[:, None]
+        return np.concatenate([w, last[:, None, :]], axis=1)
     last = (r_new - np.einsum("bi,bi->b", u, w)) / delta
     return np.concatenate([w, last[:, None]], axis=1)
+
+
+def _carry(w: np.ndarray, p: np.ndarray, i: int) -> np.ndarray:
+    """``w_3 + p w_2`` (rows after ``i`` plus ``p`` times row ``i``) for 2-D or 3-D ``w``."""
+    if w.ndim == 3:
+        return w[:, i + 1:] + p[:, :, None] * w[:, i:i + 1]
+    return w[:, i + 1:] + p * w[:, i:i + 1]
 
 
 def cholesky_append(U: np.ndarray, k: np.ndarray, kappa: np.ndarray, *,
@@ -161,8 +176,8 @@ def cholesky_append(U: np.ndarray, k: np.ndarray, kappa: np.ndarray, *,
     """Factor ``(B, n+1, n+1)`` with one point appended; ``k: (B, n)``, ``kappa: (B,)``.
 
     With ``w = U^{-T} r: (B, n)`` and the new point's ``r_new: (B,)`` also returns
-    ``w' (B, n+1)``. Raises ``numpy.linalg.LinAlgError`` if the new matrix is not
-    positive definite.
+    ``w' (B, n+1)`` (``w: (B, n, c)``, ``r_new: (B, c)``: ``c`` right-hand sides at once).
+    Raises ``numpy.linalg.LinAlgError`` if the new matrix is not positive definite.
     """
     nb, n = k.shape
     u, delta = _new_column(U, k, kappa)
@@ -183,7 +198,8 @@ def _trailing_p(U: np.ndarray, i: int) -> np.ndarray:
 
 def cholesky_delete(U: np.ndarray, i: int, *, w: np.ndarray | None = None
                     ) -> tuple[np.ndarray, np.ndarray | None]:
-    """Factor ``(B, n-1, n-1)`` with row and column ``i`` removed (and ``w'`` for ``w``)."""
+    """Factor ``(B, n-1, n-1)`` with row and column ``i`` removed (and ``w'`` for ``w``:
+    ``(B, n)`` or ``(B, n, c)``)."""
     n = U.shape[1]
     if not 0 <= i < n:
         raise IndexError(f"Cholesky delete: expected an index in [0, {n}), got {i}")
@@ -192,7 +208,7 @@ def cholesky_delete(U: np.ndarray, i: int, *, w: np.ndarray | None = None
     out[:, :i, :i] = U[:, :i, :i]
     out[:, :i, i:] = U[:, :i, i + 1:]
     out[:, i:, i:] = U[:, i + 1:, i + 1:]
-    rhs = None if w is None else w[:, i + 1:] + p * w[:, i:i + 1]
+    rhs = None if w is None else _carry(w, p, i)
     w3 = cholesky_update_(out[:, i:, i:], U[:, i, i + 1:], p=p, rhs=rhs)
     return out, (None if w is None else np.concatenate([w[:, :i], w3], axis=1))
 
@@ -203,9 +219,9 @@ def cholesky_replace_(U: np.ndarray, i: int, k: np.ndarray, kappa: np.ndarray, *
     """In place: delete point ``i``, then append a new point as the last one.
 
     ``k: (B, n-1)`` are the new point's cross-covariances with the remaining points in
-    their new order (old order with ``i`` removed). With ``w = U^{-T} r`` and ``r_new``
-    returns the new ``w``. Allocates only ``O(n)`` memory; one solve with the old factor
-    (module docstring).
+    their new order (old order with ``i`` removed). With ``w = U^{-T} r`` (``(B, n)`` or
+    ``(B, n, c)``) and ``r_new`` (``(B,)`` or ``(B, c)``) returns the new ``w``. Allocates
+    only ``O(n c)`` memory; one solve with the old factor (module docstring).
     """
     nb, n, _ = U.shape
     if not 0 <= i < n:
@@ -218,13 +234,15 @@ def cholesky_replace_(U: np.ndarray, i: int, k: np.ndarray, kappa: np.ndarray, *
     p = sol[:, i + 1:, 0]
     y1, y2, y3 = sol[:, :i, 1], sol[:, i:i + 1, 1], sol[:, i + 1:, 1]
     x = U[:, i, i + 1:].copy()
-    carried = [y3 + p * y2]
+    carried = [(y3 + p * y2)[:, :, None]]
     if w is not None:
-        carried.append(w[:, i + 1:] + p * w[:, i:i + 1])
+        c = _carry(w, p, i)
+        carried.append(c if c.ndim == 3 else c[:, :, None])
     U[:, :i, i:n - 1] = U[:, :i, i + 1:]  # columns > i move left (rows above i)
     for row in range(i, n - 1):  # the trailing block moves up and left by one
         U[:, row, row:n - 1] = U[:, row + 1, row + 1:]
-    out = cholesky_update_(U[:, i:n - 1, i:n - 1], x, p=p, rhs=np.stack(carried, axis=2))
+    out = cholesky_update_(U[:, i:n - 1, i:n - 1], x, p=p,
+                           rhs=np.concatenate(carried, axis=2))
     u = np.concatenate([y1, out[:, :, 0]], axis=1)
     delta2 = kappa - np.einsum("bi,bi->b", u, u)
     if not np.all(delta2 > 0.0):
@@ -236,5 +254,6 @@ def cholesky_replace_(U: np.ndarray, i: int, k: np.ndarray, kappa: np.ndarray, *
     U[:, n - 1, n - 1] = np.sqrt(delta2)
     if w is None:
         return None
-    w_kept = np.concatenate([w[:, :i], out[:, :, 1]], axis=1)
+    rest = out[:, :, 1:] if w.ndim == 3 else out[:, :, 1]
+    w_kept = np.concatenate([w[:, :i], rest], axis=1)
     return _appended_rhs(w_kept, u, np.sqrt(delta2), r_new)

@@ -33,6 +33,19 @@ Shapes: inputs ``(n, nf)`` shared by all outputs; ``gram``: ``(ng, n1, n2)``;
 ``cross``: ``(ng, N, n)`` and the mean gradient ``(ng, N, nf)``.
 Squared distances use :math:`\lVert a\rVert^2 + \lVert b\rVert^2 - 2 a^\top b` on inputs
 centred at the second argument's mean (clamped at zero).
+
+**Prediction fast path** (:meth:`StationaryKernel.cross_terms`). Everything that depends
+only on the training inputs and :math:`\alpha` is computed once per training set
+(:class:`TrainingTerms`): the scaled inputs :math:`b_i = (x_i - c)/\ell`, transposed for
+the GEMM and augmented by the row terms (RBF: :math:`\log\sigma^2 - \lVert b_i\rVert^2/2`),
+and :math:`[\alpha,\; \alpha \circ b]: (n, 1 + d)`. Per call, one batched GEMM
+:math:`[a,\, -\lVert a\rVert^2/2,\, 1]\,[b,\, 1,\, \text{row}]^\top` gives the kernel
+(RBF in place as
+:math:`\exp(\min(a^\top b - \lVert a\rVert^2/2 + \log\sigma^2 - \lVert b\rVert^2/2,\,
+\log\sigma^2))`, the clamp of :math:`r^2 \ge 0`), and one more,
+:math:`\Phi\,[\alpha,\; \alpha\circ b]: (N, 1 + d)`, gives both the mean
+:math:`k\alpha` and the gradient: :math:`\nabla\mu = (a\,(\Phi\alpha) - \Phi(\alpha\circ
+b))/\ell`, with :math:`\Phi = -K` for RBF (the same GEMM serves mean and gradient).
 """
 
 from __future__ import annotations
@@ -42,12 +55,30 @@ from typing import Literal
 
 import numpy as np
 
-__all__ = ["KernelFamily", "StationaryKernel"]
+__all__ = ["KernelFamily", "StationaryKernel", "TrainingTerms"]
 
 KernelFamily = Literal["rbf", "matern12", "matern32", "matern52"]
 
 _SQRT3 = float(np.sqrt(3.0))
 _SQRT5 = float(np.sqrt(5.0))
+
+
+@dataclass(frozen=True)
+class TrainingTerms:
+    """Per-training-set precomputations of :meth:`StationaryKernel.cross_terms`.
+
+    ``centre: (d,)``, ``inv_ell: (ng, 1, d)``, ``bt: (ng, d + 2, n)`` the scaled centred
+    inputs transposed with two extra rows, ones and (RBF) ``log s2 - |b|^2 / 2`` or
+    (Matérn) ``|b|^2``, so that one GEMM gives the exponent or the squared distance;
+    ``log_s2: (ng, 1, 1)``, ``ab: (ng, n, 1 + d)`` ``[alpha, alpha * b]``.
+    """
+
+    centre: np.ndarray
+    inv_ell: np.ndarray
+    bt: np.ndarray
+    log_s2: np.ndarray
+    ab: np.ndarray
+    unique_dims: bool = True
 
 
 @dataclass(frozen=True)
@@ -134,3 +165,70 @@ class StationaryKernel:
             np.add.at(full, (slice(None), slice(None), self.active_dims), g)
             g = full
         return k, g
+
+    def training_terms(self, x: np.ndarray, alpha: np.ndarray) -> TrainingTerms:
+        """Precompute the terms of :meth:`cross_terms` for inputs ``x: (n, nf)`` and
+        weights ``alpha: (ng, n)`` (``O(ng n d)``)."""
+        xa = x if self.active_dims is None else x[:, self.active_dims]
+        ng, n, d = self.ng, xa.shape[0], xa.shape[1]
+        centre = xa.mean(axis=0) if n else np.zeros(d)
+        inv_ell = 1.0 / self.lengthscale[:, None, :]
+        b = (xa - centre) * inv_ell  # (ng, n, d)
+        bb = np.einsum("gnd,gnd->gn", b, b)
+        with np.errstate(divide="ignore"):
+            log_s2 = np.log(self.outputscale)[:, None, None]
+        # augmented so that one GEMM [a, c_a, 1] @ bt gives the exponent (RBF) or r^2
+        bt = np.empty((ng, d + 2, n))
+        bt[:, :d] = b.transpose(0, 2, 1)
+        bt[:, d] = 1.0
+        bt[:, d + 1] = log_s2[:, :, 0] - 0.5 * bb if self.family == "rbf" else bb
+        ab = np.concatenate([alpha[:, :, None], alpha[:, :, None] * b], axis=2)
+        unique = self.active_dims is None or \
+            np.unique(self.active_dims).size == np.asarray(self.active_dims).size
+        return TrainingTerms(centre, inv_ell, bt, log_s2, ab, bool(unique))
+
+    def cross_terms(self, xs: np.ndarray, terms: TrainingTerms, *, gradient: bool
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Cross-covariances ``k: (ng, N, n)`` (a fresh array, the caller may overwrite
+        it), ``k @ alpha: (ng, N)`` and the mean gradient ``(ng, N, nf)`` (or ``None``),
+        in two batched GEMMs (module docstring). ``xs: (N, nf)``."""
+        xa = xs if self.active_dims is None else xs[:, self.active_dims]
+        ng, nn, d = self.ng, xa.shape[0], xa.shape[1]
+        a_aug = np.empty((ng, nn, d + 2))
+        a = a_aug[:, :, :d]
+        np.multiply(xa - terms.centre, terms.inv_ell, out=a)  # (ng, N, d)
+        aa = np.einsum("gnd,gnd->gn", a, a)
+        rbf = self.family == "rbf"
+        if rbf:
+            a_aug[:, :, d] = -0.5 * aa  # exponent a.b - |a|^2/2 + log s2 - |b|^2/2
+        else:
+            a *= -2.0  # r^2 = -2 a.b + |a|^2 + |b|^2
+            a_aug[:, :, d] = aa
+        a_aug[:, :, d + 1] = 1.0
+        k = np.matmul(a_aug, terms.bt)  # (ng, N, n)
+        if rbf:
+            np.minimum(k, terms.log_s2, out=k)  # r^2 >= 0
+            np.exp(k, out=k)
+            h = np.matmul(k, terms.ab if gradient else terms.ab[:, :, :1])
+            k_alpha = h[:, :, 0]
+            if not gradient:
+                return k, k_alpha, None
+            # phi = -k: grad = (k (alpha b) - a (k alpha)) / ell
+            g = (h[:, :, 1:] - a * h[:, :, :1]) * terms.inv_ell
+        else:
+            np.maximum(k, 0.0, out=k)
+            k, phi = self._from_sqdist(k, want_phi=gradient)
+            k_alpha = np.matmul(k, terms.ab[:, :, :1])[:, :, 0]
+            if not gradient:
+                return k, k_alpha, None
+            a *= -0.5
+            h = np.matmul(phi, terms.ab)  # [phi alpha, phi (alpha b)]
+            g = (a * h[:, :, :1] - h[:, :, 1:]) * terms.inv_ell
+        if self.active_dims is not None:
+            full = np.zeros((self.ng, xs.shape[0], xs.shape[1]))
+            if terms.unique_dims:
+                full[:, :, self.active_dims] = g
+            else:
+                np.add.at(full, (slice(None), slice(None), self.active_dims), g)
+            g = full
+        return k, k_alpha, g

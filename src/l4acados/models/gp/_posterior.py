@@ -40,6 +40,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import solve_triangular
+from scipy.linalg.blas import dtrmm as _dtrmm
+from scipy.linalg.lapack import dtrtri as _dtrtri
 
 from l4acados.errors import L4acadosWarning
 from l4acados.models.gp._cholesky import (
@@ -49,7 +51,7 @@ from l4acados.models.gp._cholesky import (
     solve_lower,
     solve_upper,
 )
-from l4acados.models.gp._kernels import StationaryKernel
+from l4acados.models.gp._kernels import StationaryKernel, TrainingTerms
 
 __all__ = ["ExactPosterior", "SoRPosterior", "trajectory_points"]
 
@@ -77,9 +79,10 @@ def _upper_cholesky(a: np.ndarray, jitters: tuple[float, ...]) -> np.ndarray:
 class ExactPosterior:
     """Exact GP posterior with a cached factor, changed point by point (module docstring).
 
-    Besides ``u`` it keeps ``w = U^{-T} r`` (``alpha = U^{-1} w``), carried through every
-    change in ``O(n)`` (:mod:`l4acados.models.gp._cholesky`), so a change costs one
-    back-substitution for ``alpha`` on top of the factor update.
+    Besides ``u`` it keeps ``w = U^{-T} r`` (``alpha = U^{-1} w``) and the inverse factor
+    ``linv = U^{-T}`` (lower), both carried through every change as right-hand sides of
+    the factor update (:mod:`l4acados.models.gp._cholesky`, ``O(n^2)`` per change), and
+    the kernel's :class:`~l4acados.models.gp._kernels.TrainingTerms`.
     """
 
     kernel: StationaryKernel
@@ -91,6 +94,8 @@ class ExactPosterior:
     w: np.ndarray  # (ng, n) U^{-T} (y - mean)
     alpha: np.ndarray  # (ng, n)
     min_variance: float = 0.0
+    linv: np.ndarray | None = None  # (ng, n, n) lower, U^{-T}
+    terms: TrainingTerms | None = None
 
     @classmethod
     def fit(cls, kernel: StationaryKernel, mean: np.ndarray, noise: np.ndarray, x: np.ndarray,
@@ -102,9 +107,10 @@ class ExactPosterior:
             k[:, np.arange(n), np.arange(n)] += noise[:, None]
             u = _upper_cholesky(k, jitters)
             w = solve_lower(u, y.T - mean[:, None])
+            linv = _inverse_lower(u)
         else:
-            u, w = np.zeros((ng, 0, 0)), np.zeros((ng, 0))
-        post = cls(kernel, mean, noise, x, y, u, w, np.zeros((ng, n)), min_variance)
+            u, w, linv = np.zeros((ng, 0, 0)), np.zeros((ng, 0)), np.zeros((ng, 0, 0))
+        post = cls(kernel, mean, noise, x, y, u, w, np.zeros((ng, n)), min_variance, linv)
         post._update_alpha()
         return post
 
@@ -114,23 +120,47 @@ class ExactPosterior:
 
     def _update_alpha(self) -> None:
         self.alpha = solve_upper(self.u, self.w) if self.n else np.zeros((self.mean.shape[0], 0))
+        self.terms = self.kernel.training_terms(self.x, self.alpha)
 
     def _kappa(self) -> np.ndarray:
         return self.kernel.prior_variance(1)[:, 0] + self.noise
 
+    def _stacked(self, cols: np.ndarray | slice) -> np.ndarray:
+        """``[w, linv[:, :, cols]]: (ng, n, 1 + c)``, the right-hand sides carried along."""
+        return np.concatenate([self.w[:, :, None], self.linv[:, :, cols]], axis=2)
+
+    def _unstack(self, carried: np.ndarray, delta: np.ndarray | None) -> None:
+        """Split the carried ``[w', L']``; ``delta``: the appended point's diagonal."""
+        self.w = np.ascontiguousarray(carried[:, :, 0])
+        if delta is None:
+            self.linv = np.ascontiguousarray(carried[:, :, 1:])
+            return
+        ng, n = carried.shape[0], carried.shape[1]
+        linv = np.zeros((ng, n, n))
+        linv[:, :, :n - 1] = carried[:, :, 1:]
+        linv[:, n - 1, n - 1] = 1.0 / delta
+        self.linv = linv
+
     def append(self, x_new: np.ndarray, y_new: np.ndarray) -> None:
         """Add the point ``x_new: (nf,)`` with targets ``y_new: (ng,)`` (``O(n^2)``)."""
-        k = self.kernel.gram(x_new[None, :], self.x)[:, 0, :] if self.n else \
-            np.zeros((self.mean.shape[0], 0))
-        self.u, self.w = cholesky_append(self.u, k, self._kappa(), w=self.w,
-                                         r_new=y_new - self.mean)
+        ng, n = self.mean.shape[0], self.n
+        k = self.kernel.gram(x_new[None, :], self.x)[:, 0, :] if n else np.zeros((ng, 0))
+        r_new = np.zeros((ng, 1 + n))
+        r_new[:, 0] = y_new - self.mean
+        self.u, carried = cholesky_append(self.u, k, self._kappa(),
+                                          w=self._stacked(slice(None)), r_new=r_new)
+        self._unstack(carried, self.u[:, n, n])
         self.x = np.concatenate([self.x, x_new[None, :]])
         self.y = np.concatenate([self.y, y_new[None, :]])
         self._update_alpha()
 
     def remove(self, i: int) -> None:
         """Remove training point ``i`` (``O(n^2)``)."""
-        self.u, self.w = cholesky_delete(self.u, i, w=self.w)
+        if not 0 <= i < self.n:
+            raise IndexError(f"remove: expected an index in [0, {self.n}), got {i}")
+        cols = np.delete(np.arange(self.n), i)
+        self.u, carried = cholesky_delete(self.u, i, w=self._stacked(cols))
+        self._unstack(carried, None)
         self.x = np.delete(self.x, i, axis=0)
         self.y = np.delete(self.y, i, axis=0)
         self._update_alpha()
@@ -139,15 +169,53 @@ class ExactPosterior:
         """Remove point ``i`` and append a new one, in place (``O(n^2)``, no refactorization)."""
         if not 0 <= i < self.n:
             raise IndexError(f"replace: expected an index in [0, {self.n}), got {i}")
+        ng, n = self.mean.shape[0], self.n
         x = np.delete(self.x, i, axis=0)
         k = self.kernel.gram(x_new[None, :], x)[:, 0, :]
-        self.w = cholesky_replace_(self.u, i, k, self._kappa(), w=self.w,
-                                   r_new=y_new - self.mean)
+        r_new = np.zeros((ng, n))
+        r_new[:, 0] = y_new - self.mean
+        cols = np.delete(np.arange(n), i)
+        carried = cholesky_replace_(self.u, i, k, self._kappa(), w=self._stacked(cols),
+                                    r_new=r_new)
+        self._unstack(carried, self.u[:, n - 1, n - 1])
         self.x = np.concatenate([x, x_new[None, :]])
         self.y = np.concatenate([np.delete(self.y, i, axis=0), y_new[None, :]])
         self._update_alpha()
 
     def predict(self, xs: np.ndarray, *, jacobian: bool, variance: bool) -> Prediction:
+        """Stage-major ``mean (N, ng)``, gradient ``(N, ng, nf)``, variance ``(N, ng)``.
+
+        BLAS work: two batched GEMMs for the kernel, mean and gradient
+        (:meth:`StationaryKernel.cross_terms`) and, for the variance, one in-place
+        triangular matrix product ``L_j^{-1} K_j(X, x_*)`` per output (``n^2 N`` flops, no
+        triangular *solve*: the inverse factor is cached) and one row-wise dot product.
+        """
+        ng, nn = self.mean.shape[0], xs.shape[0]
+        if self.n == 0:
+            grad = np.zeros((nn, ng, xs.shape[1])) if jacobian else None
+            var = self.kernel.prior_variance(nn).T.copy() if variance else None
+            return np.repeat(self.mean[None, :], nn, axis=0), grad, var
+        k, k_alpha, grad = self.kernel.cross_terms(xs, self.terms, gradient=jacobian)
+        k_alpha += self.mean[:, None]
+        mean = np.ascontiguousarray(k_alpha.T)
+        if grad is not None:
+            grad = np.ascontiguousarray(grad.transpose(1, 0, 2))
+        var = None
+        if variance:
+            for j in range(ng):  # k[j] <- k[j] L_j^{-T}, in place (F-order view of k[j]^T)
+                out = _dtrmm(1.0, self.linv[j].T, k[j].T, lower=0, trans_a=1, overwrite_b=1)
+                if not np.may_share_memory(out, k):  # pragma: no cover - BLAS copied after all
+                    k[j] = out.T
+            q = np.einsum("gNn,gNn->Ng", k, k)
+            var = self.kernel.outputscale[None, :] - q
+            np.maximum(var, self.min_variance, out=var)
+        return mean, grad, var
+
+    def predict_reference(self, xs: np.ndarray, *, jacobian: bool, variance: bool
+                          ) -> Prediction:
+        """The straightforward maths of :meth:`predict` (one triangular solve per output,
+        kernel and gradient from the squared distances), output-major: ``mean (ng, N)``,
+        gradient ``(ng, N, nf)``, variance ``(ng, N)``. For tests."""
         ng, nn = self.mean.shape[0], xs.shape[0]
         if self.n == 0:
             grad = np.zeros((ng, nn, xs.shape[1])) if jacobian else None
@@ -163,9 +231,25 @@ class ExactPosterior:
         return mu, grad, var
 
 
+def _inverse_lower(u: np.ndarray) -> np.ndarray:
+    """``U_j^{-T}: (B, n, n)`` (lower, C-contiguous) of the upper factors ``u: (B, n, n)``."""
+    out = np.empty_like(u)
+    for j in range(u.shape[0]):
+        inv, info = _dtrtri(u[j].T, lower=1)  # u[j].T: the lower factor, Fortran order
+        if info != 0:
+            raise np.linalg.LinAlgError(f"inverting the Cholesky factor: LAPACK dtrtri info "
+                                        f"{info}; expected 0 (a singular kernel matrix?)")
+        out[j] = inv
+    return out
+
+
 @dataclass(frozen=True)
 class SoRPosterior:
-    """Subset-of-regressors posterior for the inducing inputs ``z: (M, nf)`` (module docstring)."""
+    """Subset-of-regressors posterior for the inducing inputs ``z: (M, nf)`` (module docstring).
+
+    ``rinv = R^{-1}`` and the kernel's training terms on ``z`` are cached at the fit, so a
+    prediction is two batched GEMMs for kernel, mean and gradient and one for the variance.
+    """
 
     kernel: StationaryKernel
     mean: np.ndarray  # (ng,)
@@ -174,6 +258,8 @@ class SoRPosterior:
     r: np.ndarray  # (ng, M, M) lower, R R^T = A
     alpha: np.ndarray  # (ng, M)
     min_variance: float = 0.0
+    rinv: np.ndarray | None = None  # (ng, M, M) lower, R^{-1}
+    terms: TrainingTerms | None = None
 
     @classmethod
     def fit(cls, kernel: StationaryKernel, mean: np.ndarray, noise: np.ndarray, x: np.ndarray,
@@ -194,13 +280,32 @@ class SoRPosterior:
             b = noise[:, None, None] * np.broadcast_to(eye, (ng, m, m))
             c = np.zeros((ng, m))
         r = lz @ np.linalg.cholesky(b)
+        rinv = np.stack([solve_triangular(r[j], eye, lower=True, check_finite=False)
+                         for j in range(ng)])
         alpha = np.stack([solve_triangular(r[j], solve_triangular(r[j], c[j], lower=True,
                                                                   check_finite=False),
                                            lower=True, trans="T", check_finite=False)
                           for j in range(ng)])
-        return cls(kernel, mean, noise, z, r, alpha, min_variance)
+        return cls(kernel, mean, noise, z, r, alpha, min_variance, rinv,
+                   kernel.training_terms(z, alpha))
 
     def predict(self, xs: np.ndarray, *, jacobian: bool, variance: bool) -> Prediction:
+        """Stage-major ``mean (N, ng)``, gradient ``(N, ng, nf)``, variance ``(N, ng)``."""
+        k, k_alpha, grad = self.kernel.cross_terms(xs, self.terms, gradient=jacobian)
+        k_alpha += self.mean[:, None]
+        mean = np.ascontiguousarray(k_alpha.T)
+        if grad is not None:
+            grad = np.ascontiguousarray(grad.transpose(1, 0, 2))
+        var = None
+        if variance:
+            w = np.matmul(k, self.rinv.transpose(0, 2, 1))  # (ng, N, M): (R^{-1} k(Z, x))^T
+            var = self.noise[None, :] * np.einsum("gNm,gNm->Ng", w, w)
+            np.maximum(var, self.min_variance, out=var)
+        return mean, grad, var
+
+    def predict_reference(self, xs: np.ndarray, *, jacobian: bool, variance: bool
+                          ) -> Prediction:
+        """Straightforward maths of :meth:`predict`, output-major (for tests)."""
         kxz, grad = self.kernel.cross(xs, self.z, self.alpha, gradient=jacobian)
         mu = self.mean[:, None] + np.einsum("gNm,gm->gN", kxz, self.alpha)
         var = None

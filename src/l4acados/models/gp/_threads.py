@@ -1,0 +1,68 @@
+"""Thread limits applied inside a model call (``threads=`` of the GPyTorch residual).
+
+:class:`ThreadLimit` sets every BLAS library loaded in the process (numpy's and scipy's
+OpenBLAS are separate libraries, both are limited) and, on request, torch's intra-op pool
+to ``n`` threads for the duration of a ``with`` block, and restores the previous numbers
+afterwards. The libraries are found once, through ``threadpoolctl``, at the first use
+(finding them costs about 0.4 ms; a call then costs about 1 µs per library, plus 2 µs per
+library whose number actually changes).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = ["ThreadLimit"]
+
+
+class ThreadLimit:
+    """Context manager: ``n`` BLAS (and optionally torch) threads inside, or no change
+    for ``n=None``. Re-entrant use is not supported (one instance per model)."""
+
+    def __init__(self, n: int | None):
+        if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
+            raise ValueError(f"threads: expected None or a positive integer, got {n!r}")
+        self.n = n
+        self._libs: list[Any] | None = None
+        self._saved: list[tuple[Any, int]] = []
+        self._torch_saved: int | None = None
+        self.torch = False  # set by the model when its path runs torch code
+
+    def libraries(self) -> list[Any]:
+        """The ``threadpoolctl`` controllers of the BLAS libraries this limit sets."""
+        if self._libs is None:
+            from threadpoolctl import ThreadpoolController
+
+            self._libs = [c for c in ThreadpoolController().lib_controllers
+                          if c.user_api == "blas"]
+        return self._libs
+
+    def __enter__(self) -> ThreadLimit:
+        n = self.n
+        if n is None:
+            return self
+        saved = self._saved
+        for lib in self.libraries():
+            old = lib.get_num_threads()
+            if old != n:
+                lib.set_num_threads(n)
+                saved.append((lib, old))
+        if self.torch:
+            import torch
+
+            old = torch.get_num_threads()
+            if old != n:
+                torch.set_num_threads(n)
+                self._torch_saved = old
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        saved = self._saved
+        while saved:
+            lib, old = saved.pop()
+            lib.set_num_threads(old)
+        if self._torch_saved is not None:
+            import torch
+
+            torch.set_num_threads(self._torch_saved)
+            self._torch_saved = None
