@@ -5,12 +5,18 @@ Jacobian and covariance at ``N`` stages) of ``ng = 3`` independent GPs on ``nf =
 (a batch-independent multitask ``ExactGP`` with ``MultitaskGaussianLikelihood``, the usual
 GPyTorch form, or ``--layout batch``), for
 
-1. the exact GP, ``D`` training points, fast closed-form path vs GPyTorch + autograd;
+1. the exact GP, ``D`` training points, fast closed-form path vs GPyTorch + autograd, and
+   the fast call against its own BLAS work, timed alternately in the same loop: the
+   same BLAS calls with the same shapes (two batched GEMMs for kernel, mean and
+   Jacobian, one in-place triangular product ``L_j^{-1} K_j`` per output for the
+   variance), and, for reference, the triangular solves the previous fast path made;
 2. the online exact GP at its capacity ``D``: one new point (replacing a random one,
    rank-one Cholesky up/downdate) plus one evaluation, per sampling time;
 3. at ``D = 400``: subset of regressors with ``M = 10`` inducing points (redistribution at
    every sampling time + one evaluation) vs the exact GP (one evaluation).
 
+Targets: fast call <= 1.3 x its BLAS work at D = 100, 400, 1000, N = 30; online
+update cost growing as D^2 (fitted slope <= 2.3); inducing not slower than exact.
 Prints a markdown table with ratios and the targets (PASS/MISS), writes
 ``benchmarks/results/bench_gp[_quick].json`` and ``.png``. BLAS and torch run with
 ``--threads`` threads (default 1: stable numbers on a shared machine). Each entry is the
@@ -43,7 +49,8 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--layout", choices=["multitask", "batch"], default="multitask")
     p.add_argument("--min-time", type=float, default=None,
                    help="seconds of repetitions per measurement (default 0.3, quick 0.1)")
-    p.add_argument("--only", nargs="+", choices=["exact", "online", "inducing"], default=None,
+    p.add_argument("--only", nargs="+", choices=["exact", "blas", "online", "inducing"],
+                   default=None,
                    help="run only these sections (results go to bench_gp_<sections>.json)")
     p.add_argument("--out", type=Path, default=None, help="JSON path (PNG next to it)")
     p.add_argument("--no-plot", action="store_true")
@@ -115,6 +122,64 @@ def _time(fn, min_time: float, max_reps: int = 200) -> tuple[float, float]:
     return float(np.median(wall)), float(np.median(cpu))
 
 
+def _time_pair(f, g, min_time: float, max_reps: int = 400
+               ) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Median (wall, cpu) seconds of ``f`` and of ``g``, called alternately (same load)."""
+    import numpy as np
+
+    f()
+    g()
+    rows: list[tuple[float, float, float, float]] = []
+    start = time.perf_counter()
+    while len(rows) < 5 or (time.perf_counter() - start < min_time and len(rows) < max_reps):
+        t0, c0 = time.perf_counter(), time.thread_time()
+        f()
+        t1, c1 = time.perf_counter(), time.thread_time()
+        g()
+        rows.append((t1 - t0, c1 - c0, time.perf_counter() - t1, time.thread_time() - c1))
+    m = np.median(np.array(rows), axis=0)
+    return (float(m[0]), float(m[1])), (float(m[2]), float(m[3]))
+
+
+def _blas_work(d: int, n: int, seed: int = 5):
+    """The fast path's BLAS calls at these shapes, and the previous path's solves.
+
+    Returns ``(blas, solves)``: ``blas()`` makes the GEMMs ``(NG, n, NF + 2) @ (NG, NF + 2,
+    d)`` and ``(NG, n, d) @ (NG, d, NF + 1)`` and one in-place ``dtrmm`` of a ``(d, d)``
+    triangle on ``(d, n)`` per output; ``solves()`` the ``NG`` triangular solves
+    ``(d, d) \\ (d, n)`` (LAPACK ``trtrs`` via ``scipy.linalg.solve_triangular``).
+    """
+    import numpy as np
+    from scipy.linalg import solve_triangular
+    from scipy.linalg.blas import dtrmm
+
+    rng = np.random.default_rng(seed)
+    a = rng.standard_normal((NG, n, NF + 2))
+    bt = rng.standard_normal((NG, NF + 2, d)) / NF
+    ab = rng.standard_normal((NG, d, NF + 1))
+    tri = np.ascontiguousarray(np.tril(rng.uniform(0.5, 1.0, (NG, d, d))) / d
+                               + np.eye(d))
+    rhs = rng.standard_normal((NG, d, n))
+
+    def blas():
+        k = np.matmul(a, bt)
+        np.matmul(k, ab)
+        for j in range(NG):
+            dtrmm(1.0, tri[j].T, k[j].T, lower=0, trans_a=1, overwrite_b=1)
+
+    def solves():
+        for j in range(NG):
+            solve_triangular(tri[j].T, rhs[j], trans="T", lower=False, check_finite=False)
+
+    return blas, solves
+
+
+def _slope(ds: list[int], ts: list[float]) -> float:
+    import numpy as np
+
+    return float(np.polyfit(np.log(ds), np.log(ts), 1)[0]) if len(ds) >= 2 else float("nan")
+
+
 def _z(n: int, seed: int = 1):
     import numpy as np
 
@@ -140,8 +205,8 @@ def run(args: argparse.Namespace) -> dict:
     ds = [100, 400] if quick else [100, 400, 1000, 2000]
     ns = [10, 30] if quick else [10, 30, 100]
     online_ds = [100, 400, 1000] if quick else [100, 400, 1000, 2000]
-    out: dict = {"exact": [], "online": [], "inducing": {}}
-    sections = set(args.only or ["exact", "online", "inducing"])
+    out: dict = {"exact": [], "blas": [], "online": [], "inducing": {}}
+    sections = set(args.only or ["exact", "blas", "online", "inducing"])
 
     for d in tqdm(ds if "exact" in sections else [], desc="exact GP", file=sys.stderr):
         model, lik = _model(d, args.layout)
@@ -161,6 +226,19 @@ def run(args: argparse.Namespace) -> dict:
             out["exact"].append({"D": d, "N": n, "fast_s": t_fast, "generic_s": t_gen,
                                  "fast_cpu_s": c_fast, "generic_cpu_s": c_gen,
                                  "max_abs_diff": err})
+
+    for d in tqdm([100, 400, 1000] if "blas" in sections else [], desc="GP vs its BLAS",
+                  file=sys.stderr):
+        model, lik = _model(d, args.layout)
+        fast = GPyTorchResidualModel(model, lik, path="fast", threads=args.threads)
+        z = _z(30)
+        blas, solves = _blas_work(d, 30)
+        (t_gp, c_gp), (t_blas, c_blas) = _time_pair(
+            lambda m=fast, z=z: m.evaluate(z, covariance=True), blas, 2 * min_time)
+        _, (t_solve, c_solve) = _time_pair(blas, solves, min_time)
+        out["blas"].append({"D": d, "N": 30, "gp_s": t_gp, "gp_cpu_s": c_gp, "blas_s": t_blas,
+                            "blas_cpu_s": c_blas, "solves_s": t_solve,
+                            "solves_cpu_s": c_solve})
 
     rng = np.random.default_rng(3)
     for d in tqdm(online_ds if "online" in sections else [], desc="online GP", file=sys.stderr):
@@ -205,6 +283,10 @@ def run(args: argparse.Namespace) -> dict:
 def _targets(res: dict) -> list[tuple[str, str, bool, bool]]:
     """``(target, measured (wall | cpu), pass on wall time, pass on CPU time)``."""
     rows = []
+    for b in res["blas"]:
+        rw, rc = b["gp_s"] / b["blas_s"], b["gp_cpu_s"] / b["blas_cpu_s"]
+        rows.append((f"GP call <= 1.3x its BLAS work (D={b['D']}, N={b['N']})",
+                     f"{rw:.2f}x \\| {rc:.2f}x", rw <= 1.3, rc <= 1.3))
     e = next((r for r in res["exact"] if r["D"] == 400 and r["N"] == 30), None)
     if e is not None:
         rw, rc = e["generic_s"] / e["fast_s"], e["generic_cpu_s"] / e["fast_cpu_s"]
@@ -217,6 +299,12 @@ def _targets(res: dict) -> list[tuple[str, str, bool, bool]]:
                      f"{1e3 * ind['inducing_cpu_s']:.2f} vs {1e3 * ind['exact_cpu_s']:.2f} ms",
                      ind["inducing_s"] <= ind["exact_s"],
                      ind["inducing_cpu_s"] <= ind["exact_cpu_s"]))
+    on = [r for r in res["online"] if r["D"] >= 400]
+    if len(on) >= 2:
+        sw = _slope([r["D"] for r in on], [r["update_s"] for r in on])
+        sc = _slope([r["D"] for r in on], [r["update_cpu_s"] for r in on])
+        rows.append(("online update cost order D^2 (fitted slope over D >= 400 <= 2.3)",
+                     f"{sw:.2f} \\| {sc:.2f}", sw <= 2.3, sc <= 2.3))
     o = next((r for r in res["online"] if r["D"] == 1000), None)
     if o is not None:
         mw, mc = 1e3 * o["update_and_eval_s"], 1e3 * o["update_and_eval_cpu_s"]
@@ -242,6 +330,15 @@ def _markdown(res: dict) -> str:
                      f"{r['generic_s'] / r['fast_s']:.0f}x, "
                      f"{r['generic_cpu_s'] / r['fast_cpu_s']:.0f}x | "
                      f"{r['max_abs_diff']:.1e} |")
+    lines += ["", "### Fast GP call vs its own BLAS work (same run, timed alternately)", "",
+              "BLAS work: the GEMMs and triangular products of the call at the same shapes; "
+              "previous solves: the 3 triangular solves the earlier fast path made.", "",
+              "| D | N | GP call | its BLAS work | GP / BLAS (wall, cpu) | previous solves |",
+              "|---:|---:|---:|---:|---:|---:|"]
+    for r in res["blas"]:
+        lines.append(f"| {r['D']} | {r['N']} | {_ms(r, 'gp', 3)} | {_ms(r, 'blas', 3)} | "
+                     f"{r['gp_s'] / r['blas_s']:.2f}, {r['gp_cpu_s'] / r['blas_cpu_s']:.2f} | "
+                     f"{_ms(r, 'solves', 3)} |")
     lines += ["", "### Online exact GP at capacity D (one new point replaces a random one; "
               "N = 30)", "", "| D | update | update + evaluation |", "|---:|---:|---:|"]
     for r in res["online"]:

@@ -165,7 +165,7 @@ class GPyTorchResidualModel(ResidualModel):
     input_dim:
         ``nz`` without feature selector; default: the width of the training inputs.
     threads:
-        Number of BLAS threads (and torch threads on the generic path) inside every call
+        Number of BLAS threads (and torch intra-op threads) inside every call
         of :meth:`evaluate`, :meth:`process` / :meth:`record_datapoint` and
         :meth:`redistribute_inducing_points`, set with ``threadpoolctl`` on entry and
         restored on exit (all BLAS libraries loaded at the model's first call: numpy's
@@ -324,7 +324,6 @@ class GPyTorchResidualModel(ResidualModel):
             self._input_dim = self._nf  # the first width seen is the width from now on
         if self._path_requested == "generic":
             self._path = "generic"
-            self._threads.torch = True
             return
         if reason is None and self._nf is None:
             self._path = None  # no data and no width yet: decided at the first call
@@ -344,11 +343,9 @@ class GPyTorchResidualModel(ResidualModel):
             if self._path != "generic":
                 _log.info("GPyTorchResidualModel: generic GPyTorch path (%s)", reason)
             self._path = "generic"
-            self._threads.torch = True
             return
         self._cf = cf
         self._path = "fast"
-        self._threads.torch = False
         if self._approx is None:
             self._exact = ExactPosterior.fit(cf.kernel, cf.mean, cf.noise, *self._xy(),
                                              jitters=self._jitters(),

@@ -52,6 +52,9 @@ class ClosedLoopResult:
     #: one step's prediction (``step``, ``x``, ``X``, ``U`` and what ``snapshot`` added)
     snapshot: dict[str, Any] | None = None
     failures: int = 0  #: steps whose solver status was not 0
+    #: (n,) [s] CPU time of the calling thread for the same work as ``time_total``
+    #: (hooks, preparation, feedback / SQP): robust to a loaded machine (one thread)
+    time_total_cpu: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -149,7 +152,8 @@ def run_closed_loop(mpc, track: Track, cfg: MPCCConfig, simulator: CarSimulator,
     n = int(n_steps)
     Xs, Xn, Us = np.zeros((n + 1, 9)), np.zeros((n, 9)), np.zeros((n, 3))
     dist = np.zeros(n + 1)
-    t_prep, t_fbk = np.zeros(n), np.zeros(n)
+    t_prep, t_fbk, t_cpu = np.zeros(n), np.zeros(n), np.zeros(n)
+    extra_cpu = 0.0
     iters, status = np.zeros(n, dtype=int), np.zeros(n, dtype=int)  # QPs per step
     snap: dict[str, Any] | None = None
     extra_prep = 0.0
@@ -157,12 +161,13 @@ def run_closed_loop(mpc, track: Track, cfg: MPCCConfig, simulator: CarSimulator,
     failed = False
     U_prev = Ug
     for k in tqdm(range(n), desc=desc or optimizer, disable=not progress, leave=False):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         if before_step is not None:
             before_step()
-        t_before = time.perf_counter() - t0
+        t_before, c_before = time.perf_counter() - t0, time.thread_time() - c0
         if failed:  # acados' QP memory after a failed QP: start afresh from a rollout
             _reset(mpc, track, cfg, x, model_params)
+        c0 = time.thread_time()  # the reset is not counted (as in the wall-clock times)
         try:
             mpc.preparation()
         except SolverError as err:
@@ -171,16 +176,21 @@ def run_closed_loop(mpc, track: Track, cfg: MPCCConfig, simulator: CarSimulator,
             if not failed:
                 raise
             del err
+        c_prep = c_before + time.thread_time() - c0
         st_prep = mpc.get_stats()
         x[8] = track.project(x[:2], float(x[8]))
         mpc.set(0, "lbx", x)
         mpc.set(0, "ubx", x)
         if optimizer == "SQP-RTI":
+            c1 = time.thread_time()
             st = mpc.feedback(raise_on_failure=False)
+            t_cpu[k] = c_prep + time.thread_time() - c1 + extra_cpu
             prep, fbk = _times(mpc.get_stats())
             it = 1
         else:
+            c1 = time.thread_time()
             st = mpc.solve(raise_on_failure=False)
+            t_cpu[k] = c_prep + time.thread_time() - c1 + extra_cpu
             stats = mpc.get_stats()
             p1, f1 = _times(stats)
             prep = sum(_times(st_prep))
@@ -208,7 +218,9 @@ def run_closed_loop(mpc, track: Track, cfg: MPCCConfig, simulator: CarSimulator,
         x_next = simulator.step(x, u)
         x_next[8] = x[8] + cfg.dt * u[2]
         Xn[k] = x_next
+        c2 = time.thread_time()
         extra_prep = on_step(k, x, u, x_next) if on_step is not None else 0.0
+        extra_cpu = time.thread_time() - c2 if on_step is not None else 0.0
         x = x_next
         # shift the solution as the next warm start
         X_shift = np.vstack([X_pred[1:], X_pred[-1:]])
@@ -222,4 +234,4 @@ def run_closed_loop(mpc, track: Track, cfg: MPCCConfig, simulator: CarSimulator,
     return ClosedLoopResult(X=Xs, U=Us, dist=dist, time_total=t_prep + t_fbk, time_prep=t_prep,
                             time_fbk=t_fbk, sqp_iter=iters, status=status, X_next=Xn,
                             track_width=track.width, track_length=track.length, cost=cost,
-                            snapshot=snap, failures=failures)
+                            snapshot=snap, failures=failures, time_total_cpu=t_cpu)

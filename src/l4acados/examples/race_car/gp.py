@@ -153,10 +153,11 @@ def fit_gp(features: np.ndarray, targets: np.ndarray, *, iterations: int = 150,
 
 def residual_model(hyper: GPHyperparameters, features: np.ndarray | None = None,
                    targets: np.ndarray | None = None, *, inducing: int | None = None,
-                   online: int | None = None, seed: int = 0):
+                   online: int | None = None, seed: int = 0, threads: int | None = 1):
     """The ``GPyTorchResidualModel`` of a Table I row: exact GP on ``(features, targets)``
     (``None``: no data), with ``inducing`` subset-of-regressors points, or an online GP
-    adding every new transition and replacing random points beyond ``online``."""
+    adding every new transition and replacing random points beyond ``online``.
+    ``threads``: BLAS threads inside every model call (1: the paper's CPU-T1)."""
     from l4acados.models.gpytorch import (
         GPyTorchResidualModel,
         OnlineLearningStrategy,
@@ -169,4 +170,5 @@ def residual_model(hyper: GPHyperparameters, features: np.ndarray | None = None,
         kw["approximation"] = SubsetOfRegressors(num_inducing=int(inducing))
     if online is not None:
         kw["data_strategy"] = OnlineLearningStrategy(int(online), "random", seed=seed)
-    return GPyTorchResidualModel(model, lik, feature_selector=feature_selector(), **kw)
+    return GPyTorchResidualModel(model, lik, feature_selector=feature_selector(),
+                                 threads=threads, **kw)

@@ -290,6 +290,7 @@ def run_study(keys: Sequence[str], cfg: StudyConfig | None = None,
     rows = {k: {**asdict(ROWS[k]), **study.results[k].summary()} for k in keys}
     return {
         "rows": rows, "results": study.results, "requested": list(keys),
+        "time_targets": time_targets({k: study.results[k] for k in keys}),
         "hyperparameters": None if study.hyper is None else study.hyper.as_dict(),
         "gp_fit_seconds": study.fit_seconds, "wall_seconds": time.perf_counter() - t0,
         "config": {**asdict(cfg), "mpcc": asdict(mpcc)},
@@ -320,6 +321,60 @@ def table_markdown(rows: dict[str, dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: (name, row, reference row, bound): time(row) <= bound * time(reference), Table I / issue 12
+TIME_TARGETS = (
+    ("zoGPMPC exact D=400 <= 2.0 x nominal (SQP-RTI)", "zo-d400-rti", "nominal-rti", 2.0),
+    ("zoGPMPC online D=100 <= 1.5 x nominal (SQP-RTI)", "zo-online100-rti", "nominal-rti", 1.5),
+    ("zoGPMPC inducing (M=10) <= exact, D=400 (SQP-RTI)", "zo-ind400-rti", "zo-d400-rti", 1.0),
+)
+
+
+def time_targets(results: dict[str, Any]) -> list[dict[str, Any]]:
+    """The computation-time targets whose rows were run (all rows of one run): ratio of the
+    total time per sampling time, wall-clock by mean (Table I's column) and by median,
+    and the calling thread's CPU time by median (robust to other processes on the
+    machine: the rows run one after the other, so a load that changes between rows
+    moves wall-clock ratios), each with its verdict."""
+    out = []
+    for name, key, ref, bound in TIME_TARGETS:
+        if key not in results or ref not in results:
+            continue
+        a, b = results[key].time_total, results[ref].time_total
+        mean, med = float(np.mean(a) / np.mean(b)), float(np.median(a) / np.median(b))
+        ca, cb = results[key].time_total_cpu, results[ref].time_total_cpu
+        cpu = float(np.median(ca) / np.median(cb)) if ca is not None and cb is not None \
+            else float("nan")
+        out.append({"target": name, "row": key, "reference": ref, "bound": bound,
+                    "ratio_mean": mean, "ratio_median": med, "ratio_cpu_median": cpu,
+                    "time_ms_mean": 1e3 * float(np.mean(a)),
+                    "reference_ms_mean": 1e3 * float(np.mean(b)),
+                    "cpu_ms_median": 1e3 * float(np.median(ca)) if ca is not None else None,
+                    "reference_cpu_ms_median": 1e3 * float(np.median(cb))
+                    if cb is not None else None,
+                    "pass_mean": mean <= bound, "pass_median": med <= bound,
+                    "pass_cpu_median": cpu <= bound})
+    return out
+
+
+def targets_markdown(targets: list[dict[str, Any]]) -> str:
+    """The :func:`time_targets` as a markdown table (empty string if none)."""
+    if not targets:
+        return ""
+    def verdict(ok: bool) -> str:
+        return "PASS" if ok else "MISS"
+
+    lines = ["| target | row / ref. [ms, wall mean] | row / ref. [ms, CPU median] | "
+             "ratio: wall mean | wall median | CPU median |", "|---|---:|---:|---|---|---|"]
+    for t in targets:
+        cpu_ms = "-" if t["cpu_ms_median"] is None else \
+            f"{t['cpu_ms_median']:.2f} / {t['reference_cpu_ms_median']:.2f}"
+        lines.append(f"| {t['target']} | {t['time_ms_mean']:.2f} / {t['reference_ms_mean']:.2f}"
+                     f" | {cpu_ms} | {t['ratio_mean']:.2f} {verdict(t['pass_mean'])} | "
+                     f"{t['ratio_median']:.2f} {verdict(t['pass_median'])} | "
+                     f"{t['ratio_cpu_median']:.2f} {verdict(t['pass_cpu_median'])} |")
+    return "\n".join(lines) + "\n"
+
+
 def _jsonable(obj):
     if isinstance(obj, dict):
         return {k: _jsonable(v) for k, v in obj.items()}
@@ -339,6 +394,9 @@ def write_outputs(study: dict[str, Any], out: Path, *, plots: bool = True,
     out.mkdir(parents=True, exist_ok=True)
     files = [out / "table.md", out / "table.json"]
     md = table_markdown(study["rows"])
+    targets = targets_markdown(study.get("time_targets", []))
+    if targets:
+        md += "\n## Computation-time targets (same run)\n\n" + targets
     steps = study["config"]["steps"]
     files[0].write_text(f"# Table I: autonomous miniature racing ({steps} steps at 30 Hz)\n\n"
                         + md)
@@ -417,6 +475,9 @@ def main(argv: list[str] | None = None) -> int:
     study = run_study(keys, cfg)
     files = write_outputs(study, args.out, plots=not args.no_plots)
     print(table_markdown(study["rows"]))
+    targets = targets_markdown(study["time_targets"])
+    if targets:
+        print("Computation-time targets (rows of this run):\n\n" + targets)
     print(f"wrote {', '.join(str(f) for f in files)} ({study['wall_seconds']:.0f} s)")
     return 0
 

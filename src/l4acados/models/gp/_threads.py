@@ -1,23 +1,24 @@
 """Thread limits applied inside a model call (``threads=`` of the GPyTorch residual).
 
 :class:`ThreadLimit` sets every BLAS library loaded in the process (numpy's and scipy's
-OpenBLAS are separate libraries, both are limited) and, on request, torch's intra-op pool
-to ``n`` threads for the duration of a ``with`` block, and restores the previous numbers
-afterwards. The libraries are found once, through ``threadpoolctl``, at the first use
-(finding them costs about 0.4 ms; a call then costs about 1 µs per library, plus 2 µs per
-library whose number actually changes).
+OpenBLAS are separate libraries, both are limited) and, if torch is loaded, torch's
+intra-op pool to ``n`` threads for the duration of a ``with`` block, and restores the
+previous numbers afterwards. The libraries are found once, through ``threadpoolctl``, at
+the first use (finding them costs about 0.4 ms; a call then costs about 1 µs per library,
+plus 2 µs per library whose number actually changes).
 """
 
 from __future__ import annotations
 
+import sys
 from typing import Any
 
 __all__ = ["ThreadLimit"]
 
 
 class ThreadLimit:
-    """Context manager: ``n`` BLAS (and optionally torch) threads inside, or no change
-    for ``n=None``. Re-entrant use is not supported (one instance per model)."""
+    """Context manager: ``n`` BLAS (and torch) threads inside, or no change for
+    ``n=None``. Re-entrant use is not supported (one instance per model)."""
 
     def __init__(self, n: int | None):
         if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
@@ -26,7 +27,6 @@ class ThreadLimit:
         self._libs: list[Any] | None = None
         self._saved: list[tuple[Any, int]] = []
         self._torch_saved: int | None = None
-        self.torch = False  # set by the model when its path runs torch code
 
     def libraries(self) -> list[Any]:
         """The ``threadpoolctl`` controllers of the BLAS libraries this limit sets."""
@@ -47,9 +47,8 @@ class ThreadLimit:
             if old != n:
                 lib.set_num_threads(n)
                 saved.append((lib, old))
-        if self.torch:
-            import torch
-
+        torch = sys.modules.get("torch")
+        if torch is not None:
             old = torch.get_num_threads()
             if old != n:
                 torch.set_num_threads(n)
@@ -62,7 +61,5 @@ class ThreadLimit:
             lib, old = saved.pop()
             lib.set_num_threads(old)
         if self._torch_saved is not None:
-            import torch
-
-            torch.set_num_threads(self._torch_saved)
+            sys.modules["torch"].set_num_threads(self._torch_saved)
             self._torch_saved = None

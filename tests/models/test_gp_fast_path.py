@@ -1,0 +1,212 @@
+"""The GP fast path's batched computations against the straightforward maths, and the
+``threads`` option of :class:`~l4acados.models.gpytorch.GPyTorchResidualModel`.
+
+The batched path (:meth:`ExactPosterior.predict`, :meth:`SoRPosterior.predict`, kernel
+from one augmented GEMM, mean and Jacobian from one more, variance from the cached
+inverse factor) must agree with the reference (:meth:`predict_reference`: squared
+distances, one triangular solve per output) to 1e-10, also after online edits, where the
+inverse factor is carried along instead of recomputed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from threadpoolctl import threadpool_info, threadpool_limits
+
+from l4acados.models.gp import _cholesky as chol
+from l4acados.models.gp._kernels import StationaryKernel
+from l4acados.models.gp._posterior import ExactPosterior, SoRPosterior
+from l4acados.models.gp._threads import ThreadLimit
+
+TOL = 1e-10
+FAMILIES = ["rbf", "matern12", "matern32", "matern52"]
+
+
+def _kernel(family: str, ng: int, nf: int, active: bool, seed: int = 0) -> StationaryKernel:
+    rng = np.random.default_rng(seed)
+    dims = np.array([0, 2, 3]) if active else None
+    d = 3 if active else nf
+    return StationaryKernel(family, rng.uniform(0.6, 1.8, (ng, d)), rng.uniform(0.5, 1.5, ng),
+                            dims)
+
+
+def _data(n: int, nf: int, ng: int, seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-2, 2, (n, nf))
+    return x, np.sin(x[:, :1] + np.arange(ng)) + 0.05 * rng.standard_normal((n, ng))
+
+
+def _assert_same(fast, ref) -> None:
+    """``fast``: stage-major prediction; ``ref``: output-major, as the two methods return."""
+    mean, grad, var = fast
+    mu, g, v = ref
+    np.testing.assert_allclose(mean, mu.T, rtol=0, atol=TOL)
+    np.testing.assert_allclose(grad, g.transpose(1, 0, 2), rtol=0, atol=TOL)
+    np.testing.assert_allclose(var, v.T, rtol=0, atol=TOL)
+    assert mean.flags.c_contiguous and grad.flags.c_contiguous
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+@pytest.mark.parametrize("active", [False, True])
+def test_cross_terms_match_the_squared_distance_kernel(family, active):
+    kern = _kernel(family, 3, 5, active)
+    x, _ = _data(60, 5, 3)
+    xs = np.random.default_rng(2).uniform(-2.5, 2.5, (17, 5))
+    xs[3] = x[7]  # a training input: r = 0 (the clamp; Matérn 1/2's zero gradient there)
+    alpha = np.random.default_rng(3).standard_normal((3, 60))
+    k, k_alpha, grad = kern.cross_terms(xs, kern.training_terms(x, alpha), gradient=True)
+    k_ref, grad_ref = kern.cross(xs, x, alpha, gradient=True)
+    np.testing.assert_allclose(k, k_ref, rtol=0, atol=TOL)
+    np.testing.assert_allclose(k_alpha, np.einsum("gNn,gn->gN", k_ref, alpha), rtol=0, atol=TOL)
+    np.testing.assert_allclose(grad, grad_ref, rtol=0, atol=TOL)
+    k2, k_alpha2, none = kern.cross_terms(xs, kern.training_terms(x, alpha), gradient=False)
+    assert none is None
+    np.testing.assert_allclose(k2, k_ref, rtol=0, atol=TOL)
+    np.testing.assert_allclose(k_alpha2, k_alpha, rtol=0, atol=TOL)
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+@pytest.mark.parametrize("active", [False, True])
+def test_exact_batched_prediction_matches_reference(family, active):
+    kern = _kernel(family, 3, 5, active)
+    x, y = _data(80, 5, 3)
+    post = ExactPosterior.fit(kern, np.array([0.1, -0.2, 0.0]), np.array([1e-2, 3e-2, 1e-3]),
+                              x, y)
+    np.testing.assert_allclose(post.linv @ post.u.transpose(0, 2, 1),
+                               np.broadcast_to(np.eye(80), (3, 80, 80)), atol=1e-9)
+    xs = np.random.default_rng(4).uniform(-2, 2, (30, 5))
+    _assert_same(post.predict(xs, jacobian=True, variance=True),
+                 post.predict_reference(xs, jacobian=True, variance=True))
+    mean, grad, var = post.predict(xs, jacobian=False, variance=False)
+    assert grad is None and var is None
+    np.testing.assert_allclose(mean, post.predict_reference(xs, jacobian=False,
+                                                            variance=False)[0].T, atol=TOL)
+
+
+def test_exact_without_data_is_the_prior():
+    kern = _kernel("rbf", 2, 3, False)
+    post = ExactPosterior.fit(kern, np.array([0.5, -1.0]), np.array([0.1, 0.1]),
+                              np.zeros((0, 3)), np.zeros((0, 2)))
+    xs = np.ones((4, 3))
+    _assert_same(post.predict(xs, jacobian=True, variance=True),
+                 post.predict_reference(xs, jacobian=True, variance=True))
+
+
+@pytest.mark.parametrize("family", ["rbf", "matern52"])
+def test_inverse_factor_carried_through_edits(family):
+    """append / remove / replace carry ``U^{-T}`` in O(n^2); it stays the inverse of the
+    refactorized matrix and the predictions stay those of the reference maths."""
+    kern = _kernel(family, 2, 4, False)
+    x, y = _data(40, 4, 2)
+    mean, noise = np.array([0.0, 0.3]), np.array([2e-2, 5e-2])
+    post = ExactPosterior.fit(kern, mean, noise, x[:30], y[:30])
+    for i in range(30, 40):
+        post.append(x[i], y[i])
+        post.replace((7 * i) % post.n, x[i] + 0.1, y[i] - 0.05)
+        if i % 3 == 0:
+            post.remove(i % post.n)
+    ref = ExactPosterior.fit(kern, mean, noise, post.x, post.y)
+    np.testing.assert_allclose(post.u, ref.u, atol=TOL)
+    np.testing.assert_allclose(post.linv, ref.linv, atol=TOL)
+    np.testing.assert_allclose(post.alpha, ref.alpha, atol=1e-9)
+    xs = np.random.default_rng(5).uniform(-2, 2, (12, 4))
+    _assert_same(post.predict(xs, jacobian=True, variance=True),
+                 ref.predict_reference(xs, jacobian=True, variance=True))
+    with pytest.raises(IndexError, match="expected an index"):
+        post.remove(post.n)
+
+
+def test_cholesky_edits_carry_many_right_hand_sides_like_one():
+    """``w: (B, n, c)`` is carried column by column exactly as ``c`` separate ``(B, n)``."""
+    rng = np.random.default_rng(7)
+    a = rng.standard_normal((2, 21, 21))
+    k = a @ a.transpose(0, 2, 1) / 21 + 0.1 * np.eye(21)
+    u = np.ascontiguousarray(np.linalg.cholesky(k[:, :20, :20]).transpose(0, 2, 1))
+    w = rng.standard_normal((2, 20, 3))
+    r_new = rng.standard_normal((2, 3))
+    grown, w3 = chol.cholesky_append(u, k[:, 20, :20], k[:, 20, 20], w=w, r_new=r_new)
+    _, w1 = chol.cholesky_delete(u, 5, w=w)
+    f = u.copy()
+    wr = chol.cholesky_replace_(f, 5, np.delete(k[:, 20, :20], 5, axis=1), k[:, 20, 20], w=w,
+                                r_new=r_new)
+    for c in range(3):
+        _, one = chol.cholesky_append(u, k[:, 20, :20], k[:, 20, 20], w=w[:, :, c],
+                                      r_new=r_new[:, c])
+        np.testing.assert_allclose(w3[:, :, c], one, atol=1e-13)
+        np.testing.assert_allclose(w1[:, :, c], chol.cholesky_delete(u, 5, w=w[:, :, c])[1],
+                                   atol=1e-13)
+        g = u.copy()
+        one = chol.cholesky_replace_(g, 5, np.delete(k[:, 20, :20], 5, axis=1), k[:, 20, 20],
+                                     w=w[:, :, c], r_new=r_new[:, c])
+        np.testing.assert_allclose(wr[:, :, c], one, atol=1e-13)
+        np.testing.assert_allclose(f, g, atol=1e-13)
+    assert grown.shape == (2, 21, 21)
+
+
+@pytest.mark.parametrize("family", ["rbf", "matern32"])
+def test_sor_batched_prediction_matches_reference(family):
+    kern = _kernel(family, 3, 5, family == "matern32")
+    x, y = _data(50, 5, 3)
+    z = x[::5] + 0.01
+    post = SoRPosterior.fit(kern, np.array([0.0, 0.1, -0.1]), np.array([1e-2, 2e-2, 5e-3]),
+                            x, y, z)
+    xs = np.random.default_rng(6).uniform(-2, 2, (30, 5))
+    _assert_same(post.predict(xs, jacobian=True, variance=True),
+                 post.predict_reference(xs, jacobian=True, variance=True))
+
+
+# --- threads -----------------------------------------------------------------------------------
+
+
+def _blas_threads() -> list[int]:
+    return [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+
+
+def test_thread_limit_validates_and_restores():
+    for bad in (0, -1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="threads: expected None or a positive integer"):
+            ThreadLimit(bad)
+    with threadpool_limits(2, user_api="blas"):
+        before = _blas_threads()
+        with ThreadLimit(1):
+            assert _blas_threads() == [1] * len(before)
+        assert _blas_threads() == before
+        with ThreadLimit(None):
+            assert _blas_threads() == before
+
+
+@pytest.mark.parametrize("path", ["fast", "generic"])
+def test_threads_option_is_applied_inside_the_model_call(path, monkeypatch):
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("gpytorch")
+    import _gp_factories as F
+
+    from l4acados.models.gp._structure import GPyTorchGP
+    from l4acados.models.gpytorch import GPyTorchResidualModel
+
+    seen: list[tuple[list[int], int]] = []
+    target = (ExactPosterior, "predict") if path == "fast" else (GPyTorchGP, "posterior")
+    original = getattr(*target)
+
+    def spy(self, *args, **kwargs):
+        seen.append((_blas_threads(), torch.get_num_threads()))
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(*target, spy)
+    model, lik = F.make_gp("multitask", "rbf", n=12)
+    z = np.random.default_rng(0).uniform(-1, 1, (4, 3))
+    torch_before = torch.get_num_threads()
+    with threadpool_limits(2, user_api="blas"):
+        outside = _blas_threads()
+        gp = GPyTorchResidualModel(model, lik, path=path, threads=1)
+        assert gp.threads == 1
+        ev = gp.evaluate(z, covariance=True)
+        assert seen and seen[-1][0] == [1] * len(outside)
+        if path == "generic":
+            assert seen[-1][1] == 1
+        assert _blas_threads() == outside and torch.get_num_threads() == torch_before
+        free = GPyTorchResidualModel(model, lik, path=path)
+        np.testing.assert_allclose(free.evaluate(z, covariance=True).value, ev.value,
+                                   atol=1e-12)
+        assert seen[-1][0] == outside  # threads=None: the process' setting inside
