@@ -94,23 +94,30 @@ def test_exact_without_data_is_the_prior():
 
 
 @pytest.mark.parametrize("family", ["rbf", "matern52"])
-def test_inverse_factor_carried_through_edits(family):
-    """append / remove / replace carry ``U^{-T}`` in O(n^2); it stays the inverse of the
-    refactorized matrix and the predictions stay those of the reference maths."""
+def test_predictions_through_online_edits(family):
+    """``append`` carries ``U^{-T}`` (it stays the inverse of the refactorized matrix);
+    after ``replace`` / ``remove`` the variance comes from triangular solves; both give
+    the reference maths of a refit."""
     kern = _kernel(family, 2, 4, False)
     x, y = _data(40, 4, 2)
     mean, noise = np.array([0.0, 0.3]), np.array([2e-2, 5e-2])
     post = ExactPosterior.fit(kern, mean, noise, x[:30], y[:30])
-    for i in range(30, 40):
+    xs = np.random.default_rng(5).uniform(-2, 2, (12, 4))
+    for i in range(30, 34):
         post.append(x[i], y[i])
+    ref = ExactPosterior.fit(kern, mean, noise, post.x, post.y)
+    np.testing.assert_allclose(post.linv, ref.linv, atol=TOL)
+    _assert_same(post.predict(xs, jacobian=True, variance=True),
+                 ref.predict_reference(xs, jacobian=True, variance=True))
+    for i in range(34, 40):
         post.replace((7 * i) % post.n, x[i] + 0.1, y[i] - 0.05)
+        post.append(x[i], y[i])
         if i % 3 == 0:
             post.remove(i % post.n)
+    assert post.linv is None
     ref = ExactPosterior.fit(kern, mean, noise, post.x, post.y)
     np.testing.assert_allclose(post.u, ref.u, atol=TOL)
-    np.testing.assert_allclose(post.linv, ref.linv, atol=TOL)
     np.testing.assert_allclose(post.alpha, ref.alpha, atol=1e-9)
-    xs = np.random.default_rng(5).uniform(-2, 2, (12, 4))
     _assert_same(post.predict(xs, jacobian=True, variance=True),
                  ref.predict_reference(xs, jacobian=True, variance=True))
     with pytest.raises(IndexError, match="expected an index"):

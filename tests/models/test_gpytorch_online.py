@@ -113,10 +113,6 @@ def test_online_updates_equal_refit(layout, selection, monkeypatch):
     monkeypatch.undo()
     ref = _refit(gp)
     np.testing.assert_allclose(gp._exact.u, ref.u, atol=1e-10)
-    # the inverse factor carried through the edits (never refactorized) is U^{-T}
-    np.testing.assert_allclose(gp._exact.linv, ref.linv, atol=1e-10)
-    np.testing.assert_allclose(gp._exact.linv @ gp._exact.u.transpose(0, 2, 1),
-                               np.broadcast_to(np.eye(35), (2, 35, 35)), atol=1e-10)
     ev = gp.evaluate(z, covariance=True)
     mu, grad, var = ref.predict_reference(z, jacobian=True, variance=True)
     np.testing.assert_allclose(ev.value, mu.T, atol=TOL)

@@ -67,9 +67,10 @@ The factor is changed in place where the name ends in ``_``; the others return n
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import solve_triangular
+from scipy.linalg.blas import dtrsm as _dtrsm
 
 _BLOCK = 16
+_SHIFT_BLOCK = 256
 
 __all__ = [
     "cholesky_append",
@@ -81,16 +82,25 @@ __all__ = [
 ]
 
 
+def _solve(U: np.ndarray, b: np.ndarray, trans: int) -> np.ndarray:
+    """BLAS ``trsm`` per output on the Fortran view ``U[j].T`` (the lower factor): no
+    copy of ``U``, none of ``solve_triangular``'s checks (the factor is regular)."""
+    nb, n = b.shape[0], b.shape[1]
+    out = np.empty((nb, n) + b.shape[2:])
+    for j in range(U.shape[0]):
+        bj = b[j].reshape(n, -1)
+        out[j] = _dtrsm(1.0, U[j].T, bj, lower=1, trans_a=trans).reshape(b.shape[1:])
+    return out
+
+
 def solve_lower(U: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``U[j]^{-T} b[j]`` for every output ``j``; ``U: (B, n, n)``, ``b: (B, n, ...)``."""
-    return np.stack([solve_triangular(U[j], b[j], trans="T", lower=False, check_finite=False)
-                     for j in range(U.shape[0])])
+    return _solve(U, b, 0)
 
 
 def solve_upper(U: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``U[j]^{-1} b[j]`` for every output ``j``; ``U: (B, n, n)``, ``b: (B, n, ...)``."""
-    return np.stack([solve_triangular(U[j], b[j], lower=False, check_finite=False)
-                     for j in range(U.shape[0])])
+    return _solve(U, b, 1)
 
 
 def _coefficients(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -239,8 +249,11 @@ def cholesky_replace_(U: np.ndarray, i: int, k: np.ndarray, kappa: np.ndarray, *
         c = _carry(w, p, i)
         carried.append(c if c.ndim == 3 else c[:, :, None])
     U[:, :i, i:n - 1] = U[:, :i, i + 1:]  # columns > i move left (rows above i)
-    for row in range(i, n - 1):  # the trailing block moves up and left by one
-        U[:, row, row:n - 1] = U[:, row + 1, row + 1:]
+    if n - i <= _SHIFT_BLOCK:  # the trailing block moves up and left by one
+        U[:, i:n - 1, i:n - 1] = U[:, i + 1:, i + 1:]  # one copy (its lower part is zero)
+    else:  # row by row: half the memory traffic, worth the Python loop for large blocks
+        for row in range(i, n - 1):
+            U[:, row, row:n - 1] = U[:, row + 1, row + 1:]
     out = cholesky_update_(U[:, i:n - 1, i:n - 1], x, p=p,
                            rhs=np.concatenate(carried, axis=2))
     u = np.concatenate([y1, out[:, :, 0]], axis=1)

@@ -41,6 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import solve_triangular
 from scipy.linalg.blas import dtrmm as _dtrmm
+from scipy.linalg.blas import dtrsm as _dtrsm
 from scipy.linalg.lapack import dtrtri as _dtrtri
 
 from l4acados.errors import L4acadosWarning
@@ -79,10 +80,15 @@ def _upper_cholesky(a: np.ndarray, jitters: tuple[float, ...]) -> np.ndarray:
 class ExactPosterior:
     """Exact GP posterior with a cached factor, changed point by point (module docstring).
 
-    Besides ``u`` it keeps ``w = U^{-T} r`` (``alpha = U^{-1} w``) and the inverse factor
-    ``linv = U^{-T}`` (lower), both carried through every change as right-hand sides of
-    the factor update (:mod:`l4acados.models.gp._cholesky`, ``O(n^2)`` per change), and
-    the kernel's :class:`~l4acados.models.gp._kernels.TrainingTerms`.
+    Besides ``u`` it keeps ``w = U^{-T} r`` (``alpha = U^{-1} w``), carried through every
+    change (:mod:`l4acados.models.gp._cholesky`), the kernel's
+    :class:`~l4acados.models.gp._kernels.TrainingTerms` and, from the fit on, the inverse
+    factor ``linv = U^{-T}`` (lower): the variance then needs one triangular *product* per
+    output (about twice as fast as a triangular solve with ``N`` right-hand sides).
+    ``append`` carries ``linv`` along (one more row, ``O(n^2)``); ``remove`` and
+    ``replace`` drop it (carrying it through the rank-one update would cost several
+    ``O(n^2)`` passes per change, more than the solves it saves at one evaluation per
+    change) and the variance falls back to one in-place triangular solve per output.
     """
 
     kernel: StationaryKernel
@@ -129,12 +135,9 @@ class ExactPosterior:
         """``[w, linv[:, :, cols]]: (ng, n, 1 + c)``, the right-hand sides carried along."""
         return np.concatenate([self.w[:, :, None], self.linv[:, :, cols]], axis=2)
 
-    def _unstack(self, carried: np.ndarray, delta: np.ndarray | None) -> None:
+    def _unstack(self, carried: np.ndarray, delta: np.ndarray) -> None:
         """Split the carried ``[w', L']``; ``delta``: the appended point's diagonal."""
         self.w = np.ascontiguousarray(carried[:, :, 0])
-        if delta is None:
-            self.linv = np.ascontiguousarray(carried[:, :, 1:])
-            return
         ng, n = carried.shape[0], carried.shape[1]
         linv = np.zeros((ng, n, n))
         linv[:, :, :n - 1] = carried[:, :, 1:]
@@ -145,11 +148,15 @@ class ExactPosterior:
         """Add the point ``x_new: (nf,)`` with targets ``y_new: (ng,)`` (``O(n^2)``)."""
         ng, n = self.mean.shape[0], self.n
         k = self.kernel.gram(x_new[None, :], self.x)[:, 0, :] if n else np.zeros((ng, 0))
-        r_new = np.zeros((ng, 1 + n))
-        r_new[:, 0] = y_new - self.mean
-        self.u, carried = cholesky_append(self.u, k, self._kappa(),
-                                          w=self._stacked(slice(None)), r_new=r_new)
-        self._unstack(carried, self.u[:, n, n])
+        if self.linv is None:
+            self.u, self.w = cholesky_append(self.u, k, self._kappa(), w=self.w,
+                                             r_new=y_new - self.mean)
+        else:
+            r_new = np.zeros((ng, 1 + n))
+            r_new[:, 0] = y_new - self.mean
+            self.u, carried = cholesky_append(self.u, k, self._kappa(),
+                                              w=self._stacked(slice(None)), r_new=r_new)
+            self._unstack(carried, self.u[:, n, n])
         self.x = np.concatenate([self.x, x_new[None, :]])
         self.y = np.concatenate([self.y, y_new[None, :]])
         self._update_alpha()
@@ -158,9 +165,8 @@ class ExactPosterior:
         """Remove training point ``i`` (``O(n^2)``)."""
         if not 0 <= i < self.n:
             raise IndexError(f"remove: expected an index in [0, {self.n}), got {i}")
-        cols = np.delete(np.arange(self.n), i)
-        self.u, carried = cholesky_delete(self.u, i, w=self._stacked(cols))
-        self._unstack(carried, None)
+        self.u, self.w = cholesky_delete(self.u, i, w=self.w)
+        self.linv = None
         self.x = np.delete(self.x, i, axis=0)
         self.y = np.delete(self.y, i, axis=0)
         self._update_alpha()
@@ -169,15 +175,11 @@ class ExactPosterior:
         """Remove point ``i`` and append a new one, in place (``O(n^2)``, no refactorization)."""
         if not 0 <= i < self.n:
             raise IndexError(f"replace: expected an index in [0, {self.n}), got {i}")
-        ng, n = self.mean.shape[0], self.n
         x = np.delete(self.x, i, axis=0)
         k = self.kernel.gram(x_new[None, :], x)[:, 0, :]
-        r_new = np.zeros((ng, n))
-        r_new[:, 0] = y_new - self.mean
-        cols = np.delete(np.arange(n), i)
-        carried = cholesky_replace_(self.u, i, k, self._kappa(), w=self._stacked(cols),
-                                    r_new=r_new)
-        self._unstack(carried, self.u[:, n - 1, n - 1])
+        self.w = cholesky_replace_(self.u, i, k, self._kappa(), w=self.w,
+                                   r_new=y_new - self.mean)
+        self.linv = None
         self.x = np.concatenate([x, x_new[None, :]])
         self.y = np.concatenate([np.delete(self.y, i, axis=0), y_new[None, :]])
         self._update_alpha()
@@ -188,7 +190,8 @@ class ExactPosterior:
         BLAS work: two batched GEMMs for the kernel, mean and gradient
         (:meth:`StationaryKernel.cross_terms`) and, for the variance, one in-place
         triangular matrix product ``L_j^{-1} K_j(X, x_*)`` per output (``n^2 N`` flops, no
-        triangular *solve*: the inverse factor is cached) and one row-wise dot product.
+        triangular *solve*: the inverse factor is cached; after ``remove`` / ``replace``
+        an in-place triangular solve) and one row-wise dot product.
         """
         ng, nn = self.mean.shape[0], xs.shape[0]
         if self.n == 0:
@@ -203,7 +206,11 @@ class ExactPosterior:
         var = None
         if variance:
             for j in range(ng):  # k[j] <- k[j] L_j^{-T}, in place (F-order view of k[j]^T)
-                out = _dtrmm(1.0, self.linv[j].T, k[j].T, lower=0, trans_a=1, overwrite_b=1)
+                if self.linv is not None:
+                    out = _dtrmm(1.0, self.linv[j].T, k[j].T, lower=0, trans_a=1,
+                                 overwrite_b=1)
+                else:  # u[j].T: the lower factor L_j, Fortran order
+                    out = _dtrsm(1.0, self.u[j].T, k[j].T, lower=1, overwrite_b=1)
                 if not np.may_share_memory(out, k):  # pragma: no cover - BLAS copied after all
                     k[j] = out.T
             q = np.einsum("gNn,gNn->Ng", k, k)
