@@ -217,3 +217,15 @@ def test_threads_option_is_applied_inside_the_model_call(path, monkeypatch):
         np.testing.assert_allclose(free.evaluate(z, covariance=True).value, ev.value,
                                    atol=1e-12)
         assert seen[-1][0] == outside  # threads=None: the process' setting inside
+
+
+@pytest.mark.parametrize("m", [20, 150])  # blocks of 32 rows (m <= 128) and of 16
+def test_rank_one_update_matches_refactorization(m):
+    rng = np.random.default_rng(m)
+    a = rng.standard_normal((2, m, m))
+    k = a @ a.transpose(0, 2, 1) / m + 0.1 * np.eye(m)
+    u = np.ascontiguousarray(np.linalg.cholesky(k).transpose(0, 2, 1))
+    x = rng.standard_normal((2, m))
+    chol.cholesky_update_(u, x)
+    ref = np.linalg.cholesky(k + np.einsum("bi,bj->bij", x, x)).transpose(0, 2, 1)
+    np.testing.assert_allclose(u, ref, atol=1e-11)

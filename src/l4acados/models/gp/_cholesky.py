@@ -33,7 +33,7 @@ with :math:`M_{jj} = d_j`, :math:`M_{ij} = p_i \beta_j` (:math:`i > j`), where
 
 .. math:: U'_{j,:} = U_{j,:} / d_j + \beta_j\, a_j, \qquad a_j = \sum_{i \ge j} p_i U_{i,:},
 
-computed bottom-up, in blocks of ``b = 16`` rows ``J``: with the running sum
+computed bottom-up, in blocks of ``b = 16`` rows ``J`` (32 for ``m <= 128``): with the running sum
 :math:`a = \sum_{i \ge j_1} p_i U_{i,:}` of the rows below the block,
 
 .. math:: U'_{J,:} = G_J\, U_{J,:} + \beta_J a^\top, \qquad
@@ -126,11 +126,14 @@ def cholesky_update_(U: np.ndarray, x: np.ndarray, *, p: np.ndarray | None = Non
     if p is None:
         p = solve_lower(U, x)
     s, d, beta = _coefficients(p)
+    # constant block size keeps the update O(m^2 b); larger blocks for small m, where the
+    # Python loop over blocks costs more than the extra flops
+    block = _BLOCK if m > 8 * _BLOCK else 2 * _BLOCK
     acc = np.zeros((nb, 1, m))
-    work = np.empty((nb, _BLOCK, m))
-    strict = np.triu(np.ones((_BLOCK, _BLOCK)), 1)
-    for j1 in range(m, 0, -_BLOCK):
-        j0 = max(0, j1 - _BLOCK)
+    work = np.empty((nb, block, m))
+    strict = np.triu(np.ones((block, block)), 1)
+    for j1 in range(m, 0, -block):
+        j0 = max(0, j1 - block)
         nr = j1 - j0
         pj, bj = p[:, j0:j1], beta[:, j0:j1]
         g = bj[:, :, None] * strict[:nr, :nr] * pj[:, None, :]

@@ -65,7 +65,22 @@ def residual_targets(x_next: np.ndarray, f_xu: np.ndarray, B_d: np.ndarray) -> n
     if not np.all(np.isfinite(diff)) or not np.all(np.isfinite(b)):
         raise NonFiniteError("residual_targets: expected finite x_next, f_xu and B_d, got "
                              "NaN or Inf")
-    return diff @ np.linalg.pinv(b).T
+    return diff @ _pinv(b).T
+
+
+_PINV_CACHE: list[tuple[np.ndarray, np.ndarray]] = []
+
+
+def _pinv(b: np.ndarray) -> np.ndarray:
+    """``pinv(b)``, reused while ``b`` has the same values (an SVD per call is most of the
+    cost of one target; controllers pass the same ``B_d`` at every sampling time)."""
+    if _PINV_CACHE:
+        key, inv = _PINV_CACHE[0]
+        if key.shape == b.shape and np.array_equal(key, b):
+            return inv
+    inv = np.linalg.pinv(b)
+    _PINV_CACHE[:] = [(b.copy(), inv)]
+    return inv
 
 
 class TrainingSetEditor(Protocol):
