@@ -161,6 +161,12 @@ def test_sor_batched_prediction_matches_reference(family):
     xs = np.random.default_rng(6).uniform(-2, 2, (30, 5))
     _assert_same(post.predict(xs, jacobian=True, variance=True),
                  post.predict_reference(xs, jacobian=True, variance=True))
+    # a refit that reuses the training inputs' kernel terms (K_ZX by one GEMM) is the same
+    again = SoRPosterior.fit(kern, post.mean, post.noise, x, y, z,
+                             x_terms=kern.training_terms(x, np.zeros((3, 50))))
+    for a, b in zip(again.predict(xs, jacobian=True, variance=True),
+                    post.predict(xs, jacobian=True, variance=True), strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=TOL)
 
 
 # --- threads -----------------------------------------------------------------------------------

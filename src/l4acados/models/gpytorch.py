@@ -221,6 +221,7 @@ class GPyTorchResidualModel(ResidualModel):
         self._exact: ExactPosterior | None = None
         self._sor: SoRPosterior | None = None
         self._inducing: np.ndarray | None = None
+        self._x_terms: tuple | None = None  # (x, kernel, terms of x) for SoR refits
         self._last_features: np.ndarray | None = None
         if self._input_dim is None:
             data = self._read_data_or_none()
@@ -419,9 +420,15 @@ class GPyTorchResidualModel(ResidualModel):
             self._inducing = trajectory_points(feats, self._approx.num_inducing)
         if self._sor is None or self._sor.z is not self._inducing:
             cf = self._cf
-            self._sor = SoRPosterior.fit(cf.kernel, cf.mean, cf.noise, *self._xy(),
+            x, y = self._xy()
+            if self._x_terms is None or self._x_terms[0] is not x or \
+                    self._x_terms[1] is not cf.kernel:
+                self._x_terms = (x, cf.kernel, cf.kernel.training_terms(
+                    x, np.zeros((self._gp.ng, x.shape[0]))))
+            self._sor = SoRPosterior.fit(cf.kernel, cf.mean, cf.noise, x, y,
                                          self._inducing, jitter=self._approx.jitter,
-                                         min_variance=self._min_variance())
+                                         min_variance=self._min_variance(),
+                                         x_terms=self._x_terms[2])
         return self._sor
 
     def redistribute_inducing_points(self, features_or_z: np.ndarray, *,

@@ -238,6 +238,18 @@ class ExactPosterior:
         return mu, grad, var
 
 
+def _inverse_triangular(lower: np.ndarray) -> np.ndarray:
+    """Inverses ``(B, m, m)`` of the lower triangular ``lower: (B, m, m)`` (LAPACK trtri)."""
+    out = np.empty_like(lower)
+    for j in range(lower.shape[0]):
+        inv, info = _dtrtri(lower[j], lower=1)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"inverting a triangular factor: LAPACK dtrtri info "
+                                        f"{info}; expected 0 (a singular matrix?)")
+        out[j] = inv
+    return out
+
+
 def _inverse_lower(u: np.ndarray) -> np.ndarray:
     """``U_j^{-T}: (B, n, n)`` (lower, C-contiguous) of the upper factors ``u: (B, n, n)``."""
     out = np.empty_like(u)
@@ -270,29 +282,28 @@ class SoRPosterior:
 
     @classmethod
     def fit(cls, kernel: StationaryKernel, mean: np.ndarray, noise: np.ndarray, x: np.ndarray,
-            y: np.ndarray, z: np.ndarray, *, jitter: float = 1e-8, min_variance: float = 0.0
-            ) -> SoRPosterior:
+            y: np.ndarray, z: np.ndarray, *, jitter: float = 1e-8, min_variance: float = 0.0,
+            x_terms: TrainingTerms | None = None) -> SoRPosterior:
+        """``x_terms``: ``kernel.training_terms(x, ...)`` if already known (refits with new
+        inducing points then reuse the scaled training inputs: one GEMM for ``K_ZX``)."""
         ng, m = mean.shape[0], z.shape[0]
         kzz = kernel.gram(z)
         kzz[:, np.arange(m), np.arange(m)] += jitter * kernel.outputscale[:, None]
         lz = np.linalg.cholesky(kzz)  # (ng, M, M)
+        lz_inv = _inverse_triangular(lz)
         eye = np.eye(m)
         if x.shape[0]:
-            kzx = kernel.gram(z, x)  # (ng, M, n)
-            v = np.stack([solve_triangular(lz[j], kzx[j], lower=True, check_finite=False)
-                          for j in range(ng)])
+            kzx = kernel.gram(z, x) if x_terms is None else \
+                kernel.cross_terms(z, x_terms, gradient=False)[0]  # (ng, M, n)
+            v = lz_inv @ kzx
             b = noise[:, None, None] * eye + v @ v.transpose(0, 2, 1)
             c = np.einsum("gmn,gn->gm", kzx, y.T - mean[:, None])
         else:
             b = noise[:, None, None] * np.broadcast_to(eye, (ng, m, m))
             c = np.zeros((ng, m))
         r = lz @ np.linalg.cholesky(b)
-        rinv = np.stack([solve_triangular(r[j], eye, lower=True, check_finite=False)
-                         for j in range(ng)])
-        alpha = np.stack([solve_triangular(r[j], solve_triangular(r[j], c[j], lower=True,
-                                                                  check_finite=False),
-                                           lower=True, trans="T", check_finite=False)
-                          for j in range(ng)])
+        rinv = _inverse_triangular(r)
+        alpha = np.einsum("gkm,gk->gm", rinv, np.einsum("gmk,gk->gm", rinv, c))
         return cls(kernel, mean, noise, z, r, alpha, min_variance, rinv,
                    kernel.training_terms(z, alpha))
 
