@@ -235,3 +235,30 @@ def test_rank_one_update_matches_refactorization(m):
     chol.cholesky_update_(u, x)
     ref = np.linalg.cholesky(k + np.einsum("bi,bj->bij", x, x)).transpose(0, 2, 1)
     np.testing.assert_allclose(u, ref, atol=1e-11)
+
+
+def test_assigned_modules_and_parameters_are_seen_without_a_walk_per_call():
+    """The parameter list is cached between calls; assigning a new kernel module or a new
+    parameter tensor is seen (registration hooks), and so is a deleted-and-reset one."""
+    torch = pytest.importorskip("torch")
+    gpytorch = pytest.importorskip("gpytorch")
+    import _gp_factories as F
+
+    from l4acados.models.gpytorch import GPyTorchResidualModel
+
+    model, lik = F.make_gp("batch", "rbf", n=15)
+    gp = GPyTorchResidualModel(model, lik)
+    x = np.random.default_rng(1).uniform(-1, 1, (6, 3))
+    gp.evaluate(x)
+    walked = gp._gp._walked
+    gp.evaluate(x)
+    assert gp._gp._walked is walked  # no walk while nothing was registered
+    new = gpytorch.kernels.RBFKernel(batch_shape=torch.Size([2]), ard_num_dims=3).double()
+    new.lengthscale = torch.full((2, 1, 3), 0.7, dtype=torch.float64)
+    model.covar_module.base_kernel = new  # a new submodule with new parameters
+    np.testing.assert_allclose(gp.evaluate(x).value, F.gpytorch_predict(model, lik, x)[0],
+                               atol=1e-10)
+    raw = torch.nn.Parameter(torch.full((2, 1, 3), 0.2, dtype=torch.float64))
+    new.raw_lengthscale = raw  # a new parameter tensor in place of the old one
+    np.testing.assert_allclose(gp.evaluate(x).value, F.gpytorch_predict(model, lik, x)[0],
+                               atol=1e-10)

@@ -25,6 +25,9 @@ float64 numpy, batched over stages and outputs, for RBF and Matérn (:math:`\nu`
 5/2) kernels with or without ARD and ``ScaleKernel``, ``ConstantMean`` / ``ZeroMean``, and a
 homoskedastic ``GaussianLikelihood`` or rank-0 ``MultitaskGaussianLikelihood``, when all
 outputs share their training inputs (maths in :mod:`l4acados.models.gp._posterior`).
+Its BLAS work per call is two batched GEMMs and one triangular product per output
+(:mod:`l4acados.models.gp._posterior`), at about 1.2-1.5x the time of those BLAS calls
+alone for ``D = 400 ... 1000`` training points (``benchmarks/bench_gp.py``).
 ``path="generic"``: GPyTorch's own posterior (``model(x)``, exact Cholesky, no fast
 predictive variances) with the mean Jacobian by autograd, for every other model.
 ``path="auto"`` (default) takes the fast path when it covers the model, checked by
@@ -36,7 +39,9 @@ prediction caches (generic path) are reused between calls until the data or the
 hyperparameters change. Before each call the model compares all hyperparameter *values*
 (a flat copy, so ``.data`` writes and optimizer steps are seen) and the training tensors'
 identity, ``data_ptr`` and ``_version`` (``set_train_data`` and in-place changes of the
-tensors are seen); on a change it refactorizes. :meth:`GPyTorchResidualModel.reset_cache`
+tensors are seen); on a change it refactorizes. New parameters or submodules assigned to
+the modules are seen too (torch's registration hooks); after *deleting* one, call
+:meth:`GPyTorchResidualModel.reset_cache`. :meth:`GPyTorchResidualModel.reset_cache`
 forces this. The GPyTorch modules are put in ``eval()`` mode.
 
 **Inducing points** (``approximation=SubsetOfRegressors(num_inducing=10)``): the subset
@@ -56,6 +61,10 @@ Cholesky factors by one row and column per point (:math:`O(D^2)`, never refactor
 and the new training set is written back into the GPyTorch model with
 ``set_train_data``. On the generic path GPyTorch refactorizes after each change.
 :attr:`~GPyTorchResidualModel.training_set` gives the same edits to custom strategies.
+
+**Threads** (``threads=n``): BLAS (numpy's and scipy's) and torch run with ``n`` threads
+inside every call, set and restored through ``threadpoolctl`` (default ``None``: the
+process' settings).
 
 **Per sampling time**, a controller calls ``model.on_new_sampling_time()`` once before
 the first evaluation (it moves inducing points; a no-op otherwise), and, once
@@ -279,9 +288,11 @@ class GPyTorchResidualModel(ResidualModel):
     # --- change detection ---------------------------------------------------------------
 
     def reset_cache(self) -> None:
-        """Forget every factorization; the next call re-reads the GPyTorch model."""
+        """Forget every factorization; the next call re-reads the GPyTorch model (also
+        its module tree, e.g. after ``del`` of a parameter or submodule)."""
         self._params = None
         self._fingerprint = None
+        self._gp.forget_parameters()
 
     def _read_data_or_none(self) -> tuple[np.ndarray, np.ndarray] | None:
         try:

@@ -11,9 +11,15 @@ targets :math:`y_j`, constant prior mean :math:`m_j`, kernel :math:`k_j` and noi
    \mu_j(x_*) = m_j + k_j(x_*, X)\,\alpha_j, \qquad
    \sigma^2_j(x_*) = k_j(x_*, x_*) - \lVert U_j^{-\top} k_j(X, x_*) \rVert^2 .
 
-Only the cross-covariances and one triangular solve with ``N`` right-hand sides are
-computed per call; adding or replacing a training point changes :math:`U_j` in
-:math:`O(n^2)` (:mod:`l4acados.models.gp._cholesky`).
+Per call only the cross-covariances are new. The BLAS work is two batched GEMMs
+(kernel, then mean and mean gradient together, :meth:`StationaryKernel.cross_terms`) and,
+for the variance, one in-place triangular *product* per output with the inverse factor
+:math:`L_j^{-1} = U_j^{-\top}` cached at the fit, :math:`V_j = L_j^{-1} K_j(X, x_*)`,
+:math:`\sigma^2_j = k_j(x_*, x_*) - \lVert V_j \rVert^2_{\text{col}}` (``n^2 N`` flops
+like the triangular solve it replaces, at GEMM-like speed). Adding or replacing a
+training point changes :math:`U_j` in :math:`O(n^2)` (:mod:`l4acados.models.gp._cholesky`);
+an appended point extends :math:`L_j^{-1}` by one row, a removed or replaced one drops it
+and the variance uses one in-place triangular solve per output instead.
 
 **Subset of regressors** (Rasmussen & Williams 2006, Sec. 8.3.1; Quiñonero-Candela &
 Rasmussen 2005) with ``M`` inducing inputs :math:`Z`: with
@@ -29,8 +35,11 @@ Rasmussen 2005) with ``M`` inducing inputs :math:`Z`: with
 (:math:`O(M^2 n)`; the small jitter :math:`\epsilon` keeps coinciding inducing points
 harmless).
 
-Predictions return ``mean (ng, N)``, mean gradient ``(ng, N, nf)``, latent variance
-``(ng, N)``, clamped below at ``min_variance`` as GPyTorch does.
+``predict`` returns, stage-major as the residual model hands them on, ``mean (N, ng)``,
+mean gradient ``(N, ng, nf)``, latent variance ``(N, ng)``, clamped below at
+``min_variance`` as GPyTorch does; ``predict_reference`` computes the same by the
+straightforward maths (squared distances, triangular solves), output-major
+``(ng, N)``, ``(ng, N, nf)``, ``(ng, N)``, for tests.
 """
 
 from __future__ import annotations

@@ -22,6 +22,15 @@ noise when they are covered (:class:`ClosedForm`, else :class:`Unsupported` with
 reason), a cheap change fingerprint, and GPyTorch's own posterior with an autograd mean
 Jacobian (the generic path).
 
+**Change detection.** Hyperparameter *values* are compared at every call (cheap: a few
+``torch.equal`` on the cached parameter list). The list itself (which parameters the
+modules hold) is walked again only when some module in the process registered a
+parameter or a submodule since the last walk (assignment, ``register_parameter``,
+``add_module``), seen through torch's global registration hooks, which count them: a walk
+over the module tree at every call costs more than the rest of the check, and most with a
+cold cache, as between the solver's calls. Deleting a parameter or submodule
+(``del module.name``) is not counted: call ``reset_cache()`` of the residual model then.
+
 The closed form is trusted only after a probe: the prior mean and covariance (and the
 likelihood noise) that GPyTorch's ``forward`` gives at a few points must equal the ones
 computed from the extracted hyperparameters; a ``forward`` that does anything else
@@ -52,6 +61,24 @@ from l4acados.models.gp._kernels import KernelFamily, StationaryKernel
 __all__ = ["ClosedForm", "GPyTorchGP", "Unsupported"]
 
 Layout = Literal["multitask", "batch", "single", "list"]
+
+#: registrations of parameters / submodules seen in this process (see module docstring)
+_REGISTRATIONS = [0]
+_HOOKS: list[Any] = []
+
+
+def _count_registration(module: Any, name: str, value: Any) -> None:
+    _REGISTRATIONS[0] += 1
+
+
+def _install_registration_hooks() -> None:
+    if not _HOOKS:
+        from torch.nn.modules import module as torch_module
+
+        _HOOKS.append(torch_module.register_module_parameter_registration_hook(
+            _count_registration))
+        _HOOKS.append(torch_module.register_module_module_registration_hook(
+            _count_registration))
 
 
 class Unsupported(Exception):  # noqa: N818 (internal signal, never reaches the user as is)
@@ -124,12 +151,27 @@ class GPyTorchGP:
                 raise TypeError(f"{type(m).__name__}: expected one training-input tensor, got "
                                 f"{len(m.train_inputs)}")
         self.dtype = next((p.dtype for r in self._roots for p in r.parameters()), torch.float64)
+        self._walked: tuple[int, list[torch.Tensor]] | None = None
 
     # --- change detection -----------------------------------------------------------------
 
     def parameters(self) -> list[torch.Tensor]:
-        """All parameters of the model and likelihood modules, each once (a walk over the
-        modules' own dicts: a third of the cost of ``Module.parameters()``)."""
+        """All parameters of the model and likelihood modules, each once; walked again only
+        after a registration somewhere in the process (module docstring)."""
+        if self._walked is not None and self._walked[0] == _REGISTRATIONS[0]:
+            return self._walked[1]
+        _install_registration_hooks()
+        generation = _REGISTRATIONS[0]
+        params = self._walk()
+        self._walked = (generation, params)
+        return params
+
+    def forget_parameters(self) -> None:
+        """Walk the modules again at the next :meth:`parameters`."""
+        self._walked = None
+
+    def _walk(self) -> list[torch.Tensor]:
+        """A walk over the modules' own dicts (a third of ``Module.parameters()``)."""
         seen: dict[int, torch.Tensor] = {}
         stack = list(self._roots)
         done: set[int] = set()
