@@ -155,6 +155,30 @@ def test_dependencies_are_run_first():
     assert _needed(["exact-sqp"]) == ["exact-sqp"]
 
 
+def test_time_targets_are_ratios_of_the_rows_measured():
+    from types import SimpleNamespace
+
+    from l4acados.examples.race_car.simulate import targets_markdown, time_targets
+
+    def row(wall, cpu):
+        return SimpleNamespace(time_total=np.asarray(wall), time_total_cpu=np.asarray(cpu))
+
+    res = {"nominal-rti": row([1.0, 1.0, 4.0], [1.0, 1.0, 1.0]),
+           "zo-d400-rti": row([2.0, 2.0, 2.0], [1.9, 2.1, 2.0]),
+           "zo-online100-rti": row([1.0, 2.0, 3.0], [1.6, 1.6, 1.6])}
+    t = {x["row"]: x for x in time_targets(res)}
+    assert set(t) == {"zo-d400-rti", "zo-online100-rti"}  # no inducing row: no target
+    d400 = t["zo-d400-rti"]
+    assert d400["ratio_mean"] == pytest.approx(1.0) and d400["pass_mean"]
+    assert d400["ratio_median"] == pytest.approx(2.0) and d400["pass_median"]
+    assert d400["ratio_cpu_median"] == pytest.approx(2.0) and d400["pass_cpu_median"]
+    online = t["zo-online100-rti"]
+    assert online["ratio_cpu_median"] == pytest.approx(1.6) and not online["pass_cpu_median"]
+    md = targets_markdown(list(t.values()))
+    assert md.count("\n") == 4 and "1.60 MISS" in md
+    assert targets_markdown([]) == ""
+
+
 # ------------------------------------------------------------------ the study
 @pytest.fixture(scope="module")
 def quick_study(tmp_path_factory):
@@ -173,7 +197,11 @@ def test_quick_study_writes_table_and_figures(quick_study):
                  "tube.png"):
         assert (out / name).stat().st_size > 0, name
     md = (out / "table.md").read_text()
-    assert md.count("\n| ") == 1 + len(data["rows"])  # header + one line per row
+    table, targets = md.split("\n## Computation-time targets")
+    assert table.count("\n| ") == 1 + len(data["rows"])  # header + one line per row
+    assert {t["row"] for t in data["time_targets"]} == {"zo-d400-rti", "zo-online100-rti",
+                                                        "zo-ind400-rti"}
+    assert targets.count("PASS") + targets.count("MISS") == 3 * len(data["time_targets"])
     for row in data["rows"].values():
         assert row["failures"] == 0
         total, prep, fbk = (row[k][0] for k in ("time_total_ms", "time_prep_ms",

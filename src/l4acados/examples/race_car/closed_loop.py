@@ -78,6 +78,8 @@ class ClosedLoopResult:
                              ms * float(np.std(self.time_prep))],
             "time_fbk_ms": [ms * float(np.mean(self.time_fbk)),
                             ms * float(np.std(self.time_fbk))],
+            "time_cpu_median_ms": (ms * float(np.median(self.time_total_cpu))
+                                   if self.time_total_cpu is not None else float("nan")),
             "cost": self.cost, "laps": self.laps, "crashed": self.crashed,
             "steps": self.n, "failures": self.failures,
             "sqp_iter_mean": float(np.mean(self.sqp_iter)),

@@ -307,14 +307,17 @@ def _pm(v: Sequence[float]) -> str:
 
 
 def table_markdown(rows: dict[str, dict[str, Any]]) -> str:
-    """Table I as markdown (times in ms)."""
+    """Table I as markdown (times in ms: wall-clock mean ± std per sampling time, and the
+    median CPU time of the calling thread for the same work)."""
     head = ["Name", "Covariance", "Optimizer", "GP model", "D", "Time, total", "Time, prep",
-            "Time, fdbk", "Cost", "Laps", "Crashed", "SQP iter.", "max abs(e_c) [m]"]
+            "Time, fdbk", "CPU, median", "Cost", "Laps", "Crashed", "SQP iter.",
+            "max abs(e_c) [m]"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows.values():
         cells = [r["name"], r["covariance"] or "-", r["optimizer"], r["gp"] or "-",
                  "-" if r["D"] is None else str(r["D"]), _pm(r["time_total_ms"]),
-                 _pm(r["time_prep_ms"]), _pm(r["time_fbk_ms"]), f"{r['cost']:.3f}",
+                 _pm(r["time_prep_ms"]), _pm(r["time_fbk_ms"]),
+                 f"{r.get('time_cpu_median_ms', float('nan')):.2f}", f"{r['cost']:.3f}",
                  f"{r['laps']:.2f}", "✗" if r["crashed"] else "",
                  f"{r['sqp_iter_mean']:.1f}", f"{r['max_abs_dist']:.3f}"]
         lines.append("| " + " | ".join(cells) + " |")
