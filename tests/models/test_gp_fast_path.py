@@ -187,6 +187,12 @@ def test_thread_limit_validates_and_restores():
         assert _blas_threads() == before
         with ThreadLimit(None):
             assert _blas_threads() == before
+        limit = ThreadLimit(1)
+        with limit:
+            with limit:  # nested (e.g. a data strategy that evaluates the model)
+                assert _blas_threads() == [1] * len(before)
+            assert _blas_threads() == [1] * len(before)
+        assert _blas_threads() == before
 
 
 @pytest.mark.parametrize("path", ["fast", "generic"])

@@ -26,8 +26,9 @@ float64 numpy, batched over stages and outputs, for RBF and Matérn (:math:`\nu`
 homoskedastic ``GaussianLikelihood`` or rank-0 ``MultitaskGaussianLikelihood``, when all
 outputs share their training inputs (maths in :mod:`l4acados.models.gp._posterior`).
 Its BLAS work per call is two batched GEMMs and one triangular product per output
-(:mod:`l4acados.models.gp._posterior`), at about 1.2-1.5x the time of those BLAS calls
-alone for ``D = 400 ... 1000`` training points (``benchmarks/bench_gp.py``).
+(:mod:`l4acados.models.gp._posterior`); on top of it come the elementwise kernel work
+(``exp``) and a fixed cost of the Python layers (change detection, checks: about 0.1 ms
+with warm caches), compared side by side in ``benchmarks/bench_gp.py``.
 ``path="generic"``: GPyTorch's own posterior (``model(x)``, exact Cholesky, no fast
 predictive variances) with the mean Jacobian by autograd, for every other model.
 ``path="auto"`` (default) takes the fast path when it covers the model, checked by

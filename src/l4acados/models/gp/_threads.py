@@ -18,7 +18,8 @@ __all__ = ["ThreadLimit"]
 
 class ThreadLimit:
     """Context manager: ``n`` BLAS (and torch) threads inside, or no change for
-    ``n=None``. Re-entrant use is not supported (one instance per model)."""
+    ``n=None``. Re-entrant: nested blocks of the same instance leave the settings to the
+    outermost one."""
 
     def __init__(self, n: int | None):
         if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
@@ -27,6 +28,7 @@ class ThreadLimit:
         self._libs: list[Any] | None = None
         self._saved: list[tuple[Any, int]] = []
         self._torch_saved: int | None = None
+        self._depth = 0
 
     def libraries(self) -> list[Any]:
         """The ``threadpoolctl`` controllers of the BLAS libraries this limit sets."""
@@ -39,7 +41,8 @@ class ThreadLimit:
 
     def __enter__(self) -> ThreadLimit:
         n = self.n
-        if n is None:
+        self._depth += 1
+        if n is None or self._depth > 1:
             return self
         saved = self._saved
         for lib in self.libraries():
@@ -56,6 +59,9 @@ class ThreadLimit:
         return self
 
     def __exit__(self, *exc: object) -> None:
+        self._depth -= 1
+        if self._depth:
+            return
         saved = self._saved
         while saved:
             lib, old = saved.pop()
