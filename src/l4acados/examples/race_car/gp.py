@@ -139,11 +139,15 @@ def fit_gp(features: np.ndarray, targets: np.ndarray, *, iterations: int = 150,
     lik.train()
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     mll = gpytorch.mlls.ExactMarginalLogLikelihood(lik, model)
-    for _ in range(iterations):
-        opt.zero_grad()
-        loss = -mll(model(x), y)
-        loss.backward()
-        opt.step()
+    # GPyTorch switches to CG with random probe vectors beyond 800 points: seed them, in a
+    # forked generator so the caller's torch random state is left as it was
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        for _ in range(iterations):
+            opt.zero_grad()
+            loss = -mll(model(x), y)
+            loss.backward()
+            opt.step()
     model.eval()
     return GPHyperparameters(
         lengthscale=model.covar_module.base_kernel.lengthscale.detach().numpy()[:, 0, :].copy(),
@@ -153,10 +157,11 @@ def fit_gp(features: np.ndarray, targets: np.ndarray, *, iterations: int = 150,
 
 def residual_model(hyper: GPHyperparameters, features: np.ndarray | None = None,
                    targets: np.ndarray | None = None, *, inducing: int | None = None,
-                   online: int | None = None, seed: int = 0):
+                   online: int | None = None, seed: int = 0, threads: int | None = 1):
     """The ``GPyTorchResidualModel`` of a Table I row: exact GP on ``(features, targets)``
     (``None``: no data), with ``inducing`` subset-of-regressors points, or an online GP
-    adding every new transition and replacing random points beyond ``online``."""
+    adding every new transition and replacing random points beyond ``online``.
+    ``threads``: BLAS threads inside every model call (1: the paper's CPU-T1)."""
     from l4acados.models.gpytorch import (
         GPyTorchResidualModel,
         OnlineLearningStrategy,
@@ -169,4 +174,5 @@ def residual_model(hyper: GPHyperparameters, features: np.ndarray | None = None,
         kw["approximation"] = SubsetOfRegressors(num_inducing=int(inducing))
     if online is not None:
         kw["data_strategy"] = OnlineLearningStrategy(int(online), "random", seed=seed)
-    return GPyTorchResidualModel(model, lik, feature_selector=feature_selector(), **kw)
+    return GPyTorchResidualModel(model, lik, feature_selector=feature_selector(),
+                                 threads=threads, **kw)
