@@ -19,6 +19,9 @@ __version__ = "0.1.0"
 _LAZY = {
     "ResidualLearningMPC": "l4acados.controllers.residual_learning_mpc",
     "ZeroOrderGPMPC": "l4acados.controllers.zero_order_gpmpc",
+    "BatchResidualLearningMPC": "l4acados.controllers.batch_residual_learning_mpc",
+    "BatchSolveResult": "l4acados.controllers.batch_residual_learning_mpc",
+    "BatchZeroOrderGPMPC": "l4acados.controllers.batch_zero_order_gpmpc",
 }
 
 

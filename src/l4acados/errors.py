@@ -102,3 +102,18 @@ class UnsupportedGPModelError(L4acadosError, TypeError):
 
 class ExchangeError(L4acadosError, RuntimeError):
     """The batched C exchange with the solver reported a failure (a bug, not bad input)."""
+
+
+class BatchSolverError(SolverError):
+    """Some instances of a batched solve failed; ``.result`` holds every instance's status
+    (a :class:`~l4acados.controllers.batch_residual_learning_mpc.BatchSolveResult`) and
+    ``.failed`` the indices of the failed ones. The other instances were solved."""
+
+    def __init__(self, result, where: str = "solve"):
+        self.result = result
+        self.failed = [int(i) for i in result.failed]
+        codes = [int(result.status[i]) for i in self.failed]
+        worst = max(codes, key=lambda c: (c != 0, c)) if codes else 0
+        L4acadosError.__init__(self, f"acados {where}: {len(self.failed)} of "
+                               f"{result.status.size} instances failed: {result.describe()}")
+        self.status = AcadosStatus.from_code(worst)
