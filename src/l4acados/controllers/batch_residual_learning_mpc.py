@@ -245,6 +245,15 @@ class BatchResidualLearningMPC:
         self._setup(proto, int(n_batch), int(num_threads), tuple(hooks))
 
     # ------------------------------------------------------------------ setup
+    @classmethod
+    def _from_prototype(cls, proto: ResidualLearningMPC, n_batch: int, *, num_threads: int = 1,
+                        hooks: Sequence[BatchPreparationHook] = ()
+                        ) -> BatchResidualLearningMPC:
+        """A batch around an already built controller (whose solver becomes instance 0)."""
+        self = cls.__new__(cls)
+        self._setup(proto, n_batch, num_threads, tuple(hooks))
+        return self
+
     def _setup(self, proto: ResidualLearningMPC, n_batch: int, num_threads: int,
                hooks: tuple) -> None:
         self._proto = proto

@@ -1,0 +1,88 @@
+"""BatchZeroOrderGPMPC: one model call with covariance for all instances; per instance the
+propagation and tightening in C equal an independent ZeroOrderGPMPC to 1e-10."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_zero_order_gpmpc import K_FB, linear_ocp
+
+from l4acados import BatchZeroOrderGPMPC, ZeroOrderGPMPC
+from l4acados.errors import PropagationError
+from l4acados.models import CallableResidualModel
+
+TOL = 1e-10
+N_BATCH = 3
+B_D = np.array([[0.0], [1.0]])
+X0 = np.array([[0.0, 0.0], [0.3, 0.2], [-0.2, 0.5]])
+
+
+def model(calls=None):
+    """A z-dependent mean and covariance (like a GP's), recording call shapes."""
+    def fun(z):
+        if calls is not None:
+            calls.append(z.shape)
+        return 0.05 * np.sin(z[:, :1])
+
+    def jac(z):
+        J = np.zeros((z.shape[0], 1, 3))
+        J[:, 0, 0] = 0.05 * np.cos(z[:, 0])
+        return J
+
+    def cov(z):
+        return (2e-3 * (1.0 + z[:, 0] ** 2))[:, None, None]
+
+    return CallableResidualModel(fun, jac, covariance=cov, input_dim=3, output_dim=1)
+
+
+@pytest.mark.parametrize("typ", ["SQP_RTI", "SQP"])
+def test_instances_equal_independent_zero_order_gpmpc(typ):
+    calls = []
+    batch = BatchZeroOrderGPMPC(linear_ocp(typ), N_BATCH, B_D, model(calls), probability=0.95,
+                                backend="list")
+    refs = [ZeroOrderGPMPC(linear_ocp(typ), B_D, model(), probability=0.95)
+            for _ in range(N_BATCH)]
+    for i in range(N_BATCH):
+        P0 = (i + 1) * 1e-3 * np.eye(2)
+        batch.set_initial_covariance(i, P0)
+        refs[i].set_initial_covariance(P0)
+        refs[i].set_feedback_gain(K_FB)
+    batch.set_feedback_gain(K_FB)
+    # instance 2 gets its own (nominal) state bound
+    ub2 = np.array([0.6])
+    for k in range(1, batch.N):
+        batch.set(2, k, "ubx", ub2)
+        refs[2].constraints_set(k, "ubx", ub2)
+    X0s = X0.copy()
+    for _ in range(4):
+        calls.clear()
+        U0 = batch.solve_for_x0(X0s)
+        X, U = batch.get_solution()
+        assert calls[0] == (N_BATCH * batch.N, 3)
+        for i in range(N_BATCH):
+            u = refs[i].solve_for_x0(X0s[i])
+            Xr, Ur = refs[i].get_solution()
+            np.testing.assert_allclose(X[i], Xr, atol=TOL, rtol=0)
+            np.testing.assert_allclose(U[i], Ur, atol=TOL, rtol=0)
+            np.testing.assert_allclose(U0[i], u, atol=TOL, rtol=0)
+            np.testing.assert_allclose(batch.get_covariances(i), refs[i].get_covariances(),
+                                       atol=TOL, rtol=0)
+            br, bb = refs[i].get_backoffs(), batch.get_backoffs(i)
+            for key in br:
+                np.testing.assert_allclose(bb[key], br[key], atol=TOL, rtol=0)
+        # the instances differ (own P0, own bound): the tightening is really per instance
+        assert not np.allclose(batch.get_backoffs(0)["ubx"][1:batch.N],
+                               batch.get_backoffs(2)["ubx"][1:batch.N])
+        A = np.array([[1.0, 0.1], [0.0, 1.0]])
+        Bu = np.array([[0.005], [0.1]])
+        X0s = X0s @ A.T + U0 @ Bu.T
+
+
+def test_errors():
+    batch = BatchZeroOrderGPMPC(linear_ocp("SQP_RTI"), 2, B_D, model(), backend="list")
+    with pytest.raises(PropagationError, match="instance 1"):
+        batch.get_covariances(1)
+    with pytest.raises(IndexError, match="n_batch = 2"):
+        batch.set_initial_covariance(2, np.eye(2))
+    with pytest.raises(ValueError, match="n_batch"):
+        BatchZeroOrderGPMPC(linear_ocp("SQP_RTI"), 0, B_D, model())
