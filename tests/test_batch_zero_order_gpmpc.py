@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_zero_order_gpmpc import K_FB, linear_ocp
 
 from l4acados import BatchZeroOrderGPMPC, ZeroOrderGPMPC
 from l4acados.errors import PropagationError
 from l4acados.models import CallableResidualModel
+from test_zero_order_gpmpc import K_FB, linear_ocp
 
 TOL = 1e-10
 N_BATCH = 3

@@ -39,12 +39,15 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 from l4acados._acados import acados_template, quiet
-from l4acados._exchange import CMD_READ_ITERATE, CMD_SET_PARAMS
+from l4acados.controllers._batch_backends import (
+    BatchSolverBackend,
+    ListBackend,
+    batch_solver_class,
+)
 from l4acados.controllers.residual_learning_mpc import ResidualLearningMPC
 from l4acados.errors import (
     AcadosStatus,
     BatchSolverError,
-    ExchangeError,
     NonFiniteError,
     ResidualShapeError,
     ShapeError,
@@ -181,6 +184,32 @@ def _clone_solver(proto: ResidualLearningMPC) -> Any:
                                   build=False, generate=False)
 
 
+def _with_batch_functionality(ocp):
+    """A copy of ``ocp`` whose build includes acados' batch functions (OpenMP)."""
+    import copy
+
+    ocp_b = copy.deepcopy(ocp)
+    ocp_b.solver_options.with_batch_functionality = True
+    return ocp_b
+
+
+def _wrap_in_batch_solver(batch_cls, proto: ResidualLearningMPC, n_batch: int,
+                          num_threads: int) -> Any:
+    """acados' ``AcadosOcpBatchSolver`` around the prototype's (ctypes) build: it loads
+    ``n_batch`` instances of that library and generates or compiles nothing itself."""
+    with quiet():
+        return batch_cls(proto.solver.acados_ocp, n_batch,
+                         num_threads_in_batch_solve=num_threads, build=False, generate=False,
+                         verbose=False, check_code_reuse_possible=False)
+
+
+def _batch_solver_prototype(batch_cls, ocp, n_batch: int, num_threads: int, B, model,
+                            kw: dict) -> tuple[ResidualLearningMPC, Any]:
+    proto = ResidualLearningMPC(_with_batch_functionality(ocp), B, model, use_cython=False,
+                                **kw)
+    return proto, _wrap_in_batch_solver(batch_cls, proto, n_batch, num_threads)
+
+
 def _check_index(i, n_batch: int) -> int:
     if isinstance(i, bool) or not isinstance(i, (int, np.integer)):
         raise TypeError(f"instance index: expected an int in [0, {n_batch}), got "
@@ -233,33 +262,38 @@ class BatchResidualLearningMPC:
             raise ValueError(f"num_threads: expected an int >= 1, got {num_threads!r}")
         if backend not in ("auto", "list", "batch"):
             raise ValueError(f"backend: expected 'auto', 'list' or 'batch', got {backend!r}")
-        if backend == "batch":
+        batch_cls = batch_solver_class() if backend in ("auto", "batch") else None
+        if backend == "batch" and batch_cls is None:
             raise NotImplementedError(
-                "backend='batch' (acados' AcadosOcpBatchSolver) needs acados >= 0.5 from "
-                "source; this installation has no batch solver: use backend='list'")
-        # the prototype does every check, the transformation and the (cached) build
-        proto = ResidualLearningMPC(ocp, B, residual_model, linearization=linearization,
-                                    use_cython=use_cython, cache_dir=cache_dir,
-                                    extra_files=extra_files,
-                                    nominal_sensitivities=nominal_sensitivities)
-        self._setup(proto, int(n_batch), int(num_threads), tuple(hooks))
+                "backend='batch' needs acados' AcadosOcpBatchSolver (acados >= 0.5 built from "
+                "source with OpenMP); this installation has none: use backend='list'")
+        kw = dict(linearization=linearization, cache_dir=cache_dir, extra_files=extra_files,
+                  nominal_sensitivities=nominal_sensitivities)
+        if batch_cls is None:
+            # the prototype does every check, the transformation and the (cached) build
+            proto = ResidualLearningMPC(ocp, B, residual_model, use_cython=use_cython, **kw)
+            self._setup(proto, int(n_batch), int(num_threads), tuple(hooks))
+            return
+        proto, bs = _batch_solver_prototype(batch_cls, ocp, int(n_batch), int(num_threads), B,
+                                            residual_model, kw)
+        self._setup(proto, int(n_batch), int(num_threads), tuple(hooks), batch_solver=bs)
 
     # ------------------------------------------------------------------ setup
     @classmethod
     def _from_prototype(cls, proto: ResidualLearningMPC, n_batch: int, *, num_threads: int = 1,
-                        hooks: Sequence[BatchPreparationHook] = ()
+                        hooks: Sequence[BatchPreparationHook] = (), batch_solver: Any = None
                         ) -> BatchResidualLearningMPC:
-        """A batch around an already built controller (whose solver becomes instance 0)."""
+        """A batch around an already built controller (list backend: its solver becomes
+        instance 0) or around an ``AcadosOcpBatchSolver`` of its build."""
         self = cls.__new__(cls)
-        self._setup(proto, n_batch, num_threads, tuple(hooks))
+        self._setup(proto, n_batch, num_threads, tuple(hooks), batch_solver=batch_solver)
         return self
 
     def _setup(self, proto: ResidualLearningMPC, n_batch: int, num_threads: int,
-               hooks: tuple) -> None:
+               hooks: tuple, batch_solver: Any = None) -> None:
         self._proto = proto
         self.n_batch = n_batch
         self.num_threads = num_threads
-        self.backend = "list"
         self.hooks = hooks
         self.N, self.nx, self.nu, self.nz = proto.N, proto.nx, proto.nu, proto.nz
         self.ng, self.B = proto.ng, proto.B
@@ -270,19 +304,20 @@ class BatchResidualLearningMPC:
         self._nlp_solver_type = proto._nlp_solver_type
         self._tol = proto._tol.copy()
         self._max_iter = int(proto._max_iter)
-        solvers = [proto.solver] + [_clone_solver(proto) for _ in range(n_batch - 1)]
-        self.solvers: tuple[Any, ...] = tuple(solvers)
-        N, nz, npt = self.N, self.nz, self.layout.np_total
-        # exchange buffers, one row per instance: [command, status, data]
-        self._zbuf = np.zeros((n_batch, 2 + N * nz))
-        self._zbuf[:, 0] = CMD_READ_ITERATE
-        self._pbuf = np.zeros((n_batch, 2 + (N + 1) * npt))
-        self._pbuf[:, 0] = CMD_SET_PARAMS
-        self._params = self._pbuf[:, 2:].reshape(n_batch, N + 1, npt)  # a view
+        N, npt = self.N, self.layout.np_total
+        if batch_solver is None:
+            solvers = [proto.solver] + [_clone_solver(proto) for _ in range(n_batch - 1)]
+            self._be = ListBackend(solvers, N, self.nx, self.nu, npt)
+        else:
+            self._be = BatchSolverBackend(batch_solver, N, self.nx, self.nu, npt)
+        self.backend: str = self._be.name
+        self.solvers: tuple[Any, ...] = self._be.solvers
+        self._params = self._be.params
         self._params[:] = proto._params[None]
-        for s in self.solvers[1:]:
-            for k in range(N + 1):
-                s.set(k, "p", self._params[0, k])
+        for s in self.solvers:
+            if s is not proto.solver:
+                for k in range(N + 1):
+                    s.set(k, "p", self._params[0, k])
         self._F_jac = None
         if self.layout.mode == "external" and proto._F_jac is not None:
             self._F_jac = proto._F_jac.map(n_batch)
@@ -295,15 +330,8 @@ class BatchResidualLearningMPC:
 
     # --------------------------------------------------------------- iteration
     def _read_iterates(self, active: np.ndarray) -> np.ndarray:
-        """``Z (len(active), N, nz)``: one exchange call per instance."""
-        zb = self._zbuf
-        zb[active, 1] = 1.0
-        for i in active:
-            self.solvers[i].custom_update(zb[i])
-        if np.any(zb[active, 1] != 0.0):
-            raise ExchangeError(f"l4acados exchange (read iterate) failed with status "
-                                f"{zb[active, 1]}")
-        return zb[active, 2:].reshape(active.size, self.N, self.nz)
+        """``Z (len(active), N, nz)`` of the instances ``active``."""
+        return self._be.read(active)
 
     def _nominal_sensitivities(self, active: np.ndarray, Z: np.ndarray):
         """``F (n, N, nx)``, ``J (n, N, nx, nz)`` for the active instances."""
@@ -420,21 +448,10 @@ class BatchResidualLearningMPC:
             active, Z, Pk = active[keep], Z[keep], Pk[keep]
             ev = _take(ev, keep, N)
         self._params[active, :N] = Pk
-        pb = self._pbuf
-        if lay.np_total:
-            pb[active, 1] = 1.0
+        self._be.write_params(active)
         t3 = time.perf_counter()
-        stat = np.zeros(active.size, dtype=int)
-        for a, i in enumerate(active):
-            s = self.solvers[i]
-            if lay.np_total:
-                s.custom_update(pb[i])
-            s.options_set("rti_phase", 1)
-            stat[a] = s.solve()
+        stat = self._be.phase(active, 1)
         t4 = time.perf_counter()
-        if lay.np_total and np.any(pb[active, 1] != 0.0):
-            raise ExchangeError(f"l4acados exchange (set parameters) failed with status "
-                                f"{pb[active, 1]}")
         nan = stat == AcadosStatus.NAN_DETECTED
         if np.any(nan):
             self._fail(active[nan], int(AcadosStatus.NAN_DETECTED))
@@ -454,10 +471,7 @@ class BatchResidualLearningMPC:
 
     def _feedback(self, active: np.ndarray) -> None:
         t0 = time.perf_counter()
-        for i in active:
-            s = self.solvers[i]
-            s.options_set("rti_phase", 2)
-            self.status[i] = s.solve()
+        self.status[active] = self._be.phase(active, 2)
         self._sqp_iter[active] += 1
         self._prepared[active] = False
         self.stats.time_feedback += time.perf_counter() - t0

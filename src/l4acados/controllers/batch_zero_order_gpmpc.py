@@ -24,10 +24,13 @@ from typing import Any
 
 import numpy as np
 
+from l4acados.controllers._batch_backends import batch_solver_class
 from l4acados.controllers.batch_residual_learning_mpc import (
     BatchResidualLearningMPC,
     BatchSolveResult,
     _check_index,
+    _with_batch_functionality,
+    _wrap_in_batch_solver,
 )
 from l4acados.controllers.zero_order_gpmpc import CovarianceUpdate, ZeroOrderGPMPC
 from l4acados.errors import PropagationError, ShapeError
@@ -75,20 +78,29 @@ class BatchZeroOrderGPMPC:
             raise TypeError(f"n_batch: expected an int >= 1, got {type(n_batch).__name__}")
         if n_batch < 1:
             raise ValueError(f"n_batch: expected an int >= 1, got {n_batch}")
+        if backend not in ("auto", "list", "batch"):
+            raise ValueError(f"backend: expected 'auto', 'list' or 'batch', got {backend!r}")
+        batch_cls = batch_solver_class() if backend in ("auto", "batch") else None
+        if backend == "batch" and batch_cls is None:
+            raise NotImplementedError("backend='batch' needs acados' AcadosOcpBatchSolver; "
+                                      "this installation has none: use backend='list'")
+        if batch_cls is not None:
+            ocp = _with_batch_functionality(ocp)
+            use_cython = False
         proto = ZeroOrderGPMPC(ocp, B, residual_model, probability=probability,
                                backoff_scaling_gamma=backoff_scaling_gamma,
                                covariance_update=covariance_update, backend="c",
                                use_residual_covariance=use_residual_covariance,
                                linearization=linearization, use_cython=use_cython,
                                cache_dir=cache_dir, zoro_description=zoro_description)
-        if backend not in ("auto", "list"):
-            raise NotImplementedError(f"backend={backend!r}: this installation has only the "
-                                      f"list backend")
         self.covariance_update = covariance_update
         self.tightening = proto.tightening
         self._proto = proto
+        bs = None if batch_cls is None else _wrap_in_batch_solver(batch_cls, proto.mpc,
+                                                                  int(n_batch), num_threads)
         self.batch = BatchResidualLearningMPC._from_prototype(
-            proto.mpc, int(n_batch), num_threads=num_threads, hooks=(_Hook(self),))
+            proto.mpc, int(n_batch), num_threads=num_threads, hooks=(_Hook(self),),
+            batch_solver=bs)
         n = self.n_batch = self.batch.n_batch
         self.N, self.nx, self.nu = self.batch.N, self.batch.nx, self.batch.nu
         lay = self.tightening

@@ -1,0 +1,249 @@
+"""Benchmark of BatchResidualLearningMPC vs a loop of independent ResidualLearningMPCs.
+
+Cart-pole, N = 20, SQP-RTI, residual on (v, ω) (``ng = 2``, ``nz = 5``), for
+``n_batch ∈ {1, 8, 64}`` and three residual models: MLP 64 × 2 (two hidden layers of 64,
+tanh), MLP 512 × 1 and an exact GP (GPyTorch, 2 outputs, D = 100 training points) queried
+with covariance. All measured side by side in one run (interleaved rounds, medians):
+
+- ``batched``: one RTI iteration (``solve_for_x0``) of the batch, all instances;
+- ``loop``: ``solve_for_x0`` of ``n_batch`` independent ResidualLearningMPCs;
+- ``single``: one ResidualLearningMPC (the ``n_batch = 1`` reference);
+- the floor: acados alone for all instances (``rti_phase 1`` + ``2`` of each solver, no
+  exchange) plus one model call on all ``n_batch · N`` stages.
+
+Targets (PASS/MISS): batched ≤ 1.2 × floor; fixed cost per instance beyond acados and the
+model ≤ 5 µs; ``n_batch = 1`` ≤ 1.1 × single; ``n_batch = 64`` faster than the loop.
+With the acados of this installation (no ``AcadosOcpBatchSolver``) the batch runs the
+list backend; the thread count of the batch solver does not apply there (reported as such).
+Writes ``benchmarks/results/bench_batch[_quick].json`` and ``.png``.
+
+    python benchmarks/bench_batch.py [--quick] [--threads 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results"
+B_RES = [[0, 0], [0, 0], [1.0, 0], [0, 1.0]]
+
+
+def _parse(argv):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="n_batch in {1, 8}, fewer rounds")
+    p.add_argument("--threads", type=int, default=1, help="BLAS / torch threads (default 1)")
+    p.add_argument("--rounds", type=int, default=None, help="interleaved rounds (default 15)")
+    p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--no-plot", action="store_true")
+    return p.parse_args(argv)
+
+
+class _CovHook:
+    """Asks the model for its covariance (as zero-order GP-MPC does) and does nothing."""
+
+    def __init__(self):
+        self.needs_covariance = False
+
+    def after_preparation(self, *args):
+        return None
+
+
+def _models():
+    import gpytorch
+    import numpy as np
+    import torch
+
+    from l4acados.models import GPyTorchResidualModel, PyTorchResidualModel
+
+    torch.manual_seed(0)
+
+    def mlp(widths):
+        layers = []
+        for a, b in zip(widths[:-1], widths[1:], strict=True):
+            layers += [torch.nn.Linear(a, b), torch.nn.Tanh()]
+        net = torch.nn.Sequential(*layers[:-1]).double()
+        with torch.no_grad():
+            net[-1].weight.mul_(1e-2)
+            net[-1].bias.zero_()
+        return PyTorchResidualModel(net)
+
+    rng = np.random.default_rng(0)
+    D, nz, ng = 100, 5, 2
+    x = torch.from_numpy(rng.uniform(-1, 1, (D, nz)))
+    y = torch.from_numpy(0.01 * np.stack([np.sin(x[:, 1].numpy()), np.cos(x[:, 3].numpy())], 1))
+    batch = torch.Size([ng])
+
+    class GP(gpytorch.models.ExactGP):
+        def __init__(self, x, y, lik):
+            super().__init__(x, y, lik)
+            self.mean_module = gpytorch.means.ConstantMean(batch_shape=batch)
+            self.covar_module = gpytorch.kernels.ScaleKernel(
+                gpytorch.kernels.RBFKernel(batch_shape=batch, ard_num_dims=nz),
+                batch_shape=batch)
+
+        def forward(self, x):
+            mvn = gpytorch.distributions.MultivariateNormal(self.mean_module(x),
+                                                            self.covar_module(x))
+            return gpytorch.distributions.MultitaskMultivariateNormal.from_batch_mvn(mvn)
+
+    lik = gpytorch.likelihoods.MultitaskGaussianLikelihood(num_tasks=ng)
+    gp = GP(x, y, lik).double()
+    lik.double()
+    gp.covar_module.outputscale = torch.tensor([1e-4, 1e-4], dtype=torch.float64)
+    lik.noise = 1e-4
+    gp.eval()
+    lik.eval()
+    return {"mlp64x2": (mlp([5, 64, 64, 2]), False),
+            "mlp512x1": (mlp([5, 512, 2]), False),
+            "gp_exact_D100_cov": (GPyTorchResidualModel(gp, lik), True)}
+
+
+def _median(xs):
+    import numpy as np
+
+    return float(np.median(xs))
+
+
+def main(argv=None) -> int:
+    args = _parse(argv)
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(args.threads)
+    import numpy as np
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from l4acados import BatchResidualLearningMPC, ResidualLearningMPC
+    from l4acados.examples.pendulum.model import cartpole_ocp
+
+    sizes = [1, 8] if args.quick else [1, 8, 64]
+    rounds = args.rounds or (5 if args.quick else 15)
+    Bm = np.array(B_RES)
+    models = _models()
+    nmax = max(sizes)
+    rng = np.random.default_rng(1)
+    X0 = np.zeros((nmax, 4))
+    X0[:, 1] = rng.uniform(-0.4, 0.4, nmax)
+    X0[:, 0] = rng.uniform(-0.3, 0.3, nmax)
+    first = next(iter(models.values()))[0]
+    hook = _CovHook()
+    singles = [ResidualLearningMPC(cartpole_ocp(), Bm, first, hooks=(hook,))
+               for _ in range(nmax)]
+    batches = {n: BatchResidualLearningMPC(cartpole_ocp(), n, Bm, first, hooks=(hook,),
+                                           backend="list") for n in sizes}
+    rows = []
+    for name, (model, cov) in models.items():
+        hook.needs_covariance = cov
+        for m in singles:
+            m.residual_model = model
+        for n in sizes:
+            b = batches[n]
+            b.residual_model = model
+            X = X0[:n]
+            t_b, t_l, t_s, t_ac, t_mod, split = [], [], [], [], [], []
+            b.solve_for_x0(X)  # warm up, and the iterate the floor is measured at
+            for i in range(n):
+                singles[i].solve_for_x0(X[i])
+            for _ in range(rounds):
+                t0 = time.perf_counter()
+                b.solve_for_x0(X)
+                t_b.append(time.perf_counter() - t0)
+                st = b.get_stats()
+                split.append((st["time_residual_model"], st["time_acados"],
+                              st["time_exchange"] + st["time_hooks"] + st["time_nominal"]))
+                t0 = time.perf_counter()
+                for i in range(n):
+                    singles[i].solve_for_x0(X[i])
+                t_l.append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                singles[0].solve_for_x0(X[0])
+                t_s.append(time.perf_counter() - t0)
+                # the floor: acados alone on every instance, and one model call on all stages
+                Z = np.ascontiguousarray(b._read_iterates(np.arange(n)).reshape(n * b.N, 5))
+                t0 = time.perf_counter()
+                for s in b.solvers:
+                    s.options_set("rti_phase", 1)
+                    s.solve()
+                    s.options_set("rti_phase", 2)
+                    s.solve()
+                t_ac.append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                model.evaluate(Z, jacobian=True, covariance=cov)
+                t_mod.append(time.perf_counter() - t0)
+            batched, loop, single = _median(t_b), _median(t_l), _median(t_s)
+            acados_t, model_t = _median(t_ac), _median(t_mod)
+            floor = acados_t + model_t
+            sp = np.median(np.array(split), axis=0)
+            ours = batched - floor
+            row = {"model": name, "n_batch": n, "N": b.N, "batched_s": batched, "loop_s": loop,
+                   "single_s": single, "acados_s": acados_t, "model_s": model_t,
+                   "floor_s": floor, "ours_s": ours, "ours_per_instance_us": 1e6 * ours / n,
+                   "split_in_batched_s": {"model": sp[0], "acados": sp[1], "ours": sp[2]},
+                   "batched_over_floor": batched / floor, "loop_over_batched": loop / batched,
+                   "batched_over_single": batched / single if n == 1 else None,
+                   "backend": b.backend, "threads": "n/a (list backend)"}
+            rows.append(row)
+            print(f"{name:<18} n={n:<3} batched {1e3 * batched:8.3f} ms  loop {1e3 * loop:8.3f}"
+                  f" ms  floor {1e3 * floor:8.3f} ms (acados {1e3 * acados_t:.3f}, model "
+                  f"{1e3 * model_t:.3f})  ours/inst {row['ours_per_instance_us']:6.2f} µs  "
+                  f"loop/batched {loop / batched:5.2f}", flush=True)
+    checks = []
+    for r in rows:
+        tag = f"{r['model']} n={r['n_batch']}"
+        checks.append((f"{tag}: batched <= 1.2 x floor ({r['batched_over_floor']:.2f}x)",
+                       r["batched_over_floor"] <= 1.2))
+        checks.append((f"{tag}: fixed cost per instance <= 5 us "
+                       f"({r['ours_per_instance_us']:.2f} us)", r["ours_per_instance_us"] <= 5))
+        if r["n_batch"] == 1:
+            checks.append((f"{tag}: n_batch=1 <= 1.1 x single "
+                           f"({r['batched_over_single']:.2f}x)", r["batched_over_single"] <= 1.1))
+        if r["n_batch"] == 64:
+            checks.append((f"{tag}: faster than 64 controllers (loop/batched "
+                           f"{r['loop_over_batched']:.2f}x)", r["loop_over_batched"] > 1.0))
+    print("\ntargets:")
+    for text, ok in checks:
+        print(f"  {'PASS' if ok else 'MISS'}  {text}")
+    out = args.out or RESULTS / ("bench_batch_quick.json" if args.quick else "bench_batch.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"python": sys.version.split()[0], "machine": platform.machine(),
+            "threads": args.threads, "rounds": rounds, "torch": torch.__version__}
+    out.write_text(json.dumps({"meta": meta, "rows": rows,
+                               "targets": [{"text": t, "pass": bool(ok)} for t, ok in checks]},
+                              indent=2))
+    if not args.no_plot:
+        _plot(rows, out.with_suffix(".png"))
+    print(f"\nwrote {out}")
+    return 0
+
+
+def _plot(rows, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    models = list(dict.fromkeys(r["model"] for r in rows))
+    fig, axes = plt.subplots(1, len(models), figsize=(4.5 * len(models), 3.6), squeeze=False)
+    for ax, m in zip(axes[0], models, strict=True):
+        rs = [r for r in rows if r["model"] == m]
+        n = [r["n_batch"] for r in rs]
+        ax.loglog(n, [1e3 * r["loop_s"] for r in rs], "o-", label="loop of controllers")
+        ax.loglog(n, [1e3 * r["batched_s"] for r in rs], "s-", label="batched")
+        ax.loglog(n, [1e3 * r["floor_s"] for r in rs], "k--", label="acados + one model call")
+        ax.set_title(m)
+        ax.set_xlabel("n_batch")
+        ax.set_ylabel("ms per RTI iteration")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

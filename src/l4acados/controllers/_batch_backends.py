@@ -1,0 +1,124 @@
+"""How the batched controller talks to ``n_batch`` solver instances (two interchangeable ways).
+
+Both hold the stage parameters of all instances, ``params (n_batch, N+1, np)``, and offer
+
+- ``read(active) -> Z (len(active), N, nz)``: the iterates ``[x_k, u_k]_{k<N}``;
+- ``write_params(active)``: ``params[active, :N]`` into the solvers;
+- ``phase(active, rti_phase) -> status (len(active),)``: acados' preparation (1) or
+  feedback (2) of those instances;
+- ``solvers``: the per-instance acados solvers (for per-instance setters and getters).
+
+:class:`ListBackend` (any acados): one compiled solver instance per problem; the exchange is
+one C call per instance through the l4acados custom update (:mod:`l4acados._exchange`).
+:class:`BatchSolverBackend` (acados with ``AcadosOcpBatchSolver``): ``get_flat``/``set_flat``
+move iterates and parameters of all instances in one C call each, and a phase of all
+instances is one ``solve`` (OpenMP over instances, ``num_threads``). When only some instances
+are active (others failed or, in SQP, converged), their own solvers run one by one, so an
+inactive instance is never stepped.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from l4acados._exchange import CMD_READ_ITERATE, CMD_SET_PARAMS
+from l4acados.errors import ExchangeError
+
+__all__ = ["BatchSolverBackend", "ListBackend"]
+
+
+class ListBackend:
+    """A list of solvers and one exchange buffer row per instance."""
+
+    name = "list"
+
+    def __init__(self, solvers: list[Any], N: int, nx: int, nu: int, np_total: int):
+        self.solvers = tuple(solvers)
+        n = len(self.solvers)
+        self.N, self.nz, self.np_total = N, nx + nu, np_total
+        self._zbuf = np.zeros((n, 2 + N * self.nz))
+        self._zbuf[:, 0] = CMD_READ_ITERATE
+        self._pbuf = np.zeros((n, 2 + (N + 1) * np_total))
+        self._pbuf[:, 0] = CMD_SET_PARAMS
+        #: (n_batch, N+1, np), a view into the exchange buffers
+        self.params = self._pbuf[:, 2:].reshape(n, N + 1, np_total)
+
+    def read(self, active: np.ndarray) -> np.ndarray:
+        zb = self._zbuf
+        zb[active, 1] = 1.0
+        for i in active:
+            self.solvers[i].custom_update(zb[i])
+        if np.any(zb[active, 1] != 0.0):
+            raise ExchangeError(f"l4acados exchange (read iterate) failed with status "
+                                f"{zb[active, 1]}")
+        return zb[active, 2:].reshape(active.size, self.N, self.nz)
+
+    def write_params(self, active: np.ndarray) -> None:
+        if not self.np_total:
+            return
+        pb = self._pbuf
+        pb[active, 1] = 1.0
+        for i in active:
+            self.solvers[i].custom_update(pb[i])
+        if np.any(pb[active, 1] != 0.0):
+            raise ExchangeError(f"l4acados exchange (set parameters) failed with status "
+                                f"{pb[active, 1]}")
+
+    def phase(self, active: np.ndarray, rti_phase: int) -> np.ndarray:
+        out = np.empty(active.size, dtype=int)
+        for a, i in enumerate(active):
+            s = self.solvers[i]
+            s.options_set("rti_phase", rti_phase)
+            out[a] = s.solve()
+        return out
+
+    def set_num_threads(self, num_threads: int) -> None:
+        return None
+
+
+class BatchSolverBackend:
+    """acados' ``AcadosOcpBatchSolver``: one C call per exchange and per phase."""
+
+    name = "batch"
+
+    def __init__(self, batch_solver: Any, N: int, nx: int, nu: int, np_total: int):
+        self.batch_solver = batch_solver
+        self.solvers = tuple(batch_solver.ocp_solvers)
+        n = len(self.solvers)
+        self.n, self.N, self.nx, self.nu, self.np_total = n, N, nx, nu, np_total
+        self.params = np.zeros((n, N + 1, np_total))
+
+    def read(self, active: np.ndarray) -> np.ndarray:
+        bs, N, nx, nu = self.batch_solver, self.N, self.nx, self.nu
+        X = bs.get_flat("x", self.n)[:, :N * nx].reshape(self.n, N, nx)
+        U = bs.get_flat("u", self.n).reshape(self.n, N, nu)
+        return np.concatenate([X[active], U[active]], axis=2)
+
+    def write_params(self, active: np.ndarray) -> None:
+        # all instances in one call; the inactive ones get their unchanged parameters
+        if self.np_total:
+            self.batch_solver.set_flat("p", self.params.reshape(self.n, -1))
+
+    def phase(self, active: np.ndarray, rti_phase: int) -> np.ndarray:
+        for i in active:
+            self.solvers[i].options_set("rti_phase", rti_phase)
+        if active.size == self.n:
+            self.batch_solver.solve(self.n)
+            return np.asarray(self.batch_solver.status, dtype=int)
+        return np.array([int(self.solvers[i].solve()) for i in active], dtype=int)
+
+    def set_num_threads(self, num_threads: int) -> None:
+        self.batch_solver.num_threads_in_batch_solve = int(num_threads)
+
+
+def batch_solver_class() -> Any | None:
+    """acados' ``AcadosOcpBatchSolver`` class, or ``None`` where this acados has none.
+
+    (The one question about acados' capabilities the batched controller asks; it belongs
+    with the other differences between acados installations.)
+    """
+    from l4acados._acados import acados_template
+
+    return getattr(acados_template(), "AcadosOcpBatchSolver", None)
