@@ -16,6 +16,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "race": ("l4acados.examples.race_car.simulate", "MPCC race car with zoGPMPC (Table I)"),
     "lane-change": ("l4acados.examples.lane_change.simulate", "ISO 3888-1 double lane change"),
     "bench-nn": ("l4acados.examples.nn_benchmark.benchmark", "NN residual vs L4CasADi (Fig. 2)"),
+    "batch-montecarlo": ("l4acados.examples.montecarlo.study",
+                         "64 cart-poles in closed loop with one batched controller"),
 }
 
 
