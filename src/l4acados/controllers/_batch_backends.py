@@ -46,33 +46,37 @@ class ListBackend:
         self.params = self._pbuf[:, 2:].reshape(n, N + 1, np_total)
 
     def read(self, active: np.ndarray) -> np.ndarray:
-        zb = self._zbuf
-        zb[active, 1] = 1.0
-        for i in active:
-            self.solvers[i].custom_update(zb[i])
-        if np.any(zb[active, 1] != 0.0):
-            raise ExchangeError(f"l4acados exchange (read iterate) failed with status "
-                                f"{zb[active, 1]}")
+        zb, solvers = self._zbuf, self.solvers
+        for i in active.tolist():
+            row = zb[i]
+            row[1] = 1.0
+            solvers[i].custom_update(row)
+            if row[1] != 0.0:
+                raise ExchangeError(f"l4acados exchange (read iterate) of instance {i} failed "
+                                    f"with status {row[1]}")
+        if active.size == zb.shape[0]:
+            return zb[:, 2:].reshape(active.size, self.N, self.nz)
         return zb[active, 2:].reshape(active.size, self.N, self.nz)
 
     def write_params(self, active: np.ndarray) -> None:
         if not self.np_total:
             return
-        pb = self._pbuf
-        pb[active, 1] = 1.0
-        for i in active:
-            self.solvers[i].custom_update(pb[i])
-        if np.any(pb[active, 1] != 0.0):
-            raise ExchangeError(f"l4acados exchange (set parameters) failed with status "
-                                f"{pb[active, 1]}")
+        pb, solvers = self._pbuf, self.solvers
+        for i in active.tolist():
+            row = pb[i]
+            row[1] = 1.0
+            solvers[i].custom_update(row)
+            if row[1] != 0.0:
+                raise ExchangeError(f"l4acados exchange (set parameters) of instance {i} "
+                                    f"failed with status {row[1]}")
 
     def phase(self, active: np.ndarray, rti_phase: int) -> np.ndarray:
-        out = np.empty(active.size, dtype=int)
-        for a, i in enumerate(active):
-            s = self.solvers[i]
+        solvers, out = self.solvers, []
+        for i in active.tolist():
+            s = solvers[i]
             s.options_set("rti_phase", rti_phase)
-            out[a] = s.solve()
-        return out
+            out.append(s.solve())
+        return np.array(out, dtype=int)
 
     def set_num_threads(self, num_threads: int) -> None:
         return None

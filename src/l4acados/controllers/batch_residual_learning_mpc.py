@@ -61,6 +61,8 @@ __all__ = ["BatchPreparationHook", "BatchResidualLearningMPC", "BatchSolveResult
 logger = logging.getLogger(__name__)
 
 Backend = Literal["auto", "list", "batch"]
+_NAN = int(AcadosStatus.NAN_DETECTED)
+_MAXITER = int(AcadosStatus.MAXITER)
 _TOL_FIELDS = {"tol_stat": 0, "tol_eq": 1, "tol_ineq": 2, "tol_comp": 3}
 _COST_FIELDS = ("yref", "y_ref", "W", "zl", "zu", "Zl", "Zu", "ext_cost_num_hess")
 _CONSTRAINT_FIELDS = ("lbx", "ubx", "lbu", "ubu", "lg", "ug", "lh", "uh", "lphi", "uphi",
@@ -91,7 +93,7 @@ class BatchSolveResult:
 
     @property
     def success(self) -> bool:
-        return not np.any(self.status != 0)
+        return not (self.status != 0).any()
 
     def describe(self) -> str:
         parts = []
@@ -324,6 +326,8 @@ class BatchResidualLearningMPC:
         self.status = np.zeros(n_batch, dtype=int)
         self._sqp_iter = np.zeros(n_batch, dtype=int)
         self._prepared = np.zeros(n_batch, dtype=bool)
+        self._any_prepared = False  # == self._prepared.any(), kept as a Python bool
+        self._all = np.arange(n_batch)
         self._in_sqp = False
         self.stats = BatchStats()
         self.last_evaluation: ResidualEvaluation | None = None
@@ -402,6 +406,7 @@ class BatchResidualLearningMPC:
     def _fail(self, idx: np.ndarray, status: int) -> None:
         self.status[idx] = status
         self._prepared[idx] = False
+        self._any_prepared = bool(self._prepared.any())
 
     def _active(self) -> np.ndarray:
         return np.flatnonzero(self.status == 0)
@@ -411,26 +416,24 @@ class BatchResidualLearningMPC:
         st = self.stats
         N = self.N
         t0 = time.perf_counter()
-        Z = self._read_iterates(active)
-        nonfinite = ~np.all(np.isfinite(Z.reshape(active.size, -1)), axis=1)
-        if np.any(nonfinite):
-            self._fail(active[nonfinite], int(AcadosStatus.NAN_DETECTED))
-            active, Z = active[~nonfinite], Z[~nonfinite]
-        Z = np.ascontiguousarray(Z)
+        # a non-finite iterate is caught by the model's input check (and isolated in
+        # _evaluate), without a model by acados itself or the external-mode check below
+        Z = np.ascontiguousarray(self._read_iterates(active))
         t1 = time.perf_counter()
         ev = None
         if self.residual_model is not None and active.size:
             cov = any(h.needs_covariance for h in self.hooks)
             ev, keep, bad = self._evaluate(active, Z, cov)
             if bad.size:
-                self._fail(active[bad], int(AcadosStatus.NAN_DETECTED))
+                self._fail(active[bad], _NAN)
                 active, Z = active[keep], Z[keep]
             if ev is not None:
                 self._check_shapes(ev, active.size * N)
         t2 = time.perf_counter()
         n = active.size
         lay = self.layout
-        Pk = self._params[active, :N]
+        full = n == self.n_batch  # all instances: work on views, nothing to copy back
+        Pk = self._params[:, :N] if full else self._params[active, :N]
         value = None if ev is None else ev.value.reshape(n, N, self.ng)
         jac = None if ev is None or ev.jacobian is None else ev.jacobian.reshape(
             n, N, self.ng, self.nz)
@@ -441,24 +444,26 @@ class BatchResidualLearningMPC:
             F, J = self._nominal_sensitivities(active, Z)
             tn = time.perf_counter() - ta
         pack_parameters(lay, Pk, Z, value, jac, B=self.B, F=F, J=J)
-        if lay.mode == "external" and not np.all(np.isfinite(Pk)):
+        if not full:
+            self._params[active, :N] = Pk
+        if lay.mode == "external" and not np.isfinite(Pk).all():
             badp = ~np.all(np.isfinite(Pk.reshape(n, -1)), axis=1)
-            self._fail(active[badp], int(AcadosStatus.NAN_DETECTED))
+            self._fail(active[badp], _NAN)
             keep = ~badp
-            active, Z, Pk = active[keep], Z[keep], Pk[keep]
+            active, Z = active[keep], Z[keep]
             ev = _take(ev, keep, N)
-        self._params[active, :N] = Pk
         self._be.write_params(active)
         t3 = time.perf_counter()
         stat = self._be.phase(active, 1)
         t4 = time.perf_counter()
-        nan = stat == AcadosStatus.NAN_DETECTED
-        if np.any(nan):
-            self._fail(active[nan], int(AcadosStatus.NAN_DETECTED))
+        if _NAN in stat:
+            nan = np.array(stat) == _NAN
+            self._fail(active[nan], _NAN)
             keep = ~nan
             active, Z = active[keep], Z[keep]
             ev = _take(ev, keep, N)
         self._prepared[active] = True
+        self._any_prepared = active.size > 0
         self.last_evaluation = ev
         for h in self.hooks:
             h.after_preparation(self, active, Z, ev)
@@ -471,9 +476,16 @@ class BatchResidualLearningMPC:
 
     def _feedback(self, active: np.ndarray) -> None:
         t0 = time.perf_counter()
-        self.status[active] = self._be.phase(active, 2)
-        self._sqp_iter[active] += 1
-        self._prepared[active] = False
+        if active.size == self.n_batch:
+            self.status[:] = self._be.phase(active, 2)
+            self._sqp_iter += 1
+            self._prepared[:] = False
+            self._any_prepared = False
+        else:
+            self.status[active] = self._be.phase(active, 2)
+            self._sqp_iter[active] += 1
+            self._prepared[active] = False
+            self._any_prepared = bool(self._prepared.any())
         self.stats.time_feedback += time.perf_counter() - t0
 
     def _result(self, raise_on_failure: bool, where: str) -> BatchSolveResult:
@@ -495,15 +507,19 @@ class BatchResidualLearningMPC:
             if self.residual_model is not None:
                 self.residual_model.on_new_sampling_time()
             self.stats.time_residual_model += time.perf_counter() - t0
-        self._prepare(self._active())
+            self._prepare(self._all)
+        else:
+            self._prepare(self._active())
 
     def feedback(self, *, raise_on_failure: bool = True) -> BatchSolveResult:
         """QP and step (``rti_phase 2``) of every prepared instance."""
-        if not np.any(self._prepared):
-            if np.all(self.status != 0):
+        if not self._any_prepared:
+            if (self.status != 0).all():
                 return self._result(raise_on_failure, "feedback")
             raise RuntimeError("feedback() called before preparation()")
-        self._feedback(np.flatnonzero(self._prepared))
+        self._any_prepared = False
+        idx = self._prepared.nonzero()[0]
+        self._feedback(self._all if idx.size == self.n_batch else idx)
         self.stats.sqp_iter += 1
         return self._result(raise_on_failure, "feedback")
 
@@ -512,10 +528,10 @@ class BatchResidualLearningMPC:
         feedback). SQP: iterate every instance until its KKT residuals are below the
         tolerances (status 0) or ``nlp_solver_max_iter`` (status 2, MAXITER)."""
         if self._nlp_solver_type == "SQP_RTI":
-            if not np.any(self._prepared):
+            if not self._any_prepared:
                 self.preparation()
             return self.feedback(raise_on_failure=raise_on_failure)
-        was_prepared = bool(np.any(self._prepared))
+        was_prepared = self._any_prepared
         if not was_prepared:
             self.stats = BatchStats()
             self.status[:] = 0
@@ -530,6 +546,7 @@ class BatchResidualLearningMPC:
         finally:
             self._in_sqp = False
         self._prepared[:] = False
+        self._any_prepared = False
         return self._result(raise_on_failure, "SQP")
 
     def _sqp_loop(self) -> None:
@@ -552,14 +569,14 @@ class BatchResidualLearningMPC:
             converged |= done
             running &= ~done
             maxed = running & (self._sqp_iter >= self._max_iter)
-            self.status[maxed] = int(AcadosStatus.MAXITER)
+            self.status[maxed] = _MAXITER
             running &= ~maxed
-            if not np.any(running):
+            if not running.any():
                 break
             self._feedback(np.flatnonzero(running))
             self.stats.sqp_iter += 1
             running &= self.status == 0
-        self.status[running] = int(AcadosStatus.MAXITER)
+        self.status[running] = _MAXITER
         self.status[converged] = 0
 
     def solve_for_x0(self, X0: np.ndarray, *, raise_on_failure: bool = True) -> np.ndarray:
@@ -582,7 +599,7 @@ class BatchResidualLearningMPC:
             d = "dim" if dim is None else str(dim)
             raise ShapeError(f"{what}: expected shape (n_batch, {d}) = ({self.n_batch}, {d}), "
                              f"got {v.shape}")
-        if not np.all(np.isfinite(v)) and what == "X0":
+        if what == "X0" and not np.isfinite(v).all():
             bad = np.flatnonzero(~np.all(np.isfinite(v), axis=1))
             raise NonFiniteError(f"X0: expected finite values, got non-finite rows {bad.tolist()}")
         return np.ascontiguousarray(v)
@@ -678,6 +695,7 @@ class BatchResidualLearningMPC:
                 if k < N:
                     s.set(k, "u", U[i, k])
         self._prepared[:] = False
+        self._any_prepared = False
 
     def reset(self, i: int | None = None) -> None:
         """Zero the iterate of instance ``i`` (all when ``None``), clear its status."""
@@ -686,6 +704,7 @@ class BatchResidualLearningMPC:
             self.solvers[j].reset()
             self.status[j] = 0
             self._prepared[j] = False
+        self._any_prepared = bool(self._prepared.any())
 
     def options_set(self, field_: str, value) -> None:
         """acados options for all instances, plus ``tol_*`` / ``max_iter`` of the SQP loop."""
