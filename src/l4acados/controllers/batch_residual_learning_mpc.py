@@ -89,11 +89,12 @@ class BatchSolveResult:
     @property
     def failed(self) -> np.ndarray:
         """Indices of the instances with a non-zero status."""
-        return np.flatnonzero(self.status != 0)
+        return self.status.nonzero()[0]
 
     @property
     def success(self) -> bool:
-        return not (self.status != 0).any()
+        """All instances succeeded."""
+        return self.status.nonzero()[0].size == 0
 
     def describe(self) -> str:
         parts = []
@@ -409,7 +410,7 @@ class BatchResidualLearningMPC:
         self._any_prepared = bool(self._prepared.any())
 
     def _active(self) -> np.ndarray:
-        return np.flatnonzero(self.status == 0)
+        return (self.status == 0).nonzero()[0]
 
     def _prepare(self, active: np.ndarray) -> None:
         """Preparation of the instances ``active`` (status 0); failures set their status."""
