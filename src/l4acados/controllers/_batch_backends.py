@@ -116,13 +116,3 @@ class BatchSolverBackend:
     def set_num_threads(self, num_threads: int) -> None:
         self.batch_solver.num_threads_in_batch_solve = int(num_threads)
 
-
-def batch_solver_class() -> Any | None:
-    """acados' ``AcadosOcpBatchSolver`` class, or ``None`` where this acados has none.
-
-    (The one question about acados' capabilities the batched controller asks; it belongs
-    with the other differences between acados installations.)
-    """
-    from l4acados._acados import acados_template
-
-    return getattr(acados_template(), "AcadosOcpBatchSolver", None)

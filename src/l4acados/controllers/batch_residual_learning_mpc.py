@@ -38,12 +38,9 @@ from typing import Any, Literal, Protocol
 
 import numpy as np
 
+from l4acados import _compat
 from l4acados._acados import acados_template, quiet
-from l4acados.controllers._batch_backends import (
-    BatchSolverBackend,
-    ListBackend,
-    batch_solver_class,
-)
+from l4acados.controllers._batch_backends import BatchSolverBackend, ListBackend
 from l4acados.controllers.residual_learning_mpc import ResidualLearningMPC
 from l4acados.errors import (
     AcadosStatus,
@@ -178,13 +175,11 @@ def pack_parameters(layout: ParameterLayout, P: np.ndarray, Z: np.ndarray,
 def _clone_solver(proto: ResidualLearningMPC) -> Any:
     """One more solver instance (own memory and iterate) of the prototype's compiled build."""
     s0 = proto.solver
-    at = acados_template()
-    with quiet():
-        if not isinstance(s0, at.AcadosOcpSolver):  # the Cython interface
+    if not isinstance(s0, acados_template().AcadosOcpSolver):  # the Cython interface
+        with quiet():
             return type(s0)(proto.build_info.model_name, "SQP_RTI", proto.N)
-        return at.AcadosOcpSolver(s0.acados_ocp,
-                                  json_file=str(proto.build_info.directory / "acados_ocp.json"),
-                                  build=False, generate=False)
+    return _compat.load_ctypes_solver(s0.acados_ocp, "ocp",
+                                      proto.build_info.directory / "acados_ocp.json")
 
 
 def _with_batch_functionality(ocp):
@@ -192,25 +187,16 @@ def _with_batch_functionality(ocp):
     import copy
 
     ocp_b = copy.deepcopy(ocp)
-    ocp_b.solver_options.with_batch_functionality = True
+    _compat.set_batch_functionality(ocp_b)
     return ocp_b
 
 
-def _wrap_in_batch_solver(batch_cls, proto: ResidualLearningMPC, n_batch: int,
-                          num_threads: int) -> Any:
-    """acados' ``AcadosOcpBatchSolver`` around the prototype's (ctypes) build: it loads
-    ``n_batch`` instances of that library and generates or compiles nothing itself."""
-    with quiet():
-        return batch_cls(proto.solver.acados_ocp, n_batch,
-                         num_threads_in_batch_solve=num_threads, build=False, generate=False,
-                         verbose=False, check_code_reuse_possible=False)
-
-
-def _batch_solver_prototype(batch_cls, ocp, n_batch: int, num_threads: int, B, model,
+def _batch_solver_prototype(ocp, n_batch: int, num_threads: int, B, model,
                             kw: dict) -> tuple[ResidualLearningMPC, Any]:
+    """The prototype (ctypes: what acados' batch solver wraps) and the batch solver."""
     proto = ResidualLearningMPC(_with_batch_functionality(ocp), B, model, use_cython=False,
                                 **kw)
-    return proto, _wrap_in_batch_solver(batch_cls, proto, n_batch, num_threads)
+    return proto, _compat.load_batch_solver(proto.solver, n_batch, num_threads)
 
 
 def _check_index(i, n_batch: int) -> int:
@@ -265,19 +251,19 @@ class BatchResidualLearningMPC:
             raise ValueError(f"num_threads: expected an int >= 1, got {num_threads!r}")
         if backend not in ("auto", "list", "batch"):
             raise ValueError(f"backend: expected 'auto', 'list' or 'batch', got {backend!r}")
-        batch_cls = batch_solver_class() if backend in ("auto", "batch") else None
-        if backend == "batch" and batch_cls is None:
+        use_batch = backend in ("auto", "batch") and _compat.has_batch_solver()
+        if backend == "batch" and not use_batch:
             raise NotImplementedError(
                 "backend='batch' needs acados' AcadosOcpBatchSolver (acados >= 0.5 built from "
                 "source with OpenMP); this installation has none: use backend='list'")
         kw = dict(linearization=linearization, cache_dir=cache_dir, extra_files=extra_files,
                   nominal_sensitivities=nominal_sensitivities)
-        if batch_cls is None:
+        if not use_batch:
             # the prototype does every check, the transformation and the (cached) build
             proto = ResidualLearningMPC(ocp, B, residual_model, use_cython=use_cython, **kw)
             self._setup(proto, int(n_batch), int(num_threads), tuple(hooks))
             return
-        proto, bs = _batch_solver_prototype(batch_cls, ocp, int(n_batch), int(num_threads), B,
+        proto, bs = _batch_solver_prototype(ocp, int(n_batch), int(num_threads), B,
                                             residual_model, kw)
         self._setup(proto, int(n_batch), int(num_threads), tuple(hooks), batch_solver=bs)
 

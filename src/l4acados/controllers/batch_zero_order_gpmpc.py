@@ -24,13 +24,12 @@ from typing import Any
 
 import numpy as np
 
-from l4acados.controllers._batch_backends import batch_solver_class
+from l4acados import _compat
 from l4acados.controllers.batch_residual_learning_mpc import (
     BatchResidualLearningMPC,
     BatchSolveResult,
     _check_index,
     _with_batch_functionality,
-    _wrap_in_batch_solver,
 )
 from l4acados.controllers.zero_order_gpmpc import CovarianceUpdate, ZeroOrderGPMPC
 from l4acados.errors import PropagationError, ShapeError
@@ -80,11 +79,11 @@ class BatchZeroOrderGPMPC:
             raise ValueError(f"n_batch: expected an int >= 1, got {n_batch}")
         if backend not in ("auto", "list", "batch"):
             raise ValueError(f"backend: expected 'auto', 'list' or 'batch', got {backend!r}")
-        batch_cls = batch_solver_class() if backend in ("auto", "batch") else None
-        if backend == "batch" and batch_cls is None:
+        use_batch = backend in ("auto", "batch") and _compat.has_batch_solver()
+        if backend == "batch" and not use_batch:
             raise NotImplementedError("backend='batch' needs acados' AcadosOcpBatchSolver; "
                                       "this installation has none: use backend='list'")
-        if batch_cls is not None:
+        if use_batch:
             ocp = _with_batch_functionality(ocp)
             use_cython = False
         proto = ZeroOrderGPMPC(ocp, B, residual_model, probability=probability,
@@ -96,8 +95,8 @@ class BatchZeroOrderGPMPC:
         self.covariance_update = covariance_update
         self.tightening = proto.tightening
         self._proto = proto
-        bs = None if batch_cls is None else _wrap_in_batch_solver(batch_cls, proto.mpc,
-                                                                  int(n_batch), num_threads)
+        bs = _compat.load_batch_solver(proto.mpc.solver, int(n_batch), num_threads) \
+            if use_batch else None
         self.batch = BatchResidualLearningMPC._from_prototype(
             proto.mpc, int(n_batch), num_threads=num_threads, hooks=(_Hook(self),),
             batch_solver=bs)
