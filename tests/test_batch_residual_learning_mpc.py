@@ -12,11 +12,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from l4acados import BatchResidualLearningMPC, ResidualLearningMPC
+from l4acados import BatchResidualLearningMPC, ResidualLearningMPC, _compat
 from l4acados.errors import BatchSolverError, NonFiniteError, ShapeError
 from l4acados.examples.pendulum.model import CartPoleParameters, cartpole_ocp, cartpole_rk4
 from l4acados.models import CallableResidualModel
 
+#: the list of solvers runs on every acados; acados' batch solver where it exists
+BACKENDS = ["list"] + (["batch"] if _compat.has_batch_solver() else [])
 PAR = CartPoleParameters()
 DT = 1.0 / 20
 TOL = 1e-10
@@ -73,14 +75,15 @@ def true_step(x, u):
     return cartpole_rk4(x, u, DT, PAR) + B_RES @ g_numpy(z)[0]
 
 
-@pytest.fixture(scope="module", params=[(t, m) for t in ("SQP_RTI", "SQP")
-                                        for m in ("embedded", "external")],
-                ids=lambda p: f"{p[0]}-{p[1]}")
+@pytest.fixture(scope="module", params=[(t, m, b) for t in ("SQP_RTI", "SQP")
+                                        for m in ("embedded", "external") for b in BACKENDS],
+                ids=lambda p: "-".join(p))
 def setup(request):
-    typ, mode = request.param
+    typ, mode, backend = request.param
     model = Recording()
     batch = BatchResidualLearningMPC(ocp_for(typ), N_BATCH, B_RES, model, linearization=mode,
-                                     backend="list")
+                                     backend=backend)
+    assert batch.backend == backend
     refs = [ResidualLearningMPC(ocp_for(typ), B_RES, Recording(), linearization=mode)
             for _ in range(N_BATCH)]
     return typ, batch, refs, model
@@ -130,9 +133,10 @@ def test_closed_loop_equals_independent_controllers(setup):
 
 
 @pytest.mark.parametrize("mode", ["embedded", "external"])
-def test_rti_preparation_feedback_split(mode):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_rti_preparation_feedback_split(mode, backend):
     batch = BatchResidualLearningMPC(ocp_for("SQP_RTI"), N_BATCH, B_RES, Recording(),
-                                     linearization=mode, backend="list")
+                                     linearization=mode, backend=backend)
     refs = [ResidualLearningMPC(ocp_for("SQP_RTI"), B_RES, Recording(), linearization=mode)
             for _ in range(N_BATCH)]
     for i in range(N_BATCH):
@@ -157,10 +161,10 @@ def test_rti_preparation_feedback_split(mode):
             np.testing.assert_allclose(U[i], Ur, atol=TOL, rtol=0)
 
 
-@pytest.fixture(scope="module")
-def rti_embedded():
+@pytest.fixture(scope="module", params=BACKENDS)
+def rti_embedded(request):
     return BatchResidualLearningMPC(ocp_for("SQP_RTI"), N_BATCH, B_RES, Recording(),
-                                    backend="list")
+                                    backend=request.param)
 
 
 def _reference():
@@ -248,3 +252,12 @@ def test_bad_input_gets_clear_errors(rti_embedded):
         batch.set_iterate(np.zeros((3, 21, 4)), np.zeros((3, 21, 1)))
     with pytest.raises(ValueError, match="rti_phase"):
         batch.options_set("rti_phase", 1)
+
+
+def test_backend_choice():
+    if _compat.has_batch_solver():
+        return  # both backends are exercised above
+    with pytest.raises(NotImplementedError, match="AcadosOcpBatchSolver"):
+        BatchResidualLearningMPC(ocp_for("SQP_RTI"), 2, B_RES, Recording(), backend="batch")
+    with pytest.raises(ValueError, match="backend"):
+        BatchResidualLearningMPC(ocp_for("SQP_RTI"), 2, B_RES, Recording(), backend="gpu")

@@ -6,12 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from l4acados import BatchZeroOrderGPMPC, ZeroOrderGPMPC
+from l4acados import BatchZeroOrderGPMPC, ZeroOrderGPMPC, _compat
 from l4acados.errors import PropagationError
 from l4acados.models import CallableResidualModel
 from test_zero_order_gpmpc import K_FB, linear_ocp
 
 TOL = 1e-10
+BACKENDS = ["list"] + (["batch"] if _compat.has_batch_solver() else [])
 N_BATCH = 3
 B_D = np.array([[0.0], [1.0]])
 X0 = np.array([[0.0, 0.0], [0.3, 0.2], [-0.2, 0.5]])
@@ -35,11 +36,13 @@ def model(calls=None):
     return CallableResidualModel(fun, jac, covariance=cov, input_dim=3, output_dim=1)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("typ", ["SQP_RTI", "SQP"])
-def test_instances_equal_independent_zero_order_gpmpc(typ):
+def test_instances_equal_independent_zero_order_gpmpc(typ, backend):
     calls = []
     batch = BatchZeroOrderGPMPC(linear_ocp(typ), N_BATCH, B_D, model(calls), probability=0.95,
-                                backend="list")
+                                backend=backend)
+    assert batch.batch.backend == backend
     refs = [ZeroOrderGPMPC(linear_ocp(typ), B_D, model(), probability=0.95)
             for _ in range(N_BATCH)]
     for i in range(N_BATCH):
