@@ -14,8 +14,11 @@ with covariance. All measured side by side in one run (interleaved rounds, media
 
 Targets (PASS/MISS): batched ≤ 1.2 × floor; fixed cost per instance beyond acados and the
 model ≤ 5 µs; ``n_batch = 1`` ≤ 1.1 × single; ``n_batch = 64`` faster than the loop.
-With the acados of this installation (no ``AcadosOcpBatchSolver``) the batch runs the
-list backend; the thread count of the batch solver does not apply there (reported as such).
+Configurations: the list backend (every acados) and, where acados has
+``AcadosOcpBatchSolver`` (acados from source, ``ACADOS_SOURCE_DIR``), the batch solver at 1
+and 2 OpenMP threads. Targets are judged on the minimum over the interleaved rounds (the
+uncontended cost on a shared machine); medians are printed and stored too. The fixed cost
+per instance is measured in isolation with a zero residual, 300 rounds.
 Writes ``benchmarks/results/bench_batch[_quick].json`` and ``.png``.
 
     python benchmarks/bench_batch.py [--quick] [--threads 1]
@@ -42,6 +45,9 @@ def _parse(argv):
     p.add_argument("--rounds", type=int, default=None, help="interleaved rounds (default 15)")
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--no-plot", action="store_true")
+    p.add_argument("--omp-wait-policy", default="PASSIVE",
+                   help="OMP_WAIT_POLICY for the batch solver's threads (default PASSIVE: "
+                        "spinning threads on a shared machine cost more than they save)")
     return p.parse_args(argv)
 
 
@@ -115,11 +121,13 @@ def main(argv=None) -> int:
     args = _parse(argv)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = str(args.threads)
+    if args.omp_wait_policy:
+        os.environ["OMP_WAIT_POLICY"] = args.omp_wait_policy
     import numpy as np
     import torch
 
     torch.set_num_threads(args.threads)
-    from l4acados import BatchResidualLearningMPC, ResidualLearningMPC
+    from l4acados import BatchResidualLearningMPC, ResidualLearningMPC, _compat
     from l4acados.examples.pendulum.model import cartpole_ocp
 
     sizes = [1, 8] if args.quick else [1, 8, 64]
@@ -135,28 +143,49 @@ def main(argv=None) -> int:
     hook = _CovHook()
     singles = [ResidualLearningMPC(cartpole_ocp(), Bm, first, hooks=(hook,))
                for _ in range(nmax)]
-    batches = {n: BatchResidualLearningMPC(cartpole_ocp(), n, Bm, first, hooks=(hook,),
-                                           backend="list") for n in sizes}
+    # (label, threads) -> batch controller per n; the batch solver at 1 and 2 threads
+    configs = [("list", 1)]
+    if _compat.has_batch_solver():
+        configs += [("batch", 1), ("batch", 2)]
+    batches = {(be, n): BatchResidualLearningMPC(cartpole_ocp(), n, Bm, first, hooks=(hook,),
+                                                 backend=be)
+               for be in dict.fromkeys(c[0] for c in configs) for n in sizes}
     rows = []
     for name, (model, cov) in models.items():
         hook.needs_covariance = cov
         for m in singles:
             m.residual_model = model
         for n in sizes:
-            b = batches[n]
-            b.residual_model = model
             X = X0[:n]
-            t_b, t_l, t_s, t_ac, t_mod, split = [], [], [], [], [], []
-            b.solve_for_x0(X)  # warm up, and the iterate the floor is measured at
+            for (be, _) in configs:
+                batches[(be, n)].residual_model = model
+                batches[(be, n)].solve_for_x0(X)  # warm up; the floor is measured there
             for i in range(n):
                 singles[i].solve_for_x0(X[i])
+            t = {c: {"b": [], "ac": [], "mod": [], "split": []} for c in configs}
+            t_l, t_s = [], []
             for _ in range(rounds):
-                t0 = time.perf_counter()
-                b.solve_for_x0(X)
-                t_b.append(time.perf_counter() - t0)
-                st = b.get_stats()
-                split.append((st["time_residual_model"], st["time_acados"],
-                              st["time_exchange"] + st["time_hooks"] + st["time_nominal"]))
+                for c in configs:
+                    b = batches[(c[0], n)]
+                    b.num_threads = c[1]
+                    tc = t[c]
+                    t0 = time.perf_counter()
+                    b.solve_for_x0(X)
+                    tc["b"].append(time.perf_counter() - t0)
+                    st = b.get_stats()
+                    tc["split"].append((st["time_residual_model"], st["time_acados"],
+                                        st["time_exchange"] + st["time_hooks"]
+                                        + st["time_nominal"]))
+                    # the floor: acados' own time for all instances (phase 1 of all, then
+                    # phase 2 of all, as the batch solver runs them), one model call on all
+                    Z = np.ascontiguousarray(b._read_iterates(b._all).reshape(n * b.N, 5))
+                    t0 = time.perf_counter()
+                    b._be.phase(b._all, 1)
+                    b._be.phase(b._all, 2)
+                    tc["ac"].append(time.perf_counter() - t0)
+                    t0 = time.perf_counter()
+                    model.evaluate(Z, jacobian=True, covariance=cov)
+                    tc["mod"].append(time.perf_counter() - t0)
                 t0 = time.perf_counter()
                 for i in range(n):
                     singles[i].solve_for_x0(X[i])
@@ -164,49 +193,38 @@ def main(argv=None) -> int:
                 t0 = time.perf_counter()
                 singles[0].solve_for_x0(X[0])
                 t_s.append(time.perf_counter() - t0)
-                # the floor: acados alone on every instance, and one model call on all stages
-                Z = np.ascontiguousarray(b._read_iterates(np.arange(n)).reshape(n * b.N, 5))
-                t0 = time.perf_counter()
-                # in the batch solver's order: phase 1 of all instances, then phase 2 of all
-                for s in b.solvers:
-                    s.options_set("rti_phase", 1)
-                    s.solve()
-                for s in b.solvers:
-                    s.options_set("rti_phase", 2)
-                    s.solve()
-                t_ac.append(time.perf_counter() - t0)
-                t0 = time.perf_counter()
-                model.evaluate(Z, jacobian=True, covariance=cov)
-                t_mod.append(time.perf_counter() - t0)
-            batched, loop, single = _median(t_b), _median(t_l), _median(t_s)
-            acados_t, model_t = _median(t_ac), _median(t_mod)
-            mins = {"batched_s": min(t_b), "loop_s": min(t_l), "single_s": min(t_s),
-                    "acados_s": min(t_ac), "model_s": min(t_mod)}
-            ours_min = mins["batched_s"] - mins["acados_s"] - mins["model_s"]
-            floor = acados_t + model_t
-            sp = np.median(np.array(split), axis=0)
-            ours = batched - floor
-            row = {"model": name, "n_batch": n, "N": b.N, "batched_s": batched, "loop_s": loop,
-                   "single_s": single, "acados_s": acados_t, "model_s": model_t,
-                   "floor_s": floor, "ours_s": ours, "ours_per_instance_us": 1e6 * ours / n,
-                   "split_in_batched_s": {"model": sp[0], "acados": sp[1], "ours": sp[2]},
-                   "batched_over_floor": batched / floor, "loop_over_batched": loop / batched,
-                   "batched_over_single": batched / single if n == 1 else None,
-                   "min": mins, "ours_per_instance_us_min": 1e6 * ours_min / n,
-                   "backend": b.backend,
-                   "threads": args.threads if b.backend == "batch" else "n/a (list backend)"}
-            rows.append(row)
-            print(f"{name:<18} n={n:<3} batched {1e3 * batched:8.3f} ms  loop {1e3 * loop:8.3f}"
-                  f" ms  floor {1e3 * floor:8.3f} ms (acados {1e3 * acados_t:.3f}, model "
-                  f"{1e3 * model_t:.3f})  ours/inst {row['ours_per_instance_us']:6.2f} µs "
-                  f"(min-based {row['ours_per_instance_us_min']:6.2f})  "
-                  f"loop/batched {loop / batched:5.2f}", flush=True)
+            loop, single = _median(t_l), _median(t_s)
+            for c in configs:
+                tc = t[c]
+                batched, acados_t, model_t = _median(tc["b"]), _median(tc["ac"]), \
+                    _median(tc["mod"])
+                mins = {"batched_s": min(tc["b"]), "loop_s": min(t_l), "single_s": min(t_s),
+                        "acados_s": min(tc["ac"]), "model_s": min(tc["mod"])}
+                floor = acados_t + model_t
+                sp = np.median(np.array(tc["split"]), axis=0)
+                ours = batched - floor
+                label = c[0] if c[0] == "list" else f"batch-{c[1]}thr"
+                row = {"model": name, "n_batch": n, "N": batches[(c[0], n)].N,
+                       "backend": c[0], "threads": c[1] if c[0] == "batch" else None,
+                       "config": label, "batched_s": batched, "loop_s": loop,
+                       "single_s": single, "acados_s": acados_t, "model_s": model_t,
+                       "floor_s": floor, "ours_s": ours,
+                       "split_in_batched_s": {"model": sp[0], "acados": sp[1], "ours": sp[2]},
+                       "batched_over_floor": batched / floor,
+                       "loop_over_batched": loop / batched,
+                       "batched_over_single": batched / single if n == 1 else None,
+                       "min": mins}
+                rows.append(row)
+                print(f"{name:<18} {label:<12} n={n:<3} batched {1e3 * batched:8.3f} ms  loop "
+                      f"{1e3 * loop:8.3f} ms  floor {1e3 * floor:8.3f} ms (acados "
+                      f"{1e3 * acados_t:.3f}, model {1e3 * model_t:.3f}, ours in-iteration "
+                      f"{1e3 * sp[2]:.3f})  loop/batched {loop / batched:5.2f}", flush=True)
     # targets on the minimum over the interleaved rounds (the uncontended cost: this
     # machine is shared), medians reported alongside in the JSON and the table above
     checks = []
     for r in rows:
         m = r["min"]
-        tag = f"{r['model']} n={r['n_batch']}"
+        tag = f"{r['model']} {r['config']} n={r['n_batch']}"
         floor = m["acados_s"] + m["model_s"]
         r["batched_over_floor_min"] = m["batched_s"] / floor
         r["loop_over_batched_min"] = m["loop_s"] / m["batched_s"]
@@ -223,11 +241,14 @@ def main(argv=None) -> int:
             checks.append((f"{tag}: faster than 64 ResidualLearningMPCs (loop/batched "
                            f"{r['loop_over_batched_min']:.2f}x; median "
                            f"{r['loop_over_batched']:.2f}x)", r["loop_over_batched_min"] > 1.0))
-    fixed = _fixed_cost(batches, Bm, 60 if args.quick else 300)
-    for n, us in fixed["per_instance_us"].items():
-        checks.append((f"fixed cost per instance beyond acados and the model <= 5 us "
-                       f"({us:.2f} us, n={n}, zero model, min of {fixed['rounds']} rounds)",
-                       us <= 5.0))
+    fixed = {}
+    for be in dict.fromkeys(c[0] for c in configs):
+        fixed[be] = _fixed_cost({n: batches[(be, n)] for n in sizes}, Bm,
+                                60 if args.quick else 300)
+        for n, us in fixed[be]["per_instance_us"].items():
+            checks.append((f"{be}: fixed cost per instance beyond acados and the model <= 5 us "
+                           f"({us:.2f} us, n={n}, zero model, min of {fixed[be]['rounds']} "
+                           "rounds)", us <= 5.0))
     print("\ntargets:")
     for text, ok in checks:
         print(f"  {'PASS' if ok else 'MISS'}  {text}")
@@ -272,12 +293,8 @@ def _fixed_cost(batches, Bm, rounds: int) -> dict:
             b.solve_for_x0(X)
             tb.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
-            for s in b.solvers:
-                s.options_set("rti_phase", 1)
-                s.solve()
-            for s in b.solvers:
-                s.options_set("rti_phase", 2)
-                s.solve()
+            b._be.phase(b._all, 1)
+            b._be.phase(b._all, 2)
             ta.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
             zero.evaluate(Z, jacobian=True)
@@ -303,10 +320,16 @@ def _plot(rows, path: Path) -> None:
     fig, axes = plt.subplots(1, len(models), figsize=(4.5 * len(models), 3.6), squeeze=False)
     for ax, m in zip(axes[0], models, strict=True):
         rs = [r for r in rows if r["model"] == m]
-        n = [r["n_batch"] for r in rs]
-        ax.loglog(n, [1e3 * r["loop_s"] for r in rs], "o-", label="loop of controllers")
-        ax.loglog(n, [1e3 * r["batched_s"] for r in rs], "s-", label="batched")
-        ax.loglog(n, [1e3 * r["floor_s"] for r in rs], "k--", label="acados + one model call")
+        first = rs[0]["config"]
+        ref = [r for r in rs if r["config"] == first]
+        n = [r["n_batch"] for r in ref]
+        ax.loglog(n, [1e3 * r["loop_s"] for r in ref], "o-", label="loop of controllers")
+        for cfg in dict.fromkeys(r["config"] for r in rs):
+            rc = [r for r in rs if r["config"] == cfg]
+            ax.loglog([r["n_batch"] for r in rc], [1e3 * r["batched_s"] for r in rc], "s-",
+                      label=f"batched ({cfg})")
+        ax.loglog(n, [1e3 * r["floor_s"] for r in ref], "k--",
+                  label=f"acados + one model call ({first})")
         ax.set_title(m)
         ax.set_xlabel("n_batch")
         ax.set_ylabel("ms per RTI iteration")

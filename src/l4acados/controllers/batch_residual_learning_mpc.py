@@ -282,7 +282,6 @@ class BatchResidualLearningMPC:
                hooks: tuple, batch_solver: Any = None) -> None:
         self._proto = proto
         self.n_batch = n_batch
-        self.num_threads = num_threads
         self.hooks = hooks
         self.N, self.nx, self.nu, self.nz = proto.N, proto.nx, proto.nu, proto.nz
         self.ng, self.B = proto.ng, proto.B
@@ -300,6 +299,7 @@ class BatchResidualLearningMPC:
         else:
             self._be = BatchSolverBackend(batch_solver, N, self.nx, self.nu, npt)
         self.backend: str = self._be.name
+        self.num_threads = num_threads
         self.solvers: tuple[Any, ...] = self._be.solvers
         self._params = self._be.params
         self._params[:] = proto._params[None]
@@ -318,6 +318,18 @@ class BatchResidualLearningMPC:
         self._in_sqp = False
         self.stats = BatchStats()
         self.last_evaluation: ResidualEvaluation | None = None
+
+    @property
+    def num_threads(self) -> int:
+        """OpenMP threads of the batch solver (the list backend runs instances in turn)."""
+        return self._num_threads
+
+    @num_threads.setter
+    def num_threads(self, value: int) -> None:
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+            raise ValueError(f"num_threads: expected an int >= 1, got {value!r}")
+        self._num_threads = int(value)
+        self._be.set_num_threads(self._num_threads)
 
     # --------------------------------------------------------------- iteration
     def _read_iterates(self, active: np.ndarray) -> np.ndarray:
