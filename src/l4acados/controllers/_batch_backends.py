@@ -6,6 +6,8 @@ Both hold the stage parameters of all instances, ``params (n_batch, N+1, np)``, 
 - ``write_params(active)``: ``params[active, :N]`` into the solvers;
 - ``phase(active, rti_phase) -> status (len(active),)``: acados' preparation (1) or
   feedback (2) of those instances;
+- ``set_x0(X0)``, ``get(stage, field) -> (n_batch, dim)``, ``solution(nx, nu)`` and
+  ``set_batched(stage, field, values) -> bool`` for whole-batch data;
 - ``solvers``: the per-instance acados solvers (for per-instance setters and getters).
 
 :class:`ListBackend` (any acados): one compiled solver instance per problem; the exchange is
@@ -81,6 +83,28 @@ class ListBackend:
     def set_num_threads(self, num_threads: int) -> None:
         return None
 
+    def set_x0(self, X0: np.ndarray) -> None:
+        for s, x in zip(self.solvers, X0, strict=True):
+            s.set(0, "lbx", x)
+            s.set(0, "ubx", x)
+
+    def get(self, stage: int, field: str) -> np.ndarray:
+        return np.array([s.get(stage, field) for s in self.solvers])
+
+    def solution(self, nx: int, nu: int) -> tuple[np.ndarray, np.ndarray]:
+        n, N = len(self.solvers), self.N
+        X = np.empty((n, N + 1, nx))
+        U = np.empty((n, N, nu))
+        for i, s in enumerate(self.solvers):
+            for k in range(N + 1):
+                X[i, k] = s.get(k, "x")
+                if k < N:
+                    U[i, k] = s.get(k, "u")
+        return X, U
+
+    def set_batched(self, stage: int, field: str, values: np.ndarray) -> bool:
+        return False  # the controller sets instance by instance
+
 
 class BatchSolverBackend:
     """acados' ``AcadosOcpBatchSolver``: one C call per exchange and per phase."""
@@ -115,4 +139,29 @@ class BatchSolverBackend:
 
     def set_num_threads(self, num_threads: int) -> None:
         self.batch_solver.num_threads_in_batch_solve = int(num_threads)
+
+    def set_x0(self, X0: np.ndarray) -> None:
+        self.batch_solver.constraints_set(0, "lbx", X0)
+        self.batch_solver.constraints_set(0, "ubx", X0)
+
+    def get(self, stage: int, field: str) -> np.ndarray:
+        return self.batch_solver.get(stage, field, self.n)
+
+    def solution(self, nx: int, nu: int) -> tuple[np.ndarray, np.ndarray]:
+        bs, n, N = self.batch_solver, self.n, self.N
+        return (bs.get_flat("x", n).reshape(n, N + 1, nx),
+                bs.get_flat("u", n).reshape(n, N, nu))
+
+    def set_batched(self, stage: int, field: str, values: np.ndarray) -> bool:
+        if field in _BATCH_CONSTRAINT_FIELDS:
+            self.batch_solver.constraints_set(stage, field, values)
+            return True
+        if field in _BATCH_OUT_FIELDS:
+            self.batch_solver.set(stage, field, values)
+            return True
+        return False
+
+
+_BATCH_CONSTRAINT_FIELDS = ("lbx", "ubx", "lbu", "ubu", "lg", "ug", "lh", "uh")
+_BATCH_OUT_FIELDS = ("x", "u", "pi", "lam", "sl", "su")
 

@@ -583,11 +583,9 @@ class BatchResidualLearningMPC:
         ``U0 (n_batch, nu)`` (for failed instances their current ``u_0``: check
         :attr:`status` / :attr:`last_result` when ``raise_on_failure=False``)."""
         X0 = self._check_batch(X0, self.nx, "X0")
-        for i, s in enumerate(self.solvers):
-            s.set(0, "lbx", X0[i])
-            s.set(0, "ubx", X0[i])
+        self._be.set_x0(X0)
         self.solve(raise_on_failure=raise_on_failure)
-        return np.array([s.get(0, "u") for s in self.solvers]).reshape(self.n_batch, self.nu)
+        return self._be.get(0, "u").reshape(self.n_batch, self.nu)
 
     # ------------------------------------------------------------ setters/getters
     def _check_batch(self, values, dim: int | None, what: str) -> np.ndarray:
@@ -635,6 +633,8 @@ class BatchResidualLearningMPC:
         """``values (n_batch, dim)``: row ``i`` goes to instance ``i`` (see :meth:`set`)."""
         stage = self._check_stage(stage)
         v = self._check_batch(values, None, f"{field_} at stage {stage}")
+        if field_ != "p" and self._be.set_batched(stage, field_, v):  # one C call
+            return
         for i in range(self.n_batch):
             self.set(i, stage, field_, v[i])
 
@@ -671,15 +671,7 @@ class BatchResidualLearningMPC:
 
     def get_solution(self) -> tuple[np.ndarray, np.ndarray]:
         """``X (n_batch, N+1, nx)``, ``U (n_batch, N, nu)`` of the current iterates."""
-        N = self.N
-        X = np.empty((self.n_batch, N + 1, self.nx))
-        U = np.empty((self.n_batch, N, self.nu))
-        for i, s in enumerate(self.solvers):
-            for k in range(N + 1):
-                X[i, k] = s.get(k, "x")
-                if k < N:
-                    U[i, k] = s.get(k, "u")
-        return X, U
+        return self._be.solution(self.nx, self.nu)
 
     def set_iterate(self, X: np.ndarray, U: np.ndarray) -> None:
         """Initial guesses ``X (n_batch, N+1, nx)``, ``U (n_batch, N, nu)``."""
