@@ -246,6 +246,11 @@ def test_bad_input_gets_clear_errors(rti_embedded):
         batch.set(0, 21, "x", np.zeros(4))
     with pytest.raises(ShapeError, match=r"yref at stage 0: expected shape \(n_batch, dim\)"):
         batch.set_all(0, "yref", np.zeros((2, 5)))
+    with pytest.raises(ShapeError, match=r"x at stage 2: expected shape \(n_batch, 4\) = "
+                                         r"\(3, 4\), got \(3, 5\)"):
+        batch.set_all(2, "x", np.zeros((3, 5)))
+    with pytest.raises(ShapeError, match=r"p at stage 0: expected shape \(n_batch, 0\)"):
+        batch.set_all(0, "p", np.zeros((3, 1)))
     with pytest.raises(ShapeError, match="P: expected shape"):
         batch.set_params(np.zeros((3, 21, 1)))
     with pytest.raises(ShapeError, match="X, U"):
@@ -261,3 +266,42 @@ def test_backend_choice():
         BatchResidualLearningMPC(ocp_for("SQP_RTI"), 2, B_RES, Recording(), backend="batch")
     with pytest.raises(ValueError, match="backend"):
         BatchResidualLearningMPC(ocp_for("SQP_RTI"), 2, B_RES, Recording(), backend="gpu")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_stage_parameters_and_batched_setters_per_instance(backend):
+    """Each instance its own pole mass (the OCP parameter), set for all instances and stages
+    at once, its own reference (set_all) and initial guess: equal to controllers given the
+    same numbers one by one."""
+    def ocp():
+        return cartpole_ocp(PAR, nlp_solver_type="SQP_RTI", pole_mass_parameter=True,
+                            name="cartpole_p")
+
+    masses = np.array([0.1, 0.3, 0.5])
+    batch = BatchResidualLearningMPC(ocp(), N_BATCH, B_RES, Recording(), backend=backend)
+    refs = [ResidualLearningMPC(ocp(), B_RES, Recording()) for _ in range(N_BATCH)]
+    N = batch.N
+    P = np.repeat(masses[:, None, None], N + 1, axis=1)
+    batch.set_params(P)
+    np.testing.assert_array_equal(batch.get_params(), P)
+    Xg = np.zeros((N_BATCH, 4))
+    Xg[:, 1] = [0.1, -0.1, 0.05]
+    for k in range(N + 1):
+        batch.set_all(k, "x", Xg)
+    for k in range(N):
+        batch.set_all(k, "yref", YREF)
+    for i in range(N_BATCH):
+        for k in range(N + 1):
+            refs[i].set(k, "p", masses[i:i + 1])
+            refs[i].set(k, "x", Xg[i])
+        for k in range(N):
+            refs[i].cost_set(k, "yref", YREF[i])
+    for _ in range(3):
+        U0 = batch.solve_for_x0(X0)
+        X, U = batch.get_solution()
+        for i in range(N_BATCH):
+            u = refs[i].solve_for_x0(X0[i])
+            Xr, Ur = refs[i].get_solution()
+            np.testing.assert_allclose(X[i], Xr, atol=TOL, rtol=0)
+            np.testing.assert_allclose(U0[i], u, atol=TOL, rtol=0)
+    np.testing.assert_array_equal(batch.get(2, 3, "p"), [0.5])

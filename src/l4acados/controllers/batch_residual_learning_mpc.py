@@ -632,7 +632,10 @@ class BatchResidualLearningMPC:
     def set_all(self, stage: int, field_: str, values) -> None:
         """``values (n_batch, dim)``: row ``i`` goes to instance ``i`` (see :meth:`set`)."""
         stage = self._check_stage(stage)
-        v = self._check_batch(values, None, f"{field_} at stage {stage}")
+        dim = {"x": self.nx, "u": self.nu, "p": self.layout.np_user}.get(field_)
+        if field_ in ("lbx", "ubx") and stage == 0:
+            dim = self.nx
+        v = self._check_batch(values, dim, f"{field_} at stage {stage}")
         if field_ != "p" and self._be.set_batched(stage, field_, v):  # one C call
             return
         for i in range(self.n_batch):
