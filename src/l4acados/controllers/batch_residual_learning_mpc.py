@@ -24,7 +24,7 @@ Backends (``backend=``): ``"list"`` keeps one compiled solver instance per probl
 exchange call per instance (works on every acados); ``"batch"`` uses acados'
 ``AcadosOcpBatchSolver`` (acados >= 0.5 built with OpenMP) so that the exchange and both
 solver phases are one C call each for all instances, parallel over ``num_threads``;
-``"auto"`` picks ``"batch"`` where it exists.
+``"auto"`` picks ``"batch"`` where it exists and ``n_batch > 1``.
 """
 
 from __future__ import annotations
@@ -251,7 +251,9 @@ class BatchResidualLearningMPC:
             raise ValueError(f"num_threads: expected an int >= 1, got {num_threads!r}")
         if backend not in ("auto", "list", "batch"):
             raise ValueError(f"backend: expected 'auto', 'list' or 'batch', got {backend!r}")
-        use_batch = backend in ("auto", "batch") and _compat.has_batch_solver()
+        # a batch of one gains nothing from acados' batch solver but its Python overhead
+        use_batch = _compat.has_batch_solver() and (
+            backend == "batch" or (backend == "auto" and int(n_batch) > 1))
         if backend == "batch" and not use_batch:
             raise NotImplementedError(
                 "backend='batch' needs acados' AcadosOcpBatchSolver (acados >= 0.5 built from "

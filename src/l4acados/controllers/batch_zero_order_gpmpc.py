@@ -79,7 +79,9 @@ class BatchZeroOrderGPMPC:
             raise ValueError(f"n_batch: expected an int >= 1, got {n_batch}")
         if backend not in ("auto", "list", "batch"):
             raise ValueError(f"backend: expected 'auto', 'list' or 'batch', got {backend!r}")
-        use_batch = backend in ("auto", "batch") and _compat.has_batch_solver()
+        # a batch of one gains nothing from acados' batch solver but its Python overhead
+        use_batch = _compat.has_batch_solver() and (
+            backend == "batch" or (backend == "auto" and int(n_batch) > 1))
         if backend == "batch" and not use_batch:
             raise NotImplementedError("backend='batch' needs acados' AcadosOcpBatchSolver; "
                                       "this installation has none: use backend='list'")
