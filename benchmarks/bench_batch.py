@@ -323,16 +323,17 @@ def _plot(rows, path: Path) -> None:
         first = rs[0]["config"]
         ref = [r for r in rs if r["config"] == first]
         n = [r["n_batch"] for r in ref]
-        ax.loglog(n, [1e3 * r["loop_s"] for r in ref], "o-", label="loop of controllers")
+        ax.loglog(n, [1e3 * r["min"]["loop_s"] for r in ref], "o-",
+                  label="loop of controllers")
         for cfg in dict.fromkeys(r["config"] for r in rs):
             rc = [r for r in rs if r["config"] == cfg]
-            ax.loglog([r["n_batch"] for r in rc], [1e3 * r["batched_s"] for r in rc], "s-",
-                      label=f"batched ({cfg})")
-        ax.loglog(n, [1e3 * r["floor_s"] for r in ref], "k--",
+            ax.loglog([r["n_batch"] for r in rc], [1e3 * r["min"]["batched_s"] for r in rc],
+                      "s-", label=f"batched ({cfg})")
+        ax.loglog(n, [1e3 * (r["min"]["acados_s"] + r["min"]["model_s"]) for r in ref], "k--",
                   label=f"acados + one model call ({first})")
         ax.set_title(m)
         ax.set_xlabel("n_batch")
-        ax.set_ylabel("ms per RTI iteration")
+        ax.set_ylabel("ms per RTI iteration (min of rounds)")
         ax.grid(True, which="both", alpha=0.3)
     axes[0][0].legend(fontsize=8)
     fig.tight_layout()
