@@ -1,22 +1,31 @@
 """benchmarks/bench_batch.py in its quick mode: structure of the result, the split adds up,
 and the one timing relation that holds with a wide margin even on a loaded machine (8
-instances in one batch beat 8 independent controllers: one model call instead of 8)."""
+instances in one batch beat 8 independent controllers: one model call instead of 8).
+
+Runs the script in a process of its own, as users run it. (In the test process torch would
+be called after acados' libraries were loaded with RTLD_GLOBAL, and the PyPI build's
+libqpOASES_e exports a naive ``dgemm_``/``sgemm_`` that torch's first matrix product then
+binds to: a segfault. Reported to the lead, l4acados._acados.)
+"""
 
 from __future__ import annotations
 
-import importlib.util
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_batch.py"
 
 
 def test_bench_batch_quick(tmp_path):
-    spec = importlib.util.spec_from_file_location("bench_batch", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
     out = tmp_path / "bench_batch.json"
-    assert module.main(["--quick", "--rounds", "4", "--out", str(out)]) == 0
+    proc = subprocess.run([sys.executable, str(BENCH), "--quick", "--rounds", "4", "--out",
+                           str(out)], capture_output=True, text=True, env=dict(os.environ),
+                          cwd=tmp_path, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "targets:" in proc.stdout
     result = json.loads(out.read_text())
     assert out.with_suffix(".png").stat().st_size > 10_000
     models = {r["model"] for r in result["rows"]}
