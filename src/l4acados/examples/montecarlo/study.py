@@ -192,8 +192,9 @@ def run(n_batch: int, steps: int, seed: int, sigma_v: float = 0.02,
 
 
 def table(results: dict) -> str:
+    backend = next(iter(results["controllers"].values()))["backend"]
     lines = [f"Monte Carlo: {results['n_batch']} cart-poles, {results['steps']} steps, "
-             "one batched SQP-RTI controller each", "",
+             f"one batched SQP-RTI controller each (backend {backend!r})", "",
              "| controller | success | tip violated (instances) | violated steps | median cost |"
              " solver failures | ms / step (all) | µs / step / instance | wall [s] |",
              "|---|---|---|---|---|---|---|---|---|"]
