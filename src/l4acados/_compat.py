@@ -37,7 +37,8 @@ from l4acados._acados import acados, acados_template, quiet
 
 __all__ = [
     "C_COMPAT_HEADER", "c_compat_header", "export_directory", "generate", "has_batch_solver",
-    "horizon", "load_cython_solver", "load_ctypes_solver", "make_consistent",
+    "horizon", "load_batch_solver", "load_cython_solver", "load_ctypes_solver",
+    "make_consistent", "set_batch_functionality",
     "problem_description", "set_acados_paths", "set_export_paths", "set_horizon",
     "set_problem_name", "without_zoro_description",
 ]
@@ -241,6 +242,25 @@ def has_batch_solver() -> bool:
     """Whether this acados has ``AcadosOcpBatchSolver`` (acados >= 0.4 built with OpenMP
     solves its instances in parallel; without OpenMP it solves them one after another)."""
     return hasattr(acados_template(), "AcadosOcpBatchSolver")
+
+
+def set_batch_functionality(ocp: Any) -> None:
+    """Compile acados' batch functions (``<name>_acados_batch_solve``, ``..._set_flat``, ...)
+    into the solver of ``ocp`` (an OCP l4acados owns; needs :func:`has_batch_solver`)."""
+    ocp.solver_options.with_batch_functionality = True
+
+
+def load_batch_solver(solver: Any, n_batch: int, num_threads: int) -> Any:
+    """acados' ``AcadosOcpBatchSolver`` with ``n_batch`` instances of the library a ctypes
+    ``solver`` was loaded from (built with :func:`set_batch_functionality`): it generates
+    and compiles nothing itself, so the build stays the l4acados cache entry."""
+    at = acados_template()
+    with quiet(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return at.AcadosOcpBatchSolver(solver.acados_ocp, int(n_batch),
+                                       num_threads_in_batch_solve=int(num_threads),
+                                       build=False, generate=False, verbose=False,
+                                       check_code_reuse_possible=False)
 
 
 # ------------------------------------------------------------------------------- C API
