@@ -18,6 +18,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench-nn": ("l4acados.examples.nn_benchmark.benchmark", "NN residual vs L4CasADi (Fig. 2)"),
     "info": ("l4acados.info", "versions and locations of acados, casadi, torch, ... (--json)"),
     "cache": ("l4acados.info:cache_main", "the solver build cache: `cache clear`, `cache info`"),
+    "batch-montecarlo": ("l4acados.examples.montecarlo.study",
+                         "64 cart-poles in closed loop with one batched controller"),
 }
 
 
