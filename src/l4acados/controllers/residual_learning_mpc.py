@@ -498,6 +498,15 @@ class ResidualLearningMPC:
                 return status
         return int(AcadosStatus.MAXITER)
 
+    @property
+    def _tol(self) -> np.ndarray:
+        """NLP tolerances ``(stat, eq, ineq, comp)`` (read by the batch controller)."""
+        return self._sqp.tol
+
+    @property
+    def _max_iter(self) -> int:
+        return self._sqp.max_iter
+
     # ------------------------------------------------ QP options of the SQP loop
     def _apply_qp_tolerances(self) -> None:
         """Hand the QP solver the tolerances acados' SQP would give it."""
