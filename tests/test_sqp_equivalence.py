@@ -346,3 +346,36 @@ def test_options_from_solver_options_as_acados():
     mpc = ResidualLearningMPC(ocp())
     iters, _ = closed_loop(ref, mpc, CASES["bounds"], "SQP")
     assert all(i < 200 for i in iters)  # converged, as acados
+
+
+def test_eval_residual_at_max_iter_as_acados(solvers):
+    """acados 0.6: with eval_residual_at_max_iter the iterate after the last QP is tested
+    too, so a solve converging in exactly max_iter QPs ends with status 0, not 2."""
+    if not hasattr(bounds_ocp("SQP").solver_options, "eval_residual_at_max_iter"):
+        pytest.skip("this acados has no solver_options.eval_residual_at_max_iter")
+    ref, _ = solvers("bounds", "SQP")
+    _set_tol(ref, 1e-10)
+    ref.set(0, "lbx", X0)
+    ref.set(0, "ubx", X0)
+    assert ref.solve() == 0
+    k = ref.get_stats("sqp_iter")
+
+    def ocp(flag):
+        o = bounds_ocp("SQP")
+        o.model.name = f"sqpeq_evalmax{int(flag)}"
+        o.solver_options.tol = 1e-10
+        o.solver_options.nlp_solver_max_iter = k
+        o.solver_options.eval_residual_at_max_iter = flag
+        return o
+
+    for flag, expected in ((True, 0), (False, 2)):
+        ref = build_ocp_solver(ocp(flag))[0]
+        mpc = ResidualLearningMPC(ocp(flag))
+        for s in (ref, mpc):
+            s.set(0, "lbx", X0)
+            s.set(0, "ubx", X0)
+        assert ref.solve() == expected
+        assert mpc.solve(raise_on_failure=False) == expected
+        assert mpc.get_stats()["sqp_iter"] == ref.get_stats("sqp_iter") == k
+        np.testing.assert_allclose(mpc.get_solution()[0], _reference_solution(ref)[0],
+                                   atol=ATOL, rtol=0)
