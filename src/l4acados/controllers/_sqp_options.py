@@ -28,11 +28,11 @@ option                                                 in the loop
 ``nlp_solver_max_iter``                                iteration limit, status 2 as acados
 ``qp_solver_warm_start`` (0, 1, 2)                     cold first QP, warm from iteration 1
 ``eval_residual_at_max_iter`` (acados 0.6)             residual test after the last QP too
-``qp_solver_iter_max``, ``qp_solver``, ``hpipm_mode``,  passed to the QP solver unchanged (acados'
-``qp_solver_cond_N``, ``*_ric_alg``, ``qp_solver_mu0``,  code generation gives them to SQP_RTI as
-``hessian_approx``, ``regularize_method``,              to SQP)
-``levenberg_marquardt``, integrator options,
-step length (``FIXED_STEP``), ``print_level``
+``qp_solver``, ``qp_solver_iter_max``,                 passed on unchanged: acados' code
+``qp_solver_cond_N``, ``hpipm_mode``, ``*_ric_alg``,   generation gives them to SQP_RTI
+``qp_solver_mu0``, ``hessian_approx``,                 as to SQP
+``regularize_method``, ``levenberg_marquardt``,
+integrator options, step length, ``print_level``
 ``globalization`` other than ``FIXED_STEP``            refused (UnsupportedOcpError)
 ``nlp_solver_warm_start_first_qp[_from_nlp]``          refused when true
 ``initialize_t_slacks``, ``nlp_solver_ext_qp_res``     refused when not 0
@@ -42,7 +42,8 @@ step length (``FIXED_STEP``), ``print_level``
 ``qpscaling_scale_objective/constraints`` (0.6)        refused unless ``NO_*_SCALING``
 ``with_adaptive_levenberg_marquardt``,                 refused when true
 ``with_anderson_acceleration``, ``store_iterates``,
-``log_primal_step_norm``, ``log_dual_step_norm`` (0.6)
+``log_primal_step_norm``, ``log_dual_step_norm``
+(these six: acados 0.6)
 ``as_rti_level`` ≠ 4, ``rti_log_residuals`` (0.6)      refused in both modes (the loop runs
                                                        plain RTI phases)
 =====================================================  ==========================================
