@@ -43,7 +43,7 @@ integrator options, step length, ``print_level``
 ``with_adaptive_levenberg_marquardt``,                 refused when true
 ``with_anderson_acceleration``, ``store_iterates``,
 ``log_primal_step_norm``, ``log_dual_step_norm``
-(these six: acados 0.6)
+(these five: acados 0.6)
 ``as_rti_level`` ≠ 4, ``rti_log_residuals`` (0.6)      refused in both modes (the loop runs
                                                        plain RTI phases)
 =====================================================  ==========================================
