@@ -305,3 +305,34 @@ def test_stage_parameters_and_batched_setters_per_instance(backend):
             np.testing.assert_allclose(X[i], Xr, atol=TOL, rtol=0)
             np.testing.assert_allclose(U0[i], u, atol=TOL, rtol=0)
     np.testing.assert_array_equal(batch.get(2, 3, "p"), [0.5])
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_sqp_at_tight_tolerance_with_active_bounds_follows_each_controller(backend):
+    """tol = 1e-10 with the input bound active: every instance takes the iterations and
+    reaches the status of its own ResidualLearningMPC (which iterates as acados' SQP)."""
+    def ocp():
+        o = cartpole_ocp(PAR, nlp_solver_type="SQP", fmax=15.0)
+        o.solver_options.tol = 1e-10
+        o.solver_options.nlp_solver_max_iter = 60
+        return o
+
+    X0s = np.array([[0.0, 0.5, 0.0, 0.0], [0.1, -0.4, 0.3, 0.0], [0.0, 0.1, 0.0, 0.0]])
+    batch = BatchResidualLearningMPC(ocp(), N_BATCH, B_RES, Recording(), backend=backend)
+    refs = [ResidualLearningMPC(ocp(), B_RES, Recording()) for _ in range(N_BATCH)]
+    U0 = batch.solve_for_x0(X0s, raise_on_failure=False)
+    X, U = batch.get_solution()
+    active = converged = 0
+    for i in range(N_BATCH):
+        refs[i].set(0, "lbx", X0s[i])
+        refs[i].set(0, "ubx", X0s[i])
+        status = refs[i].solve(raise_on_failure=False)
+        Xr, Ur = refs[i].get_solution()
+        assert batch.status[i] == status  # 0, or MAXITER for both
+        converged += status == 0
+        assert batch.get_stats()["sqp_iter_per_instance"][i] == refs[i].get_stats()["sqp_iter"]
+        np.testing.assert_allclose(X[i], Xr, atol=TOL, rtol=0)
+        np.testing.assert_allclose(U[i], Ur, atol=TOL, rtol=0)
+        np.testing.assert_allclose(U0[i], Ur[0], atol=TOL, rtol=0)
+        active += int(np.any(np.abs(Ur) >= 15.0 - 1e-6))
+    assert converged >= 2 and active >= 2  # the bound is active in the converged solutions

@@ -112,6 +112,32 @@ class SqpOptions:
     changed_qp_tol: bool = field(default=True, repr=False)  #: to be handed to the QP solver
 
 
+def apply_qp_tolerances(solver: Any, qp_tol: np.ndarray) -> None:
+    """Hand a QP solver the tolerances ``(stat, eq, ineq, comp)`` acados' SQP gives it."""
+    for name, value in zip(TOL_NAMES, qp_tol, strict=True):
+        solver.options_set(f"qp_tol_{name}", float(value))
+
+
+@dataclass
+class QpWarmStart:
+    """The warm-start setting one QP solver holds; :meth:`set` talks to acados only when
+    it changes."""
+
+    state: int | None = None  #: what the solver holds (None: unknown, set next time)
+    first_set: bool = False  #: ``warm_start_first_qp`` handed over already
+
+    def set(self, solver: Any, warm: int) -> None:
+        if warm == self.state:
+            return
+        if warm and not self.first_set:
+            # without it the RTI step of the older acados forces a cold start on every call;
+            # acados 0.6 reads it only on its very first call, which is over by now
+            solver.options_set("warm_start_first_qp", 1)
+            self.first_set = True
+        solver.options_set("qp_warm_start", int(warm))
+        self.state = warm
+
+
 def _get(so, name: str, default: Any = _MISSING) -> Any:
     return getattr(so, name, default)
 

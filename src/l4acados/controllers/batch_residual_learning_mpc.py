@@ -41,6 +41,7 @@ import numpy as np
 from l4acados import _compat
 from l4acados._acados import acados_template, quiet
 from l4acados.controllers._batch_backends import BatchSolverBackend, ListBackend
+from l4acados.controllers._sqp_options import QpWarmStart, SqpOptions, apply_qp_tolerances
 from l4acados.controllers.residual_learning_mpc import ResidualLearningMPC
 from l4acados.errors import (
     AcadosStatus,
@@ -60,6 +61,11 @@ logger = logging.getLogger(__name__)
 Backend = Literal["auto", "list", "batch"]
 _NAN = int(AcadosStatus.NAN_DETECTED)
 _MAXITER = int(AcadosStatus.MAXITER)
+#: options ResidualLearningMPC.options_set keeps for its loop instead of handing them to
+#: acados (always, and in SQP mode)
+_LOOP_FIELDS = frozenset({"max_iter", "nlp_solver_max_iter"})
+_SQP_LOOP_FIELDS = frozenset({"qp_warm_start", "warm_start_first_qp"})
+_QP_TOL_FIELDS = frozenset({"qp_tol_stat", "qp_tol_eq", "qp_tol_ineq", "qp_tol_comp"})
 _TOL_FIELDS = {"tol_stat": 0, "tol_eq": 1, "tol_ineq": 2, "tol_comp": 3}
 _COST_FIELDS = ("yref", "y_ref", "W", "zl", "zu", "Zl", "Zu", "ext_cost_num_hess")
 _CONSTRAINT_FIELDS = ("lbx", "ubx", "lbu", "ubu", "lg", "ug", "lh", "uh", "lphi", "uphi",
@@ -292,8 +298,8 @@ class BatchResidualLearningMPC:
         self.linearization = proto.linearization
         self.build_info = proto.build_info
         self._nlp_solver_type = proto._nlp_solver_type
-        self._tol = proto._tol.copy()
-        self._max_iter = int(proto._max_iter)
+        # the SQP settings are the prototype's (its options_set validates and updates them)
+        self._sqp: SqpOptions = proto._sqp
         N, npt = self.N, self.layout.np_total
         if batch_solver is None:
             solvers = [proto.solver] + [_clone_solver(proto) for _ in range(n_batch - 1)]
@@ -309,6 +315,9 @@ class BatchResidualLearningMPC:
             if s is not proto.solver:
                 for k in range(N + 1):
                     s.set(k, "p", self._params[0, k])
+        self._qp_warm = [QpWarmStart() for _ in self.solvers]
+        if self._nlp_solver_type == "SQP":
+            self._apply_qp_tolerances()
         self._F_jac = None
         if self.layout.mode == "external" and proto._F_jac is not None:
             self._F_jac = proto._F_jac.map(n_batch)
@@ -541,6 +550,8 @@ class BatchResidualLearningMPC:
                 t0 = time.perf_counter()
                 self.residual_model.on_new_sampling_time()
                 self.stats.time_residual_model += time.perf_counter() - t0
+        if self._sqp.changed_qp_tol:
+            self._apply_qp_tolerances()
         self._in_sqp = True
         try:
             self._sqp_loop()
@@ -551,10 +562,17 @@ class BatchResidualLearningMPC:
         return self._result(raise_on_failure, "SQP")
 
     def _sqp_loop(self) -> None:
-        n = self.n_batch
+        """Per instance, the loop of :meth:`ResidualLearningMPC._sqp_loop` (acados' SQP):
+        convergence tested right after linearizing (``res < tol``), NaN residuals give
+        status 1, a failed QP its status, MAXITER after ``max_iter`` QPs; the first QP of
+        a solve cold, the later ones warm. Instances that stop drop out of the batch."""
+        opts, n = self._sqp, self.n_batch
         running = self.status == 0
         converged = np.zeros(n, dtype=bool)
-        for _ in range(self._max_iter + 1):
+        for it in range(opts.max_iter + 1):
+            last = it >= opts.max_iter
+            if last and not opts.eval_residual_at_max_iter:
+                break  # acados stops after max_iter QPs without linearizing again
             idx = np.flatnonzero(running & ~self._prepared)
             if idx.size:
                 self._prepare(idx)
@@ -566,19 +584,28 @@ class BatchResidualLearningMPC:
                                     dtype=float).ravel()
             self.stats.time_residuals += time.perf_counter() - t0
             self.stats.residuals.append(res)
-            done = running & np.all(res <= self._tol, axis=1)
+            nan = running & np.isnan(res).any(axis=1)
+            self.status[nan] = _NAN
+            running &= ~nan
+            done = running & np.all(res < opts.tol, axis=1)
             converged |= done
             running &= ~done
-            maxed = running & (self._sqp_iter >= self._max_iter)
-            self.status[maxed] = _MAXITER
-            running &= ~maxed
-            if not running.any():
+            if last or not running.any():
                 break
-            self._feedback(np.flatnonzero(running))
+            active = np.flatnonzero(running)
+            warm = 0 if it == 0 else opts.qp_warm_start
+            for i in active:
+                self._qp_warm[i].set(self.solvers[i], warm)
+            self._feedback(active)
             self.stats.sqp_iter += 1
             running &= self.status == 0
         self.status[running] = _MAXITER
         self.status[converged] = 0
+
+    def _apply_qp_tolerances(self) -> None:
+        for s in self.solvers:
+            apply_qp_tolerances(s, self._sqp.qp_tol)
+        self._sqp.changed_qp_tol = False
 
     def solve_for_x0(self, X0: np.ndarray, *, raise_on_failure: bool = True) -> np.ndarray:
         """Fix the initial states ``X0 (n_batch, nx)``, solve all instances, return
@@ -703,18 +730,26 @@ class BatchResidualLearningMPC:
         self._any_prepared = bool(self._prepared.any())
 
     def options_set(self, field_: str, value) -> None:
-        """acados options for all instances, plus ``tol_*`` / ``max_iter`` of the SQP loop."""
+        """acados options for all instances; the SQP settings (``tol_*``, ``qp_tol_*``,
+        ``max_iter``, ``qp_warm_start``, ...) are validated and act as in
+        :meth:`ResidualLearningMPC.options_set`, for every instance."""
         if field_ == "rti_phase":
             raise ValueError("rti_phase is managed by BatchResidualLearningMPC: call "
                              "preparation() and feedback()")
-        if field_ in _TOL_FIELDS:
-            self._tol[_TOL_FIELDS[field_]] = float(value)
-            return
-        if field_ in ("max_iter", "nlp_solver_max_iter"):
-            self._max_iter = int(value)
-            return
+        proto = self._proto
+        # validates, updates the shared SQP settings, or sets the prototype's own solver
+        proto.options_set(field_, value)
+        sqp = self._nlp_solver_type == "SQP"
+        if sqp and field_ == "qp_warm_start":
+            for w in self._qp_warm:
+                w.state = None  # set again before the next QP
+        kept_by_the_loop = field_ in _TOL_FIELDS or field_ in _LOOP_FIELDS or (
+            sqp and (field_ in _QP_TOL_FIELDS or field_ in _SQP_LOOP_FIELDS))
+        if kept_by_the_loop:
+            return  # SQP tolerances reach every solver at the next solve
         for s in self.solvers:
-            s.options_set(field_, value)
+            if s is not proto.solver:
+                s.options_set(field_, value)
 
     def get_stats(self) -> dict[str, Any]:
         """Batched iterations, time split [s] of the last solve (all instances), statuses

@@ -46,7 +46,9 @@ from l4acados._exchange import (
 from l4acados.build import BuildInfo, build_ocp_solver, build_sim_solver
 from l4acados.controllers._sqp_options import (
     TOL_NAMES,
+    QpWarmStart,
     SqpOptions,
+    apply_qp_tolerances,
     check_max_iter,
     check_tolerance,
     check_warm_start,
@@ -206,8 +208,7 @@ class ResidualLearningMPC:
         so = ocp.solver_options
         # every option the loop cannot honour is refused here, before anything is built
         self._sqp: SqpOptions = sqp_options(so)
-        self._qp_warm_state: int | None = None  # warm start the QP solver holds (None: unknown)
-        self._warm_first_set = False
+        self._qp_warm = QpWarmStart()
         if linearization == "external" and so.hessian_approx == "EXACT":
             warnings.warn("linearization='external' with hessian_approx='EXACT': the affine "
                           "dynamics carry no curvature, so the Hessian lacks the dynamics' "
@@ -510,20 +511,11 @@ class ResidualLearningMPC:
     # ------------------------------------------------ QP options of the SQP loop
     def _apply_qp_tolerances(self) -> None:
         """Hand the QP solver the tolerances acados' SQP would give it."""
-        for name, value in zip(TOL_NAMES, self._sqp.qp_tol, strict=True):
-            self.solver.options_set(f"qp_tol_{name}", float(value))
+        apply_qp_tolerances(self.solver, self._sqp.qp_tol)
         self._sqp.changed_qp_tol = False
 
     def _set_qp_warm_start(self, warm: int) -> None:
-        if warm == self._qp_warm_state:
-            return
-        if warm and not self._warm_first_set:
-            # without it the RTI step of the older acados forces a cold start on every call;
-            # acados 0.6 reads it only on its very first call, which is over by now
-            self.solver.options_set("warm_start_first_qp", 1)
-            self._warm_first_set = True
-        self.solver.options_set("qp_warm_start", int(warm))
-        self._qp_warm_state = warm
+        self._qp_warm.set(self.solver, warm)
 
     def _last_qp_info(self) -> tuple[int, int]:
         """``(qp_status, qp_iter)`` of the QP of the last feedback."""
@@ -607,7 +599,7 @@ class ResidualLearningMPC:
             w = check_warm_start(field_, value)
             self._sqp.qp_warm_start = w
             if sqp:
-                self._qp_warm_state = None  # set again before the next QP
+                self._qp_warm.state = None  # set again before the next QP
             else:
                 self.solver.options_set(field_, w)
             return
