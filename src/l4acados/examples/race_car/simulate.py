@@ -522,6 +522,9 @@ def write_study_outputs(rows: dict[str, dict[str, Any]], meta: dict[str, Any], o
             f"failed ({meta['runner']}).\n")
     for tid, err in tasks["errors"].items():
         text += f"- failed: {tid}: {err}\n"
+    targets = targets_markdown(meta.get("time_targets", []))
+    if targets:
+        text += f"\n## Computation-time targets (same run, seed {seeds[0]})\n\n" + targets
     files = [out / "table.md", out / "table.json"]
     files[0].write_text(text)
     first_rows = {k: {**asdict(ROWS[k]), **r["per_seed"][str(seeds[0])]}
@@ -604,9 +607,6 @@ def main(argv: list[str] | None = None) -> int:
     files, text = write_study_outputs(rows, meta, args.out, trajectories=first,
                                       plots=not args.no_plots, mpcc=mpcc)
     print(text)
-    targets = targets_markdown(meta["time_targets"])
-    if targets:
-        print("Computation-time targets (rows of this run, first seed):\n\n" + targets)
     print(f"wrote {', '.join(str(f) for f in files)}, {args.out / 'tasks.jsonl'} "
           f"({meta['wall_seconds']:.0f} s)")
     return 1 if run.failed else 0
