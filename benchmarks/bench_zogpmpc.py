@@ -28,8 +28,7 @@ import casadi as ca
 import numpy as np
 from tqdm import tqdm
 
-from l4acados import ZeroOrderGPMPC
-from l4acados._acados import acados_template
+from l4acados import ZeroOrderGPMPC, acados_template
 from l4acados.models import CallableResidualModel
 from l4acados.uncertainty import constraint_backoffs, propagate_covariances
 

@@ -6,7 +6,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from l4acados._acados import acados_template
+from l4acados import acados_template
 from l4acados.errors import ShapeError
 from l4acados.uncertainty import (
     ZoroDescriptionError,

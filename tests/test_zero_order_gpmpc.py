@@ -15,8 +15,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from l4acados import ResidualLearningMPC, ZeroOrderGPMPC
-from l4acados._acados import acados_template
+from l4acados import ResidualLearningMPC, ZeroOrderGPMPC, acados_template
 from l4acados.controllers.zero_order_gpmpc import PropagationError
 from l4acados.errors import ShapeError
 from l4acados.models import CallableResidualModel

@@ -35,7 +35,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from l4acados._acados import acados_template
+from l4acados import acados_template
 from l4acados.errors import SolverError
 from l4acados.examples.lane_change.course import IsoDoubleLaneChange
 from l4acados.examples.lane_change.model import (

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from l4acados._acados import acados_template
+from l4acados import acados_template
 
 
 @dataclass(frozen=True)

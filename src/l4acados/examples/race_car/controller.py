@@ -49,7 +49,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from l4acados._acados import acados_template
+from l4acados import acados_template
 from l4acados.examples.race_car.model import (
     CarParameters,
     car_ode,
