@@ -13,6 +13,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from _analytic_residual import A_, B_, B_RES, C_, g_jac, g_numpy
 from l4acados import ResidualLearningMPC
 from l4acados.build import build_ocp_solver
 from l4acados.examples.pendulum.model import CartPoleParameters, cartpole_ocp, cartpole_rk4
@@ -31,24 +32,8 @@ def zero_model(ng=4, nz=5):
 
 
 # an analytic residual acting on (v, ω): g(z) = (a ω sin θ, b v + c F cos θ)
-A_, B_, C_ = 0.05, -0.1, 0.02
-B_RES = np.array([[0, 0], [0, 0], [1.0, 0], [0, 1.0]])
 
 
-def g_numpy(z):
-    th, v, w, F = z[:, 1], z[:, 2], z[:, 3], z[:, 4]
-    return np.stack([A_ * w * np.sin(th), B_ * v + C_ * F * np.cos(th)], axis=1)
-
-
-def g_jac(z):
-    th, w, F = z[:, 1], z[:, 3], z[:, 4]
-    J = np.zeros((z.shape[0], 2, 5))
-    J[:, 0, 1] = A_ * w * np.cos(th)
-    J[:, 0, 3] = A_ * np.sin(th)
-    J[:, 1, 2] = B_
-    J[:, 1, 1] = -C_ * F * np.sin(th)
-    J[:, 1, 4] = C_ * np.cos(th)
-    return J
 
 
 def g_casadi(x, u):
