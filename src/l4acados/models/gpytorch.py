@@ -25,6 +25,10 @@ float64 numpy, batched over stages and outputs, for RBF and Matérn (:math:`\nu`
 5/2) kernels with or without ARD and ``ScaleKernel``, ``ConstantMean`` / ``ZeroMean``, and a
 homoskedastic ``GaussianLikelihood`` or rank-0 ``MultitaskGaussianLikelihood``, when all
 outputs share their training inputs (maths in :mod:`l4acados.models.gp._posterior`).
+Its BLAS work per call is two batched GEMMs and one triangular product per output
+(:mod:`l4acados.models.gp._posterior`); on top of it come the elementwise kernel work
+(``exp``) and a fixed cost of the Python layers (change detection, checks: about 0.1 ms
+with warm caches), compared side by side in ``benchmarks/bench_gp.py``.
 ``path="generic"``: GPyTorch's own posterior (``model(x)``, exact Cholesky, no fast
 predictive variances) with the mean Jacobian by autograd, for every other model.
 ``path="auto"`` (default) takes the fast path when it covers the model, checked by
@@ -36,7 +40,9 @@ prediction caches (generic path) are reused between calls until the data or the
 hyperparameters change. Before each call the model compares all hyperparameter *values*
 (a flat copy, so ``.data`` writes and optimizer steps are seen) and the training tensors'
 identity, ``data_ptr`` and ``_version`` (``set_train_data`` and in-place changes of the
-tensors are seen); on a change it refactorizes. :meth:`GPyTorchResidualModel.reset_cache`
+tensors are seen); on a change it refactorizes. New parameters or submodules assigned to
+the modules are seen too (torch's registration hooks); after *deleting* one, call
+:meth:`GPyTorchResidualModel.reset_cache`. :meth:`GPyTorchResidualModel.reset_cache`
 forces this. The GPyTorch modules are put in ``eval()`` mode.
 
 **Inducing points** (``approximation=SubsetOfRegressors(num_inducing=10)``): the subset
@@ -56,6 +62,10 @@ Cholesky factors by one row and column per point (:math:`O(D^2)`, never refactor
 and the new training set is written back into the GPyTorch model with
 ``set_train_data``. On the generic path GPyTorch refactorizes after each change.
 :attr:`~GPyTorchResidualModel.training_set` gives the same edits to custom strategies.
+
+**Threads** (``threads=n``): BLAS (numpy's and scipy's) and torch run with ``n`` threads
+inside every call, set and restored through ``threadpoolctl`` (default ``None``: the
+process' settings).
 
 **Per sampling time**, a controller calls ``model.on_new_sampling_time()`` once before
 the first evaluation (it moves inducing points; a no-op otherwise), and, once
@@ -83,6 +93,7 @@ from l4acados.models.base import ResidualEvaluation, ResidualModel, as_batch
 from l4acados.models.features import FeatureSelector
 from l4acados.models.gp._posterior import ExactPosterior, SoRPosterior, trajectory_points
 from l4acados.models.gp._structure import ClosedForm, GPyTorchGP, Unsupported
+from l4acados.models.gp._threads import ThreadLimit
 from l4acados.models.gp.data import (
     VOID_DATA_STRATEGY,
     DataStrategy,
@@ -163,6 +174,13 @@ class GPyTorchResidualModel(ResidualModel):
         from switching to conjugate gradients, so it is exact).
     input_dim:
         ``nz`` without feature selector; default: the width of the training inputs.
+    threads:
+        Number of BLAS threads (and torch intra-op threads) inside every call
+        of :meth:`evaluate`, :meth:`process` / :meth:`record_datapoint` and
+        :meth:`redistribute_inducing_points`, set with ``threadpoolctl`` on entry and
+        restored on exit (all BLAS libraries loaded at the model's first call: numpy's
+        and scipy's). ``None`` (default): leave the process' settings alone. One thread
+        is usually fastest for the small solves of MPC on a shared machine.
     """
 
     def __init__(self, gp_model: Any, likelihood: Any = None, *,
@@ -170,7 +188,7 @@ class GPyTorchResidualModel(ResidualModel):
                  approximation: SubsetOfRegressors | None = None,
                  data_strategy: DataStrategy | Sequence[DataStrategy] = VOID_DATA_STRATEGY,
                  include_likelihood_noise: bool = False, max_cholesky_size: int = 10**9,
-                 input_dim: int | None = None):
+                 input_dim: int | None = None, threads: int | None = None):
         if feature_selector is not None and not isinstance(feature_selector, FeatureSelector):
             raise TypeError("feature_selector: expected a FeatureSelector or None, got "
                             f"{type(feature_selector).__name__}")
@@ -201,6 +219,7 @@ class GPyTorchResidualModel(ResidualModel):
         self._max_cholesky_size = int(max_cholesky_size)
         self._input_dim = feature_selector.nz if feature_selector is not None else input_dim
         self._editor = _Editor(self)
+        self._threads = ThreadLimit(threads)
         # state, rebuilt by _refresh when the GPyTorch model changes
         self._params: list[torch.Tensor] | None = None
         self._fingerprint: tuple | None = None
@@ -212,6 +231,7 @@ class GPyTorchResidualModel(ResidualModel):
         self._exact: ExactPosterior | None = None
         self._sor: SoRPosterior | None = None
         self._inducing: np.ndarray | None = None
+        self._x_terms: tuple | None = None  # (x, kernel, terms of x) for SoR refits
         self._last_features: np.ndarray | None = None
         if self._input_dim is None:
             data = self._read_data_or_none()
@@ -231,6 +251,11 @@ class GPyTorchResidualModel(ResidualModel):
     @property
     def feature_selector(self) -> FeatureSelector | None:
         return self._selector
+
+    @property
+    def threads(self) -> int | None:
+        """BLAS threads inside each call (``None``: the process' setting)."""
+        return self._threads.n
 
     @property
     def path(self) -> Literal["fast", "generic"] | None:
@@ -264,9 +289,11 @@ class GPyTorchResidualModel(ResidualModel):
     # --- change detection ---------------------------------------------------------------
 
     def reset_cache(self) -> None:
-        """Forget every factorization; the next call re-reads the GPyTorch model."""
+        """Forget every factorization; the next call re-reads the GPyTorch model (also
+        its module tree, e.g. after ``del`` of a parameter or submodule)."""
         self._params = None
         self._fingerprint = None
+        self._gp.forget_parameters()
 
     def _read_data_or_none(self) -> tuple[np.ndarray, np.ndarray] | None:
         try:
@@ -367,6 +394,11 @@ class GPyTorchResidualModel(ResidualModel):
         return self._selector.select(z) if self._selector is not None else z
 
     def _evaluate(self, z, *, jacobian, covariance):
+        with self._threads:
+            return self._evaluate_unlimited(z, jacobian, covariance)
+
+    def _evaluate_unlimited(self, z: np.ndarray, jacobian: bool, covariance: bool
+                            ) -> ResidualEvaluation:
         feats = np.ascontiguousarray(self._features(z))
         self._refresh(feats.shape[1])
         if self._nf is not None and feats.shape[1] != self._nf:
@@ -379,23 +411,18 @@ class GPyTorchResidualModel(ResidualModel):
                 include_noise=self._include_noise, max_cholesky_size=self._max_cholesky_size)
         else:
             post = self._exact if self._approx is None else self._current_sor(feats)
-            mu, grad, var_g = post.predict(feats, jacobian=jacobian, variance=covariance)
-            mean = mu.T
-            jac_f = grad.transpose(1, 0, 2) if jacobian else None
-            var = None
-            if covariance:
-                var = var_g.T
-                if self._include_noise:
-                    var = var + self._cf.noise[None, :]
-        self._last_features = feats.copy()
+            mean, jac_f, var = post.predict(feats, jacobian=jacobian, variance=covariance)
+            if covariance and self._include_noise:
+                var += self._cf.noise[None, :]
+        # kept for on_new_sampling_time; a copy only where it may be the caller's array
+        self._last_features = feats.copy() if np.may_share_memory(feats, z) else feats
         jac = None
         if jacobian:
             jac = self._selector.chain(jac_f) if self._selector is not None else jac_f
         cov = None
         if covariance:
             cov = np.zeros((n, ng, ng))
-            idx = np.arange(ng)
-            cov[:, idx, idx] = var
+            cov.reshape(n, ng * ng)[:, ::ng + 1] = var
         return ResidualEvaluation(mean, jac, cov)
 
     # --- inducing points ------------------------------------------------------------------
@@ -405,9 +432,15 @@ class GPyTorchResidualModel(ResidualModel):
             self._inducing = trajectory_points(feats, self._approx.num_inducing)
         if self._sor is None or self._sor.z is not self._inducing:
             cf = self._cf
-            self._sor = SoRPosterior.fit(cf.kernel, cf.mean, cf.noise, *self._xy(),
+            x, y = self._xy()
+            if self._x_terms is None or self._x_terms[0] is not x or \
+                    self._x_terms[1] is not cf.kernel:
+                self._x_terms = (x, cf.kernel, cf.kernel.training_terms(
+                    x, np.zeros((self._gp.ng, x.shape[0]))))
+            self._sor = SoRPosterior.fit(cf.kernel, cf.mean, cf.noise, x, y,
                                          self._inducing, jitter=self._approx.jitter,
-                                         min_variance=self._min_variance())
+                                         min_variance=self._min_variance(),
+                                         x_terms=self._x_terms[2])
         return self._sor
 
     def redistribute_inducing_points(self, features_or_z: np.ndarray, *,
@@ -444,7 +477,8 @@ class GPyTorchResidualModel(ResidualModel):
             raise ResidualShapeError(f"trajectory features: expected shape (N, {nf}), got "
                                      f"{arr.shape}")
         self._inducing = trajectory_points(np.ascontiguousarray(arr), self._approx.num_inducing)
-        self._current_sor(arr)
+        with self._threads:
+            self._current_sor(arr)
 
     def on_new_sampling_time(self) -> None:
         """Hook for the controller, called once at the start of every sampling time.
@@ -482,8 +516,9 @@ class GPyTorchResidualModel(ResidualModel):
             raise ResidualShapeError(f"process: expected as many targets as inputs, got "
                                      f"{yy.shape[0]} and {zz.shape[0]}")
         feats = np.ascontiguousarray(self._features(zz))
-        for s in self._strategies:
-            s.process(feats, yy, self._editor)
+        with self._threads:
+            for s in self._strategies:
+                s.process(feats, yy, self._editor)
 
     # --- training-set edits (through _Editor) ---------------------------------------------
 
