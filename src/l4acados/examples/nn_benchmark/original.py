@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from l4acados._acados import acados_template
+from l4acados import acados_template
 from l4acados._compat import horizon
 from l4acados.build import build_ocp_solver, build_sim_solver
 from l4acados.errors import SolverError

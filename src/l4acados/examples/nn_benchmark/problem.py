@@ -45,7 +45,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from l4acados._acados import acados_template
+from l4acados import acados_template
 from l4acados._compat import set_horizon
 
 __all__ = ["DoubleIntegratorProblem", "ZeroMLP", "double_integrator_ocp", "residual_map"]
