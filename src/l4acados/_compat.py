@@ -36,7 +36,7 @@ from typing import Any, Literal
 from l4acados._acados import acados, acados_template, quiet
 
 __all__ = [
-    "C_COMPAT_HEADER", "c_compat_header", "export_directory", "generate", "has_batch_solver",
+    "C_COMPAT_HEADER", "c_compat_header", "generate", "has_batch_solver",
     "horizon", "load_batch_solver", "load_cython_solver", "load_ctypes_solver",
     "make_consistent", "set_batch_functionality",
     "problem_description", "set_acados_paths", "set_export_paths", "set_horizon",
@@ -52,25 +52,21 @@ _PATH_FIELDS = {"code_export_directory", "json_file", "acados_include_path", "ac
                 "cython_include_dirs", "shared_lib_ext", "acados_link_libs", "os"}
 
 
-def _new_interface() -> bool:
-    """acados >= 0.4: code generation options live in ``obj.code_gen_options``."""
-    at = acados_template()
-    return hasattr(at, "AcadosCodeGenOptions") or hasattr(at.AcadosOcp(), "code_gen_options")
-
-
 @functools.cache
 def _has_code_gen_options() -> bool:
+    """acados >= 0.4: code generation options live in ``obj.code_gen_options``."""
+    at = acados_template()
     with quiet(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return _new_interface()
+        return hasattr(at, "AcadosCodeGenOptions") or hasattr(at.AcadosOcp(), "code_gen_options")
 
 
 # ------------------------------------------------------------------------- the horizon
 def horizon(ocp: Any) -> int:
     """The number of shooting intervals ``N`` of ``ocp``, however the user set it.
 
-    ``ocp.solver_options.N_horizon`` (acados >= 0.4) wins where it is set; else
-    ``ocp.dims.N``. Raises ``ValueError`` when neither is set or they disagree.
+    ``ocp.solver_options.N_horizon`` (acados >= 0.4) or ``ocp.dims.N`` (before, and
+    deprecated since); raises ``ValueError`` when neither is set or they disagree.
     """
     so_N = getattr(ocp.solver_options, "N_horizon", None)
     with warnings.catch_warnings():
@@ -173,12 +169,6 @@ def set_export_paths(obj: Any, directory: Path, json_file: Path) -> None:
     else:
         obj.code_export_directory = str(directory)
         obj.json_file = str(json_file)
-
-
-def export_directory(obj: Any) -> Path:
-    if _has_code_gen_options():
-        return Path(obj.code_gen_options.code_export_directory)
-    return Path(obj.code_export_directory)
 
 
 def set_acados_paths(obj: Any) -> None:
