@@ -216,7 +216,6 @@ def _cached_build(obj: Any, *, kind: Literal["ocp", "sim"], use_cython: bool,
         return entry, entry.info(True, time.perf_counter() - t0)
     import filelock
 
-
     solvers.mkdir(parents=True, exist_ok=True)
     with filelock.FileLock(str(entry.directory) + ".lock"):
         # built by another process while we waited?
