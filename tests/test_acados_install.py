@@ -299,7 +299,7 @@ def test_second_load_failure_raises_build_error(cache_dir, monkeypatch):
     def broken(entry):
         raise ImportError("cannot read file data")
 
-    monkeypatch.setattr(build, "_load_ocp", broken)
+    monkeypatch.setattr(build, "_load", broken)
     with pytest.warns(L4acadosWarning, match="failed to load"), \
             pytest.raises(BuildError, match="still does not load"):
         build_ocp_solver(ocp, cache_dir=cache_dir)

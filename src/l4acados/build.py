@@ -255,22 +255,14 @@ def _build_and_load(obj: Any, *, kind: Literal["ocp", "sim"], use_cython: bool,
                          f"{type(exc).__name__}: {exc}") from exc
 
 
-def _load_ocp(entry: _Entry) -> Any:
+def _load(entry: _Entry) -> Any:
+    """The solver object of a built entry (Cython extension or ctypes library)."""
     with quiet():
         if entry.use_cython:
-            mod = _load_extension(entry.directory / "acados_ocp_solver_pyx.so",
-                                  "acados_ocp_solver_pyx")
-            return _compat.load_cython_solver(mod, entry.obj, "ocp", entry.name)
-        return _compat.load_ctypes_solver(entry.obj, "ocp", entry.json_file)
-
-
-def _load_sim(entry: _Entry) -> Any:
-    with quiet():
-        if entry.use_cython:
-            mod = _load_extension(entry.directory / "acados_sim_solver_pyx.so",
-                                  "acados_sim_solver_pyx")
-            return _compat.load_cython_solver(mod, entry.obj, "sim", entry.name)
-        return _compat.load_ctypes_solver(entry.obj, "sim", entry.json_file)
+            mod = _load_extension(entry.directory / f"acados_{entry.kind}_solver_pyx.so",
+                                  f"acados_{entry.kind}_solver_pyx")
+            return _compat.load_cython_solver(mod, entry.obj, entry.kind, entry.name)
+        return _compat.load_ctypes_solver(entry.obj, entry.kind, entry.json_file)
 
 
 def build_ocp_solver(ocp: Any, *, use_cython: bool = True,
@@ -291,7 +283,7 @@ def build_ocp_solver(ocp: Any, *, use_cython: bool = True,
     _compat.make_consistent(ocp, "ocp")
     files = {_compat.C_COMPAT_HEADER: _compat.c_compat_header(), **dict(extra_files or {})}
     return _build_and_load(ocp, kind="ocp", use_cython=use_cython, cache_dir=cache_dir,
-                           extra_files=files, load=_load_ocp)
+                           extra_files=files, load=_load)
 
 
 def build_sim_solver(sim: Any, *, use_cython: bool = True,
@@ -301,7 +293,7 @@ def build_sim_solver(sim: Any, *, use_cython: bool = True,
     # dims are made consistent inside generate; do it first so they enter the key
     _compat.make_consistent(sim, "sim")
     return _build_and_load(sim, kind="sim", use_cython=use_cython, cache_dir=cache_dir,
-                           extra_files={}, load=_load_sim)
+                           extra_files={}, load=_load)
 
 
 def cache_size(cache_dir: str | os.PathLike | None = None) -> tuple[int, int]:

@@ -42,12 +42,14 @@ from l4acados import _compat
 from l4acados._acados import acados_template, quiet
 from l4acados.controllers._batch_backends import BatchSolverBackend, ListBackend
 from l4acados.controllers._sqp_options import QpWarmStart, SqpOptions, apply_qp_tolerances
-from l4acados.controllers.residual_learning_mpc import ResidualLearningMPC
+from l4acados.controllers.residual_learning_mpc import (
+    ResidualLearningMPC,
+    check_evaluation_shapes,
+)
 from l4acados.errors import (
     AcadosStatus,
     BatchSolverError,
     NonFiniteError,
-    ResidualShapeError,
     ShapeError,
 )
 from l4acados.models.base import ResidualEvaluation, ResidualModel
@@ -401,17 +403,8 @@ class BatchResidualLearningMPC:
         return ev, np.arange(n), np.empty(0, dtype=int)
 
     def _check_shapes(self, ev: ResidualEvaluation, rows: int) -> None:
-        ng, nz = self.ng, self.nz
-        name = type(self.residual_model).__name__
-        if ev.value.shape != (rows, ng):
-            raise ResidualShapeError(f"{name}: value expected shape ({rows}, {ng}) "
-                                     f"(n_batch·N, ng), got {ev.value.shape}")
-        if ev.jacobian is not None and ev.jacobian.shape != (rows, ng, nz):
-            raise ResidualShapeError(f"{name}: jacobian expected shape ({rows}, {ng}, {nz}), "
-                                     f"got {ev.jacobian.shape}")
-        if ev.covariance is not None and ev.covariance.shape != (rows, ng, ng):
-            raise ResidualShapeError(f"{name}: covariance expected shape ({rows}, {ng}, {ng}),"
-                                     f" got {ev.covariance.shape}")
+        check_evaluation_shapes(ev, rows, self.ng, self.nz,
+                                     type(self.residual_model).__name__, "n_batch·N")
 
     def _fail(self, idx: np.ndarray, status: int) -> None:
         self.status[idx] = status

@@ -373,16 +373,8 @@ class ResidualLearningMPC:
                 and (ev.jacobian is None or ev.jacobian.shape == self._shape_jac)
                 and (ev.covariance is None or ev.covariance.shape == self._shape_cov)):
             return
-        N, ng, nz = self.N, self.ng, self.nz
-        name = type(self.residual_model).__name__
-        if ev.value.shape != (N, ng):
-            raise ResidualShapeError(f"{name}: value expected shape ({N}, {ng}) (N, ng with ng "
-                                     f"= B.shape[1]), got {ev.value.shape}")
-        if ev.jacobian is not None and ev.jacobian.shape != (N, ng, nz):
-            raise ResidualShapeError(f"{name}: jacobian expected shape ({N}, {ng}, {nz}), got "
-                                     f"{ev.jacobian.shape}")
-        raise ResidualShapeError(f"{name}: covariance expected shape ({N}, {ng}, {ng}), "
-                                 f"got {ev.covariance.shape}")
+        check_evaluation_shapes(ev, self.N, self.ng, self.nz,
+                                     type(self.residual_model).__name__, "N")
 
     def _pack_and_set(self, Z: np.ndarray, ev: ResidualEvaluation | None) -> None:
         lay, N, nx, P = self.layout, self.N, self.nx, self._params
@@ -676,6 +668,19 @@ class ResidualLearningMPC:
         """KKT residuals ``(stat, eq, ineq, comp)`` at the current iterate."""
         with quiet():
             return self._residuals()
+
+
+def check_evaluation_shapes(ev: ResidualEvaluation, rows: int, ng: int, nz: int,
+                                 model_name: str, rows_label: str) -> None:
+    """Check ``value (rows, ng)``, ``jacobian (rows, ng, nz)`` and ``covariance
+    (rows, ng, ng)`` (where given); :class:`ResidualShapeError` names the first mismatch."""
+    expected = {"value": (rows, ng), "jacobian": (rows, ng, nz), "covariance": (rows, ng, ng)}
+    for what, shape in expected.items():
+        got = getattr(ev, what)
+        if got is not None and got.shape != shape:
+            raise ResidualShapeError(f"{model_name}: {what} expected shape {shape} "
+                                     f"({rows_label} = {rows}, ng = {ng} = B.shape[1]), "
+                                     f"got {got.shape}")
 
 
 def _with_exchange(ocp, layout: ParameterLayout, N: int,
