@@ -332,13 +332,7 @@ class ResidualLearningMPC:
 
     def _read_iterate(self) -> np.ndarray:
         """The iterate ``Z = [x_k, u_k]_{k<N}`` ``(N, nz)``, one C call for all stages."""
-        buf = self._zbuf
-        buf[0] = CMD_READ_ITERATE
-        buf[1] = 1.0
-        self.solver.custom_update(buf)
-        if buf[1] != 0.0:
-            raise ExchangeError(f"l4acados exchange command {CMD_READ_ITERATE} failed with "
-                                f"status {buf[1]} (buffer of {buf.size} entries)")
+        self._exchange(self._zbuf, CMD_READ_ITERATE)
         return self._Zview.copy()  # float64, C-contiguous: the model takes it as it is
 
     def _nominal_sensitivities(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -400,13 +394,7 @@ class ResidualLearningMPC:
             P[:N, lay.B] = Bu.reshape(N, -1)
             P[:N, lay.c] = c
         if lay.np_total:  # stages 0..N-1, one C call
-            buf = self._pbuf
-            buf[0] = CMD_SET_PARAMS
-            buf[1] = 1.0
-            self.solver.custom_update(buf)
-            if buf[1] != 0.0:
-                raise ExchangeError(f"l4acados exchange command {CMD_SET_PARAMS} failed with "
-                                    f"status {buf[1]} (buffer of {buf.size} entries)")
+            self._exchange(self._pbuf, CMD_SET_PARAMS)
 
     def preparation(self) -> None:
         """Residual call, parameter update and acados' preparation phase (+ hooks)."""

@@ -85,6 +85,17 @@ def _upper_cholesky(a: np.ndarray, jitters: tuple[float, ...]) -> np.ndarray:
     raise AssertionError("unreachable")
 
 
+def _stage_major(k_alpha: np.ndarray, prior_mean: np.ndarray,
+                 grad: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Output-major cross terms ``k_alpha (ng, N)``, ``grad (ng, N, nf)`` plus the prior
+    mean ``(ng,)`` as stage-major ``mean (N, ng)``, ``grad (N, ng, nf)`` (contiguous)."""
+    k_alpha += prior_mean[:, None]
+    mean = np.ascontiguousarray(k_alpha.T)
+    if grad is not None:
+        grad = np.ascontiguousarray(grad.transpose(1, 0, 2))
+    return mean, grad
+
+
 @dataclass
 class ExactPosterior:
     """Exact GP posterior with a cached factor, changed point by point (module docstring).
@@ -208,10 +219,7 @@ class ExactPosterior:
             var = self.kernel.prior_variance(nn).T.copy() if variance else None
             return np.repeat(self.mean[None, :], nn, axis=0), grad, var
         k, k_alpha, grad = self.kernel.cross_terms(xs, self.terms, gradient=jacobian)
-        k_alpha += self.mean[:, None]
-        mean = np.ascontiguousarray(k_alpha.T)
-        if grad is not None:
-            grad = np.ascontiguousarray(grad.transpose(1, 0, 2))
+        mean, grad = _stage_major(k_alpha, self.mean, grad)
         var = None
         if variance:
             for j in range(ng):  # k[j] <- k[j] L_j^{-T}, in place (F-order view of k[j]^T)
@@ -319,10 +327,7 @@ class SoRPosterior:
     def predict(self, xs: np.ndarray, *, jacobian: bool, variance: bool) -> Prediction:
         """Stage-major ``mean (N, ng)``, gradient ``(N, ng, nf)``, variance ``(N, ng)``."""
         k, k_alpha, grad = self.kernel.cross_terms(xs, self.terms, gradient=jacobian)
-        k_alpha += self.mean[:, None]
-        mean = np.ascontiguousarray(k_alpha.T)
-        if grad is not None:
-            grad = np.ascontiguousarray(grad.transpose(1, 0, 2))
+        mean, grad = _stage_major(k_alpha, self.mean, grad)
         var = None
         if variance:
             w = np.matmul(k, self.rinv.transpose(0, 2, 1))  # (ng, N, M): (R^{-1} k(Z, x))^T
