@@ -106,7 +106,7 @@ def run(horizons, steps: int, warmup: int, cache_dir) -> dict:
                           name="ours-external-casadi", nominal_sensitivities="casadi")]
         res = run_closed_loops(tools, problem, steps=steps, warmup=warmup)
         dev = check_trajectories(res, where=f"glue benchmark N={N}")
-        t_sim = {"ours-external": sim_time_per_call(tools[1].mpc._sims[0], 2, 1),
+        t_sim = {"ours-external": sim_time_per_call(tools[1].mpc.integrators[0], 2, 1),
                  "original-replica": sim_time_per_call(tools[2].mpc.sim, 2, 1)}
         t_raw = raw_model_time(N)
         for tool in tools:

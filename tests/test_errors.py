@@ -55,7 +55,7 @@ def test_bad_residual_output_raises_before_acados(mpc_and_fun, bad, error, match
     mpc, fun = mpc_and_fun
     fun.bad = None
     mpc.solve_for_x0(X0)
-    params_before = mpc._params.copy()
+    params_before = mpc.stage_parameters()
     X_before, _ = mpc.get_solution()
     fun.bad = bad
     try:
@@ -65,7 +65,7 @@ def test_bad_residual_output_raises_before_acados(mpc_and_fun, bad, error, match
         fun.bad = None
     assert isinstance(info.value, L4acadosError)
     # nothing reached acados: parameters and iterate are untouched
-    np.testing.assert_array_equal(mpc._params, params_before)
+    np.testing.assert_array_equal(mpc.stage_parameters(), params_before)
     np.testing.assert_array_equal(mpc.get_solution()[0], X_before)
 
 

@@ -53,7 +53,7 @@ def test_external_mode_with_casadi_nominal_sensitivities():
     ocp = cartpole_ocp(PAR, name="cp_ext_casadi")
     ref = build_ocp_solver(ocp, use_cython=False)[0]
     mpc = ResidualLearningMPC(ocp, linearization="external", nominal_sensitivities="casadi")
-    assert mpc._sims == []  # no integrator: one mapped CasADi call per iteration
+    assert mpc.integrators == ()  # no integrator: one mapped CasADi call per iteration
     x = np.array([0.0, np.pi / 8, 0.0, 0.0])
     for _ in range(8):
         u_ref = ref.solve_for_x0(x)

@@ -125,22 +125,22 @@ def mpc():
                                    "qp_tol_comp"])
 @pytest.mark.parametrize("bad", [0.0, -1.0, math.inf, math.nan, "small", None])
 def test_options_set_rejects_bad_tolerance(mpc, field, bad):
-    before = (mpc._sqp.tol.copy(), mpc._sqp.qp_tol.copy())
+    before = (mpc.sqp_settings.tol.copy(), mpc.sqp_settings.qp_tol.copy())
     with pytest.raises(ValueError, match=f"{field}: expected a positive finite number"):
         mpc.options_set(field, bad)
-    np.testing.assert_array_equal(mpc._sqp.tol, before[0])  # nothing changed
-    np.testing.assert_array_equal(mpc._sqp.qp_tol, before[1])
+    np.testing.assert_array_equal(mpc.sqp_settings.tol, before[0])  # nothing changed
+    np.testing.assert_array_equal(mpc.sqp_settings.qp_tol, before[1])
 
 
 def test_options_set_tolerances_as_acados(mpc):
     """tol_X sets the NLP and the QP tolerance; qp_tol_X only the QP one; later tol_X
     overrides an earlier qp_tol_X (acados' order)."""
     mpc.options_set("tol_ineq", 1e-9)
-    assert mpc._sqp.tol[2] == 1e-9 and mpc._sqp.qp_tol[2] == 1e-9
+    assert mpc.sqp_settings.tol[2] == 1e-9 and mpc.sqp_settings.qp_tol[2] == 1e-9
     mpc.options_set("qp_tol_ineq", 1e-11)
-    assert mpc._sqp.tol[2] == 1e-9 and mpc._sqp.qp_tol[2] == 1e-11
+    assert mpc.sqp_settings.tol[2] == 1e-9 and mpc.sqp_settings.qp_tol[2] == 1e-11
     mpc.options_set("tol_ineq", 1e-8)
-    assert mpc._sqp.qp_tol[2] == 1e-8
+    assert mpc.sqp_settings.qp_tol[2] == 1e-8
     with pytest.raises(ValueError, match="max_iter"):
         mpc.options_set("max_iter", -1)
     with pytest.raises(ValueError, match="qp_warm_start"):

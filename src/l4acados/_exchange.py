@@ -1,32 +1,41 @@
 """Batched data exchange with the solver in C, through acados' custom update slot.
 
-Reading the iterate and writing the stage parameters stage by stage costs 3 Python→C
-calls per stage (``get x``, ``get u``, ``set p``). Instead, the solver library gets a small
-C function (compiled in as acados' *custom update*) that does the whole horizon in one
-call, on a numpy buffer shared with Python (``solver.custom_update(buffer)`` passes its
-memory without copying):
+Reading the iterate, writing the stage parameters and running a solver phase stage by stage
+costs several Python→C calls per stage (``get x``, ``get u``, ``set p``) plus two per phase
+(``options_set("rti_phase")``, ``solve``). Instead, the solver library gets a small C
+function (compiled in as acados' *custom update*) that does each of these for the whole
+horizon in one call, on a numpy buffer shared with Python (``solver.custom_update(buffer)``
+passes its memory without copying):
 
-- ``buffer[0] = 10``: read the iterate, ``buffer[2:2 + N nz] = [x_k, u_k]_{k<N}``;
-- ``buffer[0] = 11``: set the parameters of stages ``k < N`` from
+- ``buffer[0] = 10``: read the iterate, ``buffer[2:2 + N nz + nx] = [x_0, u_0, ..., x_{N-1},
+  u_{N-1}, x_N]`` (so that ``Z (N, nz)``, ``X (N+1, nx)`` and ``U (N, nu)`` are views of it);
+- ``buffer[0] = 11`` (``12``): set the parameters of stages ``k < N`` (``k <= N``) from
   ``buffer[2 + k np : 2 + (k+1) np]``;
+- ``buffer[0] = 21`` (``22``): ``rti_phase`` 1 (2) and ``solve``; ``buffer[1]`` = its status;
+- ``buffer[0] = 31`` (``32``): 11 (12), then 21: parameters and preparation in one call;
 - any other command goes to an inner custom update (e.g. the zero-order GP-MPC one),
   compiled into the same translation unit.
 
-``buffer[1]`` receives the status (0 ok, -1 buffer too short, -3 unknown command). The
-sources carry the placeholder ``@L4A_MODEL_NAME@``, substituted by :mod:`l4acados.build`
-when the model name (which contains the cache key) is known.
+``buffer[1]`` receives the status: negative for the exchange (-1 buffer too short, -3
+unknown command), the acados status (``>= 0``) after a phase. The sources carry the
+placeholder ``@L4A_MODEL_NAME@``, substituted by :mod:`l4acados.build` when the model name
+(which contains the cache key) is known.
 """
 
 from __future__ import annotations
 
-__all__ = ["CMD_READ_ITERATE", "CMD_SET_PARAMS", "EXCHANGE_HEADER", "EXCHANGE_SOURCE",
+__all__ = ["CMD_FEEDBACK", "CMD_PREPARE", "CMD_READ_ITERATE", "CMD_SET_PARAMS",
+           "CMD_SET_PARAMS_PREPARE", "EXCHANGE_HEADER", "EXCHANGE_SOURCE",
            "MODEL_NAME_PLACEHOLDER", "exchange_sources"]
 
 MODEL_NAME_PLACEHOLDER = "@L4A_MODEL_NAME@"
 EXCHANGE_SOURCE = "l4a_exchange.c"
 EXCHANGE_HEADER = "l4a_exchange.h"
 CMD_READ_ITERATE = 10.0
-CMD_SET_PARAMS = 11.0
+CMD_SET_PARAMS = 11.0  #: stages k < N; + 1.0: k <= N
+CMD_PREPARE = 21.0  #: rti_phase 1 and solve
+CMD_FEEDBACK = 22.0  #: rti_phase 2 and solve
+CMD_SET_PARAMS_PREPARE = 31.0  #: stages k < N, then 21; + 1.0: k <= N
 
 _HEADER = """\
 /* l4acados: batched iterate/parameter exchange (declarations). */
@@ -45,7 +54,7 @@ int l4a_exchange_free(@L4A_MODEL_NAME@_solver_capsule *capsule);
 """
 
 _SOURCE = """\
-/* l4acados: batched iterate/parameter exchange, N = {N}, nx = {nx}, nu = {nu}, np = {np}. */
+/* l4acados: batched iterate/parameter/phase exchange, N = {N}, nx = {nx}, nu = {nu}, np = {np}. */
 #include "acados_c/ocp_nlp_interface.h"
 #include "acados_solver_@L4A_MODEL_NAME@.h"
 {inner_include}
@@ -73,12 +82,18 @@ int l4a_exchange_free(@L4A_MODEL_NAME@_solver_capsule *capsule)
     return 0;
 }}
 
+static int l4a_phase(@L4A_MODEL_NAME@_solver_capsule *capsule, int phase)
+{{
+    ocp_nlp_solver_opts_set(capsule->nlp_config, capsule->nlp_opts, "rti_phase", &phase);
+    return @L4A_MODEL_NAME@_acados_solve(capsule);
+}}
+
 int l4a_exchange_update(@L4A_MODEL_NAME@_solver_capsule *capsule, double *data, int data_len)
 {{
     const int cmd = (int) data[0];
     if (cmd == 10)
     {{
-        if (data_len < 2 + L4A_X_N * L4A_X_NZ) {{ data[1] = -1; return -1; }}
+        if (data_len < 2 + L4A_X_N * L4A_X_NZ + L4A_X_NX) {{ data[1] = -1; return -1; }}
         for (int k = 0; k < L4A_X_N; k++)
         {{
             double *zk = data + 2 + k * L4A_X_NZ;
@@ -86,15 +101,23 @@ int l4a_exchange_update(@L4A_MODEL_NAME@_solver_capsule *capsule, double *data, 
             ocp_nlp_out_get(capsule->nlp_config, capsule->nlp_dims, capsule->nlp_out, k, "u",
                             zk + L4A_X_NX);
         }}
+        ocp_nlp_out_get(capsule->nlp_config, capsule->nlp_dims, capsule->nlp_out, L4A_X_N, "x",
+                        data + 2 + L4A_X_N * L4A_X_NZ);
         data[1] = 0;
         return 0;
     }}
-    if (cmd == 11)
+    if (cmd == 11 || cmd == 12 || cmd == 31 || cmd == 32)
     {{
-        if (data_len < 2 + L4A_X_N * L4A_X_NP) {{ data[1] = -1; return -1; }}
-        for (int k = 0; k < L4A_X_N; k++)
+        const int stages = (cmd == 11 || cmd == 31) ? L4A_X_N : L4A_X_N + 1;
+        if (data_len < 2 + stages * L4A_X_NP) {{ data[1] = -1; return -1; }}
+        for (int k = 0; k < stages; k++)
             @L4A_MODEL_NAME@_acados_update_params(capsule, k, data + 2 + k * L4A_X_NP, L4A_X_NP);
-        data[1] = 0;
+        data[1] = (cmd > 30) ? (double) l4a_phase(capsule, 1) : 0.0;
+        return 0;
+    }}
+    if (cmd == 21 || cmd == 22)
+    {{
+        data[1] = (double) l4a_phase(capsule, cmd - 20);
         return 0;
     }}
 {inner_update}

@@ -18,13 +18,17 @@ parameters ``[p, ĝ (ng), vec(Ĝ) (ng·nz, row-major), ẑ (nz)]``;
 parameters ``[p, vec(Â) (nx·nx), vec(B̂) (nx·nu), ĉ (nx)]`` (row-major), with
 :math:`\hat c = F(\hat x,\hat u) + B_d g - \hat A \hat x - \hat B \hat u` (Eq. 11).
 
-Non-uniform time steps add the step ``dt`` as one more parameter. Nothing here touches the
-disk or acados' C side; the result is built by :mod:`l4acados.build`.
+Non-uniform time steps add the step ``dt`` as one more parameter. Both are *terms*
+(:mod:`l4acados.controllers.terms`: :class:`ResidualDynamics`, :class:`TimeStep`);
+:func:`parametric_ocp` applies any list of terms (the built-in ones, then the user's) through
+one :class:`ParameterBuilder`. Nothing here touches the disk or acados' C side; the result
+is built by :mod:`l4acados.build`.
 """
 
 from __future__ import annotations
 
 import copy
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -32,10 +36,17 @@ import casadi as ca
 import numpy as np
 
 from l4acados._compat import horizon
+from l4acados.controllers.terms import (
+    ParameterBuilder,
+    ResidualDynamics,
+    StageLayout,
+    Term,
+    TimeStep,
+)
 from l4acados.errors import ShapeError, UnsupportedOcpError
 
-__all__ = ["Linearization", "NominalModel", "ParameterLayout", "transform_ocp", "erk_step",
-           "butcher_tableau"]
+__all__ = ["Linearization", "NominalModel", "ParameterLayout", "butcher_tableau",
+           "dynamics_terms", "erk_step", "parameter_layout", "parametric_ocp", "transform_ocp"]
 
 Linearization = Literal["embedded", "external"]
 
@@ -183,12 +194,11 @@ def _check_ocp(ocp) -> None:
         raise UnsupportedOcpError("ocp.model.x and ocp.model.u must be set")
 
 
-def transform_ocp(ocp, B: np.ndarray | None, ng: int, mode: Linearization):
-    """Return ``(parametric_ocp, layout, nominal)``; ``ocp`` itself is not modified.
-
-    ``B`` is the ``(nx, ng)`` map of the residual onto the state, ``None`` (with ``ng=0``)
-    for the nominal problem.
-    """
+def dynamics_terms(ocp, B: np.ndarray | None, mode: Linearization,
+                   model: Any = None) -> tuple[NominalModel, list[Term]]:
+    """Check ``ocp`` and return its nominal model and the built-in terms: the dynamics
+    residual :class:`ResidualDynamics` (``B (nx, ng)`` or ``None`` for the nominal
+    problem) and, for a non-uniform time grid in embedded mode, :class:`TimeStep`."""
     if mode not in ("embedded", "external"):
         raise ValueError(f"linearization must be 'embedded' or 'external', got {mode!r}")
     _check_ocp(ocp)
@@ -198,63 +208,58 @@ def transform_ocp(ocp, B: np.ndarray | None, ng: int, mode: Linearization):
             f"linearization='embedded' needs a model acados' ERK or DISCRETE dynamics can "
             f"express in CasADi; integrator_type {nominal.integrator} is implicit: use "
             f"linearization='external'")
+    ts = nominal.time_steps
+    uniform = bool(np.allclose(ts, ts[0], rtol=0, atol=1e-14))
+    step = TimeStep(ts) if not uniform and mode == "embedded" else None
+    nx, nu = int(ocp.model.x.shape[0]), int(ocp.model.u.shape[0])
+    dyn = ResidualDynamics(model, B, mode, nominal, horizon(ocp), nx, nu, step)
+    return nominal, [dyn] + ([step] if step is not None else [])
+
+
+def parametric_ocp(ocp, terms: Sequence[Term]) -> tuple[Any, StageLayout]:
+    """A copy of ``ocp`` transformed by every term in order (their parameter blocks after
+    the user's ``p``), and the finished :class:`StageLayout`; ``ocp`` is not modified."""
     new = copy.deepcopy(ocp)
     model = new.model
-    x, u = model.x, model.u
-    nx, nu = x.shape[0], u.shape[0]
-    nz = nx + nu
     p_user = model.p if not _empty(model.p) else None
-    np_user = 0 if p_user is None else p_user.shape[0]
-    uniform = bool(np.allclose(nominal.time_steps, nominal.time_steps[0], rtol=0, atol=1e-14))
-
-    blocks: list[tuple[str, int]] = []
-    if mode == "embedded":
-        if ng > 0:
-            blocks += [("g", ng), ("G", ng * nz), ("zhat", nz)]
-    else:
-        blocks += [("A", nx * nx), ("B", nx * nu), ("c", nx)]
-    if not uniform and mode == "embedded":
-        blocks.append(("dt", 1))
-    offsets: dict[str, slice] = {}
-    off = np_user
-    syms = [p_user] if p_user is not None else []
-    sym_of: dict[str, Any] = {}
-    for name, n in blocks:
-        offsets[name] = slice(off, off + n)
-        s = _sym_like(x, f"l4a_{name}", n)
-        syms.append(s)
-        sym_of[name] = s
-        off += n
-    layout = ParameterLayout(mode=mode, nx=nx, nu=nu, ng=ng, np_user=np_user, np_total=off,
-                             **offsets)
-
-    if mode == "embedded":
-        dt = sym_of["dt"] if "dt" in sym_of else float(nominal.time_steps[0])
-        p_arg = p_user if p_user is not None else _sym_like(x, "p_empty", 0)
-        dyn = nominal.F(x, u, p_arg, dt)
-        if ng > 0:
-            z = ca.vertcat(x, u)
-            G = ca.reshape(sym_of["G"], nz, ng).T
-            dyn = dyn + ca.mtimes(ca.DM(B), sym_of["g"] + ca.mtimes(G, z - sym_of["zhat"]))
-    else:
-        A = ca.reshape(sym_of["A"], nx, nx).T
-        Bm = ca.reshape(sym_of["B"], nu, nx).T
-        dyn = ca.mtimes(A, x) + ca.mtimes(Bm, u) + sym_of["c"]
-
-    model.disc_dyn_expr = dyn
+    np_user = 0 if p_user is None else int(p_user.shape[0])
+    pv = np.asarray(ocp.parameter_values, dtype=float).ravel()
+    if np_user and pv.size not in (0, np_user):
+        raise ShapeError(f"ocp.parameter_values: expected {np_user} entries, got {pv.size}")
+    builder = ParameterBuilder(model.x, np_user)
+    for t in terms:
+        t.transform(new, builder)
+    layout = builder.layout()
+    for t in terms:
+        t.bind(layout)
+    syms = ([p_user] if p_user is not None else []) + builder.symbols()
     model.p = ca.vertcat(*syms) if syms else []
-    for attr in ("f_expl_expr", "f_impl_expr", "xdot"):
-        if hasattr(model, attr):
-            setattr(model, attr, None)
-    new.solver_options.integrator_type = "DISCRETE"
     new.solver_options.nlp_solver_type = "SQP_RTI"
     defaults = np.zeros(layout.np_total)
-    pv = np.asarray(ocp.parameter_values, dtype=float).ravel()
-    if np_user:
-        if pv.size not in (0, np_user):
-            raise ShapeError(f"ocp.parameter_values: expected {np_user} entries, got {pv.size}")
-        if pv.size:
-            defaults[:np_user] = pv
+    if np_user and pv.size:
+        defaults[:np_user] = pv
     new.parameter_values = defaults
     new.dims.np = layout.np_total
-    return new, layout, nominal
+    return new, layout
+
+
+def parameter_layout(layout: StageLayout, mode: Linearization, nx: int, nu: int,
+                     ng: int) -> ParameterLayout:
+    """The :class:`ParameterLayout` view of the built-in blocks of ``layout``."""
+    b = layout.blocks
+    return ParameterLayout(mode=mode, nx=nx, nu=nu, ng=ng, np_user=layout.np_user,
+                           np_total=layout.np_total,
+                           **{k: b[k] for k in ("g", "G", "zhat", "A", "B", "c", "dt") if k in b})
+
+
+def transform_ocp(ocp, B: np.ndarray | None, ng: int, mode: Linearization):
+    """Return ``(parametric_ocp, layout, nominal)`` with the built-in terms only; ``ocp``
+    itself is not modified.
+
+    ``B`` is the ``(nx, ng)`` map of the residual onto the state, ``None`` (with ``ng=0``)
+    for the nominal problem.
+    """
+    nominal, terms = dynamics_terms(ocp, B if ng else None, mode)
+    new, layout = parametric_ocp(ocp, terms)
+    nx, nu = int(ocp.model.x.shape[0]), int(ocp.model.u.shape[0])
+    return new, parameter_layout(layout, mode, nx, nu, ng), nominal

@@ -9,10 +9,11 @@ parameters, bounds, cost references and iterate. One SQP iteration of the batch:
 2. **one** residual-model call on all of them: ``value (n_batch·N, ng)``,
    ``jacobian (n_batch·N, ng, nz)`` (and ``covariance (n_batch·N, ng, ng)`` when a hook
    asks for it);
-3. pack the stage parameters of all instances at once (:func:`pack_parameters`, the layout
-   of :mod:`l4acados.transform`) and hand them to C;
+3. pack the stage parameters of all instances at once (the terms of
+   :mod:`l4acados.controllers.terms`) and hand them to C;
 4. acados' preparation (``rti_phase 1``) and QP (``rti_phase 2``) of every instance.
 
+This is the engine (:mod:`l4acados.controllers.engine`) with ``n_batch`` instances.
 Instances are independent problems: instance ``i`` follows exactly the iterates of its own
 :class:`~l4acados.controllers.residual_learning_mpc.ResidualLearningMPC` given the same
 data. A failed instance (QP failure, NaN in its linearization or residual, no convergence)
@@ -29,53 +30,36 @@ solver phases are one C call each for all instances, parallel over ``num_threads
 
 from __future__ import annotations
 
-import logging
 import os
-import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal, Protocol
 
 import numpy as np
 
 from l4acados import _compat
-from l4acados._acados import acados_template, quiet
-from l4acados.controllers._batch_backends import BatchSolverBackend, ListBackend
-from l4acados.controllers._sqp_options import QpWarmStart, SqpOptions, apply_qp_tolerances
-from l4acados.controllers.residual_learning_mpc import (
-    ResidualLearningMPC,
-    check_evaluation_shapes,
-)
-from l4acados.errors import (
-    AcadosStatus,
-    BatchSolverError,
-    NonFiniteError,
-    ShapeError,
-)
+from l4acados._acados import quiet
+from l4acados.controllers.engine import Engine
+from l4acados.controllers.residual_learning_mpc import takes_evaluations
+from l4acados.controllers.terms import Term
+from l4acados.errors import AcadosStatus, BatchSolverError, NonFiniteError, ShapeError
 from l4acados.models.base import ResidualEvaluation, ResidualModel
-from l4acados.transform import Linearization, ParameterLayout
+from l4acados.transform import Linearization
 
 __all__ = ["BatchPreparationHook", "BatchResidualLearningMPC", "BatchSolveResult",
-           "pack_parameters"]
-
-logger = logging.getLogger(__name__)
+           "check_index"]
 
 Backend = Literal["auto", "list", "batch"]
-_NAN = int(AcadosStatus.NAN_DETECTED)
-_MAXITER = int(AcadosStatus.MAXITER)
-#: options ResidualLearningMPC.options_set keeps for its loop instead of handing them to
-#: acados (always, and in SQP mode)
-_LOOP_FIELDS = frozenset({"max_iter", "nlp_solver_max_iter"})
-_SQP_LOOP_FIELDS = frozenset({"qp_warm_start", "warm_start_first_qp"})
-_QP_TOL_FIELDS = frozenset({"qp_tol_stat", "qp_tol_eq", "qp_tol_ineq", "qp_tol_comp"})
-_TOL_FIELDS = {"tol_stat": 0, "tol_eq": 1, "tol_ineq": 2, "tol_comp": 3}
 _COST_FIELDS = ("yref", "y_ref", "W", "zl", "zu", "Zl", "Zu", "ext_cost_num_hess")
 _CONSTRAINT_FIELDS = ("lbx", "ubx", "lbu", "ubu", "lg", "ug", "lh", "uh", "lphi", "uphi",
                       "C", "D", "lsbx", "usbx")
+_TIMES = ("time_residual_model", "time_nominal", "time_preparation", "time_hooks",
+          "time_feedback", "time_residuals")
 
 
 class BatchPreparationHook(Protocol):
-    """Runs after acados' preparation and before the QP, for the instances ``active``."""
+    """Runs after acados' preparation and before the QP, for the instances ``active``
+    (may take a keyword ``evaluations``: ``{term: evaluation}`` of the active rows)."""
 
     needs_covariance: bool
 
@@ -110,104 +94,8 @@ class BatchSolveResult:
         return "; ".join(parts) if parts else "all instances succeeded"
 
 
-@dataclass
-class BatchStats:
-    """Time split [s] of the last batched solve (all instances together)."""
-
-    sqp_iter: int = 0  #: batched iterations (preparation + feedback rounds)
-    time_residual_model: float = 0.0  #: the batched model calls
-    time_exchange: float = 0.0  #: reading iterates, packing and setting parameters
-    time_nominal: float = 0.0  #: external mode: nominal sensitivities outside acados
-    time_preparation: float = 0.0  #: acados rti_phase 1, all instances
-    time_hooks: float = 0.0
-    time_feedback: float = 0.0  #: acados rti_phase 2, all instances
-    time_residuals: float = 0.0  #: SQP: KKT residuals for the convergence test
-    residuals: list[np.ndarray] = field(default_factory=list)  #: (n_batch, 4) per iteration
-
-    @property
-    def time_acados(self) -> float:
-        return self.time_preparation + self.time_feedback
-
-    @property
-    def time_total(self) -> float:
-        return (self.time_residual_model + self.time_exchange + self.time_nominal
-                + self.time_preparation + self.time_hooks + self.time_feedback
-                + self.time_residuals)
-
-    def as_dict(self) -> dict[str, Any]:
-        d = {k: getattr(self, k) for k in (
-            "sqp_iter", "time_residual_model", "time_exchange", "time_nominal",
-            "time_preparation", "time_hooks", "time_feedback", "time_residuals")}
-        d["time_acados"] = self.time_acados
-        d["time_total"] = self.time_total
-        d["residuals"] = [r.copy() for r in self.residuals]
-        return d
-
-
-def pack_parameters(layout: ParameterLayout, P: np.ndarray, Z: np.ndarray,
-                    value: np.ndarray | None, jacobian: np.ndarray | None, *,
-                    B: np.ndarray | None = None, F: np.ndarray | None = None,
-                    J: np.ndarray | None = None) -> None:
-    r"""Write the residual linearization into stage parameters, in place (pure numerics).
-
-    ``P (..., N, np_total)`` (stages ``k < N``), ``Z (..., N, nz)`` the linearization
-    points, ``value (..., N, ng)`` and ``jacobian (..., N, ng, nz)`` (``None``: zero) of the
-    residual; any leading batch shape. Embedded: ``ĝ, vec(Ĝ), ẑ``. External: with the
-    nominal ``F (..., N, nx)`` and ``J = ∂F/∂z (..., N, nx, nz)``,
-    :math:`\hat A, \hat B = J + B_d \hat G` and
-    :math:`\hat c = F + B_d \hat g - [\hat A\ \hat B]\,\hat z` (Eq. 11).
-    """
-    nx = layout.nx
-    if layout.mode == "embedded":
-        if value is None:
-            return
-        P[..., layout.g] = value
-        if jacobian is not None:
-            P[..., layout.G] = jacobian.reshape(*jacobian.shape[:-2], -1)
-        else:
-            P[..., layout.G] = 0.0
-        P[..., layout.zhat] = Z
-        return
-    if F is None or J is None:
-        raise ValueError("external linearization: F and J (nominal sensitivities) expected")
-    if value is not None:
-        F = F + value @ B.T
-        if jacobian is not None:
-            J = J + np.einsum("ij,...jk->...ik", B, jacobian)
-    c = F - np.einsum("...ij,...j->...i", J, Z)
-    P[..., layout.A] = J[..., :nx].reshape(*J.shape[:-2], -1)
-    P[..., layout.B] = J[..., nx:].reshape(*J.shape[:-2], -1)
-    P[..., layout.c] = c
-
-
-def _clone_solver(proto: ResidualLearningMPC) -> Any:
-    """One more solver instance (own memory and iterate) of the prototype's compiled build."""
-    s0 = proto.solver
-    if not isinstance(s0, acados_template().AcadosOcpSolver):  # the Cython interface
-        with quiet():
-            return type(s0)(proto.build_info.model_name, "SQP_RTI", proto.N)
-    return _compat.load_ctypes_solver(s0.acados_ocp, "ocp",
-                                      proto.build_info.directory / "acados_ocp.json")
-
-
-def _with_batch_functionality(ocp):
-    """A copy of ``ocp`` whose build includes acados' batch functions (OpenMP)."""
-    import copy
-
-    ocp_b = copy.deepcopy(ocp)
-    _compat.set_batch_functionality(ocp_b)
-    return ocp_b
-
-
-def _batch_solver_prototype(ocp, n_batch: int, num_threads: int, B, model,
-                            kw: dict) -> tuple[ResidualLearningMPC, Any]:
-    """The prototype (ctypes: what acados' batch solver wraps) and the batch solver."""
-    proto = ResidualLearningMPC(_with_batch_functionality(ocp), B, model, use_cython=False,
-                                **kw)
-    return proto, _compat.load_batch_solver(proto.solver, n_batch, num_threads)
-
-
-def _check_index(i, n_batch: int) -> int:
+def check_index(i, n_batch: int) -> int:
+    """``i`` as an instance index in ``[0, n_batch)`` (TypeError / IndexError)."""
     if isinstance(i, bool) or not isinstance(i, (int, np.integer)):
         raise TypeError(f"instance index: expected an int in [0, {n_batch}), got "
                         f"{type(i).__name__}")
@@ -216,7 +104,33 @@ def _check_index(i, n_batch: int) -> int:
     return int(i)
 
 
-class BatchResidualLearningMPC:
+def choose_backend(backend: str, n_batch) -> str:
+    """Check ``n_batch`` and ``backend`` (``"auto"``, ``"list"``, ``"batch"``) and return
+    the engine backend: ``"single"``, ``"list"`` or ``"batch"``."""
+    if isinstance(n_batch, bool) or not isinstance(n_batch, (int, np.integer)):
+        raise TypeError(f"n_batch: expected an int >= 1, got {type(n_batch).__name__}")
+    if n_batch < 1:
+        raise ValueError(f"n_batch: expected an int >= 1, got {n_batch}")
+    if backend not in ("auto", "list", "batch"):
+        raise ValueError(f"backend: expected 'auto', 'list' or 'batch', got {backend!r}")
+    # a batch of one gains nothing from acados' batch solver but its Python overhead
+    use_batch = _compat.has_batch_solver() and (
+        backend == "batch" or (backend == "auto" and int(n_batch) > 1))
+    if backend == "batch" and not use_batch:
+        raise NotImplementedError(
+            "backend='batch' needs acados' AcadosOcpBatchSolver (acados >= 0.5 built from "
+            "source with OpenMP); this installation has none: use backend='list'")
+    return "batch" if use_batch else ("single" if int(n_batch) == 1 else "list")
+
+
+def _check_threads(num_threads) -> int:
+    if isinstance(num_threads, bool) or not isinstance(num_threads, (int, np.integer)) \
+            or num_threads < 1:
+        raise ValueError(f"num_threads: expected an int >= 1, got {num_threads!r}")
+    return int(num_threads)
+
+
+class BatchResidualLearningMPC(Engine):
     r"""``n_batch`` independent instances of one residual-learning OCP (module docstring).
 
     Parameters
@@ -227,7 +141,7 @@ class BatchResidualLearningMPC:
     n_batch:
         Number of instances, ``>= 1``.
     B, residual_model, linearization, use_cython, cache_dir, extra_files,
-    nominal_sensitivities:
+    nominal_sensitivities, terms:
         As for :class:`ResidualLearningMPC`; the model is called once per iteration on
         ``Z (n_batch·N, nz)``, instance-major.
     num_threads:
@@ -238,9 +152,12 @@ class BatchResidualLearningMPC:
     hooks:
         :class:`BatchPreparationHook` objects.
 
-    Attributes: ``n_batch, N, nx, nu, nz, ng, B, layout``, ``solvers`` (the per-instance
-    acados solvers), ``status`` (the last statuses, ``(n_batch,)``), ``build_info``.
+    Attributes: ``n_batch, N, nx, nu, nz, ng, B, layout, terms``, ``solvers`` (the
+    per-instance acados solvers), ``status`` (the last statuses, ``(n_batch,)``),
+    ``backend``, ``build_info``.
     """
+
+    _rows_label = "n_batch·N"
 
     def __init__(self, ocp: Any, n_batch: int, B: np.ndarray | None = None,
                  residual_model: ResidualModel | None = None, *,
@@ -249,88 +166,27 @@ class BatchResidualLearningMPC:
                  backend: Backend = "auto",
                  hooks: Sequence[BatchPreparationHook] = (),
                  extra_files: Mapping[str, str] | None = None,
-                 nominal_sensitivities: Literal["integrator", "casadi"] = "integrator"):
-        if isinstance(n_batch, bool) or not isinstance(n_batch, (int, np.integer)):
-            raise TypeError(f"n_batch: expected an int >= 1, got {type(n_batch).__name__}")
-        if n_batch < 1:
-            raise ValueError(f"n_batch: expected an int >= 1, got {n_batch}")
-        if isinstance(num_threads, bool) or not isinstance(num_threads, (int, np.integer)) \
-                or num_threads < 1:
-            raise ValueError(f"num_threads: expected an int >= 1, got {num_threads!r}")
-        if backend not in ("auto", "list", "batch"):
-            raise ValueError(f"backend: expected 'auto', 'list' or 'batch', got {backend!r}")
-        # a batch of one gains nothing from acados' batch solver but its Python overhead
-        use_batch = _compat.has_batch_solver() and (
-            backend == "batch" or (backend == "auto" and int(n_batch) > 1))
-        if backend == "batch" and not use_batch:
-            raise NotImplementedError(
-                "backend='batch' needs acados' AcadosOcpBatchSolver (acados >= 0.5 built from "
-                "source with OpenMP); this installation has none: use backend='list'")
-        kw = dict(linearization=linearization, cache_dir=cache_dir, extra_files=extra_files,
-                  nominal_sensitivities=nominal_sensitivities)
-        if not use_batch:
-            # the prototype does every check, the transformation and the (cached) build
-            proto = ResidualLearningMPC(ocp, B, residual_model, use_cython=use_cython, **kw)
-            self._setup(proto, int(n_batch), int(num_threads), tuple(hooks))
-            return
-        proto, bs = _batch_solver_prototype(ocp, int(n_batch), int(num_threads), B,
-                                            residual_model, kw)
-        self._setup(proto, int(n_batch), int(num_threads), tuple(hooks), batch_solver=bs)
-
-    # ------------------------------------------------------------------ setup
-    @classmethod
-    def _from_prototype(cls, proto: ResidualLearningMPC, n_batch: int, *, num_threads: int = 1,
-                        hooks: Sequence[BatchPreparationHook] = (), batch_solver: Any = None
-                        ) -> BatchResidualLearningMPC:
-        """A batch around an already built controller (list backend: its solver becomes
-        instance 0) or around an ``AcadosOcpBatchSolver`` of its build."""
-        self = cls.__new__(cls)
-        self._setup(proto, n_batch, num_threads, tuple(hooks), batch_solver=batch_solver)
-        return self
-
-    def _setup(self, proto: ResidualLearningMPC, n_batch: int, num_threads: int,
-               hooks: tuple, batch_solver: Any = None) -> None:
-        self._proto = proto
-        self.n_batch = n_batch
-        self.hooks = hooks
-        self.N, self.nx, self.nu, self.nz = proto.N, proto.nx, proto.nu, proto.nz
-        self.ng, self.B = proto.ng, proto.B
-        self.residual_model = proto.residual_model
-        self.layout: ParameterLayout = proto.layout
-        self.linearization = proto.linearization
-        self.build_info = proto.build_info
-        self._nlp_solver_type = proto._nlp_solver_type
-        # the SQP settings are the prototype's (its options_set validates and updates them)
-        self._sqp: SqpOptions = proto._sqp
-        N, npt = self.N, self.layout.np_total
-        if batch_solver is None:
-            solvers = [proto.solver] + [_clone_solver(proto) for _ in range(n_batch - 1)]
-            self._be = ListBackend(solvers, N, self.nx, self.nu, npt)
-        else:
-            self._be = BatchSolverBackend(batch_solver, N, self.nx, self.nu, npt)
-        self.backend: str = self._be.name
+                 nominal_sensitivities: Literal["integrator", "casadi"] = "integrator",
+                 terms: Sequence[Term] = ()):
+        be = choose_backend(backend, n_batch)
+        num_threads = _check_threads(num_threads)
+        self._build(ocp, int(n_batch), B, residual_model, linearization=linearization,
+                    terms=terms, use_cython=use_cython, cache_dir=cache_dir,
+                    extra_files=extra_files, nominal_sensitivities=nominal_sensitivities,
+                    backend=be, num_threads=num_threads, isolate=True)
+        self.n_batch = self.n
+        self.backend: str = "list" if be == "single" else be
         self.num_threads = num_threads
-        self.solvers: tuple[Any, ...] = self._be.solvers
-        self._params = self._be.params
-        self._params[:] = proto._params[None]
-        for s in self.solvers:
-            if s is not proto.solver:
-                for k in range(N + 1):
-                    s.set(k, "p", self._params[0, k])
-        self._qp_warm = [QpWarmStart() for _ in self.solvers]
-        if self._nlp_solver_type == "SQP":
-            self._apply_qp_tolerances()
-        self._F_jac = None
-        if self.layout.mode == "external" and proto._F_jac is not None:
-            self._F_jac = proto._F_jac.map(n_batch)
-        self.status = np.zeros(n_batch, dtype=int)
-        self._sqp_iter = np.zeros(n_batch, dtype=int)
-        self._prepared = np.zeros(n_batch, dtype=bool)
-        self._any_prepared = False  # == self._prepared.any(), kept as a Python bool
-        self._all = np.arange(n_batch)
-        self._in_sqp = False
-        self.stats = BatchStats()
-        self.last_evaluation: ResidualEvaluation | None = None
+        self.hooks = tuple(hooks)
+        self._set_hooks([self._hook_call(h) for h in self.hooks], self.hooks)
+        self.last_result: BatchSolveResult | None = None
+
+    def _hook_call(self, h: BatchPreparationHook):
+        after = h.after_preparation
+        if takes_evaluations(h):
+            return lambda active, Z, ev: after(self, active, Z, ev,
+                                               evaluations=self.last_evaluations)
+        return lambda active, Z, ev: after(self, active, Z, ev)
 
     @property
     def num_threads(self) -> int:
@@ -339,158 +195,10 @@ class BatchResidualLearningMPC:
 
     @num_threads.setter
     def num_threads(self, value: int) -> None:
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-            raise ValueError(f"num_threads: expected an int >= 1, got {value!r}")
-        self._num_threads = int(value)
+        self._num_threads = _check_threads(value)
         self._be.set_num_threads(self._num_threads)
 
     # --------------------------------------------------------------- iteration
-    def _read_iterates(self, active: np.ndarray) -> np.ndarray:
-        """``Z (len(active), N, nz)`` of the instances ``active``."""
-        return self._be.read(active)
-
-    def _nominal_sensitivities(self, active: np.ndarray, Z: np.ndarray):
-        """``F (n, N, nx)``, ``J (n, N, nx, nz)`` for the active instances."""
-        n, N, nx, nz = active.size, self.N, self.nx, self.nz
-        lay = self.layout
-        P = self._params[active, :N, lay.user]
-        if self._F_jac is not None:
-            f = self._F_jac if n == self.n_batch else self._proto._F_jac.map(n)
-            Zf = Z.reshape(n * N, nz)
-            ts = np.tile(self._proto.nominal.time_steps, n)[None, :]
-            F, Jc = f(Zf[:, :nx].T, Zf[:, nx:].T, P.reshape(n * N, -1).T, ts)
-            F = np.asarray(F).T.reshape(n, N, nx)
-            J = np.asarray(Jc).reshape(nx, n * N, nz).transpose(1, 0, 2).reshape(n, N, nx, nz)
-            return F, J
-        sims = self._proto._sim_of_stage
-        F = np.empty((n, N, nx))
-        J = np.empty((n, N, nx, nz))
-        for a in range(n):
-            for k in range(N):
-                sim = sims[k]
-                sim.set("x", Z[a, k, :nx])
-                sim.set("u", Z[a, k, nx:])
-                if lay.np_user:
-                    sim.set("p", P[a, k])
-                if sim.solve() != 0:  # reported as a NaN/failed linearization below
-                    F[a, k] = np.nan
-                    J[a, k] = np.nan
-                    continue
-                F[a, k] = sim.get("x")
-                J[a, k] = sim.get("S_forw")
-        return F, J
-
-    def _evaluate(self, active: np.ndarray, Z: np.ndarray, cov: bool):
-        """One model call on all active instances; instances whose rows give non-finite
-        output are isolated (evaluated alone) and returned in ``bad``."""
-        model = self.residual_model
-        n, N = active.size, self.N
-        try:
-            ev = model.evaluate(Z.reshape(n * N, self.nz), jacobian=True, covariance=cov)
-        except NonFiniteError:
-            keep, bad = [], []
-            for a in range(n):
-                try:
-                    model.evaluate(Z[a], jacobian=True, covariance=cov)
-                    keep.append(a)
-                except NonFiniteError:
-                    bad.append(a)
-            if not keep:
-                return None, np.arange(n), np.array(bad, dtype=int)
-            keep_a = np.array(keep, dtype=int)
-            ev = model.evaluate(Z[keep_a].reshape(-1, self.nz), jacobian=True, covariance=cov)
-            return ev, keep_a, np.array(bad, dtype=int)
-        return ev, np.arange(n), np.empty(0, dtype=int)
-
-    def _check_shapes(self, ev: ResidualEvaluation, rows: int) -> None:
-        check_evaluation_shapes(ev, rows, self.ng, self.nz,
-                                     type(self.residual_model).__name__, "n_batch·N")
-
-    def _fail(self, idx: np.ndarray, status: int) -> None:
-        self.status[idx] = status
-        self._prepared[idx] = False
-        self._any_prepared = bool(self._prepared.any())
-
-    def _active(self) -> np.ndarray:
-        return (self.status == 0).nonzero()[0]
-
-    def _prepare(self, active: np.ndarray) -> None:
-        """Preparation of the instances ``active`` (status 0); failures set their status."""
-        st = self.stats
-        N = self.N
-        t0 = time.perf_counter()
-        # a non-finite iterate is caught by the model's input check (and isolated in
-        # _evaluate), without a model by acados itself or the external-mode check below
-        Z = np.ascontiguousarray(self._read_iterates(active))
-        t1 = time.perf_counter()
-        ev = None
-        if self.residual_model is not None and active.size:
-            cov = any(h.needs_covariance for h in self.hooks)
-            ev, keep, bad = self._evaluate(active, Z, cov)
-            if bad.size:
-                self._fail(active[bad], _NAN)
-                active, Z = active[keep], Z[keep]
-            if ev is not None:
-                self._check_shapes(ev, active.size * N)
-        t2 = time.perf_counter()
-        n = active.size
-        lay = self.layout
-        full = n == self.n_batch  # all instances: work on views, nothing to copy back
-        Pk = self._params[:, :N] if full else self._params[active, :N]
-        value = None if ev is None else ev.value.reshape(n, N, self.ng)
-        jac = None if ev is None or ev.jacobian is None else ev.jacobian.reshape(
-            n, N, self.ng, self.nz)
-        F = J = None
-        tn = 0.0
-        if lay.mode == "external":
-            ta = time.perf_counter()
-            F, J = self._nominal_sensitivities(active, Z)
-            tn = time.perf_counter() - ta
-        pack_parameters(lay, Pk, Z, value, jac, B=self.B, F=F, J=J)
-        if not full:
-            self._params[active, :N] = Pk
-        if lay.mode == "external" and not np.isfinite(Pk).all():
-            badp = ~np.all(np.isfinite(Pk.reshape(n, -1)), axis=1)
-            self._fail(active[badp], _NAN)
-            keep = ~badp
-            active, Z = active[keep], Z[keep]
-            ev = _take(ev, keep, N)
-        self._be.write_params(active)
-        t3 = time.perf_counter()
-        stat = self._be.phase(active, 1)
-        t4 = time.perf_counter()
-        if _NAN in stat:
-            nan = np.array(stat) == _NAN
-            self._fail(active[nan], _NAN)
-            keep = ~nan
-            active, Z = active[keep], Z[keep]
-            ev = _take(ev, keep, N)
-        self._prepared[active] = True
-        self._any_prepared = active.size > 0
-        self.last_evaluation = ev
-        for h in self.hooks:
-            h.after_preparation(self, active, Z, ev)
-        t5 = time.perf_counter()
-        st.time_exchange += (t1 - t0) + (t3 - t2) - tn
-        st.time_nominal += tn
-        st.time_residual_model += t2 - t1
-        st.time_preparation += t4 - t3
-        st.time_hooks += t5 - t4
-
-    def _feedback(self, active: np.ndarray) -> None:
-        t0 = time.perf_counter()
-        if active.size == self.n_batch:
-            self.status[:] = self._be.phase(active, 2)
-            self._sqp_iter += 1
-            self._prepared[:] = False
-            self._any_prepared = False
-        else:
-            self.status[active] = self._be.phase(active, 2)
-            self._sqp_iter[active] += 1
-            self._prepared[active] = False
-            self._any_prepared = bool(self._prepared.any())
-        self.stats.time_feedback += time.perf_counter() - t0
-
     def _result(self, raise_on_failure: bool, where: str) -> BatchSolveResult:
         res = BatchSolveResult(self.status.copy(), self._sqp_iter.copy())
         self.last_result = res
@@ -503,16 +211,10 @@ class BatchResidualLearningMPC:
         phase (and the hooks) for every instance. Starts a new sampling time: statuses of
         earlier failures are cleared."""
         if not self._in_sqp:
-            self.stats = BatchStats()
-            self.status[:] = 0
-            self._sqp_iter[:] = 0
-            t0 = time.perf_counter()
-            if self.residual_model is not None:
-                self.residual_model.on_new_sampling_time()
-            self.stats.time_residual_model += time.perf_counter() - t0
-            self._prepare(self._all)
+            self._begin_sampling_time()
+            self._prepare(None)
         else:
-            self._prepare(self._active())
+            self._prepare((self.status == 0).nonzero()[0])
 
     def feedback(self, *, raise_on_failure: bool = True) -> BatchSolveResult:
         """QP and step (``rti_phase 2``) of every prepared instance."""
@@ -520,9 +222,8 @@ class BatchResidualLearningMPC:
             if (self.status != 0).all():
                 return self._result(raise_on_failure, "feedback")
             raise RuntimeError("feedback() called before preparation()")
-        self._any_prepared = False
         idx = self._prepared.nonzero()[0]
-        self._feedback(self._all if idx.size == self.n_batch else idx)
+        self._feedback(None if idx.size == self.n else idx)
         self.stats.sqp_iter += 1
         return self._result(raise_on_failure, "feedback")
 
@@ -534,83 +235,23 @@ class BatchResidualLearningMPC:
             if not self._any_prepared:
                 self.preparation()
             return self.feedback(raise_on_failure=raise_on_failure)
-        was_prepared = self._any_prepared
-        if not was_prepared:
-            self.stats = BatchStats()
-            self.status[:] = 0
-            self._sqp_iter[:] = 0
-            if self.residual_model is not None:
-                t0 = time.perf_counter()
-                self.residual_model.on_new_sampling_time()
-                self.stats.time_residual_model += time.perf_counter() - t0
-        if self._sqp.changed_qp_tol:
-            self._apply_qp_tolerances()
-        self._in_sqp = True
-        try:
-            self._sqp_loop()
-        finally:
-            self._in_sqp = False
-        self._prepared[:] = False
-        self._any_prepared = False
+        if not self._any_prepared:
+            self._begin_sampling_time()
+        self._run_sqp()
         return self._result(raise_on_failure, "SQP")
-
-    def _sqp_loop(self) -> None:
-        """Per instance, the loop of :meth:`ResidualLearningMPC._sqp_loop` (acados' SQP):
-        convergence tested right after linearizing (``res < tol``), NaN residuals give
-        status 1, a failed QP its status, MAXITER after ``max_iter`` QPs; the first QP of
-        a solve cold, the later ones warm. Instances that stop drop out of the batch."""
-        opts, n = self._sqp, self.n_batch
-        running = self.status == 0
-        converged = np.zeros(n, dtype=bool)
-        for it in range(opts.max_iter + 1):
-            last = it >= opts.max_iter
-            if last and not opts.eval_residual_at_max_iter:
-                break  # acados stops after max_iter QPs without linearizing again
-            idx = np.flatnonzero(running & ~self._prepared)
-            if idx.size:
-                self._prepare(idx)
-            running &= self.status == 0
-            t0 = time.perf_counter()
-            res = np.full((n, 4), np.nan)
-            for i in np.flatnonzero(running):
-                res[i] = np.asarray(self.solvers[i].get_residuals(recompute=True),
-                                    dtype=float).ravel()
-            self.stats.time_residuals += time.perf_counter() - t0
-            self.stats.residuals.append(res)
-            nan = running & np.isnan(res).any(axis=1)
-            self.status[nan] = _NAN
-            running &= ~nan
-            done = running & np.all(res < opts.tol, axis=1)
-            converged |= done
-            running &= ~done
-            if last or not running.any():
-                break
-            active = np.flatnonzero(running)
-            warm = 0 if it == 0 else opts.qp_warm_start
-            for i in active:
-                self._qp_warm[i].set(self.solvers[i], warm)
-            self._feedback(active)
-            self.stats.sqp_iter += 1
-            running &= self.status == 0
-        self.status[running] = _MAXITER
-        self.status[converged] = 0
-
-    def _apply_qp_tolerances(self) -> None:
-        for s in self.solvers:
-            apply_qp_tolerances(s, self._sqp.qp_tol)
-        self._sqp.changed_qp_tol = False
 
     def solve_for_x0(self, X0: np.ndarray, *, raise_on_failure: bool = True) -> np.ndarray:
         """Fix the initial states ``X0 (n_batch, nx)``, solve all instances, return
         ``U0 (n_batch, nu)`` (for failed instances their current ``u_0``: check
         :attr:`status` / :attr:`last_result` when ``raise_on_failure=False``)."""
-        X0 = self._check_batch(X0, self.nx, "X0")
+        X0 = self.check_batch(X0, self.nx, "X0")
         self._be.set_x0(X0)
         self.solve(raise_on_failure=raise_on_failure)
         return self._be.get(0, "u").reshape(self.n_batch, self.nu)
 
     # ------------------------------------------------------------ setters/getters
-    def _check_batch(self, values, dim: int | None, what: str) -> np.ndarray:
+    def check_batch(self, values, dim: int | None, what: str) -> np.ndarray:
+        """``values`` as a C-contiguous float array ``(n_batch, dim)`` (ShapeError)."""
         v = np.asarray(values, dtype=float)
         if v.ndim == 1 and dim == 1 and v.shape[0] == self.n_batch:
             v = v[:, None]
@@ -632,17 +273,11 @@ class BatchResidualLearningMPC:
     def set(self, i: int, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.set`` for instance ``i``; ``"p"`` sets the user's own
         parameters ``(np,)`` only; constraint and cost fields go to the respective module."""
-        i, stage = _check_index(i, self.n_batch), self._check_stage(stage)
-        s = self.solvers[i]
+        i, stage = check_index(i, self.n_batch), self._check_stage(stage)
         if field_ == "p":
-            v = np.asarray(value, dtype=float).ravel()
-            npu = self.layout.np_user
-            if v.shape != (npu,):
-                raise ShapeError(f"p of instance {i} at stage {stage}: expected shape ({npu},),"
-                                 f" got {v.shape}")
-            self._params[i, stage, self.layout.user] = v
-            s.set(stage, "p", self._params[i, stage])
+            self._set_user_params(i, stage, value, f"of instance {i} ")
             return
+        s = self.solvers[i]
         v = np.asarray(value, dtype=float)
         if field_ in _CONSTRAINT_FIELDS:
             s.constraints_set(stage, field_, v)
@@ -657,7 +292,7 @@ class BatchResidualLearningMPC:
         dim = {"x": self.nx, "u": self.nu, "p": self.layout.np_user}.get(field_)
         if field_ in ("lbx", "ubx") and stage == 0:
             dim = self.nx
-        v = self._check_batch(values, dim, f"{field_} at stage {stage}")
+        v = self.check_batch(values, dim, f"{field_} at stage {stage}")
         if field_ != "p" and self._be.set_batched(stage, field_, v):  # one C call
             return
         for i in range(self.n_batch):
@@ -670,33 +305,38 @@ class BatchResidualLearningMPC:
         if P.shape != (self.n_batch, self.N + 1, npu):
             raise ShapeError(f"P: expected shape (n_batch, N+1, np) = ({self.n_batch}, "
                              f"{self.N + 1}, {npu}), got {P.shape}")
-        self._params[:, :, self.layout.user] = P
-        for i, s in enumerate(self.solvers):
-            for k in range(self.N + 1):
-                s.set(k, "p", self._params[i, k])
+        self._P[:, :, self.layout.user] = P
+        for i in range(self.n_batch):
+            self._be.write_params(i)
 
     def get_params(self) -> np.ndarray:
         """``(n_batch, N+1, np)`` user parameters."""
-        return self._params[:, :, self.layout.user].copy()
+        return self._P[:, :, self.layout.user].copy()
+
+    def stage_parameters(self) -> np.ndarray:
+        """A copy of the whole parameter vectors ``(n_batch, N+1, np_total)`` (the user's
+        ``p`` and the terms' blocks, :attr:`stage_layout`) as last handed to acados."""
+        return self._P.copy()
 
     def get(self, i: int, stage: int, field_: str) -> np.ndarray:
         """Like ``AcadosOcpSolver.get`` for instance ``i``."""
-        i, stage = _check_index(i, self.n_batch), self._check_stage(stage)
+        i, stage = check_index(i, self.n_batch), self._check_stage(stage)
         if field_ == "p":
-            return self._params[i, stage, self.layout.user].copy()
+            return self._P[i, stage, self.layout.user].copy()
         return self.solvers[i].get(stage, field_)
 
     def cost_set(self, i: int, stage: int, field_: str, value) -> None:
-        i, stage = _check_index(i, self.n_batch), self._check_stage(stage)
+        i, stage = check_index(i, self.n_batch), self._check_stage(stage)
         self.solvers[i].cost_set(stage, field_, np.asarray(value, dtype=float))
 
     def constraints_set(self, i: int, stage: int, field_: str, value) -> None:
-        i, stage = _check_index(i, self.n_batch), self._check_stage(stage)
+        i, stage = check_index(i, self.n_batch), self._check_stage(stage)
         self.solvers[i].constraints_set(stage, field_, np.asarray(value, dtype=float))
 
     def get_solution(self) -> tuple[np.ndarray, np.ndarray]:
         """``X (n_batch, N+1, nx)``, ``U (n_batch, N, nu)`` of the current iterates."""
-        return self._be.solution(self.nx, self.nu)
+        self._be.read(None)
+        return self._X.copy(), self._U.copy()
 
     def set_iterate(self, X: np.ndarray, U: np.ndarray) -> None:
         """Initial guesses ``X (n_batch, N+1, nx)``, ``U (n_batch, N, nu)``."""
@@ -715,55 +355,30 @@ class BatchResidualLearningMPC:
 
     def reset(self, i: int | None = None) -> None:
         """Zero the iterate of instance ``i`` (all when ``None``), clear its status."""
-        idx = range(self.n_batch) if i is None else [_check_index(i, self.n_batch)]
+        idx = range(self.n_batch) if i is None else [check_index(i, self.n_batch)]
         for j in idx:
             self.solvers[j].reset()
             self.status[j] = 0
             self._prepared[j] = False
         self._any_prepared = bool(self._prepared.any())
 
-    def options_set(self, field_: str, value) -> None:
-        """acados options for all instances; the SQP settings (``tol_*``, ``qp_tol_*``,
-        ``max_iter``, ``qp_warm_start``, ...) are validated and act as in
-        :meth:`ResidualLearningMPC.options_set`, for every instance."""
-        if field_ == "rti_phase":
-            raise ValueError("rti_phase is managed by BatchResidualLearningMPC: call "
-                             "preparation() and feedback()")
-        proto = self._proto
-        # validates, updates the shared SQP settings, or sets the prototype's own solver
-        proto.options_set(field_, value)
-        sqp = self._nlp_solver_type == "SQP"
-        if sqp and field_ == "qp_warm_start":
-            for w in self._qp_warm:
-                w.state = None  # set again before the next QP
-        kept_by_the_loop = field_ in _TOL_FIELDS or field_ in _LOOP_FIELDS or (
-            sqp and (field_ in _QP_TOL_FIELDS or field_ in _SQP_LOOP_FIELDS))
-        if kept_by_the_loop:
-            return  # SQP tolerances reach every solver at the next solve
-        for s in self.solvers:
-            if s is not proto.solver:
-                s.options_set(field_, value)
-
     def get_stats(self) -> dict[str, Any]:
         """Batched iterations, time split [s] of the last solve (all instances), statuses
-        and SQP iterations per instance."""
-        d = self.stats.as_dict()
+        and SQP iterations per instance, and per instance the ``(qp_status, qp_iter)`` of
+        every QP of the SQP loop (``qp_per_instance``)."""
+        st = self.stats
+        d: dict[str, Any] = {k: getattr(st, k) for k in _TIMES}
+        d["sqp_iter"] = st.sqp_iter
+        d["time_exchange"] = st.time_parameters
+        d["time_acados"] = st.time_preparation + st.time_feedback
+        d["time_total"] = sum(d[k] for k in _TIMES) + st.time_parameters
+        d["residuals"] = [r.copy() for r in st.residuals]
         d["status"] = self.status.copy()
         d["sqp_iter_per_instance"] = self._sqp_iter.copy()
+        d["qp_per_instance"] = [np.array(q, dtype=int).reshape(-1, 2) for q in st.qp]
         return d
 
     def get_residuals(self) -> np.ndarray:
         """KKT residuals ``(n_batch, 4)`` at the current iterates."""
         with quiet():
-            return np.array([np.asarray(s.get_residuals(recompute=True), dtype=float).ravel()
-                             for s in self.solvers])
-
-
-def _take(ev: ResidualEvaluation | None, keep: np.ndarray, N: int) -> ResidualEvaluation | None:
-    """The rows of the kept instances (``keep`` a boolean mask over instances)."""
-    if ev is None:
-        return None
-    rows = np.repeat(keep, N)
-    return ResidualEvaluation(ev.value[rows],
-                              None if ev.jacobian is None else ev.jacobian[rows],
-                              None if ev.covariance is None else ev.covariance[rows])
+            return np.array([self._residuals_of(i) for i in range(self.n_batch)])

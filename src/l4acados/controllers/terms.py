@@ -20,6 +20,7 @@ Nothing here touches acados or the disk.
 from __future__ import annotations
 
 import abc
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -29,7 +30,8 @@ import numpy as np
 
 from l4acados.models.base import ResidualEvaluation, ResidualModel
 
-__all__ = ["ParameterBuilder", "StageLayout", "Term"]
+__all__ = ["ParameterBuilder", "ResidualDynamics", "StageLayout", "Term", "TimeStep",
+           "split_rows"]
 
 
 @dataclass(frozen=True)
@@ -87,6 +89,10 @@ class ParameterBuilder:
 class Term(abc.ABC):
     """Something computed outside acados whose linearization enters as stage parameters.
 
+    The protocol is described in the module docstring; the engine
+    (:mod:`l4acados.controllers.engine`) calls ``transform`` and ``bind`` once, and per
+    SQP iteration ``inputs``, one ``model.evaluate`` per distinct model and ``pack``.
+
     Attributes: ``model`` (a :class:`ResidualModel` the engine evaluates, or ``None``; a
     model object shared by several terms is called once on all their rows) and ``stages``
     (the stages ``0..N`` whose parameters the term writes).
@@ -94,6 +100,12 @@ class Term(abc.ABC):
 
     model: ResidualModel | None = None
     stages: tuple[int, ...] = ()
+    #: optional (engine): the term's blocks never change; packed once, at construction
+    constant: bool = False
+    #: optional (engine): the inputs are the rows ``z = [x_k, u_k]`` of stages
+    #: ``k < N`` (instance-major, ``(n·N, nz)``): the engine hands its own copy of the
+    #: iterate instead of calling :meth:`inputs`
+    uses_stage_iterate: bool = False
 
     def needs_covariance(self) -> bool:
         """Whether the engine asks the model for its predictive covariance."""
@@ -128,3 +140,147 @@ def split_rows(counts: Sequence[int]) -> list[slice]:
         out.append(slice(o, o + int(c)))
         o += int(c)
     return out
+
+
+class TimeStep(Term):
+    """Non-uniform step lengths ``dt_k`` as the parameter block ``dt (1)`` of stages
+    ``k < N`` (no model; packed once)."""
+
+    constant = True
+
+    def __init__(self, time_steps: np.ndarray):
+        self.time_steps = np.asarray(time_steps, dtype=float).ravel()
+        self.stages = tuple(range(self.time_steps.size))
+        self._sym: Any = None
+        self._slice: slice | None = None
+
+    def symbol(self, builder: ParameterBuilder) -> Any:
+        """The ``dt`` symbol, allocated on first use (the dynamics term needs it)."""
+        if self._sym is None:
+            self._sym = builder.add("dt", 1)
+        return self._sym
+
+    def transform(self, ocp: Any, builder: ParameterBuilder) -> None:
+        self.symbol(builder)
+
+    def bind(self, layout: StageLayout) -> None:
+        self._slice = layout["dt"]
+
+    def pack(self, P, X, U, inputs, evaluation) -> None:
+        P[:, : self.time_steps.size, self._slice] = self.time_steps[:, None]
+
+
+class ResidualDynamics(Term):
+    r"""The dynamics :math:`x^+ = F(x, u) + B_d\, g(z)`, :math:`z = [x; u]`, stages ``k < N``.
+
+    ``"embedded"``: the nominal :math:`F` in CasADi (the OCP's integration scheme) plus the
+    residual's linearization :math:`B_d (\hat g + \hat G (z - \hat z))`, blocks
+    ``g (ng)``, ``G (ng·nz, row-major)``, ``zhat (nz)`` (none without a model).
+    ``"external"``: :math:`x^+ = \hat A x + \hat B u + \hat c`, blocks ``A (nx·nx)``,
+    ``B (nx·nu)``, ``c (nx)`` row-major, with the nominal sensitivities ``F, ∂F/∂z`` from
+    ``sensitivities(Z, P_user) -> (F (M, nx), J (M, nx, nz))`` (set by the engine) and
+    :math:`\hat c = F + B_d \hat g - [\hat A\ \hat B]\, \hat z` (Eq. 11).
+    """
+
+    uses_stage_iterate = True
+
+    def __init__(self, model: ResidualModel | None, B: np.ndarray | None, mode: str,
+                 nominal: Any, N: int, nx: int, nu: int, time_step: TimeStep | None = None):
+        self.model, self.B, self.mode, self.nominal = model, B, mode, nominal
+        self.N, self.nx, self.nu, self.nz = N, nx, nu, nx + nu
+        self.ng = 0 if B is None else int(B.shape[1])
+        self.output_dim, self.input_dim = self.ng, self.nz  # what the engine checks
+        self.stages = tuple(range(N))
+        self.time_step = time_step
+        self.sensitivities: Any = None
+        self.time_nominal = 0.0  #: s, accumulated in the external-mode sensitivities
+        self._P: np.ndarray | None = None
+        self._views: tuple = ()
+
+    def transform(self, ocp: Any, builder: ParameterBuilder) -> None:
+        model, nx, nu, nz, ng = ocp.model, self.nx, self.nu, self.nz, self.ng
+        x, u = model.x, model.u
+        if self.mode == "embedded":
+            p_user = model.p if builder.np_user else (
+                ca.MX if isinstance(x, ca.MX) else ca.SX).sym("p_empty", 0)
+            if ng:
+                g, G, zhat = (builder.add("g", ng), builder.add("G", ng * nz),
+                              builder.add("zhat", nz))
+            dt = (self.time_step.symbol(builder) if self.time_step is not None
+                  else float(self.nominal.time_steps[0]))
+            dyn = self.nominal.F(x, u, p_user, dt)
+            if ng:
+                Gm = ca.reshape(G, nz, ng).T
+                dyn = dyn + ca.mtimes(ca.DM(self.B), g + ca.mtimes(Gm, ca.vertcat(x, u) - zhat))
+        else:
+            A, Bu, c = builder.add("A", nx * nx), builder.add("B", nx * nu), builder.add("c", nx)
+            dyn = (ca.mtimes(ca.reshape(A, nx, nx).T, x) + ca.mtimes(ca.reshape(Bu, nu, nx).T, u)
+                   + c)
+        model.disc_dyn_expr = dyn
+        for attr in ("f_expl_expr", "f_impl_expr", "xdot"):
+            if hasattr(model, attr):
+                setattr(model, attr, None)
+        ocp.solver_options.integrator_type = "DISCRETE"
+
+    def bind(self, layout: StageLayout) -> None:
+        self.layout = layout
+        if self.mode == "embedded":
+            self._blocks = tuple(layout.blocks.get(k) for k in ("g", "G", "zhat"))
+        else:
+            self._blocks = (layout["A"], layout["B"], layout["c"])
+
+    def _make_views(self, P: np.ndarray) -> None:
+        n, N, nx, nz, ng = P.shape[0], self.N, self.nx, self.nz, self.ng
+        Pk = P[:, :N]
+        a, b, c = self._blocks
+        if self.mode == "embedded":
+            if not ng:
+                self._views = ()
+            elif n == 1:  # (N, ·): the evaluation's arrays go in without a reshape
+                self._views = (Pk[0, :, a], Pk[0, :, b].reshape(N, ng, nz), Pk[0, :, c])
+            else:
+                self._views = (Pk[..., a], Pk[..., b].reshape(n, N, ng, nz), Pk[..., c])
+        else:
+            self._views = (Pk[..., a].reshape(n, N, nx, nx),
+                           Pk[..., b].reshape(n, N, nx, nz - nx), Pk[..., c])
+        self._P = P
+
+    def pack(self, P, X, U, inputs, evaluation) -> None:
+        if P is not self._P:
+            self._make_views(P)
+        if self.mode == "embedded":
+            if evaluation is None:
+                return
+            g, G, zhat = self._views
+            if g.ndim == 2:
+                g[...] = evaluation.value
+                if evaluation.jacobian is not None:
+                    G[...] = evaluation.jacobian
+                else:
+                    G[...] = 0.0
+                zhat[...] = inputs
+                return
+            n, N = P.shape[0], self.N
+            g[...] = evaluation.value.reshape(n, N, self.ng)
+            if evaluation.jacobian is not None:
+                G[...] = evaluation.jacobian.reshape(n, N, self.ng, self.nz)
+            else:
+                G[...] = 0.0
+            zhat[...] = inputs.reshape(n, N, self.nz)
+            return
+        self.pack_external(P, inputs, evaluation)
+
+    def pack_external(self, P, Z, evaluation) -> None:
+        n, N, nx = P.shape[0], self.N, self.nx
+        t0 = time.perf_counter()
+        F, J = self.sensitivities(Z, P[:, :N, self.layout.user].reshape(n * N, self.layout.np_user))
+        self.time_nominal += time.perf_counter() - t0
+        if evaluation is not None:
+            F = F + evaluation.value @ self.B.T
+            if evaluation.jacobian is not None:
+                J = J + np.einsum("ij,njk->nik", self.B, evaluation.jacobian)
+        c = F - np.einsum("nij,nj->ni", J, Z)
+        A, Bu, cv = self._views
+        A[...] = J[:, :, :nx].reshape(n, N, nx, nx)
+        Bu[...] = J[:, :, nx:].reshape(n, N, nx, self.nu)
+        cv[...] = c.reshape(n, N, nx)

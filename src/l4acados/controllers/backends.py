@@ -1,0 +1,240 @@
+r"""How the engine talks to its ``n`` solver instances (three interchangeable ways).
+
+Every backend holds, for all instances,
+
+- ``iterate (n, N nz + nx)``: ``[x_0, u_0, ..., x_{N-1}, u_{N-1}, x_N]`` per instance, the
+  layout the C exchange writes (:mod:`l4acados._exchange`), so that ``Z (n, N, nz)``,
+  ``X (n, N+1, nx)`` and ``U (n, N, nu)`` are views of it;
+- ``params (n, N+1, np)``: the stage parameters;
+
+and offers ``read(active)`` (iterates into ``iterate``), ``prepare(active, terminal)``
+(parameters of stages ``k < N``, or ``k <= N`` with ``terminal``, into the solvers, then
+acados' preparation phase; returns the statuses), ``feedback(active)`` (the QP phase;
+statuses), with ``active`` an index array or ``None`` for all. **The solver phases are
+called in exactly one place per backend**: ``_phase``.
+
+:class:`SingleBackend` (``n = 1``): one exchange call reads the iterate, one writes the
+parameters *and* runs the preparation, one runs the feedback: three Python→C calls per
+iteration. :class:`ListBackend` (any acados): the same per instance, on a list of solvers.
+:class:`BatchSolverBackend` (acados' ``AcadosOcpBatchSolver``): ``get_flat``/``set_flat``
+and one batched ``solve`` per phase for all instances (OpenMP over ``num_threads``); subsets
+run their own solvers one by one, so an inactive instance is never stepped.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from l4acados._exchange import (
+    CMD_FEEDBACK,
+    CMD_PREPARE,
+    CMD_READ_ITERATE,
+    CMD_SET_PARAMS,
+    CMD_SET_PARAMS_PREPARE,
+)
+from l4acados.errors import ExchangeError
+
+__all__ = ["BatchSolverBackend", "ListBackend", "SingleBackend"]
+
+
+def _fail(i: int, what: str, status: float) -> ExchangeError:
+    return ExchangeError(f"l4acados exchange ({what}) of instance {i} failed with status "
+                         f"{status}")
+
+
+class ListBackend:
+    """A list of solvers, one exchange buffer row per instance."""
+
+    name = "list"
+
+    def __init__(self, solvers: list[Any], N: int, nx: int, nu: int, np_total: int):
+        self.solvers = tuple(solvers)
+        n = self.n = len(self.solvers)
+        self.N, self.nx, self.nz, self.np_total = N, nx, nx + nu, np_total
+        L = N * self.nz + nx
+        self._zbuf = np.zeros((n, 2 + L))
+        self._zbuf[:, 0] = CMD_READ_ITERATE
+        self._pbuf = np.zeros((n, 2 + (N + 1) * np_total))
+        self._fbuf = np.zeros((n, 2))
+        self._fbuf[:, 0] = CMD_FEEDBACK
+        self.iterate = self._zbuf[:, 2:]
+        self.params = self._pbuf[:, 2:].reshape(n, N + 1, np_total)
+
+    def _command(self, terminal: bool) -> float:
+        if not self.np_total:
+            return CMD_PREPARE
+        return CMD_SET_PARAMS_PREPARE + (1.0 if terminal else 0.0)
+
+    def read(self, active: np.ndarray | None) -> None:
+        zb, solvers = self._zbuf, self.solvers
+        for i in range(self.n) if active is None else active.tolist():
+            row = zb[i]
+            row[1] = 1.0
+            solvers[i].custom_update(row)
+            if row[1] != 0.0:
+                raise _fail(i, "read iterate", row[1])
+
+    def prepare(self, active: np.ndarray | None, terminal: bool) -> np.ndarray:
+        return self._phase(self._pbuf, self._command(terminal), active)
+
+    def feedback(self, active: np.ndarray | None) -> np.ndarray:
+        return self._phase(self._fbuf, CMD_FEEDBACK, active)
+
+    def phase(self, active: np.ndarray | None, rti_phase: int) -> np.ndarray:
+        """acados' phase alone (no parameters written)."""
+        return self._phase(self._fbuf, CMD_PREPARE - 1.0 + rti_phase, active)
+
+    def _phase(self, buf: np.ndarray, cmd: float, active: np.ndarray | None) -> np.ndarray:
+        """The one place where this backend runs solver phases (through the exchange)."""
+        idx = range(self.n) if active is None else active.tolist()
+        solvers, out = self.solvers, []
+        for i in idx:
+            row = buf[i]
+            row[0], row[1] = cmd, -9.0
+            solvers[i].custom_update(row)
+            if row[1] < 0.0:
+                raise _fail(i, f"command {cmd}", row[1])
+            out.append(int(row[1]))
+        return np.array(out, dtype=int)
+
+    def write_params(self, i: int, terminal: bool = True) -> None:
+        """Instance ``i``'s parameters into its solver (no phase)."""
+        row = self._pbuf[i]
+        row[0], row[1] = CMD_SET_PARAMS + (1.0 if terminal else 0.0), 1.0
+        if self.np_total:
+            self.solvers[i].custom_update(row)
+            if row[1] != 0.0:
+                raise _fail(i, "set parameters", row[1])
+
+    def set_num_threads(self, num_threads: int) -> None:
+        return None
+
+    def set_x0(self, X0: np.ndarray) -> None:
+        for s, x in zip(self.solvers, X0, strict=True):
+            s.set(0, "lbx", x)
+            s.set(0, "ubx", x)
+
+    def get(self, stage: int, field: str) -> np.ndarray:
+        return np.array([s.get(stage, field) for s in self.solvers])
+
+    def set_batched(self, stage: int, field: str, values: np.ndarray) -> bool:
+        return False  # the controller sets instance by instance
+
+
+class SingleBackend(ListBackend):
+    """One solver: the exchange calls of :class:`ListBackend` on 1-D buffers, no loops."""
+
+    name = "single"
+
+    def __init__(self, solver: Any, N: int, nx: int, nu: int, np_total: int):
+        super().__init__([solver], N, nx, nu, np_total)
+        self.solver = solver
+        self._update = solver.custom_update
+        self._z1, self._p1, self._f1 = self._zbuf[0], self._pbuf[0], self._fbuf[0]
+        self._cmd = (self._command(False), self._command(True))
+
+    def read1(self) -> None:
+        b = self._z1
+        b[1] = 1.0
+        self._update(b)
+        if b[1] != 0.0:
+            raise _fail(0, "read iterate", b[1])
+
+    def prepare1(self, terminal: bool) -> int:
+        return self._phase1(self._p1, self._cmd[terminal])
+
+    def feedback1(self) -> int:
+        return self._phase1(self._f1, CMD_FEEDBACK)
+
+    def _phase1(self, b: np.ndarray, cmd: float) -> int:
+        """The one place where this backend runs solver phases (through the exchange)."""
+        b[0], b[1] = cmd, -9.0
+        self._update(b)
+        if b[1] < 0.0:
+            raise _fail(0, f"command {cmd}", b[1])
+        return int(b[1])
+
+    def read(self, active: np.ndarray | None) -> None:
+        self.read1()
+
+    def prepare(self, active: np.ndarray | None, terminal: bool) -> np.ndarray:
+        return np.array([self.prepare1(terminal)], dtype=int)
+
+    def feedback(self, active: np.ndarray | None) -> np.ndarray:
+        return np.array([self.feedback1()], dtype=int)
+
+
+class BatchSolverBackend:
+    """acados' ``AcadosOcpBatchSolver``: one C call per exchange and per phase."""
+
+    name = "batch"
+
+    def __init__(self, batch_solver: Any, N: int, nx: int, nu: int, np_total: int):
+        self.batch_solver = batch_solver
+        self.solvers = tuple(batch_solver.ocp_solvers)
+        n = self.n = len(self.solvers)
+        self.N, self.nx, self.nu, self.np_total = N, nx, nu, np_total
+        self.iterate = np.zeros((n, N * (nx + nu) + nx))
+        self.params = np.zeros((n, N + 1, np_total))
+        it = self.iterate[:, :N * (nx + nu)].reshape(n, N, nx + nu)
+        self._x, self._u = it[:, :, :nx], it[:, :, nx:]
+        self._xN = self.iterate[:, N * (nx + nu):]
+
+    def read(self, active: np.ndarray | None) -> None:
+        bs, n, N, nx = self.batch_solver, self.n, self.N, self.nx
+        X = bs.get_flat("x", n).reshape(n, N + 1, nx)
+        self._x[:] = X[:, :N]
+        self._xN[:] = X[:, N]
+        self._u[:] = bs.get_flat("u", n).reshape(n, N, self.nu)
+
+    def prepare(self, active: np.ndarray | None, terminal: bool) -> np.ndarray:
+        # all instances in one call; the inactive ones get their unchanged parameters
+        if self.np_total:
+            self.batch_solver.set_flat("p", self.params.reshape(self.n, -1))
+        return self._phase(active, 1)
+
+    def feedback(self, active: np.ndarray | None) -> np.ndarray:
+        return self._phase(active, 2)
+
+    def phase(self, active: np.ndarray | None, rti_phase: int) -> np.ndarray:
+        return self._phase(active, rti_phase)
+
+    def _phase(self, active: np.ndarray | None, rti_phase: int) -> np.ndarray:
+        """The one place where this backend runs solver phases."""
+        idx = range(self.n) if active is None else active
+        for i in idx:
+            self.solvers[i].options_set("rti_phase", rti_phase)
+        if active is None or active.size == self.n:
+            self.batch_solver.solve(self.n)
+            return np.asarray(self.batch_solver.status, dtype=int)
+        return np.array([int(self.solvers[i].solve()) for i in active], dtype=int)
+
+    def write_params(self, i: int, terminal: bool = True) -> None:
+        s = self.solvers[i]
+        for k in range(self.N + 1):
+            s.set(k, "p", self.params[i, k])
+
+    def set_num_threads(self, num_threads: int) -> None:
+        self.batch_solver.num_threads_in_batch_solve = int(num_threads)
+
+    def set_x0(self, X0: np.ndarray) -> None:
+        self.batch_solver.constraints_set(0, "lbx", X0)
+        self.batch_solver.constraints_set(0, "ubx", X0)
+
+    def get(self, stage: int, field: str) -> np.ndarray:
+        return self.batch_solver.get(stage, field, self.n)
+
+    def set_batched(self, stage: int, field: str, values: np.ndarray) -> bool:
+        if field in _BATCH_CONSTRAINT_FIELDS:
+            self.batch_solver.constraints_set(stage, field, values)
+            return True
+        if field in _BATCH_OUT_FIELDS:
+            self.batch_solver.set(stage, field, values)
+            return True
+        return False
+
+
+_BATCH_CONSTRAINT_FIELDS = ("lbx", "ubx", "lbu", "ubu", "lg", "ug", "lh", "uh")
+_BATCH_OUT_FIELDS = ("x", "u", "pi", "lam", "sl", "su")

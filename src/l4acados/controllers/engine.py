@@ -1,0 +1,815 @@
+r"""The SQP / SQP-RTI engine: ``n >= 1`` instances of one residual-learning OCP.
+
+Dynamics :math:`x_{k+1} = F(x_k, u_k) + B_d\, g(x_k, u_k)` (:class:`ResidualDynamics`)
+and any further terms (:mod:`l4acados.controllers.terms`) enter acados only through stage
+parameters. One SQP iteration of the active instances (paper, Fig. 1):
+
+1. read the iterates ``X (n, N+1, nx)``, ``U (n, N, nu)``, ``Z = [x_k, u_k]_{k<N}``
+   ``(n, N, nz)`` (one exchange call per instance, or one for all with acados' batch
+   solver);
+2. per distinct model: **one** ``evaluate`` on the stacked rows of its terms (the dynamics
+   residual: ``(n·N, nz)``, instance-major), split back by term;
+3. every term packs its blocks into ``P (n, N+1, np)``; the parameters go to the solvers
+   with acados' preparation (``rti_phase 1``) in the same C call;
+4. the preparation hooks (e.g. covariance propagation and tightening), then the QP and the
+   full step (``rti_phase 2``).
+
+SQP_RTI performs one iteration per solve; SQP repeats them per instance as acados' own SQP
+(:mod:`l4acados.controllers._sqp_options`): at the start of iteration :math:`i` the KKT
+residuals ``(stat, eq, ineq, comp)`` of :math:`w_i` are tested against the tolerances
+(strict ``<``, status 0), a NaN residual gives status 1, after ``max_iter`` QPs status 2,
+a failed QP its status (4); instances that stop drop out, the others go on. Backends:
+:mod:`l4acados.controllers.backends`.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from l4acados import _compat
+from l4acados._acados import acados_template, quiet
+from l4acados._compat import horizon
+from l4acados._exchange import EXCHANGE_HEADER, EXCHANGE_SOURCE, exchange_sources
+from l4acados.build import BuildInfo, build_ocp_solver, build_sim_solver
+from l4acados.controllers._sqp_options import (
+    TOL_NAMES,
+    QpWarmStart,
+    apply_qp_tolerances,
+    check_max_iter,
+    check_tolerance,
+    check_warm_start,
+    sqp_options,
+)
+from l4acados.controllers.backends import BatchSolverBackend, ListBackend, SingleBackend
+from l4acados.controllers.terms import ResidualDynamics, Term
+from l4acados.errors import (
+    AcadosStatus,
+    L4acadosWarning,
+    NonFiniteError,
+    ResidualShapeError,
+    ShapeError,
+    SolverError,
+    UnsupportedOcpError,
+)
+from l4acados.models.base import ResidualEvaluation, ResidualModel
+from l4acados.transform import dynamics_terms, parameter_layout, parametric_ocp
+
+__all__ = ["Engine", "EngineStats", "check_evaluation_shapes"]
+
+logger = logging.getLogger(__name__)
+
+_NAN = int(AcadosStatus.NAN_DETECTED)
+_MAXITER = int(AcadosStatus.MAXITER)
+_TOL_FIELDS = {f"tol_{n}": i for i, n in enumerate(TOL_NAMES)}
+_QP_TOL_FIELDS = {f"qp_tol_{n}": i for i, n in enumerate(TOL_NAMES)}
+
+
+@dataclass
+class EngineStats:
+    """Time split [s] and per-iteration records of the last solve (all instances)."""
+
+    sqp_iter: int = 0  #: batched iterations (preparation + feedback rounds)
+    time_residual_model: float = 0.0
+    time_parameters: float = 0.0  #: reading iterates, packing parameters
+    time_nominal: float = 0.0  #: external mode: nominal sensitivities outside acados
+    time_preparation: float = 0.0  #: parameter write + acados rti_phase 1
+    time_hooks: float = 0.0
+    time_feedback: float = 0.0  #: acados rti_phase 2
+    time_residuals: float = 0.0  #: SQP: KKT residuals for the convergence test
+    residuals: list[np.ndarray] = field(default_factory=list)  #: (n, 4) per iteration
+    #: per instance: (qp_status, qp_iter) of every QP it solved in the SQP loop
+    qp: list[list[tuple[int, int]]] = field(default_factory=list)
+
+    def reset(self, n: int) -> None:
+        self.sqp_iter = 0
+        self.time_residual_model = self.time_parameters = self.time_nominal = 0.0
+        self.time_preparation = self.time_hooks = self.time_feedback = 0.0
+        self.time_residuals = 0.0
+        self.residuals = []
+        self.qp = [[] for _ in range(n)]
+
+
+def check_evaluation_shapes(ev: ResidualEvaluation, rows: int, ng: int, nz: int,
+                            model_name: str, rows_label: str) -> None:
+    """Check ``value (rows, ng)``, ``jacobian (rows, ng, nz)`` and ``covariance
+    (rows, ng, ng)`` (where given); :class:`ResidualShapeError` names the first mismatch."""
+    expected = {"value": (rows, ng), "jacobian": (rows, ng, nz), "covariance": (rows, ng, ng)}
+    for what, shape in expected.items():
+        got = getattr(ev, what)
+        if got is not None and got.shape != shape:
+            raise ResidualShapeError(f"{model_name}: {what} expected shape {shape} "
+                                     f"({rows_label} = {rows}, ng = {ng} = B.shape[1]), "
+                                     f"got {got.shape}")
+
+
+def _check_B(B, nx: int, model: ResidualModel | None) -> np.ndarray | None:
+    if model is None:
+        if B is not None:
+            raise ValueError("B given without a residual_model")
+        return None
+    B = np.eye(nx) if B is None else np.asarray(B, dtype=float)
+    if B.ndim != 2 or B.shape[0] != nx or B.shape[1] < 1:
+        raise ShapeError(f"B: expected shape ({nx}, ng) with ng >= 1, got {B.shape}")
+    if not np.all(np.isfinite(B)):
+        raise ShapeError("B: expected finite entries")
+    if model.output_dim is not None and model.output_dim != B.shape[1]:
+        raise ResidualShapeError(f"residual_model has {model.output_dim} outputs, but B has "
+                                 f"{B.shape[1]} columns: expected them equal")
+    return B
+
+
+def _check_terms(terms: Sequence[Term], N: int) -> tuple[Term, ...]:
+    out = tuple(terms)
+    for t in out:
+        if not isinstance(t, Term):
+            raise TypeError(f"terms: expected l4acados Term objects, got {type(t).__name__}")
+        if t.model is not None and not isinstance(t.model, ResidualModel):
+            raise TypeError(f"term {type(t).__name__}: model expected a ResidualModel or None, "
+                            f"got {type(t.model).__name__}")
+        bad = [k for k in t.stages if not 0 <= int(k) <= N]
+        if bad:
+            raise ValueError(f"term {type(t).__name__}: stages expected in [0, N] = [0, {N}], "
+                             f"got {bad}")
+    return out
+
+
+class Engine:
+    """The loop of the module docstring for ``n`` instances (the fronts subclass it).
+
+    Built from a nominal ``AcadosOcp``: the built-in terms (:func:`dynamics_terms`) and the
+    user's ``terms`` transform it (:func:`parametric_ocp`), the C exchange becomes its
+    custom update, and ``backend`` (``"single"`` for ``n = 1``, ``"list"``, ``"batch"``)
+    gives the solvers. ``isolate``: a failing instance only gets its status (the batch);
+    otherwise failures raise (the single controller).
+    """
+
+    _rows_label = "N"
+
+    def _build(self, ocp: Any, n: int, B, residual_model, *, linearization, terms,
+               use_cython: bool, cache_dir, extra_files, nominal_sensitivities,
+               backend: str, num_threads: int, isolate: bool) -> None:
+        at = acados_template()
+        if not isinstance(ocp, at.AcadosOcp):
+            raise TypeError(f"ocp: expected an acados_template.AcadosOcp, got {type(ocp).__name__}")
+        if residual_model is not None and not isinstance(residual_model, ResidualModel):
+            raise TypeError(f"residual_model: expected a l4acados ResidualModel or None, got "
+                            f"{type(residual_model).__name__}")
+        if ocp.model.x is None or ocp.model.u is None:
+            raise UnsupportedOcpError("ocp.model.x and ocp.model.u must be set")
+        nx, nu = int(ocp.model.x.shape[0]), int(ocp.model.u.shape[0])
+        try:
+            N = horizon(ocp)
+        except ValueError as exc:
+            raise UnsupportedOcpError(str(exc)) from None
+        if N < 1:
+            raise UnsupportedOcpError(f"a horizon N >= 1 expected (solver_options.N_horizon "
+                                      f"or dims.N), got {N}")
+        self.n, self.N, self.nx, self.nu, self.nz = n, N, nx, nu, nx + nu
+        self.B = _check_B(B, nx, residual_model)
+        self.ng = 0 if self.B is None else self.B.shape[1]
+        self.linearization = linearization
+        user_terms = _check_terms(terms, N)
+        so = ocp.solver_options
+        self._nlp_solver_type = so.nlp_solver_type
+        self._sqp = sqp_options(so)  # refuses what the loop cannot honour, before building
+        if linearization == "external" and so.hessian_approx == "EXACT":
+            warnings.warn("linearization='external' with hessian_approx='EXACT': the affine "
+                          "dynamics carry no curvature, so the Hessian lacks the dynamics' "
+                          "second-order terms (iterates differ from plain acados)",
+                          L4acadosWarning, stacklevel=4)
+        if nominal_sensitivities not in ("integrator", "casadi"):
+            raise ValueError("nominal_sensitivities must be 'integrator' or 'casadi', got "
+                             f"{nominal_sensitivities!r}")
+        t0 = time.perf_counter()
+        self.nominal, builtin = dynamics_terms(ocp, self.B, linearization, residual_model)
+        self._dyn: ResidualDynamics = builtin[0]
+        self.terms: tuple[Term, ...] = (*builtin, *user_terms)
+        new_ocp, self.stage_layout = parametric_ocp(ocp, self.terms)
+        self.layout = parameter_layout(self.stage_layout, linearization, nx, nu, self.ng)
+        npt = self.stage_layout.np_total
+        files = _with_exchange(new_ocp, N, nx, nu, npt, dict(extra_files or {}))
+        if backend == "batch":
+            _compat.set_batch_functionality(new_ocp)
+            use_cython = False
+        self.solver, self.build_info = build_ocp_solver(
+            new_ocp, use_cython=use_cython, cache_dir=cache_dir, extra_files=files)
+        self.build_infos: list[BuildInfo] = [self.build_info]
+        if backend == "single":
+            self._be = SingleBackend(self.solver, N, nx, nu, npt)
+        elif backend == "list":
+            self._be = ListBackend([self.solver] + [self._clone_solver() for _ in range(n - 1)],
+                                   N, nx, nu, npt)
+        else:
+            bs = _compat.load_batch_solver(self.solver, n, num_threads)
+            self._be = BatchSolverBackend(bs, N, nx, nu, npt)
+        self.solvers: tuple[Any, ...] = self._be.solvers
+        self._sims: list[Any] = []
+        if linearization == "external":
+            self._dyn.sensitivities = self._nominal_sensitivities(ocp, use_cython, cache_dir,
+                                                                  nominal_sensitivities)
+        logger.info("%s ready in %.2f s", type(self).__name__, time.perf_counter() - t0)
+        self._setup_loop(isolate, new_ocp.parameter_values)
+
+    def _setup_loop(self, isolate: bool, defaults: np.ndarray) -> None:
+        n, N, nx, nz = self.n, self.N, self.nx, self.nz
+        be = self._be
+        self._isolate = isolate
+        self._P = be.params  # (n, N+1, np)
+        self._P[:] = defaults
+        it = be.iterate  # (n, N nz + nx)
+        rs, es = it.strides[0], it.itemsize
+        self._Z = it[:, : N * nz].reshape(n, N, nz)
+        self._X = np.lib.stride_tricks.as_strided(it, (n, N + 1, nx), (rs, nz * es, es),
+                                                  writeable=False)
+        self._U = np.lib.stride_tricks.as_strided(it[:, nx:], (n, N, self.nu),
+                                                  (rs, nz * es, es), writeable=False)
+        for t in self.terms:
+            if t.constant:
+                t.pack(self._P, self._X, self._U, None, None)
+        for i, s in enumerate(self.solvers):
+            for k in range(N + 1):
+                s.set(k, "p", self._P[i, k])
+        self._qp_warm = [QpWarmStart() for _ in self.solvers]
+        if self._nlp_solver_type == "SQP":
+            self._apply_qp_tolerances()
+        self.status = np.zeros(n, dtype=int)
+        self._sqp_iter = np.zeros(n, dtype=int)
+        self._prepared = np.zeros(n, dtype=bool)
+        self._any_prepared = False  # == self._prepared.any(), kept as a Python bool
+        self._all = np.arange(n)
+        self._in_sqp = False
+        self.stats = EngineStats()
+        self.stats.reset(n)
+        self._hook_calls: tuple = ()
+        self._cov_hooks: tuple = ()
+        self.last_evaluation: ResidualEvaluation | None = None
+        self._evs: dict[Term, ResidualEvaluation] = {}
+        self._plan()
+
+    def _plan(self) -> None:
+        """Which terms are packed, the models to call and the direct path (after a change
+        of model too)."""
+        N, nz, terms = self.N, self.nz, self.terms
+        self._packed = tuple(t for t in terms if not t.constant and (
+            t.model is not None or t is not self._dyn or self.linearization == "external"))
+        self._terminal = any(N in t.stages for t in terms if not t.constant)
+        groups: dict[int, tuple[ResidualModel, list[Term]]] = {}
+        for t in terms:
+            if t.model is not None:
+                groups.setdefault(id(t.model), (t.model, []))[1].append(t)
+        self._groups = tuple((m, tuple(ts)) for m, ts in groups.values())
+        self._models = tuple(m for m, _ in self._groups)
+        # n = 1, the dynamics residual the only term with a model: the direct path
+        self._fast = (isinstance(self._be, SingleBackend) and len(self._groups) <= 1
+                      and all(t is self._dyn for t in self._packed)
+                      and (not self._groups or self._groups[0][1] == (self._dyn,)))
+        if self._fast:
+            be1: SingleBackend = self._be
+            self._read1, self._prepare1, self._feedback1 = be1.read1, be1.prepare1, be1.feedback1
+            self._Z1 = self._Z[0]
+            self._eval1 = None if self._dyn.model is None else self._dyn.model.evaluate
+            self._dyn_pack = self._dyn.pack if self._packed else None
+            N_, ng = self.N, self.ng
+            self._shapes1 = ((N_, ng), (N_, ng, nz), (N_, ng, ng))
+
+    @property
+    def last_evaluations(self) -> dict[Term, ResidualEvaluation]:
+        """The evaluation of every term with a model at the last preparation (rows of the
+        instances prepared then)."""
+        if self._fast:
+            ev = self.last_evaluation
+            return {} if ev is None else {self._dyn: ev}
+        return self._evs
+
+    @property
+    def residual_model(self) -> ResidualModel | None:
+        """The dynamics residual's model; may be replaced by another of the same output
+        width (e.g. after retraining), not added to or removed from a controller."""
+        return self._dyn.model
+
+    @residual_model.setter
+    def residual_model(self, model: ResidualModel | None) -> None:
+        if (model is None) != (self._dyn.model is None):
+            raise ValueError("residual_model: a controller built with (without) a model "
+                             "takes another model (None) only")
+        if model is not None:
+            _check_B(self.B, self.nx, model)
+        self._dyn.model = model
+        self._plan()
+
+    def read_iterates(self) -> np.ndarray:
+        """A copy of every instance's ``Z = [x_k, u_k]_{k<N}``, ``(n, N, nz)``."""
+        self._be.read(None)
+        return self._Z.copy()
+
+    def solver_phase(self, rti_phase: int) -> np.ndarray:
+        """acados' phase ``rti_phase`` (1 or 2) of every instance alone (no model, no
+        parameters: the floor the benchmarks compare against); statuses ``(n,)``."""
+        if rti_phase not in (1, 2):
+            raise ValueError(f"rti_phase: expected 1 or 2, got {rti_phase!r}")
+        return self._be.phase(None, rti_phase)
+
+    def _set_hooks(self, calls: Sequence[Any], cov_sources: Sequence[Any]) -> None:
+        """``calls``: ``fn(active, Z, evaluation)`` after every preparation; ``cov_sources``:
+        objects whose ``needs_covariance`` asks the dynamics model for its covariance."""
+        self._hook_calls = tuple(calls)
+        self._cov_hooks = tuple(cov_sources)
+
+    # ------------------------------------------------------------------ setup
+    def _clone_solver(self) -> Any:
+        """One more solver instance (own memory and iterate) of the compiled build."""
+        s0 = self.solver
+        if not isinstance(s0, acados_template().AcadosOcpSolver):  # the Cython interface
+            with quiet():
+                return type(s0)(self.build_info.model_name, "SQP_RTI", self.N)
+        return _compat.load_ctypes_solver(s0.acados_ocp, "ocp",
+                                          self.build_info.directory / "acados_ocp.json")
+
+    def _nominal_sensitivities(self, ocp, use_cython, cache_dir, how: str):
+        """``(Z (M, nz), P_user (M, np)) -> (F (M, nx), ∂F/∂z (M, nx, nz))``, rows stage-
+        major per instance (stage ``k = row mod N``)."""
+        nominal, N, nx, nz = self.nominal, self.N, self.nx, self.nz
+        if how == "casadi" and nominal.F is None:
+            raise UnsupportedOcpError(
+                f"nominal_sensitivities='casadi' needs an ERK or DISCRETE model, got "
+                f"integrator_type {nominal.integrator}: use 'integrator'")
+        if nominal.integrator == "DISCRETE" or how == "casadi":
+            x, u, p = nominal.x, nominal.u, nominal.p
+            dt = (ca.MX if isinstance(x, ca.MX) else ca.SX).sym("dt", 1)
+            Fx = nominal.F(x, u, p, dt)
+            f = ca.Function("F_jac", [x, u, p, dt], [Fx, ca.jacobian(Fx, ca.vertcat(x, u))])
+            maps: dict[int, Any] = {}
+            ts = nominal.time_steps
+
+            def casadi_sens(Z, P):
+                M = Z.shape[0]
+                fm = maps.get(M)
+                if fm is None:
+                    fm = maps[M] = f.map(M)
+                F, J = fm(Z[:, :nx].T, Z[:, nx:].T, P.T, np.tile(ts, M // N)[None, :])
+                return np.asarray(F).T, np.asarray(J).reshape(nx, M, nz).transpose(1, 0, 2)
+
+            return casadi_sens
+        at = acados_template()
+        steps = np.unique(nominal.time_steps)
+        for T in steps:
+            sim = at.AcadosSim()
+            sim.model = _copy_model_for_sim(ocp.model)
+            so = sim.solver_options
+            so.T = float(T)
+            so.integrator_type = nominal.integrator
+            so.num_stages = nominal.num_stages
+            so.num_steps = nominal.num_steps
+            so.newton_iter = ocp.solver_options.sim_method_newton_iter
+            so.sens_forw = True
+            so.sens_adj = False
+            so.sens_hess = False
+            so.sens_algebraic = False
+            if self.layout.np_user:
+                sim.parameter_values = np.zeros(self.layout.np_user)
+            solver, info = build_sim_solver(sim, use_cython=use_cython, cache_dir=cache_dir)
+            self._sims.append(solver)
+            self.build_infos.append(info)
+        index = {float(T): i for i, T in enumerate(steps)}
+        sims = [self._sims[index[float(T)]] for T in nominal.time_steps]
+        np_user, isolate = self.layout.np_user, self._isolate_failures
+
+        def integrator_sens(Z, P):
+            M = Z.shape[0]
+            F, J = np.empty((M, nx)), np.empty((M, nx, nz))
+            for r in range(M):
+                k = r % N
+                sim = sims[k]
+                sim.set("x", Z[r, :nx])
+                sim.set("u", Z[r, nx:])
+                if np_user:
+                    sim.set("p", P[r])
+                status = sim.solve()
+                if status != 0:
+                    if not isolate():
+                        raise SolverError(status, where=f"integrator at stage {k}")
+                    F[r] = J[r] = np.nan  # a failed linearization of that instance
+                    continue
+                F[r] = sim.get("x")
+                J[r] = sim.get("S_forw")
+            return F, J
+
+        return integrator_sens
+
+    def _isolate_failures(self) -> bool:
+        return self._isolate
+
+    # --------------------------------------------------------------- iteration
+    def _begin_sampling_time(self) -> None:
+        """New statistics and statuses; every model's ``on_new_sampling_time``."""
+        st = self.stats
+        st.reset(self.n)
+        self.status[:] = 0
+        self._sqp_iter[:] = 0
+        if self._models:
+            t0 = time.perf_counter()
+            for m in self._models:
+                m.on_new_sampling_time()
+            st.time_residual_model += time.perf_counter() - t0
+
+    def _prepare_one(self) -> None:
+        """:meth:`_prepare` for one instance and the dynamics residual alone."""
+        clock = time.perf_counter
+        st = self.stats
+        t0 = clock()
+        self._read1()
+        Z = self._Z1.copy()
+        t1 = clock()
+        ev = None
+        if self._eval1 is not None:
+            cov = False
+            for h in self._cov_hooks:
+                if h.needs_covariance:
+                    cov = True
+                    break
+            ev = self._eval1(Z, jacobian=True, covariance=cov)
+            sv, sj, sc = self._shapes1
+            if not (ev.value.shape == sv and (ev.jacobian is None or ev.jacobian.shape == sj)
+                    and (ev.covariance is None or ev.covariance.shape == sc)):
+                self._check_dynamics(ev, self.N)
+        t2 = clock()
+        tn = 0.0
+        if self._dyn_pack is not None:
+            tn0 = self._dyn.time_nominal
+            self._dyn_pack(self._P, self._X, self._U, Z, ev)
+            tn = self._dyn.time_nominal - tn0
+        t3 = clock()
+        status = self._prepare1(self._terminal)
+        t4 = clock()
+        self.last_evaluation = ev
+        nan = status == _NAN
+        if not (nan and self._isolate):
+            for h in self._hook_calls:
+                h(self._all, Z[None], ev)
+        t5 = clock()
+        st.time_residual_model += t2 - t1
+        st.time_parameters += (t1 - t0) + (t3 - t2) - tn
+        st.time_nominal += tn
+        st.time_preparation += t4 - t3
+        st.time_hooks += t5 - t4
+        self._prepared[0] = True
+        self._any_prepared = True
+        # acados keeps reporting the status of the last QP from the preparation phase
+        # (e.g. 4 after a failed QP), so only a NaN in the linearization counts here
+        if nan:
+            self._nan_in_preparation(self._all)
+
+    def _nan_in_preparation(self, idx: np.ndarray) -> None:
+        if not self._isolate:
+            raise SolverError(_NAN, where="preparation")
+        self._fail(idx, _NAN)
+
+    def _check_dynamics(self, ev: ResidualEvaluation, rows: int) -> None:
+        check_evaluation_shapes(ev, rows, self.ng, self.nz, type(self._dyn.model).__name__,
+                                self._rows_label)
+
+    def _fail(self, idx: np.ndarray, status: int) -> None:
+        self.status[idx] = status
+        self._prepared[idx] = False
+        self._any_prepared = bool(self._prepared.any())
+
+    def _evaluate(self, Z: np.ndarray, X: np.ndarray, U: np.ndarray
+                  ) -> tuple[dict[Term, Any], dict[Term, ResidualEvaluation]]:
+        """Inputs and evaluations of every term, one ``evaluate`` per distinct model."""
+        n, N = Z.shape[0], self.N
+        Zrows = Z.reshape(n * N, self.nz)
+        inputs: dict[Term, Any] = {}
+        for t in self.terms:
+            if not t.constant:
+                inputs[t] = Zrows if t.uses_stage_iterate else t.inputs(X, U)
+        evs: dict[Term, ResidualEvaluation] = {}
+        dyn = self._dyn
+        for model, terms in self._groups:
+            cov = any(t.needs_covariance() for t in terms) or (
+                dyn in terms and any(h.needs_covariance for h in self._cov_hooks))
+            if len(terms) == 1:
+                ev = model.evaluate(inputs[terms[0]], jacobian=True, covariance=cov)
+                parts = {terms[0]: ev}
+                rows = inputs[terms[0]].shape[0]
+            else:
+                ins = [inputs[t] for t in terms]
+                counts = [a.shape[0] for a in ins]
+                ev = model.evaluate(np.concatenate(ins), jacobian=True, covariance=cov)
+                rows, parts, o = sum(counts), {}, 0
+                for t, c in zip(terms, counts, strict=True):
+                    sl = slice(o, o + c)
+                    o += c
+                    parts[t] = ResidualEvaluation(
+                        ev.value[sl], None if ev.jacobian is None else ev.jacobian[sl],
+                        None if ev.covariance is None else ev.covariance[sl])
+            if ev.value.shape[0] != rows:
+                raise ResidualShapeError(f"{type(model).__name__}: value expected {rows} rows "
+                                         f"(one per input row), got shape {ev.value.shape}")
+            if dyn in parts:
+                self._check_dynamics(parts[dyn], n * N)
+            evs.update(parts)
+        return inputs, evs
+
+    def _prepare(self, active: np.ndarray | None) -> None:
+        """Preparation of the instances ``active`` (``None``: all); failures set their
+        status (``isolate``) or raise."""
+        if self._fast:
+            return self._prepare_one()
+        st = self.stats
+        clock = time.perf_counter
+        t0 = clock()
+        self._be.read(active)
+        if active is None:
+            Z, X, U = self._Z.copy(), self._X, self._U
+        else:
+            Z, X, U = self._Z[active], self._X[active], self._U[active]
+        t1 = clock()
+        inputs: dict[Term, Any] = {}
+        evs: dict[Term, ResidualEvaluation] = {}
+        if self._groups and (active is None or active.size):
+            if self._isolate:
+                active, Z, X, U, inputs, evs = self._evaluate_isolated(active, Z, X, U)
+            else:
+                inputs, evs = self._evaluate(Z, X, U)
+        else:
+            Zrows = Z.reshape(-1, self.nz)
+            inputs = {t: Zrows if t.uses_stage_iterate else t.inputs(X, U)
+                      for t in self._packed}
+        t2 = clock()
+        tn0 = self._dyn.time_nominal
+        P = self._P if active is None else self._P[active]
+        for t in self._packed:
+            t.pack(P, X, U, inputs[t], evs.get(t))
+        if active is not None:
+            self._P[active] = P
+        tn = self._dyn.time_nominal - tn0
+        if self._isolate and self.linearization == "external":
+            bad = ~np.isfinite(P.reshape(P.shape[0], -1)).all(axis=1)
+            if bad.any():
+                idx = self._all if active is None else active
+                self._fail(idx[bad], _NAN)
+                active, Z = idx[~bad], Z[~bad]
+                evs = {t: _take(e, ~bad) for t, e in evs.items()}
+        t3 = clock()
+        stat = self._be.prepare(active, self._terminal)
+        t4 = clock()
+        idx = self._all if active is None else active
+        nan = stat == _NAN
+        if nan.any() and self._isolate:
+            self._fail(idx[nan], _NAN)
+            idx, Z = idx[~nan], Z[~nan]
+            evs = {t: _take(e, ~nan) for t, e in evs.items()}
+        self._prepared[idx] = True
+        self._any_prepared = bool(self._prepared.any())
+        ev = evs.get(self._dyn)
+        self.last_evaluation, self._evs = ev, evs
+        for h in self._hook_calls:
+            h(idx, Z, ev)
+        t5 = clock()
+        st.time_parameters += (t1 - t0) + (t3 - t2) - tn
+        st.time_nominal += tn
+        st.time_residual_model += t2 - t1
+        st.time_preparation += t4 - t3
+        st.time_hooks += t5 - t4
+        if nan.any() and not self._isolate:
+            raise SolverError(_NAN, where="preparation")
+
+    def _evaluate_isolated(self, active, Z, X, U):
+        """:meth:`_evaluate`; instances whose rows give non-finite input or output are
+        found by evaluating them alone, get status 1 and drop out."""
+        try:
+            return (active, Z, X, U, *self._evaluate(Z, X, U))
+        except NonFiniteError:
+            idx = self._all if active is None else active
+            keep = np.ones(idx.size, dtype=bool)
+            for a in range(idx.size):
+                try:
+                    self._evaluate(Z[a:a + 1], X[a:a + 1], U[a:a + 1])
+                except NonFiniteError:
+                    keep[a] = False
+            self._fail(idx[~keep], _NAN)
+            active, Z, X, U = idx[keep], Z[keep], X[keep], U[keep]
+            if not keep.any():
+                return active, Z, X, U, {}, {}
+            return (active, Z, X, U, *self._evaluate(Z, X, U))
+
+    def _feedback(self, active: np.ndarray | None) -> None:
+        t0 = time.perf_counter()
+        if self._fast:
+            self.status[0] = self._feedback1()
+            self._sqp_iter[0] += 1
+            self._prepared[0] = False
+        elif active is None or active.size == self.n:
+            self.status[:] = self._be.feedback(None)
+            self._sqp_iter += 1
+            self._prepared[:] = False
+        else:
+            self.status[active] = self._be.feedback(active)
+            self._sqp_iter[active] += 1
+            self._prepared[active] = False
+        self._any_prepared = False if active is None else bool(self._prepared.any())
+        self.stats.time_feedback += time.perf_counter() - t0
+
+    def _run_sqp(self) -> None:
+        """acados' SQP per instance (module docstring); statuses in :attr:`status`."""
+        self._in_sqp = True
+        try:
+            self._sqp_loop()
+        finally:
+            self._in_sqp = False
+            self._prepared[:] = False
+            self._any_prepared = False
+
+    def _sqp_loop(self) -> None:
+        opts, n, st = self._sqp, self.n, self.stats
+        if opts.changed_qp_tol:
+            self._apply_qp_tolerances()
+        running = self.status == 0
+        converged = np.zeros(n, dtype=bool)
+        for it in range(opts.max_iter + 1):
+            last = it >= opts.max_iter
+            if last and not opts.eval_residual_at_max_iter:
+                break  # acados stops after max_iter QPs without linearizing again
+            idx = np.flatnonzero(running & ~self._prepared)
+            if idx.size:
+                self._prepare(None if idx.size == n else idx)
+            running &= self.status == 0
+            t0 = time.perf_counter()
+            res = np.full((n, 4), np.nan)
+            for i in np.flatnonzero(running):
+                res[i] = np.asarray(self.solvers[i].get_residuals(recompute=True),
+                                    dtype=float).ravel()
+            st.time_residuals += time.perf_counter() - t0
+            st.residuals.append(res)
+            nan = running & np.isnan(res).any(axis=1)
+            self.status[nan] = _NAN
+            running &= ~nan
+            done = running & np.all(res < opts.tol, axis=1)
+            converged |= done
+            running &= ~done
+            if last or not running.any():
+                break
+            active = np.flatnonzero(running)
+            warm = 0 if it == 0 else opts.qp_warm_start  # cold first QP, then warm
+            for i in active:
+                self._qp_warm[i].set(self.solvers[i], warm)
+            self._feedback(None if active.size == n else active)
+            st.sqp_iter += 1
+            for i in active:
+                st.qp[i].append(self._last_qp_info(i))
+            running &= self.status == 0
+            if not running.any():  # every QP failed: stop as acados does, nothing to test
+                break
+        self.status[running] = _MAXITER
+        self.status[converged] = 0
+
+    def _last_qp_info(self, i: int) -> tuple[int, int]:
+        """``(qp_status, qp_iter)`` of the QP of instance ``i``'s last feedback."""
+        S = self.solvers[i].get_stats("statistics")
+        return int(S[1, -1]), int(S[2, -1])
+
+    # ------------------------------------------------------------------ options
+    def _apply_qp_tolerances(self) -> None:
+        """Hand every QP solver the tolerances acados' SQP would give it."""
+        for s in self.solvers:
+            apply_qp_tolerances(s, self._sqp.qp_tol)
+        self._sqp.changed_qp_tol = False
+
+    @property
+    def sqp_settings(self):
+        """The SQP settings the loop applies (:class:`~._sqp_options.SqpOptions`: ``tol``,
+        ``qp_tol``, ``max_iter``, ``qp_warm_start``, ...); change them with
+        :meth:`options_set`."""
+        return self._sqp
+
+    @property
+    def integrators(self) -> tuple[Any, ...]:
+        """The acados integrators of the nominal sensitivities (external mode with
+        ``nominal_sensitivities="integrator"``; empty otherwise)."""
+        return tuple(self._sims)
+
+    def options_set(self, field_: str, value) -> None:
+        """acados options for every instance; in SQP mode ``tol_*``, ``qp_tol_*``,
+        ``max_iter`` and ``qp_warm_start`` act on the loop as they act on acados' SQP.
+
+        ``tol_X`` sets the NLP tolerance and, as in acados, the QP tolerance ``X``;
+        ``qp_tol_X`` the QP tolerance only. Tolerances must be positive finite numbers.
+        """
+        if field_ == "rti_phase":
+            raise ValueError(f"rti_phase is managed by {type(self).__name__}: call "
+                             f"preparation() and feedback()")
+        sqp, opts = self._nlp_solver_type == "SQP", self._sqp
+        if field_ in _TOL_FIELDS:
+            v = check_tolerance(field_, value)
+            i = _TOL_FIELDS[field_]
+            opts.tol[i] = v
+            if sqp:
+                opts.qp_tol[i] = v
+                opts.changed_qp_tol = True
+            return
+        if field_ in _QP_TOL_FIELDS:
+            v = check_tolerance(field_, value)
+            if sqp:
+                opts.qp_tol[_QP_TOL_FIELDS[field_]] = v
+                opts.changed_qp_tol = True
+            else:
+                for s in self.solvers:
+                    s.options_set(field_, v)
+            return
+        if field_ in ("max_iter", "nlp_solver_max_iter"):
+            opts.max_iter = check_max_iter(field_, value)
+            return
+        if field_ == "qp_warm_start":
+            w = check_warm_start(field_, value)
+            opts.qp_warm_start = w
+            if sqp:
+                for q in self._qp_warm:
+                    q.state = None  # set again before the next QP
+            else:
+                for s in self.solvers:
+                    s.options_set(field_, w)
+            return
+        if sqp and field_ == "warm_start_first_qp":
+            if value:
+                raise UnsupportedOcpError("warm_start_first_qp is not supported in SQP mode: "
+                                          "the loop cold-starts the first QP of each solve")
+            return
+        if field_ == "globalization" and value != "FIXED_STEP":
+            raise UnsupportedOcpError(f"globalization FIXED_STEP expected (full SQP steps, as "
+                                      f"the residual model is evaluated per iteration), got "
+                                      f"{value!r}")
+        if sqp and field_ == "initialize_t_slacks" and value:
+            raise UnsupportedOcpError("initialize_t_slacks is not supported in SQP mode: the "
+                                      "loop does not initialize the slacks t at each solve")
+        if field_ == "step_length":
+            opts.step_length = float(value)
+        for s in self.solvers:
+            s.options_set(field_, value)
+
+    def _set_user_params(self, i: int, stage: int, value, what: str) -> None:
+        """The user's parameters ``(np,)`` of instance ``i`` at ``stage``."""
+        v = np.asarray(value, dtype=float).ravel()
+        npu = self.layout.np_user
+        if v.shape != (npu,):
+            raise ShapeError(f"p {what}at stage {stage}: expected shape ({npu},), got {v.shape}")
+        self._P[i, stage, : npu] = v
+        self.solvers[i].set(stage, "p", self._P[i, stage])
+
+    def _residuals_of(self, i: int) -> np.ndarray:
+        return np.asarray(self.solvers[i].get_residuals(recompute=True), dtype=float).ravel()
+
+
+def _take(ev: ResidualEvaluation | None, keep: np.ndarray) -> ResidualEvaluation | None:
+    """The rows of the kept instances (``keep`` a boolean mask over instances)."""
+    if ev is None:
+        return None
+    rows = np.repeat(keep, ev.value.shape[0] // keep.size)
+    return ResidualEvaluation(ev.value[rows],
+                              None if ev.jacobian is None else ev.jacobian[rows],
+                              None if ev.covariance is None else ev.covariance[rows])
+
+
+def _with_exchange(ocp, N: int, nx: int, nu: int, np_total: int,
+                   files: dict[str, str]) -> dict[str, str]:
+    """Install the C exchange as the solver's custom update, forwarding to a custom update
+    the OCP already has (e.g. zero-order GP-MPC's)."""
+    so = ocp.solver_options
+    inner = None
+    if so.custom_update_filename:
+        src, hdr = so.custom_update_filename, so.custom_update_header_filename
+        if not hdr:
+            raise UnsupportedOcpError("a custom update needs custom_update_header_filename too")
+        for fname in (src, hdr):
+            base = os.path.basename(fname)
+            if base not in files:
+                if not os.path.isfile(fname):
+                    raise UnsupportedOcpError(
+                        f"custom update file {fname!r}: expected it in extra_files or on disk")
+                with open(fname) as fh:
+                    files[base] = fh.read()
+        inner = (os.path.basename(src), os.path.basename(hdr))
+    files.update(exchange_sources(N=N, nx=nx, nu=nu, np_=np_total, inner=inner))
+    so.custom_update_filename = EXCHANGE_SOURCE
+    so.custom_update_header_filename = EXCHANGE_HEADER
+    so.custom_update_copy = False
+    return files
+
+
+def _copy_model_for_sim(model):
+    at = acados_template()
+    m = at.AcadosModel()
+    m.name = f"{model.name}_nominal"
+    for attr in ("x", "u", "p", "xdot", "z", "f_expl_expr", "f_impl_expr"):
+        setattr(m, attr, getattr(model, attr))
+    return m
+
+

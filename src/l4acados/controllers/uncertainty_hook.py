@@ -1,0 +1,261 @@
+r"""The zero-order GP-MPC preparation hook: covariances and tightening for ``n`` instances.
+
+After acados' preparation of the active instances :math:`i` (one residual call with
+covariance :math:`\Sigma^d (n·N, nd, nd)` for all of them), per instance
+
+.. math::
+   \Sigma^i_0 = P^i_0,\qquad
+   \Sigma^i_{k+1} = (A^i_k + B^i_k K)\,\Sigma^i_k\,(A^i_k + B^i_k K)^\top
+                    + B_d\,\Sigma^d(\hat z^i_k)\,B_d^\top + G \Sigma_w G^\top,
+   \qquad \beta^i_j = \gamma_j \sqrt{(C_j + D_j K)\,\Sigma^i_k\,(C_j + D_j K)^\top},
+
+and the selected bounds of instance :math:`i` are moved by :math:`\beta^i` before its QP.
+Backends: ``"c"`` (the compiled custom update of :mod:`l4acados.uncertainty.custom_update`
+in each instance's solver: one call per instance and iteration) and ``"numpy"`` (QP matrices
+read through the Python interface, :mod:`l4acados.uncertainty.propagate`, bounds set with
+``constraints_set``). Every instance has its own settings (``P0``, nominal bounds; ``K``,
+``Σ_w``, ``γ`` set for all at once by the fronts).
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import numpy as np
+
+from l4acados.errors import PropagationError, ShapeError
+from l4acados.models.base import ResidualEvaluation
+from l4acados.uncertainty.propagate import constraint_backoffs, propagate_covariances
+from l4acados.uncertainty.tightening import (
+    CMD_READ,
+    CMD_UPDATE,
+    TighteningLayout,
+    UncertaintySettings,
+)
+
+__all__ = ["UncertaintyHook"]
+
+_STATUS = {-1: "data array of the wrong length", -2: "update before configuration",
+           -3: "unknown command", -4: "the solver has no QP memory"}
+
+
+class UncertaintyHook:
+    """Propagation and tightening of ``n`` instances (a batch preparation hook).
+
+    ``covariance_update``: ``"zero-order"`` (every SQP iteration) or ``"fixed"`` (once per
+    solve, after :meth:`new_solve`); ``backend``: ``"c"`` or ``"numpy"``, switchable
+    between solves. :meth:`attach` hands it the instances' solvers.
+    """
+
+    def __init__(self, tightening: TighteningLayout, settings: UncertaintySettings, n: int,
+                 covariance_update: str, backend: str):
+        lay = self.tightening = tightening
+        self.n = n
+        self.settings = [settings] + [copy.deepcopy(settings) for _ in range(n - 1)]
+        self.covariance_update, self.backend = covariance_update, backend
+        self._cfg = np.zeros((n, lay.configure_len))
+        self._upd = np.zeros((n, lay.update_len))
+        self._upd[:, 0] = CMD_UPDATE
+        self._read = np.zeros(lay.read_len)
+        self._Sigma: list[np.ndarray | None] = [None] * n
+        self._last_backend: list[str | None] = [None] * n
+        self._dirty = np.ones(n, dtype=bool)
+        self._have = np.zeros(n, dtype=bool)
+        self._fresh = True
+        self.updates = 0  #: propagations run so far (one per hook call with work)
+        self.solvers: tuple[Any, ...] = ()
+        for i in range(n):
+            self.set_initial_covariance(i, settings.P0)
+
+    def attach(self, solvers) -> None:
+        self.solvers = tuple(solvers)
+        if self.backend == "c":
+            for i in range(self.n):
+                self._configure(i)
+
+    # ------------------------------------------------------------ settings
+    def new_solve(self) -> None:
+        """A new solve begins (``"fixed"`` updates once per solve)."""
+        self._fresh = True
+
+    def _wants_update(self) -> bool:
+        return self.covariance_update == "zero-order" or self._fresh
+
+    @property
+    def needs_covariance(self) -> bool:
+        return self.tightening.nd > 0 and self._wants_update()
+
+    def set_initial_covariance(self, i: int, P0: np.ndarray) -> None:
+        lay = self.tightening
+        self.settings[i].P0 = P0
+        self._upd[i, lay.upd_P0:lay.upd_Sd] = P0.ravel()
+
+    def set_common(self, **values: Any) -> None:
+        """Set ``K``, ``W`` and/or ``gamma`` of every instance (applied at the next update)."""
+        for st in self.settings:
+            for k, v in values.items():
+                setattr(st, k, copy.deepcopy(v))
+        self._dirty[:] = True
+
+    def record_nominal(self, i: int, stage: int, field_: str, value) -> np.ndarray | None:
+        """For a tightened ``field_`` at ``stage``: the nominal bound vector of instance
+        ``i`` (checked, recorded, tightened at the next update); else ``None``."""
+        key = self.tightening.key_at(stage, field_)
+        if key is None:
+            return None
+        f = self.tightening.field(key)
+        v = np.asarray(value, dtype=float).ravel()
+        if v.shape != (f.size,):
+            who = "" if self.n == 1 else f" of instance {i}"
+            raise ShapeError(f"{field_}{who} at stage {stage}: expected shape ({f.size},), got "
+                             f"{v.shape}")
+        self.settings[i].nominal[key][stage - f.stages[0]] = v
+        self._dirty[i] = True
+        return v
+
+    # ------------------------------------------------------------ the hook
+    def after_preparation(self, batch: Any, active: np.ndarray, Z: np.ndarray,
+                          evaluation: ResidualEvaluation | None) -> None:
+        if not self._wants_update():
+            return
+        self._fresh = False
+        lay, N = self.tightening, self.tightening.N
+        if lay.nd > 0 and active.size and (evaluation is None or evaluation.covariance is None):
+            raise PropagationError("the residual model returned no covariance: expected "
+                                   f"({active.size * N}, {lay.nd}, {lay.nd}) (or construct "
+                                   "with use_residual_covariance=False)")
+        upd, Sd = self._upd, None
+        if lay.nd > 0 and active.size:
+            Sd = evaluation.covariance.reshape(active.size, N, lay.nd, lay.nd)
+            upd[active, lay.upd_Sd:lay.upd_beta] = Sd.reshape(active.size, -1)
+        else:
+            upd[active, lay.upd_Sd:lay.upd_beta] = 0.0
+        c = self.backend == "c"
+        for a, i in enumerate(active.tolist()):
+            if c:
+                if self._dirty[i]:
+                    self._configure(i)
+                row = upd[i]
+                row[1] = 1.0
+                self.solvers[i].custom_update(row)
+                if row[1] != 0.0:
+                    self._check(row, i, "update")
+            else:
+                self._update_numpy(i, np.zeros((N, lay.nd, lay.nd)) if Sd is None else Sd[a])
+            self._last_backend[i] = self.backend
+        self._have[active] = True
+        self.updates += 1
+
+    def _check(self, data: np.ndarray, i: int, what: str) -> None:
+        status = int(data[1])
+        if status != 0:
+            who = "" if self.n == 1 else f"instance {i}: "
+            raise PropagationError(f"{who}custom update ({what}) failed with status {status} "
+                                   f"({_STATUS.get(status, 'unknown')}); expected 0")
+
+    def _configure(self, i: int) -> None:
+        self.settings[i].pack_configure(self.tightening, out=self._cfg[i])
+        self.solvers[i].custom_update(self._cfg[i])
+        self._check(self._cfg[i], i, "configure")
+        self._dirty[i] = False
+
+    def _update_numpy(self, i: int, Sd: np.ndarray) -> None:
+        lay, st, solver = self.tightening, self.settings[i], self.solvers[i]
+        N, nx, nu = lay.N, lay.nx, st.K.shape[0]
+        get = solver.get_from_qp_in
+        A = np.array([get(k, "A") for k in range(N)]).reshape(N, nx, nx)
+        Bm = np.array([get(k, "B") for k in range(N)]).reshape(N, nx, nu)
+        Sigma = propagate_covariances(A, Bm, st.K, Sd if lay.nd else None,
+                                      st.B_d if lay.nd else None, st.W, None, st.P0)
+        d = self._upd[i]
+        self._Sigma[i] = Sigma
+        CD: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}
+        KSK = None
+        for f in lay.fields:
+            stages = np.array(f.stages, dtype=int)
+            if stages.size == 0:
+                continue
+            rows = np.array(f.rows, dtype=int)
+            S = Sigma[stages]
+            if f.kind == "x":
+                beta = st.gamma[f.key] * np.sqrt(np.maximum(S[:, rows, rows], 0.0))
+            elif f.kind == "u":
+                if KSK is None:
+                    KSK = st.K[None] @ Sigma[:N] @ st.K.T[None]
+                beta = st.gamma[f.key] * np.sqrt(np.maximum(KSK[stages][:, rows, rows], 0.0))
+            else:
+                C = np.empty((stages.size, rows.size, nx))
+                D = np.zeros((stages.size, rows.size, nu))
+                for s, k in enumerate(f.stages):
+                    if k not in CD:
+                        CD[k] = (get(k, "C"), get(k, "D") if k < N else None)
+                    Ck, Dk = CD[k]
+                    C[s] = Ck[rows]
+                    if Dk is not None:
+                        D[s] = Dk[rows]
+                beta = constraint_backoffs(S, C, D, st.K, st.gamma[f.key])
+            o = lay.upd_beta + f.beta_offset
+            d[o:o + beta.size] = beta.ravel()
+            sign = 1.0 if f.lower else -1.0
+            idx = list(f.idx)
+            for s, k in enumerate(f.stages):
+                vec = st.nominal[f.key][s].copy()
+                vec[idx] += sign * beta[s]
+                solver.constraints_set(int(k), f.field, vec)
+        d[1] = 0.0
+
+    # ------------------------------------------------------------ results
+    def require(self, i: int) -> None:
+        if not self._have[i]:
+            who = "" if self.n == 1 else f"instance {i}: "
+            raise PropagationError(f"{who}no covariance propagation has run yet: call solve() "
+                                   "or preparation() first")
+
+    def covariances(self, i: int) -> np.ndarray:
+        """:math:`\\Sigma^i_0..\\Sigma^i_N` ``(N+1, nx, nx)`` of instance ``i``'s last update."""
+        self.require(i)
+        lay = self.tightening
+        if self._last_backend[i] == "numpy":
+            return self._Sigma[i].copy()
+        d = self._read
+        d[0], d[1] = CMD_READ, 1.0
+        self.solvers[i].custom_update(d)
+        self._check(d, i, "read")
+        return d[2:].reshape(lay.N + 1, lay.nx, lay.nx).copy()
+
+    def backoffs(self, i: int) -> dict[str, np.ndarray]:
+        """Back-offs per tightened field of instance ``i``'s last update: path fields
+        ``(N+1, n)`` (NaN where not tightened), terminal fields ``(n,)``."""
+        self.require(i)
+        lay = self.tightening
+        out: dict[str, np.ndarray] = {}
+        for f in lay.fields:
+            o = lay.upd_beta + f.beta_offset
+            vals = self._upd[i, o:o + len(f.stages) * f.n].reshape(len(f.stages), f.n)
+            if f.stages == (lay.N,) and f.key.endswith("_e"):
+                out[f.key] = vals[0].copy()
+            else:
+                full = np.full((lay.N + 1, f.n), np.nan)
+                full[list(f.stages)] = vals
+                out[f.key] = full
+        return out
+
+    def tightened_bounds(self, i: int) -> dict[str, np.ndarray]:
+        """The full bound vectors of instance ``i``'s last update: ``(N+1, size)`` (terminal
+        ``(size,)``), nominal where not tightened."""
+        beta, N = self.backoffs(i), self.tightening.N
+        out: dict[str, np.ndarray] = {}
+        for f in self.tightening.fields:
+            nom = self.settings[i].nominal[f.key]
+            sign = 1.0 if f.lower else -1.0
+            if f.key.endswith("_e"):
+                v = nom[0].copy()
+                v[list(f.idx)] += sign * beta[f.key]
+            else:
+                v = np.full((N + 1, f.size), np.nan)
+                v[list(f.stages)] = nom
+                for j, r in enumerate(f.idx):
+                    v[list(f.stages), r] += sign * beta[f.key][list(f.stages), j]
+            out[f.key] = v
+        return out
