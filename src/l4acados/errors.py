@@ -59,10 +59,13 @@ class AcadosStatus(enum.IntEnum):
 
     @property
     def message(self) -> str:
+        """The readable message of this status."""
         return _STATUS_MESSAGES[self]
 
     @classmethod
     def from_code(cls, code: int) -> AcadosStatus | int:
+        """The :class:`AcadosStatus` of ``code``, or ``int(code)`` for a code acados does not
+        define."""
         try:
             return cls(int(code))
         except ValueError:

@@ -102,6 +102,7 @@ class BatchSolveResult:
         return self.status.nonzero()[0].size == 0
 
     def describe(self) -> str:
+        """One line naming every failed instance with its status and message."""
         parts = []
         for i in self.failed:
             s = AcadosStatus.from_code(int(self.status[i]))
@@ -687,10 +688,13 @@ class BatchResidualLearningMPC:
         return self.solvers[i].get(stage, field_)
 
     def cost_set(self, i: int, stage: int, field_: str, value) -> None:
+        """Like ``AcadosOcpSolver.cost_set`` for instance ``i`` (e.g. ``"yref"`` ``(ny,)``)."""
         i, stage = _check_index(i, self.n_batch), self._check_stage(stage)
         self.solvers[i].cost_set(stage, field_, np.asarray(value, dtype=float))
 
     def constraints_set(self, i: int, stage: int, field_: str, value) -> None:
+        """Like ``AcadosOcpSolver.constraints_set`` for instance ``i`` (e.g. ``"lbx"``
+        ``(nbx,)``)."""
         i, stage = _check_index(i, self.n_batch), self._check_stage(stage)
         self.solvers[i].constraints_set(stage, field_, np.asarray(value, dtype=float))
 

@@ -127,9 +127,13 @@ class BatchZeroOrderGPMPC:
         self.batch.preparation()
 
     def feedback(self, *, raise_on_failure: bool = True) -> BatchSolveResult:
+        """QP and step of every prepared instance with its tightened bounds (as
+        :meth:`BatchResidualLearningMPC.feedback`)."""
         return self.batch.feedback(raise_on_failure=raise_on_failure)
 
     def solve(self, *, raise_on_failure: bool = True) -> BatchSolveResult:
+        """Solve all instances (as :meth:`BatchResidualLearningMPC.solve`), propagating and
+        tightening at every SQP iteration."""
         self._fresh = True
         return self.batch.solve(raise_on_failure=raise_on_failure)
 
@@ -142,12 +146,15 @@ class BatchZeroOrderGPMPC:
     last_result = property(lambda self: self.batch.last_result)
 
     def get_solution(self) -> tuple[np.ndarray, np.ndarray]:
+        """``X (n_batch, N+1, nx)``, ``U (n_batch, N, nu)`` of the current iterates."""
         return self.batch.get_solution()
 
     def get_stats(self) -> dict[str, Any]:
+        """As :meth:`BatchResidualLearningMPC.get_stats`."""
         return self.batch.get_stats()
 
     def get(self, i: int, stage: int, field_: str) -> np.ndarray:
+        """Like ``AcadosOcpSolver.get`` for instance ``i``."""
         return self.batch.get(i, stage, field_)
 
     def set(self, i: int, stage: int, field_: str, value) -> None:
@@ -160,17 +167,21 @@ class BatchZeroOrderGPMPC:
     constraints_set = set
 
     def set_all(self, stage: int, field_: str, values) -> None:
+        """``values (n_batch, dim)``: row ``i`` goes to instance ``i`` (see :meth:`set`)."""
         v = self.batch._check_batch(values, None, f"{field_} at stage {stage}")
         for i in range(self.n_batch):
             self.set(i, stage, field_, v[i])
 
     def set_params(self, P: np.ndarray) -> None:
+        """The user's parameters of all instances and stages, ``P (n_batch, N+1, np)``."""
         self.batch.set_params(P)
 
     def cost_set(self, i: int, stage: int, field_: str, value) -> None:
+        """Like ``AcadosOcpSolver.cost_set`` for instance ``i``."""
         self.batch.cost_set(i, stage, field_, value)
 
     def reset(self, i: int | None = None) -> None:
+        """Zero the iterate of instance ``i`` (all when ``None``), clear its status."""
         self.batch.reset(i)
 
     # ------------------------------------------------------------ uncertainty settings
@@ -189,6 +200,7 @@ class BatchZeroOrderGPMPC:
         self._dirty[:] = True
 
     def set_feedback_gain(self, K: np.ndarray | None) -> None:
+        """Common ancillary feedback ``K`` ``(nu, nx)`` (``u = û + K (x − x̂)``); ``None``: zero."""
         K = np.zeros((self.nu, self.nx)) if K is None else check_matrix(
             K, (self.nu, self.nx), "K")
         for st in self.settings:

@@ -578,9 +578,11 @@ class ResidualLearningMPC:
         return X, U
 
     def cost_set(self, stage: int, field_: str, value) -> None:
+        """Like ``AcadosOcpSolver.cost_set`` (e.g. ``"yref"`` ``(ny,)`` at ``stage``)."""
         self.solver.cost_set(stage, field_, value)
 
     def constraints_set(self, stage: int, field_: str, value) -> None:
+        """Like ``AcadosOcpSolver.constraints_set`` (e.g. ``"lbx"`` ``(nbx,)`` at ``stage``)."""
         self.solver.constraints_set(stage, field_, value)
 
     def options_set(self, field_: str, value) -> None:
@@ -650,6 +652,7 @@ class ResidualLearningMPC:
         return st.as_dict()
 
     def reset_stats(self) -> None:
+        """Forget the statistics of earlier solves (see :meth:`get_stats`)."""
         self._stats = SolverStats(step_length=self._sqp.step_length)
 
     def get_residuals(self) -> np.ndarray:

@@ -275,6 +275,7 @@ class ZeroOrderGPMPC:
 
     # ------------------------------------------------------------ pass-through
     def get(self, stage: int, field_: str) -> np.ndarray:
+        """Like ``AcadosOcpSolver.get`` (see :meth:`ResidualLearningMPC.get`)."""
         return self.mpc.get(stage, field_)
 
     def set(self, stage: int, field_: str, value) -> None:
@@ -289,6 +290,7 @@ class ZeroOrderGPMPC:
         return self.mpc.get_solution()
 
     def cost_set(self, stage: int, field_: str, value) -> None:
+        """Like ``AcadosOcpSolver.cost_set``."""
         self.mpc.cost_set(stage, field_, value)
 
     def constraints_set(self, stage: int, field_: str, value) -> None:
@@ -299,6 +301,7 @@ class ZeroOrderGPMPC:
         self.mpc.constraints_set(stage, field_, value)
 
     def options_set(self, field_: str, value) -> None:
+        """acados options, as :meth:`ResidualLearningMPC.options_set`."""
         self.mpc.options_set(field_, value)
 
     def get_stats(self) -> dict[str, Any]:
@@ -307,6 +310,7 @@ class ZeroOrderGPMPC:
         return self.mpc.get_stats()
 
     def get_residuals(self) -> np.ndarray:
+        """KKT residuals ``(stat, eq, ineq, comp)`` at the current iterate."""
         return self.mpc.get_residuals()
 
     # ------------------------------------------------------------ uncertainty settings

@@ -155,10 +155,12 @@ class FeatureSelector:
 
     @property
     def nz(self) -> int:
+        """Number of stage inputs ``nz``."""
         return self._matrix.shape[1]
 
     @property
     def nf(self) -> int:
+        """Number of features ``nf``."""
         return self._matrix.shape[0]
 
     def select(self, z: np.ndarray) -> np.ndarray:

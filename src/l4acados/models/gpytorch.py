@@ -250,6 +250,7 @@ class GPyTorchResidualModel(ResidualModel):
 
     @property
     def feature_selector(self) -> FeatureSelector | None:
+        """The map ``z -> S z`` to the GP inputs (``None``: the GPs see ``z``)."""
         return self._selector
 
     @property
@@ -278,6 +279,7 @@ class GPyTorchResidualModel(ResidualModel):
 
     @property
     def data_strategies(self) -> tuple[DataStrategy, ...]:
+        """The data strategies run on every :meth:`process`, in order."""
         return self._strategies
 
     @property

@@ -88,6 +88,7 @@ class JAXResidualModel(ResidualModel):
 
     @property
     def feature_selector(self) -> FeatureSelector | None:
+        """The map ``z -> S z`` to ``fun``'s input (``None``: ``fun`` sees ``z``)."""
         return self._selector
 
     def _check_signature(self, nf: int) -> int:

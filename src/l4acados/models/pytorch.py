@@ -155,18 +155,22 @@ class PyTorchResidualModel(ResidualModel):
 
     @property
     def module(self) -> torch.nn.Module:
+        """The wrapped ``torch.nn.Module``."""
         return self._model
 
     @property
     def feature_selector(self) -> FeatureSelector | None:
+        """The map ``z -> S z`` to the module's input (``None``: the module sees ``z``)."""
         return self._selector
 
     @property
     def device(self) -> torch.device:
+        """The device the module is evaluated on."""
         return self._device
 
     @property
     def dtype(self) -> torch.dtype:
+        """The floating-point type the module is evaluated in."""
         return self._dtype
 
     @property

@@ -81,9 +81,11 @@ class TaskRecord:
 
     @property
     def ok(self) -> bool:
+        """Whether the task finished without error."""
         return self.status == "ok"
 
     def line(self) -> str:
+        """The record as one JSON line of ``tasks.jsonl``."""
         d = dataclasses.asdict(self)
         del d["resumed"]
         return json.dumps(d, allow_nan=True)
@@ -99,10 +101,12 @@ class StudyRun:
 
     @property
     def failed(self) -> list[TaskRecord]:
+        """The records of the failed tasks."""
         return [r for r in self.records.values() if not r.ok]
 
     @property
     def resumed(self) -> int:
+        """Number of tasks taken over from an earlier run (``resume=True``)."""
         return sum(r.resumed for r in self.records.values())
 
     def results(self) -> dict[str, Any]:

@@ -35,6 +35,7 @@ class Summary:
     confidence: float
 
     def as_dict(self) -> dict[str, float | int | None]:
+        """The summary as a JSON-ready dict (``mean, std, n, ci_low, ci_high, confidence``)."""
         return {"mean": self.mean, "std": self.std, "n": self.n, "ci_low": self.ci_low,
                 "ci_high": self.ci_high, "confidence": self.confidence}
 

@@ -185,10 +185,12 @@ class RecordDataStrategy(DataStrategy):
 
     @property
     def path(self) -> Path:
+        """The ``.npz`` file the pairs go to."""
         return self._path
 
     @property
     def num_records(self) -> int:
+        """Number of pairs recorded so far (written or not)."""
         return sum(f.shape[0] for f in self._features)
 
     def records(self) -> tuple[np.ndarray, np.ndarray]:
