@@ -6,6 +6,7 @@ site_dir: site
 strict: true
 exclude_docs: |
   _hooks/
+  _tools/
 validation:
   nav:
     omitted_files: warn
@@ -99,6 +100,9 @@ markdown_extensions:
   - pymdownx.highlight
   - pymdownx.inlinehilite
   - pymdownx.superfences
+
+extra_css:
+  - stylesheets/extra.css
 
 extra_javascript:
   - javascripts/mathjax-config.js

@@ -51,13 +51,14 @@ class PublicName:
 _PACKAGE_CACHE: dict[str, griffe.Module] = {}
 
 
-def load_package(*, fresh: bool = False) -> griffe.Module:
+def load_package(*, fresh: bool = False, src: Path | None = None) -> griffe.Module:
     """The l4acados package as griffe reads it from ``src/`` (static analysis only)."""
-    if fresh or PACKAGE not in _PACKAGE_CACHE:
-        _PACKAGE_CACHE[PACKAGE] = griffe.load(PACKAGE, search_paths=[str(SRC)],
-                                              allow_inspection=False, resolve_aliases=True,
-                                              resolve_external=False)
-    return _PACKAGE_CACHE[PACKAGE]
+    src = Path(src or SRC)
+    key = str(src)
+    if fresh or key not in _PACKAGE_CACHE:
+        _PACKAGE_CACHE[key] = griffe.load(PACKAGE, search_paths=[key], allow_inspection=False,
+                                          resolve_aliases=True, resolve_external=False)
+    return _PACKAGE_CACHE[key]
 
 
 def _lazy_names(mod: griffe.Module) -> dict[str, str]:
@@ -181,7 +182,7 @@ def documented_paths(pkg: griffe.Module | None = None) -> set[str]:
         obj = _target(pkg, pub.target)
         paths.add(obj.path)
         if obj.is_class:
-            for name, member in obj.all_members.items():
+            for name in obj.all_members:
                 if not name.startswith("_"):
                     paths.add(f"{obj.path}.{name}")
     return paths
