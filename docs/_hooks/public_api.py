@@ -79,7 +79,8 @@ def _target(pkg: griffe.Module, path: str) -> griffe.Object:
 
 
 def public_names(pkg: griffe.Module | None = None) -> list[PublicName]:
-    """Every public name of :data:`API_MODULES`, sorted by module (in order) and name."""
+    """Every public name of :data:`API_MODULES`, by module (in order), then in the order of
+    ``__all__``, else lazy names first and the module's members in source order."""
     pkg = pkg or load_package()
     out: list[PublicName] = []
     for modpath in API_MODULES:
@@ -97,8 +98,9 @@ def public_names(pkg: griffe.Module | None = None) -> list[PublicName]:
                 if member.is_module:
                     continue
                 names.append(name)
-            names += [n for n in lazy if n not in names]
-        for name in sorted(set(names)):
+            # the lazily imported names (the controllers, the framework models) first
+            names = [n for n in lazy if n not in names] + names
+        for name in dict.fromkeys(names):  # definition order, duplicates dropped
             path = f"{lazy[name]}.{name}" if name in lazy and name not in mod.members \
                 else f"{modpath}.{name}"
             out.append(PublicName(modpath, name, _target(pkg, path).path))

@@ -217,6 +217,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--site", type=Path, default=ROOT / "site")
     ap.add_argument("--out", type=Path, default=ROOT / "site-check")
     ap.add_argument("--chromium", default=shutil.which("chromium") or "chromium")
+    ap.add_argument("--pages", nargs="+", default=None,
+                    help="only these pages (e.g. concepts.md api/l4acados.md); default: all")
     args = ap.parse_args(argv)
     if not (args.site / "index.html").exists():
         print(f"docs-check: {args.site}/index.html missing: run `make docs` first",
@@ -234,6 +236,8 @@ def main(argv: list[str] | None = None) -> int:
     report, failed = [], 0
     try:
         for _title, path in nav:
+            if args.pages and path not in args.pages:
+                continue
             name = path.removesuffix(".md")
             url = base + page_url(path)
             stem = name.replace("/", "-")
@@ -261,7 +265,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         server.shutdown()
     (args.out / "report.md").write_text("# docs-check\n\n" + "\n".join(report) + "\n")
-    print(f"docs-check: {len(nav) - failed} of {len(nav)} pages pass; screenshots in {args.out}")
+    print(f"docs-check: {len(report) - failed} of {len(report)} pages pass; screenshots in "
+          f"{args.out}")
     return 1 if failed else 0
 
 
