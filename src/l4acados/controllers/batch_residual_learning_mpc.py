@@ -222,8 +222,11 @@ class BatchResidualLearningMPC(Engine):
             if (self.status != 0).all():
                 return self._result(raise_on_failure, "feedback")
             raise RuntimeError("feedback() called before preparation()")
-        idx = self._prepared.nonzero()[0]
-        self._feedback(None if idx.size == self.n else idx)
+        if self._fast:
+            self._feedback(None)
+        else:
+            idx = self._prepared.nonzero()[0]
+            self._feedback(None if idx.size == self.n else idx)
         self.stats.sqp_iter += 1
         return self._result(raise_on_failure, "feedback")
 
