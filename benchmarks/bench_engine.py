@@ -1,6 +1,7 @@
 r"""The SQP engine against the commit before it, side by side (issue 17).
 
-``python benchmarks/bench_engine.py [--before 2816117] [--rounds 3] [--iters 300] [--quick]``
+``python benchmarks/bench_engine.py [--before 2816117] [--after COMMIT] [--rounds 3]
+[--iters 300] [--quick]``
 
 Two source trees run the same measurements in alternating subprocesses (``before``: a
 ``git worktree`` of the commit before the engine, created for the run and removed after;
@@ -184,6 +185,8 @@ def _median_of(rounds: list[dict], *keys) -> float:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--before", default="2816117", help="commit before the engine")
+    ap.add_argument("--after", default=None,
+                    help="commit to compare (default: this checkout as it is)")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--iters", type=int, default=300)
     ap.add_argument("--quick", action="store_true", help="two horizons, n=8, few iterations")
@@ -195,21 +198,27 @@ def main(argv=None) -> int:
         return 0
     if args.quick:
         args.iters, args.rounds = min(args.iters, 60), min(args.rounds, 1)
-    tmp = Path(tempfile.mkdtemp(prefix="l4a-before-"))
-    wt = tmp / "tree"
-    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(wt),
-                    args.before], check=True, capture_output=True)
+    tmp = Path(tempfile.mkdtemp(prefix="l4a-bench-"))
+    trees = {"before": tmp / "before", "after": ROOT}
+    if args.after:
+        trees["after"] = tmp / "after"
+    for side, commit in (("before", args.before), ("after", args.after)):
+        if commit:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach",
+                            str(trees[side]), commit], check=True, capture_output=True)
     res: dict[str, list[dict]] = {"before": [], "after": []}
     try:
         for r in range(args.rounds):
-            for side, src in (("before", wt), ("after", ROOT)):
+            for side, src in trees.items():
                 t0 = time.time()
                 res[side].append(_run_tree(src, args.iters, args.quick))
                 print(f"round {r + 1}/{args.rounds} {side}: {time.time() - t0:.0f} s",
                       flush=True)
     finally:
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(wt)],
-                       capture_output=True)
+        for side in ("before", "after"):
+            if trees[side] != ROOT:
+                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force",
+                                str(trees[side])], capture_output=True)
     summary: dict = {}
     for side, rounds in res.items():
         fixed = {N: {k: _median_of(rounds, "fixed", N, k) for k in rounds[0]["fixed"][N]}
