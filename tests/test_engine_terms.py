@@ -131,7 +131,8 @@ def test_terms_follow_the_casadi_constraint_exactly(pair):
             continue
         solved += 1
         g1 = g_numpy(np.concatenate([X[:N], U], axis=1))[:, 1]
-        active_path |= bool(np.isclose(np.abs(g1).max(), PATH_BOUND, atol=1e-7))
+        # (any stage at the bound: acados 0.6 does not constrain stage 0 by con_h_expr)
+        active_path |= bool(np.isclose(np.abs(g1), PATH_BOUND, atol=1e-7).any())
         active_end |= bool(np.isclose(X[N, 2], V_END, atol=1e-7))
     assert solved >= 2 and active_path and active_end  # both constraints shape the solution
 

@@ -33,6 +33,9 @@ _LAZY = {
     "BatchResidualLearningMPC": "l4acados.controllers.batch_residual_learning_mpc",
     "BatchSolveResult": "l4acados.controllers.batch_residual_learning_mpc",
     "BatchZeroOrderGPMPC": "l4acados.controllers.batch_zero_order_gpmpc",
+    "Term": "l4acados.controllers.terms",
+    "ParameterBuilder": "l4acados.controllers.terms",
+    "StageLayout": "l4acados.controllers.terms",
 }
 
 

@@ -381,7 +381,7 @@ class Engine:
             self.build_infos.append(info)
         index = {float(T): i for i, T in enumerate(steps)}
         sims = [self._sims[index[float(T)]] for T in nominal.time_steps]
-        np_user, isolate = self.layout.np_user, self._isolate_failures
+        np_user = self.layout.np_user
 
         def integrator_sens(Z, P):
             M = Z.shape[0]
@@ -395,7 +395,7 @@ class Engine:
                     sim.set("p", P[r])
                 status = sim.solve()
                 if status != 0:
-                    if not isolate():
+                    if not self._isolate:
                         raise SolverError(status, where=f"integrator at stage {k}")
                     F[r] = J[r] = np.nan  # a failed linearization of that instance
                     continue
@@ -404,9 +404,6 @@ class Engine:
             return F, J
 
         return integrator_sens
-
-    def _isolate_failures(self) -> bool:
-        return self._isolate
 
     # --------------------------------------------------------------- iteration
     def _begin_sampling_time(self) -> None:
@@ -466,12 +463,9 @@ class Engine:
         # acados keeps reporting the status of the last QP from the preparation phase
         # (e.g. 4 after a failed QP), so only a NaN in the linearization counts here
         if nan:
-            self._nan_in_preparation(self._all)
-
-    def _nan_in_preparation(self, idx: np.ndarray) -> None:
-        if not self._isolate:
-            raise SolverError(_NAN, where="preparation")
-        self._fail(idx, _NAN)
+            if not self._isolate:
+                raise SolverError(_NAN, where="preparation")
+            self._fail(self._all, _NAN)
 
     def _check_dynamics(self, ev: ResidualEvaluation, rows: int) -> None:
         check_evaluation_shapes(ev, rows, self.ng, self.nz, type(self._dyn.model).__name__,
