@@ -410,8 +410,11 @@ class Engine:
         """New statistics and statuses; every model's ``on_new_sampling_time``."""
         st = self.stats
         st.reset(self.n)
-        self.status[:] = 0
-        self._sqp_iter[:] = 0
+        if self.n == 1:  # (a numpy scalar write is cheaper than a fill)
+            self.status[0] = self._sqp_iter[0] = 0
+        else:
+            self.status.fill(0)
+            self._sqp_iter.fill(0)
         if self._models:
             t0 = time.perf_counter()
             for m in self._models:
@@ -449,15 +452,16 @@ class Engine:
         t4 = clock()
         self.last_evaluation = ev
         nan = status == _NAN
-        if not (nan and self._isolate):
+        if self._hook_calls and not (nan and self._isolate):
+            Z3 = Z[None]
             for h in self._hook_calls:
-                h(self._all, Z[None], ev)
-        t5 = clock()
+                h(self._all, Z3, ev)
+            st.time_hooks += clock() - t4
         st.time_residual_model += t2 - t1
         st.time_parameters += (t1 - t0) + (t3 - t2) - tn
-        st.time_nominal += tn
+        if tn:
+            st.time_nominal += tn
         st.time_preparation += t4 - t3
-        st.time_hooks += t5 - t4
         self._prepared[0] = True
         self._any_prepared = True
         # acados keeps reporting the status of the last QP from the preparation phase
@@ -599,10 +603,13 @@ class Engine:
     def _feedback(self, active: np.ndarray | None) -> None:
         t0 = time.perf_counter()
         if self._fast:
-            self.status[0] = self._feedback1()
+            status = self._feedback1()
+            self.stats.time_feedback += time.perf_counter() - t0
+            self.status[0] = status
             self._sqp_iter[0] += 1
-            self._prepared[0] = False
-        elif active is None or active.size == self.n:
+            self._prepared[0] = self._any_prepared = False
+            return
+        if active is None or active.size == self.n:
             self.status[:] = self._be.feedback(None)
             self._sqp_iter += 1
             self._prepared[:] = False
