@@ -94,8 +94,10 @@ class EngineStats:
         self.time_residual_model = self.time_parameters = self.time_nominal = 0.0
         self.time_preparation = self.time_hooks = self.time_feedback = 0.0
         self.time_residuals = 0.0
-        self.residuals = []
-        self.qp = [[] for _ in range(n)]
+        if self.residuals:
+            self.residuals = []
+        if len(self.qp) != n or any(self.qp):
+            self.qp = [[] for _ in range(n)]
 
 
 def check_evaluation_shapes(ev: ResidualEvaluation, rows: int, ng: int, nz: int,
@@ -272,6 +274,7 @@ class Engine:
         self._fast = (isinstance(self._be, SingleBackend) and len(self._groups) <= 1
                       and all(t is self._dyn for t in self._packed)
                       and (not self._groups or self._groups[0][1] == (self._dyn,)))
+        self._prepare = self._prepare_one if self._fast else self._prepare_many
         if self._fast:
             be1: SingleBackend = self._be
             self._read1, self._prepare1, self._feedback1 = be1.read1, be1.prepare1, be1.feedback1
@@ -421,8 +424,9 @@ class Engine:
                 m.on_new_sampling_time()
             st.time_residual_model += time.perf_counter() - t0
 
-    def _prepare_one(self) -> None:
-        """:meth:`_prepare` for one instance and the dynamics residual alone."""
+    def _prepare_one(self, active: np.ndarray | None = None) -> None:
+        """:meth:`_prepare` for one instance and the dynamics residual alone (bound in its
+        place by :meth:`_plan`)."""
         clock = time.perf_counter
         st = self.stats
         t0 = clock()
@@ -517,11 +521,10 @@ class Engine:
             evs.update(parts)
         return inputs, evs
 
-    def _prepare(self, active: np.ndarray | None) -> None:
+    def _prepare_many(self, active: np.ndarray | None) -> None:
         """Preparation of the instances ``active`` (``None``: all); failures set their
-        status (``isolate``) or raise."""
-        if self._fast:
-            return self._prepare_one()
+        status (``isolate``) or raise. :meth:`_plan` binds it (or :meth:`_prepare_one`)
+        as ``_prepare``."""
         st = self.stats
         clock = time.perf_counter
         t0 = clock()
@@ -600,7 +603,8 @@ class Engine:
                 return active, Z, X, U, {}, {}
             return (active, Z, X, U, *self._evaluate(Z, X, U))
 
-    def _feedback(self, active: np.ndarray | None) -> None:
+    def _feedback(self, active: np.ndarray | None) -> int | None:
+        """The QP phase of ``active`` (``None``: all); the direct path returns the status."""
         t0 = time.perf_counter()
         if self._fast:
             status = self._feedback1()
@@ -608,7 +612,7 @@ class Engine:
             self.status[0] = status
             self._sqp_iter[0] += 1
             self._prepared[0] = self._any_prepared = False
-            return
+            return status
         if active is None or active.size == self.n:
             self.status[:] = self._be.feedback(None)
             self._sqp_iter += 1
@@ -619,6 +623,7 @@ class Engine:
             self._prepared[active] = False
         self._any_prepared = False if active is None else bool(self._prepared.any())
         self.stats.time_feedback += time.perf_counter() - t0
+        return None
 
     def _run_sqp(self) -> None:
         """acados' SQP per instance (module docstring); statuses in :attr:`status`."""

@@ -195,8 +195,9 @@ class ResidualLearningMPC(Engine):
         """QP solve and step (``rti_phase 2``); returns the acados status."""
         if not self._any_prepared:
             raise RuntimeError("feedback() called before preparation()")
-        self._feedback(None)
-        status = int(self.status[0])
+        status = self._feedback(None)  # the direct path returns it
+        if status is None:
+            status = int(self.status[0])
         if status != 0 and raise_on_failure:
             raise SolverError(status, where="feedback")
         return status

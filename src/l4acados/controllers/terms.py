@@ -243,23 +243,26 @@ class ResidualDynamics(Term):
         else:
             self._views = (Pk[..., a].reshape(n, N, nx, nx),
                            Pk[..., b].reshape(n, N, nx, nz - nx), Pk[..., c])
+        self._single = self.mode == "embedded" and n == 1 and bool(ng)
         self._P = P
 
     def pack(self, P, X, U, inputs, evaluation) -> None:
         if P is not self._P:
             self._make_views(P)
+        if self._single:  # embedded, one instance: three strided copies into views
+            g, G, zhat = self._views
+            g[...] = evaluation.value
+            jac = evaluation.jacobian
+            if jac is not None:
+                G[...] = jac
+            else:
+                G[...] = 0.0
+            zhat[...] = inputs
+            return
         if self.mode == "embedded":
             if evaluation is None:
                 return
             g, G, zhat = self._views
-            if g.ndim == 2:
-                g[...] = evaluation.value
-                if evaluation.jacobian is not None:
-                    G[...] = evaluation.jacobian
-                else:
-                    G[...] = 0.0
-                zhat[...] = inputs
-                return
             n, N = P.shape[0], self.N
             g[...] = evaluation.value.reshape(n, N, self.ng)
             if evaluation.jacobian is not None:
