@@ -94,8 +94,10 @@ class EngineStats:
         self.time_residual_model = self.time_parameters = self.time_nominal = 0.0
         self.time_preparation = self.time_hooks = self.time_feedback = 0.0
         self.time_residuals = 0.0
-        self.residuals = []
-        self.qp = [[] for _ in range(n)]
+        if self.residuals:
+            self.residuals = []
+        if len(self.qp) != n or any(self.qp):
+            self.qp = [[] for _ in range(n)]
 
 
 def check_evaluation_shapes(ev: ResidualEvaluation, rows: int, ng: int, nz: int,
@@ -272,6 +274,7 @@ class Engine:
         self._fast = (isinstance(self._be, SingleBackend) and len(self._groups) <= 1
                       and all(t is self._dyn for t in self._packed)
                       and (not self._groups or self._groups[0][1] == (self._dyn,)))
+        self._prepare = self._prepare_one if self._fast else self._prepare_many
         if self._fast:
             be1: SingleBackend = self._be
             self._read1, self._prepare1, self._feedback1 = be1.read1, be1.prepare1, be1.feedback1
@@ -381,7 +384,7 @@ class Engine:
             self.build_infos.append(info)
         index = {float(T): i for i, T in enumerate(steps)}
         sims = [self._sims[index[float(T)]] for T in nominal.time_steps]
-        np_user, isolate = self.layout.np_user, self._isolate_failures
+        np_user = self.layout.np_user
 
         def integrator_sens(Z, P):
             M = Z.shape[0]
@@ -395,7 +398,7 @@ class Engine:
                     sim.set("p", P[r])
                 status = sim.solve()
                 if status != 0:
-                    if not isolate():
+                    if not self._isolate:
                         raise SolverError(status, where=f"integrator at stage {k}")
                     F[r] = J[r] = np.nan  # a failed linearization of that instance
                     continue
@@ -405,24 +408,25 @@ class Engine:
 
         return integrator_sens
 
-    def _isolate_failures(self) -> bool:
-        return self._isolate
-
     # --------------------------------------------------------------- iteration
     def _begin_sampling_time(self) -> None:
         """New statistics and statuses; every model's ``on_new_sampling_time``."""
         st = self.stats
         st.reset(self.n)
-        self.status[:] = 0
-        self._sqp_iter[:] = 0
+        if self.n == 1:  # (a numpy scalar write is cheaper than a fill)
+            self.status[0] = self._sqp_iter[0] = 0
+        else:
+            self.status.fill(0)
+            self._sqp_iter.fill(0)
         if self._models:
             t0 = time.perf_counter()
             for m in self._models:
                 m.on_new_sampling_time()
             st.time_residual_model += time.perf_counter() - t0
 
-    def _prepare_one(self) -> None:
-        """:meth:`_prepare` for one instance and the dynamics residual alone."""
+    def _prepare_one(self, active: np.ndarray | None = None) -> None:
+        """:meth:`_prepare` for one instance and the dynamics residual alone (bound in its
+        place by :meth:`_plan`)."""
         clock = time.perf_counter
         st = self.stats
         t0 = clock()
@@ -452,26 +456,24 @@ class Engine:
         t4 = clock()
         self.last_evaluation = ev
         nan = status == _NAN
-        if not (nan and self._isolate):
+        if self._hook_calls and not (nan and self._isolate):
+            Z3 = Z[None]
             for h in self._hook_calls:
-                h(self._all, Z[None], ev)
-        t5 = clock()
+                h(self._all, Z3, ev)
+            st.time_hooks += clock() - t4
         st.time_residual_model += t2 - t1
         st.time_parameters += (t1 - t0) + (t3 - t2) - tn
-        st.time_nominal += tn
+        if tn:
+            st.time_nominal += tn
         st.time_preparation += t4 - t3
-        st.time_hooks += t5 - t4
         self._prepared[0] = True
         self._any_prepared = True
         # acados keeps reporting the status of the last QP from the preparation phase
         # (e.g. 4 after a failed QP), so only a NaN in the linearization counts here
         if nan:
-            self._nan_in_preparation(self._all)
-
-    def _nan_in_preparation(self, idx: np.ndarray) -> None:
-        if not self._isolate:
-            raise SolverError(_NAN, where="preparation")
-        self._fail(idx, _NAN)
+            if not self._isolate:
+                raise SolverError(_NAN, where="preparation")
+            self._fail(self._all, _NAN)
 
     def _check_dynamics(self, ev: ResidualEvaluation, rows: int) -> None:
         check_evaluation_shapes(ev, rows, self.ng, self.nz, type(self._dyn.model).__name__,
@@ -519,11 +521,10 @@ class Engine:
             evs.update(parts)
         return inputs, evs
 
-    def _prepare(self, active: np.ndarray | None) -> None:
+    def _prepare_many(self, active: np.ndarray | None) -> None:
         """Preparation of the instances ``active`` (``None``: all); failures set their
-        status (``isolate``) or raise."""
-        if self._fast:
-            return self._prepare_one()
+        status (``isolate``) or raise. :meth:`_plan` binds it (or :meth:`_prepare_one`)
+        as ``_prepare``."""
         st = self.stats
         clock = time.perf_counter
         t0 = clock()
@@ -602,13 +603,17 @@ class Engine:
                 return active, Z, X, U, {}, {}
             return (active, Z, X, U, *self._evaluate(Z, X, U))
 
-    def _feedback(self, active: np.ndarray | None) -> None:
+    def _feedback(self, active: np.ndarray | None) -> int | None:
+        """The QP phase of ``active`` (``None``: all); the direct path returns the status."""
         t0 = time.perf_counter()
         if self._fast:
-            self.status[0] = self._feedback1()
+            status = self._feedback1()
+            self.stats.time_feedback += time.perf_counter() - t0
+            self.status[0] = status
             self._sqp_iter[0] += 1
-            self._prepared[0] = False
-        elif active is None or active.size == self.n:
+            self._prepared[0] = self._any_prepared = False
+            return status
+        if active is None or active.size == self.n:
             self.status[:] = self._be.feedback(None)
             self._sqp_iter += 1
             self._prepared[:] = False
@@ -618,6 +623,7 @@ class Engine:
             self._prepared[active] = False
         self._any_prepared = False if active is None else bool(self._prepared.any())
         self.stats.time_feedback += time.perf_counter() - t0
+        return None
 
     def _run_sqp(self) -> None:
         """acados' SQP per instance (module docstring); statuses in :attr:`status`."""
