@@ -103,10 +103,17 @@ def cache_root(cache_dir: str | os.PathLike | None = None) -> Path:
 
 @contextlib.contextmanager
 def quiet():
-    """Route what acados_template prints to the debug log instead of stdout."""
+    """Route what acados_template prints (Python) and what acados, the compiler and
+    ``make`` print (C, child processes: descriptor 1, :mod:`l4acados._output`) to the debug
+    log instead of stdout; ``L4ACADOS_VERBOSE=1`` lets all of it through."""
+    from l4acados._output import capture
+
+    if capture.verbose:
+        yield
+        return
     buf = io.StringIO()
     try:
-        with contextlib.redirect_stdout(buf):
+        with capture.captured(), contextlib.redirect_stdout(buf):
             yield
     finally:
         text = buf.getvalue().strip()

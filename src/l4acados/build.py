@@ -43,6 +43,8 @@ from l4acados.errors import BuildError, L4acadosWarning
 __all__ = ["BuildInfo", "build_ocp_solver", "build_sim_solver", "clear_cache", "problem_key"]
 
 logger = logging.getLogger(__name__)
+#: what a user should see happen (the command line shows its INFO records)
+progress = logging.getLogger("l4acados.progress")
 
 _MARKER = "l4acados_build.json"
 _FORMAT = "2"  # bump when the build procedure changes
@@ -221,6 +223,9 @@ def _cached_build(obj: Any, *, kind: Literal["ocp", "sim"], use_cython: bool,
         # built by another process while we waited?
         if _marker_ok(entry, warn=entry.marker.exists()):
             return entry, entry.info(True, time.perf_counter() - t0)
+        what = "OCP solver" if kind == "ocp" else "integrator"
+        progress.info("building the %s %s, ~10-40 s, cached for the next run (in %s)",
+                      what, name.rsplit("_", 1)[0], solvers)
         _build_into(entry)
     return entry, entry.info(False, time.perf_counter() - t0)
 

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from l4acados._exchange import CMD_READ_ITERATE, CMD_SET_PARAMS
+from l4acados._output import capture
 from l4acados.errors import ExchangeError
 
 __all__ = ["BatchSolverBackend", "ListBackend"]
@@ -74,11 +75,18 @@ class ListBackend:
 
     def phase(self, active: np.ndarray, rti_phase: int) -> np.ndarray:
         solvers, out = self.solvers, []
-        for i in active.tolist():
-            s = solvers[i]
-            s.options_set("rti_phase", rti_phase)
-            out.append(s.solve())
-        return np.array(out, dtype=int)
+        capture.begin()  # acados' C output -> l4acados._output
+        try:
+            for i in active.tolist():
+                s = solvers[i]
+                s.options_set("rti_phase", rti_phase)
+                out.append(s.solve())
+        finally:
+            capture.end()
+        status = np.array(out, dtype=int)
+        if status.any():
+            capture.poll()
+        return status
 
     def set_num_threads(self, num_threads: int) -> None:
         return None
@@ -132,10 +140,18 @@ class BatchSolverBackend:
     def phase(self, active: np.ndarray, rti_phase: int) -> np.ndarray:
         for i in active:
             self.solvers[i].options_set("rti_phase", rti_phase)
-        if active.size == self.n:
-            self.batch_solver.solve(self.n)
-            return np.asarray(self.batch_solver.status, dtype=int)
-        return np.array([int(self.solvers[i].solve()) for i in active], dtype=int)
+        capture.begin()  # acados' C output -> l4acados._output
+        try:
+            if active.size == self.n:
+                self.batch_solver.solve(self.n)
+                status = np.asarray(self.batch_solver.status, dtype=int)
+            else:
+                status = np.array([int(self.solvers[i].solve()) for i in active], dtype=int)
+        finally:
+            capture.end()
+        if status.any():
+            capture.poll()
+        return status
 
     def set_num_threads(self, num_threads: int) -> None:
         self.batch_solver.num_threads_in_batch_solve = int(num_threads)

@@ -43,6 +43,7 @@ from l4acados._exchange import (
     EXCHANGE_SOURCE,
     exchange_sources,
 )
+from l4acados._output import capture
 from l4acados.build import BuildInfo, build_ocp_solver, build_sim_solver
 from l4acados.controllers._sqp_options import (
     TOL_NAMES,
@@ -63,7 +64,7 @@ from l4acados.errors import (
     SolverError,
     UnsupportedOcpError,
 )
-from l4acados.models.base import ResidualEvaluation, ResidualModel
+from l4acados.models.base import ResidualEvaluation, ResidualModel, check_model_dimensions
 from l4acados.transform import Linearization, NominalModel, ParameterLayout, transform_ocp
 
 __all__ = ["PreparationHook", "ResidualLearningMPC", "SolverStats"]
@@ -202,6 +203,7 @@ class ResidualLearningMPC:
         self.residual_model = residual_model
         self.B = self._check_B(B, nx, residual_model)
         self.ng = 0 if self.B is None else self.B.shape[1]
+        check_model_dimensions(residual_model, self.nz, self.ng)  # before anything is built
         self.linearization = linearization
         self.hooks = tuple(hooks)
         self._nlp_solver_type = ocp.solver_options.nlp_solver_type
@@ -422,7 +424,11 @@ class ResidualLearningMPC:
         t3 = clock()
         solver = self.solver
         solver.options_set("rti_phase", 1)
-        status = solver.solve()
+        capture.begin()  # acados' C output -> l4acados._output
+        try:
+            status = solver.solve()
+        finally:
+            capture.end()
         t4 = clock()
         self.last_evaluation = ev
         for h in self.hooks:
@@ -445,14 +451,20 @@ class ResidualLearningMPC:
         t0 = time.perf_counter()
         solver = self.solver
         solver.options_set("rti_phase", 2)
-        status = int(solver.solve())
+        capture.begin()  # acados' C output -> l4acados._output
+        try:
+            status = int(solver.solve())
+        finally:
+            capture.end()
         st = self._stats
         st.time_feedback += time.perf_counter() - t0
         st.sqp_iter += 1
         st.status = status
         self._prepared = False
-        if status != 0 and raise_on_failure:
-            raise SolverError(status, where="feedback")
+        if status != 0:
+            capture.poll()  # log what acados printed about it
+            if raise_on_failure:
+                raise SolverError(status, where="feedback")
         return status
 
     def _residuals(self) -> np.ndarray:

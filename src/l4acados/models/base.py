@@ -28,7 +28,7 @@ import numpy as np
 
 from l4acados.errors import NonFiniteError, ResidualDtypeError, ResidualShapeError
 
-__all__ = ["ResidualEvaluation", "ResidualModel", "as_batch"]
+__all__ = ["ResidualEvaluation", "ResidualModel", "as_batch", "check_model_dimensions"]
 
 
 @dataclass(frozen=True)
@@ -171,3 +171,67 @@ def _validated(out: ResidualEvaluation, n: int, nz: int, ng: int | None, want_ja
     if value is out.value and jac is out.jacobian and cov is out.covariance:
         return out  # nothing converted: hand out the model's own result object
     return ResidualEvaluation(value, jac, cov)
+
+
+def _module_widths(module) -> tuple[int | None, int | None]:
+    """``(in_features of the first layer, out_features of the last)`` of a torch module
+    whose layers say so (``nn.Linear`` and alike), else ``None`` for the unknown one."""
+    try:
+        layers = [m for m in module.modules() if hasattr(m, "in_features")
+                  and hasattr(m, "out_features")]
+    except Exception:  # not a torch module after all
+        return None, None
+    if not layers:
+        return None, None
+    first, last = layers[0].in_features, layers[-1].out_features
+    return (first if isinstance(first, int) else None,
+            last if isinstance(last, int) else None)
+
+
+def check_model_dimensions(model: ResidualModel | None, nz: int, ng: int) -> None:
+    r"""Check, before anything is built, that ``model`` fits ``z = [x, u]`` and ``B``.
+
+    The model is called on ``z: (N, nz)`` with ``nz = nx + nu`` (through its
+    ``feature_selector`` ``S`` when it has one: the inner model then sees ``S z: (N, nf)``)
+    and must return ``(N, ng)`` with ``ng = B.shape[1]``. What a model declares is
+    compared: ``input_dim`` with ``nz``, ``feature_selector.nz`` with ``nz``, the first
+    and last layer widths of a PyTorch module with ``nf`` (``nz`` without selector) and
+    ``ng``, a ``feature_dim`` attribute (what the inner model consumes) with ``nf``, and
+    ``output_dim`` with ``ng``. Widths a model does not declare are checked at the first
+    call. Raises :class:`ResidualShapeError` naming the widths and ``feature_selector``.
+    """
+    if model is None:
+        return
+    name = type(model).__name__
+    selector = getattr(model, "feature_selector", None)
+    where = f"z = [x, u] has nz = nx + nu = {nz} entries"
+    if selector is not None and getattr(selector, "nz", nz) != nz:
+        raise ResidualShapeError(
+            f"{name}: its feature_selector expects z of width {selector.nz}, but {where}: "
+            f"build the FeatureSelector with nz={nz}")
+    if model.input_dim is not None and model.input_dim != nz:
+        hint = ("give it a feature_selector, e.g. FeatureSelector.from_indices([...], "
+                f"nz={nz}), that picks its {model.input_dim} inputs out of z"
+                if selector is None else f"build its feature_selector with nz={nz}")
+        raise ResidualShapeError(f"{name} takes inputs of width {model.input_dim}, but {where}: "
+                                 f"{hint}")
+    nf = selector.nf if selector is not None else nz
+    what = (f"its feature_selector hands it nf = {nf} features" if selector is not None
+            else f"without a feature_selector it gets all of z ({nz} entries)")
+    declared = getattr(model, "feature_dim", None)
+    first = last = None
+    module = getattr(model, "module", None)
+    if module is not None and hasattr(module, "modules"):
+        first, last = _module_widths(module)
+    for width in (declared, first):
+        if isinstance(width, int) and width != nf:
+            hint = ("pass feature_selector=FeatureSelector.from_indices([...], "
+                    f"nz={nz}) selecting its {width} inputs from z" if selector is None
+                    else f"make the feature_selector select {width} entries of z")
+            raise ResidualShapeError(f"{name}: the model expects {width} input features, but "
+                                     f"{what} ({where}): {hint}")
+    out = model.output_dim if model.output_dim is not None else last
+    if isinstance(out, int) and out != ng:
+        raise ResidualShapeError(f"{name} returns {out} outputs per stage, (N, {out}), but B "
+                                 f"has ng = {ng} columns: expected the model to return (N, ng) "
+                                 f"= (N, {ng}), or B of shape (nx, {out})")

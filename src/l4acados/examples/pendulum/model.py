@@ -73,7 +73,7 @@ def cartpole_ocp(par: CartPoleParameters = CartPoleParameters(), *, N: int = 20,
                  tf: float = 1.0, fmax: float = 40.0, nlp_solver_type: str = "SQP_RTI",
                  name: str = "cartpole", with_nonlinear_constraint: bool = True,
                  integrator: str = "ERK", cost: str = "LINEAR_LS",
-                 pole_mass_parameter: bool = False):
+                 pole_mass_parameter: bool = False, soft_tip: bool = False):
     """A stabilisation OCP for the cart-pole.
 
     Input bounds ``|F| <= fmax``, optionally a nonlinear path and terminal constraint
@@ -81,6 +81,11 @@ def cartpole_ocp(par: CartPoleParameters = CartPoleParameters(), *, N: int = 20,
     ``"NONLINEAR_LS"`` (same weights, ``y = (x, u)`` as an expression) or ``"EXTERNAL"``
     (the same quadratic written as an expression). With ``pole_mass_parameter`` the pole
     mass is the OCP parameter ``p`` (default value ``par.pole_mass``).
+
+    With ``soft_tip`` the tip constraint is soft (slack cost ``1e3 |s| + 1e2 s²`` per
+    stage): a controller whose model is wrong can drive the cart into states from which
+    the hard constraint cannot be met on its prediction, and a hard constraint then makes
+    the QP infeasible (HPIPM status 3); a soft one keeps every QP feasible.
     """
     at = acados_template()
     ocp = at.AcadosOcp()
@@ -142,6 +147,14 @@ def cartpole_ocp(par: CartPoleParameters = CartPoleParameters(), *, N: int = 20,
         model.con_h_expr_e = tip
         ocp.constraints.lh_e = np.array([-2.0])
         ocp.constraints.uh_e = np.array([2.0])
+        if soft_tip:
+            ocp.constraints.idxsh = np.array([0])
+            ocp.constraints.idxsh_e = np.array([0])
+            for suffix in ("", "_e"):
+                setattr(ocp.cost, "zl" + suffix, np.array([1e3]))
+                setattr(ocp.cost, "zu" + suffix, np.array([1e3]))
+                setattr(ocp.cost, "Zl" + suffix, np.array([1e2]))
+                setattr(ocp.cost, "Zu" + suffix, np.array([1e2]))
     so = ocp.solver_options
     so.tf = tf
     so.qp_solver = "PARTIAL_CONDENSING_HPIPM"
