@@ -81,10 +81,13 @@ def plot_figure(result: dict[str, Any], path: Path) -> Path:
     recs = result["records"]
     configs = [c for c in result["meta"]["configs"] if any(r["config"] == c for r in recs)]
     layers = sorted({r["L"] for r in recs})
-    colors = {L: plt.cm.viridis(i / max(1, len(layers) - 1) * 0.85) for i, L in
-              enumerate(layers)}
+    # one colour per tool (the speedup over a peer takes the peer's colour), one line
+    # width per depth L: distinguishable with any number of depths, one included
+    colors = {t: plt.cm.tab10(i) for i, t in enumerate(_STYLE)}
+    widths = {L: 1.2 + 1.3 * i for i, L in enumerate(layers)}
     ncol = max(1, len(configs))
-    fig, axes = plt.subplots(2, ncol, figsize=(4.2 * ncol, 7.0), squeeze=False, sharex=True)
+    fig, axes = plt.subplots(2, ncol, figsize=(4.8 * ncol + 3.6, 8.0), squeeze=False,
+                             sharex=True)
     for j, cfg in enumerate(configs):
         top, bot = axes[0, j], axes[1, j]
         for tool, (marker, ls) in _STYLE.items():
@@ -92,16 +95,16 @@ def plot_figure(result: dict[str, Any], path: Path) -> Path:
                 pts = sorted((r["N"], r[_stat(result)]) for r in recs
                              if r["config"] == cfg and r["tool"] == tool and r["L"] == L)
                 if pts:
-                    top.plot(*zip(*pts, strict=True), marker=marker, ls=ls, color=colors[L],
-                             ms=4, label=f"{tool}, L={L}")
-        for sp in (("l4casadi", "-"), ("original-paper", "--"), ("original-replica", ":")):
+                    top.plot(*zip(*pts, strict=True), marker=marker, ls=ls, color=colors[tool],
+                             lw=widths[L], ms=5, label=f"{tool}, L={L}")
+        for peer, ls in (("l4casadi", "-"), ("original-paper", "--"), ("original-replica", ":")):
             for L in layers:
                 pts = sorted((s["N"], s["speedup"]) for s in result["speedups"]
-                             if s["config"] == cfg and s["L"] == L and s["over"] == sp[0]
+                             if s["config"] == cfg and s["L"] == L and s["over"] == peer
                              and s["ours"] == "ours-embedded")
                 if pts:
-                    bot.plot(*zip(*pts, strict=True), ls=sp[1], marker="o", ms=3,
-                             color=colors[L], label=f"vs {sp[0]}, L={L}")
+                    bot.plot(*zip(*pts, strict=True), ls=ls, marker=_STYLE[peer][0], ms=5,
+                             lw=widths[L], color=colors[peer], label=f"vs {peer}, L={L}")
         bot.axhline(1.0, color="k", lw=0.8)
         top.set(xscale="log", yscale="log", title=cfg)
         bot.set(xscale="log", yscale="log", xlabel="horizon N")
@@ -109,9 +112,11 @@ def plot_figure(result: dict[str, Any], path: Path) -> Path:
         bot.grid(True, which="both", alpha=0.3)
         if j == 0:
             top.set_ylabel("time per RTI iteration [ms]")
-            bot.set_ylabel("speedup of ours-embedded")
-    axes[0, -1].legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.02, 1.0))
-    axes[1, -1].legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+            bot.set_ylabel("speedup of ours-embedded (> 1: faster)")
+    axes[0, -1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0),
+                       title="tool, hidden layers L", title_fontsize=8)
+    axes[1, -1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0),
+                       title="ours-embedded vs", title_fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
