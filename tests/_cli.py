@@ -15,7 +15,7 @@ from pathlib import Path
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 #: what libacados prints on stdout (one line per failed QP, and its other messages)
-C_LINE = re.compile(r"QP solver returned error status|^SQP(_RTI)?:|^acados:|qp_status",
+C_LINE = re.compile(r"^.*(?:QP solver returned error status|^SQP(?:_RTI)?:|^acados:).*$",
                     re.MULTILINE)
 
 

@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 
-from l4acados.cli import main
+from _cli import run_cli
 
 
-def test_batch_montecarlo_quick(tmp_path, capsys):
-    assert main(["batch-montecarlo", "--quick", "--out", str(tmp_path)]) == 0
-    out = capsys.readouterr().out
+def test_batch_montecarlo_quick(tmp_path):
+    # a subprocess, as a user runs it: exit status 0, no acados C lines on stdout
+    out = run_cli(["batch-montecarlo", "--quick", "--out", str(tmp_path)], Path.cwd()).stdout
     assert "| residual |" in out and "| nominal |" in out
     data = json.loads((tmp_path / "montecarlo.json").read_text())
     assert (tmp_path / "montecarlo.png").stat().st_size > 10_000

@@ -252,10 +252,13 @@ def test_fit_residual_gp_scales_and_interpolates():
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
     pytest.importorskip("gpytorch")
-    from l4acados.examples.lane_change.simulate import main
+    from _cli import run_cli
 
     out = tmp_path_factory.mktemp("lane_change")
-    assert main(["--quick", "--out", str(out), "--no-progress"]) == 0
+    # a subprocess, as a user runs it: exit status 0, no acados C lines on stdout
+    proc = run_cli(["lane-change", "--quick", "--out", str(out), "--no-progress"],
+                   tmp_path_factory.mktemp("cwd"))
+    assert "nominal SQP-RTI" in proc.stdout and "zoGPMPC" in proc.stdout
     return out, json.loads((out / "results.json").read_text())
 
 

@@ -52,7 +52,11 @@ def quick_run(tmp_path_factory):
     argv = ["--quick", "--horizons", str(N_TEST), "--steps", "12", "--warmup", "3",
             "--floor-repeats", "3", "--no-progress", "--no-cuda", "--out", str(out),
             "--tools", *tools]
-    assert benchmark.main(argv) == 0
+    # a subprocess, as a user runs it: exit status 0, no acados C lines on stdout
+    from _cli import run_cli
+
+    proc = run_cli(["bench", "nn", *argv], tmp_path_factory.mktemp("cwd"))
+    assert "| L | N |" in proc.stdout  # the table
     return out, json.loads((out / "results.json").read_text())
 
 

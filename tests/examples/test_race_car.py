@@ -184,10 +184,13 @@ def test_time_targets_are_ratios_of_the_rows_measured():
 def quick_study(tmp_path_factory):
     """``l4acados race --quick``: 450 steps of the key rows, with plots."""
     pytest.importorskip("gpytorch")
-    from l4acados.examples.race_car.simulate import main
+    from _cli import run_cli
 
     out = tmp_path_factory.mktemp("race_quick")
-    assert main(["--quick", "--out", str(out), "--no-progress"]) == 0
+    # a subprocess, as a user runs it: exit status 0, no acados C lines on stdout
+    proc = run_cli(["race", "--quick", "--out", str(out), "--no-progress"],
+                   tmp_path_factory.mktemp("cwd"))
+    assert "| Exact model |" in proc.stdout and "Computation-time targets" in proc.stdout
     return out, json.loads((out / "table.json").read_text())
 
 

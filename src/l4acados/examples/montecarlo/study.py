@@ -210,11 +210,15 @@ def table(results: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="l4acados batch-montecarlo",
                                  description=__doc__.splitlines()[0])
-    ap.add_argument("--n-batch", type=int, default=64)
-    ap.add_argument("--steps", type=int, default=60)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--n-batch", type=int, default=64,
+                    help="cart-poles solved together (default 64; --quick 8)")
+    ap.add_argument("--steps", type=int, default=60,
+                    help="closed-loop steps of 0.05 s (default 60; --quick 25)")
+    ap.add_argument("--seed", type=int, default=0,
+                    help="seed of the pole masses, initial states and process noise (default 0)")
     ap.add_argument("--quick", action="store_true", help="8 instances, 25 steps")
-    ap.add_argument("--out", type=Path, default=Path("outputs/montecarlo"))
+    ap.add_argument("--out", type=Path, default=Path("outputs/montecarlo"),
+                    help="output folder (default: ./outputs/montecarlo)")
     args = ap.parse_args(argv)
     n, steps = (8, 25) if args.quick else (args.n_batch, args.steps)
     results = run(n, steps, args.seed)
