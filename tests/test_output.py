@@ -76,8 +76,12 @@ def test_c_output_is_captured_counted_and_logged(mode):
     assert warnings == [res["summary"]]
 
 
-def test_verbose_lets_c_output_through():
-    stdout, res = _run(PRINTING, L4ACADOS_VERBOSE="1")
+@pytest.mark.parametrize("how", ["environment", "set_verbose"])
+def test_verbose_lets_c_output_through(how):
+    if how == "environment":
+        stdout, res = _run(PRINTING, L4ACADOS_VERBOSE="1")
+    else:
+        stdout, res = _run("import l4acados; l4acados.set_verbose(verbose=True)\n" + PRINTING)
     assert stdout.splitlines() == [
         "SQP_RTI: QP solver returned error status 3 QP iteration 35.",
         "SQP_RTI: QP solver returned error status 3 QP iteration 7.",

@@ -52,6 +52,16 @@ def acados_installation() -> Any:
     return acados()
 
 
+def set_verbose(verbose: bool = True) -> None:
+    """``verbose=True``: acados' C output (e.g. a line per failed QP) goes to stdout as
+    acados prints it, as with ``L4ACADOS_VERBOSE=1``; ``False`` (the default): it is
+    captured around every solve and build and re-emitted through ``logging`` (logger
+    ``l4acados.acados``, one summary line per run); see :mod:`l4acados._output`."""
+    from l4acados._output import set_verbose as _set_verbose
+
+    _set_verbose(verbose)
+
+
 def __getattr__(name: str) -> Any:
     if name in _LAZY:
         return getattr(importlib.import_module(_LAZY[name]), name)
