@@ -180,3 +180,25 @@ def test_build_output_is_captured(capfd):
     assert capture.poll() == []  # captured() polled (logged) them already
     capture.summary()  # reset the count for the other tests
     np.testing.assert_equal(capture.pending(), 0)
+
+
+def test_a_forked_worker_has_a_capture_of_its_own():
+    """Study workers are forked: parent and child must not read (and empty) one file."""
+    code = textwrap.dedent('''
+        import ctypes, json, os, sys
+        from l4acados._output import capture
+        libc = ctypes.CDLL(None)
+        capture.begin(); libc.printf(b"parent captured\\n"); capture.end()
+        r, w = os.pipe()
+        pid = os.fork()
+        if pid == 0:
+            capture.begin(); libc.printf(b"child captured\\n"); capture.end()
+            os.write(w, json.dumps(capture.poll()).encode()); os._exit(0)
+        os.waitpid(pid, 0)
+        child = json.loads(os.read(r, 1000))
+        sys.stderr.write("RESULT " + json.dumps({"child": child, "parent": capture.poll()})
+                         + "\\n")
+    ''')
+    stdout, res = _run(code)
+    assert stdout == ""
+    assert res == {"child": ["child captured"], "parent": ["parent captured"]}

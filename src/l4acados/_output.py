@@ -115,6 +115,19 @@ class CCapture:
         self.other_lines = 0  #: lines that are not QP failure messages, this run
         self._verbose = _env_verbose()
         self._bind()
+        if hasattr(os, "register_at_fork"):  # a forked worker gets a capture file of its own
+            os.register_at_fork(after_in_child=self._forget)
+
+    def _forget(self) -> None:
+        """In a forked child: drop the parent's capture file (set up again on first use)."""
+        if self._swap is not None:
+            var, original, _ = self._swap
+            var.value = original
+        self._fd, self._saved, self._swap, self._depth = -1, -1, None, 0
+        self.mode = "none"
+        self.qp_failures = Counter()
+        self.other_lines = 0
+        self._bind()
 
     # ----------------------------------------------------------------- switching
     def _bind(self) -> None:
