@@ -80,29 +80,26 @@ def test_help_and_usage_lines(argv, usage, capsys):
     assert out.startswith(usage), out[:200]
 
 
-def test_every_option_of_pendulum_and_montecarlo_says_what_it_does(capsys):
+@pytest.mark.parametrize("name", [n for n in COMMANDS if n != "demo"])
+def test_every_option_says_what_it_does(name, capsys, monkeypatch):
+    """Every option of every command has a help text (argument groups included)."""
     import argparse
+    import importlib
 
-    from l4acados.examples.montecarlo import study
-    from l4acados.examples.pendulum import demo
+    seen = []
+    original = argparse._ActionsContainer.add_argument
 
-    for module in (demo, study):
-        seen = []
-        original = argparse.ArgumentParser.add_argument
+    def spy(self, *args, **kwargs):
+        seen.append((args, kwargs.get("help")))
+        return original(self, *args, **kwargs)
 
-        def spy(self, *args, _seen=seen, _original=original, **kwargs):
-            _seen.append((args, kwargs.get("help")))
-            return _original(self, *args, **kwargs)
-
-        argparse.ArgumentParser.add_argument = spy
-        try:
-            with pytest.raises(SystemExit):
-                module.main(["--help"])
-        finally:
-            argparse.ArgumentParser.add_argument = original
-        missing = [a for a, h in seen if not h and a != ("-h", "--help")]
-        assert not missing, f"{module.__name__}: options without help: {missing}"
+    monkeypatch.setattr(argparse._ActionsContainer, "add_argument", spy)
+    module, _, func = COMMANDS[name][0].partition(":")
+    with pytest.raises(SystemExit):
+        getattr(importlib.import_module(module), func or "main")(["--help"])
     capsys.readouterr()
+    missing = [a for a, h in seen if not h and a != ("-h", "--help")]
+    assert seen and not missing, f"{name}: options without help: {missing}"
 
 
 def test_unknown_command_and_missing_benchmark(capsys):

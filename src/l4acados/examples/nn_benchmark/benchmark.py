@@ -351,12 +351,17 @@ def _parser() -> argparse.ArgumentParser:
                         "of the compiled one)")
     p.add_argument("--steps", type=int, help="timed closed-loop steps (default 100)")
     p.add_argument("--warmup", type=int, help="untimed steps before (default 10)")
-    p.add_argument("--hidden-size", type=int, default=512)
-    p.add_argument("--qp-solver", default="FULL_CONDENSING_HPIPM")
-    p.add_argument("--jacobian", default="auto", help="PyTorchResidualModel jacobian mode")
+    p.add_argument("--hidden-size", type=int, default=512,
+                   help="neurons per hidden layer (default 512, as the paper)")
+    p.add_argument("--qp-solver", default="FULL_CONDENSING_HPIPM",
+                   help="acados QP solver of every tool (default FULL_CONDENSING_HPIPM)")
+    p.add_argument("--jacobian", default="auto",
+                   help="PyTorchResidualModel jacobian mode: auto (default), batched, rev, fwd")
     p.add_argument("--atol", type=float, default=1e-6,
                    help="max. trajectory difference between tools (default 1e-6)")
-    p.add_argument("--floor-repeats", type=int, default=None)
+    p.add_argument("--floor-repeats", type=int, default=None,
+                   help="repetitions of the floor measurement (model call + acados alone) "
+                        "per grid point (default 50; --quick 10)")
     p.add_argument("--cache-dir", default=None, help="solver build cache (default per user)")
     p.add_argument("--original-path", default=None,
                    help="checkout holding the paper's package l4acados_original (default: "
@@ -374,7 +379,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="steps each tool runs before the next one's turn (default 1: strict "
                         "lockstep; larger blocks keep each tool's caches warm, as when a "
                         "controller runs alone)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--fail-on-miss", action="store_true",
                    help="exit with status 1 when a CPU-T1 target is missed")
     from l4acados.study.cli import add_study_arguments

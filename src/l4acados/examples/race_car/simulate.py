@@ -482,7 +482,7 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
                     help="per-stage probability of the tightened track constraint")
     ap.add_argument("--grip-factor", type=float, default=StudyConfig.grip_factor,
                     help="grip over-estimate of the nominal model")
-    ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--no-plots", action="store_true", help="write no figures")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--ctypes", action="store_true", help="ctypes instead of Cython solvers")
     add_study_arguments(ap)
