@@ -11,11 +11,12 @@ from l4acados.cli import main
 
 
 def test_pendulum_demo_quick(tmp_path):
-    proc = run_cli(["pendulum", "--quick", "--no-progress", "--out", str(tmp_path)],
-                   Path.cwd())
+    # SQP with the external linearization here, SQP-RTI embedded in test_cli.py
+    proc = run_cli(["pendulum", "--quick", "--linearization", "external", "--no-progress",
+                    "--out", str(tmp_path)], Path.cwd())
     rows = {r[0]: r for r in table_rows(proc.stdout)[1:]}
     assert set(rows) == {"nominal (m=0.1)", "nominal + residual", "exact (m=0.6)"}
-    assert "15 steps" in proc.stdout and "SQP," in proc.stdout
+    assert "15 steps" in proc.stdout and "SQP, external linearization" in proc.stdout
     data = json.loads((tmp_path / "cartpole.json").read_text())
     assert (tmp_path / "cartpole.png").stat().st_size > 10_000
     nominal, corrected, exact = (data[k]["cost"] for k in data)
