@@ -2,10 +2,11 @@
 
 libacados prints to C's ``stdout``: e.g. ``SQP_RTI: QP solver returned error status 3 QP
 iteration 12.`` on every failed QP, also when the SQP loop is ours. Around each solver
-call the controllers point file descriptor 1 at an anonymous temporary file instead, and
-this module turns what landed there into log records of the logger ``l4acados.acados``
-(one ``DEBUG`` record per line) and into one summary line per run (``"acados: 20 QP
-failures (QP solver status 3: 20)"``, :func:`log_summary`).
+call the controllers send it to an anonymous temporary file instead (below), and this
+module turns what landed there into log records of the logger ``l4acados.acados`` (one
+``DEBUG`` record per line) and into one summary line per run (``"acados reported 20
+failed QPs (status 3: 20) ..."``, :func:`log_summary`, ``WARNING`` when QPs failed; also
+at interpreter exit for what was not summed up yet).
 
 How, and what it costs (one solver phase = :meth:`CCapture.begin` ... :meth:`CCapture.end`):
 
@@ -18,7 +19,7 @@ How, and what it costs (one solver phase = :meth:`CCapture.begin` ... :meth:`CCa
   first capture C's ``stdout`` is made unbuffered (``fflush`` then
   ``setvbuf(stdout, NULL, _IONBF, 0)``), so no ``fflush`` is needed per call; a phase is
   ``os.dup2(1, saved_fd)`` (re-read where descriptor 1 points now), ``os.dup2(capture_fd,
-  1)`` and ``os.dup2(saved_fd, 1)``: three system calls, 1–4 µs depending on load;
+  1)`` and ``os.dup2(saved_fd, 1)``: three system calls, 2–6 µs on a loaded machine;
 - builds (:meth:`CCapture.captured`) always redirect descriptor 1, which also catches what
   child processes such as ``make`` print;
 - whether anything was printed is the capture file's offset (``os.lseek``), read only
