@@ -124,7 +124,7 @@ def explain(exc: BaseException) -> str:
                 "C compiler and acados (`l4acados info`); --debug shows everything")
     if isinstance(exc, e.AcadosNotFoundError | e.OptionalDependencyError):
         return f"not installed or not usable: {msg} (`l4acados info` says what is in use)"
-    if isinstance(exc, e.L4acadosError | ValueError | TypeError | KeyError):
+    if isinstance(exc, e.L4acadosError | ValueError | TypeError):
         return f"bad input: {msg} (--debug shows the traceback)"
     if isinstance(exc, OSError):
         return f"{type(exc).__name__}: {msg} (--debug shows the traceback)"
