@@ -55,6 +55,8 @@ class ClosedLoopResult:
     #: (n,) [s] CPU time of the calling thread for the same work as ``time_total``
     #: (hooks, preparation, feedback / SQP): robust to a loaded machine (one thread)
     time_total_cpu: np.ndarray | None = None
+    #: what ``observe`` returned at every step, stacked: ``{name: (n, ...)}`` (untimed)
+    observed: dict[str, np.ndarray] | None = None
 
     @property
     def n(self) -> int:
@@ -117,6 +119,8 @@ def run_closed_loop(mpc, track: Track, cfg: MPCCConfig, simulator: CarSimulator,
                     before_step: Callable[[], None] | None = None,
                     snapshot_when: Callable[[int, np.ndarray], bool] | None = None,
                     snapshot: Callable[[Any], dict[str, Any]] | None = None,
+                    observe: Callable[[Any, np.ndarray, np.ndarray, np.ndarray],
+                                      dict[str, Any]] | None = None,
                     progress: bool = False, desc: str = "") -> ClosedLoopResult:
     """Run ``n_steps`` closed-loop steps (module docstring).
 
@@ -128,7 +132,10 @@ def run_closed_loop(mpc, track: Track, cfg: MPCCConfig, simulator: CarSimulator,
     preparation time of the next step. ``before_step()`` runs at the start of every
     sampling time (e.g. moving inducing points), timed as preparation. At the first step
     ``k`` with ``snapshot_when(k, x)`` the prediction is stored, with ``snapshot(mpc)``
-    (e.g. covariances) added.
+    (e.g. covariances) added. ``observe(mpc, x, u, X_pred)`` is called after every
+    feedback, untimed, with the applied input and the predicted states ``(N+1, 9)`` (the
+    fallback rollout after a failure); its values are stacked into
+    :attr:`ClosedLoopResult.observed` (e.g. the one-step predictions for calibration).
     """
     if optimizer not in ("SQP-RTI", "SQP"):
         raise ValueError(f"optimizer: expected 'SQP-RTI' or 'SQP', got {optimizer!r}")
@@ -162,6 +169,7 @@ def run_closed_loop(mpc, track: Track, cfg: MPCCConfig, simulator: CarSimulator,
     failures = 0
     failed = False
     U_prev = Ug
+    obs: dict[str, list[np.ndarray]] = {}
     for k in tqdm(range(n), desc=desc or optimizer, disable=not progress, leave=False):
         t0, c0 = time.perf_counter(), time.thread_time()
         if before_step is not None:
@@ -216,6 +224,9 @@ def run_closed_loop(mpc, track: Track, cfg: MPCCConfig, simulator: CarSimulator,
         if snap is None and not failed and snapshot_when is not None and snapshot_when(k, x):
             snap = {"step": k, "x": x.copy(), "X": X_pred.copy(), "U": U_pred.copy(),
                     **(snapshot(mpc) if snapshot is not None else {})}
+        if observe is not None:
+            for key, v in observe(mpc, x, u, X_pred).items():
+                obs.setdefault(key, []).append(np.asarray(v, dtype=float))
         Us[k] = u
         x_next = simulator.step(x, u)
         x_next[8] = x[8] + cfg.dt * u[2]
@@ -236,4 +247,5 @@ def run_closed_loop(mpc, track: Track, cfg: MPCCConfig, simulator: CarSimulator,
     return ClosedLoopResult(X=Xs, U=Us, dist=dist, time_total=t_prep + t_fbk, time_prep=t_prep,
                             time_fbk=t_fbk, sqp_iter=iters, status=status, X_next=Xn,
                             track_width=track.width, track_length=track.length, cost=cost,
-                            snapshot=snap, failures=failures, time_total_cpu=t_cpu)
+                            snapshot=snap, failures=failures, time_total_cpu=t_cpu,
+                            observed={k: np.stack(v) for k, v in obs.items()} or None)

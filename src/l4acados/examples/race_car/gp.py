@@ -26,12 +26,15 @@ import numpy as np
 from l4acados.examples.race_car.model import VELOCITY_STATES, CarParameters, rk4_function
 from l4acados.models.features import FeatureSelector
 
-__all__ = ["B_D", "FEATURE_INDICES", "GPHyperparameters", "feature_selector", "fit_gp",
-           "make_gp", "residual_model", "transition_targets"]
+__all__ = ["B_D", "FEATURE_INDICES", "GPHyperparameters", "OUTPUT_NAMES", "feature_selector",
+           "fit_gp",
+           "make_gp", "moment_prior", "one_step_prediction", "residual_model", "transition_targets"]
 
 #: (nx, ng) = (9, 3): the residual acts on (v_x, v_y, ω)
 B_D = np.zeros((9, 3))
 B_D[list(VELOCITY_STATES), [0, 1, 2]] = 1.0
+#: names of the GP outputs (the rows of B_d)
+OUTPUT_NAMES = ("v_x", "v_y", "omega")
 #: GP input features (v_x, v_y, ω, T, δ) as indices into z = [x (9), u (3)]
 FEATURE_INDICES = (3, 4, 5, 6, 7)
 
@@ -55,10 +58,14 @@ class GPHyperparameters:
     lengthscale: np.ndarray  #: (3, 5)
     outputscale: np.ndarray  #: (3,)
     noise: np.ndarray  #: (3,)
+    mean: np.ndarray | None = None  #: (3,) constant prior mean m; None: zero mean
 
     def as_dict(self) -> dict[str, list]:
-        return {"lengthscale": self.lengthscale.tolist(),
-                "outputscale": self.outputscale.tolist(), "noise": self.noise.tolist()}
+        out = {"lengthscale": self.lengthscale.tolist(),
+               "outputscale": self.outputscale.tolist(), "noise": self.noise.tolist()}
+        if self.mean is not None:
+            out["mean"] = self.mean.tolist()
+        return out
 
 
 def _gp_class():
@@ -68,10 +75,11 @@ def _gp_class():
     class BatchIndependentGP(gpytorch.models.ExactGP):
         """``ng`` independent GPs with their own hyperparameters, one multitask output."""
 
-        def __init__(self, x, y, likelihood, ng: int, nf: int):
+        def __init__(self, x, y, likelihood, ng: int, nf: int, constant_mean: bool = True):
             super().__init__(x, y, likelihood)
             batch = torch.Size([ng])
-            self.mean_module = gpytorch.means.ZeroMean(batch_shape=batch)
+            self.mean_module = (gpytorch.means.ConstantMean(batch_shape=batch) if constant_mean
+                                else gpytorch.means.ZeroMean(batch_shape=batch))
             self.covar_module = gpytorch.kernels.ScaleKernel(
                 gpytorch.kernels.RBFKernel(batch_shape=batch, ard_num_dims=nf),
                 batch_shape=batch)
@@ -103,8 +111,11 @@ def make_gp(features: np.ndarray | None, targets: np.ndarray | None,
     lik = _likelihood(ng)
     x = None if features is None else torch.as_tensor(features, dtype=torch.float64)
     y = None if targets is None else torch.as_tensor(targets, dtype=torch.float64)
-    model = _gp_class()(x, y, lik, ng, nf).double()
+    model = _gp_class()(x, y, lik, ng, nf, constant_mean=hyper.mean is not None).double()
     lik.double()
+    if hyper.mean is not None:
+        model.mean_module.constant.data = torch.as_tensor(
+            hyper.mean, dtype=torch.float64).reshape(model.mean_module.constant.shape)
     model.covar_module.base_kernel.lengthscale = torch.as_tensor(
         hyper.lengthscale[:, None, :], dtype=torch.float64)
     model.covar_module.outputscale = torch.as_tensor(hyper.outputscale, dtype=torch.float64)
@@ -115,9 +126,11 @@ def make_gp(features: np.ndarray | None, targets: np.ndarray | None,
 
 
 def fit_gp(features: np.ndarray, targets: np.ndarray, *, iterations: int = 150,
-           lr: float = 0.05, max_points: int = 500, seed: int = 0) -> GPHyperparameters:
+           lr: float = 0.05, max_points: int = 500, seed: int = 0,
+           constant_mean: bool = True) -> GPHyperparameters:
     """Maximise the exact marginal likelihood (Adam) on at most ``max_points`` random
-    transitions; returns the hyperparameters."""
+    transitions; returns the hyperparameters. ``constant_mean``: fit a constant prior
+    mean per output with the others (module docstring), else a zero mean."""
     import gpytorch
     import torch
 
@@ -128,7 +141,11 @@ def fit_gp(features: np.ndarray, targets: np.ndarray, *, iterations: int = 150,
     y = torch.as_tensor(targets[idx], dtype=torch.float64)
     ng, nf = y.shape[1], x.shape[1]
     lik = _likelihood(ng).double()
-    model = _gp_class()(x, y, lik, ng, nf).double()
+    model = _gp_class()(x, y, lik, ng, nf, constant_mean=constant_mean).double()
+    if constant_mean:
+        model.mean_module.constant.data = torch.as_tensor(
+            targets[idx].mean(axis=0), dtype=torch.float64).reshape(
+            model.mean_module.constant.shape)
     std_x = np.maximum(features[idx].std(axis=0), 1e-3)
     var_y = np.maximum(targets[idx].var(axis=0), 1e-8)
     model.covar_module.base_kernel.lengthscale = torch.as_tensor(
@@ -152,7 +169,29 @@ def fit_gp(features: np.ndarray, targets: np.ndarray, *, iterations: int = 150,
     return GPHyperparameters(
         lengthscale=model.covar_module.base_kernel.lengthscale.detach().numpy()[:, 0, :].copy(),
         outputscale=model.covar_module.outputscale.detach().numpy().copy(),
-        noise=lik.task_noises.detach().numpy().copy())
+        noise=lik.task_noises.detach().numpy().copy(),
+        mean=model.mean_module.constant.detach().numpy().reshape(ng).copy()
+        if constant_mean else None)
+
+
+def moment_prior(hyper: GPHyperparameters, targets: np.ndarray) -> GPHyperparameters:
+    r"""The prior (``D = 0``) matched to the first two moments of the residual ``targets
+    (n, 3)``: a GP without data predicts :math:`y_j \sim \mathcal N(m_j, s_j + \sigma_{n,j}^2)`
+    everywhere, so with
+
+    .. math:: m_j = \bar y_j,\qquad s_j = \overline{(y_j - m_j)^2} - \sigma_{n,j}^2
+
+    (zero-mean ``hyper``: :math:`m_j = 0`, :math:`s_j = \overline{y_j^2} - \sigma_{n,j}^2`)
+    its predictive distribution has the residual's mean and second moment. Lengthscales
+    and noise are ``hyper``'s (without data the lengthscales do not enter the prediction).
+    :math:`s_j` is kept at least 1 % of the second moment."""
+    y = np.asarray(targets, dtype=float)
+    mean = y.mean(axis=0) if hyper.mean is not None else np.zeros(y.shape[1])
+    second = np.mean((y - mean) ** 2, axis=0)
+    scale = np.maximum(second - hyper.noise, 0.01 * second)
+    return GPHyperparameters(lengthscale=hyper.lengthscale.copy(), outputscale=scale,
+                             noise=hyper.noise.copy(),
+                             mean=None if hyper.mean is None else mean)
 
 
 def residual_model(hyper: GPHyperparameters, features: np.ndarray | None = None,
@@ -176,3 +215,25 @@ def residual_model(hyper: GPHyperparameters, features: np.ndarray | None = None,
         kw["data_strategy"] = OnlineLearningStrategy(int(online), "random", seed=seed)
     return GPyTorchResidualModel(model, lik, feature_selector=feature_selector(),
                                  threads=threads, **kw)
+
+
+def one_step_prediction(model, z: np.ndarray, twin=None) -> tuple[np.ndarray, np.ndarray]:
+    """The residual model's prediction of ``y`` at ``z (n, 12)``: latent mean ``(n, 3)``
+    and variance ``(n, 3)`` (add the process noise for the variance of ``y``).
+
+    An exact GP is evaluated as it is (no side effects). A subset-of-regressors model
+    moves its inducing points along the *last evaluated* trajectory, so it is not
+    evaluated itself: ``twin``, the same model built once more on the same data, gets
+    its inducing points (placing ``M`` points along ``M`` points returns them) and
+    predicts instead.
+    """
+    z = np.atleast_2d(np.asarray(z, dtype=float))
+    inducing = model.inducing_points
+    if inducing is not None:
+        if twin is None:
+            raise ValueError("one_step_prediction: a subset-of-regressors model needs a "
+                             "twin (the same residual_model(..., inducing=M) once more)")
+        twin.redistribute_inducing_points(inducing, space="features")
+        model = twin
+    ev = model.evaluate(z, jacobian=False, covariance=True)
+    return ev.value.copy(), np.diagonal(ev.covariance, axis1=1, axis2=2).copy()

@@ -7,7 +7,11 @@ r"""Figures of the racing study (PNG, matplotlib's Agg backend).
   safety margin (yellow, :math:`r < |e^c| \le w/2`) and beyond the track limit (red);
 - :func:`plot_tube`: one step's predicted trajectory with its confidence tube, the
   predicted lateral position :math:`\pm\gamma\sigma_k`, :math:`\sigma_k^2 = n_k^\top
-  \Sigma^{XY}_k n_k` with :math:`n_k` the track normal at :math:`\theta_k`.
+  \Sigma^{XY}_k n_k` with :math:`n_k` the track normal at :math:`\theta_k`;
+- :func:`plot_calibration`: histograms of the one-step z-scores
+  :math:`(y - \mu)/\sigma` per GP row (rows) and output (columns) against the density
+  of :math:`\mathcal N(0, 1)`, with the coverage of the central 95 % interval (also used
+  by the lane-change study).
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ from l4acados.examples.race_car.closed_loop import ClosedLoopResult
 from l4acados.examples.race_car.controller import MPCCConfig
 from l4acados.examples.race_car.track import Track
 
-__all__ = ["plot_distance", "plot_trajectories", "plot_tube"]
+__all__ = ["plot_calibration", "plot_distance", "plot_trajectories", "plot_tube"]
 
 
 def _pyplot():
@@ -148,5 +152,47 @@ def plot_tube(res: ClosedLoopResult, track: Track, cfg: MPCCConfig, probability:
     ax[1].legend(fontsize=8, loc="lower left")
     fig.tight_layout()
     fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def plot_calibration(z: Mapping[str, np.ndarray], outputs: tuple[str, ...], path: Path, *,
+                     notes: Mapping[str, str] | None = None) -> Path:
+    """``z[row]: (n, len(outputs))`` z-scores: one panel per row and output, the
+    histogram (density) over ``[-6, 6]`` (the share beyond in the legend) against the
+    standard normal density; ``notes[row]`` is added to the row's title (e.g. why a run
+    stopped early)."""
+    from scipy.stats import norm
+
+    plt = _pyplot()
+    rows = list(z)
+    nr, nc = max(len(rows), 1), len(outputs)
+    fig, axes = plt.subplots(nr, nc, figsize=(3.4 * nc, 2.4 * nr + 0.4), squeeze=False)
+    grid = np.linspace(-6, 6, 241)
+    for i, key in enumerate(rows):
+        zz = np.atleast_2d(np.asarray(z[key], dtype=float))
+        for j, name in enumerate(outputs):
+            ax = axes[i, j]
+            col = zz[:, j][np.isfinite(zz[:, j])] if zz.size else np.zeros(0)
+            if col.size:
+                ax.hist(np.clip(col, -6, 6), bins=48, range=(-6, 6), density=True,
+                        color="tab:blue", alpha=0.6,
+                        label=f"z: cov. 95 % {100 * np.mean(np.abs(col) <= 1.96):.1f} %, "
+                              f"|z| > 6: {100 * np.mean(np.abs(col) > 6):.1f} %")
+            ax.plot(grid, norm.pdf(grid), color="k", lw=1.2, label="N(0, 1)")
+            for q in (-1.96, 1.96):
+                ax.axvline(q, color="0.5", ls=":", lw=0.8)
+            title = f"{key}: {name}"
+            if notes and notes.get(key):
+                title += f"\n({notes[key]})"
+            ax.set_title(title, fontsize=8)
+            ax.set_xlim(-6, 6)
+            ax.legend(fontsize=6, loc="upper left")
+            if i == nr - 1:
+                ax.set_xlabel("z = (y - μ) / σ")
+    fig.suptitle("One-step calibration along the closed loop (dotted: ±1.96)", fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

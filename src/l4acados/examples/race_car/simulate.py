@@ -56,27 +56,36 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import logging
 import os
 import platform
 import time
-from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass
+from collections.abc import Sequence
+from dataclasses import asdict
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
-from l4acados.examples.race_car.closed_loop import ClosedLoopResult, run_closed_loop
-from l4acados.examples.race_car.controller import MPCCConfig, mpcc_ocp, zoro_description
-from l4acados.examples.race_car.model import (
-    CarParameters,
-    CarSimulator,
-    nominal_parameters,
-    rk4_function,
-    true_parameters,
+from l4acados.examples.race_car.closed_loop import ClosedLoopResult
+from l4acados.examples.race_car.controller import MPCCConfig
+from l4acados.examples.race_car.experiment import (
+    DEMO_ROWS,
+    QUICK_ROWS,
+    ROWS,
+    Row,
+    StudyConfig,
+    _needed,
+    _single_thread,
+    _Study,
+)
+from l4acados.examples.race_car.tasks import (
+    _result,
+    aggregate,
+    calibration_markdown,
+    study_tasks,
+    table_markdown_seeds,
 )
 from l4acados.examples.race_car.track import Track, default_track
 
@@ -84,214 +93,6 @@ __all__ = ["ROWS", "Row", "StudyConfig", "main", "run_study"]
 
 logger = logging.getLogger(__name__)
 
-
-@dataclass(frozen=True)
-class Row:
-    """One configuration of Table I."""
-
-    key: str
-    name: str
-    optimizer: Literal["SQP-RTI", "SQP"]
-    model: Literal["exact", "nominal"] = "nominal"
-    gp: Literal["exact", "inducing", "exact/online"] | None = None
-    D: int | None = None  #: training points (online: the maximum)
-    covariance: Literal["zero-order", "fixed"] | None = None
-
-
-ROWS: dict[str, Row] = {r.key: r for r in [
-    Row("exact-rti", "Exact model", "SQP-RTI", model="exact"),
-    Row("nominal-rti", "Nominal model", "SQP-RTI"),
-    Row("zo-d0-rti", "zoGPMPC", "SQP-RTI", gp="exact", D=0, covariance="zero-order"),
-    Row("zo-d400-rti", "zoGPMPC", "SQP-RTI", gp="exact", D=400, covariance="zero-order"),
-    Row("zo-ind400-rti", "zoGPMPC", "SQP-RTI", gp="inducing", D=400, covariance="zero-order"),
-    Row("zo-online100-rti", "zoGPMPC", "SQP-RTI", gp="exact/online", D=100,
-        covariance="zero-order"),
-    Row("exact-sqp", "Exact model", "SQP", model="exact"),
-    Row("nominal-sqp", "Nominal model", "SQP"),
-    Row("zo-d0-sqp", "zoGPMPC", "SQP", gp="exact", D=0, covariance="zero-order"),
-    Row("zo-d400-sqp", "zoGPMPC", "SQP", gp="exact", D=400, covariance="zero-order"),
-    Row("cautious-d400-sqp", "Cautious GPMPC", "SQP", gp="exact", D=400, covariance="fixed"),
-]}
-QUICK_ROWS = ("exact-rti", "nominal-rti", "zo-d0-rti", "zo-d400-rti", "zo-ind400-rti",
-              "zo-online100-rti", "exact-sqp")
-DEMO_ROWS = ("exact-rti", "nominal-rti", "zo-d0-rti", "zo-d400-rti", "zo-online100-rti",
-             "exact-sqp")
-# rows whose runs feed others: hyperparameters from the nominal run, D=400 from D=0
-_DEPENDS = {"hyper": "nominal-rti", "d400": "zo-d0-rti"}
-
-
-@dataclass(frozen=True)
-class StudyConfig:
-    """Settings shared by all rows."""
-
-    steps: int = 3000  #: N_sim
-    seed: int = 0  #: process noise and data selection
-    probability: float = 0.99  #: per-stage satisfaction probability of the track bound
-    grip_factor: float = 1.3  #: nominal model's grip over-estimate
-    noise_std: tuple[float, float, float] = (0.01, 0.01, 0.1)  #: w on (v_x, v_y, ω)
-    gp_iterations: int = 100
-    gp_fit_points: int = 300
-    progress: bool = True
-    use_cython: bool = True
-
-
-def _needed(keys: Sequence[str]) -> list[str]:
-    """``keys`` plus the runs they depend on, in execution order."""
-    order = list(ROWS)
-    need = set(keys)
-    if any(ROWS[k].gp is not None for k in keys):
-        need.add(_DEPENDS["hyper"])
-    if any(ROWS[k].D == 400 for k in keys):
-        need.add(_DEPENDS["d400"])
-    return [k for k in order if k in need]
-
-
-class _Study:
-    """Runs rows, sharing the track, the configuration, the data and the hyperparameters."""
-
-    def __init__(self, cfg: StudyConfig, mpcc: MPCCConfig, track: Track,
-                 cache_dir: str | os.PathLike | None):
-        self.cfg, self.mpcc, self.track, self.cache_dir = cfg, mpcc, track, cache_dir
-        self.true = true_parameters()
-        self.nominal = nominal_parameters(cfg.grip_factor)
-        self.results: dict[str, ClosedLoopResult] = {}
-        self.hyper = None
-        self.fit_seconds = 0.0
-
-    # --------------------------------------------------------------- controllers
-    def _ocp(self, row: Row):
-        kind = "SQP_RTI" if row.optimizer == "SQP-RTI" else "SQP"
-        return mpcc_ocp(self.track, self.mpcc, nlp_solver_type=kind)
-
-    def _set_params(self, mpc, params: CarParameters) -> None:
-        for k in range(self.mpcc.N + 1):
-            mpc.set(k, "p", params.vector())
-
-    def _controller(self, row: Row):
-        from l4acados.controllers.residual_learning_mpc import ResidualLearningMPC
-
-        kw = {"use_cython": self.cfg.use_cython, "cache_dir": self.cache_dir}
-        if row.gp is None:
-            mpc = ResidualLearningMPC(self._ocp(row), **kw)
-            params = self.true if row.model == "exact" else self.nominal
-            self._set_params(mpc, params)
-            return mpc, None, params
-        from l4acados.controllers.zero_order_gpmpc import ZeroOrderGPMPC
-        from l4acados.examples.race_car import gp
-
-        model = self._residual_model(row)
-        ocp = self._ocp(row)
-        ocp.zoro_description = zoro_description(self.mpcc, noise_std=self.cfg.noise_std)
-        mpc = ZeroOrderGPMPC(ocp, gp.B_D, model, probability=self.cfg.probability,
-                             covariance_update=row.covariance, **kw)
-        self._set_params(mpc, self.nominal)
-        return mpc, model, self.nominal
-
-    def _residual_model(self, row: Row):
-        from l4acados.examples.race_car import gp
-
-        if self.hyper is None:
-            self._fit_hyperparameters()
-        if row.gp == "exact/online":
-            return gp.residual_model(self.hyper, online=row.D, seed=self.cfg.seed)
-        if row.D == 0:
-            return gp.residual_model(self.hyper)
-        feats, targets = self._data(self.results[_DEPENDS["d400"]])
-        rng = np.random.default_rng(self.cfg.seed)
-        idx = rng.choice(len(feats), size=min(row.D, len(feats)), replace=False)
-        inducing = 10 if row.gp == "inducing" else None
-        return gp.residual_model(self.hyper, feats[idx], targets[idx], inducing=inducing)
-
-    def _data(self, res: ClosedLoopResult) -> tuple[np.ndarray, np.ndarray]:
-        from l4acados.examples.race_car import gp
-
-        targets = gp.transition_targets(res.X[:-1], res.U, res.X_next, self.nominal,
-                                        self.mpcc.dt, self.mpcc.num_steps)
-        return res.X[:-1][:, list(gp.FEATURE_INDICES)], targets
-
-    def _fit_hyperparameters(self) -> None:
-        from l4acados.examples.race_car import gp
-
-        t0 = time.perf_counter()
-        feats, targets = self._data(self.results[_DEPENDS["hyper"]])
-        self.hyper = gp.fit_gp(feats, targets, iterations=self.cfg.gp_iterations,
-                               max_points=self.cfg.gp_fit_points, seed=self.cfg.seed)
-        self.fit_seconds = time.perf_counter() - t0
-        logger.info("GP hyperparameters fitted in %.1f s: %s", self.fit_seconds,
-                    self.hyper.as_dict())
-
-    # --------------------------------------------------------------- one row
-    def run(self, row: Row, x0: np.ndarray | None = None) -> ClosedLoopResult:
-        mpc, model, params = self._controller(row)
-        sim = CarSimulator(dt=self.mpcc.dt, noise_std=self.cfg.noise_std, rng=self.cfg.seed)
-        on_step = before = None
-        if row.gp == "exact/online":
-            from l4acados.examples.race_car import gp
-
-            F = rk4_function(self.mpcc.dt, self.mpcc.num_steps, params, name="car_online")
-            p = params.vector()
-
-            def on_step(k, x, u, x_next):
-                t0 = time.perf_counter()
-                model.record_datapoint(np.concatenate([x, u]), x_next,
-                                       np.asarray(F(x, u, p)).ravel(), gp.B_D)
-                return time.perf_counter() - t0
-        # the controller itself calls model.on_new_sampling_time() (inducing points)
-        snapshot = None
-        if row.gp is not None:
-            def snapshot(m):
-                return {"covariances": m.get_covariances(),
-                        "backoffs": m.get_backoffs()["uh"][:, 0],
-                        "backoff_e": float(m.get_backoffs()["uh_e"][0])}
-        L = self.track.length
-        res = run_closed_loop(
-            mpc, self.track, self.mpcc, sim, params, n_steps=self.cfg.steps, x0=x0,
-            optimizer=row.optimizer, on_step=on_step, before_step=before,
-            snapshot_when=_tube_step(L, self.cfg.steps), snapshot=snapshot,
-            progress=self.cfg.progress, desc=row.key)
-        self.results[row.key] = res
-        return res
-
-
-def _tube_step(L: float, steps: int):
-    """Snapshot at the entry of the tight left-right section on the second lap (or at
-    the last step of a shorter run)."""
-    def when(k: int, x: np.ndarray) -> bool:
-        return (x[8] >= L + 3.3) or k == steps - 1
-    return when
-
-
-@contextlib.contextmanager
-def _single_thread(*, gp: bool) -> Iterator[None]:
-    """One torch and BLAS thread (the paper's CPU-T1) while the block runs; ``gp``: the
-    rows need PyTorch and GPyTorch (clear error if missing)."""
-    if gp:
-        try:
-            import torch
-
-            import l4acados.models.gpytorch  # noqa: F401  (loads scipy.linalg's BLAS too)
-        except ImportError as exc:
-            raise ImportError(
-                f"the GP rows need PyTorch and GPyTorch ({exc}): `pip install "
-                f"l4acados[gpytorch]`, or choose rows without GP, e.g. --rows "
-                f"exact-rti,nominal-rti,exact-sqp,nominal-sqp") from exc
-        torch.set_num_threads(1)
-    # one BLAS thread: with several, OpenBLAS spins on a loaded machine and the GP's
-    # triangular solves take ~10x longer. threadpoolctl limits the libraries loaded so
-    # far, hence after the imports above.
-    import scipy.linalg  # noqa: F401
-
-    try:
-        from threadpoolctl import threadpool_limits
-
-        limits = threadpool_limits(1)
-    except ImportError:  # pragma: no cover - threadpoolctl is optional
-        limits = None
-    try:
-        yield
-    finally:
-        if limits is not None:
-            limits.restore_original_limits()
 
 
 def run_study(keys: Sequence[str], cfg: StudyConfig | None = None,
@@ -335,7 +136,7 @@ def table_markdown(rows: dict[str, dict[str, Any]]) -> str:
     constraint and, for zoGPMPC rows, the target ``1 - p`` (``violation_target``)."""
     head = ["Name", "Covariance", "Optimizer", "GP model", "D", "Time, total", "Time, prep",
             "Time, fdbk", "CPU, median", "Cost", "Laps", "Crashed", "SQP iter.",
-            "max abs(e_c) [m]"]
+            "mean abs(e_c) [m]", "max abs(e_c) [m]"]
     viol = all("violations" in r for r in rows.values())
     if viol:
         head += ["viol. e_c > r [%]", "viol. e_c < -r [%]", "target 1-p [%]"]
@@ -346,7 +147,8 @@ def table_markdown(rows: dict[str, dict[str, Any]]) -> str:
                  _pm(r["time_prep_ms"]), _pm(r["time_fbk_ms"]),
                  f"{r.get('time_cpu_median_ms', float('nan')):.2f}", f"{r['cost']:.3f}",
                  f"{r['laps']:.2f}", "✗" if r["crashed"] else "",
-                 f"{r['sqp_iter_mean']:.1f}", f"{r['max_abs_dist']:.3f}"]
+                 f"{r['sqp_iter_mean']:.1f}", f"{r['mean_abs_dist']:.3f}",
+                 f"{r['max_abs_dist']:.3f}"]
         if viol:
             target = r.get("violation_target")
             cells += [f"{100 * r['violations'][side]['rate']:.1f}" for side in ("upper", "lower")]
@@ -482,6 +284,12 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
                     help="per-stage probability of the tightened track constraint")
     ap.add_argument("--grip-factor", type=float, default=StudyConfig.grip_factor,
                     help="grip over-estimate of the nominal model")
+    ap.add_argument("--gp-mean", choices=("constant", "zero"), default=StudyConfig.gp_mean,
+                    help="GP prior mean: a constant per output fitted with the other "
+                         "hyperparameters (default), or zero (the nominal model)")
+    ap.add_argument("--prior", choices=("moments", "likelihood"), default=StudyConfig.prior,
+                    help="the D = 0 row's prior: matched to the residual's mean and second "
+                         "moment (default), or the marginal-likelihood fit of the other rows")
     ap.add_argument("--no-plots", action="store_true")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--ctypes", action="store_true", help="ctypes instead of Cython solvers")
@@ -498,8 +306,6 @@ def write_study_outputs(rows: dict[str, dict[str, Any]], meta: dict[str, Any], o
                         mpcc: MPCCConfig | None = None) -> tuple[list[Path], str]:
     """``table.md`` and ``table.json`` of a study run by :func:`main`, and the figures of
     the first seed's runs (``trajectories``); returns the files and the markdown."""
-    from l4acados.examples.race_car.tasks import table_markdown_seeds
-
     mpcc = mpcc or MPCCConfig()
     out.mkdir(parents=True, exist_ok=True)
     seeds, tasks = meta["seeds"], meta["tasks"]
@@ -525,12 +331,25 @@ def write_study_outputs(rows: dict[str, dict[str, Any]], meta: dict[str, Any], o
     targets = targets_markdown(meta.get("time_targets", []))
     if targets:
         text += f"\n## Computation-time targets (same run, seed {seeds[0]})\n\n" + targets
+    calib = calibration_markdown(rows, p)
+    if calib:
+        text += "\n" + calib
+    # the pooled z-scores go into the figure, not into table.json
+    z = {k: r["calibration"]["z"] for k, r in rows.items() if r.get("calibration")}
+    rows = {k: ({**r, "calibration": {kk: vv for kk, vv in r["calibration"].items()
+                                      if kk != "z"}} if r.get("calibration") else r)
+            for k, r in rows.items()}
     files = [out / "table.md", out / "table.json"]
     files[0].write_text(text)
     first_rows = {k: {**asdict(ROWS[k]), **r["per_seed"][str(seeds[0])]}
                   for k, r in rows.items() if str(seeds[0]) in r["per_seed"]}
     files[1].write_text(json.dumps(_jsonable({"rows": first_rows, "study": rows, **meta}),
                                    indent=2))
+    if plots and z:
+        from l4acados.examples.race_car import plots as P
+        from l4acados.examples.race_car.gp import OUTPUT_NAMES
+
+        files.append(P.plot_calibration(z, OUTPUT_NAMES, out / "calibration.png"))
     if plots and trajectories:
         from l4acados.examples.race_car import plots as P
 
@@ -546,7 +365,6 @@ def write_study_outputs(rows: dict[str, dict[str, Any]], meta: dict[str, Any], o
 
 
 def main(argv: list[str] | None = None) -> int:
-    from l4acados.examples.race_car.tasks import _result, aggregate, study_tasks
     from l4acados.study import run_tasks
     from l4acados.study.cli import runner_options
 
@@ -570,7 +388,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.x0_spread < 0:
         raise SystemExit(f"l4acados race: --x0-spread: expected >= 0, got {args.x0_spread}")
     cfg = StudyConfig(steps=steps, seed=args.seed, probability=args.probability,
-                      grip_factor=args.grip_factor, progress=False,
+                      grip_factor=args.grip_factor, gp_mean=args.gp_mean,
+                      prior=args.prior, progress=False,
                       use_cython=not args.ctypes)
     mpcc = MPCCConfig()
     if any(ROWS[k].gp is not None for k in _needed(keys)):
@@ -583,7 +402,8 @@ def main(argv: list[str] | None = None) -> int:
     run = run_tasks(tasks, out=args.out, progress=not args.no_progress, desc="race",
                     **opts)
     rows = aggregate(run, keys, seeds, args.probability)
-    hyper = {tid.split("/seed")[1]: rec.result["hyperparameters"]
+    hyper = {tid.split("/seed")[1]: {"fitted": rec.result["hyperparameters"],
+                                     "prior (D = 0)": rec.result["prior"]}
              for tid, rec in run.records.items() if tid.startswith("hyperparameters/")
              and rec.ok}
     track = default_track()

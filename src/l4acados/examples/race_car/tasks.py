@@ -4,7 +4,7 @@ Tasks of seed ``s`` (the ``--seed``, ``--seed + 1``, ...; process noise ``w``, t
 selection, the online GP's replacements and, with ``x0_spread > 0``, the initial lateral
 offset are drawn from it):
 
-- ``<row>/seed<s>`` for every row needed (:func:`~.simulate._needed`);
+- ``<row>/seed<s>`` for every row needed (:func:`~.experiment._needed`);
 - ``hyperparameters/seed<s>``: the GP fit on the transitions of ``nominal-rti/seed<s>``,
   which every GP row of that seed depends on; the ``D = 400`` rows also depend on
   ``zo-d0-rti/seed<s>`` (their data).
@@ -31,8 +31,8 @@ import numpy as np
 
 from l4acados.study import StudyRun, Task, from_jsonable, summarize, to_jsonable
 
-__all__ = ["aggregate", "hyperparameters_task", "row_task", "study_tasks",
-           "table_markdown_seeds"]
+__all__ = ["aggregate", "calibration_markdown", "calibration_over_seeds",
+           "hyperparameters_task", "row_task", "study_tasks", "table_markdown_seeds"]
 
 #: summary fields averaged over seeds (the first element of [mean, std] pairs)
 _METRICS = ("time_total_ms", "time_prep_ms", "time_fbk_ms", "cost", "laps", "max_abs_dist",
@@ -41,7 +41,7 @@ _METRICS = ("time_total_ms", "time_prep_ms", "time_fbk_ms", "cost", "laps", "max
 
 def _configs(settings: dict[str, Any]):
     from l4acados.examples.race_car.controller import MPCCConfig
-    from l4acados.examples.race_car.simulate import StudyConfig
+    from l4acados.examples.race_car.experiment import StudyConfig
 
     cfg = dict(settings["config"])
     cfg["noise_std"] = tuple(cfg["noise_std"])
@@ -97,7 +97,7 @@ def _seed_torch(seed: int) -> None:
 def hyperparameters_task(settings: dict[str, Any], inputs: dict[str, Any]) -> dict[str, Any]:
     """Fit the GP hyperparameters on the nominal run of this seed."""
     _torch_first()
-    from l4acados.examples.race_car.simulate import _DEPENDS, _single_thread, _Study
+    from l4acados.examples.race_car.experiment import _DEPENDS, _single_thread, _Study
     from l4acados.examples.race_car.track import default_track
 
     cfg, mpcc = _configs(settings)
@@ -106,14 +106,15 @@ def hyperparameters_task(settings: dict[str, Any], inputs: dict[str, Any]) -> di
     with _single_thread(gp=True):
         _seed_torch(cfg.seed)
         study._fit_hyperparameters()
-    return {"hyperparameters": study.hyper.as_dict(), "seconds": study.fit_seconds}
+    return {"hyperparameters": study.hyper.as_dict(), "prior": study.prior.as_dict(),
+            "seconds": study.fit_seconds}
 
 
 def row_task(settings: dict[str, Any], inputs: dict[str, Any]) -> dict[str, Any]:
     """One closed-loop run of one row for one seed."""
     _torch_first()
+    from l4acados.examples.race_car.experiment import _DEPENDS, ROWS, _single_thread, _Study
     from l4acados.examples.race_car.gp import GPHyperparameters
-    from l4acados.examples.race_car.simulate import _DEPENDS, ROWS, _single_thread, _Study
     from l4acados.examples.race_car.track import default_track
 
     cfg, mpcc = _configs(settings)
@@ -122,8 +123,9 @@ def row_task(settings: dict[str, Any], inputs: dict[str, Any]) -> dict[str, Any]
     study = _Study(cfg, mpcc, track, None)
     if "hyperparameters" in settings:
         h = inputs[settings["hyperparameters"]]
-        study.hyper = GPHyperparameters(**{k: np.asarray(v, dtype=float)
-                                           for k, v in h["hyperparameters"].items()})
+        study.hyper, study.prior = (
+            GPHyperparameters(**{k: np.asarray(v, dtype=float) for k, v in h[key].items()})
+            for key in ("hyperparameters", "prior"))
         study.fit_seconds = h["seconds"]
     if "data" in settings:
         study.results[_DEPENDS["d400"]] = _result(inputs[settings["data"]]["trajectory"])
@@ -136,7 +138,11 @@ def row_task(settings: dict[str, Any], inputs: dict[str, Any]) -> dict[str, Any]
     viol = {side: {"count": int(np.sum(mask)), "steps": int(ec.size),
                    "rate": float(np.mean(mask)) if ec.size else float("nan")}
             for side, mask in (("upper", ec > r), ("lower", ec < -r))}
-    out: dict[str, Any] = {"summary": res.summary(), "violations": viol, "bound": r}
+    from scipy.stats import norm
+
+    out: dict[str, Any] = {"summary": res.summary(), "violations": viol, "bound": r,
+                           "calibration": to_jsonable(study.calibration(
+                               res, float(norm.ppf(cfg.probability))))}
     if settings["trajectory"]:
         out["trajectory"] = to_jsonable(res)
     return out
@@ -149,7 +155,7 @@ def _task_id(key: str, seed: int) -> str:
 def study_tasks(keys: Sequence[str], cfg, mpcc, seeds: Sequence[int], *,
                 x0_spread: float = 0.0) -> list[Task]:
     """The tasks of rows ``keys`` (and what they depend on) for every seed in ``seeds``."""
-    from l4acados.examples.race_car.simulate import _DEPENDS, ROWS, _needed
+    from l4acados.examples.race_car.experiment import _DEPENDS, ROWS, _needed
 
     needed = _needed(keys)
     feeds = {_DEPENDS["hyper"]} | ({_DEPENDS["d400"]} if any(ROWS[k].D == 400 for k in needed)
@@ -181,7 +187,7 @@ def study_tasks(keys: Sequence[str], cfg, mpcc, seeds: Sequence[int], *,
 def aggregate(run: StudyRun, keys: Sequence[str], seeds: Sequence[int],
               probability: float) -> dict[str, Any]:
     """Per row: the per-seed results and their summaries over the finished seeds."""
-    from l4acados.examples.race_car.simulate import ROWS
+    from l4acados.examples.race_car.experiment import ROWS
 
     rows: dict[str, Any] = {}
     for key in keys:
@@ -189,6 +195,8 @@ def aggregate(run: StudyRun, keys: Sequence[str], seeds: Sequence[int],
         done = [(s, r.result) for s, r in zip(seeds, recs, strict=True) if r.ok]
         per_seed = {str(s): {**res["summary"], "violations": res["violations"]}
                     for s, res in done}
+        calib = {str(s): from_jsonable(res["calibration"]) for s, res in done
+                 if res.get("calibration") is not None}
         agg: dict[str, Any] = {}
         for m in _METRICS:
             vals = [v[m][0] if isinstance(v[m], list) else v[m] for v in per_seed.values()]
@@ -206,8 +214,77 @@ def aggregate(run: StudyRun, keys: Sequence[str], seeds: Sequence[int],
             "solver_failures": sum(v["failures"] for v in per_seed.values()),
             "violation_target": (1.0 - probability) if tightened else None,
             "bound": done[0][1]["bound"] if done else None,
-            "summary": agg, "per_seed": per_seed}
+            "summary": agg, "per_seed": per_seed,
+            "calibration": calibration_over_seeds(calib) if calib else None}
     return rows
+
+
+def calibration_over_seeds(per_seed: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """A GP row's calibration (:meth:`.experiment._Study.calibration` per seed) over
+    seeds: per output the z-scores of all seeds pooled (:func:`~l4acados.study.stats.
+    calibration`) and the per-seed coverages summarised; per checked stage ``j`` of the
+    tube the per-seed rates of ``Δ_j > β_j`` and ``Δ_j < -β_j`` summarised. ``z`` holds
+    the pooled z-scores ``(n, 3)`` for the figure."""
+    from l4acados.examples.race_car.gp import OUTPUT_NAMES
+    from l4acados.study.stats import calibration
+
+    runs = list(per_seed.values())
+    z = np.concatenate([r["z"] for r in runs])
+    outputs = {}
+    for j, name in enumerate(OUTPUT_NAMES):
+        pooled = calibration(z[:, j])
+        pooled["per_seed_coverage"] = {
+            lvl: summarize([r["outputs"][name]["coverage"][lvl] for r in runs],
+                           bounds=(0.0, 1.0)).as_dict() for lvl in pooled["coverage"]}
+        outputs[name] = pooled
+    tube = {}
+    for j in runs[0]["tube"]:
+        tube[j] = {k: summarize([r["tube"][j][k] for r in runs if j in r["tube"]],
+                                bounds=(0.0, 1.0) if k.startswith("exceed") else None
+                                ).as_dict() for k in runs[0]["tube"][j]}
+    return {"outputs": outputs, "tube": tube, "z": z}
+
+
+def calibration_markdown(rows: dict[str, dict[str, Any]], probability: float) -> str:
+    """Two tables: the one-step z-scores per GP row and output (pooled over seeds; the
+    coverage also as mean ± std over seeds), and the tube check per stage."""
+    from l4acados.study import Summary
+
+    def cov(c: dict[str, Any], lvl: str) -> str:
+        s = Summary(**c["per_seed_coverage"][lvl])
+        return f"{100 * c['coverage'][lvl]:.1f} ({s.format(1, scale=100.0, ci=False)})"
+
+    gp_rows = {k: r for k, r in rows.items() if r.get("calibration")}
+    if not gp_rows:
+        return ""
+    lines = ["## Calibration of the one-step predictions", "",
+             "z = (y(k) - μ(k)) / σ(k) along each closed loop, y(k) = B_d⁺ (x(k+1) - "
+             "f(x(k), u(k))), σ² = Σ^d + Σ_w; a calibrated prediction has z ~ N(0, 1): mean "
+             "0, std 1, coverage of the central 95 / 99 % intervals 95 / 99 % (pooled over "
+             "seeds; in brackets mean ± std over seeds).", "",
+             "| row | output | n | z mean | z std | z rms | coverage 95 % [%] | "
+             "coverage 99 % [%] |", "|---|---|---|---|---|---|---|---|"]
+    for key, r in gp_rows.items():
+        for name, c in r["calibration"]["outputs"].items():
+            lines.append(f"| {key} | {name} | {c['n']} | {c['mean']:+.2f} | {c['std']:.2f} "
+                         f"| {c['rms']:.2f} | {cov(c, '95')} | {cov(c, '99')} |")
+    target = 100 * (1 - probability)
+    lines += ["", "## The tube: back-off of the track constraint against the realized "
+              "deviation", "",
+              f"Stage j of the plan made at step k: back-off β_j against Δ_j = e_c(k+j) - "
+              f"ê_c,j(k); rate of Δ_j > β_j and Δ_j < -β_j (target at most 1 - p = "
+              f"{target:.1f} % each; the closed loop re-plans, so the realized deviation is "
+              "at most the open-loop one). Mean ± std over seeds.", "",
+              "| row | stage j | mean β_j [mm] | mean Δ_j [mm] | std Δ_j [mm] | "
+              "Δ_j > β_j [%] | Δ_j < -β_j [%] |", "|---|---|---|---|---|---|---|"]
+    for key, r in gp_rows.items():
+        for j, t in r["calibration"]["tube"].items():
+            lines.append(
+                f"| {key} | {j} | {_cell(t['backoff_mean'], 1, 1e3)} | "
+                f"{_cell(t['delta_mean'], 1, 1e3)} | {_cell(t['delta_std'], 1, 1e3)} | "
+                f"{_cell(t['exceed_upper'], 1, 100.0)} | "
+                f"{_cell(t['exceed_lower'], 1, 100.0)} |")
+    return "\n".join(lines) + "\n"
 
 
 def _cell(s: dict[str, Any], digits: int = 2, scale: float = 1.0) -> str:
@@ -223,8 +300,8 @@ def table_markdown_seeds(rows: dict[str, dict[str, Any]], n_seeds: int) -> str:
     empirical violation rate of each side of the tightened track constraint."""
     head = ["Name", "Covariance", "Optimizer", "GP model", "D", "Time, total [ms]",
             "Time, prep [ms]", "Time, fdbk [ms]", "Cost", "Laps", "Crashed",
-            "max abs(e_c) [m]", "viol. e_c > r [%]", "viol. e_c < -r [%]", "target 1-p [%]",
-            "seeds"]
+            "mean abs(e_c) [m]", "max abs(e_c) [m]", "viol. e_c > r [%]", "viol. e_c < -r [%]",
+            "target 1-p [%]", "seeds"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows.values():
         s = r["summary"]
@@ -233,7 +310,8 @@ def table_markdown_seeds(rows: dict[str, dict[str, Any]], n_seeds: int) -> str:
         cells = [r["name"], r["covariance"] or "-", r["optimizer"], r["gp"] or "-",
                  "-" if r["D"] is None else str(r["D"]), _cell(s["time_total_ms"]),
                  _cell(s["time_prep_ms"]), _cell(s["time_fbk_ms"]), _cell(s["cost"], 3),
-                 _cell(s["laps"]), f"{r['crashed']}/{n}", _cell(s["max_abs_dist"], 3),
+                 _cell(s["laps"]), f"{r['crashed']}/{n}", _cell(s["mean_abs_dist"], 3),
+                 _cell(s["max_abs_dist"], 3),
                  _cell(s["violation_rate_upper"], 1, 100.0),
                  _cell(s["violation_rate_lower"], 1, 100.0), target, f"{n}/{n_seeds}"]
         lines.append("| " + " | ".join(cells) + " |")
