@@ -61,8 +61,12 @@ from l4acados.examples.lane_change.model import (
     vehicle_step_function,
 )
 
-__all__ = ["ClosedLoopLog", "InputExcitation", "compute_metrics", "gp_training_data",
+__all__ = ["RESIDUAL_NAMES", "ClosedLoopLog", "InputExcitation", "compute_metrics",
+           "gp_training_data", "one_step_calibration", "one_step_residuals",
            "run_closed_loop", "start_state"]
+
+#: the GP outputs: residuals of these states (the columns of B_d)
+RESIDUAL_NAMES = ("v", "beta", "omega", "delta")
 
 
 @dataclass
@@ -84,6 +88,16 @@ class ClosedLoopLog:
     @property
     def t(self) -> np.ndarray:
         return self.dt * np.arange(self.X.shape[0])
+
+    def abort_note(self) -> str | None:
+        """Where and why the run stopped early (``None``: it reached the end), e.g.
+        ``"aborted at p_x = 61.2 m (t = 7.3 s): 25 consecutive solver failures"``."""
+        if self.aborted is None:
+            return None
+        if self.X.shape[0] == 0:
+            return f"aborted before the first cycle: {self.aborted}"
+        return (f"aborted at p_x = {self.X[-1, IX['px']]:.1f} m (t = {self.t[-1]:.1f} s): "
+                f"{self.aborted}")
 
 
 class InputExcitation:
@@ -232,6 +246,7 @@ def compute_metrics(log: ClosedLoopLog, course: IsoDoubleLaneChange,
     out = {
         "completed": completed,
         "aborted": log.aborted,
+        "abort_note": log.abort_note(),
         "cycles": int(n),
         "lateral_error_rms_m": rms(ec),
         "lateral_error_max_m": amax(np.abs(ec)),
@@ -261,18 +276,56 @@ def gp_training_data(log: ClosedLoopLog, nominal: VehicleParameters, *, n_points
     m = int(round(ratio))
     if abs(ratio - m) > 1e-9 or m < 1:
         raise ValueError(f"model_dt / control dt: expected an integer, got {ratio}")
-    X, U = log.X, log.U
+    X = log.X
     n_valid = X.shape[0] - m
     if n_valid < n_points:
         raise ValueError(f"n_points: expected at most {n_valid} (the run has {X.shape[0]} "
                          f"cycles), got {n_points}")
-    F = vehicle_step_function(nominal, model_dt, 1, name="nominal_step")
     dist = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(X[:, 0]), np.diff(X[:, 1])))])
     targets = np.linspace(dist[0], dist[n_valid - 1], n_points)
     idx = np.unique(np.searchsorted(dist[:n_valid], targets).clip(0, n_valid - 1))
+    return one_step_residuals(log, nominal, idx, m, model_dt)
+
+
+def one_step_residuals(log: ClosedLoopLog, nominal: VehicleParameters, idx: np.ndarray,
+                       m: int, model_dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(Z (n, nz), Y (n, 4))`` at the cycles ``idx`` (each ``< len(log.X) - m``): the stage
+    input ``[x, ū]`` and the residual over one model step of ``m`` cycles (docstring)."""
+    X, U = log.X, log.U
+    F = vehicle_step_function(nominal, model_dt, 1, name="nominal_step")
     Ubar = np.stack([U[i:i + m].mean(axis=0) for i in idx])
     Z = np.hstack([X[idx], Ubar])
-    Fmap = F.map(idx.size)
-    X_nom = np.asarray(Fmap(X[idx].T, Ubar.T)).T
+    X_nom = np.asarray(F.map(idx.size)(X[idx].T, Ubar.T)).T
     Y = (X[idx + m] - X_nom) @ residual_matrix()
     return Z, Y
+
+
+def one_step_calibration(log: ClosedLoopLog, fit: Any, nominal: VehicleParameters, *,
+                         model_dt: float = 0.1, W: np.ndarray | None = None
+                         ) -> dict[str, Any] | None:
+    r"""The GP's one-step predictions along a closed loop against the realized residuals.
+
+    At every cycle ``k`` with a successor one model step later: :math:`y_k` as in
+    :func:`gp_training_data` and the prediction :math:`\mathcal N(s_y \odot \tilde\mu,
+    s_y^2 \odot \tilde\sigma^2 + \operatorname{diag}(B_d^\top W B_d))` of ``fit``
+    (:class:`.gp.FittedResidualGP`, the latent variance the controller propagates;
+    ``W``: its process noise :math:`Σ_w`, default none); returns ``{"outputs": {name:
+    calibration}, "z": (n, 4)}`` (:func:`l4acados.study.stats.calibration`), ``None`` for
+    a run shorter than one model step."""
+    from l4acados.study.stats import calibration, z_scores
+
+    m = int(round(model_dt / log.dt))
+    n = log.X.shape[0] - m
+    if n < 1:
+        return None
+    Z, Y = one_step_residuals(log, nominal, np.arange(n), m, model_dt)
+    ev = fit.model.evaluate(Z, jacobian=False, covariance=True)
+    s_y = np.asarray(fit.target_scale, dtype=float)
+    mean = ev.value * s_y
+    var = np.diagonal(ev.covariance, axis1=1, axis2=2) * s_y ** 2
+    if W is not None:
+        Bd = residual_matrix()
+        var = var + np.diag(Bd.T @ np.asarray(W, dtype=float) @ Bd)[None, :]
+    z = z_scores(Y, mean, var)
+    return {"outputs": {name: calibration(z[:, j]) for j, name in enumerate(RESIDUAL_NAMES)},
+            "z": z}

@@ -52,6 +52,7 @@ def plot_lane_change(logs: Sequence[ClosedLoopLog], course: IsoDoubleLaneChange,
     for ax, color, log in zip(axes[:, 0], _COLORS, logs, strict=False):
         _course_background(ax, course, x_max)
         ax.plot(log.X[:, IX["px"]], log.X[:, IX["py"]], color=color, lw=2.0, label=log.name)
+        _mark_abort(ax, log, log.X[:, IX["py"]], color)
         if log.pos_cov is not None and log.X_pred.shape[0] == log.pos_cov.shape[0]:
             every = max(1, int(round(bars_every / (log.dt * _stride(log)))))
             for j in range(0, log.prediction_steps.size, every):
@@ -75,6 +76,18 @@ def plot_lane_change(logs: Sequence[ClosedLoopLog], course: IsoDoubleLaneChange,
     return path
 
 
+def _mark_abort(ax, log: ClosedLoopLog, y: np.ndarray, color: str) -> None:
+    """A cross at the last state of a run that stopped early, with the note why."""
+    note = log.abort_note()
+    if note is None or log.X.shape[0] == 0:
+        return
+    px = float(log.X[-1, IX["px"]])
+    ax.plot([px], [float(y[-1])], marker="X", ms=10, color=color, mec="k", ls="none",
+            label=f"{log.name}: {note}")
+    ax.annotate(note, (px, float(y[-1])), xytext=(6, -12), textcoords="offset points",
+                fontsize=7, color=color)
+
+
 def _stride(log: ClosedLoopLog) -> int:
     if log.prediction_steps.size < 2:
         return 1
@@ -89,6 +102,7 @@ def plot_signals(logs: Sequence[ClosedLoopLog], course: IsoDoubleLaneChange, pat
         px = log.X[:, IX["px"]]
         lat = course.lateral_errors(px, log.X[:, IX["py"]])
         axes[0].plot(px, lat["e_c"], color=color, label=log.name)
+        _mark_abort(axes[0], log, lat["e_c"], color)
         axes[1].plot(px, log.X[:, IX["delta"]], color=color)
         axes[1].plot(px, log.X[:, IX["delta_des"]], color=color, ls=":", lw=0.8)
         axes[2].plot(px, log.X[:, IX["v"]], color=color)

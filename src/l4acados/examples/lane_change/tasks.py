@@ -10,7 +10,7 @@ runs (:class:`.closed_loop.InputExcitation`):
 
 Every task returns its metrics, GP information and closed-loop logs (exact JSON round
 trip), from which :func:`assemble` rebuilds what
-:func:`~.simulate.run_experiment` returns. Over seeds, :func:`seed_table` gives mean ± std
+:func:`~.experiment.run_experiment` returns. Over seeds, :func:`seed_table` gives mean ± std
 [95 % CI] per zoGPMPC row and the empirical violation rate of the tightened track
 constraint: the fraction of on-course control cycles in which the vehicle body left the
 corridor, next to its target :math:`1 - p`.
@@ -25,7 +25,8 @@ import numpy as np
 
 from l4acados.study import StudyRun, Task, from_jsonable, summarize, to_jsonable
 
-__all__ = ["assemble", "experiment_task", "seed_table", "study_tasks", "violation_rate"]
+__all__ = ["assemble", "calibration_markdown", "experiment_task", "pooled_calibration",
+           "seed_table", "study_tasks", "violation_rate"]
 
 
 def violation_rate(log, course) -> dict[str, Any]:
@@ -43,8 +44,8 @@ def violation_rate(log, course) -> dict[str, Any]:
 
 
 def experiment_task(settings: dict[str, Any], inputs: dict[str, Any]) -> dict[str, Any]:
-    """:func:`~.simulate.run_experiment` for one part of the study (module docstring)."""
-    from l4acados.examples.lane_change.simulate import _limit_threads, run_experiment
+    """:func:`~.experiment.run_experiment` for one part of the study (module docstring)."""
+    from l4acados.examples.lane_change.experiment import _limit_threads, run_experiment
 
     _limit_threads(settings["threads"])
     kw = dict(settings["experiment"])
@@ -64,8 +65,9 @@ def experiment_task(settings: dict[str, Any], inputs: dict[str, Any]) -> dict[st
     metrics = {k: {**v, "violations": violation_rate(log, res["course"])}
                for (k, v), log in zip(res["metrics"].items(), res["logs"], strict=True)
                if kept(k)}
+    calib = {k: v for k, v in res["calibration"].items() if kept(k)}
     return {"metrics": metrics, "robustness": res["robustness"], "gp": res["gp"],
-            "logs": [to_jsonable(log) for log in logs]}
+            "logs": [to_jsonable(log) for log in logs], "calibration": to_jsonable(calib)}
 
 
 def study_tasks(*, quick: bool, features: tuple[str, ...], datasets: tuple[str, ...],
@@ -73,7 +75,7 @@ def study_tasks(*, quick: bool, features: tuple[str, ...], datasets: tuple[str, 
                 gp_iterations: int, min_noise: float, exact_reference: bool | None,
                 threads: int) -> list[Task]:
     """``base`` and one ``excited/seed<s>`` task per seed (module docstring)."""
-    from l4acados.examples.lane_change.simulate import label
+    from l4acados.examples.lane_change.experiment import label
 
     common = {"quick": quick, "features": list(features), "excitation": excitation,
               "n_points": n_points, "probability": probability,
@@ -92,7 +94,7 @@ def study_tasks(*, quick: bool, features: tuple[str, ...], datasets: tuple[str, 
 
 def assemble(run: StudyRun, seeds: Sequence[int], probability: float,
              gp_iterations: int) -> dict[str, Any]:
-    """The result of :func:`~.simulate.run_experiment` from the finished tasks: the first
+    """The result of :func:`~.experiment.run_experiment` from the finished tasks: the first
     seed's runs in the table and the figures, every seed in ``robustness``."""
     from l4acados.examples.lane_change.closed_loop import ClosedLoopLog
     from l4acados.examples.lane_change.controller import MpcSettings
@@ -132,6 +134,12 @@ def assemble(run: StudyRun, seeds: Sequence[int], probability: float,
         out_logs += logs(first)
     metrics.update(tail)
     out_logs += [log for log in base_logs if log.name in tail]
+    runs: dict[str, list[dict[str, Any]]] = {}
+    for part in parts:
+        for name, c in from_jsonable(part.get("calibration", {})).items():
+            if c is not None:
+                runs.setdefault(name, []).append(c)
+    calibration = {name: pooled_calibration(cs) for name, cs in runs.items()}
     per_seed = {}
     for s, rec in excited:
         if rec.ok:
@@ -141,8 +149,41 @@ def assemble(run: StudyRun, seeds: Sequence[int], probability: float,
             "settings": MpcSettings(), "logs": out_logs, "metrics": metrics,
             "robustness": robustness, "gp": gp, "probability": probability,
             "gp_iterations": gp_iterations, "per_seed": per_seed,
+            "calibration": calibration,
             "tasks": {"total": len(run.records), "failed": len(run.failed),
                       "resumed": run.resumed, "errors": {r.id: r.error for r in run.failed}}}
+
+
+def pooled_calibration(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """One row's calibration over its runs (one per seed): the z-scores ``(n, 4)`` pooled
+    and :func:`~l4acados.study.stats.calibration` of them per residual state."""
+    from l4acados.examples.lane_change.closed_loop import RESIDUAL_NAMES
+    from l4acados.study.stats import calibration
+
+    z = np.concatenate([r["z"] for r in runs])
+    return {"outputs": {name: calibration(z[:, j]) for j, name in enumerate(RESIDUAL_NAMES)},
+            "z": z, "runs": len(runs)}
+
+
+def calibration_markdown(calib: dict[str, dict[str, Any]],
+                         notes: dict[str, str] | None = None) -> str:
+    """The one-step calibration table of the zoGPMPC rows (markdown, empty if none)."""
+    if not calib:
+        return ""
+    lines = ["## Calibration of the GP's one-step predictions", "",
+             "z = (y_k - μ_k) / σ_k at every control cycle, y_k the realized residual over "
+             "one model step (0.1 s), σ² the GP's latent variance (what the controller "
+             "propagates; no process noise in this simulation). Calibrated: z mean 0, std 1, "
+             "coverage 95 / 99 %. Pooled over the runs (seeds) of each row.", "",
+             "| row | runs | output | n | z mean | z std | z rms | coverage 95 % [%] | "
+             "coverage 99 % [%] |", "|---|---|---|---|---|---|---|---|---|"]
+    for name, c in calib.items():
+        row = name + (f" ({notes[name]})" if notes and notes.get(name) else "")
+        for out, v in c["outputs"].items():
+            lines.append(f"| {row} | {c['runs']} | {out} | {v['n']} | {v['mean']:+.2f} | "
+                         f"{v['std']:.2f} | {v['rms']:.2f} | {100 * v['coverage']['95']:.1f} "
+                         f"| {100 * v['coverage']['99']:.1f} |")
+    return "\n".join(lines) + "\n"
 
 
 def seed_table(per_seed: dict[str, dict[str, dict[str, Any]]], n_seeds: int,

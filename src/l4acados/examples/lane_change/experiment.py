@@ -1,0 +1,188 @@
+r"""The lane-change experiment itself (:func:`run_experiment`): what :mod:`.simulate` (the
+command, tables, figures) and :mod:`.tasks` (the study's tasks) both need.
+
+Besides the closed-loop metrics, every zoGPMPC run gets a calibration check of its GP
+along the closed loop (:func:`.closed_loop.one_step_calibration`): the realized residual
+over one model step, :math:`y_k = B_d^\top(x(t_k + Δt) - F(x(t_k), \bar u_k))`, against
+the GP's prediction :math:`\mathcal N(\mu(z_k), \Sigma^d(z_k) + B_d^\top Σ_w B_d)` at
+every control cycle, as z-scores per residual state.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from typing import Any
+
+import numpy as np
+
+from l4acados.examples.lane_change.closed_loop import (
+    ClosedLoopLog,
+    InputExcitation,
+    compute_metrics,
+    gp_training_data,
+    one_step_calibration,
+    run_closed_loop,
+    start_state,
+)
+from l4acados.examples.lane_change.controller import (
+    LaneChangeMPC,
+    MpcSettings,
+    make_nominal_mpc,
+    make_zogpmpc,
+)
+from l4acados.examples.lane_change.course import IsoDoubleLaneChange
+from l4acados.examples.lane_change.model import (
+    INPUT_NAMES,
+    NX,
+    STATE_NAMES,
+    gp_input_indices,
+    nominal_vehicle,
+    true_vehicle,
+)
+
+__all__ = ["GP_FEATURE_SETS", "label", "run_experiment"]
+
+logger = logging.getLogger(__name__)
+
+#: name -> indices into z = [x, u] of the GP inputs
+GP_FEATURE_SETS: dict[str, np.ndarray] = {
+    "paper": gp_input_indices(),
+    "paper+rates": np.concatenate([gp_input_indices(), [NX + 0, NX + 1]]),
+}
+
+def _limit_threads(n: int) -> None:
+    """One thread for torch and BLAS: small matrices, a shared machine, stable timings."""
+    import scipy.linalg  # noqa: F401  (load scipy's BLAS before limiting it)
+    import torch
+
+    torch.set_num_threads(n)
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # optional: without it BLAS keeps its default thread count
+        return
+    threadpool_limits(n)
+
+
+def run_experiment(*, quick: bool = False, features: tuple[str, ...] = ("paper",),
+                   datasets: tuple[str, ...] = ("excited", "plain"),
+                   excitation: float = 0.05, seeds: tuple[int, ...] | None = None,
+                   n_points: int = 136, probability: float = 0.95,
+                   gp_iterations: int = 200, min_noise: float = 1e-6,
+                   exact_reference: bool | None = None, cache_dir: str | os.PathLike | None = None,
+                   progress: bool = False) -> dict[str, Any]:
+    """Run the controllers; returns ``{"logs": [...], "metrics": {...}, "gp": {...}, ...}``.
+
+    ``datasets``: where the GP data come from: ``"plain"`` the nominal run itself (the
+    paper's protocol), ``"excited"`` a second nominal run whose applied rates carry a
+    random excitation of ``excitation`` rad/s on δ̇_des and ``10 * excitation`` m/s³ on
+    ȧ_x (:class:`.closed_loop.InputExcitation`). One zoGPMPC run per (features, dataset);
+    for the excited dataset one per excitation seed in ``seeds`` (default ``(0,)`` with
+    ``quick``, else ``(0, 1, 2, 3, 4)``): the first seed's run goes into the table and the
+    figures, all of them into ``result["robustness"]``; the calibration of every zoGPMPC
+    run's GP into ``result["calibration"][run name]`` (module docstring).
+    """
+    for f in features:
+        if f not in GP_FEATURE_SETS:
+            raise ValueError(f"features: expected names in {sorted(GP_FEATURE_SETS)}, got {f!r}")
+    for d in datasets:
+        if d not in ("plain", "excited"):
+            raise ValueError(f"datasets: expected 'plain' or 'excited', got {d!r}")
+    if "excited" in datasets and not excitation > 0:
+        raise ValueError(f"excitation: expected > 0 for the excited dataset, got {excitation}")
+    from l4acados.examples.lane_change.controller import INPUT_LOWER, INPUT_UPPER
+    from l4acados.examples.lane_change.gp import (
+        fit_residual_gp,
+        linear_explained_variance,
+        spectral_radius,
+    )
+
+    exact_reference = (not quick) if exact_reference is None else exact_reference
+    seeds = ((0,) if quick else (0, 1, 2, 3, 4)) if seeds is None else tuple(seeds)
+    if not seeds:
+        raise ValueError("seeds: expected at least one excitation seed")
+    course = IsoDoubleLaneChange(vehicle_width=true_vehicle().width)
+    settings = MpcSettings()
+    truth, nominal = true_vehicle(), nominal_vehicle()
+    x0 = start_state(course, settings.v_ref)
+    logs: list[ClosedLoopLog] = []
+    metrics: dict[str, dict[str, Any]] = {}
+
+    robustness: dict[str, list[dict[str, Any]]] = {}
+    calibration: dict[str, dict[str, Any] | None] = {}
+
+    def run(name: str, ctl: Any, covariances: bool = False, record: bool = True):
+        ctl.initialize(x0)
+        log = run_closed_loop(ctl, truth, x0, name=name, covariances=covariances,
+                              progress=progress)
+        if record:
+            logs.append(log)
+            metrics[name] = compute_metrics(log, course, truth, settings.v_ref)
+            logger.info("%s: %s", name, metrics[name])
+        return log
+
+    if exact_reference:
+        run("MPC on the true model (reference)", LaneChangeMPC(
+            make_nominal_mpc(course, settings, par=truth, cache_dir=cache_dir), settings))
+    nominal_mpc = make_nominal_mpc(course, settings, cache_dir=cache_dir)
+    plain = run("nominal SQP-RTI", LaneChangeMPC(nominal_mpc, settings))
+    runs: list[tuple[str, int | None, ClosedLoopLog]] = []
+    if "excited" in datasets:
+        amplitude = np.array([10.0 * excitation, excitation, 0.0])
+        hold = int(round(settings.dt / plain.dt))
+        for seed in seeds:
+            ctl = InputExcitation(LaneChangeMPC(nominal_mpc, settings), amplitude,
+                                  hold_cycles=hold, seed=seed, lower=INPUT_LOWER,
+                                  upper=INPUT_UPPER)
+            runs.append(("excited", seed, run(f"identification run (seed {seed})", ctl,
+                                              record=False)))
+    if "plain" in datasets:
+        runs.append(("plain", None, plain))
+    z0 = np.concatenate([x0, [0.0, 0.0, settings.v_ref]])
+    gp_info: dict[str, Any] = {
+        "data_points": n_points, "excitation": excitation, "seeds": list(seeds),
+        "min_noise": min_noise,
+        "spectral_radius_at_start": {"true model": spectral_radius(truth, z0, settings.dt),
+                                     "nominal model": spectral_radius(nominal, z0,
+                                                                      settings.dt)}}
+    for d, seed, log in runs:
+        if log.aborted is not None:
+            raise RuntimeError(f"the {d} data run stopped early ({log.aborted}): no GP data")
+        Z, Y = gp_training_data(log, nominal, n_points=n_points, model_dt=settings.dt)
+        first = seed is None or seed == seeds[0]
+        for f in features:
+            key = f"{f}/{d}" + ("" if seed is None else f"/seed{seed}")
+            fit = fit_residual_gp(Z, Y, iterations=gp_iterations, min_noise=min_noise,
+                                  feature_indices=GP_FEATURE_SETS[f])
+            names = [(STATE_NAMES + INPUT_NAMES)[i] for i in GP_FEATURE_SETS[f]]
+            rho = spectral_radius(nominal, z0, settings.dt, fit)
+            gp_info[key] = {
+                "inputs": names, "dataset": d, "seed": seed, "train_seconds": fit.train_seconds,
+                "final_loss": fit.final_loss, "hyperparameters": fit.hyperparameters,
+                "feature_scale": fit.feature_scale.tolist(),
+                "target_scale": fit.target_scale.tolist(),
+                "linear_r2_of_targets": linear_explained_variance(
+                    Z, Y, GP_FEATURE_SETS[f]).tolist()}
+            if first:
+                gp_info["spectral_radius_at_start"][f"nominal + GP ({key})"] = rho
+            mpc = make_zogpmpc(course, settings, fit.B, fit.model, probability=probability,
+                               cache_dir=cache_dir)
+            name = label(f, d)
+            log_zo = run(name if first else f"{name} seed {seed}", LaneChangeMPC(mpc, settings),
+                         covariances=True, record=first)
+            calibration[log_zo.name] = one_step_calibration(log_zo, fit, nominal,
+                                                            model_dt=settings.dt)
+            m = metrics[name] if first else compute_metrics(log_zo, course, truth,
+                                                             settings.v_ref)
+            robustness.setdefault(name, []).append(
+                {"seed": seed, "spectral_radius_at_start": rho, **m})
+    return {"course": course, "settings": settings, "logs": logs, "metrics": metrics,
+            "robustness": robustness, "gp": gp_info, "probability": probability,
+            "gp_iterations": gp_iterations, "calibration": calibration}
+
+
+def label(features: str, dataset: str) -> str:
+    """Table name of the zoGPMPC run with GP ``features`` trained on ``dataset``."""
+    inputs = {"paper": "paper GP inputs", "paper+rates": "GP inputs + ȧ_x, δ̇_des"}[features]
+    data = {"excited": "data: excited run", "plain": "data: nominal run"}[dataset]
+    return f"zoGPMPC ({inputs}; {data})"
