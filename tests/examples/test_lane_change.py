@@ -262,9 +262,11 @@ def quick_run(tmp_path_factory):
 @pytest.mark.slow
 def test_quick_experiment_writes_outputs(quick_run):
     out, res = quick_run
-    for name in ("results.md", "results.json", "lane_change.png", "signals.png"):
+    for name in ("results.md", "results.json", "lane_change.png", "signals.png",
+                 "calibration.png"):
         assert (out / name).stat().st_size > 0
     table = (out / "results.md").read_text()
+    assert "## Calibration of the GP's one-step predictions" in table
     assert "nominal SQP-RTI" in table and "zoGPMPC" in table
     assert res["gp"]["data_points"] == 136
     assert res["gp"]["paper/excited/seed0"]["inputs"] == ["v", "beta", "omega", "delta",
@@ -315,3 +317,47 @@ def test_gp_from_the_plain_nominal_run_is_unstable(quick_run):
     assert rho["nominal + GP (paper/plain)"] > 1.2
     assert rho["nominal + GP (paper/excited/seed0)"] < 1.01
     assert res["metrics"][label("paper", "plain")]["solver_failures"] > 0
+
+
+@pytest.mark.slow
+def test_every_zogpmpc_run_has_its_calibration(quick_run):
+    """One-step z-scores of the GP along each zoGPMPC closed loop: every residual state,
+    one sample per control cycle that has a successor one model step (5 cycles) later."""
+    from l4acados.examples.lane_change.simulate import label
+
+    res = quick_run[1]
+    calib = res["calibration"]
+    assert set(calib) == {label("paper", "excited"), label("paper", "plain")}
+    zo = res["metrics"][label("paper", "excited")]
+    c = calib[label("paper", "excited")]
+    assert list(c["outputs"]) == ["v", "beta", "omega", "delta"]
+    for out in c["outputs"].values():
+        assert out["n"] == zo["cycles"] - 5
+        assert 0.5 < out["coverage"]["95"] <= out["coverage"]["99"] <= 1.0
+
+
+@pytest.mark.slow
+def test_aborted_runs_are_marked_where_and_why(quick_run):
+    out, res = quick_run
+    table = (out / "results.md").read_text()
+    aborted = {k: m for k, m in res["metrics"].items() if m["aborted"]}
+    for name, m in aborted.items():
+        assert m["abort_note"].startswith("aborted at p_x = ")
+        assert m["aborted"] in m["abort_note"]
+        assert f"| {name} | no ({m['abort_note']}) |" in table
+    for m in res["metrics"].values():
+        if not m["aborted"]:
+            assert m["abort_note"] is None
+
+
+def test_abort_note_says_where_and_why():
+    X = np.zeros((26, NX))
+    X[:, IX["px"]] = np.linspace(-20.0, -11.0, 26)
+    log = ClosedLoopLog(name="zo", dt=0.02, X=X, U=np.zeros((26, NU)),
+                        solve_time=np.zeros(26), status=np.full(26, 4),
+                        prediction_steps=np.zeros(0, dtype=int), X_pred=np.zeros((0, 2, NX)),
+                        aborted="25 consecutive solver failures")
+    assert log.abort_note() == ("aborted at p_x = -11.0 m (t = 0.5 s): 25 consecutive "
+                                "solver failures")
+    log.aborted = None
+    assert log.abort_note() is None

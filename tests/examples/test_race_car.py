@@ -194,9 +194,11 @@ def quick_study(tmp_path_factory):
 def test_quick_study_writes_table_and_figures(quick_study):
     out, data = quick_study
     for name in ("table.md", "table.json", "fig4_distance.png", "fig5_trajectories.png",
-                 "tube.png"):
+                 "tube.png", "calibration.png"):
         assert (out / name).stat().st_size > 0, name
     md = (out / "table.md").read_text()
+    assert "## Calibration of the one-step predictions" in md
+    assert "## The tube: back-off of the track constraint" in md
     table, targets = md.split("\n## Computation-time targets")
     assert table.count("\n| ") == 1 + len(data["rows"])  # header + one line per row
     assert {t["row"] for t in data["time_targets"]} == {"zo-d400-rti", "zo-online100-rti",
@@ -217,11 +219,39 @@ def test_finding_nominal_crashes_exact_does_not(quick_study):
 
 
 def test_finding_prior_gp_is_cautious(quick_study):
+    """Paper, Fig. 4: with D = 0 the car stays closer to the centerline (than with the exact
+    model and than with data) and respects the tightened track constraint."""
     rows = quick_study[1]["rows"]
     d0, exact = rows["zo-d0-rti"], rows["exact-rti"]
     assert not d0["crashed"]
     assert d0["laps"] < exact["laps"] - 0.2
     assert d0["mean_abs_dist"] < exact["mean_abs_dist"]  # closer to the centerline
+    assert d0["mean_abs_dist"] < rows["zo-d400-rti"]["mean_abs_dist"]
+    for side in ("upper", "lower"):  # target 1 - p = 1 %; one short run: a loose bound
+        assert d0["violations"][side]["rate"] <= 0.03, side
+
+
+def test_every_gp_row_has_calibrated_one_step_predictions(quick_study):
+    """The z-scores (y - μ)/σ of every GP row along its closed loop: near N(0, 1), the
+    95 % interval covering near 95 % of the steps, for each of the three outputs."""
+    study = quick_study[1]["study"]
+    gp_rows = [k for k, r in study.items() if r["gp"] is not None]
+    assert set(gp_rows) == {"zo-d0-rti", "zo-d400-rti", "zo-ind400-rti", "zo-online100-rti"}
+    for key in gp_rows:
+        calib = study[key]["calibration"]
+        assert "z" not in calib  # the z-scores go into the figure only
+        assert list(calib["outputs"]) == ["v_x", "v_y", "omega"]
+        for name, c in calib["outputs"].items():
+            assert c["n"] == 450, (key, name)
+            assert abs(c["mean"]) < 0.4, (key, name, c)
+            assert 0.6 < c["std"] < 1.3, (key, name, c)
+            assert 0.88 <= c["coverage"]["95"] <= 1.0, (key, name, c)
+            assert 0.95 <= c["coverage"]["99"] <= 1.0, (key, name, c)
+        # stage 1 is not tightened: Σ_1 has no position part (B_d, Σ_w on velocities)
+        assert calib["tube"]["1"]["backoff_mean"]["mean"] == 0.0
+        assert calib["tube"]["10"]["backoff_mean"]["mean"] > 0.0
+    for key in ("exact-rti", "nominal-rti"):
+        assert study[key]["calibration"] is None
 
 
 def test_finding_data_improves_the_gp(quick_study):

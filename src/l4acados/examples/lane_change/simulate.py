@@ -161,7 +161,9 @@ def _diagnostics(result: dict[str, Any]) -> list[str]:
 
 
 def write_outputs(result: dict[str, Any], out: Path, *, quick: bool) -> dict[str, Path]:
-    """``results.md``, ``results.json``, ``lane_change.png``, ``signals.png`` in ``out``."""
+    """``results.md``, ``results.json``, ``lane_change.png``, ``signals.png`` and, with
+    zoGPMPC runs, ``calibration.png`` in ``out``; runs that stopped early are marked
+    where and why in the table and the figures."""
     from l4acados.examples.lane_change.plots import plot_lane_change, plot_signals
 
     out.mkdir(parents=True, exist_ok=True)
@@ -187,11 +189,13 @@ def write_outputs(result: dict[str, Any], out: Path, *, quick: bool) -> dict[str
         "machine": {"platform": platform.platform(), "python": sys.version.split()[0],
                     "cpus": os.cpu_count()},
     }
+    calib = {k: (c if "runs" in c else pooled_calibration([c]))
+             for k, c in result.get("calibration", {}).items() if c is not None}
+    payload["calibration"] = {k: {kk: v for kk, v in c.items() if kk != "z"}
+                              for k, c in calib.items()}
     paths["json"].write_text(json.dumps(_json_ready(payload), indent=2))
     plot_lane_change(result["logs"], course, paths["figure"])
     plot_signals(result["logs"], course, paths["signals"])
-    calib = {k: (c if "runs" in c else pooled_calibration([c]))
-             for k, c in result.get("calibration", {}).items() if c is not None}
     if calib:
         from l4acados.examples.lane_change.closed_loop import RESIDUAL_NAMES
         from l4acados.examples.race_car.plots import plot_calibration

@@ -9,9 +9,13 @@ The GP learns the error of the nominal model's discrete-time velocity prediction
 
 with :math:`f` the controller's nominal discretized model (RK4, the MPC's steps) and
 :math:`x_{k+1}` the measured (noisy) successor. Three independent GPs (a batch-independent
-multitask ``ExactGP``, zero prior mean so that an empty GP is the nominal model, ARD
-squared-exponential kernels with output scales, one noise level per output) are fitted in
-GPyTorch by maximising the exact marginal likelihood.
+multitask ``ExactGP``, a constant prior mean :math:`m_j` per output (``constant_mean``;
+zero: an empty GP is the nominal model), ARD squared-exponential kernels with output
+scales :math:`s_j`, one noise level :math:`\sigma_{n,j}^2` per output) are fitted in GPyTorch
+by maximising the exact marginal likelihood. The prior of the ``D = 0`` row,
+:func:`moment_prior`, keeps :math:`m_j` and :math:`s_j + \sigma_{n,j}^2` at the residual's
+mean and second moment about it, so that its one-step prediction is calibrated
+(:mod:`.simulate`, "The prior").
 
 Shapes: transitions ``X (n, 9)``, ``U (n, 3)``, ``X_next (n, 9)``; features ``(n, 5)``;
 targets ``(n, 3)``.

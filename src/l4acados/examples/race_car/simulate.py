@@ -23,15 +23,43 @@ transitions of the ``nominal-rti`` run; the ``D = 400`` rows use 400 random tran
 of the ``zo-d0-rti`` run, as in the paper. Runs a requested row depends on are run
 even if not requested (and then not shown in the table).
 
+*The prior* (``D = 0``). The paper states that the GP learns the residual of the
+velocity prediction (Eq. 2) and that with ``D = 0``, "the prior GP uncertainty", the car
+stays close to the centerline and respects the track constraint; it leaves open the mean
+function, the hyperparameters and the data they come from. Without data a GP predicts
+:math:`y \sim \mathcal N(m, s + \sigma_n^2)` at every state, and the controller propagates
+:math:`\Sigma^d = s` per stage: the tube is calibrated only if :math:`m` and :math:`s` are
+the residual's mean and spread. A zero mean with the marginal-likelihood outputscale
+(the earlier setup) is not: the nominal model's error has a systematic part (the
+over-estimated grip, e.g. :math:`\bar y_{v_y} \approx -0.03` m/s per step against a
+spread of 0.04), which a zero-mean prior leaves in the prediction; errors of one sign
+add up along the horizon, the planned stages ride the tightened bound and the car
+crossed its track bound on ~9 % of the steps (target 1 - p = 1 %). So (``--gp-mean``,
+``--prior``): every GP has a constant prior mean per output, fitted with the other
+hyperparameters (:func:`.gp.fit_gp`), and the ``D = 0`` row's prior is matched to the
+first two moments of the residual on the hyperparameter data (:func:`.gp.moment_prior`:
+:math:`m = \bar y`, :math:`s = \overline{(y - m)^2} - \sigma_n^2`).
+
+*Calibration* (``table.md`` sections and ``calibration.png``, every GP row,
+:mod:`.experiment`): along each closed loop the one-step z-scores
+:math:`(y(k) - \mu(k))/\sigma(k)`, :math:`\sigma^2 = \Sigma^d + \Sigma_w`, per output
+(mean, std, coverage of the 95 / 99 % intervals), and per stage :math:`j` of the plan the
+back-off :math:`\beta_j` against the realized :math:`e^c(k+j) - \hat e^c_j(k)`. The
+stage-1 back-off is zero by construction (:math:`B_d` and :math:`\Sigma_w` act on the
+velocities only, so :math:`\Sigma_1` has no position part), while the realized one-step
+change of :math:`e^c` is ~0.5 ± 0.6 mm: the unmodelled one-step position error.
+
 Columns: computation time per sampling time, total / preparation / feedback, mean ± std
 [ms] (preparation: everything before the state is measured: residual model, parameters,
 acados linearization, covariance propagation, data updates; feedback: the QP, for SQP all
 further iterations), mean closed-loop stage cost, laps in ``--steps`` steps at 30 Hz,
-crashed (``|e_c| > w/2`` at some step), and extra columns: SQP iterations, max ``|e_c|``.
+crashed (``|e_c| > w/2`` at some step), and extra columns: SQP iterations, mean and max
+``|e_c|``.
 
 Outputs in ``--out`` (default ``./outputs/race_car``): ``table.md``, ``table.json``,
-``fig4_distance.png``, ``fig5_trajectories.png``, ``tube.png`` (the first seed's runs),
-``tasks.jsonl`` (every finished task, written at once) and ``study.log``.
+``calibration.png`` (all seeds), ``fig4_distance.png``, ``fig5_trajectories.png``,
+``tube.png`` (the first seed's runs), ``tasks.jsonl`` (every finished task, written at
+once) and ``study.log``.
 
 The rows run as a study (:mod:`l4acados.study`, tasks in :mod:`.tasks`): ``--seeds S``
 repeats every row over the seeds ``--seed .. --seed + S - 1`` (process noise, data
