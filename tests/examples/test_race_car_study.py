@@ -13,8 +13,8 @@ ARGS = ["--rows", "exact-rti,zo-d0-rti", "--steps", "20", "--seeds", "2", "--no-
 
 
 def _table(md: str) -> list[list[str]]:
-    """The table's cells without the timing columns (which differ from run to run)."""
-    lines = [v for v in md.splitlines() if v.startswith("| ")]
+    """Table I's cells without the timing columns (which differ from run to run)."""
+    lines = [v for v in md.split("\n\n")[1].splitlines() if v.startswith("| ")]
     cells = [[c.strip() for c in v.strip("|").split("|")] for v in lines]
     keep = [i for i, h in enumerate(cells[0]) if not h.startswith("Time")]
     return [[row[i] for i in keep] for row in cells]
@@ -45,6 +45,8 @@ def test_serial_workers_and_ray_give_the_same_table(runs):
     _, md, data = runs["serial"]
     for name in ("workers", "ray"):
         assert _table(runs[name][1]) == _table(md), name
+        calibration = runs[name][1].split("## Calibration")[1]
+        assert calibration == md.split("## Calibration")[1], name
         assert _deterministic(runs[name][2]) == _deterministic(data), name
     assert data["tasks"] == {"total": 8, "finished": 8, "failed": 0, "resumed": 0,
                              "errors": {}}

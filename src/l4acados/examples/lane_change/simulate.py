@@ -20,9 +20,12 @@ The experiment, following the paper's Sec. IV-C:
 With ``--exact-reference`` (default outside ``--quick``) an MPC on the true model is run
 too. Writes ``results.md`` (table and diagnostics: how well the GP inputs explain the
 targets, the spectral radius of each linearized prediction model at the start, the
-predicted position uncertainty, the excitation-seed study), ``results.json`` (all metrics,
-settings, GP hyperparameters), ``lane_change.png`` (Fig. 6) and ``signals.png`` into
-``--out``.
+predicted position uncertainty, the excitation-seed study, the one-step calibration of
+every zoGPMPC run's GP: z-scores of the realized residual against the GP's prediction,
+:mod:`.experiment`), ``results.json`` (all metrics, settings, GP hyperparameters),
+``lane_change.png`` (Fig. 6), ``signals.png`` and ``calibration.png`` (z-score histograms
+against :math:`\mathcal N(0, 1)`) into ``--out``. A run that stopped early (solver
+failures) is marked in the table and the figures with where and why.
 
 ``--quick`` (the test suite's mode) skips the exact-model reference (one solver build
 less) and runs one excitation seed instead of five; course, controllers, GP training and

@@ -251,36 +251,6 @@ def _jsonable(obj):
     return obj
 
 
-def write_outputs(study: dict[str, Any], out: Path, *, plots: bool = True,
-                  track: Track | None = None, mpcc: MPCCConfig | None = None) -> list[Path]:
-    """Write ``table.md``, ``table.json`` and the figures into ``out``."""
-    mpcc = mpcc or MPCCConfig()
-    out.mkdir(parents=True, exist_ok=True)
-    files = [out / "table.md", out / "table.json"]
-    md = table_markdown(study["rows"])
-    targets = targets_markdown(study.get("time_targets", []))
-    if targets:
-        md += "\n## Computation-time targets (same run)\n\n" + targets
-    steps = study["config"]["steps"]
-    files[0].write_text(f"# Table I: autonomous miniature racing ({steps} steps at 30 Hz)\n\n"
-                        + md)
-    data = {k: v for k, v in study.items() if k != "results"}
-    files[1].write_text(json.dumps(_jsonable(data), indent=2))
-    if plots:
-        from l4acados.examples.race_car import plots as P
-
-        tr = track or default_track()
-        res = {k: study["results"][k] for k in study["requested"]}
-        files += [P.plot_trajectories(res, tr, out / "fig5_trajectories.png"),
-                  P.plot_distance(res, tr, mpcc, out / "fig4_distance.png")]
-        tube = next((k for k in ("zo-d400-rti", "zo-online100-rti", "zo-d0-rti")
-                     if k in res and res[k].snapshot is not None), None)
-        if tube is not None:
-            files.append(P.plot_tube(res[tube], tr, mpcc, study["config"]["probability"],
-                                     out / "tube.png", title=tube))
-    return files
-
-
 # ------------------------------------------------------------------------- CLI
 def _parse(argv: list[str] | None) -> argparse.Namespace:
     from l4acados.study.cli import add_study_arguments
