@@ -5,10 +5,15 @@
 - :mod:`~l4acados.examples.race_car.track`: a closed circuit as a Fourier series in the
   arc length, contouring and lag errors;
 - :mod:`~l4acados.examples.race_car.controller`: the MPCC ``AcadosOcp``;
-- :mod:`~l4acados.examples.race_car.gp`: GP residual on the velocities (GPyTorch);
+- :mod:`~l4acados.examples.race_car.gp`: GP residual on the velocities (GPyTorch), its
+  prior (constant mean, moment-matched for ``D = 0``);
 - :mod:`~l4acados.examples.race_car.closed_loop`: one closed-loop run;
-- :mod:`~l4acados.examples.race_car.simulate`: the study and ``l4acados race``;
-- :mod:`~l4acados.examples.race_car.plots`: Fig. 4/5 and the confidence tube.
+- :mod:`~l4acados.examples.race_car.experiment`: the rows and how one runs, with the
+  calibration check of the GP rows;
+- :mod:`~l4acados.examples.race_car.tasks`: the rows × seeds as study tasks, the tables
+  over seeds;
+- :mod:`~l4acados.examples.race_car.simulate`: ``l4acados race`` (tables, figures);
+- :mod:`~l4acados.examples.race_car.plots`: Fig. 4/5, the confidence tube, calibration.
 
 Nothing is imported at package import.
 """
