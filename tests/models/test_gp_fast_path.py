@@ -17,6 +17,7 @@ from threadpoolctl import threadpool_info, threadpool_limits
 from l4acados.models.gp import _cholesky as chol
 from l4acados.models.gp._kernels import StationaryKernel
 from l4acados.models.gp._posterior import ExactPosterior, SoRPosterior
+from l4acados.models.gp._predict import Plan
 from l4acados.models.gp._threads import ThreadLimit
 
 TOL = 1e-10
@@ -73,8 +74,8 @@ def test_exact_batched_prediction_matches_reference(family, active):
     x, y = _data(80, 5, 3)
     post = ExactPosterior.fit(kern, np.array([0.1, -0.2, 0.0]), np.array([1e-2, 3e-2, 1e-3]),
                               x, y)
-    np.testing.assert_allclose(post.linv @ post.u.transpose(0, 2, 1),
-                               np.broadcast_to(np.eye(80), (3, 80, 80)), atol=1e-9)
+    k = kern.gram(x) + np.array([1e-2, 3e-2, 1e-3])[:, None, None] * np.eye(80)
+    np.testing.assert_allclose(post.u.transpose(0, 2, 1) @ post.u, k, atol=1e-12)
     xs = np.random.default_rng(4).uniform(-2, 2, (30, 5))
     _assert_same(post.predict(xs, jacobian=True, variance=True),
                  post.predict_reference(xs, jacobian=True, variance=True))
@@ -95,18 +96,21 @@ def test_exact_without_data_is_the_prior():
 
 @pytest.mark.parametrize("family", ["rbf", "matern52"])
 def test_predictions_through_online_edits(family):
-    """``append`` carries ``U^{-T}`` (it stays the inverse of the refactorized matrix);
-    after ``replace`` / ``remove`` the variance comes from triangular solves; both give
-    the reference maths of a refit."""
+    """``append`` / ``replace`` / ``remove`` change the factor in place (within the
+    buffer's capacity: no new buffers) and give the reference maths of a refit; an append
+    beyond the capacity grows the buffers."""
     kern = _kernel(family, 2, 4, False)
     x, y = _data(40, 4, 2)
     mean, noise = np.array([0.0, 0.3]), np.array([2e-2, 5e-2])
-    post = ExactPosterior.fit(kern, mean, noise, x[:30], y[:30])
+    post = ExactPosterior.fit(kern, mean, noise, x[:30], y[:30], capacity=34)
+    buffers = post._ubuf, post._xbuf, post._ybuf
     xs = np.random.default_rng(5).uniform(-2, 2, (12, 4))
     for i in range(30, 34):
         post.append(x[i], y[i])
+    assert all(a is b for a, b in zip((post._ubuf, post._xbuf, post._ybuf), buffers,
+                                      strict=True))  # in place
     ref = ExactPosterior.fit(kern, mean, noise, post.x, post.y)
-    np.testing.assert_allclose(post.linv, ref.linv, atol=TOL)
+    np.testing.assert_allclose(post.u, ref.u, atol=TOL)
     _assert_same(post.predict(xs, jacobian=True, variance=True),
                  ref.predict_reference(xs, jacobian=True, variance=True))
     for i in range(34, 40):
@@ -114,7 +118,7 @@ def test_predictions_through_online_edits(family):
         post.append(x[i], y[i])
         if i % 3 == 0:
             post.remove(i % post.n)
-    assert post.linv is None
+    assert post.capacity >= post.n > 34  # grown past the first capacity
     ref = ExactPosterior.fit(kern, mean, noise, post.x, post.y)
     np.testing.assert_allclose(post.u, ref.u, atol=TOL)
     np.testing.assert_allclose(post.alpha, ref.alpha, atol=1e-9)
@@ -205,7 +209,7 @@ def test_threads_option_is_applied_inside_the_model_call(path, monkeypatch):
     from l4acados.models.gpytorch import GPyTorchResidualModel
 
     seen: list[tuple[list[int], int]] = []
-    target = (ExactPosterior, "predict") if path == "fast" else (GPyTorchGP, "posterior")
+    target = (Plan, "run") if path == "fast" else (GPyTorchGP, "posterior")
     original = getattr(*target)
 
     def spy(self, *args, **kwargs):

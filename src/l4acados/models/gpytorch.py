@@ -92,6 +92,7 @@ from l4acados.errors import (
 from l4acados.models.base import ResidualEvaluation, ResidualModel, as_batch
 from l4acados.models.features import FeatureSelector
 from l4acados.models.gp._posterior import ExactPosterior, SoRPosterior, trajectory_points
+from l4acados.models.gp._predict import InputMap
 from l4acados.models.gp._structure import ClosedForm, GPyTorchGP, Unsupported
 from l4acados.models.gp._threads import ThreadLimit
 from l4acados.models.gp.data import (
@@ -232,7 +233,8 @@ class GPyTorchResidualModel(ResidualModel):
         self._sor: SoRPosterior | None = None
         self._inducing: np.ndarray | None = None
         self._x_terms: tuple | None = None  # (x, kernel, terms of x) for SoR refits
-        self._last_features: np.ndarray | None = None
+        self._imap: InputMap | None = None  # z -> kernel inputs (fast path)
+        self._last_z: np.ndarray | None = None  # SoR: the last evaluated stage inputs
         if self._input_dim is None:
             data = self._read_data_or_none()
             if data is not None and self._selector is None:
@@ -359,10 +361,21 @@ class GPyTorchResidualModel(ResidualModel):
             return
         self._cf = cf
         self._path = "fast"
+        nz = self._selector.nz if self._selector is not None else self._nf
+        sel = self._selector
+        self._imap = InputMap.compose(nz, None if sel is None else sel.matrix,
+                                      None if sel is None else sel.indices,
+                                      cf.kernel.active_dims)
         if self._approx is None:
             self._exact = ExactPosterior.fit(cf.kernel, cf.mean, cf.noise, *self._xy(),
                                              jitters=self._jitters(),
-                                             min_variance=self._min_variance())
+                                             min_variance=self._min_variance(),
+                                             capacity=self._capacity())
+
+    def _capacity(self) -> int:
+        """Points the exact posterior's buffers hold: the online strategies' maximum."""
+        return max([s.max_points for s in self._strategies
+                    if isinstance(s, OnlineLearningStrategy)] + [0])
 
     def _xy(self) -> tuple[np.ndarray, np.ndarray]:
         if self._x is None:
@@ -399,23 +412,19 @@ class GPyTorchResidualModel(ResidualModel):
 
     def _evaluate_unlimited(self, z: np.ndarray, jacobian: bool, covariance: bool
                             ) -> ResidualEvaluation:
+        if self._path == "fast" and self._fresh():
+            return self._evaluate_fast(z, jacobian, covariance)
         feats = np.ascontiguousarray(self._features(z))
         self._refresh(feats.shape[1])
+        if self._path == "fast" and (self._nf is None or feats.shape[1] == self._nf):
+            return self._evaluate_fast(z, jacobian, covariance)
         if self._nf is not None and feats.shape[1] != self._nf:
             raise ResidualShapeError(f"GPyTorchResidualModel: expected {self._nf} GP input "
                                      f"features, got {feats.shape[1]}")
         ng, n = self._gp.ng, feats.shape[0]
-        if self._path == "generic":
-            mean, jac_f, var = self._gp.posterior(
-                feats, jacobian=jacobian, variance=covariance,
-                include_noise=self._include_noise, max_cholesky_size=self._max_cholesky_size)
-        else:
-            post = self._exact if self._approx is None else self._current_sor(feats)
-            mean, jac_f, var = post.predict(feats, jacobian=jacobian, variance=covariance)
-            if covariance and self._include_noise:
-                var += self._cf.noise[None, :]
-        # kept for on_new_sampling_time; a copy only where it may be the caller's array
-        self._last_features = feats.copy() if np.may_share_memory(feats, z) else feats
+        mean, jac_f, var = self._gp.posterior(
+            feats, jacobian=jacobian, variance=covariance,
+            include_noise=self._include_noise, max_cholesky_size=self._max_cholesky_size)
         jac = None
         if jacobian:
             jac = self._selector.chain(jac_f) if self._selector is not None else jac_f
@@ -424,6 +433,27 @@ class GPyTorchResidualModel(ResidualModel):
             cov = np.zeros((n, ng, ng))
             cov.reshape(n, ng * ng)[:, ::ng + 1] = var
         return ResidualEvaluation(mean, jac, cov)
+
+    def _fresh(self) -> bool:
+        """Whether the cached state still describes the GPyTorch model (module docstring:
+        training tensors' identity, storage and version; hyperparameter values)."""
+        return self._fingerprint == self._gp.data_fingerprint() and \
+            self._gp.parameters_equal(self._params)
+
+    def _evaluate_fast(self, z: np.ndarray, jacobian: bool, covariance: bool
+                       ) -> ResidualEvaluation:
+        """The closed-form path on the stage inputs ``z`` (features and the chain rule in
+        the prediction's own input map, :mod:`l4acados.models.gp._predict`)."""
+        if self._approx is None:
+            post = self._exact
+        else:
+            self._last_z = z.copy()  # for on_new_sampling_time (z may be the caller's)
+            post = self._current_sor(self._features(z)) if self._sor is None or \
+                self._sor.z is not self._inducing else self._sor
+        value, jac, cov = post.evaluate(z, self._imap, jacobian=jacobian,
+                                        covariance=covariance,
+                                        include_noise=self._include_noise)
+        return ResidualEvaluation(value, jac, cov)
 
     # --- inducing points ------------------------------------------------------------------
 
@@ -488,8 +518,8 @@ class GPyTorchResidualModel(ResidualModel):
         predicted at the previous sampling time). Otherwise it does nothing.
         """
         if self._approx is not None and self._approx.redistribute \
-                and self._last_features is not None:
-            self.redistribute_inducing_points(self._last_features, space="features")
+                and self._last_z is not None:
+            self.redistribute_inducing_points(self._features(self._last_z), space="features")
 
     # --- data -----------------------------------------------------------------------------
 

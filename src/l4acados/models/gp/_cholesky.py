@@ -70,11 +70,15 @@ import numpy as np
 from scipy.linalg.blas import dtrsm as _dtrsm
 
 _BLOCK = 16
-_SHIFT_BLOCK = 256
+_COPY_ROWS = 64  #: rows per block copy through the work buffer (shift_out_, relayout_)
 
 __all__ = [
     "cholesky_append",
     "cholesky_delete",
+    "cholesky_delete_",
+    "relayout_",
+    "shift_out_",
+    "work_buffer",
     "cholesky_replace_",
     "cholesky_update_",
     "solve_lower",
@@ -227,14 +231,15 @@ def cholesky_delete(U: np.ndarray, i: int, *, w: np.ndarray | None = None
 
 
 def cholesky_replace_(U: np.ndarray, i: int, k: np.ndarray, kappa: np.ndarray, *,
-                      w: np.ndarray | None = None, r_new: np.ndarray | None = None
-                      ) -> np.ndarray | None:
+                      w: np.ndarray | None = None, r_new: np.ndarray | None = None,
+                      work: np.ndarray | None = None) -> np.ndarray | None:
     """In place: delete point ``i``, then append a new point as the last one.
 
     ``k: (B, n-1)`` are the new point's cross-covariances with the remaining points in
     their new order (old order with ``i`` removed). With ``w = U^{-T} r`` (``(B, n)`` or
     ``(B, n, c)``) and ``r_new`` (``(B,)`` or ``(B, c)``) returns the new ``w``. Allocates
-    only ``O(n c)`` memory; one solve with the old factor (module docstring).
+    only ``O(n c)`` memory (``work``: see :func:`shift_out_`); one solve with the old
+    factor (module docstring).
     """
     nb, n, _ = U.shape
     if not 0 <= i < n:
@@ -251,12 +256,7 @@ def cholesky_replace_(U: np.ndarray, i: int, k: np.ndarray, kappa: np.ndarray, *
     if w is not None:
         c = _carry(w, p, i)
         carried.append(c if c.ndim == 3 else c[:, :, None])
-    U[:, :i, i:n - 1] = U[:, :i, i + 1:]  # columns > i move left (rows above i)
-    if n - i <= _SHIFT_BLOCK:  # the trailing block moves up and left by one
-        U[:, i:n - 1, i:n - 1] = U[:, i + 1:, i + 1:]  # one copy (its lower part is zero)
-    else:  # row by row: half the memory traffic, worth the Python loop for large blocks
-        for row in range(i, n - 1):
-            U[:, row, row:n - 1] = U[:, row + 1, row + 1:]
+    shift_out_(U, i, work)
     out = cholesky_update_(U[:, i:n - 1, i:n - 1], x, p=p,
                            rhs=np.concatenate(carried, axis=2))
     u = np.concatenate([y1, out[:, :, 0]], axis=1)
@@ -273,3 +273,78 @@ def cholesky_replace_(U: np.ndarray, i: int, k: np.ndarray, kappa: np.ndarray, *
     rest = out[:, :, 1:] if w.ndim == 3 else out[:, :, 1]
     w_kept = np.concatenate([w[:, :i], rest], axis=1)
     return _appended_rhs(w_kept, u, np.sqrt(delta2), r_new)
+
+
+def work_buffer(nb: int, capacity: int) -> np.ndarray:
+    """The scratch space of :func:`shift_out_` and :func:`relayout_`: ``(B, 64, capacity)``."""
+    return np.empty((nb, _COPY_ROWS, max(capacity, 1)))
+
+
+def _copy_rows(dst: np.ndarray, src: np.ndarray, work: np.ndarray | None, *,
+               backwards: bool = False) -> None:
+    """``dst[...] = src`` for ``(B, rows, cols)`` views whose memory may overlap, in blocks
+    of rows through ``work`` (no temporary arrays). Safe when every destination row lies
+    at or before its source row in memory (``backwards=False``) or at or after it
+    (``backwards=True``)."""
+    nb, rows, cols = src.shape
+    if rows == 0 or cols == 0:
+        return
+    if work is None or work.shape[0] < nb or work.shape[2] < cols:
+        work = np.empty((nb, _COPY_ROWS, cols))
+    b = work.shape[1]
+    starts = range(0, rows, b)
+    for r0 in (reversed(starts) if backwards else starts):
+        r1 = min(rows, r0 + b)
+        tmp = work[:nb, :r1 - r0, :cols]
+        tmp[...] = src[:, r0:r1]
+        dst[:, r0:r1] = tmp
+
+
+def shift_out_(U: np.ndarray, i: int, work: np.ndarray | None = None) -> None:
+    """In place: drop row and column ``i`` of ``U: (B, n, n)`` by moving the columns right
+    of ``i`` one to the left and the trailing block one up and left; the result is
+    ``U[:, :n-1, :n-1]`` (before its rank-one update, module docstring). ``work``: a
+    :func:`work_buffer` (else one is allocated)."""
+    n = U.shape[1]
+    if i < n - 1:
+        _copy_rows(U[:, :i, i:n - 1], U[:, :i, i + 1:], work)
+        _copy_rows(U[:, i:n - 1, i:n - 1], U[:, i + 1:, i + 1:], work)
+
+
+def cholesky_delete_(U: np.ndarray, i: int, *, w: np.ndarray | None = None,
+                     work: np.ndarray | None = None) -> np.ndarray | None:
+    """In place: the factor without point ``i`` in ``U[:, :n-1, :n-1]`` (row and column
+    ``n-1`` are left as they were); returns ``w'`` for ``w`` (``(B, n)`` or ``(B, n, c)``)."""
+    n = U.shape[1]
+    if not 0 <= i < n:
+        raise IndexError(f"Cholesky delete: expected an index in [0, {n}), got {i}")
+    p = _trailing_p(U, i)
+    x = U[:, i, i + 1:].copy()
+    rhs = None if w is None else _carry(w, p, i)
+    shift_out_(U, i, work)
+    w3 = cholesky_update_(U[:, i:n - 1, i:n - 1], x, p=p, rhs=rhs)
+    return None if w is None else np.concatenate([w[:, :i], w3], axis=1)
+
+
+def relayout_(flat: np.ndarray, nb: int, n_old: int, n_new: int,
+              work: np.ndarray | None = None) -> np.ndarray:
+    """In place: ``B`` contiguous ``(n_old, n_old)`` matrices at the start of ``flat`` become
+    contiguous ``(n_new, n_new)`` ones keeping their leading ``min(n_old, n_new)`` block
+    (a grown matrix gets zeros in its new row and column). Returns the ``(B, n_new,
+    n_new)`` view. ``O(B n^2)`` memory moves, no allocation with ``work``."""
+    m = min(n_old, n_new)
+    if n_new == n_old:
+        return flat[:nb * n_new * n_new].reshape(nb, n_new, n_new)
+    size = max(nb * n_old * n_old, nb * n_new * n_new)
+    if flat.size < size:
+        raise ValueError(f"relayout: expected a buffer of at least {size} values, got "
+                         f"{flat.size}")
+    grow = n_new > n_old
+    src = flat[:nb * n_old * n_old].reshape(nb, n_old, n_old)
+    dst = flat[:nb * n_new * n_new].reshape(nb, n_new, n_new)
+    for j in (range(nb - 1, -1, -1) if grow else range(nb)):
+        _copy_rows(dst[j:j + 1, :m, :m], src[j:j + 1, :m, :m], work, backwards=grow)
+    if grow:
+        dst[:, m:, :] = 0.0
+        dst[:, :m, m:] = 0.0
+    return dst

@@ -11,15 +11,21 @@ targets :math:`y_j`, constant prior mean :math:`m_j`, kernel :math:`k_j` and noi
    \mu_j(x_*) = m_j + k_j(x_*, X)\,\alpha_j, \qquad
    \sigma^2_j(x_*) = k_j(x_*, x_*) - \lVert U_j^{-\top} k_j(X, x_*) \rVert^2 .
 
-Per call only the cross-covariances are new. The BLAS work is two batched GEMMs
-(kernel, then mean and mean gradient together, :meth:`StationaryKernel.cross_terms`) and,
-for the variance, one in-place triangular *product* per output with the inverse factor
-:math:`L_j^{-1} = U_j^{-\top}` cached at the fit, :math:`V_j = L_j^{-1} K_j(X, x_*)`,
-:math:`\sigma^2_j = k_j(x_*, x_*) - \lVert V_j \rVert^2_{\text{col}}` (``n^2 N`` flops
-like the triangular solve it replaces, at GEMM-like speed). Adding or replacing a
-training point changes :math:`U_j` in :math:`O(n^2)` (:mod:`l4acados.models.gp._cholesky`);
-an appended point extends :math:`L_j^{-1}` by one row, a removed or replaced one drops it
-and the variance uses one in-place triangular solve per output instead.
+Per call only the cross-covariances are new: one GEMM for the kernel exponents of all
+outputs, one GEMM per output for mean and mean gradient, one triangular solve per output
+for the variance (:mod:`l4acados.models.gp._predict`, on buffers and BLAS argument lists
+built once per training set and horizon).
+
+**Storage and online changes.** The factors live in one flat buffer allocated for a
+``capacity`` of points (the online strategy's maximum), the ``n`` active ones as a
+contiguous ``(ng, n, n)`` block at its start, so that BLAS reads them without copies;
+training inputs and targets likewise. Replacing a point (the online GP at capacity)
+changes the factor in place, :math:`O(n^2)`, never refactorizing
+(:func:`~l4acados.models.gp._cholesky.cholesky_replace_`: one triangular solve, a shift
+by one row and column, a blocked rank-one update); appending or removing one moves the
+rows to the new leading dimension in place (:func:`~l4acados.models.gp._cholesky.relayout_`,
+:math:`O(n^2)` memory moves). Only ``O(n)`` vectors are allocated per change. The
+training-side terms of the prediction are recomputed after each change (``O(ng n d)``).
 
 **Subset of regressors** (Rasmussen & Williams 2006, Sec. 8.3.1; Quiñonero-Candela &
 Rasmussen 2005) with ``M`` inducing inputs :math:`Z`: with
@@ -45,23 +51,22 @@ straightforward maths (squared distances, triangular solves), output-major
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import solve_triangular
-from scipy.linalg.blas import dtrmm as _dtrmm
-from scipy.linalg.blas import dtrsm as _dtrsm
+from scipy.linalg.blas import dtrsv as _dtrsv
 from scipy.linalg.lapack import dtrtri as _dtrtri
 
 from l4acados.errors import L4acadosWarning
 from l4acados.models.gp._cholesky import (
-    cholesky_append,
-    cholesky_delete,
+    cholesky_delete_,
     cholesky_replace_,
+    relayout_,
     solve_lower,
-    solve_upper,
+    work_buffer,
 )
 from l4acados.models.gp._kernels import StationaryKernel, TrainingTerms
+from l4acados.models.gp._predict import InputMap, Plan, Terms, build_terms
 
 __all__ = ["ExactPosterior", "SoRPosterior", "trajectory_points"]
 
@@ -85,155 +90,242 @@ def _upper_cholesky(a: np.ndarray, jitters: tuple[float, ...]) -> np.ndarray:
     raise AssertionError("unreachable")
 
 
-def _stage_major(k_alpha: np.ndarray, prior_mean: np.ndarray,
-                 grad: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
-    """Output-major cross terms ``k_alpha (ng, N)``, ``grad (ng, N, nf)`` plus the prior
-    mean ``(ng,)`` as stage-major ``mean (N, ng)``, ``grad (N, ng, nf)`` (contiguous)."""
-    k_alpha += prior_mean[:, None]
-    mean = np.ascontiguousarray(k_alpha.T)
-    if grad is not None:
-        grad = np.ascontiguousarray(grad.transpose(1, 0, 2))
-    return mean, grad
-
-
-@dataclass
-class ExactPosterior:
-    """Exact GP posterior with a cached factor, changed point by point (module docstring).
-
-    Besides ``u`` it keeps ``w = U^{-T} r`` (``alpha = U^{-1} w``), carried through every
-    change (:mod:`l4acados.models.gp._cholesky`), the kernel's
-    :class:`~l4acados.models.gp._kernels.TrainingTerms` and, from the fit on, the inverse
-    factor ``linv = U^{-T}`` (lower): the variance then needs one triangular *product* per
-    output (about twice as fast as a triangular solve with ``N`` right-hand sides).
-    ``append`` carries ``linv`` along (one more row, ``O(n^2)``); ``remove`` and
-    ``replace`` drop it (carrying it through the rank-one update would cost several
-    ``O(n^2)`` passes per change, more than the solves it saves at one evaluation per
-    change) and the variance falls back to one in-place triangular solve per output.
-    """
+class _Predicting:
+    """Shared prediction entry points on :class:`~l4acados.models.gp._predict.Plan`."""
 
     kernel: StationaryKernel
-    mean: np.ndarray  # (ng,)
-    noise: np.ndarray  # (ng,)
-    x: np.ndarray  # (n, nf)
-    y: np.ndarray  # (n, ng)
-    u: np.ndarray  # (ng, n, n) upper factor
-    w: np.ndarray  # (ng, n) U^{-T} (y - mean)
-    alpha: np.ndarray  # (ng, n)
-    min_variance: float = 0.0
-    linv: np.ndarray | None = None  # (ng, n, n) lower, U^{-T}
-    terms: TrainingTerms | None = None
+    mean: np.ndarray
+    noise: np.ndarray
+    min_variance: float
+
+    def _init_plans(self) -> None:
+        self._plans: dict[int, Plan] = {}
+        self._workspace: dict[str, np.ndarray] = {}
+        self._imaps: dict[int, InputMap] = {}
+
+    def _terms(self) -> Terms:
+        raise NotImplementedError
+
+    def plan(self, imap: InputMap, N: int) -> Plan:
+        """The :class:`Plan` for ``N`` stages (built when the terms or ``imap`` changed)."""
+        plan = self._plans.get(N)
+        terms = self._terms()
+        if plan is None or plan.terms is not terms or plan.imap is not imap:
+            plan = Plan.build(terms, imap, N, self._workspace)
+            self._plans[N] = plan
+        return plan
+
+    def evaluate(self, z: np.ndarray, imap: InputMap, *, jacobian: bool, covariance: bool,
+                 include_noise: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """``value (N, ng)``, Jacobian ``(N, ng, nz)``, covariance ``(N, ng, ng)`` at the
+        stage inputs ``z: (N, nz)`` mapped to the kernel inputs by ``imap``."""
+        return self.plan(imap, z.shape[0]).run(
+            z, jacobian=jacobian, variance=covariance, min_variance=self.min_variance,
+            noise=self.noise if include_noise else None)
+
+    def predict(self, xs: np.ndarray, *, jacobian: bool, variance: bool) -> Prediction:
+        """Stage-major ``mean (N, ng)``, gradient ``(N, ng, nf)``, latent variance
+        ``(N, ng)`` at the features ``xs: (N, nf)`` (the kernel's ``active_dims`` apply)."""
+        nf = xs.shape[1]
+        imap = self._imaps.get(nf)
+        if imap is None:
+            imap = self._imaps[nf] = InputMap.compose(nf, None, None, self.kernel.active_dims)
+        value, jac, cov = self.evaluate(np.ascontiguousarray(xs, dtype=np.float64), imap,
+                                        jacobian=jacobian, covariance=variance)
+        var = None
+        if variance:
+            var = np.ascontiguousarray(np.diagonal(cov, axis1=1, axis2=2))
+        return value, jac, var
+
+
+class ExactPosterior(_Predicting):
+    """Exact GP posterior with a cached factor, changed point by point (module docstring).
+
+    Keeps ``u`` (the upper factors, a view of the active block), ``w = U^{-T} r``
+    (``alpha = U^{-1} w``), carried through every change
+    (:mod:`l4acados.models.gp._cholesky`), and the prediction :class:`Terms`.
+    ``capacity``: the number of points the buffers hold (grown by doubling if exceeded).
+    """
+
+    def __init__(self, kernel: StationaryKernel, mean: np.ndarray, noise: np.ndarray,
+                 nf: int, *, capacity: int = 0, min_variance: float = 0.0):
+        self.kernel, self.mean, self.noise = kernel, np.asarray(mean, np.float64), \
+            np.asarray(noise, np.float64)
+        self.min_variance = float(min_variance)
+        self.nf = int(nf)
+        self._n = 0
+        self._alloc(max(int(capacity), 0))
+        ng = self.mean.shape[0]
+        self.w = np.zeros((ng, 0))
+        self.alpha = np.zeros((ng, 0))
+        self._t: Terms | None = None
+        self._version = 0
+        self._init_plans()
+
+    def _alloc(self, cap: int, keep: int = 0) -> None:
+        ng, nf = self.mean.shape[0], self.nf
+        d = self.kernel.lengthscale.shape[1]
+        ubuf = np.zeros(ng * cap * cap)
+        xbuf, ybuf = np.zeros((cap, nf)), np.zeros((cap, ng))
+        if keep:
+            ubuf[:ng * keep * keep] = self._ubuf[:ng * keep * keep]
+            xbuf[:keep], ybuf[:keep] = self._xbuf[:keep], self._ybuf[:keep]
+        self._ubuf, self._xbuf, self._ybuf = ubuf, xbuf, ybuf
+        self._qt = np.empty(ng * cap * (2 * d + 1))
+        self._abt = np.empty(ng * cap * (1 + d))
+        self._work = work_buffer(ng, cap)
+        self.capacity = cap
 
     @classmethod
     def fit(cls, kernel: StationaryKernel, mean: np.ndarray, noise: np.ndarray, x: np.ndarray,
-            y: np.ndarray, *, jitters: tuple[float, ...] = (), min_variance: float = 0.0
-            ) -> ExactPosterior:
-        ng, n = mean.shape[0], x.shape[0]
+            y: np.ndarray, *, jitters: tuple[float, ...] = (), min_variance: float = 0.0,
+            capacity: int | None = None) -> ExactPosterior:
+        """Factorize ``K(x, x) + diag(noise)`` for ``x: (n, nf)``, ``y: (n, ng)``."""
+        n = x.shape[0]
+        post = cls(kernel, mean, noise, x.shape[1], capacity=max(n, capacity or 0),
+                   min_variance=min_variance)
         if n:
             k = kernel.gram(x)
-            k[:, np.arange(n), np.arange(n)] += noise[:, None]
-            u = _upper_cholesky(k, jitters)
-            w = solve_lower(u, y.T - mean[:, None])
-            linv = _inverse_lower(u)
-        else:
-            u, w, linv = np.zeros((ng, 0, 0)), np.zeros((ng, 0)), np.zeros((ng, 0, 0))
-        post = cls(kernel, mean, noise, x, y, u, w, np.zeros((ng, n)), min_variance, linv)
-        post._update_alpha()
+            k[:, np.arange(n), np.arange(n)] += post.noise[:, None]
+            ng = post.mean.shape[0]
+            post._ubuf[:ng * n * n] = _upper_cholesky(k, jitters).reshape(-1)
+            post._xbuf[:n], post._ybuf[:n] = x, y
+            post._n = n
+            post.w = solve_lower(post.u, y.T - post.mean[:, None])
+        post._changed()
         return post
+
+    # --- state ----------------------------------------------------------------------------
 
     @property
     def n(self) -> int:
-        return self.x.shape[0]
+        return self._n
 
-    def _update_alpha(self) -> None:
-        self.alpha = solve_upper(self.u, self.w) if self.n else np.zeros((self.mean.shape[0], 0))
-        self.terms = self.kernel.training_terms(self.x, self.alpha)
+    @property
+    def u(self) -> np.ndarray:
+        """The upper factors ``(ng, n, n)`` (a view of the buffer)."""
+        ng, n = self.mean.shape[0], self._n
+        return self._ubuf[:ng * n * n].reshape(ng, n, n)
+
+    @property
+    def x(self) -> np.ndarray:
+        """Training inputs ``(n, nf)`` (a view of the buffer)."""
+        return self._xbuf[:self._n]
+
+    @property
+    def y(self) -> np.ndarray:
+        """Training targets ``(n, ng)`` (a view of the buffer)."""
+        return self._ybuf[:self._n]
+
+    def _changed(self) -> None:
+        """``alpha = U^{-1} w`` and the prediction terms after a change (``O(ng n^2)``)."""
+        ng, n = self.mean.shape[0], self._n
+        self._version += 1
+        if n == 0:
+            self.alpha = np.zeros((ng, 0))
+            self._t = None
+            return
+        u = self.u
+        self.alpha = np.empty((ng, n))
+        for j in range(ng):  # U alpha = w: U[j].T is the lower factor in Fortran order
+            self.alpha[j] = _dtrsv(u[j].T, self.w[j], 1, 0, 1, 1)
+        kern = self.kernel
+        xa = self.x if kern.active_dims is None else self.x[:, kern.active_dims]
+        self._t = build_terms(kern.family, xa, kern.lengthscale, kern.outputscale, self.alpha,
+                              u, kern.outputscale, -np.ones(ng), self.mean, qt_out=self._qt,
+                              abt_out=self._abt, version=self._version)
+
+    def _terms(self) -> Terms:
+        return self._t
 
     def _kappa(self) -> np.ndarray:
-        return self.kernel.prior_variance(1)[:, 0] + self.noise
+        return self.kernel.outputscale + self.noise
 
-    def _stacked(self, cols: np.ndarray | slice) -> np.ndarray:
-        """``[w, linv[:, :, cols]]: (ng, n, 1 + c)``, the right-hand sides carried along."""
-        return np.concatenate([self.w[:, :, None], self.linv[:, :, cols]], axis=2)
+    def _ensure_capacity(self, n: int) -> None:
+        if n > self.capacity:
+            self._alloc(max(n, 2 * self.capacity), keep=self._n)
+            self._plans.clear()
 
-    def _unstack(self, carried: np.ndarray, delta: np.ndarray) -> None:
-        """Split the carried ``[w', L']``; ``delta``: the appended point's diagonal."""
-        self.w = np.ascontiguousarray(carried[:, :, 0])
-        ng, n = carried.shape[0], carried.shape[1]
-        linv = np.zeros((ng, n, n))
-        linv[:, :, :n - 1] = carried[:, :, 1:]
-        linv[:, n - 1, n - 1] = 1.0 / delta
-        self.linv = linv
+    # --- changes --------------------------------------------------------------------------
 
     def append(self, x_new: np.ndarray, y_new: np.ndarray) -> None:
         """Add the point ``x_new: (nf,)`` with targets ``y_new: (ng,)`` (``O(n^2)``)."""
-        ng, n = self.mean.shape[0], self.n
-        k = self.kernel.gram(x_new[None, :], self.x)[:, 0, :] if n else np.zeros((ng, 0))
-        if self.linv is None:
-            self.u, self.w = cholesky_append(self.u, k, self._kappa(), w=self.w,
-                                             r_new=y_new - self.mean)
+        ng, n = self.mean.shape[0], self._n
+        self._ensure_capacity(n + 1)
+        r_new = y_new - self.mean
+        if n:
+            k = self.kernel.gram(x_new[None, :], self.x)[:, 0, :]
+            u_col = solve_lower(self.u, k)
         else:
-            r_new = np.zeros((ng, 1 + n))
-            r_new[:, 0] = y_new - self.mean
-            self.u, carried = cholesky_append(self.u, k, self._kappa(),
-                                              w=self._stacked(slice(None)), r_new=r_new)
-            self._unstack(carried, self.u[:, n, n])
-        self.x = np.concatenate([self.x, x_new[None, :]])
-        self.y = np.concatenate([self.y, y_new[None, :]])
-        self._update_alpha()
+            u_col = np.zeros((ng, 0))
+        delta2 = self._kappa() - np.einsum("bi,bi->b", u_col, u_col)
+        if not np.all(delta2 > 0.0):
+            raise np.linalg.LinAlgError(
+                "Cholesky append: expected a positive definite kernel matrix, got Schur "
+                f"complement {float(np.min(delta2)):.3e} (a duplicated training input with "
+                "zero noise?)")
+        delta = np.sqrt(delta2)
+        u = relayout_(self._ubuf, ng, n, n + 1, self._work)
+        u[:, :n, n] = u_col
+        u[:, n, n] = delta
+        last = (r_new - np.einsum("bi,bi->b", u_col, self.w)) / delta
+        self.w = np.concatenate([self.w, last[:, None]], axis=1)
+        self._xbuf[n], self._ybuf[n] = x_new, y_new
+        self._n = n + 1
+        self._changed()
 
     def remove(self, i: int) -> None:
         """Remove training point ``i`` (``O(n^2)``)."""
-        if not 0 <= i < self.n:
-            raise IndexError(f"remove: expected an index in [0, {self.n}), got {i}")
-        self.u, self.w = cholesky_delete(self.u, i, w=self.w)
-        self.linv = None
-        self.x = np.delete(self.x, i, axis=0)
-        self.y = np.delete(self.y, i, axis=0)
-        self._update_alpha()
+        n = self._n
+        if not 0 <= i < n:
+            raise IndexError(f"remove: expected an index in [0, {n}), got {i}")
+        ng = self.mean.shape[0]
+        self.w = cholesky_delete_(self.u, i, w=self.w, work=self._work)
+        relayout_(self._ubuf, ng, n, n - 1, self._work)
+        self._shift_data(i)
+        self._n = n - 1
+        self._changed()
+
+    def _shift_data(self, i: int) -> None:
+        n = self._n
+        self._xbuf[i:n - 1] = self._xbuf[i + 1:n].copy()
+        self._ybuf[i:n - 1] = self._ybuf[i + 1:n].copy()
 
     def replace(self, i: int, x_new: np.ndarray, y_new: np.ndarray) -> None:
-        """Remove point ``i`` and append a new one, in place (``O(n^2)``, no refactorization)."""
-        if not 0 <= i < self.n:
-            raise IndexError(f"replace: expected an index in [0, {self.n}), got {i}")
-        x = np.delete(self.x, i, axis=0)
-        k = self.kernel.gram(x_new[None, :], x)[:, 0, :]
+        """Remove point ``i`` and append a new one, in place (``O(n^2)``, no refactorization,
+        no reallocation)."""
+        n = self._n
+        if not 0 <= i < n:
+            raise IndexError(f"replace: expected an index in [0, {n}), got {i}")
+        k = np.delete(self.kernel.gram(x_new[None, :], self.x)[:, 0, :], i, axis=1)
         self.w = cholesky_replace_(self.u, i, k, self._kappa(), w=self.w,
-                                   r_new=y_new - self.mean)
-        self.linv = None
-        self.x = np.concatenate([x, x_new[None, :]])
-        self.y = np.concatenate([np.delete(self.y, i, axis=0), y_new[None, :]])
-        self._update_alpha()
+                                   r_new=y_new - self.mean, work=self._work)
+        self._shift_data(i)
+        self._xbuf[n - 1], self._ybuf[n - 1] = x_new, y_new
+        self._changed()
 
-    def predict(self, xs: np.ndarray, *, jacobian: bool, variance: bool) -> Prediction:
-        """Stage-major ``mean (N, ng)``, gradient ``(N, ng, nf)``, variance ``(N, ng)``.
+    # --- prediction -----------------------------------------------------------------------
 
-        BLAS work: two batched GEMMs for the kernel, mean and gradient
-        (:meth:`StationaryKernel.cross_terms`) and, for the variance, one in-place
-        triangular matrix product ``L_j^{-1} K_j(X, x_*)`` per output (``n^2 N`` flops, no
-        triangular *solve*: the inverse factor is cached; after ``remove`` / ``replace``
-        an in-place triangular solve) and one row-wise dot product.
-        """
-        ng, nn = self.mean.shape[0], xs.shape[0]
-        if self.n == 0:
-            grad = np.zeros((nn, ng, xs.shape[1])) if jacobian else None
-            var = self.kernel.prior_variance(nn).T.copy() if variance else None
-            return np.repeat(self.mean[None, :], nn, axis=0), grad, var
-        k, k_alpha, grad = self.kernel.cross_terms(xs, self.terms, gradient=jacobian)
-        mean, grad = _stage_major(k_alpha, self.mean, grad)
-        var = None
-        if variance:
-            for j in range(ng):  # k[j] <- k[j] L_j^{-T}, in place (F-order view of k[j]^T)
-                if self.linv is not None:
-                    out = _dtrmm(1.0, self.linv[j].T, k[j].T, lower=0, trans_a=1,
-                                 overwrite_b=1)
-                else:  # u[j].T: the lower factor L_j, Fortran order
-                    out = _dtrsm(1.0, self.u[j].T, k[j].T, lower=1, overwrite_b=1)
-                if not np.may_share_memory(out, k):  # pragma: no cover - BLAS copied after all
-                    k[j] = out.T
-            q = np.einsum("gNn,gNn->Ng", k, k)
-            var = self.kernel.outputscale[None, :] - q
-            np.maximum(var, self.min_variance, out=var)
-        return mean, grad, var
+    def evaluate(self, z: np.ndarray, imap: InputMap, *, jacobian: bool, covariance: bool,
+                 include_noise: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        if self._n == 0:
+            return self._prior(z.shape[0], imap.nz, jacobian, covariance, include_noise)
+        return super().evaluate(z, imap, jacobian=jacobian, covariance=covariance,
+                                include_noise=include_noise)
+
+    def _prior(self, nn: int, nz: int, jacobian: bool, covariance: bool,
+               include_noise: bool) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        ng = self.mean.shape[0]
+        value = np.repeat(self.mean[None, :], nn, axis=0)
+        jac = np.zeros((nn, ng, nz)) if jacobian else None
+        cov = None
+        if covariance:
+            var = self.kernel.outputscale + (self.noise if include_noise else 0.0)
+            cov = np.zeros((nn, ng, ng))
+            cov.reshape(nn, ng * ng)[:, ::ng + 1] = var
+        return value, jac, cov
 
     def predict_reference(self, xs: np.ndarray, *, jacobian: bool, variance: bool
                           ) -> Prediction:
@@ -267,35 +359,26 @@ def _inverse_triangular(lower: np.ndarray) -> np.ndarray:
     return out
 
 
-def _inverse_lower(u: np.ndarray) -> np.ndarray:
-    """``U_j^{-T}: (B, n, n)`` (lower, C-contiguous) of the upper factors ``u: (B, n, n)``."""
-    out = np.empty_like(u)
-    for j in range(u.shape[0]):
-        inv, info = _dtrtri(u[j].T, lower=1)  # u[j].T: the lower factor, Fortran order
-        if info != 0:
-            raise np.linalg.LinAlgError(f"inverting the Cholesky factor: LAPACK dtrtri info "
-                                        f"{info}; expected 0 (a singular kernel matrix?)")
-        out[j] = inv
-    return out
-
-
-@dataclass(frozen=True)
-class SoRPosterior:
+class SoRPosterior(_Predicting):
     """Subset-of-regressors posterior for the inducing inputs ``z: (M, nf)`` (module docstring).
 
-    ``rinv = R^{-1}`` and the kernel's training terms on ``z`` are cached at the fit, so a
-    prediction is two batched GEMMs for kernel, mean and gradient and one for the variance.
+    The prediction terms on ``z`` (with ``U = R^T``) are built at the fit, so a prediction
+    is the same few BLAS calls as the exact GP's with ``M`` points.
     """
 
-    kernel: StationaryKernel
-    mean: np.ndarray  # (ng,)
-    noise: np.ndarray  # (ng,)
-    z: np.ndarray  # (M, nf)
-    r: np.ndarray  # (ng, M, M) lower, R R^T = A
-    alpha: np.ndarray  # (ng, M)
-    min_variance: float = 0.0
-    rinv: np.ndarray | None = None  # (ng, M, M) lower, R^{-1}
-    terms: TrainingTerms | None = None
+    def __init__(self, kernel: StationaryKernel, mean: np.ndarray, noise: np.ndarray,
+                 z: np.ndarray, r: np.ndarray, alpha: np.ndarray, min_variance: float = 0.0):
+        self.kernel, self.mean, self.noise, self.z = kernel, mean, noise, z
+        self.r, self.alpha, self.min_variance = r, alpha, float(min_variance)
+        ng = mean.shape[0]
+        za = z if kernel.active_dims is None else z[:, kernel.active_dims]
+        self._t = build_terms(kernel.family, za, kernel.lengthscale, kernel.outputscale,
+                              alpha, np.ascontiguousarray(r.transpose(0, 2, 1)),
+                              np.zeros(ng), noise, mean)
+        self._init_plans()
+
+    def _terms(self) -> Terms:
+        return self._t
 
     @classmethod
     def fit(cls, kernel: StationaryKernel, mean: np.ndarray, noise: np.ndarray, x: np.ndarray,
@@ -321,19 +404,7 @@ class SoRPosterior:
         r = lz @ np.linalg.cholesky(b)
         rinv = _inverse_triangular(r)
         alpha = np.einsum("gkm,gk->gm", rinv, np.einsum("gmk,gk->gm", rinv, c))
-        return cls(kernel, mean, noise, z, r, alpha, min_variance, rinv,
-                   kernel.training_terms(z, alpha))
-
-    def predict(self, xs: np.ndarray, *, jacobian: bool, variance: bool) -> Prediction:
-        """Stage-major ``mean (N, ng)``, gradient ``(N, ng, nf)``, variance ``(N, ng)``."""
-        k, k_alpha, grad = self.kernel.cross_terms(xs, self.terms, gradient=jacobian)
-        mean, grad = _stage_major(k_alpha, self.mean, grad)
-        var = None
-        if variance:
-            w = np.matmul(k, self.rinv.transpose(0, 2, 1))  # (ng, N, M): (R^{-1} k(Z, x))^T
-            var = self.noise[None, :] * np.einsum("gNm,gNm->Ng", w, w)
-            np.maximum(var, self.min_variance, out=var)
-        return mean, grad, var
+        return cls(kernel, mean, noise, z, r, alpha, min_variance)
 
     def predict_reference(self, xs: np.ndarray, *, jacobian: bool, variance: bool
                           ) -> Prediction:

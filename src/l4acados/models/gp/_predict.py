@@ -1,0 +1,369 @@
+r"""GP predictions for all stages in a fixed, small number of BLAS calls, on buffers
+allocated once.
+
+``ng`` independent GPs (output ``j``: weights :math:`w_j = 1/\ell_j^2 \in \mathbb{R}^d`,
+output scale :math:`\sigma_j^2`) share ``n`` kernel points :math:`x_m` (training inputs,
+or inducing inputs for the subset of regressors). With the centred inputs
+:math:`\tilde x = x - c` (``c``: the points' mean) the exponent of the RBF kernel is
+
+.. math::
+   \log k_j(x_*, x_m) = \log\sigma_j^2 - \tfrac12 \sum_d w_{jd} (\tilde x_{*d} - \tilde x_{md})^2
+   = \hat x_*^\top q_{jm},\qquad
+   \hat x_* = [\tilde x_*,\; \tilde x_*^2,\; 1],\quad
+   q_{jm} = [w_j \circ \tilde x_m,\; -\tfrac12 w_j,\;
+   \log\sigma_j^2 - \tfrac12 w_j^\top \tilde x_m^2]
+
+(squares elementwise; for Matérn the same product without :math:`\log\sigma_j^2` is
+:math:`-r^2/2`). So **one GEMM** :math:`\hat X_* (N, 2d+1) \cdot Q (2d+1, n_g n)` gives the
+exponents of all outputs and stages; the training side :math:`Q` is computed once per
+training set (:class:`Terms`). Then, per output (the stored layout makes every block
+contiguous, so the BLAS calls take no copies):
+
+- ``exp`` in place over all outputs at once (torch's vectorized ``exp`` on the same
+  memory when torch is loaded: about 2.5 times numpy's);
+- **one GEMM** :math:`H_j = K_j\,[\alpha_j,\; \alpha_j \circ \tilde x] : (N, 1+d)` gives the
+  mean :math:`m_j + K_j \alpha_j` and, with the RBF's :math:`\partial k/\partial x_* =
+  -k\, w \circ (x_* - x_m)`, the gradient :math:`w_j \circ (H_{j,1:} - \tilde x_* H_{j,0})`
+  (Matérn: the same GEMM on :math:`\Phi_j = k'(r)/r` gives the gradient
+  :math:`w_j \circ (\tilde x_* H^\Phi_{j,0} - H^\Phi_{j,1:})`, and a GEMV the mean);
+- **one triangular solve** :math:`V_j = K_j U_j^{-1}` (BLAS ``trsm``, in place; ``U_j``
+  upper, :math:`U_j^\top U_j = K_j(X, X) + \sigma_{n,j}^2 I` for the exact GP,
+  :math:`U_j = R_j^\top` for the subset of regressors) and the variance
+  :math:`c_{0,j} + c_{1,j} \lVert V_{j,i}\rVert^2` (exact: :math:`c_0 = \sigma_j^2`,
+  :math:`c_1 = -1`; SoR: :math:`c_0 = 0`, :math:`c_1 = \sigma_{n,j}^2`).
+
+The stage inputs reach the kernel through an :class:`InputMap` (feature selection and
+``active_dims`` composed into one index list or one matrix), and the gradient leaves
+through it (the chain rule :math:`\partial\mu/\partial z = \partial\mu/\partial x\, C`),
+so the model's Jacobian ``(N, ng, nz)`` is written directly. Everything a call needs that
+does not depend on the stage inputs (buffers, views, argument tuples of the BLAS calls)
+is built once per ``(N, terms)`` and reused (:class:`Plan`); BLAS is called through
+scipy's low-level wrappers (``scipy.linalg.blas.dgemm`` / ``dtrsm``, positional
+arguments: about 0.5 µs per call).
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.linalg.blas import dgemm as _dgemm
+from scipy.linalg.blas import dtrsm as _dtrsm
+
+__all__ = ["InputMap", "Plan", "Terms", "build_terms"]
+
+_SQRT3 = float(np.sqrt(3.0))
+_SQRT5 = float(np.sqrt(5.0))
+
+
+@dataclass(frozen=True)
+class InputMap:
+    """Stage inputs ``z (N, nz)`` to kernel inputs ``(N, d)`` and back for the gradient.
+
+    Exactly one of ``cols`` (a slice: a contiguous block of ``z``), ``index`` (``d``
+    indices into ``z``, no repeats) or ``matrix`` (``C: (d, nz)``, kernel input ``C z``)
+    is set.
+    """
+
+    nz: int
+    d: int
+    cols: slice | None = None
+    index: np.ndarray | None = None
+    matrix: np.ndarray | None = None
+
+    @classmethod
+    def compose(cls, nz: int, selector_matrix: np.ndarray | None,
+                selector_index: np.ndarray | None, active_dims: np.ndarray | None
+                ) -> InputMap:
+        """The map of a feature selector (``S: (nf, nz)``, its indices if a pure selection;
+        both ``None``: ``features = z``) followed by the kernel's ``active_dims``."""
+        if selector_matrix is None:
+            idx = np.arange(nz) if active_dims is None else np.asarray(active_dims, np.intp)
+        elif selector_index is not None:
+            idx = np.asarray(selector_index, np.intp)
+            if active_dims is not None:
+                idx = idx[np.asarray(active_dims, np.intp)]
+        else:
+            s = np.asarray(selector_matrix, np.float64)
+            if active_dims is not None:
+                s = s[np.asarray(active_dims, np.intp)]
+            return cls(nz, s.shape[0], matrix=np.ascontiguousarray(s))
+        d = idx.size
+        if np.unique(idx).size != d:  # repeated inputs: the chain rule sums, a matrix does it
+            return cls(nz, d, matrix=np.eye(nz)[idx])
+        if d and np.all(np.diff(idx) == 1):
+            return cls(nz, d, cols=slice(int(idx[0]), int(idx[0]) + d))
+        return cls(nz, d, index=idx)
+
+
+@dataclass
+class Terms:
+    """What a prediction needs from the kernel points, per output ``j`` (module docstring).
+
+    ``qt: (ng*n, 2d+1)`` the rows :math:`q_{jm}`; ``abt: (ng, 1+d, n)`` the rows
+    :math:`\\alpha_j` and :math:`\\alpha_j \\circ \\tilde x_{:,k}`; ``u: (ng, n, n)`` upper
+    factors (C-contiguous), ``None`` without variances; ``c0, c1 (ng,)`` the variance
+    coefficients; ``mean (ng,)`` the prior means.
+    """
+
+    family: str
+    n: int
+    centre: np.ndarray
+    w: np.ndarray
+    s2: np.ndarray
+    qt: np.ndarray
+    abt: np.ndarray
+    u: np.ndarray | None
+    c0: np.ndarray
+    c1: np.ndarray
+    mean: np.ndarray
+    version: int = 0
+
+
+def build_terms(family: str, xa: np.ndarray, lengthscale: np.ndarray, s2: np.ndarray,
+                alpha: np.ndarray, u: np.ndarray | None, c0: np.ndarray, c1: np.ndarray,
+                mean: np.ndarray, *, qt_out: np.ndarray | None = None,
+                abt_out: np.ndarray | None = None, centre: np.ndarray | None = None,
+                version: int = 0) -> Terms:
+    """:class:`Terms` for kernel points ``xa: (n, d)`` (the kernel's inputs), weights
+    ``alpha: (ng, n)``; ``qt_out`` / ``abt_out``: flat buffers to write into (at least
+    ``ng n (2d+1)`` and ``ng n (1+d)`` long), else new arrays. ``O(ng n d)``."""
+    ng, d = lengthscale.shape
+    n = xa.shape[0]
+    if centre is None:
+        centre = xa.mean(axis=0) if n else np.zeros(d)
+    w = 1.0 / (lengthscale * lengthscale)
+    xt = xa - centre  # (n, d)
+    qt = (np.empty(ng * n * (2 * d + 1)) if qt_out is None else
+          qt_out[:ng * n * (2 * d + 1)]).reshape(ng, n, 2 * d + 1)
+    np.multiply(xt[None, :, :], w[:, None, :], out=qt[:, :, :d])
+    qt[:, :, d:2 * d] = -0.5 * w[:, None, :]
+    np.einsum("gnd,nd->gn", qt[:, :, :d], xt, out=qt[:, :, 2 * d])
+    qt[:, :, 2 * d] *= -0.5
+    if family == "rbf":
+        with np.errstate(divide="ignore"):
+            qt[:, :, 2 * d] += np.log(s2)[:, None]
+    abt = (np.empty(ng * (1 + d) * n) if abt_out is None else
+           abt_out[:ng * (1 + d) * n]).reshape(ng, 1 + d, n)
+    abt[:, 0, :] = alpha
+    np.multiply(alpha[:, None, :], xt.T[None, :, :], out=abt[:, 1:, :])
+    return Terms(family, n, np.asarray(centre, np.float64), w, np.asarray(s2, np.float64),
+                 qt.reshape(ng * n, 2 * d + 1), abt, u, np.asarray(c0, np.float64),
+                 np.asarray(c1, np.float64), np.asarray(mean, np.float64), version)
+
+
+def _torch_view(a: np.ndarray):
+    """A torch tensor on the memory of ``a`` if torch is loaded (for its fast ``exp``)."""
+    torch = sys.modules.get("torch")
+    if torch is None:
+        return None
+    try:
+        return torch.from_numpy(a)
+    except Exception:  # pragma: no cover - an unusual torch build
+        return None
+
+
+@dataclass
+class Plan:
+    """Buffers, views and BLAS argument tuples for ``N`` stages and one :class:`Terms`.
+
+    Built by :meth:`build` (once per ``N`` and training set; a few dozen µs), run by
+    :meth:`run` (the per-call work only).
+    """
+
+    terms: Terms
+    imap: InputMap
+    N: int
+    xht: np.ndarray = field(repr=False)  # (2d+1, N): [x~; x~^2; 1]
+    e: np.ndarray = field(repr=False)  # (ng*n, N): exponent, kernel, then V (in place)
+    h: np.ndarray = field(repr=False)  # (ng, 1+d, N)
+    tmp: np.ndarray = field(repr=False)  # (ng, d, N)
+    q: np.ndarray = field(repr=False)  # (ng, N)
+    phi: np.ndarray | None = field(repr=False)  # Matérn: (ng*n, N)
+    r: np.ndarray | None = field(repr=False)  # Matérn: (ng*n, N)
+    hphi: np.ndarray | None = field(repr=False)  # Matérn: (ng, 1+d, N)
+    gemm_e: tuple = field(repr=False)
+    gemm_h: list = field(repr=False)
+    gemm_hphi: list = field(repr=False)
+    trsm: list = field(repr=False)
+    e_torch: object = field(repr=False)
+    w3: np.ndarray = field(repr=False)  # (ng, d, 1)
+    c0: np.ndarray = field(repr=False)  # (ng, 1)
+    c1: np.ndarray = field(repr=False)  # (ng, 1)
+    s2: np.ndarray = field(repr=False)  # (ng, 1)
+
+    @classmethod
+    def build(cls, terms: Terms, imap: InputMap, N: int,
+              workspace: dict[str, np.ndarray] | None = None) -> Plan:
+        """``workspace``: named flat buffers reused across plans (grown when too small)."""
+        ng = terms.mean.shape[0]
+        n, d = terms.n, imap.d
+        ws = {} if workspace is None else workspace
+
+        def buf(name: str, size: int) -> np.ndarray:
+            a = ws.get(name)
+            if a is None or a.size < size:
+                a = np.empty(max(size, 1))
+                ws[name] = a
+            return a[:size]
+
+        xht = np.empty((2 * d + 1, N))
+        xht[2 * d] = 1.0
+        e = buf("e", ng * n * N).reshape(ng * n, N)
+        h = np.empty((ng, 1 + d, N))
+        matern = terms.family != "rbf"
+        phi = buf("phi", ng * n * N).reshape(ng * n, N) if matern else None
+        r = buf("r", ng * n * N).reshape(ng * n, N) if matern else None
+        hphi = np.empty((ng, 1 + d, N)) if matern else None
+        blocks = [e[j * n:(j + 1) * n] for j in range(ng)]
+        gemm_e = (1.0, xht.T, terms.qt.T, 0.0, e.T, 0, 0, 1)
+        gemm_h = [(1.0, blocks[j].T, terms.abt[j].T, 0.0, h[j].T, 0, 0, 1) for j in range(ng)]
+        gemm_hphi = []
+        if matern:
+            pblocks = [phi[j * n:(j + 1) * n] for j in range(ng)]
+            gemm_hphi = [(1.0, pblocks[j].T, terms.abt[j].T, 0.0, hphi[j].T, 0, 0, 1)
+                         for j in range(ng)]
+        trsm = [] if terms.u is None else [
+            (1.0, terms.u[j].T, blocks[j].T, 1, 1, 1, 0, 1) for j in range(ng)]
+        return cls(terms, imap, N, xht, e, h, np.empty((ng, d, N)), np.empty((ng, N)), phi, r,
+                   hphi, gemm_e, gemm_h, gemm_hphi, trsm, _torch_view(e),
+                   terms.w[:, :, None].copy(), terms.c0[:, None].copy(),
+                   terms.c1[:, None].copy(), terms.s2[:, None].copy())
+
+    def matches(self, terms: Terms, imap: InputMap, N: int) -> bool:
+        return self.terms is terms and self.imap is imap and self.N == N
+
+    # --- the call -------------------------------------------------------------------------
+
+    def _inputs(self, z: np.ndarray) -> None:
+        """``xht[:d] = (C z - c)^T``, ``xht[d:2d] = xht[:d]^2``."""
+        im, d, xht = self.imap, self.imap.d, self.xht
+        centre = self.terms.centre[:, None]
+        if im.cols is not None:
+            np.subtract(z[:, im.cols].T, centre, out=xht[:d])
+        elif im.index is not None:
+            np.subtract(z.T[im.index], centre, out=xht[:d])
+        else:
+            np.matmul(im.matrix, z.T, out=xht[:d])
+            xht[:d] -= centre
+        np.multiply(xht[:d], xht[:d], out=xht[d:2 * d])
+
+    def _kernel_rbf(self) -> None:
+        if self.e_torch is not None:
+            self.e_torch.exp_()
+        else:
+            np.exp(self.e, out=self.e)
+
+    def _kernel_matern(self, gradient: bool) -> None:
+        """``e <- k``, ``phi <- k'(r)/r`` (if ``gradient``), from ``e = -r^2/2``."""
+        ng, n = self.terms.mean.shape[0], self.terms.n
+        e, r, phi = self.e, self.r, self.phi
+        e *= -2.0
+        np.maximum(e, 0.0, out=e)  # r^2 >= 0
+        np.sqrt(e, out=r)
+        fam = self.terms.family
+        s2 = self.s2[:, :, None]
+        e3, p3 = e.reshape(ng, n, -1), phi.reshape(ng, n, -1)
+        if fam == "matern12":
+            np.negative(r, out=e)
+            np.exp(e, out=e)
+            e3 *= s2
+            if gradient:
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    np.divide(e, r, out=phi)
+                phi *= -1.0
+                phi[r == 0.0] = 0.0  # not differentiable at r = 0: zero gradient there
+            return
+        c = _SQRT3 if fam == "matern32" else _SQRT5
+        np.multiply(r, -c, out=phi)
+        np.exp(phi, out=phi)
+        p3 *= s2  # phi = s2 exp(-c r)
+        if fam == "matern32":
+            np.multiply(r, c, out=e)
+            e += 1.0
+            e *= phi  # k = (1 + c r) s2 exp(-c r)
+            if gradient:
+                phi *= -3.0
+            return
+        # Matérn 5/2: k = (1 + c r + 5/3 r^2) s2 exp(-c r), phi = -5/3 (1 + c r) s2 exp(-c r)
+        e *= 5.0 / 3.0  # e held r^2
+        r *= c
+        r += 1.0  # r <- 1 + c r
+        e += r
+        e *= phi
+        if gradient:
+            phi *= r
+            phi *= -5.0 / 3.0
+
+    def run(self, z: np.ndarray, *, jacobian: bool, variance: bool, min_variance: float,
+            noise: np.ndarray | None = None
+            ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """``value (N, ng)``, ``jacobian (N, ng, nz)``, ``covariance (N, ng, ng)`` (diagonal;
+        ``noise (ng,)`` added after the clamp at ``min_variance``), fresh arrays."""
+        t = self.terms
+        ng, d, N = t.mean.shape[0], self.imap.d, self.N
+        self._inputs(z)
+        _dgemm(*self.gemm_e)
+        rbf = t.family == "rbf"
+        if rbf:
+            self._kernel_rbf()
+        else:
+            self._kernel_matern(jacobian)
+        h = self.h
+        for args in self.gemm_h:
+            _dgemm(*args)
+        value = np.empty((N, ng))
+        np.add(h[:, 0, :].T, t.mean, out=value)
+        jac = None
+        if jacobian:
+            tmp = self.tmp
+            if rbf:
+                hg = h
+            else:
+                for args in self.gemm_hphi:
+                    _dgemm(*args)
+                hg = self.hphi
+            np.multiply(self.xht[None, :d, :], hg[:, :1, :], out=tmp)
+            if rbf:
+                np.subtract(hg[:, 1:, :], tmp, out=tmp)
+            else:
+                np.subtract(tmp, hg[:, 1:, :], out=tmp)
+            jac = self._jacobian(tmp)
+        cov = None
+        if variance:
+            for args in self.trsm:
+                _dtrsm(*args)
+            q = self.q
+            e3 = self.e.reshape(ng, t.n, N)
+            np.einsum("gmi,gmi->gi", e3, e3, out=q)
+            cov = np.zeros((N, ng, ng))
+            diag = cov.reshape(N, ng * ng)[:, ::ng + 1].T  # (ng, N) view
+            np.multiply(q, self.c1, out=diag)
+            np.add(diag, self.c0, out=diag)
+            np.maximum(diag, min_variance, out=diag)
+            if noise is not None:
+                np.add(diag, noise[:, None], out=diag)
+        return value, jac, cov
+
+    def _jacobian(self, tmp: np.ndarray) -> np.ndarray:
+        """``tmp (ng, d, N)`` (gradient over the kernel inputs, before the weights) to the
+        Jacobian ``(N, ng, nz)``."""
+        im, N, ng = self.imap, self.N, tmp.shape[0]
+        if im.matrix is not None:
+            tmp *= self.w3
+            jac = np.empty((N, ng, im.nz))
+            np.matmul(tmp.transpose(2, 0, 1), im.matrix, out=jac)
+            return jac
+        if im.cols is not None and im.d == im.nz:
+            jac = np.empty((N, ng, im.nz))
+            np.multiply(tmp, self.w3, out=jac.transpose(1, 2, 0))
+            return jac
+        jac = np.zeros((N, ng, im.nz))
+        jt = jac.transpose(1, 2, 0)
+        if im.cols is not None:
+            np.multiply(tmp, self.w3, out=jt[:, im.cols, :])
+        else:
+            tmp *= self.w3
+            jt[:, im.index, :] = tmp
+        return jac
