@@ -7,9 +7,10 @@ GPyTorch form, or ``--layout batch``), for
 
 1. the exact GP, ``D`` training points, fast closed-form path vs GPyTorch + autograd, and
    the fast call against its own BLAS work, timed alternately in the same loop: the
-   same BLAS calls with the same shapes (two batched GEMMs for kernel, mean and
-   Jacobian, one in-place triangular product ``L_j^{-1} K_j`` per output for the
-   variance), and, for reference, the triangular solves the previous fast path made;
+   call's own BLAS calls on its own buffers (one GEMM for the kernel exponents of all
+   outputs, one GEMM per output for mean and Jacobian, one triangular solve per output
+   for the variance, :mod:`l4acados.models.gp._predict`), and the same plus the
+   elementwise ``exp`` of the kernel (the one non-BLAS pass the algebra needs);
 2. the online exact GP at its capacity ``D``: one new point (replacing a random one,
    rank-one Cholesky up/downdate) plus one evaluation, per sampling time;
 3. at ``D = 400``: subset of regressors with ``M = 10`` inducing points (redistribution at
@@ -141,37 +142,57 @@ def _time_pair(f, g, min_time: float, max_reps: int = 400
     return (float(m[0]), float(m[1])), (float(m[2]), float(m[3]))
 
 
-def _blas_work(d: int, n: int, seed: int = 5):
-    """The fast path's BLAS calls at these shapes, and the previous path's solves.
-
-    Returns ``(blas, solves)``: ``blas()`` makes the GEMMs ``(NG, n, NF + 2) @ (NG, NF + 2,
-    d)`` and ``(NG, n, d) @ (NG, d, NF + 1)`` and one in-place ``dtrmm`` of a ``(d, d)``
-    triangle on ``(d, n)`` per output; ``solves()`` the ``NG`` triangular solves
-    ``(d, d) \\ (d, n)`` (LAPACK ``trtrs`` via ``scipy.linalg.solve_triangular``).
-    """
+def _time_three(f, g, h, min_time: float, max_reps: int = 600
+                ) -> tuple[tuple[float, float], ...]:
+    """Minimum (wall, cpu) seconds of ``f``, ``g`` and ``h``, called in turn (same load;
+    the minimum over repeats is the least disturbed call on a shared machine)."""
     import numpy as np
-    from scipy.linalg import solve_triangular
-    from scipy.linalg.blas import dtrmm
 
-    rng = np.random.default_rng(seed)
-    a = rng.standard_normal((NG, n, NF + 2))
-    bt = rng.standard_normal((NG, NF + 2, d)) / NF
-    ab = rng.standard_normal((NG, d, NF + 1))
-    tri = np.ascontiguousarray(np.tril(rng.uniform(0.5, 1.0, (NG, d, d))) / d
-                               + np.eye(d))
-    rhs = rng.standard_normal((NG, d, n))
+    for fn in (f, g, h):
+        fn()
+    rows: list[list[float]] = []
+    start = time.perf_counter()
+    while len(rows) < 9 or (time.perf_counter() - start < min_time and len(rows) < max_reps):
+        row = []
+        for fn in (f, g, h):
+            t0, c0 = time.perf_counter(), time.thread_time()
+            fn()
+            row += [time.perf_counter() - t0, time.thread_time() - c0]
+        rows.append(row)
+    m = np.min(np.array(rows), axis=0)
+    m = [float(v) for v in m]
+    return (m[0], m[1]), (m[2], m[3]), (m[4], m[5])
+
+
+def _blas_work(gp, n: int):
+    """The fast call's own BLAS work: ``(blas, blas_exp)``.
+
+    ``blas()`` makes exactly the BLAS calls of one call of ``gp`` (a fast-path
+    :class:`GPyTorchResidualModel` already evaluated at ``n`` stages) on its own buffers,
+    with the same argument lists: the GEMM ``(n, 2 NF + 1) @ (2 NF + 1, NG D)``, ``NG``
+    GEMMs ``(n, D) @ (D, 1 + NF)`` and ``NG`` triangular solves ``(n, D) / (D, D)``.
+    ``blas_exp()`` adds the in-place ``exp`` of the ``(NG D, n)`` kernel.
+    """
+    from scipy.linalg.blas import dgemm, dtrsm
+
+    plan = gp._exact.plan(gp._imap, n)
 
     def blas():
-        k = np.matmul(a, bt)
-        np.matmul(k, ab)
-        for j in range(NG):
-            dtrmm(1.0, tri[j].T, k[j].T, lower=0, trans_a=1, overwrite_b=1)
+        dgemm(*plan.gemm_e)
+        for args in plan.gemm_h:
+            dgemm(*args)
+        for args in plan.trsm:
+            dtrsm(*args)
 
-    def solves():
-        for j in range(NG):
-            solve_triangular(tri[j].T, rhs[j], trans="T", lower=False, check_finite=False)
+    def blas_exp():
+        dgemm(*plan.gemm_e)
+        plan._kernel_rbf()
+        for args in plan.gemm_h:
+            dgemm(*args)
+        for args in plan.trsm:
+            dtrsm(*args)
 
-    return blas, solves
+    return blas, blas_exp
 
 
 def _slope(ds: list[int], ts: list[float]) -> float:
@@ -232,13 +253,15 @@ def run(args: argparse.Namespace) -> dict:
         model, lik = _model(d, args.layout)
         fast = GPyTorchResidualModel(model, lik, path="fast", threads=args.threads)
         z = _z(30)
-        blas, solves = _blas_work(d, 30)
-        (t_gp, c_gp), (t_blas, c_blas) = _time_pair(
-            lambda m=fast, z=z: m.evaluate(z, covariance=True), blas, 2 * min_time)
-        _, (t_solve, c_solve) = _time_pair(blas, solves, min_time)
+        fast.evaluate(z, covariance=True)
+        blas, blas_exp = _blas_work(fast, 30)
+        with fast._threads:
+            (t_gp, c_gp), (t_blas, c_blas), (t_bexp, c_bexp) = _time_three(
+                lambda m=fast, z=z: m.evaluate(z, covariance=True), blas, blas_exp,
+                2 * min_time)
         out["blas"].append({"D": d, "N": 30, "gp_s": t_gp, "gp_cpu_s": c_gp, "blas_s": t_blas,
-                            "blas_cpu_s": c_blas, "solves_s": t_solve,
-                            "solves_cpu_s": c_solve})
+                            "blas_cpu_s": c_blas, "blas_exp_s": t_bexp,
+                            "blas_exp_cpu_s": c_bexp})
 
     rng = np.random.default_rng(3)
     for d in tqdm(online_ds if "online" in sections else [], desc="online GP", file=sys.stderr):
@@ -331,14 +354,18 @@ def _markdown(res: dict) -> str:
                      f"{r['generic_cpu_s'] / r['fast_cpu_s']:.0f}x | "
                      f"{r['max_abs_diff']:.1e} |")
     lines += ["", "### Fast GP call vs its own BLAS work (same run, timed alternately)", "",
-              "BLAS work: the GEMMs and triangular products of the call at the same shapes; "
-              "previous solves: the 3 triangular solves the earlier fast path made.", "",
-              "| D | N | GP call | its BLAS work | GP / BLAS (wall, cpu) | previous solves |",
-              "|---:|---:|---:|---:|---:|---:|"]
+              "BLAS work: the call's own GEMMs and triangular solves on its own buffers "
+              "(minimum over repeats, timed in turn); + exp: the same plus the kernel's "
+              "elementwise exp.", "",
+              "| D | N | GP call | its BLAS work | BLAS + exp | GP / BLAS (wall, cpu) | "
+              "GP / (BLAS + exp) (wall, cpu) |",
+              "|---:|---:|---:|---:|---:|---:|---:|"]
     for r in res["blas"]:
         lines.append(f"| {r['D']} | {r['N']} | {_ms(r, 'gp', 3)} | {_ms(r, 'blas', 3)} | "
+                     f"{_ms(r, 'blas_exp', 3)} | "
                      f"{r['gp_s'] / r['blas_s']:.2f}, {r['gp_cpu_s'] / r['blas_cpu_s']:.2f} | "
-                     f"{_ms(r, 'solves', 3)} |")
+                     f"{r['gp_s'] / r['blas_exp_s']:.2f}, "
+                     f"{r['gp_cpu_s'] / r['blas_exp_cpu_s']:.2f} |")
     lines += ["", "### Online exact GP at capacity D (one new point replaces a random one; "
               "N = 30)", "", "| D | update | update + evaluation |", "|---:|---:|---:|"]
     for r in res["online"]:
@@ -405,7 +432,7 @@ def main(argv: list[str] | None = None) -> int:
                    "machine": platform.machine(), "processor": platform.processor(),
                    "cpu_count": os.cpu_count(), "load_average": list(os.getloadavg()),
                    "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
-    res["targets"] = [{"target": n, "measured_wall_cpu": m, "pass_wall": w, "pass_cpu": c}
+    res["targets"] = [{"target": n, "measured_wall_cpu": m, "pass_wall": bool(w), "pass_cpu": bool(c)}
                       for n, m, w, c in _targets(res)]
     name = "bench_gp" + ("_" + "_".join(args.only) if args.only else "") + \
         ("_quick" if args.quick else "")

@@ -222,7 +222,7 @@ class GPyTorchResidualModel(ResidualModel):
         self._editor = _Editor(self)
         self._threads = ThreadLimit(threads)
         # state, rebuilt by _refresh when the GPyTorch model changes
-        self._params: list[torch.Tensor] | None = None
+        self._params: Any = None  # the hyperparameters' snapshot (_structure._Snapshot)
         self._fingerprint: tuple | None = None
         self._x: np.ndarray | None = None  # (n, nf) training inputs (shared), None: unknown
         self._y: np.ndarray | None = None  # (n, ng)

@@ -33,7 +33,9 @@ with :math:`M_{jj} = d_j`, :math:`M_{ij} = p_i \beta_j` (:math:`i > j`), where
 
 .. math:: U'_{j,:} = U_{j,:} / d_j + \beta_j\, a_j, \qquad a_j = \sum_{i \ge j} p_i U_{i,:},
 
-computed bottom-up, in blocks of ``b = 16`` rows ``J`` (32 for ``m <= 128``): with the running sum
+for ``m <= 160`` all rows at once (the suffix sums as one cumulative sum: five passes over
+the factor, no Python loop), for larger factors bottom-up, in blocks of ``b = 16`` rows
+``J``: with the running sum
 :math:`a = \sum_{i \ge j_1} p_i U_{i,:}` of the rows below the block,
 
 .. math:: U'_{J,:} = G_J\, U_{J,:} + \beta_J a^\top, \qquad
@@ -70,6 +72,7 @@ import numpy as np
 from scipy.linalg.blas import dtrsm as _dtrsm
 
 _BLOCK = 16
+_DIRECT_MAX = 160  #: factors up to this size are updated in one pass (_update_direct)
 _COPY_ROWS = 64  #: rows per block copy through the work buffer (shift_out_, relayout_)
 
 __all__ = [
@@ -130,6 +133,34 @@ def cholesky_update_(U: np.ndarray, x: np.ndarray, *, p: np.ndarray | None = Non
     if p is None:
         p = solve_lower(U, x)
     s, d, beta = _coefficients(p)
+    if m <= _DIRECT_MAX:
+        _update_direct(U, p, d, beta)
+    else:
+        _update_blocked(U, p, d, beta)
+    if rhs is None:
+        return None
+    b = rhs if rhs.ndim == 3 else rhs[:, :, None]
+    pp, ss, dd = p[:, :, None], s[:, :-1, None], d[:, :, None]
+    c = np.zeros(b.shape)
+    np.cumsum((pp * b)[:, :-1], axis=1, out=c[:, 1:])
+    y = (b - pp * c / ss) / dd
+    return y if rhs.ndim == 3 else y[:, :, 0]
+
+
+def _update_direct(U: np.ndarray, p: np.ndarray, d: np.ndarray, beta: np.ndarray) -> None:
+    """All rows at once: ``U'_j = U_j / d_j + beta_j a_j`` with the suffix sums
+    :math:`a_j = \\sum_{i \\ge j} p_i U_i` as one cumulative sum (five passes over the
+    factor, no Python loop; for small factors, where the loop would dominate)."""
+    a = p[:, :, None] * U
+    np.cumsum(a[:, ::-1], axis=1, out=a[:, ::-1])
+    a *= beta[:, :, None]
+    U /= d[:, :, None]
+    U += a
+
+
+def _update_blocked(U: np.ndarray, p: np.ndarray, d: np.ndarray, beta: np.ndarray) -> None:
+    """Bottom-up in blocks of rows, ``O(m^2 b)`` (module docstring)."""
+    nb, m = p.shape
     # constant block size keeps the update O(m^2 b); larger blocks for small m, where the
     # Python loop over blocks costs more than the extra flops
     block = _BLOCK if m > 8 * _BLOCK else 2 * _BLOCK
@@ -149,14 +180,6 @@ def cholesky_update_(U: np.ndarray, x: np.ndarray, *, p: np.ndarray | None = Non
         new += bj[:, :, None] * a  # a is zero in the block's own columns (U upper)
         a += pj[:, None, :] @ blk
         blk[...] = new
-    if rhs is None:
-        return None
-    b = rhs if rhs.ndim == 3 else rhs[:, :, None]
-    pp, ss, dd = p[:, :, None], s[:, :-1, None], d[:, :, None]
-    c = np.zeros(b.shape)
-    np.cumsum((pp * b)[:, :-1], axis=1, out=c[:, 1:])
-    y = (b - pp * c / ss) / dd
-    return y if rhs.ndim == 3 else y[:, :, 0]
 
 
 def _new_column(U: np.ndarray, k: np.ndarray, kappa: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

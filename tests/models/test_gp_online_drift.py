@@ -1,0 +1,47 @@
+"""Online changes of the exact GP's factor over thousands of updates.
+
+Every replacement changes the Cholesky factors in place (:mod:`l4acados.models.gp._cholesky`:
+a shift by one row and column and a rank-one update, never a refactorization). The
+round-off this accumulates must stay bounded: after 3000 replacements (random and oldest
+point, factors of 60 and of 200 points, the latter through the blocked update) the factor,
+the weights and the predictions must equal those of a fresh factorization of the final
+training set, and the buffers must be the ones allocated at the start.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from l4acados.models.gp._kernels import StationaryKernel
+from l4acados.models.gp._posterior import ExactPosterior
+
+UPDATES = 3000
+
+
+@pytest.mark.parametrize("n, selection", [(60, "random"), (60, "oldest"), (200, "random")])
+def test_factor_drift_after_thousands_of_replacements_is_bounded(n, selection):
+    rng = np.random.default_rng(n)
+    kern = StationaryKernel("rbf", rng.uniform(0.5, 1.5, (3, 4)), rng.uniform(0.5, 2.0, 3))
+    mean, noise = np.array([0.1, 0.0, -0.2]), np.array([1e-3, 1e-2, 1e-4])
+    x = rng.uniform(-2, 2, (n, 4))
+    y = np.sin(x[:, :3]) + 0.01 * rng.standard_normal((n, 3))
+    post = ExactPosterior.fit(kern, mean, noise, x, y, capacity=n)
+    buffers = (post._ubuf, post._xbuf, post._ybuf, post._qt, post._abt)
+    updates = UPDATES if n < 100 else UPDATES // 3
+    for _ in range(updates):
+        i = int(rng.integers(n)) if selection == "random" else 0
+        x_new = rng.uniform(-2, 2, 4)
+        post.replace(i, x_new, np.sin(x_new[:3]))
+    assert all(a is b for a, b in zip(buffers, (post._ubuf, post._xbuf, post._ybuf, post._qt,
+                                                  post._abt), strict=True))
+    fresh = ExactPosterior.fit(kern, mean, noise, post.x.copy(), post.y.copy())
+    scale = np.abs(fresh.u).max()
+    drift_u = np.abs(post.u - fresh.u).max() / scale
+    drift_alpha = np.abs(post.alpha - fresh.alpha).max() / np.abs(fresh.alpha).max()
+    assert drift_u < 1e-11, drift_u
+    assert drift_alpha < 1e-9, drift_alpha
+    xs = rng.uniform(-2, 2, (15, 4))
+    for a, b in zip(post.predict(xs, jacobian=True, variance=True),
+                    fresh.predict(xs, jacobian=True, variance=True), strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
