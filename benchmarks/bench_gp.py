@@ -432,8 +432,8 @@ def main(argv: list[str] | None = None) -> int:
                    "machine": platform.machine(), "processor": platform.processor(),
                    "cpu_count": os.cpu_count(), "load_average": list(os.getloadavg()),
                    "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
-    res["targets"] = [{"target": n, "measured_wall_cpu": m, "pass_wall": bool(w), "pass_cpu": bool(c)}
-                      for n, m, w, c in _targets(res)]
+    res["targets"] = [{"target": n, "measured_wall_cpu": m, "pass_wall": bool(w),
+                       "pass_cpu": bool(c)} for n, m, w, c in _targets(res)]
     name = "bench_gp" + ("_" + "_".join(args.only) if args.only else "") + \
         ("_quick" if args.quick else "")
     out = args.out or RESULTS / f"{name}.json"
