@@ -235,7 +235,7 @@ def test_threads_option_is_applied_inside_the_model_call(path, monkeypatch):
         assert seen[-1][0] == outside  # threads=None: the process' setting inside
 
 
-@pytest.mark.parametrize("m", [20, 150, 300])  # one pass (m <= 160), blocks of 16
+@pytest.mark.parametrize("m", [20, 100, 300])  # one pass (m <= 64), blocks of 32 and 16
 def test_rank_one_update_matches_refactorization(m):
     rng = np.random.default_rng(m)
     a = rng.standard_normal((2, m, m))

@@ -33,7 +33,7 @@ with :math:`M_{jj} = d_j`, :math:`M_{ij} = p_i \beta_j` (:math:`i > j`), where
 
 .. math:: U'_{j,:} = U_{j,:} / d_j + \beta_j\, a_j, \qquad a_j = \sum_{i \ge j} p_i U_{i,:},
 
-for ``m <= 160`` all rows at once (the suffix sums as one cumulative sum: five passes over
+for ``m <= 64`` all rows at once (the suffix sums as one cumulative sum: five passes over
 the factor, no Python loop), for larger factors bottom-up, in blocks of ``b = 16`` rows
 ``J``: with the running sum
 :math:`a = \sum_{i \ge j_1} p_i U_{i,:}` of the rows below the block,
@@ -72,7 +72,7 @@ import numpy as np
 from scipy.linalg.blas import dtrsm as _dtrsm
 
 _BLOCK = 16
-_DIRECT_MAX = 160  #: factors up to this size are updated in one pass (_update_direct)
+_DIRECT_MAX = 64  #: factors up to this size are updated in one pass (_update_direct)
 _COPY_ROWS = 64  #: rows per block copy through the work buffer (shift_out_, relayout_)
 
 __all__ = [

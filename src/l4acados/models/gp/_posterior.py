@@ -66,7 +66,7 @@ from l4acados.models.gp._cholesky import (
     work_buffer,
 )
 from l4acados.models.gp._kernels import StationaryKernel, TrainingTerms
-from l4acados.models.gp._predict import InputMap, Plan, Terms, build_terms
+from l4acados.models.gp._predict import InputMap, Plan, Terms, build_terms, cross_one
 
 __all__ = ["ExactPosterior", "SoRPosterior", "trajectory_points"]
 
@@ -239,6 +239,11 @@ class ExactPosterior(_Predicting):
     def _terms(self) -> Terms:
         return self._t
 
+    def _cross(self, x_new: np.ndarray) -> np.ndarray:
+        """``k_j(x_new, x_m): (ng, n)`` with the current training inputs."""
+        ad = self.kernel.active_dims
+        return cross_one(self._t, x_new if ad is None else x_new[ad])
+
     def _kappa(self) -> np.ndarray:
         return self.kernel.outputscale + self.noise
 
@@ -255,8 +260,7 @@ class ExactPosterior(_Predicting):
         self._ensure_capacity(n + 1)
         r_new = y_new - self.mean
         if n:
-            k = self.kernel.gram(x_new[None, :], self.x)[:, 0, :]
-            u_col = solve_lower(self.u, k)
+            u_col = solve_lower(self.u, self._cross(x_new))
         else:
             u_col = np.zeros((ng, 0))
         delta2 = self._kappa() - np.einsum("bi,bi->b", u_col, u_col)
@@ -298,7 +302,7 @@ class ExactPosterior(_Predicting):
         n = self._n
         if not 0 <= i < n:
             raise IndexError(f"replace: expected an index in [0, {n}), got {i}")
-        k = np.delete(self.kernel.gram(x_new[None, :], self.x)[:, 0, :], i, axis=1)
+        k = np.delete(self._cross(x_new), i, axis=1)
         self.w = cholesky_replace_(self.u, i, k, self._kappa(), w=self.w,
                                    r_new=y_new - self.mean, work=self._work)
         self._shift_data(i)

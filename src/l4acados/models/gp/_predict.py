@@ -51,7 +51,7 @@ import numpy as np
 from scipy.linalg.blas import dgemm as _dgemm
 from scipy.linalg.blas import dtrsm as _dtrsm
 
-__all__ = ["InputMap", "Plan", "Terms", "build_terms"]
+__all__ = ["InputMap", "Plan", "Terms", "build_terms", "cross_one"]
 
 _SQRT3 = float(np.sqrt(3.0))
 _SQRT5 = float(np.sqrt(5.0))
@@ -151,6 +151,27 @@ def build_terms(family: str, xa: np.ndarray, lengthscale: np.ndarray, s2: np.nda
     return Terms(family, n, np.asarray(centre, np.float64), w, np.asarray(s2, np.float64),
                  qt.reshape(ng * n, 2 * d + 1), abt, u, np.asarray(c0, np.float64),
                  np.asarray(c1, np.float64), np.asarray(mean, np.float64), version)
+
+
+def cross_one(terms: Terms, xa: np.ndarray) -> np.ndarray:
+    """Kernel values ``k_j(x, x_m): (ng, n)`` of one point (its kernel inputs ``xa: (d,)``)
+    with the terms' points: one GEMV (``q_{jm}^T \\hat x``) and the kernel function."""
+    d = xa.shape[0]
+    xh = np.empty(2 * d + 1)
+    np.subtract(xa, terms.centre, out=xh[:d])
+    np.multiply(xh[:d], xh[:d], out=xh[d:2 * d])
+    xh[2 * d] = 1.0
+    e = terms.qt @ xh
+    ng = terms.mean.shape[0]
+    if terms.family == "rbf":
+        return np.exp(e, out=e).reshape(ng, terms.n)
+    r = np.sqrt(np.maximum(-2.0 * e, 0.0)).reshape(ng, terms.n)
+    s2 = terms.s2[:, None]
+    if terms.family == "matern12":
+        return s2 * np.exp(-r)
+    if terms.family == "matern32":
+        return s2 * (1.0 + _SQRT3 * r) * np.exp(-_SQRT3 * r)
+    return s2 * (1.0 + _SQRT5 * r + (5.0 / 3.0) * r * r) * np.exp(-_SQRT5 * r)
 
 
 def _torch_view(a: np.ndarray):
