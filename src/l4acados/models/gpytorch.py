@@ -25,10 +25,14 @@ float64 numpy, batched over stages and outputs, for RBF and Matérn (:math:`\nu`
 5/2) kernels with or without ARD and ``ScaleKernel``, ``ConstantMean`` / ``ZeroMean``, and a
 homoskedastic ``GaussianLikelihood`` or rank-0 ``MultitaskGaussianLikelihood``, when all
 outputs share their training inputs (maths in :mod:`l4acados.models.gp._posterior`).
-Its BLAS work per call is two batched GEMMs and one triangular product per output
-(:mod:`l4acados.models.gp._posterior`); on top of it come the elementwise kernel work
-(``exp``) and a fixed cost of the Python layers (change detection, checks: about 0.1 ms
-with warm caches), compared side by side in ``benchmarks/bench_gp.py``.
+Its BLAS work per call is one GEMM for the kernel exponents of all outputs and stages,
+one GEMM per output for mean and Jacobian and one triangular solve per output for the
+variance, on buffers and BLAS argument lists built once per training set and horizon
+(:mod:`l4acados.models.gp._predict`); the feature selection and the chain rule are part
+of the same computation. On top of it come the elementwise ``exp`` of the kernel and a
+fixed cost of the Python layers (change detection, the base class' checks, about 20 small
+numpy calls), compared side by side in ``benchmarks/bench_gp.py``. Because of these
+shared buffers one model instance must not be evaluated from several threads at once.
 ``path="generic"``: GPyTorch's own posterior (``model(x)``, exact Cholesky, no fast
 predictive variances) with the mean Jacobian by autograd, for every other model.
 ``path="auto"`` (default) takes the fast path when it covers the model, checked by
@@ -58,9 +62,10 @@ trajectory. Each move refactors the small ``M x M`` system (:math:`O(M^2 D)`).
 **Online learning** (``data_strategy=OnlineLearningStrategy(max_points)``): new
 measurements are passed with :meth:`~GPyTorchResidualModel.record_datapoint` (targets
 of Eq. (2)) or :meth:`~GPyTorchResidualModel.process`; the exact fast path changes its
-Cholesky factors by one row and column per point (:math:`O(D^2)`, never refactorizing)
-and the new training set is written back into the GPyTorch model with
-``set_train_data``. On the generic path GPyTorch refactorizes after each change.
+Cholesky factors by one row and column per point (:math:`O(D^2)`, never refactorizing),
+in place, in buffers allocated once for ``max_points`` of the online strategy (a
+replacement at capacity allocates only :math:`O(D)` vectors), and the new training set
+is written back into the GPyTorch model with ``set_train_data``. On the generic path GPyTorch refactorizes after each change.
 :attr:`~GPyTorchResidualModel.training_set` gives the same edits to custom strategies.
 
 **Threads** (``threads=n``): BLAS (numpy's and scipy's) and torch run with ``n`` threads
