@@ -5,7 +5,8 @@ a shift by one row and column and a rank-one update, never a refactorization). T
 round-off this accumulates must stay bounded: after 3000 replacements (random and oldest
 point, factors of 60 and of 200 points, the latter through the blocked update) the factor,
 the weights and the predictions must equal those of a fresh factorization of the final
-training set, and the buffers must be the ones allocated at the start.
+training set (also through the prediction plan built before the updates and reused), and
+the buffers must be the ones allocated at the start.
 """
 
 from __future__ import annotations
@@ -29,6 +30,8 @@ def test_factor_drift_after_thousands_of_replacements_is_bounded(n, selection):
     post = ExactPosterior.fit(kern, mean, noise, x, y, capacity=n)
     buffers = (post._ubuf, post._xbuf, post._ybuf, post._qt, post._abt)
     updates = UPDATES if n < 100 else UPDATES // 3
+    xs = rng.uniform(-2, 2, (15, 4))
+    post.predict(xs, jacobian=True, variance=True)  # its plan is reused after the updates
     for _ in range(updates):
         i = int(rng.integers(n)) if selection == "random" else 0
         x_new = rng.uniform(-2, 2, 4)
@@ -41,7 +44,6 @@ def test_factor_drift_after_thousands_of_replacements_is_bounded(n, selection):
     drift_alpha = np.abs(post.alpha - fresh.alpha).max() / np.abs(fresh.alpha).max()
     assert drift_u < 1e-11, drift_u
     assert drift_alpha < 1e-9, drift_alpha
-    xs = rng.uniform(-2, 2, (15, 4))
     for a, b in zip(post.predict(xs, jacobian=True, variance=True),
                     fresh.predict(xs, jacobian=True, variance=True), strict=True):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)

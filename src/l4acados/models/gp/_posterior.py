@@ -110,6 +110,9 @@ class _Predicting:
         """The :class:`Plan` for ``N`` stages (built when the terms or ``imap`` changed)."""
         plan = self._plans.get(N)
         terms = self._terms()
+        if plan is not None and plan.terms is not terms and plan.imap is imap and \
+                terms.layout is not None and plan.terms.layout == terms.layout:
+            plan.terms = terms  # same buffers, same hyperparameters: only values changed
         if plan is None or plan.terms is not terms or plan.imap is not imap:
             plan = Plan.build(terms, imap, N, self._workspace)
             self._plans[N] = plan
@@ -234,7 +237,8 @@ class ExactPosterior(_Predicting):
         xa = self.x if kern.active_dims is None else self.x[:, kern.active_dims]
         self._t = build_terms(kern.family, xa, kern.lengthscale, kern.outputscale, self.alpha,
                               u, kern.outputscale, -np.ones(ng), self.mean, qt_out=self._qt,
-                              abt_out=self._abt, version=self._version)
+                              abt_out=self._abt, version=self._version,
+                              layout=(n, id(self._ubuf), id(self._qt), id(self._abt)))
 
     def _terms(self) -> Terms:
         return self._t

@@ -119,13 +119,16 @@ class Terms:
     c1: np.ndarray
     mean: np.ndarray
     version: int = 0
+    #: where ``qt``, ``abt`` and ``u`` live (``(n, buffer ids)``); terms with the same
+    #: layout and hyperparameters can run on one :class:`Plan` (``None``: never shared)
+    layout: tuple | None = None
 
 
 def build_terms(family: str, xa: np.ndarray, lengthscale: np.ndarray, s2: np.ndarray,
                 alpha: np.ndarray, u: np.ndarray | None, c0: np.ndarray, c1: np.ndarray,
                 mean: np.ndarray, *, qt_out: np.ndarray | None = None,
                 abt_out: np.ndarray | None = None, centre: np.ndarray | None = None,
-                version: int = 0) -> Terms:
+                version: int = 0, layout: tuple | None = None) -> Terms:
     """:class:`Terms` for kernel points ``xa: (n, d)`` (the kernel's inputs), weights
     ``alpha: (ng, n)``; ``qt_out`` / ``abt_out``: flat buffers to write into (at least
     ``ng n (2d+1)`` and ``ng n (1+d)`` long), else new arrays. ``O(ng n d)``."""
@@ -150,7 +153,7 @@ def build_terms(family: str, xa: np.ndarray, lengthscale: np.ndarray, s2: np.nda
     np.multiply(alpha[:, None, :], xt.T[None, :, :], out=abt[:, 1:, :])
     return Terms(family, n, np.asarray(centre, np.float64), w, np.asarray(s2, np.float64),
                  qt.reshape(ng * n, 2 * d + 1), abt, u, np.asarray(c0, np.float64),
-                 np.asarray(c1, np.float64), np.asarray(mean, np.float64), version)
+                 np.asarray(c1, np.float64), np.asarray(mean, np.float64), version, layout)
 
 
 def cross_one(terms: Terms, xa: np.ndarray) -> np.ndarray:
