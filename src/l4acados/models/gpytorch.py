@@ -65,7 +65,8 @@ of Eq. (2)) or :meth:`~GPyTorchResidualModel.process`; the exact fast path chang
 Cholesky factors by one row and column per point (:math:`O(D^2)`, never refactorizing),
 in place, in buffers allocated once for ``max_points`` of the online strategy (a
 replacement at capacity allocates only :math:`O(D)` vectors), and the new training set
-is written back into the GPyTorch model with ``set_train_data``. On the generic path GPyTorch refactorizes after each change.
+is written back into the GPyTorch model with ``set_train_data``. On the generic path
+GPyTorch refactorizes after each change.
 :attr:`~GPyTorchResidualModel.training_set` gives the same edits to custom strategies.
 
 **Threads** (``threads=n``): BLAS (numpy's and scipy's) and torch run with ``n`` threads
