@@ -47,3 +47,36 @@ def test_factor_drift_after_thousands_of_replacements_is_bounded(n, selection):
     for a, b in zip(post.predict(xs, jacobian=True, variance=True),
                     fresh.predict(xs, jacobian=True, variance=True), strict=True):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+
+
+def test_a_copied_posterior_predicts_and_updates_on_its_own_buffers():
+    """Pickle / deepcopy give the copy its own buffers; its prediction plans are rebuilt on
+    them (a plan copied along would read copies of the original's buffers)."""
+    import copy
+    import pickle
+
+    rng = np.random.default_rng(5)
+    kern = StationaryKernel("matern52", rng.uniform(0.5, 1.5, (2, 3)), rng.uniform(0.5, 2.0, 2))
+    x = rng.uniform(-2, 2, (30, 3))
+    y = np.cos(x[:, :2])
+    post = ExactPosterior.fit(kern, np.zeros(2), np.array([1e-2, 1e-3]), x, y, capacity=30)
+    xs = rng.uniform(-2, 2, (7, 3))
+    post.predict(xs, jacobian=True, variance=True)
+    for clone in (copy.deepcopy(post), pickle.loads(pickle.dumps(post))):
+        # no plan travels with the copy: its BLAS argument lists would point at copies of
+        # the original's buffers (a layout check by buffer ids can collide in another
+        # process)
+        assert not clone._plans
+        assert clone._t.qt.base is not None and np.shares_memory(clone._t.qt, clone._qt)
+        for _ in range(20):
+            x_new = rng.uniform(-2, 2, 3)
+            clone.replace(int(rng.integers(30)), x_new, np.cos(x_new[:2]))
+        fresh = ExactPosterior.fit(kern, np.zeros(2), np.array([1e-2, 1e-3]), clone.x.copy(),
+                                   clone.y.copy())
+        for a, b in zip(clone.predict(xs, jacobian=True, variance=True),
+                        fresh.predict(xs, jacobian=True, variance=True), strict=True):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-10)
+    ref = ExactPosterior.fit(kern, np.zeros(2), np.array([1e-2, 1e-3]), x, y)
+    for a, b in zip(post.predict(xs, jacobian=True, variance=True),
+                    ref.predict(xs, jacobian=True, variance=True), strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)  # the original is untouched

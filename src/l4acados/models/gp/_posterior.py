@@ -106,6 +106,13 @@ class _Predicting:
     def _terms(self) -> Terms:
         raise NotImplementedError
 
+    def __getstate__(self) -> dict:
+        # plans hold views of the buffers and BLAS argument lists: a copy (pickle,
+        # deepcopy) would hold copies of them instead, so plans are rebuilt after a copy
+        state = self.__dict__.copy()
+        state["_plans"], state["_workspace"] = {}, {}
+        return state
+
     def plan(self, imap: InputMap, N: int) -> Plan:
         """The :class:`Plan` for ``N`` stages (built when the terms or ``imap`` changed)."""
         plan = self._plans.get(N)
@@ -242,6 +249,10 @@ class ExactPosterior(_Predicting):
 
     def _terms(self) -> Terms:
         return self._t
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._changed()  # terms as views of this copy's buffers
 
     def _cross(self, x_new: np.ndarray) -> np.ndarray:
         """``k_j(x_new, x_m): (ng, n)`` with the current training inputs."""
