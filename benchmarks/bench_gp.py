@@ -23,7 +23,9 @@ Prints a markdown table with ratios and the targets (PASS/MISS), writes
 ``--threads`` threads (default 1: stable numbers on a shared machine). Each entry is the
 median wall-clock time per call and, in ``*_cpu_s``, the median CPU time of the calling
 thread (with one thread, what the call costs on an otherwise idle core; on a loaded
-machine wall-clock time also counts waiting for a core). Targets are judged on both.
+machine wall-clock time also counts waiting for a core); the call-vs-BLAS section takes
+the minimum over repeats instead (the least disturbed run of each, timed in turn).
+Targets are judged on both.
 
     python benchmarks/bench_gp.py            # full: D in {100, 400, 1000, 2000}, N in {10, 30, 100}
     python benchmarks/bench_gp.py --quick    # D in {100, 400}, N in {10, 30}
