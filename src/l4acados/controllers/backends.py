@@ -34,6 +34,7 @@ from l4acados._exchange import (
     CMD_SET_PARAMS,
     CMD_SET_PARAMS_PREPARE,
 )
+from l4acados._output import capture
 from l4acados.errors import ExchangeError
 
 __all__ = ["BatchSolverBackend", "ListBackend", "SingleBackend"]
@@ -90,14 +91,21 @@ class ListBackend:
         """The one place where this backend runs solver phases (through the exchange)."""
         idx = range(self.n) if active is None else active.tolist()
         solvers, out = self.solvers, []
-        for i in idx:
-            row = buf[i]
-            row[0], row[1] = cmd, -9.0
-            solvers[i].custom_update(row)
-            if row[1] < 0.0:
-                raise _fail(i, f"command {cmd}", row[1])
-            out.append(int(row[1]))
-        return np.array(out, dtype=int)
+        capture.begin()  # acados' C output -> l4acados._output
+        try:
+            for i in idx:
+                row = buf[i]
+                row[0], row[1] = cmd, -9.0
+                solvers[i].custom_update(row)
+                if row[1] < 0.0:
+                    raise _fail(i, f"command {cmd}", row[1])
+                out.append(int(row[1]))
+        finally:
+            capture.end()
+        status = np.array(out, dtype=int)
+        if status.any():
+            capture.poll()
+        return status
 
     def write_params(self, i: int, terminal: bool = True) -> None:
         """Instance ``i``'s parameters into its solver (no phase)."""
@@ -151,9 +159,15 @@ class SingleBackend(ListBackend):
     def _phase1(self, b: np.ndarray, cmd: float) -> int:
         """The one place where this backend runs solver phases (through the exchange)."""
         b[0], b[1] = cmd, -9.0
-        self._update(b)
-        if b[1] < 0.0:
-            raise _fail(0, f"command {cmd}", b[1])
+        capture.begin()  # acados' C output -> l4acados._output
+        try:
+            self._update(b)
+        finally:
+            capture.end()
+        if b[1] != 0.0:
+            if b[1] < 0.0:
+                raise _fail(0, f"command {cmd}", b[1])
+            capture.poll()
         return int(b[1])
 
     def read(self, active: np.ndarray | None) -> None:
@@ -206,10 +220,18 @@ class BatchSolverBackend:
         idx = range(self.n) if active is None else active
         for i in idx:
             self.solvers[i].options_set("rti_phase", rti_phase)
-        if active is None or active.size == self.n:
-            self.batch_solver.solve(self.n)
-            return np.asarray(self.batch_solver.status, dtype=int)
-        return np.array([int(self.solvers[i].solve()) for i in active], dtype=int)
+        capture.begin()  # acados' C output -> l4acados._output
+        try:
+            if active is None or active.size == self.n:
+                self.batch_solver.solve(self.n)
+                status = np.asarray(self.batch_solver.status, dtype=int)
+            else:
+                status = np.array([int(self.solvers[i].solve()) for i in active], dtype=int)
+        finally:
+            capture.end()
+        if status.any():
+            capture.poll()
+        return status
 
     def write_params(self, i: int, terminal: bool = True) -> None:
         s = self.solvers[i]

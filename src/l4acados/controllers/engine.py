@@ -60,7 +60,7 @@ from l4acados.errors import (
     SolverError,
     UnsupportedOcpError,
 )
-from l4acados.models.base import ResidualEvaluation, ResidualModel
+from l4acados.models.base import ResidualEvaluation, ResidualModel, check_model_dimensions
 from l4acados.transform import dynamics_terms, parameter_layout, parametric_ocp
 
 __all__ = ["Engine", "EngineStats", "check_evaluation_shapes"]
@@ -178,6 +178,7 @@ class Engine:
         self.n, self.N, self.nx, self.nu, self.nz = n, N, nx, nu, nx + nu
         self.B = _check_B(B, nx, residual_model)
         self.ng = 0 if self.B is None else self.B.shape[1]
+        check_model_dimensions(residual_model, self.nz, self.ng)  # before anything is built
         self.linearization = linearization
         user_terms = _check_terms(terms, N)
         so = ocp.solver_options
