@@ -13,12 +13,16 @@ instances at once:
   mean true mass, CasADi value and Jacobian), called **once per step for all
   instances and stages**, ``Z: (n_batch·N, 5)``.
 
+The tip constraint :math:`|p + l \sin θ| \le 2` is soft in both controllers (L1 + L2
+slack penalties, stages 0..N): at stage 0 it only involves the measured state, so as a hard
+constraint a single true-system violation (model error, noise) makes every following QP
+infeasible, and the failures, not the models, would decide the comparison.
+
 Per instance: success (pole within 10° of upright over the whole last second; the noise
-keeps it moving), violations of the tip constraint :math:`|p + l \sin θ| \le 2` of the
-true system, closed-loop cost and solver failures (a failed instance restarts from a
-zero iterate; the others are not touched); per controller: success and violation rates
-and the wall time per step. Writes ``montecarlo.json``, ``montecarlo.png`` and ``montecarlo.md``
-into ``--out``.
+keeps it moving), violations of the tip constraint of the true system, closed-loop cost
+and solver failures (a failed instance restarts from a zero iterate; the others are not
+touched); per controller: success and violation rates and the wall time per step.
+Writes ``montecarlo.json``, ``montecarlo.png`` and ``montecarlo.md`` into ``--out``.
 
 Run: ``l4acados batch-montecarlo [--n-batch 64] [--steps 60] [--quick] [--out DIR]``
 """
@@ -51,6 +55,18 @@ TIP_LIMIT = 2.0
 Q = np.diag([2e3, 2e3, 1e-2, 1e-2])
 WARM_START = 5
 SUCCESS_DEG = 10.0
+SLACK_L1, SLACK_L2 = 1e3, 1e3  # penalties of the soft tip constraint
+QUICK = (16, 60)  # instances, steps of --quick (the success window is the last 20 steps)
+
+
+def study_ocp():
+    """The nominal (0.1 kg) cart-pole OCP of both controllers, tip constraint soft."""
+    ocp = cartpole_ocp(NOMINAL, nlp_solver_type="SQP_RTI", name="cartpole_mc")
+    c, cost = ocp.constraints, ocp.cost
+    c.idxsh = c.idxsh_e = np.array([0])
+    cost.zl = cost.zu = cost.zl_e = cost.zu_e = np.array([SLACK_L1])
+    cost.Zl = cost.Zu = cost.Zl_e = cost.Zu_e = np.array([SLACK_L2])
+    return ocp
 
 
 @functools.lru_cache(maxsize=8)
@@ -160,7 +176,7 @@ def run(n_batch: int, steps: int, seed: int, sigma_v: float = 0.02,
     """The whole study; returns the JSON-able results."""
     sc = scenarios(n_batch, seed)
     sigma = np.array([0.0, 0.0, sigma_v, sigma_w])
-    ocp = cartpole_ocp(NOMINAL, nlp_solver_type="SQP_RTI", name="cartpole_mc")
+    ocp = study_ocp()
     controllers = {
         "nominal": BatchResidualLearningMPC(ocp, n_batch),
         "residual": BatchResidualLearningMPC(ocp, n_batch, np.eye(4), residual_model()),
@@ -213,10 +229,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n-batch", type=int, default=64)
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--quick", action="store_true", help="8 instances, 25 steps")
+    ap.add_argument("--quick", action="store_true",
+                    help=f"{QUICK[0]} instances, {QUICK[1]} steps")
     ap.add_argument("--out", type=Path, default=Path("outputs/montecarlo"))
     args = ap.parse_args(argv)
-    n, steps = (8, 25) if args.quick else (args.n_batch, args.steps)
+    n, steps = QUICK if args.quick else (args.n_batch, args.steps)
+    window = int(round(1.0 / DT))
+    if steps < window or n < 1:
+        ap.error(f"expected --steps >= {window} (success is judged over the last second) and "
+                 f"--n-batch >= 1, got {steps} and {n}")
     results = run(n, steps, args.seed)
     args.out.mkdir(parents=True, exist_ok=True)
     text = table(results)
@@ -233,6 +254,7 @@ def _plot(results: dict, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     names = list(results["controllers"])
     fig, axes = plt.subplots(2, len(names), figsize=(6 * len(names), 6.5), sharex=True,
@@ -255,6 +277,13 @@ def _plot(results: dict, path: Path) -> None:
         axes[1][j].set_ylim(-4, 4)
         axes[1][j].set_ylabel("tip position [m]")
         axes[1][j].set_xlabel("time [s]")
+    handles = [Line2D([], [], color="tab:green", lw=1.5,
+                      label=f"stabilised (|θ| < {SUCCESS_DEG:.0f}° over the last second)"),
+               Line2D([], [], color="tab:red", lw=1.5, label="not stabilised"),
+               Line2D([], [], color="k", ls="--", lw=1,
+                      label=f"tip constraint |p + l sin θ| ≤ {TIP_LIMIT:g} m")]
+    for ax in axes[1]:
+        ax.legend(handles=handles, loc="lower right", fontsize=8, framealpha=0.9)
     fig.suptitle(f"{results['n_batch']} cart-poles (pole mass 0.4-0.8 kg, noise), one batched "
                  "controller")
     fig.tight_layout()
