@@ -21,22 +21,60 @@ C side writes all :math:`\beta_j` back into the same array and keeps
 
 The generated functions are reached through macros in the header, so the C code needs no
 model-specific capsule type: the sources do not depend on the (hash-derived) model name.
+
+:func:`template_override` renders from another template text while a ``with`` block runs
+(the tests build solvers from deliberately broken templates, to show that they fail).
 """
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from importlib import resources
 
 from l4acados.uncertainty.tightening import TighteningLayout
 
-__all__ = ["CUSTOM_UPDATE_FILENAME", "CUSTOM_UPDATE_HEADER_FILENAME", "render_custom_update"]
+__all__ = ["CUSTOM_UPDATE_FILENAME", "CUSTOM_UPDATE_HEADER_FILENAME", "TEMPLATE_NAMES",
+           "packaged_template", "render_custom_update", "template_override"]
 
 CUSTOM_UPDATE_FILENAME = "l4a_zogpmpc_update.c"
 CUSTOM_UPDATE_HEADER_FILENAME = "l4a_zogpmpc_update.h"
+#: the jinja2 templates: C source, header
+TEMPLATE_NAMES = ("zogpmpc.in.c", "zogpmpc.in.h")
+
+_overrides: dict[str, str] = {}
+
+
+def packaged_template(name: str) -> str:
+    """Text of the packaged template ``name`` (one of :data:`TEMPLATE_NAMES`)."""
+    if name not in TEMPLATE_NAMES:
+        raise ValueError(f"template: expected one of {TEMPLATE_NAMES}, got {name!r}")
+    return resources.files(__name__).joinpath(name).read_text()
 
 
 def _template(name: str) -> str:
-    return resources.files(__name__).joinpath(name).read_text()
+    return _overrides[name] if name in _overrides else packaged_template(name)
+
+
+@contextlib.contextmanager
+def template_override(name: str, text: str) -> Iterator[None]:
+    """Render template ``name`` (one of :data:`TEMPLATE_NAMES`) from ``text`` instead of
+    the packaged file inside the ``with`` block (every :func:`render_custom_update` call,
+    hence every controller built there). The rendered sources are part of the build key:
+    a changed template gives its own solver."""
+    if name not in TEMPLATE_NAMES:
+        raise ValueError(f"template: expected one of {TEMPLATE_NAMES}, got {name!r}")
+    if not isinstance(text, str):
+        raise TypeError(f"text: expected the template as str, got {type(text).__name__}")
+    before = _overrides.get(name)
+    _overrides[name] = text
+    try:
+        yield
+    finally:
+        if before is None:
+            del _overrides[name]
+        else:
+            _overrides[name] = before
 
 
 def render_custom_update(layout: TighteningLayout) -> dict[str, str]:
