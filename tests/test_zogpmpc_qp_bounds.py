@@ -26,16 +26,21 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
+
+from l4acados import ZeroOrderGPMPC
+from l4acados._acados import acados
+from l4acados.models import CallableResidualModel
+from l4acados.uncertainty.custom_update import packaged_template, template_override
 from test_uncertainty_custom_update import (
     B_D,
     C_LIN,
     C_LIN_E,
     D_LIN,
-    N,
     ND,
     NU,
     NX,
     TIGHTENED,
+    N,
     g,
     g_cov,
     g_jac,
@@ -45,11 +50,6 @@ from test_uncertainty_custom_update import (
     random_ocp,
     random_settings,
 )
-
-from l4acados import ZeroOrderGPMPC
-from l4acados._acados import acados
-from l4acados.models import CallableResidualModel
-from l4acados.uncertainty.custom_update import packaged_template, template_override
 
 TOL = 1e-10
 PYPI = acados().kind == "pypi"
