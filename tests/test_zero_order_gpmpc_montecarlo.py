@@ -17,6 +17,9 @@ One cython build, shared by both variants.
 
 from __future__ import annotations
 
+import math
+from statistics import NormalDist
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -171,3 +174,48 @@ def test_fixed_variant_uses_the_initial_guess(solved):
     # and it is exactly the propagation along the linearization at the initial guess
     assert np.all(fx["X"][1:, 0] <= THETA_MAX - np.r_[fx["beta"]["ubx"][1:N, 0],
                                                       fx["beta"]["ubx_e"]] + 1e-8)
+
+
+def closed_form_backoffs(A, Sd):
+    """β_1..β_N of θ ≤ θ_max from Σ_{k+1} = A_k Σ_k A_kᵀ + B_d Σ^d_k B_dᵀ + W, Σ_0 = 0
+    (no feedback), γ = Φ⁻¹(p) from the standard library."""
+    gamma = NormalDist().inv_cdf(P_SAT)
+    S = np.zeros((2, 2))
+    beta = []
+    for k in range(N):
+        S = A[k] @ S @ A[k].T + Sd[k] * np.outer(B_D[:, 0], B_D[:, 0]) + W
+        beta.append(gamma * np.sqrt(S[0, 0]))
+    return np.array(beta)
+
+
+def test_fixed_variant_backoffs_are_the_closed_form_at_the_initial_guess(solved):
+    """At the initial guess x = 0, u = 0 the RK4 step's Jacobian is the 4th-order Taylor
+    polynomial of h·M, M = [[0, 1], [−a cos 0, −d]], plus B_d ∂g/∂θ = 0.1; Σ^d = σ²."""
+    hM = DT * np.array([[0.0, 1.0], [-A_G, -DAMP]])
+    Phi = sum(np.linalg.matrix_power(hM, i) / math.factorial(i) for i in range(5))
+    A = np.broadcast_to(Phi + np.outer(B_D[:, 0], [0.1, 0.0]), (N, 2, 2))
+    beta = closed_form_backoffs(A, np.full(N, SIGMA**2))
+    fx = solved["fixed"]
+    got = np.r_[fx["beta"]["ubx"][1:N, 0], fx["beta"]["ubx_e"]]
+    np.testing.assert_allclose(got, beta[:N], rtol=0, atol=1e-10)
+    assert beta[-1] > 10 * beta[0] > 0
+
+
+def test_zero_order_backoffs_follow_the_plan(solved):
+    """Zero-order: β along the converged plan, A_k by complex-step differentiation of the
+    numpy RK4 (exact to round-off), Σ^d at the plan; agreement to the SQP tolerance."""
+    zo = solved["zero-order"]
+    X, U = zo["X"], zo["U"]
+    A = np.empty((N, 2, 2))
+    for k in range(N):
+        for j in range(2):
+            dx = np.zeros(2, dtype=complex)
+            dx[j] = 1e-30j
+            A[k, :, j] = rk4_np(X[k] + dx, U[k].astype(complex)).imag / 1e-30
+        A[k] += np.outer(B_D[:, 0], g_jac(np.r_[X[k], U[k]][None])[0, 0, :2])
+    Sd = g_cov(np.hstack([X[:N], U]))[:, 0, 0]
+    beta = closed_form_backoffs(A, Sd)
+    got = np.r_[zo["beta"]["ubx"][1:N, 0], zo["beta"]["ubx_e"]]
+    np.testing.assert_allclose(got, beta[:N], rtol=1e-6, atol=1e-9)
+    fixed = closed_form_backoffs(A, np.full(N, SIGMA**2))  # Σ^d(0) would be visibly smaller
+    assert np.max(np.abs(fixed - beta)) > 1e-4
