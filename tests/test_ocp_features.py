@@ -1,4 +1,5 @@
-"""Other OCP ingredients survive the transformation: user parameters ``p``, NONLINEAR_LS and
+"""Other OCP ingredients survive the transformation: user parameters ``p`` (one value for
+all stages; stage-varying with a non-zero residual, both linearizations), NONLINEAR_LS and
 EXTERNAL costs, the IRK integrator (external mode), DISCRETE nominal dynamics, and the
 transformation errors for what it cannot handle."""
 
@@ -7,10 +8,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from _analytic_residual import A_, B_, B_RES, C_, g_jac, g_numpy
 from l4acados import ResidualLearningMPC
 from l4acados.build import build_ocp_solver
 from l4acados.errors import UnsupportedOcpError
 from l4acados.examples.pendulum.model import CartPoleParameters, cartpole_ocp, cartpole_rk4
+from l4acados.models import CallableResidualModel
 
 PAR = CartPoleParameters()
 DT = 1.0 / 20
@@ -110,3 +113,51 @@ def test_unsupported_ocp_is_refused(change, match):
     change(ocp)
     with pytest.raises(UnsupportedOcpError, match=match):
         ResidualLearningMPC(ocp)
+
+
+def _discrete_parametric_reference(typ):
+    """Plain acados on x⁺ = RK4(f(x, u; m_pole))(x, u) + B g(x, u), pole mass as ``p``."""
+    import casadi as ca
+
+    from l4acados.transform import erk_step
+
+    ocp = cartpole_ocp(PAR, nlp_solver_type=typ, pole_mass_parameter=True, name="cp_p_disc")
+    ocp.solver_options.nlp_solver_max_iter = 300
+    m = ocp.model
+    fc = ca.Function("fc", [m.x, m.u, m.p], [m.f_expl_expr])
+    z = ca.vertcat(m.x, m.u)
+    g = ca.vertcat(A_ * z[3] * ca.sin(z[1]), B_ * z[2] + C_ * z[4] * ca.cos(z[1]))
+    m.disc_dyn_expr = erk_step(fc, m.x, m.u, m.p, DT, 4, 1) + ca.mtimes(ca.DM(B_RES), g)
+    m.f_expl_expr = m.f_impl_expr = m.xdot = None
+    ocp.solver_options.integrator_type = "DISCRETE"
+    return ocp
+
+
+@pytest.mark.parametrize("typ,mode", [(t, m) for t in ("SQP_RTI", "SQP")
+                                      for m in ("embedded", "external")])
+def test_stage_varying_parameters_with_a_residual(typ, mode):
+    """User parameters that differ per stage (pole mass 0.05..0.35 kg along the horizon,
+    changed between sampling times) with a non-zero residual: equal to plain acados on the
+    discrete dynamics with the same per-stage ``p``."""
+    ref = build_ocp_solver(_discrete_parametric_reference(typ), use_cython=False)[0]
+    ocp = cartpole_ocp(PAR, nlp_solver_type=typ, pole_mass_parameter=True, name="cp_p_res")
+    ocp.solver_options.nlp_solver_max_iter = 300
+    model = CallableResidualModel(g_numpy, g_jac, input_dim=5, output_dim=2)
+    mpc = ResidualLearningMPC(ocp, B_RES, model, linearization=mode)
+    x = np.array([0.0, np.pi / 8, 0.0, 0.0])
+    for step in range(6):
+        p = 0.05 + 0.3 * ((np.arange(mpc.N + 1) + 3 * step) % (mpc.N + 1)) / mpc.N
+        for k in range(mpc.N + 1):
+            ref.set(k, "p", p[k:k + 1])
+            mpc.set(k, "p", p[k:k + 1])
+        u_ref = ref.solve_for_x0(x)
+        assert ref.status == 0
+        u = mpc.solve_for_x0(x)
+        X, U = mpc.get_solution()
+        Xr = np.array([ref.get(k, "x") for k in range(mpc.N + 1)])
+        Ur = np.array([ref.get(k, "u") for k in range(mpc.N)])
+        np.testing.assert_allclose(X, Xr, atol=1e-8, rtol=0)
+        np.testing.assert_allclose(U, Ur, atol=1e-8, rtol=0)
+        np.testing.assert_allclose(u, u_ref, atol=1e-8, rtol=0)
+        z = np.concatenate([x, u_ref])[None]
+        x = cartpole_rk4(x, u_ref, DT, PAR) + B_RES @ g_numpy(z)[0]
