@@ -12,6 +12,9 @@ with covariance. All measured side by side in one run (interleaved rounds, media
   ``rti_phase 2`` of every solver, as the batch solver orders them; no exchange) plus one
   model call on all ``n_batch · N`` stages.
 
+After the timing, one RTI iteration of the batch and of the loop from the same iterate:
+``max_abs_X_batch_minus_loop`` (round-off: the batch computes what the loop computes).
+
 Targets (PASS/MISS): batched ≤ 1.2 × floor; fixed cost per instance beyond acados and the
 model ≤ 5 µs; ``n_batch = 1`` ≤ 1.1 × single; ``n_batch = 64`` faster than the loop.
 Configurations: the list backend (every acados) and, where acados has
@@ -194,6 +197,8 @@ def main(argv=None) -> int:
                 singles[0].solve_for_x0(X[0])
                 t_s.append(time.perf_counter() - t0)
             loop, single = _median(t_l), _median(t_s)
+            deviation = {c: _batch_vs_loop(batches[(c[0], n)], singles[:n], X, c[1])
+                         for c in configs}
             for c in configs:
                 tc = t[c]
                 batched, acados_t, model_t = _median(tc["b"]), _median(tc["ac"]), \
@@ -213,12 +218,14 @@ def main(argv=None) -> int:
                        "batched_over_floor": batched / floor,
                        "loop_over_batched": loop / batched,
                        "batched_over_single": batched / single if n == 1 else None,
+                       "max_abs_X_batch_minus_loop": deviation[c],
                        "min": mins}
                 rows.append(row)
                 print(f"{name:<18} {label:<12} n={n:<3} batched {1e3 * batched:8.3f} ms  loop "
                       f"{1e3 * loop:8.3f} ms  floor {1e3 * floor:8.3f} ms (acados "
                       f"{1e3 * acados_t:.3f}, model {1e3 * model_t:.3f}, ours in-iteration "
-                      f"{1e3 * sp[2]:.3f})  loop/batched {loop / batched:5.2f}", flush=True)
+                      f"{1e3 * sp[2]:.3f})  loop/batched {loop / batched:5.2f}  "
+                      f"max|X_batch - X_loop| {deviation[c]:.1e}", flush=True)
     # targets on the minimum over the interleaved rounds (the uncontended cost: this
     # machine is shared), medians reported alongside in the JSON and the table above
     checks = []
@@ -265,6 +272,27 @@ def main(argv=None) -> int:
         _plot(rows, out.with_suffix(".png"))
     print(f"\nwrote {out}")
     return 0
+
+
+def _batch_vs_loop(batch, singles, X, threads: int) -> float:
+    """One RTI iteration of the batch and of the independent controllers from the same
+    iterate (the batch's current one, copied into each controller): max |X_batch − X_loop|
+    over all instances, stages and states (equal up to round-off)."""
+    import numpy as np
+
+    batch.num_threads = threads
+    Xb, Ub = batch.get_solution()
+    for i, m in enumerate(singles):
+        for k in range(m.N + 1):
+            m.set(k, "x", Xb[i, k])
+        for k in range(m.N):
+            m.set(k, "u", Ub[i, k])
+    batch.solve_for_x0(X)
+    for i, m in enumerate(singles):
+        m.solve_for_x0(X[i])
+    X_batch = batch.get_solution()[0]
+    X_loop = np.stack([m.get_solution()[0] for m in singles])
+    return float(np.max(np.abs(X_batch - X_loop)))
 
 
 def _fixed_cost(batches, Bm, rounds: int) -> dict:

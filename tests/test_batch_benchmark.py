@@ -1,6 +1,7 @@
 """benchmarks/bench_batch.py in its quick mode: structure of the result, the split adds up,
-and the one timing relation that holds with a wide margin even on a loaded machine (8
-instances in one batch beat 8 independent controllers: one model call instead of 8).
+batched and looped controllers give the same trajectories (1e-10), and the one timing
+relation that holds with a wide margin even on a loaded machine (8 instances in one batch
+beat 8 independent controllers: one model call instead of 8).
 
 Runs the script in a process of its own, as users run it. (In the test process torch would
 be called after acados' libraries were loaded with RTLD_GLOBAL, and the PyPI build's
@@ -38,6 +39,8 @@ def test_bench_batch_quick(tmp_path):
         assert split["model"] > 0 and split["acados"] > 0 and split["ours"] >= 0
         if r["n_batch"] == 8:
             assert m["loop_s"] > m["batched_s"], r
+        # the batch computes what the independent controllers compute
+        assert r["max_abs_X_batch_minus_loop"] <= 1e-10, r
     assert result["targets"] and all(isinstance(t["pass"], bool) for t in result["targets"])
     for fixed in result["fixed_cost"].values():
         assert set(fixed["per_instance_us"]) == {"1", "8"}
