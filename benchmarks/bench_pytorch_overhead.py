@@ -15,8 +15,11 @@ by call (medians over ``--repeats`` rounds), per call:
   ``z`` -> tensor, graph, views, finiteness check);
 - ``eager``: the same with ``compile="eager"``.
 
-Overhead of ``evaluate`` = ``evaluate - raw`` (target <= 30 µs, issue 12) and, stricter,
-``evaluate - graph`` (everything that is not the graph's own work). Writes
+Each timed call's result (value and Jacobian) is compared with the module's own, computed
+row by row with ``torch.autograd.functional.jacobian`` (``check`` in the JSON: largest
+deviations relative to the largest entry). Overhead of ``evaluate`` = ``evaluate - raw``
+(target <= 30 µs, issue 12) and, stricter, ``evaluate - graph`` (everything that is not the
+graph's own work). Writes
 ``overhead.json`` into ``--out``.
 """
 
@@ -43,6 +46,41 @@ def _raw(net, f32):
         y = net(f)
         (g,) = torch.autograd.grad(y[:, 0].sum(), f)
     return y.detach(), g
+
+
+def _reference(net, z):
+    """The module's own value ``(N, 1)`` and Jacobian w.r.t. ``z`` ``(N, 1, 3)``, row by row
+    with ``torch.autograd.functional.jacobian`` (independent of the timed paths)."""
+    import torch
+
+    f = torch.from_numpy(z[:, :2].astype(np.float32))
+    with torch.no_grad():
+        value = net(f).double().numpy()
+    jac = np.zeros((z.shape[0], 1, z.shape[1]))
+    for i in range(z.shape[0]):
+        Ji = torch.autograd.functional.jacobian(lambda r: net(r[None])[0], f[i])
+        jac[i, :, :2] = Ji.double().numpy()
+    return value, jac
+
+
+def _check(net, z, calls) -> dict:
+    """Largest deviation of each timed call's result from :func:`_reference`, relative to
+    the largest entry of the reference (float32 network: agreement to ~1e-7)."""
+    value, jac = _reference(net, z)
+    out = {}
+    for k, fn in calls.items():
+        if k == "graph":  # the compiled graph's raw output; ``evaluate`` wraps it
+            continue
+        res = fn()
+        if k == "raw":
+            v, g = (t.double().numpy() for t in res)
+            J = np.zeros_like(jac)
+            J[:, 0, :2] = g
+        else:
+            v, J = res.value, res.jacobian
+        out[k] = {"value": float(np.max(np.abs(v - value)) / np.max(np.abs(value))),
+                  "jacobian": float(np.max(np.abs(J - jac)) / np.max(np.abs(jac)))}
+    return out
 
 
 def run(layers, batches, repeats: int) -> list[dict]:
@@ -87,7 +125,8 @@ def run(layers, batches, repeats: int) -> list[dict]:
             med = {k: 1e6 * float(np.median(v)) for k, v in times.items()}
             rows.append({"L": L, "N": N, **{f"{k}_us": v for k, v in med.items()},
                          "overhead_vs_raw_us": med["evaluate"] - med["raw"],
-                         "overhead_vs_graph_us": med["evaluate"] - med["graph"]})
+                         "overhead_vs_graph_us": med["evaluate"] - med["graph"],
+                         "check": _check(net, z, calls)})
     return rows
 
 

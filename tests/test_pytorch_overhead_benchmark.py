@@ -1,5 +1,6 @@
-"""benchmarks/bench_pytorch_overhead.py: structure of a tiny run (timings are not asserted:
-a loaded machine makes them noisy; the benchmark prints PASS/MISS itself)."""
+"""benchmarks/bench_pytorch_overhead.py: structure of a tiny run, and the timed calls
+reproduce the module's value and Jacobian (timings are not asserted: a loaded machine makes
+them noisy; the benchmark prints PASS/MISS itself)."""
 
 from __future__ import annotations
 
@@ -24,5 +25,9 @@ def test_overhead_rows_and_json(tmp_path, capsys):
     for r in rows:
         assert min(r["raw_us"], r["graph_us"], r["evaluate_us"], r["eager_us"]) > 0
         assert r["overhead_vs_graph_us"] == pytest.approx(r["evaluate_us"] - r["graph_us"])
+        # what was timed computes the module's value and Jacobian (float32 network)
+        assert set(r["check"]) == {"raw", "evaluate", "eager"}
+        for what, err in r["check"].items():
+            assert err["value"] <= 1e-6 and err["jacobian"] <= 1e-6, (what, err)
     out = capsys.readouterr().out
     assert "evaluate - raw, L=1, N=3" in out and ("[PASS]" in out or "[MISS]" in out)
