@@ -2,7 +2,8 @@
 
 Solvers are built into ``<repo>/.cache/test-solvers`` (git-ignored): a fresh clone builds
 them once, later runs reuse them through the build cache. Tests never write into the
-working directory.
+working directory. With ``L4ACADOS_REQUIRE_OPTIONAL=1`` (set by ``.ci/run``) a missing
+optional framework fails instead of skipping (:mod:`_ci_strict`).
 """
 
 from __future__ import annotations
@@ -11,6 +12,12 @@ import os
 from pathlib import Path
 
 import pytest
+
+from _ci_strict import (  # noqa: F401 - hooks of the CI mode
+    pytest_configure,
+    pytest_make_collect_report,
+    pytest_runtest_makereport,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 TEST_CACHE = REPO / ".cache" / "test-solvers"

@@ -245,12 +245,20 @@ def test_bad_input_gets_clear_errors(rti_embedded):
 
 
 def test_backend_choice():
-    if _compat.has_batch_solver():
-        return  # both backends are exercised above
-    with pytest.raises(NotImplementedError, match="AcadosOcpBatchSolver"):
-        BatchResidualLearningMPC(ocp_for("SQP_RTI"), 2, B_RES, Recording(), backend="batch")
+    """An unknown backend is refused on every acados; ``"batch"`` is built where acados has
+    ``AcadosOcpBatchSolver`` and refused, saying so, where it has not."""
     with pytest.raises(ValueError, match="backend"):
         BatchResidualLearningMPC(ocp_for("SQP_RTI"), 2, B_RES, Recording(), backend="gpu")
+    if _compat.has_batch_solver():
+        batch = BatchResidualLearningMPC(ocp_for("SQP_RTI"), 2, B_RES, Recording(),
+                                         backend="batch")
+        assert batch.backend == "batch"
+        U0 = batch.solve_for_x0(X0[:2])
+        assert U0.shape == (2, 1) and np.all(np.isfinite(U0))
+    else:
+        with pytest.raises(NotImplementedError, match="AcadosOcpBatchSolver"):
+            BatchResidualLearningMPC(ocp_for("SQP_RTI"), 2, B_RES, Recording(),
+                                     backend="batch")
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
