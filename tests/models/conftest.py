@@ -96,7 +96,11 @@ def _callable_analytic():
 
 
 def _finite_difference():
-    return FiniteDifferenceResidualModel(_g, input_dim=3, output_dim=2), 3, 2, False
+    model = FiniteDifferenceResidualModel(_g, input_dim=3, output_dim=2)
+    # the contract compares Jacobians with finite differences: for this model the
+    # reference must be independent of them (test_contract reads this attribute)
+    model.analytic_jacobian = _g_jac
+    return model, 3, 2, False
 
 
 def _torch(nf, ng, selector=None, jacobian="auto", input_dim=None):

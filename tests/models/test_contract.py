@@ -1,7 +1,7 @@
 """The contract every ResidualModel must satisfy, run over the lists in ``conftest.py``.
 
 Shapes and dtypes, batched == one stage at a time, Jacobian == central finite
-differences, and the input/output checks of :meth:`ResidualModel.evaluate`.
+differences (a finite-difference model: == its analytic Jacobian), and the input/output checks of :meth:`ResidualModel.evaluate`.
 """
 
 from __future__ import annotations
@@ -76,6 +76,11 @@ def test_jacobian_matches_finite_differences(contract_case):
     model, nz, _, _ = contract_case
     z = _points(nz, seed=1)
     jac = model.evaluate(z, jacobian=True).jacobian
+    analytic = getattr(model, "analytic_jacobian", None)
+    if analytic is not None:  # a finite-difference model: against the analytic Jacobian
+        ref = analytic(z)
+        np.testing.assert_allclose(jac, ref, rtol=0, atol=1e-8 * max(1.0, np.abs(ref).max()))
+        return
     fd = _central_differences(model, z)
     scale = max(1.0, float(np.abs(fd).max()))
     np.testing.assert_allclose(jac, fd, rtol=1e-5, atol=1e-5 * scale)
