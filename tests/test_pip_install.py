@@ -20,6 +20,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from l4acados._acados import acados
@@ -27,28 +28,30 @@ from l4acados._acados import acados
 REPO = Path(__file__).resolve().parents[1]
 CONSTRAINTS = REPO / "constraints.txt"
 
-SOLVE = textwrap.dedent("""
-    import json, sys
-    import numpy as np
-    import l4acados
-    from l4acados import ResidualLearningMPC
-    from l4acados.examples.pendulum.model import CartPoleParameters, cartpole_ocp
-    from l4acados.examples.pendulum.demo import residual_of
-    from l4acados.models.callable import FiniteDifferenceResidualModel
+RUN = textwrap.dedent("""
+    def run():
+        import numpy as np
+        import l4acados
+        from l4acados import ResidualLearningMPC
+        from l4acados.examples.pendulum.model import CartPoleParameters, cartpole_ocp
+        from l4acados.examples.pendulum.demo import residual_of
+        from l4acados.models.callable import FiniteDifferenceResidualModel
 
-    nominal, true = CartPoleParameters(), CartPoleParameters(pole_mass=0.3)
-    g = FiniteDifferenceResidualModel(residual_of(true, nominal), output_dim=4)
-    mpc = ResidualLearningMPC(cartpole_ocp(nominal, N=20, name="cp_pip"), np.eye(4), g)
-    x = np.array([0.0, 0.5, 0.0, 0.0])
-    statuses = []
-    for _ in range(5):
-        mpc.solve_for_x0(x)
-        statuses.append(mpc.get_stats()["status"])
-    X, U = mpc.get_solution()
-    inst = l4acados.acados_installation()
-    print(json.dumps({"kind": inst.kind, "statuses": statuses, "u0": float(U[0, 0]),
-                      "final_angle": float(abs(X[-1, 1]))}))
+        nominal, true = CartPoleParameters(), CartPoleParameters(pole_mass=0.3)
+        g = FiniteDifferenceResidualModel(residual_of(true, nominal), output_dim=4)
+        mpc = ResidualLearningMPC(cartpole_ocp(nominal, N=20, name="cp_pip"), np.eye(4), g)
+        x = np.array([0.0, 0.5, 0.0, 0.0])
+        statuses = []
+        for _ in range(5):
+            mpc.solve_for_x0(x)
+            statuses.append(mpc.get_stats()["status"])
+        X, U = mpc.get_solution()
+        inst = l4acados.acados_installation()
+        return {"kind": inst.kind, "statuses": statuses, "U": U.tolist(), "X": X.tolist(),
+                "final_angle": float(abs(X[-1, 1]))}
 """)
+# the installed package runs this; the test process runs RUN itself with the working tree
+SOLVE = RUN + "\nimport json\nprint(json.dumps(run()))\n"
 
 
 def _pip(venv: Path, *args: str) -> None:
@@ -97,7 +100,14 @@ def test_fresh_venv_pip_install_builds_and_solves(tmp_path):
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["kind"] == ("source" if source else "pypi")
     assert out["statuses"] == [0] * 5
-    assert abs(out["u0"]) > 1e-3
+    # the installed package computes what this working tree computes, in process
+    ns: dict = {}
+    exec(RUN, ns)  # noqa: S102 - the script above, run here for the reference
+    ref = ns["run"]()
+    assert ref["statuses"] == [0] * 5 and ref["kind"] == out["kind"]
+    assert np.max(np.abs(np.asarray(ref["U"]))) > 1e-1  # a non-trivial plan
+    np.testing.assert_allclose(out["U"], ref["U"], rtol=0, atol=1e-8)
+    np.testing.assert_allclose(out["X"], ref["X"], rtol=0, atol=1e-8)
     no_pypi = subprocess.run([str(venv / "bin" / "python"), "-c", "import acados"],
                              capture_output=True, timeout=60)
     assert (no_pypi.returncode != 0) == source
