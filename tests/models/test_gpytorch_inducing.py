@@ -19,19 +19,30 @@ from l4acados.models.gpytorch import (  # noqa: E402
 )
 
 
-def _dense_sor(gp, z_ind, xs, jitter):
-    """Rasmussen & Williams (8.26)/(8.27) with explicit inverses, output by output."""
-    cf = gp._cf
-    x, y = gp.training_data
-    kzz = cf.kernel.gram(z_ind) + jitter * cf.kernel.outputscale[:, None, None] * np.eye(
-        z_ind.shape[0])
-    kzx, ksz = cf.kernel.gram(z_ind, x), cf.kernel.gram(xs, z_ind)
+def _dense_sor(model, lik, data, z_ind, xs, jitter):
+    """Rasmussen & Williams (8.26)/(8.27) with explicit inverses, output by output, from
+    GPyTorch's own kernel, mean and likelihood modules (batch-independent multitask GP;
+    the task noise of a ``MultitaskGaussianLikelihood`` is ``task_noises + noise``) and the
+    training data ``(x, y)`` the model holds; nothing of l4acados' kernel code.
+    ``K_zz`` gets ``jitter · outputscale`` on its diagonal, as the approximation defines."""
+    x, y = data
+
+    def gram(a, b):
+        with torch.no_grad():
+            return model.covar_module(torch.from_numpy(a), torch.from_numpy(b)).to_dense().numpy()
+
+    with torch.no_grad():
+        mean = model.mean_module.constant.numpy().reshape(-1)
+        noise = (lik.task_noises + lik.noise).numpy().reshape(-1)
+        scale = model.covar_module.outputscale.numpy().reshape(-1)
+    kzz = gram(z_ind, z_ind) + jitter * scale[:, None, None] * np.eye(z_ind.shape[0])
+    kzx, ksz = gram(z_ind, x), gram(xs, z_ind)
     means, variances = [], []
-    for j in range(cf.mean.shape[0]):
-        a = cf.noise[j] * kzz[j] + kzx[j] @ kzx[j].T
-        means.append(cf.mean[j] + ksz[j] @ np.linalg.solve(a, kzx[j] @ (y[:, j] - cf.mean[j])))
-        variances.append(cf.noise[j] * np.einsum("nm,mn->n", ksz[j],
-                                                 np.linalg.solve(a, ksz[j].T)))
+    for j in range(mean.shape[0]):
+        a = noise[j] * kzz[j] + kzx[j] @ kzx[j].T
+        means.append(mean[j] + ksz[j] @ np.linalg.solve(a, kzx[j] @ (y[:, j] - mean[j])))
+        variances.append(noise[j] * np.einsum("nm,mn->n", ksz[j],
+                                              np.linalg.solve(a, ksz[j].T)))
     return np.stack(means, 1), np.stack(variances, 1)
 
 
@@ -45,7 +56,9 @@ def test_sor_matches_dense_reference(kernel):
     np.testing.assert_allclose(gp.inducing_points, trajectory_points(traj, 7), atol=0)
     xs = rng.uniform(-2, 2, (5, 3))
     ev = gp.evaluate(xs, covariance=True)
-    mean, var = _dense_sor(gp, gp.inducing_points, xs, 1e-8)
+    x = model.train_inputs[0].numpy()
+    y = model.train_targets.numpy()
+    mean, var = _dense_sor(model, lik, (x, y), gp.inducing_points, xs, 1e-8)
     np.testing.assert_allclose(ev.value, mean, atol=1e-8)
     np.testing.assert_allclose(np.diagonal(ev.covariance, axis1=1, axis2=2), var, atol=1e-8)
     h = 1e-6
@@ -128,6 +141,7 @@ def test_sor_with_online_data():
         gp.process(x, F.target_function(x[None], 2)[0])
     assert gp.training_data[0].shape == (16, 3)
     ev = gp.evaluate(xs, covariance=True)
-    mean, var = _dense_sor(gp, gp.inducing_points, xs, 1e-8)
+    # the data after the online updates, as the model reports them; kernel from GPyTorch
+    mean, var = _dense_sor(model, lik, gp.training_data, gp.inducing_points, xs, 1e-8)
     np.testing.assert_allclose(ev.value, mean, atol=1e-8)
     np.testing.assert_allclose(np.diagonal(ev.covariance, axis1=1, axis2=2), var, atol=1e-8)
