@@ -1,7 +1,8 @@
 """The contract every ResidualModel must satisfy, run over the lists in ``conftest.py``.
 
 Shapes and dtypes, batched == one stage at a time, Jacobian == central finite
-differences (a finite-difference model: == its analytic Jacobian), and the input/output checks of :meth:`ResidualModel.evaluate`.
+differences (a finite-difference model: == its analytic Jacobian), and the input/output
+checks of :meth:`ResidualModel.evaluate`.
 """
 
 from __future__ import annotations
