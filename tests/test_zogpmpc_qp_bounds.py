@@ -172,13 +172,14 @@ def test_qp_holds_the_tightened_bounds_of_its_own_iterate(mpc, backend):
     errors = qp_bound_errors(mpc, np.random.default_rng(7 + (backend == "c")))
     mpc.backend = "c"
     if PYPI:
-        # acados before v0.4 (the PyPI build) fills the QP's bound vectors in the
-        # preparation phase: bounds written after it (by either backend) reach the QP of
-        # the *next* iteration only. A defect of the controller on that acados.
+        # the PyPI acados (0.2.2.post92) fills the QP's bound vectors in the preparation
+        # phase (v0.6.0: in the feedback phase): bounds written after it (by either
+        # backend) reach the QP of the *next* iteration only. A defect of the controller
+        # on that acados, reported; this turns into a failure once it is fixed.
         if all(v <= TOL for v in errors.values()):
-            pytest.fail("the tightened bounds reached the QP of their own iteration on "
-                        "acados < 0.4: the lag is fixed, make this test strict there too")
-        pytest.xfail(f"acados < 0.4: the QP uses the bounds of the previous iteration "
+            pytest.fail("the tightened bounds reached the QP of their own iteration on the "
+                        "PyPI acados: the lag is fixed, make this test strict there too")
+        pytest.xfail(f"PyPI acados: the QP uses the bounds of the previous iteration "
                      f"(largest deviations {max(errors.values()):.3g})")
     assert_small(errors)
 
@@ -186,7 +187,7 @@ def test_qp_holds_the_tightened_bounds_of_its_own_iterate(mpc, backend):
 @pytest.mark.parametrize("backend", ["c", "numpy"])
 def test_qp_bounds_at_a_repeated_iterate(mpc, backend):
     """The same iterate and settings twice: the second QP sees the tightening of the first
-    even with the bound lag of acados < 0.4, so this checks what the backend wrote on
+    even with the bound lag of the PyPI acados, so this checks what the backend wrote on
     both acados."""
     mpc.backend = backend
     errors = qp_bound_errors(mpc, np.random.default_rng(3 + (backend == "c")), rounds=2)
