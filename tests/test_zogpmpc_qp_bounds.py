@@ -109,7 +109,7 @@ def qp_bounds_in_nlp_terms(solver, X, U):
             out[f"{side}bx"].append(get(k, f"{side}bx").ravel() + (x if k > 0 else np.nan))
             gh = get(k, f"{side}g").ravel()
             out[f"{side}g"].append(gh[:ng] + C_LIN @ x + D_LIN @ u)
-            # acados >= 0.4 has no h at stage 0 unless con_h_expr_0 is given
+            # acados v0.6.0 has no h at stage 0 unless con_h_expr_0 is given
             h = np.asarray(H_PATH(x, u)).ravel()
             out[f"{side}h"].append(gh[ng:] + h if gh.size > ng else np.full(h.size, np.nan))
     out = {key: np.array(v) for key, v in out.items()}
@@ -150,7 +150,7 @@ def qp_bound_errors(mpc, rng, rounds=1):
         if not key.endswith("_e"):
             e = e[:N]
             if key in ("lbx", "ubx", "lh", "uh"):
-                # stage 0: x bounds hold the initial state; h is absent on acados >= 0.4
+                # stage 0: x bounds hold the initial state; h is absent on acados v0.6.0
                 e, g_ = e[1:], g_[1:]
         assert g_.shape == e.shape, (key, g_.shape, e.shape)
         errors[key] = float(np.max(np.abs(g_ - e)))
