@@ -46,7 +46,7 @@ def g_casadi(x, u):
 TIP_PATH, TIP_TERMINAL = 1.45, (-0.15, -0.07)
 # closed-loop steps with active constraints: the SQP plans that ride the path bound for
 # longer stop converging within 300 Gauss-Newton iterations, the RTI states then reach the
-# bound at stage 0 (a hard constraint there on acados < 0.4)
+# bound at stage 0 (a hard constraint there on the PyPI acados 0.2.2)
 RESIDUAL_STEPS = {"SQP_RTI": 6, "SQP": 2}
 QP_TOL = 1e-11
 
