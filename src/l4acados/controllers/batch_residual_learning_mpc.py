@@ -86,6 +86,7 @@ class BatchSolveResult:
         return self.status.nonzero()[0].size == 0
 
     def describe(self) -> str:
+        """One line per failed instance: its index, status code and acados' message."""
         parts = []
         for i in self.failed:
             s = AcadosStatus.from_code(int(self.status[i]))
@@ -329,10 +330,12 @@ class BatchResidualLearningMPC(Engine):
         return self.solvers[i].get(stage, field_)
 
     def cost_set(self, i: int, stage: int, field_: str, value) -> None:
+        """Like ``AcadosOcpSolver.cost_set`` for instance ``i`` at ``stage``."""
         i, stage = check_index(i, self.n_batch), self._check_stage(stage)
         self.solvers[i].cost_set(stage, field_, np.asarray(value, dtype=float))
 
     def constraints_set(self, i: int, stage: int, field_: str, value) -> None:
+        """Like ``AcadosOcpSolver.constraints_set`` for instance ``i`` at ``stage``."""
         i, stage = check_index(i, self.n_batch), self._check_stage(stage)
         self.solvers[i].constraints_set(stage, field_, np.asarray(value, dtype=float))
 

@@ -120,6 +120,7 @@ class BatchZeroOrderGPMPC(BatchResidualLearningMPC):
         self._hook.set_common(W=noise_matrix(W, G, self.nx))
 
     def set_feedback_gain(self, K: np.ndarray | None) -> None:
+        """Common ancillary feedback ``K (nu, nx)`` (``u = û + K (x − x̂)``); ``None``: zero."""
         K = np.zeros((self.nu, self.nx)) if K is None else check_matrix(
             K, (self.nu, self.nx), "K")
         self._hook.set_common(K=K)

@@ -259,9 +259,11 @@ class ResidualLearningMPC(Engine):
         return X, U
 
     def cost_set(self, stage: int, field_: str, value) -> None:
+        """Like ``AcadosOcpSolver.cost_set`` (``yref``, ``W``, ...) at ``stage``."""
         self.solver.cost_set(stage, field_, value)
 
     def constraints_set(self, stage: int, field_: str, value) -> None:
+        """Like ``AcadosOcpSolver.constraints_set`` (``lbx``, ``ubu``, ...) at ``stage``."""
         self.solver.constraints_set(stage, field_, value)
 
     def get_stats(self) -> dict[str, Any]:
@@ -283,6 +285,7 @@ class ResidualLearningMPC(Engine):
         return v.as_dict()
 
     def reset_stats(self) -> None:
+        """Clear the statistics and the status of the last solve."""
         self.stats.reset(1)
         self._sqp_iter[:] = 0
         self.status[:] = 0

@@ -44,6 +44,7 @@ class StageLayout:
 
     @property
     def user(self) -> slice:
+        """The user's own parameters ``p[:np_user]``."""
         return slice(0, self.np_user)
 
     def __getitem__(self, name: str) -> slice:
@@ -69,6 +70,7 @@ class ParameterBuilder:
         self._syms: list[Any] = []
 
     def add(self, name: str, size: int) -> Any:
+        """A new block ``name`` of ``size`` entries: its CasADi symbol ``(size, 1)``."""
         if name in self._blocks:
             raise ValueError(f"parameter block {name!r} allocated twice: expected unique names")
         if int(size) < 0:
@@ -80,9 +82,11 @@ class ParameterBuilder:
         return s
 
     def symbols(self) -> list[Any]:
+        """The blocks' symbols in allocation order (appended to the user's ``p``)."""
         return list(self._syms)
 
     def layout(self) -> StageLayout:
+        """The finished :class:`StageLayout` (``np_total`` and a slice per block)."""
         return StageLayout(self.np_user, self._off, dict(self._blocks))
 
 
