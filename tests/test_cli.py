@@ -141,10 +141,15 @@ def test_a_solver_failure_is_one_line_with_exit_status_1():
 
 def test_bad_input_is_one_line_with_exit_status_1(cwd, tmp_path):
     proc = run_cli(["batch-montecarlo", "--n-batch", "0", "--out", str(tmp_path)], cwd,
+                   expect_rc=2)
+    assert proc.stderr.strip().splitlines()[-1].endswith("--n-batch >= 1, got 60 and 0")
+    proc = run_cli(["race", "--quick", "--rows", "nosuch", "--out", str(tmp_path)], cwd,
                    expect_rc=1)
-    assert proc.stderr.strip().splitlines()[-1] == (
-        "l4acados batch-montecarlo: error: bad input: n_batch: expected an int >= 1, got 0 "
-        "(--debug shows the traceback)")
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert proc.stderr.startswith("l4acados race: unknown rows ['nosuch']; expected keys")
+    proc = run_cli(["bench", "nn", "--quick", "--horizons", "0", "--out", str(tmp_path)], cwd,
+                   expect_rc=1)
+    assert "--horizons: expected integers >= 1, got 0" in proc.stderr
     proc = run_cli(["pendulum", "--steps", "0", "--out", str(tmp_path)], cwd, expect_rc=2)
     assert "--steps: expected a positive number of steps, got 0" in proc.stderr
 

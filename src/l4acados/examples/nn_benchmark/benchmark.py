@@ -399,6 +399,10 @@ def options_from_args(args: argparse.Namespace) -> BenchmarkOptions:
     warmup = args.warmup if args.warmup is not None else (5 if quick else 10)
     if steps < 1 or warmup < 0:
         raise SystemExit(f"--steps >= 1 and --warmup >= 0 expected, got {steps}, {warmup}")
+    for flag, vals in (("--layers", args.layers), ("--horizons", args.horizons),
+                       ("--threads", args.threads)):
+        if vals and min(vals) < 1:
+            raise SystemExit(f"{flag}: expected integers >= 1, got {' '.join(map(str, vals))}")
     if not quick and steps < 100:
         print(f"note: {steps} steps; the benchmark asks for >= 100 for its numbers")
     return BenchmarkOptions(
