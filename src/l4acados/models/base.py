@@ -14,6 +14,9 @@ Shapes (``N`` stages, ``nz = nx + nu`` inputs, ``ng`` outputs):
 - ``jacobian``: ``(N, ng, nz)``, :math:`\partial g / \partial z (z_k)`, or ``None``
   meaning "use zero" (a custom Jacobian approximation, e.g. for black boxes)
 - ``covariance``: ``(N, ng, ng)``, the predictive covariance :math:`\Sigma^d(z_k)`, or ``None``
+- ``hessian``: ``(N, ng, nz, nz)``, :math:`\partial^2 g_i / \partial z^2 (z_k)`, only
+  when asked for (``evaluate(..., hessian=True)``, implemented by
+  :meth:`ResidualModel._evaluate_hessian`), else ``None``
 
 Everything handed out is float64 numpy, C-contiguous and finite: the checks live in
 :meth:`ResidualModel.evaluate` so every implementation gets them.
@@ -38,6 +41,7 @@ class ResidualEvaluation:
     value: np.ndarray
     jacobian: np.ndarray | None = None
     covariance: np.ndarray | None = None
+    hessian: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -73,15 +77,29 @@ class ResidualModel(abc.ABC):
     def _evaluate(self, z: np.ndarray, *, jacobian: bool, covariance: bool) -> ResidualEvaluation:
         """Evaluate on a validated float64 batch ``z`` of shape ``(N, nz)``."""
 
-    def evaluate(
-        self, z: np.ndarray, *, jacobian: bool = True, covariance: bool = False
-    ) -> ResidualEvaluation:
-        """Value (and Jacobian, covariance) of the residual at all rows of ``z``.
+    def _evaluate_hessian(self, z: np.ndarray, *, jacobian: bool,
+                          covariance: bool) -> ResidualEvaluation:
+        """Like :meth:`_evaluate`, with ``hessian (N, ng, nz, nz)`` set too. Models with
+        second derivatives override it; this default raises :class:`NotImplementedError`."""
+        raise NotImplementedError(f"{type(self).__name__} provides no Hessian: expected a "
+                                  "model implementing _evaluate_hessian")
 
+    def evaluate(
+        self, z: np.ndarray, *, jacobian: bool = True, covariance: bool = False,
+        hessian: bool = False,
+    ) -> ResidualEvaluation:
+        """Value (and Jacobian, covariance, Hessian) of the residual at all rows of ``z``.
+
+        ``hessian=True`` adds ``hessian (N, ng, nz, nz)``, the second derivatives of each
+        output (computed only when asked for).
         Raises :class:`ResidualShapeError`, :class:`ResidualDtypeError` or
         :class:`NonFiniteError` on bad input or output.
         """
         z = as_batch(z, self.input_dim, name="residual model input z")
+        if hessian:
+            out = self._evaluate_hessian(z, jacobian=jacobian, covariance=covariance)
+            return _validated(out, z.shape[0], z.shape[1], self.output_dim, jacobian,
+                              covariance, type(self).__name__, want_hess=True)
         out = self._evaluate(z, jacobian=jacobian, covariance=covariance)
         if type(out) is _PrecheckedEvaluation and jacobian and not covariance:
             return out
@@ -150,7 +168,7 @@ def _check_array(arr, shape: tuple[int, ...], what: str, model: str) -> np.ndarr
 
 
 def _validated(out: ResidualEvaluation, n: int, nz: int, ng: int | None, want_jac: bool,
-               want_cov: bool, model: str) -> ResidualEvaluation:
+               want_cov: bool, model: str, want_hess: bool = False) -> ResidualEvaluation:
     if not isinstance(out, ResidualEvaluation):
         raise ResidualDtypeError(f"{model}._evaluate must return a ResidualEvaluation, "
                                  f"got {type(out).__name__}")
@@ -168,6 +186,10 @@ def _validated(out: ResidualEvaluation, n: int, nz: int, ng: int | None, want_ja
     cov = None
     if want_cov:
         cov = _check_array(out.covariance, (n, ng_out, ng_out), "covariance", model)
-    if value is out.value and jac is out.jacobian and cov is out.covariance:
+    hess = None
+    if want_hess:
+        hess = _check_array(out.hessian, (n, ng_out, nz, nz), "hessian", model)
+    if value is out.value and jac is out.jacobian and cov is out.covariance \
+            and hess is out.hessian:
         return out  # nothing converted: hand out the model's own result object
-    return ResidualEvaluation(value, jac, cov)
+    return ResidualEvaluation(value, jac, cov, hess)

@@ -29,6 +29,9 @@ Its BLAS work per call is two batched GEMMs and one triangular product per outpu
 (:mod:`l4acados.models.gp._posterior`); on top of it come the elementwise kernel work
 (``exp``) and a fixed cost of the Python layers (change detection, checks: about 0.1 ms
 with warm caches), compared side by side in ``benchmarks/bench_gp.py``.
+``evaluate(..., hessian=True)`` adds the closed-form Hessian of the posterior mean
+``(N, ng, nz, nz)`` (fast path only: :mod:`l4acados.models.gp._hessian`; the generic path
+raises :class:`~l4acados.errors.UnsupportedGPModelError`).
 ``path="generic"``: GPyTorch's own posterior (``model(x)``, exact Cholesky, no fast
 predictive variances) with the mean Jacobian by autograd, for every other model.
 ``path="auto"`` (default) takes the fast path when it covers the model, checked by
@@ -89,8 +92,10 @@ from l4acados.errors import (
     ResidualShapeError,
     UnsupportedGPModelError,
 )
+from l4acados.models._hessian import chain_hessian
 from l4acados.models.base import ResidualEvaluation, ResidualModel, as_batch
 from l4acados.models.features import FeatureSelector
+from l4acados.models.gp._hessian import MeanHessian
 from l4acados.models.gp._posterior import ExactPosterior, SoRPosterior, trajectory_points
 from l4acados.models.gp._structure import ClosedForm, GPyTorchGP, Unsupported
 from l4acados.models.gp._threads import ThreadLimit
@@ -396,6 +401,18 @@ class GPyTorchResidualModel(ResidualModel):
     def _evaluate(self, z, *, jacobian, covariance):
         with self._threads:
             return self._evaluate_unlimited(z, jacobian, covariance)
+
+    _mean_hessian: MeanHessian | None = None  # hessian=True (l4acados.models.gp._hessian)
+
+    def _evaluate_hessian(self, z, *, jacobian, covariance):
+        with self._threads:
+            out = self._evaluate_unlimited(z, jacobian, covariance)
+            self._mean_hessian = MeanHessian.refit(
+                self._mean_hessian, self._path, self._cf, *self._xy(),
+                self._inducing if self._approx is not None else None,
+                self._approx.jitter if self._approx is not None else 0.0, self._jitters())
+            hess = chain_hessian(self._selector, self._mean_hessian(self._features(z)))
+        return ResidualEvaluation(out.value, out.jacobian, out.covariance, hess)
 
     def _evaluate_unlimited(self, z: np.ndarray, jacobian: bool, covariance: bool
                             ) -> ResidualEvaluation:

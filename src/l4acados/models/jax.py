@@ -19,6 +19,12 @@ Value and Jacobian come from one jitted ``vmap(jacrev(fun, has_aux=True))`` (or
 one ``(N, ng, 1 + nf)`` array so that a single transfer brings them back. ``jax.jit``
 compiles once per batch shape ``(N, nf)``, i.e. once for a fixed horizon.
 
+``evaluate(..., hessian=True)`` runs a second jitted function, ``vmap`` of value,
+``jacrev`` and ``jax.hessian`` (forward-over-reverse) of ``fun``, and maps the feature
+Hessian back by :math:`\nabla^2_z g_i = S^\top \nabla^2_f \tilde g_i\, S`
+(``hessian (N, ng, nz, nz)``); it is compiled at the first such call, so calls without
+a Hessian are unchanged.
+
 Constructing a model calls ``jax.config.update("jax_enable_x64", True)``: this is a
 global JAX setting, and from then on JAX creates float64 arrays by default in the whole
 process. A ``fun`` that casts to float32 internally still computes in float32; the result
@@ -35,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from l4acados.errors import ResidualShapeError
+from l4acados.models._hessian import chain_hessian
 from l4acados.models.base import ResidualEvaluation, ResidualModel
 from l4acados.models.features import FeatureSelector
 
@@ -84,6 +91,7 @@ class JAXResidualModel(ResidualModel):
         self._output_dim = output_dim
         self._value_fn = jax.jit(jax.vmap(fun))
         self._jac_fns: dict[str, Callable[[Any], Any]] = {}
+        self._hess_fn: Callable[[Any], Any] | None = None
         self._ng_for_nf: dict[int, int] = {}
 
     @property
@@ -130,3 +138,22 @@ class JAXResidualModel(ResidualModel):
         value, jac_f = out[:, :, 0], out[:, :, 1:]
         jac_z = self._selector.chain(jac_f) if self._selector is not None else jac_f
         return ResidualEvaluation(value, jac_z)
+
+    def _evaluate_hessian(self, z, *, jacobian, covariance):
+        if covariance:
+            raise TypeError("JAXResidualModel has no predictive covariance: fun gives a "
+                            "point prediction")
+        feats = self._selector.select(z) if self._selector is not None else z
+        self._check_signature(feats.shape[1])
+        if self._hess_fn is None:
+            fun = self._fun
+
+            def row(f):
+                return fun(f), jax.jacrev(fun)(f), jax.hessian(fun)(f)
+
+            self._hess_fn = jax.jit(jax.vmap(row))
+        value, jac_f, hess_f = (np.asarray(a, dtype=np.float64)
+                                for a in self._hess_fn(feats))
+        sel = self._selector
+        jac = (sel.chain(jac_f) if sel is not None else jac_f) if jacobian else None
+        return ResidualEvaluation(value, jac, None, chain_hessian(sel, hess_f))

@@ -54,6 +54,16 @@ operations).
 
 Results are float64 numpy whatever the module's dtype (float32 modules compute in
 float32, then the result is converted).
+
+**Hessians** (``evaluate(..., hessian=True)``, ``hessian (N, ng, nz, nz)``, then
+:math:`S^\top \nabla^2_f \tilde g_i\, S`): compiled, per row reverse-over-reverse
+``vmap(jacrev(jacrev))`` with value and Jacobian as auxiliary outputs
+(:mod:`l4acados.models._torch_hessian`), traced per batch size like the
+value-and-Jacobian graph (kept beside it, checked once against the eager path); eager
+(``compile="eager"``, or a module whose Hessian cannot be traced: reason logged and kept in
+:attr:`PyTorchResidualModel.hessian_fallback_reason`), batch-wide double backward with
+``ng (1 + nf)`` autograd passes, which also serves data-dependent control flow. Calls
+without a Hessian are unchanged.
 """
 
 from __future__ import annotations
@@ -66,6 +76,8 @@ import torch
 from torch.func import functional_call, jacfwd, jacrev, vmap
 
 from l4acados.errors import ResidualShapeError
+from l4acados.models._hessian import chain_hessian
+from l4acados.models._torch_hessian import trace_value_jacobian_hessian
 from l4acados.models._torch_trace import (
     TraceError,
     selection_tensors,
@@ -114,6 +126,9 @@ class PyTorchResidualModel(ResidualModel):
         module cannot be traced (reason logged at WARNING); ``"trace"``: the same but a
         module that cannot be traced raises :class:`TraceError`; ``"eager"``: never trace.
     """
+
+    #: why the Hessian runs eagerly (``None`` while its graphs are in use or not yet tried)
+    hessian_fallback_reason: str | None = None
 
     def __init__(self, model: torch.nn.Module, *, feature_selector: FeatureSelector | None = None,
                  device: torch.device | str | None = None, dtype: torch.dtype | None = None,
@@ -374,3 +389,99 @@ class PyTorchResidualModel(ResidualModel):
             return self._evaluate(z, jacobian=True, covariance=False)
         finally:
             self._compile = mode
+
+    # --- Hessian (module docstring; graphs live in self._graphs under ("hessian", N)) ---
+
+    def _evaluate_hessian(self, z, *, jacobian, covariance):
+        if covariance:
+            raise TypeError("PyTorchResidualModel has no predictive covariance: a neural "
+                            "network gives a point prediction (use a GPyTorchResidualModel)")
+        self._refresh_if_changed()
+        if self._compile != "eager" and self.hessian_fallback_reason is None:
+            graph = self._graphs.get(("hessian", z.shape[0]))
+            if graph is None:
+                graph = self._build_hessian_graph(z)
+            if graph is not None:
+                return self._run_hessian_graph(graph, z)
+        return self._eager_hessian(z)
+
+    def _eager_hessian(self, z: np.ndarray) -> ResidualEvaluation:
+        feats_np = self._selector.select(z) if self._selector is not None else z
+        feats = torch.from_numpy(feats_np).to(device=self._device, dtype=self._dtype)
+        value, jac, hess = self._batched_hessian(feats)
+        value, jac_f, hess_f = (t.to(device="cpu", dtype=torch.float64).numpy()
+                                for t in (value, jac, hess))
+        self._remember_output_dim(value.shape[1])
+        sel = self._selector
+        jac_z = sel.chain(jac_f) if sel is not None else jac_f
+        return ResidualEvaluation(value, jac_z, None, chain_hessian(sel, hess_f))
+
+    def _batched_hessian(self, feats: torch.Tensor
+                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Value ``(N, ng)``, Jacobian ``(N, ng, nf)`` and Hessian ``(N, ng, nf, nf)`` by
+        batch-wide double backward (``ng (1 + nf)`` passes; rows do not interact). Unlike
+        ``vmap`` this also serves modules with data-dependent Python control flow."""
+        n, nf = feats.shape
+        with torch.enable_grad():
+            f = feats.detach().requires_grad_(True)
+            y = self._checked_value(self._forward(f), n)
+            ng = y.shape[1]
+            jac = torch.zeros((n, ng, nf), dtype=f.dtype, device=f.device)
+            hess = torch.zeros((n, ng, nf, nf), dtype=f.dtype, device=f.device)
+            for i in range(ng):
+                (g,) = torch.autograd.grad(y[:, i].sum(), f, retain_graph=True,
+                                           create_graph=True, allow_unused=True)
+                if g is None:
+                    continue
+                jac[:, i] = g.detach()
+                if not g.requires_grad:  # affine in f: zero Hessian
+                    continue
+                for p in range(nf):
+                    (h,) = torch.autograd.grad(g[:, p].sum(), f, retain_graph=True,
+                                               allow_unused=True)
+                    if h is not None:
+                        hess[:, i, p] = h
+        return y.detach(), jac, hess
+
+    def _run_hessian_graph(self, graph: Any, z: np.ndarray) -> ResidualEvaluation:
+        n, nz = z.shape
+        zt = torch.from_numpy(z)
+        flat = graph(zt.to(self._device), *self._graph_args).cpu()
+        out = flat.numpy()
+        ng = self._output_dim
+        if out.shape[0] != n * ng * (1 + nz + nz * nz):
+            raise ResidualShapeError(f"{type(self._model).__name__}: compiled Hessian graph "
+                                     f"for N={n} returned {out.shape[0]} numbers, expected "
+                                     f"{n * ng * (1 + nz + nz * nz)} (ng={ng})")
+        k, kj = n * ng, n * ng * (1 + nz)
+        return ResidualEvaluation(out[:k].reshape(n, ng), out[k:kj].reshape(n, ng, nz),
+                                  None, out[kj:].reshape(n, ng, nz, nz))
+
+    def _build_hessian_graph(self, z: np.ndarray) -> Any:
+        """Trace, check against the eager path on ``z`` and remember the Hessian graph for
+        ``N = len(z)``; ``None`` (reason logged) when the Hessian stays eager."""
+        n, nz = z.shape
+        try:
+            ref = self._eager_hessian(z)
+            graph = trace_value_jacobian_hessian(
+                self._model, self._names, self._n_params, self._graph_args, n=n, nz=nz,
+                n_sel=len(self._sel_tensors), device=self._device, dtype=self._dtype)
+            got = self._run_hessian_graph(graph, z)
+            eps = float(torch.finfo(self._dtype).eps)
+            for what, a, b in (("value", got.value, ref.value),
+                               ("jacobian", got.jacobian, ref.jacobian),
+                               ("hessian", got.hessian, ref.hessian)):
+                tol = 64 * eps * (1.0 + float(np.max(np.abs(b), initial=0.0)))
+                if not np.allclose(a, b, rtol=0.0, atol=tol, equal_nan=True):
+                    raise TraceError(f"the traced Hessian graph disagrees with the eager "
+                                     f"path ({what}: max |difference| "
+                                     f"{float(np.max(np.abs(a - b))):.3g}, tolerance {tol:.2g})")
+        except TraceError as exc:
+            if self._compile == "trace":
+                raise
+            self.hessian_fallback_reason = str(exc)
+            logger.warning("PyTorchResidualModel: eager Hessian for %s (%s)",
+                           type(self._model).__name__, exc)
+            return None
+        self._graphs[("hessian", n)] = graph
+        return graph
