@@ -36,6 +36,11 @@ import casadi as ca
 import numpy as np
 
 from l4acados._compat import horizon
+from l4acados.controllers.exact_hessian import (
+    ExactResidualDynamics,
+    check_exact_hessian,
+    wants_dynamics_hessian,
+)
 from l4acados.controllers.terms import (
     ParameterBuilder,
     ResidualDynamics,
@@ -212,7 +217,10 @@ def dynamics_terms(ocp, B: np.ndarray | None, mode: Linearization,
     uniform = bool(np.allclose(ts, ts[0], rtol=0, atol=1e-14))
     step = TimeStep(ts) if not uniform and mode == "embedded" else None
     nx, nu = int(ocp.model.x.shape[0]), int(ocp.model.u.shape[0])
-    dyn = ResidualDynamics(model, B, mode, nominal, horizon(ocp), nx, nu, step)
+    check_exact_hessian(ocp, mode)
+    exact = mode == "embedded" and B is not None and wants_dynamics_hessian(ocp)
+    dyn = (ExactResidualDynamics if exact else ResidualDynamics)(
+        model, B, mode, nominal, horizon(ocp), nx, nu, step)
     return nominal, [dyn] + ([step] if step is not None else [])
 
 

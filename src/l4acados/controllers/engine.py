@@ -27,7 +27,6 @@ from __future__ import annotations
 import logging
 import os
 import time
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -53,7 +52,6 @@ from l4acados.controllers.backends import BatchSolverBackend, ListBackend, Singl
 from l4acados.controllers.terms import ResidualDynamics, Term
 from l4acados.errors import (
     AcadosStatus,
-    L4acadosWarning,
     NonFiniteError,
     ResidualShapeError,
     ShapeError,
@@ -181,11 +179,6 @@ class Engine:
         so = ocp.solver_options
         self._nlp_solver_type = so.nlp_solver_type
         self._sqp = sqp_options(so)  # refuses what the loop cannot honour, before building
-        if linearization == "external" and so.hessian_approx == "EXACT":
-            warnings.warn("linearization='external' with hessian_approx='EXACT': the affine "
-                          "dynamics carry no curvature, so the Hessian lacks the dynamics' "
-                          "second-order terms (iterates differ from plain acados)",
-                          L4acadosWarning, stacklevel=4)
         if nominal_sensitivities not in ("integrator", "casadi"):
             raise ValueError("nominal_sensitivities must be 'integrator' or 'casadi', got "
                              f"{nominal_sensitivities!r}")
@@ -280,6 +273,7 @@ class Engine:
             self._dyn_pack = self._dyn.pack if self._packed else None
             N_, ng = self.N, self.ng
             self._shapes1 = ((N_, ng), (N_, ng, nz), (N_, ng, ng))
+            self._hess1 = self._dyn.needs_hessian()
 
     @property
     def last_evaluations(self) -> dict[Term, ResidualEvaluation]:
@@ -436,7 +430,7 @@ class Engine:
                 if h.needs_covariance:
                     cov = True
                     break
-            ev = self._eval1(Z, jacobian=True, covariance=cov)
+            ev = self._eval1(Z, jacobian=True, covariance=cov, hessian=self._hess1)
             sv, sj, sc = self._shapes1
             if not (ev.value.shape == sv and (ev.jacobian is None or ev.jacobian.shape == sj)
                     and (ev.covariance is None or ev.covariance.shape == sc)):
@@ -496,21 +490,25 @@ class Engine:
         for model, terms in self._groups:
             cov = any(t.needs_covariance() for t in terms) or (
                 dyn in terms and any(h.needs_covariance for h in self._cov_hooks))
+            hess = any(t.needs_hessian() for t in terms)
             if len(terms) == 1:
-                ev = model.evaluate(inputs[terms[0]], jacobian=True, covariance=cov)
+                ev = model.evaluate(inputs[terms[0]], jacobian=True, covariance=cov,
+                                    hessian=hess)
                 parts = {terms[0]: ev}
                 rows = inputs[terms[0]].shape[0]
             else:
                 ins = [inputs[t] for t in terms]
                 counts = [a.shape[0] for a in ins]
-                ev = model.evaluate(np.concatenate(ins), jacobian=True, covariance=cov)
+                ev = model.evaluate(np.concatenate(ins), jacobian=True, covariance=cov,
+                                    hessian=hess)
                 rows, parts, o = sum(counts), {}, 0
                 for t, c in zip(terms, counts, strict=True):
                     sl = slice(o, o + c)
                     o += c
                     parts[t] = ResidualEvaluation(
                         ev.value[sl], None if ev.jacobian is None else ev.jacobian[sl],
-                        None if ev.covariance is None else ev.covariance[sl])
+                        None if ev.covariance is None else ev.covariance[sl],
+                        None if ev.hessian is None else ev.hessian[sl])
             if ev.value.shape[0] != rows:
                 raise ResidualShapeError(f"{type(model).__name__}: value expected {rows} rows "
                                          f"(one per input row), got shape {ev.value.shape}")
@@ -775,7 +773,8 @@ def _take(ev: ResidualEvaluation | None, keep: np.ndarray) -> ResidualEvaluation
     rows = np.repeat(keep, ev.value.shape[0] // keep.size)
     return ResidualEvaluation(ev.value[rows],
                               None if ev.jacobian is None else ev.jacobian[rows],
-                              None if ev.covariance is None else ev.covariance[rows])
+                              None if ev.covariance is None else ev.covariance[rows],
+                              None if ev.hessian is None else ev.hessian[rows])
 
 
 def _with_exchange(ocp, N: int, nx: int, nu: int, np_total: int,

@@ -111,6 +111,10 @@ class Term(abc.ABC):
         """Whether the engine asks the model for its predictive covariance."""
         return False
 
+    def needs_hessian(self) -> bool:
+        """Whether the engine asks the model for its Hessian (``hessian_approx="EXACT"``)."""
+        return False
+
     @abc.abstractmethod
     def transform(self, ocp: Any, builder: ParameterBuilder) -> None:
         """Build time: modify the (already copied) OCP's expressions, allocating the
