@@ -1,10 +1,13 @@
 """hessian_approx="EXACT" with a learned dynamics residual is exactly acados (issue 19).
 
 Plain ``AcadosOcpSolver`` with DISCRETE dynamics ``RK4(f) + B_d g(z)``, ``g`` written in
-CasADi, against ``ResidualLearningMPC`` on the nominal cart-pole with ``g`` as a residual
+CasADi, against ``ResidualLearningMPC`` on the nominal ERK model with ``g`` as a residual
 model, both with ``hessian_approx="EXACT"``: an analytic ``g`` (``CallableResidualModel``
-with its analytic Jacobian and Hessian) and a small tanh MLP (``PyTorchResidualModel``,
-traced Hessian), input bound and tip constraint active. SQP at tol 1e-10 and SQP-RTI over a
+with its analytic Jacobian and Hessian) and a small tanh MLP on selected inputs
+(``PyTorchResidualModel``, traced Hessian), on a damped pendulum-like plant (the cart-pole's
+exact Hessian is indefinite: HPIPM fails without regularization, and with it SQP needs
+50-100 linearly converging iterations, whose count round-off decides), input and state
+bounds active. SQP at tol 1e-10 and SQP-RTI over a
 few closed-loop steps: the same status and iteration counts, X, U, pi and lam equal to
 1e-8. With ``exact_hess_dyn = 0`` acados drops the dynamics' curvature and so do we (the
 model is not asked for a Hessian). The external linearization with EXACT is refused.
@@ -16,69 +19,75 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from l4acados import ResidualLearningMPC
+from l4acados import ResidualLearningMPC, acados_template
 from l4acados.build import build_ocp_solver
 from l4acados.errors import UnsupportedOcpError
-from l4acados.examples.pendulum.model import CartPoleParameters, cartpole_ocp, cartpole_rk4
 from l4acados.models import CallableResidualModel
 from l4acados.transform import erk_step
 
-PAR = CartPoleParameters()
 N = 20
+TF = 2.0
 ATOL = 1e-8
 STEPS = 3
-FMAX = 12.0
-X0 = np.array([0.0, 0.8, 0.0, 0.0])
-B_RES = np.array([[0, 0], [0, 0], [1.0, 0], [0, 1.0]])
+FMAX = 1.0
+X0 = np.array([1.5, 0.0])
+B_RES = np.eye(2)
 
-# --- the analytic residual g(z), z = (p, θ, v, ω, F): curvature in θ, v, ω, F -------------
-A1, A2, A3 = 0.8, 0.3, 0.5
+# --- a damped pendulum-like plant x = (p, v), u = F, and the analytic residual g(z),
+# z = (p, v, F), with curvature in every input ---------------------------------------------
+A1, A2, A3 = 0.06, 0.04, 0.05
+
+
+def f_nominal(x, u):
+    return ca.vertcat(x[1], u[0] - 0.8 * ca.sin(x[0]) - 0.1 * x[1])
 
 
 def g_casadi(z):
-    th, v, w, F = z[1], z[2], z[3], z[4]
-    return ca.vertcat(A1 * w * ca.sin(th) + A2 * v ** 2, A3 * F * ca.cos(th) - A2 * w ** 2)
+    p, v, F = z[0], z[1], z[2]
+    return ca.vertcat(A1 * v * ca.sin(p) + A2 * v ** 2, A3 * F * ca.cos(p) - A2 * p ** 2)
 
 
 def g_numpy(z):
-    th, v, w, F = z[:, 1], z[:, 2], z[:, 3], z[:, 4]
-    return np.stack([A1 * w * np.sin(th) + A2 * v ** 2, A3 * F * np.cos(th) - A2 * w ** 2], 1)
+    p, v, F = z[:, 0], z[:, 1], z[:, 2]
+    return np.stack([A1 * v * np.sin(p) + A2 * v ** 2, A3 * F * np.cos(p) - A2 * p ** 2], 1)
 
 
 def g_jac(z):
-    th, v, w, F = z[:, 1], z[:, 2], z[:, 3], z[:, 4]
-    J = np.zeros((z.shape[0], 2, 5))
-    J[:, 0, 1] = A1 * w * np.cos(th)
-    J[:, 0, 2] = 2 * A2 * v
-    J[:, 0, 3] = A1 * np.sin(th)
-    J[:, 1, 1] = -A3 * F * np.sin(th)
-    J[:, 1, 3] = -2 * A2 * w
-    J[:, 1, 4] = A3 * np.cos(th)
+    p, v, F = z[:, 0], z[:, 1], z[:, 2]
+    J = np.zeros((z.shape[0], 2, 3))
+    J[:, 0, 0] = A1 * v * np.cos(p)
+    J[:, 0, 1] = A1 * np.sin(p) + 2 * A2 * v
+    J[:, 1, 0] = -A3 * F * np.sin(p) - 2 * A2 * p
+    J[:, 1, 2] = A3 * np.cos(p)
     return J
 
 
 def g_hess(z):
-    th, w, F = z[:, 1], z[:, 3], z[:, 4]
-    H = np.zeros((z.shape[0], 2, 5, 5))
-    H[:, 0, 1, 1] = -A1 * w * np.sin(th)
-    H[:, 0, 1, 3] = H[:, 0, 3, 1] = A1 * np.cos(th)
-    H[:, 0, 2, 2] = 2 * A2
-    H[:, 1, 1, 1] = -A3 * F * np.cos(th)
-    H[:, 1, 1, 4] = H[:, 1, 4, 1] = -A3 * np.sin(th)
-    H[:, 1, 3, 3] = -2 * A2
+    p, v, F = z[:, 0], z[:, 1], z[:, 2]
+    H = np.zeros((z.shape[0], 2, 3, 3))
+    H[:, 0, 0, 0] = -A1 * v * np.sin(p)
+    H[:, 0, 0, 1] = H[:, 0, 1, 0] = A1 * np.cos(p)
+    H[:, 0, 1, 1] = 2 * A2
+    H[:, 1, 0, 0] = -A3 * F * np.cos(p) - 2 * A2
+    H[:, 1, 0, 2] = H[:, 1, 2, 0] = -A3 * np.sin(p)
     return H
 
 
-# --- a small MLP (θ, ω, F) -> 2, the same weights in CasADi and torch --------------------
+# --- a small MLP (p, v, F) -> 2 on the selected inputs (v, p, F), the same weights in CasADi
+# and torch ----------------------------------------------------------------------------------
 _rng = np.random.default_rng(7)
 W1, b1 = 0.8 * _rng.standard_normal((8, 3)), 0.3 * _rng.standard_normal(8)
-W2, b2 = 0.3 * _rng.standard_normal((2, 8)), 0.1 * _rng.standard_normal(2)
-MLP_IDX = [1, 3, 4]
+W2, b2 = 0.015 * _rng.standard_normal((2, 8)), 0.01 * _rng.standard_normal(2)
+MLP_IDX = [1, 0, 2]
 
 
 def mlp_casadi(z):
     f = ca.vertcat(*[z[i] for i in MLP_IDX])
     return ca.mtimes(ca.DM(W2), ca.tanh(ca.mtimes(ca.DM(W1), f) + ca.DM(b1))) + ca.DM(b2)
+
+
+def mlp_numpy(z):
+    return W2 @ np.tanh(W1 @ z[MLP_IDX] + b1) + b2
 
 
 def mlp_model():
@@ -92,7 +101,7 @@ def mlp_model():
         net[0].bias.copy_(torch.from_numpy(b1))
         net[2].weight.copy_(torch.from_numpy(W2))
         net[2].bias.copy_(torch.from_numpy(b2))
-    return PyTorchResidualModel(net, feature_selector=FeatureSelector.from_indices(MLP_IDX, 5))
+    return PyTorchResidualModel(net, feature_selector=FeatureSelector.from_indices(MLP_IDX, 3))
 
 
 class CountingModel(CallableResidualModel):
@@ -105,25 +114,46 @@ class CountingModel(CallableResidualModel):
             self.hessian_calls += 1
             return g_hess(z)
 
-        super().__init__(g_numpy, g_jac, hessian=hess, input_dim=5, output_dim=2)
+        super().__init__(g_numpy, g_jac, hessian=hess, input_dim=3, output_dim=2)
 
 
 RESIDUALS = {"analytic": (g_casadi, CountingModel), "mlp": (mlp_casadi, mlp_model)}
 
 
-def _ocp(typ: str, name: str, exact_hess_dyn: int = 1, regularize: str | None = "PROJECT"):
-    """The cart-pole with unit weights on v, ω, F; its exact Hessian is indefinite (HPIPM
-    fails on it), so acados' regularization is on by default."""
-    ocp = cartpole_ocp(PAR, nlp_solver_type=typ, fmax=FMAX, name=name)
-    ocp.cost.W = np.diag([2e3, 2e3, 1.0, 1.0, 1.0])
-    ocp.cost.W_e = np.diag([2e3, 2e3, 1.0, 1.0])
+def _ocp(typ: str, name: str, exact_hess_dyn: int = 1, regularize: str | None = None):
+    """Swing the plant from p = 1.5 to rest with |F| <= FMAX (active) and v <= 0.9."""
+    at = acados_template()
+    ocp = at.AcadosOcp()
+    m = at.AcadosModel()
+    m.name = name
+    m.x, m.u, m.xdot = ca.SX.sym("x", 2), ca.SX.sym("u", 1), ca.SX.sym("xdot", 2)
+    m.f_expl_expr = f_nominal(m.x, m.u)
+    m.f_impl_expr = m.xdot - m.f_expl_expr
+    ocp.model = m
+    ocp.dims.N = N
+    ocp.cost.cost_type = ocp.cost.cost_type_e = "LINEAR_LS"
+    ocp.cost.Vx = np.vstack([np.eye(2), np.zeros((1, 2))])
+    ocp.cost.Vu = np.array([[0.0], [0.0], [1.0]])
+    ocp.cost.Vx_e = np.eye(2)
+    ocp.cost.W, ocp.cost.W_e = np.diag([10.0, 1.0, 0.1]), np.diag([10.0, 1.0])
+    ocp.cost.yref, ocp.cost.yref_e = np.zeros(3), np.zeros(2)
+    c = ocp.constraints
+    c.lbu, c.ubu, c.idxbu = np.array([-FMAX]), np.array([FMAX]), np.array([0])
+    c.lbx, c.ubx, c.idxbx = np.array([-0.9]), np.array([0.9]), np.array([1])
+    c.x0 = X0
     so = ocp.solver_options
+    so.tf = TF
+    so.qp_solver = "PARTIAL_CONDENSING_HPIPM"
+    so.integrator_type = "ERK"
+    so.sim_method_num_stages, so.sim_method_num_steps = 4, 1
+    so.nlp_solver_type = typ
     so.hessian_approx = "EXACT"
     so.exact_hess_dyn = exact_hess_dyn
     if regularize is not None:
         so.regularize_method = regularize
     so.nlp_solver_max_iter = 200
-    ocp.constraints.x0 = X0
+    so.qp_solver_iter_max = 100
+    so.tol = 1e-8
     return ocp
 
 
@@ -135,7 +165,7 @@ def reference_ocp(typ: str, residual: str, **kw):
     p0 = ca.SX.sym("p", 0)
     fc = ca.Function("fc", [m.x, m.u, p0], [m.f_expl_expr])
     g = RESIDUALS[residual][0](ca.vertcat(m.x, m.u))
-    m.disc_dyn_expr = erk_step(fc, m.x, m.u, p0, 1.0 / N, 4, 1) + ca.mtimes(ca.DM(B_RES), g)
+    m.disc_dyn_expr = erk_step(fc, m.x, m.u, p0, TF / N, 4, 1) + ca.mtimes(ca.DM(B_RES), g)
     m.f_expl_expr = m.f_impl_expr = m.xdot = None
     ocp.solver_options.integrator_type = "DISCRETE"
     return ocp
@@ -146,14 +176,16 @@ def ours_ocp(typ: str, residual: str, **kw):
                 f"{kw.get('regularize') or ''}".lower(), **kw)
 
 
+_X, _U = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
+_F = ca.Function("F", [_X, _U], [erk_step(
+    ca.Function("f", [_X, _U, ca.SX.sym("p", 0)], [f_nominal(_X, _U)]), _X, _U,
+    ca.SX.sym("p", 0), TF / N, 4, 1)])
+
+
 def true_step(x, u, residual):
     z = np.concatenate([x, u])
-    if residual == "analytic":
-        g = g_numpy(z[None])[0]
-    else:
-        f = z[MLP_IDX]
-        g = W2 @ np.tanh(W1 @ f + b1) + b2
-    return cartpole_rk4(x, u, 1.0 / N, PAR) + B_RES @ g
+    g = g_numpy(z[None])[0] if residual == "analytic" else mlp_numpy(z)
+    return np.asarray(_F(x, u)).ravel() + B_RES @ g
 
 
 def _pair(typ, residual, **kw):
@@ -189,6 +221,8 @@ def _compare(ref, mpc, residual, typ):
         U = np.array([ref.get(k, "u") for k in range(N)])
         if step == 0 and typ == "SQP":
             assert np.isclose(np.abs(U).max(), FMAX, atol=1e-6)  # the input bound is active
+            X = np.array([ref.get(k, "x") for k in range(N + 1)])
+            assert np.isclose(np.abs(X[:, 1]).max(), 0.9, atol=1e-6)  # so is the v bound
         x = true_step(x, U[0], residual)
     return iters
 
@@ -210,7 +244,7 @@ def test_exact_sqp_rti_equals_acados(residual):
 
 def test_exact_other_regularization_equals_acados():
     """regularize_method passes through: acados regularizes the same Hessian."""
-    ref, mpc, _ = _pair("SQP", "analytic", regularize="MIRROR")
+    ref, mpc, _ = _pair("SQP", "analytic", regularize="PROJECT")
     _set_tol(ref, 1e-10)
     _set_tol(mpc, 1e-10)
     _compare(ref, mpc, "analytic", "SQP")
