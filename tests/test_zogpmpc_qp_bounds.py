@@ -28,7 +28,6 @@ import numpy as np
 import pytest
 
 from l4acados import ZeroOrderGPMPC
-from l4acados._acados import acados
 from l4acados.models import CallableResidualModel
 from l4acados.uncertainty.custom_update import packaged_template, template_override
 from test_uncertainty_custom_update import (
@@ -52,7 +51,6 @@ from test_uncertainty_custom_update import (
 )
 
 TOL = 1e-10
-PYPI = acados().kind == "pypi"
 
 _x, _u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
 H_PATH = ca.Function("h", [_x, _u], [h_path(_x, _u)])
@@ -171,24 +169,16 @@ def test_qp_holds_the_tightened_bounds_of_its_own_iterate(mpc, backend):
     mpc.backend = backend
     errors = qp_bound_errors(mpc, np.random.default_rng(7 + (backend == "c")))
     mpc.backend = "c"
-    if PYPI:
-        # the PyPI acados (0.2.2.post92) fills the QP's bound vectors in the preparation
-        # phase (v0.6.0: in the feedback phase): bounds written after it (by either
-        # backend) reach the QP of the *next* iteration only. A defect of the controller
-        # on that acados, reported; this turns into a failure once it is fixed.
-        if all(v <= TOL for v in errors.values()):
-            pytest.fail("the tightened bounds reached the QP of their own iteration on the "
-                        "PyPI acados: the lag is fixed, make this test strict there too")
-        pytest.xfail(f"PyPI acados: the QP uses the bounds of the previous iteration "
-                     f"(largest deviations {max(errors.values()):.3g})")
+    # the PyPI acados (0.2.2.post92) fills the QP's bound vectors in the preparation phase
+    # (v0.6.0: in the feedback phase): there the hook moves the QP's bounds itself ("c")
+    # or prepares again ("numpy"), so the QP of this iteration has this iteration's bounds
     assert_small(errors)
 
 
 @pytest.mark.parametrize("backend", ["c", "numpy"])
 def test_qp_bounds_at_a_repeated_iterate(mpc, backend):
-    """The same iterate and settings twice: the second QP sees the tightening of the first
-    even with the bound lag of the PyPI acados, so this checks what the backend wrote on
-    both acados."""
+    """The same iterate and settings twice: the second QP holds the tightening of its own
+    iterate too (a shift of the QP's bounds applied twice would show here)."""
     mpc.backend = backend
     errors = qp_bound_errors(mpc, np.random.default_rng(3 + (backend == "c")), rounds=2)
     mpc.backend = "c"

@@ -15,7 +15,10 @@ source: acados >= 0.4, 0.6.0 tested):
 - C: ``ocp_nlp_constraints_model_set(config, dims, in, k, ...)`` |
   ``(config, dims, in, out, k, ...)``; ``ocp_nlp_get(config, solver, ...)`` |
   ``(solver, ...)``;
-- batch solver: absent | ``AcadosOcpBatchSolver`` (OpenMP).
+- batch solver: absent | ``AcadosOcpBatchSolver`` (OpenMP);
+- when the NLP's bounds enter the QP: in the preparation phase (``rti_phase 1``; the
+  constraint modules have no ``update_qp_vectors``) | in the feedback phase
+  (:func:`qp_bounds_set_in_preparation`).
 
 Which generation is present is *detected* (attributes of ``acados_template``, signatures in
 the installed C headers), never read from a version number: the ``acados_template`` of
@@ -39,7 +42,8 @@ __all__ = [
     "C_COMPAT_HEADER", "c_compat_header", "generate", "has_batch_solver",
     "horizon", "load_batch_solver", "load_cython_solver", "load_ctypes_solver",
     "make_consistent", "set_batch_functionality",
-    "problem_description", "set_acados_paths", "set_export_paths", "set_horizon",
+    "problem_description", "qp_bounds_set_in_preparation", "set_acados_paths",
+    "set_export_paths", "set_horizon",
     "set_problem_name", "without_zoro_description",
 ]
 
@@ -270,6 +274,23 @@ def _c_signatures() -> tuple[bool, bool]:
     return with_out, get_with_config
 
 
+@functools.cache
+def qp_bounds_set_in_preparation() -> bool:
+    """Whether this acados copies the NLP's bounds into its QP in the preparation phase
+    (``rti_phase 1``), so that bounds set between the phases reach only the next QP.
+
+    Read from the installed ``ocp_nlp_constraints_common.h``: acados >= 0.4 has a separate
+    ``update_qp_vectors`` in the constraint modules' config, run in the feedback phase;
+    before, ``update_qp_matrices`` (preparation) also evaluated the bounds.
+    """
+    header = (acados().include_dir / "acados" / "ocp_nlp" /
+              "ocp_nlp_constraints_common.h")
+    text = header.read_text()
+    if "(*update_qp_matrices)" not in text:
+        raise RuntimeError(f"{header}: expected the constraint modules' update_qp_matrices")
+    return "(*update_qp_vectors)" not in text
+
+
 def c_compat_header() -> str:
     """``l4a_acados_compat.h``: the acados C calls l4acados' custom updates make, as macros
     with one signature for every acados version."""
@@ -287,4 +308,6 @@ def c_compat_header() -> str:
         f"    {set_call}\n"
         "#define L4A_NLP_GET(config, solver, field, value) \\\n"
         f"    {get_call}\n"
+        "/* 1: the QP takes the bounds in rti_phase 1 (acados < 0.4), 0: in rti_phase 2 */\n"
+        f"#define L4A_QP_BOUNDS_IN_PREPARATION {int(qp_bounds_set_in_preparation())}\n"
         "#endif\n")

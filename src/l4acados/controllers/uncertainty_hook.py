@@ -15,6 +15,19 @@ in each instance's solver: one call per instance and iteration) and ``"numpy"`` 
 read through the Python interface, :mod:`l4acados.uncertainty.propagate`, bounds set with
 ``constraints_set``). Every instance has its own settings (``P0``, nominal bounds; ``K``,
 ``Σ_w``, ``γ`` set for all at once by the fronts).
+
+The QP solved in the feedback phase uses the bounds tightened in this iteration on every
+acados. acados >= 0.4 copies the model's bounds into the QP in the feedback phase; an older
+acados (the PyPI build; :func:`l4acados._compat.qp_bounds_set_in_preparation`, read from its
+headers) already did so in the preparation phase, so bounds written after it would reach
+only the next QP. There, the ``"c"`` backend also moves the QP's bound vectors by the change
+of each bound it writes (:math:`d_{lb} \mathrel{+}= lb_{new} - lb_{prep}`,
+:math:`d_{ub} \mathrel{-}= ub_{new} - ub_{prep}` in acados' negated upper layout; no extra
+cost beyond a few vector entries), and the ``"numpy"`` backend, which cannot write the QP
+through acados' Python interface, runs acados' preparation phase of the instance once more
+after writing the bounds: one more linearization (dynamics, cost and constraint Jacobians
+at the same iterate) per instance and iteration, on that acados only, counted in
+``time_hooks``.
 """
 
 from __future__ import annotations
@@ -24,6 +37,8 @@ from typing import Any
 
 import numpy as np
 
+from l4acados._compat import qp_bounds_set_in_preparation
+from l4acados._output import capture
 from l4acados.errors import PropagationError, ShapeError
 from l4acados.models.base import ResidualEvaluation
 from l4acados.uncertainty.propagate import constraint_backoffs, propagate_covariances
@@ -143,9 +158,24 @@ class UncertaintyHook:
                     self._check(row, i, "update")
             else:
                 self._update_numpy(i, np.zeros((N, lay.nd, lay.nd)) if Sd is None else Sd[a])
+                if qp_bounds_set_in_preparation():
+                    self._prepare_again(i)
             self._last_backend[i] = self.backend
         self._have[active] = True
         self.updates += 1
+
+    def _prepare_again(self, i: int) -> None:
+        """acados' preparation phase of instance ``i`` again, at the same iterate and
+        parameters (same QP matrices), so that its QP takes the bounds just written (an
+        acados that copies bounds into the QP in the preparation phase). Its status is
+        that of the preparation before, reported by the controller."""
+        solver = self.solvers[i]
+        solver.options_set("rti_phase", 1)
+        capture.begin()  # acados' C output -> l4acados._output
+        try:
+            solver.solve()
+        finally:
+            capture.end()
 
     def _check(self, data: np.ndarray, i: int, what: str) -> None:
         status = int(data[1])

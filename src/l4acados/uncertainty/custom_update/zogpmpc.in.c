@@ -15,7 +15,16 @@
  *   beta_j = gamma_j sqrt((C_j + D_j K) Sigma_k (C_j + D_j K)^T),
  * with C_j, D_j the QP's constraint Jacobians (DCt = [D^T; C^T]; unit rows for bounds).
  * The tightened bounds are written with ocp_nlp_constraints_model_set and enter the QP of
- * rti_phase 2.
+ * rti_phase 2. acados >= 0.4 copies the bounds into the QP in rti_phase 2; an older acados
+ * (L4A_QP_BOUNDS_IN_PREPARATION, detected from its headers by l4acados._compat) already
+ * did so in rti_phase 1, from the bounds then in the model. There, every written entry j
+ * also moves the QP's bound by the change of the model bound (acados' layout, for QP
+ * d = [lb - c; c - ub] at the iterate's constraint values c; upper part negated):
+ *   d[o + j]      += lb_new[j] - lb_model[j]      (lower bound fields)
+ *   d[ni + o + j] -= ub_new[j] - ub_model[j]      (upper bound fields, ni = nb + ng + nh),
+ * o the field's offset in [lbu, lbx, lg, lh] (0, nbu, nb, nb + ng); the same change goes
+ * to the copies of d that acados keeps (the constraint module's fun, the NLP's ineq_fun),
+ * so residuals and a later copy into the QP agree.
  *
  * data protocol (double array; matrices row-major):
  *   data[0] = 1 (configure): [1, status, K, W, B_d, gamma, nominal bounds]     length {{ cfg_len }}
@@ -31,6 +40,10 @@
 
 #include "acados_c/ocp_nlp_interface.h"
 #include "l4a_acados_compat.h"
+#if L4A_QP_BOUNDS_IN_PREPARATION
+#include "acados/ocp_nlp/ocp_nlp_common.h"
+#include "acados/ocp_nlp/ocp_nlp_constraints_bgh.h"
+#endif
 #include "blasfeo_d_aux.h"
 #include "blasfeo_d_blasfeo_api.h"
 
@@ -79,7 +92,40 @@ typedef struct
     double *nominal;
     double *bound;
     ocp_nlp_out *out;                       /* the iterate (acados >= 0.4 sets bounds with it) */
+    ocp_nlp_memory *nlp_mem;                /* acados' NLP memory (its QP) */
 } l4a_memory;
+
+#if L4A_QP_BOUNDS_IN_PREPARATION
+/* The QP of this acados holds the bounds of rti_phase 1: move it (and acados' copies of
+ * its bound residuals) by the change from the model's bound to `bound`, before `bound` is
+ * written into the model. `lower`: a lower bound field; `part`: 0 lbu/ubu, 1 lbx/ubx,
+ * 2 lg/ug, 3 lh/uh; `size` entries. */
+static void l4a_shift_qp_bounds(ocp_nlp_config *config, ocp_nlp_dims *dims, ocp_nlp_in *in,
+                                l4a_memory *mem, int k, int lower, int part, int size,
+                                const double *bound)
+{
+    ocp_nlp_constraints_bgh_dims *cd = (ocp_nlp_constraints_bgh_dims *) dims->constraints[k];
+    ocp_nlp_constraints_bgh_model *model = (ocp_nlp_constraints_bgh_model *) in->constraints[k];
+    ocp_nlp_memory *nlp_mem = mem->nlp_mem;
+    const int ni = cd->nb + cd->ng + cd->nh;
+    const int offsets[4] = { 0, cd->nbu, cd->nb, cd->nb + cd->ng };
+    const int o = offsets[part] + (lower ? 0 : ni);
+    const double sign = lower ? 1.0 : -1.0;
+    struct blasfeo_dvec *vec[3] = {
+        nlp_mem->qp_in->d + k, nlp_mem->ineq_fun + k,
+        config->constraints[k]->memory_get_fun_ptr(nlp_mem->constraints[k]) };
+    for (int v = 0; v < 3; v++)
+    {
+        int seen = 0;  /* a buffer shared by two of them moves once */
+        for (int w = 0; w < v; w++)
+            seen |= vec[w]->pa == vec[v]->pa;
+        if (seen)
+            continue;
+        for (int j = 0; j < size; j++)
+            BLASFEO_DVECEL(vec[v], o + j) += sign * (bound[j] - BLASFEO_DVECEL(&model->d, o + j));
+    }
+}
+#endif
 
 static int l4a_max1(int n) { return n > 0 ? n : 1; }
 
@@ -183,6 +229,9 @@ static void l4a_configure(l4a_memory *mem, const double *data)
             beta[j] = b;
             mem->bound[idx[j]] {{ "+=" if f.lower else "-=" }} b;
         }
+#if L4A_QP_BOUNDS_IN_PREPARATION
+        l4a_shift_qp_bounds(config, dims, in, mem, k, {{ 1 if f.lower else 0 }}, {{ {"bu": 0, "bx": 1, "g": 2, "h": 3}[f.field[1:]] }}, {{ f.size }}, mem->bound);
+#endif
         L4A_CONSTRAINTS_MODEL_SET(config, dims, in, mem->out, k, "{{ f.field }}", mem->bound);
     }
 {%- endmacro %}
@@ -285,6 +334,7 @@ static int l4a_propagate_and_tighten(ocp_nlp_config *config, ocp_nlp_dims *dims,
     if (nlp_mem == NULL || nlp_mem->qp_in == NULL)
         return -4;
     ocp_qp_in *qp = nlp_mem->qp_in;
+    mem->nlp_mem = nlp_mem;
     blasfeo_pack_tran_dmat(nx, nx, data + L4A_UPD_P0, nx, &mem->Sigma[0], 0, 0);
     l4a_tighten_first(config, dims, in, mem, data);
     for (int k = 0; k < L4A_N; k++)
