@@ -33,6 +33,8 @@ _LAZY = {
     "BatchResidualLearningMPC": "l4acados.controllers.batch_residual_learning_mpc",
     "BatchSolveResult": "l4acados.controllers.batch_residual_learning_mpc",
     "BatchZeroOrderGPMPC": "l4acados.controllers.batch_zero_order_gpmpc",
+    "LearnedCost": "l4acados.learned",
+    "LearnedConstraint": "l4acados.learned",
 }
 
 

@@ -126,3 +126,8 @@ class BatchSolverError(SolverError):
         L4acadosError.__init__(self, f"acados {where}: {len(self.failed)} of "
                                f"{result.status.size} instances failed: {result.describe()}")
         self.status = AcadosStatus.from_code(worst)
+
+
+class TermError(L4acadosError, ValueError):
+    """A learned cost or constraint term does not fit the OCP (rows out of range or
+    repeated, bounds given where the OCP's apply, penalties without slacks)."""
