@@ -154,6 +154,16 @@ def soft_reference(ocp):
     c.Zl_e, c.Zu_e, c.zl_e, c.zu_e = (np.array([10.0]),) * 2 + (np.array([1.0]),) * 2
 
 
+def initial_terms():
+    return [LearnedConstraint(path_model(rows=[0]), stage="initial", lower=-1.0, upper=1.0)]
+
+
+def initial_reference(ocp):
+    m, con = ocp.model, ocp.constraints
+    m.con_h_expr_0 = ell_path_ca(m.x, m.u)[0]
+    con.lh_0, con.uh_0 = np.array([-1.0]), np.array([1.0])
+
+
 PROBLEMS = {
     "nls": (lambda typ: base("NONLINEAR_LS", typ), nls_terms, nls_reference),
     "conl": (conl_ocp, conl_terms, conl_reference),
@@ -161,6 +171,9 @@ PROBLEMS = {
     "hard_h": (lambda typ: base("LINEAR_LS", typ), hard_terms, hard_reference),
     "soft_h": (lambda typ: base("NONLINEAR_LS", typ), soft_terms, soft_reference),
 }
+if HAS_H0:  # initial-stage nonlinear constraints (con_h_expr_0): acados >= 0.4
+    PROBLEMS["initial_h"] = (lambda typ: base("NONLINEAR_LS", typ), initial_terms,
+                             initial_reference)
 
 
 def reference_ocp(name, typ):
@@ -211,6 +224,10 @@ def test_rti_iterates_equal_plain_acados(solvers, name):
             assert_same_iterate(a, b)
             active += int(np.sum(np.abs(b[3]) > 1e-6))
     assert active > 0  # some constraint (bounds, h) is active
+    if name == "soft_h":  # the soft rows are violated (slacks at work)
+        assert max(np.abs(ref.get(k, "su")).max() for k in range(1, N + 1)) > 1e-3
+    if name == "initial_h":  # |0.05 F_0 + ...| <= 1 holds F_0 below the input bound 40
+        assert abs(ref.get(0, "u")[0]) < 25.0
 
 
 @pytest.mark.parametrize("name", list(PROBLEMS))

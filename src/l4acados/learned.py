@@ -331,13 +331,8 @@ class LearnedCost(LearnedTerm):
             else:
                 self.m = ny
         self._check_output_dim()
-        for t in targets[1:]:  # the copied initial cost must take the term as the path does
-            ct = getattr(cost, f"cost_type{t}")
-            if ct != ctype:
-                raise UnsupportedOcpError(f"{self._what()}: the initial cost (copied from the "
-                                          f"path) is {ct}, the path cost {ctype}")
         ell = self._affine(builder, z)
-        for t in targets:
+        for t in targets:  # the inherited initial cost is the path's (maybe rewritten to NLS)
             self._add_to(ocp, t, getattr(cost, f"cost_type{t}"), ell)
         if self.stage == "terminal":
             self._set_stages([N])
