@@ -133,6 +133,19 @@ def hard_reference(ocp):
 VMAX = 0.9
 
 
+def soft_ocp(typ):
+    """A soft bound on ω (its slack comes before those of h in acados' order). (A soft
+    input bound would do too, but there acados' own SQP and SQP-RTI converge to different
+    points on the PyPI acados.)"""
+    ocp = base("NONLINEAR_LS", typ)
+    ocp.constraints.idxbx = np.array([3])
+    ocp.constraints.lbx, ocp.constraints.ubx = np.array([-3.0]), np.array([3.0])
+    ocp.constraints.idxsbx = np.array([0])
+    ocp.cost.Zl, ocp.cost.Zu = np.array([20.0]), np.array([20.0])
+    ocp.cost.zl, ocp.cost.zu = np.array([5.0]), np.array([5.0])
+    return ocp
+
+
 def soft_terms():
     return [LearnedConstraint(path_model(rows=[1]), lower=-VMAX, upper=VMAX, soft=True,
                               Zu=50.0, zu=2.0),
@@ -147,8 +160,8 @@ def soft_reference(ocp):
     con.lh = np.array([-2.0, -VMAX])
     con.uh = np.array([2.0, VMAX])
     con.idxsh = np.array([1])
-    c.Zl, c.Zu, c.zl, c.zu = (np.array([0.0]), np.array([50.0]), np.array([0.0]),
-                              np.array([2.0]))
+    c.Zl, c.Zu, c.zl, c.zu = (np.array([20.0, 0.0]), np.array([20.0, 50.0]),
+                              np.array([5.0, 0.0]), np.array([5.0, 2.0]))
     m.con_h_expr_e = m.con_h_expr_e + ell_term_ca(x)
     con.idxsh_e = np.array([0])
     c.Zl_e, c.Zu_e, c.zl_e, c.zu_e = (np.array([10.0]),) * 2 + (np.array([1.0]),) * 2
@@ -169,7 +182,7 @@ PROBLEMS = {
     "conl": (conl_ocp, conl_terms, conl_reference),
     "external": (lambda typ: base("EXTERNAL", typ), ext_terms, ext_reference),
     "hard_h": (lambda typ: base("LINEAR_LS", typ), hard_terms, hard_reference),
-    "soft_h": (lambda typ: base("NONLINEAR_LS", typ), soft_terms, soft_reference),
+    "soft_h": (soft_ocp, soft_terms, soft_reference),
 }
 if HAS_H0:  # initial-stage nonlinear constraints (con_h_expr_0): acados >= 0.4
     PROBLEMS["initial_h"] = (lambda typ: base("NONLINEAR_LS", typ), initial_terms,
