@@ -16,9 +16,17 @@ from _learned_problems import NX
 from l4acados import BatchResidualLearningMPC, ResidualLearningMPC
 from l4acados.build import build_ocp_solver
 from l4acados.examples.pendulum.model import cartpole_rk4
-from test_learned_terms import N, PAR, PROBLEMS, X0S, assert_same_iterate, reference_ocp
+from test_learned_terms import PAR, PROBLEMS, X0S, N, assert_same_iterate, reference_ocp
 
 STEPS = 3
+#: SQP tolerances: 1e-10, but the soft problem's residuals stall at ~1e-10 (acados' own
+#: statistics show them at 1.5e-10 .. 4e-10 for many iterations), where the stopping test
+#: is decided by rounding: 1e-8 there
+SQP_TOL = {name: 1e-10 for name in PROBLEMS} | {"soft_h": 1e-8}
+#: closed-loop steps; the soft problem's later SQP solves converge so slowly (> 100
+#: iterations, rate near 1) that the iteration count at which the residual crosses the
+#: tolerance moves with rounding: its SQP case checks the first solve (32 iterations)
+STEPS_OF = {("soft_h", "SQP"): 1}
 DT = 1.0 / N
 CASES = ([(name, typ, "embedded") for name in PROBLEMS for typ in ("SQP", "SQP_RTI")]
          + [(name, typ, "external") for name in ("nls", "soft_h") for typ in ("SQP",
@@ -63,12 +71,12 @@ def test_front_equals_plain_acados(references, name, typ, mode):
     ref = references(name, typ)
     if typ == "SQP":
         for f in ("tol_stat", "tol_eq", "tol_ineq", "tol_comp"):
-            ref.options_set(f, 1e-10)
-            mpc.options_set(f, 1e-10)
+            ref.options_set(f, SQP_TOL[name])
+            mpc.options_set(f, SQP_TOL[name])
     x = X0S[0].copy()
     start(mpc.set, x)
     start(ref.set, x)
-    for _ in range(STEPS):
+    for _ in range(STEPS_OF.get((name, typ), STEPS)):
         u = mpc.solve_for_x0(x, raise_on_failure=False)
         ref.set(0, "lbx", x)
         ref.set(0, "ubx", x)
@@ -88,25 +96,29 @@ def test_batched_front_equals_plain_acados(references):
     name, typ = "hard_h", "SQP"
     make, terms, _ = PROBLEMS[name]
     ts = terms()
-    calls = []
-    for t in ts:
-        orig = t.model._evaluate
+    calls: dict[int, list[int]] = {}
+    for j, t in enumerate(ts):
+        orig = t.model.evaluate
+        calls[j] = []
 
-        def counted(z, *, jacobian, covariance, _orig=orig):
-            calls.append(z.shape[0])
-            return _orig(z, jacobian=jacobian, covariance=covariance)
+        def counted(z, *, _orig=orig, _j=j, **kw):
+            calls[_j].append(z.shape[0])
+            return _orig(z, **kw)
 
-        t.model._evaluate = counted
+        t.model.evaluate = counted  # the engine's calls (a model's own are not counted)
     mpc = BatchResidualLearningMPC(make(typ), 2, terms=ts, use_cython=False)
+    # 1e-9: at 1e-10 the stationarity residual of X0S[1]'s last iterations (multipliers of
+    # O(5e3) times iterate differences of 1e-13) decides the count by rounding: 25 vs 24
+    tol = 1e-9
     for f in ("tol_stat", "tol_eq", "tol_ineq", "tol_comp"):
-        mpc.options_set(f, 1e-10)
+        mpc.options_set(f, tol)
     refs = [references(name, typ) for _ in X0S]
     for i, (ref, x0) in enumerate(zip(refs, X0S, strict=True)):
         ref_set = ref.set
         start(ref_set, x0)
         start(lambda k, f, v, i=i: mpc.set(i, k, f, v), x0)
         for f in ("tol_stat", "tol_eq", "tol_ineq", "tol_comp"):
-            ref.options_set(f, 1e-10)
+            ref.options_set(f, tol)
     X0 = np.stack(X0S)
     U0 = mpc.solve_for_x0(X0, raise_on_failure=False)
     stats = mpc.get_stats()
@@ -114,11 +126,15 @@ def test_batched_front_equals_plain_acados(references):
         ref.set(0, "lbx", X0[i])
         ref.set(0, "ubx", X0[i])
         assert ref.solve() == 0
-        assert int(np.ravel(stats["sqp_iter"])[i]) == int(np.ravel(ref.get_stats("sqp_iter"))[0])
+        assert int(stats["sqp_iter_per_instance"][i]) == int(np.ravel(ref.get_stats("sqp_iter"))[0])
         assert_same_iterate(front_iterate(lambda k, f, i=i: mpc.get(i, k, f), N),
                             ref_iterate(ref))
         np.testing.assert_allclose(U0[i], ref.get(0, "u"), atol=1e-8, rtol=0)
-    # three terms with three models: three calls per evaluation, rows of both instances
-    assert calls and len(calls) % 3 == 0
-    assert sorted(set(calls)) == sorted({2 * len(t.stages) for t in ts})
+    # three terms with three models: each called once per evaluation, on the rows of all
+    # active instances (both until one has converged)
+    counts = {len(c) for c in calls.values()}
+    assert len(counts) == 1 and counts.pop() >= 2
+    for j, t in enumerate(ts):
+        S = len(t.stages)
+        assert calls[j][0] == 2 * S and all(r in (S, 2 * S) for r in calls[j])
     assert X0.shape[1] == NX

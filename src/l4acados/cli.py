@@ -20,6 +20,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "cache": ("l4acados.info:cache_main", "the solver build cache: `cache clear`, `cache info`"),
     "batch-montecarlo": ("l4acados.examples.montecarlo.study",
                          "64 cart-poles in closed loop with one batched controller"),
+    "learned-terminal-cost": ("l4acados.examples.learned_terminal_cost.main",
+                              "cart-pole swing-up: short horizon + learned value function"),
 }
 
 
