@@ -174,11 +174,10 @@ class LearnedTerm(Term):
         """Model inputs ``(n·S, d)``: ``[x_k, u_k]`` (``x_N`` on the terminal stage) of the
         term's stages, instance-major."""
         idx = self._stage_index
-        if self.stage == "terminal":
-            Z = X[:, idx, :]
-        else:
-            Z = np.concatenate([X[:, idx, :], U[:, idx, :]], axis=2)
-        return np.ascontiguousarray(Z.reshape(-1, self.d))
+        if self.stage == "terminal":  # a copy: X may be the engine's read-only view
+            return np.array(X[:, idx, :].reshape(-1, self.d), dtype=np.float64)
+        Z = np.concatenate([X[:, idx, :], U[:, idx, :]], axis=2)
+        return Z.reshape(-1, self.d)
 
     def pack(self, P: np.ndarray, X: np.ndarray, U: np.ndarray, inputs: np.ndarray | None,
              evaluation: ResidualEvaluation | None) -> None:
