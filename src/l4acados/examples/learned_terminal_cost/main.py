@@ -52,9 +52,9 @@ N_SHORT, N_LONG = 10, 40
 class Settings:
     quick: bool = False
     steps: int = 100  #: closed-loop steps (5 s)
-    trajectories: int = 12  #: long-horizon closed loops sampled
+    trajectories: int = 8  #: long-horizon closed loops sampled
     sample_steps: int = 80
-    perturbations: int = 2  #: perturbed copies per visited state
+    perturbations: int = 0  #: perturbed copies per visited state
     epochs: int = 1500
     episodes: int = 4  #: held-out initial states of the comparison
     seed: int = 0
@@ -112,7 +112,12 @@ class LearnedTerminalMPC:
 
     def step(self, x: np.ndarray) -> tuple[np.ndarray, bool]:
         u = self.mpc.solve_for_x0(x, raise_on_failure=False)
-        return u, int(self.mpc.get_stats()["status"]) == 0
+        status = int(self.mpc.get_stats()["status"])
+        if status not in (0, 2):  # as PlainMPC: cold start once after a failed QP
+            self.reset(x)
+            u = self.mpc.solve_for_x0(x, raise_on_failure=False)
+            status = int(self.mpc.get_stats()["status"])
+        return u, status == 0
 
 
 def closed_loop(ctrl, x0: np.ndarray, steps: int) -> dict:
