@@ -4,7 +4,9 @@ r"""Learned terminal cost: a short horizon with a value network vs short and lon
    random states near hanging; every visited state (and perturbed copies) is labelled with
    its optimal cost :math:`J^*_{40}(x)`.
 2. A network :math:`V_\theta(x) = \tfrac12\lVert r_\theta(x)\rVert^2` is fitted to these
-   cost-to-go samples (:mod:`.value`).
+   cost-to-go samples (:mod:`.value`); then (full mode) rounds of data aggregation: the
+   short horizon with the current :math:`V_\theta` runs from the training starts, the
+   states it visits are labelled by the long horizon, and :math:`V_\theta` is refitted.
 3. Closed loop from held-out initial states, three controllers, SQP to 1e-6:
    the short horizon (``N = 10``) with :math:`V_\theta` as terminal cost
    (``ResidualLearningMPC(ocp, terms=[LearnedCost(V, stage="terminal")])``, the network
@@ -56,13 +58,17 @@ class Settings:
     sample_steps: int = 80
     perturbations: int = 0  #: perturbed copies per visited state
     epochs: int = 1500
+    #: rounds of data aggregation: closed loops of the short horizon with the current V
+    #: from the training starts, their states labelled by the long horizon, V refitted
+    #: (the short horizon visits states the long one never does)
+    aggregation_rounds: int = 2
     episodes: int = 4  #: held-out initial states of the comparison
     seed: int = 0
 
     @classmethod
     def quick_mode(cls) -> Settings:
         return cls(quick=True, steps=60, trajectories=2, sample_steps=40, perturbations=0,
-                   epochs=300, episodes=1)
+                   epochs=300, aggregation_rounds=0, episodes=1)
 
 
 class PlainMPC:
@@ -150,7 +156,21 @@ def run(settings: Settings, out: Path | None = None, *, progress: bool = True) -
     t_data = time.perf_counter() - t0
     t0 = time.perf_counter()
     net, fit = train_value(X, J, epochs=settings.epochs, seed=settings.seed, progress=tqdm)
-    fit.update(data_seconds=t_data, train_seconds=time.perf_counter() - t0)
+    rng0 = np.random.default_rng(settings.seed + 500)
+    for _ in range(settings.aggregation_rounds):
+        learner = LearnedTerminalMPC(N_SHORT, net)
+        for _ in range(settings.trajectories):
+            x0 = X_HANGING + rng0.uniform([-0.5, -0.6, -0.5, -1.0], [0.5, 0.6, 0.5, 1.0])
+            visited = closed_loop(learner, x0, settings.sample_steps)["X"][:-1]
+            long_mpc.reset(x0)
+            for x in visited:
+                _, cost, ok = long_mpc.cost_to_go(x)
+                if ok:
+                    X, J = np.vstack([X, x]), np.append(J, cost)
+        net, fit = train_value(X, J, epochs=settings.epochs, seed=settings.seed,
+                               progress=tqdm)
+    fit.update(data_seconds=t_data, train_seconds=time.perf_counter() - t0,
+               aggregation_rounds=settings.aggregation_rounds)
     controllers = {f"short N={N_SHORT} + learned V": LearnedTerminalMPC(N_SHORT, net),
                    f"short N={N_SHORT}": PlainMPC(N_SHORT),
                    f"long N={N_LONG}": long_mpc}
