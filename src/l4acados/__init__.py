@@ -36,6 +36,8 @@ _LAZY = {
     "Term": "l4acados.controllers.terms",
     "ParameterBuilder": "l4acados.controllers.terms",
     "StageLayout": "l4acados.controllers.terms",
+    "LearnedCost": "l4acados.learned",
+    "LearnedConstraint": "l4acados.learned",
 }
 
 
