@@ -8,14 +8,20 @@ import json
 
 import numpy as np
 
+from _cli import run_cli
 from l4acados.examples.learned_terminal_cost import main as example
 from l4acados.examples.learned_terminal_cost.problem import X_HANGING, swingup_ocp
 from l4acados.examples.learned_terminal_cost.value import ValueNetwork
 
 
 def test_quick_mode(tmp_path):
-    summary = example.run(example.Settings.quick_mode(), tmp_path, progress=False)
-    data = json.loads((tmp_path / "learned_terminal_cost.json").read_text())
+    # a subprocess, as a user runs it: exit status 0, the table, no acados C lines on stdout
+    out = tmp_path / "out"
+    stdout = run_cli(["learned-terminal-cost", "--quick", "--no-progress", "--out", str(out)],
+                     tmp_path).stdout
+    assert "cost ratio" in stdout
+    summary = data = json.loads((out / "learned_terminal_cost.json").read_text())
+    tmp_path = out
     assert (tmp_path / "learned_terminal_cost.png").stat().st_size > 10_000
     assert data["controllers"].keys() == summary["controllers"].keys()
     assert len(summary["controllers"]) == 3

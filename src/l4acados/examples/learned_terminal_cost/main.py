@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from l4acados._output import capture
 from l4acados.build import build_ocp_solver
 from l4acados.examples.learned_terminal_cost.problem import (
     DT,
@@ -87,11 +88,20 @@ class PlainMPC:
     def step(self, x: np.ndarray) -> tuple[np.ndarray, bool]:
         self.solver.set(0, "lbx", x)
         self.solver.set(0, "ubx", x)
-        status = self.solver.solve()
+        status = self._solve()
         if status not in (0, 2):  # a failed QP leaves a broken iterate: cold start once
             self.reset(x)
-            status = self.solver.solve()
+            status = self._solve()
         return self.solver.get(0, "u"), status == 0
+
+    def _solve(self) -> int:
+        # plain acados prints its messages ("maximum iterations reached"): collect them into
+        # l4acados' log as the controllers do (L4ACADOS_VERBOSE=1 lets them through)
+        capture.begin()
+        try:
+            return int(self.solver.solve())
+        finally:
+            capture.end()
 
     def cost_to_go(self, x: np.ndarray) -> tuple[np.ndarray, float, bool]:
         u, ok = self.step(x)
@@ -257,10 +267,14 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="l4acados learned-terminal-cost", description=__doc__
                                 .split("\n")[0])
     p.add_argument("--quick", action="store_true", help="few samples, one episode (CI)")
-    p.add_argument("--out", type=Path, default=Path("learned_terminal_cost_out"))
-    p.add_argument("--episodes", type=int, default=None)
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--out", type=Path, default=Path("outputs") / "learned_terminal_cost",
+                   help="output folder (default: ./outputs/learned_terminal_cost)")
+    p.add_argument("--episodes", type=int, default=None,
+                   help="closed-loop episodes per controller (default: the mode's)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = p.parse_args(argv)
+    if args.episodes is not None and args.episodes < 1:
+        p.error(f"--episodes: expected an integer >= 1, got {args.episodes}")
     logging.basicConfig(level=logging.WARNING)
     s = Settings.quick_mode() if args.quick else Settings()
     if args.episodes is not None:
