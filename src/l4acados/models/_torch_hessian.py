@@ -21,13 +21,12 @@ output of ``N ng (1 + nz + nz^2)`` numbers of which the three results are views.
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable, Sequence
 
 import torch
 from torch.func import functional_call, jacrev, vmap
 
-from l4acados.models._torch_trace import TraceError
+from l4acados.models._torch_trace import TraceError, compile_graph
 
 __all__ = ["row_hessians", "trace_value_jacobian_hessian"]
 
@@ -52,7 +51,6 @@ def trace_value_jacobian_hessian(module: torch.nn.Module, names: Sequence[str], 
     """Graph ``(z (n, nz) float64, *args) -> flat float64 (n ng (1 + nz + nz^2),)``;
     ``args`` as for :func:`l4acados.models._torch_trace.trace_value_and_jacobian`. Raises
     :class:`TraceError` with the reason when the module cannot be traced."""
-    from torch.fx.experimental.proxy_tensor import make_fx
 
     def value_jacobian_hessian(z: torch.Tensor, *all_args: torch.Tensor) -> torch.Tensor:
         sel, ts = all_args[:n_sel], all_args[n_sel:]
@@ -82,19 +80,5 @@ def trace_value_jacobian_hessian(module: torch.nn.Module, names: Sequence[str], 
                           hess.reshape(-1)])
 
     z0 = torch.zeros((n, nz), dtype=torch.float64, device=device)
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            gm = make_fx(value_jacobian_hessian, tracing_mode="fake")(z0, *args)
-    except TraceError:
-        raise
-    except Exception as exc:  # any failure of tracing is a reason to stay eager
-        raise TraceError(f"tracing the Hessian of {type(module).__name__} failed: "
-                         f"{type(exc).__name__}: {exc}") from exc
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            with torch.no_grad():
-                return torch.jit.trace(gm, (z0, *args), check_trace=False)
-    except Exception:  # TorchScript unavailable: the FX graph itself runs (slower)
-        return gm
+    return compile_graph(value_jacobian_hessian, z0, args,
+                         f"tracing the Hessian of {type(module).__name__}")

@@ -68,7 +68,6 @@ def trace_value_and_jacobian(module: torch.nn.Module, names: Sequence[str], n_pa
     ``names[n_params:]`` the buffer names, in the order of ``args[n_sel:]``. Raises
     :class:`TraceError` with the reason when the module cannot be traced.
     """
-    from torch.fx.experimental.proxy_tensor import make_fx
 
     def value_and_jacobian(z: torch.Tensor, *all_args: torch.Tensor) -> torch.Tensor:
         sel, ts = all_args[:n_sel], all_args[n_sel:]
@@ -117,15 +116,24 @@ def trace_value_and_jacobian(module: torch.nn.Module, names: Sequence[str], n_pa
         return torch.cat([y.to(torch.float64).reshape(-1), jac_z.reshape(-1)])
 
     z0 = torch.zeros((n, nz), dtype=torch.float64, device=device)
+    return compile_graph(value_and_jacobian, z0, args, f"tracing {type(module).__name__}")
+
+
+def compile_graph(fn: Callable[..., torch.Tensor], z0: torch.Tensor,
+                  args: Sequence[torch.Tensor], what: str) -> Callable[..., torch.Tensor]:
+    """``fn(z0, *args)`` traced on fake tensors (``make_fx``) and compiled with
+    ``torch.jit.trace``; the FX graph itself where TorchScript fails. Any failure of the
+    tracing raises :class:`TraceError` ``"<what> failed: ..."`` (a reason to stay eager)."""
+    from torch.fx.experimental.proxy_tensor import make_fx
+
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            gm = make_fx(value_and_jacobian, tracing_mode="fake")(z0, *args)
+            gm = make_fx(fn, tracing_mode="fake")(z0, *args)
     except TraceError:
         raise
     except Exception as exc:  # any failure of tracing is a reason to stay eager
-        raise TraceError(f"tracing {type(module).__name__} failed: "
-                         f"{type(exc).__name__}: {exc}") from exc
+        raise TraceError(f"{what} failed: {type(exc).__name__}: {exc}") from exc
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
