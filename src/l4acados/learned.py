@@ -277,6 +277,10 @@ def _copy_path_cost_to_initial(ocp: Any) -> None:
 class LearnedCost(LearnedTerm):
     r"""A learned model added to the cost of a stage.
 
+    ``NONLINEAR_LS`` / ``CONVEX_OVER_NONLINEAR``: :math:`y = y_\text{nom} + S(\hat\ell +
+    \hat L (z - \hat z))`; ``LINEAR_LS`` becomes that ``NONLINEAR_LS``; ``EXTERNAL``:
+    :math:`c = c_\text{nom} + \hat\ell + \hat L (z - \hat z)` with the nominal Hessian.
+
     Parameters
     ----------
     model
@@ -288,10 +292,6 @@ class LearnedCost(LearnedTerm):
         ``EXTERNAL`` the cost is scalar: ``None`` or ``[0]``.
     stage
         ``"path"``, ``"initial"`` or ``"terminal"`` (see the module docstring).
-
-    ``NONLINEAR_LS`` / ``CONVEX_OVER_NONLINEAR``: :math:`y = y_\text{nom} + S(\hat\ell +
-    \hat L (z - \hat z))`; ``LINEAR_LS`` becomes that ``NONLINEAR_LS``; ``EXTERNAL``:
-    :math:`c = c_\text{nom} + \hat\ell + \hat L (z - \hat z)` with the nominal Hessian.
     """
 
     _kind = "cost"
