@@ -26,7 +26,7 @@ from collections.abc import Callable, Sequence
 import torch
 from torch.func import functional_call, jacrev, vmap
 
-from l4acados.models._torch_trace import TraceError, compile_graph
+from l4acados.models._torch_trace import TraceError, compile_graph, select_features
 
 __all__ = ["row_hessians", "trace_value_jacobian_hessian"]
 
@@ -64,12 +64,7 @@ def trace_value_jacobian_hessian(module: torch.nn.Module, names: Sequence[str], 
                                  f"{tuple(out.shape)}")
             return out.squeeze(0)
 
-        if n_sel == 0:
-            f = z.to(dtype)
-        elif n_sel == 2:
-            f = z.index_select(1, sel[0]).to(dtype)
-        else:
-            f = z.to(dtype) @ sel[0].to(dtype).T
+        f = select_features(z, sel, n_sel, dtype)
         value, jac, hess = row_hessians(row, f)
         jac, hess = jac.to(torch.float64), hess.to(torch.float64)
         if n_sel:

@@ -77,12 +77,7 @@ def trace_value_and_jacobian(module: torch.nn.Module, names: Sequence[str], n_pa
         def g(f: torch.Tensor) -> torch.Tensor:
             return functional_call(module, (params, buffers), (f,))
 
-        if n_sel == 0:
-            f = z.to(dtype)
-        elif n_sel == 2:
-            f = z.index_select(1, sel[0]).to(dtype)
-        else:
-            f = z.to(dtype) @ sel[0].to(dtype).T
+        f = select_features(z, sel, n_sel, dtype)
         if forward_mode:
             # all nf tangents at once (vmap), the primal once: every layer's weights are
             # read for the primal and, right after, for the stacked tangents
@@ -117,6 +112,17 @@ def trace_value_and_jacobian(module: torch.nn.Module, names: Sequence[str], n_pa
 
     z0 = torch.zeros((n, nz), dtype=torch.float64, device=device)
     return compile_graph(value_and_jacobian, z0, args, f"tracing {type(module).__name__}")
+
+
+def select_features(z: torch.Tensor, sel: Sequence[torch.Tensor], n_sel: int,
+                    dtype: torch.dtype) -> torch.Tensor:
+    """The model's features ``f = S z`` inside a traced graph: ``z`` itself (no selector),
+    an index selection (``n_sel == 2``) or a matrix product (``n_sel == 1``)."""
+    if n_sel == 0:
+        return z.to(dtype)
+    if n_sel == 2:
+        return z.index_select(1, sel[0]).to(dtype)
+    return z.to(dtype) @ sel[0].to(dtype).T
 
 
 def compile_graph(fn: Callable[..., torch.Tensor], z0: torch.Tensor,
