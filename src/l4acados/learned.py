@@ -386,6 +386,19 @@ def _has_initial_constraints(ocp: Any) -> bool:
     return hasattr(ocp.model, "con_h_expr_0") and hasattr(ocp.constraints, "lh_0")
 
 
+def _check_tighten(v: Any, who: str) -> bool | tuple[bool, ...]:
+    if isinstance(v, (bool, np.bool_)):
+        return bool(v)
+    if isinstance(v, (str, bytes)) or not isinstance(v, (Sequence, np.ndarray)):
+        raise TypeError(f"{who}: tighten expected a bool or a sequence of bools (one per "
+                        f"row), got {type(v).__name__} {v!r}")
+    items = list(np.asarray(v).ravel()) if isinstance(v, np.ndarray) else list(v)
+    if not items or not all(isinstance(f, (bool, np.bool_)) for f in items):
+        raise TypeError(f"{who}: tighten expected a bool or a non-empty sequence of bools "
+                        f"(one per row), got {v!r}")
+    return tuple(bool(f) for f in items)
+
+
 def _penalty(v: Any, m: int, name: str, who: str) -> np.ndarray:
     arr = np.asarray(0.0 if v is None else v, dtype=float)
     if arr.ndim == 0:
@@ -421,6 +434,31 @@ class LearnedConstraint(LearnedTerm):
         least one of them positive; rows the OCP already has as soft stay soft with the
         OCP's penalties (and ``soft`` changes nothing for them). ``soft=False`` leaves the
         slack structure of existing rows as the OCP has it; appended rows are hard.
+    tighten
+        Zero-order GP-MPC only (:class:`~l4acados.ZeroOrderGPMPC`,
+        :class:`~l4acados.BatchZeroOrderGPMPC`): which rows are tightened *with the
+        model's predictive variance*; ``False`` (default) for none, ``True`` for all, or
+        one bool per row (``(m,)``, in the order of the model's outputs). A tightened row
+        :math:`j` (model output :math:`o`) at stage :math:`k` is moved inwards on each side
+        whose bound is finite (:math:`|b| < 10^{10}`) by
+
+        .. math:: \beta_j = \gamma_j \sqrt{(C_j + D_j K)\,\Sigma_k\,(C_j + D_j K)^\top
+                  + \sigma^2_{\ell,o}(\hat z_k)},
+
+        with :math:`C_j, D_j` ``(1, nx), (1, nu)`` the row's Jacobians *including* the
+        learned :math:`\hat L` (the QP's), :math:`K` ``(nu, nx)`` the feedback gain,
+        :math:`\Sigma_k` ``(nx, nx)`` the propagated state covariance,
+        :math:`\sigma^2_{\ell,o}(\hat z_k)` the diagonal entry ``covariance[:, o, o]`` of
+        the model's evaluation ``covariance (n·S, m, m)`` at the iterate (from the same
+        model call that gives the mean and Jacobian), and :math:`\gamma_j` the quantile of
+        the ``lh``/``uh`` field (``lh_e``/``uh_e`` on the terminal stage) of the
+        controller. Stages 1..N-1 (path, as every tightened ``h``; stage 0 is not
+        tightened) and N (terminal); ``stage="initial"`` cannot be tightened. Rows with
+        ``False`` keep the mean only: :math:`h = h_\text{nom} + \hat\ell + \hat L (z -
+        \hat z)`, tightened only if the ``ZoroDescription`` lists them (``idx_lh_t``, by
+        their row index; appended rows follow the OCP's), then without
+        :math:`\sigma^2_\ell`. The model must give a predictive covariance (a
+        :class:`~l4acados.models.GPyTorchResidualModel`: exact, inducing or online).
     """
 
     _kind = "constraint"
@@ -428,8 +466,21 @@ class LearnedConstraint(LearnedTerm):
     def __init__(self, model: ResidualModel, *, rows: Sequence[int] | None = None,
                  stage: Stage = "path", lower: Any = None, upper: Any = None,
                  soft: bool = False, Zl: Any = None, Zu: Any = None, zl: Any = None,
-                 zu: Any = None):
+                 zu: Any = None, tighten: bool | Sequence[bool] = False):
         super().__init__(model, rows=rows, stage=stage)
+        self.tighten: bool | tuple[bool, ...] = _check_tighten(tighten, self._what())
+        #: whether any row is tightened with the model's variance
+        self.tightens = self.tighten is True or (isinstance(self.tighten, tuple)
+                                                 and any(self.tighten))
+        if self.tightens and stage == "initial":
+            raise TermError(f"{self._what()}: tighten expected False on the initial stage "
+                            "(zero-order GP-MPC does not tighten stage-0 constraints), got "
+                            f"{tighten!r}")
+        if self.tightens and getattr(model, "provides_covariance", None) is False:
+            raise TermError(f"{self._what()}: tighten={tighten!r} needs a model with a "
+                            f"predictive variance (e.g. GPyTorchResidualModel); "
+                            f"{type(model).__name__} gives none")
+        self._wants_covariance: Any = None  # set by the zoGPMPC that tightens the rows
         if rows is not None and (lower is not None or upper is not None):
             raise TermError(f"{self._what()}: lower/upper are the bounds of appended rows; "
                             "with rows given the OCP's lh/uh apply: expected lower=upper=None")
@@ -440,7 +491,32 @@ class LearnedConstraint(LearnedTerm):
         self._penalties = {"Zl": Zl, "Zu": Zu, "zl": zl, "zu": zu}
         self.appended = False  #: whether the rows are new (appended after the OCP's own)
 
+    # ------------------------------------------------------- zero-order GP-MPC tightening
+    @property
+    def tightened_rows(self) -> tuple[tuple[int, int], ...]:
+        """``(h row, model output)`` of the rows tightened with the model's variance (after
+        the controller's build; ``()`` for ``tighten=False``)."""
+        if not self.tightens or self.rows is None:
+            return ()
+        flags = (True,) * len(self.rows) if self.tighten is True else self.tighten
+        return tuple((r, o) for o, (r, f) in enumerate(zip(self.rows, flags, strict=True))
+                     if f)
+
+    def claim_tightening(self, wants_covariance: Any) -> None:
+        """Called by the zero-order GP-MPC front that tightens this term's rows:
+        ``wants_covariance()`` says whether the model's covariance is needed in the coming
+        model call (every iteration, or once per solve for ``covariance_update="fixed"``)."""
+        self._wants_covariance = wants_covariance
+
+    def needs_covariance(self) -> bool:
+        w = self._wants_covariance
+        return w is not None and self.tightens and bool(w())
+
     def transform(self, ocp: Any, builder: ParameterBuilder) -> None:
+        if self.tightens and self._wants_covariance is None:
+            raise TermError(f"{self._what()}: tighten={self.tighten!r} acts in "
+                            "ZeroOrderGPMPC / BatchZeroOrderGPMPC (the propagated state "
+                            "covariance); expected tighten=False in this controller")
         z, N = self._start(ocp, builder)
         model, con = ocp.model, ocp.constraints
         sfx = _SUFFIX[self.stage]
@@ -478,6 +554,10 @@ class LearnedConstraint(LearnedTerm):
                 self.rows = tuple(range(nh))
             self.m = len(self.rows)
         self._check_output_dim()
+        if isinstance(self.tighten, tuple) and len(self.tighten) != self.m:
+            raise ShapeError(f"{self._what()}: tighten expected one bool per row ({self.m}: "
+                             f"rows {list(self.rows)}), got {len(self.tighten)} "
+                             f"({list(self.tighten)})")
         soft_new = self._soft_rows(ocp, sfx) if self.soft else []
         ell = self._affine(builder, z)
         if self.appended:

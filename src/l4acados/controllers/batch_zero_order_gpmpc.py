@@ -66,12 +66,12 @@ class BatchZeroOrderGPMPC(BatchResidualLearningMPC):
             ocp, B, residual_model, probability=probability,
             backoff_scaling_gamma=backoff_scaling_gamma, covariance_update=covariance_update,
             use_residual_covariance=use_residual_covariance, zoro_description=zoro_description,
-            n=int(n_batch), backend=uncertainty_backend)
-        self.tightening = self._hook.tightening
+            n=int(n_batch), backend=uncertainty_backend, terms=terms)
         super().__init__(inner, int(n_batch), Bd, residual_model, linearization=linearization,
                          num_threads=num_threads, use_cython=use_cython, cache_dir=cache_dir,
                          backend=backend, hooks=(self._hook, *hooks), extra_files=sources,
                          terms=terms)
+        self.tightening = self._hook.tightening
         self._hook.attach(self.solvers)
 
     batch = property(lambda self: self, doc="the controller itself (formerly an inner one)")

@@ -192,6 +192,8 @@ class Engine:
         new_ocp, self.stage_layout = parametric_ocp(ocp, self.terms)
         self.layout = parameter_layout(self.stage_layout, linearization, nx, nu, self.ng)
         npt = self.stage_layout.np_total
+        if callable(extra_files):  # sources that depend on the transformed OCP
+            extra_files = extra_files(new_ocp)
         files = _with_exchange(new_ocp, N, nx, nu, npt, dict(extra_files or {}))
         if backend == "batch":
             _compat.set_batch_functionality(new_ocp)

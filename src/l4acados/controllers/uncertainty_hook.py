@@ -33,6 +33,7 @@ at the same iterate) per instance and iteration, on that acados only, counted in
 from __future__ import annotations
 
 import copy
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -63,12 +64,32 @@ class UncertaintyHook:
     between solves. :meth:`attach` hands it the instances' solvers.
     """
 
-    def __init__(self, tightening: TighteningLayout, settings: UncertaintySettings, n: int,
-                 covariance_update: str, backend: str):
-        lay = self.tightening = tightening
+    def __init__(self, tightening: TighteningLayout | None, settings: UncertaintySettings | None,
+                 n: int, covariance_update: str, backend: str, learned: Sequence[Any] = ()):
         self.n = n
-        self.settings = [settings] + [copy.deepcopy(settings) for _ in range(n - 1)]
         self.covariance_update, self.backend = covariance_update, backend
+        self._fresh = True
+        self.updates = 0  #: propagations run so far (one per hook call with work)
+        self.solvers: tuple[Any, ...] = ()
+        #: the LearnedConstraint terms whose rows add their model's variance
+        self.learned_terms: tuple[Any, ...] = tuple(learned)
+        for t in self.learned_terms:
+            t.claim_tightening(self._wants_update)
+        self.tightening: TighteningLayout | None = None
+        self.settings: list[UncertaintySettings] = []
+        if tightening is not None and settings is not None:
+            self.set_layout(tightening, settings)
+
+    def set_layout(self, tightening: TighteningLayout, settings: UncertaintySettings) -> None:
+        """The structure and numbers (``tightening.learned[s]`` belongs to
+        ``learned_terms[s]``); allocates the data arrays of the ``n`` instances."""
+        lay = self.tightening = tightening
+        n = self.n
+        if len(lay.learned) != len(self.learned_terms):
+            raise ValueError(f"tightening: expected {len(self.learned_terms)} learned row "
+                             f"sets (one per learned term), got {len(lay.learned)}")
+        self.settings = [settings] + [copy.deepcopy(settings) for _ in range(n - 1)]
+        self._var_maps = _variance_maps(lay)
         self._cfg = np.zeros((n, lay.configure_len))
         self._upd = np.zeros((n, lay.update_len))
         self._upd[:, 0] = CMD_UPDATE
@@ -77,9 +98,6 @@ class UncertaintyHook:
         self._last_backend: list[str | None] = [None] * n
         self._dirty = np.ones(n, dtype=bool)
         self._have = np.zeros(n, dtype=bool)
-        self._fresh = True
-        self.updates = 0  #: propagations run so far (one per hook call with work)
-        self.solvers: tuple[Any, ...] = ()
         for i in range(n):
             self.set_initial_covariance(i, settings.P0)
 
@@ -143,9 +161,11 @@ class UncertaintyHook:
         upd, Sd = self._upd, None
         if lay.nd > 0 and active.size:
             Sd = evaluation.covariance.reshape(active.size, N, lay.nd, lay.nd)
-            upd[active, lay.upd_Sd:lay.upd_beta] = Sd.reshape(active.size, -1)
+            upd[active, lay.upd_Sd:lay.upd_var] = Sd.reshape(active.size, -1)
         else:
-            upd[active, lay.upd_Sd:lay.upd_beta] = 0.0
+            upd[active, lay.upd_Sd:lay.upd_var] = 0.0
+        if self._var_maps and active.size:
+            self._learned_variances(batch.last_evaluations, active)
         c = self.backend == "c"
         for a, i in enumerate(active.tolist()):
             if c:
@@ -163,6 +183,26 @@ class UncertaintyHook:
             self._last_backend[i] = self.backend
         self._have[active] = True
         self.updates += 1
+
+    def _learned_variances(self, evaluations: Mapping[Any, ResidualEvaluation],
+                           active: np.ndarray) -> None:
+        """σ²_ℓ of the learned rows of the active instances into their update arrays, from
+        the evaluation (with covariance) of this iteration's one model call."""
+        o = self.tightening.upd_var
+        for s_, (dst, src) in enumerate(self._var_maps):
+            t = self.learned_terms[s_]
+            ev = evaluations.get(t)
+            if ev is None or ev.covariance is None:
+                raise PropagationError(
+                    f"{t!r}: tighten= needs the model's predictive covariance, the model "
+                    f"returned none: expected ({active.size * len(t.stages)}, {t.m}, {t.m})")
+            cov = np.asarray(ev.covariance)
+            M = active.size * len(t.stages)
+            if cov.shape != (M, t.m, t.m):
+                raise ShapeError(f"{t!r}: the model's covariance expected shape "
+                                 f"({M}, {t.m}, {t.m}), got {cov.shape}")
+            var = np.diagonal(cov, axis1=1, axis2=2).reshape(active.size, -1)  # (n, S m)
+            self._upd[active[:, None], o + dst[None, :]] = var[:, src]
 
     def _prepare_again(self, i: int) -> None:
         """acados' preparation phase of instance ``i`` again, at the same iterate and
@@ -224,7 +264,11 @@ class UncertaintyHook:
                     C[s] = Ck[rows]
                     if Dk is not None:
                         D[s] = Dk[rows]
-                beta = constraint_backoffs(S, C, D, st.K, st.gamma[f.key])
+                s2 = None
+                if f.learned:  # learned rows: + the model's variance
+                    v0 = lay.upd_var + f.var_offset
+                    s2 = d[v0:v0 + stages.size * f.n].reshape(stages.size, f.n)
+                beta = constraint_backoffs(S, C, D, st.K, st.gamma[f.key], s2)
             o = lay.upd_beta + f.beta_offset
             d[o:o + beta.size] = beta.ravel()
             sign = 1.0 if f.lower else -1.0
@@ -289,3 +333,23 @@ class UncertaintyHook:
                     v[list(f.stages), r] += sign * beta[f.key][list(f.stages), j]
             out[f.key] = v
         return out
+
+
+def _variance_maps(lay: TighteningLayout) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+    """Per learned row set ``s``: ``(dst, src)`` index arrays, ``dst`` into the σ² block of
+    the update array, ``src`` into the term's per-instance variances ``(S·m,)`` (stage
+    position in the term's stages times ``m`` plus the model output)."""
+    dst: list[list[int]] = [[] for _ in lay.learned]
+    src: list[list[int]] = [[] for _ in lay.learned]
+    for f in lay.fields:
+        if not f.learned:
+            continue
+        for s, k in enumerate(f.stages):
+            for j, (s_, out) in enumerate(f.var_src):
+                if s_ < 0:
+                    continue
+                lr = lay.learned[s_]
+                dst[s_].append(f.var_offset + s * f.n + j)
+                src[s_].append(lr.stages.index(k) * lr.m + out)
+    return tuple((np.asarray(a, dtype=int), np.asarray(b, dtype=int))
+                 for a, b in zip(dst, src, strict=True))

@@ -65,6 +65,7 @@ from l4acados.controllers.residual_learning_mpc import PreparationHook, Residual
 from l4acados.controllers.terms import Term
 from l4acados.controllers.uncertainty_hook import UncertaintyHook
 from l4acados.errors import PropagationError, ShapeError
+from l4acados.learned import LearnedConstraint
 from l4acados.models.base import ResidualModel
 from l4acados.transform import Linearization
 from l4acados.uncertainty.custom_update import (
@@ -73,6 +74,7 @@ from l4acados.uncertainty.custom_update import (
     render_custom_update,
 )
 from l4acados.uncertainty.tightening import (
+    LearnedRows,
     ZoroDescriptionError,
     check_matrix,
     gammas,
@@ -90,10 +92,12 @@ BOUND_FIELDS = ("lbx", "ubx", "lbu", "ubu", "lg", "ug", "lh", "uh")
 
 def zoro_setup(ocp, B, residual_model, *, probability, backoff_scaling_gamma,
                covariance_update: str, use_residual_covariance: bool, zoro_description: Any,
-               n: int, backend: str) -> tuple[Any, np.ndarray | None, dict, UncertaintyHook]:
+               n: int, backend: str, terms: Sequence[Term] = ()
+               ) -> tuple[Any, np.ndarray | None, Any, UncertaintyHook]:
     """Check the arguments of the zoGPMPC fronts; return the inner OCP (with the compiled
-    update as custom update), ``B_d``, the update's sources and the hook for ``n``
-    instances."""
+    update as custom update), ``B_d``, the update's sources (a function of the OCP the
+    terms transformed: the tightening is laid out on it, learned constraint rows included)
+    and the hook for ``n`` instances."""
     at = acados_template()
     if not isinstance(ocp, at.AcadosOcp):
         raise TypeError(f"ocp: expected an acados_template.AcadosOcp, got {type(ocp).__name__}")
@@ -122,18 +126,28 @@ def zoro_setup(ocp, B, residual_model, *, probability, backoff_scaling_gamma,
     elif B is not None:
         raise ValueError("B given without a residual_model")
     use_cov = bool(use_residual_covariance) and residual_model is not None
-    tightening = tightening_layout(ocp, desc, Bd.shape[1] if use_cov else 0)
-    settings = uncertainty_settings(ocp, desc, tightening, Bd if use_cov else None,
-                                    probability=probability,
-                                    backoff_scaling_gamma=backoff_scaling_gamma)
+    learned = [t for t in terms if isinstance(t, LearnedConstraint) and t.tightens]
+    hook = UncertaintyHook(None, None, n, covariance_update, backend, learned)
+
+    def sources(transformed) -> dict[str, str]:
+        rows = [LearnedRows(terminal=t.stage == "terminal",
+                            rows=tuple(r for r, _ in t.tightened_rows),
+                            outputs=tuple(o for _, o in t.tightened_rows),
+                            stages=t.stages, m=t.m) for t in learned]
+        tightening = tightening_layout(transformed, desc, Bd.shape[1] if use_cov else 0, rows)
+        settings = uncertainty_settings(transformed, desc, tightening, Bd if use_cov else None,
+                                        probability=probability,
+                                        backoff_scaling_gamma=backoff_scaling_gamma)
+        hook.set_layout(tightening, settings)
+        return render_custom_update(tightening)
+
     inner = without_zoro_description(ocp)
     inner.solver_options = copy.deepcopy(ocp.solver_options)
     so = inner.solver_options
     so.custom_update_filename = CUSTOM_UPDATE_FILENAME
     so.custom_update_header_filename = CUSTOM_UPDATE_HEADER_FILENAME
     so.custom_update_copy = False
-    hook = UncertaintyHook(tightening, settings, n, covariance_update, backend)
-    return inner, Bd, render_custom_update(tightening), hook
+    return inner, Bd, sources, hook
 
 
 class _OneInstance:
@@ -212,12 +226,12 @@ class ZeroOrderGPMPC(ResidualLearningMPC):
             ocp, B, residual_model, probability=probability,
             backoff_scaling_gamma=backoff_scaling_gamma, covariance_update=covariance_update,
             use_residual_covariance=use_residual_covariance, zoro_description=zoro_description,
-            n=1, backend=backend)
-        self.tightening = self._hook.tightening
+            n=1, backend=backend, terms=terms)
         super().__init__(inner, Bd, residual_model, linearization=linearization,
                          use_cython=use_cython, cache_dir=cache_dir,
                          hooks=(_OneInstance(self._hook), *hooks), extra_files=sources,
                          terms=terms)
+        self.tightening = self._hook.tightening
         self._hook.attach([self.solver])
 
     mpc = property(lambda self: self, doc="the controller itself (formerly an inner one)")

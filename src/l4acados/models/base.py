@@ -73,6 +73,12 @@ class ResidualModel(abc.ABC):
         """``ng``, or ``None`` if it is only known after the first call."""
         return self._output_dim
 
+    @property
+    def provides_covariance(self) -> bool | None:
+        """Whether ``evaluate(..., covariance=True)`` gives a predictive covariance
+        (``None``: not known before a call)."""
+        return None
+
     @abc.abstractmethod
     def _evaluate(self, z: np.ndarray, *, jacobian: bool, covariance: bool) -> ResidualEvaluation:
         """Evaluate on a validated float64 batch ``z`` of shape ``(N, nz)``."""

@@ -51,6 +51,11 @@ class CallableResidualModel(ResidualModel):
         self._fun, self._jac, self._cov, self._hess = fun, jac, covariance, hessian
         self._input_dim, self._output_dim = input_dim, output_dim
 
+    @property
+    def provides_covariance(self) -> bool:
+        """Whether a ``covariance`` function was given."""
+        return self._cov is not None
+
     def _evaluate_hessian(self, z, *, jacobian, covariance):
         if self._hess is None:
             raise NotImplementedError("hessian requested, but this CallableResidualModel was "
@@ -94,6 +99,8 @@ class FiniteDifferenceResidualModel(ResidualModel):
             raise ValueError(f"scheme must be 'central' or 'forward', got {scheme!r}")
         self._fun, self._step, self._scheme = fun, float(step), scheme
         self._input_dim, self._output_dim = input_dim, output_dim
+
+    provides_covariance = False  #: finite differences of a function: no covariance
 
     def _evaluate(self, z, *, jacobian, covariance):
         if covariance:

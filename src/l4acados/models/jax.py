@@ -125,6 +125,8 @@ class JAXResidualModel(ResidualModel):
             self._jac_fns[mode] = jax.jit(batched)
         return self._jac_fns[mode]
 
+    provides_covariance = False  #: a deterministic function: no predictive covariance
+
     def _evaluate(self, z, *, jacobian, covariance):
         if covariance:
             raise TypeError("JAXResidualModel has no predictive covariance: fun gives a "

@@ -274,6 +274,8 @@ class PyTorchResidualModel(ResidualModel):
                                      f"({n}, ng), got {tuple(out.shape)}")
         return out
 
+    provides_covariance = False  #: a deterministic function: no predictive covariance
+
     def _evaluate(self, z, *, jacobian, covariance):
         if covariance:
             raise TypeError("PyTorchResidualModel has no predictive covariance: a neural "

@@ -16,7 +16,10 @@ A constraint row :math:`j` with Jacobians :math:`C_j = \partial h_j / \partial x
 .. math:: \beta_j = \gamma_j \sqrt{(C_j + D_j K)\,\Sigma_k\,(C_j + D_j K)^\top},
           \qquad \gamma_j = \Phi^{-1}(p_j),
 
-(``max(·, 0)`` under the root guards against round-off). Bounds on state ``i`` have
+(``max(·, 0)`` under the root guards against round-off). A row that is the mean of a
+learned model with predictive variance :math:`\sigma^2_{\ell,j}` (a learned GP constraint)
+adds it under the root: :math:`\gamma_j \sqrt{(C_j + D_j K)\Sigma_k(C_j + D_j K)^\top +
+\sigma^2_{\ell,j}}`. Bounds on state ``i`` have
 :math:`C_j = e_i^\top, D_j = 0`; bounds on input ``i`` have :math:`C_j = 0, D_j = e_i^\top`,
 so :math:`\beta_j = \gamma_j \sqrt{(K \Sigma_k K^\top)_{ii}}`.
 
@@ -100,16 +103,20 @@ def propagate_covariances(A, B, K, Sigma_d, B_d, W, G, P0) -> np.ndarray:
     return S
 
 
-def constraint_backoffs(Sigma, C, D=None, K=None, gamma=1.0) -> np.ndarray:
-    r"""Back-offs :math:`\gamma_j \sqrt{(C_j + D_j K) \Sigma (C_j + D_j K)^\top}`.
+def constraint_backoffs(Sigma, C, D=None, K=None, gamma=1.0, variance=None) -> np.ndarray:
+    r"""Back-offs :math:`\gamma_j \sqrt{(C_j + D_j K) \Sigma (C_j + D_j K)^\top
+    + \sigma^2_j}`.
 
     ``Sigma (..., nx, nx)``, ``C (..., m, nx)``, ``D (..., m, nu)`` or ``None``, ``K (nu, nx)``
-    or ``None``, ``gamma`` scalar or ``(m,)``; leading dimensions broadcast. Returns
-    ``(..., m)``.
+    or ``None``, ``gamma`` scalar or ``(m,)``, ``variance`` :math:`\sigma^2_j` ``(..., m)``
+    or ``None`` (zero: a learned row's predictive variance); leading dimensions broadcast.
+    Returns ``(..., m)``.
     """
     Sigma = np.asarray(Sigma, dtype=float)
     CK = np.asarray(C, dtype=float)
     if D is not None and K is not None:
         CK = CK + np.asarray(D, dtype=float) @ np.asarray(K, dtype=float)
     var = np.einsum("...ij,...jk,...ik->...i", CK, Sigma, CK)
+    if variance is not None:
+        var = var + np.asarray(variance, dtype=float)
     return np.asarray(gamma, dtype=float) * np.sqrt(np.maximum(var, 0.0))

@@ -25,12 +25,26 @@ field                     stages         row :math:`C_j + D_j K`
 
 Lower bounds are raised by :math:`\beta_j`, upper bounds lowered by it.
 
+**Learned constraint rows with variance** (:class:`~l4acados.learned.LearnedConstraint`
+with ``tighten=``): a row :math:`j` of ``h`` (``h_e``) that is the mean of a learned model
+:math:`\ell` with predictive variance :math:`\sigma^2_{\ell,j}(\hat z_k)` is tightened by
+
+.. math:: \beta_j = \gamma_j \sqrt{(C_j + D_j K)\,\Sigma_k\,(C_j + D_j K)^\top
+          + \sigma^2_{\ell,j}(\hat z_k)},
+
+:math:`C_j, D_j` the QP's Jacobian rows (they include the learned :math:`\hat L`). Such
+rows join the ``lh``/``uh`` (``lh_e``/``uh_e``) fields on every side whose bound in the
+OCP is finite (:math:`|b| < 10^{10}`), after the description's own ``idx_lh_t`` entries
+(a row listed there too keeps its place and gains the variance); a :class:`LearnedRows`
+says which rows and which model output. Their variances travel in the update array.
+
 Data exchanged with the compiled update (one ``float64`` array, see
 :mod:`l4acados.uncertainty.custom_update`):
 
 - configure: ``[1, status, K (nu·nx), GΣ_wGᵀ (nx·nx), B_d (nx·nd), γ (all tightened rows),
   nominal bounds (per field: stages × full bound vector)]``
-- update: ``[2, status, P0 (nx·nx), Σ^d (N·nd·nd), out β (per field: stages × tightened
+- update: ``[2, status, P0 (nx·nx), Σ^d (N·nd·nd), σ²_ℓ (per field with learned rows:
+  stages × tightened rows, zero where not learned), out β (per field: stages × tightened
   rows)]``
 - read: ``[3, status, out Σ_0..Σ_N ((N+1)·nx·nx)]`` (the covariances of the last update,
   kept in the C memory; copied out only on request)
@@ -52,9 +66,13 @@ from l4acados._compat import horizon
 from l4acados.errors import ShapeError, ZoroDescriptionError
 from l4acados.uncertainty.propagate import gamma_from_probability, process_noise_covariance
 
-__all__ = ["CMD_CONFIGURE", "CMD_READ", "CMD_UPDATE", "FIELD_KEYS", "TightenedField",
+__all__ = ["CMD_CONFIGURE", "CMD_READ", "CMD_UPDATE", "FIELD_KEYS", "LearnedRows",
+           "TightenedField",
            "TighteningLayout", "UncertaintySettings", "ZoroDescriptionError",
            "tightening_layout", "uncertainty_settings"]
+
+#: bounds at least this large are infinite (acados' ACADOS_INFTY): not tightened
+_INFINITY = 1e10
 
 CMD_CONFIGURE = 1
 CMD_UPDATE = 2
@@ -98,10 +116,33 @@ class TightenedField:
     gamma_offset: int
     nominal_offset: int
     beta_offset: int
+    #: per entry ``(source, output)``: the learned model whose variance ``σ²`` enters the
+    #: back-off (index into the ``learned`` rows of :func:`tightening_layout`, its model
+    #: output), ``(-1, -1)`` for none
+    var_src: tuple[tuple[int, int], ...] = ()
+    var_offset: int = -1  #: offset of the field's σ² block in the update (-1: none)
 
     @property
     def n(self) -> int:
         return len(self.idx)
+
+    @property
+    def learned(self) -> bool:
+        """Whether any entry adds a learned model's variance."""
+        return self.var_offset >= 0
+
+
+@dataclass(frozen=True)
+class LearnedRows:
+    """Rows of ``con_h_expr`` (``terminal``: ``con_h_expr_e``) tightened with the
+    predictive variance of a learned constraint's model: row ``rows[i]`` is model output
+    ``outputs[i]``; the model is evaluated on the term's ``stages`` (``m`` outputs)."""
+
+    terminal: bool
+    rows: tuple[int, ...]
+    outputs: tuple[int, ...]
+    stages: tuple[int, ...]
+    m: int
 
 
 @dataclass(frozen=True)
@@ -120,6 +161,8 @@ class TighteningLayout:
     n_gamma: int
     n_nominal: int
     n_beta: int
+    n_var: int = 0  #: σ² entries of learned rows in the update array
+    learned: tuple[LearnedRows, ...] = ()
 
     # ----- data layout
     @property
@@ -155,8 +198,12 @@ class TighteningLayout:
         return self.upd_P0 + self.nx * self.nx
 
     @property
-    def upd_beta(self) -> int:
+    def upd_var(self) -> int:
         return self.upd_Sd + self.N * self.nd * self.nd
+
+    @property
+    def upd_beta(self) -> int:
+        return self.upd_var + self.n_var
 
     @property
     def update_len(self) -> int:
@@ -181,8 +228,10 @@ class TighteningLayout:
 
     def tag(self) -> str:
         """Short hash of the structure (symbol suffix of the compiled update)."""
-        desc = {k: v for k, v in self.__dict__.items() if k != "fields"}
+        desc = {k: v for k, v in self.__dict__.items() if k not in ("fields", "learned")}
         desc["fields"] = [f.__dict__ for f in self.fields]
+        if self.learned:
+            desc["learned"] = [r.__dict__ for r in self.learned]
         return hashlib.sha256(json.dumps(desc, sort_keys=True).encode()).hexdigest()[:12]
 
 
@@ -257,8 +306,14 @@ def _bound_sizes(ocp) -> dict[str, int]:
             "lh_e": n("lh_e"), "uh_e": n("uh_e")}
 
 
-def tightening_layout(ocp, description: Any, nd: int) -> TighteningLayout:
-    """Validate the index lists of ``description`` against ``ocp`` and lay out the data."""
+def tightening_layout(ocp, description: Any, nd: int,
+                      learned: Sequence[LearnedRows] = ()) -> TighteningLayout:
+    """Validate the index lists of ``description`` against ``ocp`` and lay out the data.
+
+    ``learned``: rows of ``h`` / ``h_e`` whose back-off adds a learned model's variance
+    (module docstring); they join the ``lh``/``uh`` (``lh_e``/``uh_e``) fields on the sides
+    with a finite bound in ``ocp``.
+    """
     N = horizon(ocp)
     nx, nu = int(ocp.model.x.shape[0]), int(ocp.model.u.shape[0])
     if ocp.constraints.constr_type != "BGH" or getattr(ocp.constraints, "constr_type_e",
@@ -269,10 +324,24 @@ def tightening_layout(ocp, description: Any, nd: int) -> TighteningLayout:
     ng, nh = sizes["lg"], sizes["lh"]
     ng_e, nh_e = sizes["lg_e"], sizes["lh_e"]
     c = ocp.constraints
+    learned = tuple(learned)
     fields: list[TightenedField] = []
-    og = on = ob = 0
-    for key, (kind, lower, terminal, _bounds, idx_name) in _FIELDS.items():
+    og = on = ob = ov = 0
+    for key, (kind, lower, terminal, bounds, idx_name) in _FIELDS.items():
         idx = _idx_list(description, key, sizes[key])
+        src: dict[int, tuple[int, int]] = {}
+        if kind == "h":
+            vec = _arr(c, bounds) if sizes[key] else np.zeros(0)
+            for s_, lr in enumerate(learned):
+                if lr.terminal != terminal:
+                    continue
+                for r, o in zip(lr.rows, lr.outputs, strict=True):
+                    if not 0 <= r < sizes[key]:
+                        raise ZoroDescriptionError(f"learned row {r} of {key}: expected an "
+                                                   f"index in [0, {sizes[key]})")
+                    if abs(vec[r]) < _INFINITY or r in idx:  # infinite sides stay
+                        src[r] = (s_, o)
+            idx = idx + tuple(r for r in src if r not in idx)
         if not idx:
             continue
         if terminal:
@@ -289,15 +358,20 @@ def tightening_layout(ocp, description: Any, nd: int) -> TighteningLayout:
         else:
             rows = tuple((ng_e if terminal else ng) + i for i in idx)
         acados_field = key[:-2] if terminal else key
+        var_src = tuple(src.get(i, (-1, -1)) for i in idx) if src else ()
         f = TightenedField(key=key, field=acados_field, kind=kind, lower=lower, stages=stages,
                            size=sizes[key], idx=idx, rows=rows, gamma_offset=og,
-                           nominal_offset=on, beta_offset=ob)
+                           nominal_offset=on, beta_offset=ob, var_src=var_src,
+                           var_offset=ov if src else -1)
         fields.append(f)
         og += f.n
         on += len(stages) * f.size
         ob += len(stages) * f.n
+        if src:
+            ov += len(stages) * f.n
     return TighteningLayout(N=N, nx=nx, nu=nu, nd=int(nd), ng=ng, nh=nh, ng_e=ng_e, nh_e=nh_e,
-                            fields=tuple(fields), n_gamma=og, n_nominal=on, n_beta=ob)
+                            fields=tuple(fields), n_gamma=og, n_nominal=on, n_beta=ob,
+                            n_var=ov, learned=learned)
 
 
 def _psd(M: np.ndarray, name: str) -> np.ndarray:

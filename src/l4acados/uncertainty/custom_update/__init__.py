@@ -10,11 +10,13 @@ compiles them into the solver library, and ``solver.custom_update(data)`` calls
 .. math::
    \Sigma_{k+1} = (A_k + B_k K)\Sigma_k(A_k + B_k K)^\top + B_d\Sigma^d_k B_d^\top
                   + G\Sigma_w G^\top,\qquad
-   \beta_j = \gamma_j\sqrt{(C_j + D_j K)\Sigma_k(C_j + D_j K)^\top},
+   \beta_j = \gamma_j\sqrt{(C_j + D_j K)\Sigma_k(C_j + D_j K)^\top + \sigma^2_{\ell,j}},
 
 reading :math:`A_k, B_k, C_k, D_k` from the QP (the ``BAbt``, ``DCt`` blocks of acados'
 ``qp_in``, which ``ocp_nlp_get_at_stage`` also reads) and writing the
-tightened bounds with ``ocp_nlp_constraints_model_set``: call it after ``rti_phase 1`` and
+tightened bounds with ``ocp_nlp_constraints_model_set`` (:math:`\sigma^2_{\ell,j}`: the
+predictive variance of a learned constraint row, passed in the update array; zero for every
+other row): call it after ``rti_phase 1`` and
 before ``rti_phase 2``. The data protocol is in :mod:`l4acados.uncertainty.tightening`; the
 C side writes all :math:`\beta_j` back into the same array and keeps
 :math:`\Sigma_0..\Sigma_N` in its memory, copied out by a separate (cheap) read command.
@@ -101,6 +103,7 @@ def render_custom_update(layout: TighteningLayout) -> dict[str, str]:
         "cfg_nominal": layout.cfg_nominal, "n_gamma": layout.n_gamma,
         "n_nominal": layout.n_nominal,
         "upd_len": layout.update_len, "upd_P0": layout.upd_P0, "upd_Sd": layout.upd_Sd,
+        "upd_var": layout.upd_var,
         "upd_beta": layout.upd_beta, "read_len": layout.read_len,
         "first": first, "path": path, "terminal": terminal,
         "path_u": any(f.kind == "u" for f in path),

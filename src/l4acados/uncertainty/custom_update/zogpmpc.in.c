@@ -13,7 +13,9 @@
  *
  * W = G Sigma_w G^T, and every selected bound is moved inwards by
  *   beta_j = gamma_j sqrt((C_j + D_j K) Sigma_k (C_j + D_j K)^T),
- * with C_j, D_j the QP's constraint Jacobians (DCt = [D^T; C^T]; unit rows for bounds).
+ * with C_j, D_j the QP's constraint Jacobians (DCt = [D^T; C^T]; unit rows for bounds)
+ * and s2_j the predictive variance of a learned constraint row (a GP's, at the iterate;
+ * zero for every other row; only fields with learned rows carry the s2 block).
  * The tightened bounds are written with ocp_nlp_constraints_model_set and enter the QP of
  * rti_phase 2. acados >= 0.4 copies the bounds into the QP in rti_phase 2; an older acados
  * (L4A_QP_BOUNDS_IN_PREPARATION, detected from its headers by l4acados._compat) already
@@ -28,7 +30,7 @@
  *
  * data protocol (double array; matrices row-major):
  *   data[0] = 1 (configure): [1, status, K, W, B_d, gamma, nominal bounds]     length {{ cfg_len }}
- *   data[0] = 2 (update):    [2, status, P0, Sigma^d, out beta]                 length {{ upd_len }}
+ *   data[0] = 2 (update):    [2, status, P0, Sigma^d, s2, out beta]             length {{ upd_len }}
  *   data[0] = 3 (read):      [3, status, out Sigma_0..Sigma_N]                  length {{ read_len }}
  * data[1] receives the status: 0 ok, -1 wrong length, -2 not configured / nothing computed,
  * -3 unknown command, -4 no QP memory in the solver.
@@ -70,6 +72,7 @@
 #define L4A_UPD_LEN {{ upd_len }}
 #define L4A_UPD_P0 {{ upd_P0 }}
 #define L4A_UPD_SD {{ upd_Sd }}
+#define L4A_UPD_VAR {{ upd_var }}
 #define L4A_UPD_BETA {{ upd_beta }}
 #define L4A_READ_LEN {{ read_len }}
 
@@ -221,10 +224,14 @@ static void l4a_configure(l4a_memory *mem, const double *data)
         const int s = k - {{ f.stages[0] }};
         const double *nominal = mem->nominal + {{ f.nominal_offset }} + s * {{ f.size }};
         double *beta = data + L4A_UPD_BETA + {{ f.beta_offset }} + s * {{ f.n }};
+{%- if f.learned %}
+        /* learned rows: + the model's predictive variance (zero for the other entries) */
+        const double *s2 = data + L4A_UPD_VAR + {{ f.var_offset }} + s * {{ f.n }};
+{%- endif %}
         memcpy(mem->bound, nominal, {{ f.size }} * sizeof(double));
         for (int j = 0; j < {{ f.n }}; j++)
         {
-            double v = blasfeo_dgeex1({{ var }}, row[j], row[j]);
+            double v = blasfeo_dgeex1({{ var }}, row[j], row[j]){% if f.learned %} + s2[j]{% endif %};
             double b = mem->gamma[{{ f.gamma_offset }} + j] * sqrt(v > 0.0 ? v : 0.0);
             beta[j] = b;
             mem->bound[idx[j]] {{ "+=" if f.lower else "-=" }} b;
