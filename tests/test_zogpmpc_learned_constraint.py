@@ -7,9 +7,8 @@ inwards by
           + \\sigma^2_{\\ell,o}(\\hat z_k)},
 
 :math:`C_j, D_j` the Jacobians of :math:`h_j` *including* the model's Jacobian. Here
-nothing of the controller's bookkeeping is trusted: :math:`\\Sigma_k` comes from
-:func:`~l4acados.uncertainty.propagate_covariances` along CasADi Jacobians of the dynamics
-at the iterate, :math:`C_j, D_j` from CasADi Jacobians of :math:`h_\\text{nom}` plus the
+nothing of the controller's bookkeeping is trusted: :math:`\\Sigma_k` comes from the
+recursion written out here along CasADi Jacobians of the dynamics at the iterate, :math:`C_j, D_j` from CasADi Jacobians of :math:`h_\\text{nom}` plus the
 analytic Jacobian of :math:`\\ell`, :math:`\\sigma^2` from the analytic variance, and the
 bounds from the QP acados solves (``get_from_qp_in``, the constraint values at the
 iterate added back, as in ``test_zogpmpc_qp_bounds``); both backends, the single and the
@@ -33,12 +32,7 @@ from l4acados import BatchZeroOrderGPMPC, ResidualLearningMPC, ZeroOrderGPMPC, a
 from l4acados.errors import ShapeError, TermError
 from l4acados.learned import INFINITY, LearnedConstraint
 from l4acados.models import CallableResidualModel, FiniteDifferenceResidualModel
-from l4acados.uncertainty import (
-    constraint_backoffs,
-    gamma_from_probability,
-    process_noise_covariance,
-    propagate_covariances,
-)
+from l4acados.uncertainty import gamma_from_probability
 from test_uncertainty_custom_update import (
     B_D,
     ND,
@@ -236,8 +230,12 @@ def reference(X, U, st, drop_variance=False):
         fx, fu = JAC_F(X[k], U[k])
         A[k] = np.asarray(fx) + B_D @ J[k, :, :NX]
         B[k] = np.asarray(fu) + B_D @ J[k, :, NX:]
-    Sigma = propagate_covariances(A, B, st["K"], g_cov(Z), B_D, process_noise_covariance(
-        st["W"], None), None, st["P0"])
+    AK = A + B @ st["K"][None]
+    Q = B_D[None] @ g_cov(Z) @ B_D.T[None] + st["W"][None]
+    Sigma = np.empty((N + 1, NX, NX))
+    Sigma[0] = st["P0"]
+    for k in range(N):
+        Sigma[k + 1] = AK[k] @ Sigma[k] @ AK[k].T + Q[k]
     _, C, D, _, C_e = learned_h(X, U)
     zN = X[N:]
     out = {}
@@ -247,15 +245,15 @@ def reference(X, U, st, drop_variance=False):
         for r, src in rows.items():
             if key.endswith("_e"):
                 s2 = 0.0 if src is None or drop_variance else src[0](zN)[0, src[1], src[1]]
-                out[key][r] = float(constraint_backoffs(Sigma[N], C_e[r][None], None, None,
-                                                        gam, np.array([s2]))[0])
+                c = C_e[r]
+                out[key][r] = gam * np.sqrt(c @ Sigma[N] @ c + s2)
                 continue
             beta = np.full(N + 1, np.nan)
             for k in range(1, N):
                 s2 = 0.0 if src is None or drop_variance else src[0](Z[k:k + 1])[0, src[1],
                                                                                   src[1]]
-                beta[k] = constraint_backoffs(Sigma[k], C[k, r][None], D[k, r][None],
-                                              st["K"], gam, np.array([s2]))[0]
+                c = C[k, r] + D[k, r] @ st["K"]
+                beta[k] = gam * np.sqrt(c @ Sigma[k] @ c + s2)
             out[key][r] = beta
     return Sigma, out
 
@@ -298,12 +296,14 @@ def check_instance(solver, X, U, st, backoffs, drop_variance=False):
                 want[1:, r] += sign * beta[key][r][1:N]
         g_ = got[key] if key.endswith("_e") else got[key][1:]
         w_ = want if key.endswith("_e") else want[1:]
-        # entries that are not tightened hold the nominal bound (relative: ±1e10)
-        errors[key] = float(np.max(np.abs(g_ - w_) / np.maximum(1.0, np.abs(w_))))
+        # entries that are not tightened hold the nominal bound; infinite sides (±1e10)
+        # are not compared (acados v0.6 masks them in its QP), the layout test shows that
+        # they are not tightened
+        fin = np.abs(nominal[key]) < INFINITY
+        errors[key] = float(np.max(np.abs(g_ - w_)[..., fin]))
         if not key.endswith("_e") and not np.isnan(got[key][0]).all():
             # stage 0 (PyPI acados: path h there too) is never tightened
-            errors[f"{key} stage 0"] = float(np.max(np.abs(got[key][0] - nominal[key]) /
-                                                    np.maximum(1.0, np.abs(nominal[key]))))
+            errors[f"{key} stage 0"] = float(np.max(np.abs(got[key][0] - nominal[key])[fin]))
         col = list(rows)
         b = backoffs[key]
         for j, r in enumerate(col):
