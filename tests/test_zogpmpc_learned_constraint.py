@@ -132,7 +132,7 @@ EXPECTED = {
 }
 
 
-def ocp_(name):
+def ocp_(name, idx_uh=(0, 3)):
     at = acados_template()
     ocp = at.AcadosOcp()
     m = at.AcadosModel()
@@ -165,7 +165,7 @@ def ocp_(name):
     so.hessian_approx = "GAUSS_NEWTON"
     z = at.ZoroDescription()
     z.W_mat = 1e-3 * np.eye(NX)
-    z.idx_lh_t, z.idx_uh_t = [1], [0, 3]  # 3: the appended mean-only row
+    z.idx_lh_t, z.idx_uh_t = [1], list(idx_uh)  # 3: the appended mean-only row
     z.idx_lh_e_t = [0]
     ocp.zoro_description = z
     return ocp
@@ -440,3 +440,112 @@ def test_bad_tighten_input(cache_dir):
         ocp.zoro_description = None
         ResidualLearningMPC(ocp, B_D, dyn_model(), cache_dir=cache_dir,
                             terms=[LearnedConstraint(ma, rows=[1], tighten=True)])
+
+
+# ------------------------------------------------------------------ a GPyTorch GP
+def exact_gp(seed=3):
+    """A single-output exact GP of the features ``(x_0, u_0)`` from 40 noisy samples of a
+    smooth function, hand-set hyperparameters (float64)."""
+    torch = pytest.importorskip("torch")
+    gpytorch = pytest.importorskip("gpytorch")
+
+    class GP(gpytorch.models.ExactGP):
+        def __init__(self, x, y, lik):
+            super().__init__(x, y, lik)
+            self.mean_module = gpytorch.means.ConstantMean()
+            self.covar_module = gpytorch.kernels.ScaleKernel(
+                gpytorch.kernels.RBFKernel(ard_num_dims=2))
+
+        def forward(self, x):
+            return gpytorch.distributions.MultivariateNormal(self.mean_module(x),
+                                                             self.covar_module(x))
+
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-1.5, 1.5, (40, 2))
+    y = np.sin(2.0 * x[:, 0]) * np.cos(x[:, 1]) + 0.05 * rng.standard_normal(40)
+    lik = gpytorch.likelihoods.GaussianLikelihood().double()
+    gp = GP(torch.from_numpy(x), torch.from_numpy(y), lik).double()
+    gp.covar_module.base_kernel.lengthscale = torch.tensor([[0.7, 0.9]], dtype=torch.float64)
+    gp.covar_module.outputscale = torch.tensor(0.8, dtype=torch.float64)
+    lik.noise = torch.tensor(0.05**2, dtype=torch.float64)
+    gp.eval()
+    lik.eval()
+    return gp, lik
+
+
+def gpytorch_reference(gp, Z):
+    """GPyTorch's own posterior at the features ``(x_0, u_0)`` of ``Z (M, nz)``: mean
+    Jacobian w.r.t. ``z`` ``(M, nz)`` by autograd, latent variance ``(M,)``."""
+    import gpytorch
+    import torch
+
+    f = torch.tensor(Z[:, [0, NX]], requires_grad=True)
+    with gpytorch.settings.fast_pred_var(False), gpytorch.settings.max_cholesky_size(10**6):
+        post = gp(f)
+        grad, = torch.autograd.grad(post.mean.sum(), f)
+        var = gp(f.detach()).variance.detach().numpy()
+    J = np.zeros((Z.shape[0], NZ))
+    J[:, 0], J[:, NX] = grad[:, 0].numpy(), grad[:, 1].numpy()
+    return J, var
+
+
+@pytest.mark.parametrize("backend", ["c", "numpy"])
+def test_gpytorch_gp_constraint_equals_the_closed_form(cache_dir, backend):
+    from l4acados.models import FeatureSelector, GPyTorchResidualModel
+
+    gp, lik = exact_gp()
+    model = GPyTorchResidualModel(gp, lik, feature_selector=FeatureSelector([0, NX], nz=NZ))
+    mpc = ZeroOrderGPMPC(ocp_("zo_learned_gp", idx_uh=(0,)), B_D, dyn_model(),
+                         terms=[LearnedConstraint(model, lower=-0.8, upper=0.9,
+                                                  tighten=True)],
+                         probability={k: PROB[k] for k in ("lh", "uh", "lh_e")},
+                         cache_dir=cache_dir, backend=backend)
+    rng = np.random.default_rng(8)
+    st = settings(rng)
+    mpc.set_initial_covariance(st["P0"])
+    mpc.set_process_noise(st["W"])
+    mpc.set_feedback_gain(st["K"])
+    calls = []
+    ev = model.evaluate
+
+    def counting(z, *a, **kw):
+        calls.append(kw.get("covariance"))
+        return ev(z, *a, **kw)
+
+    model.evaluate = counting
+    for _ in range(2):  # a first round: the PyPI acados' first QP has no bounds yet
+        X0, _U0 = set_iterate(mpc.set, np.random.default_rng(4))
+        mpc.preparation()
+        if _ == 0:
+            mpc.feedback(raise_on_failure=False)
+    X, U = mpc.get_solution()
+    # the mean, Jacobian and variance of one call per iteration, on all its stages
+    assert calls == [True, True]
+    Z = np.hstack([X[:N], U])
+    A, B = np.empty((N, NX, NX)), np.empty((N, NX, NU))
+    J = g_jac(Z)
+    for k in range(N):
+        fx, fu = JAC_F(X[k], U[k])
+        A[k] = np.asarray(fx) + B_D @ J[k, :, :NX]
+        B[k] = np.asarray(fu) + B_D @ J[k, :, NX:]
+    AK = A + B @ st["K"][None]
+    Q = B_D[None] @ g_cov(Z) @ B_D.T[None] + st["W"][None]
+    Sigma = [st["P0"]]
+    for k in range(N):
+        Sigma.append(AK[k] @ Sigma[k] @ AK[k].T + Q[k])
+    Lgp, var = gpytorch_reference(gp, Z)
+    lo, up = gamma_from_probability(PROB["lh"]), gamma_from_probability(PROB["uh"])
+    b = mpc.get_backoffs()
+    lay = mpc.tightening
+    jl, ju = lay.field("lh").idx.index(2), lay.field("uh").idx.index(2)
+    value = model.evaluate(Z, jacobian=False).value[:, 0]
+    for k in range(1, N):
+        c = Lgp[k, :NX] + Lgp[k, NX:] @ st["K"]
+        s = np.sqrt(c @ Sigma[k] @ c + var[k])
+        assert abs(b["lh"][k, jl] - lo * s) < TOL and abs(b["uh"][k, ju] - up * s) < TOL
+        # the QP's bounds on row 2 (appended): nominal ± β, minus the GP mean at the iterate
+        qlo = mpc.solver.get_from_qp_in(k, "lg").ravel()[2] + value[k]
+        qup = mpc.solver.get_from_qp_in(k, "ug").ravel()[2] + value[k]
+        assert abs(qlo - (-0.8 + lo * s)) < TOL and abs(qup - (0.9 - up * s)) < TOL
+        assert var[k] > 1e-4  # the GP's variance is part of it
+    mpc.feedback(raise_on_failure=False)
