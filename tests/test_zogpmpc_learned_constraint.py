@@ -8,9 +8,10 @@ inwards by
 
 :math:`C_j, D_j` the Jacobians of :math:`h_j` *including* the model's Jacobian. Here
 nothing of the controller's bookkeeping is trusted: :math:`\\Sigma_k` comes from the
-recursion written out here along CasADi Jacobians of the dynamics at the iterate, :math:`C_j, D_j` from CasADi Jacobians of :math:`h_\\text{nom}` plus the
-analytic Jacobian of :math:`\\ell`, :math:`\\sigma^2` from the analytic variance, and the
-bounds from the QP acados solves (``get_from_qp_in``, the constraint values at the
+recursion written out here along CasADi Jacobians of the dynamics at the iterate,
+:math:`C_j, D_j` from CasADi Jacobians of :math:`h_\\text{nom}` plus the analytic
+Jacobian of :math:`\\ell`, :math:`\\sigma^2` from the analytic variance, and the bounds
+from the QP acados solves (``get_from_qp_in``, the constraint values at the
 iterate added back, as in ``test_zogpmpc_qp_bounds``); both backends, the single and the
 batched front, to 1e-10. The problem has a learned row added to an existing ``h`` row
 (also listed in the ``ZoroDescription``), two appended path rows (one with variance and

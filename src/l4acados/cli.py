@@ -35,6 +35,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                          "64 cart-poles in closed loop with one batched controller"),
     "learned-terminal-cost": ("l4acados.examples.learned_terminal_cost.main",
                               "cart-pole swing-up: short horizon + learned value function"),
+    "learned-constraint": ("l4acados.examples.learned_constraint.main",
+                           "keep-out disc learned by a GP: zoGPMPC with its variance or not"),
     "bench nn": ("l4acados.examples.nn_benchmark.benchmark", "NN residual vs L4CasADi (Fig. 2)"),
     "info": ("l4acados.info", "versions and locations of acados, casadi, torch, ... (--json)"),
     "cache": ("l4acados.info:cache_main", "the solver build cache: `cache clear`, `cache info`"),
