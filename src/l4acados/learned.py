@@ -509,6 +509,8 @@ class LearnedConstraint(LearnedTerm):
         self._wants_covariance = wants_covariance
 
     def needs_covariance(self) -> bool:
+        """Whether the coming model call must give the covariance (rows tightened by a
+        zoGPMPC that updates in this iteration)."""
         w = self._wants_covariance
         return w is not None and self.tightens and bool(w())
 

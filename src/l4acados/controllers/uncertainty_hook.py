@@ -10,6 +10,13 @@ covariance :math:`\Sigma^d (n·N, nd, nd)` for all of them), per instance
    \qquad \beta^i_j = \gamma_j \sqrt{(C_j + D_j K)\,\Sigma^i_k\,(C_j + D_j K)^\top},
 
 and the selected bounds of instance :math:`i` are moved by :math:`\beta^i` before its QP.
+Rows of learned constraints with ``tighten=`` (:class:`~l4acados.learned.LearnedConstraint`,
+the :attr:`UncertaintyHook.learned_terms`) add their model's predictive variance under the
+root, :math:`\beta^i_j = \gamma_j \sqrt{(C_j + D_j K)\Sigma^i_k(C_j + D_j K)^\top +
+\sigma^2_{\ell,j}(\hat z^i_k)}`: the diagonal of the covariance ``(n·S, m, m)`` of that
+term's evaluation in this iteration (the engine's ``last_evaluations``: the one model call
+that gives the mean and Jacobian), written into the update array's σ² block
+(:mod:`l4acados.uncertainty.tightening`).
 Backends: ``"c"`` (the compiled custom update of :mod:`l4acados.uncertainty.custom_update`
 in each instance's solver: one call per instance and iteration) and ``"numpy"`` (QP matrices
 read through the Python interface, :mod:`l4acados.uncertainty.propagate`, bounds set with

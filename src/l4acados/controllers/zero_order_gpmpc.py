@@ -43,6 +43,12 @@ iteration; ``"fixed"`` (cautious GP-MPC) computes covariances and tightenings on
 prediction), and keeps them while the OCP is solved to convergence. For SQP-RTI the two
 coincide.
 
+Learned constraints (``terms=[LearnedConstraint(gp, ..., tighten=True)]``) whose model
+gives a predictive variance are tightened by
+:math:`\gamma_j \sqrt{(C_j + D_j K)\Sigma_k(C_j + D_j K)^\top + \sigma^2_{\ell,j}(\hat z_k)}`
+(:class:`~l4acados.learned.LearnedConstraint`); their rows join the ``lh``/``uh`` fields
+(``lh_e``/``uh_e``), so the tightening is laid out on the OCP the terms transformed.
+
 After each update :meth:`~ZeroOrderGPMPC.get_covariances` ``(N+1, nx, nx)`` and
 :meth:`~ZeroOrderGPMPC.get_backoffs` return what was used. With the C backend nothing is
 recomputed: the back-offs are written by the C code into the array passed to the update,
