@@ -353,7 +353,8 @@ def test_qp_bounds_equal_the_closed_form(mpc, backend):
     mpc.preparation()
     mpc.feedback(raise_on_failure=False)
     # the same iterate again: the QP holds its own tightening (no shift applied twice;
-    # and the PyPI acados' very first QP, before any feedback, has no bounds yet)
+    # and on the PyPI acados the QP read between the phases of the very first iteration has
+    # no bound vectors yet: that acados fills them in its first feedback phase)
     X0, U0 = set_iterate(mpc.set, np.random.default_rng(seed))
     mpc.preparation()
     X, U = mpc.get_solution()
@@ -378,7 +379,7 @@ def test_batched_instances_equal_the_closed_form(batch):
         s_i = dict(st, P0=settings(rng)["P0"])
         batch.set_initial_covariance(i, s_i["P0"])
         sts.append(s_i)
-    for _ in range(2):  # a first round: the PyPI acados' very first QP has no bounds yet
+    for _ in range(2):  # a first round (PyPI acados: see test_qp_bounds_equal_the_...)
         for i in range(2):
             set_iterate(lambda k, f, v, i=i: batch.solvers[i].set(k, f, v),
                         np.random.default_rng(30 + i))
@@ -490,12 +491,16 @@ def gpytorch_reference(gp, Z):
     return J, var
 
 
-@pytest.mark.parametrize("backend", ["c", "numpy"])
-def test_gpytorch_gp_constraint_equals_the_closed_form(cache_dir, backend):
-    from l4acados.models import FeatureSelector, GPyTorchResidualModel
+@pytest.mark.parametrize(("backend", "approx"), [("c", None), ("numpy", None), ("c", "sor")])
+def test_gpytorch_gp_constraint_equals_the_closed_form(cache_dir, backend, approx):
+    """Exact GP: mean Jacobian and variance from GPyTorch itself; inducing points (subset
+    of regressors, 10 points): from the model's own evaluation (its approximation)."""
+    from l4acados.models import FeatureSelector, GPyTorchResidualModel, SubsetOfRegressors
 
     gp, lik = exact_gp()
-    model = GPyTorchResidualModel(gp, lik, feature_selector=FeatureSelector([0, NX], nz=NZ))
+    model = GPyTorchResidualModel(gp, lik, feature_selector=FeatureSelector([0, NX], nz=NZ),
+                                  approximation=None if approx is None else
+                                  SubsetOfRegressors(num_inducing=10))
     mpc = ZeroOrderGPMPC(ocp_("zo_learned_gp", idx_uh=(0,)), B_D, dyn_model(),
                          terms=[LearnedConstraint(model, lower=-0.8, upper=0.9,
                                                   tighten=True)],
@@ -514,7 +519,7 @@ def test_gpytorch_gp_constraint_equals_the_closed_form(cache_dir, backend):
         return ev(z, *a, **kw)
 
     model.evaluate = counting
-    for _ in range(2):  # a first round: the PyPI acados' first QP has no bounds yet
+    for _ in range(2):  # a first round (PyPI acados: see test_qp_bounds_equal_the_...)
         X0, _U0 = set_iterate(mpc.set, np.random.default_rng(4))
         mpc.preparation()
         if _ == 0:
@@ -534,7 +539,11 @@ def test_gpytorch_gp_constraint_equals_the_closed_form(cache_dir, backend):
     Sigma = [st["P0"]]
     for k in range(N):
         Sigma.append(AK[k] @ Sigma[k] @ AK[k].T + Q[k])
-    Lgp, var = gpytorch_reference(gp, Z)
+    if approx is None:
+        Lgp, var = gpytorch_reference(gp, Z)
+    else:
+        own = ev(Z, jacobian=True, covariance=True)
+        Lgp, var = own.jacobian[:, 0], own.covariance[:, 0, 0]
     lo, up = gamma_from_probability(PROB["lh"]), gamma_from_probability(PROB["uh"])
     b = mpc.get_backoffs()
     lay = mpc.tightening
