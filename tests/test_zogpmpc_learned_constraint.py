@@ -559,3 +559,32 @@ def test_gpytorch_gp_constraint_equals_the_closed_form(cache_dir, backend, appro
         assert abs(qlo - (-0.8 + lo * s)) < TOL and abs(qup - (0.9 - up * s)) < TOL
         assert var[k] > 1e-4  # the GP's variance is part of it
     mpc.feedback(raise_on_failure=False)
+
+
+def test_fixed_covariance_update_asks_for_the_variance_once_per_solve(cache_dir):
+    """``covariance_update="fixed"`` with SQP: the learned model gives its covariance in the
+    first iteration of a solve only, and the back-offs of that iteration are kept."""
+    ma, mb, me = models()
+    ocp = ocp_("zo_learned_con")
+    ocp.solver_options.nlp_solver_type = "SQP"
+    ocp.solver_options.nlp_solver_max_iter = 4
+    ocp.solver_options.tol = 1e-12  # run the 4 iterations
+    mpc = ZeroOrderGPMPC(ocp, B_D, dyn_model(), probability=PROB, cache_dir=cache_dir,
+                         covariance_update="fixed",
+                         terms=[LearnedConstraint(ma, rows=[1], tighten=True),
+                                LearnedConstraint(mb, lower=[-3.0, -INFINITY],
+                                                  upper=[3.0, 2.0], tighten=[True, False]),
+                                LearnedConstraint(me, stage="terminal", upper=2.5,
+                                                  tighten=True)])
+    calls = []
+    ev = mb.evaluate
+
+    def counting(z, *a, **kw):
+        calls.append(bool(kw.get("covariance")))
+        return ev(z, *a, **kw)
+
+    mb.evaluate = counting
+    set_iterate(mpc.set, np.random.default_rng(2))
+    mpc.solve(raise_on_failure=False)
+    assert len(calls) >= 2 and calls[0] and not any(calls[1:]), calls
+    assert mpc.covariance_updates == 1
