@@ -185,11 +185,14 @@ def mpc(cache_dir):
                           probability=PROB, cache_dir=cache_dir)
 
 
-@pytest.fixture(scope="module", params=["c", "numpy"])
+@pytest.fixture(scope="module", params=[("list", "c"), ("list", "numpy"), ("auto", "c")],
+                ids=["list-c", "list-numpy", "auto-c"])
 def batch(cache_dir, request):
+    # "auto": acados' batch solver where this acados has one (v0.6), else the list
+    backend, unc = request.param
     return BatchZeroOrderGPMPC(ocp_("zo_learned_con"), 2, B_D, dyn_model(), terms=terms(),
-                               probability=PROB, cache_dir=cache_dir, backend="list",
-                               uncertainty_backend=request.param)
+                               probability=PROB, cache_dir=cache_dir, backend=backend,
+                               uncertainty_backend=unc)
 
 
 # ------------------------------------------------------------------ the reference
