@@ -58,6 +58,7 @@ from scipy.linalg.blas import dtrsv as _dtrsv
 from scipy.linalg.lapack import dtrtri as _dtrtri
 
 from l4acados.errors import L4acadosWarning
+from l4acados.models.gp import _native
 from l4acados.models.gp._cholesky import (
     cholesky_delete_,
     cholesky_replace_,
@@ -111,6 +112,7 @@ class _Predicting:
         # deepcopy) would hold copies of them instead, so plans are rebuilt after a copy
         state = self.__dict__.copy()
         state["_plans"], state["_workspace"] = {}, {}
+        state.pop("_scratch", None)  # addresses of this instance's buffers (_native)
         return state
 
     def plan(self, imap: InputMap, N: int) -> Plan:
@@ -170,6 +172,7 @@ class ExactPosterior(_Predicting):
         self.w = np.zeros((ng, 0))
         self.alpha = np.zeros((ng, 0))
         self._t: Terms | None = None
+        self._c1 = -np.ones(ng)  # variance coefficient of the exact GP (_predict.Terms)
         self._version = 0
         self._init_plans()
 
@@ -237,15 +240,41 @@ class ExactPosterior(_Predicting):
             self._t = None
             return
         u = self.u
+        kern = self.kernel
+        xa = self.x if kern.active_dims is None else self.x[:, kern.active_dims]
+        sc = self._native()
+        if sc is not None and kern.active_dims is None:  # one compiled pass (_native)
+            self.w = sc.w(self.w)
+            wts, logs2 = self._kernel_constants()
+            self.alpha, centre = sc.changed(n, self.w, sc.constants(kern, wts, logs2))
+            d = wts.shape[1]
+            qt = self._qt[:ng * n * (2 * d + 1)].reshape(ng * n, 2 * d + 1)
+            abt = self._abt[:ng * (1 + d) * n].reshape(ng, 1 + d, n)
+            self._t = Terms(kern.family, n, centre, wts, kern.outputscale, qt, abt, u,
+                            kern.outputscale, self._c1, self.mean, self._version,
+                            (n, id(self._ubuf), id(self._qt), id(self._abt)))
+            return
         self.alpha = np.empty((ng, n))
         for j in range(ng):  # U alpha = w: U[j].T is the lower factor in Fortran order
             self.alpha[j] = _dtrsv(u[j].T, self.w[j], 1, 0, 1, 1)
-        kern = self.kernel
-        xa = self.x if kern.active_dims is None else self.x[:, kern.active_dims]
         self._t = build_terms(kern.family, xa, kern.lengthscale, kern.outputscale, self.alpha,
-                              u, kern.outputscale, -np.ones(ng), self.mean, qt_out=self._qt,
+                              u, kern.outputscale, self._c1, self.mean, qt_out=self._qt,
                               abt_out=self._abt, version=self._version,
                               layout=(n, id(self._ubuf), id(self._qt), id(self._abt)))
+
+    def _kernel_constants(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """``1 / lengthscale^2 (ng, d)`` and ``log outputscale (ng,)`` (RBF; Matérn:
+        ``None``), computed once per kernel."""
+        kc = self.__dict__.get("_kc")
+        if kc is None or kc[0] is not self.kernel:
+            kern = self.kernel
+            logs2 = None
+            if kern.family == "rbf":
+                with np.errstate(divide="ignore"):
+                    logs2 = np.ascontiguousarray(np.log(kern.outputscale), dtype=np.float64)
+            wts = np.ascontiguousarray(1.0 / (kern.lengthscale * kern.lengthscale))
+            kc = self._kc = (kern, wts, logs2)
+        return kc[1], kc[2]
 
     def _terms(self) -> Terms:
         return self._t
@@ -300,11 +329,29 @@ class ExactPosterior(_Predicting):
         if not 0 <= i < n:
             raise IndexError(f"remove: expected an index in [0, {n}), got {i}")
         ng = self.mean.shape[0]
-        self.w = cholesky_delete_(self.u, i, w=self.w, work=self._work)
+        sc = self._native()
+        if sc is not None:
+            self.w = sc.w(self.w)
+            sc.delete(n, i)
+            self.w = self.w[:, :n - 1].copy()
+        else:
+            self.w = cholesky_delete_(self.u, i, w=self.w, work=self._work)
         relayout_(self._ubuf, ng, n, n - 1, self._work)
         self._shift_data(i)
         self._n = n - 1
         self._changed()
+
+    def _native(self) -> _native.Scratch | None:
+        """The compiled functions' buffers (``None``: numpy versions, no compiler)."""
+        sc = self.__dict__.get("_scratch")
+        if sc is None or sc.ub is not self._ubuf:
+            lib = _native.library()
+            if lib is None:
+                return None
+            sc = self._scratch = _native.Scratch(
+                lib, self.mean.shape[0], self.capacity, self.kernel.lengthscale.shape[1],
+                self._ubuf, self._xbuf, self._qt, self._abt)
+        return sc
 
     def _shift_data(self, i: int) -> None:
         n = self._n
@@ -317,9 +364,14 @@ class ExactPosterior(_Predicting):
         n = self._n
         if not 0 <= i < n:
             raise IndexError(f"replace: expected an index in [0, {n}), got {i}")
-        k = np.delete(self._cross(x_new), i, axis=1)
-        self.w = cholesky_replace_(self.u, i, k, self._kappa(), w=self.w,
-                                   r_new=y_new - self.mean, work=self._work)
+        sc = self._native()
+        if sc is not None:  # compiled Givens version (l4acados.models.gp._native)
+            self.w = sc.w(self.w)
+            sc.replace(n, i, self._cross(x_new), self._kappa(), y_new - self.mean)
+        else:
+            k = np.delete(self._cross(x_new), i, axis=1)
+            self.w = cholesky_replace_(self.u, i, k, self._kappa(), w=self.w,
+                                       r_new=y_new - self.mean, work=self._work)
         self._shift_data(i)
         self._xbuf[n - 1], self._ybuf[n - 1] = x_new, y_new
         self._changed()

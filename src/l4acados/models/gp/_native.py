@@ -1,0 +1,399 @@
+r"""Compiled point changes of the online GP's Cholesky factors (C, through ``ctypes``).
+
+The factors are the *upper* :math:`U_b^\top U_b = K_b + \sigma_b^2 I`, ``B`` of them stored
+contiguously as ``(B, n, n)`` (row ``j`` of :math:`U_b` contiguous), with the carried
+right-hand sides :math:`w_b = U_b^{-\top} r_b: (B, n)` (notation of
+:mod:`l4acados.models.gp._cholesky`).
+
+**Delete** point ``i`` (:math:`U_{33}'^\top U_{33}' = U_{33}^\top U_{33} + u_{23}u_{23}^\top`)
+with Givens rotations (LINPACK's ``dchud``): rotation ``r`` combines row ``r`` of the
+trailing block with the carried row :math:`x` (initially :math:`u_{23}^\top`),
+
+.. math::
+   \begin{bmatrix} U'_{r,r:} \\ x'_{r:} \end{bmatrix} =
+   \begin{bmatrix} c & s \\ -s & c \end{bmatrix}
+   \begin{bmatrix} U_{r,r:} \\ x_{r:} \end{bmatrix}, \qquad
+   c = U_{rr}/\rho,\; s = x_r/\rho,\; \rho = \sqrt{U_{rr}^2 + x_r^2},
+
+which zeroes :math:`x_r`; a product of orthogonal rotations, so the update is backward
+stable (it is an *update*, never a downdate). The same rotations applied to
+:math:`[w_3;\, w_2]` give the new :math:`w_3'`
+(:math:`U_{33}'^\top w_3' = U_{33}^\top w_3 + u_{23} w_2`, as the rows of ``r`` stay
+fixed). Each trailing row is read once and written one row up and one column left in the
+same pass (the shift out of row and column ``i``); the rows above move their columns
+right of ``i`` one to the left. :math:`\approx 3 m^2` flops and one pass over the factor
+per output (``m = n - 1 - i``).
+
+**Replace** (delete ``i``, append a new point as the last): after the delete, the new
+column :math:`u = U'^{-\top} k` by forward substitution on the rows of :math:`U'`
+(row-wise ``axpy``), :math:`\delta = \sqrt{\kappa - u^\top u}` and
+:math:`w_{n} = (r_{new} - u^\top w)/\delta`. ``O(n^2)`` per output, in place, no
+allocation.
+
+The C source below is compiled once per machine (compiler, flags and source hashed) into
+``<cache>/native/<key>/`` of l4acados' cache directory (:func:`l4acados._acados.cache_root`,
+``$L4ACADOS_CACHE_DIR``), under a file lock; never into the working directory or
+site-packages. Without a C compiler (or with ``L4ACADOS_GP_NATIVE=0``) :func:`library`
+returns ``None``, says why in the log once, and the callers use the numpy versions of
+:mod:`l4acados.models.gp._cholesky`.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import sysconfig
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["Scratch", "library"]
+
+_log = logging.getLogger(__name__)
+
+SOURCE = r"""
+#include <math.h>
+#include <string.h>
+
+/* dst = c src + s x, x = c x - s src (dst lies before src: no overlap) */
+static void rotate(double *restrict dst, const double *restrict src, double *restrict x,
+                   int len, double c, double s)
+{
+    int j;
+    for (j = 0; j < len; j++) {
+        double uj = src[j], xj = x[j];
+        dst[j] = c * uj + s * xj;
+        x[j] = c * xj - s * uj;
+    }
+}
+
+/* Drop row and column i of the upper factor U (n x n, row-major) and restore
+   U^T U by Givens rotations with the old row i (module docstring); the result is the
+   leading (n-1) x (n-1) block (leading dimension n). w (length n, or NULL): the carried
+   right-hand side, its first n-1 entries become the new one. x: n doubles of scratch. */
+static void delete_one(int n, int i, double *restrict U, double *restrict w,
+                       double *restrict x)
+{
+    int m = n - 1 - i, r, j;  /* new row r of the trailing block: old row r + 1 */
+    double rho = w ? w[i] : 0.0;
+    for (j = 0; j < m; j++)
+        x[j] = U[(size_t)i * n + i + 1 + j];
+    for (r = 0; r < i; r++)
+        memmove(U + (size_t)r * n + i, U + (size_t)r * n + i + 1,
+                (size_t)(n - 1 - i) * sizeof(double));
+    for (r = i; r < n - 1; r++) {
+        double *dst = U + (size_t)r * n + r;              /* new row r from column r */
+        const double *src = U + (size_t)(r + 1) * n + r + 1;  /* old row r + 1 */
+        double *xr = x + (r - i);
+        int len = n - 1 - r;
+        double a = src[0], b = xr[0];
+        double h = hypot(a, b);
+        double c = a / h, s = b / h;
+        dst[0] = h;
+        rotate(dst + 1, src + 1, xr + 1, len - 1, c, s);
+        if (w) {
+            double wr = w[r + 1];
+            w[r] = c * wr + s * rho;
+            rho = c * rho - s * wr;
+        }
+    }
+}
+
+int l4a_chol_delete(int nb, int n, int i, double *U, double *w, double *work)
+{
+    int b;
+    for (b = 0; b < nb; b++)
+        delete_one(n, i, U + (size_t)b * n * n, w ? w + (size_t)b * n : 0, work);
+    return 0;
+}
+
+/* Delete point i, then append the new point as the last one: k (nb x n) are its
+   cross-covariances with the *old* points (entry i is skipped), kappa (nb) its prior
+   variance plus noise, rnew (nb) its target minus the prior mean. Returns 0, or 1 + b
+   when the Schur complement of output b is not positive (U is then left changed). */
+int l4a_chol_replace(int nb, int n, int i, double *U, const double *k,
+                     const double *kappa, double *w, const double *rnew, double *work)
+{
+    int b, j, l;
+    for (b = 0; b < nb; b++) {
+        double *Ub = U + (size_t)b * n * n, *wb = w + (size_t)b * n;
+        const double *kb = k + (size_t)b * n;
+        double *t = work, d2, dot;
+        delete_one(n, i, Ub, wb, work);
+        for (j = 0; j < n - 1; j++)
+            t[j] = kb[j < i ? j : j + 1];
+        for (j = 0; j < n - 1; j++) {     /* U'^T u = k, row-wise */
+            const double *row = Ub + (size_t)j * n;
+            double uj = t[j] / row[j];
+            t[j] = uj;
+            for (l = j + 1; l < n - 1; l++)
+                t[l] -= uj * row[l];
+        }
+        d2 = kappa[b];
+        dot = 0.0;
+        for (j = 0; j < n - 1; j++) {
+            d2 -= t[j] * t[j];
+            dot += t[j] * wb[j];
+        }
+        if (!(d2 > 0.0))
+            return 1 + b;
+        d2 = sqrt(d2);
+        for (j = 0; j < n - 1; j++) {
+            Ub[(size_t)j * n + n - 1] = t[j];
+            Ub[(size_t)(n - 1) * n + j] = 0.0;
+        }
+        Ub[(size_t)(n - 1) * n + n - 1] = d2;
+        wb[n - 1] = (rnew[b] - dot) / d2;
+    }
+    return 0;
+}
+
+/* a . b with four partial sums (no loop-carried latency chain) */
+static double dot(const double *restrict a, const double *restrict b, int n)
+{
+    double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
+    int l = 0;
+    for (; l + 4 <= n; l += 4) {
+        s0 += a[l] * b[l];
+        s1 += a[l + 1] * b[l + 1];
+        s2 += a[l + 2] * b[l + 2];
+        s3 += a[l + 3] * b[l + 3];
+    }
+    for (; l < n; l++)
+        s0 += a[l] * b[l];
+    return (s0 + s1) + (s2 + s3);
+}
+
+/* After a change: alpha = U^{-1} w (back substitution on the rows of U) and the
+   prediction terms of l4acados.models.gp._predict.build_terms for the kernel inputs
+   xa (n x d): centre (d), qt (ng x n x (2d+1)), abt (ng x (1+d) x n); wts (ng x d) the
+   inverse squared lengthscales, logs2 (ng) the log output scales (NULL: Matern, no
+   log term). U (ng x n x n) upper, w and alpha (ng x n). */
+void l4a_gp_changed(int ng, int n, int d, const double *U, const double *w, double *alpha,
+                    const double *xa, const double *wts, const double *logs2,
+                    double *centre, double *qt, double *abt)
+{
+    int g, j, l, q = 2 * d + 1;
+    for (g = 0; g < ng; g++) {
+        const double *Ug = U + (size_t)g * n * n;
+        const double *wg = w + (size_t)g * n;
+        double *ag = alpha + (size_t)g * n;
+        for (j = n - 1; j >= 0; j--) {
+            const double *row = Ug + (size_t)j * n;
+            ag[j] = (wg[j] - dot(row + j + 1, ag + j + 1, n - 1 - j)) / row[j];
+        }
+    }
+    for (l = 0; l < d; l++) {
+        double m = 0.0;
+        for (j = 0; j < n; j++)
+            m += xa[(size_t)j * d + l];
+        centre[l] = n ? m / n : 0.0;
+    }
+    for (g = 0; g < ng; g++) {
+        const double *wg = wts + (size_t)g * d;
+        const double *ag = alpha + (size_t)g * n;
+        double *ab = abt + (size_t)g * (1 + d) * n;
+        for (j = 0; j < n; j++) {
+            double *row = qt + ((size_t)g * n + j) * q;
+            double s = 0.0;
+            for (l = 0; l < d; l++) {
+                double t = xa[(size_t)j * d + l] - centre[l];
+                row[l] = wg[l] * t;
+                row[d + l] = -0.5 * wg[l];
+                s += wg[l] * t * t;
+                ab[(size_t)(1 + l) * n + j] = ag[j] * t;
+            }
+            row[2 * d] = -0.5 * s + (logs2 ? logs2[g] : 0.0);
+            ab[j] = ag[j];
+        }
+    }
+}
+"""
+
+_FLAGS = ["-O3", "-fPIC", "-shared", "-std=c99"]
+_state: dict[str, object] = {}
+
+
+def _compiler() -> str | None:
+    cc = os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc"
+    exe = shutil.which(cc.split()[0]) if cc.split() else None
+    if exe is None:
+        exe = shutil.which("cc") or shutil.which("gcc")
+    return exe
+
+
+def _build(cc: str) -> Path:
+    from l4acados._acados import cache_root
+
+    key = hashlib.sha256("\0".join([SOURCE, cc, *_FLAGS, platform.machine(),
+                                    sys.platform]).encode()).hexdigest()[:16]
+    directory = cache_root() / "native" / key
+    lib = directory / "l4a_gp_native.so"
+    if lib.exists():
+        return lib
+    directory.mkdir(parents=True, exist_ok=True)
+    import filelock
+
+    with filelock.FileLock(str(directory) + ".lock"):
+        if lib.exists():
+            return lib
+        src = directory / "l4a_gp_native.c"
+        src.write_text(SOURCE)
+        fd, tmp = tempfile.mkstemp(suffix=".so", dir=directory)
+        os.close(fd)
+        try:
+            proc = subprocess.run([cc, *_FLAGS, "-o", tmp, str(src), "-lm"], cwd=directory,
+                                  capture_output=True, text=True, timeout=120)
+            if proc.returncode != 0:
+                raise OSError(f"{cc} failed: {proc.stderr.strip()[:500]}")
+            os.replace(tmp, lib)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    return lib
+
+
+def library() -> ctypes.CDLL | None:
+    """The compiled functions (built at the first call), or ``None`` (logged once) when
+    there is no C compiler, the build fails, or ``L4ACADOS_GP_NATIVE=0``."""
+    if os.environ.get("L4ACADOS_GP_NATIVE", "1") == "0":
+        if not _state.get("off_logged"):
+            _log.info("GP factor updates: numpy version (L4ACADOS_GP_NATIVE=0)")
+            _state["off_logged"] = True
+        return None
+    if "lib" in _state:
+        return _state["lib"]  # type: ignore[return-value]
+    lib = None
+    cc = _compiler()
+    if cc is None:
+        _log.warning("GP factor updates: no C compiler found (CC, cc, gcc); using the "
+                     "numpy version (slower for small factors)")
+    else:
+        try:
+            lib = ctypes.CDLL(str(_build(cc)))
+        except (OSError, subprocess.SubprocessError) as err:
+            _log.warning("GP factor updates: compiling the C version failed (%s); using "
+                         "the numpy version", err)
+    if lib is not None:
+        p, i = ctypes.c_void_p, ctypes.c_int
+        lib.l4a_chol_delete.argtypes = [i, i, i, p, p, p]
+        lib.l4a_chol_replace.argtypes = [i, i, i, p, p, p, p, p, p]
+        lib.l4a_chol_delete.restype = lib.l4a_chol_replace.restype = i
+        lib.l4a_gp_changed.argtypes = [i, i, i, p, p, p, p, p, p, p, p, p]
+        lib.l4a_gp_changed.restype = None
+    _state["lib"] = lib
+    return lib
+
+
+def _addr(a: np.ndarray) -> int:
+    return a.__array_interface__["data"][0]
+
+
+class Scratch:
+    """Buffers of an exact posterior the compiled functions work on, with their addresses
+    taken once (``ndarray.ctypes.data`` costs microseconds per call).
+
+    ``ub, xb, qt, abt``: the posterior's flat factor, input, term buffers (contiguous,
+    capacity-sized); own buffers for ``w`` and ``alpha`` ``(B, n)``, a new point's
+    cross-covariances ``k (B, n)``, ``kappa, r_new (B,)``, the ``centre (d,)`` and ``n``
+    doubles of work.
+    """
+
+    def __init__(self, lib: ctypes.CDLL, nb: int, cap: int, d: int, ub: np.ndarray,
+                 xb: np.ndarray, qt: np.ndarray, abt: np.ndarray):
+        for a in (ub, xb, qt, abt):
+            if a.dtype != np.float64 or not a.flags.c_contiguous:
+                raise ValueError("Scratch: expected C-contiguous float64 buffers")
+        self.lib, self.nb, self.cap, self.d = lib, nb, cap, d
+        self.ub, self.xb, self.qt, self.abt = ub, xb, qt, abt
+        cap1 = max(cap, 1)
+        self.wb, self.ab, self.kb = (np.zeros(nb * cap1) for _ in range(3))
+        self.small = np.zeros(2 * nb + d)  # kappa, r_new, centre
+        self.work = np.empty(cap1)
+        self.a_ub, self.a_xb, self.a_qt, self.a_abt = map(_addr, (ub, xb, qt, abt))
+        self.a_wb, self.a_ab, self.a_kb, self.a_work = map(
+            _addr, (self.wb, self.ab, self.kb, self.work))
+        a_small = _addr(self.small)
+        self.a_kappa, self.a_rnew, self.a_centre = a_small, a_small + 8 * nb, \
+            a_small + 16 * nb
+        self._consts: tuple | None = None
+        self._wview: np.ndarray | None = None
+
+    def w(self, w: np.ndarray) -> np.ndarray:
+        """``w (B, n)`` as a view of the own buffer (copied there unless it is one)."""
+        if w is self._wview:
+            return w
+        nb, n = w.shape
+        view = self.wb[:nb * n].reshape(nb, n)
+        view[...] = w
+        self._wview = view
+        return view
+
+    def constants(self, key: object, wts: np.ndarray, logs2: np.ndarray | None
+                  ) -> tuple[int, int | None]:
+        """Addresses of the kernel constants ``wts (B, d)`` and ``logs2 (B,)`` (kept)."""
+        if self._consts is None or self._consts[0] is not key:
+            wts = np.ascontiguousarray(wts, dtype=np.float64)
+            logs2 = None if logs2 is None else np.ascontiguousarray(logs2, dtype=np.float64)
+            if wts.shape != (self.nb, self.d):
+                raise ValueError(f"wts: expected shape {(self.nb, self.d)}, got {wts.shape}")
+            self._consts = (key, wts, logs2, _addr(wts),
+                            None if logs2 is None else _addr(logs2))
+        return self._consts[3], self._consts[4]
+
+    def changed(self, n: int, w: np.ndarray, wts_logs2: tuple[int, int | None],
+                xa: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``alpha = U^{-1} w`` and the terms (into ``qt``, ``abt``) for the ``n`` active
+        points; ``xa``: the kernel inputs ``(n, d)`` if not the leading rows of ``xb``.
+        Returns ``alpha (B, n)`` (a view of the own buffer) and a new ``centre (d,)``."""
+        nb, d = self.nb, self.d
+        if w is not self._wview or w.shape != (nb, n) or n > self.cap:
+            raise ValueError(f"changed: expected w as a view of the buffer, shape {(nb, n)}")
+        a_x = self.a_xb
+        if xa is not None:
+            if xa.shape != (n, d) or xa.dtype != np.float64 or not xa.flags.c_contiguous:
+                raise ValueError(f"xa: expected a C-contiguous float64 {(n, d)} array")
+            a_x = _addr(xa)
+        elif self.xb.shape[-1] != d:
+            raise ValueError("changed: the kernel inputs are not the buffer's columns")
+        a_w, a_l = wts_logs2
+        self.lib.l4a_gp_changed(nb, n, d, self.a_ub, self.a_wb, self.a_ab, a_x, a_w, a_l,
+                                self.a_centre, self.a_qt, self.a_abt)
+        return self.ab[:nb * n].reshape(nb, n), self.small[2 * nb:].copy()
+
+    def replace(self, n: int, i: int, k: np.ndarray, kappa: np.ndarray, r_new: np.ndarray
+                ) -> None:
+        """In place: delete point ``i`` of the ``n`` and append the new one last (module
+        docstring); ``w`` is the own buffer's view. ``k: (B, n)`` the new point's
+        cross-covariances with the current points (entry ``i`` ignored), ``kappa, r_new:
+        (B,)``. Raises ``numpy.linalg.LinAlgError`` if the new kernel matrix is not
+        positive definite."""
+        nb = self.nb
+        if not (0 <= i < n <= self.cap):
+            raise IndexError(f"replace: expected 0 <= i < n <= {self.cap}, got {i}, {n}")
+        self.kb[:nb * n] = k.reshape(-1)
+        sm = self.small
+        sm[:nb] = kappa
+        sm[nb:2 * nb] = r_new
+        status = self.lib.l4a_chol_replace(nb, n, i, self.a_ub, self.a_kb, self.a_kappa,
+                                           self.a_wb, self.a_rnew, self.a_work)
+        if status:
+            raise np.linalg.LinAlgError(
+                "Cholesky replace: expected a positive definite kernel matrix, got a "
+                f"non-positive Schur complement for output {status - 1} (a duplicated "
+                "input with zero noise?)")
+
+    def delete(self, n: int, i: int) -> None:
+        """In place: point ``i`` out of the ``n`` (factor: leading ``(n-1, n-1)`` block of
+        the ``(n, n)`` layout; ``w``: the own buffer's ``(B, n)`` view, first ``n-1``
+        entries of each row)."""
+        if not (0 <= i < n <= self.cap):
+            raise IndexError(f"delete: expected 0 <= i < n <= {self.cap}, got {i}, {n}")
+        self.lib.l4a_chol_delete(self.nb, n, i, self.a_ub, self.a_wb, self.a_work)
