@@ -59,7 +59,7 @@ def _data(study, nominal, d: int, rng):
     """``d`` (features, targets) pairs from the nominal run, jittered where resampled."""
     import numpy as np
 
-    feats, targets = study._data(nominal)
+    feats, targets = study.transitions(nominal)
     n = len(feats)
     idx = rng.permutation(n)[:min(d, n)]
     if d > n:
@@ -77,25 +77,26 @@ def run(args: argparse.Namespace) -> dict:
 
     from l4acados.examples.race_car import gp
     from l4acados.examples.race_car.controller import MPCCConfig
-    from l4acados.examples.race_car.simulate import ROWS, Row, StudyConfig, _single_thread, _Study
+    from l4acados.examples.race_car.experiment import (
+        ROWS,
+        ModelStudy,
+        Row,
+        StudyConfig,
+        single_thread,
+    )
     from l4acados.examples.race_car.track import default_track
 
     quick = args.quick
     steps = args.steps or (120 if quick else 300)
     ds = args.ds or ([100, 400] if quick else [100, 200, 400, 1000, 2000])
     cfg = StudyConfig(steps=steps, progress=False, gp_iterations=40 if quick else 100)
-    models: dict[str, object] = {}
-
-    class Study(_Study):
-        def _residual_model(self, row):
-            return models[row.key]
-
-    study = Study(cfg, MPCCConfig(), default_track(), None)
+    study = ModelStudy(cfg, MPCCConfig(), default_track())
+    models = study.models
     rng = np.random.default_rng(0)
     out: dict = {"steps": steps, "rows": []}
-    with _single_thread(gp=True):
+    with single_thread(gp=True):
         nominal = study.run(ROWS["nominal-rti"])
-        study._fit_hyperparameters()
+        study.fit_hyperparameters()
         out["rows"].append(_summary("nominal", None, nominal))
         jobs = [(v, d) for d in ds for v in args.variants]
         for variant, d in tqdm(jobs, desc="GP-MPC rows", file=sys.stderr):

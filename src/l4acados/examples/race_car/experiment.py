@@ -41,7 +41,8 @@ from l4acados.examples.race_car.model import (
 )
 from l4acados.examples.race_car.track import Track
 
-__all__ = ["DEMO_ROWS", "QUICK_ROWS", "ROWS", "TUBE_STAGES", "Row", "StudyConfig"]
+__all__ = ["DEMO_ROWS", "QUICK_ROWS", "ROWS", "TUBE_STAGES", "ModelStudy", "Row", "StudyConfig",
+           "single_thread"]
 
 logger = logging.getLogger(__name__)
 
@@ -324,3 +325,35 @@ def _single_thread(*, gp: bool) -> Iterator[None]:
     finally:
         if limits is not None:
             limits.restore_original_limits()
+
+
+# --------------------------------------------------------------- for scripts (benchmarks)
+class ModelStudy(_Study):
+    """The study with residual models given from outside, for scripts such as
+    ``benchmarks/bench_gp_scaling.py``: a row whose key is in :attr:`models` runs with
+    that model (any other row builds its own, as in the study).
+
+    ``transitions(res)`` gives a run's GP features ``(n, 5)`` and targets ``(n, 3)``
+    (Eq. 2); ``fit_hyperparameters()`` fits :attr:`hyper` on the ``nominal-rti`` run
+    (which must have been run).
+    """
+
+    def __init__(self, cfg: StudyConfig, mpcc: MPCCConfig, track: Track,
+                 cache_dir: str | os.PathLike | None = None):
+        super().__init__(cfg, mpcc, track, cache_dir)
+        self.models: dict[str, Any] = {}
+
+    def _residual_model(self, row: Row):
+        model = self.models.get(row.key)
+        return model if model is not None else super()._residual_model(row)
+
+    def transitions(self, res: ClosedLoopResult) -> tuple[np.ndarray, np.ndarray]:
+        return self._data(res)
+
+    def fit_hyperparameters(self) -> None:
+        self._fit_hyperparameters()
+
+
+def single_thread(*, gp: bool = True) -> contextlib.AbstractContextManager[None]:
+    """One torch and BLAS thread (the paper's CPU-T1) inside the ``with`` block."""
+    return _single_thread(gp=gp)
