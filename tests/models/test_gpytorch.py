@@ -248,3 +248,25 @@ def test_bad_inputs():
     sel = GPyTorchResidualModel(model, lik, feature_selector=FeatureSelector([0, 1], nz=3))
     with pytest.raises(ResidualShapeError, match="expected 3 GP input features, got 2"):
         sel.evaluate(np.zeros((2, 3)))
+
+
+def test_fast_path_results_are_checked_in_one_pass_and_non_finite_ones_rejected():
+    """The fast path hands out value, Jacobian and covariance as C-contiguous float64 views
+    of one buffer and checks that buffer's finiteness in one pass (instead of the base
+    class' per-array checks); a NaN training target (a NaN weight) must still be refused."""
+    from l4acados.errors import NonFiniteError
+
+    model, lik = F.make_gp("multitask", "rbf", n=20)
+    gp = GPyTorchResidualModel(model, lik, path="fast")
+    z = np.random.default_rng(0).uniform(-1, 1, (4, 3))
+    ev = gp.evaluate(z, covariance=True)
+    assert ev.value.shape == (4, 2) and ev.jacobian.shape == (4, 2, 3) and \
+        ev.covariance.shape == (4, 2, 2)
+    for a in (ev.value, ev.jacobian, ev.covariance):
+        assert a.dtype == np.float64 and a.flags.c_contiguous and np.all(np.isfinite(a))
+    assert gp.evaluate(z, jacobian=False).jacobian is None
+    y = model.train_targets.clone()
+    y[3, 0] = float("nan")
+    model.set_train_data(model.train_inputs[0], y, strict=False)
+    with pytest.raises(NonFiniteError, match="value"):
+        gp.evaluate(z, covariance=True)

@@ -85,6 +85,7 @@ the first evaluation (it moves inducing points; a no-op otherwise), and, once
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -99,7 +100,7 @@ from l4acados.errors import (
     UnsupportedGPModelError,
 )
 from l4acados.models._hessian import chain_hessian
-from l4acados.models.base import ResidualEvaluation, ResidualModel, as_batch
+from l4acados.models.base import ResidualEvaluation, ResidualModel, _validated, as_batch
 from l4acados.models.features import FeatureSelector
 from l4acados.models.gp._hessian import MeanHessian
 from l4acados.models.gp._posterior import ExactPosterior, SoRPosterior, trajectory_points
@@ -419,6 +420,22 @@ class GPyTorchResidualModel(ResidualModel):
     def _features(self, z: np.ndarray) -> np.ndarray:
         return self._selector.select(z) if self._selector is not None else z
 
+    def evaluate(self, z: np.ndarray, *, jacobian: bool = True, covariance: bool = False,
+                 hessian: bool = False) -> ResidualEvaluation:
+        # as the base class, but a fast-path result (shapes and layout fixed by its plan:
+        # float64, C-contiguous views of one buffer) is checked for finiteness in one pass
+        # over that buffer: a finite sum means every entry is finite
+        if hessian:
+            return super().evaluate(z, jacobian=jacobian, covariance=covariance, hessian=True)
+        z = as_batch(z, self.input_dim, name="residual model input z")
+        out = self._evaluate(z, jacobian=jacobian, covariance=covariance)
+        if type(out) is _FastEvaluation and out.value.shape[0] == z.shape[0] and \
+                (out.jacobian is None or out.jacobian.shape[2] == z.shape[1]) and \
+                math.isfinite(np.add.reduce(out.value.base)):
+            return out
+        return _validated(out, z.shape[0], z.shape[1], self.output_dim, jacobian, covariance,
+                          type(self).__name__)
+
     def _evaluate(self, z, *, jacobian, covariance):
         with self._threads:
             return self._evaluate_unlimited(z, jacobian, covariance)
@@ -478,7 +495,10 @@ class GPyTorchResidualModel(ResidualModel):
         value, jac, cov = post.evaluate(z, self._imap, jacobian=jacobian,
                                         covariance=covariance,
                                         include_noise=self._include_noise)
-        return ResidualEvaluation(value, jac, cov)
+        if value.base is None or (jac is not None and jac.base is not value.base) or \
+                (cov is not None and cov.base is not value.base):
+            return ResidualEvaluation(value, jac, cov)  # the prior (no data): checked as usual
+        return _FastEvaluation(value, jac, cov)
 
     # --- inducing points ------------------------------------------------------------------
 
@@ -616,6 +636,12 @@ class GPyTorchResidualModel(ResidualModel):
         if self._path is None or (self._path == "fast" and self._exact is None
                                   and self._approx is None):
             self._rebuild()
+
+
+@dataclass(frozen=True)
+class _FastEvaluation(ResidualEvaluation):
+    """A fast-path result: ``value``, ``jacobian``, ``covariance`` are consecutive views of
+    one float64 buffer ``value.base`` (:meth:`~l4acados.models.gp._predict.Plan.run`)."""
 
 
 class _Editor(TrainingSetEditor):

@@ -324,9 +324,13 @@ class Plan:
             noise: np.ndarray | None = None
             ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """``value (N, ng)``, ``jacobian (N, ng, nz)``, ``covariance (N, ng, ng)`` (diagonal;
-        ``noise (ng,)`` added after the clamp at ``min_variance``), fresh arrays."""
+        ``noise (ng,)`` added after the clamp at ``min_variance``), fresh arrays: C-contiguous
+        consecutive views of one new flat buffer (``value.base``, so that one pass checks
+        them all)."""
         t = self.terms
-        ng, d, N = t.mean.shape[0], self.imap.d, self.N
+        ng, d, N, nz = t.mean.shape[0], self.imap.d, self.N, self.imap.nz
+        nv, nj = N * ng, (N * ng * nz if jacobian else 0)
+        buf = np.zeros(nv + nj + (N * ng * ng if variance else 0))
         self._inputs(z)
         _dgemm(*self.gemm_e)
         rbf = t.family == "rbf"
@@ -337,7 +341,7 @@ class Plan:
         h = self.h
         for args in self.gemm_h:
             _dgemm(*args)
-        value = np.empty((N, ng))
+        value = buf[:nv].reshape(N, ng)
         np.add(h[:, 0, :].T, t.mean, out=value)
         jac = None
         if jacobian:
@@ -353,7 +357,7 @@ class Plan:
                 np.subtract(hg[:, 1:, :], tmp, out=tmp)
             else:
                 np.subtract(tmp, hg[:, 1:, :], out=tmp)
-            jac = self._jacobian(tmp)
+            jac = self._jacobian(tmp, buf[nv:nv + nj].reshape(N, ng, nz))
         cov = None
         if variance:
             for args in self.trsm:
@@ -361,7 +365,7 @@ class Plan:
             q = self.q
             e3 = self.e.reshape(ng, t.n, N)
             np.einsum("gmi,gmi->gi", e3, e3, out=q)
-            cov = np.zeros((N, ng, ng))
+            cov = buf[nv + nj:].reshape(N, ng, ng)
             diag = cov.reshape(N, ng * ng)[:, ::ng + 1].T  # (ng, N) view
             np.multiply(q, self.c1, out=diag)
             np.add(diag, self.c0, out=diag)
@@ -370,20 +374,17 @@ class Plan:
                 np.add(diag, noise[:, None], out=diag)
         return value, jac, cov
 
-    def _jacobian(self, tmp: np.ndarray) -> np.ndarray:
+    def _jacobian(self, tmp: np.ndarray, jac: np.ndarray) -> np.ndarray:
         """``tmp (ng, d, N)`` (gradient over the kernel inputs, before the weights) to the
-        Jacobian ``(N, ng, nz)``."""
-        im, N, ng = self.imap, self.N, tmp.shape[0]
+        Jacobian, written into ``jac: (N, ng, nz)`` (zeros on entry)."""
+        im = self.imap
         if im.matrix is not None:
             tmp *= self.w3
-            jac = np.empty((N, ng, im.nz))
             np.matmul(tmp.transpose(2, 0, 1), im.matrix, out=jac)
             return jac
         if im.cols is not None and im.d == im.nz:
-            jac = np.empty((N, ng, im.nz))
             np.multiply(tmp, self.w3, out=jac.transpose(1, 2, 0))
             return jac
-        jac = np.zeros((N, ng, im.nz))
         jt = jac.transpose(1, 2, 0)
         if im.cols is not None:
             np.multiply(tmp, self.w3, out=jt[:, im.cols, :])
