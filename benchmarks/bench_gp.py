@@ -12,7 +12,9 @@ GPyTorch form, or ``--layout batch``), for
    for the variance, :mod:`l4acados.models.gp._predict`), and the same plus the
    elementwise ``exp`` of the kernel (the one non-BLAS pass the algebra needs);
 2. the online exact GP at its capacity ``D``: one new point (replacing a random one,
-   rank-one Cholesky up/downdate) plus one evaluation, per sampling time;
+   rank-one Cholesky up/downdate) plus one evaluation, per sampling time; the update alone
+   (minimum over repeats) compiled (:mod:`l4acados.models.gp._native`) and, timed in turn
+   with it, the numpy version used without a C compiler;
 3. at ``D = 400``: subset of regressors with ``M = 10`` inducing points (redistribution at
    every sampling time + one evaluation) vs the exact GP (one evaluation).
 
@@ -267,24 +269,42 @@ def run(args: argparse.Namespace) -> dict:
 
     rng = np.random.default_rng(3)
     for d in tqdm(online_ds if "online" in sections else [], desc="online GP", file=sys.stderr):
-        model, lik = _model(d, args.layout, seed=2)
-        gp = GPyTorchResidualModel(model, lik, data_strategy=OnlineLearningStrategy(d, seed=0))
+        models = {}
+        for version in ("compiled", "numpy"):  # numpy: the point changes without a compiler
+            old = os.environ.get("L4ACADOS_GP_NATIVE")
+            if version == "numpy":
+                os.environ["L4ACADOS_GP_NATIVE"] = "0"
+            try:
+                model, lik = _model(d, args.layout, seed=2)
+                gp = GPyTorchResidualModel(model, lik,
+                                           data_strategy=OnlineLearningStrategy(d, seed=0))
+                gp.evaluate(_z(30), covariance=True)  # factors (and the version) chosen here
+            finally:
+                if old is None:
+                    os.environ.pop("L4ACADOS_GP_NATIVE", None)
+                else:
+                    os.environ["L4ACADOS_GP_NATIVE"] = old
+            models[version] = gp
         z = _z(30)
+        native = models["compiled"]._exact._native() is not None
 
-        def step(gp=gp, z=z):
+        def step(gp=models["compiled"], z=z):
             x_new = rng.uniform(-2, 2, NF)
             gp.process(x_new, np.sin(x_new[:NG]))
             return gp.evaluate(z, covariance=True)
 
-        def update_only(gp=gp):
+        def update(gp):
             x_new = rng.uniform(-2, 2, NF)
             gp.process(x_new, np.sin(x_new[:NG]))
 
         t_step, c_step = _time(step, min_time, max_reps=50)
-        t_update, c_update = _time(update_only, min_time, max_reps=50)
+        (t_update, c_update), (t_np, c_np), _ = _time_three(
+            lambda m=models: update(m["compiled"]), lambda m=models: update(m["numpy"]),
+            lambda: None, min_time, max_reps=50 if d < 1000 else 15)
         out["online"].append({"D": d, "N": 30, "update_and_eval_s": t_step,
                               "update_s": t_update, "update_and_eval_cpu_s": c_step,
-                              "update_cpu_s": c_update})
+                              "update_cpu_s": c_update, "update_numpy_s": t_np,
+                              "update_numpy_cpu_s": c_np, "compiled": native})
 
     if "inducing" not in sections:
         return out
@@ -369,9 +389,17 @@ def _markdown(res: dict) -> str:
                      f"{r['gp_s'] / r['blas_exp_s']:.2f}, "
                      f"{r['gp_cpu_s'] / r['blas_exp_cpu_s']:.2f} |")
     lines += ["", "### Online exact GP at capacity D (one new point replaces a random one; "
-              "N = 30)", "", "| D | update | update + evaluation |", "|---:|---:|---:|"]
+              "N = 30)", "", "update: compiled point changes (`l4acados.models.gp._native`); "
+              "numpy: the same without a compiler, timed in turn with it (minimum over "
+              "repeats)", "",
+              "| D | update | update (numpy) | numpy / compiled (wall, cpu) "
+              "| update + evaluation |",
+              "|---:|---:|---:|---:|---:|"]
     for r in res["online"]:
-        lines.append(f"| {r['D']} | {_ms(r, 'update')} | {_ms(r, 'update_and_eval')} |")
+        lines.append(f"| {r['D']} | {_ms(r, 'update')} | {_ms(r, 'update_numpy')} | "
+                     f"{r['update_numpy_s'] / r['update_s']:.2f}, "
+                     f"{r['update_numpy_cpu_s'] / r['update_cpu_s']:.2f} | "
+                     f"{_ms(r, 'update_and_eval')} |")
     ind = res["inducing"] or {"M": 10, "D": 400, "N": 30, "exact_s": float("nan"),
                               "exact_cpu_s": float("nan"), "inducing_s": float("nan"),
                               "inducing_cpu_s": float("nan")}

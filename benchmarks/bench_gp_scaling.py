@@ -8,6 +8,8 @@ other in the same closed loop as ``l4acados race`` (:mod:`l4acados.examples.race
 - ``online`` D: zoGPMPC with the exact GP learning online at capacity D (every sampling
   time the new transition replaces a random point: the rank-one update of the factors is
   part of the step);
+- ``online-numpy`` D (only when asked for): the same with the numpy point changes (what
+  runs without a C compiler; ``L4ACADOS_GP_NATIVE=0``), for a side-by-side comparison;
 - ``inducing`` D: zoGPMPC with the subset-of-regressors GP (10 inducing points moved along
   the last prediction every sampling time) on D training points;
 
@@ -49,7 +51,9 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--steps", type=int, default=None, help="closed-loop steps per row")
     p.add_argument("--ds", type=int, nargs="+", default=None, help="data sizes D")
     p.add_argument("--variants", nargs="+", default=["exact", "online", "inducing"],
-                   choices=["exact", "online", "inducing"])
+                   choices=["exact", "online", "online-numpy", "inducing"],
+                   help="online-numpy: the online GP with the numpy point changes (what "
+                        "runs without a C compiler), for a side-by-side comparison")
     p.add_argument("--out", type=Path, default=None, help="JSON path (PNG next to it)")
     p.add_argument("--no-plot", action="store_true")
     return p.parse_args(argv)
@@ -103,10 +107,21 @@ def run(args: argparse.Namespace) -> dict:
             feats, targets = _data(study, nominal, d, rng)
             key = f"{variant}-{d}"
             kw = {"inducing": 10} if variant == "inducing" else \
-                {"online": d, "seed": 0} if variant == "online" else {}
-            models[key] = gp.residual_model(study.hyper, feats, targets, **kw)
+                {"online": d, "seed": 0} if variant.startswith("online") else {}
+            old = os.environ.get("L4ACADOS_GP_NATIVE")
+            if variant == "online-numpy":
+                os.environ["L4ACADOS_GP_NATIVE"] = "0"
+            try:
+                models[key] = gp.residual_model(study.hyper, feats, targets, **kw)
+                models[key].training_data  # noqa: B018 (factors, and their version, now)
+            finally:
+                if old is None:
+                    os.environ.pop("L4ACADOS_GP_NATIVE", None)
+                else:
+                    os.environ["L4ACADOS_GP_NATIVE"] = old
             row = Row(key, "zoGPMPC", "SQP-RTI",
                       gp={"exact": "exact", "online": "exact/online",
+                          "online-numpy": "exact/online",
                           "inducing": "inducing"}[variant], D=d, covariance="zero-order")
             res = study.run(row)
             out["rows"].append(_summary(variant, d, res))
@@ -179,7 +194,8 @@ def _plot(res: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
-    for variant, marker in (("exact", "o"), ("online", "s"), ("inducing", "^")):
+    for variant, marker in (("exact", "o"), ("online", "s"), ("online-numpy", "x"),
+                            ("inducing", "^")):
         rows = sorted((r for r in res["rows"] if r["variant"] == variant), key=lambda r: r["D"])
         if rows:
             ax.loglog([r["D"] for r in rows], [1e3 * r["cpu_median_s"] for r in rows],

@@ -272,3 +272,49 @@ def test_assigned_modules_and_parameters_are_seen_without_a_walk_per_call():
     new.raw_lengthscale = raw  # a new parameter tensor in place of the old one
     np.testing.assert_allclose(gp.evaluate(x).value, F.gpytorch_predict(model, lik, x)[0],
                                atol=1e-10)
+
+
+@pytest.mark.parametrize("family", ["rbf", "matern12", "matern32", "matern52"])
+@pytest.mark.parametrize("kind", ["cols", "index", "matrix"])
+def test_compiled_assembly_equals_numpy_assembly(family, kind):
+    """The prediction's elementwise work after its BLAS calls (value, Jacobian, clamped
+    variance plus noise) compiled (:mod:`l4acados.models.gp._native`) and in numpy give
+    the same arrays, for every kernel family and input map (the matrix map always runs
+    in numpy), with and without Jacobian, variance and noise."""
+    from l4acados.models.gp import _native
+    from l4acados.models.gp._predict import InputMap
+
+    if _native.library() is None:
+        pytest.skip("no C compiler: only the numpy version exists here")
+    rng = np.random.default_rng(3)
+    kern = StationaryKernel(family, rng.uniform(0.5, 1.5, (3, 4)), rng.uniform(0.5, 2.0, 3))
+    x = rng.uniform(-2, 2, (40, 4))
+    post = ExactPosterior.fit(kern, np.array([0.1, -0.3, 0.0]), np.array([1e-3, 1e-2, 1e-1]),
+                              x, np.sin(x[:, :3]))
+    nz = 7
+    imap = {"cols": InputMap.compose(nz, np.eye(nz)[2:6], np.arange(2, 6), None),
+            "index": InputMap.compose(nz, np.eye(nz)[[5, 0, 3, 1]], np.array([5, 0, 3, 1]),
+                                      None),
+            "matrix": InputMap.compose(nz, rng.standard_normal((4, nz)), None, None)}[kind]
+    assert getattr(imap, kind) is not None
+    z = rng.uniform(-2, 2, (11, nz))
+    compiled = Plan.build(post._terms(), imap, 11)
+    plain = Plan.build(post._terms(), imap, 11)
+    plain.asm = None
+    assert (compiled.asm is not None) == (kind != "matrix")
+    free = plain.run(z, jacobian=False, variance=True, min_variance=0.0)[2]
+    mv = float(np.median(np.diagonal(free, axis1=1, axis2=2)))  # a clamp that binds
+    for jacobian in (True, False):
+        for variance in (True, False):
+            for noise in (None, post.noise):
+                kw = dict(jacobian=jacobian, variance=variance, min_variance=mv,
+                          noise=noise)
+                for a, b in zip(compiled.run(z, **kw), plain.run(z, **kw), strict=True):
+                    if b is None:
+                        assert a is None
+                        continue
+                    assert a.shape == b.shape and a.flags.c_contiguous
+                    np.testing.assert_allclose(a, b, rtol=1e-14, atol=1e-15)
+    cov = compiled.run(z, jacobian=False, variance=True, min_variance=mv)[2]
+    assert np.min(np.diagonal(cov, axis1=1, axis2=2)) >= mv  # the clamp binds here
+    assert np.any(np.diagonal(cov, axis1=1, axis2=2) == mv)

@@ -54,7 +54,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Scratch", "library"]
+__all__ = ["Scratch", "address", "library"]
 
 _log = logging.getLogger(__name__)
 
@@ -215,6 +215,59 @@ void l4a_gp_changed(int ng, int n, int d, const double *U, const double *w, doub
         }
     }
 }
+
+/* The elementwise work of a prediction after its BLAS calls
+   (l4acados.models.gp._predict.Plan.run): value (N x ng) = mean + H[:, 0];
+   jacobian (N x ng x nz, entries index[k] written) = sign w (Hg[1:] - x~ Hg[0])
+   (sign +1 for RBF, -1 for Matern); variance max(c0 + c1 |V_i|^2, min_var) (+ noise)
+   on the diagonal of cov (N x ng x ng). h, hg: (ng, 1+d, N); xht: (2d+1, N); V:
+   (ng n, N); q: N doubles of scratch. hg, jac NULL: no Jacobian; V, cov NULL: no
+   variance; noise NULL: none added. */
+void l4a_gp_assemble(int ng, int n, int N, int d, int nz, const double *h,
+                     const double *hg, double sign, const double *xht, const double *w,
+                     const double *mean, const long long *index, const double *V,
+                     const double *c0, const double *c1, double min_var,
+                     const double *noise, double *q, double *value, double *jac,
+                     double *cov)
+{
+    int g, i, k, m;
+    for (g = 0; g < ng; g++) {
+        const double *h0 = h + (size_t)g * (1 + d) * N;
+        for (i = 0; i < N; i++)
+            value[(size_t)i * ng + g] = h0[i] + mean[g];
+    }
+    if (hg && jac) {
+        for (g = 0; g < ng; g++) {
+            const double *g0 = hg + (size_t)g * (1 + d) * N;
+            for (k = 0; k < d; k++) {
+                const double *gk = g0 + (size_t)(1 + k) * N, *xk = xht + (size_t)k * N;
+                double wk = sign * w[(size_t)g * d + k];
+                double *jk = jac + (size_t)g * nz + index[k];
+                for (i = 0; i < N; i++)
+                    jk[(size_t)i * ng * nz] = wk * (gk[i] - xk[i] * g0[i]);
+            }
+        }
+    }
+    if (V && cov) {
+        for (g = 0; g < ng; g++) {
+            for (i = 0; i < N; i++)
+                q[i] = 0.0;
+            for (m = 0; m < n; m++) {
+                const double *row = V + ((size_t)g * n + m) * N;
+                for (i = 0; i < N; i++)
+                    q[i] += row[i] * row[i];
+            }
+            for (i = 0; i < N; i++) {
+                double v = c0[g] + c1[g] * q[i];
+                if (v < min_var)
+                    v = min_var;
+                if (noise)
+                    v += noise[g];
+                cov[((size_t)i * ng + g) * ng + g] = v;
+            }
+        }
+    }
+}
 """
 
 _FLAGS = ["-O3", "-fPIC", "-shared", "-std=c99"]
@@ -288,12 +341,20 @@ def library() -> ctypes.CDLL | None:
         lib.l4a_chol_delete.restype = lib.l4a_chol_replace.restype = i
         lib.l4a_gp_changed.argtypes = [i, i, i, p, p, p, p, p, p, p, p, p]
         lib.l4a_gp_changed.restype = None
+        d = ctypes.c_double
+        lib.l4a_gp_assemble.argtypes = [i, i, i, i, i, p, p, d, p, p, p, p, p, p, p, d, p, p,
+                                        p, p, p]
+        lib.l4a_gp_assemble.restype = None
     _state["lib"] = lib
     return lib
 
 
-def _addr(a: np.ndarray) -> int:
+def address(a: np.ndarray) -> int:
+    """The address of ``a``'s first element (for the compiled functions' arguments)."""
     return a.__array_interface__["data"][0]
+
+
+_addr = address
 
 
 class Scratch:

@@ -112,7 +112,8 @@ class _Predicting:
         # deepcopy) would hold copies of them instead, so plans are rebuilt after a copy
         state = self.__dict__.copy()
         state["_plans"], state["_workspace"] = {}, {}
-        state.pop("_scratch", None)  # addresses of this instance's buffers (_native)
+        if state.get("_scratch") is not False:  # the addresses of this instance's buffers
+            state.pop("_scratch", None)
         return state
 
     def plan(self, imap: InputMap, N: int) -> Plan:
@@ -342,11 +343,16 @@ class ExactPosterior(_Predicting):
         self._changed()
 
     def _native(self) -> _native.Scratch | None:
-        """The compiled functions' buffers (``None``: numpy versions, no compiler)."""
+        """The compiled functions' buffers (``None``: numpy versions, no compiler). Chosen
+        at the first use and kept (``L4ACADOS_GP_NATIVE=0`` then counts for this
+        posterior's life)."""
         sc = self.__dict__.get("_scratch")
+        if sc is False:
+            return None
         if sc is None or sc.ub is not self._ubuf:
             lib = _native.library()
             if lib is None:
+                self._scratch = False
                 return None
             sc = self._scratch = _native.Scratch(
                 lib, self.mean.shape[0], self.capacity, self.kernel.lengthscale.shape[1],

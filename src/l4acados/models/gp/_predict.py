@@ -216,6 +216,12 @@ class Plan:
     c0: np.ndarray = field(repr=False)  # (ng, 1)
     c1: np.ndarray = field(repr=False)  # (ng, 1)
     s2: np.ndarray = field(repr=False)  # (ng, 1)
+    #: the compiled elementwise work after the BLAS calls (l4acados.models.gp._native:
+    #: value, Jacobian for index maps, variance) with its output buffer; None: numpy
+    asm: object = field(default=None, repr=False)
+    obuf: np.ndarray | None = field(default=None, repr=False)
+    asm_args: dict = field(default_factory=dict, repr=False)
+    asm_keep: tuple = field(default=(), repr=False)  # (index, mean) the arguments point to
 
     @classmethod
     def build(cls, terms: Terms, imap: InputMap, N: int,
@@ -250,10 +256,43 @@ class Plan:
                          for j in range(ng)]
         trsm = [] if terms.u is None else [
             (1.0, terms.u[j].T, blocks[j].T, 1, 1, 1, 0, 1) for j in range(ng)]
-        return cls(terms, imap, N, xht, e, h, np.empty((ng, d, N)), np.empty((ng, N)), phi, r,
+        plan = cls(terms, imap, N, xht, e, h, np.empty((ng, d, N)), np.empty((ng, N)), phi, r,
                    hphi, gemm_e, gemm_h, gemm_hphi, trsm, _torch_view(e),
                    terms.w[:, :, None].copy(), terms.c0[:, None].copy(),
                    terms.c1[:, None].copy(), terms.s2[:, None].copy())
+        from l4acados.models.gp import _native
+
+        lib = _native.library() if imap.matrix is None else None
+        if lib is not None:
+            nz = imap.nz
+            plan.asm = lib.l4a_gp_assemble
+            plan.obuf = np.zeros(N * ng * (1 + nz + ng))  # value, jacobian, covariance
+            index = np.ascontiguousarray(
+                imap.index if imap.index is not None else
+                np.arange(imap.cols.start, imap.cols.stop), dtype=np.int64)
+            plan.asm_keep = (index, terms.mean.astype(np.float64).copy())
+        return plan
+
+    def _assemble_args(self, jacobian: bool, variance: bool, min_variance: float,
+                       noise: np.ndarray | None) -> tuple[tuple, np.ndarray | None]:
+        """The argument tuple of the compiled assembly (addresses taken once per flags) and
+        the noise copy it points to (kept alive with it)."""
+        from l4acados.models.gp._native import address as a
+
+        t, ng, d, N, nz = self.terms, self.terms.mean.shape[0], self.imap.d, self.N, \
+            self.imap.nz
+        nv = N * ng
+        index, mean = self.asm_keep
+        noise_c = None if noise is None else np.ascontiguousarray(noise, np.float64).copy()
+        hg = (self.h if t.family == "rbf" else self.hphi) if jacobian else None
+        ob = a(self.obuf)
+        args = (ng, t.n, N, d, nz, a(self.h), None if hg is None else a(hg),
+                1.0 if t.family == "rbf" else -1.0, a(self.xht), a(self.w3), a(mean),
+                a(index), a(self.e) if variance else None, a(self.c0), a(self.c1),
+                float(min_variance), None if noise_c is None else a(noise_c), a(self.q), ob,
+                ob + 8 * nv if jacobian else None,
+                ob + 8 * (nv + N * ng * nz) if variance else None)
+        return args, noise_c
 
     def matches(self, terms: Terms, imap: InputMap, N: int) -> bool:
         return self.terms is terms and self.imap is imap and self.N == N
@@ -330,7 +369,6 @@ class Plan:
         t = self.terms
         ng, d, N, nz = t.mean.shape[0], self.imap.d, self.N, self.imap.nz
         nv, nj = N * ng, (N * ng * nz if jacobian else 0)
-        buf = np.zeros(nv + nj + (N * ng * ng if variance else 0))
         self._inputs(z)
         _dgemm(*self.gemm_e)
         rbf = t.family == "rbf"
@@ -341,6 +379,9 @@ class Plan:
         h = self.h
         for args in self.gemm_h:
             _dgemm(*args)
+        if self.asm is not None:
+            return self._run_compiled(jacobian, variance, min_variance, noise)
+        buf = np.zeros(nv + nj + (N * ng * ng if variance else 0))
         value = buf[:nv].reshape(N, ng)
         np.add(h[:, 0, :].T, t.mean, out=value)
         jac = None
@@ -373,6 +414,30 @@ class Plan:
             if noise is not None:
                 np.add(diag, noise[:, None], out=diag)
         return value, jac, cov
+
+    def _run_compiled(self, jacobian: bool, variance: bool, min_variance: float,
+                      noise: np.ndarray | None
+                      ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """After the kernel's GEMMs: the Matérn gradient GEMMs, the solves and the compiled
+        assembly into ``obuf``, handed out as views of one copy of it."""
+        if jacobian and self.terms.family != "rbf":
+            for args in self.gemm_hphi:
+                _dgemm(*args)
+        if variance:
+            for args in self.trsm:
+                _dtrsm(*args)
+        key = (jacobian, variance, min_variance, None if noise is None else noise.tobytes())
+        entry = self.asm_args.get(key)
+        if entry is None:
+            entry = self.asm_args[key] = self._assemble_args(jacobian, variance, min_variance,
+                                                             noise)
+        self.asm(*entry[0])
+        ng, N, nz = self.terms.mean.shape[0], self.N, self.imap.nz
+        nv, nj = N * ng, N * ng * nz
+        out = self.obuf.copy()
+        return (out[:nv].reshape(N, ng),
+                out[nv:nv + nj].reshape(N, ng, nz) if jacobian else None,
+                out[nv + nj:].reshape(N, ng, ng) if variance else None)
 
     def _jacobian(self, tmp: np.ndarray, jac: np.ndarray) -> np.ndarray:
         """``tmp (ng, d, N)`` (gradient over the kernel inputs, before the weights) to the
