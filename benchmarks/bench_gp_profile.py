@@ -5,12 +5,16 @@
 Every part is timed on its own, in turn with the others, and the minimum of the calling
 thread's CPU time over the repeats is kept (the least disturbed run on a shared machine):
 
-- ``call``: the whole public call; ``checks``: the base class' input and output checks;
+- ``call``: the whole public call; ``checks``: the base class' input and output checks
+  (for reference: the fast path does the input check and one finiteness pass over its
+  output buffer instead of the output checks);
   ``fresh``: the change detection (training tensors, hyperparameter values);
   ``threads``: entering and leaving the thread limit;
 - ``run``: the prediction itself (:meth:`l4acados.models.gp._predict.Plan.run`);
   ``blas``: its BLAS calls alone, ``exp``: the kernel's elementwise ``exp``; the rest of
-  ``run`` is numpy's small calls (features, mean, Jacobian and covariance assembly).
+  ``run`` is the input map (two numpy calls) and the assembly of mean, Jacobian and
+  covariance (one compiled call, :mod:`l4acados.models.gp._native`; numpy's small calls
+  without a C compiler).
 
 Measured before this profile's prediction path existed (commit 2816117, same machine,
 contended, microseconds): D=100: call 329 (BLAS 102, the prediction 256, change

@@ -29,9 +29,12 @@ Its BLAS work per call is one GEMM for the kernel exponents of all outputs and s
 one GEMM per output for mean and Jacobian and one triangular solve per output for the
 variance, on buffers and BLAS argument lists built once per training set and horizon
 (:mod:`l4acados.models.gp._predict`); the feature selection and the chain rule are part
-of the same computation. On top of it come the elementwise ``exp`` of the kernel and a
-fixed cost of the Python layers (change detection, the base class' checks, about 20 small
-numpy calls), compared side by side in ``benchmarks/bench_gp.py``. Because of these
+of the same computation. On top of it come the elementwise ``exp`` of the kernel, the
+elementwise assembly of value, Jacobian and variance (one compiled call,
+:mod:`l4acados.models.gp._native`; numpy without a C compiler) and a fixed cost of the
+Python layers (input check, change detection, thread limit; the outputs are views of one
+buffer whose finiteness is checked in one pass), compared side by side in
+``benchmarks/bench_gp.py``. Because of these
 shared buffers one model instance must not be evaluated from several threads at once.
 ``evaluate(..., hessian=True)`` adds the closed-form Hessian of the posterior mean
 ``(N, ng, nz, nz)`` (fast path only: :mod:`l4acados.models.gp._hessian`; the generic path
@@ -65,7 +68,9 @@ trajectory. Each move refactors the small ``M x M`` system (:math:`O(M^2 D)`).
 **Online learning** (``data_strategy=OnlineLearningStrategy(max_points)``): new
 measurements are passed with :meth:`~GPyTorchResidualModel.record_datapoint` (targets
 of Eq. (2)) or :meth:`~GPyTorchResidualModel.process`; the exact fast path changes its
-Cholesky factors by one row and column per point (:math:`O(D^2)`, never refactorizing),
+Cholesky factors by one row and column per point (:math:`O(D^2)`, never refactorizing;
+compiled Givens rotations, :mod:`l4acados.models.gp._native`, or numpy without a C
+compiler),
 in place, in buffers allocated once for ``max_points`` of the online strategy (a
 replacement at capacity allocates only :math:`O(D)` vectors), and the new training set
 is written back into the GPyTorch model with ``set_train_data``. On the generic path

@@ -20,8 +20,11 @@ built once per training set and horizon).
 ``capacity`` of points (the online strategy's maximum), the ``n`` active ones as a
 contiguous ``(ng, n, n)`` block at its start, so that BLAS reads them without copies;
 training inputs and targets likewise. Replacing a point (the online GP at capacity)
-changes the factor in place, :math:`O(n^2)`, never refactorizing
-(:func:`~l4acados.models.gp._cholesky.cholesky_replace_`: one triangular solve, a shift
+changes the factor in place, :math:`O(n^2)`, never refactorizing: compiled
+(:mod:`l4acados.models.gp._native`: Givens rotations fused with the shift by one row and
+column, then the new column by forward substitution; the weights and the prediction
+terms in one more pass) or, without a C compiler,
+:func:`~l4acados.models.gp._cholesky.cholesky_replace_` (one triangular solve, a shift
 by one row and column, a blocked rank-one update); appending or removing one moves the
 rows to the new leading dimension in place (:func:`~l4acados.models.gp._cholesky.relayout_`,
 :math:`O(n^2)` memory moves). Only ``O(n)`` vectors are allocated per change. The
