@@ -144,3 +144,29 @@ def test_a_copied_posterior_predicts_and_updates_on_its_own_buffers():
     for a, b in zip(post.predict(xs, jacobian=True, variance=True),
                     ref.predict(xs, jacobian=True, variance=True), strict=True):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)  # the original is untouched
+
+
+def test_a_failed_build_falls_back_to_numpy_and_says_so(monkeypatch, caplog, tmp_path):
+    """A compiler that fails (here ``false``): :func:`_native.library` returns ``None`` and
+    logs why, posteriors built then use the numpy version; nothing lands in the cwd."""
+    import logging
+
+    false = shutil.which("false")
+    if false is None:
+        pytest.skip("no `false` executable to stand in for a failing compiler")
+    monkeypatch.setattr(_native, "_state", {})
+    monkeypatch.setenv("CC", false)
+    monkeypatch.setenv("L4ACADOS_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.delenv("L4ACADOS_GP_NATIVE", raising=False)
+    with caplog.at_level(logging.WARNING, logger="l4acados.models.gp._native"):
+        assert _native.library() is None
+    assert any("compiling the C version failed" in r.getMessage() for r in caplog.records)
+    rng = np.random.default_rng(2)
+    kern = StationaryKernel("rbf", rng.uniform(0.5, 1.5, (2, 3)), rng.uniform(0.5, 2.0, 2))
+    x = rng.uniform(-2, 2, (12, 3))
+    post = ExactPosterior.fit(kern, np.zeros(2), np.array([1e-2, 1e-3]), x, np.cos(x[:, :2]))
+    assert post._native() is None
+    post.replace(3, np.zeros(3), np.ones(2))
+    fresh = ExactPosterior.fit(kern, np.zeros(2), np.array([1e-2, 1e-3]), post.x.copy(),
+                               post.y.copy())
+    np.testing.assert_allclose(post.u, fresh.u, rtol=0, atol=1e-12)

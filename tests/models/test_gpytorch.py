@@ -270,3 +270,35 @@ def test_fast_path_results_are_checked_in_one_pass_and_non_finite_ones_rejected(
     model.set_train_data(model.train_inputs[0], y, strict=False)
     with pytest.raises(NonFiniteError, match="value"):
         gp.evaluate(z, covariance=True)
+
+
+def test_fast_path_without_a_compiler_equals_the_compiled_one(case, monkeypatch):
+    """``L4ACADOS_GP_NATIVE=0`` (what runs without a C compiler: numpy assembly and point
+    changes) gives what the compiled path gives, through a feature selector picking the
+    GP inputs out of order."""
+    from l4acados.models.gp import _native
+
+    model, lik = case
+
+    sel = FeatureSelector.from_indices([4, 0, 2], nz=5)
+    z = np.random.default_rng(8).uniform(-2, 2, (7, 5))
+    out = {}
+    for version in ("compiled", "numpy"):
+        if version == "numpy":
+            monkeypatch.setenv("L4ACADOS_GP_NATIVE", "0")
+        for noise in (False, True):
+            gp = GPyTorchResidualModel(model, lik, path="fast", feature_selector=sel,
+                                       include_likelihood_noise=noise)
+            ev = gp.evaluate(z, covariance=True)
+            assert gp.path == "fast"
+            if gp._exact is not None and gp._exact.n:
+                plan = gp._exact.plan(gp._imap, z.shape[0])
+                assert (plan.asm is None) == (version == "numpy" or
+                                              _native.library() is None)
+            out[version, noise] = ev
+        monkeypatch.delenv("L4ACADOS_GP_NATIVE", raising=False)
+    for noise in (False, True):
+        a, b = out["compiled", noise], out["numpy", noise]
+        for x, y in ((a.value, b.value), (a.jacobian, b.jacobian),
+                     (a.covariance, b.covariance)):
+            np.testing.assert_allclose(x, y, rtol=1e-13, atol=1e-14)
