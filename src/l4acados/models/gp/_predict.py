@@ -262,7 +262,10 @@ class Plan:
                    terms.c1[:, None].copy(), terms.s2[:, None].copy())
         from l4acados.models.gp import _native
 
-        lib = _native.library() if imap.matrix is None else None
+        # compiled assembly for index maps and the variance c0 + c1 |V|^2 (a variance with
+        # more terms, e.g. a second solve ``terms.u2``, runs the numpy assembly)
+        plain_variance = getattr(terms, "u2", None) is None
+        lib = _native.library() if imap.matrix is None and plain_variance else None
         if lib is not None:
             nz = imap.nz
             plan.asm = lib.l4a_gp_assemble
