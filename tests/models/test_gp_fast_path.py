@@ -300,8 +300,9 @@ def test_compiled_assembly_equals_numpy_assembly(family, kind):
     z = rng.uniform(-2, 2, (11, nz))
     compiled = Plan.build(post._terms(), imap, 11)
     plain = Plan.build(post._terms(), imap, 11)
-    plain.asm = None
-    assert (compiled.asm is not None) == (kind != "matrix")
+    plain.asm = False  # the numpy assembly
+    compiled.run(z, jacobian=True, variance=True, min_variance=0.0)  # sets it up
+    assert (compiled.asm is not False) == (kind != "matrix")
     free = plain.run(z, jacobian=False, variance=True, min_variance=0.0)[2]
     mv = float(np.median(np.diagonal(free, axis1=1, axis2=2)))  # a clamp that binds
     for jacobian in (True, False):

@@ -293,8 +293,8 @@ def test_fast_path_without_a_compiler_equals_the_compiled_one(case, monkeypatch)
             assert gp.path == "fast"
             if gp._exact is not None and gp._exact.n:
                 plan = gp._exact.plan(gp._imap, z.shape[0])
-                assert (plan.asm is None) == (version == "numpy" or
-                                              _native.library() is None)
+                assert (plan.asm is False) == (version == "numpy" or
+                                               _native.library() is None)
             out[version, noise] = ev
         monkeypatch.delenv("L4ACADOS_GP_NATIVE", raising=False)
     for noise in (False, True):

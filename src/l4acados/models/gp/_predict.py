@@ -216,12 +216,12 @@ class Plan:
     c0: np.ndarray = field(repr=False)  # (ng, 1)
     c1: np.ndarray = field(repr=False)  # (ng, 1)
     s2: np.ndarray = field(repr=False)  # (ng, 1)
+
     #: the compiled elementwise work after the BLAS calls (l4acados.models.gp._native:
-    #: value, Jacobian for index maps, variance) with its output buffer; None: numpy
-    asm: object = field(default=None, repr=False)
-    obuf: np.ndarray | None = field(default=None, repr=False)
-    asm_args: dict = field(default_factory=dict, repr=False)
-    asm_keep: tuple = field(default=(), repr=False)  # (index, mean) the arguments point to
+    #: value, Jacobian for index maps, variance), set up at the first run
+    #: (:meth:`_setup_compiled`; instance attributes, not fields): ``None`` before,
+    #: ``False`` for the numpy assembly
+    asm = None
 
     @classmethod
     def build(cls, terms: Terms, imap: InputMap, N: int,
@@ -256,25 +256,33 @@ class Plan:
                          for j in range(ng)]
         trsm = [] if terms.u is None else [
             (1.0, terms.u[j].T, blocks[j].T, 1, 1, 1, 0, 1) for j in range(ng)]
-        plan = cls(terms, imap, N, xht, e, h, np.empty((ng, d, N)), np.empty((ng, N)), phi, r,
+        return cls(terms, imap, N, xht, e, h, np.empty((ng, d, N)), np.empty((ng, N)), phi, r,
                    hphi, gemm_e, gemm_h, gemm_hphi, trsm, _torch_view(e),
                    terms.w[:, :, None].copy(), terms.c0[:, None].copy(),
                    terms.c1[:, None].copy(), terms.s2[:, None].copy())
+
+    def _setup_compiled(self) -> object:
+        """The compiled assembly (``False``: numpy) for this plan, its output buffer
+        ``obuf`` (value, Jacobian, covariance) and the arrays its arguments point to."""
         from l4acados.models.gp import _native
 
-        # compiled assembly for index maps and the variance c0 + c1 |V|^2 (a variance with
-        # more terms, e.g. a second solve ``terms.u2``, runs the numpy assembly)
+        terms, imap, N = self.terms, self.imap, self.N
+        ng = terms.mean.shape[0]
+        # index maps and the variance c0 + c1 |V|^2 only (a variance with more terms, e.g.
+        # a second solve ``terms.u2``, keeps the numpy assembly)
         plain_variance = getattr(terms, "u2", None) is None
         lib = _native.library() if imap.matrix is None and plain_variance else None
-        if lib is not None:
-            nz = imap.nz
-            plan.asm = lib.l4a_gp_assemble
-            plan.obuf = np.zeros(N * ng * (1 + nz + ng))  # value, jacobian, covariance
-            index = np.ascontiguousarray(
-                imap.index if imap.index is not None else
-                np.arange(imap.cols.start, imap.cols.stop), dtype=np.int64)
-            plan.asm_keep = (index, terms.mean.astype(np.float64).copy())
-        return plan
+        if lib is None:
+            self.asm = False
+            return False
+        self.obuf = np.zeros(N * ng * (1 + imap.nz + ng))  # value, jacobian, covariance
+        index = np.ascontiguousarray(
+            imap.index if imap.index is not None else
+            np.arange(imap.cols.start, imap.cols.stop), dtype=np.int64)
+        self.asm_keep = (index, terms.mean.astype(np.float64).copy())
+        self.asm_args: dict = {}
+        self.asm = lib.l4a_gp_assemble
+        return self.asm
 
     def _assemble_args(self, jacobian: bool, variance: bool, min_variance: float,
                        noise: np.ndarray | None) -> tuple[tuple, np.ndarray | None]:
@@ -382,7 +390,10 @@ class Plan:
         h = self.h
         for args in self.gemm_h:
             _dgemm(*args)
-        if self.asm is not None:
+        asm = self.asm
+        if asm is None:
+            asm = self._setup_compiled()
+        if asm is not False:
             return self._run_compiled(jacobian, variance, min_variance, noise)
         buf = np.zeros(nv + nj + (N * ng * ng if variance else 0))
         value = buf[:nv].reshape(N, ng)
