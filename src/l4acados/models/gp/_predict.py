@@ -217,6 +217,12 @@ class Plan:
     c1: np.ndarray = field(repr=False)  # (ng, 1)
     s2: np.ndarray = field(repr=False)  # (ng, 1)
 
+    #: the compiled elementwise work after the BLAS calls (l4acados.models.gp._native:
+    #: value, Jacobian for index maps, variance), set up at the first run
+    #: (:meth:`_setup_compiled`; instance attributes, not fields): ``None`` before,
+    #: ``False`` for the numpy assembly
+    asm = None
+
     @classmethod
     def build(cls, terms: Terms, imap: InputMap, N: int,
               workspace: dict[str, np.ndarray] | None = None) -> Plan:
@@ -254,6 +260,50 @@ class Plan:
                    hphi, gemm_e, gemm_h, gemm_hphi, trsm, _torch_view(e),
                    terms.w[:, :, None].copy(), terms.c0[:, None].copy(),
                    terms.c1[:, None].copy(), terms.s2[:, None].copy())
+
+    def _setup_compiled(self) -> object:
+        """The compiled assembly (``False``: numpy) for this plan, its output buffer
+        ``obuf`` (value, Jacobian, covariance) and the arrays its arguments point to."""
+        from l4acados.models.gp import _native
+
+        terms, imap, N = self.terms, self.imap, self.N
+        ng = terms.mean.shape[0]
+        # index maps and the variance c0 + c1 |V|^2 only (a variance with more terms, e.g.
+        # a second solve ``terms.u2``, keeps the numpy assembly)
+        plain_variance = getattr(terms, "u2", None) is None
+        lib = _native.library() if imap.matrix is None and plain_variance else None
+        if lib is None:
+            self.asm = False
+            return False
+        self.obuf = np.zeros(N * ng * (1 + imap.nz + ng))  # value, jacobian, covariance
+        index = np.ascontiguousarray(
+            imap.index if imap.index is not None else
+            np.arange(imap.cols.start, imap.cols.stop), dtype=np.int64)
+        self.asm_keep = (index, terms.mean.astype(np.float64).copy())
+        self.asm_args: dict = {}
+        self.asm = lib.l4a_gp_assemble
+        return self.asm
+
+    def _assemble_args(self, jacobian: bool, variance: bool, min_variance: float,
+                       noise: np.ndarray | None) -> tuple[tuple, np.ndarray | None]:
+        """The argument tuple of the compiled assembly (addresses taken once per flags) and
+        the noise copy it points to (kept alive with it)."""
+        from l4acados.models.gp._native import address as a
+
+        t, ng, d, N, nz = self.terms, self.terms.mean.shape[0], self.imap.d, self.N, \
+            self.imap.nz
+        nv = N * ng
+        index, mean = self.asm_keep
+        noise_c = None if noise is None else np.ascontiguousarray(noise, np.float64).copy()
+        hg = (self.h if t.family == "rbf" else self.hphi) if jacobian else None
+        ob = a(self.obuf)
+        args = (ng, t.n, N, d, nz, a(self.h), None if hg is None else a(hg),
+                1.0 if t.family == "rbf" else -1.0, a(self.xht), a(self.w3), a(mean),
+                a(index), a(self.e) if variance else None, a(self.c0), a(self.c1),
+                float(min_variance), None if noise_c is None else a(noise_c), a(self.q), ob,
+                ob + 8 * nv if jacobian else None,
+                ob + 8 * (nv + N * ng * nz) if variance else None)
+        return args, noise_c
 
     def matches(self, terms: Terms, imap: InputMap, N: int) -> bool:
         return self.terms is terms and self.imap is imap and self.N == N
@@ -324,9 +374,12 @@ class Plan:
             noise: np.ndarray | None = None
             ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """``value (N, ng)``, ``jacobian (N, ng, nz)``, ``covariance (N, ng, ng)`` (diagonal;
-        ``noise (ng,)`` added after the clamp at ``min_variance``), fresh arrays."""
+        ``noise (ng,)`` added after the clamp at ``min_variance``), fresh arrays: C-contiguous
+        consecutive views of one new flat buffer (``value.base``, so that one pass checks
+        them all)."""
         t = self.terms
-        ng, d, N = t.mean.shape[0], self.imap.d, self.N
+        ng, d, N, nz = t.mean.shape[0], self.imap.d, self.N, self.imap.nz
+        nv, nj = N * ng, (N * ng * nz if jacobian else 0)
         self._inputs(z)
         _dgemm(*self.gemm_e)
         rbf = t.family == "rbf"
@@ -337,7 +390,13 @@ class Plan:
         h = self.h
         for args in self.gemm_h:
             _dgemm(*args)
-        value = np.empty((N, ng))
+        asm = self.asm
+        if asm is None:
+            asm = self._setup_compiled()
+        if asm is not False:
+            return self._run_compiled(jacobian, variance, min_variance, noise)
+        buf = np.zeros(nv + nj + (N * ng * ng if variance else 0))
+        value = buf[:nv].reshape(N, ng)
         np.add(h[:, 0, :].T, t.mean, out=value)
         jac = None
         if jacobian:
@@ -353,7 +412,7 @@ class Plan:
                 np.subtract(hg[:, 1:, :], tmp, out=tmp)
             else:
                 np.subtract(tmp, hg[:, 1:, :], out=tmp)
-            jac = self._jacobian(tmp)
+            jac = self._jacobian(tmp, buf[nv:nv + nj].reshape(N, ng, nz))
         cov = None
         if variance:
             for args in self.trsm:
@@ -361,7 +420,7 @@ class Plan:
             q = self.q
             e3 = self.e.reshape(ng, t.n, N)
             np.einsum("gmi,gmi->gi", e3, e3, out=q)
-            cov = np.zeros((N, ng, ng))
+            cov = buf[nv + nj:].reshape(N, ng, ng)
             diag = cov.reshape(N, ng * ng)[:, ::ng + 1].T  # (ng, N) view
             np.multiply(q, self.c1, out=diag)
             np.add(diag, self.c0, out=diag)
@@ -370,20 +429,41 @@ class Plan:
                 np.add(diag, noise[:, None], out=diag)
         return value, jac, cov
 
-    def _jacobian(self, tmp: np.ndarray) -> np.ndarray:
+    def _run_compiled(self, jacobian: bool, variance: bool, min_variance: float,
+                      noise: np.ndarray | None
+                      ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """After the kernel's GEMMs: the Matérn gradient GEMMs, the solves and the compiled
+        assembly into ``obuf``, handed out as views of one copy of it."""
+        if jacobian and self.terms.family != "rbf":
+            for args in self.gemm_hphi:
+                _dgemm(*args)
+        if variance:
+            for args in self.trsm:
+                _dtrsm(*args)
+        key = (jacobian, variance, min_variance, None if noise is None else noise.tobytes())
+        entry = self.asm_args.get(key)
+        if entry is None:
+            entry = self.asm_args[key] = self._assemble_args(jacobian, variance, min_variance,
+                                                             noise)
+        self.asm(*entry[0])
+        ng, N, nz = self.terms.mean.shape[0], self.N, self.imap.nz
+        nv, nj = N * ng, N * ng * nz
+        out = self.obuf.copy()
+        return (out[:nv].reshape(N, ng),
+                out[nv:nv + nj].reshape(N, ng, nz) if jacobian else None,
+                out[nv + nj:].reshape(N, ng, ng) if variance else None)
+
+    def _jacobian(self, tmp: np.ndarray, jac: np.ndarray) -> np.ndarray:
         """``tmp (ng, d, N)`` (gradient over the kernel inputs, before the weights) to the
-        Jacobian ``(N, ng, nz)``."""
-        im, N, ng = self.imap, self.N, tmp.shape[0]
+        Jacobian, written into ``jac: (N, ng, nz)`` (zeros on entry)."""
+        im = self.imap
         if im.matrix is not None:
             tmp *= self.w3
-            jac = np.empty((N, ng, im.nz))
             np.matmul(tmp.transpose(2, 0, 1), im.matrix, out=jac)
             return jac
         if im.cols is not None and im.d == im.nz:
-            jac = np.empty((N, ng, im.nz))
             np.multiply(tmp, self.w3, out=jac.transpose(1, 2, 0))
             return jac
-        jac = np.zeros((N, ng, im.nz))
         jt = jac.transpose(1, 2, 0)
         if im.cols is not None:
             np.multiply(tmp, self.w3, out=jt[:, im.cols, :])
