@@ -145,3 +145,147 @@ def test_sor_with_online_data():
     mean, var = _dense_sor(model, lik, gp.training_data, gp.inducing_points, xs, 1e-8)
     np.testing.assert_allclose(ev.value, mean, atol=1e-8)
     np.testing.assert_allclose(np.diagonal(ev.covariance, axis1=1, axis2=2), var, atol=1e-8)
+
+
+# --- the DTC predictive variance (SubsetOfRegressors(variance="dtc")) ---------------------------
+
+
+def _dense_dtc(model, lik, data, z_ind, xs, jitter):
+    """DTC (Quiñonero-Candela & Rasmussen 2005): the SoR mean and the variance
+    ``k** - Q** + sigma_n^2 k*Z A^{-1} kZ*``, ``Q** = k*Z K_zz^{-1} kZ*``, with explicit
+    solves from GPyTorch's modules (``K_zz`` with ``jitter · outputscale`` on its diagonal)."""
+    mean, var_sor = _dense_sor(model, lik, data, z_ind, xs, jitter)
+    with torch.no_grad():
+        scale = model.covar_module.outputscale.numpy().reshape(-1)
+        kzz = model.covar_module(torch.from_numpy(z_ind)).to_dense().numpy()
+        ksz = model.covar_module(torch.from_numpy(xs),
+                                 torch.from_numpy(z_ind)).to_dense().numpy()
+        kss = model.covar_module(torch.from_numpy(xs), diag=True).numpy()  # (ng, N)
+    kzz = kzz + jitter * scale[:, None, None] * np.eye(z_ind.shape[0])
+    q = np.stack([np.einsum("nm,mn->n", ksz[j], np.linalg.solve(kzz[j], ksz[j].T))
+                  for j in range(scale.shape[0])], 1)
+    return mean, kss.T - q + var_sor, var_sor
+
+
+@pytest.mark.parametrize("kernel", ["rbf", "matern32"])
+def test_dtc_variance_matches_closed_form(kernel):
+    model, lik = F.make_gp("multitask", kernel, n=40)
+    sor = GPyTorchResidualModel(model, lik, approximation=SubsetOfRegressors(num_inducing=7))
+    dtc = GPyTorchResidualModel(model, lik, approximation=SubsetOfRegressors(
+        num_inducing=7, variance="dtc"))
+    rng = np.random.default_rng(0)
+    traj = np.cumsum(0.3 * rng.standard_normal((12, 3)), axis=0)
+    sor.evaluate(traj)
+    dtc.evaluate(traj)
+    np.testing.assert_array_equal(dtc.inducing_points, sor.inducing_points)
+    # between, near and far (10 lengthscales and more) from the inducing points
+    xs = np.concatenate([rng.uniform(-2, 2, (5, 3)), dtc.inducing_points[:2] + 1e-3,
+                         np.full((1, 3), 25.0)])
+    ev, ev_sor = dtc.evaluate(xs, covariance=True), sor.evaluate(xs, covariance=True)
+    x, y = model.train_inputs[0].numpy(), model.train_targets.numpy()
+    mean, var, var_sor = _dense_dtc(model, lik, (x, y), dtc.inducing_points, xs, 1e-8)
+    got = np.diagonal(ev.covariance, axis1=1, axis2=2)
+    np.testing.assert_allclose(ev.value, mean, atol=1e-8)
+    np.testing.assert_allclose(got, var, atol=1e-8)
+    np.testing.assert_allclose(np.diagonal(ev_sor.covariance, axis1=1, axis2=2), var_sor,
+                               atol=1e-8)
+    # the same mean and mean Jacobian as SoR; the covariance stays diagonal
+    np.testing.assert_array_equal(ev.value, ev_sor.value)
+    np.testing.assert_array_equal(ev.jacobian, ev_sor.jacobian)
+    off = ev.covariance - np.einsum("nij,ij->nij", ev.covariance, np.eye(2))
+    assert np.all(off == 0.0)
+    # far away the DTC variance is the prior's, SoR's vanishes
+    scale = model.covar_module.outputscale.detach().numpy().reshape(-1)
+    np.testing.assert_allclose(got[-1], scale, rtol=1e-10)
+    assert np.all(np.diagonal(ev_sor.covariance, axis1=1, axis2=2)[-1] <= 1e-9)  # min_variance
+    # never below SoR's, never above the prior's
+    assert np.all(got >= var_sor - 1e-12) and np.all(got <= scale + 1e-12)
+    # the reference maths of the posterior object agree with the fast path
+    _, _, var_ref = dtc._sor.predict_reference(xs, jacobian=False, variance=True)
+    np.testing.assert_allclose(var_ref.T, got, atol=1e-10)
+    # covariance with the likelihood noise: latent + task noise
+    noisy = GPyTorchResidualModel(model, lik, include_likelihood_noise=True,
+                                  approximation=SubsetOfRegressors(7, variance="dtc"))
+    noisy.redistribute_inducing_points(dtc.inducing_points, space="features")
+    with torch.no_grad():
+        noise = (lik.task_noises + lik.noise).numpy().reshape(-1)
+    np.testing.assert_allclose(np.diagonal(noisy.evaluate(xs, covariance=True).covariance,
+                                           axis1=1, axis2=2), var + noise, atol=1e-8)
+
+
+def test_sor_and_dtc_match_gpytorch_inducing_point_kernel():
+    """GPyTorch's ``InducingPointKernel`` without its diagonal correction
+    (``sgpr_diagonal_correction(False)``; with it, the training covariance is FITC's) is the
+    degenerate kernel ``Q = k(., Z) K_ZZ^{-1} k(Z, .)``: its ``ExactGP`` predicts the SoR
+    mean and variance. The DTC variance is that plus ``k** - Q**``, both from GPyTorch
+    (the base kernel and the inducing-point kernel's prior diagonal)."""
+    model, lik = F.make_gp("single", "rbf", n=50)
+    gps = {v: GPyTorchResidualModel(model, lik, approximation=SubsetOfRegressors(
+        num_inducing=8, variance=v, jitter=0.0)) for v in ("sor", "dtc")}
+    rng = np.random.default_rng(4)
+    traj = np.cumsum(0.4 * rng.standard_normal((15, 3)), axis=0)
+    for gp in gps.values():
+        gp.redistribute_inducing_points(traj, space="features")
+    z_ind = gps["dtc"].inducing_points
+
+    class SGPR(gpytorch.models.ExactGP):
+        def __init__(self, x, y, likelihood):
+            super().__init__(x, y, likelihood)
+            self.mean_module = gpytorch.means.ConstantMean()
+            self.base = gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(ard_num_dims=3))
+            self.covar_module = gpytorch.kernels.InducingPointKernel(
+                self.base, inducing_points=torch.from_numpy(z_ind), likelihood=likelihood)
+
+        def forward(self, x):
+            return gpytorch.distributions.MultivariateNormal(self.mean_module(x),
+                                                             self.covar_module(x))
+
+    lik2 = gpytorch.likelihoods.GaussianLikelihood().double()
+    sgpr = SGPR(model.train_inputs[0], model.train_targets, lik2).double()
+    with torch.no_grad():
+        lik2.noise = lik.noise.clone()
+        sgpr.mean_module.constant.copy_(model.mean_module.constant)
+        sgpr.base.outputscale = model.covar_module.outputscale.clone()
+        sgpr.base.base_kernel.lengthscale = model.covar_module.base_kernel.lengthscale.clone()
+    sgpr.eval()
+    lik2.eval()
+    xs = np.concatenate([rng.uniform(-2, 2, (6, 3)), z_ind[:2] + 0.05])
+    xt = torch.from_numpy(xs)
+    with torch.no_grad(), gpytorch.settings.fast_pred_var(False), \
+            gpytorch.settings.max_cholesky_size(10**6), \
+            gpytorch.settings.sgpr_diagonal_correction(False):
+        out = sgpr(xt)
+        mu, var_sor = out.mean.numpy(), out.variance.numpy()
+        kss = sgpr.base(xt, diag=True).numpy()
+        qss = sgpr.covar_module(xt, diag=True).numpy()
+    ev = {v: gp.evaluate(xs, covariance=True) for v, gp in gps.items()}
+    for v in gps:
+        np.testing.assert_allclose(ev[v].value[:, 0], mu, atol=1e-6)
+    np.testing.assert_allclose(ev["sor"].covariance[:, 0, 0], var_sor, atol=1e-6)
+    np.testing.assert_allclose(ev["dtc"].covariance[:, 0, 0], var_sor + kss - qss, atol=1e-6)
+    assert np.all((kss - qss)[:6] > 0.1)  # away from the inducing points: a real difference
+
+
+def test_dtc_with_online_data_and_moved_inducing_points():
+    from l4acados.models.gpytorch import OnlineLearningStrategy
+
+    model, lik = F.make_gp("multitask", "matern52", n=15)
+    gp = GPyTorchResidualModel(model, lik, approximation=SubsetOfRegressors(5, variance="dtc"),
+                               data_strategy=OnlineLearningStrategy(16, seed=0))
+    rng = np.random.default_rng(3)
+    xs = rng.uniform(-2, 2, (4, 3))
+    gp.evaluate(xs)
+    for x in rng.uniform(-2, 2, (3, 3)):
+        gp.process(x, F.target_function(x[None], 2)[0])
+    gp.evaluate(xs + 0.5)
+    gp.on_new_sampling_time()  # inducing points along xs + 0.5 now
+    ev = gp.evaluate(xs, covariance=True)
+    mean, var, _ = _dense_dtc(model, lik, gp.training_data, gp.inducing_points, xs, 1e-8)
+    np.testing.assert_allclose(ev.value, mean, atol=1e-8)
+    np.testing.assert_allclose(np.diagonal(ev.covariance, axis1=1, axis2=2), var, atol=1e-8)
+
+
+@pytest.mark.parametrize("bad", ["fitc", "DTC", None, 1])
+def test_sor_variance_option_is_validated(bad):
+    with pytest.raises(ValueError, match=r"variance: expected 'sor' or 'dtc'"):
+        SubsetOfRegressors(variance=bad)

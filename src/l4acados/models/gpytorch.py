@@ -61,6 +61,9 @@ start of every sampling time) moves them along the features of the last evaluate
 trajectory, the one predicted at the previous sampling time;
 :meth:`~GPyTorchResidualModel.redistribute_inducing_points` places them along any given
 trajectory. Each move refactors the small ``M x M`` system (:math:`O(M^2 D)`).
+``SubsetOfRegressors(variance="dtc")`` gives the DTC predictive variance
+:math:`k_{**} - Q_{**} + \sigma^2_{\mathrm{SoR}}` instead of SoR's, which shrinks to zero
+away from the inducing points (:class:`SubsetOfRegressors`).
 
 **Online learning** (``data_strategy=OnlineLearningStrategy(max_points)``): new
 measurements are passed with :meth:`~GPyTorchResidualModel.record_datapoint` (targets
@@ -102,7 +105,13 @@ from l4acados.models._hessian import chain_hessian
 from l4acados.models.base import ResidualEvaluation, ResidualModel, as_batch
 from l4acados.models.features import FeatureSelector
 from l4acados.models.gp._hessian import MeanHessian
-from l4acados.models.gp._posterior import ExactPosterior, SoRPosterior, trajectory_points
+from l4acados.models.gp._posterior import (
+    ExactPosterior,
+    SoRPosterior,
+    SoRVariance,
+    check_sor_variance,
+    trajectory_points,
+)
 from l4acados.models.gp._predict import InputMap
 from l4acados.models.gp._structure import ClosedForm, GPyTorchGP, Unsupported
 from l4acados.models.gp._threads import ThreadLimit
@@ -138,16 +147,32 @@ GPPath = Literal["auto", "fast", "generic"]
 
 @dataclass(frozen=True)
 class SubsetOfRegressors:
-    """Subset-of-regressors approximation with ``num_inducing`` inducing points.
+    r"""Subset-of-regressors approximation with ``num_inducing`` inducing points.
 
     ``jitter`` (relative to each output scale) is added to the inducing-point kernel
     matrix; ``redistribute=False`` makes :meth:`GPyTorchResidualModel.on_new_sampling_time`
     keep the inducing points where they are.
+
+    ``variance`` chooses the predictive variance (the mean is the same for both; with
+    :math:`Q_{**} = k(x_*, Z) K_{ZZ}^{-1} k(Z, x_*)` and
+    :math:`A = \sigma_n^2 K_{ZZ} + K_{ZX} K_{XZ}`):
+
+    - ``"sor"`` (default, the paper's): :math:`\sigma_n^2\, k(x_*, Z) A^{-1} k(Z, x_*)`,
+      the variance of a degenerate GP with ``M`` basis functions. It shrinks to zero away
+      from the inducing points: overconfident between and beyond them.
+    - ``"dtc"`` (deterministic training conditional, Quiñonero-Candela & Rasmussen 2005;
+      the predictive variance of GPyTorch's ``InducingPointKernel``):
+      :math:`k(x_*, x_*) - Q_{**} + \sigma_n^2\, k(x_*, Z) A^{-1} k(Z, x_*)`, which goes
+      to the prior variance away from the inducing points and is never below SoR's. One
+      more ``M x M`` triangular solve per output and call.
+
+    Maths and factorization in :mod:`l4acados.models.gp._posterior`.
     """
 
     num_inducing: int = 10
     jitter: float = 1e-8
     redistribute: bool = True
+    variance: SoRVariance = "sor"
 
     def __post_init__(self) -> None:
         if isinstance(self.num_inducing, bool) or not isinstance(self.num_inducing, int) \
@@ -156,6 +181,7 @@ class SubsetOfRegressors:
                              f"{self.num_inducing!r}")
         if not (np.isfinite(self.jitter) and self.jitter >= 0):
             raise ValueError(f"jitter: expected a finite number >= 0, got {self.jitter!r}")
+        check_sor_variance(self.variance)
 
 
 class GPyTorchResidualModel(ResidualModel):
@@ -495,7 +521,8 @@ class GPyTorchResidualModel(ResidualModel):
             self._sor = SoRPosterior.fit(cf.kernel, cf.mean, cf.noise, x, y,
                                          self._inducing, jitter=self._approx.jitter,
                                          min_variance=self._min_variance(),
-                                         x_terms=self._x_terms[2])
+                                         x_terms=self._x_terms[2],
+                                         variance=self._approx.variance)
         return self._sor
 
     def redistribute_inducing_points(self, features_or_z: np.ndarray, *,

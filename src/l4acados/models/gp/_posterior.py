@@ -41,6 +41,26 @@ Rasmussen 2005) with ``M`` inducing inputs :math:`Z`: with
 (:math:`O(M^2 n)`; the small jitter :math:`\epsilon` keeps coinciding inducing points
 harmless).
 
+**Deterministic training conditional** (DTC; Quiñonero-Candela & Rasmussen 2005, Sec. 5;
+``variance="dtc"``): the same mean, and the variance of the SoR mean's own prior
+:math:`Q_j(x_*, x_*) = k_j(x_*, Z) K_{j,ZZ}^{-1} k_j(Z, x_*)` replaced by the exact prior
+variance :math:`k_j(x_*, x_*)`:
+
+.. math::
+   \sigma^2_{j,\mathrm{DTC}}(x_*) = k_j(x_*, x_*) - Q_j(x_*, x_*) + \sigma^2_{j,\mathrm{SoR}}(x_*)
+   = \sigma_{f,j}^2 - \lVert L_Z^{-1} k_j(Z, x_*)\rVert^2
+     + \sigma_j^2 \lVert L_B^{-1} L_Z^{-1} k_j(Z, x_*)\rVert^2 .
+
+SoR's variance is that of a degenerate GP with ``M`` basis functions: it goes to zero away
+from the inducing points, where the data say nothing (overconfident); DTC's goes to the
+prior variance there, and is SoR's plus the part of the prior the inducing points do not
+explain (:math:`k_{**} - Q_{**} \ge 0`). It is also the predictive variance of Titsias'
+variational (SGPR) approximation, which GPyTorch's ``InducingPointKernel`` computes
+(:math:`k_{**} - Q_{*X}(Q_{XX} + \sigma^2 I)^{-1} Q_{X*}`, equal by Woodbury). The
+fast path computes it with two triangular solves on the cross-covariances, the first
+(:math:`L_Z`) giving :math:`Q_{**}`, the second (:math:`L_B`, on its result) the SoR term
+(:mod:`l4acados.models.gp._predict`).
+
 ``predict`` returns, stage-major as the residual model hands them on, ``mean (N, ng)``,
 mean gradient ``(N, ng, nf)``, latent variance ``(N, ng)``, clamped below at
 ``min_variance`` as GPyTorch does; ``predict_reference`` computes the same by the
@@ -51,6 +71,7 @@ straightforward maths (squared distances, triangular solves), output-major
 from __future__ import annotations
 
 import warnings
+from typing import Literal
 
 import numpy as np
 from scipy.linalg import solve_triangular
@@ -68,9 +89,18 @@ from l4acados.models.gp._cholesky import (
 from l4acados.models.gp._kernels import StationaryKernel, TrainingTerms
 from l4acados.models.gp._predict import InputMap, Plan, Terms, build_terms, cross_one
 
-__all__ = ["ExactPosterior", "SoRPosterior", "trajectory_points"]
+__all__ = ["ExactPosterior", "SoRPosterior", "SoRVariance", "check_sor_variance",
+           "trajectory_points"]
 
 Prediction = tuple[np.ndarray, np.ndarray | None, np.ndarray | None]
+#: predictive variance of the inducing-point GP: subset of regressors or DTC
+SoRVariance = Literal["sor", "dtc"]
+
+
+def check_sor_variance(variance: object) -> None:
+    """Raise ``ValueError`` unless ``variance`` is ``"sor"`` or ``"dtc"``."""
+    if not isinstance(variance, str) or variance not in ("sor", "dtc"):
+        raise ValueError(f"variance: expected 'sor' or 'dtc', got {variance!r}")
 
 
 def _upper_cholesky(a: np.ndarray, jitters: tuple[float, ...]) -> np.ndarray:
@@ -381,19 +411,33 @@ def _inverse_triangular(lower: np.ndarray) -> np.ndarray:
 class SoRPosterior(_Predicting):
     """Subset-of-regressors posterior for the inducing inputs ``z: (M, nf)`` (module docstring).
 
-    The prediction terms on ``z`` (with ``U = R^T``) are built at the fit, so a prediction
-    is the same few BLAS calls as the exact GP's with ``M`` points.
+    The prediction terms on ``z`` are built at the fit, so a prediction is the same few
+    BLAS calls as the exact GP's with ``M`` points: ``variance="sor"`` one triangular
+    solve (``U = R^T``), ``variance="dtc"`` two (``U = L_Z^T``, then ``L_B^T``).
+    ``r = L_Z L_B: (ng, M, M)``; ``lz``, ``lb``: the two factors (needed for ``"dtc"``).
     """
 
     def __init__(self, kernel: StationaryKernel, mean: np.ndarray, noise: np.ndarray,
-                 z: np.ndarray, r: np.ndarray, alpha: np.ndarray, min_variance: float = 0.0):
+                 z: np.ndarray, r: np.ndarray, alpha: np.ndarray, min_variance: float = 0.0,
+                 *, variance: SoRVariance = "sor", lz: np.ndarray | None = None,
+                 lb: np.ndarray | None = None):
+        check_sor_variance(variance)
+        if variance == "dtc" and (lz is None or lb is None):
+            raise ValueError("variance='dtc': expected the factors lz and lb, got None")
         self.kernel, self.mean, self.noise, self.z = kernel, mean, noise, z
         self.r, self.alpha, self.min_variance = r, alpha, float(min_variance)
+        self.variance, self.lz, self.lb = variance, lz, lb
         ng = mean.shape[0]
         za = z if kernel.active_dims is None else z[:, kernel.active_dims]
-        self._t = build_terms(kernel.family, za, kernel.lengthscale, kernel.outputscale,
-                              alpha, np.ascontiguousarray(r.transpose(0, 2, 1)),
-                              np.zeros(ng), noise, mean)
+        if variance == "sor":
+            self._t = build_terms(kernel.family, za, kernel.lengthscale, kernel.outputscale,
+                                  alpha, np.ascontiguousarray(r.transpose(0, 2, 1)),
+                                  np.zeros(ng), noise, mean)
+        else:  # k** - ||L_Z^{-1} k||^2 + sigma_n^2 ||L_B^{-1} L_Z^{-1} k||^2
+            self._t = build_terms(kernel.family, za, kernel.lengthscale, kernel.outputscale,
+                                  alpha, np.ascontiguousarray(lz.transpose(0, 2, 1)),
+                                  kernel.outputscale, -np.ones(ng), mean,
+                                  u2=np.ascontiguousarray(lb.transpose(0, 2, 1)), c2=noise)
         self._init_plans()
 
     def _terms(self) -> Terms:
@@ -402,9 +446,12 @@ class SoRPosterior(_Predicting):
     @classmethod
     def fit(cls, kernel: StationaryKernel, mean: np.ndarray, noise: np.ndarray, x: np.ndarray,
             y: np.ndarray, z: np.ndarray, *, jitter: float = 1e-8, min_variance: float = 0.0,
-            x_terms: TrainingTerms | None = None) -> SoRPosterior:
+            x_terms: TrainingTerms | None = None, variance: SoRVariance = "sor"
+            ) -> SoRPosterior:
         """``x_terms``: ``kernel.training_terms(x, ...)`` if already known (refits with new
-        inducing points then reuse the scaled training inputs: one GEMM for ``K_ZX``)."""
+        inducing points then reuse the scaled training inputs: one GEMM for ``K_ZX``);
+        ``variance``: ``"sor"`` or ``"dtc"`` (module docstring)."""
+        check_sor_variance(variance)
         ng, m = mean.shape[0], z.shape[0]
         kzz = kernel.gram(z)
         kzz[:, np.arange(m), np.arange(m)] += jitter * kernel.outputscale[:, None]
@@ -420,10 +467,12 @@ class SoRPosterior(_Predicting):
         else:
             b = noise[:, None, None] * np.broadcast_to(eye, (ng, m, m))
             c = np.zeros((ng, m))
-        r = lz @ np.linalg.cholesky(b)
+        lb = np.linalg.cholesky(b)
+        r = lz @ lb
         rinv = _inverse_triangular(r)
         alpha = np.einsum("gkm,gk->gm", rinv, np.einsum("gmk,gk->gm", rinv, c))
-        return cls(kernel, mean, noise, z, r, alpha, min_variance)
+        return cls(kernel, mean, noise, z, r, alpha, min_variance, variance=variance,
+                   lz=lz, lb=lb)
 
     def predict_reference(self, xs: np.ndarray, *, jacobian: bool, variance: bool
                           ) -> Prediction:
@@ -435,6 +484,11 @@ class SoRPosterior(_Predicting):
             w = np.stack([solve_triangular(self.r[j], kxz[j].T, lower=True, check_finite=False)
                           for j in range(self.mean.shape[0])])
             var = self.noise[:, None] * np.einsum("gmN,gmN->gN", w, w)
+            if self.variance == "dtc":  # + k** - Q**, Q** = ||L_Z^{-1} k||^2
+                a = np.stack([solve_triangular(self.lz[j], kxz[j].T, lower=True,
+                                               check_finite=False)
+                              for j in range(self.mean.shape[0])])
+                var += self.kernel.prior_variance(xs.shape[0]) - np.einsum("gmN,gmN->gN", a, a)
             np.maximum(var, self.min_variance, out=var)
         return mu, grad, var
 

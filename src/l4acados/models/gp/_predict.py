@@ -30,7 +30,13 @@ contiguous, so the BLAS calls take no copies):
   upper, :math:`U_j^\top U_j = K_j(X, X) + \sigma_{n,j}^2 I` for the exact GP,
   :math:`U_j = R_j^\top` for the subset of regressors) and the variance
   :math:`c_{0,j} + c_{1,j} \lVert V_{j,i}\rVert^2` (exact: :math:`c_0 = \sigma_j^2`,
-  :math:`c_1 = -1`; SoR: :math:`c_0 = 0`, :math:`c_1 = \sigma_{n,j}^2`).
+  :math:`c_1 = -1`; SoR: :math:`c_0 = 0`, :math:`c_1 = \sigma_{n,j}^2`);
+- optionally (the DTC variance of the inducing-point GP) **a second triangular solve** on
+  the result, :math:`W_j = V_j U_{2,j}^{-1}`, and the variance
+  :math:`c_{0,j} + c_{1,j} \lVert V_{j,i}\rVert^2 + c_{2,j} \lVert W_{j,i}\rVert^2`
+  (DTC: :math:`U_j = L_{Z,j}^\top`, :math:`U_{2,j} = L_{B,j}^\top`,
+  :math:`c_0 = \sigma_j^2`, :math:`c_1 = -1`, :math:`c_2 = \sigma_{n,j}^2`; see
+  :mod:`l4acados.models.gp._posterior`).
 
 The stage inputs reach the kernel through an :class:`InputMap` (feature selection and
 ``active_dims`` composed into one index list or one matrix), and the gradient leaves
@@ -104,7 +110,8 @@ class Terms:
     ``qt: (ng*n, 2d+1)`` the rows :math:`q_{jm}`; ``abt: (ng, 1+d, n)`` the rows
     :math:`\\alpha_j` and :math:`\\alpha_j \\circ \\tilde x_{:,k}`; ``u: (ng, n, n)`` upper
     factors (C-contiguous), ``None`` without variances; ``c0, c1 (ng,)`` the variance
-    coefficients; ``mean (ng,)`` the prior means.
+    coefficients; ``mean (ng,)`` the prior means; ``u2: (ng, n, n)`` upper factors of an
+    optional second solve on ``K U^{-1}`` with coefficients ``c2 (ng,)`` (``None``: none).
     """
 
     family: str
@@ -122,16 +129,20 @@ class Terms:
     #: where ``qt``, ``abt`` and ``u`` live (``(n, buffer ids)``); terms with the same
     #: layout and hyperparameters can run on one :class:`Plan` (``None``: never shared)
     layout: tuple | None = None
+    u2: np.ndarray | None = None
+    c2: np.ndarray | None = None
 
 
 def build_terms(family: str, xa: np.ndarray, lengthscale: np.ndarray, s2: np.ndarray,
                 alpha: np.ndarray, u: np.ndarray | None, c0: np.ndarray, c1: np.ndarray,
                 mean: np.ndarray, *, qt_out: np.ndarray | None = None,
                 abt_out: np.ndarray | None = None, centre: np.ndarray | None = None,
-                version: int = 0, layout: tuple | None = None) -> Terms:
+                version: int = 0, layout: tuple | None = None,
+                u2: np.ndarray | None = None, c2: np.ndarray | None = None) -> Terms:
     """:class:`Terms` for kernel points ``xa: (n, d)`` (the kernel's inputs), weights
     ``alpha: (ng, n)``; ``qt_out`` / ``abt_out``: flat buffers to write into (at least
-    ``ng n (2d+1)`` and ``ng n (1+d)`` long), else new arrays. ``O(ng n d)``."""
+    ``ng n (2d+1)`` and ``ng n (1+d)`` long), else new arrays; ``u2``, ``c2``: the
+    optional second solve of the variance (:class:`Terms`). ``O(ng n d)``."""
     ng, d = lengthscale.shape
     n = xa.shape[0]
     if centre is None:
@@ -153,7 +164,8 @@ def build_terms(family: str, xa: np.ndarray, lengthscale: np.ndarray, s2: np.nda
     np.multiply(alpha[:, None, :], xt.T[None, :, :], out=abt[:, 1:, :])
     return Terms(family, n, np.asarray(centre, np.float64), w, np.asarray(s2, np.float64),
                  qt.reshape(ng * n, 2 * d + 1), abt, u, np.asarray(c0, np.float64),
-                 np.asarray(c1, np.float64), np.asarray(mean, np.float64), version, layout)
+                 np.asarray(c1, np.float64), np.asarray(mean, np.float64), version, layout,
+                 u2, None if c2 is None else np.asarray(c2, np.float64))
 
 
 def cross_one(terms: Terms, xa: np.ndarray) -> np.ndarray:
@@ -211,11 +223,13 @@ class Plan:
     gemm_h: list = field(repr=False)
     gemm_hphi: list = field(repr=False)
     trsm: list = field(repr=False)
+    trsm2: list = field(repr=False)  # the optional second solve (Terms.u2)
     e_torch: object = field(repr=False)
     w3: np.ndarray = field(repr=False)  # (ng, d, 1)
     c0: np.ndarray = field(repr=False)  # (ng, 1)
     c1: np.ndarray = field(repr=False)  # (ng, 1)
     s2: np.ndarray = field(repr=False)  # (ng, 1)
+    c2: np.ndarray | None = field(repr=False, default=None)  # (ng, 1)
 
     @classmethod
     def build(cls, terms: Terms, imap: InputMap, N: int,
@@ -250,10 +264,13 @@ class Plan:
                          for j in range(ng)]
         trsm = [] if terms.u is None else [
             (1.0, terms.u[j].T, blocks[j].T, 1, 1, 1, 0, 1) for j in range(ng)]
+        trsm2 = [] if terms.u is None or terms.u2 is None else [
+            (1.0, terms.u2[j].T, blocks[j].T, 1, 1, 1, 0, 1) for j in range(ng)]
         return cls(terms, imap, N, xht, e, h, np.empty((ng, d, N)), np.empty((ng, N)), phi, r,
-                   hphi, gemm_e, gemm_h, gemm_hphi, trsm, _torch_view(e),
+                   hphi, gemm_e, gemm_h, gemm_hphi, trsm, trsm2, _torch_view(e),
                    terms.w[:, :, None].copy(), terms.c0[:, None].copy(),
-                   terms.c1[:, None].copy(), terms.s2[:, None].copy())
+                   terms.c1[:, None].copy(), terms.s2[:, None].copy(),
+                   None if terms.c2 is None else terms.c2[:, None].copy())
 
     def matches(self, terms: Terms, imap: InputMap, N: int) -> bool:
         return self.terms is terms and self.imap is imap and self.N == N
@@ -365,6 +382,12 @@ class Plan:
             diag = cov.reshape(N, ng * ng)[:, ::ng + 1].T  # (ng, N) view
             np.multiply(q, self.c1, out=diag)
             np.add(diag, self.c0, out=diag)
+            if self.trsm2:  # W = V U2^{-1} in place, + c2 ||W||^2
+                for args in self.trsm2:
+                    _dtrsm(*args)
+                np.einsum("gmi,gmi->gi", e3, e3, out=q)
+                q *= self.c2
+                diag += q
             np.maximum(diag, min_variance, out=diag)
             if noise is not None:
                 np.add(diag, noise[:, None], out=diag)
