@@ -285,7 +285,111 @@ def test_dtc_with_online_data_and_moved_inducing_points():
     np.testing.assert_allclose(np.diagonal(ev.covariance, axis1=1, axis2=2), var, atol=1e-8)
 
 
-@pytest.mark.parametrize("bad", ["fitc", "DTC", None, 1])
+@pytest.mark.parametrize("bad", ["FITC", "dtc ", None, 1])
 def test_sor_variance_option_is_validated(bad):
-    with pytest.raises(ValueError, match=r"variance: expected 'sor' or 'dtc'"):
+    with pytest.raises(ValueError, match=r"variance: expected 'sor', 'dtc' or 'fitc'"):
         SubsetOfRegressors(variance=bad)
+
+
+def _dense_fitc(model, lik, data, z_ind, xs, jitter):
+    """FITC (Snelson & Ghahramani 2006) with explicit solves, from GPyTorch's modules:
+    ``Lambda = diag(K_XX - Q_XX) + sigma_n^2``, ``S = K_zz + K_zX Lambda^{-1} K_Xz``,
+    mean ``m + k*z S^{-1} K_zX Lambda^{-1} (y - m)``, variance ``k** - Q** + k*z S^{-1} kz*``."""
+    x, y = data
+
+    def gram(a, b):
+        with torch.no_grad():
+            return model.covar_module(torch.from_numpy(a), torch.from_numpy(b)).to_dense().numpy()
+
+    with torch.no_grad():
+        mean = model.mean_module.constant.numpy().reshape(-1)
+        noise = (lik.task_noises + lik.noise).numpy().reshape(-1)
+        scale = model.covar_module.outputscale.numpy().reshape(-1)
+    kzz = gram(z_ind, z_ind) + jitter * scale[:, None, None] * np.eye(z_ind.shape[0])
+    kzx, ksz, kxx = gram(z_ind, x), gram(xs, z_ind), gram(x, x)
+    means, variances = [], []
+    for j in range(mean.shape[0]):
+        qxx = kzx[j].T @ np.linalg.solve(kzz[j], kzx[j])
+        lam = np.diag(kxx[j] - qxx) + noise[j]
+        s_mat = kzz[j] + (kzx[j] / lam) @ kzx[j].T
+        means.append(mean[j] + ksz[j] @ np.linalg.solve(s_mat, kzx[j] @ ((y[:, j] - mean[j])
+                                                                         / lam)))
+        q = np.einsum("nm,mn->n", ksz[j], np.linalg.solve(kzz[j], ksz[j].T))
+        variances.append(scale[j] - q + np.einsum("nm,mn->n", ksz[j],
+                                                  np.linalg.solve(s_mat, ksz[j].T)))
+    return np.stack(means, 1), np.stack(variances, 1)
+
+
+@pytest.mark.parametrize("kernel", ["rbf", "matern52"])
+def test_fitc_matches_closed_form_with_its_mean_jacobian_and_hessian(kernel):
+    model, lik = F.make_gp("multitask", kernel, n=40)
+    gp = GPyTorchResidualModel(model, lik, approximation=SubsetOfRegressors(
+        num_inducing=6, variance="fitc"))
+    rng = np.random.default_rng(7)
+    gp.redistribute_inducing_points(np.cumsum(0.5 * rng.standard_normal((9, 3)), axis=0),
+                                    space="features")
+    xs = rng.uniform(-2, 2, (6, 3))
+    ev = gp.evaluate(xs, covariance=True, hessian=True)
+    x, y = model.train_inputs[0].numpy(), model.train_targets.numpy()
+    mean, var = _dense_fitc(model, lik, (x, y), gp.inducing_points, xs, 1e-8)
+    np.testing.assert_allclose(ev.value, mean, atol=1e-8)
+    np.testing.assert_allclose(np.diagonal(ev.covariance, axis1=1, axis2=2), var, atol=1e-8)
+    _, _, var_ref = gp._sor.predict_reference(xs, jacobian=False, variance=True)
+    np.testing.assert_allclose(var_ref.T, var, atol=1e-8)
+    # the FITC mean is not SoR's: the mean Jacobian and Hessian must be FITC's own
+    sor = GPyTorchResidualModel(model, lik, approximation=SubsetOfRegressors(6))
+    sor.redistribute_inducing_points(gp.inducing_points, space="features")
+    assert np.max(np.abs(sor.evaluate(xs).value - ev.value)) > 1e-3
+    h = 1e-5
+    for i in range(3):
+        e = np.zeros(3)
+        e[i] = h
+        fd = (gp.evaluate(xs + e).value - gp.evaluate(xs - e).value) / (2 * h)
+        np.testing.assert_allclose(ev.jacobian[:, :, i], fd, rtol=1e-6, atol=1e-7)
+        fd2 = (gp.evaluate(xs + e).jacobian - gp.evaluate(xs - e).jacobian) / (2 * h)
+        np.testing.assert_allclose(ev.hessian[:, :, :, i], fd2, rtol=1e-5, atol=1e-6)
+
+
+def test_fitc_matches_gpytorch_inducing_point_kernel_with_diagonal_correction():
+    """GPyTorch's ``InducingPointKernel`` in eval mode with its (default) diagonal
+    correction: training covariance ``Q_XX + diag(K_XX - Q_XX)``, prior variance ``k**`` at
+    the test points, i.e. FITC's predictive mean and variance."""
+    model, lik = F.make_gp("single", "matern32", n=50)
+    gp = GPyTorchResidualModel(model, lik, approximation=SubsetOfRegressors(
+        num_inducing=8, variance="fitc", jitter=0.0))
+    rng = np.random.default_rng(5)
+    gp.redistribute_inducing_points(np.cumsum(0.4 * rng.standard_normal((15, 3)), axis=0),
+                                    space="features")
+    z_ind = gp.inducing_points
+
+    class SGPR(gpytorch.models.ExactGP):
+        def __init__(self, x, y, likelihood):
+            super().__init__(x, y, likelihood)
+            self.mean_module = gpytorch.means.ConstantMean()
+            self.base = gpytorch.kernels.ScaleKernel(gpytorch.kernels.MaternKernel(
+                nu=1.5, ard_num_dims=3))
+            self.covar_module = gpytorch.kernels.InducingPointKernel(
+                self.base, inducing_points=torch.from_numpy(z_ind), likelihood=likelihood)
+
+        def forward(self, x):
+            return gpytorch.distributions.MultivariateNormal(self.mean_module(x),
+                                                             self.covar_module(x))
+
+    lik2 = gpytorch.likelihoods.GaussianLikelihood().double()
+    sgpr = SGPR(model.train_inputs[0], model.train_targets, lik2).double()
+    with torch.no_grad():
+        lik2.noise = lik.noise.clone()
+        sgpr.mean_module.constant.copy_(model.mean_module.constant)
+        sgpr.base.outputscale = model.covar_module.outputscale.clone()
+        sgpr.base.base_kernel.lengthscale = model.covar_module.base_kernel.lengthscale.clone()
+    sgpr.eval()
+    lik2.eval()
+    xs = rng.uniform(-2, 2, (7, 3))
+    with torch.no_grad(), gpytorch.settings.fast_pred_var(False), \
+            gpytorch.settings.max_cholesky_size(10**6), \
+            gpytorch.settings.sgpr_diagonal_correction(True):
+        out = sgpr(torch.from_numpy(xs))
+        mu, var = out.mean.numpy(), out.variance.numpy()
+    ev = gp.evaluate(xs, covariance=True)
+    np.testing.assert_allclose(ev.value[:, 0], mu, atol=1e-6)
+    np.testing.assert_allclose(ev.covariance[:, 0, 0], var, atol=1e-6)

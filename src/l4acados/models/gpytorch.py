@@ -63,7 +63,8 @@ trajectory, the one predicted at the previous sampling time;
 trajectory. Each move refactors the small ``M x M`` system (:math:`O(M^2 D)`).
 ``SubsetOfRegressors(variance="dtc")`` gives the DTC predictive variance
 :math:`k_{**} - Q_{**} + \sigma^2_{\mathrm{SoR}}` instead of SoR's, which shrinks to zero
-away from the inducing points (:class:`SubsetOfRegressors`).
+away from the inducing points, ``variance="fitc"`` the FITC mean and variance
+(:class:`SubsetOfRegressors`).
 
 **Online learning** (``data_strategy=OnlineLearningStrategy(max_points)``): new
 measurements are passed with :meth:`~GPyTorchResidualModel.record_datapoint` (targets
@@ -153,9 +154,11 @@ class SubsetOfRegressors:
     matrix; ``redistribute=False`` makes :meth:`GPyTorchResidualModel.on_new_sampling_time`
     keep the inducing points where they are.
 
-    ``variance`` chooses the predictive variance (the mean is the same for both; with
+    ``variance`` chooses the approximation of the predictive distribution
+    (Quiñonero-Candela & Rasmussen 2005; with
     :math:`Q_{**} = k(x_*, Z) K_{ZZ}^{-1} k(Z, x_*)` and
-    :math:`A = \sigma_n^2 K_{ZZ} + K_{ZX} K_{XZ}`):
+    :math:`A = \sigma_n^2 K_{ZZ} + K_{ZX} K_{XZ}`; ``"sor"`` and ``"dtc"`` have the same
+    mean):
 
     - ``"sor"`` (default, the paper's): :math:`\sigma_n^2\, k(x_*, Z) A^{-1} k(Z, x_*)`,
       the variance of a degenerate GP with ``M`` basis functions. It shrinks to zero away
@@ -165,6 +168,13 @@ class SubsetOfRegressors:
       :math:`k(x_*, x_*) - Q_{**} + \sigma_n^2\, k(x_*, Z) A^{-1} k(Z, x_*)`, which goes
       to the prior variance away from the inducing points and is never below SoR's. One
       more ``M x M`` triangular solve per output and call.
+    - ``"fitc"`` (fully independent training conditional, Snelson & Ghahramani 2006; what
+      GPyTorch's ``InducingPointKernel`` predicts with its default diagonal correction):
+      each training point gets its own noise
+      :math:`\Lambda_{ii} = k(x_i, x_i) - Q(x_i, x_i) + \sigma_n^2`, which changes the
+      mean too (training points the inducing points do not explain weigh less), and the
+      variance :math:`k_{**} - Q_{**} + k(x_*, Z)(K_{ZZ} + K_{ZX}\Lambda^{-1}K_{XZ})^{-1}
+      k(Z, x_*)`. The same cost as ``"dtc"`` per call.
 
     Maths and factorization in :mod:`l4acados.models.gp._posterior`.
     """
@@ -457,7 +467,8 @@ class GPyTorchResidualModel(ResidualModel):
             self._mean_hessian = MeanHessian.refit(
                 self._mean_hessian, self._path, self._cf, *self._xy(),
                 self._inducing if self._approx is not None else None,
-                self._approx.jitter if self._approx is not None else 0.0, self._jitters())
+                self._approx.jitter if self._approx is not None else 0.0, self._jitters(),
+                variance=self._approx.variance if self._approx is not None else "sor")
             hess = chain_hessian(self._selector, self._mean_hessian(self._features(z)))
         return ResidualEvaluation(out.value, out.jacobian, out.covariance, hess)
 

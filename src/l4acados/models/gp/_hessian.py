@@ -10,7 +10,9 @@ weights :math:`\alpha_j`:
   K_{j,ZX} (y_j - m_j)`, :math:`A_j = \sigma_j^2 (K_{j,ZZ} + \epsilon \sigma_{f,j}^2 I)
   + K_{j,ZX} K_{j,XZ}`, factored as in :mod:`l4acados.models.gp._posterior`
   (:math:`L_Z L_Z^\top = K_{ZZ} + \epsilon\sigma_f^2 I`, :math:`V = L_Z^{-1} K_{ZX}`,
-  :math:`\alpha = L_Z^{-\top} (\sigma^2 I + V V^\top)^{-1} V r`).
+  :math:`\alpha = L_Z^{-\top} (\sigma^2 I + V V^\top)^{-1} V r`); the same for DTC;
+  FITC: :math:`\alpha = L_Z^{-\top} (I + V \Lambda^{-1} V^\top)^{-1} V \Lambda^{-1} r`
+  (:math:`\Lambda`: :func:`~l4acados.models.gp._posterior.fitc_diagonal`).
 
 The weights are computed here from the closed-form description (kernel, prior mean,
 noise) and the data, once per change of any of them (:meth:`MeanHessian.refit`).
@@ -107,7 +109,7 @@ class MeanHessian:
     @classmethod
     def refit(cls, old: MeanHessian | None, path: str | None, closed_form, x: np.ndarray,
               y: np.ndarray, inducing: np.ndarray | None, jitter: float,
-              jitters: tuple[float, ...] = ()) -> MeanHessian:
+              jitters: tuple[float, ...] = (), variance: str = "sor") -> MeanHessian:
         """``old`` if it was computed from the same objects, else fitted anew.
 
         ``path``: the residual model's path (only ``"fast"`` has a closed form);
@@ -115,7 +117,8 @@ class MeanHessian:
         ``x (n, nf)``, ``y (n, ng)``: training data; ``inducing (M, nf)`` (subset of
         regressors, with relative ``jitter``) or ``None`` (exact GP); ``jitters``: the
         absolute diagonal jitters tried in turn when the exact kernel matrix is not positive
-        definite (the residual model's own).
+        definite (the residual model's own); ``variance``: the inducing-point
+        approximation (``"fitc"`` has its own mean weights).
         """
         if path != "fast" or closed_form is None:
             raise UnsupportedGPModelError("hessian=True needs the closed-form (fast) GP path: "
@@ -144,7 +147,14 @@ class MeanHessian:
         kzz[:, np.arange(m), np.arange(m)] += jitter * kern.outputscale[:, None]
         lz = np.linalg.cholesky(kzz)
         v = np.linalg.solve(lz, kern.gram(inducing, x))  # (ng, M, n)
-        b = noise[:, None, None] * np.eye(m) + v @ v.transpose(0, 2, 1)
+        if variance == "fitc":
+            from l4acados.models.gp._posterior import fitc_diagonal
+
+            lam = fitc_diagonal(kern, v, noise)
+            b = np.eye(m) + (v / lam[:, None, :]) @ v.transpose(0, 2, 1)
+            r = r / lam
+        else:
+            b = noise[:, None, None] * np.eye(m) + v @ v.transpose(0, 2, 1)
         vr = np.einsum("gmn,gn->gm", v, r)[:, :, None]
         alpha = np.linalg.solve(lz.transpose(0, 2, 1), np.linalg.solve(b, vr))[:, :, 0]
         return cls(kern, inducing, alpha, key)

@@ -61,6 +61,22 @@ fast path computes it with two triangular solves on the cross-covariances, the f
 (:math:`L_Z`) giving :math:`Q_{**}`, the second (:math:`L_B`, on its result) the SoR term
 (:mod:`l4acados.models.gp._predict`).
 
+**Fully independent training conditional** (FITC; Snelson & Ghahramani 2006,
+Quiñonero-Candela & Rasmussen 2005, Sec. 6; ``variance="fitc"``): the training points are
+conditionally independent given the inducing values, each with its own variance
+:math:`\Lambda_{j,ii} = k_j(x_i, x_i) - Q_j(x_i, x_i) + \sigma_j^2`; with
+:math:`\Sigma_j = (K_{j,ZZ} + K_{j,ZX}\Lambda_j^{-1}K_{j,XZ})^{-1}`,
+
+.. math::
+   \mu_j(x_*) = m_j + k_j(x_*, Z)\,\Sigma_j K_{j,ZX}\Lambda_j^{-1} r_j, \qquad
+   \sigma^2_j(x_*) = k_j(x_*, x_*) - Q_j(x_*, x_*) + k_j(x_*, Z)\,\Sigma_j\, k_j(Z, x_*).
+
+Training points far from the inducing points (large :math:`K - Q`) weigh less, so the mean
+does not force them through the ``M``-dimensional basis as SoR's does. The same
+factorization with :math:`L_B L_B^\top = I + V\Lambda^{-1}V^\top` and
+:math:`c_2 = 1`. GPyTorch's ``InducingPointKernel`` in eval mode with its default diagonal
+correction predicts this (its training covariance is :math:`Q_{XX} + \Lambda`).
+
 ``predict`` returns, stage-major as the residual model hands them on, ``mean (N, ng)``,
 mean gradient ``(N, ng, nf)``, latent variance ``(N, ng)``, clamped below at
 ``min_variance`` as GPyTorch does; ``predict_reference`` computes the same by the
@@ -94,13 +110,20 @@ __all__ = ["ExactPosterior", "SoRPosterior", "SoRVariance", "check_sor_variance"
 
 Prediction = tuple[np.ndarray, np.ndarray | None, np.ndarray | None]
 #: predictive variance of the inducing-point GP: subset of regressors or DTC
-SoRVariance = Literal["sor", "dtc"]
+SoRVariance = Literal["sor", "dtc", "fitc"]
 
 
 def check_sor_variance(variance: object) -> None:
-    """Raise ``ValueError`` unless ``variance`` is ``"sor"`` or ``"dtc"``."""
-    if not isinstance(variance, str) or variance not in ("sor", "dtc"):
-        raise ValueError(f"variance: expected 'sor' or 'dtc', got {variance!r}")
+    """Raise ``ValueError`` unless ``variance`` is ``"sor"``, ``"dtc"`` or ``"fitc"``."""
+    if not isinstance(variance, str) or variance not in ("sor", "dtc", "fitc"):
+        raise ValueError(f"variance: expected 'sor', 'dtc' or 'fitc', got {variance!r}")
+
+
+def fitc_diagonal(kernel: StationaryKernel, v: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    r"""FITC's :math:`\Lambda_j = \operatorname{diag}(K_{j,XX} - Q_{j,XX}) + \sigma_j^2`
+    ``(ng, n)`` from ``v = L_Z^{-1} K_{ZX}: (ng, M, n)`` (the difference clamped at 0)."""
+    q = np.einsum("gmn,gmn->gn", v, v)
+    return np.maximum(kernel.outputscale[:, None] - q, 0.0) + noise[:, None]
 
 
 def _upper_cholesky(a: np.ndarray, jitters: tuple[float, ...]) -> np.ndarray:
@@ -414,7 +437,8 @@ class SoRPosterior(_Predicting):
     The prediction terms on ``z`` are built at the fit, so a prediction is the same few
     BLAS calls as the exact GP's with ``M`` points: ``variance="sor"`` one triangular
     solve (``U = R^T``), ``variance="dtc"`` two (``U = L_Z^T``, then ``L_B^T``).
-    ``r = L_Z L_B: (ng, M, M)``; ``lz``, ``lb``: the two factors (needed for ``"dtc"``).
+    ``r = L_Z L_B: (ng, M, M)``; ``lz``, ``lb``: the two factors (needed for ``"dtc"``
+    and ``"fitc"``).
     """
 
     def __init__(self, kernel: StationaryKernel, mean: np.ndarray, noise: np.ndarray,
@@ -422,8 +446,8 @@ class SoRPosterior(_Predicting):
                  *, variance: SoRVariance = "sor", lz: np.ndarray | None = None,
                  lb: np.ndarray | None = None):
         check_sor_variance(variance)
-        if variance == "dtc" and (lz is None or lb is None):
-            raise ValueError("variance='dtc': expected the factors lz and lb, got None")
+        if variance != "sor" and (lz is None or lb is None):
+            raise ValueError(f"variance={variance!r}: expected the factors lz and lb, got None")
         self.kernel, self.mean, self.noise, self.z = kernel, mean, noise, z
         self.r, self.alpha, self.min_variance = r, alpha, float(min_variance)
         self.variance, self.lz, self.lb = variance, lz, lb
@@ -433,12 +457,17 @@ class SoRPosterior(_Predicting):
             self._t = build_terms(kernel.family, za, kernel.lengthscale, kernel.outputscale,
                                   alpha, np.ascontiguousarray(r.transpose(0, 2, 1)),
                                   np.zeros(ng), noise, mean)
-        else:  # k** - ||L_Z^{-1} k||^2 + sigma_n^2 ||L_B^{-1} L_Z^{-1} k||^2
+        else:  # k** - ||L_Z^{-1} k||^2 + c2 ||L_B^{-1} L_Z^{-1} k||^2
             self._t = build_terms(kernel.family, za, kernel.lengthscale, kernel.outputscale,
                                   alpha, np.ascontiguousarray(lz.transpose(0, 2, 1)),
                                   kernel.outputscale, -np.ones(ng), mean,
-                                  u2=np.ascontiguousarray(lb.transpose(0, 2, 1)), c2=noise)
+                                  u2=np.ascontiguousarray(lb.transpose(0, 2, 1)),
+                                  c2=self._c2())
         self._init_plans()
+
+    def _c2(self) -> np.ndarray:
+        """The coefficient ``c2`` of ``||R^{-1} k||^2`` in the variance: ``(ng,)``."""
+        return np.ones_like(self.noise) if self.variance == "fitc" else self.noise
 
     def _terms(self) -> Terms:
         return self._t
@@ -450,7 +479,7 @@ class SoRPosterior(_Predicting):
             ) -> SoRPosterior:
         """``x_terms``: ``kernel.training_terms(x, ...)`` if already known (refits with new
         inducing points then reuse the scaled training inputs: one GEMM for ``K_ZX``);
-        ``variance``: ``"sor"`` or ``"dtc"`` (module docstring)."""
+        ``variance``: ``"sor"``, ``"dtc"`` or ``"fitc"`` (module docstring)."""
         check_sor_variance(variance)
         ng, m = mean.shape[0], z.shape[0]
         kzz = kernel.gram(z)
@@ -462,10 +491,17 @@ class SoRPosterior(_Predicting):
             kzx = kernel.gram(z, x) if x_terms is None else \
                 kernel.cross_terms(z, x_terms, gradient=False)[0]  # (ng, M, n)
             v = lz_inv @ kzx
-            b = noise[:, None, None] * eye + v @ v.transpose(0, 2, 1)
-            c = np.einsum("gmn,gn->gm", kzx, y.T - mean[:, None])
+            r_y = y.T - mean[:, None]
+            if variance == "fitc":  # b = I + V Lambda^-1 V^T, c = K_ZX Lambda^-1 r
+                lam = fitc_diagonal(kernel, v, noise)
+                b = eye + (v / lam[:, None, :]) @ v.transpose(0, 2, 1)
+                c = np.einsum("gmn,gn->gm", kzx, r_y / lam)
+            else:
+                b = noise[:, None, None] * eye + v @ v.transpose(0, 2, 1)
+                c = np.einsum("gmn,gn->gm", kzx, r_y)
         else:
-            b = noise[:, None, None] * np.broadcast_to(eye, (ng, m, m))
+            b = (np.ones_like(noise) if variance == "fitc" else noise)[:, None, None] * \
+                np.broadcast_to(eye, (ng, m, m))
             c = np.zeros((ng, m))
         lb = np.linalg.cholesky(b)
         r = lz @ lb
@@ -483,8 +519,9 @@ class SoRPosterior(_Predicting):
         if variance:
             w = np.stack([solve_triangular(self.r[j], kxz[j].T, lower=True, check_finite=False)
                           for j in range(self.mean.shape[0])])
-            var = self.noise[:, None] * np.einsum("gmN,gmN->gN", w, w)
-            if self.variance == "dtc":  # + k** - Q**, Q** = ||L_Z^{-1} k||^2
+            coef = self.noise if self.variance == "sor" else self._c2()
+            var = coef[:, None] * np.einsum("gmN,gmN->gN", w, w)
+            if self.variance != "sor":  # + k** - Q**, Q** = ||L_Z^{-1} k||^2
                 a = np.stack([solve_triangular(self.lz[j], kxz[j].T, lower=True,
                                                check_finite=False)
                               for j in range(self.mean.shape[0])])
