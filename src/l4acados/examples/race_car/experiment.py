@@ -99,6 +99,10 @@ class StudyConfig:
     #: the D = 0 row's prior: moment-matched to the residual (:func:`.gp.moment_prior`),
     #: or the marginal-likelihood hyperparameters of the other rows
     prior: Literal["moments", "likelihood"] = "moments"
+    #: the inducing-point row's approximation (``SubsetOfRegressors(variance=...)``): FITC
+    #: (calibrated one-step predictions), DTC (SoR's mean, the prior's variance away from
+    #: the inducing points) or the paper's subset of regressors (overconfident)
+    inducing_variance: Literal["fitc", "dtc", "sor"] = "fitc"
     progress: bool = True
     use_cython: bool = True
 
@@ -169,7 +173,8 @@ class _Study:
         rng = np.random.default_rng(self.cfg.seed)
         idx = rng.choice(len(feats), size=min(row.D, len(feats)), replace=False)
         inducing = 10 if row.gp == "inducing" else None
-        return gp.residual_model(self.hyper, feats[idx], targets[idx], inducing=inducing)
+        return gp.residual_model(self.hyper, feats[idx], targets[idx], inducing=inducing,
+                                 inducing_variance=self.cfg.inducing_variance)
 
     def _data(self, res: ClosedLoopResult) -> tuple[np.ndarray, np.ndarray]:
         from l4acados.examples.race_car import gp

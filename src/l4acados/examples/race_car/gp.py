@@ -24,6 +24,7 @@ targets ``(n, 3)``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -200,10 +201,13 @@ def moment_prior(hyper: GPHyperparameters, targets: np.ndarray) -> GPHyperparame
 
 def residual_model(hyper: GPHyperparameters, features: np.ndarray | None = None,
                    targets: np.ndarray | None = None, *, inducing: int | None = None,
-                   online: int | None = None, seed: int = 0, threads: int | None = 1):
+                   online: int | None = None, seed: int = 0, threads: int | None = 1,
+                   inducing_variance: Literal["fitc", "dtc", "sor"] = "fitc"):
     """The ``GPyTorchResidualModel`` of a Table I row: exact GP on ``(features, targets)``
-    (``None``: no data), with ``inducing`` subset-of-regressors points, or an online GP
-    adding every new transition and replacing random points beyond ``online``.
+    (``None``: no data), with ``inducing`` subset-of-regressors points (predictive
+    variance ``inducing_variance``: :class:`~l4acados.models.gpytorch.SubsetOfRegressors`),
+    or an online GP adding every new transition and replacing random points beyond
+    ``online``.
     ``threads``: BLAS threads inside every model call (1: the paper's CPU-T1)."""
     from l4acados.models.gpytorch import (
         GPyTorchResidualModel,
@@ -214,7 +218,8 @@ def residual_model(hyper: GPHyperparameters, features: np.ndarray | None = None,
     model, lik = make_gp(features, targets, hyper)
     kw = {}
     if inducing is not None:
-        kw["approximation"] = SubsetOfRegressors(num_inducing=int(inducing))
+        kw["approximation"] = SubsetOfRegressors(num_inducing=int(inducing),
+                                                 variance=inducing_variance)
     if online is not None:
         kw["data_strategy"] = OnlineLearningStrategy(int(online), "random", seed=seed)
     return GPyTorchResidualModel(model, lik, feature_selector=feature_selector(),

@@ -288,6 +288,10 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--prior", choices=("moments", "likelihood"), default=StudyConfig.prior,
                     help="the D = 0 row's prior: matched to the residual's mean and second "
                          "moment (default), or the marginal-likelihood fit of the other rows")
+    ap.add_argument("--inducing-variance", choices=("fitc", "dtc", "sor"),
+                    default=StudyConfig.inducing_variance,
+                    help="the inducing-point row's approximation: FITC (default, "
+                         "calibrated), DTC or the paper's subset of regressors")
     ap.add_argument("--no-plots", action="store_true", help="write no figures")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--ctypes", action="store_true", help="ctypes instead of Cython solvers")
@@ -387,7 +391,8 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"l4acados race: --x0-spread: expected >= 0, got {args.x0_spread}")
     cfg = StudyConfig(steps=steps, seed=args.seed, probability=args.probability,
                       grip_factor=args.grip_factor, gp_mean=args.gp_mean,
-                      prior=args.prior, progress=False,
+                      prior=args.prior, inducing_variance=args.inducing_variance,
+                      progress=False,
                       use_cython=not args.ctypes)
     mpcc = MPCCConfig()
     if any(ROWS[k].gp is not None for k in _needed(keys)):
