@@ -9,7 +9,7 @@ key                    controller
 ``nominal-rti``        MPCC with the nominal model (RWD, over-estimated grip), SQP-RTI
 ``zo-d0-rti``          zoGPMPC, exact GP without data (the prior), SQP-RTI
 ``zo-d400-rti``        zoGPMPC, exact GP, 400 random points of the ``zo-d0-rti`` run
-``zo-ind400-rti``      zoGPMPC, subset-of-regressors GP (10 inducing points), same data
+``zo-ind400-rti``      zoGPMPC, inducing-point GP (10 points, FITC), same data
 ``zo-online100-rti``   zoGPMPC, exact GP learning online, at most 100 points
 ``exact-sqp``          as ``exact-rti`` with SQP (tol 1e-4, at most 30 iterations)
 ``nominal-sqp``        as ``nominal-rti`` with SQP
@@ -44,10 +44,38 @@ first two moments of the residual on the hyperparameter data (:func:`.gp.moment_
 :mod:`.experiment`): along each closed loop the one-step z-scores
 :math:`(y(k) - \mu(k))/\sigma(k)`, :math:`\sigma^2 = \Sigma^d + \Sigma_w`, per output
 (mean, std, coverage of the 95 / 99 % intervals), and per stage :math:`j` of the plan the
-back-off :math:`\beta_j` against the realized :math:`e^c(k+j) - \hat e^c_j(k)`. The
-stage-1 back-off is zero by construction (:math:`B_d` and :math:`\Sigma_w` act on the
-velocities only, so :math:`\Sigma_1` has no position part), while the realized one-step
-change of :math:`e^c` is ~0.5 ± 0.6 mm: the unmodelled one-step position error.
+back-off :math:`\beta_j` against the realized :math:`e^c(k+j) - \hat e^c_j(k)`.
+
+*The inducing-point row.* The paper uses the subset-of-regressors (SoR) approximation with
+10 inducing points along the predicted trajectory. Its one-step predictions were
+overconfident (seed 0, 450 steps: yaw-rate z std 1.50, 82 % of the residuals inside the
+95 % interval, against 1.03 / 94 % for the exact GP on the same 400 points along the same
+closed loop), and not only through its variance: SoR forces every training point through
+the ``M = 10`` basis functions, so its mean is worse too (yaw-rate RMS error 0.155 vs
+0.109 rad/s); the DTC variance (:math:`k_{**} - Q_{**}` added, same mean) only reached
+85 %. FITC (:class:`~l4acados.models.gpytorch.SubsetOfRegressors` ``variance="fitc"``)
+gives each training point the noise :math:`k_{ii} - Q_{ii} + \sigma_n^2`, so points the
+inducing points do not explain weigh less: RMS error 0.121, z std 0.98 / 1.07 (v_y, ω),
+coverage 96 / 93 %. The row uses FITC (``--inducing-variance sor`` gives the paper's).
+
+*The tube near the car.* The stage-1 back-off is zero, as the paper's formulation gives
+it: :math:`\Sigma_0 = 0` (Eq. 4c) and :math:`\Sigma_1 = B_d\Sigma^d B_d^\top + \Sigma_w`
+(Eq. 5) with :math:`B_d` and :math:`\Sigma_w` on the velocities only, so :math:`\Sigma_1`
+has no position part and :math:`C\Sigma_1 C^\top = 0` for the track constraint. The
+realized one-step change of :math:`e^c` is 0.48 ± 0.63 mm: the velocity residual acts
+*during* the step, and the nominal positions integrate the nominal velocities. On the
+nominal run (seed 0, 450 steps) the position residual is explained by the first-order
+hold of the velocity residual, :math:`\Delta p \approx \tfrac{\Delta t}{2} R(\psi)\,
+y_{v}`, :math:`\Delta\psi \approx \tfrac{\Delta t}{2} y_\omega` (correlation 0.94 /
+0.96 / 0.93 for X, Y, ψ); after subtracting it the one-step :math:`e^c` error is
+-0.04 ± 0.20 mm. So the principled fix is a state-dependent :math:`B_d(x)` with these
+position rows (the GP's velocity residual integrated over the step), which the paper's
+constant :math:`B_d` cannot express; it is not implemented here. The error is small
+against the 40 mm safety margin, but it is a bias, carried along the plan: the mean
+realized deviation grows with the stage (D = 400, seed 0: 0.9 / 1.6 / 2.8 mm at stages
+2 / 5 / 10 against back-offs of 0.7 / 3.5 / 12 mm), so the near stages of the tube are
+exceeded more often than :math:`1 - p`; far stages mostly measure the re-planning of the
+closed loop, not the open-loop prediction.
 
 Columns: computation time per sampling time, total / preparation / feedback, mean ± std
 [ms] (preparation: everything before the state is measured: residual model, parameters,
