@@ -237,9 +237,9 @@ def test_finding_prior_gp_is_cautious(quick_study):
 def test_every_gp_row_has_calibrated_one_step_predictions(quick_study):
     """The z-scores (y - μ)/σ of every GP row along its closed loop: near N(0, 1), the
     95 % interval covering near 95 % of the steps, for each of the three outputs. The
-    subset-of-regressors row gets a looser bound: its predictive variance k_xu Σ k_ux
-    shrinks away from the 10 inducing points (Rasmussen & Williams, Sec. 8.3.1), so it is
-    overconfident (v_y: 86 % coverage, ω: z std 1.5 in this run)."""
+    inducing-point row too: it predicts with FITC (with the paper's subset of regressors,
+    ``--inducing-variance sor``, ω had z std 1.50 and 82 % coverage in this run: its
+    variance shrinks away from the 10 inducing points and its mean is worse)."""
     study = quick_study[1]["study"]
     gp_rows = [k for k, r in study.items() if r["gp"] is not None]
     assert set(gp_rows) == {"zo-d0-rti", "zo-d400-rti", "zo-ind400-rti", "zo-online100-rti"}
@@ -250,16 +250,15 @@ def test_every_gp_row_has_calibrated_one_step_predictions(quick_study):
         for name, c in calib["outputs"].items():
             assert c["n"] == 450, (key, name)
             assert abs(c["mean"]) < 0.4, (key, name, c)
-            sor = key == "zo-ind400-rti"
-            assert 0.6 < c["std"] < (2.0 if sor else 1.3), (key, name, c)
-            low = 0.8 if sor else 0.88
-            assert low <= c["coverage"]["95"] <= 1.0, (key, name, c)
-            assert low + 0.07 <= c["coverage"]["99"] <= 1.0, (key, name, c)
+            assert 0.6 < c["std"] < 1.3, (key, name, c)
+            assert 0.88 <= c["coverage"]["95"] <= 1.0, (key, name, c)
+            assert 0.95 <= c["coverage"]["99"] <= 1.0, (key, name, c)
         # stage 1 is not tightened: Σ_1 has no position part (B_d, Σ_w on velocities)
         assert calib["tube"]["1"]["backoff_mean"]["mean"] == 0.0
         assert calib["tube"]["10"]["backoff_mean"]["mean"] > 0.0
     for key in ("exact-rti", "nominal-rti"):
         assert study[key]["calibration"] is None
+    assert quick_study[1]["config"]["inducing_variance"] == "fitc"
 
 
 def test_finding_data_improves_the_gp(quick_study):

@@ -103,6 +103,10 @@ class StudyConfig:
     #: (calibrated one-step predictions), DTC (SoR's mean, the prior's variance away from
     #: the inducing points) or the paper's subset of regressors (overconfident)
     inducing_variance: Literal["fitc", "dtc", "sor"] = "fitc"
+    #: GP likelihood noise: fixed at the process noise :math:`B_d^+ \Sigma_w B_d^{+\top}`
+    #: the controller propagates (Eq. 2's measurement noise v(k)), or fitted with the other
+    #: hyperparameters (then the latent variance absorbs part of the noise, counted twice)
+    gp_noise: Literal["process", "fitted"] = "process"
     progress: bool = True
     use_cython: bool = True
 
@@ -190,7 +194,9 @@ class _Study:
         feats, targets = self._data(self.results[_DEPENDS["hyper"]])
         self.hyper = gp.fit_gp(feats, targets, iterations=self.cfg.gp_iterations,
                                max_points=self.cfg.gp_fit_points, seed=self.cfg.seed,
-                               constant_mean=self.cfg.gp_mean == "constant")
+                               constant_mean=self.cfg.gp_mean == "constant",
+                               noise=None if self.cfg.gp_noise == "fitted" else
+                               np.asarray(self.cfg.noise_std, dtype=float) ** 2)
         self.prior = gp.moment_prior(self.hyper, targets) if self.cfg.prior == "moments" \
             else self.hyper
         self.fit_seconds = time.perf_counter() - t0

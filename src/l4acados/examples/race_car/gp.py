@@ -132,10 +132,12 @@ def make_gp(features: np.ndarray | None, targets: np.ndarray | None,
 
 def fit_gp(features: np.ndarray, targets: np.ndarray, *, iterations: int = 150,
            lr: float = 0.05, max_points: int = 500, seed: int = 0,
-           constant_mean: bool = True) -> GPHyperparameters:
+           constant_mean: bool = True, noise: np.ndarray | None = None
+           ) -> GPHyperparameters:
     """Maximise the exact marginal likelihood (Adam) on at most ``max_points`` random
     transitions; returns the hyperparameters. ``constant_mean``: fit a constant prior
-    mean per output with the others (module docstring), else a zero mean."""
+    mean per output with the others (module docstring), else a zero mean. ``noise (3,)``:
+    the likelihood noise, fixed (not fitted); ``None``: fitted."""
     import gpytorch
     import torch
 
@@ -156,10 +158,13 @@ def fit_gp(features: np.ndarray, targets: np.ndarray, *, iterations: int = 150,
     model.covar_module.base_kernel.lengthscale = torch.as_tensor(
         np.tile(std_x, (ng, 1))[:, None, :], dtype=torch.float64)
     model.covar_module.outputscale = torch.as_tensor(var_y, dtype=torch.float64)
-    lik.task_noises = torch.as_tensor(0.1 * var_y, dtype=torch.float64)
+    lik.task_noises = torch.as_tensor(0.1 * var_y if noise is None else noise,
+                                      dtype=torch.float64)
+    if noise is not None:
+        lik.raw_task_noises.requires_grad_(False)
     model.train()
     lik.train()
-    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=lr)
     mll = gpytorch.mlls.ExactMarginalLogLikelihood(lik, model)
     # GPyTorch switches to CG with random probe vectors beyond 800 points: seed them, in a
     # forked generator so the caller's torch random state is left as it was

@@ -320,6 +320,9 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
                     default=StudyConfig.inducing_variance,
                     help="the inducing-point row's approximation: FITC (default, "
                          "calibrated), DTC or the paper's subset of regressors")
+    ap.add_argument("--gp-noise", choices=("process", "fitted"), default=StudyConfig.gp_noise,
+                    help="GP likelihood noise: fixed at the process noise the controller "
+                         "propagates (default) or fitted with the other hyperparameters")
     ap.add_argument("--no-plots", action="store_true", help="write no figures")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--ctypes", action="store_true", help="ctypes instead of Cython solvers")
@@ -420,6 +423,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = StudyConfig(steps=steps, seed=args.seed, probability=args.probability,
                       grip_factor=args.grip_factor, gp_mean=args.gp_mean,
                       prior=args.prior, inducing_variance=args.inducing_variance,
+                      gp_noise=args.gp_noise,
                       progress=False,
                       use_cython=not args.ctypes)
     mpcc = MPCCConfig()
