@@ -48,7 +48,7 @@ back-off :math:`\beta_j` against the realized :math:`e^c(k+j) - \hat e^c_j(k)`.
 
 *The inducing-point row.* The paper uses the subset-of-regressors (SoR) approximation with
 10 inducing points along the predicted trajectory. Its one-step predictions were
-overconfident (seed 0, 450 steps: yaw-rate z std 1.50, 82 % of the residuals inside the
+overconfident (seed 0, 450 steps, fitted GP noise: yaw-rate z std 1.50, 82 % of the residuals inside the
 95 % interval, against 1.03 / 94 % for the exact GP on the same 400 points along the same
 closed loop), and not only through its variance: SoR forces every training point through
 the ``M = 10`` basis functions, so its mean is worse too (yaw-rate RMS error 0.155 vs
@@ -57,6 +57,15 @@ the ``M = 10`` basis functions, so its mean is worse too (yaw-rate RMS error 0.1
 gives each training point the noise :math:`k_{ii} - Q_{ii} + \sigma_n^2`, so points the
 inducing points do not explain weigh less: RMS error 0.121, z std 0.98 / 1.07 (v_y, ω),
 coverage 96 / 93 %. The row uses FITC (``--inducing-variance sor`` gives the paper's).
+
+*The GP noise* (``--gp-noise``) is fixed at the process noise the controller propagates,
+:math:`B_d^+\Sigma_w B_d^{+\top}` (the measurement noise :math:`v(k)` of Eq. 2). Fitted with
+the other hyperparameters, v_x was over-covered on every row (98 % inside the 95 %
+interval, z std 0.72–0.82): its residual is almost pure process noise (second moment
+1.0e-4 against :math:`\Sigma_w` = 1.0e-4), the fit gave it a noise of 3.7e-5 and short
+lengthscales, and the latent variance held the rest, which the controller adds once more as
+:math:`\Sigma_w`. With the noise fixed (2 seeds × 450 steps) every GP row's one-step 95 %
+intervals cover 93.6–96.3 %, z std 0.92–1.07, laps and costs unchanged.
 
 *The tube near the car.* The stage-1 back-off is zero, as the paper's formulation gives
 it: :math:`\Sigma_0 = 0` (Eq. 4c) and :math:`\Sigma_1 = B_d\Sigma^d B_d^\top + \Sigma_w`
