@@ -27,6 +27,21 @@ every zoGPMPC run's GP: z-scores of the realized residual against the GP's predi
 against :math:`\mathcal N(0, 1)`) into ``--out``. A run that stopped early (solver
 failures) is marked in the table and the figures with where and why.
 
+*Calibration* (measured, ``--quick``, excitation seed 0, 785 control cycles): the GP is
+exact (``D = 136``), the simulation noise-free (:math:`\Sigma_w = 0`), so the z-scores use
+the latent variance the controller propagates. With the paper's inputs the δ residual is
+not calibrated (z std 1.42, 79 % inside the 95 % interval, RMS error 9.7e-4 rad against a
+latent σ of 6.3e-4): the steering residual depends on the commanded rate δ̇_des, which is
+not an input; β and ω are biased (z mean +0.76 / +0.73: the zoGPMPC run leaves the excited
+run's data) yet covered (97 / 92 %). With the input rates (``--gp-features paper+rates``)
+δ's RMS error drops 8× and δ is calibrated (z std 0.95, 93.5 %), β and ω stay biased
+(90.8 / 89.4 %). Adding the GP's likelihood noise to the prediction (its estimate of the
+unexplained residual, the :math:`v(k)` of Eq. 2) over-covers instead (paper inputs: 100 %
+for all four; with rates 99 / 100 / 94 / 97 %): the learned noise is larger than the
+closed loop's misfit. Taking :math:`\Sigma_w` from the learned noise would be the
+consistent setup here (the race car does the converse: its known :math:`\Sigma_w` fixes
+the GP noise); it is not done.
+
 ``--quick`` (the test suite's mode) skips the exact-model reference (one solver build
 less) and runs one excitation seed instead of five; course, controllers, GP training and
 the closed-loop runs are the full ones (they take seconds; an under-trained GP changes
