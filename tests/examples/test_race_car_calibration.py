@@ -89,6 +89,27 @@ def test_moment_prior_predicts_the_residuals_mean_and_second_moment(residuals,
     np.testing.assert_array_equal(prior.noise, hyper.noise)
 
 
+def test_fit_with_the_process_noise_keeps_it_and_fits_the_rest(residuals):
+    """``fit_gp(noise=...)`` (the study's ``gp_noise="process"``): the likelihood noise stays
+    at the given process noise, the other hyperparameters move; the moment-matched prior then
+    predicts the residual's second moment as ``s + noise``."""
+    pytest.importorskip("gpytorch")
+    from l4acados.examples.race_car import gp
+
+    feats, targets = residuals
+    noise = np.array([1e-4, 2e-4, 1e-2])
+    free = gp.fit_gp(feats, targets, iterations=20)
+    fixed = gp.fit_gp(feats, targets, iterations=20, noise=noise)
+    np.testing.assert_allclose(fixed.noise, noise, rtol=1e-12)
+    assert np.max(np.abs(free.noise / noise - 1.0)) > 0.1  # fitted, it goes elsewhere
+    start = np.maximum(feats[:300].std(axis=0), 1e-3)
+    assert np.all(np.abs(fixed.lengthscale / start - 1.0).max(axis=1) > 1e-3)  # fitted
+    prior = gp.moment_prior(fixed, targets)
+    second = np.mean((targets - targets.mean(axis=0)) ** 2, axis=0)
+    np.testing.assert_allclose(prior.outputscale + noise,
+                               np.maximum(second, noise + 0.01 * second), rtol=1e-12)
+
+
 def test_one_step_prediction_of_every_model_kind(residuals):
     """Exact: the model's own prediction; subset of regressors: a twin with the model's
     inducing points predicts what the model predicts, and the model is left alone."""
