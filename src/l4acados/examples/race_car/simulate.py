@@ -51,12 +51,13 @@ back-off :math:`\beta_j` against the realized :math:`e^c(k+j) - \hat e^c_j(k)`.
 overconfident (seed 0, 450 steps, fitted GP noise: yaw-rate z std 1.50, 82 % of the
 residuals inside the 95 % interval, against 1.03 / 94 % for the exact GP on the same 400
 points along the same closed loop), and not only through its variance: SoR forces every
-training point through the ``M = 10`` basis functions, so its mean is worse too (yaw-rate RMS error 0.155 vs
-0.109 rad/s); the DTC variance (:math:`k_{**} - Q_{**}` added, same mean) only reached
-85 %. FITC (:class:`~l4acados.models.gpytorch.SubsetOfRegressors` ``variance="fitc"``)
-gives each training point the noise :math:`k_{ii} - Q_{ii} + \sigma_n^2`, so points the
-inducing points do not explain weigh less: RMS error 0.121, z std 0.98 / 1.07 (v_y, ω),
-coverage 96 / 93 %. The row uses FITC (``--inducing-variance sor`` gives the paper's).
+training point through the ``M = 10`` basis functions, so its mean is worse too (yaw-rate
+RMS error 0.155 vs 0.109 rad/s); the DTC variance (:math:`k_{**} - Q_{**}` added, same mean)
+only reached 85 %. FITC (:class:`~l4acados.models.gpytorch.SubsetOfRegressors`
+``variance="fitc"``) gives each training point the noise
+:math:`k_{ii} - Q_{ii} + \sigma_n^2`, so points the inducing points do not explain weigh
+less: RMS error 0.121, z std 0.98 / 1.07 (v_y, ω), coverage 96 / 93 %. The row uses FITC (``--inducing-variance sor``
+gives the paper's).
 
 *The GP noise* (``--gp-noise``) is fixed at the process noise the controller propagates,
 :math:`B_d^+\Sigma_w B_d^{+\top}` (the measurement noise :math:`v(k)` of Eq. 2). Fitted with
