@@ -56,8 +56,8 @@ RMS error 0.155 vs 0.109 rad/s); the DTC variance (:math:`k_{**} - Q_{**}` added
 only reached 85 %. FITC (:class:`~l4acados.models.gpytorch.SubsetOfRegressors`
 ``variance="fitc"``) gives each training point the noise
 :math:`k_{ii} - Q_{ii} + \sigma_n^2`, so points the inducing points do not explain weigh
-less: RMS error 0.121, z std 0.98 / 1.07 (v_y, ω), coverage 96 / 93 %. The row uses FITC (``--inducing-variance sor``
-gives the paper's).
+less: RMS error 0.121, z std 0.98 / 1.07 (v_y, ω), coverage 96 / 93 %. The row uses FITC
+(``--inducing-variance sor`` gives the paper's).
 
 *The GP noise* (``--gp-noise``) is fixed at the process noise the controller propagates,
 :math:`B_d^+\Sigma_w B_d^{+\top}` (the measurement noise :math:`v(k)` of Eq. 2). Fitted with
