@@ -100,6 +100,14 @@ class StudyConfig:
     #: the D = 0 row's prior: moment-matched to the residual (:func:`.gp.moment_prior`),
     #: or the marginal-likelihood hyperparameters of the other rows
     prior: Literal["moments", "likelihood"] = "moments"
+    #: the inducing-point row's approximation (``SubsetOfRegressors(variance=...)``): FITC
+    #: (calibrated one-step predictions), DTC (SoR's mean, the prior's variance away from
+    #: the inducing points) or the paper's subset of regressors (overconfident)
+    inducing_variance: Literal["fitc", "dtc", "sor"] = "fitc"
+    #: GP likelihood noise: fixed at the process noise :math:`B_d^+ \Sigma_w B_d^{+\top}`
+    #: the controller propagates (Eq. 2's measurement noise v(k)), or fitted with the other
+    #: hyperparameters (then the latent variance absorbs part of the noise, counted twice)
+    gp_noise: Literal["process", "fitted"] = "process"
     progress: bool = True
     use_cython: bool = True
 
@@ -170,7 +178,8 @@ class _Study:
         rng = np.random.default_rng(self.cfg.seed)
         idx = rng.choice(len(feats), size=min(row.D, len(feats)), replace=False)
         inducing = 10 if row.gp == "inducing" else None
-        return gp.residual_model(self.hyper, feats[idx], targets[idx], inducing=inducing)
+        return gp.residual_model(self.hyper, feats[idx], targets[idx], inducing=inducing,
+                                 inducing_variance=self.cfg.inducing_variance)
 
     def _data(self, res: ClosedLoopResult) -> tuple[np.ndarray, np.ndarray]:
         from l4acados.examples.race_car import gp
@@ -186,7 +195,9 @@ class _Study:
         feats, targets = self._data(self.results[_DEPENDS["hyper"]])
         self.hyper = gp.fit_gp(feats, targets, iterations=self.cfg.gp_iterations,
                                max_points=self.cfg.gp_fit_points, seed=self.cfg.seed,
-                               constant_mean=self.cfg.gp_mean == "constant")
+                               constant_mean=self.cfg.gp_mean == "constant",
+                               noise=None if self.cfg.gp_noise == "fitted" else
+                               np.asarray(self.cfg.noise_std, dtype=float) ** 2)
         self.prior = gp.moment_prior(self.hyper, targets) if self.cfg.prior == "moments" \
             else self.hyper
         self.fit_seconds = time.perf_counter() - t0

@@ -24,6 +24,7 @@ targets ``(n, 3)``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -131,10 +132,12 @@ def make_gp(features: np.ndarray | None, targets: np.ndarray | None,
 
 def fit_gp(features: np.ndarray, targets: np.ndarray, *, iterations: int = 150,
            lr: float = 0.05, max_points: int = 500, seed: int = 0,
-           constant_mean: bool = True) -> GPHyperparameters:
+           constant_mean: bool = True, noise: np.ndarray | None = None
+           ) -> GPHyperparameters:
     """Maximise the exact marginal likelihood (Adam) on at most ``max_points`` random
     transitions; returns the hyperparameters. ``constant_mean``: fit a constant prior
-    mean per output with the others (module docstring), else a zero mean."""
+    mean per output with the others (module docstring), else a zero mean. ``noise (3,)``:
+    the likelihood noise, fixed (not fitted); ``None``: fitted."""
     import gpytorch
     import torch
 
@@ -155,10 +158,13 @@ def fit_gp(features: np.ndarray, targets: np.ndarray, *, iterations: int = 150,
     model.covar_module.base_kernel.lengthscale = torch.as_tensor(
         np.tile(std_x, (ng, 1))[:, None, :], dtype=torch.float64)
     model.covar_module.outputscale = torch.as_tensor(var_y, dtype=torch.float64)
-    lik.task_noises = torch.as_tensor(0.1 * var_y, dtype=torch.float64)
+    lik.task_noises = torch.as_tensor(0.1 * var_y if noise is None else noise,
+                                      dtype=torch.float64)
+    if noise is not None:
+        lik.raw_task_noises.requires_grad_(False)
     model.train()
     lik.train()
-    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=lr)
     mll = gpytorch.mlls.ExactMarginalLogLikelihood(lik, model)
     # GPyTorch switches to CG with random probe vectors beyond 800 points: seed them, in a
     # forked generator so the caller's torch random state is left as it was
@@ -200,10 +206,13 @@ def moment_prior(hyper: GPHyperparameters, targets: np.ndarray) -> GPHyperparame
 
 def residual_model(hyper: GPHyperparameters, features: np.ndarray | None = None,
                    targets: np.ndarray | None = None, *, inducing: int | None = None,
-                   online: int | None = None, seed: int = 0, threads: int | None = 1):
+                   online: int | None = None, seed: int = 0, threads: int | None = 1,
+                   inducing_variance: Literal["fitc", "dtc", "sor"] = "fitc"):
     """The ``GPyTorchResidualModel`` of a Table I row: exact GP on ``(features, targets)``
-    (``None``: no data), with ``inducing`` subset-of-regressors points, or an online GP
-    adding every new transition and replacing random points beyond ``online``.
+    (``None``: no data), with ``inducing`` subset-of-regressors points (predictive
+    variance ``inducing_variance``: :class:`~l4acados.models.gpytorch.SubsetOfRegressors`),
+    or an online GP adding every new transition and replacing random points beyond
+    ``online``.
     ``threads``: BLAS threads inside every model call (1: the paper's CPU-T1)."""
     from l4acados.models.gpytorch import (
         GPyTorchResidualModel,
@@ -214,7 +223,8 @@ def residual_model(hyper: GPHyperparameters, features: np.ndarray | None = None,
     model, lik = make_gp(features, targets, hyper)
     kw = {}
     if inducing is not None:
-        kw["approximation"] = SubsetOfRegressors(num_inducing=int(inducing))
+        kw["approximation"] = SubsetOfRegressors(num_inducing=int(inducing),
+                                                 variance=inducing_variance)
     if online is not None:
         kw["data_strategy"] = OnlineLearningStrategy(int(online), "random", seed=seed)
     return GPyTorchResidualModel(model, lik, feature_selector=feature_selector(),
