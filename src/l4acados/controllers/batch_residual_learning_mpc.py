@@ -38,9 +38,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 from l4acados import _compat
-from l4acados._acados import quiet
 from l4acados.controllers.engine import Engine
-from l4acados.controllers.residual_learning_mpc import takes_evaluations
 from l4acados.controllers.terms import Term
 from l4acados.errors import AcadosStatus, BatchSolverError, NonFiniteError, ShapeError
 from l4acados.models.base import ResidualEvaluation, ResidualModel
@@ -158,7 +156,7 @@ class BatchResidualLearningMPC(Engine):
     ``backend``, ``build_info``.
     """
 
-    _rows_label = "n_batch·N"
+    _batched = True
 
     def __init__(self, ocp: Any, n_batch: int, B: np.ndarray | None = None,
                  residual_model: ResidualModel | None = None, *,
@@ -178,16 +176,8 @@ class BatchResidualLearningMPC(Engine):
         self.n_batch = self.n
         self.backend: str = "list" if be == "single" else be
         self.num_threads = num_threads
-        self.hooks = tuple(hooks)
-        self._set_hooks([self._hook_call(h) for h in self.hooks], self.hooks)
+        self._hooked(hooks, lambda after, active, Z, ev, **kw: after(self, active, Z, ev, **kw))
         self.last_result: BatchSolveResult | None = None
-
-    def _hook_call(self, h: BatchPreparationHook):
-        after = h.after_preparation
-        if takes_evaluations(h):
-            return lambda active, Z, ev: after(self, active, Z, ev,
-                                               evaluations=self.last_evaluations)
-        return lambda active, Z, ev: after(self, active, Z, ev)
 
     @property
     def num_threads(self) -> int:
@@ -207,42 +197,16 @@ class BatchResidualLearningMPC(Engine):
             raise BatchSolverError(res, where=where)
         return res
 
-    def preparation(self) -> None:
-        """Read all iterates, one residual-model call, parameters, acados' preparation
-        phase (and the hooks) for every instance. Starts a new sampling time: statuses of
-        earlier failures are cleared."""
-        if not self._in_sqp:
-            self._begin_sampling_time()
-            self._prepare(None)
-        else:
-            self._prepare((self.status == 0).nonzero()[0])
-
     def feedback(self, *, raise_on_failure: bool = True) -> BatchSolveResult:
         """QP and step (``rti_phase 2``) of every prepared instance."""
-        if not self._any_prepared:
-            if (self.status != 0).all():
-                return self._result(raise_on_failure, "feedback")
-            raise RuntimeError("feedback() called before preparation()")
-        if self._fast:
-            self._feedback(None)
-        else:
-            idx = self._prepared.nonzero()[0]
-            self._feedback(None if idx.size == self.n else idx)
-        self.stats.sqp_iter += 1
+        self._feedback_prepared()
         return self._result(raise_on_failure, "feedback")
 
     def solve(self, *, raise_on_failure: bool = True) -> BatchSolveResult:
         """SQP_RTI: one iteration for all instances (preparation, if not done yet, and
         feedback). SQP: iterate every instance until its KKT residuals are below the
         tolerances (status 0) or ``nlp_solver_max_iter`` (status 2, MAXITER)."""
-        if self._nlp_solver_type == "SQP_RTI":
-            if not self._any_prepared:
-                self.preparation()
-            return self.feedback(raise_on_failure=raise_on_failure)
-        if not self._any_prepared:
-            self._begin_sampling_time()
-        self._run_sqp()
-        return self._result(raise_on_failure, "SQP")
+        return self._result(raise_on_failure, self._solve())
 
     def solve_for_x0(self, X0: np.ndarray, *, raise_on_failure: bool = True) -> np.ndarray:
         """Fix the initial states ``X0 (n_batch, nx)``, solve all instances, return
@@ -317,11 +281,6 @@ class BatchResidualLearningMPC(Engine):
         """``(n_batch, N+1, np)`` user parameters."""
         return self._P[:, :, self.layout.user].copy()
 
-    def stage_parameters(self) -> np.ndarray:
-        """A copy of the whole parameter vectors ``(n_batch, N+1, np_total)`` (the user's
-        ``p`` and the terms' blocks, :attr:`stage_layout`) as last handed to acados."""
-        return self._P.copy()
-
     def get(self, i: int, stage: int, field_: str) -> np.ndarray:
         """Like ``AcadosOcpSolver.get`` for instance ``i``."""
         i, stage = check_index(i, self.n_batch), self._check_stage(stage)
@@ -383,8 +342,3 @@ class BatchResidualLearningMPC(Engine):
         d["sqp_iter_per_instance"] = self._sqp_iter.copy()
         d["qp_per_instance"] = [np.array(q, dtype=int).reshape(-1, 2) for q in st.qp]
         return d
-
-    def get_residuals(self) -> np.ndarray:
-        """KKT residuals ``(n_batch, 4)`` at the current iterates."""
-        with quiet():
-            return np.array([self._residuals_of(i) for i in range(self.n_batch)])

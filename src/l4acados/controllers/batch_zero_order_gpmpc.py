@@ -2,17 +2,11 @@ r"""Zero-order GP-MPC for many instances of one OCP: one GP call with covariance
 
 Every SQP iteration of the batch calls the residual model **once** on all instances and
 stages, ``Z: (n_batch·N, nz)`` -> mean, Jacobian and covariance
-``Σ^d (n_batch·N, nd, nd)``; then, per instance :math:`i` and in C (the compiled custom
-update of :class:`~l4acados.controllers.zero_order_gpmpc.ZeroOrderGPMPC`),
-
-.. math::
-   \Sigma^i_{k+1} = (A^i_k + B^i_k K)\,\Sigma^i_k\,(A^i_k + B^i_k K)^\top
-                    + B_d\,\Sigma^d(\hat z^i_k)\,B_d^\top + G \Sigma_w G^\top,
-   \qquad \beta^i_j = \gamma_j \sqrt{(C_j + D_j K)\,\Sigma^i_k\,(C_j + D_j K)^\top},
-
-and its selected constraints are tightened by :math:`\beta^i` before its QP. Each instance
-has its own initial covariance :math:`P^i_0` and nominal bounds; process noise, feedback
-gain and :math:`\gamma` are common. Instance ``i`` follows exactly the iterates of its own
+``Σ^d (n_batch·N, nd, nd)``; then every instance :math:`i` propagates its covariances
+:math:`\Sigma^i_k` and tightens its constraints by :math:`\beta^i` as the single
+:mod:`~l4acados.controllers.zero_order_gpmpc` does (the formulas there). Each instance has
+its own initial covariance :math:`P^i_0` and nominal bounds; process noise, feedback gain
+and :math:`\gamma` are common. Instance ``i`` follows exactly the iterates of its own
 ``ZeroOrderGPMPC`` on the same data. The propagation is the hook
 :class:`~l4acados.controllers.uncertainty_hook.UncertaintyHook` (C or numpy backend) on a
 :class:`~l4acados.controllers.batch_residual_learning_mpc.BatchResidualLearningMPC`.
@@ -28,20 +22,19 @@ import numpy as np
 from l4acados.controllers.batch_residual_learning_mpc import (
     BatchPreparationHook,
     BatchResidualLearningMPC,
-    BatchSolveResult,
     check_index,
     choose_backend,
 )
 from l4acados.controllers.terms import Term
-from l4acados.controllers.zero_order_gpmpc import BOUND_FIELDS, CovarianceUpdate, zoro_setup
+from l4acados.controllers.zero_order_gpmpc import CovarianceUpdate, ZoroFront, zoro_setup
 from l4acados.models.base import ResidualModel
 from l4acados.transform import Linearization
-from l4acados.uncertainty.tightening import check_matrix, noise_matrix
+from l4acados.uncertainty.tightening import check_matrix
 
 __all__ = ["BatchZeroOrderGPMPC"]
 
 
-class BatchZeroOrderGPMPC(BatchResidualLearningMPC):
+class BatchZeroOrderGPMPC(ZoroFront, BatchResidualLearningMPC):
     """``n_batch`` instances of :class:`ZeroOrderGPMPC` with one model call.
 
     Parameters are those of :class:`ZeroOrderGPMPC` (``uncertainty_backend`` is its
@@ -76,30 +69,15 @@ class BatchZeroOrderGPMPC(BatchResidualLearningMPC):
 
     batch = property(lambda self: self, doc="the controller itself (formerly an inner one)")
     settings = property(lambda self: self._hook.settings, doc="per instance settings")
-    covariance_update = property(lambda self: self._hook.covariance_update)
-    covariance_updates = property(lambda self: self._hook.updates,
-                                  doc="number of propagations run so far")
-
-    def preparation(self) -> None:
-        """One model call (with covariance), acados preparation, propagation and tightening
-        for every instance."""
-        self._hook.new_solve()
-        super().preparation()
-
-    def solve(self, *, raise_on_failure: bool = True) -> BatchSolveResult:
-        self._hook.new_solve()
-        return super().solve(raise_on_failure=raise_on_failure)
 
     def set(self, i: int, stage: int, field_: str, value) -> None:
         """As :meth:`BatchResidualLearningMPC.set`; tightened bound fields set the instance's
         nominal bounds (tightened at its next update)."""
-        if field_ in BOUND_FIELDS:
-            i = check_index(i, self.n_batch)
-            v = self._hook.record_nominal(i, stage, field_, value)
-            if v is not None:
-                super().constraints_set(i, stage, field_, v)
-                return
-        super().set(i, stage, field_, value)
+        v = self._nominal(check_index(i, self.n_batch), stage, field_, value)
+        if v is None:
+            super().set(i, stage, field_, value)
+        else:
+            super().constraints_set(i, stage, field_, v)
 
     constraints_set = set
 
@@ -114,16 +92,6 @@ class BatchZeroOrderGPMPC(BatchResidualLearningMPC):
         i = check_index(i, self.n_batch)
         self._hook.set_initial_covariance(i, check_matrix(P0, (self.nx, self.nx), "P0",
                                                           psd=True))
-
-    def set_process_noise(self, W: np.ndarray, G: np.ndarray | None = None) -> None:
-        """Common :math:`\\Sigma_w` ``(nw, nw)`` and ``G`` ``(nx, nw)``."""
-        self._hook.set_common(W=noise_matrix(W, G, self.nx))
-
-    def set_feedback_gain(self, K: np.ndarray | None) -> None:
-        """Common ancillary feedback ``K (nu, nx)`` (``u = û + K (x − x̂)``); ``None``: zero."""
-        K = np.zeros((self.nu, self.nx)) if K is None else check_matrix(
-            K, (self.nu, self.nx), "K")
-        self._hook.set_common(K=K)
 
     # ------------------------------------------------------------ results
     def get_covariances(self, i: int) -> np.ndarray:

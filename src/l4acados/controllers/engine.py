@@ -24,11 +24,13 @@ a failed QP its status (4); instances that stop drop out, the others go on. Back
 
 from __future__ import annotations
 
+import inspect
 import logging
 import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from math import isfinite
 from typing import Any
 
 import casadi as ca
@@ -58,7 +60,12 @@ from l4acados.errors import (
     SolverError,
     UnsupportedOcpError,
 )
-from l4acados.models.base import ResidualEvaluation, ResidualModel, check_model_dimensions
+from l4acados.models.base import (
+    ResidualEvaluation,
+    ResidualModel,
+    check_model_dimensions,
+    validated,
+)
 from l4acados.transform import dynamics_terms, parameter_layout, parametric_ocp
 
 __all__ = ["Engine", "EngineStats", "check_evaluation_shapes"]
@@ -68,6 +75,7 @@ logger = logging.getLogger(__name__)
 _NAN = int(AcadosStatus.NAN_DETECTED)
 _MAXITER = int(AcadosStatus.MAXITER)
 _TOL_FIELDS = {f"tol_{n}": i for i, n in enumerate(TOL_NAMES)}
+_F64 = np.dtype(np.float64)
 _QP_TOL_FIELDS = {f"qp_tol_{n}": i for i, n in enumerate(TOL_NAMES)}
 
 
@@ -111,20 +119,37 @@ def check_evaluation_shapes(ev: ResidualEvaluation, rows: int, ng: int, nz: int,
                                      f"got {got.shape}")
 
 
-def _check_B(B, nx: int, model: ResidualModel | None) -> np.ndarray | None:
+def check_model(model: Any) -> None:
+    """``model`` is a :class:`ResidualModel` or ``None`` (``TypeError``)."""
+    if model is not None and not isinstance(model, ResidualModel):
+        raise TypeError(f"residual_model: expected a l4acados ResidualModel or None, got "
+                        f"{type(model).__name__}")
+
+
+def check_B(B, nx: int, model: ResidualModel | None, ng: str = "ng") -> np.ndarray | None:
+    """``B (nx, ng)`` (identity by default) for ``model``; ``None`` without a model
+    (``ng``: how errors name the residual's width)."""
     if model is None:
         if B is not None:
             raise ValueError("B given without a residual_model")
         return None
     B = np.eye(nx) if B is None else np.asarray(B, dtype=float)
     if B.ndim != 2 or B.shape[0] != nx or B.shape[1] < 1:
-        raise ShapeError(f"B: expected shape ({nx}, ng) with ng >= 1, got {B.shape}")
+        raise ShapeError(f"B: expected shape ({nx}, {ng}) with {ng} >= 1, got {B.shape}")
     if not np.all(np.isfinite(B)):
         raise ShapeError("B: expected finite entries")
     if model.output_dim is not None and model.output_dim != B.shape[1]:
         raise ResidualShapeError(f"residual_model has {model.output_dim} outputs, but B has "
                                  f"{B.shape[1]} columns: expected them equal")
     return B
+
+
+def takes_evaluations(hook: Any) -> bool:
+    """Whether ``hook.after_preparation`` accepts the keyword ``evaluations``."""
+    try:
+        return "evaluations" in inspect.signature(hook.after_preparation).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 def _check_terms(terms: Sequence[Term], N: int) -> tuple[Term, ...]:
@@ -152,7 +177,7 @@ class Engine:
     otherwise failures raise (the single controller).
     """
 
-    _rows_label = "N"
+    _batched = False  #: the batch front (its results carry the instance axis)
 
     def _build(self, ocp: Any, n: int, B, residual_model, *, linearization, terms,
                use_cython: bool, cache_dir, extra_files, nominal_sensitivities,
@@ -160,9 +185,7 @@ class Engine:
         at = acados_template()
         if not isinstance(ocp, at.AcadosOcp):
             raise TypeError(f"ocp: expected an acados_template.AcadosOcp, got {type(ocp).__name__}")
-        if residual_model is not None and not isinstance(residual_model, ResidualModel):
-            raise TypeError(f"residual_model: expected a l4acados ResidualModel or None, got "
-                            f"{type(residual_model).__name__}")
+        check_model(residual_model)
         if ocp.model.x is None or ocp.model.u is None:
             raise UnsupportedOcpError("ocp.model.x and ocp.model.u must be set")
         nx, nu = int(ocp.model.x.shape[0]), int(ocp.model.u.shape[0])
@@ -174,7 +197,7 @@ class Engine:
             raise UnsupportedOcpError(f"a horizon N >= 1 expected (solver_options.N_horizon "
                                       f"or dims.N), got {N}")
         self.n, self.N, self.nx, self.nu, self.nz = n, N, nx, nu, nx + nu
-        self.B = _check_B(B, nx, residual_model)
+        self.B = check_B(B, nx, residual_model)
         self.ng = 0 if self.B is None else self.B.shape[1]
         check_model_dimensions(residual_model, self.nz, self.ng)  # before anything is built
         self.linearization = linearization
@@ -264,28 +287,34 @@ class Engine:
                 groups.setdefault(id(t.model), (t.model, []))[1].append(t)
         self._groups = tuple((m, tuple(ts)) for m, ts in groups.values())
         self._models = tuple(m for m, _ in self._groups)
-        # n = 1, the dynamics residual the only term with a model: the direct path
-        self._fast = (isinstance(self._be, SingleBackend) and len(self._groups) <= 1
-                      and all(t is self._dyn for t in self._packed)
-                      and (not self._groups or self._groups[0][1] == (self._dyn,)))
-        self._prepare = self._prepare_one if self._fast else self._prepare_many
-        if self._fast:
+        # n = 1 and the dynamics residual the only term, with a model: the lean path, the
+        # model's own _evaluate with its wrapper's checks done here at a lower price
+        # (finiteness of Z, value and Jacobian by one dot product each: a NaN or inf
+        # entry makes it non-finite, numpy may warn of the product then; what is not
+        # plainly right, overflow included, goes through the wrapper's check, for its
+        # conversion or its error)
+        model, ng = self._dyn.model, self.ng
+        self._single = isinstance(self._be, SingleBackend)
+        lean = (self._single and model is not None and self._packed == (self._dyn,)
+                and self._groups[0][1] == (self._dyn,) and len(self._groups) == 1
+                and not self._dyn.needs_hessian()
+                and type(model).evaluate is ResidualModel.evaluate
+                and model.input_dim in (None, nz) and model.output_dim in (None, ng))
+        self._prepare = self._prepare_one if lean else self._prepare_many
+        if lean:
             be1: SingleBackend = self._be
-            self._read1, self._prepare1, self._feedback1 = be1.read1, be1.prepare1, be1.feedback1
+            self._read1, self._prepare1 = be1.read1, be1.prepare1
             self._Z1 = self._Z[0]
-            self._eval1 = None if self._dyn.model is None else self._dyn.model.evaluate
-            self._dyn_pack = self._dyn.pack if self._packed else None
-            N_, ng = self.N, self.ng
-            self._shapes1 = ((N_, ng), (N_, ng, nz), (N_, ng, ng))
-            self._hess1 = self._dyn.needs_hessian()
+            self._raw1, self._dyn_pack = model._evaluate, self._dyn.pack
+            self._shapes1 = ((N, ng), (N, ng, nz))
+            self._zflat = self._Z1.reshape(-1)
+            self._ones_z, self._ones_v, self._ones_j = (np.ones(N * nz), np.ones(N * ng),
+                                                        np.ones(N * ng * nz))
 
     @property
     def last_evaluations(self) -> dict[Term, ResidualEvaluation]:
         """The evaluation of every term with a model at the last preparation (rows of the
         instances prepared then)."""
-        if self._fast:
-            ev = self.last_evaluation
-            return {} if ev is None else {self._dyn: ev}
         return self._evs
 
     @property
@@ -300,9 +329,72 @@ class Engine:
             raise ValueError("residual_model: a controller built with (without) a model "
                              "takes another model (None) only")
         if model is not None:
-            _check_B(self.B, self.nx, model)
+            check_B(self.B, self.nx, model)
         self._dyn.model = model
         self._plan()
+
+    # ------------------------------------------------------------------ fronts
+    def preparation(self) -> None:
+        """Read the iterates, one call per model, parameters, acados' preparation phase and
+        the hooks, for every instance. Outside the SQP loop this starts a new sampling
+        time: the statistics and the statuses of earlier failures are cleared."""
+        if not self._in_sqp:
+            self._begin_sampling_time()
+            self._prepare(None)
+        else:
+            self._prepare(None if self.n == 1 else (self.status == 0).nonzero()[0])
+
+    def _feedback_prepared(self) -> None:
+        """The QP phase of every prepared instance; ``RuntimeError`` when none is (unless
+        every instance of an isolating batch has failed)."""
+        if not self._any_prepared:
+            if self._isolate and (self.status != 0).all():
+                return
+            raise RuntimeError("feedback() called before preparation()")
+        idx = None if self._single else self._prepared.nonzero()[0]
+        self._feedback(None if idx is None or idx.size == self.n else idx)
+        self.stats.sqp_iter += 1
+
+    def _solve(self) -> str:
+        """SQP_RTI: one iteration (preparation, if not done yet, and feedback); SQP: the
+        loop of the module docstring. Returns where it ran (``"feedback"``, ``"SQP"``)."""
+        if self._nlp_solver_type == "SQP_RTI":
+            if not self._any_prepared:
+                self.preparation()
+            self._feedback_prepared()
+            return "feedback"
+        if not self._any_prepared:
+            self._begin_sampling_time()
+        self._run_sqp()
+        return "SQP"
+
+    def _hooked(self, hooks: Sequence[Any], call) -> None:
+        """Install the front's ``hooks``; ``call(after, active, Z, ev, **kw)`` calls one
+        (``kw``: the evaluations per term, for a hook whose ``after_preparation`` takes the
+        keyword ``evaluations``)."""
+        self.hooks = tuple(hooks)
+
+        def bind(h):
+            after = h.after_preparation
+            if takes_evaluations(h):
+                return lambda a, Z, ev: call(after, a, Z, ev,
+                                             evaluations=self.last_evaluations)
+            return lambda a, Z, ev: call(after, a, Z, ev)
+
+        self._set_hooks([bind(h) for h in self.hooks], self.hooks)
+
+    def get_residuals(self) -> np.ndarray:
+        """KKT residuals ``(stat, eq, ineq, comp)`` at the current iterate: ``(4,)`` for
+        one controller, ``(n_batch, 4)`` for a batch."""
+        with quiet():
+            R = np.array([self._residuals_of(i) for i in range(self.n)])
+        return R[0] if not self._batched else R
+
+    def stage_parameters(self) -> np.ndarray:
+        """A copy of every stage's whole parameter vector as last handed to acados (the
+        user's ``p`` and the terms' blocks, :attr:`stage_layout`): ``(N+1, np_total)``
+        for one controller, ``(n_batch, N+1, np_total)`` for a batch."""
+        return (self._P if self._batched else self._P[0]).copy()
 
     def read_iterates(self) -> np.ndarray:
         """A copy of every instance's ``Z = [x_k, u_k]_{k<N}``, ``(n, N, nz)``."""
@@ -420,36 +512,38 @@ class Engine:
             st.time_residual_model += time.perf_counter() - t0
 
     def _prepare_one(self, active: np.ndarray | None = None) -> None:
-        """:meth:`_prepare` for one instance and the dynamics residual alone (bound in its
-        place by :meth:`_plan`)."""
+        """:meth:`_prepare_many` for the lean path of :meth:`_plan` (bound in its place);
+        it hands over what the lean call does not cover (a covariance asked for, a
+        non-finite iterate)."""
+        for h in self._cov_hooks:
+            if h.needs_covariance:
+                return self._prepare_many(active)
         clock = time.perf_counter
         st = self.stats
         t0 = clock()
         self._read1()
+        if not isfinite(self._zflat.dot(self._ones_z)):
+            return self._prepare_many(active)  # the wrapper's error, or the status (batch)
         Z = self._Z1.copy()
         t1 = clock()
-        ev = None
-        if self._eval1 is not None:
-            cov = False
-            for h in self._cov_hooks:
-                if h.needs_covariance:
-                    cov = True
-                    break
-            ev = self._eval1(Z, jacobian=True, covariance=cov, hessian=self._hess1)
-            sv, sj, sc = self._shapes1
-            if not (ev.value.shape == sv and (ev.jacobian is None or ev.jacobian.shape == sj)
-                    and (ev.covariance is None or ev.covariance.shape == sc)):
-                self._check_dynamics(ev, self.N)
+        ev = self._raw1(Z, jacobian=True, covariance=False)
+        v = ev.value if isinstance(ev, ResidualEvaluation) else None
+        J = ev.jacobian if v is not None else None
+        sv, sj = self._shapes1
+        if not (type(v) is np.ndarray and v.dtype is _F64 and v.shape == sv
+                and v.flags.c_contiguous and isfinite(v.ravel().dot(self._ones_v))
+                and (J is None or (type(J) is np.ndarray and J.dtype is _F64
+                                   and J.shape == sj and J.flags.c_contiguous
+                                   and isfinite(J.ravel().dot(self._ones_j))))):
+            ev = self._validated1(ev)  # converts, or raises the wrapper's error
         t2 = clock()
-        tn = 0.0
-        if self._dyn_pack is not None:
-            tn0 = self._dyn.time_nominal
-            self._dyn_pack(self._P, self._X, self._U, Z, ev)
-            tn = self._dyn.time_nominal - tn0
+        tn0 = self._dyn.time_nominal
+        self._dyn_pack(self._P, self._X, self._U, Z, ev)
+        tn = self._dyn.time_nominal - tn0
         t3 = clock()
         status = self._prepare1(self._terminal)
         t4 = clock()
-        self.last_evaluation = ev
+        self.last_evaluation, self._evs = ev, {self._dyn: ev}
         nan = status == _NAN
         if self._hook_calls and not (nan and self._isolate):
             Z3 = Z[None]
@@ -469,10 +563,18 @@ class Engine:
             if not self._isolate:
                 raise SolverError(_NAN, where="preparation")
             self._fail(self._all, _NAN)
+        return None
+
+    def _validated1(self, ev: Any) -> ResidualEvaluation:
+        """The wrapper's output check of the lean call (converts, or raises as it would)."""
+        model = self._dyn.model
+        ev = validated(ev, self.N, self.nz, model.output_dim, True, False, type(model).__name__)
+        self._check_dynamics(ev, self.N)
+        return ev
 
     def _check_dynamics(self, ev: ResidualEvaluation, rows: int) -> None:
         check_evaluation_shapes(ev, rows, self.ng, self.nz, type(self._dyn.model).__name__,
-                                self._rows_label)
+                                "n_batch·N" if self._batched else "N")
 
     def _fail(self, idx: np.ndarray, status: int) -> None:
         self.status[idx] = status
@@ -603,10 +705,10 @@ class Engine:
             return (active, Z, X, U, *self._evaluate(Z, X, U))
 
     def _feedback(self, active: np.ndarray | None) -> int | None:
-        """The QP phase of ``active`` (``None``: all); the direct path returns the status."""
+        """The QP phase of ``active`` (``None``: all); one instance: returns the status."""
         t0 = time.perf_counter()
-        if self._fast:
-            status = self._feedback1()
+        if self._single:
+            status = self._be.feedback1()
             self.stats.time_feedback += time.perf_counter() - t0
             self.status[0] = status
             self._sqp_iter[0] += 1

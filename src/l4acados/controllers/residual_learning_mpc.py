@@ -24,7 +24,6 @@ same model.
 
 from __future__ import annotations
 
-import inspect
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -32,7 +31,6 @@ from typing import Any, Literal, Protocol
 
 import numpy as np
 
-from l4acados._acados import quiet
 from l4acados.controllers.engine import Engine, check_evaluation_shapes
 from l4acados.controllers.terms import Term
 from l4acados.errors import ShapeError, SolverError
@@ -53,14 +51,6 @@ class PreparationHook(Protocol):
 
     def after_preparation(self, mpc: ResidualLearningMPC, Z: np.ndarray,
                           evaluation: ResidualEvaluation | None) -> None: ...
-
-
-def takes_evaluations(hook: Any) -> bool:
-    """Whether ``hook.after_preparation`` accepts the keyword ``evaluations``."""
-    try:
-        return "evaluations" in inspect.signature(hook.after_preparation).parameters
-    except (TypeError, ValueError):
-        return False
 
 
 @dataclass
@@ -174,33 +164,20 @@ class ResidualLearningMPC(Engine):
                     use_cython=use_cython, cache_dir=cache_dir, extra_files=extra_files,
                     nominal_sensitivities=nominal_sensitivities, backend="single",
                     num_threads=1, isolate=False)
-        self.hooks = tuple(hooks)
-        self._set_hooks([self._hook_call(h) for h in self.hooks], self.hooks)
+        self._hooked(hooks, lambda after, active, Z, ev, **kw: after(self, Z[0], ev, **kw))
         self._stats_view = SolverStats(step_length=self._sqp.step_length)
 
-    def _hook_call(self, h: PreparationHook):
-        after = h.after_preparation
-        if takes_evaluations(h):
-            return lambda active, Z, ev: after(self, Z[0], ev, evaluations=self.last_evaluations)
-        return lambda active, Z, ev: after(self, Z[0], ev)
+    def _status(self, raise_on_failure: bool, where: str) -> int:
+        status = int(self.status[0])
+        if status != 0 and raise_on_failure:
+            raise SolverError(status, where=where)
+        return status
 
     # --------------------------------------------------------------- iteration
-    def preparation(self) -> None:
-        """Residual call, parameter update and acados' preparation phase (+ hooks)."""
-        if not self._in_sqp:  # an RTI preparation starts a new sampling time
-            self._begin_sampling_time()
-        self._prepare(None)
-
     def feedback(self, *, raise_on_failure: bool = True) -> int:
         """QP solve and step (``rti_phase 2``); returns the acados status."""
-        if not self._any_prepared:
-            raise RuntimeError("feedback() called before preparation()")
-        status = self._feedback(None)  # the direct path returns it
-        if status is None:
-            status = int(self.status[0])
-        if status != 0 and raise_on_failure:
-            raise SolverError(status, where="feedback")
-        return status
+        self._feedback_prepared()
+        return self._status(raise_on_failure, "feedback")
 
     def solve(self, *, raise_on_failure: bool = True) -> int:
         """SQP_RTI: one iteration (preparation, if not done yet, and feedback).
@@ -209,17 +186,7 @@ class ResidualLearningMPC(Engine):
         below tolerance, 2 (MAXITER) after ``nlp_solver_max_iter`` QPs, 4 (QP_FAILURE) when
         a QP fails, 1 on a NaN residual.
         """
-        if self._nlp_solver_type == "SQP_RTI":
-            if not self._any_prepared:
-                self.preparation()
-            return self.feedback(raise_on_failure=raise_on_failure)
-        if not self._any_prepared:
-            self._begin_sampling_time()
-        self._run_sqp()
-        status = int(self.status[0])
-        if status != 0 and raise_on_failure:
-            raise SolverError(status, where="SQP")
-        return status
+        return self._status(raise_on_failure, self._solve())
 
     def solve_for_x0(self, x0: np.ndarray, *, raise_on_failure: bool = True) -> np.ndarray:
         """Fix the initial state to ``x0`` (nx,), solve, and return ``u0`` (nu,)."""
@@ -246,11 +213,6 @@ class ResidualLearningMPC(Engine):
             self._set_user_params(0, stage, value, "")
             return
         self.solver.set(stage, field_, value)
-
-    def stage_parameters(self) -> np.ndarray:
-        """A copy of every stage's whole parameter vector ``(N+1, np_total)`` (the user's
-        ``p`` and the terms' blocks, :attr:`stage_layout`) as last handed to acados."""
-        return self._P[0].copy()
 
     def get_solution(self) -> tuple[np.ndarray, np.ndarray]:
         """``(X (N+1, nx), U (N, nu))`` of the current iterate."""
@@ -289,11 +251,3 @@ class ResidualLearningMPC(Engine):
         self.stats.reset(1)
         self._sqp_iter[:] = 0
         self.status[:] = 0
-
-    def get_residuals(self) -> np.ndarray:
-        """KKT residuals ``(stat, eq, ineq, comp)`` at the current iterate."""
-        with quiet():
-            return self._residuals_of(0)
-
-
-

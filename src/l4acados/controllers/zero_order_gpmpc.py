@@ -61,10 +61,11 @@ import numpy as np
 
 from l4acados._acados import acados_template
 from l4acados._compat import without_zoro_description
+from l4acados.controllers.engine import check_B, check_model
 from l4acados.controllers.residual_learning_mpc import PreparationHook, ResidualLearningMPC
 from l4acados.controllers.terms import Term
 from l4acados.controllers.uncertainty_hook import UncertaintyHook
-from l4acados.errors import PropagationError, ShapeError
+from l4acados.errors import PropagationError
 from l4acados.models.base import ResidualModel
 from l4acados.transform import Linearization
 from l4acados.uncertainty.custom_update import (
@@ -111,16 +112,8 @@ def zoro_setup(ocp, B, residual_model, *, probability, backoff_scaling_gamma,
     if ocp.model.x is None or ocp.model.u is None:
         raise ZoroDescriptionError("ocp.model.x and ocp.model.u must be set")
     nx = int(ocp.model.x.shape[0])
-    if residual_model is not None and not isinstance(residual_model, ResidualModel):
-        raise TypeError(f"residual_model: expected a l4acados ResidualModel or None, got "
-                        f"{type(residual_model).__name__}")
-    Bd = None
-    if residual_model is not None:
-        Bd = np.eye(nx) if B is None else np.asarray(B, dtype=float)
-        if Bd.ndim != 2 or Bd.shape[0] != nx or Bd.shape[1] < 1:
-            raise ShapeError(f"B: expected shape ({nx}, nd) with nd >= 1, got {Bd.shape}")
-    elif B is not None:
-        raise ValueError("B given without a residual_model")
+    check_model(residual_model)
+    Bd = check_B(B, nx, residual_model, "nd")
     use_cov = bool(use_residual_covariance) and residual_model is not None
     tightening = tightening_layout(ocp, desc, Bd.shape[1] if use_cov else 0)
     settings = uncertainty_settings(ocp, desc, tightening, Bd if use_cov else None,
@@ -151,7 +144,71 @@ class _OneInstance:
         self.hook.after_preparation(mpc, self._active, Z[None], evaluation)
 
 
-class ZeroOrderGPMPC(ResidualLearningMPC):
+class ZoroFront:
+    """What the two zoGPMPC fronts share: the settings common to all instances and the
+    hook (``self._hook``, an :class:`UncertaintyHook`) run before every solve."""
+
+    _hook: UncertaintyHook
+    covariance_updates = property(lambda self: self._hook.updates,
+                                  doc="number of propagations run so far")
+
+    @property
+    def covariance_update(self) -> str:
+        """``"zero-order"`` or ``"fixed"``."""
+        return self._hook.covariance_update
+
+    @covariance_update.setter
+    def covariance_update(self, value: str) -> None:
+        if value not in ("zero-order", "fixed"):
+            raise ValueError(f"covariance_update: expected 'zero-order' or 'fixed', got "
+                             f"{value!r}")
+        self._hook.covariance_update = value
+
+    def preparation(self) -> None:
+        """Residual call (with covariance), acados preparation, covariance propagation and
+        tightening."""
+        self._hook.new_solve()
+        super().preparation()
+
+    def solve(self, *, raise_on_failure: bool = True):
+        """One SQP-RTI iteration, or SQP iterations to convergence (as the OCP says)."""
+        self._hook.new_solve()
+        return super().solve(raise_on_failure=raise_on_failure)
+
+    def _nominal(self, i: int, stage: int, field_: str, value) -> np.ndarray | None:
+        """A tightened field's bound: recorded as instance ``i``'s nominal one, returned
+        tightened (``None``: not a tightened field)."""
+        if field_ not in BOUND_FIELDS:
+            return None
+        return self._hook.record_nominal(i, stage, field_, value)
+
+    def set_feedback_gain(self, K: np.ndarray | None) -> None:
+        """Ancillary feedback ``K`` ``(nu, nx)`` (``u = û + K (x − x̂)``); ``None``: zero."""
+        K = np.zeros((self.nu, self.nx)) if K is None else check_matrix(
+            K, (self.nu, self.nx), "K")
+        self._hook.set_common(K=K)
+
+    def set_process_noise(self, W: np.ndarray, G: np.ndarray | None = None) -> None:
+        """Process-noise covariance :math:`\\Sigma_w` ``(nw, nw)`` and its map ``G``
+        ``(nx, nw)`` (``None``: identity)."""
+        self._hook.set_common(W=noise_matrix(W, G, self.nx))
+
+    def set_backoff_scaling(self, gamma: float | None = None, *, probability=None) -> None:
+        """New :math:`\\gamma_j`: a common ``gamma`` for all fields and/or ``probability``
+        (as in the constructor); fields named in neither keep their current values."""
+        if gamma is not None and probability is not None and not isinstance(probability,
+                                                                             Mapping):
+            raise ZoroDescriptionError("give either gamma or a single probability, not both")
+        new = gammas(self.tightening, 1.0 if gamma is None else float(gamma), probability)
+        if gamma is None and isinstance(probability, Mapping):
+            old = self._hook.settings[0].gamma
+            new = {k: (new[k] if k in probability else v) for k, v in old.items()}
+        elif gamma is None and probability is None:
+            return
+        self._hook.set_common(gamma=new)
+
+
+class ZeroOrderGPMPC(ZoroFront, ResidualLearningMPC):
     """Zero-order GP-MPC: a :class:`ResidualLearningMPC` whose preparation hook propagates
     covariances and tightens the constraints (see module docstring).
 
@@ -223,9 +280,6 @@ class ZeroOrderGPMPC(ResidualLearningMPC):
     mpc = property(lambda self: self, doc="the controller itself (formerly an inner one)")
     settings = property(lambda self: self._hook.settings[0],
                         doc="the uncertainty settings (K, W, B_d, P0, gamma, nominal bounds)")
-    covariance_updates = property(lambda self: self._hook.updates,
-                                  doc="number of propagations run so far")
-
     @property
     def backend(self) -> str:
         """``"c"`` or ``"numpy"``; may be switched between solves."""
@@ -237,76 +291,26 @@ class ZeroOrderGPMPC(ResidualLearningMPC):
             raise ValueError(f"backend: expected 'c' or 'numpy', got {value!r}")
         self._hook.backend = value
 
-    @property
-    def covariance_update(self) -> str:
-        """``"zero-order"`` or ``"fixed"``."""
-        return self._hook.covariance_update
-
-    @covariance_update.setter
-    def covariance_update(self, value: str) -> None:
-        if value not in ("zero-order", "fixed"):
-            raise ValueError(f"covariance_update: expected 'zero-order' or 'fixed', got "
-                             f"{value!r}")
-        self._hook.covariance_update = value
-
-    # ------------------------------------------------------------ iteration
-    def preparation(self) -> None:
-        """Residual call, acados preparation, covariance propagation and tightening."""
-        self._hook.new_solve()
-        super().preparation()
-
-    def solve(self, *, raise_on_failure: bool = True) -> int:
-        """One SQP-RTI iteration, or SQP iterations to convergence (as the OCP says)."""
-        self._hook.new_solve()
-        return super().solve(raise_on_failure=raise_on_failure)
-
     def set(self, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.set``; bounds of tightened fields become the new nominal
         bounds (tightened again at the next update)."""
-        if field_ not in BOUND_FIELDS or not self._record_nominal(stage, field_, value):
+        v = self._nominal(0, stage, field_, value)
+        if v is None:
             super().set(stage, field_, value)
+        else:
+            super().constraints_set(stage, field_, v)
 
     def constraints_set(self, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.constraints_set``; for tightened fields ``value`` is the
         *nominal* bound vector (tightened at the next update)."""
-        if field_ not in BOUND_FIELDS or not self._record_nominal(stage, field_, value):
-            super().constraints_set(stage, field_, value)
-
-    def _record_nominal(self, stage: int, field_: str, value) -> bool:
-        v = self._hook.record_nominal(0, stage, field_, value)
-        if v is not None:
-            super().constraints_set(stage, field_, v)
-        return v is not None
+        v = self._nominal(0, stage, field_, value)
+        super().constraints_set(stage, field_, value if v is None else v)
 
     # ------------------------------------------------------------ uncertainty settings
     def set_initial_covariance(self, P0: np.ndarray) -> None:
         """:math:`\\Sigma_0` ``(nx, nx)`` for the next updates (e.g. from an estimator)."""
         self._hook.set_initial_covariance(0, check_matrix(P0, (self.nx, self.nx), "P0",
                                                           psd=True))
-
-    def set_feedback_gain(self, K: np.ndarray | None) -> None:
-        """Ancillary feedback ``K`` ``(nu, nx)`` (``u = û + K (x − x̂)``); ``None``: zero."""
-        K = np.zeros((self.nu, self.nx)) if K is None else check_matrix(
-            K, (self.nu, self.nx), "K")
-        self._hook.set_common(K=K)
-
-    def set_process_noise(self, W: np.ndarray, G: np.ndarray | None = None) -> None:
-        """Process-noise covariance :math:`\\Sigma_w` ``(nw, nw)`` and its map ``G``
-        ``(nx, nw)`` (``None``: identity)."""
-        self._hook.set_common(W=noise_matrix(W, G, self.nx))
-
-    def set_backoff_scaling(self, gamma: float | None = None, *, probability=None) -> None:
-        """New :math:`\\gamma_j`: a common ``gamma`` for all fields and/or ``probability``
-        (as in the constructor); fields named in neither keep their current values."""
-        if gamma is not None and probability is not None and not isinstance(probability,
-                                                                             Mapping):
-            raise ZoroDescriptionError("give either gamma or a single probability, not both")
-        new = gammas(self.tightening, 1.0 if gamma is None else float(gamma), probability)
-        if gamma is None and isinstance(probability, Mapping):
-            new = {k: (new[k] if k in probability else v) for k, v in self.settings.gamma.items()}
-        elif gamma is None and probability is None:
-            return
-        self._hook.set_common(gamma=new)
 
     # ------------------------------------------------------------ results
     def get_covariances(self) -> np.ndarray:

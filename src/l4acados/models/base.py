@@ -98,13 +98,13 @@ class ResidualModel(abc.ABC):
         z = as_batch(z, self.input_dim, name="residual model input z")
         if hessian:
             out = self._evaluate_hessian(z, jacobian=jacobian, covariance=covariance)
-            return _validated(out, z.shape[0], z.shape[1], self.output_dim, jacobian,
-                              covariance, type(self).__name__, want_hess=True)
+            return validated(out, z.shape[0], z.shape[1], self.output_dim, jacobian,
+                             covariance, type(self).__name__, want_hess=True)
         out = self._evaluate(z, jacobian=jacobian, covariance=covariance)
         if type(out) is _PrecheckedEvaluation and jacobian and not covariance:
             return out
-        return _validated(out, z.shape[0], z.shape[1], self.output_dim, jacobian, covariance,
-                          type(self).__name__)
+        return validated(out, z.shape[0], z.shape[1], self.output_dim, jacobian, covariance,
+                         type(self).__name__)
 
     def on_new_sampling_time(self) -> None:
         """Called by the controllers once per sampling time, before its first evaluation
@@ -167,8 +167,13 @@ def _check_array(arr, shape: tuple[int, ...], what: str, model: str) -> np.ndarr
     return a
 
 
-def _validated(out: ResidualEvaluation, n: int, nz: int, ng: int | None, want_jac: bool,
-               want_cov: bool, model: str, want_hess: bool = False) -> ResidualEvaluation:
+def validated(out: ResidualEvaluation, n: int, nz: int, ng: int | None, want_jac: bool,
+              want_cov: bool, model: str, want_hess: bool = False) -> ResidualEvaluation:
+    """The output check of :meth:`ResidualModel.evaluate`: ``out`` of ``n`` rows as float64
+    C-contiguous finite arrays ``value (n, ng)``, ``jacobian (n, ng, nz)``, ``covariance
+    (n, ng, ng)``, ``hessian (n, ng, nz, nz)`` (those asked for), converted where needed;
+    :class:`ResidualShapeError`, :class:`ResidualDtypeError` or :class:`NonFiniteError`
+    otherwise."""
     if not isinstance(out, ResidualEvaluation):
         raise ResidualDtypeError(f"{model}._evaluate must return a ResidualEvaluation, "
                                  f"got {type(out).__name__}")
