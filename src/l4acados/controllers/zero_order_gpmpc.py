@@ -145,8 +145,8 @@ class _OneInstance:
 
 
 class ZoroFront:
-    """What the two zoGPMPC fronts share: the settings common to all instances and the
-    hook (``self._hook``, an :class:`UncertaintyHook`) run before every solve."""
+    """What the two zoGPMPC fronts share: the hook (``self._hook``, an
+    :class:`UncertaintyHook`) run before every solve and the nominal bounds."""
 
     _hook: UncertaintyHook
     covariance_updates = property(lambda self: self._hook.updates,
@@ -181,31 +181,6 @@ class ZoroFront:
         if field_ not in BOUND_FIELDS:
             return None
         return self._hook.record_nominal(i, stage, field_, value)
-
-    def set_feedback_gain(self, K: np.ndarray | None) -> None:
-        """Ancillary feedback ``K`` ``(nu, nx)`` (``u = û + K (x − x̂)``); ``None``: zero."""
-        K = np.zeros((self.nu, self.nx)) if K is None else check_matrix(
-            K, (self.nu, self.nx), "K")
-        self._hook.set_common(K=K)
-
-    def set_process_noise(self, W: np.ndarray, G: np.ndarray | None = None) -> None:
-        """Process-noise covariance :math:`\\Sigma_w` ``(nw, nw)`` and its map ``G``
-        ``(nx, nw)`` (``None``: identity)."""
-        self._hook.set_common(W=noise_matrix(W, G, self.nx))
-
-    def set_backoff_scaling(self, gamma: float | None = None, *, probability=None) -> None:
-        """New :math:`\\gamma_j`: a common ``gamma`` for all fields and/or ``probability``
-        (as in the constructor); fields named in neither keep their current values."""
-        if gamma is not None and probability is not None and not isinstance(probability,
-                                                                             Mapping):
-            raise ZoroDescriptionError("give either gamma or a single probability, not both")
-        new = gammas(self.tightening, 1.0 if gamma is None else float(gamma), probability)
-        if gamma is None and isinstance(probability, Mapping):
-            old = self._hook.settings[0].gamma
-            new = {k: (new[k] if k in probability else v) for k, v in old.items()}
-        elif gamma is None and probability is None:
-            return
-        self._hook.set_common(gamma=new)
 
 
 class ZeroOrderGPMPC(ZoroFront, ResidualLearningMPC):
@@ -311,6 +286,31 @@ class ZeroOrderGPMPC(ZoroFront, ResidualLearningMPC):
         """:math:`\\Sigma_0` ``(nx, nx)`` for the next updates (e.g. from an estimator)."""
         self._hook.set_initial_covariance(0, check_matrix(P0, (self.nx, self.nx), "P0",
                                                           psd=True))
+
+    def set_feedback_gain(self, K: np.ndarray | None) -> None:
+        """Ancillary feedback ``K`` ``(nu, nx)`` (``u = û + K (x − x̂)``); ``None``: zero."""
+        K = np.zeros((self.nu, self.nx)) if K is None else check_matrix(
+            K, (self.nu, self.nx), "K")
+        self._hook.set_common(K=K)
+
+    def set_process_noise(self, W: np.ndarray, G: np.ndarray | None = None) -> None:
+        """Process-noise covariance :math:`\\Sigma_w` ``(nw, nw)`` and its map ``G``
+        ``(nx, nw)`` (``None``: identity)."""
+        self._hook.set_common(W=noise_matrix(W, G, self.nx))
+
+    def set_backoff_scaling(self, gamma: float | None = None, *, probability=None) -> None:
+        """New :math:`\\gamma_j`: a common ``gamma`` for all fields and/or ``probability``
+        (as in the constructor); fields named in neither keep their current values."""
+        if gamma is not None and probability is not None and not isinstance(probability,
+                                                                             Mapping):
+            raise ZoroDescriptionError("give either gamma or a single probability, not both")
+        new = gammas(self.tightening, 1.0 if gamma is None else float(gamma), probability)
+        if gamma is None and isinstance(probability, Mapping):
+            old = self._hook.settings[0].gamma
+            new = {k: (new[k] if k in probability else v) for k, v in old.items()}
+        elif gamma is None and probability is None:
+            return
+        self._hook.set_common(gamma=new)
 
     # ------------------------------------------------------------ results
     def get_covariances(self) -> np.ndarray:
