@@ -44,7 +44,7 @@ def profile(d: int, reps: int) -> dict[str, float]:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import bench_gp
 
-    from l4acados.models.base import _validated, as_batch
+    from l4acados.models.base import as_batch, validated
     from l4acados.models.gpytorch import GPyTorchResidualModel
 
     model, lik = bench_gp._model(d, "multitask")
@@ -63,7 +63,7 @@ def profile(d: int, reps: int) -> dict[str, float]:
 
     def checks():
         as_batch(z, z.shape[1])
-        _validated(ev, 30, z.shape[1], 3, True, True, "GP")
+        validated(ev, 30, z.shape[1], 3, True, True, "GP")
 
     parts = {
         "call": lambda: gp.evaluate(z, covariance=True),

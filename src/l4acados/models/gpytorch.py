@@ -109,7 +109,7 @@ from l4acados.errors import (
     UnsupportedGPModelError,
 )
 from l4acados.models._hessian import chain_hessian
-from l4acados.models.base import ResidualEvaluation, ResidualModel, _validated, as_batch
+from l4acados.models.base import ResidualEvaluation, ResidualModel, as_batch, validated
 from l4acados.models.features import FeatureSelector
 from l4acados.models.gp._hessian import MeanHessian
 from l4acados.models.gp._posterior import (
@@ -474,7 +474,7 @@ class GPyTorchResidualModel(ResidualModel):
                 (out.jacobian is None or out.jacobian.shape[2] == z.shape[1]) and \
                 math.isfinite(np.add.reduce(out.value.base)):
             return out
-        return _validated(out, z.shape[0], z.shape[1], self.output_dim, jacobian, covariance,
+        return validated(out, z.shape[0], z.shape[1], self.output_dim, jacobian, covariance,
                           type(self).__name__)
 
     def _evaluate(self, z, *, jacobian, covariance):
