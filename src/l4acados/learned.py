@@ -18,15 +18,40 @@ as stage parameters ``[ℓ̂ (m), vec(L̂) (m·d, row-major), ẑ (d)]``. With t
 - ``LearnedCost`` on ``CONVEX_OVER_NONLINEAR``: the inner residual
   :math:`r = r_\text{nom}(x, u, p) + S\,\ell`, Hessian :math:`J^\top \nabla^2\psi\, J`;
 - ``LearnedCost`` on ``EXTERNAL``: :math:`c = c_\text{nom}(x, u, p) + \ell` (``m = 1``),
-  exact value and gradient; the Hessian is the **nominal** one (the affine model has no
-  curvature): what acados computes for :math:`c_\text{nom}`, or the user's
-  ``cost_expr_ext_cost_custom_hess``;
+  exact value and gradient; with ``hessian_approx="GAUSS_NEWTON"`` the Hessian is the
+  **nominal** one (the affine model has no curvature): what acados computes for
+  :math:`c_\text{nom}`, or the user's ``cost_expr_ext_cost_custom_hess``; with
+  ``"EXACT"`` the learned curvature is added (below);
 - ``LearnedConstraint``: :math:`h = h_\text{nom}(x, u, p) + S\,\ell` on rows of
   ``con_h_expr``, or :math:`\ell` appended as new rows with bounds ``lower``/``upper``;
   hard, or soft with acados' slacks (``idxsh``) and the given penalties.
 
 At :math:`z = \hat z` value and Jacobian of every modified expression equal those of the same
 function written in CasADi, so the QP acados builds (and its iterates) are the same.
+
+``hessian_approx="EXACT"`` (issue 19): where acados' Lagrangian Hessian contains the
+curvature of the expression the term enters, the term adds the second-order Taylor term
+per output, :math:`\ell_i(z) \approx \hat\ell_i + \hat L_i \Delta z + \tfrac12
+\Delta z^\top \hat H_i \Delta z`, :math:`\Delta z = z - \hat z`, with the block ``H
+(m·d·d)``, :math:`\hat H_i = \nabla^2 \ell_i(\hat z)` row-major (``evaluate(...,
+hessian=True)``, ``(n·S, m, d, d)``). Value and Jacobian at :math:`\hat z` are unchanged;
+the Hessian acados forms with its own weights is that of the same function in CasADi:
+
+- ``NONLINEAR_LS`` (and rewritten ``LINEAR_LS``): acados adds :math:`\sum_j (W (y -
+  y_\text{ref}))_j \nabla^2 y_j` to :math:`J^\top W J`, so the rows get :math:`\sum_i
+  (W r)_{r_i} \hat H_i`; only with ``exact_hess_cost`` (default 1);
+- ``CONVEX_OVER_NONLINEAR``: acados' Hessian is always the generalized Gauss-Newton
+  :math:`J^\top \nabla^2\psi\, J` (no curvature of the inner residual, whatever
+  ``hessian_approx``): no block, no Hessian requested;
+- ``EXTERNAL``: acados uses the full Hessian of :math:`c` (``exact_hess_cost`` does not
+  act on it), or the custom Hessian, to which :math:`\hat H` is added (in acados' order
+  :math:`[u; x]`);
+- ``LearnedConstraint``: acados adds :math:`\sum_j \lambda_{h,j} \nabla^2 h_j` (hard and
+  soft rows alike): only with ``exact_hess_constr`` (default 1).
+
+Where a term adds nothing (``GAUSS_NEWTON``, the flag 0, ``CONVEX_OVER_NONLINEAR``) the
+parameter layout and the model calls are those without EXACT. ``regularize_method`` acts
+on acados' Hessian as for the CasADi function.
 
 Stages: ``"initial"`` is stage 0 (the ``_0`` fields), ``"terminal"`` stage ``N`` (the ``_e``
 fields, a model of ``x``), ``"path"`` the stages the path fields act on: ``1..N-1``, and
@@ -122,6 +147,10 @@ class LearnedTerm(Term):
         self._names: tuple[str, str, str] | None = None
         self._slices: tuple[slice, slice, slice] | None = None
         self._stage_index: slice | list[int] = []
+        self.exact = False  #: whether the term carries its Hessian (the block ``H``)
+        self._h_name: str | None = None
+        self._h_slice: slice | None = None
+        self._h_sym: Any = None
 
     # ------------------------------------------------------------------ build time
     def _start(self, ocp: Any, builder: ParameterBuilder) -> tuple[Any, int]:
@@ -147,8 +176,10 @@ class LearnedTerm(Term):
     def _rows_or_range(self) -> tuple[int, ...]:
         return self.rows if self.rows is not None else tuple(range(self.m))
 
-    def _affine(self, builder: ParameterBuilder, z: Any) -> Any:
-        """Allocate the blocks and return ``ℓ̂ + L̂ (z − ẑ)`` as a CasADi expression (m, 1)."""
+    def _affine(self, builder: ParameterBuilder, z: Any, exact: bool = False) -> Any:
+        """Allocate the blocks and return ``ℓ̂ + L̂ (z − ẑ)`` as a CasADi expression (m, 1);
+        ``exact``: plus ``½ [Δzᵀ Ĥ_i Δz]_i`` with the block ``H (m·d·d)`` (module
+        docstring)."""
         base = _unique_name(builder, f"{self._kind}_{self.stage}_")
         names = (f"{base}_lhat", f"{base}_L", f"{base}_zhat")
         lhat = builder.add(names[0], self.m)
@@ -156,7 +187,25 @@ class LearnedTerm(Term):
         zhat = builder.add(names[2], self.d)
         self._names = names
         L = ca.reshape(Lvec, self.d, self.m).T  # row-major vec(L̂)
-        return lhat + ca.mtimes(L, z - zhat)
+        dz = z - zhat
+        ell = lhat + ca.mtimes(L, dz)
+        self.exact = bool(exact)
+        if self.exact:
+            self._h_name = f"{base}_H"
+            H = self._h_sym = builder.add(self._h_name, self.m * self.d * self.d)
+            ell = ell + ca.vertcat(*[
+                0.5 * ca.bilin(self._hessian_block(H, i), dz, dz) for i in range(self.m)])
+        return ell
+
+    def _hessian_block(self, H: Any, i: int) -> Any:
+        """``Ĥ_i (d, d)`` from the row-major block ``H``."""
+        dd = self.d * self.d
+        return ca.reshape(H[i * dd:(i + 1) * dd], self.d, self.d).T
+
+    def needs_hessian(self) -> bool:
+        """Whether the term carries the model's Hessian (``hessian_approx="EXACT"`` where
+        acados uses the curvature of the term's expression, module docstring)."""
+        return self.exact
 
     def _set_stages(self, stages: Sequence[int]) -> None:
         self.stages = tuple(int(s) for s in stages)
@@ -168,6 +217,7 @@ class LearnedTerm(Term):
         if self._names is None:
             raise RuntimeError(f"{self._what()}: bind() before transform()")
         self._slices = tuple(layout[n] for n in self._names)  # type: ignore[assignment]
+        self._h_slice = layout[self._h_name] if self.exact else None
 
     # ------------------------------------------------------------------ run time
     def inputs(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
@@ -214,6 +264,25 @@ class LearnedTerm(Term):
                                      "expected finite values")
             P[:, idx, sl_L] = jac.reshape(n, S, self.m * self.d)
         P[:, idx, sl_z] = inputs.reshape(n, S, self.d)
+        if self.exact:
+            self._pack_hessian(P, evaluation, n, S)
+
+    def _pack_hessian(self, P: np.ndarray, evaluation: ResidualEvaluation, n: int,
+                      S: int) -> None:
+        """``P[:, stages, H] = hessian (n·S, m, d, d)`` row-major."""
+        hess = evaluation.hessian
+        M, m, d = n * S, self.m, self.d
+        if hess is None:
+            raise TypeError(f"{self._what()}: hessian_approx='EXACT' needs the model's "
+                            f"Hessian (evaluate(..., hessian=True)), got none")
+        hess = np.asarray(hess)
+        if hess.shape != (M, m, d, d):
+            raise ShapeError(f"{self._what()}: model Hessian expected shape ({M}, {m}, {d}, "
+                             f"{d}), got {hess.shape}")
+        if not np.isfinite(hess).all():
+            raise NonFiniteError(f"{self._what()}: the model's Hessian is not finite; "
+                                 "expected finite values")
+        P[:, self._stage_index, self._h_slice] = hess.reshape(n, S, m * d * d)
 
     def _what(self) -> str:
         return f"{type(self).__name__}(stage={self.stage!r}, rows={self.rows})"
@@ -240,6 +309,16 @@ def _check_rows_range(rows: tuple[int, ...], n: int, field: str, who: str) -> No
     if bad:
         raise TermError(f"{who}: rows expected indices in [0, {n}) (the {n} rows of {field}), "
                         f"got {list(rows)} (out of range: {bad})")
+
+
+def _exact_hessian(ocp: Any, flag: str | None) -> bool:
+    """Whether acados forms an exact Hessian with the curvature ``flag`` covers:
+    ``hessian_approx == "EXACT"`` and ``solver_options.<flag>`` (default 1) not 0
+    (``flag=None``: EXACT alone decides)."""
+    so = ocp.solver_options
+    if so.hessian_approx != "EXACT":
+        return False
+    return flag is None or int(getattr(so, flag, 1)) != 0
 
 
 def _scatter(n: int, rows: Sequence[int]) -> ca.DM:
@@ -279,7 +358,11 @@ class LearnedCost(LearnedTerm):
 
     ``NONLINEAR_LS`` / ``CONVEX_OVER_NONLINEAR``: :math:`y = y_\text{nom} + S(\hat\ell +
     \hat L (z - \hat z))`; ``LINEAR_LS`` becomes that ``NONLINEAR_LS``; ``EXTERNAL``:
-    :math:`c = c_\text{nom} + \hat\ell + \hat L (z - \hat z)` with the nominal Hessian.
+    :math:`c = c_\text{nom} + \hat\ell + \hat L (z - \hat z)`, with the nominal Hessian
+    under ``GAUSS_NEWTON``. With ``hessian_approx="EXACT"`` the least-squares rows and the
+    EXTERNAL cost get :math:`\tfrac12 \Delta z^\top \hat H_i \Delta z` too, so acados'
+    Hessian has the learned curvature (module docstring; not for
+    ``CONVEX_OVER_NONLINEAR``, whose Hessian in acados is Gauss-Newton).
 
     Parameters
     ----------
@@ -330,7 +413,7 @@ class LearnedCost(LearnedTerm):
             else:
                 self.m = ny
         self._check_output_dim()
-        ell = self._affine(builder, z)
+        ell = self._affine(builder, z, self._wants_hessian(ocp, ctype))
         for t in targets:  # the inherited initial cost is the path's (maybe rewritten to NLS)
             self._add_to(ocp, t, getattr(cost, f"cost_type{t}"), ell)
         if self.stage == "terminal":
@@ -339,6 +422,17 @@ class LearnedCost(LearnedTerm):
             self._set_stages([0])
         else:
             self._set_stages(range(0 if "_0" in targets else 1, N))
+
+    @staticmethod
+    def _wants_hessian(ocp: Any, ctype: str) -> bool:
+        """Whether acados' Hessian of ``ctype`` has the curvature of the term's rows (module
+        docstring): least squares with ``exact_hess_cost``, EXTERNAL with EXACT, never for
+        CONVEX_OVER_NONLINEAR (acados' generalized Gauss-Newton)."""
+        if ctype == "EXTERNAL":
+            return _exact_hessian(ocp, None)
+        if ctype in ("LINEAR_LS", "NONLINEAR_LS"):
+            return _exact_hessian(ocp, "exact_hess_cost")
+        return False
 
     def _ny(self, ocp: Any, sfx: str, ctype: str) -> int:
         if ctype == "LINEAR_LS":
@@ -358,6 +452,15 @@ class LearnedCost(LearnedTerm):
                 raise UnsupportedOcpError(f"{self._what()}: cost_type{sfx} is EXTERNAL but "
                                           f"model.cost_expr_ext_cost{sfx} is empty")
             setattr(model, f"cost_expr_ext_cost{sfx}", c + ell)
+            hess = getattr(model, f"cost_expr_ext_cost_custom_hess{sfx}", None)
+            if self.exact and not _empty(hess):
+                # acados uses the user's Hessian (of [u; x]) instead of CasADi's: add Ĥ there
+                H = self._hessian_block(self._h_sym, 0)
+                if sfx != "_e":
+                    nx = int(model.x.shape[0])
+                    order = list(range(nx, self.d)) + list(range(nx))  # [u; x] from [x; u]
+                    H = H[order, order]
+                setattr(model, f"cost_expr_ext_cost_custom_hess{sfx}", hess + H)
             return
         if ctype == "LINEAR_LS":
             x, u = model.x, model.u
@@ -421,6 +524,10 @@ class LearnedConstraint(LearnedTerm):
         least one of them positive; rows the OCP already has as soft stay soft with the
         OCP's penalties (and ``soft`` changes nothing for them). ``soft=False`` leaves the
         slack structure of existing rows as the OCP has it; appended rows are hard.
+
+    With ``hessian_approx="EXACT"`` (and ``exact_hess_constr`` not 0) the rows get
+    :math:`\tfrac12 \Delta z^\top \hat H_i \Delta z` too: acados weights their curvature
+    with its multipliers :math:`\lambda_h` (module docstring).
     """
 
     _kind = "constraint"
@@ -479,7 +586,7 @@ class LearnedConstraint(LearnedTerm):
             self.m = len(self.rows)
         self._check_output_dim()
         soft_new = self._soft_rows(ocp, sfx) if self.soft else []
-        ell = self._affine(builder, z)
+        ell = self._affine(builder, z, _exact_hessian(ocp, "exact_hess_constr"))
         if self.appended:
             setattr(model, f"con_h_expr{sfx}", ell if nh == 0 else ca.vertcat(h, ell))
             setattr(con, f"lh{sfx}", np.concatenate([_arr(getattr(con, f"lh{sfx}")), lo]))

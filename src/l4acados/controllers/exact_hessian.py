@@ -28,7 +28,9 @@ the generated Hessian code.
 
 The external linearization (:math:`x^+ = \hat A x + \hat B u + \hat c`) would need the
 nominal integrator's second-order sensitivities as parameters as well; it is refused
-with ``hessian_approx="EXACT"`` (:func:`check_exact_hessian`).
+with ``hessian_approx="EXACT"`` unless ``exact_hess_dyn = 0`` (:func:`check_exact_hessian`),
+where acados drops the dynamics' curvature and the learned cost and constraint terms
+(:mod:`l4acados.learned`) keep theirs.
 """
 
 from __future__ import annotations
@@ -55,10 +57,12 @@ def check_exact_hessian(ocp: Any, mode: str) -> None:
     """Refuse what EXACT mode does not cover (before anything is built)."""
     if mode == "external" and wants_dynamics_hessian(ocp):
         raise UnsupportedOcpError(
-            "hessian_approx='EXACT' with linearization='external' is not covered: the affine "
-            "dynamics A x + B u + c carry neither the nominal integrator's second-order "
-            "sensitivities nor the residual's Hessian; expected linearization='embedded', "
-            "hessian_approx='GAUSS_NEWTON' or solver_options.exact_hess_dyn = 0")
+            "hessian_approx='EXACT' with linearization='external' is not covered for the "
+            "dynamics' curvature: the affine dynamics A x + B u + c carry neither the nominal "
+            "integrator's second-order sensitivities nor the residual's Hessian (learned cost "
+            "and constraint terms are covered); expected linearization='embedded', "
+            "hessian_approx='GAUSS_NEWTON' or solver_options.exact_hess_dyn = 0 (acados then "
+            "drops the dynamics' curvature, the terms' curvature stays)")
 
 
 class ExactResidualDynamics(ResidualDynamics):
