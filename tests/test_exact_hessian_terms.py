@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 
 from _exact_problems import (
-    HAS_H0,
     PROBLEMS,
     START,
     X0,
@@ -34,10 +33,11 @@ from l4acados.errors import UnsupportedOcpError
 
 TOL = 1e-8
 STEPS = 3
-#: CONVEX_OVER_NONLINEAR with EXACT needs exact_hess_cost = 0, which the PyPI acados (before
-#: v0.4, the one without con_h_expr_0) does not take: its C code stops the process ("field
-#: exact_hess not available in ocp_nlp_cost_conl_opts_set")
-NAMES = [n for n in PROBLEMS if n != "conl" or HAS_H0]
+#: CONVEX_OVER_NONLINEAR with EXACT: acados' Python interface takes it only with
+#: exact_hess_cost = 0, which acados' C code then refuses and ends the process ("field
+#: exact_hess not available in ocp_nlp_cost_conl_opts_set", PyPI acados and v0.6.0 alike):
+#: no plain acados to compare with; test_conl_adds_no_hessian checks the term alone
+NAMES = [n for n in PROBLEMS if n != "conl"]
 
 
 def iterate(get):
@@ -100,11 +100,7 @@ def test_exact_terms_equal_plain_acados(name, typ):
     iters = closed_loop(mpc, ref, typ, x0=START.get(name, X0))
     if typ == "SQP":
         assert all(i >= 2 for i in iters)
-    calls = _hessian_calls(terms)
-    if name == "conl":  # acados' Hessian is Gauss-Newton there: no Hessian asked for
-        assert calls == 0 and not any(t.needs_hessian() for t in terms)
-    else:
-        assert calls > 0 and all(t.needs_hessian() for t in terms)
+    assert _hessian_calls(terms) > 0 and all(t.needs_hessian() for t in terms)
     if name == "soft_h":  # the soft rows are violated (slacks at work)
         assert max(np.abs(ref.get(k, "su")).max() for k in range(1, N + 1)) > 1e-3
 
@@ -208,3 +204,20 @@ def test_corrupted_curvature_is_caught(name):
         a, b = iterate(mpc.get), iterate(ref.get)
         diff = max(diff, max(float(np.abs(p - q).max()) for p, q in zip(a, b, strict=True)))
     assert diff > 1e-5
+
+
+def test_conl_adds_no_hessian():
+    """CONVEX_OVER_NONLINEAR: acados' Hessian is the generalized Gauss-Newton one whatever
+    ``hessian_approx``: the term adds no block and asks for no Hessian (transformed alone:
+    acados cannot run this OCP with EXACT, see ``NAMES``)."""
+    import copy
+
+    from l4acados.controllers.terms import ParameterBuilder
+
+    ocp = nominal_ocp("conl", "SQP")
+    (term,) = PROBLEMS["conl"][1]()
+    new = copy.deepcopy(ocp)
+    builder = ParameterBuilder(new.model.x, 0)
+    term.transform(new, builder)
+    assert not term.exact and not term.needs_hessian()
+    assert builder.layout().np_total == term.m + term.m * term.d + term.d
