@@ -148,8 +148,10 @@ def nls_reference(ocp):
 
 
 def external_nominal(ocp):
-    """A custom Hessian on the terminal stage (the nominal one, written by the user)."""
+    """Custom Hessians (the nominal ones, written by the user; acados' order [u; x])."""
     m = ocp.model
+    m.cost_expr_ext_cost_custom_hess = ca.hessian(m.cost_expr_ext_cost,
+                                                  ca.vertcat(m.u, m.x))[0]
     m.cost_expr_ext_cost_custom_hess_e = ca.hessian(m.cost_expr_ext_cost_e, m.x)[0]
 
 
@@ -161,7 +163,10 @@ def external_terms(scale=1.0):
 def external_reference(ocp):
     m = ocp.model
     x, u = m.x, m.u
-    m.cost_expr_ext_cost = m.cost_expr_ext_cost + l_path(ca.vertcat(x, u))[0]
+    lp = l_path(ca.vertcat(x, u))[0]
+    m.cost_expr_ext_cost = m.cost_expr_ext_cost + lp
+    m.cost_expr_ext_cost_custom_hess = (m.cost_expr_ext_cost_custom_hess
+                                        + ca.hessian(lp, ca.vertcat(u, x))[0])
     ce = m.cost_expr_ext_cost_e
     m.cost_expr_ext_cost_e = ce + mlp_ca(NET_VALUE, x)
     m.cost_expr_ext_cost_custom_hess_e = (ca.hessian(ce, x)[0]

@@ -456,6 +456,7 @@ class LearnedCost(LearnedTerm):
             if self.exact and not _empty(hess):
                 # acados uses the user's Hessian (of [u; x]) instead of CasADi's: add Ĥ there
                 H = self._hessian_block(self._h_sym, 0)
+                H = 0.5 * (H + H.T)  # what the Taylor term's Hessian is
                 if sfx != "_e":
                     nx = int(model.x.shape[0])
                     order = list(range(nx, self.d)) + list(range(nx))  # [u; x] from [x; u]
