@@ -53,6 +53,16 @@ Where a term adds nothing (``GAUSS_NEWTON``, the flag 0, ``CONVEX_OVER_NONLINEAR
 parameter layout and the model calls are those without EXACT. ``regularize_method`` acts
 on acados' Hessian as for the CasADi function.
 
+Why Taylor terms and not a contracted :math:`\sum_i w_i \nabla^2 \ell_i` through acados'
+custom-Hessian hooks: the weights (:math:`W r`, :math:`\lambda_h`) are acados' own, so
+nothing is read back between the phases and acados' sign conventions, slacks and
+regularization apply unchanged; acados' Python interface has custom Hessians for EXTERNAL
+costs only (not for least squares or ``h``). Measured (``benchmarks/bench_hessian.py``,
+``design``): writing the Taylor block is ~1 µs per iteration for N = 20, reading acados'
+multipliers per stage for a contraction ~0.4-0.7 ms (contended machine); the price of the
+Taylor terms is ``m d^2`` parameters per stage and a quadratic form per row in the
+generated code.
+
 Stages: ``"initial"`` is stage 0 (the ``_0`` fields), ``"terminal"`` stage ``N`` (the ``_e``
 fields, a model of ``x``), ``"path"`` the stages the path fields act on: ``1..N-1``, and
 stage 0 too where acados applies the path field there (a cost without its own
