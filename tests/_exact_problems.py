@@ -241,6 +241,22 @@ def soft_reference(ocp):
     c.Zl_e, c.Zu_e, c.zl_e, c.zu_e = (np.array([50.0]),) * 2 + (np.array([1.0]),) * 2
 
 
+def l_init(z):
+    p, v, F = z[0], z[1], z[2]
+    return F + 0.3 * ca.sin(p) * v + 0.2 * p * F ** 2
+
+
+def initial_terms(scale=1.0):
+    return [LearnedConstraint(CasadiModel(l_init, 3, scale), stage="initial", lower=-0.5,
+                              upper=1.0)]
+
+
+def initial_reference(ocp):
+    m, con = ocp.model, ocp.constraints
+    m.con_h_expr_0 = l_init(ca.vertcat(m.x, m.u))
+    con.lh_0, con.uh_0 = np.array([-0.5]), np.array([1.0])
+
+
 #: the closed loop's initial state per problem (from X0 the hard constraints' second QP is
 #: infeasible for plain acados already)
 START = {"hard_h": np.array([1.0, 0.2])}
@@ -259,6 +275,8 @@ PROBLEMS = {
     "hard_h": ("NONLINEAR_LS", hard_terms, hard_reference, hard_nominal, {}),
     "soft_h": ("NONLINEAR_LS", soft_terms, soft_reference, soft_nominal, {}),
 }
+if HAS_H0:  # initial-stage nonlinear constraints (con_h_expr_0): acados >= 0.4
+    PROBLEMS["initial_h"] = ("NONLINEAR_LS", initial_terms, initial_reference, _none, {})
 
 
 def nominal_ocp(name: str, typ: str, tag: str = "", **kw):

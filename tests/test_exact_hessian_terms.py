@@ -2,14 +2,15 @@
 
 The problems of ``_exact_problems`` (learned NONLINEAR_LS rows on the path, initial and
 terminal stages; an EXTERNAL path cost and a terminal value MLP with the user's custom
-Hessian; CONVEX_OVER_NONLINEAR; hard and soft ``h`` on path and terminal stages; analytic
-functions and tanh MLPs) through ``ResidualLearningMPC(terms=...)`` against plain acados
-with the same functions in CasADi, both ``hessian_approx="EXACT"``: SQP at tol 1e-10 (the
-same status and iteration count each closed-loop step) and SQP-RTI; X, U to 1e-8, pi, lam
-to 1e-8 relative to their size; input, state and h bounds active. ``exact_hess_cost`` /
-``exact_hess_constr = 0`` act as in acados (and no Hessian is computed), one batched case,
-``regularize_method``, the external linearization with ``exact_hess_dyn = 0``, and a
-corrupted Hessian (halved) that the comparison catches.
+Hessians; hard and soft ``h`` on path and terminal stages, initial-stage ``h`` where acados
+has ``con_h_expr_0``; analytic functions and tanh MLPs) through
+``ResidualLearningMPC(terms=...)`` against plain acados with the same functions in CasADi,
+both ``hessian_approx="EXACT"``: SQP at tol 1e-10 (the same status and iteration count each
+closed-loop step) and SQP-RTI; X, U to 1e-8, pi, lam to 1e-8 relative to their size;
+input, state and h bounds active. ``exact_hess_cost`` / ``exact_hess_constr = 0`` act as in
+acados (and no Hessian is computed), one batched case, ``regularize_method``, the external
+linearization with ``exact_hess_dyn = 0``, a corrupted Hessian (halved) that the
+comparison catches, and CONVEX_OVER_NONLINEAR (no Hessian: acados' is Gauss-Newton).
 """
 
 from __future__ import annotations
@@ -103,6 +104,8 @@ def test_exact_terms_equal_plain_acados(name, typ):
     assert _hessian_calls(terms) > 0 and all(t.needs_hessian() for t in terms)
     if name == "soft_h":  # the soft rows are violated (slacks at work)
         assert max(np.abs(ref.get(k, "su")).max() for k in range(1, N + 1)) > 1e-3
+    if name == "initial_h":  # the initial constraint holds F_0 above what it would be
+        assert np.abs(ref.get(0, "lam")).max() > 1e-3
 
 
 @pytest.mark.parametrize("name,flag", [("nls", "exact_hess_cost"),
@@ -187,7 +190,8 @@ def test_external_linearization_with_dynamics_curvature_off():
                             linearization="external", use_cython=False)
 
 
-@pytest.mark.parametrize("name", ["nls", "external", "hard_h"])
+@pytest.mark.parametrize("name", ["nls", "external", "hard_h"] + (
+    ["initial_h"] if "initial_h" in PROBLEMS else []))
 def test_corrupted_curvature_is_caught(name):
     """The analytic term's Hessian halved: the iterates leave acados' (the problems are
     not blind to the learned curvature)."""
