@@ -225,3 +225,11 @@ def test_conl_adds_no_hessian():
     term.transform(new, builder)
     assert not term.exact and not term.needs_hessian()
     assert builder.layout().np_total == term.m + term.m * term.d + term.d
+
+
+def test_conl_with_exact_is_refused_before_acados():
+    """CONVEX_OVER_NONLINEAR + EXACT ends acados' process (see ``NAMES``): the controller
+    refuses it with a typed error naming the cost type, before anything is built."""
+    with pytest.raises(UnsupportedOcpError, match="CONVEX_OVER_NONLINEAR.*EXACT"):
+        ResidualLearningMPC(nominal_ocp("conl", "SQP"), terms=PROBLEMS["conl"][1](),
+                            use_cython=False)

@@ -54,7 +54,21 @@ def wants_dynamics_hessian(ocp: Any) -> bool:
 
 
 def check_exact_hessian(ocp: Any, mode: str) -> None:
-    """Refuse what EXACT mode does not cover (before anything is built)."""
+    """Refuse what EXACT mode does not cover (before anything is built).
+
+    Also refused: a ``CONVEX_OVER_NONLINEAR`` cost with ``hessian_approx="EXACT"``. acados'
+    Python interface then requires ``exact_hess_cost = 0``, which its C cost module does not
+    accept ("field exact_hess not available in ocp_nlp_cost_conl_opts_set"), and acados ends
+    the process (PyPI build and v0.6.0): a typed error instead of a lost process."""
+    if ocp.solver_options.hessian_approx == "EXACT":
+        for suffix, where in (("_0", "initial"), ("", "path"), ("_e", "terminal")):
+            if getattr(ocp.cost, f"cost_type{suffix}", None) == "CONVEX_OVER_NONLINEAR":
+                raise UnsupportedOcpError(
+                    f"cost_type{suffix} = 'CONVEX_OVER_NONLINEAR' ({where} cost) with "
+                    "hessian_approx='EXACT': acados rejects its own exact_hess_cost option "
+                    "for this cost type and ends the process; expected "
+                    "hessian_approx='GAUSS_NEWTON' (acados' Hessian of this cost is the "
+                    "generalized Gauss-Newton one in either case) or another cost type")
     if mode == "external" and wants_dynamics_hessian(ocp):
         raise UnsupportedOcpError(
             "hessian_approx='EXACT' with linearization='external' is not covered for the "
