@@ -32,6 +32,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from l4acados._output import capture
 from l4acados.build import build_ocp_solver
@@ -43,33 +44,33 @@ from l4acados.examples.learned_terminal_cost.problem import (
     swingup_ocp,
     upright,
 )
-from l4acados.examples.learned_terminal_cost.value import sample_cost_to_go, train_value
+from l4acados.examples.learned_terminal_cost.value import tail_sample, train_value
 from l4acados.examples.pendulum.model import cartpole_rk4
 
 logger = logging.getLogger(__name__)
 
 N_SHORT, N_LONG = 10, 40
+N_TAIL = N_LONG - N_SHORT  #: the horizon whose optimal cost V approximates
 
 
 @dataclass(frozen=True)
 class Settings:
     quick: bool = False
-    steps: int = 100  #: closed-loop steps (5 s)
-    trajectories: int = 8  #: long-horizon closed loops sampled
-    sample_steps: int = 80
-    perturbations: int = 0  #: perturbed copies per visited state
-    epochs: int = 1500
+    steps: int = 100  #: closed-loop steps of the comparison (5 s)
+    trajectories: int = 16  #: long-horizon closed loops sampled (training starts)
+    sample_steps: int = 100
+    perturbations: int = 2  #: perturbed copies of each sampled terminal state
+    iterations: int = 500  #: L-BFGS iterations per fit
     #: rounds of data aggregation: closed loops of the short horizon with the current V
-    #: from the training starts, their states labelled by the long horizon, V refitted
-    #: (the short horizon visits states the long one never does)
-    aggregation_rounds: int = 2
-    episodes: int = 4  #: held-out initial states of the comparison
+    #: from the training starts, its terminal states labelled, V refitted
+    aggregation_rounds: int = 3
+    episodes: int = 8  #: held-out initial states of the comparison
     seed: int = 0
 
     @classmethod
     def quick_mode(cls) -> Settings:
         return cls(quick=True, steps=60, trajectories=2, sample_steps=40, perturbations=0,
-                   epochs=300, aggregation_rounds=0, episodes=1)
+                   iterations=60, aggregation_rounds=1, episodes=1)
 
 
 class PlainMPC:
@@ -84,6 +85,13 @@ class PlainMPC:
             self.solver.set(k, "x", x)
         for k in range(self.N):
             self.solver.set(k, "u", np.zeros(1))
+
+    def warm(self, X: np.ndarray, U: np.ndarray) -> None:
+        """Initial guess ``X (N+1, 4)``, ``U (N, 1)``."""
+        for k in range(self.N + 1):
+            self.solver.set(k, "x", X[k])
+        for k in range(self.N):
+            self.solver.set(k, "u", U[k])
 
     def step(self, x: np.ndarray) -> tuple[np.ndarray, bool]:
         self.solver.set(0, "lbx", x)
@@ -103,9 +111,22 @@ class PlainMPC:
         finally:
             capture.end()
 
-    def cost_to_go(self, x: np.ndarray) -> tuple[np.ndarray, float, bool]:
-        u, ok = self.step(x)
-        return u, float(self.solver.get_cost()), ok
+    def sqp_iter(self) -> int:
+        return int(self.solver.get_stats("sqp_iter"))
+
+    def solver_seconds(self) -> float:
+        """acados' own time of the last solve (``time_tot``)."""
+        return float(self.solver.get_stats("time_tot"))
+
+    def plan(self) -> tuple[np.ndarray, np.ndarray]:
+        """The current iterate: ``X (N+1, 4)``, ``U (N, 1)``."""
+        return (np.array([self.solver.get(k, "x") for k in range(self.N + 1)]),
+                np.array([self.solver.get(k, "u") for k in range(self.N)]))
+
+    def cost_to_go(self, x: np.ndarray) -> tuple[float, bool]:
+        """:math:`J^*_N(x)` (acados' cost of the solution) and whether it converged."""
+        _, ok = self.step(x)
+        return float(self.solver.get_cost()), ok
 
 
 class LearnedTerminalMPC:
@@ -135,63 +156,152 @@ class LearnedTerminalMPC:
             status = int(self.mpc.get_stats()["status"])
         return u, status == 0
 
+    def sqp_iter(self) -> int:
+        return int(self.mpc.get_stats()["sqp_iter"])
 
-def closed_loop(ctrl, x0: np.ndarray, steps: int) -> dict:
+    def solver_seconds(self) -> float:
+        """The acados part of the last solve (preparation and feedback phases)."""
+        st = self.mpc.get_stats()
+        return float(st["time_preparation"] + st["time_feedback"])
+
+    def plan(self) -> tuple[np.ndarray, np.ndarray]:
+        return (np.array([self.mpc.get(k, "x") for k in range(self.N + 1)]),
+                np.array([self.mpc.get(k, "u") for k in range(self.N)]))
+
+
+def closed_loop(ctrl, x0: np.ndarray, steps: int, on_step=None) -> dict:
+    """``steps`` steps of ``ctrl`` on the simulated cart-pole from ``x0``;
+    ``on_step(ctrl, x, ok)`` after each solve (outside the timing)."""
     ctrl.reset(x0)
-    X, U, times, fails = [x0], [], [], 0
+    X, U, times, iters, acados, fails = [x0], [], [], [], [], 0
     x = x0
     for _ in range(steps):
         t0 = time.perf_counter()
         u, ok = ctrl.step(x)
         times.append(time.perf_counter() - t0)
+        iters.append(ctrl.sqp_iter())
+        acados.append(ctrl.solver_seconds())
         fails += not ok
+        if on_step is not None:
+            on_step(ctrl, x, ok)
         x = cartpole_rk4(x, u, DT, PAR)
         X.append(x)
         U.append(np.asarray(u).ravel())
     X, U = np.array(X), np.array(U)
     return {"X": X, "U": U, "cost": float(stage_cost(X[:-1], U).sum()),
             "success": upright(X[-1]), "ms_per_step": 1e3 * float(np.mean(times)),
-            "failed_solves": fails}
+            "acados_ms_per_step": 1e3 * float(np.mean(acados)),
+            "sqp_iter": float(np.mean(iters)), "failed_solves": fails}
+
+
+def _train_start(rng: np.random.Generator) -> np.ndarray:
+    return X_HANGING + rng.uniform([-0.5, -0.6, -0.5, -1.0], [0.5, 0.6, 0.5, 1.0])
 
 
 def run(settings: Settings, out: Path | None = None, *, progress: bool = True) -> dict:
     """Sample, train, compare; returns the summary (and writes JSON + PNG into ``out``)."""
-    tqdm = _tqdm(progress)
-    long_mpc = PlainMPC(N_LONG)
-    long_mpc.reset(X_HANGING)
+    # one thread: on a machine whose cores are busy, PyTorch's thread pool makes a call of
+    # the tiny network take ~50 ms instead of ~0.2 ms (measured on the 2-core CI machine)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _run(settings, out, _tqdm(progress))
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run(settings: Settings, out: Path | None, tqdm) -> dict:
+    s = settings
+    long_mpc, tail = PlainMPC(N_LONG), PlainMPC(N_TAIL)
+    rng = np.random.default_rng(s.seed)
+    starts = [_train_start(rng) for _ in range(s.trajectories)]
+    X: list[np.ndarray] = []
+    J: list[float] = []
+    source: list[int] = []  # 0 teacher tail, 1 perturbed, 2 aggregation
+
+    def teacher(ctrl, x, ok):
+        if not ok:
+            return
+        Xp, Up = ctrl.plan()
+        xs, js = tail_sample(Xp, Up, N_SHORT)
+        X.append(xs)
+        J.append(js)
+        source.append(0)
+        for _ in range(s.perturbations):
+            xp = xs + rng.normal(0.0, [0.1, 0.15, 0.3, 0.5])
+            tail.warm(Xp[N_SHORT:], Up[N_SHORT:])
+            jp, okp = tail.cost_to_go(xp)
+            if okp:
+                X.append(xp)
+                J.append(jp)
+                source.append(1)
+        if bar is not None:
+            bar.update(1)
+
     t0 = time.perf_counter()
-    X, J = sample_cost_to_go(long_mpc.cost_to_go, trajectories=settings.trajectories,
-                             steps=settings.sample_steps, perturbations=settings.perturbations,
-                             seed=settings.seed, progress=tqdm)
+    bar = tqdm(total=len(starts) * s.sample_steps, desc="long-horizon samples") if tqdm else None
+    for x0 in starts:
+        closed_loop(long_mpc, x0, s.sample_steps, on_step=teacher)
+    if bar is not None:
+        bar.close()
     t_data = time.perf_counter() - t0
     t0 = time.perf_counter()
-    net, fit = train_value(X, J, epochs=settings.epochs, seed=settings.seed, progress=tqdm)
-    rng0 = np.random.default_rng(settings.seed + 500)
-    for _ in range(settings.aggregation_rounds):
+    net, fit = train_value(np.array(X), np.array(J), iterations=s.iterations, seed=s.seed,
+                           progress=tqdm)
+    history = [dict(fit, round=0)]
+
+    def aggregate(ctrl, x, ok):
+        # the learner's terminal state, labelled by the tail horizon (warm-started from
+        # its previous label), and the teacher's terminal state at the learner's state
+        Xp, _ = ctrl.plan()
+        jt, okt = tail.cost_to_go(Xp[-1])
+        if okt:
+            X.append(Xp[-1])
+            J.append(jt)
+            source.append(2)
+        _, okl = long_mpc.step(x)
+        if okl:
+            xs, js = tail_sample(*long_mpc.plan(), N_SHORT)
+            X.append(xs)
+            J.append(js)
+            source.append(2)
+        if bar is not None:
+            bar.update(1)
+
+    t_agg = 0.0
+    for r in range(s.aggregation_rounds):
         learner = LearnedTerminalMPC(N_SHORT, net)
-        for _ in range(settings.trajectories):
-            x0 = X_HANGING + rng0.uniform([-0.5, -0.6, -0.5, -1.0], [0.5, 0.6, 0.5, 1.0])
-            visited = closed_loop(learner, x0, settings.sample_steps)["X"][:-1]
+        ta = time.perf_counter()
+        bar = tqdm(total=len(starts) * s.sample_steps,
+                   desc=f"aggregation {r + 1}/{s.aggregation_rounds}") if tqdm else None
+        costs = []
+        for x0 in starts:
+            tail.reset(x0)
             long_mpc.reset(x0)
-            for x in visited:
-                _, cost, ok = long_mpc.cost_to_go(x)
-                if ok:
-                    X, J = np.vstack([X, x]), np.append(J, cost)
-        net, fit = train_value(X, J, epochs=settings.epochs, seed=settings.seed,
-                               progress=tqdm)
-    fit.update(data_seconds=t_data, train_seconds=time.perf_counter() - t0,
-               aggregation_rounds=settings.aggregation_rounds)
+            costs.append(closed_loop(learner, x0, s.sample_steps, on_step=aggregate)["cost"])
+        history[-1]["learner_cost_on_training_starts"] = float(np.mean(costs))
+        if bar is not None:
+            bar.close()
+        t_agg += time.perf_counter() - ta
+        net, fit = train_value(np.array(X), np.array(J), iterations=s.iterations, seed=s.seed,
+                               progress=tqdm, init=net)
+        history.append(dict(fit, round=r + 1))
+    src = np.array(source)
+    fit.update(data_seconds=t_data + t_agg, train_seconds=time.perf_counter() - t0 - t_agg,
+               aggregation_rounds=s.aggregation_rounds, rounds=history,
+               samples_teacher=int((src == 0).sum()), samples_perturbed=int((src == 1).sum()),
+               samples_aggregated=int((src == 2).sum()))
     controllers = {f"short N={N_SHORT} + learned V": LearnedTerminalMPC(N_SHORT, net),
                    f"short N={N_SHORT}": PlainMPC(N_SHORT),
                    f"long N={N_LONG}": long_mpc}
-    rng = np.random.default_rng(settings.seed + 1000)
-    starts = [X_HANGING + rng.uniform([-0.3, -0.3, -0.3, -0.5], [0.3, 0.3, 0.3, 0.5])
-              for _ in range(settings.episodes)]
+    rng = np.random.default_rng(s.seed + 1000)
+    tests = [X_HANGING + rng.uniform([-0.3, -0.3, -0.3, -0.5], [0.3, 0.3, 0.3, 0.5])
+             for _ in range(s.episodes)]
     runs: dict[str, list[dict]] = {name: [] for name in controllers}
-    bar = tqdm(total=len(starts) * len(controllers), desc="closed loops") if tqdm else None
-    for x0 in starts:
+    bar = tqdm(total=len(tests) * len(controllers), desc="closed loops") if tqdm else None
+    for x0 in tests:
         for name, ctrl in controllers.items():
-            runs[name].append(closed_loop(ctrl, x0, settings.steps))
+            runs[name].append(closed_loop(ctrl, x0, s.steps))
             if bar is not None:
                 bar.update(1)
     if bar is not None:
@@ -199,11 +309,14 @@ def run(settings: Settings, out: Path | None = None, *, progress: bool = True) -
     rows = {name: {"cost": float(np.mean([r["cost"] for r in rs])),
                    "success": f"{sum(r['success'] for r in rs)}/{len(rs)}",
                    "ms_per_step": float(np.mean([r["ms_per_step"] for r in rs])),
-                   "failed_solves": int(sum(r["failed_solves"] for r in rs))}
+                   "acados_ms_per_step": float(np.mean([r["acados_ms_per_step"] for r in rs])),
+                   "sqp_iter": float(np.mean([r["sqp_iter"] for r in rs])),
+                   "failed_solves": int(sum(r["failed_solves"] for r in rs)),
+                   "costs": [r["cost"] for r in rs]}
             for name, rs in runs.items()}
     learned, longn = rows[f"short N={N_SHORT} + learned V"], rows[f"long N={N_LONG}"]
     summary = {
-        "settings": asdict(settings), "fit": fit, "controllers": rows,
+        "settings": asdict(s), "fit": fit, "controllers": rows,
         "cost_ratio_learned_to_long": learned["cost"] / longn["cost"],
         "time_ratio_learned_to_long": learned["ms_per_step"] / longn["ms_per_step"],
     }
@@ -217,11 +330,12 @@ def run(settings: Settings, out: Path | None = None, *, progress: bool = True) -
 
 
 def table(summary: dict) -> str:
-    lines = [f"{'controller':<26} {'closed-loop cost':>16} {'success':>8} {'ms/step':>9} "
-             f"{'failed solves':>13}"]
+    lines = [f"{'controller':<26} {'closed-loop cost':>16} {'success':>8} {'ms/step':>8} "
+             f"{'in acados':>9} {'SQP iter/step':>13} {'failed solves':>13}"]
     for name, r in summary["controllers"].items():
         lines.append(f"{name:<26} {r['cost']:>16.2f} {r['success']:>8} "
-                     f"{r['ms_per_step']:>9.2f} {r['failed_solves']:>13}")
+                     f"{r['ms_per_step']:>8.2f} {r['acados_ms_per_step']:>9.2f} "
+                     f"{r['sqp_iter']:>13.1f} {r['failed_solves']:>13}")
     f = summary["fit"]
     cr, tr = summary["cost_ratio_learned_to_long"], summary["time_ratio_learned_to_long"]
     lines += ["", f"value network: {f['samples']} samples ({f['data_seconds']:.1f} s), "
