@@ -70,7 +70,7 @@ class Settings:
     @classmethod
     def quick_mode(cls) -> Settings:
         return cls(quick=True, steps=60, trajectories=2, sample_steps=40, perturbations=0,
-                   iterations=60, aggregation_rounds=1, episodes=1)
+                   iterations=200, aggregation_rounds=1, episodes=1)
 
 
 class PlainMPC:
@@ -116,7 +116,7 @@ class PlainMPC:
 
     def solver_seconds(self) -> float:
         """acados' own time of the last solve (``time_tot``)."""
-        return float(self.solver.get_stats("time_tot"))
+        return float(np.ravel(self.solver.get_stats("time_tot"))[0])
 
     def plan(self) -> tuple[np.ndarray, np.ndarray]:
         """The current iterate: ``X (N+1, 4)``, ``U (N, 1)``."""

@@ -95,21 +95,25 @@ def train_value(X: np.ndarray, J: np.ndarray, *, k: int = 8, width: int = 64,
         net.load_state_dict(init.state_dict())
     # full-batch L-BFGS (strong Wolfe line search): on a few thousand samples it fits in
     # seconds what Adam fits in minutes, and more closely
-    opt = torch.optim.LBFGS(net.parameters(), lr=1.0, max_iter=1, history_size=50,
+    opt = torch.optim.LBFGS(net.parameters(), lr=1.0, max_iter=iterations,
+                            max_eval=2 * iterations, history_size=50,
+                            tolerance_grad=1e-12, tolerance_change=1e-14,
                             line_search_fn="strong_wolfe")
     Xtr, sq = Xt[tr], torch.sqrt(Jt[tr])
+    bar = progress(total=2 * iterations, desc="training V (loss evaluations)",
+                   leave=False) if progress else None
 
     def closure():
         opt.zero_grad()
         loss = ((torch.sqrt(net.value(Xtr) + 1e-9) - sq) ** 2).mean()
         loss.backward()
+        if bar is not None:
+            bar.update(1)
         return loss
 
-    it = range(iterations)
-    if progress:
-        it = progress(it, desc="training V", leave=False)
-    for _ in it:
-        opt.step(closure)
+    opt.step(closure)
+    if bar is not None:
+        bar.close()
     net.eval()
     torch.set_num_threads(threads)
     with torch.no_grad():
