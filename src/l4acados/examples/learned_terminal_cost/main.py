@@ -69,8 +69,8 @@ class Settings:
 
     @classmethod
     def quick_mode(cls) -> Settings:
-        return cls(quick=True, steps=60, trajectories=2, sample_steps=40, perturbations=0,
-                   iterations=200, aggregation_rounds=1, episodes=1)
+        return cls(quick=True, steps=60, trajectories=2, sample_steps=25, perturbations=0,
+                   iterations=100, aggregation_rounds=1, episodes=1)
 
 
 class PlainMPC:
@@ -325,7 +325,7 @@ def _run(settings: Settings, out: Path | None, tqdm) -> dict:
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "learned_terminal_cost.json").write_text(json.dumps(summary, indent=2))
-        _plot(runs, out / "learned_terminal_cost.png")
+        _plot(runs, summary, out / "learned_terminal_cost.png")
     return summary
 
 
@@ -347,13 +347,13 @@ def table(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def _plot(runs: dict, path: Path) -> None:
+def _plot(runs: dict, summary: dict, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    fig, axes = plt.subplots(1, 4, figsize=(17, 3.6))
     for (name, rs), color in zip(runs.items(), ("C0", "C1", "C2"), strict=False):
         r = rs[0]
         t = np.arange(r["X"].shape[0]) * DT
@@ -364,6 +364,21 @@ def _plot(runs: dict, path: Path) -> None:
     axes[1].set(xlabel="t [s]", ylabel="F [N]", title="force")
     axes[2].set(xlabel="t [s]", ylabel="cost", title="accumulated closed-loop cost")
     axes[0].legend(fontsize=8)
+    # the learner's closed-loop cost with the V of each fit: on the training starts while
+    # aggregating (fits 0 .. R-1), then the final V on the held-out episodes
+    ax = axes[3]
+    rounds = [h for h in summary["fit"]["rounds"] if "learner_cost_on_training_starts" in h]
+    names = list(runs)
+    ax.plot([h["round"] for h in rounds], [h["learner_cost_on_training_starts"] for h in rounds],
+            "o--", color="C0", label=f"{names[0]} (training starts)")
+    final = summary["controllers"][names[0]]["cost"]
+    ax.plot([len(rounds)], [final], "s", color="C0", label=f"{names[0]} (held-out)")
+    for name, color in zip(names[1:], ("C1", "C2"), strict=False):
+        ax.axhline(summary["controllers"][name]["cost"], color=color, ls=":",
+                   label=f"{name} (held-out)")
+    ax.set(xlabel="fit of V (0: long-horizon data only)", ylabel="mean closed-loop cost",
+           yscale="log", title="data aggregation")
+    ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
