@@ -1,24 +1,41 @@
 r"""Learned terminal cost: a short horizon with a value network vs short and long alone.
 
-1. The long-horizon MPC (``N = 40``, 2 s) swings the cart-pole up in closed loop from
-   random states near hanging; every visited state (and perturbed copies) is labelled with
-   its optimal cost :math:`J^*_{40}(x)`.
-2. A network :math:`V_\theta(x) = \tfrac12\lVert r_\theta(x)\rVert^2` is fitted to these
-   cost-to-go samples (:mod:`.value`); then (full mode) rounds of data aggregation: the
-   short horizon with the current :math:`V_\theta` runs from the training starts, the
-   states it visits are labelled by the long horizon, and :math:`V_\theta` is refitted.
-3. Closed loop from held-out initial states, three controllers, SQP to 1e-6:
-   the short horizon (``N = 10``) with :math:`V_\theta` as terminal cost
-   (``ResidualLearningMPC(ocp, terms=[LearnedCost(V, stage="terminal")])``, the network
-   evaluated once per SQP iteration by PyTorch), the short horizon alone, and the long
-   horizon alone (both plain acados).
+1. The long-horizon MPC (``N_long = 40``, 2 s, plain acados SQP) swings the cart-pole up in
+   closed loop from random states near hanging. The label is *terminal-consistent*: at every
+   step the state :math:`x_{10}` of its plan and the cost of the plan's tail from there, which
+   is the optimal cost :math:`J^*_{30}(x_{10})` of the remaining 30-step problem (principle of
+   optimality; :mod:`.value`). With :math:`V = J^*_{30}` the short horizon *is* the long one:
+   :math:`\min \sum_{k<10} \Delta t\,\ell + J^*_{30}(x_{10}) = J^*_{40}(x_0)`. (Fitting
+   :math:`J^*_{40}` instead makes the short controller look 10 steps further than the long
+   one.) Full mode adds perturbed copies of :math:`x_{10}`, labelled by a 30-step solver
+   warm-started from the plan's tail.
+2. :math:`V_\theta(x) = \tfrac12\lVert r_\theta(x)\rVert^2` (MLP plus a linear path, tanh,
+   :math:`\sin\theta, \cos\theta` and the unwrapped :math:`\theta` as features) is fitted by
+   L-BFGS. Then rounds of data aggregation (DAgger): the short horizon with the current
+   :math:`V_\theta` runs from the training starts; the terminal states :math:`x_{10}` of *its*
+   plans are labelled by the 30-step solver (warm-started along the loop) and the long
+   horizon's tail at the states it visits is added; :math:`V_\theta` is refitted on all of it.
+3. Closed loop from held-out initial states, three controllers, SQP to 1e-6: the short
+   horizon (``N = 10``) with :math:`V_\theta` as terminal cost
+   (``ResidualLearningMPC(ocp, terms=[LearnedCost(V, stage="terminal")])``, a
+   ``NONLINEAR_LS`` terminal cost on the ``k`` rows of :math:`r_\theta`, the network
+   evaluated by PyTorch once per SQP iteration), the short horizon alone and the long horizon
+   alone (both plain acados).
 
-Reported per controller: closed-loop cost :math:`\sum_t \Delta t\,\ell(x_t, u_t)`, success
-(upright at the end), time per step. The claim measured: the short horizon with the learned
-terminal cost comes within a few percent of the long horizon's closed-loop cost at a
-fraction of its time. Writes ``learned_terminal_cost.{json,png}`` into ``--out``.
+Reported per controller: closed-loop cost :math:`\sum_t \Delta t\,\ell(x_t, u_t)` over 5 s,
+success (upright at the end), wall time per step, the part of it spent in acados, SQP
+iterations per step and solves that did not converge. Writes
+``learned_terminal_cost.{json,png}`` into ``--out``.
 
-Run: ``python -m l4acados.examples.learned_terminal_cost.main [--quick] [--out DIR]``
+**The claim** (issue 18): the short horizon with the learned terminal cost comes within a few
+percent of the long horizon's closed-loop cost at a fraction of its time. Measured by the
+full mode (8 held-out episodes; timings taken on a 2-core machine shared with other jobs):
+
+@@RESULT@@
+
+Run: ``l4acados learned-terminal-cost [--quick] [--out DIR]`` (or
+``python -m l4acados.examples.learned_terminal_cost.main``). Quick mode (CI) trains on a few
+dozen samples and shows the pipeline, not the claim.
 """
 
 from __future__ import annotations
@@ -60,17 +77,21 @@ class Settings:
     trajectories: int = 16  #: long-horizon closed loops sampled (training starts)
     sample_steps: int = 100
     perturbations: int = 2  #: perturbed copies of each sampled terminal state
-    iterations: int = 500  #: L-BFGS iterations per fit
+    iterations: int = 400  #: L-BFGS iterations per fit (at most)
     #: rounds of data aggregation: closed loops of the short horizon with the current V
     #: from the training starts, its terminal states labelled, V refitted
     aggregation_rounds: int = 3
+    #: before the rounds, aggregate along the closed loops of the short horizon *alone*:
+    #: the states a failing short controller reaches, labelled (coverage DAgger's first
+    #: rounds, from a V fitted on the teacher's states only, do not reach)
+    explore: bool = True
     episodes: int = 8  #: held-out initial states of the comparison
     seed: int = 0
 
     @classmethod
     def quick_mode(cls) -> Settings:
         return cls(quick=True, steps=60, trajectories=2, sample_steps=25, perturbations=0,
-                   iterations=100, aggregation_rounds=1, episodes=1)
+                   iterations=100, aggregation_rounds=1, explore=False, episodes=1)
 
 
 class PlainMPC:
@@ -244,11 +265,6 @@ def _run(settings: Settings, out: Path | None, tqdm) -> dict:
         closed_loop(long_mpc, x0, s.sample_steps, on_step=teacher)
     if bar is not None:
         bar.close()
-    t_data = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    net, fit = train_value(np.array(X), np.array(J), iterations=s.iterations, seed=s.seed,
-                           progress=tqdm)
-    history = [dict(fit, round=0)]
 
     def aggregate(ctrl, x, ok):
         # the learner's terminal state, labelled by the tail horizon (warm-started from
@@ -268,7 +284,23 @@ def _run(settings: Settings, out: Path | None, tqdm) -> dict:
         if bar is not None:
             bar.update(1)
 
+    if s.explore:
+        short = PlainMPC(N_SHORT)
+        bar = tqdm(total=len(starts) * s.sample_steps,
+                   desc="aggregation along the short horizon alone") if tqdm else None
+        for x0 in starts:
+            tail.reset(x0)
+            long_mpc.reset(x0)
+            closed_loop(short, x0, s.sample_steps, on_step=aggregate)
+        if bar is not None:
+            bar.close()
+    t_data = time.perf_counter() - t0
     t_agg = 0.0
+    t0 = time.perf_counter()
+    net, fit = train_value(np.array(X), np.array(J), iterations=s.iterations, seed=s.seed,
+                           progress=tqdm)
+    history = [dict(fit, round=0)]
+
     for r in range(s.aggregation_rounds):
         learner = LearnedTerminalMPC(N_SHORT, net)
         ta = time.perf_counter()

@@ -28,7 +28,7 @@ wrapped *and* unwrapped: the stage cost penalises the unwrapped :math:`\theta`, 
 :math:`V` is not periodic in it), two tanh layers (smooth, so the SQP sees a smooth
 terminal cost), value :math:`V_\theta(x) = \tfrac12\lVert r_\theta(x)\rVert^2 \ge 0` (a
 least-squares terminal cost with Gauss-Newton curvature :math:`\hat L^\top \hat L \succeq 0`).
-Trained by full-batch L-BFGS on
+Trained by full-batch L-BFGS, early-stopped on a held-out 20 %, on
 :math:`\big(\sqrt{V_\theta(x)} - \sqrt{J(x)}\big)^2`: errors relative to the size of the
 cost, so the small values near upright count as much as the large ones near hanging.
 """
@@ -81,7 +81,9 @@ def train_value(X: np.ndarray, J: np.ndarray, *, k: int = 8, width: int = 64,
                 init: ValueNetwork | None = None) -> tuple[ValueNetwork, dict]:
     """Fit :class:`ValueNetwork` to the samples ``X (n, 4)``, ``J (n,)``; returns it (eval
     mode) and fit statistics (relative RMS error of :math:`V` on the training samples and
-    on a held-out 20 %). ``init``: start from these weights (a refit after aggregation)."""
+    on a held-out 20 %, which also picks the iterate: early stopping, so the held-out
+    figure is optimistic). ``init``: start from these weights (a refit after
+    aggregation)."""
     torch.manual_seed(seed)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # a tiny network: threads only cost here
@@ -100,13 +102,21 @@ def train_value(X: np.ndarray, J: np.ndarray, *, k: int = 8, width: int = 64,
                             tolerance_grad=1e-12, tolerance_change=1e-14,
                             line_search_fn="strong_wolfe")
     Xtr, sq = Xt[tr], torch.sqrt(Jt[tr])
+    Xva, sq_va = Xt[val], torch.sqrt(Jt[val])
     bar = progress(total=2 * iterations, desc="training V (loss evaluations)",
                    leave=False) if progress else None
+    # early stopping: keep the weights with the lowest held-out loss seen (the labels come
+    # from local solvers and are noisy; run to convergence, L-BFGS fits the noise)
+    best: list = [np.inf, None]
 
     def closure():
         opt.zero_grad()
         loss = ((torch.sqrt(net.value(Xtr) + 1e-9) - sq) ** 2).mean()
         loss.backward()
+        with torch.no_grad():
+            lv = float(((torch.sqrt(net.value(Xva) + 1e-9) - sq_va) ** 2).mean())
+        if lv < best[0]:
+            best[0], best[1] = lv, {n: t.detach().clone() for n, t in net.state_dict().items()}
         if bar is not None:
             bar.update(1)
         return loss
@@ -114,6 +124,7 @@ def train_value(X: np.ndarray, J: np.ndarray, *, k: int = 8, width: int = 64,
     opt.step(closure)
     if bar is not None:
         bar.close()
+    net.load_state_dict(best[1])
     net.eval()
     torch.set_num_threads(threads)
     with torch.no_grad():
