@@ -31,7 +31,41 @@ iterations per step and solves that did not converge. Writes
 percent of the long horizon's closed-loop cost at a fraction of its time. Measured by the
 full mode (8 held-out episodes; timings taken on a 2-core machine shared with other jobs):
 
-@@RESULT@@
+**MISS.** This code, full mode (run of 2026-12-16; the machine's load average 7 to 10):
+
+   =========================  ================  =======  =======  =========  ==========  ======
+   controller                 cost (mean of 8)  success  ms/step  in acados  SQP it/step  failed
+   =========================  ================  =======  =======  =========  ==========  ======
+   short N=10 + learned V                263.8      6/8    21.94       6.60        28.5     156
+   short N=10                            719.0      0/8    11.08      11.05        25.6     154
+   long N=40                             110.3      8/8     1.78       1.76         4.1       0
+   =========================  ================  =======  =======  =========  ==========  ======
+
+Cost ratio 2.39 (learned episodes 110 to 519 against 104 to 119 for the long horizon), time
+ratio 12.3. V: 15 008 samples, relative RMS error 0.057 (train) and 0.062 (held out). Two
+earlier variants, same data pipeline: without early stopping the ratio was 3.47 (2/8
+upright, held-out error up to 0.5: the fit followed the label noise). In a run whose first
+fit had stalled at its initial weights (V close to 0), the first aggregation round
+explored widely, and that run got 1.041 (8/8 upright, fit error 0.07) but was 4.7 times
+slower. So the cost part can be reached but is not robust: it depends on where the data
+come from, not on the size of the fit error.
+
+What limits it:
+
+- *Cost*: the short controller follows the gradient of :math:`V_\theta` at
+  :math:`x_{10}`, and a fit within 5 to 7 % in value does not get that gradient right
+  everywhere. The labels come from local solvers and are noisy: from a cold start the
+  30-step solver can find a worse optimum (116 against 61 on a test state), so labels are
+  warm-started, but some are still off. Data aggregation does not make the learner better
+  round after round (cost on the training starts 179, 420, 344).
+- *Time*: more SQP iterations (2.5 to 12 times those of the long horizon) and solves that
+  reach the limit of 100 iterations. The Gauss-Newton curvature :math:`\hat L^\top\hat L`
+  of :math:`\tfrac12\lVert r_\theta\rVert^2` leaves out :math:`\sum_i r_i \nabla^2 r_i`, and
+  :math:`r` is not small away from upright, so convergence is linear. Each iteration also
+  pays for l4acados' Python loop and the network (the "in acados" column is a third of the
+  learner's time). On this 4-state model a 40-step acados iteration is cheap (about 0.4
+  ms), so a short horizon has little time to gain. The exact learned Hessian (EXACT mode,
+  in progress) is the next thing to try.
 
 Run: ``l4acados learned-terminal-cost [--quick] [--out DIR]`` (or
 ``python -m l4acados.examples.learned_terminal_cost.main``). Quick mode (CI) trains on a few
