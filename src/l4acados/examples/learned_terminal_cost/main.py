@@ -442,7 +442,7 @@ def _plot(runs: dict, summary: dict, path: Path) -> None:
     for name, color in zip(names[1:], ("C1", "C2"), strict=False):
         ax.axhline(summary["controllers"][name]["cost"], color=color, ls=":",
                    label=f"{name} (held-out)")
-    ax.set(xlabel="fit of V (0: long-horizon data only)", ylabel="mean closed-loop cost",
+    ax.set(xlabel="fit of V (0: before the aggregation rounds)", ylabel="mean closed-loop cost",
            yscale="log", title="data aggregation")
     ax.legend(fontsize=7)
     fig.tight_layout()
