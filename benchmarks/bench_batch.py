@@ -16,7 +16,7 @@ After the timing, one RTI iteration of the batch and of the loop from the same i
 ``max_abs_X_batch_minus_loop`` (round-off: the batch computes what the loop computes).
 
 Targets (PASS/MISS): batched ≤ 1.2 × floor; fixed cost per instance beyond acados and the
-model ≤ 5 µs; ``n_batch = 1`` ≤ 1.1 × single; ``n_batch = 64`` faster than the loop.
+model ≤ 5 µs; ``n_batch = 1`` ≤ 1.1 × single; every ``n_batch > 1`` faster than the loop.
 Configurations: the list backend (every acados) and, where acados has
 ``AcadosOcpBatchSolver`` (acados from source, ``ACADOS_SOURCE_DIR``), the batch solver at 1
 and 2 OpenMP threads. Targets are judged on the minimum over the interleaved rounds (the
@@ -244,9 +244,9 @@ def main(argv=None) -> int:
                            f"({r['batched_over_single_min']:.2f}x; median "
                            f"{r['batched_over_single']:.2f}x)",
                            r["batched_over_single_min"] <= 1.1))
-        if r["n_batch"] == 64:
-            checks.append((f"{tag}: faster than 64 ResidualLearningMPCs (loop/batched "
-                           f"{r['loop_over_batched_min']:.2f}x; median "
+        if r["n_batch"] > 1:
+            checks.append((f"{tag}: faster than {r['n_batch']} ResidualLearningMPCs "
+                           f"(loop/batched {r['loop_over_batched_min']:.2f}x; median "
                            f"{r['loop_over_batched']:.2f}x)", r["loop_over_batched_min"] > 1.0))
     fixed = {}
     for be in dict.fromkeys(c[0] for c in configs):

@@ -1,7 +1,8 @@
 """benchmarks/bench_batch.py in its quick mode: structure of the result, the split adds up,
-batched and looped controllers give the same trajectories (1e-10), and the one timing
-relation that holds with a wide margin even on a loaded machine (8 instances in one batch
-beat 8 independent controllers: one model call instead of 8).
+batched and looped controllers give the same trajectories (1e-10), the ratios are the
+ones of the measured times, and every speed claim comes as a PASS/MISS target (judged by
+the benchmark, not here: timings depend on the machine's load; e.g. "8 instances in one
+batch beat 8 independent controllers").
 
 Runs the script in a process of its own, as users run it. (In the test process torch would
 be called after acados' libraries were loaded with RTLD_GLOBAL, and the PyPI build's
@@ -16,6 +17,8 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_batch.py"
 
@@ -37,10 +40,24 @@ def test_bench_batch_quick(tmp_path):
         assert 0 < m["acados_s"] and 0 < m["model_s"] and 0 < m["batched_s"]
         split = r["split_in_batched_s"]
         assert split["model"] > 0 and split["acados"] > 0 and split["ours"] >= 0
-        if r["n_batch"] == 8:
-            assert m["loop_s"] > m["batched_s"], r
+        # the ratios the targets are judged on are those of the measured minima
+        assert r["loop_over_batched_min"] == pytest.approx(m["loop_s"] / m["batched_s"])
+        assert r["batched_over_floor_min"] == pytest.approx(
+            m["batched_s"] / (m["acados_s"] + m["model_s"]))
+        if r["n_batch"] == 1:
+            assert r["batched_over_single_min"] == pytest.approx(m["batched_s"] / m["single_s"])
         # the batch computes what the independent controllers compute
         assert r["max_abs_X_batch_minus_loop"] <= 1e-10, r
-    assert result["targets"] and all(isinstance(t["pass"], bool) for t in result["targets"])
+    targets = result["targets"]
+    assert targets and all(isinstance(t["pass"], bool) for t in targets)
+    # one target per claim and row: batched vs floor, n=1 vs single, n=8 vs the loop of 8
+    texts = [t["text"] for t in targets]
+    for r in result["rows"]:
+        tag = f"{r['model']} {r['config']} n={r['n_batch']}:"
+        assert sum(t.startswith(tag) for t in texts) == 2, (tag, texts)
+        if r["n_batch"] == 8:
+            assert any(t.startswith(f"{tag} faster than 8 ResidualLearningMPCs") for t in texts)
+    for t in targets:
+        assert ("PASS  " if t["pass"] else "MISS  ") + t["text"] in proc.stdout
     for fixed in result["fixed_cost"].values():
         assert set(fixed["per_instance_us"]) == {"1", "8"}

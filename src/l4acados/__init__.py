@@ -38,6 +38,7 @@ _LAZY = {
     "StageLayout": "l4acados.controllers.terms",
     "LearnedCost": "l4acados.learned",
     "LearnedConstraint": "l4acados.learned",
+    "capture_acados_output": "l4acados._output",
 }
 
 

@@ -43,7 +43,8 @@ import tempfile
 from collections import Counter
 from collections.abc import Iterator
 
-__all__ = ["CCapture", "capture", "log_summary", "set_verbose", "verbose"]
+__all__ = ["CCapture", "CapturedOutput", "capture", "capture_acados_output", "log_summary",
+           "set_verbose", "verbose"]
 
 logger = logging.getLogger("l4acados.acados")
 
@@ -307,3 +308,82 @@ def log_summary(log: logging.Logger = logger) -> str | None:
     if text is not None:
         log.log(logging.WARNING if failed else logging.INFO, "%s", text)
     return text
+
+
+class CapturedOutput:
+    """What :func:`capture_acados_output` caught; filled when its block ends.
+
+    Attributes
+    ----------
+    text : str
+        Everything printed in the block: first what reached descriptor 1 (C's ``stdout``:
+        libacados, the compiler, ``make``), then what Python code wrote to
+        :data:`sys.stdout` (e.g. ``acados_template``'s build messages).
+    """
+
+    def __init__(self) -> None:
+        self.text = ""
+
+    @property
+    def lines(self) -> list[str]:
+        """The non-empty lines of :attr:`text`, stripped."""
+        return [ln.strip() for ln in self.text.splitlines() if ln.strip()]
+
+    def __repr__(self) -> str:
+        return f"CapturedOutput({len(self.lines)} lines)"
+
+
+@contextlib.contextmanager
+def capture_acados_output() -> Iterator[CapturedOutput]:
+    """Capture what acados prints inside a ``with`` block, e.g. around plain acados calls.
+
+    l4acados' own controllers and builds capture acados' C output already (re-emitted
+    through ``logging``). This is for code that calls acados directly (an
+    ``AcadosOcpSolver`` built by hand, ``solver.solve()``, ``solver.print_statistics()``)::
+
+        with l4acados.capture_acados_output() as out:
+            status = solver.solve()
+        print(len(out.lines), "lines from acados")
+
+    What is captured: descriptor 1 (C's ``stdout``, also child processes such as ``make``;
+    C's buffered output is flushed on entry and on exit) and Python's :data:`sys.stdout`.
+    Nothing of it reaches the terminal; each line is also logged (``DEBUG``, logger
+    ``l4acados.acados``). It captures also with :func:`set_verbose` on or
+    ``L4ACADOS_VERBOSE=1`` (an explicit request). Blocks nest; descriptor 1 is
+    process-wide, so other threads' output in the block is captured too.
+
+    Yields
+    ------
+    CapturedOutput
+        Empty inside the block; ``.text`` / ``.lines`` hold the output after it.
+    """
+    import io
+    import sys
+
+    result = CapturedOutput()
+    libc = _libc()
+
+    def flush_c() -> None:
+        with contextlib.suppress(Exception):
+            if libc is not None:
+                libc.fflush(None)
+
+    with contextlib.suppress(Exception):
+        sys.stdout.flush()
+    flush_c()  # what C buffered before the block goes where it was meant to
+    saved = os.dup(1)
+    buf = io.StringIO()
+    with tempfile.TemporaryFile(prefix="l4acados-captured-") as file:
+        os.dup2(file.fileno(), 1)
+        try:
+            with contextlib.redirect_stdout(buf):
+                yield result
+        finally:
+            flush_c()  # what C buffered inside the block lands in the file
+            os.dup2(saved, 1)
+            os.close(saved)
+            file.seek(0)
+            c_text = file.read().decode(errors="replace")
+            result.text = c_text + buf.getvalue()
+            for line in result.lines:
+                logger.debug("acados: %s", line)
