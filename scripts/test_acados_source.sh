@@ -3,6 +3,8 @@
 # ACADOS_SOURCE_DIR), in a virtual environment of its own that has no PyPI acados in it.
 #
 #   scripts/test_acados_source.sh [pytest args]      (make test-acados-source)
+#   scripts/test_acados_source.sh --install-only     only set up its environment (.ci/run
+#                                                    does that while the first suite runs)
 #
 # Which acados: $ACADOS_SOURCE_DIR if set (any acados >= 0.4 a user built); else the acados
 # v0.6.0 release in ../shared/vendor/acados, built once per machine by its build.sh. With
@@ -13,6 +15,11 @@ cd "$HERE"
 PYTHON="${PYTHON:-python3}"
 VENV="${VENV_SOURCE:-.venv-acados-source}"
 VENDOR="$HERE/../shared/vendor/acados/build.sh"
+INSTALL_ONLY=0
+if [ "${1:-}" = "--install-only" ]; then
+    INSTALL_ONLY=1
+    shift
+fi
 
 if [ -z "${ACADOS_SOURCE_DIR:-}" ]; then
     if [ -x "$VENDOR" ] || [ -f "$VENDOR" ]; then
@@ -46,6 +53,10 @@ fi
 if "$VENV/bin/python" -c "import acados" >/dev/null 2>&1; then
     echo "test-acados-source: error: the PyPI acados is installed in $VENV; expected none" >&2
     exit 1
+fi
+if [ "$INSTALL_ONLY" = 1 ]; then
+    echo "test-acados-source: environment $VENV ready" >&2
+    exit 0
 fi
 export L4ACADOS_EXPECT_ACADOS=source
 "$VENV/bin/python" -m pytest -n 2 --dist loadfile "$@"
