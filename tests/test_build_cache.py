@@ -43,8 +43,9 @@ def result(proc: subprocess.Popen) -> dict:
 
 
 def test_cache_reused_across_processes(cache_dir, tmp_path):
-    first = result(run_script(cache_dir, "cp_cache", True, tmp_path))
-    second = result(run_script(cache_dir, "cp_cache", True, tmp_path))
+    # the default cart-pole controller (other tests build it too: the first run may load it)
+    first = result(run_script(cache_dir, "cartpole", True, tmp_path))
+    second = result(run_script(cache_dir, "cartpole", True, tmp_path))
     assert second["cached"]
     assert second["dir"] == first["dir"]
     assert second["u"] == first["u"]

@@ -11,6 +11,8 @@ bounds active. SQP at tol 1e-10 and SQP-RTI over a
 few closed-loop steps: the same status and iteration counts, X, U, pi and lam equal to
 1e-8. With ``exact_hess_dyn = 0`` acados drops the dynamics' curvature and so do we (the
 model is not asked for a Hessian). The external linearization with EXACT is refused.
+The plain references are built with acados' ctypes interface (the same C solver, a fifth
+of the Cython build time).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from _pair import solve_both
 from l4acados import ResidualLearningMPC, acados_template
 from l4acados.build import build_ocp_solver
 from l4acados.errors import UnsupportedOcpError
@@ -172,8 +175,10 @@ def reference_ocp(typ: str, residual: str, **kw):
 
 
 def ours_ocp(typ: str, residual: str, **kw):
-    return _ocp(typ, f"exh_our_{residual}_{typ}_{kw.get('exact_hess_dyn', 1)}"
-                f"{kw.get('regularize') or ''}".lower(), **kw)
+    """The OCP our controller gets. Its built solver depends on neither the residual (a
+    parameter) nor ``typ`` (our SQP loop runs acados' SQP-RTI): one name, one build."""
+    return _ocp(typ, f"exh_our_{kw.get('exact_hess_dyn', 1)}{kw.get('regularize') or ''}"
+                .lower(), **kw)
 
 
 _X, _U = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
@@ -189,7 +194,7 @@ def true_step(x, u, residual):
 
 
 def _pair(typ, residual, **kw):
-    ref = build_ocp_solver(reference_ocp(typ, residual, **kw))[0]
+    ref = build_ocp_solver(reference_ocp(typ, residual, **kw), use_cython=False)[0]
     model = RESIDUALS[residual][1]()
     mpc = ResidualLearningMPC(ours_ocp(typ, residual, **kw), B=B_RES, residual_model=model)
     return ref, mpc, model
@@ -204,11 +209,7 @@ def _compare(ref, mpc, residual, typ):
     x = X0.copy()
     iters = []
     for step in range(STEPS):
-        for s in (ref, mpc):
-            s.set(0, "lbx", x)
-            s.set(0, "ubx", x)
-        status_ref = ref.solve()
-        status = mpc.solve(raise_on_failure=False)
+        status_ref, status = solve_both(ref, mpc, x)
         assert status == status_ref, f"step {step}"
         if typ == "SQP":
             assert status == 0
@@ -261,7 +262,7 @@ def test_exact_hess_dyn_off_as_acados_and_no_hessian_computed():
 def test_curvature_matters_here():
     """Without the residual's curvature (exact_hess_dyn on in acados, the residual's Hessian
     dropped) the SQP iterates differ: the test problems above are not blind to it."""
-    ref = build_ocp_solver(reference_ocp("SQP", "analytic"))[0]
+    ref = build_ocp_solver(reference_ocp("SQP", "analytic"), use_cython=False)[0]
     mpc = ResidualLearningMPC(ours_ocp("SQP", "analytic", exact_hess_dyn=0), B=B_RES,
                               residual_model=CountingModel())
     for s in (ref, mpc):

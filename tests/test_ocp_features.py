@@ -17,6 +17,10 @@ from l4acados.models import CallableResidualModel
 
 PAR = CartPoleParameters()
 DT = 1.0 / 20
+#: the model name of the external-mode tests: there our controller's OCP (discrete dynamics
+#: from parameters) is the same for the ERK, IRK and DISCRETE nominal models, so one name
+#: lets the build cache share its solver (the plain references differ and are built apart)
+EXTERNAL = "cartpole"
 
 
 def compare(ocp, mode, steps=10, set_p=None):
@@ -45,7 +49,7 @@ def test_costs_and_user_parameters(cost):
 
 
 def test_irk_integrator_external_mode():
-    ocp = cartpole_ocp(PAR, integrator="IRK", name="cp_irk")
+    ocp = cartpole_ocp(PAR, integrator="IRK", name=EXTERNAL)
     # enough Newton iterations that both integrators converge to round-off (the OCP's
     # IRK warm-starts its stage values, the standalone one does not)
     ocp.solver_options.sim_method_newton_iter = 8
@@ -53,7 +57,7 @@ def test_irk_integrator_external_mode():
 
 
 def test_external_mode_with_casadi_nominal_sensitivities():
-    ocp = cartpole_ocp(PAR, name="cp_ext_casadi")
+    ocp = cartpole_ocp(PAR, name=EXTERNAL)
     ref = build_ocp_solver(ocp, use_cython=False)[0]
     mpc = ResidualLearningMPC(ocp, linearization="external", nominal_sensitivities="casadi")
     assert mpc.integrators == ()  # no integrator: one mapped CasADi call per iteration
@@ -83,7 +87,7 @@ def test_discrete_nominal_dynamics_external_mode():
 
     from l4acados.transform import erk_step
 
-    ocp = cartpole_ocp(PAR, name="cp_discrete")
+    ocp = cartpole_ocp(PAR, name=EXTERNAL)
     m = ocp.model
     p0 = ca.SX.sym("p", 0)
     fc = ca.Function("fc", [m.x, m.u, p0], [m.f_expl_expr])

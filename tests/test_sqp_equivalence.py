@@ -9,7 +9,9 @@ equal to 1e-8, and (from a cold start) our statistics equal to acados' (QP statu
 iterations per SQP iteration, residuals per iterate).
 
 Every solver is built once (module fixture); each test takes fresh solvers from the build
-cache, so tests do not share iterates or options.
+cache, so tests do not share iterates or options. The plain acados references are built
+with acados' ctypes interface (the same C solver as with Cython, about a fifth of the build
+time); ours with the default (Cython), as users build it.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import numpy as np
 import pytest
 
 from _analytic_residual import A_, B_, B_RES, C_, g_jac, g_numpy
+from _pair import solve_both
 from l4acados import ResidualLearningMPC
 from l4acados.build import build_ocp_solver
 from l4acados.examples.pendulum.model import CartPoleParameters, cartpole_ocp, cartpole_rk4
@@ -153,12 +156,12 @@ def solvers():
     """Build every solver once; each call of the returned factory gives fresh solvers."""
     for case in CASES.values():
         for typ in ("SQP", "SQP_RTI"):
-            build_ocp_solver(case.reference(typ))
+            build_ocp_solver(case.reference(typ), use_cython=False)
         ResidualLearningMPC(case.ours("SQP"), **case.kwargs())
 
     def make(name: str, typ: str):
         case = CASES[name]
-        ref = build_ocp_solver(case.reference(typ))[0]
+        ref = build_ocp_solver(case.reference(typ), use_cython=False)[0]
         mpc = ResidualLearningMPC(case.ours(typ), **case.kwargs())
         if case.stage_p:
             for k in range(N + 1):
@@ -191,11 +194,7 @@ def closed_loop(ref, mpc, case, typ):
     x = X0.copy()
     iters, U_first = [], None
     for step in range(STEPS):
-        for s in (ref, mpc):
-            s.set(0, "lbx", x)
-            s.set(0, "ubx", x)
-        status_ref = ref.solve()
-        status = mpc.solve(raise_on_failure=False)
+        status_ref, status = solve_both(ref, mpc, x)
         stats = mpc.get_stats()
         assert status == status_ref
         X, U = mpc.get_solution()
@@ -245,7 +244,7 @@ def test_sqp_rti_equals_acados_sqp_rti(solvers, name):
 
 def test_active_state_and_path_constraints():
     """The 'bounds' OCP is a fair test: the v bound and the tip constraint are active."""
-    ref = build_ocp_solver(bounds_ocp("SQP"))[0]
+    ref = build_ocp_solver(bounds_ocp("SQP"), use_cython=False)[0]
     ref.set(0, "lbx", X0)
     ref.set(0, "ubx", X0)
     assert ref.solve() == 0
@@ -327,7 +326,7 @@ def test_options_from_solver_options_as_acados():
         so.qp_solver_warm_start = 1
         return o
 
-    ref = build_ocp_solver(ocp())[0]
+    ref = build_ocp_solver(ocp(), use_cython=False)[0]
     mpc = ResidualLearningMPC(ocp())
     iters, _ = closed_loop(ref, mpc, CASES["bounds"], "SQP")
     assert all(i < 200 for i in iters)  # converged, as acados
@@ -354,7 +353,7 @@ def test_eval_residual_at_max_iter_as_acados(solvers):
         return o
 
     for flag, expected in ((True, 0), (False, 2)):
-        ref = build_ocp_solver(ocp(flag))[0]
+        ref = build_ocp_solver(ocp(flag), use_cython=False)[0]
         mpc = ResidualLearningMPC(ocp(flag))
         for s in (ref, mpc):
             s.set(0, "lbx", X0)

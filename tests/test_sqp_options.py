@@ -22,7 +22,9 @@ PAR = CartPoleParameters()
 
 
 def _ocp(typ="SQP"):
-    return cartpole_ocp(PAR, nlp_solver_type=typ, name="sqpopt_cp")
+    # the default cart-pole's name: our controller's solver is the one other tests build
+    # (shared through the build cache; acados' SQP options are read, not built in)
+    return cartpole_ocp(PAR, nlp_solver_type=typ, name="cartpole")
 
 
 def _assert_nothing_built(cache):

@@ -178,7 +178,9 @@ def test_bad_task_lists_are_rejected_before_anything_runs(tmp_path):
     assert not list(tmp_path.iterdir())
 
 
-def test_without_ray_the_error_says_what_to_install(monkeypatch):
+@pytest.fixture
+def without_ray(monkeypatch):
+    """``import ray`` fails inside the test, as where ray is not installed."""
     import builtins
 
     real = builtins.__import__
@@ -189,6 +191,9 @@ def test_without_ray_the_error_says_what_to_install(monkeypatch):
         return real(name, *args, **kwargs)
 
     monkeypatch.setattr(builtins, "__import__", no_ray)
+
+
+def test_without_ray_the_error_says_what_to_install(without_ray):
     with pytest.raises(OptionalDependencyError, match=r"l4acados\[ray\]"):
         run_tasks([Task("x", T.noisy_mean, {"seed": 0, "mu": 0.0})], ray="local",
                   progress=False)
@@ -221,9 +226,8 @@ def test_summary_confidence_interval():
     assert rate.ci_low == 0.0 and rate.ci_high > rate.mean
 
 
-def test_cli_options_and_the_missing_ray_message(monkeypatch):
+def test_cli_options_and_the_missing_ray_message(request):
     import argparse
-    import builtins
 
     from l4acados.study.cli import add_study_arguments, runner_options
 
@@ -235,13 +239,6 @@ def test_cli_options_and_the_missing_ray_message(monkeypatch):
     assert p.parse_args(["--ray", "auto"]).ray == "auto"
     with pytest.raises(SystemExit):
         p.parse_args(["--workers", "0"])
-    real = builtins.__import__
-
-    def no_ray(name, *args, **kwargs):
-        if name == "ray":
-            raise ImportError("No module named 'ray'")
-        return real(name, *args, **kwargs)
-
-    monkeypatch.setattr(builtins, "__import__", no_ray)
+    request.getfixturevalue("without_ray")  # from here on
     with pytest.raises(SystemExit, match=r"pip install 'l4acados\[ray\]'"):
         runner_options(p.parse_args(["--ray", "auto"]))
