@@ -106,3 +106,26 @@ def test_c_buffered_output_goes_where_it_was_printed(tmp_path):
     assert proc.stdout == "before the block\nafter the block\n"
     assert sum(QP_FAILURE in ln for ln in res["lines"]) == 1, res
     assert res["lines"][-1] == "inside the block"
+
+
+NO_STDOUT = textwrap.dedent('''
+    import ctypes, json, os, sys
+    import l4acados
+    sys.stdout.flush()
+    os.close(1)  # a process without descriptor 1 (a daemon, a closed pipe)
+    libc = ctypes.CDLL(None)
+    with l4acados.capture_acados_output() as out:
+        libc.printf(b"inside the block\\n")
+    sys.stderr.write("RESULT " + json.dumps({"lines": out.lines,
+                                             "fd1": os.path.exists("/proc/self/fd/1")}))
+''')
+
+
+def test_without_descriptor_1(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
+    env["PYTHONPATH"] = str(SRC) + os.pathsep + env.get("PYTHONPATH", "")
+    proc = subprocess.run([sys.executable, "-c", NO_STDOUT], capture_output=True, text=True,
+                          env=env, cwd=tmp_path, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    res = json.loads(proc.stderr.rsplit("RESULT ", 1)[1])
+    assert res == {"lines": ["inside the block"], "fd1": False}

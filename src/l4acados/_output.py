@@ -371,7 +371,10 @@ def capture_acados_output() -> Iterator[CapturedOutput]:
     with contextlib.suppress(Exception):
         sys.stdout.flush()
     flush_c()  # what C buffered before the block goes where it was meant to
-    saved = os.dup(1)
+    try:
+        saved = os.dup(1)
+    except OSError:  # no descriptor 1: the block's file serves as one, closed after it
+        saved = -1
     buf = io.StringIO()
     with tempfile.TemporaryFile(prefix="l4acados-captured-") as file:
         os.dup2(file.fileno(), 1)
@@ -380,8 +383,11 @@ def capture_acados_output() -> Iterator[CapturedOutput]:
                 yield result
         finally:
             flush_c()  # what C buffered inside the block lands in the file
-            os.dup2(saved, 1)
-            os.close(saved)
+            if saved >= 0:
+                os.dup2(saved, 1)
+                os.close(saved)
+            elif file.fileno() != 1:  # (with no descriptor 1 the file may have become it)
+                os.close(1)
             file.seek(0)
             c_text = file.read().decode(errors="replace")
             result.text = c_text + buf.getvalue()
