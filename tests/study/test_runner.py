@@ -113,6 +113,27 @@ def test_exception_and_killed_worker_are_recorded_while_the_others_finish(tmp_pa
     assert {d["id"]: d["status"] for d in _lines(tmp_path)}["t3"] == "failed"
 
 
+def test_a_task_submitted_after_a_worker_died_is_run_in_a_new_pool():
+    """The pool broke (a worker was killed) before the runner waited on it: submitting the
+    next task must not raise BrokenProcessPool; the dead task is recorded, the next one
+    runs in a new pool (the race behind a flaky failure of the test above under load)."""
+    import concurrent.futures as cf
+
+    from l4acados.study.backends import ProcessBackend
+
+    backend = ProcessBackend(2)  # a free slot: the next task is submitted at once
+    try:
+        backend.submit("killed", (T.maybe_fail, {"action": "kill", "i": 0}, {}))
+        cf.wait(list(backend._running))  # the pool knows its worker died; nobody waited yet
+        backend.submit("next", (T.maybe_fail, {"action": "ok", "i": 3}, {}))
+        first = dict(backend.wait())
+        assert first["killed"]["status"] == "failed" and "died" in first["killed"]["error"]
+        assert dict(backend.wait())["next"]["result"] == {"i": 3, "square": 9}
+        assert backend.pending() == 0
+    finally:
+        backend.close()
+
+
 def test_resume_after_an_interruption_runs_the_remaining_tasks_only(tmp_path):
     """A serial study whose process is killed at its fourth task, then resumed."""
     out, marker, log = tmp_path / "out", tmp_path / "marker", tmp_path / "ran.txt"

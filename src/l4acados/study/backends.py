@@ -115,8 +115,18 @@ class ProcessBackend:
             running_suspect = any(t in self._suspects for t, _ in self._running.values())
             if running_suspect or (task_id in self._suspects and self._running):
                 return  # a suspect runs alone
+            try:
+                fut = self._pool.submit(execute, *payload)
+            except cf.process.BrokenProcessPool:
+                # a worker died since the last wait: the running tasks' futures fail as well
+                # and wait() recovers them; with none running, a new pool takes this task
+                if self._running:
+                    return
+                self._pool.shutdown(wait=False, cancel_futures=True)
+                self._pool = self._new_pool()
+                continue
             self._queue.popleft()
-            self._running[self._pool.submit(execute, *payload)] = (task_id, payload)
+            self._running[fut] = (task_id, payload)
 
     def wait(self) -> list[tuple[str, Outcome]]:
         done, _ = cf.wait(list(self._running), return_when=cf.FIRST_COMPLETED)
