@@ -85,7 +85,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from l4acados._output import capture
+from l4acados import capture_acados_output
 from l4acados.build import build_ocp_solver
 from l4acados.examples.learned_terminal_cost.problem import (
     DT,
@@ -159,12 +159,9 @@ class PlainMPC:
 
     def _solve(self) -> int:
         # plain acados prints its messages ("maximum iterations reached"): collect them into
-        # l4acados' log as the controllers do (L4ACADOS_VERBOSE=1 lets them through)
-        capture.begin()
-        try:
+        # l4acados' log (DEBUG, logger 'l4acados.acados'), as the controllers do
+        with capture_acados_output():
             return int(self.solver.solve())
-        finally:
-            capture.end()
 
     def sqp_iter(self) -> int:
         return int(self.solver.get_stats("sqp_iter"))
