@@ -228,27 +228,7 @@ def test_sor_and_dtc_match_gpytorch_inducing_point_kernel():
         gp.redistribute_inducing_points(traj, space="features")
     z_ind = gps["dtc"].inducing_points
 
-    class SGPR(gpytorch.models.ExactGP):
-        def __init__(self, x, y, likelihood):
-            super().__init__(x, y, likelihood)
-            self.mean_module = gpytorch.means.ConstantMean()
-            self.base = gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(ard_num_dims=3))
-            self.covar_module = gpytorch.kernels.InducingPointKernel(
-                self.base, inducing_points=torch.from_numpy(z_ind), likelihood=likelihood)
-
-        def forward(self, x):
-            return gpytorch.distributions.MultivariateNormal(self.mean_module(x),
-                                                             self.covar_module(x))
-
-    lik2 = gpytorch.likelihoods.GaussianLikelihood().double()
-    sgpr = SGPR(model.train_inputs[0], model.train_targets, lik2).double()
-    with torch.no_grad():
-        lik2.noise = lik.noise.clone()
-        sgpr.mean_module.constant.copy_(model.mean_module.constant)
-        sgpr.base.outputscale = model.covar_module.outputscale.clone()
-        sgpr.base.base_kernel.lengthscale = model.covar_module.base_kernel.lengthscale.clone()
-    sgpr.eval()
-    lik2.eval()
+    sgpr, lik2 = _sgpr_like(model, lik, z_ind, gpytorch.kernels.RBFKernel(ard_num_dims=3))
     xs = np.concatenate([rng.uniform(-2, 2, (6, 3)), z_ind[:2] + 0.05])
     xt = torch.from_numpy(xs)
     with torch.no_grad(), gpytorch.settings.fast_pred_var(False), \
@@ -362,12 +342,28 @@ def test_fitc_matches_gpytorch_inducing_point_kernel_with_diagonal_correction():
                                     space="features")
     z_ind = gp.inducing_points
 
+    sgpr, lik2 = _sgpr_like(model, lik, z_ind,
+                            gpytorch.kernels.MaternKernel(nu=1.5, ard_num_dims=3))
+    xs = rng.uniform(-2, 2, (7, 3))
+    with torch.no_grad(), gpytorch.settings.fast_pred_var(False), \
+            gpytorch.settings.max_cholesky_size(10**6), \
+            gpytorch.settings.sgpr_diagonal_correction(True):
+        out = sgpr(torch.from_numpy(xs))
+        mu, var = out.mean.numpy(), out.variance.numpy()
+    ev = gp.evaluate(xs, covariance=True)
+    np.testing.assert_allclose(ev.value[:, 0], mu, atol=1e-6)
+    np.testing.assert_allclose(ev.covariance[:, 0, 0], var, atol=1e-6)
+
+
+def _sgpr_like(model, lik, z_ind, kernel):
+    """GPyTorch's own inducing-point model (``InducingPointKernel`` on ``ScaleKernel(kernel)``)
+    with the hyperparameters of the exact GP ``model`` / ``lik``, in eval mode (double)."""
+
     class SGPR(gpytorch.models.ExactGP):
         def __init__(self, x, y, likelihood):
             super().__init__(x, y, likelihood)
             self.mean_module = gpytorch.means.ConstantMean()
-            self.base = gpytorch.kernels.ScaleKernel(gpytorch.kernels.MaternKernel(
-                nu=1.5, ard_num_dims=3))
+            self.base = gpytorch.kernels.ScaleKernel(kernel)
             self.covar_module = gpytorch.kernels.InducingPointKernel(
                 self.base, inducing_points=torch.from_numpy(z_ind), likelihood=likelihood)
 
@@ -384,12 +380,4 @@ def test_fitc_matches_gpytorch_inducing_point_kernel_with_diagonal_correction():
         sgpr.base.base_kernel.lengthscale = model.covar_module.base_kernel.lengthscale.clone()
     sgpr.eval()
     lik2.eval()
-    xs = rng.uniform(-2, 2, (7, 3))
-    with torch.no_grad(), gpytorch.settings.fast_pred_var(False), \
-            gpytorch.settings.max_cholesky_size(10**6), \
-            gpytorch.settings.sgpr_diagonal_correction(True):
-        out = sgpr(torch.from_numpy(xs))
-        mu, var = out.mean.numpy(), out.variance.numpy()
-    ev = gp.evaluate(xs, covariance=True)
-    np.testing.assert_allclose(ev.value[:, 0], mu, atol=1e-6)
-    np.testing.assert_allclose(ev.covariance[:, 0, 0], var, atol=1e-6)
+    return sgpr, lik2
