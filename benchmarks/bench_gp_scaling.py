@@ -54,9 +54,16 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
                    choices=["exact", "online", "online-numpy", "inducing"],
                    help="online-numpy: the online GP with the numpy point changes (what "
                         "runs without a C compiler), for a side-by-side comparison")
+    p.add_argument("--rounds", type=int, default=1,
+                   help="repeat the nominal row and every GP row this many times, alternating "
+                        "(fresh models each round); ratios are the median of the per-round "
+                        "ratios to that round's nominal row (default: 1)")
     p.add_argument("--out", type=Path, default=None, help="JSON path (PNG next to it)")
     p.add_argument("--no-plot", action="store_true")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.rounds < 1:
+        p.error(f"--rounds: expected >= 1, got {args.rounds}")
+    return args
 
 
 def _data(study, nominal, d: int, rng):
@@ -96,36 +103,60 @@ def run(args: argparse.Namespace) -> dict:
     cfg = StudyConfig(steps=steps, progress=False, gp_iterations=40 if quick else 100)
     study = ModelStudy(cfg, MPCCConfig(), default_track())
     models = study.models
-    rng = np.random.default_rng(0)
-    out: dict = {"steps": steps, "rows": []}
+    out: dict = {"steps": steps, "rounds": args.rounds, "rows": []}
+    jobs = [(v, d) for d in ds for v in args.variants]
+    runs: dict = {}  # (variant, D) -> one summary per round
     with single_thread(gp=True):
         nominal = study.run(ROWS["nominal-rti"])
         study.fit_hyperparameters()
-        out["rows"].append(_summary("nominal", None, nominal))
-        jobs = [(v, d) for d in ds for v in args.variants]
-        for variant, d in tqdm(jobs, desc="GP-MPC rows", file=sys.stderr):
-            feats, targets = _data(study, nominal, d, rng)
-            key = f"{variant}-{d}"
-            kw = {"inducing": 10} if variant == "inducing" else \
-                {"online": d, "seed": 0} if variant.startswith("online") else {}
-            old = os.environ.get("L4ACADOS_GP_NATIVE")
-            if variant == "online-numpy":
-                os.environ["L4ACADOS_GP_NATIVE"] = "0"
-            try:
-                models[key] = gp.residual_model(study.hyper, feats, targets, **kw)
-                models[key].training_data  # noqa: B018 (factors, and their version, now)
-            finally:
-                if old is None:
-                    os.environ.pop("L4ACADOS_GP_NATIVE", None)
-                else:
-                    os.environ["L4ACADOS_GP_NATIVE"] = old
-            row = Row(key, "zoGPMPC", "SQP-RTI",
-                      gp={"exact": "exact", "online": "exact/online",
-                          "online-numpy": "exact/online",
-                          "inducing": "inducing"}[variant], D=d, covariance="zero-order")
-            res = study.run(row)
-            out["rows"].append(_summary(variant, d, res))
+        runs[("nominal", None)] = [_summary("nominal", None, nominal)]
+        bar = tqdm(total=len(jobs) * args.rounds, desc="GP-MPC rows", file=sys.stderr)
+        for r in range(args.rounds):
+            if r:  # the nominal row again, beside this round's GP rows
+                runs[("nominal", None)].append(
+                    _summary("nominal", None, study.run(ROWS["nominal-rti"])))
+            rng = np.random.default_rng(0)  # the same data (from the first nominal run) each round
+            for variant, d in jobs:
+                res = _gp_row(study, models, nominal, variant, d, rng, gp, Row)
+                runs.setdefault((variant, d), []).append(_summary(variant, d, res))
+                bar.update()
+        bar.close()
+    nom = runs[("nominal", None)]
+    for per_round in runs.values():
+        row = dict(per_round[0])
+        for key in ("cpu_median_s", "wall_median_s", "wall_mean_s", "wall_p95_s"):
+            row[key] = float(np.median([x[key] for x in per_round]))
+        row["failures"] = int(sum(x["failures"] for x in per_round))
+        row["cpu_median_rounds_s"] = [x["cpu_median_s"] for x in per_round]
+        for kind in ("cpu", "wall"):
+            row[f"ratio_{kind}"] = float(np.median(
+                [x[f"{kind}_median_s"] / n[f"{kind}_median_s"]
+                 for x, n in zip(per_round, nom, strict=True)]))
+        out["rows"].append(row)
     return out
+
+
+def _gp_row(study, models, nominal, variant: str, d: int, rng, gp, Row):
+    """One zoGPMPC run of ``variant`` with a fresh GP model of ``D = d`` points."""
+    feats, targets = _data(study, nominal, d, rng)
+    key = f"{variant}-{d}"
+    kw = {"inducing": 10} if variant == "inducing" else \
+        {"online": d, "seed": 0} if variant.startswith("online") else {}
+    old = os.environ.get("L4ACADOS_GP_NATIVE")
+    if variant == "online-numpy":
+        os.environ["L4ACADOS_GP_NATIVE"] = "0"
+    try:
+        models[key] = gp.residual_model(study.hyper, feats, targets, **kw)
+        models[key].training_data  # noqa: B018 (factors, and their version, now)
+    finally:
+        if old is None:
+            os.environ.pop("L4ACADOS_GP_NATIVE", None)
+        else:
+            os.environ["L4ACADOS_GP_NATIVE"] = old
+    row = Row(key, "zoGPMPC", "SQP-RTI",
+              gp={"exact": "exact", "online": "exact/online", "online-numpy": "exact/online",
+                  "inducing": "inducing"}[variant], D=d, covariance="zero-order")
+    return study.run(row)
 
 
 def _summary(variant: str, d: int | None, res) -> dict:
@@ -143,6 +174,13 @@ def _row(res: dict, variant: str, d: int | None) -> dict | None:
     return next((r for r in res["rows"] if r["variant"] == variant and r["D"] == d), None)
 
 
+def _ratio(row: dict, nom: dict, kind: str) -> float:
+    """``row`` / nominal: the median of the per-round ratios where the rows have them."""
+    if f"ratio_{kind}" in row:
+        return row[f"ratio_{kind}"]
+    return row[f"{kind}_median_s"] / nom[f"{kind}_median_s"]
+
+
 def _targets(res: dict) -> list[tuple[str, str, bool, bool]]:
     """``(target, measured (cpu | wall), pass on CPU, pass on wall)``."""
     nom = _row(res, "nominal", None)
@@ -152,7 +190,7 @@ def _targets(res: dict) -> list[tuple[str, str, bool, bool]]:
         r = _row(res, variant, d)
         if r is None or nom is None:
             continue
-        rc, rw = r["cpu_median_s"] / nom["cpu_median_s"], r["wall_median_s"] / nom["wall_median_s"]
+        rc, rw = _ratio(r, nom, "cpu"), _ratio(r, nom, "wall")
         rows.append((name, f"{rc:.2f}x \\| {rw:.2f}x", rc <= bound, rw <= bound))
     online = sorted((r for r in res["rows"] if r["variant"] == "online"), key=lambda r: r["D"])
     if online:
@@ -167,7 +205,8 @@ def _targets(res: dict) -> list[tuple[str, str, bool, bool]]:
 
 def _markdown(res: dict) -> str:
     meta = res.get("meta", {})
-    lines = [f"Race car, SQP-RTI, N = 30, {res['steps']} steps per row, one thread; load "
+    lines = [f"Race car, SQP-RTI, N = 30, {res['steps']} steps per row, "
+             f"{res.get('rounds', 1)} round(s), one thread; load "
              f"average at the end {meta.get('load_average', ['?'])[0]:.1f} on "
              f"{meta.get('cpu_count', '?')} cores. Times in ms per sampling time, median "
              "`cpu \\| wall`.", "",
@@ -175,7 +214,7 @@ def _markdown(res: dict) -> str:
              "| failed QPs |", "|---|---:|---:|---:|---:|---|---:|"]
     nom = _row(res, "nominal", None)
     for r in res["rows"]:
-        ratio = r["cpu_median_s"] / nom["cpu_median_s"] if nom else float("nan")
+        ratio = _ratio(r, nom, "cpu") if nom else float("nan")
         rt = "yes" if r["cpu_median_s"] <= REAL_TIME_S else "no"
         lines.append(f"| {r['variant']} | {r['D'] if r['D'] is not None else '-'} | "
                      f"{1e3 * r['cpu_median_s']:.2f} \\| {1e3 * r['wall_median_s']:.2f} | "
