@@ -275,6 +275,7 @@ class ZeroOrderGPMPC(ZoroFront, ResidualLearningMPC):
     mpc = property(lambda self: self, doc="the controller itself (formerly an inner one)")
     settings = property(lambda self: self._hook.settings[0],
                         doc="the uncertainty settings (K, W, B_d, P0, gamma, nominal bounds)")
+
     @property
     def backend(self) -> str:
         """``"c"`` or ``"numpy"``; may be switched between solves."""
