@@ -200,3 +200,42 @@ def test_cuda_matches_cpu(dtype, torch_mlp):
     gpu_module = PyTorchResidualModel(copy.deepcopy(mlp).cuda())
     assert gpu_module.device.type == "cuda"
     np.testing.assert_allclose(gpu_module.evaluate(z).value, a.value, rtol=tol, atol=tol)
+
+
+class _ThreadProbe(torch.nn.Module):
+    """A linear map that records torch's intra-op thread count each time it runs."""
+
+    def __init__(self):
+        super().__init__()
+        self.lin = torch.nn.Linear(3, 2).double()
+        self.seen: list[int] = []
+
+    def forward(self, x):
+        self.seen.append(torch.get_num_threads())
+        return self.lin(x)
+
+
+@pytest.mark.parametrize("hessian", [False, True])
+def test_threads_apply_inside_each_call_and_are_restored(hessian):
+    """``threads=1``: the module runs with one torch thread (value, Jacobian, Hessian), the
+    process' setting is back afterwards; ``threads=None`` leaves it alone; bad values are
+    refused at construction."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        probe = _ThreadProbe()
+        model = PyTorchResidualModel(probe, compile="eager", threads=1)
+        assert model.threads == 1
+        z = np.random.default_rng(0).normal(size=(4, 3))
+        ev = model.evaluate(z, jacobian=True, hessian=hessian)
+        assert probe.seen and set(probe.seen) == {1}
+        assert torch.get_num_threads() == 2
+        np.testing.assert_allclose(ev.jacobian[0], probe.lin.weight.detach().numpy())
+        probe.seen.clear()
+        PyTorchResidualModel(probe, compile="eager").evaluate(z, jacobian=True)
+        assert set(probe.seen) == {2}
+    finally:
+        torch.set_num_threads(before)
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="threads"):
+            PyTorchResidualModel(_ThreadProbe(), threads=bad)

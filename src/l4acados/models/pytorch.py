@@ -85,6 +85,7 @@ from l4acados.models._torch_trace import (
 )
 from l4acados.models.base import ResidualEvaluation, ResidualModel, _PrecheckedEvaluation
 from l4acados.models.features import FeatureSelector
+from l4acados.models.gp._threads import ThreadLimit
 
 __all__ = ["PyTorchFeatureSelector", "PyTorchResidualModel"]
 
@@ -125,6 +126,12 @@ class PyTorchResidualModel(ResidualModel):
         ``"auto"``: traced value-and-Jacobian graphs (see module docstring), eager when the
         module cannot be traced (reason logged at WARNING); ``"trace"``: the same but a
         module that cannot be traced raises :class:`TraceError`; ``"eager"``: never trace.
+    threads:
+        Number of torch intra-op threads (and BLAS threads) inside every call, restored
+        afterwards; ``None`` (default): the process' setting, untouched. Small networks
+        evaluated on a few rows gain nothing from threads and lose much when the cores are
+        busy (a small tanh MLP on one row took 48 ms with torch's 2 threads on a loaded
+        2-core machine, 0.2 ms with ``threads=1``).
     """
 
     #: why the Hessian runs eagerly (``None`` while its graphs are in use or not yet tried)
@@ -133,7 +140,8 @@ class PyTorchResidualModel(ResidualModel):
     def __init__(self, model: torch.nn.Module, *, feature_selector: FeatureSelector | None = None,
                  device: torch.device | str | None = None, dtype: torch.dtype | None = None,
                  jacobian: JacobianMode = "auto", input_dim: int | None = None,
-                 compile: CompileMode = "auto"):  # noqa: A002 (the option's natural name)
+                 compile: CompileMode = "auto",  # noqa: A002 (the option's natural name)
+                 threads: int | None = None):
         if not isinstance(model, torch.nn.Module):
             raise TypeError(f"model must be a torch.nn.Module, got {type(model).__name__}")
         if feature_selector is not None and not isinstance(feature_selector, FeatureSelector):
@@ -161,6 +169,7 @@ class PyTorchResidualModel(ResidualModel):
         self._input_dim = feature_selector.nz if feature_selector is not None else input_dim
         self._output_dim: int | None = None
         self._compile: CompileMode = compile
+        self._threads = ThreadLimit(threads)  # validates threads
         #: why the compiled path is off (``None`` while it is on or not yet tried)
         self.compile_fallback_reason: str | None = None
         self._graphs: dict[int, Any] = {}
@@ -276,7 +285,18 @@ class PyTorchResidualModel(ResidualModel):
 
     provides_covariance = False  #: a deterministic function: no predictive covariance
 
+    @property
+    def threads(self) -> int | None:
+        """Threads inside each call (``None``: the process' setting)."""
+        return self._threads.n
+
     def _evaluate(self, z, *, jacobian, covariance):
+        if self._threads.n is None:
+            return self._evaluate_here(z, jacobian=jacobian, covariance=covariance)
+        with self._threads:
+            return self._evaluate_here(z, jacobian=jacobian, covariance=covariance)
+
+    def _evaluate_here(self, z, *, jacobian, covariance):
         if covariance:
             raise TypeError("PyTorchResidualModel has no predictive covariance: a neural "
                             "network gives a point prediction (use a GPyTorchResidualModel)")
@@ -399,6 +419,12 @@ class PyTorchResidualModel(ResidualModel):
     # --- Hessian (module docstring; graphs live in self._graphs under ("hessian", N)) ---
 
     def _evaluate_hessian(self, z, *, jacobian, covariance):
+        if self._threads.n is None:
+            return self._hessian_here(z, jacobian=jacobian, covariance=covariance)
+        with self._threads:
+            return self._hessian_here(z, jacobian=jacobian, covariance=covariance)
+
+    def _hessian_here(self, z, *, jacobian, covariance):
         if covariance:
             raise TypeError("PyTorchResidualModel has no predictive covariance: a neural "
                             "network gives a point prediction (use a GPyTorchResidualModel)")
