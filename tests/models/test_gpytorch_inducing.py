@@ -19,13 +19,10 @@ from l4acados.models.gpytorch import (  # noqa: E402
 )
 
 
-def _dense_sor(model, lik, data, z_ind, xs, jitter):
-    """Rasmussen & Williams (8.26)/(8.27) with explicit inverses, output by output, from
-    GPyTorch's own kernel, mean and likelihood modules (batch-independent multitask GP;
-    the task noise of a ``MultitaskGaussianLikelihood`` is ``task_noises + noise``) and the
-    training data ``(x, y)`` the model holds; nothing of l4acados' kernel code.
-    ``K_zz`` gets ``jitter · outputscale`` on its diagonal, as the approximation defines."""
-    x, y = data
+def _reference_parts(model, lik, z_ind, jitter):
+    """For the dense references below, from GPyTorch's own modules: ``gram(a, b)`` (the
+    kernel matrices per output), the prior means, the task noises (``task_noises + noise``)
+    the outputscales, and ``K_zz`` with ``jitter · outputscale`` on its diagonal."""
 
     def gram(a, b):
         with torch.no_grad():
@@ -36,6 +33,18 @@ def _dense_sor(model, lik, data, z_ind, xs, jitter):
         noise = (lik.task_noises + lik.noise).numpy().reshape(-1)
         scale = model.covar_module.outputscale.numpy().reshape(-1)
     kzz = gram(z_ind, z_ind) + jitter * scale[:, None, None] * np.eye(z_ind.shape[0])
+    return gram, mean, noise, scale, kzz
+
+
+def _dense_sor(model, lik, data, z_ind, xs, jitter):
+    """Rasmussen & Williams (8.26)/(8.27) with explicit inverses, output by output, from
+    GPyTorch's own kernel, mean and likelihood modules (batch-independent multitask GP;
+    the task noise of a ``MultitaskGaussianLikelihood`` is ``task_noises + noise``) and the
+    training data ``(x, y)`` the model holds; nothing of l4acados' kernel code.
+    ``K_zz`` gets ``jitter · outputscale`` on its diagonal, as the approximation defines."""
+    x, y = data
+
+    gram, mean, noise, scale, kzz = _reference_parts(model, lik, z_ind, jitter)
     kzx, ksz = gram(z_ind, x), gram(xs, z_ind)
     means, variances = [], []
     for j in range(mean.shape[0]):
@@ -155,13 +164,10 @@ def _dense_dtc(model, lik, data, z_ind, xs, jitter):
     ``k** - Q** + sigma_n^2 k*Z A^{-1} kZ*``, ``Q** = k*Z K_zz^{-1} kZ*``, with explicit
     solves from GPyTorch's modules (``K_zz`` with ``jitter · outputscale`` on its diagonal)."""
     mean, var_sor = _dense_sor(model, lik, data, z_ind, xs, jitter)
+    gram, _, _, scale, kzz = _reference_parts(model, lik, z_ind, jitter)
+    ksz = gram(xs, z_ind)
     with torch.no_grad():
-        scale = model.covar_module.outputscale.numpy().reshape(-1)
-        kzz = model.covar_module(torch.from_numpy(z_ind)).to_dense().numpy()
-        ksz = model.covar_module(torch.from_numpy(xs),
-                                 torch.from_numpy(z_ind)).to_dense().numpy()
         kss = model.covar_module(torch.from_numpy(xs), diag=True).numpy()  # (ng, N)
-    kzz = kzz + jitter * scale[:, None, None] * np.eye(z_ind.shape[0])
     q = np.stack([np.einsum("nm,mn->n", ksz[j], np.linalg.solve(kzz[j], ksz[j].T))
                   for j in range(scale.shape[0])], 1)
     return mean, kss.T - q + var_sor, var_sor
@@ -277,15 +283,7 @@ def _dense_fitc(model, lik, data, z_ind, xs, jitter):
     mean ``m + k*z S^{-1} K_zX Lambda^{-1} (y - m)``, variance ``k** - Q** + k*z S^{-1} kz*``."""
     x, y = data
 
-    def gram(a, b):
-        with torch.no_grad():
-            return model.covar_module(torch.from_numpy(a), torch.from_numpy(b)).to_dense().numpy()
-
-    with torch.no_grad():
-        mean = model.mean_module.constant.numpy().reshape(-1)
-        noise = (lik.task_noises + lik.noise).numpy().reshape(-1)
-        scale = model.covar_module.outputscale.numpy().reshape(-1)
-    kzz = gram(z_ind, z_ind) + jitter * scale[:, None, None] * np.eye(z_ind.shape[0])
+    gram, mean, noise, scale, kzz = _reference_parts(model, lik, z_ind, jitter)
     kzx, ksz, kxx = gram(z_ind, x), gram(xs, z_ind), gram(x, x)
     means, variances = [], []
     for j in range(mean.shape[0]):
