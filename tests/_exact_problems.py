@@ -82,10 +82,11 @@ NET_CON = mlp(2, 1, seed=14, scale=0.5)
 
 
 # ---------------------------------------------------------------------- the nominal OCP
-def base_ocp(typ: str, name: str, cost: str = "NONLINEAR_LS", *, exact_hess_cost: int = 1,
-             exact_hess_constr: int = 1, hessian_approx: str = "EXACT",
-             regularize: str | None = None):
-    """Swing the plant from p = 1.5 to rest, |F| <= FMAX and v <= VMAX (both active)."""
+def plant_ocp(typ: str, name: str, *, hessian_approx: str = "EXACT",
+              regularize: str | None = None):
+    """The plant without a cost: swing it from p = 1.5 to rest, |F| <= FMAX and v <= VMAX
+    (both active); RK4, HPIPM, SQP options of the EXACT tests (also used by
+    ``test_exact_hessian``)."""
     at = acados_template()
     ocp = at.AcadosOcp()
     m = at.AcadosModel()
@@ -95,6 +96,31 @@ def base_ocp(typ: str, name: str, cost: str = "NONLINEAR_LS", *, exact_hess_cost
     m.f_impl_expr = m.xdot - m.f_expl_expr
     ocp.model = m
     ocp.dims.N = N
+    con = ocp.constraints
+    con.lbu, con.ubu, con.idxbu = np.array([-FMAX]), np.array([FMAX]), np.array([0])
+    con.lbx, con.ubx, con.idxbx = np.array([-VMAX]), np.array([VMAX]), np.array([1])
+    con.x0 = X0
+    so = ocp.solver_options
+    so.tf = TF
+    so.qp_solver = "PARTIAL_CONDENSING_HPIPM"
+    so.integrator_type = "ERK"
+    so.sim_method_num_stages, so.sim_method_num_steps = 4, 1
+    so.nlp_solver_type = typ
+    so.hessian_approx = hessian_approx
+    if regularize is not None:
+        so.regularize_method = regularize
+    so.nlp_solver_max_iter = 200
+    so.qp_solver_iter_max = 100
+    so.tol = 1e-8
+    return ocp
+
+
+def base_ocp(typ: str, name: str, cost: str = "NONLINEAR_LS", *, exact_hess_cost: int = 1,
+             exact_hess_constr: int = 1, hessian_approx: str = "EXACT",
+             regularize: str | None = None):
+    """:func:`plant_ocp` with the quadratic cost (least squares, or ``EXTERNAL``)."""
+    ocp = plant_ocp(typ, name, hessian_approx=hessian_approx, regularize=regularize)
+    m = ocp.model
     W, We = np.diag([10.0, 1.0, 0.1]), np.diag([10.0, 1.0])
     c = ocp.cost
     if cost == "EXTERNAL":
@@ -107,23 +133,8 @@ def base_ocp(typ: str, name: str, cost: str = "NONLINEAR_LS", *, exact_hess_cost
         m.cost_y_expr, m.cost_y_expr_e = ca.vertcat(m.x, m.u), m.x
         c.W, c.W_e = W, We
         c.yref, c.yref_e = np.zeros(3), np.zeros(2)
-    con = ocp.constraints
-    con.lbu, con.ubu, con.idxbu = np.array([-FMAX]), np.array([FMAX]), np.array([0])
-    con.lbx, con.ubx, con.idxbx = np.array([-VMAX]), np.array([VMAX]), np.array([1])
-    con.x0 = X0
-    so = ocp.solver_options
-    so.tf = TF
-    so.qp_solver = "PARTIAL_CONDENSING_HPIPM"
-    so.integrator_type = "ERK"
-    so.sim_method_num_stages, so.sim_method_num_steps = 4, 1
-    so.nlp_solver_type = typ
-    so.hessian_approx = hessian_approx
-    so.exact_hess_cost, so.exact_hess_constr = exact_hess_cost, exact_hess_constr
-    if regularize is not None:
-        so.regularize_method = regularize
-    so.nlp_solver_max_iter = 200
-    so.qp_solver_iter_max = 100
-    so.tol = 1e-8
+    ocp.solver_options.exact_hess_cost = exact_hess_cost
+    ocp.solver_options.exact_hess_constr = exact_hess_constr
     return ocp
 
 

@@ -21,28 +21,21 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from _exact_problems import FMAX, TF, X0, N, f_nominal, plant_ocp
 from _pair import solve_both
-from l4acados import ResidualLearningMPC, acados_template
+from l4acados import ResidualLearningMPC
 from l4acados.build import build_ocp_solver
 from l4acados.errors import UnsupportedOcpError
 from l4acados.models import CallableResidualModel
 from l4acados.transform import erk_step
 
-N = 20
-TF = 2.0
 ATOL = 1e-8
 STEPS = 3
-FMAX = 1.0
-X0 = np.array([1.5, 0.0])
 B_RES = np.eye(2)
 
-# --- a damped pendulum-like plant x = (p, v), u = F, and the analytic residual g(z),
-# z = (p, v, F), with curvature in every input ---------------------------------------------
+# --- the damped pendulum-like plant of _exact_problems (x = (p, v), u = F) and the
+# analytic residual g(z), z = (p, v, F), with curvature in every input ---------------------
 A1, A2, A3 = 0.06, 0.04, 0.05
-
-
-def f_nominal(x, u):
-    return ca.vertcat(x[1], u[0] - 0.8 * ca.sin(x[0]) - 0.1 * x[1])
 
 
 def g_casadi(z):
@@ -124,39 +117,15 @@ RESIDUALS = {"analytic": (g_casadi, CountingModel), "mlp": (mlp_casadi, mlp_mode
 
 
 def _ocp(typ: str, name: str, exact_hess_dyn: int = 1, regularize: str | None = None):
-    """Swing the plant from p = 1.5 to rest with |F| <= FMAX (active) and v <= 0.9."""
-    at = acados_template()
-    ocp = at.AcadosOcp()
-    m = at.AcadosModel()
-    m.name = name
-    m.x, m.u, m.xdot = ca.SX.sym("x", 2), ca.SX.sym("u", 1), ca.SX.sym("xdot", 2)
-    m.f_expl_expr = f_nominal(m.x, m.u)
-    m.f_impl_expr = m.xdot - m.f_expl_expr
-    ocp.model = m
-    ocp.dims.N = N
+    """The plant of ``_exact_problems.plant_ocp`` with a linear least-squares cost."""
+    ocp = plant_ocp(typ, name, regularize=regularize)
     ocp.cost.cost_type = ocp.cost.cost_type_e = "LINEAR_LS"
     ocp.cost.Vx = np.vstack([np.eye(2), np.zeros((1, 2))])
     ocp.cost.Vu = np.array([[0.0], [0.0], [1.0]])
     ocp.cost.Vx_e = np.eye(2)
     ocp.cost.W, ocp.cost.W_e = np.diag([10.0, 1.0, 0.1]), np.diag([10.0, 1.0])
     ocp.cost.yref, ocp.cost.yref_e = np.zeros(3), np.zeros(2)
-    c = ocp.constraints
-    c.lbu, c.ubu, c.idxbu = np.array([-FMAX]), np.array([FMAX]), np.array([0])
-    c.lbx, c.ubx, c.idxbx = np.array([-0.9]), np.array([0.9]), np.array([1])
-    c.x0 = X0
-    so = ocp.solver_options
-    so.tf = TF
-    so.qp_solver = "PARTIAL_CONDENSING_HPIPM"
-    so.integrator_type = "ERK"
-    so.sim_method_num_stages, so.sim_method_num_steps = 4, 1
-    so.nlp_solver_type = typ
-    so.hessian_approx = "EXACT"
-    so.exact_hess_dyn = exact_hess_dyn
-    if regularize is not None:
-        so.regularize_method = regularize
-    so.nlp_solver_max_iter = 200
-    so.qp_solver_iter_max = 100
-    so.tol = 1e-8
+    ocp.solver_options.exact_hess_dyn = exact_hess_dyn
     return ocp
 
 
