@@ -319,3 +319,100 @@ def test_compiled_assembly_equals_numpy_assembly(family, kind):
     cov = compiled.run(z, jacobian=False, variance=True, min_variance=mv)[2]
     assert np.min(np.diagonal(cov, axis1=1, axis2=2)) >= mv  # the clamp binds here
     assert np.any(np.diagonal(cov, axis1=1, axis2=2) == mv)
+
+
+# --- the whole RBF prediction in one compiled call ---------------------------------------------
+
+
+def _fused_or_skip():
+    from l4acados.models.gp import _native
+
+    if _native.library() is None or _native.blas_pointers() is None:
+        pytest.skip("no C compiler or no scipy BLAS entry points: only the numpy version")
+    return _native
+
+
+def test_compiled_exp_matches_numpy_to_two_ulp():
+    """The prediction's vectorized ``exp`` (``_native.l4a_vexp``) against numpy's: at most
+    2 ulp over the whole normal range, exactly 0 below -708, NaN kept, -inf to 0."""
+    native = _fused_or_skip()
+    rng = np.random.default_rng(11)
+    x = np.concatenate([np.linspace(-707.9, 709.0, 400_001), rng.uniform(-40, 3, 200_000),
+                        -rng.exponential(1e-3, 1000), [0.0, -0.0, 1.0, -1.0]])
+    e = x.copy()
+    native.library().l4a_vexp(native.address(e), e.size)
+    ref = np.exp(x)
+    assert np.max(np.abs(e - ref) / ref) <= 2.0 * np.finfo(float).eps
+    special = np.array([np.nan, -np.inf, -708.5, -1e5, 709.5, np.inf])
+    native.library().l4a_vexp(native.address(special), special.size)
+    assert np.isnan(special[0])
+    np.testing.assert_array_equal(special[1:], [0.0, 0.0, 0.0, np.inf, np.inf])
+
+
+@pytest.mark.parametrize("kind", ["cols", "index"])
+@pytest.mark.parametrize("variance", ["exact", "sor", "dtc", "fitc"])
+def test_fused_prediction_equals_the_numpy_prediction(kind, variance):
+    """The whole RBF prediction in one compiled call (inputs, BLAS through scipy's
+    entry points, ``exp``, mean, Jacobian, variance with the optional second solve)
+    gives what the numpy prediction gives, for the exact and the inducing-point
+    posteriors, index and column maps, with and without Jacobian, variance and noise."""
+    _fused_or_skip()
+    from l4acados.models.gp._predict import InputMap
+
+    rng = np.random.default_rng(5)
+    kern = StationaryKernel("rbf", rng.uniform(0.5, 1.5, (3, 4)), rng.uniform(0.5, 2.0, 3))
+    x = rng.uniform(-2, 2, (60, 4))
+    mean, noise = np.array([0.1, -0.3, 0.0]), np.array([1e-3, 1e-2, 1e-1])
+    if variance == "exact":
+        post = ExactPosterior.fit(kern, mean, noise, x, np.sin(x[:, :3]))
+    else:
+        post = SoRPosterior.fit(kern, mean, noise, x, np.sin(x[:, :3]), x[::6] + 0.01,
+                                variance=variance)
+    nz = 7
+    imap = {"cols": InputMap.compose(nz, np.eye(nz)[2:6], np.arange(2, 6), None),
+            "index": InputMap.compose(nz, np.eye(nz)[[5, 0, 3, 1]], np.array([5, 0, 3, 1]),
+                                      None)}[kind]
+    z = rng.uniform(-2, 2, (13, nz))
+    fused = Plan.build(post._terms(), imap, 13)
+    plain = Plan.build(post._terms(), imap, 13)
+    plain.asm = False  # the numpy prediction
+    fused.run(z, jacobian=True, variance=True, min_variance=0.0)
+    assert fused.fused is not None and fused.fused_args
+    for jacobian in (True, False):
+        for var in (True, False):
+            for nse in (None, post.noise):
+                kw = dict(jacobian=jacobian, variance=var, min_variance=1e-9, noise=nse)
+                for a, b in zip(fused.run(z, **kw), plain.run(z, **kw), strict=True):
+                    if b is None:
+                        assert a is None
+                        continue
+                    assert a.shape == b.shape and a.flags.c_contiguous
+                    np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15)
+    # a non-contiguous input is taken too
+    zf = np.asfortranarray(z)
+    for a, b in zip(fused.run(zf, jacobian=True, variance=True, min_variance=0.0),
+                    plain.run(z, jacobian=True, variance=True, min_variance=0.0), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15)
+
+
+def test_without_blas_entry_points_the_blas_calls_stay_in_python(monkeypatch):
+    """No BLAS entry points (an unusual scipy build): no fused call, the BLAS calls run
+    through ``scipy.linalg.blas`` and the compiled assembly; the same results."""
+    native = _fused_or_skip()
+    from l4acados.models.gp._predict import InputMap
+
+    rng = np.random.default_rng(2)
+    kern = StationaryKernel("rbf", rng.uniform(0.5, 1.5, (2, 3)), rng.uniform(0.5, 2.0, 2))
+    x = rng.uniform(-2, 2, (30, 3))
+    post = ExactPosterior.fit(kern, np.zeros(2), np.array([1e-2, 1e-3]), x, np.sin(x[:, :2]))
+    imap = InputMap.compose(5, np.eye(5)[[4, 1, 2]], np.array([4, 1, 2]), None)
+    z = rng.uniform(-2, 2, (9, 5))
+    fused = Plan.build(post._terms(), imap, 9)
+    ref = fused.run(z, jacobian=True, variance=True, min_variance=0.0)
+    assert fused.fused is not None
+    monkeypatch.setitem(native._state, "blas", None)
+    plain = Plan.build(post._terms(), imap, 9)
+    out = plain.run(z, jacobian=True, variance=True, min_variance=0.0)
+    assert plain.fused is None and plain.asm is not False
+    for a, b in zip(out, ref, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15)

@@ -268,9 +268,176 @@ void l4a_gp_assemble(int ng, int n, int N, int d, int nz, const double *h,
         }
     }
 }
+
+/* ---- the whole prediction in one call (l4acados.models.gp._predict.Plan, RBF) ---- */
+
+#include <stdint.h>
+
+/* BLAS as scipy.linalg.cython_blas exports it (function pointers taken from its
+   capsules at run time: no link-time BLAS) */
+typedef void (*l4a_dgemm_t)(char *, char *, int *, int *, int *, double *, double *, int *,
+                            double *, int *, double *, double *, int *);
+typedef void (*l4a_dtrsm_t)(char *, char *, char *, char *, int *, int *, double *,
+                            double *, int *, double *, int *);
+
+/* e <- exp(e), m entries, branch-free so that the loop vectorizes (an AVX2 clone where
+   the compiler makes one): x = k ln2/64 + r with k = round(64 x / ln2) (Cody-Waite,
+   ln2/64 in two parts, |r| <= ln2/128), exp(x) = 2^(k >> 6) 2^((k & 63)/64) exp(r),
+   exp(r) by its Taylor polynomial of degree 5 (truncation below 4e-17 relative), the
+   64 powers 2^(j/64) from libm's exp2 once, 2^(k >> 6) from the exponent bits (k from
+   the low bits of 64 x / ln2 + 1.5 2^52); about 2 ulp. 0 below -708 (the true value is
+   under 3.3e-308), +inf above 709 (overflow a factor < 2.2 early), NaN stays NaN. */
+static double l4a_exp2_64[64];
+static volatile int l4a_exp2_ready = 0;
+
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+__attribute__((target_clones("avx2", "default")))
+#endif
+static void vexp_loop(double *restrict e, long long m, const double *restrict T)
+{
+    const double c64 = 92.332482616893656877, shift = 6755399441055744.0;
+    const double l2hi = 6.93147180369123816490e-01 / 64.0;
+    const double l2lo = 1.90821492927058770002e-10 / 64.0;
+    const int64_t shift_bits = 0x4338000000000000LL;
+    long long i;
+    for (i = 0; i < m; i++) {
+        double x = e[i];
+        double xc = x < -708.0 ? -708.0 : x;
+        double t, k, r, p, y;
+        union { double d; int64_t i; } ub, us;
+        int64_t ki;
+        xc = xc > 709.0 ? 709.0 : xc;
+        t = xc * c64 + shift;
+        k = t - shift;
+        r = (xc - k * l2hi) - k * l2lo;
+        ub.d = t;
+        ki = ub.i - shift_bits;
+        p = 1.0 / 120.0;
+        p = p * r + 1.0 / 24.0;
+        p = p * r + 1.0 / 6.0;
+        p = p * r + 0.5;
+        p = p * r + 1.0;
+        p = p * r + 1.0;
+        us.i = ((ki >> 6) + 1023) << 52;
+        y = p * T[ki & 63] * us.d;
+        y = x > 709.0 ? INFINITY : y;
+        e[i] = x < -708.0 ? 0.0 : y;
+    }
+}
+
+void l4a_vexp(double *e, long long m)
+{
+    if (!l4a_exp2_ready) {
+        int j;
+        for (j = 0; j < 64; j++)
+            l4a_exp2_64[j] = exp2(j / 64.0);
+        l4a_exp2_ready = 1;
+    }
+    vexp_loop(e, m, l4a_exp2_64);
+}
+
+/* The RBF prediction of l4acados.models.gp._predict.Plan.run in one call. a: int64
+   arguments, addresses as integers:
+   0 ng, 1 n, 2 N, 3 d, 4 nz, 5 jacobian, 6 variance, 7 index (d, int64), 8 centre (d),
+   9 xht ((2d+1) x N, last row ones), 10 qt (ng n x (2d+1)), 11 e (ng n x N),
+   12 abt (ng x (1+d) x n), 13 h (ng x (1+d) x N), 14 u (ng x n x n, upper),
+   15 w (ng x d), 16 mean (ng), 17 c0, 18 c1 (ng), 19 noise (ng, or 0), 20 q (2 N),
+   21 out (value N ng, Jacobian N ng nz, covariance N ng ng), 22 dgemm, 23 dtrsm,
+   24 u2 (ng x n x n or 0: no second solve), 25 c2 (ng);
+   f: 0 min_var. z: (N, nz) stage inputs. Returns 0. */
+int l4a_gp_predict(const long long *a, const double *f, const double *z)
+{
+    int ng = (int)a[0], n = (int)a[1], N = (int)a[2], d = (int)a[3], nz = (int)a[4];
+    int jac = (int)a[5], var = (int)a[6];
+    const long long *index = (const long long *)(intptr_t)a[7];
+    const double *centre = (const double *)(intptr_t)a[8];
+    double *xht = (double *)(intptr_t)a[9], *qt = (double *)(intptr_t)a[10];
+    double *e = (double *)(intptr_t)a[11], *abt = (double *)(intptr_t)a[12];
+    double *h = (double *)(intptr_t)a[13], *u = (double *)(intptr_t)a[14];
+    const double *w = (const double *)(intptr_t)a[15];
+    const double *mean = (const double *)(intptr_t)a[16];
+    const double *c0 = (const double *)(intptr_t)a[17];
+    const double *c1 = (const double *)(intptr_t)a[18];
+    const double *noise = (const double *)(intptr_t)a[19];
+    double *q = (double *)(intptr_t)a[20], *out = (double *)(intptr_t)a[21];
+    l4a_dgemm_t gemm = (l4a_dgemm_t)(intptr_t)a[22];
+    l4a_dtrsm_t trsm = (l4a_dtrsm_t)(intptr_t)a[23];
+    double *u2 = (double *)(intptr_t)a[24];
+    const double *c2 = (const double *)(intptr_t)a[25];
+    double one = 1.0, zero = 0.0, min_var = f[0];
+    char cn = 'N', cr = 'R', cl = 'L', ct = 'T';
+    int q1 = 2 * d + 1, ngn = ng * n, d1 = 1 + d, g, i, k, m;
+    size_t nv = (size_t)N * ng, nj = (size_t)N * ng * nz;
+    double *value = out, *jk = out + nv, *cov = out + nv + nj;
+
+    for (k = 0; k < d; k++) {  /* xht = [x~; x~^2; 1] */
+        const double *zk = z + index[k];
+        double ck = centre[k], *x1 = xht + (size_t)k * N, *x2 = xht + (size_t)(d + k) * N;
+        for (i = 0; i < N; i++) {
+            double t = zk[(size_t)i * nz] - ck;
+            x1[i] = t;
+            x2[i] = t * t;
+        }
+    }
+    gemm(&cn, &cn, &N, &ngn, &q1, &one, xht, &N, qt, &q1, &zero, e, &N);
+    l4a_vexp(e, (long long)ngn * N);
+    for (g = 0; g < ng; g++)
+        gemm(&cn, &cn, &N, &d1, &n, &one, e + (size_t)g * n * N, &N,
+             abt + (size_t)g * d1 * n, &n, &zero, h + (size_t)g * d1 * N, &N);
+    for (g = 0; g < ng; g++) {
+        const double *h0 = h + (size_t)g * d1 * N;
+        for (i = 0; i < N; i++)
+            value[(size_t)i * ng + g] = h0[i] + mean[g];
+        if (jac) {
+            for (k = 0; k < d; k++) {
+                const double *gk = h0 + (size_t)(1 + k) * N, *xk = xht + (size_t)k * N;
+                double wk = w[(size_t)g * d + k];
+                double *jg = jk + (size_t)g * nz + index[k];
+                for (i = 0; i < N; i++)
+                    jg[(size_t)i * ng * nz] = wk * (gk[i] - xk[i] * h0[i]);
+            }
+        }
+    }
+    if (!var)
+        return 0;
+    for (g = 0; g < ng; g++) {
+        double *eg = e + (size_t)g * n * N, *q2 = q + N;
+        trsm(&cr, &cl, &ct, &cn, &N, &n, &one, u + (size_t)g * n * n, &n, eg, &N);
+        for (i = 0; i < N; i++)
+            q[i] = 0.0;
+        for (m = 0; m < n; m++) {
+            const double *row = eg + (size_t)m * N;
+            for (i = 0; i < N; i++)
+                q[i] += row[i] * row[i];
+        }
+        for (i = 0; i < N; i++)
+            q[i] = c0[g] + c1[g] * q[i];
+        if (u2) {  /* W = V U2^{-1}, + c2 |W|^2 */
+            trsm(&cr, &cl, &ct, &cn, &N, &n, &one, u2 + (size_t)g * n * n, &n, eg, &N);
+            for (i = 0; i < N; i++)
+                q2[i] = 0.0;
+            for (m = 0; m < n; m++) {
+                const double *row = eg + (size_t)m * N;
+                for (i = 0; i < N; i++)
+                    q2[i] += row[i] * row[i];
+            }
+            for (i = 0; i < N; i++)
+                q[i] += c2[g] * q2[i];
+        }
+        for (i = 0; i < N; i++) {
+            double v = q[i] < min_var ? min_var : q[i];
+            if (noise)
+                v += noise[g];
+            cov[((size_t)i * ng + g) * ng + g] = v;
+        }
+    }
+    return 0;
+}
 """
 
-_FLAGS = ["-O3", "-fPIC", "-shared", "-std=c99"]
+# -fno-trapping-math: the comparisons of the exp loop become selects (vectorized); no
+# traps are enabled, results are unchanged
+_FLAGS = ["-O3", "-fno-trapping-math", "-fPIC", "-shared", "-std=c99"]
 _state: dict[str, object] = {}
 
 
@@ -345,8 +512,41 @@ def library() -> ctypes.CDLL | None:
         lib.l4a_gp_assemble.argtypes = [i, i, i, i, i, p, p, d, p, p, p, p, p, p, p, d, p, p,
                                         p, p, p]
         lib.l4a_gp_assemble.restype = None
+        lib.l4a_vexp.argtypes = [p, ctypes.c_longlong]
+        lib.l4a_vexp.restype = None
+        lib.l4a_gp_predict.argtypes = [p, p, p]
+        lib.l4a_gp_predict.restype = i
     _state["lib"] = lib
     return lib
+
+
+def blas_pointers() -> tuple[int, int] | None:
+    """The addresses of ``dgemm`` and ``dtrsm`` of scipy's BLAS
+    (``scipy.linalg.cython_blas``' capsules: the process's own BLAS, its thread limits
+    included), or ``None`` (logged once) where they cannot be read."""
+    if "blas" in _state:
+        return _state["blas"]  # type: ignore[return-value]
+    ptrs = None
+    try:
+        from scipy.linalg import cython_blas
+
+        api = ctypes.pythonapi
+        api.PyCapsule_GetName.restype = ctypes.c_char_p
+        api.PyCapsule_GetName.argtypes = [ctypes.py_object]
+        api.PyCapsule_GetPointer.restype = ctypes.c_void_p
+        api.PyCapsule_GetPointer.argtypes = [ctypes.py_object, ctypes.c_char_p]
+        caps = cython_blas.__pyx_capi__
+        out = []
+        for name in ("dgemm", "dtrsm"):
+            cap = caps[name]
+            out.append(int(api.PyCapsule_GetPointer(cap, api.PyCapsule_GetName(cap))))
+        if all(out):
+            ptrs = (out[0], out[1])
+    except Exception as err:  # an unusual scipy build: the BLAS calls stay in Python
+        _log.warning("GP prediction: scipy's BLAS entry points not found (%s); using the "
+                     "BLAS calls through scipy.linalg.blas", err)
+    _state["blas"] = ptrs
+    return ptrs
 
 
 def address(a: np.ndarray) -> int:

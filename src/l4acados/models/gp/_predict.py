@@ -236,6 +236,10 @@ class Plan:
     #: (:meth:`_setup_compiled`; instance attributes, not fields): ``None`` before,
     #: ``False`` for the numpy assembly
     asm = None
+    #: the compiled whole prediction (RBF, index maps; ``_native.l4a_gp_predict``) or
+    #: ``None``; its argument arrays per (jacobian, variance, clamp, noise) in the instance
+    #: attribute ``fused_args``
+    fused = None
 
     @classmethod
     def build(cls, terms: Terms, imap: InputMap, N: int,
@@ -285,11 +289,16 @@ class Plan:
 
         terms, imap, N = self.terms, self.imap, self.N
         ng = terms.mean.shape[0]
-        # index maps and the variance c0 + c1 |V|^2 only (a variance with more terms, e.g.
-        # a second solve ``terms.u2``, keeps the numpy assembly)
+        # index maps only; the whole RBF prediction in one call where scipy's BLAS
+        # entry points are at hand (``fused``), else the assembly after the BLAS calls,
+        # for the variance c0 + c1 |V|^2 only (a variance with more terms, e.g. a second
+        # solve ``terms.u2``, keeps the numpy assembly)
         plain_variance = getattr(terms, "u2", None) is None
-        lib = _native.library() if imap.matrix is None and plain_variance else None
-        if lib is None:
+        lib = _native.library() if imap.matrix is None else None
+        blas = _native.blas_pointers() if lib is not None and terms.family == "rbf" \
+            else None
+        self.fused = None
+        if lib is None or (blas is None and not plain_variance):
             self.asm = False
             return False
         self.obuf = np.zeros(N * ng * (1 + imap.nz + ng))  # value, jacobian, covariance
@@ -299,7 +308,45 @@ class Plan:
         self.asm_keep = (index, terms.mean.astype(np.float64).copy())
         self.asm_args: dict = {}
         self.asm = lib.l4a_gp_assemble
+        self.asm_variance_only_plain = not plain_variance
+        if blas is not None:
+            self.fused = lib.l4a_gp_predict
+            self.fused_blas = blas
+            self.fused_q = np.empty(2 * N)
+            self.fused_args = {}
         return self.asm
+
+    def _fused_args(self, jacobian: bool, variance: bool, min_variance: float,
+                    noise: np.ndarray | None) -> tuple | None:
+        """The arguments of the compiled whole prediction (``_native.l4a_gp_predict``):
+        the int64 argument array, the doubles and the arrays they point to; ``None``
+        where it does not apply (a variance without factors, a buffer not contiguous)."""
+        from l4acados.models.gp._native import address as a
+
+        t = self.terms
+        ng, d, N, nz, n = t.mean.shape[0], self.imap.d, self.N, self.imap.nz, t.n
+        u, u2 = t.u, getattr(t, "u2", None)
+        if variance and u is None:
+            return None
+        need = [(t.qt, (ng * n, 2 * d + 1)), (t.abt, (ng, 1 + d, n))]
+        need += [(x, (ng, n, n)) for x in (u, u2) if x is not None]
+        for arr, shape in need:
+            if arr.shape != shape or arr.dtype != np.float64 or not arr.flags.c_contiguous:
+                return None
+        index, mean = self.asm_keep
+        noise_c = None if noise is None else np.ascontiguousarray(noise, np.float64).copy()
+        centre = np.ascontiguousarray(t.centre, np.float64)
+        w = np.ascontiguousarray(t.w, np.float64)
+        c2 = None if u2 is None else np.ascontiguousarray(t.c2, np.float64)
+        gemm, trsm = self.fused_blas
+        args = np.array([ng, n, N, d, nz, int(jacobian), int(variance), a(index), a(centre),
+                         a(self.xht), a(t.qt), a(self.e), a(t.abt), a(self.h),
+                         0 if u is None else a(u), a(w), a(mean), a(self.c0), a(self.c1),
+                         0 if noise_c is None else a(noise_c), a(self.fused_q), a(self.obuf),
+                         gemm, trsm, 0 if u2 is None else a(u2), 0 if c2 is None else a(c2)],
+                        dtype=np.int64)
+        f = np.array([float(min_variance)])
+        return (a(args), a(f)), (args, f, noise_c, centre, w, c2, t)
 
     def _assemble_args(self, jacobian: bool, variance: bool, min_variance: float,
                        noise: np.ndarray | None) -> tuple[tuple, np.ndarray | None]:
@@ -397,6 +444,15 @@ class Plan:
         t = self.terms
         ng, d, N, nz = t.mean.shape[0], self.imap.d, self.N, self.imap.nz
         nv, nj = N * ng, (N * ng * nz if jacobian else 0)
+        asm = self.asm
+        if asm is None:
+            asm = self._setup_compiled()
+        if self.fused is not None:
+            out = self._run_fused(z, jacobian, variance, min_variance, noise)
+            if out is not None:
+                return out
+            if self.asm_variance_only_plain and variance:
+                asm = False  # a second solve: the numpy assembly
         self._inputs(z)
         _dgemm(*self.gemm_e)
         rbf = t.family == "rbf"
@@ -407,9 +463,6 @@ class Plan:
         h = self.h
         for args in self.gemm_h:
             _dgemm(*args)
-        asm = self.asm
-        if asm is None:
-            asm = self._setup_compiled()
         if asm is not False:
             return self._run_compiled(jacobian, variance, min_variance, noise)
         buf = np.zeros(nv + nj + (N * ng * ng if variance else 0))
@@ -451,6 +504,30 @@ class Plan:
             if noise is not None:
                 np.add(diag, noise[:, None], out=diag)
         return value, jac, cov
+
+    def _run_fused(self, z: np.ndarray, jacobian: bool, variance: bool, min_variance: float,
+                   noise: np.ndarray | None
+                   ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None] | None:
+        """The whole prediction in one compiled call (``None``: not applicable here)."""
+        key = (jacobian, variance, min_variance, None if noise is None else noise.tobytes())
+        entry = self.fused_args.get(key, False)
+        if entry is not False and entry is not None and entry[1][-1] is not self.terms:
+            entry = False  # new terms on the same buffers: centre and weights again
+        if entry is False:
+            entry = self.fused_args[key] = self._fused_args(jacobian, variance, min_variance,
+                                                            noise)
+        if entry is None:
+            return None
+        if z.dtype != np.float64 or not z.flags.c_contiguous or \
+                z.shape != (self.N, self.imap.nz):
+            z = np.ascontiguousarray(z, dtype=np.float64).reshape(self.N, self.imap.nz)
+        self.fused(*entry[0], z.__array_interface__["data"][0])
+        ng, N, nz = self.terms.mean.shape[0], self.N, self.imap.nz
+        nv, nj = N * ng, N * ng * nz
+        out = self.obuf.copy()
+        return (out[:nv].reshape(N, ng),
+                out[nv:nv + nj].reshape(N, ng, nz) if jacobian else None,
+                out[nv + nj:].reshape(N, ng, ng) if variance else None)
 
     def _run_compiled(self, jacobian: bool, variance: bool, min_variance: float,
                       noise: np.ndarray | None

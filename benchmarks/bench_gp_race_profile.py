@@ -1,0 +1,148 @@
+"""Where one race-car SQP-RTI step's time goes, per GP row (the rows of
+``benchmarks/bench_gp_scaling.py``): nominal, exact D, online D, inducing D.
+
+Per closed-loop step the controller's own time split (``get_stats()``: residual model call,
+parameters (reading iterates, packing), acados' preparation (parameter write +
+``rti_phase 1``), the zoGPMPC hook (covariance propagation and tightening, C custom
+update), acados' feedback (the QP, ``rti_phase 2``), the online update (``on_step``)) and
+the QP iterations; and the residual model's call alone (its ``evaluate`` timed inside the
+step). Medians over the steps, in microseconds (wall clock of the calling thread, one
+BLAS/torch thread).
+
+Writes ``benchmarks/results/bench_gp_race_profile.json``.
+
+    python benchmarks/bench_gp_race_profile.py --steps 120 --rows exact:400 online:100
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results"
+PARTS = ("time_residual_model", "time_parameters", "time_preparation", "time_hooks",
+         "time_feedback")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--steps", type=int, default=120)
+    p.add_argument("--rows", nargs="+", default=["exact:400", "online:100"],
+                   help="variant:D, variant in exact, online, inducing")
+    p.add_argument("--rounds", type=int, default=1)
+    args = p.parse_args(argv)
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    import numpy as np
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import bench_gp_scaling as bs
+
+    from l4acados.examples.race_car import gp
+    from l4acados.examples.race_car.closed_loop import run_closed_loop
+    from l4acados.examples.race_car.controller import MPCCConfig
+    from l4acados.examples.race_car.experiment import (
+        ROWS,
+        ModelStudy,
+        Row,
+        StudyConfig,
+        single_thread,
+    )
+    from l4acados.examples.race_car.model import CarSimulator, rk4_function
+    from l4acados.examples.race_car.track import default_track
+
+    cfg = StudyConfig(steps=args.steps, progress=False, gp_iterations=40)
+    study = ModelStudy(cfg, MPCCConfig(), default_track())
+    out: dict = {"unit": "microseconds, median over steps", "rows": {}}
+
+    def profile(key, row, model):
+        mpc, model, params = study._controller(row)
+        recs: list[dict] = []
+        acc = dict.fromkeys(("preparation", "feedback", "gp_call", "hook", "online_update"),
+                            0.0)
+
+        def timed(name, fn):
+            def wrapper(*a, **k):
+                c0 = time.thread_time()
+                try:
+                    return fn(*a, **k)
+                finally:
+                    acc[name] += time.thread_time() - c0
+            return wrapper
+        mpc.preparation = timed("preparation", mpc.preparation)
+        mpc.feedback = timed("feedback", mpc.feedback)
+        if model is not None:
+            model.evaluate = timed("gp_call", model.evaluate)
+            hook = mpc._hook
+            hook.after_preparation = timed("hook", hook.after_preparation)
+        on_step = None
+        if row.gp == "exact/online":
+            F = rk4_function(study.mpcc.dt, study.mpcc.num_steps, params, name="car_online")
+            pv = params.vector()
+            record = timed("online_update", model.record_datapoint)
+
+            def on_step(k, x, u, x_next):
+                fx = np.asarray(F(x, u, pv)).ravel()
+                t0 = time.perf_counter()
+                record(np.concatenate([x, u]), x_next, fx, gp.B_D)
+                return time.perf_counter() - t0
+
+        def observe(m, x, u, X):
+            st = m.get_stats()
+            r = {k: st[k] for k in PARTS}
+            r.update(acc)
+            r["qp_iter"] = sum(st.get("qp_iter") or [0])
+            acc.update(dict.fromkeys(acc, 0.0))
+            recs.append(r)
+            return {}
+        sim = CarSimulator(dt=study.mpcc.dt, noise_std=cfg.noise_std, rng=cfg.seed)
+        res = run_closed_loop(mpc, study.track, study.mpcc, sim, params, n_steps=cfg.steps,
+                              optimizer=row.optimizer, on_step=on_step, observe=observe)
+        med = {k: float(np.median([r[k] for r in recs[5:]])) for k in recs[0]}
+        med = {k: (v if k == "qp_iter" else 1e6 * v) for k, v in med.items()}
+        med["step_cpu"] = 1e6 * float(np.median(res.time_total_cpu))
+        med["step_wall"] = 1e6 * float(np.median(res.time_total))
+        return med
+
+    with single_thread(gp=True):
+        nominal = study.run(ROWS["nominal-rti"])
+        study.fit_hyperparameters()
+        rng = np.random.default_rng(0)
+        for rnd in range(args.rounds):
+            out["rows"].setdefault("nominal", []).append(
+                profile("nominal", ROWS["nominal-rti"], None))
+            for spec in args.rows:
+                variant, d = spec.split(":")
+                d = int(d)
+                feats, targets = bs._data(study, nominal, d, rng)
+                kw = {"inducing": 10} if variant == "inducing" else \
+                    {"online": d, "seed": 0} if variant == "online" else {}
+                key = f"{variant}-{d}"
+                study.models[key] = gp.residual_model(study.hyper, feats, targets, **kw)
+                row = Row(key, "zoGPMPC", "SQP-RTI",
+                          gp={"exact": "exact", "online": "exact/online",
+                              "inducing": "inducing"}[variant], D=d,
+                          covariance="zero-order")
+                out["rows"].setdefault(key, []).append(profile(key, row, None))
+    cols = ["step_cpu", "step_wall", "preparation", "gp_call", "hook", "feedback", "online_update",
+            *PARTS, "qp_iter"]
+    print("| row | " + " | ".join(c.replace("time_", "") for c in cols) + " |")
+    print("|---" * (len(cols) + 1) + "|")
+    for key, rounds in out["rows"].items():
+        for m in rounds:
+            print(f"| {key} | " + " | ".join(f"{m.get(c, float('nan')):.0f}" for c in cols)
+                  + " |")
+    out["load_average"] = list(os.getloadavg())
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    path = RESULTS / "bench_gp_race_profile.json"
+    path.write_text(json.dumps(out, indent=2))
+    print(f"\nresults: {path} (load average {out['load_average'][0]:.1f})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
