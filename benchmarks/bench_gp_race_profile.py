@@ -62,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     def profile(key, row, model):
         mpc, model, params = study._controller(row)
         recs: list[dict] = []
-        acc = dict.fromkeys(("preparation", "feedback", "gp_call", "hook", "online_update"),
+        acc = dict.fromkeys(("preparation", "feedback", "gp_call", "hook", "hook_custom_update",
+                             "online_update"),
                             0.0)
 
         def timed(name, fn):
@@ -79,6 +80,15 @@ def main(argv: list[str] | None = None) -> int:
             model.evaluate = timed("gp_call", model.evaluate)
             hook = mpc._hook
             hook.after_preparation = timed("hook", hook.after_preparation)
+
+            class _Timed:  # the solver's custom update (the C part of the hook), timed
+                def __init__(self, solver):
+                    self._s = solver
+                    self.custom_update = timed("hook_custom_update", solver.custom_update)
+
+                def __getattr__(self, name):
+                    return getattr(self._s, name)
+            hook.solvers = tuple(_Timed(s) for s in hook.solvers)
         on_step = None
         if row.gp == "exact/online":
             F = rk4_function(study.mpcc.dt, study.mpcc.num_steps, params, name="car_online")
@@ -128,7 +138,8 @@ def main(argv: list[str] | None = None) -> int:
                               "inducing": "inducing"}[variant], D=d,
                           covariance="zero-order")
                 out["rows"].setdefault(key, []).append(profile(key, row, None))
-    cols = ["step_cpu", "step_wall", "preparation", "gp_call", "hook", "feedback", "online_update",
+    cols = ["step_cpu", "step_wall", "preparation", "gp_call", "hook", "hook_custom_update",
+            "feedback", "online_update",
             *PARTS, "qp_iter"]
     print("| row | " + " | ".join(c.replace("time_", "") for c in cols) + " |")
     print("|---" * (len(cols) + 1) + "|")

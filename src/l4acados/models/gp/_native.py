@@ -62,6 +62,16 @@ SOURCE = r"""
 #include <math.h>
 #include <string.h>
 
+/* an AVX2 clone of a loop where the compiler makes one (GCC on x86-64 Linux; the loader
+   picks it at run time): the same operations in the same order (no FMA contraction
+   under -std=c99), so the same results as the default version; used where it pays
+   (the exp loop: 2.5x, its table lookups become gathers) */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+#define L4A_CLONES __attribute__((target_clones("avx2", "default")))
+#else
+#define L4A_CLONES
+#endif
+
 /* dst = c src + s x, x = c x - s src (dst lies before src: no overlap) */
 static void rotate(double *restrict dst, const double *restrict src, double *restrict x,
                    int len, double c, double s)
@@ -290,9 +300,7 @@ typedef void (*l4a_dtrsm_t)(char *, char *, char *, char *, int *, int *, double
 static double l4a_exp2_64[64];
 static volatile int l4a_exp2_ready = 0;
 
-#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
-__attribute__((target_clones("avx2", "default")))
-#endif
+L4A_CLONES
 static void vexp_loop(double *restrict e, long long m, const double *restrict T)
 {
     const double c64 = 92.332482616893656877, shift = 6755399441055744.0;

@@ -314,6 +314,8 @@ class Plan:
             self.fused_blas = blas
             self.fused_q = np.empty(2 * N)
             self.fused_args = {}
+            self.fused_centre = np.array(terms.centre, dtype=np.float64)
+            self.fused_terms = terms
         return self.asm
 
     def _fused_args(self, jacobian: bool, variance: bool, min_variance: float,
@@ -335,18 +337,18 @@ class Plan:
                 return None
         index, mean = self.asm_keep
         noise_c = None if noise is None else np.ascontiguousarray(noise, np.float64).copy()
-        centre = np.ascontiguousarray(t.centre, np.float64)
-        w = np.ascontiguousarray(t.w, np.float64)
         c2 = None if u2 is None else np.ascontiguousarray(t.c2, np.float64)
         gemm, trsm = self.fused_blas
-        args = np.array([ng, n, N, d, nz, int(jacobian), int(variance), a(index), a(centre),
-                         a(self.xht), a(t.qt), a(self.e), a(t.abt), a(self.h),
-                         0 if u is None else a(u), a(w), a(mean), a(self.c0), a(self.c1),
-                         0 if noise_c is None else a(noise_c), a(self.fused_q), a(self.obuf),
-                         gemm, trsm, 0 if u2 is None else a(u2), 0 if c2 is None else a(c2)],
-                        dtype=np.int64)
+        # pointers into the plan's own copies (centre: refreshed in _run_fused when the
+        # terms change on the same buffers) and the terms' buffers (kept by that rule)
+        args = np.array([ng, n, N, d, nz, int(jacobian), int(variance), a(index),
+                         a(self.fused_centre), a(self.xht), a(t.qt), a(self.e), a(t.abt),
+                         a(self.h), 0 if u is None else a(u), a(self.w3), a(mean), a(self.c0),
+                         a(self.c1), 0 if noise_c is None else a(noise_c), a(self.fused_q),
+                         a(self.obuf), gemm, trsm, 0 if u2 is None else a(u2),
+                         0 if c2 is None else a(c2)], dtype=np.int64)
         f = np.array([float(min_variance)])
-        return (a(args), a(f)), (args, f, noise_c, centre, w, c2, t)
+        return (a(args), a(f)), (args, f, noise_c, c2)
 
     def _assemble_args(self, jacobian: bool, variance: bool, min_variance: float,
                        noise: np.ndarray | None) -> tuple[tuple, np.ndarray | None]:
@@ -509,10 +511,11 @@ class Plan:
                    noise: np.ndarray | None
                    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None] | None:
         """The whole prediction in one compiled call (``None``: not applicable here)."""
+        if self.fused_terms is not self.terms:  # new terms on the same buffers
+            self.fused_centre[:] = self.terms.centre
+            self.fused_terms = self.terms
         key = (jacobian, variance, min_variance, None if noise is None else noise.tobytes())
         entry = self.fused_args.get(key, False)
-        if entry is not False and entry is not None and entry[1][-1] is not self.terms:
-            entry = False  # new terms on the same buffers: centre and weights again
         if entry is False:
             entry = self.fused_args[key] = self._fused_args(jacobian, variance, min_variance,
                                                             noise)
