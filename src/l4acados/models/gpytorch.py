@@ -658,20 +658,22 @@ class GPyTorchResidualModel(ResidualModel):
         n = x.shape[0]
         if index is not None and not 0 <= index < n:
             raise IndexError(f"training point index: expected a value in [0, {n}), got {index}")
-        if op == "append":
-            x, y = np.concatenate([x, feats[None]]), np.concatenate([y, targets[None]])
-        elif op == "remove":
-            x, y = np.delete(x, index, axis=0), np.delete(y, index, axis=0)
+        post = self._exact
+        if post is not None and post.n == n and post.x.shape == x.shape:
+            # the posterior keeps the points in the same order: copies of its buffers
+            # after the change are the new arrays (no delete / concatenate)
+            _edit_posterior(post, op, index, feats, targets)
+            x, y = post.x.copy(), post.y.copy()
         else:
-            x = np.concatenate([np.delete(x, index, axis=0), feats[None]])
-            y = np.concatenate([np.delete(y, index, axis=0), targets[None]])
-        if self._exact is not None:
             if op == "append":
-                self._exact.append(feats, targets)
+                x, y = np.concatenate([x, feats[None]]), np.concatenate([y, targets[None]])
             elif op == "remove":
-                self._exact.remove(index)
+                x, y = np.delete(x, index, axis=0), np.delete(y, index, axis=0)
             else:
-                self._exact.replace(index, feats, targets)
+                x = np.concatenate([np.delete(x, index, axis=0), feats[None]])
+                y = np.concatenate([np.delete(y, index, axis=0), targets[None]])
+            if post is not None:
+                _edit_posterior(post, op, index, feats, targets)
         self._sor = None
         self._x, self._y = x, y
         self._gp.set_train_data(x, y)
@@ -707,6 +709,18 @@ class _Editor(TrainingSetEditor):
 
     def replace(self, index: int, features: np.ndarray, targets: np.ndarray) -> None:
         self._model._edit("replace", int(index), _row(features), _row(targets))
+
+
+def _edit_posterior(post: ExactPosterior, op: str, index: int | None,
+                    feats: np.ndarray | None, targets: np.ndarray | None) -> None:
+    """The training-set edit ``op`` (``"append"``, ``"remove"``, ``"replace"``) on the
+    exact posterior's factors, in place."""
+    if op == "append":
+        post.append(feats, targets)
+    elif op == "remove":
+        post.remove(index)
+    else:
+        post.replace(index, feats, targets)
 
 
 def _row(a: np.ndarray) -> np.ndarray:
