@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
         StudyConfig,
         single_thread,
     )
-    from l4acados.examples.race_car.model import CarSimulator, rk4_function
+    from l4acados.examples.race_car.model import CarSimulator, NumericFunction, rk4_function
     from l4acados.examples.race_car.track import default_track
 
     cfg = StudyConfig(steps=args.steps, progress=False, gp_iterations=40)
@@ -91,14 +91,14 @@ def main(argv: list[str] | None = None) -> int:
             hook.solvers = tuple(_Timed(s) for s in hook.solvers)
         on_step = None
         if row.gp == "exact/online":
-            F = rk4_function(study.mpcc.dt, study.mpcc.num_steps, params, name="car_online")
+            F = NumericFunction(rk4_function(study.mpcc.dt, study.mpcc.num_steps, params,
+                                             name="car_online"))
             pv = params.vector()
             record = timed("online_update", model.record_datapoint)
 
             def on_step(k, x, u, x_next):
-                fx = np.asarray(F(x, u, pv)).ravel()
-                t0 = time.perf_counter()
-                record(np.concatenate([x, u]), x_next, fx, gp.B_D)
+                t0 = time.perf_counter()  # as the study's on_step: F inside
+                record(np.concatenate([x, u]), x_next, F(x, u, pv), gp.B_D)
                 return time.perf_counter() - t0
 
         def observe(m, x, u, X):
@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         nominal = study.run(ROWS["nominal-rti"])
         study.fit_hyperparameters()
         rng = np.random.default_rng(0)
-        for rnd in range(args.rounds):
+        for _ in range(args.rounds):
             out["rows"].setdefault("nominal", []).append(
                 profile("nominal", ROWS["nominal-rti"], None))
             for spec in args.rows:

@@ -12,6 +12,7 @@ import pytest
 from l4acados.examples.race_car.controller import MPCCConfig, cost_matrix, stage_cost
 from l4acados.examples.race_car.model import (
     CarSimulator,
+    NumericFunction,
     car_ode,
     nominal_parameters,
     rk4_function,
@@ -106,6 +107,29 @@ def test_simulator_and_nominal_model():
     np.testing.assert_allclose(np.asarray(F(x, np.zeros(3), truth.vector())).ravel(), xn,
                                atol=1e-3)
     assert xn[5] > 0.5  # it turns left
+
+
+def test_numeric_function_equals_the_plain_casadi_call():
+    """The buffered calls of the online row's nominal model give the plain call's numbers
+    bit for bit, each call from its own arguments (a new array every time); a function
+    with a sparse result falls back to the plain call."""
+    truth = true_parameters()
+    F = rk4_function(1 / 30, 3, truth)
+    fast = NumericFunction(F)
+    assert fast._trigger is not None  # the buffers are used here (CasADi >= 3.6)
+    rng = np.random.default_rng(4)
+    outs = []
+    for _ in range(5):
+        x, u = rng.uniform(-1, 1, 9) + np.r_[0, 0, 0, 2, 0, 0, 0, 0, 0], rng.uniform(-1, 1, 3)
+        ref = np.asarray(F(x, u, truth.vector())).ravel()
+        out = fast(x, u, truth.vector())
+        np.testing.assert_array_equal(out, ref)
+        outs.append(out)
+    assert len({id(o) for o in outs}) == 5 and not np.array_equal(outs[0], outs[1])
+    a = ca.SX.sym("a", 2)
+    sparse = NumericFunction(ca.Function("s", [a], [ca.vertcat(a[0], ca.SX(1, 1))]))
+    assert sparse._trigger is None
+    np.testing.assert_array_equal(sparse(np.array([3.0, 4.0])), [3.0, 0.0])
 
 
 def test_cost_is_bounded_below_and_rewards_progress(track):

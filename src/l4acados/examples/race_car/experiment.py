@@ -35,6 +35,7 @@ from l4acados.examples.race_car.controller import MPCCConfig, mpcc_ocp, zoro_des
 from l4acados.examples.race_car.model import (
     CarParameters,
     CarSimulator,
+    NumericFunction,
     nominal_parameters,
     rk4_function,
     true_parameters,
@@ -212,13 +213,13 @@ class _Study:
         if row.gp == "exact/online":
             from l4acados.examples.race_car import gp
 
-            F = rk4_function(self.mpcc.dt, self.mpcc.num_steps, params, name="car_online")
+            F = NumericFunction(rk4_function(self.mpcc.dt, self.mpcc.num_steps, params,
+                                             name="car_online"))
             p = params.vector()
 
             def on_step(k, x, u, x_next):
                 t0 = time.perf_counter()
-                model.record_datapoint(np.concatenate([x, u]), x_next,
-                                       np.asarray(F(x, u, p)).ravel(), gp.B_D)
+                model.record_datapoint(np.concatenate([x, u]), x_next, F(x, u, p), gp.B_D)
                 return time.perf_counter() - t0
         # the controller itself calls model.on_new_sampling_time() (inducing points)
         snapshot = None

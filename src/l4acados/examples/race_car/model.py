@@ -51,7 +51,8 @@ import casadi as ca
 import numpy as np
 
 __all__ = ["CarParameters", "PARAMETER_NAMES", "STATE_NAMES", "INPUT_NAMES", "CarSimulator",
-           "car_ode", "slip_angles", "true_parameters", "nominal_parameters", "VELOCITY_STATES"]
+           "NumericFunction", "car_ode", "slip_angles", "true_parameters", "nominal_parameters",
+           "VELOCITY_STATES"]
 
 STATE_NAMES = ("X", "Y", "psi", "vx", "vy", "omega", "T", "delta", "theta")
 INPUT_NAMES = ("dT", "ddelta", "dtheta")
@@ -154,6 +155,37 @@ def rk4_function(dt: float, steps: int, fixed: CarParameters = CarParameters(),
         k4 = f(xn + h * k3, u, p)
         xn = xn + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     return ca.Function(name, [x, u, p], [xn])
+
+
+class NumericFunction:
+    """Numerical calls of a CasADi function of dense vector arguments, ``F(a_0, ..., a_m)
+    -> r_0 (n,)`` (a new array), through CasADi's call buffers (``Function.buffer``,
+    CasADi >= 3.6: the arguments are copied into preallocated numpy arrays, about 6 µs
+    per call instead of about 70 µs for the conversions of a plain call from Python).
+    The same numbers as ``np.asarray(F(*args)).ravel()``, which it falls back to where
+    there are no buffers or an argument or the result is not dense."""
+
+    def __init__(self, F: ca.Function):
+        self.function = F
+        dense = all(F.sparsity_in(i).is_dense() for i in range(F.n_in())) and \
+            F.sparsity_out(0).is_dense()
+        self._args = [np.zeros(F.sparsity_in(i).numel()) for i in range(F.n_in())]
+        self._out = np.zeros(F.sparsity_out(0).numel())
+        self._trigger = None
+        if dense and hasattr(F, "buffer"):
+            buf, trigger = F.buffer()
+            for i, a in enumerate(self._args):
+                buf.set_arg(i, memoryview(a))
+            buf.set_res(0, memoryview(self._out))
+            self._buf, self._trigger = buf, trigger
+
+    def __call__(self, *args) -> np.ndarray:
+        if self._trigger is None or len(args) != len(self._args):
+            return np.asarray(self.function(*args), dtype=float).ravel()
+        for a, v in zip(self._args, args, strict=True):
+            a[:] = np.asarray(v, dtype=float).reshape(-1)
+        self._trigger()
+        return self._out.copy()
 
 
 class CarSimulator:
