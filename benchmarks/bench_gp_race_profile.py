@@ -34,6 +34,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rows", nargs="+", default=["exact:400", "online:100"],
                    help="variant:D, variant in exact, online, inducing")
     p.add_argument("--rounds", type=int, default=1)
+    p.add_argument("--parts", action="store_true",
+                   help="also time the parts of an online point change (targets, the "
+                        "posterior's change, its compiled parts, the GPyTorch write-back)")
     args = p.parse_args(argv)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
@@ -89,6 +92,21 @@ def main(argv: list[str] | None = None) -> int:
                 def __getattr__(self, name):
                     return getattr(self._s, name)
             hook.solvers = tuple(_Timed(s) for s in hook.solvers)
+        if args.parts and row.gp == "exact/online":
+            from l4acados.models import gpytorch as gpt
+            from l4acados.models.gp import data as gp_data
+            from l4acados.models.gp._posterior import ExactPosterior as post
+
+            for obj, name, label in (
+                    (gp_data, "residual_targets", "part_targets"),
+                    (model._strategies[0], "process", "part_strategy"),
+                    (model, "_edit", "part_edit"), (post, "replace", "part_posterior"),
+                    (post, "_changed", "part_changed"), (post, "_cross", "part_cross"),
+                    (model._gp, "set_train_data", "part_write_back")):
+                acc[label] = 0.0
+                setattr(obj, name, timed(label, getattr(obj, name)))
+            gpt.residual_targets = gp_data.residual_targets
+            args.parts = False  # (class attributes: wrapped once)
         on_step = None
         if row.gp == "exact/online":
             F = NumericFunction(rk4_function(study.mpcc.dt, study.mpcc.num_steps, params,
@@ -143,6 +161,15 @@ def main(argv: list[str] | None = None) -> int:
             *PARTS, "qp_iter"]
     print("| row | " + " | ".join(c.replace("time_", "") for c in cols) + " |")
     print("|---" * (len(cols) + 1) + "|")
+    parts = sorted({k for r in out["rows"].values() for m in r for k in m
+                    if k.startswith("part_")})
+    if parts:
+        print("| row | " + " | ".join(parts) + " |")
+        print("|---" * (len(parts) + 1) + "|")
+        for key, rounds in out["rows"].items():
+            for m in rounds:
+                if parts[0] in m:
+                    print(f"| {key} | " + " | ".join(f"{m[c]:.0f}" for c in parts) + " |")
     for key, rounds in out["rows"].items():
         for m in rounds:
             print(f"| {key} | " + " | ".join(f"{m.get(c, float('nan')):.0f}" for c in cols)
