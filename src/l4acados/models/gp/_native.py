@@ -344,6 +344,55 @@ void l4a_vexp(double *e, long long m)
     vexp_loop(e, m, l4a_exp2_64);
 }
 
+/* Replace point i of an exact RBF posterior by (xnew (d), ynew (ng)) in one call:
+   its kernel values with the current points from the current terms (qt, centre: as
+   l4acados.models.gp._predict.cross_one), the factor change of l4a_chol_replace, the
+   shift of the points' rows (xb (n x d), yb (n x ng)) with the new point last, and the
+   new alpha and terms of l4a_gp_changed. a: int64 arguments, addresses as integers:
+   0 ng, 1 n, 2 d, 3 i, 4 U, 5 w, 6 alpha, 7 xb, 8 yb, 9 qt, 10 abt, 11 old centre (d),
+   12 new centre (d), 13 wts, 14 logs2, 15 kappa (ng), 16 mean (ng), 17 k (ng n),
+   18 rnew (ng), 19 work (n). Returns 0, or 1 + b as l4a_chol_replace (then U is
+   changed, the points are not). */
+int l4a_gp_replace_point(const long long *a, const double *xnew, const double *ynew)
+{
+    int ng = (int)a[0], n = (int)a[1], d = (int)a[2], i = (int)a[3], q = 2 * d + 1;
+    double *U = (double *)(intptr_t)a[4], *w = (double *)(intptr_t)a[5];
+    double *alpha = (double *)(intptr_t)a[6], *xb = (double *)(intptr_t)a[7];
+    double *yb = (double *)(intptr_t)a[8], *qt = (double *)(intptr_t)a[9];
+    double *abt = (double *)(intptr_t)a[10];
+    const double *c_old = (const double *)(intptr_t)a[11];
+    double *c_new = (double *)(intptr_t)a[12];
+    const double *wts = (const double *)(intptr_t)a[13];
+    const double *logs2 = (const double *)(intptr_t)a[14];
+    const double *kappa = (const double *)(intptr_t)a[15];
+    const double *mean = (const double *)(intptr_t)a[16];
+    double *k = (double *)(intptr_t)a[17], *rnew = (double *)(intptr_t)a[18];
+    double *work = (double *)(intptr_t)a[19];
+    int g, m, l, status;
+    for (m = 0; m < n * ng; m++) {  /* exponents q_gm . [x~, x~^2, 1] */
+        const double *row = qt + (size_t)m * q;
+        double s = row[2 * d];
+        for (l = 0; l < d; l++) {
+            double t = xnew[l] - c_old[l];
+            s += row[l] * t + row[d + l] * (t * t);
+        }
+        k[m] = s;
+    }
+    l4a_vexp(k, (long long)n * ng);
+    for (g = 0; g < ng; g++)
+        rnew[g] = ynew[g] - mean[g];
+    status = l4a_chol_replace(ng, n, i, U, k, kappa, w, rnew, work);
+    if (status)
+        return status;
+    memmove(xb + (size_t)i * d, xb + (size_t)(i + 1) * d, (size_t)(n - 1 - i) * d * sizeof(double));
+    memmove(yb + (size_t)i * ng, yb + (size_t)(i + 1) * ng,
+            (size_t)(n - 1 - i) * ng * sizeof(double));
+    memcpy(xb + (size_t)(n - 1) * d, xnew, (size_t)d * sizeof(double));
+    memcpy(yb + (size_t)(n - 1) * ng, ynew, (size_t)ng * sizeof(double));
+    l4a_gp_changed(ng, n, d, U, w, alpha, xb, wts, logs2, c_new, qt, abt);
+    return 0;
+}
+
 /* The RBF prediction of l4acados.models.gp._predict.Plan.run in one call. a: int64
    arguments, addresses as integers:
    0 ng, 1 n, 2 N, 3 d, 4 nz, 5 jacobian, 6 variance, 7 index (d, int64), 8 centre (d),
@@ -524,6 +573,8 @@ def library() -> ctypes.CDLL | None:
         lib.l4a_vexp.restype = None
         lib.l4a_gp_predict.argtypes = [p, p, p]
         lib.l4a_gp_predict.restype = i
+        lib.l4a_gp_replace_point.argtypes = [p, p, p]
+        lib.l4a_gp_replace_point.restype = i
     _state["lib"] = lib
     return lib
 
@@ -658,6 +709,48 @@ class Scratch:
                 "Cholesky replace: expected a positive definite kernel matrix, got a "
                 f"non-positive Schur complement for output {status - 1} (a duplicated "
                 "input with zero noise?)")
+
+    def replace_point(self, n: int, i: int, x_new: np.ndarray, y_new: np.ndarray,
+                      kappa: np.ndarray, mean: np.ndarray, centre: np.ndarray,
+                      wts_logs2: tuple[int, int | None], yb: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`replace` for an RBF kernel on the buffer's columns, with the kernel
+        values of ``x_new (d,)``, the shift of the points (``xb`` and ``yb (cap, B)``, the
+        new point last), alpha and the terms in one compiled call
+        (``l4a_gp_replace_point``). ``centre``: the current terms' centre; ``w``: the own
+        buffer's view. Returns as :meth:`changed`; raises as :meth:`replace`."""
+        nb, d = self.nb, self.d
+        if not (0 <= i < n <= self.cap):
+            raise IndexError(f"replace: expected 0 <= i < n <= {self.cap}, got {i}, {n}")
+        if self.xb.shape[-1] != d or yb.shape != (self.cap, nb) or \
+                yb.dtype != np.float64 or not yb.flags.c_contiguous:
+            raise ValueError("replace_point: expected the kernel inputs as the buffer's "
+                             f"columns and C-contiguous float64 targets {(self.cap, nb)}")
+        args = self.__dict__.get("_rp_args")
+        if args is None:
+            args = self._rp_args = np.zeros(20, dtype=np.int64)
+            self._rp_mean = np.zeros(nb)
+            self._rp_x = np.zeros(d + nb)
+            args[[0, 2, 4, 5, 6, 7, 9, 10, 12, 15, 16, 17, 18, 19]] = [
+                nb, d, self.a_ub, self.a_wb, self.a_ab, self.a_xb, self.a_qt, self.a_abt,
+                self.a_centre, self.a_kappa, _addr(self._rp_mean), self.a_kb, self.a_rnew,
+                self.a_work]
+            self._rp_addr = (_addr(args), _addr(self._rp_x), _addr(self._rp_x) + 8 * d)
+        centre = np.ascontiguousarray(centre, dtype=np.float64)
+        a_w, a_l = wts_logs2
+        args[1], args[3], args[8], args[11] = n, i, _addr(yb), _addr(centre)
+        args[13], args[14] = a_w, 0 if a_l is None else a_l
+        self.small[:nb] = kappa
+        self._rp_mean[:] = mean
+        self._rp_x[:d], self._rp_x[d:] = x_new, y_new
+        a_args, a_x, a_y = self._rp_addr
+        status = self.lib.l4a_gp_replace_point(a_args, a_x, a_y)
+        if status:
+            raise np.linalg.LinAlgError(
+                "Cholesky replace: expected a positive definite kernel matrix, got a "
+                f"non-positive Schur complement for output {status - 1} (a duplicated "
+                "input with zero noise?)")
+        return self.ab[:nb * n].reshape(nb, n), self.small[2 * nb:].copy()
 
     def delete(self, n: int, i: int) -> None:
         """In place: point ``i`` out of the ``n`` (factor: leading ``(n-1, n-1)`` block of

@@ -304,12 +304,7 @@ class ExactPosterior(_Predicting):
             self.w = sc.w(self.w)
             wts, logs2 = self._kernel_constants()
             self.alpha, centre = sc.changed(n, self.w, sc.constants(kern, wts, logs2))
-            d = wts.shape[1]
-            qt = self._qt[:ng * n * (2 * d + 1)].reshape(ng * n, 2 * d + 1)
-            abt = self._abt[:ng * (1 + d) * n].reshape(ng, 1 + d, n)
-            self._t = Terms(kern.family, n, centre, wts, kern.outputscale, qt, abt, u,
-                            kern.outputscale, self._c1, self.mean, self._version,
-                            (n, id(self._ubuf), id(self._qt), id(self._abt)))
+            self._native_terms(centre)
             return
         self.alpha = np.empty((ng, n))
         for j in range(ng):  # U alpha = w: U[j].T is the lower factor in Fortran order
@@ -318,6 +313,17 @@ class ExactPosterior(_Predicting):
                               u, kern.outputscale, self._c1, self.mean, qt_out=self._qt,
                               abt_out=self._abt, version=self._version,
                               layout=(n, id(self._ubuf), id(self._qt), id(self._abt)))
+
+    def _native_terms(self, centre: np.ndarray) -> None:
+        """The prediction terms on the buffers the compiled pass has just written."""
+        ng, n, kern = self.mean.shape[0], self._n, self.kernel
+        wts = self._kernel_constants()[0]
+        d = wts.shape[1]
+        qt = self._qt[:ng * n * (2 * d + 1)].reshape(ng * n, 2 * d + 1)
+        abt = self._abt[:ng * (1 + d) * n].reshape(ng, 1 + d, n)
+        self._t = Terms(kern.family, n, centre, wts, kern.outputscale, qt, abt, self.u,
+                        kern.outputscale, self._c1, self.mean, self._version,
+                        (n, id(self._ubuf), id(self._qt), id(self._abt)))
 
     def _kernel_constants(self) -> tuple[np.ndarray, np.ndarray | None]:
         """``1 / lengthscale^2 (ng, d)`` and ``log outputscale (ng,)`` (RBF; Matérn:
@@ -427,6 +433,16 @@ class ExactPosterior(_Predicting):
         if not 0 <= i < n:
             raise IndexError(f"replace: expected an index in [0, {n}), got {i}")
         sc = self._native()
+        kern = self.kernel
+        if sc is not None and kern.family == "rbf" and kern.active_dims is None and \
+                self._t is not None:  # kernel values, Givens, shift, terms: one call
+            self.w = sc.w(self.w)
+            self.alpha, centre = sc.replace_point(
+                n, i, x_new, y_new, self._kappa(), self.mean, self._t.centre,
+                sc.constants(kern, *self._kernel_constants()), self._ybuf)
+            self._version += 1
+            self._native_terms(centre)
+            return
         if sc is not None:  # compiled Givens version (l4acados.models.gp._native)
             self.w = sc.w(self.w)
             sc.replace(n, i, self._cross(x_new), self._kappa(), y_new - self.mean)
