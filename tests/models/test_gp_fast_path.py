@@ -274,6 +274,23 @@ def test_assigned_modules_and_parameters_are_seen_without_a_walk_per_call():
                                atol=1e-10)
 
 
+def _assert_runs_agree(a: Plan, b: Plan, z: np.ndarray, min_variance: float,
+                       noise: np.ndarray, *, rtol: float) -> None:
+    """``a.run`` and ``b.run`` give the same arrays (shapes, C order, values to ``rtol``)
+    with and without Jacobian, variance and ``noise``."""
+    for jacobian in (True, False):
+        for variance in (True, False):
+            for nse in (None, noise):
+                kw = dict(jacobian=jacobian, variance=variance, min_variance=min_variance,
+                          noise=nse)
+                for x, y in zip(a.run(z, **kw), b.run(z, **kw), strict=True):
+                    if y is None:
+                        assert x is None
+                        continue
+                    assert x.shape == y.shape and x.flags.c_contiguous
+                    np.testing.assert_allclose(x, y, rtol=rtol, atol=1e-15)
+
+
 @pytest.mark.parametrize("family", ["rbf", "matern12", "matern32", "matern52"])
 @pytest.mark.parametrize("kind", ["cols", "index", "matrix"])
 def test_compiled_assembly_equals_numpy_assembly(family, kind):
@@ -305,17 +322,7 @@ def test_compiled_assembly_equals_numpy_assembly(family, kind):
     assert (compiled.asm is not False) == (kind != "matrix")
     free = plain.run(z, jacobian=False, variance=True, min_variance=0.0)[2]
     mv = float(np.median(np.diagonal(free, axis1=1, axis2=2)))  # a clamp that binds
-    for jacobian in (True, False):
-        for variance in (True, False):
-            for noise in (None, post.noise):
-                kw = dict(jacobian=jacobian, variance=variance, min_variance=mv,
-                          noise=noise)
-                for a, b in zip(compiled.run(z, **kw), plain.run(z, **kw), strict=True):
-                    if b is None:
-                        assert a is None
-                        continue
-                    assert a.shape == b.shape and a.flags.c_contiguous
-                    np.testing.assert_allclose(a, b, rtol=1e-14, atol=1e-15)
+    _assert_runs_agree(compiled, plain, z, mv, post.noise, rtol=1e-14)
     cov = compiled.run(z, jacobian=False, variance=True, min_variance=mv)[2]
     assert np.min(np.diagonal(cov, axis1=1, axis2=2)) >= mv  # the clamp binds here
     assert np.any(np.diagonal(cov, axis1=1, axis2=2) == mv)
@@ -378,16 +385,7 @@ def test_fused_prediction_equals_the_numpy_prediction(kind, variance):
     plain.asm = False  # the numpy prediction
     fused.run(z, jacobian=True, variance=True, min_variance=0.0)
     assert fused.fused is not None and fused.fused_args
-    for jacobian in (True, False):
-        for var in (True, False):
-            for nse in (None, post.noise):
-                kw = dict(jacobian=jacobian, variance=var, min_variance=1e-9, noise=nse)
-                for a, b in zip(fused.run(z, **kw), plain.run(z, **kw), strict=True):
-                    if b is None:
-                        assert a is None
-                        continue
-                    assert a.shape == b.shape and a.flags.c_contiguous
-                    np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15)
+    _assert_runs_agree(fused, plain, z, 1e-9, post.noise, rtol=1e-13)
     # a non-contiguous input is taken too
     zf = np.asfortranarray(z)
     for a, b in zip(fused.run(zf, jacobian=True, variance=True, min_variance=0.0),

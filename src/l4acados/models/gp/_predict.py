@@ -525,6 +525,11 @@ class Plan:
                 z.shape != (self.N, self.imap.nz):
             z = np.ascontiguousarray(z, dtype=np.float64).reshape(self.N, self.imap.nz)
         self.fused(*entry[0], z.__array_interface__["data"][0])
+        return self._outputs(jacobian, variance)
+
+    def _outputs(self, jacobian: bool, variance: bool
+                 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """Value, Jacobian and covariance as views of one copy of ``obuf``."""
         ng, N, nz = self.terms.mean.shape[0], self.N, self.imap.nz
         nv, nj = N * ng, N * ng * nz
         out = self.obuf.copy()
@@ -549,12 +554,7 @@ class Plan:
             entry = self.asm_args[key] = self._assemble_args(jacobian, variance, min_variance,
                                                              noise)
         self.asm(*entry[0])
-        ng, N, nz = self.terms.mean.shape[0], self.N, self.imap.nz
-        nv, nj = N * ng, N * ng * nz
-        out = self.obuf.copy()
-        return (out[:nv].reshape(N, ng),
-                out[nv:nv + nj].reshape(N, ng, nz) if jacobian else None,
-                out[nv + nj:].reshape(N, ng, ng) if variance else None)
+        return self._outputs(jacobian, variance)
 
     def _jacobian(self, tmp: np.ndarray, jac: np.ndarray) -> np.ndarray:
         """``tmp (ng, d, N)`` (gradient over the kernel inputs, before the weights) to the
