@@ -589,16 +589,16 @@ def blas_pointers() -> tuple[int, int] | None:
     try:
         from scipy.linalg import cython_blas
 
-        api = ctypes.pythonapi
-        api.PyCapsule_GetName.restype = ctypes.c_char_p
-        api.PyCapsule_GetName.argtypes = [ctypes.py_object]
-        api.PyCapsule_GetPointer.restype = ctypes.c_void_p
-        api.PyCapsule_GetPointer.argtypes = [ctypes.py_object, ctypes.c_char_p]
+        # own prototypes (ctypes.pythonapi's shared function objects stay untouched)
+        get_name = ctypes.PYFUNCTYPE(ctypes.c_char_p, ctypes.py_object)(
+            ("PyCapsule_GetName", ctypes.pythonapi))
+        get_pointer = ctypes.PYFUNCTYPE(ctypes.c_void_p, ctypes.py_object, ctypes.c_char_p)(
+            ("PyCapsule_GetPointer", ctypes.pythonapi))
         caps = cython_blas.__pyx_capi__
         out = []
         for name in ("dgemm", "dtrsm"):
             cap = caps[name]
-            out.append(int(api.PyCapsule_GetPointer(cap, api.PyCapsule_GetName(cap))))
+            out.append(int(get_pointer(cap, get_name(cap)) or 0))
         if all(out):
             ptrs = (out[0], out[1])
     except Exception as err:  # an unusual scipy build: the BLAS calls stay in Python
