@@ -188,9 +188,19 @@ def _blas_work(gp, n: int):
         for args in plan.trsm:
             dtrsm(*args)
 
+    if getattr(plan, "fused", None) is not None:  # the fused call's compiled exp
+        from l4acados.models.gp import _native
+
+        lib, a_e, m_e = _native.library(), _native.address(plan.e), plan.e.size
+
+        def kernel_exp():
+            lib.l4a_vexp(a_e, m_e)
+    else:
+        kernel_exp = plan._kernel_rbf
+
     def blas_exp():
         dgemm(*plan.gemm_e)
-        plan._kernel_rbf()
+        kernel_exp()
         for args in plan.gemm_h:
             dgemm(*args)
         for args in plan.trsm:

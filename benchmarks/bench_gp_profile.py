@@ -10,11 +10,15 @@ thread's CPU time over the repeats is kept (the least disturbed run on a shared 
   output buffer instead of the output checks);
   ``fresh``: the change detection (training tensors, hyperparameter values);
   ``threads``: entering and leaving the thread limit;
-- ``run``: the prediction itself (:meth:`l4acados.models.gp._predict.Plan.run`);
-  ``blas``: its BLAS calls alone, ``exp``: the kernel's elementwise ``exp``; the rest of
-  ``run`` is the input map (two numpy calls) and the assembly of mean, Jacobian and
-  covariance (one compiled call, :mod:`l4acados.models.gp._native`; numpy's small calls
-  without a C compiler).
+- ``run``: the prediction itself (:meth:`l4acados.models.gp._predict.Plan.run`: for the
+  RBF kernel one compiled call doing the input map, the BLAS calls through scipy's
+  ``cython_blas`` entry points, the ``exp`` and the assembly, :mod:`l4acados.models.gp._native`;
+  otherwise the BLAS calls through ``scipy.linalg.blas`` and a compiled assembly, numpy's
+  small calls without a C compiler);
+  ``blas``: its BLAS calls alone (issued through ``scipy.linalg.blas``, so with that
+  wrapper's ~1 µs per call), ``exp``: the kernel's elementwise ``exp`` as the call runs
+  it (compiled in the fused call); the rest of ``run`` ("numpy in run") is everything
+  else in it.
 
 Measured before this profile's prediction path existed (commit 2816117, same machine,
 contended, microseconds): D=100: call 329 (BLAS 102, the prediction 256, change
@@ -36,6 +40,17 @@ import time
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def _exp_of(plan):
+    """The kernel's in-place ``exp`` as the call runs it: the compiled one of the fused
+    call (:mod:`l4acados.models.gp._native`), else torch's / numpy's."""
+    if getattr(plan, "fused", None) is not None:
+        from l4acados.models.gp import _native
+
+        lib, a, m = _native.library(), _native.address(plan.e), plan.e.size
+        return lambda: lib.l4a_vexp(a, m)
+    return plan._kernel_rbf
 
 
 def profile(d: int, reps: int) -> dict[str, float]:
@@ -72,7 +87,7 @@ def profile(d: int, reps: int) -> dict[str, float]:
         "threads": lambda: (gp._threads.__enter__(), gp._threads.__exit__()),
         "run": lambda: plan.run(z, jacobian=True, variance=True, min_variance=0.0),
         "blas": blas,
-        "exp": plan._kernel_rbf,
+        "exp": _exp_of(plan),
     }
     best = {k: float("inf") for k in parts}
     with gp._threads:
