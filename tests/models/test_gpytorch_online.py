@@ -12,7 +12,7 @@ gpytorch = pytest.importorskip("gpytorch")
 
 import _gp_factories as F  # noqa: E402  (sibling module; pytest puts tests/models on sys.path)
 
-from l4acados.errors import ShapeError  # noqa: E402
+from l4acados.errors import NonFiniteError, ShapeError  # noqa: E402
 from l4acados.models.gp import _cholesky as chol  # noqa: E402
 from l4acados.models.gp._posterior import ExactPosterior  # noqa: E402
 from l4acados.models.gpytorch import (  # noqa: E402
@@ -189,6 +189,17 @@ def test_residual_targets_pseudo_inverse():
         residual_targets(np.zeros(3), np.zeros(3), b)
     with pytest.raises(ShapeError, match="B_d"):
         residual_targets(np.zeros(4), np.zeros(4), np.zeros(4))
+    # non-finite input, B_d included (also right after a finite B_d of its shape was used)
+    for bad in (np.inf, np.nan):
+        b_bad = b.copy()
+        b_bad[1, 0] = bad
+        with pytest.raises(NonFiniteError, match="B_d"):
+            residual_targets(f[0], f[0], b_bad)
+        f_bad = f[0].copy()
+        f_bad[2] = bad
+        with pytest.raises(NonFiniteError, match="x_next"):
+            residual_targets(f_bad, f[0], b)
+    np.testing.assert_allclose(residual_targets(f + y @ b.T, f, b), y, atol=1e-12)
 
 
 def test_void_default_and_record(tmp_path, monkeypatch):

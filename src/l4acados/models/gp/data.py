@@ -62,22 +62,25 @@ def residual_targets(x_next: np.ndarray, f_xu: np.ndarray, B_d: np.ndarray) -> n
         raise ShapeError(f"x_next and f_xu: expected equal shapes ({nx},) or (n, {nx}), got "
                          f"{xn.shape} and {fx.shape}")
     diff = xn - fx
-    if not np.all(np.isfinite(diff)) or not np.all(np.isfinite(b)):
-        raise NonFiniteError("residual_targets: expected finite x_next, f_xu and B_d, got "
-                             "NaN or Inf")
+    if not np.isfinite(diff).all():
+        raise NonFiniteError(_NON_FINITE)
     return diff @ _pinv(b).T
 
 
+_NON_FINITE = "residual_targets: expected finite x_next, f_xu and B_d, got NaN or Inf"
 _PINV_CACHE: list[tuple[np.ndarray, np.ndarray]] = []
 
 
 def _pinv(b: np.ndarray) -> np.ndarray:
     """``pinv(b)``, reused while ``b`` has the same values (an SVD per call is most of the
-    cost of one target; controllers pass the same ``B_d`` at every sampling time)."""
+    cost of one target; controllers pass the same ``B_d`` at every sampling time). A new
+    ``b`` is checked for finiteness (a cached one was; NaN never compares equal)."""
     if _PINV_CACHE:
         key, inv = _PINV_CACHE[0]
-        if key.shape == b.shape and np.array_equal(key, b):
+        if key.shape == b.shape and (key == b).all():
             return inv
+    if not np.isfinite(b).all():
+        raise NonFiniteError(_NON_FINITE)
     inv = np.linalg.pinv(b)
     _PINV_CACHE[:] = [(b.copy(), inv)]
     return inv
