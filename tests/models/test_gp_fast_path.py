@@ -199,6 +199,26 @@ def test_thread_limit_validates_and_restores():
         assert _blas_threads() == before
 
 
+def test_thread_limit_copies_after_use():
+    """A limit that has run (its controllers hold the libraries' ctypes handles) can be
+    deep-copied and pickled (a model with ``threads=`` inside an engine's copies); the
+    copy limits again."""
+    import copy
+    import pickle
+
+    limit = ThreadLimit(1)
+    with limit:
+        pass
+    assert limit._libs is not None
+    for twin in (copy.deepcopy(limit), pickle.loads(pickle.dumps(limit))):
+        assert twin.n == 1 and twin._depth == 0
+        with threadpool_limits(2, user_api="blas"):
+            before = _blas_threads()
+            with twin:
+                assert _blas_threads() == [1] * len(before)
+            assert _blas_threads() == before
+
+
 @pytest.mark.parametrize("path", ["fast", "generic"])
 def test_threads_option_is_applied_inside_the_model_call(path, monkeypatch):
     torch = pytest.importorskip("torch")

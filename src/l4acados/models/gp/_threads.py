@@ -30,6 +30,13 @@ class ThreadLimit:
         self._torch_saved: int | None = None
         self._depth = 0
 
+    def __getstate__(self) -> dict:
+        # the controllers hold the libraries' ctypes handles (not picklable): a copy
+        # (pickle, deepcopy) finds them again at its first use, outside any block
+        state = self.__dict__.copy()
+        state.update(_libs=None, _saved=[], _torch_saved=None, _depth=0)
+        return state
+
     def libraries(self) -> list[Any]:
         """The ``threadpoolctl`` controllers of the BLAS libraries this limit sets."""
         if self._libs is None:
