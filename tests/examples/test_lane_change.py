@@ -248,6 +248,60 @@ def test_fit_residual_gp_scales_and_interpolates():
         fit_residual_gp(Z[:, :5], Y)
 
 
+def test_learned_noise_is_the_process_noise():
+    """Σ_w = B_d diag(s_y² σ_n²) B_dᵀ: the standardized likelihood noise in the targets'
+    units on the residual states (paper, Eq. 3: y = g + v, v ~ N(0, B_d† Σ_w B_d†ᵀ))."""
+    from l4acados.examples.lane_change.gp import FittedResidualGP
+
+    s_y = np.array([2e-3, 5e-4, 1e-3, 4e-4])
+    noise = [1e-2, 1e-6, 4e-3, 2e-5]
+    fit = FittedResidualGP(model=None, B=residual_matrix() * s_y, feature_scale=np.ones(8),
+                           target_scale=s_y, train_seconds=0.0, final_loss=0.0,
+                           hyperparameters={"noise": noise})
+    W = fit.process_noise()
+    expected = np.zeros((NX, NX))
+    for j, name in enumerate(("v", "beta", "omega", "delta")):
+        expected[IX[name], IX[name]] = s_y[j] ** 2 * noise[j]
+    np.testing.assert_allclose(W, expected, rtol=1e-14, atol=0.0)
+
+
+def test_one_step_calibration_known_answer():
+    """A model that predicts μ = y_true + offset with variance c (standardized): the
+    z-scores are (y - s_y μ̃) / sqrt(s_y² c + w) with w the process-noise diagonal on
+    (v, β, ω, δ); without W the latent variance alone."""
+    from types import SimpleNamespace
+
+    from l4acados.examples.lane_change.closed_loop import one_step_calibration
+    from l4acados.examples.lane_change.controller import process_noise
+
+    nom, tru = nominal_vehicle(), true_vehicle()
+    log = _open_loop_log(tru, 0.02, 80)
+    s_y = np.array([2e-3, 5e-4, 1e-3, 4e-4])
+    c = np.array([0.5, 2.0, 1.0, 0.25])
+    offset = np.array([1e-3, -2e-4, 5e-4, 1e-4])
+    Fn = vehicle_step_function(nom, 0.1, 1)
+    n = 80 - 5
+
+    def evaluate(Z, jacobian=False, covariance=False):
+        assert Z.shape == (n, NX + NU) and covariance
+        return SimpleNamespace(value=np.tile(offset / s_y, (Z.shape[0], 1)),
+                               covariance=np.tile(np.diag(c), (Z.shape[0], 1, 1)))
+
+    fit = SimpleNamespace(model=SimpleNamespace(evaluate=evaluate), target_scale=s_y)
+    # the realized residual written out: plant over 5 control cycles vs one nominal step
+    Y = np.stack([(log.X[k + 5] - np.asarray(Fn(log.X[k], log.U[k:k + 5].mean(axis=0))).ravel()
+                   )[[IX["v"], IX["beta"], IX["omega"], IX["delta"]]] for k in range(n)])
+    std = np.array([1e-3, 2e-4, 3e-4, 1e-4])
+    for W, w in ((None, np.zeros(4)), (process_noise(std), std ** 2)):
+        res = one_step_calibration(log, fit, nom, model_dt=0.1, W=W)
+        z = (Y - offset) / np.sqrt(s_y ** 2 * c + w)
+        np.testing.assert_allclose(res["z"], z, rtol=1e-9, atol=1e-12)
+        for j, name in enumerate(("v", "beta", "omega", "delta")):
+            assert res["outputs"][name]["n"] == n
+            assert res["outputs"][name]["coverage"]["95"] == pytest.approx(
+                np.mean(np.abs(z[:, j]) <= 1.959963984540054))
+
+
 # ----------------------------------------------------------------------------- experiment
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
@@ -272,8 +326,9 @@ def test_quick_experiment_writes_outputs(quick_run):
     assert "## Calibration of the GP's one-step predictions" in table
     assert "nominal SQP-RTI" in table and "zoGPMPC" in table
     assert res["gp"]["data_points"] == 136
-    assert res["gp"]["paper/excited/seed0"]["inputs"] == ["v", "beta", "omega", "delta",
-                                                          "delta_des", "a_x"]
+    assert res["gp"]["gp_noise"] == "learned"
+    assert res["gp"]["paper+rates/excited/seed0"]["inputs"] == [
+        "v", "beta", "omega", "delta", "delta_des", "a_x", "jerk", "delta_des_rate"]
     assert "Diagnostics" in table
 
 
@@ -287,15 +342,13 @@ def test_nominal_mpc_tracks_poorly(quick_run):
 
 @pytest.mark.slow
 def test_zogpmpc_improves_on_nominal(quick_run):
-    """The paper's finding, with GP data from the excited identification run (seed 0).
-
-    It depends on the data: with other excitation seeds the GP can come out with an
-    unstable linearization (see the seed study of the full run), and the plain nominal
-    run gives none that works (next test)."""
+    """The paper's finding, with GP data from the excited identification run (seed 0),
+    GP inputs with the input rates (the default; with the paper's six inputs alone two
+    of five excitation seeds gave an unstable GP linearization and a failed run)."""
     from l4acados.examples.lane_change.simulate import label
 
     m = quick_run[1]["metrics"]
-    nominal, zo = m["nominal SQP-RTI"], m[label("paper", "excited")]
+    nominal, zo = m["nominal SQP-RTI"], m[label("paper+rates", "excited")]
     assert zo["completed"] and zo["solver_failures"] == 0
     assert zo["boundary_violations"] == 0
     assert zo["lateral_error_rms_m"] < 0.7 * nominal["lateral_error_rms_m"]
@@ -311,34 +364,71 @@ def test_zogpmpc_improves_on_nominal(quick_run):
 
 
 @pytest.mark.slow
-def test_gp_from_the_plain_nominal_run_is_unstable(quick_run):
-    """Investigated non-reproduction: GP data from the noise-free nominal run alone give a
-    GP whose mean Jacobian makes the prediction model unstable at straight driving."""
+def test_gp_from_the_plain_nominal_run_works_with_the_input_rates(quick_run):
+    """The paper's own protocol: GP data from the noise-free nominal run. With the paper's
+    six GP inputs alone its GP made the prediction model unstable at straight driving
+    (spectral radius 1.2-1.4, the run failed at once: its inputs are nearly collinear and
+    the δ residual depends on δ̇_des, which they leave out); with the input rates as GP
+    inputs (the residual g(x, u) of the paper's Eq. 1) the same data give a stable model
+    and the paper's improvement."""
     from l4acados.examples.lane_change.simulate import label
 
     res = quick_run[1]
     rho = res["gp"]["spectral_radius_at_start"]
     assert rho["true model"] == pytest.approx(1.0, abs=1e-3)
-    assert rho["nominal + GP (paper/plain)"] > 1.2
-    assert rho["nominal + GP (paper/excited/seed0)"] < 1.01
-    assert res["metrics"][label("paper", "plain")]["solver_failures"] > 0
+    assert rho["nominal + GP (paper+rates/plain)"] < 1.05
+    assert rho["nominal + GP (paper+rates/excited/seed0)"] < 1.01
+    nominal, zo = res["metrics"]["nominal SQP-RTI"], res["metrics"][label("paper+rates",
+                                                                            "plain")]
+    assert zo["completed"] and zo["solver_failures"] == 0
+    assert zo["boundary_violations"] == 0
+    assert zo["lateral_error_rms_m"] < 0.7 * nominal["lateral_error_rms_m"]
 
 
 @pytest.mark.slow
 def test_every_zogpmpc_run_has_its_calibration(quick_run):
     """One-step z-scores of the GP along each zoGPMPC closed loop: every residual state,
-    one sample per control cycle that has a successor one model step (5 cycles) later."""
+    one sample per control cycle that has a successor one model step (5 cycles) later;
+    for the excited-data row also on a held-out identification run."""
+    from l4acados.examples.lane_change.experiment import HELD_OUT_SUFFIX
     from l4acados.examples.lane_change.simulate import label
 
     res = quick_run[1]
     calib = res["calibration"]
-    assert set(calib) == {label("paper", "excited"), label("paper", "plain")}
-    zo = res["metrics"][label("paper", "excited")]
-    c = calib[label("paper", "excited")]
-    assert list(c["outputs"]) == ["v", "beta", "omega", "delta"]
-    for out in c["outputs"].values():
-        assert out["n"] == zo["cycles"] - 5
-        assert 0.5 < out["coverage"]["95"] <= out["coverage"]["99"] <= 1.0
+    row = label("paper+rates", "excited")
+    assert set(calib) == {row, row + HELD_OUT_SUFFIX, label("paper+rates", "plain")}
+    zo = res["metrics"][row]
+    for key, c in calib.items():
+        assert list(c["outputs"]) == ["v", "beta", "omega", "delta"]
+        for out in c["outputs"].values():
+            if key == row:
+                assert out["n"] == zo["cycles"] - 5
+            assert out["n"] > 700
+            assert 0.5 < out["coverage"]["95"] <= out["coverage"]["99"] <= 1.0
+
+
+@pytest.mark.slow
+def test_excited_data_row_is_calibrated(quick_run):
+    """Issue 22: the one-step predictions of the default row (GP inputs with the input
+    rates, data from the excited run, the learned noise as Σ_w) cover the realized
+    residual of every output near the 95 % level, on its own closed loop and on a
+    held-out identification run. One run of ~800 strongly correlated steps: loose
+    bounds (the 5-seed study is in the README). With the paper's six inputs and the
+    noise dropped (the setup before), δ had z std 1.39 and 79 % coverage here."""
+    from l4acados.examples.lane_change.experiment import HELD_OUT_SUFFIX
+    from l4acados.examples.lane_change.simulate import label
+
+    calib = quick_run[1]["calibration"]
+    row = label("paper+rates", "excited")
+    for key in (row, row + HELD_OUT_SUFFIX):
+        for name, c in calib[key]["outputs"].items():
+            assert 0.85 <= c["coverage"]["95"], (key, name, c)
+            assert 0.93 <= c["coverage"]["99"], (key, name, c)
+            assert 0.4 < c["std"] < 1.25, (key, name, c)
+            assert abs(c["mean"]) < 1.0, (key, name, c)
+    for name, c in calib[row + HELD_OUT_SUFFIX]["outputs"].items():  # where it was trained
+        assert 0.9 <= c["coverage"]["95"] <= 0.99, (name, c)
+        assert abs(c["mean"]) < 0.6, (name, c)
 
 
 @pytest.mark.slow

@@ -251,8 +251,11 @@ def make_zogpmpc(course: IsoDoubleLaneChange, settings: MpcSettings, B: np.ndarr
     ocp = lane_change_ocp(course, par, settings, name="lane_change_zogp")
     desc = at.ZoroDescription()
     desc.P0_mat = np.zeros((NX, NX))
-    desc.W_mat = np.zeros((NX, NX)) if W is None else np.asarray(W, dtype=float)
+    desc.W_mat = np.zeros((NX, NX))  # Σ_w set below: one solver build for every W
     desc.idx_uh_t = [0, 1]
     desc.idx_uh_e_t = [0, 1]
     ocp.zoro_description = desc
-    return ZeroOrderGPMPC(ocp, B, residual_model, probability=probability, cache_dir=cache_dir)
+    mpc = ZeroOrderGPMPC(ocp, B, residual_model, probability=probability, cache_dir=cache_dir)
+    if W is not None:
+        mpc.set_process_noise(np.asarray(W, dtype=float))
+    return mpc

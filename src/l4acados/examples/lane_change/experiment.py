@@ -41,7 +41,7 @@ from l4acados.examples.lane_change.model import (
     true_vehicle,
 )
 
-__all__ = ["GP_FEATURE_SETS", "label", "run_experiment"]
+__all__ = ["GP_FEATURE_SETS", "GP_NOISE_MODES", "label", "run_experiment"]
 
 logger = logging.getLogger(__name__)
 
@@ -64,11 +64,20 @@ def _limit_threads(n: int) -> None:
     threadpool_limits(n)
 
 
-def run_experiment(*, quick: bool = False, features: tuple[str, ...] = ("paper",),
+#: the held-out identification run of excitation seed s has seed s + this offset
+HELD_OUT_SEED_OFFSET = 1000
+#: calibration key of a row's GP on its held-out identification run: row name + this
+HELD_OUT_SUFFIX = ": GP on a held-out identification run"
+#: how the GP's fitted likelihood noise enters the controller and the calibration
+GP_NOISE_MODES = ("learned", "latent")
+
+
+def run_experiment(*, quick: bool = False, features: tuple[str, ...] = ("paper+rates",),
                    datasets: tuple[str, ...] = ("excited", "plain"),
                    excitation: float = 0.05, seeds: tuple[int, ...] | None = None,
                    n_points: int = 136, probability: float = 0.95,
                    gp_iterations: int = 200, min_noise: float = 1e-6,
+                   gp_noise: str = "learned",
                    exact_reference: bool | None = None, cache_dir: str | os.PathLike | None = None,
                    progress: bool = False) -> dict[str, Any]:
     """Run the controllers; returns ``{"logs": [...], "metrics": {...}, "gp": {...}, ...}``.
@@ -81,7 +90,14 @@ def run_experiment(*, quick: bool = False, features: tuple[str, ...] = ("paper",
     ``quick``, else ``(0, 1, 2, 3, 4)``): the first seed's run goes into the table and the
     figures, all of them into ``result["robustness"]``; the calibration of every zoGPMPC
     run's GP into ``result["calibration"][run name]`` (module docstring).
+
+    ``gp_noise``: ``"learned"`` (default) the GP's fitted likelihood noise is the
+    controller's process noise, :math:`Σ_w` = :meth:`.gp.FittedResidualGP.process_noise`,
+    and the calibration's prediction is latent + that noise; ``"latent"`` the earlier
+    setup: :math:`Σ_w = 0` and the latent variance alone (the noise dropped).
     """
+    if gp_noise not in GP_NOISE_MODES:
+        raise ValueError(f"gp_noise: expected one of {GP_NOISE_MODES}, got {gp_noise!r}")
     for f in features:
         if f not in GP_FEATURE_SETS:
             raise ValueError(f"features: expected names in {sorted(GP_FEATURE_SETS)}, got {f!r}")
@@ -127,21 +143,28 @@ def run_experiment(*, quick: bool = False, features: tuple[str, ...] = ("paper",
     nominal_mpc = make_nominal_mpc(course, settings, cache_dir=cache_dir)
     plain = run("nominal SQP-RTI", LaneChangeMPC(nominal_mpc, settings))
     runs: list[tuple[str, int | None, ClosedLoopLog]] = []
+    held_out: dict[int, ClosedLoopLog] = {}
     if "excited" in datasets:
         amplitude = np.array([10.0 * excitation, excitation, 0.0])
         hold = int(round(settings.dt / plain.dt))
-        for seed in seeds:
+
+        def identification_run(seed: int) -> ClosedLoopLog:
             ctl = InputExcitation(LaneChangeMPC(nominal_mpc, settings), amplitude,
                                   hold_cycles=hold, seed=seed, lower=INPUT_LOWER,
                                   upper=INPUT_UPPER)
-            runs.append(("excited", seed, run(f"identification run (seed {seed})", ctl,
-                                              record=False)))
+            return run(f"identification run (seed {seed})", ctl, record=False)
+
+        for seed in seeds:
+            runs.append(("excited", seed, identification_run(seed)))
+            # an independent run of the training distribution: the GP's calibration where
+            # it was trained, next to the closed loop's (which leaves that distribution)
+            held_out[seed] = identification_run(HELD_OUT_SEED_OFFSET + seed)
     if "plain" in datasets:
         runs.append(("plain", None, plain))
     z0 = np.concatenate([x0, [0.0, 0.0, settings.v_ref]])
     gp_info: dict[str, Any] = {
         "data_points": n_points, "excitation": excitation, "seeds": list(seeds),
-        "min_noise": min_noise,
+        "min_noise": min_noise, "gp_noise": gp_noise,
         "spectral_radius_at_start": {"true model": spectral_radius(truth, z0, settings.dt),
                                      "nominal model": spectral_radius(nominal, z0,
                                                                       settings.dt)}}
@@ -161,17 +184,22 @@ def run_experiment(*, quick: bool = False, features: tuple[str, ...] = ("paper",
                 "final_loss": fit.final_loss, "hyperparameters": fit.hyperparameters,
                 "feature_scale": fit.feature_scale.tolist(),
                 "target_scale": fit.target_scale.tolist(),
+                "process_noise_std": np.sqrt(np.diag(fit.process_noise())[3:7]).tolist(),
                 "linear_r2_of_targets": linear_explained_variance(
                     Z, Y, GP_FEATURE_SETS[f]).tolist()}
             if first:
                 gp_info["spectral_radius_at_start"][f"nominal + GP ({key})"] = rho
+            W = fit.process_noise() if gp_noise == "learned" else None
             mpc = make_zogpmpc(course, settings, fit.B, fit.model, probability=probability,
-                               cache_dir=cache_dir)
+                               W=W, cache_dir=cache_dir)
             name = label(f, d)
             log_zo = run(name if first else f"{name} seed {seed}", LaneChangeMPC(mpc, settings),
                          covariances=True, record=first)
             calibration[log_zo.name] = one_step_calibration(log_zo, fit, nominal,
-                                                            model_dt=settings.dt)
+                                                            model_dt=settings.dt, W=W)
+            if seed is not None:
+                calibration[f"{log_zo.name}{HELD_OUT_SUFFIX}"] = one_step_calibration(
+                    held_out[seed], fit, nominal, model_dt=settings.dt, W=W)
             m = metrics[name] if first else compute_metrics(log_zo, course, truth,
                                                              settings.v_ref)
             robustness.setdefault(name, []).append(

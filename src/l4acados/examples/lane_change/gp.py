@@ -48,6 +48,21 @@ class FittedResidualGP:
     final_loss: float
     hyperparameters: dict[str, list]
 
+    def process_noise(self) -> np.ndarray:
+        r"""The learned noise as the controller's process noise, ``Σ_w`` (nx, nx).
+
+        The paper's Eq. (3): the GP's measurements are :math:`y = g + v`,
+        :math:`v \sim \mathcal N(0, B_d^\dagger Σ_w B_d^{\dagger\top})`; the fitted
+        likelihood noise :math:`σ^2_{n,j}` (standardized) is that :math:`v` in the targets'
+        units, :math:`s_{y,j}^2 σ^2_{n,j}`, so :math:`Σ_w = B_d\,\operatorname{diag}(s_y^2
+        \odot σ_n^2)\,B_d^\top` (zero outside the residual states ``(v, β, ω, δ)``).
+        The controller propagates the GP's latent covariance plus this ``Σ_w``: the noise
+        is counted once.
+        """
+        var = np.asarray(self.hyperparameters["noise"], dtype=float) * self.target_scale ** 2
+        Bd = residual_matrix()
+        return Bd @ np.diag(var) @ Bd.T
+
 
 def fit_residual_gp(Z: np.ndarray, Y: np.ndarray, *, iterations: int = 200, lr: float = 0.1,
                     min_noise: float = 1e-6, seed: int = 0,

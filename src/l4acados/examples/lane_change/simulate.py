@@ -74,6 +74,7 @@ import numpy as np
 
 from l4acados.examples.lane_change.experiment import (
     GP_FEATURE_SETS,
+    GP_NOISE_MODES,
     _limit_threads,
     label,
     run_experiment,
@@ -223,7 +224,8 @@ def write_outputs(result: dict[str, Any], out: Path, *, quick: bool) -> dict[str
                                                 RESIDUAL_NAMES, out / "calibration.png",
                                                 notes=notes)
         with paths["markdown"].open("a") as f:
-            f.write("\n" + calibration_markdown(calib, notes))
+            f.write("\n" + calibration_markdown(
+                calib, notes, gp_noise=result["gp"].get("gp_noise", "learned")))
     return paths
 
 
@@ -235,9 +237,13 @@ def main(argv: list[str] | None = None) -> int:
                         help="output folder (default: ./outputs/lane_change)")
     parser.add_argument("--quick", action="store_true",
                         help="no exact-model reference (one solver build less; for tests)")
-    parser.add_argument("--gp-features", default="paper",
+    parser.add_argument("--gp-features", default="paper+rates",
                         help="comma-separated GP input sets: paper, paper+rates "
-                             "(default: paper)")
+                             "(default: paper+rates)")
+    parser.add_argument("--gp-noise", default="learned", choices=GP_NOISE_MODES,
+                        help="learned: the GP's fitted noise is the controller's Σ_w and "
+                             "part of the calibrated prediction (default); latent: Σ_w = 0, "
+                             "latent variance only")
     parser.add_argument("--datasets", default="excited,plain",
                         help="comma-separated GP data sources: excited (identification run "
                              "with input excitation), plain (the nominal run itself)")
@@ -293,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
                         excitation=args.excitation, n_points=args.data_points,
                         probability=args.probability, gp_iterations=args.gp_iterations,
                         min_noise=args.min_noise, exact_reference=args.exact_reference,
-                        threads=args.threads)
+                        threads=args.threads, gp_noise=args.gp_noise)
     run = run_tasks(tasks, out=args.out, progress=not args.no_progress, desc="lane change",
                     **runner_options(args))
     if not run.records["base"].ok:

@@ -73,13 +73,13 @@ def experiment_task(settings: dict[str, Any], inputs: dict[str, Any]) -> dict[st
 def study_tasks(*, quick: bool, features: tuple[str, ...], datasets: tuple[str, ...],
                 seeds: Sequence[int], excitation: float, n_points: int, probability: float,
                 gp_iterations: int, min_noise: float, exact_reference: bool | None,
-                threads: int) -> list[Task]:
+                threads: int, gp_noise: str = "learned") -> list[Task]:
     """``base`` and one ``excited/seed<s>`` task per seed (module docstring)."""
     from l4acados.examples.lane_change.experiment import label
 
     common = {"quick": quick, "features": list(features), "excitation": excitation,
               "n_points": n_points, "probability": probability,
-              "gp_iterations": gp_iterations, "min_noise": min_noise}
+              "gp_iterations": gp_iterations, "min_noise": min_noise, "gp_noise": gp_noise}
     plain = ["plain"] if "plain" in datasets else []
     tasks = [Task("base", experiment_task, {
         "experiment": {**common, "datasets": plain, "exact_reference": exact_reference},
@@ -166,14 +166,18 @@ def pooled_calibration(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 
 def calibration_markdown(calib: dict[str, dict[str, Any]],
-                         notes: dict[str, str] | None = None) -> str:
-    """The one-step calibration table of the zoGPMPC rows (markdown, empty if none)."""
+                         notes: dict[str, str] | None = None, *,
+                         gp_noise: str = "learned") -> str:
+    """The one-step calibration table of the zoGPMPC rows (markdown, empty if none);
+    ``gp_noise`` as in :func:`~.experiment.run_experiment` (says what σ² is)."""
     if not calib:
         return ""
+    var = ("the GP's latent variance plus its learned noise (the controller's Σ_w): what "
+           "the controller propagates over one step" if gp_noise == "learned" else
+           "the GP's latent variance alone (Σ_w = 0, the learned noise dropped)")
     lines = ["## Calibration of the GP's one-step predictions", "",
              "z = (y_k - μ_k) / σ_k at every control cycle, y_k the realized residual over "
-             "one model step (0.1 s), σ² the GP's latent variance (what the controller "
-             "propagates; no process noise in this simulation). Calibrated: z mean 0, std 1, "
+             f"one model step (0.1 s), σ² {var}. Calibrated: z mean 0, std 1, "
              "coverage 95 / 99 %. Pooled over the runs (seeds) of each row.", "",
              "| row | runs | output | n | z mean | z std | z rms | coverage 95 % [%] | "
              "coverage 99 % [%] |", "|---|---|---|---|---|---|---|---|---|"]
