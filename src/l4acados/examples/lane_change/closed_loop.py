@@ -29,7 +29,9 @@ discrete model :math:`F` over the model step :math:`Δt = 0.1` s,
 
 with :math:`\bar u_i` the mean of the inputs applied during :math:`[t_i, t_i + Δt]` (for
 the rate inputs this reproduces :math:`δ_{des}` and :math:`a_x` at :math:`t_i + Δt`
-exactly). Inputs of the GP: :math:`(v, β, ω, δ, δ_{des}, a_x)` at :math:`t_i`.
+exactly). Inputs of the GP: :math:`(v, β, ω, δ, δ_{des}, a_x)` at :math:`t_i` and, by
+default, the mean input rates :math:`(\bar{\dot a}_x, \bar{\dot δ}_{des})` of
+:math:`\bar u_i` (:data:`.experiment.GP_FEATURE_SETS`).
 
 Identification run (:class:`InputExcitation`): the simulation is noise-free, so a plain
 closed-loop run of the nominal MPC moves along one curve in the GP's input space, on

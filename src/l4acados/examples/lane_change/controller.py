@@ -21,8 +21,10 @@ track-boundary constraint of :mod:`.course` (two nonlinear constraints
 :math:`Φ^{-1}(p)\sqrt{∇h Σ_k ∇h^T}` with :math:`p = 0.95`.
 
 The state covariance of zoGPMPC is propagated with the GP's predictive covariance on the
-residual states ``(v, β, ω, δ)``; ``Σ_0 = 0`` (the state is measured) and a small
-process noise ``Σ_w`` on the same states.
+residual states ``(v, β, ω, δ)``; ``Σ_0 = 0`` (the state is measured) and a process
+noise ``Σ_w`` on the same states (the experiment uses the GP's learned noise,
+:meth:`.gp.FittedResidualGP.process_noise`), set after the build
+(``set_process_noise``): one solver for every ``Σ_w``.
 """
 
 from __future__ import annotations

@@ -5,7 +5,12 @@ Besides the closed-loop metrics, every zoGPMPC run gets a calibration check of i
 along the closed loop (:func:`.closed_loop.one_step_calibration`): the realized residual
 over one model step, :math:`y_k = B_d^\top(x(t_k + Δt) - F(x(t_k), \bar u_k))`, against
 the GP's prediction :math:`\mathcal N(\mu(z_k), \Sigma^d(z_k) + B_d^\top Σ_w B_d)` at
-every control cycle, as z-scores per residual state.
+every control cycle, as z-scores per residual state. :math:`Σ_w` is the GP's learned noise
+(:meth:`.gp.FittedResidualGP.process_noise`), the process noise the controller propagates
+(``gp_noise="learned"``). For GP data from an excited run the same check runs on a
+held-out identification run (excitation seed + :data:`HELD_OUT_SEED_OFFSET`): the GP's
+calibration where it was trained, next to the closed loop's (:mod:`.simulate` has the
+numbers).
 """
 
 from __future__ import annotations

@@ -54,9 +54,13 @@ Two parameter sets are provided (:class:`VehicleParameters`):
   160 kN/rad on both axles, an almost ideal steering actuator (:math:`T_δ = 0.05` s,
   :math:`k_δ = 1`), and an ideal acceleration interface (:math:`k_a = 1`, no resistance).
 
-Everything the nominal model gets wrong acts on :math:`(v, β, ω, δ)` and depends on
-:math:`(v, β, ω, δ, δ_{des}, a_x)` only: the GP residual of the paper,
-``B_d = [0_{3×4}; I_4; 0_{3×4}]`` with these six inputs, can represent it.
+Everything the nominal model gets wrong acts on :math:`(v, β, ω, δ)`, and its
+continuous-time error depends on :math:`(v, β, ω, δ, δ_{des}, a_x)` only; over one model
+step the set-point and the acceleration request move with the inputs, so the discrete
+residual of ``B_d = [0_{3×4}; I_4; 0_{3×4}]`` also depends on :math:`(\dot a_x,
+\dot δ_{des})` (δ's most: its lag integrates the set-point ramp). The GP therefore takes
+these eight inputs by default (:data:`.experiment.GP_FEATURE_SETS`, ``"paper+rates"``);
+:func:`gp_input_indices` gives the six state inputs.
 """
 
 from __future__ import annotations

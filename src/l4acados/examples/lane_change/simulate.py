@@ -27,20 +27,44 @@ every zoGPMPC run's GP: z-scores of the realized residual against the GP's predi
 against :math:`\mathcal N(0, 1)`) into ``--out``. A run that stopped early (solver
 failures) is marked in the table and the figures with where and why.
 
-*Calibration* (measured, ``--quick``, excitation seed 0, 785 control cycles): the GP is
-exact (``D = 136``), the simulation noise-free (:math:`\Sigma_w = 0`), so the z-scores use
-the latent variance the controller propagates. With the paper's inputs the δ residual is
-not calibrated (z std 1.42, 79 % inside the 95 % interval, RMS error 9.7e-4 rad against a
-latent σ of 6.3e-4): the steering residual depends on the commanded rate δ̇_des, which is
-not an input; β and ω are biased (z mean +0.76 / +0.73: the zoGPMPC run leaves the excited
-run's data) yet covered (97 / 92 %). With the input rates (``--gp-features paper+rates``)
-δ's RMS error drops 8× and δ is calibrated (z std 0.95, 93.5 %), β and ω stay biased
-(90.8 / 89.4 %). Adding the GP's likelihood noise to the prediction (its estimate of the
-unexplained residual, the :math:`v(k)` of Eq. 2) over-covers instead (paper inputs: 100 %
-for all four; with rates 99 / 100 / 94 / 97 %): the learned noise is larger than the
-closed loop's misfit. Taking :math:`\Sigma_w` from the learned noise would be the
-consistent setup here (the race car does the converse: its known :math:`\Sigma_w` fixes
-the GP noise); it is not done.
+*GP inputs, noise and calibration* (issue 22). The paper writes the residual as
+:math:`g(x(k), u(k))` (Eq. 1) and names the lane change's GP inputs nowhere; its race car
+uses states only. Over one model step the residual of δ depends on the commanded rate
+:math:`\dot δ_{des}` (the lag integrates the set-point ramp) and that of v on
+:math:`\dot a_x`: with the six state inputs alone δ's one-step prediction was not
+calibrated (z std 1.39, 79 % inside the 95 % interval, excitation seed 0) and two of five
+excitation seeds gave an unstable GP linearization (failed runs). The GP inputs are
+therefore :math:`(v, β, ω, δ, δ_{des}, a_x, \dot a_x, \dot δ_{des})` by default
+(``--gp-features paper+rates``; ``paper`` gives the six). With them the paper's own protocol,
+GP data from the nominal run, works too (stable prediction model, Fig. 6's improvement).
+
+The simulation is noise-free, so the GP's fitted likelihood noise is its estimate of what
+its inputs do not explain: mainly the input's variation within a model step (the plant is
+controlled every 20 ms, the model holds ``u`` for 0.1 s), the :math:`v(k)` of the paper's
+Eq. 3. It is the controller's process noise, :math:`Σ_w = B_d\operatorname{diag}(s_y^2
+σ_n^2)B_d^\top` (:meth:`.gp.FittedResidualGP.process_noise`), and the calibration predicts
+with the latent variance plus this noise: counted once, as the controller propagates it
+(``--gp-noise latent``: Σ_w = 0 and the latent variance alone, the earlier setup).
+
+Measured (``--quick --seeds 5``, pooled, coverage of the 95 % interval for v / β / ω / δ,
+z std): on a *held-out identification run* (same excitation, another seed: the training
+distribution) the GP is calibrated, 92.3 / 98.0 / 96.9 / 93.3 %, z std 0.82–1.07; along
+the *zoGPMPC closed loop* it is conservative, 97.5 / 99.1 / 98.1 / 98.3 %, z std
+0.69–0.81, z mean −0.22 to +0.38 (per seed 90–100 %). The closed loop leaves the training
+distribution, and is easier to predict: its RMS one-step error is 0.27–0.58× the one on
+the held-out identification run (seeds 0–2, all outputs but δ on seed 2: 1.23×; its
+inputs are smooth, the excitation's steps within a model step are gone), while the GP's
+latent variance there is 0.7–4.6× larger (the path runs between the training points),
+and β and ω are biased where it leaves the data. Not fixed by
+more data from the closed loop itself (a second round with 68 + 68 points from the
+identification run and the first zoGPMPC run: β, ω 100 %, δ 98 %; 136 points from the
+zoGPMPC run alone: the noise fit goes to its floor and β, ω fall to 75–80 %) nor by a
+converged hyperparameter fit (1000 instead of 200 Adam steps: the same picture). The row
+with data from the nominal run is not calibrated either (v / β / ω / δ 93.9 / 100 / 100 /
+72.6 %, δ z std 1.59): its noise-free data are nearly collinear and the nominal run is far
+from the zoGPMPC closed loop. The paper leaves open how its GP's uncertainty compares
+with the realized residual; what it states (constraint satisfaction at p = 95 %, the
+improvement over the nominal MPC) holds for every seed here.
 
 ``--quick`` (the test suite's mode) skips the exact-model reference (one solver build
 less) and runs one excitation seed instead of five; course, controllers, GP training and
@@ -220,9 +244,13 @@ def write_outputs(result: dict[str, Any], out: Path, *, quick: bool) -> dict[str
         from l4acados.examples.race_car.plots import plot_calibration
 
         notes = {log.name: log.abort_note() for log in result["logs"] if log.abort_note()}
-        paths["calibration"] = plot_calibration({k: c["z"] for k, c in calib.items()},
-                                                RESIDUAL_NAMES, out / "calibration.png",
-                                                notes=notes)
+        from l4acados.examples.lane_change.experiment import HELD_OUT_SUFFIX
+
+        # the held-out check on a second title line (the row names are long)
+        panels = {k.replace(HELD_OUT_SUFFIX, "\n" + HELD_OUT_SUFFIX.lstrip(": ")): c["z"]
+                  for k, c in calib.items()}
+        paths["calibration"] = plot_calibration(panels, RESIDUAL_NAMES,
+                                                out / "calibration.png", notes=notes)
         with paths["markdown"].open("a") as f:
             f.write("\n" + calibration_markdown(
                 calib, notes, gp_noise=result["gp"].get("gp_noise", "learned")))
