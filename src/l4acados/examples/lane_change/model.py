@@ -60,7 +60,7 @@ step the set-point and the acceleration request move with the inputs, so the dis
 residual of ``B_d = [0_{3×4}; I_4; 0_{3×4}]`` also depends on :math:`(\dot a_x,
 \dot δ_{des})` (δ's most: its lag integrates the set-point ramp). The GP therefore takes
 these eight inputs by default (:data:`.experiment.GP_FEATURE_SETS`, ``"paper+rates"``);
-:func:`gp_input_indices` gives the six state inputs.
+:func:`gp_input_indices` gives the six state inputs, the paper's GP inputs.
 """
 
 from __future__ import annotations

@@ -27,16 +27,20 @@ every zoGPMPC run's GP: z-scores of the realized residual against the GP's predi
 against :math:`\mathcal N(0, 1)`) into ``--out``. A run that stopped early (solver
 failures) is marked in the table and the figures with where and why.
 
-*GP inputs, noise and calibration* (issue 22). The paper writes the residual as
-:math:`g(x(k), u(k))` (Eq. 1) and names the lane change's GP inputs nowhere; its race car
-uses states only. Over one model step the residual of δ depends on the commanded rate
-:math:`\dot δ_{des}` (the lag integrates the set-point ramp) and that of v on
-:math:`\dot a_x`: with the six state inputs alone δ's one-step prediction was not
-calibrated (z std 1.39, 79 % inside the 95 % interval, excitation seed 0) and two of five
-excitation seeds gave an unstable GP linearization (failed runs). The GP inputs are
-therefore :math:`(v, β, ω, δ, δ_{des}, a_x, \dot a_x, \dot δ_{des})` by default
-(``--gp-features paper+rates``; ``paper`` gives the six). With them the paper's own protocol,
-GP data from the nominal run, works too (stable prediction model, Fig. 6's improvement).
+*GP inputs, noise and calibration* (issue 22). The paper's GP inputs for the lane change
+are the six states :math:`(v, β, ω, δ, δ_{des}, a_x)` (Sec. IV-C), its residual model is
+:math:`g(x(k), u(k))` (Eq. 1). In this simulation, over one model step the residual of δ
+depends on the commanded rate :math:`\dot δ_{des}` (the lag integrates the set-point
+ramp) and that of v on :math:`\dot a_x`: with the six state inputs alone δ's one-step
+prediction was not calibrated (z std 1.39, 79 % inside the 95 % interval, excitation seed
+0) and two of five excitation seeds gave an unstable GP linearization (failed runs; with
+the learned noise as Σ_w, below). The GP inputs are
+therefore :math:`(v, β, ω, δ, δ_{des}, a_x, \dot a_x, \dot δ_{des})` by default, a
+deviation from the paper (``--gp-features paper+rates``; ``paper`` gives the paper's six;
+the paper does not say how its vehicle's steering residual relates to the commanded rate,
+nor compare its GP's uncertainty with the realized residual). With them the paper's
+protocol, GP data from the nominal run, works too (stable prediction model, Fig. 6's
+improvement).
 
 The simulation is noise-free, so the GP's fitted likelihood noise is its estimate of what
 its inputs do not explain: mainly the input's variation within a model step (the plant is
