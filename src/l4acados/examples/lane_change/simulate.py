@@ -63,7 +63,8 @@ and β and ω are biased where it leaves the data. Not fixed by
 more data from the closed loop itself (a second round with 68 + 68 points from the
 identification run and the first zoGPMPC run: β, ω 100 %, δ 98 %; 136 points from the
 zoGPMPC run alone: the noise fit goes to its floor and β, ω fall to 75–80 %) nor by a
-converged hyperparameter fit (1000 instead of 200 Adam steps: the same picture). The row
+converged hyperparameter fit (1000 instead of 200 Adam steps: the same picture), nor by
+half the excitation (``--excitation 0.025``, 3 seeds: δ 75 %, β 100 %). The row
 with data from the nominal run is not calibrated either (v / β / ω / δ 93.9 / 100 / 100 /
 72.6 %, δ z std 1.59): its noise-free data are nearly collinear and the nominal run is far
 from the zoGPMPC closed loop. The paper leaves open how its GP's uncertainty compares
