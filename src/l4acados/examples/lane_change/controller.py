@@ -21,8 +21,10 @@ track-boundary constraint of :mod:`.course` (two nonlinear constraints
 :math:`Φ^{-1}(p)\sqrt{∇h Σ_k ∇h^T}` with :math:`p = 0.95`.
 
 The state covariance of zoGPMPC is propagated with the GP's predictive covariance on the
-residual states ``(v, β, ω, δ)``; ``Σ_0 = 0`` (the state is measured) and a small
-process noise ``Σ_w`` on the same states.
+residual states ``(v, β, ω, δ)``; ``Σ_0 = 0`` (the state is measured) and a process
+noise ``Σ_w`` on the same states (the experiment uses the GP's learned noise,
+:meth:`.gp.FittedResidualGP.process_noise`), set after the build
+(``set_process_noise``): one solver for every ``Σ_w``.
 """
 
 from __future__ import annotations
@@ -251,8 +253,11 @@ def make_zogpmpc(course: IsoDoubleLaneChange, settings: MpcSettings, B: np.ndarr
     ocp = lane_change_ocp(course, par, settings, name="lane_change_zogp")
     desc = at.ZoroDescription()
     desc.P0_mat = np.zeros((NX, NX))
-    desc.W_mat = np.zeros((NX, NX)) if W is None else np.asarray(W, dtype=float)
+    desc.W_mat = np.zeros((NX, NX))  # Σ_w set below: one solver build for every W
     desc.idx_uh_t = [0, 1]
     desc.idx_uh_e_t = [0, 1]
     ocp.zoro_description = desc
-    return ZeroOrderGPMPC(ocp, B, residual_model, probability=probability, cache_dir=cache_dir)
+    mpc = ZeroOrderGPMPC(ocp, B, residual_model, probability=probability, cache_dir=cache_dir)
+    if W is not None:
+        mpc.set_process_noise(np.asarray(W, dtype=float))
+    return mpc
