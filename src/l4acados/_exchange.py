@@ -13,26 +13,39 @@ passes its memory without copying):
   ``buffer[2 + k np : 2 + (k+1) np]``;
 - ``buffer[0] = 21`` (``22``): ``rti_phase`` 1 (2) and ``solve``; ``buffer[1]`` = its status;
 - ``buffer[0] = 31`` (``32``): 11 (12), then 21: parameters and preparation in one call;
+- ``buffer[0] = 13``: fix the initial state, ``lbx = ubx = buffer[2:2 + nx]`` at stage 0 (what
+  ``solver.set(0, "lbx", x0)`` and ``set(0, "ubx", x0)`` do); ``buffer[1] = -2`` when stage
+  0 does not bound every state (``nbx_0 != nx``: the caller falls back to ``set``);
+- ``buffer[0] = 14``: read ``u_0`` into ``buffer[2:2 + nu]`` (what ``solver.get(0, "u")``
+  reads);
 - any other command goes to an inner custom update (e.g. the zero-order GP-MPC one),
   compiled into the same translation unit.
 
 ``buffer[1]`` receives the status: negative for the exchange (-1 buffer too short, -3
 unknown command), the acados status (``>= 0``) after a phase. The sources carry the
-placeholder ``@L4A_MODEL_NAME@``, substituted by :mod:`l4acados.build` when the model name
-(which contains the cache key) is known.
+placeholders ``@L4A_MODEL_NAME@`` and ``@L4A_MODEL_NAME_UPPER@`` (the name in upper case, as
+acados' ``<NAME>_NBX0`` macro spells it), substituted by :mod:`l4acados.build` when the model
+name (which contains the cache key) is known.
+
+The engine calls the exchange directly on the solver library's custom update symbol
+(:func:`l4acados.controllers.backends.exchange_call`), whichever Python interface the solver
+has, so that the OCP solver needs no compiled Cython wrapper.
 """
 
 from __future__ import annotations
 
-__all__ = ["CMD_FEEDBACK", "CMD_PREPARE", "CMD_READ_ITERATE", "CMD_SET_PARAMS",
-           "CMD_SET_PARAMS_PREPARE", "EXCHANGE_HEADER", "EXCHANGE_SOURCE",
+__all__ = ["CMD_FEEDBACK", "CMD_GET_U0", "CMD_PREPARE", "CMD_READ_ITERATE", "CMD_SET_PARAMS",
+           "CMD_SET_PARAMS_PREPARE", "CMD_SET_X0", "MODEL_NAME_UPPER_PLACEHOLDER", "EXCHANGE_HEADER", "EXCHANGE_SOURCE",
            "MODEL_NAME_PLACEHOLDER", "exchange_sources"]
 
 MODEL_NAME_PLACEHOLDER = "@L4A_MODEL_NAME@"
+MODEL_NAME_UPPER_PLACEHOLDER = "@L4A_MODEL_NAME_UPPER@"
 EXCHANGE_SOURCE = "l4a_exchange.c"
 EXCHANGE_HEADER = "l4a_exchange.h"
 CMD_READ_ITERATE = 10.0
 CMD_SET_PARAMS = 11.0  #: stages k < N; + 1.0: k <= N
+CMD_SET_X0 = 13.0  #: lbx = ubx = x0 at stage 0
+CMD_GET_U0 = 14.0  #: u_0 into the buffer
 CMD_PREPARE = 21.0  #: rti_phase 1 and solve
 CMD_FEEDBACK = 22.0  #: rti_phase 2 and solve
 CMD_SET_PARAMS_PREPARE = 31.0  #: stages k < N, then 21; + 1.0: k <= N
@@ -57,6 +70,7 @@ _SOURCE = """\
 /* l4acados: batched iterate/parameter/phase exchange, N = {N}, nx = {nx}, nu = {nu}, np = {np}. */
 #include "acados_c/ocp_nlp_interface.h"
 #include "acados_solver_@L4A_MODEL_NAME@.h"
+#include "l4a_acados_compat.h"
 {inner_include}
 #undef custom_update_init_function
 #undef custom_update_function
@@ -113,6 +127,25 @@ int l4a_exchange_update(@L4A_MODEL_NAME@_solver_capsule *capsule, double *data, 
         for (int k = 0; k < stages; k++)
             @L4A_MODEL_NAME@_acados_update_params(capsule, k, data + 2 + k * L4A_X_NP, L4A_X_NP);
         data[1] = (cmd > 30) ? (double) l4a_phase(capsule, 1) : 0.0;
+        return 0;
+    }}
+    if (cmd == 13)
+    {{
+        if (data_len < 2 + L4A_X_NX) {{ data[1] = -1; return -1; }}
+        if (@L4A_MODEL_NAME_UPPER@_NBX0 != L4A_X_NX) {{ data[1] = -2; return -2; }}
+        L4A_CONSTRAINTS_MODEL_SET(capsule->nlp_config, capsule->nlp_dims, capsule->nlp_in,
+                                  capsule->nlp_out, 0, "lbx", data + 2);
+        L4A_CONSTRAINTS_MODEL_SET(capsule->nlp_config, capsule->nlp_dims, capsule->nlp_in,
+                                  capsule->nlp_out, 0, "ubx", data + 2);
+        data[1] = 0;
+        return 0;
+    }}
+    if (cmd == 14)
+    {{
+        if (data_len < 2 + L4A_X_NZ - L4A_X_NX) {{ data[1] = -1; return -1; }}
+        ocp_nlp_out_get(capsule->nlp_config, capsule->nlp_dims, capsule->nlp_out, 0, "u",
+                        data + 2);
+        data[1] = 0;
         return 0;
     }}
     if (cmd == 21 || cmd == 22)

@@ -37,7 +37,7 @@ from typing import Any, Literal
 
 from l4acados import _compat
 from l4acados._acados import acados, build_env, cache_root, make_executable, quiet
-from l4acados._exchange import MODEL_NAME_PLACEHOLDER
+from l4acados._exchange import MODEL_NAME_PLACEHOLDER, MODEL_NAME_UPPER_PLACEHOLDER
 from l4acados.errors import BuildError, L4acadosWarning
 
 __all__ = ["BuildInfo", "build_ocp_solver", "build_sim_solver", "clear_cache", "problem_key"]
@@ -176,7 +176,8 @@ def _build_into(entry: _Entry) -> float:
         shutil.rmtree(directory)
     directory.mkdir(parents=True)
     for fname, text in entry.extra_files.items():
-        (directory / fname).write_text(text.replace(MODEL_NAME_PLACEHOLDER, entry.name))
+        (directory / fname).write_text(text.replace(MODEL_NAME_PLACEHOLDER, entry.name)
+                                       .replace(MODEL_NAME_UPPER_PLACEHOLDER, entry.name.upper()))
     if entry.kind == "ocp":
         _compat.set_acados_paths(obj)
     try:
@@ -270,7 +271,7 @@ def _load(entry: _Entry) -> Any:
         return _compat.load_ctypes_solver(entry.obj, entry.kind, entry.json_file)
 
 
-def build_ocp_solver(ocp: Any, *, use_cython: bool = True,
+def build_ocp_solver(ocp: Any, *, use_cython: bool | None = True,
                      cache_dir: str | os.PathLike | None = None,
                      extra_files: Mapping[str, str] | None = None) -> tuple[Any, BuildInfo]:
     """Generate, compile (or reuse) and load an acados OCP solver for ``ocp``.
@@ -283,7 +284,14 @@ def build_ocp_solver(ocp: Any, *, use_cython: bool = True,
     always there. A cache entry that fails to load is removed and rebuilt once, with a
     warning. Returns ``(solver, info)``: an ``AcadosOcpSolverCython`` or
     ``AcadosOcpSolver``.
+
+    ``use_cython``: ``True`` the Cython interface (compiles acados' Cython wrapper, ~5-10x the
+    build time of the rest; ~1 µs per ``get``/``set``), ``False`` ctypes (5-15 µs per call);
+    ``None`` means ctypes, the interface of a solver driven through a custom update (the
+    controllers' exchange: :func:`l4acados.controllers.backends.exchange_call` calls it as
+    cheaply as Cython does).
     """
+    use_cython = bool(use_cython)  # None: ctypes
     ocp = copy.deepcopy(ocp)
     _compat.make_consistent(ocp, "ocp")
     files = {_compat.C_COMPAT_HEADER: _compat.c_compat_header(), **dict(extra_files or {})}
@@ -291,9 +299,14 @@ def build_ocp_solver(ocp: Any, *, use_cython: bool = True,
                            extra_files=files, load=_load)
 
 
-def build_sim_solver(sim: Any, *, use_cython: bool = True,
+def build_sim_solver(sim: Any, *, use_cython: bool | None = True,
                      cache_dir: str | os.PathLike | None = None) -> tuple[Any, BuildInfo]:
-    """Generate, compile (or reuse) and load an acados integrator for ``sim``."""
+    """Generate, compile (or reuse) and load an acados integrator for ``sim``.
+
+    ``use_cython``: ``True`` or ``None`` the Cython interface (an integrator is called from
+    Python, several ``set``/``get`` per call: Cython's ~1 µs per call pays), ``False`` ctypes.
+    """
+    use_cython = use_cython is None or bool(use_cython)
     sim = copy.deepcopy(sim)
     # dims are made consistent inside generate; do it first so they enter the key
     _compat.make_consistent(sim, "sim")

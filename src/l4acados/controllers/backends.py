@@ -19,25 +19,65 @@ iteration. :class:`ListBackend` (any acados): the same per instance, on a list o
 :class:`BatchSolverBackend` (acados' ``AcadosOcpBatchSolver``): ``get_flat``/``set_flat``
 and one batched ``solve`` per phase for all instances (OpenMP over ``num_threads``); subsets
 run their own solvers one by one, so an inactive instance is never stepped.
+
+Every exchange call goes through :func:`exchange_call`: for a ctypes solver (the default
+interface of the controllers' OCP solver, which then needs no compiled Cython wrapper) a
+direct call of the library's ``<name>_acados_custom_update(capsule, data, len)`` with its
+arguments converted once; for a Cython solver its ``custom_update``. Both run the same C
+function on the same buffer, at the same per-call cost (about 1 µs).
 """
 
 from __future__ import annotations
 
+import ctypes
+import functools
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from l4acados._exchange import (
     CMD_FEEDBACK,
+    CMD_GET_U0,
     CMD_PREPARE,
     CMD_READ_ITERATE,
     CMD_SET_PARAMS,
     CMD_SET_PARAMS_PREPARE,
+    CMD_SET_X0,
 )
 from l4acados._output import capture
 from l4acados.errors import ExchangeError
 
-__all__ = ["BatchSolverBackend", "ListBackend", "SingleBackend"]
+__all__ = ["BatchSolverBackend", "ListBackend", "SingleBackend", "exchange_call"]
+
+#: ``int f(void *capsule, double *data, int len)``; the arguments are passed as ctypes
+#: objects built once, so no conversion happens per call
+_CUSTOM_UPDATE = ctypes.CFUNCTYPE(ctypes.c_int)
+
+
+def exchange_call(solver: Any, buffer: np.ndarray) -> Callable[[], int]:
+    """A call without arguments that runs ``solver``'s custom update on ``buffer`` (1-D,
+    C-contiguous float64, kept alive by the caller): ``solver.custom_update(buffer)``
+    without its per-call argument handling.
+
+    For acados' ctypes ``AcadosOcpSolver`` (it has ``shared_lib`` and ``capsule``), the
+    library symbol ``<model_name>_acados_custom_update`` called with the capsule, the
+    buffer's address and its length as prebuilt ctypes arguments; for a Cython solver its
+    bound ``custom_update`` on ``buffer``. Returns the C function's status.
+    """
+    if buffer.ndim != 1 or buffer.dtype != np.float64 or not buffer.flags.c_contiguous:
+        raise ValueError("exchange buffer: expected a 1-D C-contiguous float64 array")
+    lib = getattr(solver, "shared_lib", None)
+    if lib is None:  # the Cython interface
+        return functools.partial(solver.custom_update, buffer)
+    symbol = getattr(lib, f"{solver.model_name}_acados_custom_update")
+    fn = _CUSTOM_UPDATE(ctypes.cast(symbol, ctypes.c_void_p).value)
+    fn.argtypes = None  # the arguments below are ctypes objects already
+    capsule = solver.capsule
+    capsule = ctypes.c_void_p(capsule if isinstance(capsule, int)
+                              else ctypes.cast(capsule, ctypes.c_void_p).value)
+    return functools.partial(fn, capsule, ctypes.c_void_p(buffer.ctypes.data),
+                             ctypes.c_int(buffer.shape[0]))
 
 
 def _fail(i: int, what: str, status: float) -> ExchangeError:
@@ -60,8 +100,14 @@ class ListBackend:
         self._pbuf = np.zeros((n, 2 + (N + 1) * np_total))
         self._fbuf = np.zeros((n, 2))
         self._fbuf[:, 0] = CMD_FEEDBACK
+        self._x0buf = np.zeros((n, 2 + max(nx, nu)))
         self.iterate = self._zbuf[:, 2:]
         self.params = self._pbuf[:, 2:].reshape(n, N + 1, np_total)
+        self.nu = nu
+        self._calls = {id(buf): [exchange_call(s, row) for s, row in zip(self.solvers, buf,
+                                                                           strict=True)]
+                       for buf in (self._zbuf, self._pbuf, self._fbuf, self._x0buf)}
+        self._x0_exchange = [True] * n
 
     def _command(self, terminal: bool) -> float:
         if not self.np_total:
@@ -69,11 +115,11 @@ class ListBackend:
         return CMD_SET_PARAMS_PREPARE + (1.0 if terminal else 0.0)
 
     def read(self, active: np.ndarray | None) -> None:
-        zb, solvers = self._zbuf, self.solvers
+        zb, calls = self._zbuf, self._calls[id(self._zbuf)]
         for i in range(self.n) if active is None else active.tolist():
             row = zb[i]
             row[1] = 1.0
-            solvers[i].custom_update(row)
+            calls[i]()
             if row[1] != 0.0:
                 raise _fail(i, "read iterate", row[1])
 
@@ -90,13 +136,13 @@ class ListBackend:
     def _phase(self, buf: np.ndarray, cmd: float, active: np.ndarray | None) -> np.ndarray:
         """The one place where this backend runs solver phases (through the exchange)."""
         idx = range(self.n) if active is None else active.tolist()
-        solvers, out = self.solvers, []
+        calls, out = self._calls[id(buf)], []
         capture.begin()  # acados' C output -> l4acados._output
         try:
             for i in idx:
                 row = buf[i]
                 row[0], row[1] = cmd, -9.0
-                solvers[i].custom_update(row)
+                calls[i]()
                 if row[1] < 0.0:
                     raise _fail(i, f"command {cmd}", row[1])
                 out.append(int(row[1]))
@@ -112,7 +158,7 @@ class ListBackend:
         row = self._pbuf[i]
         row[0], row[1] = CMD_SET_PARAMS + (1.0 if terminal else 0.0), 1.0
         if self.np_total:
-            self.solvers[i].custom_update(row)
+            self._calls[id(self._pbuf)][i]()
             if row[1] != 0.0:
                 raise _fail(i, "set parameters", row[1])
 
@@ -120,11 +166,41 @@ class ListBackend:
         return None
 
     def set_x0(self, X0: np.ndarray) -> None:
-        for s, x in zip(self.solvers, X0, strict=True):
+        """``lbx = ubx = X0[i]`` at stage 0 of every instance ``i`` (``X0 (n, nx)``), through
+        the exchange; where stage 0 does not bound every state, acados' ``set`` (which then
+        raises acados' own error, as before)."""
+        buf, calls, nx = self._x0buf, self._calls[id(self._x0buf)], self.nx
+        for i, x in enumerate(X0):
+            if self._x0_exchange[i]:
+                row = buf[i]
+                row[0], row[1] = CMD_SET_X0, 1.0
+                row[2:2 + nx] = x
+                calls[i]()
+                if row[1] == 0.0:
+                    continue
+                if row[1] != -2.0:
+                    raise _fail(i, "set x0", row[1])
+                self._x0_exchange[i] = False  # nbx_0 != nx: acados' set from now on
+            s = self.solvers[i]
             s.set(0, "lbx", x)
             s.set(0, "ubx", x)
 
+    def u0(self) -> np.ndarray:
+        """``u_0`` of every instance (``(n, nu)``, a new array), through the exchange."""
+        buf, calls, nu = self._x0buf, self._calls[id(self._x0buf)], self.nu
+        out = np.empty((self.n, nu))
+        for i in range(self.n):
+            row = buf[i]
+            row[0], row[1] = CMD_GET_U0, 1.0
+            calls[i]()
+            if row[1] != 0.0:
+                raise _fail(i, "get u0", row[1])
+            out[i] = row[2:2 + nu]
+        return out
+
     def get(self, stage: int, field: str) -> np.ndarray:
+        if stage == 0 and field == "u" and self.nu:
+            return self.u0()  # the exchange (same values as acados' get)
         return np.array([s.get(stage, field) for s in self.solvers])
 
     def set_batched(self, stage: int, field: str, values: np.ndarray) -> bool:
@@ -139,29 +215,31 @@ class SingleBackend(ListBackend):
     def __init__(self, solver: Any, N: int, nx: int, nu: int, np_total: int):
         super().__init__([solver], N, nx, nu, np_total)
         self.solver = solver
-        self._update = solver.custom_update
         self._z1, self._p1, self._f1 = self._zbuf[0], self._pbuf[0], self._fbuf[0]
+        self._read_call = self._calls[id(self._zbuf)][0]
+        self._prepare_call = self._calls[id(self._pbuf)][0]
+        self._feedback_call = self._calls[id(self._fbuf)][0]
         self._cmd = (self._command(False), self._command(True))
 
     def read1(self) -> None:
         b = self._z1
         b[1] = 1.0
-        self._update(b)
+        self._read_call()
         if b[1] != 0.0:
             raise _fail(0, "read iterate", b[1])
 
     def prepare1(self, terminal: bool) -> int:
-        return self._phase1(self._p1, self._cmd[terminal])
+        return self._phase1(self._p1, self._cmd[terminal], self._prepare_call)
 
     def feedback1(self) -> int:
-        return self._phase1(self._f1, CMD_FEEDBACK)
+        return self._phase1(self._f1, CMD_FEEDBACK, self._feedback_call)
 
-    def _phase1(self, b: np.ndarray, cmd: float) -> int:
+    def _phase1(self, b: np.ndarray, cmd: float, call: Callable[[], int]) -> int:
         """The one place where this backend runs solver phases (through the exchange)."""
         b[0], b[1] = cmd, -9.0
         capture.begin()  # acados' C output -> l4acados._output
         try:
-            self._update(b)
+            call()
         finally:
             capture.end()
         if b[1] != 0.0:
@@ -172,6 +250,17 @@ class SingleBackend(ListBackend):
 
     def read(self, active: np.ndarray | None) -> None:
         self.read1()
+
+    def set_x0(self, X0: np.ndarray) -> None:
+        if not self._x0_exchange[0]:
+            super().set_x0(X0)
+            return
+        b = self._x0buf[0]
+        b[0], b[1] = CMD_SET_X0, 1.0
+        b[2:2 + self.nx] = X0[0]
+        self._calls[id(self._x0buf)][0]()
+        if b[1] != 0.0:
+            super().set_x0(X0)  # nbx_0 != nx: acados' set (or the exchange's error)
 
     def prepare(self, active: np.ndarray | None, terminal: bool) -> np.ndarray:
         return np.array([self.prepare1(terminal)], dtype=int)

@@ -161,7 +161,7 @@ class BatchResidualLearningMPC(Engine):
     def __init__(self, ocp: Any, n_batch: int, B: np.ndarray | None = None,
                  residual_model: ResidualModel | None = None, *,
                  linearization: Linearization = "embedded", num_threads: int = 1,
-                 use_cython: bool = True, cache_dir: str | os.PathLike | None = None,
+                 use_cython: bool | None = None, cache_dir: str | os.PathLike | None = None,
                  backend: Backend = "auto",
                  hooks: Sequence[BatchPreparationHook] = (),
                  extra_files: Mapping[str, str] | None = None,

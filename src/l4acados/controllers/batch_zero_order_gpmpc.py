@@ -56,7 +56,7 @@ class BatchZeroOrderGPMPC(ZoroFront, BatchResidualLearningMPC):
                  covariance_update: CovarianceUpdate = "zero-order",
                  use_residual_covariance: bool = True,
                  linearization: Linearization = "embedded", num_threads: int = 1,
-                 use_cython: bool = True, cache_dir=None, backend: str = "auto",
+                 use_cython: bool | None = None, cache_dir=None, backend: str = "auto",
                  zoro_description: Any = None, uncertainty_backend: str = "c",
                  hooks: Sequence[BatchPreparationHook] = (), terms: Sequence[Term] = ()):
         choose_backend(backend, n_batch)  # checks n_batch and backend first

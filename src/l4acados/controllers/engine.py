@@ -180,7 +180,7 @@ class Engine:
     _batched = False  #: the batch front (its results carry the instance axis)
 
     def _build(self, ocp: Any, n: int, B, residual_model, *, linearization, terms,
-               use_cython: bool, cache_dir, extra_files, nominal_sensitivities,
+               use_cython: bool | None, cache_dir, extra_files, nominal_sensitivities,
                backend: str, num_threads: int, isolate: bool) -> None:
         at = acados_template()
         if not isinstance(ocp, at.AcadosOcp):

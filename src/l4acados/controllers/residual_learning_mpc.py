@@ -129,7 +129,13 @@ class ResidualLearningMPC(Engine):
         or ``"external"`` (affine dynamics ``A x + B u + c`` as parameters, nominal
         sensitivities from an acados integrator per stage).
     use_cython:
-        Cython solver interface (default) or ctypes.
+        acados' Python interface of the built solvers: ``True`` Cython, ``False`` ctypes,
+        ``None`` (default) automatic: ctypes for the OCP solver (the controller drives it
+        through its own C exchange, so the interface only carries a few calls per solve, and
+        the ctypes build skips compiling acados' Cython wrapper, ~5-10x faster to build) and
+        Cython for the integrators of ``linearization="external"`` (called from Python for
+        every stage). Pass ``True`` when your own code calls ``solver.get``/``set`` often
+        (about 1 µs per call with Cython, 5-15 µs with ctypes).
     cache_dir:
         Where generated code and builds go; default per user, or ``$L4ACADOS_CACHE_DIR``.
     hooks:
@@ -154,7 +160,7 @@ class ResidualLearningMPC(Engine):
 
     def __init__(self, ocp: Any, B: np.ndarray | None = None,
                  residual_model: ResidualModel | None = None, *,
-                 linearization: Linearization = "embedded", use_cython: bool = True,
+                 linearization: Linearization = "embedded", use_cython: bool | None = None,
                  cache_dir: str | os.PathLike | None = None,
                  hooks: Sequence[PreparationHook] = (),
                  extra_files: Mapping[str, str] | None = None,
@@ -195,10 +201,9 @@ class ResidualLearningMPC(Engine):
             raise ShapeError(f"x0: expected shape ({self.nx},), got {x0.shape}")
         if not np.all(np.isfinite(x0)):
             raise ShapeError(f"x0: expected finite values, got {x0}")
-        self.solver.set(0, "lbx", x0)
-        self.solver.set(0, "ubx", x0)
+        self._be.set_x0(x0[None])  # through the C exchange (acados' set where it cannot)
         self.solve(raise_on_failure=raise_on_failure)
-        return self.solver.get(0, "u")
+        return self._be.get(0, "u")[0]
 
     # ------------------------------------------------------------ pass-through
     def get(self, stage: int, field_: str) -> np.ndarray:

@@ -255,7 +255,7 @@ class ZeroOrderGPMPC(ZoroFront, ResidualLearningMPC):
                  backend: Backend = "c",
                  use_residual_covariance: bool = True,
                  linearization: Linearization = "embedded",
-                 use_cython: bool = True,
+                 use_cython: bool | None = None,
                  cache_dir=None,
                  hooks: Sequence[PreparationHook] = (),
                  zoro_description: Any = None,
