@@ -257,9 +257,15 @@ def healing_cache(tmp_path_factory):
     return cache, first
 
 
+def _solver_library(directory: str) -> Path:
+    """The library the controller loads: the Cython extension, else the ctypes library."""
+    pyx = Path(directory) / "acados_ocp_solver_pyx.so"
+    return pyx if pyx.exists() else next(Path(directory).glob("libacados_ocp_solver_*.so"))
+
+
 def test_truncated_library_is_rebuilt_once(healing_cache):
     cache, first = healing_cache
-    lib = Path(first["dir"]) / "acados_ocp_solver_pyx.so"
+    lib = _solver_library(first["dir"])
     lib.write_bytes(lib.read_bytes()[:4096])  # truncated
     again = _build_in_subprocess(cache)
     assert again["dir"] == first["dir"]
@@ -271,7 +277,7 @@ def test_truncated_library_is_rebuilt_once(healing_cache):
 
 def test_missing_library_is_rebuilt(healing_cache):
     cache, first = healing_cache
-    (Path(first["dir"]) / "acados_ocp_solver_pyx.so").unlink()
+    _solver_library(first["dir"]).unlink()
     again = _build_in_subprocess(cache)
     assert len(again["warnings"]) == 1
     assert again["u"] == pytest.approx(first["u"], abs=1e-12)

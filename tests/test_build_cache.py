@@ -12,6 +12,7 @@ import textwrap
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from l4acados.build import build_ocp_solver, problem_key
 from l4acados.examples.pendulum.model import CartPoleParameters, cartpole_ocp, cartpole_rk4
@@ -119,3 +120,112 @@ def test_import_does_no_work():
             "print(any(m.startswith(('acados_template', 'torch', 'jax')) for m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+# ------------------------------------------------ solver interfaces (use_cython) and exchange
+def _zero_model():
+    from l4acados.models import CallableResidualModel
+
+    return CallableResidualModel(lambda z: np.zeros((z.shape[0], 4)),
+                                 lambda z: np.zeros((z.shape[0], 4, 5)))
+
+
+def _controller(use_cython, linearization="embedded", ocp=None):
+    """The zero-residual cart-pole controller of ``test_equivalence`` (same builds)."""
+    from l4acados import ResidualLearningMPC
+
+    ocp = cartpole_ocp(CartPoleParameters()) if ocp is None else ocp
+    kw = {} if use_cython == "default" else {"use_cython": use_cython}
+    return ResidualLearningMPC(ocp, residual_model=_zero_model(), linearization=linearization,
+                               **kw)
+
+
+def _interface(info) -> str:
+    return info.directory.name.rsplit("_", 1)[1]
+
+
+def test_default_interfaces():
+    """``use_cython=None`` (the default): ctypes OCP solver (no Cython wrapper compiled),
+    Cython integrators for external mode; ``True`` / ``False`` apply to every solver."""
+    default = _controller("default", "external")
+    assert _interface(default.build_info) == "ctypes"
+    assert hasattr(default.solver, "shared_lib")  # acados' ctypes AcadosOcpSolver
+    assert [_interface(i) for i in default.build_infos[1:]] == ["cython"]
+    for flag, name in ((True, "cython"), (False, "ctypes")):
+        mpc = _controller(flag, "external")
+        assert {_interface(i) for i in mpc.build_infos} == {name}
+        assert hasattr(mpc.solver, "shared_lib") == (not flag)
+    assert build_ocp_solver.__kwdefaults__["use_cython"] is True  # direct users: unchanged
+
+
+def test_exchange_call_equals_custom_update():
+    """The direct ctypes call of the custom update writes what acados' own
+    ``custom_update`` method (ctypes) and the Cython one write, with the same status."""
+    from l4acados._exchange import CMD_GET_U0, CMD_READ_ITERATE
+    from l4acados.controllers.backends import exchange_call
+
+    mpcs = [_controller(True), _controller(False)]
+    x0 = np.array([0.0, 0.4, 0.1, -0.2])
+    for mpc in mpcs:
+        for _ in range(3):
+            mpc.solve_for_x0(x0)
+    s_cy, s_ct = mpcs[0].solver, mpcs[1].solver
+    L = 2 + 20 * 5 + 4
+    for cmd in (CMD_READ_ITERATE, CMD_GET_U0, 99.0):  # 99: unknown command, status -3
+        bufs = [np.full(L, 7.0) for _ in range(4)]
+        for b in bufs:
+            b[0] = cmd
+        st = [exchange_call(s_ct, bufs[0])(), type(s_ct).custom_update(s_ct, bufs[1]),
+              s_cy.custom_update(bufs[2]), exchange_call(s_cy, bufs[3])()]
+        assert len(set(st)) == 1, st
+        for b in bufs[1:]:
+            np.testing.assert_array_equal(b, bufs[0])
+    # the replaced method of the ctypes solver (the zoGPMPC hook calls it) as acados' own
+    a, b = np.zeros(L), np.zeros(L)
+    a[0] = b[0] = CMD_READ_ITERATE
+    assert s_ct.custom_update(a) == type(s_ct).custom_update(s_ct, b) == 0
+    np.testing.assert_array_equal(a, b)
+    assert a[2:].any()
+    with pytest.raises(ValueError, match="1-D C-contiguous"):
+        exchange_call(s_ct, np.zeros((2, L))[:, 0])
+
+
+def test_cython_and_ctypes_controllers_agree():
+    """Closed loop, both interfaces: every step's ``u0`` (x0 written and u0 read through the
+    exchange) and plan agree to 1e-10 with the Cython controller, where acados' own
+    ``set``/``get`` are used for the comparison."""
+    from l4acados.examples.pendulum.model import cartpole_rk4
+
+    cy, ct = _controller(True), _controller(False)
+    x = np.array([0.0, np.pi / 6, 0.0, 0.0])
+    for _ in range(6):
+        u_ct = ct.solve_for_x0(x)
+        cy.solver.set(0, "lbx", x)
+        cy.solver.set(0, "ubx", x)
+        cy.solve()
+        u_cy = cy.solver.get(0, "u")
+        np.testing.assert_allclose(u_ct, u_cy, atol=1e-10, rtol=0)
+        for k in range(21):
+            np.testing.assert_allclose(ct.solver.get(k, "x"), cy.solver.get(k, "x"),
+                                       atol=1e-10, rtol=0)
+        for side in ("lbx", "ubx"):  # both sides of x0 in the QP (a lone lbx may suffice)
+            np.testing.assert_allclose(ct.solver.get_from_qp_in(0, side),
+                                       cy.solver.get_from_qp_in(0, side), atol=1e-10, rtol=0)
+        x = cartpole_rk4(x, u_cy, 0.05, CartPoleParameters())
+    assert abs(x[1]) < np.pi / 6  # the loop did something
+
+
+def test_x0_of_a_partially_bounded_stage_0_goes_through_acados_set():
+    """Stage 0 bounding only some states (``nbx_0 != nx``): the exchange refuses, and
+    ``solve_for_x0`` gets acados' own dimension error from ``set``, as before."""
+    ocp = cartpole_ocp(CartPoleParameters(), name="cp_partial_x0")
+    c = ocp.constraints
+    if hasattr(type(c), "has_x0"):  # acados >= 0.4: drop x0 (nbx_0 = nx) first
+        c.x0 = None
+    c.idxbx_0 = np.array([0, 1])
+    c.lbx_0 = c.ubx_0 = np.zeros(2)
+    if hasattr(c, "idxbxe_0"):
+        c.idxbxe_0 = np.array([0, 1])
+    mpc = _controller(False, ocp=ocp)
+    with pytest.raises(Exception, match="mismatching dimension"):
+        mpc.solve_for_x0(np.zeros(4))

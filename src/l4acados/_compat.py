@@ -43,7 +43,7 @@ from l4acados._acados import acados, acados_template, quiet
 __all__ = [
     "C_COMPAT_HEADER", "c_compat_header", "generate", "has_batch_solver",
     "horizon", "load_batch_solver", "load_cython_solver", "load_ctypes_solver",
-    "fast_custom_update", "make_consistent", "set_batch_functionality",
+    "custom_update_symbol", "fast_custom_update", "make_consistent", "set_batch_functionality",
     "problem_description", "qp_bounds_set_in_preparation", "set_acados_paths",
     "set_export_paths", "set_horizon",
     "set_problem_name", "without_zoro_description",
@@ -230,6 +230,15 @@ def load_ctypes_solver(obj: Any, kind: Kind, json_file: Path) -> Any:
     return solver
 
 
+def custom_update_symbol(solver: Any) -> Any:
+    """The ctypes function ``<name>_acados_custom_update`` of a ctypes ``AcadosOcpSolver``
+    (its problem name: ``model_name`` before acados 0.4, ``ocp.name`` since)."""
+    name = getattr(solver, "model_name", None)
+    if name is None:
+        name = solver.ocp.name
+    return getattr(solver.shared_lib, f"{name}_acados_custom_update")
+
+
 def fast_custom_update(solver: Any):
     """``custom_update(data) -> status`` of a ctypes ``AcadosOcpSolver``, as acados' own
     method (``data`` converted to a contiguous float64 array, its address and length
@@ -237,7 +246,7 @@ def fast_custom_update(solver: Any):
     instead of on every call (acados' method costs ~10 µs a call, this ~1.5 µs)."""
     import ctypes
 
-    symbol = getattr(solver.shared_lib, f"{solver.model_name}_acados_custom_update")
+    symbol = custom_update_symbol(solver)
     fn = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int)(
         ctypes.cast(symbol, ctypes.c_void_p).value)
     capsule = solver.capsule

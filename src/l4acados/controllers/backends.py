@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from l4acados import _compat
 from l4acados._exchange import (
     CMD_FEEDBACK,
     CMD_GET_U0,
@@ -70,7 +71,7 @@ def exchange_call(solver: Any, buffer: np.ndarray) -> Callable[[], int]:
     lib = getattr(solver, "shared_lib", None)
     if lib is None:  # the Cython interface
         return functools.partial(solver.custom_update, buffer)
-    symbol = getattr(lib, f"{solver.model_name}_acados_custom_update")
+    symbol = _compat.custom_update_symbol(solver)
     fn = _CUSTOM_UPDATE(ctypes.cast(symbol, ctypes.c_void_p).value)
     fn.argtypes = None  # the arguments below are ctypes objects already
     capsule = solver.capsule
