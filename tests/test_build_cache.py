@@ -190,6 +190,38 @@ def test_exchange_call_equals_custom_update():
         exchange_call(s_ct, np.zeros((2, L))[:, 0])
 
 
+def test_native_caller_and_its_ctypes_fallback(monkeypatch, tmp_path):
+    """The compiled caller is what a ctypes solver's exchange uses; without it (no compiler,
+    ``L4ACADOS_NATIVE_CALL=0``) the ctypes call, with the same results."""
+    from l4acados import _native_call
+    from l4acados._exchange import CMD_READ_ITERATE
+    from l4acados.controllers.backends import exchange_call
+
+    mpc = _controller(False)
+    mpc.solve_for_x0(np.array([0.0, 0.4, 0.1, -0.2]))
+    caller = _native_call.caller_type()
+    assert caller is not None  # CI has a compiler and Python's headers
+    a, b = np.zeros(106), np.zeros(106)
+    a[0] = b[0] = CMD_READ_ITERATE
+    call = exchange_call(mpc.solver, a)
+    assert isinstance(call, caller)
+    with pytest.raises(TypeError, match="no arguments"):
+        call(a)
+    monkeypatch.setenv("L4ACADOS_NATIVE_CALL", "0")
+    fallback = exchange_call(mpc.solver, b)
+    assert not isinstance(fallback, caller)
+    assert call() == fallback() == 0
+    np.testing.assert_array_equal(a, b)
+    assert a[2:].any()
+    # a compiler that fails: logged, None, no exception
+    monkeypatch.delenv("L4ACADOS_NATIVE_CALL")
+    monkeypatch.setattr(_native_call, "_state", {})
+    monkeypatch.setenv("L4ACADOS_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("CC", "false")
+    assert _native_call.caller_type() is None
+    assert not list((tmp_path / "native").rglob("*.so"))
+
+
 def test_cython_and_ctypes_controllers_agree():
     """Closed loop, both interfaces: every step's ``u0`` (x0 written and u0 read through the
     exchange) and plan agree to 1e-10 with the Cython controller, where acados' own

@@ -23,8 +23,9 @@ run their own solvers one by one, so an inactive instance is never stepped.
 Every exchange call goes through :func:`exchange_call`: for a ctypes solver (the default
 interface of the controllers' OCP solver, which then needs no compiled Cython wrapper) a
 direct call of the library's ``<name>_acados_custom_update(capsule, data, len)`` with its
-arguments converted once; for a Cython solver its ``custom_update``. Both run the same C
-function on the same buffer, at the same per-call cost (about 1 µs).
+arguments converted once (a compiled caller, :mod:`l4acados._native_call`, where a C compiler
+is present, else ctypes); for a Cython solver its ``custom_update``. The same C function on
+the same buffer, at the same per-call cost as Cython's.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ from l4acados._exchange import (
     CMD_SET_PARAMS_PREPARE,
     CMD_SET_X0,
 )
+from l4acados._native_call import caller_type
 from l4acados._output import capture
 from l4acados.errors import ExchangeError
 
@@ -62,22 +64,26 @@ def exchange_call(solver: Any, buffer: np.ndarray) -> Callable[[], int]:
     without its per-call argument handling.
 
     For acados' ctypes ``AcadosOcpSolver`` (it has ``shared_lib`` and ``capsule``), the
-    library symbol ``<model_name>_acados_custom_update`` called with the capsule, the
-    buffer's address and its length as prebuilt ctypes arguments; for a Cython solver its
-    bound ``custom_update`` on ``buffer``. Returns the C function's status.
+    library symbol ``<name>_acados_custom_update`` called with the capsule, the buffer's
+    address and its length, prebuilt: by the compiled caller of :mod:`l4acados._native_call`
+    (GIL held, as Cython), else through :mod:`ctypes` (~1 µs more per call); for a Cython
+    solver its bound ``custom_update`` on ``buffer``. Returns the C function's status.
     """
     if buffer.ndim != 1 or buffer.dtype != np.float64 or not buffer.flags.c_contiguous:
         raise ValueError("exchange buffer: expected a 1-D C-contiguous float64 array")
     lib = getattr(solver, "shared_lib", None)
     if lib is None:  # the Cython interface
         return functools.partial(solver.custom_update, buffer)
-    symbol = _compat.custom_update_symbol(solver)
-    fn = _CUSTOM_UPDATE(ctypes.cast(symbol, ctypes.c_void_p).value)
-    fn.argtypes = None  # the arguments below are ctypes objects already
+    address = ctypes.cast(_compat.custom_update_symbol(solver), ctypes.c_void_p).value
     capsule = solver.capsule
-    capsule = ctypes.c_void_p(capsule if isinstance(capsule, int)
-                              else ctypes.cast(capsule, ctypes.c_void_p).value)
-    return functools.partial(fn, capsule, ctypes.c_void_p(buffer.ctypes.data),
+    capsule = capsule if isinstance(capsule, int) else ctypes.cast(capsule,
+                                                                   ctypes.c_void_p).value
+    caller = caller_type()
+    if caller is not None:  # the compiled caller: as cheap as Cython's call
+        return caller(address, capsule, buffer.ctypes.data, buffer.shape[0], buffer)
+    fn = _CUSTOM_UPDATE(address)
+    fn.argtypes = None  # the arguments below are ctypes objects already
+    return functools.partial(fn, ctypes.c_void_p(capsule), ctypes.c_void_p(buffer.ctypes.data),
                              ctypes.c_int(buffer.shape[0]))
 
 
