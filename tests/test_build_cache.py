@@ -240,6 +240,9 @@ def test_cython_and_ctypes_controllers_agree():
         for k in range(21):
             np.testing.assert_allclose(ct.solver.get(k, "x"), cy.solver.get(k, "x"),
                                        atol=1e-10, rtol=0)
+        X, U = ct.get_solution()  # through the exchange: what acados' get reads
+        np.testing.assert_array_equal(X, [ct.solver.get(k, "x") for k in range(21)])
+        np.testing.assert_array_equal(U, [ct.solver.get(k, "u") for k in range(20)])
         for side in ("lbx", "ubx"):  # both sides of x0 in the QP (a lone lbx may suffice)
             np.testing.assert_allclose(ct.solver.get_from_qp_in(0, side),
                                        cy.solver.get_from_qp_in(0, side), atol=1e-10, rtol=0)

@@ -221,9 +221,8 @@ class ResidualLearningMPC(Engine):
 
     def get_solution(self) -> tuple[np.ndarray, np.ndarray]:
         """``(X (N+1, nx), U (N, nu))`` of the current iterate."""
-        X = np.array([self.solver.get(k, "x") for k in range(self.N + 1)])
-        U = np.array([self.solver.get(k, "u") for k in range(self.N)]).reshape(self.N, self.nu)
-        return X, U
+        self._be.read(None)  # one exchange call (as the batch front)
+        return self._X[0].copy(), self._U[0].copy()
 
     def cost_set(self, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.cost_set`` (``yref``, ``W``, ...) at ``stage``."""
