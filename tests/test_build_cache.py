@@ -22,7 +22,8 @@ SCRIPT = textwrap.dedent("""
     t0 = time.perf_counter()
     from l4acados import ResidualLearningMPC
     from l4acados.examples.pendulum.model import cartpole_ocp
-    mpc = ResidualLearningMPC(cartpole_ocp(name=sys.argv[1]), use_cython=sys.argv[2] == "1")
+    kw = {} if sys.argv[2] == "default" else {"use_cython": sys.argv[2] == "1"}
+    mpc = ResidualLearningMPC(cartpole_ocp(name=sys.argv[1]), **kw)
     ready = time.perf_counter() - t0
     u = mpc.solve_for_x0([0.0, 0.3, 0.0, 0.0])
     print(json.dumps({"cached": mpc.build_info.cached, "dir": str(mpc.build_info.directory),
@@ -30,9 +31,10 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
-def run_script(cache: Path, name: str, cython: bool, cwd: Path) -> subprocess.Popen:
+def run_script(cache: Path, name: str, cython: bool | None, cwd: Path) -> subprocess.Popen:
     env = dict(os.environ, L4ACADOS_CACHE_DIR=str(cache))
-    return subprocess.Popen([sys.executable, "-c", SCRIPT, name, "1" if cython else "0"],
+    flag = "default" if cython is None else "1" if cython else "0"
+    return subprocess.Popen([sys.executable, "-c", SCRIPT, name, flag],
                             cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
 
@@ -45,8 +47,8 @@ def result(proc: subprocess.Popen) -> dict:
 
 def test_cache_reused_across_processes(cache_dir, tmp_path):
     # the default cart-pole controller (other tests build it too: the first run may load it)
-    first = result(run_script(cache_dir, "cartpole", True, tmp_path))
-    second = result(run_script(cache_dir, "cartpole", True, tmp_path))
+    first = result(run_script(cache_dir, "cartpole", None, tmp_path))
+    second = result(run_script(cache_dir, "cartpole", None, tmp_path))
     assert second["cached"]
     assert second["dir"] == first["dir"]
     assert second["u"] == first["u"]
@@ -74,8 +76,8 @@ def test_same_model_name_different_problems_do_not_collide():
     ocp_l = cartpole_ocp(light, **kw)
     assert problem_key(ocp_h, kind="ocp", interface="cython") != problem_key(
         ocp_l, kind="ocp", interface="cython")
-    s_h, info_h = build_ocp_solver(ocp_h)
-    s_l, info_l = build_ocp_solver(ocp_l)
+    s_h, info_h = build_ocp_solver(ocp_h, use_cython=False)  # the interface plays no part
+    s_l, info_l = build_ocp_solver(ocp_l, use_cython=False)
     assert info_h.directory != info_l.directory
     assert info_h.model_name != info_l.model_name
     x0 = np.array([0.0, 0.3, 0.0, 0.0])
