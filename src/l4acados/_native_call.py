@@ -31,7 +31,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-__all__ = ["SOURCE", "caller_type"]
+__all__ = ["SOURCE", "caller_type", "compile_once", "compiler"]
 
 _log = logging.getLogger(__name__)
 
@@ -124,19 +124,24 @@ _MODULE = "l4a_native_call"
 _state: dict[str, Any] = {}
 
 
-def _compiler() -> str | None:
+def compiler() -> str | None:
+    """The C compiler: ``$CC``, Python's ``CC``, else ``cc`` or ``gcc`` on the path."""
     cc = os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc"
     exe = shutil.which(cc.split()[0]) if cc.split() else None
     return exe or shutil.which("cc") or shutil.which("gcc")
 
 
-def _build(cc: str, include: str, suffix: str) -> Path:
+def compile_once(source: str, filename: str, cc: str, args: list[str]) -> Path:
+    """``source`` compiled by ``cc *args`` into ``<cache>/native/<hash>/<filename>``, once per
+    machine: the hash covers the source, compiler, arguments and platform; a file lock
+    serializes processes, the library appears by an atomic rename only when complete.
+    Raises ``OSError`` when the compiler fails."""
     from l4acados._acados import cache_root
 
-    key = hashlib.sha256("\0".join([SOURCE, cc, *_FLAGS, include, suffix, platform.machine(),
+    key = hashlib.sha256("\0".join([source, cc, *args, platform.machine(),
                                     sys.platform]).encode()).hexdigest()[:16]
     directory = cache_root() / "native" / key
-    lib = directory / f"{_MODULE}{suffix}"
+    lib = directory / filename
     if lib.exists():
         return lib
     directory.mkdir(parents=True, exist_ok=True)
@@ -145,13 +150,13 @@ def _build(cc: str, include: str, suffix: str) -> Path:
     with filelock.FileLock(str(directory) + ".lock"):
         if lib.exists():
             return lib
-        src = directory / f"{_MODULE}.c"
-        src.write_text(SOURCE)
-        fd, tmp = tempfile.mkstemp(suffix=suffix, dir=directory)
+        src = directory / (filename.split(".", 1)[0] + ".c")
+        src.write_text(source)
+        fd, tmp = tempfile.mkstemp(suffix=".so", dir=directory)
         os.close(fd)
         try:
-            proc = subprocess.run([cc, *_FLAGS, f"-I{include}", "-o", tmp, str(src)],
-                                  cwd=directory, capture_output=True, text=True, timeout=120)
+            proc = subprocess.run([cc, *args, "-o", tmp, str(src)], cwd=directory,
+                                  capture_output=True, text=True, timeout=120)
             if proc.returncode != 0:
                 raise OSError(f"{cc} failed: {proc.stderr.strip()[:500]}")
             os.replace(tmp, lib)
@@ -170,14 +175,14 @@ def caller_type() -> type | None:
         return _state["type"]
     result = None
     try:
-        cc = _compiler()
+        cc = compiler()
         include = sysconfig.get_paths().get("include") or ""
         suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
         if cc is None:
             raise OSError("no C compiler found")
         if not (Path(include) / "Python.h").is_file():
             raise OSError(f"no Python.h in {include!r}")
-        path = _build(cc, include, suffix)
+        path = compile_once(SOURCE, _MODULE + suffix, cc, [*_FLAGS, f"-I{include}"])
         spec = importlib.util.spec_from_file_location(_MODULE, path)
         if spec is None or spec.loader is None:
             raise ImportError(f"cannot load {path}")
