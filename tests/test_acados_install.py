@@ -111,7 +111,7 @@ def test_plain_import_of_acados_template_works_with_a_source_acados():
 
 def test_build_info_names_the_acados_and_the_key_depends_on_it(cache_dir, monkeypatch):
     ocp = cartpole_ocp(N=8, name="cp_key")
-    _, info = build_ocp_solver(ocp, cache_dir=cache_dir)
+    _, info = build_ocp_solver(ocp, cache_dir=cache_dir, use_cython=False)
     inst = acados()
     assert info.acados["kind"] == inst.kind and info.acados["fingerprint"] == inst.fingerprint
     assert info.acados["root"] == str(inst.root) and "openmp" in info.acados
@@ -300,7 +300,7 @@ def test_second_load_failure_raises_build_error(cache_dir, monkeypatch):
     from l4acados.errors import BuildError, L4acadosWarning
 
     ocp = cartpole_ocp(N=5, name="cp_heal2")
-    build_ocp_solver(ocp, cache_dir=cache_dir)  # a cached entry
+    build_ocp_solver(ocp, cache_dir=cache_dir, use_cython=False)  # a cached entry
 
     def broken(entry):
         raise ImportError("cannot read file data")
@@ -308,7 +308,8 @@ def test_second_load_failure_raises_build_error(cache_dir, monkeypatch):
     monkeypatch.setattr(build, "_load", broken)
     with pytest.warns(L4acadosWarning, match="failed to load"), \
             pytest.raises(BuildError, match="still does not load"):
-        build_ocp_solver(ocp, cache_dir=cache_dir)
+        build_ocp_solver(ocp, cache_dir=cache_dir, use_cython=False)  # (a rebuild: ctypes's
+        # is ~10x faster; the healing does not depend on the interface)
 
 
 # ------------------------------------------------------------------- info and cache CLI

@@ -266,3 +266,18 @@ def test_x0_of_a_partially_bounded_stage_0_goes_through_acados_set():
     mpc = _controller(False, ocp=ocp)
     with pytest.raises(Exception, match="mismatching dimension"):
         mpc.solve_for_x0(np.zeros(4))
+
+
+def test_list_backend_clones_print_nothing(capfd):
+    """Every ctypes solver instance is loaded quietly (acados' constructor prints)."""
+    from l4acados import BatchResidualLearningMPC
+
+    mpc = BatchResidualLearningMPC(cartpole_ocp(CartPoleParameters()), 3,
+                                   residual_model=_zero_model(), backend="list")
+    capfd.readouterr()
+    mpc2 = BatchResidualLearningMPC(cartpole_ocp(CartPoleParameters()), 3,
+                                    residual_model=_zero_model(), backend="list")
+    assert len(mpc2.solvers) == 3 and mpc2.build_info.directory == mpc.build_info.directory
+    assert capfd.readouterr().out == ""
+    U0 = mpc2.solve_for_x0(np.tile([0.0, 0.3, 0.0, 0.0], (3, 1)))
+    np.testing.assert_array_equal(U0, [s.get(0, "u") for s in mpc2.solvers])

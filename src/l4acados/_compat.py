@@ -217,7 +217,7 @@ def load_ctypes_solver(obj: Any, kind: Kind, json_file: Path) -> Any:
     :func:`fast_custom_update` (same call, same result, without acados' per-call setup)."""
     at = acados_template()
     cls = at.AcadosOcpSolver if kind == "ocp" else at.AcadosSimSolver
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), quiet():  # its constructor prints (OpenMP or not)
         warnings.simplefilter("ignore", DeprecationWarning)
         if _has_code_gen_options():
             obj.code_gen_options.json_file = str(json_file)
