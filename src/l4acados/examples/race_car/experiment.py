@@ -109,7 +109,7 @@ class StudyConfig:
     #: hyperparameters (then the latent variance absorbs part of the noise, counted twice)
     gp_noise: Literal["process", "fitted"] = "process"
     progress: bool = True
-    use_cython: bool = True
+    use_cython: bool | None = None  #: the controllers' default: ctypes OCP solver
 
 
 def _needed(keys: Sequence[str]) -> list[str]:

@@ -335,7 +335,7 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
                          "propagates (default) or fitted with the other hyperparameters")
     ap.add_argument("--no-plots", action="store_true", help="write no figures")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
-    ap.add_argument("--ctypes", action="store_true", help="ctypes instead of Cython solvers")
+    ap.add_argument("--ctypes", action="store_true", help="ctypes for every solver (default: the controllers' automatic choice)")
     add_study_arguments(ap)
     return ap.parse_args(argv)
 
@@ -435,7 +435,7 @@ def main(argv: list[str] | None = None) -> int:
                       prior=args.prior, inducing_variance=args.inducing_variance,
                       gp_noise=args.gp_noise,
                       progress=False,
-                      use_cython=not args.ctypes)
+                      use_cython=False if args.ctypes else None)
     mpcc = MPCCConfig()
     if any(ROWS[k].gp is not None for k in _needed(keys)):
         with _single_thread(gp=True):  # a missing GPyTorch fails here, before any task
