@@ -35,14 +35,14 @@ def main(argv: list[str] | None = None) -> int:
         rows.append((float(meta.get("seconds", 0.0)), meta.get("kind", "?"), iface,
                      marker.parent.name))
     groups: dict[tuple[str, str], list[float]] = defaultdict(list)
-    for sec, kind, iface, _ in rows:
-        groups[(kind, iface)].append(sec)
-    total = sum(r[0] for r in rows)
+    for row in rows:
+        groups[(row[1], row[2])].append(row[0])
+    total = sum(sec for sec, *_ in rows)
     print(f"build-stats: {len(rows)} builds, {total:.0f} s of build time in {args.cache}")
     for (kind, iface), secs in sorted(groups.items()):
         print(f"  {kind:3s} {iface:6s} {len(secs):4d} builds {sum(secs):7.0f} s "
               f"(median {sorted(secs)[len(secs) // 2]:.1f} s)")
-    for sec, kind, iface, name in sorted(rows, reverse=True)[:args.top]:
+    for sec, *_, name in sorted(rows, reverse=True)[:args.top]:
         print(f"  {sec:6.1f} s  {name}")
     return 0
 

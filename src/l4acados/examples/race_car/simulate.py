@@ -335,7 +335,8 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
                          "propagates (default) or fitted with the other hyperparameters")
     ap.add_argument("--no-plots", action="store_true", help="write no figures")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
-    ap.add_argument("--ctypes", action="store_true", help="ctypes for every solver (default: the controllers' automatic choice)")
+    ap.add_argument("--ctypes", action="store_true",
+                    help="ctypes for every solver (default: the controllers' automatic choice)")
     add_study_arguments(ap)
     return ap.parse_args(argv)
 
