@@ -281,3 +281,22 @@ def test_list_backend_clones_print_nothing(capfd):
     assert capfd.readouterr().out == ""
     U0 = mpc2.solve_for_x0(np.tile([0.0, 0.3, 0.0, 0.0], (3, 1)))
     np.testing.assert_array_equal(U0, [s.get(0, "u") for s in mpc2.solvers])
+
+
+def test_default_hot_path_makes_no_python_solver_call(monkeypatch):
+    """With the default (ctypes) OCP solver, ``solve_for_x0`` and ``get_solution`` reach
+    the solver only through the C exchange: no acados Python method is called."""
+    mpc = _controller("default")
+    mpc.solve_for_x0(np.array([0.0, 0.3, 0.0, 0.0]))
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("an acados Python call in the hot path")
+
+    for method in ("set", "get", "solve", "options_set", "constraints_set", "custom_update",
+                   "get_stats", "cost_set"):
+        monkeypatch.setattr(mpc.solver, method, forbidden)
+    for x in (0.2, 0.1, 0.0):
+        u = mpc.solve_for_x0(np.array([0.0, x, 0.0, 0.0]))
+        X, U = mpc.get_solution()
+        np.testing.assert_array_equal(u, U[0])
+        np.testing.assert_array_equal(X[0], [0.0, x, 0.0, 0.0])
