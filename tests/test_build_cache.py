@@ -12,6 +12,7 @@ import textwrap
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from l4acados.build import build_ocp_solver, problem_key
 from l4acados.examples.pendulum.model import CartPoleParameters, cartpole_ocp, cartpole_rk4
@@ -21,7 +22,8 @@ SCRIPT = textwrap.dedent("""
     t0 = time.perf_counter()
     from l4acados import ResidualLearningMPC
     from l4acados.examples.pendulum.model import cartpole_ocp
-    mpc = ResidualLearningMPC(cartpole_ocp(name=sys.argv[1]), use_cython=sys.argv[2] == "1")
+    kw = {} if sys.argv[2] == "default" else {"use_cython": sys.argv[2] == "1"}
+    mpc = ResidualLearningMPC(cartpole_ocp(name=sys.argv[1]), **kw)
     ready = time.perf_counter() - t0
     u = mpc.solve_for_x0([0.0, 0.3, 0.0, 0.0])
     print(json.dumps({"cached": mpc.build_info.cached, "dir": str(mpc.build_info.directory),
@@ -29,9 +31,10 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
-def run_script(cache: Path, name: str, cython: bool, cwd: Path) -> subprocess.Popen:
+def run_script(cache: Path, name: str, cython: bool | None, cwd: Path) -> subprocess.Popen:
     env = dict(os.environ, L4ACADOS_CACHE_DIR=str(cache))
-    return subprocess.Popen([sys.executable, "-c", SCRIPT, name, "1" if cython else "0"],
+    flag = "default" if cython is None else "1" if cython else "0"
+    return subprocess.Popen([sys.executable, "-c", SCRIPT, name, flag],
                             cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
 
@@ -44,8 +47,8 @@ def result(proc: subprocess.Popen) -> dict:
 
 def test_cache_reused_across_processes(cache_dir, tmp_path):
     # the default cart-pole controller (other tests build it too: the first run may load it)
-    first = result(run_script(cache_dir, "cartpole", True, tmp_path))
-    second = result(run_script(cache_dir, "cartpole", True, tmp_path))
+    first = result(run_script(cache_dir, "cartpole", None, tmp_path))
+    second = result(run_script(cache_dir, "cartpole", None, tmp_path))
     assert second["cached"]
     assert second["dir"] == first["dir"]
     assert second["u"] == first["u"]
@@ -73,8 +76,8 @@ def test_same_model_name_different_problems_do_not_collide():
     ocp_l = cartpole_ocp(light, **kw)
     assert problem_key(ocp_h, kind="ocp", interface="cython") != problem_key(
         ocp_l, kind="ocp", interface="cython")
-    s_h, info_h = build_ocp_solver(ocp_h)
-    s_l, info_l = build_ocp_solver(ocp_l)
+    s_h, info_h = build_ocp_solver(ocp_h, use_cython=False)  # the interface plays no part
+    s_l, info_l = build_ocp_solver(ocp_l, use_cython=False)
     assert info_h.directory != info_l.directory
     assert info_h.model_name != info_l.model_name
     x0 = np.array([0.0, 0.3, 0.0, 0.0])
@@ -119,3 +122,181 @@ def test_import_does_no_work():
             "print(any(m.startswith(('acados_template', 'torch', 'jax')) for m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+# ------------------------------------------------ solver interfaces (use_cython) and exchange
+def _zero_model():
+    from l4acados.models import CallableResidualModel
+
+    return CallableResidualModel(lambda z: np.zeros((z.shape[0], 4)),
+                                 lambda z: np.zeros((z.shape[0], 4, 5)))
+
+
+def _controller(use_cython, linearization="embedded", ocp=None):
+    """The zero-residual cart-pole controller of ``test_equivalence`` (same builds)."""
+    from l4acados import ResidualLearningMPC
+
+    ocp = cartpole_ocp(CartPoleParameters()) if ocp is None else ocp
+    kw = {} if use_cython == "default" else {"use_cython": use_cython}
+    return ResidualLearningMPC(ocp, residual_model=_zero_model(), linearization=linearization,
+                               **kw)
+
+
+def _interface(info) -> str:
+    return info.directory.name.rsplit("_", 1)[1]
+
+
+def test_default_interfaces():
+    """``use_cython=None`` (the default): ctypes OCP solver (no Cython wrapper compiled),
+    Cython integrators for external mode; ``True`` / ``False`` apply to every solver."""
+    default = _controller("default", "external")
+    assert _interface(default.build_info) == "ctypes"
+    assert hasattr(default.solver, "shared_lib")  # acados' ctypes AcadosOcpSolver
+    assert [_interface(i) for i in default.build_infos[1:]] == ["cython"]
+    for flag, name in ((True, "cython"), (False, "ctypes")):
+        mpc = _controller(flag, "external")
+        assert {_interface(i) for i in mpc.build_infos} == {name}
+        assert hasattr(mpc.solver, "shared_lib") == (not flag)
+    assert build_ocp_solver.__kwdefaults__["use_cython"] is True  # direct users: unchanged
+
+
+def test_exchange_call_equals_custom_update():
+    """The direct ctypes call of the custom update writes what acados' own
+    ``custom_update`` method (ctypes) and the Cython one write, with the same status."""
+    from l4acados._exchange import CMD_GET_U0, CMD_READ_ITERATE
+    from l4acados.controllers.backends import exchange_call
+
+    mpcs = [_controller(True), _controller(False)]
+    x0 = np.array([0.0, 0.4, 0.1, -0.2])
+    for mpc in mpcs:
+        for _ in range(3):
+            mpc.solve_for_x0(x0)
+    s_cy, s_ct = mpcs[0].solver, mpcs[1].solver
+    L = 2 + 20 * 5 + 4
+    for cmd in (CMD_READ_ITERATE, CMD_GET_U0, 99.0):  # 99: unknown command, status -3
+        bufs = [np.full(L, 7.0) for _ in range(4)]
+        for b in bufs:
+            b[0] = cmd
+        st = [exchange_call(s_ct, bufs[0])(), type(s_ct).custom_update(s_ct, bufs[1]),
+              s_cy.custom_update(bufs[2]), exchange_call(s_cy, bufs[3])()]
+        assert len(set(st)) == 1, st
+        for b in bufs[1:]:
+            np.testing.assert_array_equal(b, bufs[0])
+    # the replaced method of the ctypes solver (the zoGPMPC hook calls it) as acados' own
+    a, b = np.zeros(L), np.zeros(L)
+    a[0] = b[0] = CMD_READ_ITERATE
+    assert s_ct.custom_update(a) == type(s_ct).custom_update(s_ct, b) == 0
+    np.testing.assert_array_equal(a, b)
+    assert a[2:].any()
+    with pytest.raises(ValueError, match="1-D C-contiguous"):
+        exchange_call(s_ct, np.zeros((2, L))[:, 0])
+
+
+def test_native_caller_and_its_ctypes_fallback(monkeypatch, tmp_path):
+    """The compiled caller is what a ctypes solver's exchange uses; without it (no compiler,
+    ``L4ACADOS_NATIVE_CALL=0``) the ctypes call, with the same results."""
+    from l4acados import _native_call
+    from l4acados._exchange import CMD_READ_ITERATE
+    from l4acados.controllers.backends import exchange_call
+
+    mpc = _controller(False)
+    mpc.solve_for_x0(np.array([0.0, 0.4, 0.1, -0.2]))
+    caller = _native_call.caller_type()
+    assert caller is not None  # CI has a compiler and Python's headers
+    a, b = np.zeros(106), np.zeros(106)
+    a[0] = b[0] = CMD_READ_ITERATE
+    call = exchange_call(mpc.solver, a)
+    assert isinstance(call, caller)
+    with pytest.raises(TypeError, match="no arguments"):
+        call(a)
+    monkeypatch.setenv("L4ACADOS_NATIVE_CALL", "0")
+    fallback = exchange_call(mpc.solver, b)
+    assert not isinstance(fallback, caller)
+    assert call() == fallback() == 0
+    np.testing.assert_array_equal(a, b)
+    assert a[2:].any()
+    # a compiler that fails: logged, None, no exception
+    monkeypatch.delenv("L4ACADOS_NATIVE_CALL")
+    monkeypatch.setattr(_native_call, "_state", {})
+    monkeypatch.setenv("L4ACADOS_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("CC", "false")
+    assert _native_call.caller_type() is None
+    assert not list((tmp_path / "native").rglob("*.so"))
+
+
+def test_cython_and_ctypes_controllers_agree():
+    """Closed loop, both interfaces: every step's ``u0`` (x0 written and u0 read through the
+    exchange) and plan agree to 1e-10 with the Cython controller, where acados' own
+    ``set``/``get`` are used for the comparison."""
+    from l4acados.examples.pendulum.model import cartpole_rk4
+
+    cy, ct = _controller(True), _controller(False)
+    x = np.array([0.0, np.pi / 6, 0.0, 0.0])
+    for _ in range(6):
+        u_ct = ct.solve_for_x0(x)
+        cy.solver.set(0, "lbx", x)
+        cy.solver.set(0, "ubx", x)
+        cy.solve()
+        u_cy = cy.solver.get(0, "u")
+        np.testing.assert_allclose(u_ct, u_cy, atol=1e-10, rtol=0)
+        for k in range(21):
+            np.testing.assert_allclose(ct.solver.get(k, "x"), cy.solver.get(k, "x"),
+                                       atol=1e-10, rtol=0)
+        X, U = ct.get_solution()  # through the exchange: what acados' get reads
+        np.testing.assert_array_equal(X, [ct.solver.get(k, "x") for k in range(21)])
+        np.testing.assert_array_equal(U, [ct.solver.get(k, "u") for k in range(20)])
+        for side in ("lbx", "ubx"):  # both sides of x0 in the QP (a lone lbx may suffice)
+            np.testing.assert_allclose(ct.solver.get_from_qp_in(0, side),
+                                       cy.solver.get_from_qp_in(0, side), atol=1e-10, rtol=0)
+        x = cartpole_rk4(x, u_cy, 0.05, CartPoleParameters())
+    assert abs(x[1]) < np.pi / 6  # the loop did something
+
+
+def test_x0_of_a_partially_bounded_stage_0_goes_through_acados_set():
+    """Stage 0 bounding only some states (``nbx_0 != nx``): the exchange refuses, and
+    ``solve_for_x0`` gets acados' own dimension error from ``set``, as before."""
+    ocp = cartpole_ocp(CartPoleParameters(), name="cp_partial_x0")
+    c = ocp.constraints
+    if hasattr(type(c), "has_x0"):  # acados >= 0.4: drop x0 (nbx_0 = nx) first
+        c.x0 = None
+    c.idxbx_0 = np.array([0, 1])
+    c.lbx_0 = c.ubx_0 = np.zeros(2)
+    if hasattr(c, "idxbxe_0"):
+        c.idxbxe_0 = np.array([0, 1])
+    mpc = _controller(False, ocp=ocp)
+    with pytest.raises(Exception, match="mismatching dimension"):
+        mpc.solve_for_x0(np.zeros(4))
+
+
+def test_list_backend_clones_print_nothing(capfd):
+    """Every ctypes solver instance is loaded quietly (acados' constructor prints)."""
+    from l4acados import BatchResidualLearningMPC
+
+    mpc = BatchResidualLearningMPC(cartpole_ocp(CartPoleParameters()), 3,
+                                   residual_model=_zero_model(), backend="list")
+    capfd.readouterr()
+    mpc2 = BatchResidualLearningMPC(cartpole_ocp(CartPoleParameters()), 3,
+                                    residual_model=_zero_model(), backend="list")
+    assert len(mpc2.solvers) == 3 and mpc2.build_info.directory == mpc.build_info.directory
+    assert capfd.readouterr().out == ""
+    U0 = mpc2.solve_for_x0(np.tile([0.0, 0.3, 0.0, 0.0], (3, 1)))
+    np.testing.assert_array_equal(U0, [s.get(0, "u") for s in mpc2.solvers])
+
+
+def test_default_hot_path_makes_no_python_solver_call(monkeypatch):
+    """With the default (ctypes) OCP solver, ``solve_for_x0`` and ``get_solution`` reach
+    the solver only through the C exchange: no acados Python method is called."""
+    mpc = _controller("default")
+    mpc.solve_for_x0(np.array([0.0, 0.3, 0.0, 0.0]))
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("an acados Python call in the hot path")
+
+    for method in ("set", "get", "solve", "options_set", "constraints_set", "custom_update",
+                   "get_stats", "cost_set"):
+        monkeypatch.setattr(mpc.solver, method, forbidden)
+    for x in (0.2, 0.1, 0.0):
+        u = mpc.solve_for_x0(np.array([0.0, x, 0.0, 0.0]))
+        X, U = mpc.get_solution()
+        np.testing.assert_array_equal(u, U[0])
+        np.testing.assert_array_equal(X[0], [0.0, x, 0.0, 0.0])
