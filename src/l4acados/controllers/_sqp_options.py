@@ -138,10 +138,6 @@ class QpWarmStart:
         self.state = warm
 
 
-def _get(so, name: str, default: Any = _MISSING) -> Any:
-    return getattr(so, name, default)
-
-
 # (option, is-default predicate, what acados would do that the loop cannot)
 _REFUSED_SQP: tuple[tuple[str, Any, str], ...] = (
     ("nlp_solver_warm_start_first_qp", lambda v: not v,
@@ -177,7 +173,7 @@ def check_loop_options(so, nlp_solver_type: str) -> None:
     """Refuse ``solver_options`` the loop cannot honour (:class:`UnsupportedOcpError`)."""
     table = _REFUSED_BOTH + (_REFUSED_SQP if nlp_solver_type == "SQP" else ())
     for name, is_default, what in table:
-        value = _get(so, name)
+        value = getattr(so, name, _MISSING)
         if value is _MISSING:  # this acados has no such option
             continue
         if not is_default(value):
@@ -189,23 +185,23 @@ def check_loop_options(so, nlp_solver_type: str) -> None:
 
 def sqp_options(so) -> SqpOptions:
     """Validated SQP settings from an ``AcadosOcp.solver_options`` (nothing is built)."""
-    typ = _get(so, "nlp_solver_type", "SQP_RTI")
+    typ = getattr(so, "nlp_solver_type", "SQP_RTI")
     check_loop_options(so, typ)
     tol = np.array([check_tolerance(f"solver_options.nlp_solver_tol_{n}",
-                                    _get(so, f"nlp_solver_tol_{n}")) for n in TOL_NAMES])
+                                    getattr(so, f"nlp_solver_tol_{n}", None)) for n in TOL_NAMES])
     qp_tol = tol.copy()
     for i, n in enumerate(TOL_NAMES):
-        v = _get(so, f"qp_solver_tol_{n}", None)
+        v = getattr(so, f"qp_solver_tol_{n}", None)
         if v is None:  # not given: the QP solver keeps the NLP tolerance
             continue
         qp_tol[i] = check_tolerance(f"solver_options.qp_solver_tol_{n}", v)
     max_iter = check_max_iter("solver_options.nlp_solver_max_iter",
-                              _get(so, "nlp_solver_max_iter", 20))
+                              getattr(so, "nlp_solver_max_iter", 20))
     ws = check_warm_start("solver_options.qp_solver_warm_start",
-                          _get(so, "qp_solver_warm_start", 0) or 0)
-    ev = bool(_get(so, "eval_residual_at_max_iter", False) or False)
-    step = _get(so, "globalization_fixed_step_length", _MISSING)
+                          getattr(so, "qp_solver_warm_start", 0) or 0)
+    ev = bool(getattr(so, "eval_residual_at_max_iter", False) or False)
+    step = getattr(so, "globalization_fixed_step_length", _MISSING)
     if step is _MISSING:
-        step = _get(so, "nlp_solver_step_length", 1.0)
+        step = getattr(so, "nlp_solver_step_length", 1.0)
     return SqpOptions(tol=tol, qp_tol=qp_tol, max_iter=max_iter, qp_warm_start=ws,
                       eval_residual_at_max_iter=ev, step_length=float(step))

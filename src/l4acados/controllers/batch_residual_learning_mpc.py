@@ -38,7 +38,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 from l4acados import _compat
-from l4acados.controllers.engine import Engine
+from l4acados.controllers.engine import Engine, check_choice
 from l4acados.controllers.terms import Term
 from l4acados.errors import AcadosStatus, BatchSolverError, NonFiniteError, ShapeError
 from l4acados.models.base import ResidualEvaluation, ResidualModel
@@ -110,8 +110,7 @@ def choose_backend(backend: str, n_batch) -> str:
         raise TypeError(f"n_batch: expected an int >= 1, got {type(n_batch).__name__}")
     if n_batch < 1:
         raise ValueError(f"n_batch: expected an int >= 1, got {n_batch}")
-    if backend not in ("auto", "list", "batch"):
-        raise ValueError(f"backend: expected 'auto', 'list' or 'batch', got {backend!r}")
+    check_choice("backend", backend, ("auto", "list", "batch"))
     # a batch of one gains nothing from acados' batch solver but its Python overhead
     use_batch = _compat.has_batch_solver() and (
         backend == "batch" or (backend == "auto" and int(n_batch) > 1))
@@ -176,7 +175,7 @@ class BatchResidualLearningMPC(Engine):
         self.n_batch = self.n
         self.backend: str = "list" if be == "single" else be
         self.num_threads = num_threads
-        self._hooked(hooks, lambda after, active, Z, ev, **kw: after(self, active, Z, ev, **kw))
+        self._hooked(hooks)
         self.last_result: BatchSolveResult | None = None
 
     @property
@@ -238,10 +237,13 @@ class BatchResidualLearningMPC(Engine):
             raise IndexError(f"stage: expected an int in [0, N] = [0, {self.N}], got {stage!r}")
         return int(stage)
 
+    def _at(self, i, stage) -> tuple[int, int]:
+        return check_index(i, self.n_batch), self._check_stage(stage)
+
     def set(self, i: int, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.set`` for instance ``i``; ``"p"`` sets the user's own
         parameters ``(np,)`` only; constraint and cost fields go to the respective module."""
-        i, stage = check_index(i, self.n_batch), self._check_stage(stage)
+        i, stage = self._at(i, stage)
         if field_ == "p":
             self._set_user_params(i, stage, value, f"of instance {i} ")
             return
@@ -283,19 +285,19 @@ class BatchResidualLearningMPC(Engine):
 
     def get(self, i: int, stage: int, field_: str) -> np.ndarray:
         """Like ``AcadosOcpSolver.get`` for instance ``i``."""
-        i, stage = check_index(i, self.n_batch), self._check_stage(stage)
+        i, stage = self._at(i, stage)
         if field_ == "p":
             return self._P[i, stage, self.layout.user].copy()
         return self.solvers[i].get(stage, field_)
 
     def cost_set(self, i: int, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.cost_set`` for instance ``i`` at ``stage``."""
-        i, stage = check_index(i, self.n_batch), self._check_stage(stage)
+        i, stage = self._at(i, stage)
         self.solvers[i].cost_set(stage, field_, np.asarray(value, dtype=float))
 
     def constraints_set(self, i: int, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.constraints_set`` for instance ``i`` at ``stage``."""
-        i, stage = check_index(i, self.n_batch), self._check_stage(stage)
+        i, stage = self._at(i, stage)
         self.solvers[i].constraints_set(stage, field_, np.asarray(value, dtype=float))
 
     def get_solution(self) -> tuple[np.ndarray, np.ndarray]:

@@ -26,12 +26,7 @@ from l4acados.controllers.batch_residual_learning_mpc import (
     choose_backend,
 )
 from l4acados.controllers.terms import Term
-from l4acados.controllers.zero_order_gpmpc import (
-    CovarianceUpdate,
-    ZeroOrderGPMPC,
-    ZoroFront,
-    zoro_setup,
-)
+from l4acados.controllers.zero_order_gpmpc import CovarianceUpdate, ZoroFront, zoro_setup
 from l4acados.models.base import ResidualModel
 from l4acados.transform import Linearization
 from l4acados.uncertainty.tightening import check_matrix
@@ -97,14 +92,6 @@ class BatchZeroOrderGPMPC(ZoroFront, BatchResidualLearningMPC):
         i = check_index(i, self.n_batch)
         self._hook.set_initial_covariance(i, check_matrix(P0, (self.nx, self.nx), "P0",
                                                           psd=True))
-
-    def set_process_noise(self, W: np.ndarray, G: np.ndarray | None = None) -> None:
-        """Common :math:`\\Sigma_w` ``(nw, nw)`` and ``G`` ``(nx, nw)``."""
-        ZeroOrderGPMPC.set_process_noise(self, W, G)
-
-    def set_feedback_gain(self, K: np.ndarray | None) -> None:
-        """Common ancillary feedback ``K (nu, nx)`` (``u = û + K (x − x̂)``); ``None``: zero."""
-        ZeroOrderGPMPC.set_feedback_gain(self, K)
 
     # ------------------------------------------------------------ results
     def get_covariances(self, i: int) -> np.ndarray:

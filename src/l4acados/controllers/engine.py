@@ -51,7 +51,7 @@ from l4acados.controllers._sqp_options import (
     sqp_options,
 )
 from l4acados.controllers.backends import BatchSolverBackend, ListBackend, SingleBackend
-from l4acados.controllers.terms import ResidualDynamics, Term
+from l4acados.controllers.terms import ResidualDynamics, Term, split_rows
 from l4acados.errors import (
     AcadosStatus,
     NonFiniteError,
@@ -74,9 +74,9 @@ logger = logging.getLogger(__name__)
 
 _NAN = int(AcadosStatus.NAN_DETECTED)
 _MAXITER = int(AcadosStatus.MAXITER)
-_TOL_FIELDS = {f"tol_{n}": i for i, n in enumerate(TOL_NAMES)}
 _F64 = np.dtype(np.float64)
-_QP_TOL_FIELDS = {f"qp_tol_{n}": i for i, n in enumerate(TOL_NAMES)}
+#: ``tol_X`` / ``qp_tol_X`` -> (is the NLP tolerance, index in TOL_NAMES)
+_TOL_FIELDS = {f"{q}tol_{n}": (not q, i) for q in ("", "qp_") for i, n in enumerate(TOL_NAMES)}
 
 
 @dataclass
@@ -144,6 +144,15 @@ def check_B(B, nx: int, model: ResidualModel | None, ng: str = "ng") -> np.ndarr
     return B
 
 
+def check_choice(what: str, value: Any, choices: Sequence[str]) -> str:
+    """``value`` if it is one of ``choices``, else a ``ValueError`` naming them."""
+    if value not in choices:
+        names = [repr(c) for c in choices]
+        raise ValueError(f"{what}: expected {', '.join(names[:-1])} or {names[-1]}, got "
+                         f"{value!r}")
+    return value
+
+
 def takes_evaluations(hook: Any) -> bool:
     """Whether ``hook.after_preparation`` accepts the keyword ``evaluations``."""
     try:
@@ -205,9 +214,7 @@ class Engine:
         so = ocp.solver_options
         self._nlp_solver_type = so.nlp_solver_type
         self._sqp = sqp_options(so)  # refuses what the loop cannot honour, before building
-        if nominal_sensitivities not in ("integrator", "casadi"):
-            raise ValueError("nominal_sensitivities must be 'integrator' or 'casadi', got "
-                             f"{nominal_sensitivities!r}")
+        check_choice("nominal_sensitivities", nominal_sensitivities, ("integrator", "casadi"))
         t0 = time.perf_counter()
         self.nominal, builtin = dynamics_terms(ocp, self.B, linearization, residual_model)
         self._dyn: ResidualDynamics = builtin[0]
@@ -270,8 +277,8 @@ class Engine:
         self._in_sqp = False
         self.stats = EngineStats()
         self.stats.reset(n)
-        self._hook_calls: tuple = ()
-        self._cov_hooks: tuple = ()
+        self.hooks: tuple[Any, ...] = ()
+        self._hook_calls: tuple[Any, ...] = ()
         self.last_evaluation: ResidualEvaluation | None = None
         self._evs: dict[Term, ResidualEvaluation] = {}
         self._plan()
@@ -302,14 +309,12 @@ class Engine:
                 and not self._dyn.needs_hessian()
                 and type(model).evaluate is ResidualModel.evaluate
                 and model.input_dim in (None, nz) and model.output_dim in (None, ng))
-        self._prepare = self._prepare_one if lean else self._prepare_many
+        self._eval = self._evaluate_lean if lean else self._evaluate_all
+        if self._single:
+            self._prepare1 = self._be.prepare1
         if lean:
-            be1: SingleBackend = self._be
-            self._read1, self._prepare1 = be1.read1, be1.prepare1
-            self._Z1 = self._Z[0]
-            self._raw1, self._dyn_pack = model._evaluate, self._dyn.pack
-            self._shapes1 = ((N, ng), (N, ng, nz))
-            self._zflat = self._Z1.reshape(-1)
+            self._raw1, self._shapes1 = model._evaluate, ((N, ng), (N, ng, nz))
+            self._zflat = self._Z[0].reshape(-1)
             self._ones_z, self._ones_v, self._ones_j = (np.ones(N * nz), np.ones(N * ng),
                                                         np.ones(N * ng * nz))
 
@@ -370,20 +375,21 @@ class Engine:
         self._run_sqp()
         return "SQP"
 
-    def _hooked(self, hooks: Sequence[Any], call) -> None:
-        """Install the front's ``hooks``; ``call(after, active, Z, ev, **kw)`` calls one
-        (``kw``: the evaluations per term, for a hook whose ``after_preparation`` takes the
-        keyword ``evaluations``)."""
+    def _hooked(self, hooks: Sequence[Any]) -> None:
+        """Install the front's ``hooks``, called after every preparation as
+        ``after_preparation(front, active, Z, evaluation)`` (batch) or ``(front, Z[0],
+        evaluation)`` (one controller), with the keyword ``evaluations`` (per term) where
+        it takes it; their ``needs_covariance`` asks the dynamics model for a covariance."""
         self.hooks = tuple(hooks)
 
         def bind(h):
             after = h.after_preparation
-            if takes_evaluations(h):
-                return lambda a, Z, ev: call(after, a, Z, ev,
-                                             evaluations=self.last_evaluations)
-            return lambda a, Z, ev: call(after, a, Z, ev)
+            kw = (lambda: {"evaluations": self._evs}) if takes_evaluations(h) else dict
+            if self._batched:
+                return lambda a, Z, ev: after(self, a, Z, ev, **kw())
+            return lambda a, Z, ev: after(self, Z[0], ev, **kw())
 
-        self._set_hooks([bind(h) for h in self.hooks], self.hooks)
+        self._hook_calls = tuple(bind(h) for h in self.hooks)
 
     def get_residuals(self) -> np.ndarray:
         """KKT residuals ``(stat, eq, ineq, comp)`` at the current iterate: ``(4,)`` for
@@ -409,12 +415,6 @@ class Engine:
         if rti_phase not in (1, 2):
             raise ValueError(f"rti_phase: expected 1 or 2, got {rti_phase!r}")
         return self._be.phase(None, rti_phase)
-
-    def _set_hooks(self, calls: Sequence[Any], cov_sources: Sequence[Any]) -> None:
-        """``calls``: ``fn(active, Z, evaluation)`` after every preparation; ``cov_sources``:
-        objects whose ``needs_covariance`` asks the dynamics model for its covariance."""
-        self._hook_calls = tuple(calls)
-        self._cov_hooks = tuple(cov_sources)
 
     # ------------------------------------------------------------------ setup
     def _clone_solver(self) -> Any:
@@ -456,16 +456,12 @@ class Engine:
         for T in steps:
             sim = at.AcadosSim()
             sim.model = _copy_model_for_sim(ocp.model)
-            so = sim.solver_options
-            so.T = float(T)
-            so.integrator_type = nominal.integrator
-            so.num_stages = nominal.num_stages
-            so.num_steps = nominal.num_steps
-            so.newton_iter = ocp.solver_options.sim_method_newton_iter
-            so.sens_forw = True
-            so.sens_adj = False
-            so.sens_hess = False
-            so.sens_algebraic = False
+            for k, v in (("T", float(T)), ("integrator_type", nominal.integrator),
+                         ("num_stages", nominal.num_stages), ("num_steps", nominal.num_steps),
+                         ("newton_iter", ocp.solver_options.sim_method_newton_iter),
+                         ("sens_forw", True), ("sens_adj", False), ("sens_hess", False),
+                         ("sens_algebraic", False)):
+                setattr(sim.solver_options, k, v)
             if self.layout.np_user:
                 sim.parameter_values = np.zeros(self.layout.np_user)
             solver, info = build_sim_solver(sim, use_cython=use_cython, cache_dir=cache_dir)
@@ -513,22 +509,75 @@ class Engine:
                 m.on_new_sampling_time()
             st.time_residual_model += time.perf_counter() - t0
 
-    def _prepare_one(self, active: np.ndarray | None = None) -> None:
-        """:meth:`_prepare_many` for the lean path of :meth:`_plan` (bound in its place);
-        it hands over what the lean call does not cover (a covariance asked for, a
-        non-finite iterate)."""
-        for h in self._cov_hooks:
-            if h.needs_covariance:
-                return self._prepare_many(active)
-        clock = time.perf_counter
-        st = self.stats
+    def _prepare(self, active: np.ndarray | None) -> None:
+        """Preparation of the instances ``active`` (``None``: all): read the iterates, the
+        evaluation that :meth:`_plan` chose (``_eval``), pack, acados' preparation, the
+        hooks. Failures set their status (``isolate``) or raise."""
+        st, clock, be = self.stats, time.perf_counter, self._be
         t0 = clock()
-        self._read1()
-        if not isfinite(self._zflat.dot(self._ones_z)):
-            return self._prepare_many(active)  # the wrapper's error, or the status (batch)
-        Z = self._Z1.copy()
+        be.read(active)
+        if active is None:
+            Z, X, U = self._Z.copy(), self._X, self._U
+        else:
+            Z, X, U = self._Z[active], self._X[active], self._U[active]
         t1 = clock()
-        ev = self._raw1(Z, jacobian=True, covariance=False)
+        active, Z, X, U, inputs, evs = self._eval(active, Z, X, U)
+        t2 = clock()
+        tn0 = self._dyn.time_nominal
+        P = self._P if active is None else self._P[active]
+        for t in self._packed:
+            t.pack(P, X, U, inputs[t], evs.get(t))
+        if active is not None:
+            self._P[active] = P
+        tn = self._dyn.time_nominal - tn0
+        idx = self._all if active is None else active
+        if self._isolate and self.linearization == "external":
+            bad = ~np.isfinite(P.reshape(P.shape[0], -1)).all(axis=1)
+            if bad.any():
+                self._fail(idx[bad], _NAN)
+                active = idx = idx[~bad]
+                Z, evs = Z[~bad], {t: _take(e, ~bad) for t, e in evs.items()}
+        t3 = clock()
+        # acados keeps reporting the status of the last QP from the preparation phase
+        # (e.g. 4 after a failed QP), so only a NaN in the linearization counts here
+        if self._single:  # (a Python int: cheaper than numpy on one status)
+            nan = idx.size and self._prepare1(self._terminal) == _NAN
+            keep = np.zeros(1, dtype=bool) if nan else None
+        else:
+            nan = be.prepare(active, self._terminal) == _NAN
+            keep = ~nan if nan.any() else None
+        t4 = clock()
+        if keep is not None and self._isolate:
+            self._fail(idx[~keep], _NAN)
+            idx, Z = idx[keep], Z[keep]
+            evs = {t: _take(e, keep) for t, e in evs.items()}
+        ev = evs.get(self._dyn)
+        self.last_evaluation, self._evs = ev, evs
+        if idx.size:
+            self._prepared[idx] = True
+            self._any_prepared = True
+            for h in self._hook_calls:
+                h(idx, Z, ev)
+        st.time_residual_model += t2 - t1
+        st.time_parameters += (t1 - t0) + (t3 - t2) - tn
+        st.time_nominal += tn
+        st.time_preparation += t4 - t3
+        st.time_hooks += clock() - t4
+        if keep is not None and not self._isolate:
+            raise SolverError(_NAN, where="preparation")
+
+    def _evaluate_lean(self, active, Z, X, U):
+        """:meth:`_evaluate_all` on the lean path of :meth:`_plan`: the model's own
+        ``_evaluate``, the wrapper's checks done here at a lower price; what the lean call
+        does not cover (a covariance asked for, a non-finite iterate) goes through
+        :meth:`_evaluate_all`, for the wrapper's conversion, its error or the status."""
+        for h in self.hooks:
+            if h.needs_covariance:
+                return self._evaluate_all(active, Z, X, U)
+        if not isfinite(self._zflat.dot(self._ones_z)):
+            return self._evaluate_all(active, Z, X, U)
+        Z1 = Z[0]
+        ev = self._raw1(Z1, jacobian=True, covariance=False)
         v = ev.value if isinstance(ev, ResidualEvaluation) else None
         J = ev.jacobian if v is not None else None
         sv, sj = self._shapes1
@@ -537,42 +586,37 @@ class Engine:
                 and (J is None or (type(J) is np.ndarray and J.dtype is _F64
                                    and J.shape == sj and J.flags.c_contiguous
                                    and isfinite(J.ravel().dot(self._ones_j))))):
-            ev = self._validated1(ev)  # converts, or raises the wrapper's error
-        t2 = clock()
-        tn0 = self._dyn.time_nominal
-        self._dyn_pack(self._P, self._X, self._U, Z, ev)
-        tn = self._dyn.time_nominal - tn0
-        t3 = clock()
-        status = self._prepare1(self._terminal)
-        t4 = clock()
-        self.last_evaluation, self._evs = ev, {self._dyn: ev}
-        nan = status == _NAN
-        if self._hook_calls and not (nan and self._isolate):
-            Z3 = Z[None]
-            for h in self._hook_calls:
-                h(self._all, Z3, ev)
-            st.time_hooks += clock() - t4
-        st.time_residual_model += t2 - t1
-        st.time_parameters += (t1 - t0) + (t3 - t2) - tn
-        if tn:
-            st.time_nominal += tn
-        st.time_preparation += t4 - t3
-        self._prepared[0] = True
-        self._any_prepared = True
-        # acados keeps reporting the status of the last QP from the preparation phase
-        # (e.g. 4 after a failed QP), so only a NaN in the linearization counts here
-        if nan:
-            if not self._isolate:
-                raise SolverError(_NAN, where="preparation")
-            self._fail(self._all, _NAN)
-        return None
+            model = self._dyn.model  # converts, or raises the wrapper's error
+            ev = validated(ev, self.N, self.nz, model.output_dim, True, False,
+                           type(model).__name__)
+            self._check_dynamics(ev, self.N)
+        return active, Z, X, U, {self._dyn: Z1}, {self._dyn: ev}
 
-    def _validated1(self, ev: Any) -> ResidualEvaluation:
-        """The wrapper's output check of the lean call (converts, or raises as it would)."""
-        model = self._dyn.model
-        ev = validated(ev, self.N, self.nz, model.output_dim, True, False, type(model).__name__)
-        self._check_dynamics(ev, self.N)
-        return ev
+    def _evaluate_all(self, active, Z, X, U):
+        """:meth:`_evaluate` on the rows of ``active``; with ``isolate``, instances whose
+        rows give non-finite input or output are found by evaluating them alone, get
+        status 1 and drop out. Returns ``active, Z, X, U`` (of the instances left), the
+        inputs and the evaluations per term."""
+        if not self._groups or (active is not None and not active.size):
+            Zrows = Z.reshape(-1, self.nz)
+            return (active, Z, X, U, {t: Zrows if t.uses_stage_iterate else t.inputs(X, U)
+                                      for t in self._packed}, {})
+        if not self._isolate:
+            return (active, Z, X, U, *self._evaluate(Z, X, U))
+        try:
+            return (active, Z, X, U, *self._evaluate(Z, X, U))
+        except NonFiniteError:
+            idx = self._all if active is None else active
+            keep = np.ones(idx.size, dtype=bool)
+            for a in range(idx.size):
+                try:
+                    self._evaluate(Z[a:a + 1], X[a:a + 1], U[a:a + 1])
+                except NonFiniteError:
+                    keep[a] = False
+            if keep.all():
+                raise
+        self._fail(idx[~keep], _NAN)
+        return self._evaluate_all(idx[keep], Z[keep], X[keep], U[keep])
 
     def _check_dynamics(self, ev: ResidualEvaluation, rows: int) -> None:
         check_evaluation_shapes(ev, rows, self.ng, self.nz, type(self._dyn.model).__name__,
@@ -588,145 +632,46 @@ class Engine:
         """Inputs and evaluations of every term, one ``evaluate`` per distinct model."""
         n, N = Z.shape[0], self.N
         Zrows = Z.reshape(n * N, self.nz)
-        inputs: dict[Term, Any] = {}
-        for t in self.terms:
-            if not t.constant:
-                inputs[t] = Zrows if t.uses_stage_iterate else t.inputs(X, U)
+        inputs = {t: Zrows if t.uses_stage_iterate else t.inputs(X, U)
+                  for t in self.terms if not t.constant}
         evs: dict[Term, ResidualEvaluation] = {}
         dyn = self._dyn
         for model, terms in self._groups:
             cov = any(t.needs_covariance() for t in terms) or (
-                dyn in terms and any(h.needs_covariance for h in self._cov_hooks))
-            hess = any(t.needs_hessian() for t in terms)
-            if len(terms) == 1:
-                ev = model.evaluate(inputs[terms[0]], jacobian=True, covariance=cov,
-                                    hessian=hess)
-                parts = {terms[0]: ev}
-                rows = inputs[terms[0]].shape[0]
-            else:
-                ins = [inputs[t] for t in terms]
-                counts = [a.shape[0] for a in ins]
-                ev = model.evaluate(np.concatenate(ins), jacobian=True, covariance=cov,
-                                    hessian=hess)
-                rows, parts, o = sum(counts), {}, 0
-                for t, c in zip(terms, counts, strict=True):
-                    sl = slice(o, o + c)
-                    o += c
-                    parts[t] = ResidualEvaluation(
-                        ev.value[sl], None if ev.jacobian is None else ev.jacobian[sl],
-                        None if ev.covariance is None else ev.covariance[sl],
-                        None if ev.hessian is None else ev.hessian[sl])
-            if ev.value.shape[0] != rows:
-                raise ResidualShapeError(f"{type(model).__name__}: value expected {rows} rows "
-                                         f"(one per input row), got shape {ev.value.shape}")
+                dyn in terms and any(h.needs_covariance for h in self.hooks))
+            ins = [inputs[t] for t in terms]
+            rows = split_rows([a.shape[0] for a in ins])
+            ev = model.evaluate(ins[0] if len(ins) == 1 else np.concatenate(ins),
+                                jacobian=True, covariance=cov,
+                                hessian=any(t.needs_hessian() for t in terms))
+            if ev.value.shape[0] != rows[-1].stop:
+                raise ResidualShapeError(f"{type(model).__name__}: value expected "
+                                         f"{rows[-1].stop} rows (one per input row), got "
+                                         f"shape {ev.value.shape}")
+            parts = {terms[0]: ev} if len(terms) == 1 else {
+                t: _rows(ev, sl) for t, sl in zip(terms, rows, strict=True)}
             if dyn in parts:
                 self._check_dynamics(parts[dyn], n * N)
             evs.update(parts)
         return inputs, evs
 
-    def _prepare_many(self, active: np.ndarray | None) -> None:
-        """Preparation of the instances ``active`` (``None``: all); failures set their
-        status (``isolate``) or raise. :meth:`_plan` binds it (or :meth:`_prepare_one`)
-        as ``_prepare``."""
-        st = self.stats
-        clock = time.perf_counter
-        t0 = clock()
-        self._be.read(active)
-        if active is None:
-            Z, X, U = self._Z.copy(), self._X, self._U
-        else:
-            Z, X, U = self._Z[active], self._X[active], self._U[active]
-        t1 = clock()
-        inputs: dict[Term, Any] = {}
-        evs: dict[Term, ResidualEvaluation] = {}
-        if self._groups and (active is None or active.size):
-            if self._isolate:
-                active, Z, X, U, inputs, evs = self._evaluate_isolated(active, Z, X, U)
-            else:
-                inputs, evs = self._evaluate(Z, X, U)
-        else:
-            Zrows = Z.reshape(-1, self.nz)
-            inputs = {t: Zrows if t.uses_stage_iterate else t.inputs(X, U)
-                      for t in self._packed}
-        t2 = clock()
-        tn0 = self._dyn.time_nominal
-        P = self._P if active is None else self._P[active]
-        for t in self._packed:
-            t.pack(P, X, U, inputs[t], evs.get(t))
-        if active is not None:
-            self._P[active] = P
-        tn = self._dyn.time_nominal - tn0
-        if self._isolate and self.linearization == "external":
-            bad = ~np.isfinite(P.reshape(P.shape[0], -1)).all(axis=1)
-            if bad.any():
-                idx = self._all if active is None else active
-                self._fail(idx[bad], _NAN)
-                active, Z = idx[~bad], Z[~bad]
-                evs = {t: _take(e, ~bad) for t, e in evs.items()}
-        t3 = clock()
-        stat = self._be.prepare(active, self._terminal)
-        t4 = clock()
-        idx = self._all if active is None else active
-        nan = stat == _NAN
-        if nan.any() and self._isolate:
-            self._fail(idx[nan], _NAN)
-            idx, Z = idx[~nan], Z[~nan]
-            evs = {t: _take(e, ~nan) for t, e in evs.items()}
-        self._prepared[idx] = True
-        self._any_prepared = bool(self._prepared.any())
-        ev = evs.get(self._dyn)
-        self.last_evaluation, self._evs = ev, evs
-        for h in self._hook_calls:
-            h(idx, Z, ev)
-        t5 = clock()
-        st.time_parameters += (t1 - t0) + (t3 - t2) - tn
-        st.time_nominal += tn
-        st.time_residual_model += t2 - t1
-        st.time_preparation += t4 - t3
-        st.time_hooks += t5 - t4
-        if nan.any() and not self._isolate:
-            raise SolverError(_NAN, where="preparation")
-
-    def _evaluate_isolated(self, active, Z, X, U):
-        """:meth:`_evaluate`; instances whose rows give non-finite input or output are
-        found by evaluating them alone, get status 1 and drop out."""
-        try:
-            return (active, Z, X, U, *self._evaluate(Z, X, U))
-        except NonFiniteError:
-            idx = self._all if active is None else active
-            keep = np.ones(idx.size, dtype=bool)
-            for a in range(idx.size):
-                try:
-                    self._evaluate(Z[a:a + 1], X[a:a + 1], U[a:a + 1])
-                except NonFiniteError:
-                    keep[a] = False
-            self._fail(idx[~keep], _NAN)
-            active, Z, X, U = idx[keep], Z[keep], X[keep], U[keep]
-            if not keep.any():
-                return active, Z, X, U, {}, {}
-            return (active, Z, X, U, *self._evaluate(Z, X, U))
-
-    def _feedback(self, active: np.ndarray | None) -> int | None:
-        """The QP phase of ``active`` (``None``: all); one instance: returns the status."""
+    def _feedback(self, active: np.ndarray | None) -> None:
+        """The QP phase of ``active`` (``None``: all)."""
         t0 = time.perf_counter()
         if self._single:
-            status = self._be.feedback1()
-            self.stats.time_feedback += time.perf_counter() - t0
-            self.status[0] = status
+            self.status[0] = self._be.feedback1()
             self._sqp_iter[0] += 1
             self._prepared[0] = self._any_prepared = False
-            return status
-        if active is None or active.size == self.n:
+        elif active is None or active.size == self.n:
             self.status[:] = self._be.feedback(None)
             self._sqp_iter += 1
-            self._prepared[:] = False
+            self._prepared[:] = self._any_prepared = False
         else:
             self.status[active] = self._be.feedback(active)
             self._sqp_iter[active] += 1
             self._prepared[active] = False
-        self._any_prepared = False if active is None else bool(self._prepared.any())
+            self._any_prepared = bool(self._prepared.any())
         self.stats.time_feedback += time.perf_counter() - t0
-        return None
 
     def _run_sqp(self) -> None:
         """acados' SQP per instance (module docstring); statuses in :attr:`status`."""
@@ -755,8 +700,7 @@ class Engine:
             t0 = time.perf_counter()
             res = np.full((n, 4), np.nan)
             for i in np.flatnonzero(running):
-                res[i] = np.asarray(self.solvers[i].get_residuals(recompute=True),
-                                    dtype=float).ravel()
+                res[i] = self._residuals_of(i)
             st.time_residuals += time.perf_counter() - t0
             st.residuals.append(res)
             nan = running & np.isnan(res).any(axis=1)
@@ -819,18 +763,13 @@ class Engine:
         sqp, opts = self._nlp_solver_type == "SQP", self._sqp
         if field_ in _TOL_FIELDS:
             v = check_tolerance(field_, value)
-            i = _TOL_FIELDS[field_]
-            opts.tol[i] = v
+            nlp, i = _TOL_FIELDS[field_]
+            if nlp:
+                opts.tol[i] = v
             if sqp:
                 opts.qp_tol[i] = v
                 opts.changed_qp_tol = True
-            return
-        if field_ in _QP_TOL_FIELDS:
-            v = check_tolerance(field_, value)
-            if sqp:
-                opts.qp_tol[_QP_TOL_FIELDS[field_]] = v
-                opts.changed_qp_tol = True
-            else:
+            elif not nlp:
                 for s in self.solvers:
                     s.options_set(field_, v)
             return
@@ -877,15 +816,15 @@ class Engine:
         return np.asarray(self.solvers[i].get_residuals(recompute=True), dtype=float).ravel()
 
 
-def _take(ev: ResidualEvaluation | None, keep: np.ndarray) -> ResidualEvaluation | None:
+def _rows(ev: ResidualEvaluation, rows: Any) -> ResidualEvaluation:
+    """``ev`` on the rows ``rows`` (a slice or a boolean mask over rows)."""
+    return ResidualEvaluation(*(None if a is None else a[rows]
+                                for a in (ev.value, ev.jacobian, ev.covariance, ev.hessian)))
+
+
+def _take(ev: ResidualEvaluation, keep: np.ndarray) -> ResidualEvaluation:
     """The rows of the kept instances (``keep`` a boolean mask over instances)."""
-    if ev is None:
-        return None
-    rows = np.repeat(keep, ev.value.shape[0] // keep.size)
-    return ResidualEvaluation(ev.value[rows],
-                              None if ev.jacobian is None else ev.jacobian[rows],
-                              None if ev.covariance is None else ev.covariance[rows],
-                              None if ev.hessian is None else ev.hessian[rows])
+    return _rows(ev, np.repeat(keep, ev.value.shape[0] // keep.size))
 
 
 def _with_exchange(ocp, N: int, nx: int, nu: int, np_total: int,

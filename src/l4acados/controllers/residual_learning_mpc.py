@@ -81,8 +81,7 @@ class SolverStats:
 
     @property
     def time_total(self) -> float:
-        return (self.time_residual_model + self.time_parameters + self.time_nominal
-                + self.time_preparation + self.time_hooks + self.time_feedback)
+        return sum(getattr(self, k) for k in _TIMES)
 
     def statistics(self) -> np.ndarray:
         """acados' SQP statistics table ``(8, sqp_iter + 1)`` (see the class docstring)."""
@@ -103,11 +102,11 @@ class SolverStats:
                 "residuals": np.array(self.residuals).reshape(-1, 4),
                 "qp_status": np.array(self.qp_status, dtype=int),
                 "qp_iter": np.array(self.qp_iter, dtype=int),
-                "statistics": self.statistics(),
-                "time_residual_model": self.time_residual_model,
-                "time_parameters": self.time_parameters, "time_nominal": self.time_nominal,
-                "time_preparation": self.time_preparation, "time_hooks": self.time_hooks,
-                "time_feedback": self.time_feedback, "time_total": self.time_total}
+                "statistics": self.statistics(), **{k: getattr(self, k) for k in _TIMES},
+                "time_total": self.time_total}
+
+
+_TIMES = tuple(k for k in SolverStats.__dataclass_fields__ if k.startswith("time_"))
 
 
 class ResidualLearningMPC(Engine):
@@ -164,8 +163,7 @@ class ResidualLearningMPC(Engine):
                     use_cython=use_cython, cache_dir=cache_dir, extra_files=extra_files,
                     nominal_sensitivities=nominal_sensitivities, backend="single",
                     num_threads=1, isolate=False)
-        self._hooked(hooks, lambda after, active, Z, ev, **kw: after(self, Z[0], ev, **kw))
-        self._stats_view = SolverStats(step_length=self._sqp.step_length)
+        self._hooked(hooks)
 
     def _status(self, raise_on_failure: bool, where: str) -> int:
         status = int(self.status[0])
@@ -233,18 +231,13 @@ class ResidualLearningMPC(Engine):
         ``status``, ``residuals`` ``(n, 4)`` per evaluated iterate, ``qp_status`` and
         ``qp_iter`` per QP, ``statistics`` (acados' SQP table, see :class:`SolverStats`)
         and the time split [s]."""
-        e, v = self.stats, self._stats_view
-        qp = e.qp[0]
+        e, qp = self.stats, self.stats.qp[0]
         if self._nlp_solver_type == "SQP_RTI" and self._sqp_iter[0] == 1 and not qp:
             qp.append(self._last_qp_info(0))  # the one QP of this RTI iteration
-        v.sqp_iter, v.status = int(self._sqp_iter[0]), int(self.status[0])
-        v.residuals = [r[0] for r in e.residuals]
-        v.qp_status, v.qp_iter = [q[0] for q in qp], [q[1] for q in qp]
-        v.step_length = self._sqp.step_length
-        for k in ("time_residual_model", "time_parameters", "time_nominal",
-                  "time_preparation", "time_hooks", "time_feedback"):
-            setattr(v, k, getattr(e, k))
-        return v.as_dict()
+        return SolverStats(int(self._sqp_iter[0]), int(self.status[0]),
+                           [r[0] for r in e.residuals], [q[0] for q in qp], [q[1] for q in qp],
+                           self._sqp.step_length,
+                           **{k: getattr(e, k) for k in _TIMES}).as_dict()
 
     def reset_stats(self) -> None:
         """Clear the statistics and the status of the last solve."""

@@ -204,6 +204,7 @@ class ResidualDynamics(Term):
         self.time_nominal = 0.0  #: s, accumulated in the external-mode sensitivities
         self._P: np.ndarray | None = None
         self._views: tuple = ()
+        self._n = 0
 
     def transform(self, ocp: Any, builder: ParameterBuilder) -> None:
         model, nx, nu, nz, ng = ocp.model, self.nx, self.nu, self.nz, self.ng
@@ -241,45 +242,24 @@ class ResidualDynamics(Term):
         n, N, nx, nz, ng = P.shape[0], self.N, self.nx, self.nz, self.ng
         Pk = P[:, :N]
         a, b, c = self._blocks
-        if self.mode == "embedded":
-            if not ng:
-                self._views = ()
-            elif n == 1:  # (N, ·): the evaluation's arrays go in without a reshape
-                self._views = (Pk[0, :, a], Pk[0, :, b].reshape(N, ng, nz), Pk[0, :, c])
-            else:
-                self._views = (Pk[..., a], Pk[..., b].reshape(n, N, ng, nz), Pk[..., c])
-        else:
+        if self.mode == "external":
             self._views = (Pk[..., a].reshape(n, N, nx, nx),
                            Pk[..., b].reshape(n, N, nx, nz - nx), Pk[..., c])
-        self._single = self.mode == "embedded" and n == 1 and bool(ng)
-        self._P = P
+        else:  # (n, N, ·): one instance's arrays go in by broadcasting, without a reshape
+            self._views = (Pk[..., a], Pk[..., b].reshape(n, N, ng, nz), Pk[..., c]) if ng else ()
+        self._P, self._n = P, n
 
     def pack(self, P, X, U, inputs, evaluation) -> None:
         if P is not self._P:
             self._make_views(P)
-        if self._single:  # embedded, one instance: three strided copies into views
-            g, G, zhat = self._views
-            g[...] = evaluation.value
-            jac = evaluation.jacobian
-            if jac is not None:
-                G[...] = jac
-            else:
-                G[...] = 0.0
-            zhat[...] = inputs
-            return
-        if self.mode == "embedded":
-            if evaluation is None:
-                return
-            g, G, zhat = self._views
-            n, N = P.shape[0], self.N
-            g[...] = evaluation.value.reshape(n, N, self.ng)
-            if evaluation.jacobian is not None:
-                G[...] = evaluation.jacobian.reshape(n, N, self.ng, self.nz)
-            else:
-                G[...] = 0.0
-            zhat[...] = inputs.reshape(n, N, self.nz)
-            return
-        self.pack_external(P, inputs, evaluation)
+        if self.mode == "external":
+            self.pack_external(P, inputs, evaluation)
+        elif evaluation is not None:  # embedded: three strided copies into the views
+            (g, G, zhat), one = self._views, self._n == 1
+            v, J = evaluation.value, evaluation.jacobian
+            g[...] = v if one else v.reshape(g.shape)
+            G[...] = 0.0 if J is None else J if one else J.reshape(G.shape)
+            zhat[...] = inputs if one else inputs.reshape(zhat.shape)
 
     def pack_external(self, P, Z, evaluation) -> None:
         n, N, nx = P.shape[0], self.N, self.nx

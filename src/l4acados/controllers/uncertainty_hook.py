@@ -224,12 +224,14 @@ class UncertaintyHook:
         finally:
             capture.end()
 
+    def _who(self, i: int) -> str:
+        return "" if self.n == 1 else f"instance {i}: "
+
     def _check(self, data: np.ndarray, i: int, what: str) -> None:
         status = int(data[1])
         if status != 0:
-            who = "" if self.n == 1 else f"instance {i}: "
-            raise PropagationError(f"{who}custom update ({what}) failed with status {status} "
-                                   f"({_STATUS.get(status, 'unknown')}); expected 0")
+            raise PropagationError(f"{self._who(i)}custom update ({what}) failed with status "
+                                   f"{status} ({_STATUS.get(status, 'unknown')}); expected 0")
 
     def _configure(self, i: int) -> None:
         self.settings[i].pack_configure(self.tightening, out=self._cfg[i])
@@ -276,22 +278,16 @@ class UncertaintyHook:
                     v0 = lay.upd_var + f.var_offset
                     s2 = d[v0:v0 + stages.size * f.n].reshape(stages.size, f.n)
                 beta = constraint_backoffs(S, C, D, st.K, st.gamma[f.key], s2)
-            o = lay.upd_beta + f.beta_offset
-            d[o:o + beta.size] = beta.ravel()
-            sign = 1.0 if f.lower else -1.0
-            idx = list(f.idx)
-            for s, k in enumerate(f.stages):
-                vec = st.nominal[f.key][s].copy()
-                vec[idx] += sign * beta[s]
+            self._beta(i, f)[...] = beta
+            for k, vec in zip(f.stages, self._moved(i, f), strict=True):
                 solver.constraints_set(int(k), f.field, vec)
         d[1] = 0.0
 
     # ------------------------------------------------------------ results
     def require(self, i: int) -> None:
         if not self._have[i]:
-            who = "" if self.n == 1 else f"instance {i}: "
-            raise PropagationError(f"{who}no covariance propagation has run yet: call solve() "
-                                   "or preparation() first")
+            raise PropagationError(f"{self._who(i)}no covariance propagation has run yet: call "
+                                   "solve() or preparation() first")
 
     def covariances(self, i: int) -> np.ndarray:
         """:math:`\\Sigma^i_0..\\Sigma^i_N` ``(N+1, nx, nx)`` of instance ``i``'s last update."""
@@ -305,40 +301,47 @@ class UncertaintyHook:
         self._check(d, i, "read")
         return d[2:].reshape(lay.N + 1, lay.nx, lay.nx).copy()
 
+    def _beta(self, i: int, f: Any) -> np.ndarray:
+        """Instance ``i``'s back-offs of field ``f`` (a view into its update array),
+        ``(len(f.stages), f.n)``."""
+        o = self.tightening.upd_beta + f.beta_offset
+        return self._upd[i, o:o + len(f.stages) * f.n].reshape(len(f.stages), f.n)
+
+    def _moved(self, i: int, f: Any) -> np.ndarray:
+        """Instance ``i``'s nominal bounds of ``f`` moved in by its back-offs,
+        ``(len(f.stages), f.size)``."""
+        V = self.settings[i].nominal[f.key].copy()
+        V[:, list(f.idx)] += (1.0 if f.lower else -1.0) * self._beta(i, f)
+        return V
+
     def backoffs(self, i: int) -> dict[str, np.ndarray]:
         """Back-offs per tightened field of instance ``i``'s last update: path fields
         ``(N+1, n)`` (NaN where not tightened), terminal fields ``(n,)``."""
         self.require(i)
-        lay = self.tightening
+        N = self.tightening.N
         out: dict[str, np.ndarray] = {}
-        for f in lay.fields:
-            o = lay.upd_beta + f.beta_offset
-            vals = self._upd[i, o:o + len(f.stages) * f.n].reshape(len(f.stages), f.n)
-            if f.stages == (lay.N,) and f.key.endswith("_e"):
+        for f in self.tightening.fields:
+            vals = self._beta(i, f)
+            if f.stages == (N,) and f.key.endswith("_e"):
                 out[f.key] = vals[0].copy()
             else:
-                full = np.full((lay.N + 1, f.n), np.nan)
-                full[list(f.stages)] = vals
-                out[f.key] = full
+                out[f.key] = np.full((N + 1, f.n), np.nan)
+                out[f.key][list(f.stages)] = vals
         return out
 
     def tightened_bounds(self, i: int) -> dict[str, np.ndarray]:
         """The full bound vectors of instance ``i``'s last update: ``(N+1, size)`` (terminal
         ``(size,)``), nominal where not tightened."""
-        beta, N = self.backoffs(i), self.tightening.N
+        self.require(i)
+        N = self.tightening.N
         out: dict[str, np.ndarray] = {}
         for f in self.tightening.fields:
-            nom = self.settings[i].nominal[f.key]
-            sign = 1.0 if f.lower else -1.0
+            V = self._moved(i, f)
             if f.key.endswith("_e"):
-                v = nom[0].copy()
-                v[list(f.idx)] += sign * beta[f.key]
+                out[f.key] = V[0]
             else:
-                v = np.full((N + 1, f.size), np.nan)
-                v[list(f.stages)] = nom
-                for j, r in enumerate(f.idx):
-                    v[list(f.stages), r] += sign * beta[f.key][list(f.stages), j]
-            out[f.key] = v
+                out[f.key] = np.full((N + 1, f.size), np.nan)
+                out[f.key][list(f.stages)] = V
         return out
 
 

@@ -67,7 +67,7 @@ import numpy as np
 
 from l4acados._acados import acados_template
 from l4acados._compat import without_zoro_description
-from l4acados.controllers.engine import check_B, check_model
+from l4acados.controllers.engine import check_B, check_choice, check_model
 from l4acados.controllers.residual_learning_mpc import PreparationHook, ResidualLearningMPC
 from l4acados.controllers.terms import Term
 from l4acados.controllers.uncertainty_hook import UncertaintyHook
@@ -108,11 +108,8 @@ def zoro_setup(ocp, B, residual_model, *, probability, backoff_scaling_gamma,
     at = acados_template()
     if not isinstance(ocp, at.AcadosOcp):
         raise TypeError(f"ocp: expected an acados_template.AcadosOcp, got {type(ocp).__name__}")
-    if covariance_update not in ("zero-order", "fixed"):
-        raise ValueError(f"covariance_update: expected 'zero-order' or 'fixed', got "
-                         f"{covariance_update!r}")
-    if backend not in ("c", "numpy"):
-        raise ValueError(f"backend: expected 'c' or 'numpy', got {backend!r}")
+    check_choice("covariance_update", covariance_update, ("zero-order", "fixed"))
+    check_choice("backend", backend, ("c", "numpy"))
     desc = zoro_description if zoro_description is not None else getattr(
         ocp, "zoro_description", None)
     if desc is None:
@@ -166,9 +163,12 @@ class _OneInstance:
 
 class ZoroFront:
     """What the two zoGPMPC fronts share: the hook (``self._hook``, an
-    :class:`UncertaintyHook`) run before every solve and the nominal bounds."""
+    :class:`UncertaintyHook`) run before every solve, the nominal bounds and the settings
+    common to every instance."""
 
     _hook: UncertaintyHook
+    nx: int
+    nu: int
     covariance_updates = property(lambda self: self._hook.updates,
                                   doc="number of propagations run so far")
 
@@ -179,10 +179,8 @@ class ZoroFront:
 
     @covariance_update.setter
     def covariance_update(self, value: str) -> None:
-        if value not in ("zero-order", "fixed"):
-            raise ValueError(f"covariance_update: expected 'zero-order' or 'fixed', got "
-                             f"{value!r}")
-        self._hook.covariance_update = value
+        self._hook.covariance_update = check_choice("covariance_update", value,
+                                                    ("zero-order", "fixed"))
 
     def preparation(self) -> None:
         """Residual call (with covariance), acados preparation, covariance propagation and
@@ -201,6 +199,33 @@ class ZoroFront:
         if field_ not in BOUND_FIELDS:
             return None
         return self._hook.record_nominal(i, stage, field_, value)
+
+    # ------------------------------------------------------------ uncertainty settings
+    def set_feedback_gain(self, K: np.ndarray | None) -> None:
+        """Ancillary feedback ``K`` ``(nu, nx)`` (``u = û + K (x − x̂)``) of every instance;
+        ``None``: zero."""
+        K = np.zeros((self.nu, self.nx)) if K is None else check_matrix(
+            K, (self.nu, self.nx), "K")
+        self._hook.set_common(K=K)
+
+    def set_process_noise(self, W: np.ndarray, G: np.ndarray | None = None) -> None:
+        """Process-noise covariance :math:`\\Sigma_w` ``(nw, nw)`` and its map ``G``
+        ``(nx, nw)`` (``None``: identity) of every instance."""
+        self._hook.set_common(W=noise_matrix(W, G, self.nx))
+
+    def set_backoff_scaling(self, gamma: float | None = None, *, probability=None) -> None:
+        """New :math:`\\gamma_j` of every instance: a common ``gamma`` for all fields and/or
+        ``probability`` (as in the constructor); fields named in neither keep their values."""
+        if gamma is not None and probability is not None and not isinstance(probability,
+                                                                             Mapping):
+            raise ZoroDescriptionError("give either gamma or a single probability, not both")
+        new = gammas(self.tightening, 1.0 if gamma is None else float(gamma), probability)
+        if gamma is None and isinstance(probability, Mapping):
+            old = self._hook.settings[0].gamma
+            new = {k: (new[k] if k in probability else v) for k, v in old.items()}
+        elif gamma is None and probability is None:
+            return
+        self._hook.set_common(gamma=new)
 
 
 class ZeroOrderGPMPC(ZoroFront, ResidualLearningMPC):
@@ -283,9 +308,7 @@ class ZeroOrderGPMPC(ZoroFront, ResidualLearningMPC):
 
     @backend.setter
     def backend(self, value: str) -> None:
-        if value not in ("c", "numpy"):
-            raise ValueError(f"backend: expected 'c' or 'numpy', got {value!r}")
-        self._hook.backend = value
+        self._hook.backend = check_choice("backend", value, ("c", "numpy"))
 
     def set(self, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.set``; bounds of tightened fields become the new nominal
@@ -307,31 +330,6 @@ class ZeroOrderGPMPC(ZoroFront, ResidualLearningMPC):
         """:math:`\\Sigma_0` ``(nx, nx)`` for the next updates (e.g. from an estimator)."""
         self._hook.set_initial_covariance(0, check_matrix(P0, (self.nx, self.nx), "P0",
                                                           psd=True))
-
-    def set_feedback_gain(self, K: np.ndarray | None) -> None:
-        """Ancillary feedback ``K`` ``(nu, nx)`` (``u = û + K (x − x̂)``); ``None``: zero."""
-        K = np.zeros((self.nu, self.nx)) if K is None else check_matrix(
-            K, (self.nu, self.nx), "K")
-        self._hook.set_common(K=K)
-
-    def set_process_noise(self, W: np.ndarray, G: np.ndarray | None = None) -> None:
-        """Process-noise covariance :math:`\\Sigma_w` ``(nw, nw)`` and its map ``G``
-        ``(nx, nw)`` (``None``: identity)."""
-        self._hook.set_common(W=noise_matrix(W, G, self.nx))
-
-    def set_backoff_scaling(self, gamma: float | None = None, *, probability=None) -> None:
-        """New :math:`\\gamma_j`: a common ``gamma`` for all fields and/or ``probability``
-        (as in the constructor); fields named in neither keep their current values."""
-        if gamma is not None and probability is not None and not isinstance(probability,
-                                                                             Mapping):
-            raise ZoroDescriptionError("give either gamma or a single probability, not both")
-        new = gammas(self.tightening, 1.0 if gamma is None else float(gamma), probability)
-        if gamma is None and isinstance(probability, Mapping):
-            old = self._hook.settings[0].gamma
-            new = {k: (new[k] if k in probability else v) for k, v in old.items()}
-        elif gamma is None and probability is None:
-            return
-        self._hook.set_common(gamma=new)
 
     # ------------------------------------------------------------ results
     def get_covariances(self) -> np.ndarray:
