@@ -305,13 +305,10 @@ class Engine:
         model, ng = self._dyn.model, self.ng
         self._single = isinstance(self._be, SingleBackend)
         lean = (self._single and model is not None and self._packed == (self._dyn,)
-                and self._groups[0][1] == (self._dyn,) and len(self._groups) == 1
-                and not self._dyn.needs_hessian()
+                and len(self._groups) == 1 and not self._dyn.needs_hessian()
                 and type(model).evaluate is ResidualModel.evaluate
                 and model.input_dim in (None, nz) and model.output_dim in (None, ng))
         self._eval = self._evaluate_lean if lean else self._evaluate_all
-        if self._single:
-            self._prepare1 = self._be.prepare1
         if lean:
             self._raw1, self._shapes1 = model._evaluate, ((N, ng), (N, ng, nz))
             self._zflat = self._Z[0].reshape(-1)
@@ -541,7 +538,7 @@ class Engine:
         # acados keeps reporting the status of the last QP from the preparation phase
         # (e.g. 4 after a failed QP), so only a NaN in the linearization counts here
         if self._single:  # (a Python int: cheaper than numpy on one status)
-            nan = idx.size and self._prepare1(self._terminal) == _NAN
+            nan = idx.size and be.prepare1(self._terminal) == _NAN
             keep = np.zeros(1, dtype=bool) if nan else None
         else:
             nan = be.prepare(active, self._terminal) == _NAN
