@@ -374,15 +374,16 @@ class Engine:
 
     def _hooked(self, hooks: Sequence[Any]) -> None:
         """Install the front's ``hooks``, called after every preparation as
-        ``after_preparation(front, active, Z, evaluation)`` (batch) or ``(front, Z[0],
-        evaluation)`` (one controller), with the keyword ``evaluations`` (per term) where
-        it takes it; their ``needs_covariance`` asks the dynamics model for a covariance."""
+        ``after_preparation(front, active, Z, evaluation)`` (batch, or a hook with
+        ``per_instance = True``) or ``(front, Z[0], evaluation)`` (one controller), with the
+        keyword ``evaluations`` (per term) where it takes it; their ``needs_covariance``
+        asks the dynamics model for a covariance."""
         self.hooks = tuple(hooks)
 
         def bind(h):
             after = h.after_preparation
             kw = (lambda: {"evaluations": self._evs}) if takes_evaluations(h) else dict
-            if self._batched:
+            if self._batched or getattr(h, "per_instance", False):
                 return lambda a, Z, ev: after(self, a, Z, ev, **kw())
             return lambda a, Z, ev: after(self, Z[0], ev, **kw())
 
@@ -659,15 +660,14 @@ class Engine:
             self.status[0] = self._be.feedback1()
             self._sqp_iter[0] += 1
             self._prepared[0] = self._any_prepared = False
-        elif active is None or active.size == self.n:
-            self.status[:] = self._be.feedback(None)
-            self._sqp_iter += 1
-            self._prepared[:] = self._any_prepared = False
         else:
-            self.status[active] = self._be.feedback(active)
-            self._sqp_iter[active] += 1
-            self._prepared[active] = False
-            self._any_prepared = bool(self._prepared.any())
+            if active is not None and active.size == self.n:
+                active = None
+            sel = slice(None) if active is None else active
+            self.status[sel] = self._be.feedback(active)
+            self._sqp_iter[sel] += 1
+            self._prepared[sel] = False
+            self._any_prepared = active is not None and bool(self._prepared.any())
         self.stats.time_feedback += time.perf_counter() - t0
 
     def _run_sqp(self) -> None:

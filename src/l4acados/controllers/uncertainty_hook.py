@@ -71,6 +71,8 @@ class UncertaintyHook:
     between solves. :meth:`attach` hands it the instances' solvers.
     """
 
+    per_instance = True  #: called as a batch hook by one controller too (``active = [0]``)
+
     def __init__(self, tightening: TighteningLayout | None, settings: UncertaintySettings | None,
                  n: int, covariance_update: str, backend: str, learned: Sequence[Any] = ()):
         self.n = n

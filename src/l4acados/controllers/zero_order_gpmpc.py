@@ -146,21 +146,6 @@ def zoro_setup(ocp, B, residual_model, *, probability, backoff_scaling_gamma,
     return inner, Bd, sources, hook
 
 
-class _OneInstance:
-    """The hook as a :class:`PreparationHook` of the single controller."""
-
-    def __init__(self, hook: UncertaintyHook):
-        self.hook = hook
-        self._active = np.zeros(1, dtype=int)
-
-    @property
-    def needs_covariance(self) -> bool:
-        return self.hook.needs_covariance
-
-    def after_preparation(self, mpc, Z, evaluation) -> None:
-        self.hook.after_preparation(mpc, self._active, Z[None], evaluation)
-
-
 class ZoroFront:
     """What the two zoGPMPC fronts share: the hook (``self._hook``, an
     :class:`UncertaintyHook`) run before every solve, the nominal bounds and the settings
@@ -292,7 +277,7 @@ class ZeroOrderGPMPC(ZoroFront, ResidualLearningMPC):
             n=1, backend=backend, terms=terms)
         super().__init__(inner, Bd, residual_model, linearization=linearization,
                          use_cython=use_cython, cache_dir=cache_dir,
-                         hooks=(_OneInstance(self._hook), *hooks), extra_files=sources,
+                         hooks=(self._hook, *hooks), extra_files=sources,
                          terms=terms)
         self.tightening = self._hook.tightening
         self._hook.attach([self.solver])
