@@ -532,9 +532,8 @@ class Engine:
         if self._isolate and self.linearization == "external":
             bad = ~np.isfinite(P.reshape(P.shape[0], -1)).all(axis=1)
             if bad.any():
-                self._fail(idx[bad], _NAN)
-                active = idx = idx[~bad]
-                Z, evs = Z[~bad], {t: _take(e, ~bad) for t, e in evs.items()}
+                idx, Z, evs = self._drop(idx, Z, evs, ~bad)
+                active = idx
         t3 = clock()
         # acados keeps reporting the status of the last QP from the preparation phase
         # (e.g. 4 after a failed QP), so only a NaN in the linearization counts here
@@ -546,9 +545,7 @@ class Engine:
             keep = ~nan if nan.any() else None
         t4 = clock()
         if keep is not None and self._isolate:
-            self._fail(idx[~keep], _NAN)
-            idx, Z = idx[keep], Z[keep]
-            evs = {t: _take(e, keep) for t, e in evs.items()}
+            idx, Z, evs = self._drop(idx, Z, evs, keep)
         ev = evs.get(self._dyn)
         self.last_evaluation, self._evs = ev, evs
         if idx.size:
@@ -599,11 +596,11 @@ class Engine:
             Zrows = Z.reshape(-1, self.nz)
             return (active, Z, X, U, {t: Zrows if t.uses_stage_iterate else t.inputs(X, U)
                                       for t in self._packed}, {})
-        if not self._isolate:
-            return (active, Z, X, U, *self._evaluate(Z, X, U))
         try:
             return (active, Z, X, U, *self._evaluate(Z, X, U))
         except NonFiniteError:
+            if not self._isolate:
+                raise
             idx = self._all if active is None else active
             keep = np.ones(idx.size, dtype=bool)
             for a in range(idx.size):
@@ -619,6 +616,12 @@ class Engine:
     def _check_dynamics(self, ev: ResidualEvaluation, rows: int) -> None:
         check_evaluation_shapes(ev, rows, self.ng, self.nz, type(self._dyn.model).__name__,
                                 "n_batch·N" if self._batched else "N")
+
+    def _drop(self, idx, Z, evs, keep):
+        """Status 1 for the instances ``idx[~keep]``; ``idx``, ``Z`` and the evaluations
+        of those kept."""
+        self._fail(idx[~keep], _NAN)
+        return idx[keep], Z[keep], {t: _take(e, keep) for t, e in evs.items()}
 
     def _fail(self, idx: np.ndarray, status: int) -> None:
         self.status[idx] = status
