@@ -300,11 +300,6 @@ class BatchResidualLearningMPC(Engine):
         i, stage = self._at(i, stage)
         self.solvers[i].constraints_set(stage, field_, np.asarray(value, dtype=float))
 
-    def get_solution(self) -> tuple[np.ndarray, np.ndarray]:
-        """``X (n_batch, N+1, nx)``, ``U (n_batch, N, nu)`` of the current iterates."""
-        self._be.read(None)
-        return self._X.copy(), self._U.copy()
-
     def set_iterate(self, X: np.ndarray, U: np.ndarray) -> None:
         """Initial guesses ``X (n_batch, N+1, nx)``, ``U (n_batch, N, nu)``."""
         X, U = np.asarray(X, dtype=float), np.asarray(U, dtype=float)

@@ -402,6 +402,13 @@ class Engine:
         for one controller, ``(n_batch, N+1, np_total)`` for a batch."""
         return (self._P if self._batched else self._P[0]).copy()
 
+    def get_solution(self) -> tuple[np.ndarray, np.ndarray]:
+        """The current iterate: ``X (N+1, nx)``, ``U (N, nu)`` for one controller,
+        ``X (n_batch, N+1, nx)``, ``U (n_batch, N, nu)`` for a batch."""
+        self._be.read(None)
+        X, U = self._X.copy(), self._U.copy()
+        return (X, U) if self._batched else (X[0], U[0])
+
     def read_iterates(self) -> np.ndarray:
         """A copy of every instance's ``Z = [x_k, u_k]_{k<N}``, ``(n, N, nz)``."""
         self._be.read(None)

@@ -212,12 +212,6 @@ class ResidualLearningMPC(Engine):
             return
         self.solver.set(stage, field_, value)
 
-    def get_solution(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(X (N+1, nx), U (N, nu))`` of the current iterate."""
-        X = np.array([self.solver.get(k, "x") for k in range(self.N + 1)])
-        U = np.array([self.solver.get(k, "u") for k in range(self.N)]).reshape(self.N, self.nu)
-        return X, U
-
     def cost_set(self, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.cost_set`` (``yref``, ``W``, ...) at ``stage``."""
         self.solver.cost_set(stage, field_, value)
