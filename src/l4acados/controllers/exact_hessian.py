@@ -38,7 +38,6 @@ from __future__ import annotations
 from typing import Any
 
 import casadi as ca
-import numpy as np
 
 from l4acados.controllers.terms import ParameterBuilder, ResidualDynamics, StageLayout
 from l4acados.errors import UnsupportedOcpError
@@ -102,13 +101,8 @@ class ExactResidualDynamics(ResidualDynamics):
     def bind(self, layout: StageLayout) -> None:
         super().bind(layout)
         self._h_slice = layout["H"]
-        self._h_view: tuple[np.ndarray | None, np.ndarray | None] = (None, None)
 
     def pack(self, P, X, U, inputs, evaluation) -> None:
         super().pack(P, X, U, inputs, evaluation)
-        if evaluation is None:
-            return
-        if self._h_view[0] is not P:
-            self._h_view = (P, P[:, : self.N, self._h_slice])
-        n = P.shape[0]
-        self._h_view[1][...] = evaluation.hessian.reshape(n, self.N, -1)
+        if evaluation is not None:
+            P[:, : self.N, self._h_slice] = evaluation.hessian.reshape(P.shape[0], self.N, -1)

@@ -252,34 +252,26 @@ class UncertaintyHook:
         d = self._upd[i]
         self._Sigma[i] = Sigma
         CD: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}
-        KSK = None
         for f in lay.fields:
-            stages = np.array(f.stages, dtype=int)
-            if stages.size == 0:
+            if not f.stages:
                 continue
-            rows = np.array(f.rows, dtype=int)
-            S = Sigma[stages]
-            if f.kind == "x":
-                beta = st.gamma[f.key] * np.sqrt(np.maximum(S[:, rows, rows], 0.0))
-            elif f.kind == "u":
-                if KSK is None:
-                    KSK = st.K[None] @ Sigma[:N] @ st.K.T[None]
-                beta = st.gamma[f.key] * np.sqrt(np.maximum(KSK[stages][:, rows, rows], 0.0))
-            else:
-                C = np.empty((stages.size, rows.size, nx))
-                D = np.zeros((stages.size, rows.size, nu))
-                for s, k in enumerate(f.stages):
-                    if k not in CD:
-                        CD[k] = (get(k, "C"), get(k, "D") if k < N else None)
-                    Ck, Dk = CD[k]
-                    C[s] = Ck[rows]
-                    if Dk is not None:
-                        D[s] = Dk[rows]
-                s2 = None
-                if f.learned:  # learned rows: + the model's variance
-                    v0 = lay.upd_var + f.var_offset
-                    s2 = d[v0:v0 + stages.size * f.n].reshape(stages.size, f.n)
-                beta = constraint_backoffs(S, C, D, st.K, st.gamma[f.key], s2)
+            # the bound's rows as C x + D u (unit rows for x and u), u = û + K (x − x̂)
+            rows, m, S = list(f.rows), f.n, len(f.stages)
+            C, D = np.zeros((S, m, nx)), np.zeros((S, m, nu))
+            for s, k in enumerate(f.stages):
+                if f.kind in ("x", "u"):
+                    (C if f.kind == "x" else D)[s, range(m), rows] = 1.0
+                    continue
+                if k not in CD:
+                    CD[k] = (get(k, "C"), get(k, "D") if k < N else None)
+                C[s] = CD[k][0][rows]
+                if CD[k][1] is not None:
+                    D[s] = CD[k][1][rows]
+            s2 = None
+            if f.learned:  # learned rows: + the model's variance
+                v0 = lay.upd_var + f.var_offset
+                s2 = d[v0:v0 + S * m].reshape(S, m)
+            beta = constraint_backoffs(Sigma[list(f.stages)], C, D, st.K, st.gamma[f.key], s2)
             self._beta(i, f)[...] = beta
             for k, vec in zip(f.stages, self._moved(i, f), strict=True):
                 solver.constraints_set(int(k), f.field, vec)
