@@ -89,3 +89,25 @@ def test_errors():
         batch.set_initial_covariance(2, np.eye(2))
     with pytest.raises(ValueError, match="n_batch"):
         BatchZeroOrderGPMPC(linear_ocp("SQP_RTI"), 0, B_D, model())
+
+
+def test_backoff_scaling_is_set_for_every_instance():
+    """``set_backoff_scaling`` (shared with the single front): at the same iterate every
+    instance's back-offs scale by the new γ over the old one, Φ⁻¹(0.95)."""
+    batch = BatchZeroOrderGPMPC(linear_ocp("SQP_RTI"), 2, B_D, model(), probability=0.95,
+                                backend="list")
+    batch.solve_for_x0(X0[:2])
+    X, U = batch.get_solution()
+
+    def backoffs_at_the_iterate():
+        batch.set_iterate(X, U)
+        batch.preparation()
+        return [batch.get_backoffs(i)["ubx"] for i in range(2)]
+
+    before = backoffs_at_the_iterate()
+    batch.set_backoff_scaling(2.0)
+    after = backoffs_at_the_iterate()
+    for b0, b1 in zip(before, after, strict=True):
+        ok = np.isfinite(b0)
+        assert ok.any() and np.all(b0[ok] > 0)
+        np.testing.assert_allclose(b1[ok], b0[ok] * 2.0 / 1.6448536269514722, rtol=1e-12)
