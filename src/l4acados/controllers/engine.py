@@ -556,7 +556,7 @@ class Engine:
         ev = evs.get(self._dyn)
         self.last_evaluation, self._evs = ev, evs
         if idx.size:
-            self._prepared[idx] = True
+            self._prepared[0 if self._single else idx] = True  # (a scalar write: cheaper)
             self._any_prepared = True
             for h in self._hook_calls:
                 h(idx, Z, ev)
