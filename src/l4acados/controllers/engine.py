@@ -308,10 +308,13 @@ class Engine:
                 and len(self._groups) == 1 and not self._dyn.needs_hessian()
                 and type(model).evaluate is ResidualModel.evaluate
                 and model.input_dim in (None, nz) and model.output_dim in (None, ng))
-        self._eval = self._evaluate_lean if lean else self._evaluate_all
+        self._prepare = self._prepare_one if lean else self._prepare_all
         if lean:
+            be: SingleBackend = self._be
+            self._read1, self._prepare1, self._dyn_pack = be.read1, be.prepare1, self._dyn.pack
             self._raw1, self._shapes1 = model._evaluate, ((N, ng), (N, ng, nz))
-            self._zflat = self._Z[0].reshape(-1)
+            self._Z1 = self._Z[0]
+            self._zflat = self._Z1.reshape(-1)
             self._ones_z, self._ones_v, self._ones_j = (np.ones(N * nz), np.ones(N * ng),
                                                         np.ones(N * ng * nz))
 
@@ -514,10 +517,11 @@ class Engine:
                 m.on_new_sampling_time()
             st.time_residual_model += time.perf_counter() - t0
 
-    def _prepare(self, active: np.ndarray | None) -> None:
-        """Preparation of the instances ``active`` (``None``: all): read the iterates, the
-        evaluation that :meth:`_plan` chose (``_eval``), pack, acados' preparation, the
-        hooks. Failures set their status (``isolate``) or raise."""
+    def _prepare_all(self, active: np.ndarray | None) -> None:
+        """Preparation of the instances ``active`` (``None``: all): read the iterates,
+        evaluate, pack, acados' preparation, the hooks. Failures set their status
+        (``isolate``) or raise. :meth:`_plan` binds it (or :meth:`_prepare_one`) as
+        ``_prepare``."""
         st, clock, be = self.stats, time.perf_counter, self._be
         t0 = clock()
         be.read(active)
@@ -526,7 +530,7 @@ class Engine:
         else:
             Z, X, U = self._Z[active], self._X[active], self._U[active]
         t1 = clock()
-        active, Z, X, U, inputs, evs = self._eval(active, Z, X, U)
+        active, Z, X, U, inputs, evs = self._evaluate_all(active, Z, X, U)
         t2 = clock()
         tn0 = self._dyn.time_nominal
         P = self._P if active is None else self._P[active]
@@ -568,18 +572,22 @@ class Engine:
         if keep is not None and not self._isolate:
             raise SolverError(_NAN, where="preparation")
 
-    def _evaluate_lean(self, active, Z, X, U):
-        """:meth:`_evaluate_all` on the lean path of :meth:`_plan`: the model's own
-        ``_evaluate``, the wrapper's checks done here at a lower price; what the lean call
-        does not cover (a covariance asked for, a non-finite iterate) goes through
-        :meth:`_evaluate_all`, for the wrapper's conversion, its error or the status."""
+    def _prepare_one(self, active: np.ndarray | None = None) -> None:
+        """:meth:`_prepare_all` on the lean path of :meth:`_plan` (one instance, the dynamics
+        residual alone): the model's own ``_evaluate``, the wrapper's checks done here at a
+        lower price; what it does not cover (a covariance asked for, a non-finite iterate)
+        goes to :meth:`_prepare_all`."""
         for h in self.hooks:
             if h.needs_covariance:
-                return self._evaluate_all(active, Z, X, U)
+                return self._prepare_all(active)
+        clock, st = time.perf_counter, self.stats
+        t0 = clock()
+        self._read1()
         if not isfinite(self._zflat.dot(self._ones_z)):
-            return self._evaluate_all(active, Z, X, U)
-        Z1 = Z[0]
-        ev = self._raw1(Z1, jacobian=True, covariance=False)
+            return self._prepare_all(active)  # the wrapper's error, or the status (batch)
+        Z = self._Z1.copy()
+        t1 = clock()
+        ev = self._raw1(Z, jacobian=True, covariance=False)
         v = ev.value if isinstance(ev, ResidualEvaluation) else None
         J = ev.jacobian if v is not None else None
         sv, sj = self._shapes1
@@ -588,11 +596,33 @@ class Engine:
                 and (J is None or (type(J) is np.ndarray and J.dtype is _F64
                                    and J.shape == sj and J.flags.c_contiguous
                                    and isfinite(J.ravel().dot(self._ones_j))))):
-            model = self._dyn.model  # converts, or raises the wrapper's error
+            model = self._dyn.model  # the wrapper's check: converts, or raises its error
             ev = validated(ev, self.N, self.nz, model.output_dim, True, False,
                            type(model).__name__)
             self._check_dynamics(ev, self.N)
-        return active, Z, X, U, {self._dyn: Z1}, {self._dyn: ev}
+        t2 = clock()
+        tn0 = self._dyn.time_nominal
+        self._dyn_pack(self._P, self._X, self._U, Z, ev)
+        tn = self._dyn.time_nominal - tn0
+        t3 = clock()
+        nan = self._prepare1(self._terminal) == _NAN  # (as in _prepare_all)
+        t4 = clock()
+        self.last_evaluation, self._evs = ev, {self._dyn: ev}
+        if self._hook_calls and not (nan and self._isolate):
+            for h in self._hook_calls:
+                h(self._all, Z[None], ev)
+            st.time_hooks += clock() - t4
+        st.time_residual_model += t2 - t1
+        st.time_parameters += (t1 - t0) + (t3 - t2) - tn
+        if tn:
+            st.time_nominal += tn
+        st.time_preparation += t4 - t3
+        self._prepared[0] = self._any_prepared = True
+        if nan:
+            if not self._isolate:
+                raise SolverError(_NAN, where="preparation")
+            self._fail(self._all, _NAN)
+        return None
 
     def _evaluate_all(self, active, Z, X, U):
         """:meth:`_evaluate` on the rows of ``active``; with ``isolate``, instances whose
