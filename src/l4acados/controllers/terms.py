@@ -205,6 +205,7 @@ class ResidualDynamics(Term):
         self._P: np.ndarray | None = None
         self._views: tuple = ()
         self._n = 0
+        self._external = mode == "external"
 
     def transform(self, ocp: Any, builder: ParameterBuilder) -> None:
         model, nx, nu, nz, ng = ocp.model, self.nx, self.nu, self.nz, self.ng
@@ -252,14 +253,19 @@ class ResidualDynamics(Term):
     def pack(self, P, X, U, inputs, evaluation) -> None:
         if P is not self._P:
             self._make_views(P)
-        if self.mode == "external":
+        if self._external:
             self.pack_external(P, inputs, evaluation)
         elif evaluation is not None:  # embedded: three strided copies into the views
-            (g, G, zhat), one = self._views, self._n == 1
+            g, G, zhat = self._views
             v, J = evaluation.value, evaluation.jacobian
-            g[...] = v if one else v.reshape(g.shape)
-            G[...] = 0.0 if J is None else J if one else J.reshape(G.shape)
-            zhat[...] = inputs if one else inputs.reshape(zhat.shape)
+            if self._n == 1:
+                g[...] = v
+                G[...] = 0.0 if J is None else J
+                zhat[...] = inputs
+            else:
+                g[...] = v.reshape(g.shape)
+                G[...] = 0.0 if J is None else J.reshape(G.shape)
+                zhat[...] = inputs.reshape(zhat.shape)
 
     def pack_external(self, P, Z, evaluation) -> None:
         n, N, nx = P.shape[0], self.N, self.nx
