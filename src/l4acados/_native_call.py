@@ -28,6 +28,7 @@ import subprocess
 import sys
 import sysconfig
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -131,14 +132,16 @@ def compiler() -> str | None:
     return exe or shutil.which("cc") or shutil.which("gcc")
 
 
-def compile_once(source: str, filename: str, cc: str, args: list[str]) -> Path:
-    """``source`` compiled by ``cc *args`` into ``<cache>/native/<hash>/<filename>``, once per
-    machine: the hash covers the source, compiler, arguments and platform; a file lock
-    serializes processes, the library appears by an atomic rename only when complete.
-    Raises ``OSError`` when the compiler fails."""
+def compile_once(source: str, filename: str, cc: str, args: list[str],
+                 libs: Sequence[str] = ()) -> Path:
+    """``source`` compiled by ``cc *args -o <filename> <source> *libs`` into
+    ``<cache>/native/<hash>/<filename>``, once per machine: the hash covers the source,
+    compiler, arguments, libraries and platform; a file lock serializes processes, the
+    library appears by an atomic rename only when complete. Raises ``OSError`` when the
+    compiler fails."""
     from l4acados._acados import cache_root
 
-    key = hashlib.sha256("\0".join([source, cc, *args, platform.machine(),
+    key = hashlib.sha256("\0".join([source, cc, *args, *libs, platform.machine(),
                                     sys.platform]).encode()).hexdigest()[:16]
     directory = cache_root() / "native" / key
     lib = directory / filename
@@ -155,7 +158,7 @@ def compile_once(source: str, filename: str, cc: str, args: list[str]) -> Path:
         fd, tmp = tempfile.mkstemp(suffix=".so", dir=directory)
         os.close(fd)
         try:
-            proc = subprocess.run([cc, *args, "-o", tmp, str(src)], cwd=directory,
+            proc = subprocess.run([cc, *args, "-o", tmp, str(src), *libs], cwd=directory,
                                   capture_output=True, text=True, timeout=120)
             if proc.returncode != 0:
                 raise OSError(f"{cc} failed: {proc.stderr.strip()[:500]}")

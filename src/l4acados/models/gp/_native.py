@@ -41,18 +41,13 @@ returns ``None``, says why in the log once, and the callers use the numpy versio
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import logging
 import os
-import platform
-import shutil
 import subprocess
-import sys
-import sysconfig
-import tempfile
-from pathlib import Path
 
 import numpy as np
+
+from l4acados._native_call import compile_once, compiler
 
 __all__ = ["Scratch", "address", "library"]
 
@@ -498,45 +493,6 @@ _FLAGS = ["-O3", "-fno-trapping-math", "-fPIC", "-shared", "-std=c99"]
 _state: dict[str, object] = {}
 
 
-def _compiler() -> str | None:
-    cc = os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc"
-    exe = shutil.which(cc.split()[0]) if cc.split() else None
-    if exe is None:
-        exe = shutil.which("cc") or shutil.which("gcc")
-    return exe
-
-
-def _build(cc: str) -> Path:
-    from l4acados._acados import cache_root
-
-    key = hashlib.sha256("\0".join([SOURCE, cc, *_FLAGS, platform.machine(),
-                                    sys.platform]).encode()).hexdigest()[:16]
-    directory = cache_root() / "native" / key
-    lib = directory / "l4a_gp_native.so"
-    if lib.exists():
-        return lib
-    directory.mkdir(parents=True, exist_ok=True)
-    import filelock
-
-    with filelock.FileLock(str(directory) + ".lock"):
-        if lib.exists():
-            return lib
-        src = directory / "l4a_gp_native.c"
-        src.write_text(SOURCE)
-        fd, tmp = tempfile.mkstemp(suffix=".so", dir=directory)
-        os.close(fd)
-        try:
-            proc = subprocess.run([cc, *_FLAGS, "-o", tmp, str(src), "-lm"], cwd=directory,
-                                  capture_output=True, text=True, timeout=120)
-            if proc.returncode != 0:
-                raise OSError(f"{cc} failed: {proc.stderr.strip()[:500]}")
-            os.replace(tmp, lib)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-    return lib
-
-
 def library() -> ctypes.CDLL | None:
     """The compiled functions (built at the first call), or ``None`` (logged once) when
     there is no C compiler, the build fails, or ``L4ACADOS_GP_NATIVE=0``."""
@@ -548,13 +504,14 @@ def library() -> ctypes.CDLL | None:
     if "lib" in _state:
         return _state["lib"]  # type: ignore[return-value]
     lib = None
-    cc = _compiler()
+    cc = compiler()
     if cc is None:
         _log.warning("GP factor updates: no C compiler found (CC, cc, gcc); using the "
                      "numpy version (slower for small factors)")
     else:
         try:
-            lib = ctypes.CDLL(str(_build(cc)))
+            lib = ctypes.CDLL(str(compile_once(SOURCE, "l4a_gp_native.so", cc, _FLAGS,
+                                               ["-lm"])))
         except (OSError, subprocess.SubprocessError) as err:
             _log.warning("GP factor updates: compiling the C version failed (%s); using "
                          "the numpy version", err)
