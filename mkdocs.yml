@@ -73,7 +73,7 @@ plugins:
             extensions:
               - docs/_hooks/rst_roles.py:RstRoles
             filters: ["!^_"]
-            inherited_members: false
+            inherited_members: true
             members_order: source
             merge_init_into_class: true
             separate_signature: true
