@@ -300,3 +300,54 @@ def test_default_hot_path_makes_no_python_solver_call(monkeypatch):
         X, U = mpc.get_solution()
         np.testing.assert_array_equal(u, U[0])
         np.testing.assert_array_equal(X[0], [0.0, x, 0.0, 0.0])
+
+
+def test_fast_setters_equal_acados_own_methods():
+    """A ctypes solver's ``constraints_set`` / ``cost_set`` / ``set`` (replaced on the
+    instance, :func:`l4acados._compat.install_fast_setters`) write what acados' own methods
+    write: two controllers of one build, one set through the instance, the other through
+    acados' class methods, give the same QPs and iterates bit for bit; what the fast path
+    does not take (a wrong size, a matrix, a scalar) keeps acados' behaviour."""
+    from l4acados.examples.pendulum.model import cartpole_rk4
+
+    fast, ref = _controller(False), _controller(False)
+    assert fast.solver.constraints_set.__name__ == "constraints_set"
+    assert not hasattr(fast.solver.constraints_set, "__func__")  # not acados' bound method
+    cls = type(ref.solver)
+    rng = np.random.default_rng(5)
+    x = np.array([0.0, np.pi / 6, 0.0, 0.0])
+    for step in range(4):
+        f = rng.uniform(20.0, 40.0, 21)
+        yref = rng.normal(0.0, 0.2, (21, 5))
+        for mpc, own in ((fast, False), (ref, True)):
+            s = mpc.solver
+            cset = (lambda *a: cls.constraints_set(s, *a)) if own else s.constraints_set
+            kset = (lambda *a: cls.cost_set(s, *a)) if own else s.cost_set
+            sset = (lambda *a: cls.set(s, *a)) if own else s.set
+            sset(0, "lbx", x)
+            sset(0, "ubx", x)
+            for k in range(20):
+                (cset if k % 2 else sset)(k, "lbu", np.array([-f[k]]))
+                cset(k, "ubu", np.array([f[k]]))
+                (kset if k % 2 else sset)(k, "yref", yref[k])
+            kset(20, "yref", yref[20, :4].copy())
+            mpc.solve()
+        for k in range(20):
+            for side in ("lbu", "ubu"):
+                np.testing.assert_array_equal(fast.solver.get_from_qp_in(k, side),
+                                              ref.solver.get_from_qp_in(k, side))
+        for side in ("lbx", "ubx"):
+            np.testing.assert_array_equal(fast.solver.get_from_qp_in(0, side),
+                                          ref.solver.get_from_qp_in(0, side))
+        Xf, Uf = fast.get_solution()
+        Xr, Ur = ref.get_solution()
+        np.testing.assert_array_equal(Xf, Xr)
+        np.testing.assert_array_equal(Uf, Ur)
+        x = cartpole_rk4(x, Uf[0], 0.05, CartPoleParameters())
+    # not the plain case: acados' own method, its errors
+    with pytest.raises(Exception, match="mismatching dimension"):
+        fast.solver.constraints_set(3, "lbu", np.zeros(2))
+    with pytest.raises(Exception, match="mismatching dimension"):
+        fast.solver.cost_set(3, "yref", np.zeros(4))
+    fast.solver.constraints_set(3, "lbu", -30.0)  # a scalar: converted by acados
+    np.testing.assert_array_equal(fast.solver.get(0, "x"), ref.solver.get(0, "x"))

@@ -43,7 +43,8 @@ from l4acados._acados import acados, acados_template, quiet
 __all__ = [
     "C_COMPAT_HEADER", "c_compat_header", "generate", "has_batch_solver",
     "horizon", "load_batch_solver", "load_cython_solver", "load_ctypes_solver",
-    "custom_update_symbol", "fast_custom_update", "make_consistent", "set_batch_functionality",
+    "custom_update_symbol", "fast_custom_update", "install_fast_setters", "make_consistent",
+    "set_batch_functionality",
     "problem_description", "qp_bounds_set_in_preparation", "set_acados_paths",
     "set_export_paths", "set_horizon",
     "set_problem_name", "without_zoro_description",
@@ -214,7 +215,9 @@ def load_ctypes_solver(obj: Any, kind: Kind, json_file: Path) -> Any:
     """The ctypes solver object of ``obj``, built already in its export directory.
 
     An OCP solver's ``custom_update`` is replaced on the instance by
-    :func:`fast_custom_update` (same call, same result, without acados' per-call setup)."""
+    :func:`fast_custom_update`, its ``constraints_set``, ``cost_set`` and ``set`` by
+    :func:`install_fast_setters` (same calls, same results, without acados' per-call
+    setup)."""
     at = acados_template()
     cls = at.AcadosOcpSolver if kind == "ocp" else at.AcadosSimSolver
     with warnings.catch_warnings(), quiet():  # its constructor prints (OpenMP or not)
@@ -227,6 +230,7 @@ def load_ctypes_solver(obj: Any, kind: Kind, json_file: Path) -> Any:
             solver = cls(obj, json_file=str(json_file), build=False, generate=False)
     if kind == "ocp":
         solver.custom_update = fast_custom_update(solver)
+        install_fast_setters(solver)
     return solver
 
 
@@ -257,6 +261,110 @@ def fast_custom_update(solver: Any):
 
     custom_update.__doc__ = type(solver).custom_update.__doc__
     return custom_update
+
+
+#: the fields acados' ``AcadosOcpSolver.set`` hands to its constraint and cost modules
+_SET_CONSTRAINT_FIELDS = frozenset(("lbx", "ubx", "lbu", "ubu"))
+_SET_COST_FIELDS = frozenset(("yref", "y_ref"))
+
+
+def install_fast_setters(solver: Any) -> None:
+    """Replace ``constraints_set``, ``cost_set`` and ``set`` of a ctypes ``AcadosOcpSolver``
+    on the instance by versions that call the same acados C functions with prototypes
+    made once (acados' methods declare them on every call).
+
+    Fast is only the plain case: an ``int`` stage in ``[0, N]``, a ``str`` field, a 1-D
+    float64 array whose length is the field's size (read once per stage and field from
+    acados' ``ocp_nlp_{constraint,cost}_dims_get_from_attr``), and for ``set`` the bound and
+    reference fields (``lbx ubx lbu ubu``; ``yref``). Everything else (matrices, ``api=``,
+    scalars, other dtypes, other fields, a wrong size or stage) goes to acados' own method,
+    with its conversions and its errors."""
+    import ctypes
+
+    vp, ci = ctypes.c_void_p, ctypes.c_int
+    lib = solver.shared_lib
+    with_out, _ = _c_signatures()
+
+    def fn(name: str, *args):
+        return ctypes.CFUNCTYPE(ci, *args)(ctypes.cast(getattr(lib, name), vp).value)
+
+    config, dims, nlp_in, nlp_out = (ctypes.cast(p, vp).value for p in (
+        solver.nlp_config, solver.nlp_dims, solver.nlp_in, solver.nlp_out))
+    N = int(getattr(solver, "N", None) if getattr(solver, "N", None) is not None
+            else solver.acados_ocp.dims.N)
+    dims_of = {m: fn(f"ocp_nlp_{m}_dims_get_from_attr", vp, vp, vp, ci, ctypes.c_char_p,
+                     ctypes.POINTER(ci)) for m in ("constraint", "cost")}
+    if with_out:
+        cset = fn("ocp_nlp_constraints_model_set", vp, vp, vp, vp, ci, ctypes.c_char_p, vp)
+
+        def set_constraint(stage, field, address):
+            cset(config, dims, nlp_in, nlp_out, stage, field, address)
+    else:
+        cset = fn("ocp_nlp_constraints_model_set", vp, vp, vp, ci, ctypes.c_char_p, vp)
+
+        def set_constraint(stage, field, address):
+            cset(config, dims, nlp_in, stage, field, address)
+    kset = fn("ocp_nlp_cost_model_set", vp, vp, vp, ci, ctypes.c_char_p, vp)
+
+    def set_cost(stage, field, address):
+        kset(config, dims, nlp_in, stage, field, address)
+
+    # per stage and field: its bytes and a buffer of its size with the buffer's address
+    # (acados copies the values at once; copying into a known buffer is cheaper than
+    # taking an array's address through numpy's ``ctypes`` attribute)
+    known: dict[tuple[str, int, str], tuple[bytes, np.ndarray, int] | None] = {}
+    f64 = np.dtype(np.float64)
+
+    def target(module: str, stage, field_, value_) -> tuple[bytes, int] | None:
+        """``(field, address of the values)`` when the call is the plain case, else
+        ``None``."""
+        if not (type(stage) is int and 0 <= stage <= N and type(field_) is str
+                and type(value_) is np.ndarray and value_.ndim == 1 and value_.dtype == f64):
+            return None
+        key = (module, stage, field_)
+        if key not in known:
+            out = (ci * 2)(0, 0)
+            field = field_.encode("utf-8")
+            dims_of[module](config, dims, nlp_out, stage, field, out)
+            buf = np.zeros(max(out[0], 1))
+            known[key] = (field, buf[:out[0]], buf.ctypes.data) if out[1] == 0 else None
+        entry = known[key]
+        if entry is None or value_.shape[0] != entry[1].shape[0]:
+            return None
+        entry[1][...] = value_
+        return entry[0], entry[2]
+
+    acados_constraints_set = solver.constraints_set
+    acados_cost_set = solver.cost_set
+    acados_set = solver.set
+
+    def constraints_set(stage_, field_, value_, api="warn"):
+        t = target("constraint", stage_, field_, value_)
+        if t is None:
+            return acados_constraints_set(stage_, field_, value_, api=api)
+        set_constraint(stage_, *t)
+        return None
+
+    def cost_set(stage_, field_, value_, api="warn"):
+        t = target("cost", stage_, field_, value_)
+        if t is None:
+            return acados_cost_set(stage_, field_, value_, api=api)
+        set_cost(stage_, *t)
+        return None
+
+    def set_(stage_, field_, value_):
+        module = ("constraint" if field_ in _SET_CONSTRAINT_FIELDS else
+                  "cost" if field_ in _SET_COST_FIELDS else None)
+        t = None if module is None else target(module, stage_, field_, value_)
+        if t is None:
+            return acados_set(stage_, field_, value_)
+        (set_constraint if module == "constraint" else set_cost)(stage_, *t)
+        return None
+
+    for f, name in ((constraints_set, "constraints_set"), (cost_set, "cost_set"),
+                    (set_, "set")):
+        f.__doc__ = getattr(type(solver), name).__doc__
+        setattr(solver, name, f)
 
 
 def without_zoro_description(ocp: Any) -> Any:
