@@ -334,36 +334,33 @@ def install_fast_setters(solver: Any) -> None:
         entry[1][...] = value_
         return entry[0], entry[2]
 
-    acados_constraints_set = solver.constraints_set
-    acados_cost_set = solver.cost_set
+    def model_setter(module: str, set_values, acados_method):
+        """``constraints_set`` / ``cost_set``: the plain case fast, else acados' method."""
+        def setter(stage_, field_, value_, api="warn"):
+            t = target(module, stage_, field_, value_)
+            if t is None:
+                return acados_method(stage_, field_, value_, api=api)
+            set_values(stage_, *t)
+            return None
+        return setter
+
+    constraints_set = model_setter("constraint", set_constraint, solver.constraints_set)
+    cost_set = model_setter("cost", set_cost, solver.cost_set)
     acados_set = solver.set
-
-    def constraints_set(stage_, field_, value_, api="warn"):
-        t = target("constraint", stage_, field_, value_)
-        if t is None:
-            return acados_constraints_set(stage_, field_, value_, api=api)
-        set_constraint(stage_, *t)
-        return None
-
-    def cost_set(stage_, field_, value_, api="warn"):
-        t = target("cost", stage_, field_, value_)
-        if t is None:
-            return acados_cost_set(stage_, field_, value_, api=api)
-        set_cost(stage_, *t)
-        return None
+    set_modules = {**{f: ("constraint", set_constraint) for f in _SET_CONSTRAINT_FIELDS},
+                   **{f: ("cost", set_cost) for f in _SET_COST_FIELDS}}
 
     def set_(stage_, field_, value_):
-        module = ("constraint" if field_ in _SET_CONSTRAINT_FIELDS else
-                  "cost" if field_ in _SET_COST_FIELDS else None)
-        t = None if module is None else target(module, stage_, field_, value_)
+        how = set_modules.get(field_) if type(field_) is str else None
+        t = None if how is None else target(how[0], stage_, field_, value_)
         if t is None:
             return acados_set(stage_, field_, value_)
-        (set_constraint if module == "constraint" else set_cost)(stage_, *t)
+        how[1](stage_, *t)
         return None
 
     for f, name in ((constraints_set, "constraints_set"), (cost_set, "cost_set"),
                     (set_, "set")):
-        f.__doc__ = getattr(type(solver), name).__doc__
+        f.__name__, f.__doc__ = name, getattr(type(solver), name).__doc__
         setattr(solver, name, f)
 
 

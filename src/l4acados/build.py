@@ -286,7 +286,7 @@ def build_ocp_solver(ocp: Any, *, use_cython: bool | None = True,
     ``AcadosOcpSolver``.
 
     ``use_cython``: ``True`` the Cython interface (compiles acados' Cython wrapper, ~5-10x the
-    build time of the rest; ~1 µs per ``get``/``set``), ``False`` ctypes (3-30 µs per call);
+    build time of the rest; ~1 µs per ``get``/``set``), ``False`` ctypes (2-15 µs per call);
     ``None`` means ctypes, the interface of a solver driven through a custom update (the
     controllers' exchange: :func:`l4acados.controllers.backends.exchange_call` calls it as
     cheaply as Cython does).

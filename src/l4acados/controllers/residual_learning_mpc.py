@@ -134,9 +134,9 @@ class ResidualLearningMPC(Engine):
         the ctypes build skips compiling acados' Cython wrapper, ~5-10x faster to build) and
         Cython for the integrators of ``linearization="external"`` (called from Python for
         every stage). Pass ``True`` when your own code calls the solver's methods often:
-        about 1-2 µs per call with Cython; with ctypes the plain vector cases of
-        ``constraints_set``/``cost_set``/``set`` (bounds, ``yref``) take 3-5 µs, acados'
-        other ctypes calls (``get``, matrices) 10-30 µs.
+        about 1 µs per call with Cython; with ctypes the plain vector cases of
+        ``constraints_set``/``cost_set``/``set`` (bounds, ``yref``) take about 2 µs,
+        acados' other ctypes calls (``get``, matrices) 10-15 µs.
     cache_dir:
         Where generated code and builds go; default per user, or ``$L4ACADOS_CACHE_DIR``.
     hooks:
