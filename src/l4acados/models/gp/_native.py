@@ -397,6 +397,19 @@ int l4a_gp_replace_point(const long long *a, const double *xnew, const double *y
    21 out (value N ng, Jacobian N ng nz, covariance N ng ng), 22 dgemm, 23 dtrsm,
    24 u2 (ng x n x n or 0: no second solve), 25 c2 (ng);
    f: 0 min_var. z: (N, nz) stage inputs. Returns 0. */
+/* q[i] = sum_m e[m N + i]^2: the squared column norms of an (n, N) row-major block */
+static void column_squares(const double *e, int n, int N, double *q)
+{
+    int i, m;
+    for (i = 0; i < N; i++)
+        q[i] = 0.0;
+    for (m = 0; m < n; m++) {
+        const double *row = e + (size_t)m * N;
+        for (i = 0; i < N; i++)
+            q[i] += row[i] * row[i];
+    }
+}
+
 int l4a_gp_predict(const long long *a, const double *f, const double *z)
 {
     int ng = (int)a[0], n = (int)a[1], N = (int)a[2], d = (int)a[3], nz = (int)a[4];
@@ -418,7 +431,7 @@ int l4a_gp_predict(const long long *a, const double *f, const double *z)
     const double *c2 = (const double *)(intptr_t)a[25];
     double one = 1.0, zero = 0.0, min_var = f[0];
     char cn = 'N', cr = 'R', cl = 'L', ct = 'T';
-    int q1 = 2 * d + 1, ngn = ng * n, d1 = 1 + d, g, i, k, m;
+    int q1 = 2 * d + 1, ngn = ng * n, d1 = 1 + d, g, i, k;
     size_t nv = (size_t)N * ng, nj = (size_t)N * ng * nz;
     double *value = out, *jk = out + nv, *cov = out + nv + nj;
 
@@ -455,24 +468,12 @@ int l4a_gp_predict(const long long *a, const double *f, const double *z)
     for (g = 0; g < ng; g++) {
         double *eg = e + (size_t)g * n * N, *q2 = q + N;
         trsm(&cr, &cl, &ct, &cn, &N, &n, &one, u + (size_t)g * n * n, &n, eg, &N);
-        for (i = 0; i < N; i++)
-            q[i] = 0.0;
-        for (m = 0; m < n; m++) {
-            const double *row = eg + (size_t)m * N;
-            for (i = 0; i < N; i++)
-                q[i] += row[i] * row[i];
-        }
+        column_squares(eg, n, N, q);
         for (i = 0; i < N; i++)
             q[i] = c0[g] + c1[g] * q[i];
         if (u2) {  /* W = V U2^{-1}, + c2 |W|^2 */
             trsm(&cr, &cl, &ct, &cn, &N, &n, &one, u2 + (size_t)g * n * n, &n, eg, &N);
-            for (i = 0; i < N; i++)
-                q2[i] = 0.0;
-            for (m = 0; m < n; m++) {
-                const double *row = eg + (size_t)m * N;
-                for (i = 0; i < N; i++)
-                    q2[i] += row[i] * row[i];
-            }
+            column_squares(eg, n, N, q2);
             for (i = 0; i < N; i++)
                 q[i] += c2[g] * q2[i];
         }
