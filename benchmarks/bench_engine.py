@@ -14,7 +14,8 @@ the cheap analytic residual of :mod:`bench_glue` (``CallableResidualModel``, emb
   ``solve()`` with ``rti_phase 0``, timed alone, interleaved) minus the raw numpy arithmetic
   of the residual (its two functions called directly): what the framework adds, the model
   wrapper's checks included. Fitted :math:`a + b N` (least squares). Targets: ``a <= 15``
-  µs, ``b <= 1`` µs (after).
+  µs, ``b <= 1`` µs (after). A diagnostic ``a_cold``/``b_cold`` subtracts the same
+  arithmetic timed right after acados' solve instead (cold caches, as it runs inside ours).
 - **step time** of the single controller at ``N = 25`` (median of ``preparation +
   feedback``) and **glue** as :mod:`bench_glue` measures it (wall minus the model's raw
   arithmetic minus ``time_preparation`` and ``time_feedback`` of ``get_stats``): after
@@ -95,7 +96,9 @@ def _worker(iters: int, quick: bool) -> dict:
         mpc = ResidualLearningMPC(ocp_of(problem), problem.B_d, model())
         s = mpc.solver
         t_ours, t_acados, glue = np.empty(iters), np.empty(iters), np.empty(iters)
+        t_raw_cold = np.empty(iters)
         raw = _raw_model_s(N)
+        zr = np.random.default_rng(N).standard_normal((N, 3))
         clock = time.perf_counter
         for i in range(-20, iters):
             x = x0_at(i)
@@ -110,13 +113,19 @@ def _worker(iters: int, quick: bool) -> dict:
             t2 = clock()
             s.solve()
             t3 = clock()
+            _fun(zr)  # the same arithmetic right after a C solve (cold caches, as in ours)
+            _jac(zr)
+            t4 = clock()
             if i >= 0:
-                t_ours[i], t_acados[i] = t1 - t0, t3 - t2
+                t_ours[i], t_acados[i], t_raw_cold[i] = t1 - t0, t3 - t2, t4 - t3
                 glue[i] = (t1 - t0) - raw - st["time_preparation"] - st["time_feedback"]
         out["fixed"][N] = {"ours_us": 1e6 * float(np.median(t_ours)),
                            "acados_us": 1e6 * float(np.median(t_acados)),
                            "raw_model_us": 1e6 * raw,
                            "fixed_us": 1e6 * float(np.median(t_ours - t_acados) - raw),
+                           "raw_model_cold_us": 1e6 * float(np.median(t_raw_cold)),
+                           "fixed_cold_us": 1e6 * float(np.median(t_ours - t_acados
+                                                                  - t_raw_cold)),
                            "glue_us": 1e6 * float(np.median(glue))}
         if N == STEP_N:
             out["step_us"] = out["fixed"][N]["ours_us"]
@@ -154,9 +163,9 @@ def _worker(iters: int, quick: bool) -> dict:
 
 
 # ------------------------------------------------------------------ driver
-def _fit(fixed: dict) -> tuple[float, float]:
+def _fit(fixed: dict, key: str = "fixed_us") -> tuple[float, float]:
     Ns = np.array(sorted(fixed, key=int), dtype=float)
-    y = np.array([fixed[k]["fixed_us"] for k in sorted(fixed, key=int)])
+    y = np.array([fixed[k][key] for k in sorted(fixed, key=int)])
     b, a = np.polyfit(Ns, y, 1)
     return float(a), float(b)
 
@@ -224,7 +233,10 @@ def main(argv=None) -> int:
         fixed = {N: {k: _median_of(rounds, "fixed", N, k) for k in rounds[0]["fixed"][N]}
                  for N in rounds[0]["fixed"]}
         a, b = _fit(fixed)
+        a_cold, b_cold = _fit(fixed, "fixed_cold_us") if "fixed_cold_us" in fixed[
+            next(iter(fixed))] else (float("nan"), float("nan"))
         summary[side] = {"fixed": fixed, "a_us": a, "b_us": b,
+                         "a_cold_us": a_cold, "b_cold_us": b_cold,
                          **{k: _median_of(rounds, k) for k in
                             ("step_us", "glue_us", "batch1_us", "single_us", "batch64_us")}}
         summary[side]["batch1_ratio"] = summary[side]["batch1_us"] / summary[side]["single_us"]
@@ -251,6 +263,9 @@ def main(argv=None) -> int:
               f"{af['fixed'][N]['acados_us']:8.1f}")
     for name, ok, detail in checks:
         print(f"{'PASS' if ok else 'MISS'}  {name}: {detail}")
+    print(f"(diagnostic) a, b with the raw arithmetic timed right after a C solve, as it "
+          f"runs in ours: after {af['a_cold_us']:.1f}, {af['b_cold_us']:.2f} us; before "
+          f"{be['a_cold_us']:.1f}, {be['b_cold_us']:.2f} us")
     args.out.mkdir(parents=True, exist_ok=True)
     doc = {"summary": summary, "rounds": res, "checks": [
         {"name": n, "pass": bool(ok), "detail": d} for n, ok, d in checks],

@@ -108,3 +108,29 @@ def test_nonfinite_iterate_never_reaches_the_model(setup):
     assert not res.saw_nonfinite_input
     mpc.solver.reset()
 
+
+
+def test_new_sampling_time_reaches_models_that_define_it(setup):
+    """The engine skips only the base class' no-op ``on_new_sampling_time``: a subclass's
+    override and one set on the instance are called once per sampling time."""
+    mpc, res = setup
+    calls = []
+
+    class Renewing(CallableResidualModel):
+        def on_new_sampling_time(self):
+            calls.append("class")
+
+    original = mpc.residual_model
+    try:
+        mpc.residual_model = Renewing(res.fun, res.jac, input_dim=3, output_dim=1)
+        _solve(mpc, res, None)
+        mpc.preparation()
+        mpc.feedback()
+        assert calls == ["class", "class"]
+        plain = CallableResidualModel(res.fun, res.jac, input_dim=3, output_dim=1)
+        plain.on_new_sampling_time = lambda: calls.append("instance")
+        mpc.residual_model = plain
+        _solve(mpc, res, None)
+        assert calls == ["class", "class", "instance"]
+    finally:
+        mpc.residual_model = original

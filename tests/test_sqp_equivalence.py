@@ -27,6 +27,7 @@ from _analytic_residual import A_, B_, B_RES, C_, g_jac, g_numpy
 from _pair import solve_both
 from l4acados import ResidualLearningMPC
 from l4acados.build import build_ocp_solver
+from l4acados.errors import SolverError
 from l4acados.examples.pendulum.model import CartPoleParameters, cartpole_ocp, cartpole_rk4
 from l4acados.models import CallableResidualModel
 from l4acados.transform import erk_step
@@ -290,6 +291,25 @@ def test_qp_failure_status_as_acados(solvers):
     stats = mpc.get_stats()
     assert stats["sqp_iter"] == ref.get_stats("sqp_iter")
     assert stats["qp_status"][-1] == ref.get_stats("statistics")[5, -1] != 0
+
+
+def test_rti_feedback_reports_the_qp_failure_as_acados(solvers):
+    """SQP_RTI on the infeasible initial state: ``feedback()`` raises :class:`SolverError`
+    with acados' status, or returns it with ``raise_on_failure=False``."""
+    ref, mpc = solvers("bounds", "SQP_RTI")
+    x0 = np.array([1.2, 0.9, 0.0, 0.0])
+    for s in (ref, mpc):
+        s.set(0, "lbx", x0)
+        s.set(0, "ubx", x0)
+    status_ref = ref.solve()
+    assert status_ref == 4
+    mpc.preparation()
+    with pytest.raises(SolverError, match="feedback returned status 4") as err:
+        mpc.feedback()
+    assert err.value.status == status_ref
+    mpc.preparation()
+    assert mpc.feedback(raise_on_failure=False) == status_ref
+    assert mpc.get_stats()["status"] == status_ref
 
 
 @pytest.mark.parametrize("warm", [1, 2])

@@ -241,6 +241,13 @@ class SingleBackend(ListBackend):
     def feedback1(self) -> int:
         return self._phase1(self._f1, CMD_FEEDBACK, self._feedback_call)
 
+    def phase_calls(self, terminal: bool) -> tuple[Callable[[], int], Callable[[], int]]:
+        """``prepare1(terminal)`` and ``feedback1()`` as calls without arguments (one
+        Python frame less per phase)."""
+        return (functools.partial(self._phase1, self._p1, self._cmd[terminal],
+                                  self._prepare_call),
+                functools.partial(self._phase1, self._f1, CMD_FEEDBACK, self._feedback_call))
+
     def _phase1(self, b: np.ndarray, cmd: float, call: Callable[[], int]) -> int:
         """The one place where this backend runs solver phases (through the exchange)."""
         b[0], b[1] = cmd, -9.0
@@ -249,11 +256,13 @@ class SingleBackend(ListBackend):
             call()
         finally:
             capture.end()
-        if b[1] != 0.0:
-            if b[1] < 0.0:
-                raise _fail(0, f"command {cmd}", b[1])
-            capture.poll()
-        return int(b[1])
+        status = b[1]
+        if status == 0.0:
+            return 0
+        if status < 0.0:
+            raise _fail(0, f"command {cmd}", status)
+        capture.poll()
+        return int(status)
 
     def read(self, active: np.ndarray | None) -> None:
         self.read1()

@@ -75,6 +75,7 @@ logger = logging.getLogger(__name__)
 _NAN = int(AcadosStatus.NAN_DETECTED)
 _MAXITER = int(AcadosStatus.MAXITER)
 _F64 = np.dtype(np.float64)
+_vdot = np.vdot  # (flattens both arguments: one call for a whole array)
 #: ``tol_X`` / ``qp_tol_X`` -> (is the NLP tolerance, index in TOL_NAMES)
 _TOL_FIELDS = {f"{q}tol_{n}": (not q, i) for q in ("", "qp_") for i, n in enumerate(TOL_NAMES)}
 
@@ -210,6 +211,7 @@ class Engine:
         self.ng = 0 if self.B is None else self.B.shape[1]
         check_model_dimensions(residual_model, self.nz, self.ng)  # before anything is built
         self.linearization = linearization
+        self._external = linearization == "external"
         user_terms = _check_terms(terms, N)
         so = ocp.solver_options
         self._nlp_solver_type = so.nlp_solver_type
@@ -296,6 +298,10 @@ class Engine:
                 groups.setdefault(id(t.model), (t.model, []))[1].append(t)
         self._groups = tuple((m, tuple(ts)) for m, ts in groups.values())
         self._models = tuple(m for m, _ in self._groups)
+        # the models whose on_new_sampling_time is not the base class' no-op
+        base = ResidualModel.on_new_sampling_time
+        self._renewing = tuple(m for m in self._models if type(m).on_new_sampling_time
+                               is not base or "on_new_sampling_time" in getattr(m, "__dict__", ()))
         # n = 1 and the dynamics residual the only term, with a model: the lean path, the
         # model's own _evaluate with its wrapper's checks done here at a lower price
         # (finiteness of Z, value and Jacobian by one dot product each: a NaN or inf
@@ -304,6 +310,8 @@ class Engine:
         # conversion or its error)
         model, ng = self._dyn.model, self.ng
         self._single = isinstance(self._be, SingleBackend)
+        if self._single:
+            self._prepare1, self._feedback1 = self._be.phase_calls(self._terminal)
         lean = (self._single and model is not None and self._packed == (self._dyn,)
                 and len(self._groups) == 1 and not self._dyn.needs_hessian()
                 and type(model).evaluate is ResidualModel.evaluate
@@ -311,7 +319,7 @@ class Engine:
         self._prepare = self._prepare_one if lean else self._prepare_all
         if lean:
             be: SingleBackend = self._be
-            self._read1, self._prepare1, self._dyn_pack = be.read1, be.prepare1, self._dyn.pack
+            self._read1, self._dyn_pack = be.read1, self._dyn.pack
             self._raw1, self._shapes1 = model._evaluate, ((N, ng), (N, ng, nz))
             self._Z1 = self._Z[0]
             self._zflat = self._Z1.reshape(-1)
@@ -351,16 +359,21 @@ class Engine:
         else:
             self._prepare(None if self.n == 1 else (self.status == 0).nonzero()[0])
 
-    def _feedback_prepared(self) -> None:
+    def _feedback_prepared(self) -> int | None:
         """The QP phase of every prepared instance; ``RuntimeError`` when none is (unless
-        every instance of an isolating batch has failed)."""
+        every instance of an isolating batch has failed). One instance: its status."""
         if not self._any_prepared:
             if self._isolate and (self.status != 0).all():
-                return
+                return None
             raise RuntimeError("feedback() called before preparation()")
-        idx = None if self._single else self._prepared.nonzero()[0]
-        self._feedback(None if idx is None or idx.size == self.n else idx)
+        if self._single:
+            status = self._feedback_one()
+            self.stats.sqp_iter += 1
+            return status
+        idx = self._prepared.nonzero()[0]
+        self._feedback(None if idx.size == self.n else idx)
         self.stats.sqp_iter += 1
+        return None
 
     def _solve(self) -> str:
         """SQP_RTI: one iteration (preparation, if not done yet, and feedback); SQP: the
@@ -511,9 +524,9 @@ class Engine:
         else:
             self.status.fill(0)
             self._sqp_iter.fill(0)
-        if self._models:
+        if self._renewing:
             t0 = time.perf_counter()
-            for m in self._models:
+            for m in self._renewing:
                 m.on_new_sampling_time()
             st.time_residual_model += time.perf_counter() - t0
 
@@ -549,7 +562,7 @@ class Engine:
         # acados keeps reporting the status of the last QP from the preparation phase
         # (e.g. 4 after a failed QP), so only a NaN in the linearization counts here
         if self._single:  # (a Python int: cheaper than numpy on one status)
-            nan = idx.size and be.prepare1(self._terminal) == _NAN
+            nan = idx.size and self._prepare1() == _NAN
             keep = np.zeros(1, dtype=bool) if nan else None
         else:
             nan = be.prepare(active, self._terminal) == _NAN
@@ -592,22 +605,27 @@ class Engine:
         J = ev.jacobian if v is not None else None
         sv, sj = self._shapes1
         if not (type(v) is np.ndarray and v.dtype is _F64 and v.shape == sv
-                and v.flags.c_contiguous and isfinite(v.ravel().dot(self._ones_v))
+                and v.flags.c_contiguous and isfinite(_vdot(v, self._ones_v))
                 and (J is None or (type(J) is np.ndarray and J.dtype is _F64
                                    and J.shape == sj and J.flags.c_contiguous
-                                   and isfinite(J.ravel().dot(self._ones_j))))):
+                                   and isfinite(_vdot(J, self._ones_j))))):
             model = self._dyn.model  # the wrapper's check: converts, or raises its error
             ev = validated(ev, self.N, self.nz, model.output_dim, True, False,
                            type(model).__name__)
             self._check_dynamics(ev, self.N)
         t2 = clock()
-        tn0 = self._dyn.time_nominal
-        self._dyn_pack(self._P, self._X, self._U, Z, ev)
-        tn = self._dyn.time_nominal - tn0
+        dyn = self._dyn
+        if self._external:
+            tn0 = dyn.time_nominal
+            self._dyn_pack(self._P, self._X, self._U, Z, ev)
+            tn = dyn.time_nominal - tn0
+        else:
+            self._dyn_pack(self._P, self._X, self._U, Z, ev)
+            tn = 0.0
         t3 = clock()
-        nan = self._prepare1(self._terminal) == _NAN  # (as in _prepare_all)
+        nan = self._prepare1() == _NAN  # (as in _prepare_all)
         t4 = clock()
-        self.last_evaluation, self._evs = ev, {self._dyn: ev}
+        self.last_evaluation, self._evs = ev, {dyn: ev}
         if self._hook_calls and not (nan and self._isolate):
             for h in self._hook_calls:
                 h(self._all, Z[None], ev)
@@ -695,20 +713,28 @@ class Engine:
 
     def _feedback(self, active: np.ndarray | None) -> None:
         """The QP phase of ``active`` (``None``: all)."""
-        t0 = time.perf_counter()
         if self._single:
-            self.status[0] = self._be.feedback1()
-            self._sqp_iter[0] += 1
-            self._prepared[0] = self._any_prepared = False
-        else:
-            if active is not None and active.size == self.n:
-                active = None
-            sel = slice(None) if active is None else active
-            self.status[sel] = self._be.feedback(active)
-            self._sqp_iter[sel] += 1
-            self._prepared[sel] = False
-            self._any_prepared = active is not None and bool(self._prepared.any())
+            self._feedback_one()
+            return
+        t0 = time.perf_counter()
+        if active is not None and active.size == self.n:
+            active = None
+        sel = slice(None) if active is None else active
+        self.status[sel] = self._be.feedback(active)
+        self._sqp_iter[sel] += 1
+        self._prepared[sel] = False
+        self._any_prepared = active is not None and bool(self._prepared.any())
         self.stats.time_feedback += time.perf_counter() - t0
+
+    def _feedback_one(self) -> int:
+        """:meth:`_feedback` of the one instance (single backend); its status."""
+        t0 = time.perf_counter()
+        status = self._feedback1()
+        self.status[0] = status
+        self._sqp_iter[0] += 1
+        self._prepared[0] = self._any_prepared = False
+        self.stats.time_feedback += time.perf_counter() - t0
+        return status
 
     def _run_sqp(self) -> None:
         """acados' SQP per instance (module docstring); statuses in :attr:`status`."""

@@ -182,8 +182,10 @@ class ResidualLearningMPC(Engine):
     # --------------------------------------------------------------- iteration
     def feedback(self, *, raise_on_failure: bool = True) -> int:
         """QP solve and step (``rti_phase 2``); returns the acados status."""
-        self._feedback_prepared()
-        return self._status(raise_on_failure, "feedback")
+        status = self._feedback_prepared()
+        if status and raise_on_failure:
+            raise SolverError(status, where="feedback")
+        return status
 
     def solve(self, *, raise_on_failure: bool = True) -> int:
         """SQP_RTI: one iteration (preparation, if not done yet, and feedback).
