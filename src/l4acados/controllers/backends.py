@@ -20,12 +20,7 @@ iteration. :class:`ListBackend` (any acados): the same per instance, on a list o
 and one batched ``solve`` per phase for all instances (OpenMP over ``num_threads``); subsets
 run their own solvers one by one, so an inactive instance is never stepped.
 
-Every exchange call goes through :func:`exchange_call`: for a ctypes solver (the default
-interface of the controllers' OCP solver, which then needs no compiled Cython wrapper) a
-direct call of the library's ``<name>_acados_custom_update(capsule, data, len)`` with its
-arguments converted once (a compiled caller, :mod:`l4acados._native_call`, where a C compiler
-is present, else ctypes); for a Cython solver its ``custom_update``. The same C function on
-the same buffer, at the same per-call cost as Cython's.
+Every exchange call goes through :func:`exchange_call` (a direct call of the C function).
 """
 
 from __future__ import annotations

@@ -2,17 +2,9 @@ r"""Many instances of one residual-learning OCP, one residual-model call per SQP
 
 ``n_batch`` instances :math:`i` of the same OCP (dynamics
 :math:`x_{k+1} = F(x_k, u_k) + B_d\, g(x_k, u_k)`), each with its own initial state, stage
-parameters, bounds, cost references and iterate. One SQP iteration of the batch:
-
-1. read all iterates :math:`\hat z^i_k = [\hat x^i_k, \hat u^i_k]`, stacked instance-major
-   ``Z: (n_batch·N, nz)`` (row ``i·N + k``);
-2. **one** residual-model call on all of them: ``value (n_batch·N, ng)``,
-   ``jacobian (n_batch·N, ng, nz)`` (and ``covariance (n_batch·N, ng, ng)`` when a hook
-   asks for it);
-3. pack the stage parameters of all instances at once (the terms of
-   :mod:`l4acados.controllers.terms`) and hand them to C;
-4. acados' preparation (``rti_phase 1``) and QP (``rti_phase 2``) of every instance.
-
+parameters, bounds, cost references and iterate; per SQP iteration **one** residual-model
+call on all iterates, ``Z (n_batch·N, nz)`` instance-major (row ``i·N + k``), and one
+parameter write and solver phase per instance or, with acados' batch solver, for all.
 This is the engine (:mod:`l4acados.controllers.engine`) with ``n_batch`` instances.
 Instances are independent problems: instance ``i`` follows exactly the iterates of its own
 :class:`~l4acados.controllers.residual_learning_mpc.ResidualLearningMPC` given the same

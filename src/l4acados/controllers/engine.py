@@ -33,14 +33,13 @@ from dataclasses import dataclass, field
 from math import isfinite
 from typing import Any
 
-import casadi as ca
 import numpy as np
 
 from l4acados import _compat
 from l4acados._acados import acados_template, quiet
 from l4acados._compat import horizon
 from l4acados._exchange import EXCHANGE_HEADER, EXCHANGE_SOURCE, exchange_sources
-from l4acados.build import BuildInfo, build_ocp_solver, build_sim_solver
+from l4acados.build import BuildInfo, build_ocp_solver
 from l4acados.controllers._sqp_options import (
     TOL_NAMES,
     QpWarmStart,
@@ -66,6 +65,7 @@ from l4acados.models.base import (
     check_model_dimensions,
     validated,
 )
+from l4acados.nominal_sensitivities import nominal_sensitivities as sensitivities_of
 from l4acados.transform import dynamics_terms, parameter_layout, parametric_ocp
 
 __all__ = ["Engine", "EngineStats", "check_evaluation_shapes"]
@@ -244,8 +244,10 @@ class Engine:
         self.solvers: tuple[Any, ...] = self._be.solvers
         self._sims: list[Any] = []
         if linearization == "external":
-            self._dyn.sensitivities = self._nominal_sensitivities(ocp, use_cython, cache_dir,
-                                                                  nominal_sensitivities)
+            self._dyn.sensitivities, self._sims, infos = sensitivities_of(
+                self.nominal, ocp, self.layout.np_user, nominal_sensitivities,
+                use_cython=use_cython, cache_dir=cache_dir, isolate=isolate)
+            self.build_infos += infos
         logger.info("%s ready in %.2f s", type(self).__name__, time.perf_counter() - t0)
         self._setup_loop(isolate, new_ocp.parameter_values)
 
@@ -446,73 +448,6 @@ class Engine:
                 return type(s0)(self.build_info.model_name, "SQP_RTI", self.N)
         return _compat.load_ctypes_solver(s0.acados_ocp, "ocp",
                                           self.build_info.directory / "acados_ocp.json")
-
-    def _nominal_sensitivities(self, ocp, use_cython, cache_dir, how: str):
-        """``(Z (M, nz), P_user (M, np)) -> (F (M, nx), ∂F/∂z (M, nx, nz))``, rows stage-
-        major per instance (stage ``k = row mod N``)."""
-        nominal, N, nx, nz = self.nominal, self.N, self.nx, self.nz
-        if how == "casadi" and nominal.F is None:
-            raise UnsupportedOcpError(
-                f"nominal_sensitivities='casadi' needs an ERK or DISCRETE model, got "
-                f"integrator_type {nominal.integrator}: use 'integrator'")
-        if nominal.integrator == "DISCRETE" or how == "casadi":
-            x, u, p = nominal.x, nominal.u, nominal.p
-            dt = (ca.MX if isinstance(x, ca.MX) else ca.SX).sym("dt", 1)
-            Fx = nominal.F(x, u, p, dt)
-            f = ca.Function("F_jac", [x, u, p, dt], [Fx, ca.jacobian(Fx, ca.vertcat(x, u))])
-            maps: dict[int, Any] = {}
-            ts = nominal.time_steps
-
-            def casadi_sens(Z, P):
-                M = Z.shape[0]
-                fm = maps.get(M)
-                if fm is None:
-                    fm = maps[M] = f.map(M)
-                F, J = fm(Z[:, :nx].T, Z[:, nx:].T, P.T, np.tile(ts, M // N)[None, :])
-                return np.asarray(F).T, np.asarray(J).reshape(nx, M, nz).transpose(1, 0, 2)
-
-            return casadi_sens
-        at = acados_template()
-        steps = np.unique(nominal.time_steps)
-        for T in steps:
-            sim = at.AcadosSim()
-            sim.model = _copy_model_for_sim(ocp.model)
-            for k, v in (("T", float(T)), ("integrator_type", nominal.integrator),
-                         ("num_stages", nominal.num_stages), ("num_steps", nominal.num_steps),
-                         ("newton_iter", ocp.solver_options.sim_method_newton_iter),
-                         ("sens_forw", True), ("sens_adj", False), ("sens_hess", False),
-                         ("sens_algebraic", False)):
-                setattr(sim.solver_options, k, v)
-            if self.layout.np_user:
-                sim.parameter_values = np.zeros(self.layout.np_user)
-            solver, info = build_sim_solver(sim, use_cython=use_cython, cache_dir=cache_dir)
-            self._sims.append(solver)
-            self.build_infos.append(info)
-        index = {float(T): i for i, T in enumerate(steps)}
-        sims = [self._sims[index[float(T)]] for T in nominal.time_steps]
-        np_user = self.layout.np_user
-
-        def integrator_sens(Z, P):
-            M = Z.shape[0]
-            F, J = np.empty((M, nx)), np.empty((M, nx, nz))
-            for r in range(M):
-                k = r % N
-                sim = sims[k]
-                sim.set("x", Z[r, :nx])
-                sim.set("u", Z[r, nx:])
-                if np_user:
-                    sim.set("p", P[r])
-                status = sim.solve()
-                if status != 0:
-                    if not self._isolate:
-                        raise SolverError(status, where=f"integrator at stage {k}")
-                    F[r] = J[r] = np.nan  # a failed linearization of that instance
-                    continue
-                F[r] = sim.get("x")
-                J[r] = sim.get("S_forw")
-            return F, J
-
-        return integrator_sens
 
     # --------------------------------------------------------------- iteration
     def _begin_sampling_time(self) -> None:
@@ -914,14 +849,3 @@ def _with_exchange(ocp, N: int, nx: int, nu: int, np_total: int,
     so.custom_update_header_filename = EXCHANGE_HEADER
     so.custom_update_copy = False
     return files
-
-
-def _copy_model_for_sim(model):
-    at = acados_template()
-    m = at.AcadosModel()
-    m.name = f"{model.name}_nominal"
-    for attr in ("x", "u", "p", "xdot", "z", "f_expl_expr", "f_impl_expr"):
-        setattr(m, attr, getattr(model, attr))
-    return m
-
-

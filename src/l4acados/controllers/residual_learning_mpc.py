@@ -1,24 +1,12 @@
 r"""Residual-learning MPC: acados SQP / SQP-RTI with an external residual model.
 
 Dynamics :math:`x_{k+1} = F(x_k, u_k) + B_d\, g(x_k, u_k)` with :math:`F` the nominal
-discretized model of an ordinary ``AcadosOcp`` and :math:`g` a :class:`ResidualModel`.
-This is the engine (:mod:`l4acados.controllers.engine`) with one instance, on the direct
-path of the C exchange. Every SQP iteration (paper, Fig. 1):
-
-1. *preparation*: read the iterate :math:`\hat z_k = [\hat x_k, \hat u_k]`,
-   ``Z: (N, nz)``; call the residual model **once** for all stages,
-   ``value (N, ng)``, ``jacobian (N, ng, nz)``; write the numbers into the stage
-   parameters (see :mod:`l4acados.transform`); let acados linearize (``rti_phase 1``);
-   run the preparation hooks (e.g. covariance propagation and tightening);
-2. *feedback*: with :math:`\bar x_0` set, solve the QP and take the full step
-   (``rti_phase 2``).
-
-SQP_RTI performs one such iteration per :meth:`solve`; SQP repeats them as acados' own SQP
-does (see :mod:`l4acados.controllers._sqp_options` for what it hands to the QP solver and the
-table of supported ``solver_options``): at the start of iteration :math:`i` the KKT residuals
-``(stat, eq, ineq, comp)`` of :math:`w_i` are tested against ``nlp_solver_tol_*`` (status 0),
-after ``nlp_solver_max_iter`` QPs it stops with status 2, on a failed QP with status 4. Under
-a Gauss-Newton Hessian the iterates, iteration counts and statuses are those of acados on the
+discretized model of an ordinary ``AcadosOcp`` and :math:`g` a :class:`ResidualModel`,
+called **once** per SQP iteration on all stages, ``Z (N, nz)``. This is the engine
+(:mod:`l4acados.controllers.engine`, where the iteration and acados' SQP termination are
+described) with one instance, on the direct path of the C exchange; the supported
+``solver_options`` are listed in :mod:`l4acados.controllers._sqp_options`. Under a
+Gauss-Newton Hessian the iterates, iteration counts and statuses are those of acados on the
 same model.
 """
 

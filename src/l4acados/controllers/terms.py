@@ -1,14 +1,10 @@
 r"""Terms: what is computed outside acados and enters its OCP as stage parameters.
 
 A term owns parameter blocks appended after the user's parameters ``p``, the model inputs
-of the rows it covers, and the packing of its linearization into those blocks. The engine
-runs every SQP iteration as (for the ``n`` active instances)
-
-1. read ``X (n, N+1, nx)``, ``U (n, N, nu)``;
-2. per distinct model: stack the ``inputs`` of its terms, **one**
-   ``model.evaluate(rows, jacobian=True, covariance=...)``, split the result by rows;
-3. ``term.pack(P, X, U, inputs, evaluation)`` for every term, ``P (n, N+1, np_total)``;
-4. write ``P``, acados' preparation, the hooks, the QP.
+of the rows it covers, and the packing of its linearization into those blocks; the engine
+(:mod:`l4acados.controllers.engine`) evaluates every model once per SQP iteration on the
+stacked rows of its terms and calls ``term.pack(P, X, U, inputs, evaluation)`` with
+``P (n, N+1, np_total)``.
 
 Learned terms are affine in their input :math:`z` at the linearization point :math:`\hat z`,
 :math:`\ell(z) \approx \hat\ell + \hat L (z - \hat z)`, so the QP acados builds has the value

@@ -1,21 +1,13 @@
 r"""The zero-order GP-MPC preparation hook: covariances and tightening for ``n`` instances.
 
 After acados' preparation of the active instances :math:`i` (one residual call with
-covariance :math:`\Sigma^d (n·N, nd, nd)` for all of them), per instance
-
-.. math::
-   \Sigma^i_0 = P^i_0,\qquad
-   \Sigma^i_{k+1} = (A^i_k + B^i_k K)\,\Sigma^i_k\,(A^i_k + B^i_k K)^\top
-                    + B_d\,\Sigma^d(\hat z^i_k)\,B_d^\top + G \Sigma_w G^\top,
-   \qquad \beta^i_j = \gamma_j \sqrt{(C_j + D_j K)\,\Sigma^i_k\,(C_j + D_j K)^\top},
-
-and the selected bounds of instance :math:`i` are moved by :math:`\beta^i` before its QP.
-Rows of learned constraints with ``tighten=`` (:class:`~l4acados.learned.LearnedConstraint`,
-the :attr:`UncertaintyHook.learned_terms`) add their model's predictive variance under the
-root, :math:`\beta^i_j = \gamma_j \sqrt{(C_j + D_j K)\Sigma^i_k(C_j + D_j K)^\top +
-\sigma^2_{\ell,j}(\hat z^i_k)}`: the diagonal of the covariance ``(n·S, m, m)`` of that
-term's evaluation in this iteration (the engine's ``last_evaluations``: the one model call
-that gives the mean and Jacobian), written into the update array's σ² block
+covariance :math:`\Sigma^d (n·N, nd, nd)` for all of them), per instance the covariances
+:math:`\Sigma^i_k` are propagated and the selected bounds moved by the back-offs
+:math:`\beta^i_j` before its QP: the formulas (Eqs. 5-6 of the paper, learned constraint
+rows with their predictive variance :math:`\sigma^2_{\ell,j}` under the root) are in
+:mod:`l4acados.controllers.zero_order_gpmpc`. The variances of learned rows are the
+diagonal of the covariance ``(n·S, m, m)`` of that term's evaluation in this iteration
+(the engine's ``last_evaluations``), written into the update array's σ² block
 (:mod:`l4acados.uncertainty.tightening`).
 Backends: ``"c"`` (the compiled custom update of :mod:`l4acados.uncertainty.custom_update`
 in each instance's solver: one call per instance and iteration) and ``"numpy"`` (QP matrices

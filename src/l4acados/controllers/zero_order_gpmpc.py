@@ -31,11 +31,8 @@ their terminal ``*_e_t`` versions (indices into the respective bound vectors; se
 
 The propagation and tightening are the preparation hook
 :class:`~l4acados.controllers.uncertainty_hook.UncertaintyHook` (shared with
-:class:`~l4acados.controllers.batch_zero_order_gpmpc.BatchZeroOrderGPMPC`). Backends:
-``"c"`` (default) runs both formulas inside the solver, compiled from this
-project's BLASFEO template as acados custom update (one call per SQP iteration); ``"numpy"``
-reads the QP matrices through the Python interface, evaluates
-:mod:`l4acados.uncertainty.propagate` and sets the bounds with ``constraints_set``.
+:class:`~l4acados.controllers.batch_zero_order_gpmpc.BatchZeroOrderGPMPC`; its backends:
+``"c"``, the default, compiled into the solver as acados custom update, and ``"numpy"``).
 
 Variants (Table I of the paper): ``covariance_update="zero-order"`` re-tightens at every SQP
 iteration; ``"fixed"`` (cautious GP-MPC) computes covariances and tightenings once per
@@ -50,11 +47,8 @@ gives a predictive variance are tightened by
 (``lh_e``/``uh_e``), so the tightening is laid out on the OCP the terms transformed.
 
 After each update :meth:`~ZeroOrderGPMPC.get_covariances` ``(N+1, nx, nx)`` and
-:meth:`~ZeroOrderGPMPC.get_backoffs` return what was used. With the C backend nothing is
-recomputed: the back-offs are written by the C code into the array passed to the update,
-and the covariances, kept in the solver's custom-update memory, are copied out by one
-extra C call when :meth:`~ZeroOrderGPMPC.get_covariances` is called (so the SQP loop
-does not pay for copying ``(N+1)·nx²`` numbers it does not need).
+:meth:`~ZeroOrderGPMPC.get_backoffs` return what was used (with the C backend the
+covariances stay in the solver's custom-update memory until asked for).
 """
 
 from __future__ import annotations
