@@ -18,35 +18,9 @@ PyPI build's era and of v0.6.0), per solve it
   iterations) stops with status 4, the failed QP counted in ``sqp_iter``.
 
 The SQP_RTI solver we drive gets none of the SQP-only settings from its generated code, so the
-loop applies them itself; what it cannot reproduce is refused. ``solver_options`` in SQP mode:
-
-=====================================================  ==========================================
-option                                                 in the loop
-=====================================================  ==========================================
-``nlp_solver_tol_stat/eq/ineq/comp`` (``tol``)         convergence test as acados'; QP tolerances
-``qp_solver_tol_stat/eq/ineq/comp``                    QP tolerances (override the NLP ones)
-``nlp_solver_max_iter``                                iteration limit, status 2 as acados
-``qp_solver_warm_start`` (0, 1, 2)                     cold first QP, warm from iteration 1
-``eval_residual_at_max_iter`` (acados 0.6)             residual test after the last QP too
-``qp_solver``, ``qp_solver_iter_max``,                 passed on unchanged: acados' code
-``qp_solver_cond_N``, ``hpipm_mode``, ``*_ric_alg``,   generation gives them to SQP_RTI
-``qp_solver_mu0``, ``hessian_approx``,                 as to SQP
-``regularize_method``, ``levenberg_marquardt``,
-integrator options, step length, ``print_level``
-``globalization`` other than ``FIXED_STEP``            refused (UnsupportedOcpError)
-``nlp_solver_warm_start_first_qp[_from_nlp]``          refused when true
-``initialize_t_slacks``, ``nlp_solver_ext_qp_res``     refused when not 0
-``nlp_solver_tol_min_step_norm`` (0.6)                 refused when > 0
-``timeout_max_time`` (0.6)                             refused when > 0
-``nlp_qp_tol_strategy`` (0.6)                          refused unless ``FIXED_QP_TOL``
-``qpscaling_scale_objective/constraints`` (0.6)        refused unless ``NO_*_SCALING``
-``with_adaptive_levenberg_marquardt``,                 refused when true
-``with_anderson_acceleration``, ``store_iterates``,
-``log_primal_step_norm``, ``log_dual_step_norm``
-(these five: acados 0.6)
-``as_rti_level`` ≠ 4, ``rti_log_residuals`` (0.6)      refused in both modes (the loop runs
-                                                       plain RTI phases)
-=====================================================  ==========================================
+loop applies them itself (:func:`sqp_options`); what it cannot reproduce is refused
+(:func:`check_loop_options`, the tables ``_REFUSED_SQP`` and ``_REFUSED_BOTH`` below; the
+table of every option for users: the docs, *Concepts*, "When the iterates are acados'").
 
 ``options_set`` on the controller: ``tol_X`` (NLP and QP tolerance, as acados), ``qp_tol_X``
 (QP only), ``max_iter`` / ``nlp_solver_max_iter``, ``qp_warm_start``; tolerances must be

@@ -14,11 +14,9 @@ parameters. One SQP iteration of the active instances (paper, Fig. 1):
 4. the preparation hooks (e.g. covariance propagation and tightening), then the QP and the
    full step (``rti_phase 2``).
 
-SQP_RTI performs one iteration per solve; SQP repeats them per instance as acados' own SQP
-(:mod:`l4acados.controllers._sqp_options`): at the start of iteration :math:`i` the KKT
-residuals ``(stat, eq, ineq, comp)`` of :math:`w_i` are tested against the tolerances
-(strict ``<``, status 0), a NaN residual gives status 1, after ``max_iter`` QPs status 2,
-a failed QP its status (4); instances that stop drop out, the others go on. Backends:
+SQP_RTI performs one iteration per solve; SQP repeats them per instance with acados' own
+SQP termination (:mod:`l4acados.controllers._sqp_options`: strict ``res < tol``, statuses
+0/1/2/4); instances that stop drop out, the others go on. Backends:
 :mod:`l4acados.controllers.backends`.
 """
 
