@@ -209,7 +209,6 @@ class Engine:
         self.ng = 0 if self.B is None else self.B.shape[1]
         check_model_dimensions(residual_model, self.nz, self.ng)  # before anything is built
         self.linearization = linearization
-        self._external = linearization == "external"
         user_terms = _check_terms(terms, N)
         so = ocp.solver_options
         self._nlp_solver_type = so.nlp_solver_type
@@ -548,13 +547,9 @@ class Engine:
             self._check_dynamics(ev, self.N)
         t2 = clock()
         dyn = self._dyn
-        if self._external:
-            tn0 = dyn.time_nominal
-            self._dyn_pack(self._P, self._X, self._U, Z, ev)
-            tn = dyn.time_nominal - tn0
-        else:
-            self._dyn_pack(self._P, self._X, self._U, Z, ev)
-            tn = 0.0
+        tn0 = dyn.time_nominal
+        self._dyn_pack(self._P, self._X, self._U, Z, ev)
+        tn = dyn.time_nominal - tn0
         t3 = clock()
         nan = self._prepare1() == _NAN  # (as in _prepare_all)
         t4 = clock()
