@@ -1,4 +1,4 @@
-"""The lean path of one controller (engine, ``_prepare_one``): the wrapper's checks of a
+"""The lean path of one controller (engine, ``_lean_preparation``): the wrapper's checks of a
 ``CallableResidualModel`` done by the engine at a lower price must catch what the wrapper
 catches, before anything reaches acados, and convert what it converts."""
 
@@ -132,5 +132,22 @@ def test_new_sampling_time_reaches_models_that_define_it(setup):
         mpc.residual_model = plain
         _solve(mpc, res, None)
         assert calls == ["class", "class", "instance"]
+    finally:
+        mpc.residual_model = original
+
+
+def test_a_replaced_model_is_the_one_evaluated(setup):
+    """After ``mpc.residual_model = other`` the lean path calls ``other`` (its values reach
+    the parameters), not the model it was planned with."""
+    mpc, res = setup
+    original = mpc.residual_model
+    try:
+        mpc.residual_model = CallableResidualModel(lambda z: 3.0 * res.fun(z), res.jac,
+                                                   input_dim=3, output_dim=1)
+        _solve(mpc, res, None)
+        assert mpc.last_evaluations[mpc.terms[0]] is mpc.last_evaluation
+        g = mpc.stage_parameters()[:N, mpc.stage_layout["g"]]
+        zhat = mpc.stage_parameters()[:N, mpc.stage_layout["zhat"]]
+        np.testing.assert_array_equal(g, 3.0 * res.fun(zhat))
     finally:
         mpc.residual_model = original

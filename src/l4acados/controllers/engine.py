@@ -315,15 +315,7 @@ class Engine:
                 and len(self._groups) == 1 and not self._dyn.needs_hessian()
                 and type(model).evaluate is ResidualModel.evaluate
                 and model.input_dim in (None, nz) and model.output_dim in (None, ng))
-        self._prepare = self._prepare_one if lean else self._prepare_all
-        if lean:
-            be: SingleBackend = self._be
-            self._read1, self._dyn_pack = be.read1, self._dyn.pack
-            self._raw1, self._shapes1 = model._evaluate, ((N, ng), (N, ng, nz))
-            self._Z1 = self._Z[0]
-            self._zflat = self._Z1.reshape(-1)
-            self._ones_z, self._ones_v, self._ones_j = (np.ones(N * nz), np.ones(N * ng),
-                                                        np.ones(N * ng * nz))
+        self._prepare = self._lean_preparation() if lean else self._prepare_all
 
     @property
     def last_evaluations(self) -> dict[Term, ResidualEvaluation]:
@@ -465,8 +457,8 @@ class Engine:
     def _prepare_all(self, active: np.ndarray | None) -> None:
         """Preparation of the instances ``active`` (``None``: all): read the iterates,
         evaluate, pack, acados' preparation, the hooks. Failures set their status
-        (``isolate``) or raise. :meth:`_plan` binds it (or :meth:`_prepare_one`) as
-        ``_prepare``."""
+        (``isolate``) or raise. :meth:`_plan` binds it (or the closure of
+        :meth:`_lean_preparation`) as ``_prepare``."""
         st, clock, be = self.stats, time.perf_counter, self._be
         t0 = clock()
         be.read(active)
@@ -517,58 +509,67 @@ class Engine:
         if keep is not None and not self._isolate:
             raise SolverError(_NAN, where="preparation")
 
-    def _prepare_one(self, active: np.ndarray | None = None) -> None:
+    def _lean_preparation(self) -> Any:
         """:meth:`_prepare_all` on the lean path of :meth:`_plan` (one instance, the dynamics
         residual alone): the model's own ``_evaluate``, the wrapper's checks done here at a
         lower price; what it does not cover (a covariance asked for, a non-finite iterate)
-        goes to :meth:`_prepare_all`."""
-        for h in self.hooks:
-            if h.needs_covariance:
-                return self._prepare_all(active)
-        clock, st = time.perf_counter, self.stats
-        t0 = clock()
-        self._read1()
-        if not isfinite(self._zflat.dot(self._ones_z)):
-            return self._prepare_all(active)  # the wrapper's error, or the status (batch)
-        Z = self._Z1.copy()
-        t1 = clock()
-        ev = self._raw1(Z, jacobian=True, covariance=False)
-        v = ev.value if isinstance(ev, ResidualEvaluation) else None
-        J = ev.jacobian if v is not None else None
-        sv, sj = self._shapes1
-        if not (type(v) is np.ndarray and v.dtype is _F64 and v.shape == sv
-                and v.flags.c_contiguous and isfinite(_vdot(v, self._ones_v))
-                and (J is None or (type(J) is np.ndarray and J.dtype is _F64
-                                   and J.shape == sj and J.flags.c_contiguous
-                                   and isfinite(_vdot(J, self._ones_j))))):
-            model = self._dyn.model  # the wrapper's check: converts, or raises its error
-            ev = validated(ev, self.N, self.nz, model.output_dim, True, False,
-                           type(model).__name__)
-            self._check_dynamics(ev, self.N)
-        t2 = clock()
-        dyn = self._dyn
-        tn0 = dyn.time_nominal
-        self._dyn_pack(self._P, self._X, self._U, Z, ev)
-        tn = dyn.time_nominal - tn0
-        t3 = clock()
-        nan = self._prepare1() == _NAN  # (as in _prepare_all)
-        t4 = clock()
-        self.last_evaluation, self._evs = ev, {dyn: ev}
-        if self._hook_calls and not (nan and self._isolate):
-            for h in self._hook_calls:
-                h(self._all, Z[None], ev)
-            st.time_hooks += clock() - t4
-        st.time_residual_model += t2 - t1
-        st.time_parameters += (t1 - t0) + (t3 - t2) - tn
-        if tn:
-            st.time_nominal += tn
-        st.time_preparation += t4 - t3
-        self._prepared[0] = self._any_prepared = True
-        if nan:
-            if not self._isolate:
-                raise SolverError(_NAN, where="preparation")
-            self._fail(self._all, _NAN)
-        return None
+        goes to :meth:`_prepare_all`. A closure over what it touches: right after acados'
+        C code the caches are cold, and locals cost less than attribute lookups then."""
+        N, nz, ng, dyn, P, X, U = self.N, self.nz, self.ng, self._dyn, self._P, self._X, self._U
+        model, st, prepared, every = dyn.model, self.stats, self._prepared, self._all
+        read1, prepare1, raw, pack = self._be.read1, self._prepare1, model._evaluate, dyn.pack
+        prepare_all, clock, F64, vdot = self._prepare_all, time.perf_counter, _F64, _vdot
+        Z1 = self._Z[0]
+        zdot = Z1.reshape(-1).dot
+        ones_z, ones_v, ones_j = np.ones(N * nz), np.ones(N * ng), np.ones(N * ng * nz)
+        sv, sj, ndarray = (N, ng), (N, ng, nz), np.ndarray
+
+        def prepare_one(active: np.ndarray | None = None) -> None:
+            for h in self.hooks:
+                if h.needs_covariance:
+                    return prepare_all(active)
+            t0 = clock()
+            read1()
+            if not isfinite(zdot(ones_z)):
+                return prepare_all(active)  # the wrapper's error, or the status (batch)
+            Z = Z1.copy()
+            t1 = clock()
+            ev = raw(Z, jacobian=True, covariance=False)
+            v = ev.value if isinstance(ev, ResidualEvaluation) else None
+            J = ev.jacobian if v is not None else None
+            if not (type(v) is ndarray and v.dtype is F64 and v.shape == sv
+                    and v.flags.c_contiguous and isfinite(vdot(v, ones_v))
+                    and (J is None or (type(J) is ndarray and J.dtype is F64
+                                       and J.shape == sj and J.flags.c_contiguous
+                                       and isfinite(vdot(J, ones_j))))):
+                # the wrapper's check: converts, or raises its error
+                ev = validated(ev, N, nz, model.output_dim, True, False, type(model).__name__)
+                self._check_dynamics(ev, N)
+            t2 = clock()
+            tn0 = dyn.time_nominal
+            pack(P, X, U, Z, ev)
+            tn = dyn.time_nominal - tn0
+            t3 = clock()
+            nan = prepare1() == _NAN  # (as in _prepare_all)
+            t4 = clock()
+            self.last_evaluation, self._evs = ev, {dyn: ev}
+            if self._hook_calls and not (nan and self._isolate):
+                for h in self._hook_calls:
+                    h(every, Z[None], ev)
+                st.time_hooks += clock() - t4
+            st.time_residual_model += t2 - t1
+            st.time_parameters += (t1 - t0) + (t3 - t2) - tn
+            if tn:
+                st.time_nominal += tn
+            st.time_preparation += t4 - t3
+            prepared[0] = self._any_prepared = True
+            if nan:
+                if not self._isolate:
+                    raise SolverError(_NAN, where="preparation")
+                self._fail(every, _NAN)
+            return None
+
+        return prepare_one
 
     def _evaluate_all(self, active, Z, X, U):
         """:meth:`_evaluate` on the rows of ``active``; with ``isolate``, instances whose

@@ -20,14 +20,10 @@ mean and Jacobian, and each selected constraint is tightened by (Eq. 6)
           \qquad \gamma_j = \Phi^{-1}(p_j).
 
 The uncertainty is described by an acados ``ZoroDescription`` on the nominal OCP
-(``ocp.zoro_description``): ``P0_mat`` :math:`P_0`, ``W_mat`` :math:`\Sigma_w`,
-``unc_jac_G_mat`` :math:`G` (default identity), ``fdbk_K_mat`` :math:`K` (default zero;
-sign convention :math:`u = \hat u + K (x - \hat x)`, i.e. :math:`A + BK`: acados' own zoRO
-template propagates with :math:`A - BK`, so negate a gain taken from there),
-``backoff_scaling_gamma`` and the index lists
-``idx_lbx_t, idx_ubx_t, idx_lbu_t, idx_ubu_t, idx_lg_t, idx_ug_t, idx_lh_t, idx_uh_t`` plus
-their terminal ``*_e_t`` versions (indices into the respective bound vectors; see
-:mod:`l4acados.uncertainty.tightening` for the stages each applies to).
+(``ocp.zoro_description``: ``P0_mat``, ``W_mat``, ``unc_jac_G_mat``, ``fdbk_K_mat``,
+``backoff_scaling_gamma``, the ``idx_*_t`` lists; the table is in the docs' zero-order
+GP-MPC page). Sign convention :math:`u = \hat u + K (x - \hat x)`, i.e. :math:`A + BK`:
+acados' own zoRO template propagates with :math:`A - BK`, so negate a gain taken from there.
 
 The propagation and tightening are the preparation hook
 :class:`~l4acados.controllers.uncertainty_hook.UncertaintyHook` (shared with
