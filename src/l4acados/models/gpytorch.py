@@ -277,6 +277,8 @@ class GPyTorchResidualModel(ResidualModel):
         # state, rebuilt by _refresh when the GPyTorch model changes
         self._params: Any = None  # the hyperparameters' snapshot (_structure._Snapshot)
         self._fingerprint: tuple | None = None
+        self._watch: tuple | None = None  # the training tensors at _fingerprint (_structure)
+        self._quick: dict[tuple[int, int], _QuickCall] = {}  # per z shape (evaluate)
         self._x: np.ndarray | None = None  # (n, nf) training inputs (shared), None: unknown
         self._y: np.ndarray | None = None  # (n, ng)
         self._nf: int | None = None
@@ -349,7 +351,8 @@ class GPyTorchResidualModel(ResidualModel):
         """Forget every factorization; the next call re-reads the GPyTorch model (also
         its module tree, e.g. after ``del`` of a parameter or submodule)."""
         self._params = None
-        self._fingerprint = None
+        self._fingerprint = self._watch = None
+        self._quick = {}
         self._gp.forget_parameters()
 
     def _read_data_or_none(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -367,6 +370,7 @@ class GPyTorchResidualModel(ResidualModel):
                 self._rebuild()
             return
         self._params, self._fingerprint = self._gp.parameter_snapshot(), fingerprint
+        self._watch = self._gp.data_watch()
         self._gp.reset_gpytorch_caches()
         reason = None
         try:
@@ -389,6 +393,7 @@ class GPyTorchResidualModel(ResidualModel):
 
     def _rebuild(self, reason: str | None = None) -> None:
         self._exact = self._sor = None
+        self._quick = {}
         self._cf = None
         if self._selector is None and self._input_dim is None and self._nf is not None:
             self._input_dim = self._nf  # the first width seen is the width from now on
@@ -465,7 +470,18 @@ class GPyTorchResidualModel(ResidualModel):
                  hessian: bool = False) -> ResidualEvaluation:
         # as the base class, but a fast-path result (shapes and layout fixed by its plan:
         # float64, C-contiguous views of one buffer) is checked for finiteness in one pass
-        # over that buffer: a finite sum means every entry is finite
+        # over that buffer: a finite sum means every entry is finite. Before that, the
+        # quick call (_QuickCall): a float64 C-contiguous z of a shape seen before, with
+        # model and data unchanged, goes straight to the compiled prediction, which also
+        # tests z and its outputs for finiteness; anything else (or a non-finite entry)
+        # takes the full way below, with its checks and errors.
+        if not hessian and type(z) is np.ndarray and z.dtype is _F64 and \
+                z.flags.c_contiguous:
+            quick = self._quick.get(z.shape)
+            if quick is not None:
+                out = quick(z, jacobian, covariance)
+                if out is not None:
+                    return out
         if hessian:
             return super().evaluate(z, jacobian=jacobian, covariance=covariance, hessian=True)
         z = as_batch(z, self.input_dim, name="residual model input z")
@@ -473,6 +489,10 @@ class GPyTorchResidualModel(ResidualModel):
         if type(out) is _FastEvaluation and out.value.shape[0] == z.shape[0] and \
                 (out.jacobian is None or out.jacobian.shape[2] == z.shape[1]) and \
                 math.isfinite(np.add.reduce(out.value.base)):
+            if z.shape not in self._quick:
+                quick = _QuickCall.make(self, z.shape)
+                if quick is not None:
+                    self._quick[z.shape] = quick
             return out
         return validated(out, z.shape[0], z.shape[1], self.output_dim, jacobian, covariance,
                           type(self).__name__)
@@ -678,6 +698,7 @@ class GPyTorchResidualModel(ResidualModel):
         self._x, self._y = x, y
         self._gp.set_train_data(x, y)
         self._fingerprint = self._gp.data_fingerprint()
+        self._watch = self._gp.data_watch()
         if self._path is None or (self._path == "fast" and self._exact is None
                                   and self._approx is None):
             self._rebuild()
@@ -687,6 +708,78 @@ class GPyTorchResidualModel(ResidualModel):
 class _FastEvaluation(ResidualEvaluation):
     """A fast-path result: ``value``, ``jacobian``, ``covariance`` are consecutive views of
     one float64 buffer ``value.base`` (:meth:`~l4acados.models.gp._predict.Plan.run`)."""
+
+
+_F64 = np.dtype(np.float64)
+
+
+class _QuickCall:
+    """:meth:`GPyTorchResidualModel.evaluate` of an exact GP at stage inputs of one shape
+    ``(N, nz)``, for a z already float64 and C-contiguous: the compiled whole prediction
+    (``Plan.fused``) on the plan's buffers with no other per-call work than
+
+    - the state test: the same exact posterior, its terms those of the plan (or new values
+      on the same buffers, :meth:`~l4acados.models.gp._predict.Plan.adopt`), training
+      tensors unchanged (``GPyTorchGP.data_unchanged``, against the model's last
+      fingerprint), hyperparameters unchanged (their bytes, as ``_fresh``);
+    - the thread limit only where it changes a number (``ThreadLimit.settled``);
+    - the finiteness of ``z`` and of the outputs, tested by the compiled call itself
+      (its return value), and
+    - one copy of the output buffer, handed out as views (as ``Plan._outputs``).
+
+    ``__call__`` returns ``None`` where any of this does not hold: the caller then takes
+    the full way (input check, change detection, its errors)."""
+
+    __slots__ = ("model", "post", "plan", "fused", "obuf", "entries", "views")
+
+    def __init__(self, model: GPyTorchResidualModel, post: ExactPosterior, plan: Any):
+        self.model, self.post, self.plan = model, post, plan
+        self.fused, self.obuf = plan.fused, plan.obuf
+        self.entries: dict[tuple[bool, bool], tuple | None] = {}
+        ng, N, nz = post.mean.shape[0], plan.N, plan.imap.nz
+        nv, nj = N * ng, N * ng * nz
+        self.views = (nv, nv + nj, (N, ng), (N, ng, nz), (N, ng, ng))
+
+    @classmethod
+    def make(cls, model: GPyTorchResidualModel, shape: tuple[int, int]) -> _QuickCall | None:
+        """For the state the model's last (full) call left, or ``None`` where it is not an
+        exact GP on the compiled whole prediction."""
+        post = model._exact
+        if model._path != "fast" or model._approx is not None or post is None or \
+                post.n == 0 or model._watch is None:
+            return None
+        plan = post._plans.get(shape[0])
+        if plan is None or plan.fused is None or plan.imap is not model._imap or \
+                plan.terms is not post._terms() or plan.imap.nz != shape[1]:
+            return None
+        return cls(model, post, plan)
+
+    def __call__(self, z: np.ndarray, jacobian: bool, covariance: bool
+                 ) -> ResidualEvaluation | None:
+        m, post, plan = self.model, self.post, self.plan
+        if m._exact is not post or m._path != "fast" or not plan.adopt(post._terms()) or \
+                not m._gp.data_unchanged(m._watch) or not m._gp.parameters_equal(m._params):
+            return None
+        entry = self.entries.get((jacobian, covariance), False)
+        if entry is False:
+            entry = self.entries[(bool(jacobian), bool(covariance))] = plan.fused_entry(
+                bool(jacobian), bool(covariance), post.min_variance,
+                post.noise if m._include_noise else None)
+        if entry is None:
+            return None
+        args, threads = entry[0], m._threads
+        if threads.settled():
+            bad = self.fused(args[0], args[1], z.__array_interface__["data"][0])
+        else:
+            with threads:
+                bad = self.fused(args[0], args[1], z.__array_interface__["data"][0])
+        if bad:
+            return None  # the full way finds what is not finite and says where
+        nv, nvj, sv, sj, sc = self.views
+        out = self.obuf.copy()
+        return _FastEvaluation(out[:nv].reshape(sv),
+                               out[nv:nvj].reshape(sj) if jacobian else None,
+                               out[nvj:].reshape(sc) if covariance else None)
 
 
 class _Editor(TrainingSetEditor):

@@ -410,6 +410,27 @@ static void column_squares(const double *e, int n, int N, double *q)
     }
 }
 
+/* 1 if a (m entries) holds a NaN or an infinity, else 0: x * 0 is 0 for every finite x
+   and NaN otherwise (no overflow of a plain sum); four sums, so that the additions
+   overlap */
+static int any_nonfinite(const double *a, size_t m)
+{
+    double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
+    size_t i;
+    for (i = 0; i + 4 <= m; i += 4) {
+        s0 += a[i] * 0.0;
+        s1 += a[i + 1] * 0.0;
+        s2 += a[i + 2] * 0.0;
+        s3 += a[i + 3] * 0.0;
+    }
+    for (; i < m; i++)
+        s0 += a[i] * 0.0;
+    s0 += s1 + s2 + s3;
+    return s0 != s0;
+}
+
+/* The whole prediction; returns 0, or 1 if the stage inputs z or the outputs written
+   (value, the Jacobian if asked for, the covariance if asked for) are not all finite */
 int l4a_gp_predict(const long long *a, const double *f, const double *z)
 {
     int ng = (int)a[0], n = (int)a[1], N = (int)a[2], d = (int)a[3], nz = (int)a[4];
@@ -464,7 +485,7 @@ int l4a_gp_predict(const long long *a, const double *f, const double *z)
         }
     }
     if (!var)
-        return 0;
+        return any_nonfinite(z, (size_t)N * nz) | any_nonfinite(out, nv + (jac ? nj : 0));
     for (g = 0; g < ng; g++) {
         double *eg = e + (size_t)g * n * N, *q2 = q + N;
         trsm(&cr, &cl, &ct, &cn, &N, &n, &one, u + (size_t)g * n * n, &n, eg, &N);
@@ -484,7 +505,8 @@ int l4a_gp_predict(const long long *a, const double *f, const double *z)
             cov[((size_t)i * ng + g) * ng + g] = v;
         }
     }
-    return 0;
+    return any_nonfinite(z, (size_t)N * nz) | any_nonfinite(out, nv + (jac ? nj : 0)) |
+        any_nonfinite(cov, (size_t)N * ng * ng);
 }
 """
 

@@ -176,9 +176,8 @@ class _Predicting:
         """The :class:`Plan` for ``N`` stages (built when the terms or ``imap`` changed)."""
         plan = self._plans.get(N)
         terms = self._terms()
-        if plan is not None and plan.terms is not terms and plan.imap is imap and \
-                terms.layout is not None and plan.terms.layout == terms.layout:
-            plan.terms = terms  # same buffers, same hyperparameters: only values changed
+        if plan is not None and plan.imap is imap:
+            plan.adopt(terms)  # same buffers, same hyperparameters: only values changed
         if plan is None or plan.terms is not terms or plan.imap is not imap:
             plan = Plan.build(terms, imap, N, self._workspace)
             self._plans[N] = plan

@@ -514,11 +514,7 @@ class Plan:
         if self.fused_terms is not self.terms:  # new terms on the same buffers
             self.fused_centre[:] = self.terms.centre
             self.fused_terms = self.terms
-        key = (jacobian, variance, min_variance, None if noise is None else noise.tobytes())
-        entry = self.fused_args.get(key, False)
-        if entry is False:
-            entry = self.fused_args[key] = self._fused_args(jacobian, variance, min_variance,
-                                                            noise)
+        entry = self.fused_entry(jacobian, variance, min_variance, noise)
         if entry is None:
             return None
         if z.dtype != np.float64 or not z.flags.c_contiguous or \
@@ -526,6 +522,31 @@ class Plan:
             z = np.ascontiguousarray(z, dtype=np.float64).reshape(self.N, self.imap.nz)
         self.fused(*entry[0], z.__array_interface__["data"][0])
         return self._outputs(jacobian, variance)
+
+    def fused_entry(self, jacobian: bool, variance: bool, min_variance: float,
+                    noise: np.ndarray | None) -> tuple | None:
+        """The compiled whole prediction's arguments for these flags (made once, kept in
+        ``fused_args``; :meth:`_fused_args`), ``None`` where it does not apply."""
+        key = (jacobian, variance, min_variance, None if noise is None else noise.tobytes())
+        entry = self.fused_args.get(key, False)
+        if entry is False:
+            entry = self.fused_args[key] = self._fused_args(jacobian, variance, min_variance,
+                                                            noise)
+        return entry
+
+    def adopt(self, terms: Terms) -> bool:
+        """Take ``terms`` (new values on the buffers of this plan's terms, the same
+        hyperparameters: equal ``layout``) in place of :attr:`terms`; ``False`` (nothing
+        changed) where they are not such terms (a new plan is needed)."""
+        if terms is self.terms:
+            return True
+        if terms.layout is None or self.terms.layout != terms.layout:
+            return False
+        self.terms = terms
+        if self.fused is not None and self.fused_terms is not terms:
+            self.fused_centre[:] = terms.centre
+            self.fused_terms = terms
+        return True
 
     def _outputs(self, jacobian: bool, variance: bool
                  ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:

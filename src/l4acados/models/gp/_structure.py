@@ -211,6 +211,34 @@ class GPyTorchGP:
                         tag(m.train_targets)))
         return tuple(out)
 
+    def data_watch(self) -> tuple:
+        """The training tensors now, for :meth:`data_unchanged`: per model its
+        ``train_inputs`` tuple and ``train_targets`` (the objects), and per tensor its
+        storage, version counter and shape."""
+        models, tensors = [], []
+        for m in self.models:
+            inputs, targets = m.train_inputs, m.train_targets
+            models.append((m, inputs, targets))
+            for t in (*(inputs or ()), targets):
+                if t is not None:
+                    tensors.append((t, t.data_ptr(), t._version, t.shape))
+        return tuple(models), tuple(tensors)
+
+    @staticmethod
+    def data_unchanged(watch: tuple) -> bool:
+        """Whether the training data is still that of ``watch`` (:meth:`data_watch`): the
+        same objects, storages, version counters and shapes (then
+        :meth:`data_fingerprint` is unchanged too; a new but equal ``train_inputs`` tuple
+        counts as a change here)."""
+        models, tensors = watch
+        for m, inputs, targets in models:
+            if m.train_inputs is not inputs or m.train_targets is not targets:
+                return False
+        for t, ptr, version, shape in tensors:
+            if t._version != version or t.data_ptr() != ptr or t.shape != shape:
+                return False
+        return True
+
     def reset_gpytorch_caches(self) -> None:
         for m in self.models:
             m.prediction_strategy = None

@@ -26,6 +26,7 @@ class ThreadLimit:
             raise ValueError(f"threads: expected None or a positive integer, got {n!r}")
         self.n = n
         self._libs: list[Any] | None = None
+        self._getters: list[Any] | None = None  # (settled) the libraries' thread getters
         self._saved: list[tuple[Any, int]] = []
         self._torch_saved: int | None = None
         self._depth = 0
@@ -34,7 +35,7 @@ class ThreadLimit:
         # the controllers hold the libraries' ctypes handles (not picklable): a copy
         # (pickle, deepcopy) finds them again at its first use, outside any block
         state = self.__dict__.copy()
-        state.update(_libs=None, _saved=[], _torch_saved=None, _depth=0)
+        state.update(_libs=None, _getters=None, _saved=[], _torch_saved=None, _depth=0)
         return state
 
     def libraries(self) -> list[Any]:
@@ -45,6 +46,22 @@ class ThreadLimit:
             self._libs = [c for c in ThreadpoolController().lib_controllers
                           if c.user_api == "blas"]
         return self._libs
+
+    def settled(self) -> bool:
+        """Whether a ``with`` block would change nothing now: no limit, inside a block
+        already, or every library (and torch, if loaded) at ``n`` threads. Reads the
+        numbers through the libraries' own getters (found once), cheaper than entering."""
+        n = self.n
+        if n is None or self._depth:
+            return True
+        getters = self._getters
+        if getters is None:
+            getters = self._getters = [_getter(lib) for lib in self.libraries()]
+        for get in getters:
+            if get() != n:
+                return False
+        torch = sys.modules.get("torch")
+        return torch is None or torch.get_num_threads() == n
 
     def __enter__(self) -> ThreadLimit:
         n = self.n
@@ -76,3 +93,16 @@ class ThreadLimit:
         if self._torch_saved is not None:
             sys.modules["torch"].set_num_threads(self._torch_saved)
             self._torch_saved = None
+
+
+def _getter(lib: Any) -> Any:
+    """A function returning ``lib``'s thread number: OpenBLAS' own C getter where
+    ``threadpoolctl`` names it (a ctypes call, no Python layer), else the controller's
+    ``get_num_threads``."""
+    if getattr(lib, "internal_api", None) == "openblas":
+        symbol = "omp_get_max_threads" if getattr(lib, "threading_layer", None) == "openmp" \
+            else "openblas_get_num_threads"
+        func = getattr(getattr(lib, "dynlib", None), symbol, None)
+        if func is not None:
+            return func
+    return lib.get_num_threads
