@@ -247,3 +247,73 @@ def test_strategy_arguments():
     gp = GPyTorchResidualModel(model, lik)
     with pytest.raises(ShapeError, match="process: y"):
         gp.process(np.zeros(3), np.zeros(3))
+
+
+def _gpytorch_data(gp, model) -> tuple[np.ndarray, np.ndarray]:
+    """The training set as the GPyTorch model(s) hold it, as ``(X (n, nf), Y (n, ng))``."""
+    models = model if isinstance(model, list) else (
+        list(model.models) if isinstance(model, gpytorch.models.IndependentModelList)
+        else [model])
+    x = models[0].train_inputs[0]
+    x = (x[0] if x.dim() == 3 else x).numpy()
+    if len(models) > 1:
+        y = np.stack([m.train_targets.numpy() for m in models], 1)
+    else:
+        t = models[0].train_targets.numpy()
+        y = t[:, None] if t.ndim == 1 else (t.T if gp._gp.layout == "batch" else t)
+    return x.copy(), y.copy()
+
+
+@pytest.mark.parametrize("layout,batched", [("multitask", False), ("batch", False),
+                                            ("batch", True), ("single", False),
+                                            ("list", False)])
+def test_online_write_back_in_place_matches_gpytorch(layout, batched):
+    """Replacements at capacity write into the model's own tensors in place
+    (``GPyTorchGP.write_train_data``): GPyTorch's data and its own posterior follow every
+    change (also when its prediction state was cached in between), a user's new training
+    tensors are written into afterwards (not the old ones), a copy writes into its own."""
+    import copy
+
+    model, lik = F.make_gp(layout, "rbf", n=8, batched_inputs=batched)
+    ng = 1 if layout == "single" else 2
+    gp = GPyTorchResidualModel(model, lik, data_strategy=OnlineLearningStrategy(8, seed=2))
+    z = np.random.default_rng(5).uniform(-2, 2, (4, 3))
+    rng = np.random.default_rng(6)
+
+    def step(g, m, lk, check_gpytorch):
+        x = rng.uniform(-2, 2, 3)
+        g.process(x, np.sin(x[:ng]))
+        xg, yg = _gpytorch_data(g, m)
+        xt, yt = g.training_data
+        np.testing.assert_array_equal(xg, xt)
+        np.testing.assert_array_equal(yg, yt)
+        if check_gpytorch:  # GPyTorch's own prediction (caches its state) vs ours
+            mean, var = F.gpytorch_predict(m, lk, z)
+            ev = g.evaluate(z, covariance=True)
+            np.testing.assert_allclose(ev.value, mean, atol=TOL)
+            np.testing.assert_allclose(np.diagonal(ev.covariance, axis1=1, axis2=2), var,
+                                       atol=TOL)
+
+    for k in range(6):
+        step(gp, model, lik, k % 2 == 1)
+    assert gp._gp._installed is not None  # the in-place write is in use
+    models = model if isinstance(model, list) else (
+        list(model.models) if layout == "list" else [model])
+    old = [(m.train_inputs[0], m.train_targets) for m in models]
+    before = [(a.clone(), b.clone()) for a, b in old]
+    xs, ys = gp.training_data  # the user installs new tensors with the same data
+    for j, m in enumerate(models):
+        yj = ys if layout == "multitask" else ys.T if layout == "batch" else ys[:, j]
+        xj = torch.from_numpy(xs.copy())
+        if m.train_inputs[0].dim() == 3:
+            xj = xj.expand(ng, *xj.shape)
+        m.set_train_data(xj, torch.from_numpy(np.ascontiguousarray(yj).copy()), strict=False)
+    for k in range(3):
+        step(gp, model, lik, k == 2)
+    for (a, b), (a0, b0) in zip(old, before, strict=True):  # the old tensors untouched
+        assert torch.equal(a, a0) and torch.equal(b, b0)
+    twin = copy.deepcopy((gp, model, lik))
+    for k in range(3):
+        step(gp, model, lik, k == 2)
+        step(*twin, k == 2)
+    assert not np.array_equal(gp.training_data[0], twin[0].training_data[0])

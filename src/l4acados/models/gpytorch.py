@@ -295,6 +295,13 @@ class GPyTorchResidualModel(ResidualModel):
             if data is not None and self._selector is None:
                 self._input_dim = data[0].shape[1]
 
+    def __getstate__(self) -> dict:
+        # the quick calls hold the compiled function and views of the plans' buffers
+        # (which a copy rebuilds): a copy (pickle, deepcopy) makes its own at its first call
+        state = self.__dict__.copy()
+        state["_quick"] = {}
+        return state
+
     # --- properties ---------------------------------------------------------------------
 
     @property
@@ -363,6 +370,10 @@ class GPyTorchResidualModel(ResidualModel):
 
     def _refresh(self, nf: int | None) -> None:
         """Rebuild the state if hyperparameters or training data changed since last time."""
+        if self._watch is not None and self._nf is not None and \
+                self._gp.data_unchanged(self._watch) and \
+                self._gp.parameters_equal(self._params):
+            return  # (the fingerprint's test below, cheaper: same objects, versions)
         fingerprint = self._gp.data_fingerprint()
         if self._fingerprint == fingerprint and self._gp.parameters_equal(self._params):
             if self._nf is None and nf is not None:  # first width seen (no training data)
@@ -654,6 +665,10 @@ class GPyTorchResidualModel(ResidualModel):
             raise ResidualShapeError(f"process: expected as many targets as inputs, got "
                                      f"{yy.shape[0]} and {zz.shape[0]}")
         feats = np.ascontiguousarray(self._features(zz))
+        if self._threads.settled():  # the limit would change nothing
+            for s in self._strategies:
+                s.process(feats, yy, self._editor)
+            return
         with self._threads:
             for s in self._strategies:
                 s.process(feats, yy, self._editor)
@@ -696,9 +711,12 @@ class GPyTorchResidualModel(ResidualModel):
                 _edit_posterior(post, op, index, feats, targets)
         self._sor = None
         self._x, self._y = x, y
-        self._gp.set_train_data(x, y)
-        self._fingerprint = self._gp.data_fingerprint()
-        self._watch = self._gp.data_watch()
+        if n != x.shape[0] or not self._gp.write_train_data(x, y):
+            # new tensors (the first change, or a new size); otherwise the last ones, in
+            # place (fingerprint and watch stay valid)
+            self._gp.set_train_data(x, y)
+            self._fingerprint = self._gp.data_fingerprint()
+            self._watch = self._gp.data_watch()
         if self._path is None or (self._path == "fast" and self._exact is None
                                   and self._approx is None):
             self._rebuild()

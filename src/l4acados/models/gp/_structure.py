@@ -152,6 +152,9 @@ class GPyTorchGP:
                                 f"{len(m.train_inputs)}")
         self.dtype = next((p.dtype for r in self._roots for p in r.parameters()), torch.float64)
         self._walked: tuple[int, list[torch.Tensor]] | None = None
+        #: (write_train_data) per model the train_inputs / train_targets objects that
+        #: set_train_data installed last
+        self._installed: tuple | None = None
 
     # --- change detection -----------------------------------------------------------------
 
@@ -298,6 +301,7 @@ class GPyTorchGP:
         if self.layout == "list":
             for j, m in enumerate(self.models):
                 m.set_train_data(xt, yt[:, j].contiguous(), strict=False)
+            self._installed = self._install_views()
             return
         m = self.models[0]
         if self.layout == "multitask":
@@ -309,6 +313,60 @@ class GPyTorchGP:
             if old is not None and old[0].dim() == 3:
                 xt = xt.expand(self.ng, *xt.shape)
             m.set_train_data(xt, yt.T.contiguous(), strict=False)
+        self._installed = self._install_views()
+
+    def write_train_data(self, x: np.ndarray, y: np.ndarray) -> bool:
+        """Write ``X: (n, nf)``, ``Y: (n, ng)`` into the training tensors that
+        :meth:`set_train_data` installed last, in place, and drop GPyTorch's cached
+        prediction state, as its ``set_train_data`` does. Only where the models still hold
+        exactly those tensors (CPU, contiguous, not requiring gradients at the install)
+        and the shapes are theirs: else ``False`` and nothing written. No new tensors and
+        no version-counter change: a fingerprint or watch (:meth:`data_watch`) taken after
+        that install stays valid. (The tensors are this object's own since then, not the
+        user's.)"""
+        inst = self._installed
+        if inst is None:
+            return False
+        models, views = inst
+        for m, inputs, targets in models:
+            if m.train_inputs is not inputs or m.train_targets is not targets:
+                return False
+        srcs = []
+        for v, j in views:  # j: None for X, a column of Y, -1: Y, -2: Y^T
+            src = x if j is None else y if j == -1 else y.T if j == -2 else y[:, j]
+            if v.shape != src.shape:
+                return False
+            srcs.append(src)
+        for (v, _), src in zip(views, srcs, strict=True):
+            v[...] = src
+        for m in self.models:
+            if m.prediction_strategy is not None:
+                m.prediction_strategy = None
+        return True
+
+    def _install_views(self) -> tuple | None:
+        """The models' training tensors now (after :meth:`set_train_data`) and numpy views
+        of them for :meth:`write_train_data`, ``None`` where a tensor is not a plain
+        writable CPU one."""
+        models = self.data_watch()[0]
+        views = []
+        for j, (m, inputs, targets) in enumerate(models):
+            if inputs is None or targets is None:
+                return None
+            xt = inputs[0][0] if inputs[0].dim() == 3 else inputs[0]
+            col = {"multitask": -1, "batch": -2, "single": 0}.get(self.layout, j)
+            for t, k in ((xt, None), (targets, col)):
+                if t.device.type != "cpu" or t.requires_grad or not t.is_contiguous():
+                    return None
+                views.append((t.numpy(), k))
+        return tuple(models), tuple(views)
+
+    def __getstate__(self) -> dict:
+        # the views of write_train_data would be copied apart from the tensors: a copy
+        # (pickle, deepcopy) installs its own tensors at its first change
+        state = self.__dict__.copy()
+        state["_installed"] = None
+        return state
 
     # --- closed form ----------------------------------------------------------------------
 
