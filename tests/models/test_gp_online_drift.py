@@ -170,3 +170,43 @@ def test_a_failed_build_falls_back_to_numpy_and_says_so(monkeypatch, caplog, tmp
     fresh = ExactPosterior.fit(kern, np.zeros(2), np.array([1e-2, 1e-3]), post.x.copy(),
                                post.y.copy())
     np.testing.assert_allclose(post.u, fresh.u, rtol=0, atol=1e-12)
+
+
+def test_compiled_append_fills_up_like_a_fresh_factorization_and_fails_cleanly():
+    """The compiled append (RBF, within the buffers: ``Scratch.append_point``) from 2 points
+    to its capacity matches a fresh factorization at every size; a duplicated input with
+    zero noise raises and leaves the posterior as it was (the check precedes the move)."""
+    if _native.library() is None:
+        pytest.skip("no C compiler: only the numpy version exists here")
+    rng = np.random.default_rng(11)
+    kern = StationaryKernel("rbf", rng.uniform(0.5, 1.5, (3, 4)), rng.uniform(0.5, 2.0, 3))
+    mean, noise = np.array([0.2, 0.0, -0.1]), np.array([1e-3, 1e-2, 1e-4])
+    x = rng.uniform(-2, 2, (2, 4))
+    post = ExactPosterior.fit(kern, mean, noise, x, np.sin(x[:, :3]), capacity=60)
+    calls = []
+    sc = post._native()
+    original = sc.append_point
+    sc.append_point = lambda *a, **k: calls.append(1) or original(*a, **k)
+    xs = rng.uniform(-2, 2, (7, 4))
+    post.predict(xs, jacobian=True, variance=True)
+    while post.n < 60:
+        x_new = rng.uniform(-2, 2, 4)
+        post.append(x_new, np.sin(x_new[:3]))
+        if post.n % 9 == 0 or post.n == 60:
+            fresh = ExactPosterior.fit(kern, mean, noise, post.x.copy(), post.y.copy())
+            np.testing.assert_allclose(post.u, fresh.u, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(post.w, fresh.w, rtol=0, atol=1e-11)
+            np.testing.assert_allclose(post.alpha, fresh.alpha, rtol=0, atol=1e-9)
+            for a, b in zip(post.predict(xs, jacobian=True, variance=True),
+                            fresh.predict(xs, jacobian=True, variance=True), strict=True):
+                np.testing.assert_allclose(a, b, rtol=0, atol=1e-11)
+    assert len(calls) == 58 and post._ubuf is sc.ub  # compiled, no reallocation
+
+    zero = ExactPosterior.fit(kern, mean, np.zeros(3), x, np.sin(x[:, :3]), capacity=10)
+    assert zero._native() is not None
+    before = (zero.n, zero.u.copy(), zero.w.copy(), zero.alpha.copy(), zero.x.copy())
+    with pytest.raises(np.linalg.LinAlgError, match="append"):
+        zero.append(x[1], np.sin(x[1, :3]))  # the same input again, no noise
+    assert zero.n == before[0]
+    for a, b in zip((zero.u, zero.w, zero.alpha, zero.x), before[1:], strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -34,7 +34,12 @@ elementwise assembly of value, Jacobian and variance (one compiled call,
 :mod:`l4acados.models.gp._native`; numpy without a C compiler) and a fixed cost of the
 Python layers (input check, change detection, thread limit; the outputs are views of one
 buffer whose finiteness is checked in one pass), compared side by side in
-``benchmarks/bench_gp.py``. Because of these
+``benchmarks/bench_gp.py``. An exact RBF GP called again with a float64, C-contiguous
+``z`` of a shape it has seen takes a shorter way to the same compiled call: the state is
+tested by identity, version counters and the hyperparameters' bytes, the thread limit is
+entered only where it changes a number, and the finiteness of ``z`` and of the outputs is
+tested inside the compiled call; anything unusual (another dtype or layout, a change, a
+non-finite entry) takes the full way with its checks and errors. Because of these
 shared buffers one model instance must not be evaluated from several threads at once.
 ``evaluate(..., hessian=True)`` adds the closed-form Hessian of the posterior mean
 ``(N, ng, nz, nz)`` (fast path only: :mod:`l4acados.models.gp._hessian`; the generic path
@@ -77,7 +82,10 @@ compiled Givens rotations, :mod:`l4acados.models.gp._native`, or numpy without a
 compiler),
 in place, in buffers allocated once for ``max_points`` of the online strategy (a
 replacement at capacity allocates only :math:`O(D)` vectors), and the new training set
-is written back into the GPyTorch model with ``set_train_data``. On the generic path
+is written back into the GPyTorch model with ``set_train_data`` (a change that keeps the
+size writes into the tensors the model installed at its previous change, in place, and
+drops GPyTorch's cached prediction state: from the first change on, the model's
+training tensors are its own and change in place). On the generic path
 GPyTorch refactorizes after each change.
 :attr:`~GPyTorchResidualModel.training_set` gives the same edits to custom strategies.
 

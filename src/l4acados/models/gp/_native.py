@@ -339,6 +339,55 @@ void l4a_vexp(double *e, long long m)
     vexp_loop(e, m, l4a_exp2_64);
 }
 
+/* Append a point as point n (of n + 1): k (nb x n) its cross-covariances with the n
+   points (overwritten by the new column of the factor), kappa (nb) its prior variance
+   plus noise, rnew (nb) its target minus the prior mean. U (nb factors n x n) and w
+   (nb x n) move to the (n + 1) layout in place (the last factor first, each from its last
+   row: every destination lies at or after its source) and get the new column, diagonal
+   and entry. Returns 0, or 1 + b when the Schur complement of output b is not positive
+   (then nothing is changed: the check comes before the move). */
+static int chol_append(int nb, int n, double *U, double *k, const double *kappa,
+                       double *w, const double *rnew, double *d2s)
+{
+    int b, j, l, m = n + 1;
+    for (b = 0; b < nb; b++) {  /* U^T t = k in the old layout, t in place of k */
+        const double *Ub = U + (size_t)b * n * n;
+        double *t = k + (size_t)b * n, d2 = kappa[b];
+        for (j = 0; j < n; j++) {
+            const double *row = Ub + (size_t)j * n;
+            double uj = t[j] / row[j];
+            t[j] = uj;
+            for (l = j + 1; l < n; l++)
+                t[l] -= uj * row[l];
+        }
+        for (j = 0; j < n; j++)
+            d2 -= t[j] * t[j];
+        if (!(d2 > 0.0))
+            return 1 + b;
+        d2s[b] = d2;
+    }
+    for (b = nb - 1; b >= 0; b--) {
+        double *Ub = U + (size_t)b * m * m;
+        for (j = n - 1; j >= 0; j--)
+            memmove(Ub + (size_t)j * m, U + (size_t)b * n * n + (size_t)j * n,
+                    (size_t)n * sizeof(double));
+        memmove(w + (size_t)b * m, w + (size_t)b * n, (size_t)n * sizeof(double));
+    }
+    for (b = 0; b < nb; b++) {
+        double *Ub = U + (size_t)b * m * m, *wb = w + (size_t)b * m;
+        const double *t = k + (size_t)b * n;
+        double d = sqrt(d2s[b]), dot = 0.0;
+        for (j = 0; j < n; j++) {
+            Ub[(size_t)j * m + n] = t[j];
+            Ub[(size_t)n * m + j] = 0.0;
+            dot += t[j] * wb[j];
+        }
+        Ub[(size_t)n * m + n] = d;
+        wb[n] = (rnew[b] - dot) / d;
+    }
+    return 0;
+}
+
 /* Replace point i of an exact RBF posterior by (xnew (d), ynew (ng)) in one call:
    its kernel values with the current points from the current terms (qt, centre: as
    l4acados.models.gp._predict.cross_one), the factor change of l4a_chol_replace, the
@@ -347,7 +396,8 @@ void l4a_vexp(double *e, long long m)
    0 ng, 1 n, 2 d, 3 i, 4 U, 5 w, 6 alpha, 7 xb, 8 yb, 9 qt, 10 abt, 11 old centre (d),
    12 new centre (d), 13 wts, 14 logs2, 15 kappa (ng), 16 mean (ng), 17 k (ng n),
    18 rnew (ng), 19 work (n). Returns 0, or 1 + b as l4a_chol_replace (then U is
-   changed, the points are not). */
+   changed, the points are not). i = -1: append the point instead, as point n of n + 1
+   (chol_append; on failure nothing is changed; U, w, the buffers must hold n + 1). */
 int l4a_gp_replace_point(const long long *a, const double *xnew, const double *ynew)
 {
     int ng = (int)a[0], n = (int)a[1], d = (int)a[2], i = (int)a[3], q = 2 * d + 1;
@@ -376,6 +426,15 @@ int l4a_gp_replace_point(const long long *a, const double *xnew, const double *y
     l4a_vexp(k, (long long)n * ng);
     for (g = 0; g < ng; g++)
         rnew[g] = ynew[g] - mean[g];
+    if (i < 0) {
+        status = chol_append(ng, n, U, k, kappa, w, rnew, work);
+        if (status)
+            return status;
+        memcpy(xb + (size_t)n * d, xnew, (size_t)d * sizeof(double));
+        memcpy(yb + (size_t)n * ng, ynew, (size_t)ng * sizeof(double));
+        l4a_gp_changed(ng, n + 1, d, U, w, alpha, xb, wts, logs2, c_new, qt, abt);
+        return 0;
+    }
     status = l4a_chol_replace(ng, n, i, U, k, kappa, w, rnew, work);
     if (status)
         return status;
@@ -616,7 +675,7 @@ class Scratch:
         cap1 = max(cap, 1)
         self.wb, self.ab, self.kb = (np.zeros(nb * cap1) for _ in range(3))
         self.small = np.zeros(2 * nb + d)  # kappa, r_new, centre
-        self.work = np.empty(cap1)
+        self.work = np.empty(max(cap1, nb))  # (also the Schur complements of an append)
         self.a_ub, self.a_xb, self.a_qt, self.a_abt = map(_addr, (ub, xb, qt, abt))
         self.a_wb, self.a_ab, self.a_kb, self.a_work = map(
             _addr, (self.wb, self.ab, self.kb, self.work))
@@ -699,9 +758,34 @@ class Scratch:
         new point last), alpha and the terms in one compiled call
         (``l4a_gp_replace_point``). ``centre``: the current terms' centre; ``w``: the own
         buffer's view. Returns as :meth:`changed`; raises as :meth:`replace`."""
-        nb, d = self.nb, self.d
         if not (0 <= i < n <= self.cap):
             raise IndexError(f"replace: expected 0 <= i < n <= {self.cap}, got {i}, {n}")
+        return self._point(n, i, x_new, y_new, kappa, mean, centre, wts_logs2, yb)
+
+    def append_point(self, n: int, x_new: np.ndarray, y_new: np.ndarray, kappa: np.ndarray,
+                     mean: np.ndarray, centre: np.ndarray, wts_logs2: tuple[int, int | None],
+                     yb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`replace_point`'s append: ``x_new`` becomes point ``n`` of ``n + 1``
+        (``1 <= n < cap``); factor and ``w`` move to the ``(n + 1)`` layout in place (the
+        own ``w`` view becomes ``(B, n + 1)``: :attr:`w_view`). Returns alpha ``(B, n + 1)``
+        and the new centre; raises as :meth:`replace` (then nothing is changed)."""
+        if not (1 <= n < self.cap):
+            raise IndexError(f"append: expected 1 <= n < {self.cap}, got {n}")
+        out = self._point(n, -1, x_new, y_new, kappa, mean, centre, wts_logs2, yb)
+        self._wview = self.wb[:self.nb * (n + 1)].reshape(self.nb, n + 1)
+        return out
+
+    @property
+    def w_view(self) -> np.ndarray | None:
+        """The own buffer's ``w (B, n)`` view of the last change."""
+        return self._wview
+
+    def _point(self, n: int, i: int, x_new: np.ndarray, y_new: np.ndarray,
+               kappa: np.ndarray, mean: np.ndarray, centre: np.ndarray,
+               wts_logs2: tuple[int, int | None], yb: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """``l4a_gp_replace_point`` (``i = -1``: the append)."""
+        nb, d = self.nb, self.d
         if self.xb.shape[-1] != d or yb.shape != (self.cap, nb) or \
                 yb.dtype != np.float64 or not yb.flags.c_contiguous:
             raise ValueError("replace_point: expected the kernel inputs as the buffer's "
@@ -726,11 +810,13 @@ class Scratch:
         a_args, a_x, a_y = self._rp_addr
         status = self.lib.l4a_gp_replace_point(a_args, a_x, a_y)
         if status:
+            what = "append" if i < 0 else "replace"
             raise np.linalg.LinAlgError(
-                "Cholesky replace: expected a positive definite kernel matrix, got a "
+                f"Cholesky {what}: expected a positive definite kernel matrix, got a "
                 f"non-positive Schur complement for output {status - 1} (a duplicated "
                 "input with zero noise?)")
-        return self.ab[:nb * n].reshape(nb, n), self.small[2 * nb:].copy()
+        m = n + 1 if i < 0 else n
+        return self.ab[:nb * m].reshape(nb, m), self.small[2 * nb:].copy()
 
     def delete(self, n: int, i: int) -> None:
         """In place: point ``i`` out of the ``n`` (factor: leading ``(n-1, n-1)`` block of

@@ -363,6 +363,20 @@ class ExactPosterior(_Predicting):
     def append(self, x_new: np.ndarray, y_new: np.ndarray) -> None:
         """Add the point ``x_new: (nf,)`` with targets ``y_new: (ng,)`` (``O(n^2)``)."""
         ng, n = self.mean.shape[0], self._n
+        kern = self.kernel
+        if 0 < n < self.capacity and kern.family == "rbf" and kern.active_dims is None and \
+                self._t is not None:  # within the buffers: one compiled call (_native)
+            sc = self._native()
+            if sc is not None:
+                self.w = sc.w(self.w)
+                self.alpha, centre = sc.append_point(
+                    n, x_new, y_new, self._kappa(), self.mean, self._t.centre,
+                    sc.constants(kern, *self._kernel_constants()), self._ybuf)
+                self.w = sc.w_view
+                self._n = n + 1
+                self._version += 1
+                self._native_terms(centre)
+                return
         self._ensure_capacity(n + 1)
         r_new = y_new - self.mean
         if n:
