@@ -317,3 +317,31 @@ def test_online_write_back_in_place_matches_gpytorch(layout, batched):
         step(gp, model, lik, k == 2)
         step(*twin, k == 2)
     assert not np.array_equal(gp.training_data[0], twin[0].training_data[0])
+
+
+def test_process_of_one_pair_checks_as_the_batch_way():
+    """``process(z (nz,), y (ng,))`` of float64 arrays (the short way) rejects NaN / Inf
+    in ``z`` or ``y`` with the batch way's error and changes the set as a ``(1, nz)`` batch."""
+    from l4acados.models.features import FeatureSelector
+
+    def build():
+        model, lik = F.make_gp("multitask", "rbf", n=6, nf=2)
+        return GPyTorchResidualModel(model, lik, feature_selector=FeatureSelector([2, 0], nz=3),
+                                     data_strategy=OnlineLearningStrategy(7, seed=0))
+
+    one, batch = build(), build()
+    rng = np.random.default_rng(8)
+    for _ in range(3):
+        z, y = rng.uniform(-1, 1, 3), rng.uniform(-1, 1, 2)
+        one.process(z, y)
+        batch.process(z[None].copy(), y[None].copy())
+    for a, b in zip(one.training_data, batch.training_data, strict=True):
+        np.testing.assert_array_equal(a, b)
+    size = one.training_set.size
+    for bad_z, bad_y in ((np.array([0.1, np.nan, 0.2]), np.zeros(2)),  # a column not used
+                         (np.zeros(3), np.array([np.inf, 0.0]))):
+        with pytest.raises(NonFiniteError, match="process: [zy]"):
+            one.process(bad_z, bad_y)
+    with pytest.raises(ShapeError, match="process: y"):
+        one.process(np.zeros(3), np.zeros(3))
+    assert one.training_set.size == size

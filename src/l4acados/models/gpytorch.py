@@ -663,6 +663,13 @@ class GPyTorchResidualModel(ResidualModel):
 
     def process(self, z: np.ndarray, y: np.ndarray) -> None:
         """Hand the pairs ``(z (n, nz) or (nz,), y (n, ng) or (ng,))`` to the data strategies."""
+        nz, ng = self.input_dim, self._gp.ng
+        if type(z) is np.ndarray and type(y) is np.ndarray and z.dtype is _F64 and \
+                y.dtype is _F64 and z.shape == (nz,) and y.shape == (ng,) and \
+                math.isfinite(z.dot(z) + y.dot(y)):  # one finite pair: as below, shorter
+            feats = np.ascontiguousarray(self._features(z.reshape(1, nz)))
+            self._process(feats, y.reshape(1, ng))
+            return
         zz = np.asarray(z, dtype=np.float64)
         yy = np.asarray(y, dtype=np.float64)
         zz = zz[None, :] if zz.ndim == 1 else zz
@@ -672,7 +679,9 @@ class GPyTorchResidualModel(ResidualModel):
         if zz.shape[0] != yy.shape[0]:
             raise ResidualShapeError(f"process: expected as many targets as inputs, got "
                                      f"{yy.shape[0]} and {zz.shape[0]}")
-        feats = np.ascontiguousarray(self._features(zz))
+        self._process(np.ascontiguousarray(self._features(zz)), yy)
+
+    def _process(self, feats: np.ndarray, yy: np.ndarray) -> None:
         if self._threads.settled():  # the limit would change nothing
             for s in self._strategies:
                 s.process(feats, yy, self._editor)

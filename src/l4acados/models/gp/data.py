@@ -77,7 +77,7 @@ def _pinv(b: np.ndarray) -> np.ndarray:
     ``b`` is checked for finiteness (a cached one was; NaN never compares equal)."""
     if _PINV_CACHE:
         key, inv = _PINV_CACHE[0]
-        if key.shape == b.shape and (key == b).all():
+        if key.shape == b.shape and key.tobytes() == b.tobytes():  # (-0.0 vs 0.0: refit)
             return inv
     if not np.isfinite(b).all():
         raise NonFiniteError(_NON_FINITE)
