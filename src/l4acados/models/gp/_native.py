@@ -741,6 +741,7 @@ class Scratch:
         sm = self.small
         sm[:nb] = kappa
         sm[nb:2 * nb] = r_new
+        self._rp_keep = None  # (kappa written here: _point writes its own again)
         status = self.lib.l4a_chol_replace(nb, n, i, self.a_ub, self.a_kb, self.a_kappa,
                                            self.a_wb, self.a_rnew, self.a_work)
         if status:
@@ -802,10 +803,14 @@ class Scratch:
             self._rp_addr = (_addr(args), _addr(self._rp_x), _addr(self._rp_x) + 8 * d)
         centre = np.ascontiguousarray(centre, dtype=np.float64)
         a_w, a_l = wts_logs2
-        args[1], args[3], args[8], args[11] = n, i, _addr(yb), _addr(centre)
-        args[13], args[14] = a_w, 0 if a_l is None else a_l
-        self.small[:nb] = kappa
-        self._rp_mean[:] = mean
+        args[1], args[3], args[11] = n, i, _addr(centre)
+        if self.__dict__.get("_rp_keep") != (id(yb), id(kappa), id(mean), a_w, a_l):
+            # (kept arrays: the same objects keep their values, the posterior's own)
+            args[8], args[13], args[14] = _addr(yb), a_w, 0 if a_l is None else a_l
+            self.small[:nb] = kappa
+            self._rp_mean[:] = mean
+            self._rp_keep = (id(yb), id(kappa), id(mean), a_w, a_l)
+            self._rp_refs = (yb, kappa, mean)  # alive while their ids are the key
         self._rp_x[:d], self._rp_x[d:] = x_new, y_new
         a_args, a_x, a_y = self._rp_addr
         status = self.lib.l4a_gp_replace_point(a_args, a_x, a_y)

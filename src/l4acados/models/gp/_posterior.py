@@ -351,7 +351,11 @@ class ExactPosterior(_Predicting):
         return cross_one(self._t, x_new if ad is None else x_new[ad])
 
     def _kappa(self) -> np.ndarray:
-        return self.kernel.outputscale + self.noise
+        """A new point's prior variance plus noise ``(ng,)`` (computed once per kernel)."""
+        kp = self.__dict__.get("_kp")
+        if kp is None or kp[0] is not self.kernel:
+            kp = self._kp = (self.kernel, self.kernel.outputscale + self.noise)
+        return kp[1]
 
     def _ensure_capacity(self, n: int) -> None:
         if n > self.capacity:
