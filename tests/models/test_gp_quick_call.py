@@ -227,3 +227,18 @@ def test_thread_limit_settled():
         with lim:
             assert lim.settled()  # inside the block
         assert not lim.settled()
+
+
+def test_quick_call_after_the_training_set_emptied_gives_the_prior():
+    model, lik = F.make_gp("multitask", "rbf", n=3)
+    gp = GPyTorchResidualModel(model, lik, data_strategy=OnlineLearningStrategy(5, seed=0))
+    z = _z()
+    _quick_or_skip(gp, z)
+    for _ in range(3):
+        gp.training_set.remove(0)
+    out = gp.evaluate(z, covariance=True)  # no data: the prior
+    np.testing.assert_allclose(out.value, np.broadcast_to(gp._exact.mean, out.value.shape))
+    np.testing.assert_array_equal(out.jacobian, 0.0)
+    x_new = np.array([0.1, -0.2, 0.3])
+    gp.process(x_new, np.array([0.5, -0.5]))
+    _same(gp.evaluate(z, covariance=True), _full(gp, z, covariance=True))

@@ -534,13 +534,13 @@ class Plan:
                                                             noise)
         return entry
 
-    def adopt(self, terms: Terms) -> bool:
+    def adopt(self, terms: Terms | None) -> bool:
         """Take ``terms`` (new values on the buffers of this plan's terms, the same
         hyperparameters: equal ``layout``) in place of :attr:`terms`; ``False`` (nothing
         changed) where they are not such terms (a new plan is needed)."""
         if terms is self.terms:
             return True
-        if terms.layout is None or self.terms.layout != terms.layout:
+        if terms is None or terms.layout is None or self.terms.layout != terms.layout:
             return False
         self.terms = terms
         if self.fused is not None and self.fused_terms is not terms:
