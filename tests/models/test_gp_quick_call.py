@@ -242,3 +242,29 @@ def test_quick_call_after_the_training_set_emptied_gives_the_prior():
     x_new = np.array([0.1, -0.2, 0.3])
     gp.process(x_new, np.array([0.5, -0.5]))
     _same(gp.evaluate(z, covariance=True), _full(gp, z, covariance=True))
+
+
+def test_quick_call_is_made_again_for_a_new_plan(monkeypatch):
+    """Appends beyond the buffers (they grow by doubling: new plans) and a hyperparameter
+    change (a new posterior): the next calls take the quick way again."""
+    model, lik = F.make_gp("multitask", "rbf", n=4)
+    gp = GPyTorchResidualModel(model, lik)
+    z = _z()
+    first = _quick_or_skip(gp, z)
+    rng = np.random.default_rng(2)
+    for _ in range(6):
+        x_new = rng.uniform(-1, 1, 3)
+        gp.training_set.append(x_new, np.sin(x_new[:2]))
+        gp.evaluate(z, covariance=True)
+        quick = gp._quick[z.shape]
+        seen = _calls(quick, monkeypatch)
+        _same(gp.evaluate(z, covariance=True), _full(gp, z, covariance=True))
+        assert len(seen) == 1
+    assert quick is not first
+    model.covar_module.base_kernel.raw_lengthscale.data.mul_(0.9)
+    gp.evaluate(z, covariance=True)
+    quick = gp._quick[z.shape]
+    assert quick.post is gp._exact
+    seen = _calls(quick, monkeypatch)
+    gp.evaluate(z, covariance=True)
+    assert len(seen) == 1

@@ -508,13 +508,20 @@ class GPyTorchResidualModel(ResidualModel):
         if type(out) is _FastEvaluation and out.value.shape[0] == z.shape[0] and \
                 (out.jacobian is None or out.jacobian.shape[2] == z.shape[1]) and \
                 math.isfinite(np.add.reduce(out.value.base)):
-            if z.shape not in self._quick:
-                quick = _QuickCall.make(self, z.shape)
+            old = self._quick.get(z.shape)
+            if old is None or old.plan is not self._exact_plan(z.shape[0]):
+                quick = _QuickCall.make(self, z.shape)  # new, or for a new plan
                 if quick is not None:
                     self._quick[z.shape] = quick
+                else:
+                    self._quick.pop(z.shape, None)
             return out
         return validated(out, z.shape[0], z.shape[1], self.output_dim, jacobian, covariance,
                           type(self).__name__)
+
+    def _exact_plan(self, N: int) -> Any:
+        """The exact posterior's plan for ``N`` stages (``None``: none)."""
+        return None if self._exact is None else self._exact._plans.get(N)
 
     def _evaluate(self, z, *, jacobian, covariance):
         with self._threads:
