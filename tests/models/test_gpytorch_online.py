@@ -247,3 +247,101 @@ def test_strategy_arguments():
     gp = GPyTorchResidualModel(model, lik)
     with pytest.raises(ShapeError, match="process: y"):
         gp.process(np.zeros(3), np.zeros(3))
+
+
+def _gpytorch_data(gp, model) -> tuple[np.ndarray, np.ndarray]:
+    """The training set as the GPyTorch model(s) hold it, as ``(X (n, nf), Y (n, ng))``."""
+    models = model if isinstance(model, list) else (
+        list(model.models) if isinstance(model, gpytorch.models.IndependentModelList)
+        else [model])
+    x = models[0].train_inputs[0]
+    x = (x[0] if x.dim() == 3 else x).numpy()
+    if len(models) > 1:
+        y = np.stack([m.train_targets.numpy() for m in models], 1)
+    else:
+        t = models[0].train_targets.numpy()
+        y = t[:, None] if t.ndim == 1 else (t.T if gp._gp.layout == "batch" else t)
+    return x.copy(), y.copy()
+
+
+@pytest.mark.parametrize("layout,batched", [("multitask", False), ("batch", False),
+                                            ("batch", True), ("single", False),
+                                            ("list", False)])
+def test_online_write_back_in_place_matches_gpytorch(layout, batched):
+    """Replacements at capacity write into the model's own tensors in place
+    (``GPyTorchGP.write_train_data``): GPyTorch's data and its own posterior follow every
+    change (also when its prediction state was cached in between), a user's new training
+    tensors are written into afterwards (not the old ones), a copy writes into its own."""
+    import copy
+
+    model, lik = F.make_gp(layout, "rbf", n=8, batched_inputs=batched)
+    ng = 1 if layout == "single" else 2
+    gp = GPyTorchResidualModel(model, lik, data_strategy=OnlineLearningStrategy(8, seed=2))
+    z = np.random.default_rng(5).uniform(-2, 2, (4, 3))
+    rng = np.random.default_rng(6)
+
+    def step(g, m, lk, check_gpytorch):
+        x = rng.uniform(-2, 2, 3)
+        g.process(x, np.sin(x[:ng]))
+        xg, yg = _gpytorch_data(g, m)
+        xt, yt = g.training_data
+        np.testing.assert_array_equal(xg, xt)
+        np.testing.assert_array_equal(yg, yt)
+        if check_gpytorch:  # GPyTorch's own prediction (caches its state) vs ours
+            mean, var = F.gpytorch_predict(m, lk, z)
+            ev = g.evaluate(z, covariance=True)
+            np.testing.assert_allclose(ev.value, mean, atol=TOL)
+            np.testing.assert_allclose(np.diagonal(ev.covariance, axis1=1, axis2=2), var,
+                                       atol=TOL)
+
+    for k in range(6):
+        step(gp, model, lik, k % 2 == 1)
+    assert gp._gp._installed is not None  # the in-place write is in use
+    models = model if isinstance(model, list) else (
+        list(model.models) if layout == "list" else [model])
+    old = [(m.train_inputs[0], m.train_targets) for m in models]
+    before = [(a.clone(), b.clone()) for a, b in old]
+    xs, ys = gp.training_data  # the user installs new tensors with the same data
+    for j, m in enumerate(models):
+        yj = ys if layout == "multitask" else ys.T if layout == "batch" else ys[:, j]
+        xj = torch.from_numpy(xs.copy())
+        if m.train_inputs[0].dim() == 3:
+            xj = xj.expand(ng, *xj.shape)
+        m.set_train_data(xj, torch.from_numpy(np.ascontiguousarray(yj).copy()), strict=False)
+    for k in range(3):
+        step(gp, model, lik, k == 2)
+    for (a, b), (a0, b0) in zip(old, before, strict=True):  # the old tensors untouched
+        assert torch.equal(a, a0) and torch.equal(b, b0)
+    twin = copy.deepcopy((gp, model, lik))
+    for k in range(3):
+        step(gp, model, lik, k == 2)
+        step(*twin, k == 2)
+    assert not np.array_equal(gp.training_data[0], twin[0].training_data[0])
+
+
+def test_process_of_one_pair_checks_as_the_batch_way():
+    """``process(z (nz,), y (ng,))`` of float64 arrays (the short way) rejects NaN / Inf
+    in ``z`` or ``y`` with the batch way's error and changes the set as a ``(1, nz)`` batch."""
+    from l4acados.models.features import FeatureSelector
+
+    def build():
+        model, lik = F.make_gp("multitask", "rbf", n=6, nf=2)
+        return GPyTorchResidualModel(model, lik, feature_selector=FeatureSelector([2, 0], nz=3),
+                                     data_strategy=OnlineLearningStrategy(7, seed=0))
+
+    one, batch = build(), build()
+    rng = np.random.default_rng(8)
+    for _ in range(3):
+        z, y = rng.uniform(-1, 1, 3), rng.uniform(-1, 1, 2)
+        one.process(z, y)
+        batch.process(z[None].copy(), y[None].copy())
+    for a, b in zip(one.training_data, batch.training_data, strict=True):
+        np.testing.assert_array_equal(a, b)
+    size = one.training_set.size
+    for bad_z, bad_y in ((np.array([0.1, np.nan, 0.2]), np.zeros(2)),  # a column not used
+                         (np.zeros(3), np.array([np.inf, 0.0]))):
+        with pytest.raises(NonFiniteError, match="process: [zy]"):
+            one.process(bad_z, bad_y)
+    with pytest.raises(ShapeError, match="process: y"):
+        one.process(np.zeros(3), np.zeros(3))
+    assert one.training_set.size == size

@@ -176,9 +176,8 @@ class _Predicting:
         """The :class:`Plan` for ``N`` stages (built when the terms or ``imap`` changed)."""
         plan = self._plans.get(N)
         terms = self._terms()
-        if plan is not None and plan.terms is not terms and plan.imap is imap and \
-                terms.layout is not None and plan.terms.layout == terms.layout:
-            plan.terms = terms  # same buffers, same hyperparameters: only values changed
+        if plan is not None and plan.imap is imap:
+            plan.adopt(terms)  # same buffers, same hyperparameters: only values changed
         if plan is None or plan.terms is not terms or plan.imap is not imap:
             plan = Plan.build(terms, imap, N, self._workspace)
             self._plans[N] = plan
@@ -352,7 +351,11 @@ class ExactPosterior(_Predicting):
         return cross_one(self._t, x_new if ad is None else x_new[ad])
 
     def _kappa(self) -> np.ndarray:
-        return self.kernel.outputscale + self.noise
+        """A new point's prior variance plus noise ``(ng,)`` (computed once per kernel)."""
+        kp = self.__dict__.get("_kp")
+        if kp is None or kp[0] is not self.kernel:
+            kp = self._kp = (self.kernel, self.kernel.outputscale + self.noise)
+        return kp[1]
 
     def _ensure_capacity(self, n: int) -> None:
         if n > self.capacity:
@@ -364,6 +367,20 @@ class ExactPosterior(_Predicting):
     def append(self, x_new: np.ndarray, y_new: np.ndarray) -> None:
         """Add the point ``x_new: (nf,)`` with targets ``y_new: (ng,)`` (``O(n^2)``)."""
         ng, n = self.mean.shape[0], self._n
+        kern = self.kernel
+        if 0 < n < self.capacity and kern.family == "rbf" and kern.active_dims is None and \
+                self._t is not None:  # within the buffers: one compiled call (_native)
+            sc = self._native()
+            if sc is not None:
+                self.w = sc.w(self.w)
+                self.alpha, centre = sc.append_point(
+                    n, x_new, y_new, self._kappa(), self.mean, self._t.centre,
+                    sc.constants(kern, *self._kernel_constants()), self._ybuf)
+                self.w = sc.w_view
+                self._n = n + 1
+                self._version += 1
+                self._native_terms(centre)
+                return
         self._ensure_capacity(n + 1)
         r_new = y_new - self.mean
         if n:
