@@ -296,10 +296,55 @@ def test_one_step_calibration_known_answer():
         res = one_step_calibration(log, fit, nom, model_dt=0.1, W=W)
         z = (Y - offset) / np.sqrt(s_y ** 2 * c + w)
         np.testing.assert_allclose(res["z"], z, rtol=1e-9, atol=1e-12)
+        # the parts of the variance: squared error, latent, noise (per cycle and output)
+        np.testing.assert_allclose(res["parts"][:, :, 0], (Y - offset) ** 2, rtol=1e-9,
+                                   atol=1e-20)
+        np.testing.assert_allclose(res["parts"][:, :, 1], np.tile(s_y ** 2 * c, (n, 1)),
+                                   rtol=1e-12)
+        np.testing.assert_allclose(res["parts"][:, :, 2], np.tile(w, (n, 1)), rtol=1e-12,
+                                   atol=0.0)
         for j, name in enumerate(("v", "beta", "omega", "delta")):
             assert res["outputs"][name]["n"] == n
             assert res["outputs"][name]["coverage"]["95"] == pytest.approx(
                 np.mean(np.abs(z[:, j]) <= 1.959963984540054))
+
+
+def test_variance_decomposition_known_answer():
+    """Errors e = (1, 2, 3, 4) σ_a with a latent part σ_a² and a noise part 2 σ_a²:
+    coverage |e| <= 1.96 σ of the latent alone 1/4 (e <= 1.96 σ_a), of the noise alone
+    2/4 (e <= 2.77 σ_a), of both 3/4 (e <= 3.39 σ_a); means and the noise share (2/3)
+    written out; a zero variance covers a zero error only."""
+    from l4acados.examples.lane_change.closed_loop import variance_decomposition
+
+    sa2 = np.array([1e-6, 4e-8, 1e-4, 2.5e-7])  # one σ_a² per output
+    k = np.arange(1.0, 5.0)[:, None]
+    parts = np.stack([k ** 2 * sa2, np.tile(sa2, (4, 1)), np.tile(2 * sa2, (4, 1))],
+                     axis=-1)
+    dec = variance_decomposition(parts)
+    assert list(dec) == ["v", "beta", "omega", "delta"]
+    for j, d in enumerate(dec.values()):
+        assert d["mse"] == pytest.approx(7.5 * sa2[j], rel=1e-12)
+        assert d["latent"] == pytest.approx(sa2[j], rel=1e-12)
+        assert d["noise"] == pytest.approx(2 * sa2[j], rel=1e-12)
+        assert d["noise_share"] == pytest.approx(2 / 3, rel=1e-12)
+        assert (d["coverage_latent"], d["coverage_noise"], d["coverage"]) == (0.25, 0.5, 0.75)
+    parts[:, :, 2] = 0.0  # no noise: the noise alone covers nothing (the errors are > 0)
+    parts[0, :, 0] = 0.0  # ... except a zero error
+    dec = variance_decomposition(parts)
+    assert all(d["coverage_noise"] == 0.25 and d["noise_share"] == 0.0 for d in dec.values())
+    with pytest.raises(ValueError, match="expected shape"):
+        variance_decomposition(parts[:, :3])
+
+
+def test_noise_at_bound_flags_outputs_held_at_min_noise():
+    from types import SimpleNamespace
+
+    from l4acados.examples.lane_change.experiment import NOISE_BOUND_MARGIN, noise_at_bound
+
+    fit = SimpleNamespace(hyperparameters={"noise": [1.2e-6, 1e-6, 2e-6, 2e-5]})
+    assert noise_at_bound(fit, 1e-6) == [True, True, False, False]
+    assert noise_at_bound(fit, 1e-9) == [False] * 4
+    assert NOISE_BOUND_MARGIN * 1e-6 > 1.2e-6
 
 
 # ----------------------------------------------------------------------------- experiment
@@ -405,31 +450,76 @@ def test_every_zogpmpc_run_has_its_calibration(quick_run):
                 assert out["n"] == zo["cycles"] - 5
             assert out["n"] > 700
             assert 0.5 < out["coverage"]["95"] <= out["coverage"]["99"] <= 1.0
+        # the variance decomposition covers what the z-scores cover, and the noise part is
+        # the controller's Σ_w (the GP's learned noise, s_y² σ_n²)
+        dec = c["decomposition"]
+        for name, out in c["outputs"].items():
+            assert dec[name]["coverage"] == pytest.approx(out["coverage"]["95"], abs=1e-12)
+            assert dec[name]["coverage_latent"] <= dec[name]["coverage"]
+            assert dec[name]["coverage_noise"] <= dec[name]["coverage"]
+        gp = res["gp"]["paper+rates/" + ("plain" if "nominal run" in key else "excited/seed0")]
+        np.testing.assert_allclose([dec[n]["noise"] for n in c["outputs"]],
+                                   np.square(gp["process_noise_std"]), rtol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def five_seeds(tmp_path_factory):
+    """The quick study over 5 excitation seeds, excited data only (the calibration claims
+    are over seeds: one run is ~800 strongly correlated steps)."""
+    pytest.importorskip("gpytorch")
+    from _cli import run_cli
+
+    out = tmp_path_factory.mktemp("lane_change_5")
+    run_cli(["lane-change", "--quick", "--seeds", "5", "--datasets", "excited", "--out",
+             str(out), "--no-progress"], tmp_path_factory.mktemp("cwd5"))
+    return json.loads((out / "results.json").read_text())
 
 
 @pytest.mark.slow
-def test_excited_data_row_is_calibrated(quick_run):
-    """Issue 22: the one-step predictions of the default row (GP inputs with the input
-    rates, data from the excited run, the learned noise as Σ_w) cover the realized
-    residual of every output near the 95 % level, on its own closed loop and on a
-    held-out identification run. One run of ~800 strongly correlated steps: loose
-    bounds (the 5-seed study is in the README). With the paper's six inputs and the
-    noise dropped (the setup before), δ had z std 1.39 and 79 % coverage here."""
+def test_excited_data_row_is_calibrated_over_five_seeds(five_seeds):
+    """Issue 22, pooled over 5 seeds (~4000 steps a row): the default row's one-step
+    predictions (GP inputs with the input rates, data from the excited run, the learned
+    noise as Σ_w) are calibrated on a held-out identification run (92.3 / 95.3 / 94.9 /
+    93.3 % for v / β / ω / δ) and, for β and ω, along the zoGPMPC closed loop (94.9 /
+    96.5 %); v and δ stay conservative there (97.5 / 98.2 %: their latent variance alone
+    covers 96.5 / 96.7 %, see lane_change/simulate.py) but are not under-covered. With the
+    noise held at the earlier bound 1e-6 β and ω were 99.1 / 98.1 % on the closed loop and
+    98.0 / 96.9 % on the held-out run (over the upper bounds here). Fig. 6's claim on every
+    seed: no boundary violation."""
     from l4acados.examples.lane_change.experiment import HELD_OUT_SUFFIX
     from l4acados.examples.lane_change.simulate import label
 
-    calib = quick_run[1]["calibration"]
+    calib = five_seeds["calibration"]
     row = label("paper+rates", "excited")
-    for key in (row, row + HELD_OUT_SUFFIX):
-        for name, c in calib[key]["outputs"].items():
-            assert 0.85 <= c["coverage"]["95"], (key, name, c)
-            assert 0.93 <= c["coverage"]["99"], (key, name, c)
-            assert 0.4 < c["std"] < 1.25, (key, name, c)
-            assert abs(c["mean"]) < 1.0, (key, name, c)
-    for name, c in calib[row + HELD_OUT_SUFFIX]["outputs"].items():  # where it was trained
-        assert 0.9 <= c["coverage"]["95"], (name, c)  # β: 98.4 % (PyPI), 99.4 % (v0.6)
-        assert 0.6 < c["std"] < 1.2, (name, c)
-        assert abs(c["mean"]) < 0.6, (name, c)
+    held_out, closed = calib[row + HELD_OUT_SUFFIX], calib[row]
+    assert held_out["runs"] == closed["runs"] == 5
+    for name, c in held_out["outputs"].items():
+        assert 0.90 <= c["coverage"]["95"] <= 0.975, (name, c)
+        assert 0.97 <= c["coverage"]["99"], (name, c)
+        assert 0.85 < c["std"] < 1.15 and abs(c["mean"]) < 0.3, (name, c)
+    for name, c in closed["outputs"].items():
+        upper = 0.975 if name in ("beta", "omega") else 0.99
+        assert 0.92 <= c["coverage"]["95"] <= upper, (name, c)
+        assert 0.97 <= c["coverage"]["99"], (name, c)
+    runs = five_seeds["robustness"][row]
+    assert len(runs) == 5
+    assert all(r["completed"] and r["boundary_violations"] == 0 for r in runs)
+
+
+@pytest.mark.slow
+def test_fitted_noise_is_an_estimate_not_its_lower_bound(quick_run):
+    """Issue 22: the simulation is noise-free, and the maximum-likelihood noise of β and ω
+    lies near 5e-7-1e-6 (standardized). With the earlier lower bound min_noise = 1e-6 the
+    fit stopped at the bound on 4 of 5 seeds (seed 0: 1.26e-6 and 1.31e-6), the noise was
+    the bound, and the predictive variance near the data, which scales with it, over-
+    covered the closed loop (β, ω 99.1 / 98.1 % at 95 %, 5 seeds; with the bound at 1e-9:
+    94.9 / 96.5 %). Every GP row's fitted noise stays clear of its bound."""
+    gp = quick_run[1]["gp"]
+    assert gp["min_noise"] <= 1e-8
+    rows = [k for k, v in gp.items() if isinstance(v, dict) and "noise_at_lower_bound" in v]
+    assert set(rows) == {"paper+rates/excited/seed0", "paper+rates/plain"}
+    for key in rows:
+        assert not any(gp[key]["noise_at_lower_bound"]), (key, gp[key]["hyperparameters"])
 
 
 @pytest.mark.slow

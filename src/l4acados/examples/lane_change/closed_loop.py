@@ -65,7 +65,7 @@ from l4acados.examples.lane_change.model import (
 
 __all__ = ["RESIDUAL_NAMES", "ClosedLoopLog", "InputExcitation", "compute_metrics",
            "gp_training_data", "one_step_calibration", "one_step_residuals",
-           "run_closed_loop", "start_state"]
+           "run_closed_loop", "start_state", "variance_decomposition"]
 
 #: the GP outputs: residuals of these states (the columns of B_d)
 RESIDUAL_NAMES = ("v", "beta", "omega", "delta")
@@ -312,8 +312,10 @@ def one_step_calibration(log: ClosedLoopLog, fit: Any, nominal: VehicleParameter
     s_y^2 \odot \tilde\sigma^2 + \operatorname{diag}(B_d^\top W B_d))` of ``fit``
     (:class:`.gp.FittedResidualGP`, the latent variance the controller propagates;
     ``W``: its process noise :math:`Σ_w`, default none); returns ``{"outputs": {name:
-    calibration}, "z": (n, 4)}`` (:func:`l4acados.study.stats.calibration`), ``None`` for
-    a run shorter than one model step."""
+    calibration}, "z": (n, 4), "parts": (n, 4, 3)}`` (:func:`l4acados.study.stats.
+    calibration`; ``parts``: the squared error, the latent variance and the noise variance
+    per cycle and output, for :func:`variance_decomposition`), ``None`` for a run shorter
+    than one model step."""
     from l4acados.study.stats import calibration, z_scores
 
     m = int(round(model_dt / log.dt))
@@ -325,9 +327,43 @@ def one_step_calibration(log: ClosedLoopLog, fit: Any, nominal: VehicleParameter
     s_y = np.asarray(fit.target_scale, dtype=float)
     mean = ev.value * s_y
     var = np.diagonal(ev.covariance, axis1=1, axis2=2) * s_y ** 2
+    latent = var.copy()
+    noise = np.zeros_like(var)
     if W is not None:
         Bd = residual_matrix()
-        var = var + np.diag(Bd.T @ np.asarray(W, dtype=float) @ Bd)[None, :]
+        noise = noise + np.diag(Bd.T @ np.asarray(W, dtype=float) @ Bd)[None, :]
+        var = var + noise
     z = z_scores(Y, mean, var)
     return {"outputs": {name: calibration(z[:, j]) for j, name in enumerate(RESIDUAL_NAMES)},
-            "z": z}
+            "z": z, "parts": np.stack([(Y - mean) ** 2, latent, noise], axis=-1)}
+
+
+def variance_decomposition(parts: np.ndarray) -> dict[str, dict[str, float]]:
+    r"""Which part of the one-step predictive variance meets the realized error, per
+    residual state, from ``parts (n, 4, 3)`` = :math:`(e_k^2, σ^2_{lat,k}, σ^2_{n})` of
+    :func:`one_step_calibration` (:math:`e_k = y_k - μ_k`):
+
+    ``mse`` :math:`\overline{e^2}`, ``latent`` :math:`\overline{σ^2_{lat}}` and
+    ``noise`` :math:`\overline{σ^2_n}` (means), ``noise_share`` the median of
+    :math:`σ^2_n / (σ^2_{lat} + σ^2_n)`, and the 95 % coverage of the latent variance
+    alone (``coverage_latent``), of the noise alone (``coverage_noise``) and of both
+    (``coverage``): a part alone that already covers more than 95 % is larger than the
+    error it stands for.
+    """
+    parts = np.asarray(parts, dtype=float)
+    if parts.ndim != 3 or parts.shape[1:] != (len(RESIDUAL_NAMES), 3):
+        raise ValueError(f"parts: expected shape (n, {len(RESIDUAL_NAMES)}, 3), got "
+                         f"{parts.shape}")
+    e2, lat, noise = parts[:, :, 0], parts[:, :, 1], parts[:, :, 2]
+
+    def cover(v):  # |e| <= Φ⁻¹(0.975) σ (a zero variance covers a zero error only)
+        return np.mean(e2 <= 1.959963984540054 ** 2 * v, axis=0)
+
+    tot = lat + noise
+    share = np.median(np.divide(noise, tot, out=np.zeros_like(tot), where=tot > 0), axis=0)
+    c_all, c_lat, c_noise = cover(tot), cover(lat), cover(noise)
+    return {name: {"mse": float(np.mean(e2[:, j])), "latent": float(np.mean(lat[:, j])),
+                   "noise": float(np.mean(noise[:, j])), "noise_share": float(share[j]),
+                   "coverage": float(c_all[j]), "coverage_latent": float(c_lat[j]),
+                   "coverage_noise": float(c_noise[j])}
+            for j, name in enumerate(RESIDUAL_NAMES)}

@@ -10,7 +10,10 @@ every control cycle, as z-scores per residual state. :math:`Σ_w` is the GP's le
 (``gp_noise="learned"``). For GP data from an excited run the same check runs on a
 held-out identification run (excitation seed + :data:`HELD_OUT_SEED_OFFSET`): the GP's
 calibration where it was trained, next to the closed loop's (:mod:`.simulate` has the
-numbers).
+numbers). Each check also splits the predictive variance into its latent and noise parts
+against the realized squared error (:func:`.closed_loop.variance_decomposition`), and
+``result["gp"][key]["noise_at_lower_bound"]`` flags outputs whose fitted noise is held at
+its lower bound ``min_noise`` (:func:`noise_at_bound`; logged as a warning).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from l4acados.examples.lane_change.closed_loop import (
+    RESIDUAL_NAMES,
     ClosedLoopLog,
     InputExcitation,
     compute_metrics,
@@ -46,7 +50,8 @@ from l4acados.examples.lane_change.model import (
     true_vehicle,
 )
 
-__all__ = ["GP_FEATURE_SETS", "GP_NOISE_MODES", "label", "run_experiment"]
+__all__ = ["GP_FEATURE_SETS", "GP_NOISE_MODES", "NOISE_BOUND_MARGIN", "label", "noise_at_bound",
+           "run_experiment"]
 
 logger = logging.getLogger(__name__)
 
@@ -81,7 +86,7 @@ def run_experiment(*, quick: bool = False, features: tuple[str, ...] = ("paper+r
                    datasets: tuple[str, ...] = ("excited", "plain"),
                    excitation: float = 0.05, seeds: tuple[int, ...] | None = None,
                    n_points: int = 136, probability: float = 0.95,
-                   gp_iterations: int = 200, min_noise: float = 1e-6,
+                   gp_iterations: int = 200, min_noise: float = 1e-9,
                    gp_noise: str = "learned",
                    exact_reference: bool | None = None, cache_dir: str | os.PathLike | None = None,
                    progress: bool = False) -> dict[str, Any]:
@@ -191,7 +196,15 @@ def run_experiment(*, quick: bool = False, features: tuple[str, ...] = ("paper+r
                 "target_scale": fit.target_scale.tolist(),
                 "process_noise_std": np.sqrt(np.diag(fit.process_noise())[3:7]).tolist(),
                 "linear_r2_of_targets": linear_explained_variance(
-                    Z, Y, GP_FEATURE_SETS[f]).tolist()}
+                    Z, Y, GP_FEATURE_SETS[f]).tolist(),
+                "noise_at_lower_bound": noise_at_bound(fit, min_noise)}
+            if any(gp_info[key]["noise_at_lower_bound"]):
+                logger.warning("%s: the GP's fitted noise is at its lower bound min_noise = "
+                               "%g for %s: it is the bound, not an estimate, and the "
+                               "predictive variance near the data scales with it", key,
+                               min_noise, ", ".join(n for n, b in zip(
+                                   RESIDUAL_NAMES, gp_info[key]["noise_at_lower_bound"],
+                                   strict=True) if b))
             if first:
                 gp_info["spectral_radius_at_start"][f"nominal + GP ({key})"] = rho
             W = fit.process_noise() if gp_noise == "learned" else None
@@ -212,6 +225,18 @@ def run_experiment(*, quick: bool = False, features: tuple[str, ...] = ("paper+r
     return {"course": course, "settings": settings, "logs": logs, "metrics": metrics,
             "robustness": robustness, "gp": gp_info, "probability": probability,
             "gp_iterations": gp_iterations, "calibration": calibration}
+
+
+#: a fitted noise below this multiple of its lower bound counts as held at the bound
+NOISE_BOUND_MARGIN = 1.5
+
+
+def noise_at_bound(fit: Any, min_noise: float) -> list[bool]:
+    """Per GP output: is the fitted (standardized) likelihood noise of ``fit``
+    (:class:`.gp.FittedResidualGP`) held at its lower bound ``min_noise`` (below
+    :data:`NOISE_BOUND_MARGIN` times it)? There the noise is the bound, not an estimate."""
+    noise = np.asarray(fit.hyperparameters["noise"], dtype=float)
+    return [bool(n < NOISE_BOUND_MARGIN * min_noise) for n in noise]
 
 
 def label(features: str, dataset: str) -> str:

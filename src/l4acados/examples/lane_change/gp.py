@@ -65,7 +65,7 @@ class FittedResidualGP:
 
 
 def fit_residual_gp(Z: np.ndarray, Y: np.ndarray, *, iterations: int = 200, lr: float = 0.1,
-                    min_noise: float = 1e-6, seed: int = 0,
+                    min_noise: float = 1e-9, seed: int = 0,
                     feature_indices: np.ndarray | None = None,
                     mean: str = "constant") -> FittedResidualGP:
     """Fit the GPs on ``Z (D, nz)``, ``Y (D, 4)``; ``min_noise`` bounds the standardized

@@ -50,26 +50,61 @@ Eq. 3. It is the controller's process noise, :math:`Σ_w = B_d\operatorname{diag
 with the latent variance plus this noise: counted once, as the controller propagates it
 (``--gp-noise latent``: Σ_w = 0 and the latent variance alone, the earlier setup).
 
-Measured (``--quick --seeds 5``, pooled, coverage of the 95 % interval for v / β / ω / δ,
-z std): on a *held-out identification run* (same excitation, another seed: the training
-distribution) the GP is calibrated, 92.3 / 98.0 / 96.9 / 93.3 %, z std 0.82–1.07; along
-the *zoGPMPC closed loop* it is conservative, 97.5 / 99.1 / 98.1 / 98.3 %, z std
-0.69–0.81, z mean −0.22 to +0.38 (per seed 90–100 %). The closed loop leaves the training
-distribution, and is easier to predict: its RMS one-step error is 0.27–0.58× the one on
-the held-out identification run (seeds 0–2, all outputs but δ on seed 2: 1.23×; its
-inputs are smooth, the excitation's steps within a model step are gone), while the GP's
-latent variance there is 0.7–4.6× larger (the path runs between the training points),
-and β and ω are biased where it leaves the data. Not fixed by
-more data from the closed loop itself (a second round with 68 + 68 points from the
-identification run and the first zoGPMPC run: β, ω 100 %, δ 98 %; 136 points from the
-zoGPMPC run alone: the noise fit goes to its floor and β, ω fall to 75–80 %) nor by a
-converged hyperparameter fit (1000 instead of 200 Adam steps: the same picture), nor by
-half the excitation (``--excitation 0.025``, 3 seeds: δ 75 %, β 100 %). The row
-with data from the nominal run is not calibrated either (v / β / ω / δ 93.9 / 100 / 100 /
-72.6 %, δ z std 1.59): its noise-free data are nearly collinear and the nominal run is far
-from the zoGPMPC closed loop. The paper leaves open how its GP's uncertainty compares
-with the realized residual; what it states (constraint satisfaction at p = 95 %, the
-improvement over the nominal MPC) holds for every seed here.
+Measured (``--quick --seeds 5``, pooled, coverage of the 95 % interval for v / β / ω / δ;
+``results.md`` has the tables, with the *variance decomposition*
+(:func:`.closed_loop.variance_decomposition`): the mean squared one-step error against the
+latent and the noise part, and what each part alone covers):
+
+- *The noise's lower bound* (found this round). The simulation is noise-free: what the GP
+  inputs leave unexplained in β and ω is tiny, and the maximum-likelihood noise of these
+  outputs is 4.8e-7 to 1.0e-6 (standardized; 1000 instead of 200 Adam steps: the same).
+  With the earlier lower bound ``min_noise = 1e-6`` the fit stopped at the bound on 4 of 5
+  seeds (and on the nominal-data row's β, ω, δ): the noise was the bound, not an
+  estimate, and the latent variance near the training data, which scales with the
+  noise, with it. The bound is now 1e-9 (``--min-noise``, a numerical guard that does not
+  bind; a fit held at it is flagged in ``results.json`` and logged). Closed loop, β / ω:
+  99.1 / 98.1 % → **94.9 / 96.5 %** (z std 0.75 / 0.81 → 0.90 / 0.89); held-out
+  identification run 98.0 / 96.9 % → 95.3 / 94.9 %; v and δ unchanged (their noise is
+  fitted, 20-470× above the old bound). Per seed the closed loop's β, ω coverage spreads
+  over 75-100 % (one run is ~800 strongly correlated steps), the pooled figure is the
+  summary.
+- *v and δ stay conservative on the closed loop*: 97.5 / 98.2 % (z std 0.70 / 0.75;
+  held-out identification run 92.3 / 93.3 %, z std 1.07 / 1.05). The decomposition bounds
+  it: on the closed loop the latent variance *alone* already covers 96.5 / 96.7 % (mean
+  latent variance 2.1× / 0.96× the mean squared error), the noise adds the rest (noise
+  share, median: 0.18 / 0.43); on the held-out identification run the latent variance
+  alone covers 84.8 / 71.6 % and the noise is needed (both: 92.3 / 93.3 %). A constant
+  noise cannot serve both: the residual's unexplained part is heteroscedastic — on the
+  identification run the one-step error per σ_n grows from 0.7 to 3.5 across the
+  quartiles of |δ̇_des| and with the input's variation within a model step (the
+  excitation's steps; 5× larger RMS than on the closed loop) — and the closed loop runs
+  where the identification data are sparse (v 8.26-8.40 m/s against 7.27-8.22 m/s, 5-95 %:
+  the nominal MPC of the identification run loses speed, its model lacks the drivetrain
+  losses; input-rate RMS 0.18 against 0.83 m/s³ for ȧ_x, 0.06 against 0.16 rad/s for
+  δ̇_des), so its latent variance is set by distance to data while its error is small.
+- *Tried and not adopted* (5 seeds unless said; the first three with the old bound): excitation
+  aligned with the model steps (no excitation step inside a sampled window: v 93.5 %, δ
+  **84.3 %**, β, ω 99.5 / 99.2 %); the ȧ_x excitation at 0.15 instead of 0.5 m/s³ (v 90.4
+  %, β 100 %: the identification run's ȧ_x is mostly the nominal MPC's own); the
+  outputscale and noise refitted by the likelihood of a first zoGPMPC closed loop's
+  one-step residuals, training data kept (on a second closed loop v / β / ω / δ 94.5 /
+  98.1 / 98.7 / 95.4 %, but on the held-out identification run 71.6 / 93.9 / 93.7 / 64.3
+  %, and a second closed-loop run per seed); 1000 Adam steps with the new bound (ω 98.0 %,
+  δ 99.9 %: the converged lengthscales give δ more latent variance); a second data round
+  with the new bound (68 identification + 68 zoGPMPC points, seeds 0 and 1: on the next
+  closed loop ω 97.6 / 99.7 %, δ 99.1 %; on the held-out identification run β, ω, δ 70-81
+  %). Earlier rounds: leave-one-out hyperparameters, a linear mean, an affine fit plus GP,
+  the second data round with the old bound (β, ω 100 %; 136 closed-loop points alone: β, ω
+  75-80 %), half the excitation (``--excitation 0.025``, 3 seeds: δ 75 %, β 100 %).
+- The row with data from the nominal run is not calibrated (v / β / ω / δ 92.4 / 99.9 /
+  98.1 / 69.4 %; δ z std 1.68): its noise-free data are nearly collinear and the nominal
+  run is far from the zoGPMPC closed loop.
+
+What the paper states (constraint satisfaction at p = 95 %, the improvement over the
+nominal MPC) holds for every seed: 0 boundary violations, e_c RMS 0.135 ± 0.002 m against
+0.310 m for the nominal MPC. The paper leaves open how its GP's uncertainty compares with
+the realized residual, how the noise hyperparameter is bounded, and how its
+identification data relate to the closed loop's operating range.
 
 ``--quick`` (the test suite's mode) skips the exact-model reference (one solver build
 less) and runs one excitation seed instead of five; course, controllers, GP training and
@@ -239,7 +274,7 @@ def write_outputs(result: dict[str, Any], out: Path, *, quick: bool) -> dict[str
     }
     calib = {k: (c if "runs" in c else pooled_calibration([c]))
              for k, c in result.get("calibration", {}).items() if c is not None}
-    payload["calibration"] = {k: {kk: v for kk, v in c.items() if kk != "z"}
+    payload["calibration"] = {k: {kk: v for kk, v in c.items() if kk not in ("z", "parts")}
                               for k, c in calib.items()}
     paths["json"].write_text(json.dumps(_json_ready(payload), indent=2))
     plot_lane_change(result["logs"], course, paths["figure"])
@@ -286,7 +321,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="excitation seeds: a count S (seeds 0..S-1) or a comma-separated "
                              "list (default: 1 with --quick, else 5); with several, "
                              "results.md adds mean ± std [95%% CI] over seeds")
-    parser.add_argument("--min-noise", type=float, default=1e-6,
+    parser.add_argument("--min-noise", type=float, default=1e-9,
                         help="lower bound of the GP noise variance (standardized targets)")
     parser.add_argument("--data-points", type=int, default=136, help="GP data points D")
     parser.add_argument("--probability", type=float, default=0.95,

@@ -156,13 +156,20 @@ def assemble(run: StudyRun, seeds: Sequence[int], probability: float,
 
 def pooled_calibration(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """One row's calibration over its runs (one per seed): the z-scores ``(n, 4)`` pooled
-    and :func:`~l4acados.study.stats.calibration` of them per residual state."""
+    and :func:`~l4acados.study.stats.calibration` of them per residual state; with the
+    runs' ``parts`` also their pooled :func:`~.closed_loop.variance_decomposition`."""
     from l4acados.examples.lane_change.closed_loop import RESIDUAL_NAMES
     from l4acados.study.stats import calibration
 
     z = np.concatenate([r["z"] for r in runs])
-    return {"outputs": {name: calibration(z[:, j]) for j, name in enumerate(RESIDUAL_NAMES)},
-            "z": z, "runs": len(runs)}
+    out = {"outputs": {name: calibration(z[:, j]) for j, name in enumerate(RESIDUAL_NAMES)},
+           "z": z, "runs": len(runs)}
+    if all("parts" in r for r in runs):
+        from l4acados.examples.lane_change.closed_loop import variance_decomposition
+
+        out["parts"] = np.concatenate([r["parts"] for r in runs])
+        out["decomposition"] = variance_decomposition(out["parts"])
+    return out
 
 
 def calibration_markdown(calib: dict[str, dict[str, Any]],
@@ -187,6 +194,22 @@ def calibration_markdown(calib: dict[str, dict[str, Any]],
             lines.append(f"| {row} | {c['runs']} | {out} | {v['n']} | {v['mean']:+.2f} | "
                          f"{v['std']:.2f} | {v['rms']:.2f} | {100 * v['coverage']['95']:.1f} "
                          f"| {100 * v['coverage']['99']:.1f} |")
+    dec = {k: c["decomposition"] for k, c in calib.items() if "decomposition" in c}
+    if dec:
+        lines += ["", "Variance decomposition (pooled): mean squared one-step error e², mean "
+                  "latent variance σ²_lat and noise variance σ²_n (the controller's Σ_w), the "
+                  "median noise share σ²_n / (σ²_lat + σ²_n), and the 95 % coverage of each "
+                  "part alone (a part alone above 95 % is larger than the error it stands "
+                  "for).", "",
+                  "| row | output | mean e² | mean σ²_lat | σ²_n | noise share | coverage, "
+                  "latent only [%] | coverage, noise only [%] | coverage, both [%] |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for name, d in dec.items():
+            for out, v in d.items():
+                lines.append(f"| {name} | {out} | {v['mse']:.3g} | {v['latent']:.3g} | "
+                             f"{v['noise']:.3g} | {v['noise_share']:.2f} | "
+                             f"{100 * v['coverage_latent']:.1f} | "
+                             f"{100 * v['coverage_noise']:.1f} | {100 * v['coverage']:.1f} |")
     return "\n".join(lines) + "\n"
 
 
