@@ -66,8 +66,13 @@ latent and the noise part, and what each part alone covers):
   99.1 / 98.1 % → **94.9 / 96.5 %** (z std 0.75 / 0.81 → 0.90 / 0.89); held-out
   identification run 98.0 / 96.9 % → 95.3 / 94.9 %; v and δ unchanged (their noise is
   fitted, 20-470× above the old bound). Per seed the closed loop's β, ω coverage spreads
-  over 75-100 % (one run is ~800 strongly correlated steps), the pooled figure is the
-  summary.
+  over 85-100 % (one run is ~800 strongly correlated steps), the pooled figure is the
+  summary. With acados 0.6 (built from source: its closed loops differ, RMS ȧ_x 0.035
+  against 0.375 m/s³) the same change gives on the held-out run 94.2 / 95.3 / 96.1 /
+  94.9 % (was 94.2 / 98.3 / 97.4 / 94.9 %) and on the closed loop 100 / 90.7 / 92.1 /
+  98.3 % (was 100 / 95.0 / 94.9 / 98.2 %): β, ω there slightly under-covered, with
+  z std 1.06 / 1.05 and z mean +0.20 / +0.27 (the mean's bias where the loop leaves the
+  data, not the variance's size).
 - *v and δ stay conservative on the closed loop*: 97.5 / 98.2 % (z std 0.70 / 0.75;
   held-out identification run 92.3 / 93.3 %, z std 1.07 / 1.05). The decomposition bounds
   it: on the closed loop the latent variance *alone* already covers 96.5 / 96.7 % (mean
@@ -97,8 +102,12 @@ latent and the noise part, and what each part alone covers):
   the second data round with the old bound (β, ω 100 %; 136 closed-loop points alone: β, ω
   75-80 %), half the excitation (``--excitation 0.025``, 3 seeds: δ 75 %, β 100 %).
 - The row with data from the nominal run is not calibrated (v / β / ω / δ 92.4 / 99.9 /
-  98.1 / 69.4 %; δ z std 1.68): its noise-free data are nearly collinear and the nominal
-  run is far from the zoGPMPC closed loop.
+  98.1 / 69.4 %; δ z std 1.68; acados 0.6: 84.2 / 84.6 / 70.9 / 40.0 %): its noise-free
+  data are nearly collinear, one run that the GP interpolates (its fitted noise for β, ω
+  ~7e-9), and the nominal run is far from the zoGPMPC closed loop. The old bound 1e-6
+  held three of its four noises and made it less over-confident (PyPI 93.9 / 100 / 100 /
+  72.6 %, acados 0.6 100 / 100 / 100 / 86.5 %); a bound is no remedy for data that do not
+  cover the closed loop.
 
 What the paper states (constraint satisfaction at p = 95 %, the improvement over the
 nominal MPC) holds for every seed: 0 boundary violations, e_c RMS 0.135 ± 0.002 m against
