@@ -82,16 +82,10 @@ def main(argv: list[str] | None = None) -> int:
         if model is not None:
             model.evaluate = timed("gp_call", model.evaluate)
             hook = mpc._hook
-            hook.after_preparation = timed("hook", hook.after_preparation)
-
-            class _Timed:  # the solver's custom update (the C part of the hook), timed
-                def __init__(self, solver):
-                    self._s = solver
-                    self.custom_update = timed("hook_custom_update", solver.custom_update)
-
-                def __getattr__(self, name):
-                    return getattr(self._s, name)
-            hook.solvers = tuple(_Timed(s) for s in hook.solvers)
+            # the engine calls its bound hook calls (bound at construction): time those
+            mpc._hook_calls = tuple(timed("hook", h) for h in mpc._hook_calls)
+            # the C part of the hook: its prebuilt calls of the solver's custom update
+            hook._calls = tuple(timed("hook_custom_update", c) for c in hook._update_calls())
         if args.parts and row.gp == "exact/online":
             from l4acados.models import gpytorch as gpt
             from l4acados.models.gp import data as gp_data

@@ -39,6 +39,7 @@ import numpy as np
 
 from l4acados._compat import qp_bounds_set_in_preparation
 from l4acados._output import capture
+from l4acados.controllers.backends import exchange_call
 from l4acados.errors import PropagationError, ShapeError
 from l4acados.models.base import ResidualEvaluation
 from l4acados.uncertainty.propagate import constraint_backoffs, propagate_covariances
@@ -99,11 +100,21 @@ class UncertaintyHook:
         self._last_backend: list[str | None] = [None] * n
         self._dirty = np.ones(n, dtype=bool)
         self._have = np.zeros(n, dtype=bool)
+        # the per-step constants of the C way (built once): each instance's update row, the
+        # Σ^d block of instance 0's row (flat), its length; the C calls on the rows
+        # (:meth:`_update_calls`, made again for new solvers or a new layout)
+        self._rows = tuple(self._upd)
+        self._sd_sl = slice(lay.upd_Sd, lay.upd_var)
+        self._sd0 = self._upd[0, self._sd_sl]
+        self._sd_size = lay.N * lay.nd * lay.nd
+        self._calls: tuple[Any, ...] = ()
+        self._calls_for: tuple[Any, ...] | None = None
         for i in range(n):
             self.set_initial_covariance(i, settings.P0)
 
     def attach(self, solvers) -> None:
         self.solvers = tuple(solvers)
+        self._calls_for = None
         if self.backend == "c":
             for i in range(self.n):
                 self._configure(i)
@@ -151,9 +162,35 @@ class UncertaintyHook:
     # ------------------------------------------------------------ the hook
     def after_preparation(self, batch: Any, active: np.ndarray, Z: np.ndarray,
                           evaluation: ResidualEvaluation | None) -> None:
-        if not self._wants_update():
+        if self.covariance_update != "zero-order" and not self._fresh:
             return
         self._fresh = False
+        # the quick way (one instance, C backend, a float64 array covariance of the expected
+        # size): the checks and writes of the general way below on the prebuilt row, the
+        # compiled update called without acados' per-call argument handling
+        if (self.n == 1 and self.backend == "c" and active.shape == (1,)
+                and evaluation is not None and self._sd_size):
+            cov = evaluation.covariance
+            if type(cov) is np.ndarray and cov.size == self._sd_size:
+                self._sd0[:] = cov.reshape(-1)
+                if self._var_maps:
+                    self._learned_variances(batch.last_evaluations, active)
+                if self._dirty[0]:
+                    self._configure(0)
+                row = self._rows[0]
+                row[1] = 1.0
+                (self._calls if self._calls_for is self.solvers else self._update_calls())[0]()
+                if row[1] != 0.0:
+                    self._check(row, 0, "update")
+                self._last_backend[0] = "c"
+                self._have[0] = True
+                self.updates += 1
+                return
+        self._after_preparation(batch, active, evaluation)
+
+    def _after_preparation(self, batch: Any, active: np.ndarray,
+                           evaluation: ResidualEvaluation | None) -> None:
+        """The general way of :meth:`after_preparation` (any instances, either backend)."""
         lay, N = self.tightening, self.tightening.N
         if lay.nd > 0 and active.size and (evaluation is None or evaluation.covariance is None):
             raise PropagationError("the residual model returned no covariance: expected "
@@ -162,19 +199,21 @@ class UncertaintyHook:
         upd, Sd = self._upd, None
         if lay.nd > 0 and active.size:
             Sd = evaluation.covariance.reshape(active.size, N, lay.nd, lay.nd)
-            upd[active, lay.upd_Sd:lay.upd_var] = Sd.reshape(active.size, -1)
+            upd[active, self._sd_sl] = Sd.reshape(active.size, -1)
         else:
-            upd[active, lay.upd_Sd:lay.upd_var] = 0.0
+            upd[active, self._sd_sl] = 0.0
         if self._var_maps and active.size:
             self._learned_variances(batch.last_evaluations, active)
         c = self.backend == "c"
+        calls = (self._calls if self._calls_for is self.solvers else self._update_calls()) \
+            if c else ()
         for a, i in enumerate(active.tolist()):
             if c:
                 if self._dirty[i]:
                     self._configure(i)
-                row = upd[i]
+                row = self._rows[i]
                 row[1] = 1.0
-                self.solvers[i].custom_update(row)
+                calls[i]()
                 if row[1] != 0.0:
                     self._check(row, i, "update")
             else:
@@ -184,6 +223,15 @@ class UncertaintyHook:
             self._last_backend[i] = self.backend
         self._have[active] = True
         self.updates += 1
+
+    def _update_calls(self) -> tuple[Any, ...]:
+        """Per instance, its solver's custom update on its update row as a call without
+        arguments (:func:`~l4acados.controllers.backends.exchange_call`), made once for
+        these solvers and this layout."""
+        self._calls = tuple(exchange_call(s, row) for s, row in zip(self.solvers, self._rows,
+                                                                    strict=True))
+        self._calls_for = self.solvers
+        return self._calls
 
     def _learned_variances(self, evaluations: Mapping[Any, ResidualEvaluation],
                            active: np.ndarray) -> None:
