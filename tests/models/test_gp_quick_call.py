@@ -92,6 +92,28 @@ def test_quick_call_equals_the_full_way(noise, selector, monkeypatch):
     assert a.value.base is a.jacobian.base is a.covariance.base
 
 
+def test_quick_call_reads_the_stage_inputs_of_each_call(monkeypatch):
+    """z goes through the quick call's own input buffer: one array rewritten in place
+    between calls (every stage, the last one alone) gives each call's full-way result,
+    and neither the caller's z nor the outputs share memory with that buffer."""
+    model, lik = F.make_gp("multitask", "rbf", n=15)
+    gp = GPyTorchResidualModel(model, lik)
+    z = _z(seed=1)
+    quick = _quick_or_skip(gp, z)
+    seen = _calls(quick, monkeypatch)
+    rng = np.random.default_rng(2)
+    for change in ("all", "last", "all"):
+        if change == "all":
+            z[...] = rng.uniform(-1, 1, z.shape)
+        else:
+            z[-1] += 0.25
+        out = gp.evaluate(z, covariance=True)
+        _same(out, _full(gp, z, covariance=True))
+        assert not np.shares_memory(out.value.base, quick.zbuf)
+        assert not np.shares_memory(z, quick.zbuf)
+    assert len(seen) == 3  # all went the quick way
+
+
 def test_quick_call_sees_hyperparameter_and_data_changes():
     model, lik = F.make_gp("multitask", "rbf", n=15)
     gp = GPyTorchResidualModel(model, lik)

@@ -101,6 +101,7 @@ the first evaluation (it moves inducing points; a no-op otherwise), and, once
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import math
 from collections.abc import Sequence
@@ -769,16 +770,26 @@ class _QuickCall:
       (its return value), and
     - one copy of the output buffer, handed out as views (as ``Plan._outputs``).
 
+    ``z`` is copied into the call's own input buffer, so that the compiled function is
+    called with arguments made once per flags (ctypes objects, no conversion and no
+    ``__array_interface__`` per call).
+
     ``__call__`` returns ``None`` where any of this does not hold: the caller then takes
     the full way (input check, change detection, its errors)."""
 
-    __slots__ = ("model", "post", "plan", "fused", "obuf", "entries", "views")
+    __slots__ = ("model", "post", "plan", "fused", "obuf", "entries", "views", "zbuf")
 
     def __init__(self, model: GPyTorchResidualModel, post: ExactPosterior, plan: Any):
         self.model, self.post, self.plan = model, post, plan
-        self.fused, self.obuf = plan.fused, plan.obuf
+        # the compiled prediction without argument types: called with ctypes objects
+        self.fused = ctypes.CFUNCTYPE(ctypes.c_int)(
+            ctypes.cast(plan.fused, ctypes.c_void_p).value)
+        self.fused.argtypes = None
+        self.obuf = plan.obuf
+        #: per flags: (its arguments as ctypes objects, the arrays they point to) or None
         self.entries: dict[tuple[bool, bool], tuple | None] = {}
         ng, N, nz = post.mean.shape[0], plan.N, plan.imap.nz
+        self.zbuf = np.empty((N, nz))  # the stage inputs, copied in for the call
         nv, nj = N * ng, N * ng * nz
         self.views = (nv, nv + nj, (N, ng), (N, ng, nz), (N, ng, ng))
 
@@ -796,6 +807,19 @@ class _QuickCall:
             return None
         return cls(model, post, plan)
 
+    def _entry(self, jacobian: bool, covariance: bool) -> tuple | None:
+        """The compiled call's arguments for these flags as ctypes objects (those of
+        ``Plan.fused_entry``, the arrays they point to kept with them; :attr:`zbuf` for
+        ``z``), or ``None``."""
+        m, post = self.model, self.post
+        entry = self.plan.fused_entry(jacobian, covariance, post.min_variance,
+                                      post.noise if m._include_noise else None)
+        if entry is None:
+            return None
+        (a, f), keep = entry
+        vp = ctypes.c_void_p
+        return (vp(a), vp(f), vp(self.zbuf.ctypes.data)), keep, self.zbuf
+
     def __call__(self, z: np.ndarray, jacobian: bool, covariance: bool
                  ) -> ResidualEvaluation | None:
         m, post, plan = self.model, self.post, self.plan
@@ -804,17 +828,17 @@ class _QuickCall:
             return None
         entry = self.entries.get((jacobian, covariance), False)
         if entry is False:
-            entry = self.entries[(bool(jacobian), bool(covariance))] = plan.fused_entry(
-                bool(jacobian), bool(covariance), post.min_variance,
-                post.noise if m._include_noise else None)
+            entry = self.entries[(bool(jacobian), bool(covariance))] = self._entry(
+                bool(jacobian), bool(covariance))
         if entry is None:
             return None
-        args, threads = entry[0], m._threads
+        self.zbuf[...] = z  # (the shape of this call's key, float64)
+        (a, f, zp), threads = entry[0], m._threads
         if threads.settled():
-            bad = self.fused(args[0], args[1], z.__array_interface__["data"][0])
+            bad = self.fused(a, f, zp)
         else:
             with threads:
-                bad = self.fused(args[0], args[1], z.__array_interface__["data"][0])
+                bad = self.fused(a, f, zp)
         if bad:
             return None  # the full way finds what is not finite and says where
         nv, nvj, sv, sj, sc = self.views
