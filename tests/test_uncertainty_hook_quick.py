@@ -7,11 +7,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_zero_order_gpmpc import A_LIN, B_D, B_LIN, K_FB, P_SAT, linear_ocp
 
 from l4acados import ZeroOrderGPMPC
 from l4acados.controllers.zero_order_gpmpc import PropagationError
 from l4acados.models import CallableResidualModel
+from test_zero_order_gpmpc import A_LIN, B_D, B_LIN, K_FB, P_SAT, linear_ocp
 
 
 def _varying_covariance(z: np.ndarray) -> np.ndarray:
