@@ -347,6 +347,51 @@ def test_noise_at_bound_flags_outputs_held_at_min_noise():
     assert NOISE_BOUND_MARGIN * 1e-6 > 1.2e-6
 
 
+# ----------------------------------------------------------------------------- controller
+def test_nominal_mpc_qps_converge(course):
+    """The nominal SQP-RTI closed loop through the run-in and the first lane change
+    (~270 cycles): every QP converges (QP status 0; SQP-RTI reports status 0 also for a QP
+    stopped at ``qp_iter_max``, so the QP status is what tells). With acados' default
+    square-root Riccati recursion (``qp_ric_alg = 1``) the PyPI build's HPIPM stopped at
+    ``qp_iter_max`` from cycle 157 on and ȧ_x chattered (``MpcSettings.qp_ric_alg``)."""
+    from l4acados.examples.lane_change.closed_loop import run_closed_loop
+    from l4acados.examples.lane_change.controller import (
+        LaneChangeMPC,
+        MpcSettings,
+        lane_change_ocp,
+        make_nominal_mpc,
+    )
+
+    settings = MpcSettings()
+    assert lane_change_ocp(course, settings=settings).solver_options.qp_solver_ric_alg == 0
+    x0 = start_state(course, settings.v_ref)
+    ctl = LaneChangeMPC(make_nominal_mpc(course, settings), settings)
+    ctl.initialize(x0)
+    log = run_closed_loop(ctl, true_vehicle(), x0, name="nominal",
+                          px_end=x0[IX["px"]] + 45.0)
+    assert log.aborted is None and log.X.shape[0] > 250
+    assert np.all(log.status == 0)
+    assert log.qp_status is not None and log.qp_status.shape == log.status.shape
+    assert np.all(log.qp_status == 0), np.flatnonzero(log.qp_status)
+    metrics = compute_metrics(log, course, true_vehicle(), settings.v_ref)
+    assert metrics["qp_unconverged"] == 0 and metrics["solver_failures"] == 0
+
+
+def test_metrics_count_unconverged_qps(course):
+    n = 10
+    X = np.zeros((n, NX))
+    X[:, IX["px"]] = np.linspace(1.0, 2.0, n)
+    X[:, IX["v"]] = V_REF
+    qp = np.zeros(n, dtype=int)
+    qp[[2, 5, 6]] = 2
+    log = ClosedLoopLog("qp", 0.02, X, np.zeros((n, NU)), np.full(n, 1e-3),
+                        np.zeros(n, dtype=int), np.zeros(0, dtype=int), np.zeros((0, 2, NX)),
+                        qp_status=qp)
+    assert compute_metrics(log, course, true_vehicle())["qp_unconverged"] == 3
+    log.qp_status = None
+    assert compute_metrics(log, course, true_vehicle())["qp_unconverged"] is None
+
+
 # ----------------------------------------------------------------------------- experiment
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):

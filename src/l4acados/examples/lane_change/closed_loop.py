@@ -17,6 +17,8 @@ Metrics over the course (sections 1-5, :math:`0 \le p_x \le 110` m), from the tr
   :math:`\dot δ_{des}` [rad/s];
 - comfort: RMS lateral jerk :math:`\dot a_y`, with :math:`a_y = v(ω + \dot β)` the
   acceleration normal to the velocity, differentiated numerically;
+- QPs not converged: cycles whose QP ended other than converged (``qp_unconverged``;
+  mostly ``qp_iter_max`` reached, which SQP-RTI applies without a failure status);
 - computation time per control cycle (the whole RTI iteration: residual model,
   parameters, covariance propagation, acados preparation and feedback): mean ± std, max.
 
@@ -86,6 +88,9 @@ class ClosedLoopLog:
     pos_cov: np.ndarray | None = None  #: (m, N+1, 2, 2) predicted (p_x, p_y) covariance
     time_split: dict[str, np.ndarray] = field(default_factory=dict)  #: per-cycle stats [s]
     aborted: str | None = None  #: why the run stopped early (None: reached the end)
+    #: (n,) status of each cycle's QP (0 converged; 2 ``qp_iter_max`` reached, which
+    #: SQP-RTI does not count as a failure); ``None`` where not recorded
+    qp_status: np.ndarray | None = None
 
     @property
     def t(self) -> np.ndarray:
@@ -169,7 +174,7 @@ def run_closed_loop(controller: Any, truth: VehicleParameters, x0: np.ndarray, *
 
     step = vehicle_step_function(truth, dt, 2, name="truth_step")
     x = np.asarray(x0, dtype=float).copy()
-    Xs, Us, T, S = [], [], [], []
+    Xs, Us, T, S, Q = [], [], [], [], []
     split: dict[str, list[float]] = {}
     pred_steps, preds, covs = [], [], []
     aborted = None
@@ -190,6 +195,8 @@ def run_closed_loop(controller: Any, truth: VehicleParameters, x0: np.ndarray, *
         Us.append(u)
         T.append(elapsed)
         S.append(status)
+        qp_status = np.ravel(stats.get("qp_status", ()))
+        Q.append(int(qp_status[-1]) if qp_status.size else status)
         if k % prediction_every == 0 and status == 0:
             Xp, _ = controller.mpc.get_solution()
             pred_steps.append(k)
@@ -212,7 +219,8 @@ def run_closed_loop(controller: Any, truth: VehicleParameters, x0: np.ndarray, *
         solve_time=np.array(T), status=np.array(S, dtype=int),
         prediction_steps=np.array(pred_steps, dtype=int), X_pred=np.array(preds),
         pos_cov=np.array(covs) if covariances else None,
-        time_split={k: np.array(v) for k, v in split.items()}, aborted=aborted)
+        time_split={k: np.array(v) for k, v in split.items()}, aborted=aborted,
+        qp_status=np.array(Q, dtype=int))
 
 
 def _lateral_acceleration(X: np.ndarray, U: np.ndarray, par: VehicleParameters) -> np.ndarray:
@@ -264,6 +272,8 @@ def compute_metrics(log: ClosedLoopLog, course: IsoDoubleLaneChange,
         "time_max_ms": amax(t_ms),
         "time_p99_ms": float(np.percentile(t_ms, 99)) if t_ms.size else math.nan,
         "solver_failures": int(np.sum(log.status != 0)),
+        "qp_unconverged": (int(np.sum(log.qp_status != 0)) if log.qp_status is not None
+                           else None),
     }
     for key, val in log.time_split.items():
         if key != "time_total":

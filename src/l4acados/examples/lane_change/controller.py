@@ -95,6 +95,18 @@ class MpcSettings:
     box_l2: float = 1e3
     qp_iter_max: int = 50
     hpipm_mode: str = "ROBUST"
+    #: HPIPM's Riccati recursion: 0 classical (factorizes :math:`R + B^T P B`), 1 square
+    #: root (acados' default; needs a Cholesky factor of the cost-to-go Hessian
+    #: :math:`P`). The stage cost leaves ψ, β, δ, δ_des, a_x unweighted and couples
+    #: :math:`p_x, θ` through the lag error only, so :math:`P` is only positive
+    #: semidefinite. With the square root, the older HPIPM of the PyPI acados build loses
+    #: accuracy on these QPs (the QP stationarity residual at exit creeps up to the 1e-6
+    #: tolerance, against ~1e-10 with acados 0.6's HPIPM on the same QP data), 111 of the
+    #: 824 QPs of the nominal closed loop end at ``qp_iter_max`` (QP status 2, which
+    #: SQP-RTI accepts: acados status 0) and ȧ_x chatters (RMS 0.67 against 0.49 m/s³ on
+    #: acados 0.6). With the classical recursion every QP converges on both builds and
+    #: the closed loops agree (inputs to 2e-3).
+    qp_ric_alg: int = 0
 
 
 def lane_change_ocp(course: IsoDoubleLaneChange, par: VehicleParameters | None = None,
@@ -160,6 +172,7 @@ def lane_change_ocp(course: IsoDoubleLaneChange, par: VehicleParameters | None =
     so.qp_solver = "PARTIAL_CONDENSING_HPIPM"
     so.qp_solver_iter_max = st.qp_iter_max
     so.hpipm_mode = st.hpipm_mode
+    so.qp_solver_ric_alg = st.qp_ric_alg
     so.nlp_solver_max_iter = 1
     return ocp
 
