@@ -178,10 +178,11 @@ def results_table(metrics: dict[str, dict[str, Any]]) -> str:
     head = ("| controller | reached the end | e_c RMS [m] | e_c max [m] | boundary violations "
             "[cycles] | max violation [m] | RMS ȧ_x [m/s³] | RMS δ̇_des [rad/s] | "
             "RMS lateral jerk [m/s³] | RMS v − v_ref [m/s] | time/cycle [ms] | max [ms] | "
-            "solver failures |")
+            "solver failures | QPs not converged |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for name, m in metrics.items():
         t = f"{_fmt(m['time_mean_ms'], 2)} ± {_fmt(m['time_std_ms'], 2)}"
+        qp = m.get("qp_unconverged")
         done = _fmt(m["completed"]) + (f" ({m['abort_note']})" if m.get("abort_note") else "")
         lines.append(
             f"| {name} | {done} | {_fmt(m['lateral_error_rms_m'])} | "
@@ -189,7 +190,7 @@ def results_table(metrics: dict[str, dict[str, Any]]) -> str:
             f"{_fmt(m['boundary_violation_max_m'])} | {_fmt(m['jerk_rms_m_s3'])} | "
             f"{_fmt(m['steer_rate_rms_rad_s'])} | {_fmt(m['lateral_jerk_rms_m_s3'])} | "
             f"{_fmt(m['speed_error_rms_m_s'])} | {t} | {_fmt(m['time_max_ms'], 2)} | "
-            f"{m['solver_failures']} |")
+            f"{m['solver_failures']} | {'–' if qp is None else qp} |")
     return "\n".join(lines) + "\n"
 
 
