@@ -495,7 +495,8 @@ def test_every_zogpmpc_run_has_its_calibration(quick_run):
                 assert out["n"] == zo["cycles"] - 5
             assert out["n"] > 700
             # the nominal-data row is not calibrated (its one noise-free run is interpolated,
-            # its fitted noise ~1e-8: δ 69 % on PyPI acados, 40 % on acados 0.6)
+            # its fitted noise ~1e-8: δ 40 % on both acados builds; 69 % on PyPI acados
+            # before MpcSettings.qp_ric_alg, when its nominal closed loop chattered)
             low = 0.3 if "nominal run" in key else 0.5
             assert low < out["coverage"]["95"] <= out["coverage"]["99"] <= 1.0, (key, out)
         # the variance decomposition covers what the z-scores cover, and the noise part is
@@ -527,12 +528,14 @@ def five_seeds(tmp_path_factory):
 def test_excited_data_row_is_calibrated_over_five_seeds(five_seeds):
     """Issue 22, pooled over 5 seeds (~4000 steps a row): the default row's one-step
     predictions (GP inputs with the input rates, data from the excited run, the learned
-    noise as Σ_w) are calibrated on a held-out identification run (v / β / ω / δ 92.3 /
-    95.3 / 94.9 / 93.3 % on PyPI acados, 94.2 / 95.3 / 96.1 / 94.9 % on acados 0.6) and,
-    for β and ω, near nominal along the zoGPMPC closed loop (94.9 / 96.5 %; 90.7 / 92.1 %
-    on acados 0.6, z std 1.06 / 1.05, its mean biased where the loop leaves the data);
-    v and δ stay conservative there (97.5 / 98.2 %; 100 / 98.3 %: their latent variance
-    alone covers more than 95 %, see lane_change/simulate.py). With the noise held at the
+    noise as Σ_w) are calibrated on a held-out identification run (v / β / ω / δ 93.6 /
+    95.1 / 95.7 / 94.7 % on PyPI acados, 94.4 / 94.9 / 95.7 / 94.6 % on acados 0.6) and,
+    for β and ω, near nominal along the zoGPMPC closed loop (91.2 / 91.8 %; 90.9 / 91.7 %,
+    z std 1.03-1.07, its mean biased where the loop leaves the data); v and δ stay
+    conservative there (99.2 / 98.6 %; 100 / 98.1 %: their latent variance alone covers
+    more than 95 %, see lane_change/simulate.py). (Before MpcSettings.qp_ric_alg the PyPI
+    build's closed loops chattered: 92.3 / 95.3 / 94.9 / 93.3 % held out, 97.5 / 94.9 /
+    96.5 / 98.2 % on the closed loop.) With the noise held at the
     earlier bound 1e-6, β and ω on the held-out run were 98.0 / 96.9 % (98.3 / 97.4 %) and
     99.1 / 98.1 % on the closed loop (over the upper bounds here). Fig. 6's claim on every
     seed: no boundary violation."""

@@ -67,8 +67,11 @@ latent and the noise part, and what each part alone covers):
   identification run 98.0 / 96.9 % → 95.3 / 94.9 %; v and δ unchanged (their noise is
   fitted, 20-470× above the old bound). Per seed the closed loop's β, ω coverage spreads
   over 85-100 % (one run is ~800 strongly correlated steps), the pooled figure is the
-  summary. With acados 0.6 (built from source: its closed loops differ, RMS ȧ_x 0.035
-  against 0.375 m/s³) the same change gives on the held-out run 94.2 / 95.3 / 96.1 /
+  summary. (The PyPI figures in this list were measured while that build's QPs stopped
+  at ``qp_iter_max`` and its closed loops chattered, RMS ȧ_x 0.375 against 0.035 m/s³
+  on acados 0.6; fixed by ``MpcSettings.qp_ric_alg``: since, both builds give held-out
+  93.6-95.7 % and closed-loop β, ω 91-92 %, see docs/zero-order-gpmpc.md.) With
+  acados 0.6 the same change gave on the held-out run 94.2 / 95.3 / 96.1 /
   94.9 % (was 94.2 / 98.3 / 97.4 / 94.9 %) and on the closed loop 100 / 90.7 / 92.1 /
   98.3 % (was 100 / 95.0 / 94.9 / 98.2 %): β, ω there slightly under-covered, with
   z std 1.06 / 1.05 and z mean +0.20 / +0.27 (the mean's bias where the loop leaves the
@@ -101,8 +104,9 @@ latent and the noise part, and what each part alone covers):
   %). Earlier rounds: leave-one-out hyperparameters, a linear mean, an affine fit plus GP,
   the second data round with the old bound (β, ω 100 %; 136 closed-loop points alone: β, ω
   75-80 %), half the excitation (``--excitation 0.025``, 3 seeds: δ 75 %, β 100 %).
-- The row with data from the nominal run is not calibrated (v / β / ω / δ 92.4 / 99.9 /
-  98.1 / 69.4 %; δ z std 1.68; acados 0.6: 84.2 / 84.6 / 70.9 / 40.0 %): its noise-free
+- The row with data from the nominal run is not calibrated (v / β / ω / δ 84.2 / 84.6 /
+  70.9 / 40.0 % on both builds, δ z std 2.41; 92.4 / 99.9 / 98.1 / 69.4 % on the PyPI
+  build's chattering loop): its noise-free
   data are nearly collinear, one run that the GP interpolates (its fitted noise for β, ω
   ~7e-9), and the nominal run is far from the zoGPMPC closed loop. The old bound 1e-6
   held three of its four noises and made it less over-confident (PyPI 93.9 / 100 / 100 /
