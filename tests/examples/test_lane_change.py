@@ -347,6 +347,51 @@ def test_noise_at_bound_flags_outputs_held_at_min_noise():
     assert NOISE_BOUND_MARGIN * 1e-6 > 1.2e-6
 
 
+# ----------------------------------------------------------------------------- controller
+def test_nominal_mpc_qps_converge(course):
+    """The nominal SQP-RTI closed loop through the run-in and the first lane change
+    (~270 cycles): every QP converges (QP status 0; SQP-RTI reports status 0 also for a QP
+    stopped at ``qp_iter_max``, so the QP status is what tells). With acados' default
+    square-root Riccati recursion (``qp_ric_alg = 1``) the PyPI build's HPIPM stopped at
+    ``qp_iter_max`` from cycle 157 on and ȧ_x chattered (``MpcSettings.qp_ric_alg``)."""
+    from l4acados.examples.lane_change.closed_loop import run_closed_loop
+    from l4acados.examples.lane_change.controller import (
+        LaneChangeMPC,
+        MpcSettings,
+        lane_change_ocp,
+        make_nominal_mpc,
+    )
+
+    settings = MpcSettings()
+    assert lane_change_ocp(course, settings=settings).solver_options.qp_solver_ric_alg == 0
+    x0 = start_state(course, settings.v_ref)
+    ctl = LaneChangeMPC(make_nominal_mpc(course, settings), settings)
+    ctl.initialize(x0)
+    log = run_closed_loop(ctl, true_vehicle(), x0, name="nominal",
+                          px_end=x0[IX["px"]] + 45.0)
+    assert log.aborted is None and log.X.shape[0] > 250
+    assert np.all(log.status == 0)
+    assert log.qp_status is not None and log.qp_status.shape == log.status.shape
+    assert np.all(log.qp_status == 0), np.flatnonzero(log.qp_status)
+    metrics = compute_metrics(log, course, true_vehicle(), settings.v_ref)
+    assert metrics["qp_unconverged"] == 0 and metrics["solver_failures"] == 0
+
+
+def test_metrics_count_unconverged_qps(course):
+    n = 10
+    X = np.zeros((n, NX))
+    X[:, IX["px"]] = np.linspace(1.0, 2.0, n)
+    X[:, IX["v"]] = V_REF
+    qp = np.zeros(n, dtype=int)
+    qp[[2, 5, 6]] = 2
+    log = ClosedLoopLog("qp", 0.02, X, np.zeros((n, NU)), np.full(n, 1e-3),
+                        np.zeros(n, dtype=int), np.zeros(0, dtype=int), np.zeros((0, 2, NX)),
+                        qp_status=qp)
+    assert compute_metrics(log, course, true_vehicle())["qp_unconverged"] == 3
+    log.qp_status = None
+    assert compute_metrics(log, course, true_vehicle())["qp_unconverged"] is None
+
+
 # ----------------------------------------------------------------------------- experiment
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
@@ -450,7 +495,8 @@ def test_every_zogpmpc_run_has_its_calibration(quick_run):
                 assert out["n"] == zo["cycles"] - 5
             assert out["n"] > 700
             # the nominal-data row is not calibrated (its one noise-free run is interpolated,
-            # its fitted noise ~1e-8: δ 69 % on PyPI acados, 40 % on acados 0.6)
+            # its fitted noise ~1e-8: δ 40 % on both acados builds; 69 % on PyPI acados
+            # before MpcSettings.qp_ric_alg, when its nominal closed loop chattered)
             low = 0.3 if "nominal run" in key else 0.5
             assert low < out["coverage"]["95"] <= out["coverage"]["99"] <= 1.0, (key, out)
         # the variance decomposition covers what the z-scores cover, and the noise part is
@@ -482,12 +528,14 @@ def five_seeds(tmp_path_factory):
 def test_excited_data_row_is_calibrated_over_five_seeds(five_seeds):
     """Issue 22, pooled over 5 seeds (~4000 steps a row): the default row's one-step
     predictions (GP inputs with the input rates, data from the excited run, the learned
-    noise as Σ_w) are calibrated on a held-out identification run (v / β / ω / δ 92.3 /
-    95.3 / 94.9 / 93.3 % on PyPI acados, 94.2 / 95.3 / 96.1 / 94.9 % on acados 0.6) and,
-    for β and ω, near nominal along the zoGPMPC closed loop (94.9 / 96.5 %; 90.7 / 92.1 %
-    on acados 0.6, z std 1.06 / 1.05, its mean biased where the loop leaves the data);
-    v and δ stay conservative there (97.5 / 98.2 %; 100 / 98.3 %: their latent variance
-    alone covers more than 95 %, see lane_change/simulate.py). With the noise held at the
+    noise as Σ_w) are calibrated on a held-out identification run (v / β / ω / δ 93.6 /
+    95.1 / 95.7 / 94.7 % on PyPI acados, 94.4 / 94.9 / 95.7 / 94.6 % on acados 0.6) and,
+    for β and ω, near nominal along the zoGPMPC closed loop (91.2 / 91.8 %; 90.9 / 91.7 %,
+    z std 1.03-1.07, its mean biased where the loop leaves the data); v and δ stay
+    conservative there (99.2 / 98.6 %; 100 / 98.1 %: their latent variance alone covers
+    more than 95 %, see lane_change/simulate.py). (Before MpcSettings.qp_ric_alg the PyPI
+    build's closed loops chattered: 92.3 / 95.3 / 94.9 / 93.3 % held out, 97.5 / 94.9 /
+    96.5 / 98.2 % on the closed loop.) With the noise held at the
     earlier bound 1e-6, β and ω on the held-out run were 98.0 / 96.9 % (98.3 / 97.4 %) and
     99.1 / 98.1 % on the closed loop (over the upper bounds here). Fig. 6's claim on every
     seed: no boundary violation."""
