@@ -238,6 +238,47 @@ def test_quick_study_writes_table_and_figures(quick_study):
         assert total == pytest.approx(prep + fbk, rel=1e-9) and total > 0
 
 
+def test_every_qp_of_the_quick_study_converges(quick_study):
+    """No row applies unconverged QPs: SQP-RTI reports status 0 also for a QP that HPIPM
+    stopped at ``qp_iter_max`` (the lane-change loop chattered so on the PyPI build), so
+    the count of QPs whose status was not 0 is what tells. The table shows it."""
+    out, data = quick_study
+    head = (out / "table.md").read_text().split("\n")[2]
+    assert "QPs not converged" in head
+    for key, row in data["rows"].items():
+        assert row["qp_unconverged"] == 0, key
+        # HPIPM iterations per step (summed over an SQP step's QPs) below qp_iter_max per QP
+        assert 0 < row["qp_iter_mean"] < 50 * row["sqp_iter_mean"], key
+
+
+def test_closed_loop_counts_qps_stopped_at_the_iteration_limit(track):
+    """The per-step QP record catches what SQP-RTI's status hides: with QP tolerances of
+    1e-15 HPIPM stops the QPs at ``qp_iter_max`` (QP status 2) while every step reports
+    status 0; with the example's tolerances all converge."""
+    from l4acados.examples.race_car.closed_loop import run_closed_loop
+    from l4acados.examples.race_car.experiment import ROWS, StudyConfig, _Study
+
+    cfg = MPCCConfig()
+    study = _Study(StudyConfig(steps=40, progress=False), cfg, track, None)
+    runs = {}
+    for tol in (None, 1e-15):
+        mpc, _, params = study._controller(ROWS["nominal-rti"])
+        if tol is not None:
+            for field in ("qp_tol_stat", "qp_tol_eq", "qp_tol_ineq", "qp_tol_comp"):
+                mpc.solver.options_set(field, tol)
+        sim = CarSimulator(dt=cfg.dt, noise_std=(0.0, 0.0, 0.0), rng=0)
+        runs[tol] = run_closed_loop(mpc, track, cfg, sim, params, n_steps=40,
+                                      optimizer="SQP-RTI", warmup_iterations=0)
+    ok, cut = runs[None], runs[1e-15]
+    assert ok.qp_status.shape == ok.qp_iter.shape == (40,)
+    assert ok.qp_unconverged == 0 and np.all(ok.qp_status == 0) and np.all(ok.qp_iter < 50)
+    assert ok.summary()["qp_unconverged"] == 0
+    assert np.all(cut.status == 0) and cut.failures == 0  # SQP-RTI does not tell
+    assert np.all(cut.qp_iter == 50)  # qp_iter_max
+    assert set(np.unique(cut.qp_status)) <= {0, 2} and cut.qp_unconverged > 20
+    assert cut.qp_unconverged == np.count_nonzero(cut.qp_status)  # one QP per RTI step
+
+
 def test_finding_nominal_crashes_exact_does_not(quick_study):
     rows = quick_study[1]["rows"]
     assert rows["nominal-rti"]["crashed"]

@@ -62,6 +62,9 @@ def test_table_has_confidence_intervals_and_violation_rates(runs):
     assert zo["target 1-p [%]"] == "1.0" and zo["seeds"] == "2/2"
     assert "±" in zo["Cost"] and "[" in zo["Cost"]  # mean ± std [CI]
     row = data["study"]["zo-d0-rti"]
+    # QPs not converged, summed over the seeds (SQP-RTI's status 0 does not tell)
+    assert row["qp_unconverged"] == sum(row["per_seed"][s]["qp_unconverged"] for s in "01")
+    assert zo["QPs not converged"] == str(row["qp_unconverged"]) == "0"
     assert row["seeds"] == [0, 1] and row["violation_target"] == pytest.approx(0.01)
     rate = row["summary"]["violation_rate_upper"]
     per_seed = [row["per_seed"][s]["violations"]["upper"]["rate"] for s in ("0", "1")]

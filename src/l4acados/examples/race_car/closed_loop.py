@@ -12,8 +12,11 @@ One step :math:`k` (sampling time :math:`\Delta t = 1/30` s):
 
 Recorded per step (``n`` steps): states ``X (n+1, 9)``, inputs ``U (n, 3)``, signed
 distance to the centerline ``dist (n+1,)``, times ``(n,)`` [s] (total, preparation,
-feedback), SQP iterations and status. The simulation is not real-time: the computation
-delay is not simulated (the paper instead scales the simulated time).
+feedback), SQP iterations and status, and the status and iterations of the step's QPs
+(``qp_status``, ``qp_iter``: SQP-RTI reports status 0 also for a QP that HPIPM stopped at
+``qp_iter_max``, so the QP status is what tells whether the QPs converged). The
+simulation is not real-time: the computation delay is not simulated (the paper instead
+scales the simulated time).
 """
 
 from __future__ import annotations
@@ -57,6 +60,13 @@ class ClosedLoopResult:
     time_total_cpu: np.ndarray | None = None
     #: what ``observe`` returned at every step, stacked: ``{name: (n, ...)}`` (untimed)
     observed: dict[str, np.ndarray] | None = None
+    #: (n,) per step: 0 when all of the step's QPs converged, else the status of its last
+    #: unconverged QP (2: ``qp_iter_max`` reached); ``None`` where not recorded
+    qp_status: np.ndarray | None = None
+    #: (n,) per step: HPIPM iterations, summed over the step's QPs
+    qp_iter: np.ndarray | None = None
+    #: QPs, over all steps, whose status was not 0 (SQP: several QPs per step)
+    qp_unconverged: int | None = None
 
     @property
     def n(self) -> int:
@@ -84,6 +94,9 @@ class ClosedLoopResult:
                                    if self.time_total_cpu is not None else float("nan")),
             "cost": self.cost, "laps": self.laps, "crashed": self.crashed,
             "steps": self.n, "failures": self.failures,
+            "qp_unconverged": self.qp_unconverged,
+            "qp_iter_mean": (float(np.mean(self.qp_iter)) if self.qp_iter is not None
+                             else float("nan")),
             "sqp_iter_mean": float(np.mean(self.sqp_iter)),
             "max_abs_dist": float(np.max(np.abs(self.dist))),
             "mean_abs_dist": float(np.mean(np.abs(self.dist))),
@@ -95,6 +108,16 @@ def _times(stats: dict[str, Any]) -> tuple[float, float]:
     prep = (stats["time_residual_model"] + stats["time_parameters"] + stats["time_nominal"]
             + stats["time_preparation"] + stats["time_hooks"])
     return prep, stats["time_feedback"]
+
+
+def _qp_record(stats: dict[str, Any]) -> tuple[int, int, int]:
+    """``(status, iterations, unconverged)`` of the QPs of one step from ``get_stats()``:
+    status 0 when all converged, else the last nonzero one; iterations summed; the count
+    of QPs whose status was not 0."""
+    qs = np.ravel(stats.get("qp_status", ())).astype(int)
+    qi = np.ravel(stats.get("qp_iter", ())).astype(int)
+    bad = qs[qs != 0]
+    return (int(bad[-1]) if bad.size else 0), int(qi.sum()), int(bad.size)
 
 
 def _set_iterate(mpc, X: np.ndarray, U: np.ndarray) -> None:
@@ -164,6 +187,8 @@ def run_closed_loop(mpc, track: Track, cfg: MPCCConfig, simulator: CarSimulator,
     t_prep, t_fbk, t_cpu = np.zeros(n), np.zeros(n), np.zeros(n)
     extra_cpu = 0.0
     iters, status = np.zeros(n, dtype=int), np.zeros(n, dtype=int)  # QPs per step
+    qp_status, qp_iter = np.zeros(n, dtype=int), np.zeros(n, dtype=int)
+    qp_bad = 0
     snap: dict[str, Any] | None = None
     extra_prep = 0.0
     failures = 0
@@ -195,7 +220,8 @@ def run_closed_loop(mpc, track: Track, cfg: MPCCConfig, simulator: CarSimulator,
             c1 = time.thread_time()
             st = mpc.feedback(raise_on_failure=False)
             t_cpu[k] = c_prep + time.thread_time() - c1 + extra_cpu
-            prep, fbk = _times(mpc.get_stats())
+            stats = mpc.get_stats()
+            prep, fbk = _times(stats)
             it = 1
         else:
             c1 = time.thread_time()
@@ -208,6 +234,8 @@ def run_closed_loop(mpc, track: Track, cfg: MPCCConfig, simulator: CarSimulator,
             it = stats["sqp_iter"]
         t_prep[k], t_fbk[k] = prep + extra_prep + t_before, fbk
         iters[k], status[k] = it, st
+        qp_status[k], qp_iter[k], bad = _qp_record(stats)
+        qp_bad += bad
         Xs[k] = x
         ec, _ = track.errors(x[:2], x[8])
         dist[k] = ec[0]
@@ -248,4 +276,5 @@ def run_closed_loop(mpc, track: Track, cfg: MPCCConfig, simulator: CarSimulator,
                             time_fbk=t_fbk, sqp_iter=iters, status=status, X_next=Xn,
                             track_width=track.width, track_length=track.length, cost=cost,
                             snapshot=snap, failures=failures, time_total_cpu=t_cpu,
-                            observed={k: np.stack(v) for k, v in obs.items()} or None)
+                            observed={k: np.stack(v) for k, v in obs.items()} or None,
+                            qp_status=qp_status, qp_iter=qp_iter, qp_unconverged=qp_bad)

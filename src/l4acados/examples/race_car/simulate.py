@@ -147,6 +147,7 @@ from l4acados.examples.race_car.experiment import (
     _Study,
 )
 from l4acados.examples.race_car.tasks import (
+    _qp_cell,
     _result,
     aggregate,
     calibration_markdown,
@@ -197,12 +198,14 @@ def _pm(v: Sequence[float]) -> str:
 
 def table_markdown(rows: dict[str, dict[str, Any]]) -> str:
     """Table I as markdown (times in ms: wall-clock mean ± std per sampling time, and the
-    median CPU time of the calling thread for the same work); rows with ``violations``
-    (the study runner's) get the violation rates of both sides of the tightened track
-    constraint and, for zoGPMPC rows, the target ``1 - p`` (``violation_target``)."""
+    median CPU time of the calling thread for the same work; "QPs not converged": the
+    run's QPs whose HPIPM status was not 0, which SQP-RTI applies without a failure
+    status); rows with ``violations`` (the study runner's) get the violation rates of
+    both sides of the tightened track constraint and, for zoGPMPC rows, the target
+    ``1 - p`` (``violation_target``)."""
     head = ["Name", "Covariance", "Optimizer", "GP model", "D", "Time, total", "Time, prep",
             "Time, fdbk", "CPU, median", "Cost", "Laps", "Crashed", "SQP iter.",
-            "mean abs(e_c) [m]", "max abs(e_c) [m]"]
+            "mean abs(e_c) [m]", "max abs(e_c) [m]", "QPs not converged"]
     viol = all("violations" in r for r in rows.values())
     if viol:
         head += ["viol. e_c > r [%]", "viol. e_c < -r [%]", "target 1-p [%]"]
@@ -214,7 +217,7 @@ def table_markdown(rows: dict[str, dict[str, Any]]) -> str:
                  f"{r.get('time_cpu_median_ms', float('nan')):.2f}", f"{r['cost']:.3f}",
                  f"{r['laps']:.2f}", "✗" if r["crashed"] else "",
                  f"{r['sqp_iter_mean']:.1f}", f"{r['mean_abs_dist']:.3f}",
-                 f"{r['max_abs_dist']:.3f}"]
+                 f"{r['max_abs_dist']:.3f}", _qp_cell(r.get("qp_unconverged"))]
         if viol:
             target = r.get("violation_target")
             cells += [f"{100 * r['violations'][side]['rate']:.1f}" for side in ("upper", "lower")]

@@ -212,6 +212,10 @@ def aggregate(run: StudyRun, keys: Sequence[str], seeds: Sequence[int],
                              if not r.ok},
             "crashed": sum(v["crashed"] for v in per_seed.values()),
             "solver_failures": sum(v["failures"] for v in per_seed.values()),
+            # QPs not converged, summed over the seeds (None: a seed did not record them)
+            "qp_unconverged": (None if any(v.get("qp_unconverged") is None
+                                           for v in per_seed.values())
+                               else sum(v["qp_unconverged"] for v in per_seed.values())),
             "violation_target": (1.0 - probability) if tightened else None,
             "bound": done[0][1]["bound"] if done else None,
             "summary": agg, "per_seed": per_seed,
@@ -287,6 +291,11 @@ def calibration_markdown(rows: dict[str, dict[str, Any]], probability: float) ->
     return "\n".join(lines) + "\n"
 
 
+def _qp_cell(n: int | None) -> str:
+    """The "QPs not converged" cell: the count, or a dash where it was not recorded."""
+    return "–" if n is None else str(n)
+
+
 def _cell(s: dict[str, Any], digits: int = 2, scale: float = 1.0) -> str:
     from l4acados.study import Summary
 
@@ -301,7 +310,7 @@ def table_markdown_seeds(rows: dict[str, dict[str, Any]], n_seeds: int) -> str:
     head = ["Name", "Covariance", "Optimizer", "GP model", "D", "Time, total [ms]",
             "Time, prep [ms]", "Time, fdbk [ms]", "Cost", "Laps", "Crashed",
             "mean abs(e_c) [m]", "max abs(e_c) [m]", "viol. e_c > r [%]", "viol. e_c < -r [%]",
-            "target 1-p [%]", "seeds"]
+            "target 1-p [%]", "QPs not converged", "seeds"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows.values():
         s = r["summary"]
@@ -313,6 +322,8 @@ def table_markdown_seeds(rows: dict[str, dict[str, Any]], n_seeds: int) -> str:
                  _cell(s["laps"]), f"{r['crashed']}/{n}", _cell(s["mean_abs_dist"], 3),
                  _cell(s["max_abs_dist"], 3),
                  _cell(s["violation_rate_upper"], 1, 100.0),
-                 _cell(s["violation_rate_lower"], 1, 100.0), target, f"{n}/{n_seeds}"]
+                 _cell(s["violation_rate_lower"], 1, 100.0), target,
+                 _qp_cell(r.get("qp_unconverged")),
+                 f"{n}/{n_seeds}"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
