@@ -328,9 +328,8 @@ class GPyTorchGP:
         if inst is None:
             return False
         models, views = inst
-        for m, inputs, targets in models:
-            if m.train_inputs is not inputs or m.train_targets is not targets:
-                return False
+        if not self.data_unchanged((models, ())):  # (the same objects; no tensor test)
+            return False
         srcs = []
         for v, j in views:  # j: None for X, a column of Y, -1: Y, -2: Y^T
             src = x if j is None else y if j == -1 else y.T if j == -2 else y[:, j]
