@@ -349,7 +349,7 @@ class GPyTorchGP:
         writable CPU one."""
         models = self.data_watch()[0]
         views = []
-        for j, (m, inputs, targets) in enumerate(models):
+        for j, (_m, inputs, targets) in enumerate(models):
             if inputs is None or targets is None:
                 return None
             xt = inputs[0][0] if inputs[0].dim() == 3 else inputs[0]
