@@ -316,14 +316,14 @@ def test_fast_setters_equal_acados_own_methods():
     cls = type(ref.solver)
     rng = np.random.default_rng(5)
     x = np.array([0.0, np.pi / 6, 0.0, 0.0])
-    for step in range(4):
+    for _ in range(4):
         f = rng.uniform(20.0, 40.0, 21)
         yref = rng.normal(0.0, 0.2, (21, 5))
         for mpc, own in ((fast, False), (ref, True)):
             s = mpc.solver
-            cset = (lambda *a: cls.constraints_set(s, *a)) if own else s.constraints_set
-            kset = (lambda *a: cls.cost_set(s, *a)) if own else s.cost_set
-            sset = (lambda *a: cls.set(s, *a)) if own else s.set
+            cset = (lambda *a, s=s: cls.constraints_set(s, *a)) if own else s.constraints_set
+            kset = (lambda *a, s=s: cls.cost_set(s, *a)) if own else s.cost_set
+            sset = (lambda *a, s=s: cls.set(s, *a)) if own else s.set
             sset(0, "lbx", x)
             sset(0, "ubx", x)
             for k in range(20):
