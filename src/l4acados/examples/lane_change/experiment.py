@@ -41,6 +41,7 @@ from l4acados.examples.lane_change.controller import (
     make_zogpmpc,
 )
 from l4acados.examples.lane_change.course import IsoDoubleLaneChange
+from l4acados.examples.lane_change.gp import MIN_NOISE
 from l4acados.examples.lane_change.model import (
     INPUT_NAMES,
     NX,
@@ -86,7 +87,7 @@ def run_experiment(*, quick: bool = False, features: tuple[str, ...] = ("paper+r
                    datasets: tuple[str, ...] = ("excited", "plain"),
                    excitation: float = 0.05, seeds: tuple[int, ...] | None = None,
                    n_points: int = 136, probability: float = 0.95,
-                   gp_iterations: int = 200, min_noise: float = 1e-9,
+                   gp_iterations: int = 200, min_noise: float = MIN_NOISE,
                    gp_noise: str = "learned",
                    exact_reference: bool | None = None, cache_dir: str | os.PathLike | None = None,
                    progress: bool = False) -> dict[str, Any]:

@@ -32,8 +32,12 @@ from l4acados.examples.lane_change.model import (
     vehicle_step_function,
 )
 
-__all__ = ["FittedResidualGP", "fit_residual_gp", "linear_explained_variance",
+__all__ = ["MIN_NOISE", "FittedResidualGP", "fit_residual_gp", "linear_explained_variance",
            "spectral_radius"]
+
+#: the default lower bound of the standardized likelihood noise: a numerical guard below
+#: the maximum-likelihood noise of every output (see :mod:`.simulate`)
+MIN_NOISE = 1e-9
 
 
 @dataclass
@@ -65,7 +69,7 @@ class FittedResidualGP:
 
 
 def fit_residual_gp(Z: np.ndarray, Y: np.ndarray, *, iterations: int = 200, lr: float = 0.1,
-                    min_noise: float = 1e-9, seed: int = 0,
+                    min_noise: float = MIN_NOISE, seed: int = 0,
                     feature_indices: np.ndarray | None = None,
                     mean: str = "constant") -> FittedResidualGP:
     """Fit the GPs on ``Z (D, nz)``, ``Y (D, 4)``; ``min_noise`` bounds the standardized

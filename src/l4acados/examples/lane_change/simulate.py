@@ -156,6 +156,7 @@ from l4acados.examples.lane_change.experiment import (
     label,
     run_experiment,
 )
+from l4acados.examples.lane_change.gp import MIN_NOISE
 from l4acados.examples.lane_change.model import nominal_vehicle, true_vehicle
 from l4acados.examples.lane_change.tasks import (
     assemble,
@@ -335,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="excitation seeds: a count S (seeds 0..S-1) or a comma-separated "
                              "list (default: 1 with --quick, else 5); with several, "
                              "results.md adds mean ± std [95%% CI] over seeds")
-    parser.add_argument("--min-noise", type=float, default=1e-9,
+    parser.add_argument("--min-noise", type=float, default=MIN_NOISE,
                         help="lower bound of the GP noise variance (standardized targets)")
     parser.add_argument("--data-points", type=int, default=136, help="GP data points D")
     parser.add_argument("--probability", type=float, default=0.95,
