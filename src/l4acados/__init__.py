@@ -22,6 +22,7 @@ from typing import Any
 
 from l4acados.errors import AcadosStatus as AcadosStatus
 from l4acados.errors import L4acadosError as L4acadosError
+from l4acados.errors import QPNotConvergedWarning as QPNotConvergedWarning
 from l4acados.models.base import ResidualEvaluation as ResidualEvaluation
 from l4acados.models.base import ResidualModel as ResidualModel
 

@@ -18,7 +18,10 @@ source: acados >= 0.4, 0.6.0 tested):
 - batch solver: absent | ``AcadosOcpBatchSolver`` (OpenMP);
 - when the NLP's bounds enter the QP: in the preparation phase (``rti_phase 1``; the
   constraint modules have no ``update_qp_vectors``) | in the feedback phase
-  (:func:`qp_bounds_set_in_preparation`).
+  (:func:`qp_bounds_set_in_preparation`);
+- the SQP-RTI statistics (QP status and iterations of the last QP): both keep them in the
+  solver memory's ``stat`` table, read in place through ``ocp_nlp_get(..., "stat")``
+  (:func:`rti_stat_view`).
 
 Which generation is present is *detected* (attributes of ``acados_template``, signatures in
 the installed C headers), never read from a version number: the ``acados_template`` of
@@ -45,7 +48,7 @@ __all__ = [
     "horizon", "load_batch_solver", "load_cython_solver", "load_ctypes_solver",
     "custom_update_symbol", "fast_custom_update", "install_fast_setters", "make_consistent",
     "set_batch_functionality",
-    "problem_description", "qp_bounds_set_in_preparation", "set_acados_paths",
+    "problem_description", "qp_bounds_set_in_preparation", "rti_stat_view", "set_acados_paths",
     "set_export_paths", "set_horizon",
     "set_problem_name", "without_zoro_description",
 ]
@@ -261,6 +264,36 @@ def fast_custom_update(solver: Any):
 
     custom_update.__doc__ = type(solver).custom_update.__doc__
     return custom_update
+
+
+def rti_stat_view(solver: Any) -> tuple[memoryview, int] | None:
+    """acados' SQP-RTI statistics table of a ctypes ``AcadosOcpSolver``, in place: a 1-D
+    float64 ``memoryview`` ``(stat_m stat_n,)`` of the solver memory's ``stat`` array and
+    the index of the last QP's status in it (its iterations at ``index + 1``); ``None`` for
+    a solver without ``shared_lib`` (the Cython interface: no pointer to read from).
+
+    After an RTI feedback (one SQP iteration: acados' ``nlp_iter`` is 1) row 1 holds
+    ``(qp_status, qp_iter)`` of that QP, what ``get_stats("statistics")[1:3, -1]`` returns
+    (the table, row-major ``stat[stat_n·iter + j]``, is the same in both generations). The
+    view is valid while the solver's C memory is: acados re-creates it (and the Python
+    interface re-reads ``solver.nlp_solver``) in ``update_qp_solver_cond_N``, so callers
+    check that ``solver.nlp_solver`` is still the object they built the view with.
+    """
+    import ctypes
+
+    lib = getattr(solver, "shared_lib", None)
+    if lib is None or getattr(solver, "nlp_solver", None) is None:
+        return None
+    _, get_with_config = _c_signatures()
+    head = ((ctypes.c_void_p(solver.nlp_config),) if get_with_config else ()) + (
+        ctypes.c_void_p(solver.nlp_solver),)
+    m, n, ptr = ctypes.c_int(0), ctypes.c_int(0), ctypes.c_void_p()
+    for field, out in ((b"stat_m", m), (b"stat_n", n), (b"stat", ptr)):
+        lib.ocp_nlp_get(*head, field, ctypes.byref(out))
+    if not ptr.value or m.value < 1 or n.value < 2:
+        return None
+    table = (ctypes.c_double * (m.value * n.value)).from_address(ptr.value)
+    return memoryview(table).cast("B").cast("d"), n.value * (min(m.value, 2) - 1)
 
 
 #: the fields acados' ``AcadosOcpSolver.set`` hands to its constraint and cost modules

@@ -19,6 +19,15 @@ class L4acadosWarning(UserWarning):
     """Base class of all l4acados warnings."""
 
 
+class QPNotConvergedWarning(L4acadosWarning):
+    """A QP of an SQP(-RTI) iteration stopped unconverged (QP status ``!= 0``, in practice
+    2: ``qp_solver_iter_max`` reached) and acados applied its step anyway, reporting status
+    0. The controllers count every such QP (``get_stats()["qp_unconverged"]``, the total in
+    ``qp_unconverged_total``) and warn once per run of them; filter it with
+    ``warnings.filterwarnings("ignore", category=QPNotConvergedWarning)`` or
+    ``"error"`` to stop at the first one."""
+
+
 class ShapeError(L4acadosError, ValueError):
     """An array has the wrong shape."""
 

@@ -30,7 +30,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 from l4acados import _compat
-from l4acados.controllers.engine import Engine, check_choice
+from l4acados.controllers.engine import Engine, check_choice, stats_field
 from l4acados.controllers.terms import Term
 from l4acados.errors import AcadosStatus, BatchSolverError, NonFiniteError, ShapeError
 from l4acados.models.base import ResidualEvaluation, ResidualModel
@@ -316,10 +316,19 @@ class BatchResidualLearningMPC(Engine):
             self._prepared[j] = False
         self._any_prepared = bool(self._prepared.any())
 
-    def get_stats(self) -> dict[str, Any]:
+    def get_stats(self, field_: str | None = None) -> Any:
         """Batched iterations, time split [s] of the last solve (all instances), statuses
-        and SQP iterations per instance, and per instance the ``(qp_status, qp_iter)`` of
-        every QP of the SQP loop (``qp_per_instance``)."""
+        and SQP iterations per instance, per instance the ``(qp_status, qp_iter)`` of
+        every QP of the SQP loop (``qp_per_instance``), ``qp_unconverged`` ``(n_batch,)``:
+        per instance the QPs of the last solve that stopped unconverged (QP status != 0,
+        e.g. 2 at ``qp_solver_iter_max``, with acados' status possibly 0), and
+        ``qp_unconverged_total`` ``(n_batch,)`` (since construction or
+        :meth:`reset_qp_unconverged`); both ``None`` with ``check_qp_convergence =
+        False``. With ``field_`` (as acados' ``get_stats(field)``) that entry alone."""
+        if field_ == "qp_unconverged":  # (cheap: every step may ask)
+            return self._qp_unconverged()
+        if field_ == "qp_unconverged_total":
+            return self.qp_unconverged_total
         st = self.stats
         d: dict[str, Any] = {k: getattr(st, k) for k in _TIMES}
         d["sqp_iter"] = st.sqp_iter
@@ -330,4 +339,6 @@ class BatchResidualLearningMPC(Engine):
         d["status"] = self.status.copy()
         d["sqp_iter_per_instance"] = self._sqp_iter.copy()
         d["qp_per_instance"] = [np.array(q, dtype=int).reshape(-1, 2) for q in st.qp]
-        return d
+        d["qp_unconverged"] = self._qp_unconverged()
+        d["qp_unconverged_total"] = self.qp_unconverged_total
+        return d if field_ is None else stats_field(d, field_)

@@ -18,6 +18,18 @@ SQP_RTI performs one iteration per solve; SQP repeats them per instance with aca
 SQP termination (:mod:`l4acados.controllers._sqp_options`: strict ``res < tol``, statuses
 0/1/2/4); instances that stop drop out, the others go on. Backends:
 :mod:`l4acados.controllers.backends`.
+
+**Unconverged QPs.** acados applies the step of a QP that stopped at ``qp_solver_iter_max``
+(QP status 2) and reports status 0, in SQP-RTI as in SQP; the statuses here stay acados'.
+After every QP the engine reads that QP's status from acados' statistics table in the
+solver's memory (:func:`l4acados._compat.rti_stat_view`: no C call, ~0.1 µs; the Cython
+interface has no pointer to it and pays ``get_stats("statistics")``, ~5-7 µs) and counts
+each QP whose status is not 0, per instance: in the last solve (``get_stats()
+["qp_unconverged"]``) and in total (:attr:`Engine.qp_unconverged_total`, reset by
+:meth:`Engine.reset_qp_unconverged`). A QP whose step acados applied (its call's status
+0) starts a run of them, which gets one :class:`~l4acados.errors.QPNotConvergedWarning`; the
+run ends at the instance's next converged QP. ``check_qp_convergence = False`` turns the
+reads off (nothing counted then, the counts read ``None``).
 """
 
 from __future__ import annotations
@@ -25,7 +37,9 @@ from __future__ import annotations
 import inspect
 import logging
 import os
+import sys
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from math import isfinite
@@ -52,6 +66,7 @@ from l4acados.controllers.terms import ResidualDynamics, Term, split_rows
 from l4acados.errors import (
     AcadosStatus,
     NonFiniteError,
+    QPNotConvergedWarning,
     ResidualShapeError,
     ShapeError,
     SolverError,
@@ -66,7 +81,7 @@ from l4acados.models.base import (
 from l4acados.nominal_sensitivities import nominal_sensitivities as sensitivities_of
 from l4acados.transform import dynamics_terms, parameter_layout, parametric_ocp
 
-__all__ = ["Engine", "EngineStats", "check_evaluation_shapes"]
+__all__ = ["Engine", "EngineStats", "check_evaluation_shapes", "stats_field"]
 
 logger = logging.getLogger(__name__)
 
@@ -116,6 +131,16 @@ def check_evaluation_shapes(ev: ResidualEvaluation, rows: int, ng: int, nz: int,
             raise ResidualShapeError(f"{model_name}: {what} expected shape {shape} "
                                      f"({rows_label} = {rows}, ng = {ng} = B.shape[1]), "
                                      f"got {got.shape}")
+
+
+def stats_field(stats: dict[str, Any], field_: str) -> Any:
+    """``stats[field_]`` of a front's ``get_stats()``, or a ``KeyError`` naming the fields
+    there are."""
+    try:
+        return stats[field_]
+    except KeyError:
+        raise KeyError(f"get_stats: unknown field {field_!r}; expected one of "
+                       f"{', '.join(sorted(stats))}") from None
 
 
 def check_model(model: Any) -> None:
@@ -278,6 +303,15 @@ class Engine:
         self._in_sqp = False
         self.stats = EngineStats()
         self.stats.reset(n)
+        # unconverged QPs (module docstring): per instance in the current solve, in total,
+        # and whether a run of them was warned about; Python bools mirror .any()
+        self._qp_views = [_qp_view(s) for s in self.solvers]
+        self._qp1 = self._qp_views[0] if n == 1 else None
+        self._qp_check = True
+        self._qp_bad = np.zeros(n, dtype=int)
+        self._qp_total = np.zeros(n, dtype=int)
+        self._qp_warned = np.zeros(n, dtype=bool)
+        self._qp_any = self._qp_run = False
         self.hooks: tuple[Any, ...] = ()
         self._hook_calls: tuple[Any, ...] = ()
         self.last_evaluation: ResidualEvaluation | None = None
@@ -443,6 +477,9 @@ class Engine:
         """New statistics and statuses; every model's ``on_new_sampling_time``."""
         st = self.stats
         st.reset(self.n)
+        if self._qp_any:
+            self._qp_bad.fill(0)
+            self._qp_any = False
         if self.n == 1:  # (a numpy scalar write is cheaper than a fill)
             self.status[0] = self._sqp_iter[0] = 0
         else:
@@ -649,11 +686,14 @@ class Engine:
         if active is not None and active.size == self.n:
             active = None
         sel = slice(None) if active is None else active
-        self.status[sel] = self._be.feedback(active)
+        status = self._be.feedback(active)
+        self.status[sel] = status
         self._sqp_iter[sel] += 1
         self._prepared[sel] = False
         self._any_prepared = active is not None and bool(self._prepared.any())
         self.stats.time_feedback += time.perf_counter() - t0
+        if self._qp_check:
+            self._qp_record(range(self.n) if active is None else active.tolist(), status)
 
     def _feedback_one(self) -> int:
         """:meth:`_feedback` of the one instance (single backend); its status."""
@@ -663,7 +703,96 @@ class Engine:
         self._sqp_iter[0] += 1
         self._prepared[0] = self._any_prepared = False
         self.stats.time_feedback += time.perf_counter() - t0
+        if self._qp_check:  # the QP's status from acados' table in place (_qp_record)
+            v = self._qp1
+            q = v[2][v[3]] if v is not None and v[0].nlp_solver is v[1] else self._qp_read(0)
+            if q:
+                self._qp_record((0,), (status,))
+            elif self._qp_run:
+                self._qp_warned[0] = self._qp_run = False
         return status
+
+    # ------------------------------------------------------------ QP convergence
+    def _qp_read(self, i: int) -> float:
+        """Instance ``i``'s last QP status: from its statistics table in place (rebuilt
+        when acados re-created the solver memory), else (Cython) ``get_stats``."""
+        v, s = self._qp_views[i], self.solvers[i]
+        if v is not None and s.nlp_solver is not v[1]:
+            v = self._qp_views[i] = _qp_view(s)
+            if i == 0 and self.n == 1:
+                self._qp1 = v
+        if v is None:
+            return float(s.get_stats("statistics")[1, -1])
+        return v[2][v[3]]
+
+    def _qp_record(self, idx: Sequence[int], status: Sequence[int]) -> None:
+        """Count the unconverged QPs of the instances ``idx`` after their feedback
+        (``status``: the calls' statuses); warn once for the runs this starts."""
+        new = []
+        for i, st in zip(idx, status, strict=True):
+            q = self._qp_read(i)
+            if q:
+                self._qp_bad[i] += 1
+                self._qp_total[i] += 1
+                self._qp_any = True
+                if st == 0 and not self._qp_warned[i]:  # acados applied the step
+                    self._qp_warned[i] = True
+                    new.append((i, int(q)))
+            elif self._qp_warned[i]:
+                self._qp_warned[i] = False
+        self._qp_run = bool(self._qp_warned.any())
+        if new:
+            self._warn_qp(new)
+
+    def _warn_qp(self, new: list[tuple[int, int]]) -> None:
+        q = new[0][1]
+        s = AcadosStatus.from_code(q)
+        what = (f"QP status {q} ({'qp_solver_iter_max reached' if q == _MAXITER else s.message})"
+                if isinstance(s, AcadosStatus) else f"QP status {q}")
+        who = (f"instance{'s' if len(new) > 1 else ''} {', '.join(str(i) for i, _ in new)}: "
+               if self._batched else "")
+        level, f = 1, sys._getframe(0)
+        while f is not None and f.f_code.co_filename.startswith(_HERE):
+            f, level = f.f_back, level + 1
+        warnings.warn(f"{type(self).__name__}: {who}a QP stopped unconverged with {what} and "
+                      f"acados applied its step with status 0; counted in "
+                      f"get_stats()['qp_unconverged'] and qp_unconverged_total, not warned "
+                      f"again until a QP converges", QPNotConvergedWarning, stacklevel=level)
+
+    @property
+    def check_qp_convergence(self) -> bool:
+        """Whether every QP's status is read and unconverged QPs are counted and warned
+        about (module docstring); ``False``: no reads, the counts read ``None``."""
+        return self._qp_check
+
+    @check_qp_convergence.setter
+    def check_qp_convergence(self, value: bool) -> None:
+        if not isinstance(value, (bool, np.bool_)):
+            raise TypeError(f"check_qp_convergence: expected a bool, got {type(value).__name__}")
+        self._qp_check = bool(value)
+
+    @property
+    def qp_unconverged_total(self):
+        """Unconverged QPs (QP status != 0) since construction or
+        :meth:`reset_qp_unconverged`: an ``int`` for one controller, ``(n_batch,)`` ints for
+        a batch (a copy); ``None`` with ``check_qp_convergence = False``."""
+        if not self._qp_check:
+            return None
+        return self._qp_total.copy() if self._batched else int(self._qp_total[0])
+
+    def reset_qp_unconverged(self) -> None:
+        """Zero :attr:`qp_unconverged_total` and end the runs warned about (the next
+        unconverged QP warns again)."""
+        self._qp_total.fill(0)
+        self._qp_warned.fill(False)
+        self._qp_run = False
+
+    def _qp_unconverged(self):
+        """``qp_unconverged`` of ``get_stats``: the last solve's unconverged QPs (an ``int``,
+        or ``(n_batch,)`` ints), ``None`` when not checked."""
+        if not self._qp_check:
+            return None
+        return self._qp_bad.copy() if self._batched else int(self._qp_bad[0])
 
     def _run_sqp(self) -> None:
         """acados' SQP per instance (module docstring); statuses in :attr:`status`."""
@@ -718,7 +847,12 @@ class Engine:
         self.status[converged] = 0
 
     def _last_qp_info(self, i: int) -> tuple[int, int]:
-        """``(qp_status, qp_iter)`` of the QP of instance ``i``'s last feedback."""
+        """``(qp_status, qp_iter)`` of the QP of instance ``i``'s last feedback (acados'
+        statistics table, in place where the interface allows)."""
+        self._qp_read(i)  # (the view checked or rebuilt)
+        v = self._qp_views[i]
+        if v is not None:
+            return int(v[2][v[3]]), int(v[2][v[3] + 1])
         S = self.solvers[i].get_stats("statistics")
         return int(S[1, -1]), int(S[2, -1])
 
@@ -806,6 +940,17 @@ class Engine:
 
     def _residuals_of(self, i: int) -> np.ndarray:
         return np.asarray(self.solvers[i].get_residuals(recompute=True), dtype=float).ravel()
+
+
+_HERE = os.path.dirname(os.path.abspath(__file__)) + os.sep
+
+
+def _qp_view(solver: Any) -> tuple[Any, Any, memoryview, int] | None:
+    """``(solver, solver.nlp_solver, table, index)`` of :func:`_compat.rti_stat_view`
+    (``None`` without one): ``table[index]`` is the last QP's status while
+    ``solver.nlp_solver`` is the object kept here."""
+    v = _compat.rti_stat_view(solver)
+    return None if v is None else (solver, solver.nlp_solver, *v)
 
 
 def _rows(ev: ResidualEvaluation, rows: Any) -> ResidualEvaluation:

@@ -19,7 +19,7 @@ from typing import Any, Literal, Protocol
 
 import numpy as np
 
-from l4acados.controllers.engine import Engine, check_evaluation_shapes
+from l4acados.controllers.engine import Engine, check_evaluation_shapes, stats_field
 from l4acados.controllers.terms import Term
 from l4acados.errors import ShapeError, SolverError
 from l4acados.models.base import ResidualEvaluation, ResidualModel
@@ -54,12 +54,17 @@ class SolverStats:
     """
 
     sqp_iter: int = 0
-    status: int = 0
+    status: int = 0  #: acados' status (0 also when a QP stopped at its iteration limit)
     #: KKT residuals (stat, eq, ineq, comp) per iteration
     residuals: list[np.ndarray] = field(default_factory=list)
     qp_status: list[int] = field(default_factory=list)  #: per QP solved
     qp_iter: list[int] = field(default_factory=list)  #: per QP solved
     step_length: float = 1.0  #: alpha of every (FIXED_STEP) iteration
+    #: QPs of this solve that stopped unconverged (QP status != 0, e.g. 2 at
+    #: ``qp_solver_iter_max``); ``None`` with ``check_qp_convergence = False``
+    qp_unconverged: int | None = 0
+    #: the same since construction or ``reset_qp_unconverged()``
+    qp_unconverged_total: int | None = 0
     time_residual_model: float = 0.0  #: s, batched model calls
     time_parameters: float = 0.0  #: s, reading the iterate, packing parameters
     time_nominal: float = 0.0  #: s, nominal sensitivities outside acados (external mode)
@@ -90,6 +95,8 @@ class SolverStats:
                 "residuals": np.array(self.residuals).reshape(-1, 4),
                 "qp_status": np.array(self.qp_status, dtype=int),
                 "qp_iter": np.array(self.qp_iter, dtype=int),
+                "qp_unconverged": self.qp_unconverged,
+                "qp_unconverged_total": self.qp_unconverged_total,
                 "statistics": self.statistics(), **{k: getattr(self, k) for k in _TIMES},
                 "time_total": self.time_total}
 
@@ -217,21 +224,32 @@ class ResidualLearningMPC(Engine):
         """Like ``AcadosOcpSolver.constraints_set`` (``lbx``, ``ubu``, ...) at ``stage``."""
         self.solver.constraints_set(stage, field_, value)
 
-    def get_stats(self) -> dict[str, Any]:
+    def get_stats(self, field_: str | None = None) -> Any:
         """Statistics of the last solve (or preparation + feedback): ``sqp_iter``,
         ``status``, ``residuals`` ``(n, 4)`` per evaluated iterate, ``qp_status`` and
-        ``qp_iter`` per QP, ``statistics`` (acados' SQP table, see :class:`SolverStats`)
-        and the time split [s]."""
+        ``qp_iter`` per QP, ``qp_unconverged`` (how many of those QPs stopped unconverged,
+        QP status != 0, although ``status`` may be 0: see :class:`SolverStats`),
+        ``qp_unconverged_total``, ``statistics`` (acados' SQP table) and the time split
+        [s]. With ``field_`` (as acados' ``get_stats(field)``) that entry alone."""
+        if field_ == "qp_unconverged":  # (cheap: every step may ask)
+            return self._qp_unconverged()
+        if field_ == "qp_unconverged_total":
+            return self.qp_unconverged_total
         e, qp = self.stats, self.stats.qp[0]
         if self._nlp_solver_type == "SQP_RTI" and self._sqp_iter[0] == 1 and not qp:
             qp.append(self._last_qp_info(0))  # the one QP of this RTI iteration
-        return SolverStats(int(self._sqp_iter[0]), int(self.status[0]),
-                           [r[0] for r in e.residuals], [q[0] for q in qp], [q[1] for q in qp],
-                           self._sqp.step_length,
-                           **{k: getattr(e, k) for k in _TIMES}).as_dict()
+        d = SolverStats(int(self._sqp_iter[0]), int(self.status[0]),
+                        [r[0] for r in e.residuals], [q[0] for q in qp], [q[1] for q in qp],
+                        self._sqp.step_length, self._qp_unconverged(),
+                        self.qp_unconverged_total,
+                        **{k: getattr(e, k) for k in _TIMES}).as_dict()
+        return d if field_ is None else stats_field(d, field_)
 
     def reset_stats(self) -> None:
-        """Clear the statistics and the status of the last solve."""
+        """Clear the statistics and the status of the last solve (``qp_unconverged`` too;
+        :meth:`reset_qp_unconverged` clears the total)."""
         self.stats.reset(1)
         self._sqp_iter[:] = 0
         self.status[:] = 0
+        self._qp_bad[:] = 0
+        self._qp_any = False
