@@ -19,19 +19,19 @@ import warnings
 
 import numpy as np
 import pytest
+
+from _analytic_residual import B_RES, g_jac, g_numpy
+from _pair import solve_both
+from l4acados import BatchResidualLearningMPC, QPNotConvergedWarning, ResidualLearningMPC, _compat
+from l4acados.build import build_ocp_solver
+from l4acados.models import CallableResidualModel
 from test_sqp_equivalence import (
-    N,
     X0,
+    N,
     discrete_nominal_ocp,
     discrete_reference_ocp,
     true_step_residual,
 )
-
-from _analytic_residual import B_RES, g_jac, g_numpy
-from _pair import solve_both
-from l4acados import BatchResidualLearningMPC, QPNotConvergedWarning, ResidualLearningMPC
-from l4acados.build import build_ocp_solver
-from l4acados.models import CallableResidualModel
 
 STEPS = 4
 TIGHT = 1e-15  # no interior point method reaches it: every QP stops at its iteration limit
@@ -201,10 +201,12 @@ def test_batch_counts_per_instance(built):
     assert batch.qp_unconverged_total.tolist() == [0, 0, 0]
 
 
-def test_without_a_pointer_the_status_comes_from_get_stats(built):
+def test_without_a_pointer_the_status_comes_from_get_stats(built, monkeypatch):
     """The Cython interface has no pointer to acados' table: get_stats gives the status."""
     mpc = _ours("SQP_RTI")
-    mpc._qp_views, mpc._qp1 = [None], None
+    monkeypatch.setattr(_compat, "rti_stat_view", lambda solver: None)
+    mpc._qp_bind(0)
+    assert not isinstance(mpc._qp_tab1, np.ndarray)
     _qp_tol(mpc, TIGHT)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", QPNotConvergedWarning)
@@ -214,18 +216,24 @@ def test_without_a_pointer_the_status_comes_from_get_stats(built):
     assert mpc.get_stats()["qp_status"].tolist() == [QP_MAXITER]
 
 
+def _address(table) -> int:
+    return np.frombuffer(table, dtype=np.uint8).ctypes.data
+
+
 def test_a_recreated_solver_memory_is_read_anew(built):
-    """acados re-creates the solver memory in update_qp_solver_cond_N (and the interface
-    re-reads ``nlp_solver``): the table is found again, the counts stay exact."""
+    """acados re-creates the solver memory in update_qp_solver_cond_N: the engine reads the
+    new statistics table (not the freed one), the counts stay exact."""
     mpc = _ours("SQP_RTI")
     _qp_tol(mpc, TIGHT)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", QPNotConvergedWarning)
         mpc.solve_for_x0(X0)
+        old = _address(mpc._qp_tab1)
         mpc.solver.update_qp_solver_cond_N(N // 2)
         _qp_tol(mpc, TIGHT)
         mpc.solve_for_x0(X0)
-    assert mpc._qp_views[0][1] is mpc.solver.nlp_solver
+    view, index = _compat.rti_stat_view(mpc.solver)
+    assert _address(mpc._qp_tab1) == _address(view) + 8 * index != old
     assert mpc.get_stats()["qp_status"].tolist() == [QP_MAXITER]
     assert mpc.qp_unconverged_total == 2
 

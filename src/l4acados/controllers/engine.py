@@ -34,12 +34,14 @@ reads off (nothing counted then, the counts read ``None``).
 
 from __future__ import annotations
 
+import functools
 import inspect
 import logging
 import os
 import sys
 import time
 import warnings
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from math import isfinite
@@ -305,9 +307,11 @@ class Engine:
         self.stats.reset(n)
         # unconverged QPs (module docstring): per instance in the current solve, in total,
         # and whether a run of them was warned about; Python bools mirror .any()
-        self._qp_views = [_qp_view(s) for s in self.solvers]
-        self._qp1 = self._qp_views[0] if n == 1 else None
         self._qp_check = True
+        self._qp_tables: list[Any] = [None] * n
+        for i, s in enumerate(self.solvers):
+            self._qp_bind(i)
+            _on_new_memory(s, self, i)
         self._qp_bad = np.zeros(n, dtype=int)
         self._qp_total = np.zeros(n, dtype=int)
         self._qp_warned = np.zeros(n, dtype=bool)
@@ -693,7 +697,11 @@ class Engine:
         self._any_prepared = active is not None and bool(self._prepared.any())
         self.stats.time_feedback += time.perf_counter() - t0
         if self._qp_check:
-            self._qp_record(range(self.n) if active is None else active.tolist(), status)
+            idx = range(self.n) if active is None else active.tolist()
+            tabs = self._qp_tables
+            qs = [tabs[i][0] for i in idx]
+            if self._qp_run or any(qs):
+                self._qp_record(idx, qs, status)
 
     def _feedback_one(self) -> int:
         """:meth:`_feedback` of the one instance (single backend); its status."""
@@ -703,34 +711,30 @@ class Engine:
         self._sqp_iter[0] += 1
         self._prepared[0] = self._any_prepared = False
         self.stats.time_feedback += time.perf_counter() - t0
-        if self._qp_check:  # the QP's status from acados' table in place (_qp_record)
-            v = self._qp1
-            q = v[2][v[3]] if v is not None and v[0].nlp_solver is v[1] else self._qp_read(0)
-            if q:
-                self._qp_record((0,), (status,))
-            elif self._qp_run:
-                self._qp_warned[0] = self._qp_run = False
+        q = self._qp_tab1[0]  # the QP's status in acados' table (zeros when not checked)
+        if q or self._qp_run:
+            self._qp_record((0,), (q,), (status,))
         return status
 
     # ------------------------------------------------------------ QP convergence
-    def _qp_read(self, i: int) -> float:
-        """Instance ``i``'s last QP status: from its statistics table in place (rebuilt
-        when acados re-created the solver memory), else (Cython) ``get_stats``."""
-        v, s = self._qp_views[i], self.solvers[i]
-        if v is not None and s.nlp_solver is not v[1]:
-            v = self._qp_views[i] = _qp_view(s)
-            if i == 0 and self.n == 1:
-                self._qp1 = v
-        if v is None:
-            return float(s.get_stats("statistics")[1, -1])
-        return v[2][v[3]]
+    def _qp_bind(self, i: int) -> None:
+        """Instance ``i``'s last ``(qp_status, qp_iter)``: a 2-element numpy view of acados'
+        statistics table in place (bound again after acados re-created the solver memory:
+        :func:`_on_new_memory`), or (the Cython interface) :class:`_LastQpStats`."""
+        s = self.solvers[i]
+        t = _compat.rti_stat_view(s)
+        self._qp_tables[i] = (_LastQpStats(s) if t is None else
+                              np.frombuffer(t[0], dtype=np.float64, count=2, offset=8 * t[1]))
+        if i == 0:
+            self._qp_tab1 = _NO_QP if self.n > 1 or not self._qp_check else self._qp_tables[0]
 
-    def _qp_record(self, idx: Sequence[int], status: Sequence[int]) -> None:
-        """Count the unconverged QPs of the instances ``idx`` after their feedback
-        (``status``: the calls' statuses); warn once for the runs this starts."""
+    def _qp_record(self, idx: Sequence[int], qp_status: Sequence[float],
+                   status: Sequence[int]) -> None:
+        """Count the unconverged QPs (``qp_status != 0``) of the instances ``idx`` after
+        their feedback (``status``: the calls' statuses), end the runs of the converged
+        ones, warn once for the runs this starts."""
         new = []
-        for i, st in zip(idx, status, strict=True):
-            q = self._qp_read(i)
+        for i, q, st in zip(idx, qp_status, status, strict=True):
             if q:
                 self._qp_bad[i] += 1
                 self._qp_total[i] += 1
@@ -770,6 +774,9 @@ class Engine:
         if not isinstance(value, (bool, np.bool_)):
             raise TypeError(f"check_qp_convergence: expected a bool, got {type(value).__name__}")
         self._qp_check = bool(value)
+        self._qp_tab1 = _NO_QP if self.n > 1 or not value else self._qp_tables[0]
+        self._qp_warned.fill(False)  # (a run ends; after switching on, the next one warns)
+        self._qp_run = False
 
     @property
     def qp_unconverged_total(self):
@@ -849,10 +856,9 @@ class Engine:
     def _last_qp_info(self, i: int) -> tuple[int, int]:
         """``(qp_status, qp_iter)`` of the QP of instance ``i``'s last feedback (acados'
         statistics table, in place where the interface allows)."""
-        self._qp_read(i)  # (the view checked or rebuilt)
-        v = self._qp_views[i]
-        if v is not None:
-            return int(v[2][v[3]]), int(v[2][v[3] + 1])
+        t = self._qp_tables[i]
+        if isinstance(t, np.ndarray):
+            return int(t[0]), int(t[1])
         S = self.solvers[i].get_stats("statistics")
         return int(S[1, -1]), int(S[2, -1])
 
@@ -945,12 +951,40 @@ class Engine:
 _HERE = os.path.dirname(os.path.abspath(__file__)) + os.sep
 
 
-def _qp_view(solver: Any) -> tuple[Any, Any, memoryview, int] | None:
-    """``(solver, solver.nlp_solver, table, index)`` of :func:`_compat.rti_stat_view`
-    (``None`` without one): ``table[index]`` is the last QP's status while
-    ``solver.nlp_solver`` is the object kept here."""
-    v = _compat.rti_stat_view(solver)
-    return None if v is None else (solver, solver.nlp_solver, *v)
+#: the single path's row when nothing is read: (qp_status, qp_iter) = (0, 0)
+_NO_QP = np.zeros(2)
+
+
+class _LastQpStats:
+    """``[0]``: qp_status, ``[1]``: qp_iter of the solver's last QP through acados'
+    ``get_stats("statistics")`` (for the Cython interface, which has no pointer to the
+    table; ~5-7 µs a read)."""
+
+    def __init__(self, solver: Any):
+        self._solver = solver
+
+    def __getitem__(self, k: int) -> float:
+        return float(self._solver.get_stats("statistics")[1 + k, -1])
+
+
+def _on_new_memory(solver: Any, engine: Engine, i: int) -> None:
+    """acados re-creates a solver's C memory in ``update_qp_solver_cond_N`` (the only
+    method that does): wrap the solver's method so that the engine binds instance ``i``'s
+    statistics view again (a weak reference: the solver does not keep the engine alive)."""
+    orig = getattr(solver, "update_qp_solver_cond_N", None)
+    if orig is None:
+        return
+    ref = weakref.ref(engine)
+
+    @functools.wraps(orig)
+    def update_qp_solver_cond_N(*args, **kwargs):
+        out = orig(*args, **kwargs)
+        eng = ref()
+        if eng is not None:
+            eng._qp_bind(i)
+        return out
+
+    solver.update_qp_solver_cond_N = update_qp_solver_cond_N
 
 
 def _rows(ev: ResidualEvaluation, rows: Any) -> ResidualEvaluation:
