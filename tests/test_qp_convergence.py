@@ -157,6 +157,19 @@ def test_reset_clears_the_total_and_warns_again(built):
     assert mpc.qp_unconverged_total == 1
 
 
+def test_a_failed_qp_is_counted_not_warned_about(built):
+    """An infeasible initial state: the QP fails and acados says so (status 4): counted,
+    no warning (the status tells already)."""
+    ref, mpc = _ref("SQP_RTI"), _ours("SQP_RTI")
+    x0 = np.array([1.6, 0.9, 0.0, 0.0])  # |p + l sin θ| <= 2 cannot hold at stage 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", QPNotConvergedWarning)
+        status_ref, status = solve_both(ref, mpc, x0)
+    assert status == status_ref == 4
+    assert mpc.get_stats()["qp_status"][0] == _ref_qp(ref)[0] != 0
+    assert (mpc.get_stats("qp_unconverged"), mpc.qp_unconverged_total) == (1, 1)
+
+
 def test_sqp_counts_every_iterations_qp_as_acados_reports_it(built):
     """SQP: every QP of the loop at the limit, as acados' SQP's own statistics say; the
     status stays acados' (0: the NLP converged)."""
@@ -212,8 +225,11 @@ def test_without_a_pointer_the_status_comes_from_get_stats(built, monkeypatch):
         warnings.simplefilter("ignore", QPNotConvergedWarning)
         for _ in range(2):
             assert mpc.solve_for_x0(X0).shape == (1,)
-    assert mpc.qp_unconverged_total == 2
-    assert mpc.get_stats()["qp_status"].tolist() == [QP_MAXITER]
+        assert mpc.qp_unconverged_total == 2
+        assert mpc.get_stats()["qp_status"].tolist() == [QP_MAXITER]
+        _qp_tol(mpc, 1e-8)
+        mpc.solve_for_x0(X0)
+    assert (mpc.get_stats("qp_unconverged"), mpc.qp_unconverged_total) == (0, 2)
 
 
 def _address(table) -> int:
