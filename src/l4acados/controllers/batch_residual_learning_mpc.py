@@ -145,6 +145,12 @@ class BatchResidualLearningMPC(Engine):
     Attributes: ``n_batch, N, nx, nu, nz, ng, B, layout, terms``, ``solvers`` (the
     per-instance acados solvers), ``status`` (the last statuses, ``(n_batch,)``),
     ``backend``, ``build_info``.
+
+    Unconverged QPs (acados' status stays 0 for a QP stopped at ``qp_solver_iter_max``)
+    are counted per instance: ``get_stats("qp_unconverged")`` ``(n_batch,)`` for the last
+    solve, :attr:`qp_unconverged_total` ``(n_batch,)``; one
+    :class:`~l4acados.errors.QPNotConvergedWarning` names the instances whose runs start
+    (as for :class:`~l4acados.controllers.residual_learning_mpc.ResidualLearningMPC`).
     """
 
     _batched = True

@@ -41,7 +41,8 @@ class BatchZeroOrderGPMPC(ZoroFront, BatchResidualLearningMPC):
     ``backend``: ``"c"`` or ``"numpy"``) plus ``n_batch``, ``num_threads`` and ``backend``
     (see :class:`BatchResidualLearningMPC`). Attributes: those of
     :class:`BatchResidualLearningMPC` (``batch`` is the controller itself),
-    ``tightening``, ``settings`` (per instance, a list).
+    ``tightening``, ``settings`` (per instance, a list). Unconverged QPs are counted per
+    instance as there (``get_stats("qp_unconverged")``, :attr:`qp_unconverged_total`).
     """
 
     def __init__(self, ocp, n_batch: int, B: np.ndarray | None = None,

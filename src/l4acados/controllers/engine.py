@@ -22,14 +22,15 @@ SQP termination (:mod:`l4acados.controllers._sqp_options`: strict ``res < tol``,
 **Unconverged QPs.** acados applies the step of a QP that stopped at ``qp_solver_iter_max``
 (QP status 2) and reports status 0, in SQP-RTI as in SQP; the statuses here stay acados'.
 After every QP the engine reads that QP's status from acados' statistics table in the
-solver's memory (:func:`l4acados._compat.rti_stat_view`: no C call, ~0.1 µs; the Cython
-interface has no pointer to it and pays ``get_stats("statistics")``, ~5-7 µs) and counts
-each QP whose status is not 0, per instance: in the last solve (``get_stats()
-["qp_unconverged"]``) and in total (:attr:`Engine.qp_unconverged_total`, reset by
-:meth:`Engine.reset_qp_unconverged`). A QP whose step acados applied (its call's status
-0) starts a run of them, which gets one :class:`~l4acados.errors.QPNotConvergedWarning`; the
-run ends at the instance's next converged QP. ``check_qp_convergence = False`` turns the
-reads off (nothing counted then, the counts read ``None``).
+solver's memory (a numpy view bound once per solver, :func:`l4acados._compat.rti_stat_view`:
+no C call, ~0.3 µs per step under load; the Cython interface has no pointer to it and pays
+``get_stats("statistics")``, ~5-7 µs) and counts each QP whose status is not 0, per
+instance: in the last solve (``get_stats()["qp_unconverged"]``) and in total
+(:attr:`Engine.qp_unconverged_total`, reset by :meth:`Engine.reset_qp_unconverged`). A QP
+whose step acados applied (its call's status 0) starts a run of them, which gets one
+:class:`~l4acados.errors.QPNotConvergedWarning` (a QP that failed, status 4, is counted, not
+warned about: the status says it); the run ends at the instance's next converged QP.
+``check_qp_convergence = False`` turns the reads off (the counts read ``None`` then).
 """
 
 from __future__ import annotations
@@ -749,6 +750,8 @@ class Engine:
             self._warn_qp(new)
 
     def _warn_qp(self, new: list[tuple[int, int]]) -> None:
+        """One :class:`QPNotConvergedWarning` for the runs of ``(instance, qp_status)`` that
+        start now, attributed to the first caller outside this package's controllers."""
         q = new[0][1]
         s = AcadosStatus.from_code(q)
         what = (f"QP status {q} ({'qp_solver_iter_max reached' if q == _MAXITER else s.message})"

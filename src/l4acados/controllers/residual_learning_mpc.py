@@ -152,6 +152,13 @@ class ResidualLearningMPC(Engine):
     :class:`~l4acados.transform.ParameterLayout`), ``stage_layout`` (every block),
     ``terms``, ``nominal``, ``solver``, ``build_info``, ``build_infos``, ``hooks``,
     ``last_evaluation`` (the dynamics residual's) and ``last_evaluations`` (per term).
+
+    Unconverged QPs: statuses are acados', so a QP that stopped at ``qp_solver_iter_max``
+    still gives status 0 (SQP-RTI and SQP). Every QP's status is read (from acados' table
+    in place) and the unconverged ones are counted, ``get_stats("qp_unconverged")`` for the
+    last solve and :attr:`qp_unconverged_total` (reset by :meth:`reset_qp_unconverged`);
+    the first of a run warns with :class:`~l4acados.errors.QPNotConvergedWarning`.
+    ``check_qp_convergence = False`` switches this off (the engine's module docstring).
     """
 
     def __init__(self, ocp: Any, B: np.ndarray | None = None,

@@ -244,7 +244,9 @@ class ZeroOrderGPMPC(ZoroFront, ResidualLearningMPC):
     ``settings`` (the current ``K``, ``G Σ_w Gᵀ``, ``B_d``, ``P0``, ``γ`` and nominal
     bounds). Change the numbers with :meth:`set_initial_covariance`, :meth:`set_process_noise`,
     :meth:`set_feedback_gain`, :meth:`set_backoff_scaling` and nominal bounds with
-    :meth:`constraints_set`; none of them recompiles.
+    :meth:`constraints_set`; none of them recompiles. Unconverged QPs are counted and
+    warned about as for :class:`ResidualLearningMPC` (``get_stats("qp_unconverged")``,
+    :attr:`qp_unconverged_total`).
     """
 
     def __init__(self, ocp, B: np.ndarray | None = None,
