@@ -22,7 +22,14 @@ import pytest
 
 from _analytic_residual import B_RES, g_jac, g_numpy
 from _pair import solve_both
-from l4acados import BatchResidualLearningMPC, QPNotConvergedWarning, ResidualLearningMPC, _compat
+from l4acados import (
+    BatchResidualLearningMPC,
+    BatchZeroOrderGPMPC,
+    QPNotConvergedWarning,
+    ResidualLearningMPC,
+    ZeroOrderGPMPC,
+    _compat,
+)
 from l4acados.build import build_ocp_solver
 from l4acados.models import CallableResidualModel
 from test_sqp_equivalence import (
@@ -212,6 +219,36 @@ def test_batch_counts_per_instance(built):
     assert len(ours) == 1 and "instance 1:" in str(ours[0].message)
     batch.reset_qp_unconverged()
     assert batch.qp_unconverged_total.tolist() == [0, 0, 0]
+
+
+def test_zero_order_gpmpc_fronts_count_as_well():
+    """The zoGPMPC fronts (covariance hook between the phases) run the same feedback. One
+    interior point iteration (``qp_solver_iter_max = 1``) cannot solve their QPs with the
+    state bound active: every QP is counted, status 0 as acados gives it."""
+    from test_zero_order_gpmpc import A_LIN, B_D, B_LIN, ConstantCovariance, linear_ocp
+
+    def ocp():
+        o = linear_ocp("SQP_RTI", name="zo_qpit")
+        o.solver_options.qp_solver_iter_max = 1
+        return o
+
+    model = ConstantCovariance().model
+    zo = ZeroOrderGPMPC(ocp(), B_D, model, probability=0.95)
+    batch = BatchZeroOrderGPMPC(ocp(), 2, B_D, model, probability=0.95, backend="list")
+    x = np.zeros(2)
+    with warnings.catch_warnings(record=True) as record:
+        warnings.simplefilter("always")
+        for _ in range(3):
+            u = zo.solve_for_x0(x)
+            batch.solve_for_x0(np.stack([x, x]))
+            assert zo.status.tolist() == [0] and batch.status.tolist() == [0, 0]
+            assert zo.get_stats()["qp_status"].tolist() == [QP_MAXITER]
+            x = A_LIN @ x + B_LIN @ u
+    assert [int(s.get_stats("statistics")[1, -1]) for s in batch.solvers] == [QP_MAXITER] * 2
+    assert zo.qp_unconverged_total == 3
+    assert batch.qp_unconverged_total.tolist() == [3, 3]
+    ours = _qp_warnings(record)
+    assert len(ours) == 2 and "instances 0, 1:" in str(ours[1].message)
 
 
 def test_without_a_pointer_the_status_comes_from_get_stats(built, monkeypatch):
