@@ -782,7 +782,7 @@ class Engine:
         self._qp_run = False
 
     @property
-    def qp_unconverged_total(self):
+    def qp_unconverged_total(self) -> int | np.ndarray | None:
         """Unconverged QPs (QP status != 0) since construction or
         :meth:`reset_qp_unconverged`: an ``int`` for one controller, ``(n_batch,)`` ints for
         a batch (a copy); ``None`` with ``check_qp_convergence = False``."""
@@ -797,7 +797,7 @@ class Engine:
         self._qp_warned.fill(False)
         self._qp_run = False
 
-    def _qp_unconverged(self):
+    def _qp_unconverged(self) -> int | np.ndarray | None:
         """``qp_unconverged`` of ``get_stats``: the last solve's unconverged QPs (an ``int``,
         or ``(n_batch,)`` ints), ``None`` when not checked."""
         if not self._qp_check:
