@@ -273,6 +273,25 @@ def _address(table) -> int:
     return np.frombuffer(table, dtype=np.uint8).ctypes.data
 
 
+def test_the_cython_interface_counts_through_get_stats():
+    """A Cython solver (no pointer to acados' table): the same counts, via get_stats."""
+    from l4acados.examples.pendulum.model import cartpole_ocp
+
+    zero = CallableResidualModel(lambda z: np.zeros((z.shape[0], 4)),
+                                 lambda z: np.zeros((z.shape[0], 4, 5)), input_dim=5,
+                                 output_dim=4)
+    mpc = ResidualLearningMPC(cartpole_ocp(nlp_solver_type="SQP_RTI"), residual_model=zero,
+                              use_cython=True)  # (test_equivalence's Cython build)
+    assert not isinstance(mpc._qp_tab1, np.ndarray)
+    _qp_tol(mpc, TIGHT)
+    with warnings.catch_warnings(record=True) as record:
+        warnings.simplefilter("always")
+        for _ in range(2):
+            mpc.solve_for_x0(np.array([0.0, np.pi / 6, 0.0, 0.0]))
+            assert mpc.get_stats()["qp_status"].tolist() == [QP_MAXITER]
+    assert (mpc.status[0], mpc.qp_unconverged_total, len(_qp_warnings(record))) == (0, 2, 1)
+
+
 def test_a_recreated_solver_memory_is_read_anew(built):
     """acados re-creates the solver memory in update_qp_solver_cond_N: the engine reads the
     new statistics table (not the freed one), the counts stay exact."""

@@ -312,7 +312,8 @@ class Engine:
         self._qp_tables: list[Any] = [None] * n
         for i, s in enumerate(self.solvers):
             self._qp_bind(i)
-            _on_new_memory(s, self, i)
+            if isinstance(self._qp_tables[i], np.ndarray):  # (a view: the Cython one has none)
+                _on_new_memory(s, self, i)
         self._qp_bad = np.zeros(n, dtype=int)
         self._qp_total = np.zeros(n, dtype=int)
         self._qp_warned = np.zeros(n, dtype=bool)
