@@ -60,17 +60,17 @@ class SolverStats:
     qp_status: list[int] = field(default_factory=list)  #: per QP solved
     qp_iter: list[int] = field(default_factory=list)  #: per QP solved
     step_length: float = 1.0  #: alpha of every (FIXED_STEP) iteration
-    #: QPs of this solve that stopped unconverged (QP status != 0, e.g. 2 at
-    #: ``qp_solver_iter_max``); ``None`` with ``check_qp_convergence = False``
-    qp_unconverged: int | None = 0
-    #: the same since construction or ``reset_qp_unconverged()``
-    qp_unconverged_total: int | None = 0
     time_residual_model: float = 0.0  #: s, batched model calls
     time_parameters: float = 0.0  #: s, reading the iterate, packing parameters
     time_nominal: float = 0.0  #: s, nominal sensitivities outside acados (external mode)
     time_preparation: float = 0.0  #: s, parameter write and acados rti_phase 1
     time_hooks: float = 0.0  #: s, preparation hooks (covariance propagation)
     time_feedback: float = 0.0  #: s, acados rti_phase 2 (QP)
+    #: QPs of this solve that stopped unconverged (QP status != 0, e.g. 2 at
+    #: ``qp_solver_iter_max``); ``None`` with ``check_qp_convergence = False``
+    qp_unconverged: int | None = 0
+    #: the same since construction or ``reset_qp_unconverged()``
+    qp_unconverged_total: int | None = 0
 
     @property
     def time_total(self) -> float:
@@ -247,9 +247,9 @@ class ResidualLearningMPC(Engine):
             qp.append(self._last_qp_info(0))  # the one QP of this RTI iteration
         d = SolverStats(int(self._sqp_iter[0]), int(self.status[0]),
                         [r[0] for r in e.residuals], [q[0] for q in qp], [q[1] for q in qp],
-                        self._sqp.step_length, self._qp_unconverged(),
-                        self.qp_unconverged_total,
-                        **{k: getattr(e, k) for k in _TIMES}).as_dict()
+                        self._sqp.step_length, **{k: getattr(e, k) for k in _TIMES},
+                        qp_unconverged=self._qp_unconverged(),
+                        qp_unconverged_total=self.qp_unconverged_total).as_dict()
         return d if field_ is None else stats_field(d, field_)
 
     def reset_stats(self) -> None:
