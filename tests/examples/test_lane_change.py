@@ -248,6 +248,56 @@ def test_fit_residual_gp_scales_and_interpolates():
         fit_residual_gp(Z[:, :5], Y)
 
 
+def test_lengthscale_log_prior_known_answer():
+    """ℓ_i ~ Gamma(a, b / r_i) (rate b / r_i): log p = a log(b/r) - log Γ(a) + (a - 1) log ℓ
+    - (b/r) ℓ, summed; the span r of an input is its data range (1 for a constant input)."""
+    torch = pytest.importorskip("torch")
+    from l4acados.examples.lane_change.gp import (
+        LENGTHSCALE_GAMMA,
+        input_range,
+        lengthscale_log_prior,
+    )
+
+    assert LENGTHSCALE_GAMMA == (3.0, 6.0)
+    ell = np.array([[0.5, 2.0, 7.0], [1.0, 0.1, 3.0]])
+    span = np.array([1.0, 4.0, 5.0])
+    a, b = LENGTHSCALE_GAMMA
+    rate = b / span
+    expected = np.sum(a * np.log(rate) - math.lgamma(a) + (a - 1) * np.log(ell) - rate * ell)
+    got = lengthscale_log_prior(torch.as_tensor(ell), span)
+    assert float(got) == pytest.approx(expected, rel=1e-12)
+    F = np.array([[0.0, 1.0, 2.0], [3.0, 1.0, -1.0], [1.0, 1.0, 0.5]])
+    np.testing.assert_array_equal(input_range(F), [3.0, 1.0, 3.0])
+
+
+def test_lengthscale_prior_pulls_in_what_one_curve_leaves_unidentified():
+    """Issue 22: noise-free data along one curve (the nominal-data row's case) leave the
+    lengthscales unidentified and the marginal likelihood alone makes them longer than the
+    data's range; the hyperprior ℓ/r ~ Gamma(3, 6) pulls them in, the hard bound keeps
+    them within r. Short fits (60 Adam steps): the direction, not the optimum, is tested."""
+    pytest.importorskip("gpytorch")
+    from l4acados.examples.lane_change.gp import fit_residual_gp
+
+    t = np.linspace(0.0, 1.0, 60)
+    Z = np.zeros((t.size, NX + NU))
+    Z[:, IX["v"]] = V_REF + 0.5 * t
+    for k, (i, a) in enumerate(zip(gp_input_indices()[1:], (0.02, 0.1, 0.05, 0.06, 1.0),
+                                   strict=True)):
+        Z[:, i] = a * np.sin(2.0 * t + k)
+    Y = 1e-3 * np.stack([np.cos(3 * t), t ** 2, np.sin(4 * t), np.exp(t)], axis=1)
+    ell = {}
+    for prior in (None, "range-gamma", "range-bound"):
+        fit = fit_residual_gp(Z, Y, iterations=60, lengthscale_prior=prior)
+        ell[prior] = np.array(fit.hyperparameters["lengthscale"])
+        assert fit.input_range.shape == (6,) and np.all(fit.input_range > 0)
+        span = fit.input_range
+    assert np.any(ell[None] > span), ell[None] / span
+    assert np.all(ell["range-gamma"] < 0.75 * ell[None]), ell["range-gamma"] / ell[None]
+    assert np.all(ell["range-bound"] <= span), ell["range-bound"] / span
+    with pytest.raises(ValueError, match="lengthscale_prior"):
+        fit_residual_gp(Z, Y, iterations=1, lengthscale_prior="gamma")
+
+
 def test_learned_noise_is_the_process_noise():
     """Σ_w = B_d diag(s_y² σ_n²) B_dᵀ: the standardized likelihood noise in the targets'
     units on the residual states (paper, Eq. 3: y = g + v, v ~ N(0, B_d† Σ_w B_d†ᵀ))."""
@@ -417,6 +467,10 @@ def test_quick_experiment_writes_outputs(quick_run):
     assert "nominal SQP-RTI" in table and "zoGPMPC" in table
     assert res["gp"]["data_points"] == 136
     assert res["gp"]["gp_noise"] == "learned"
+    assert res["gp"]["lengthscale_prior"] == "range-gamma"
+    for key in ("paper+rates/excited/seed0", "paper+rates/plain"):
+        assert len(res["gp"][key]["input_range"]) == 8
+        assert all(r > 0 for r in res["gp"][key]["input_range"])
     assert res["gp"]["paper+rates/excited/seed0"]["inputs"] == [
         "v", "beta", "omega", "delta", "delta_des", "a_x", "jerk", "delta_des_rate"]
     assert "Diagnostics" in table
@@ -495,9 +549,11 @@ def test_every_zogpmpc_run_has_its_calibration(quick_run):
                 assert out["n"] == zo["cycles"] - 5
             assert out["n"] > 700
             # the nominal-data row is not calibrated (its one noise-free run is interpolated,
-            # its fitted noise ~1e-8: δ 40 % on both acados builds; 69 % on PyPI acados
-            # before MpcSettings.qp_ric_alg, when its nominal closed loop chattered)
-            low = 0.3 if "nominal run" in key else 0.5
+            # its fitted noise ~1e-8, its closed loop leaves the data): δ 43.8 % on both
+            # acados builds with the lengthscale prior (40.0 % without it, the marginal
+            # likelihood alone; 69 % on PyPI acados before MpcSettings.qp_ric_alg, when its
+            # nominal closed loop chattered)
+            low = 0.4 if "nominal run" in key else 0.5
             assert low < out["coverage"]["95"] <= out["coverage"]["99"] <= 1.0, (key, out)
         # the variance decomposition covers what the z-scores cover, and the noise part is
         # the controller's Σ_w (the GP's learned noise, s_y² σ_n²)
@@ -528,17 +584,17 @@ def five_seeds(tmp_path_factory):
 def test_excited_data_row_is_calibrated_over_five_seeds(five_seeds):
     """Issue 22, pooled over 5 seeds (~4000 steps a row): the default row's one-step
     predictions (GP inputs with the input rates, data from the excited run, the learned
-    noise as Σ_w) are calibrated on a held-out identification run (v / β / ω / δ 93.6 /
-    95.1 / 95.7 / 94.7 % on PyPI acados, 94.4 / 94.9 / 95.7 / 94.6 % on acados 0.6) and,
-    for β and ω, near nominal along the zoGPMPC closed loop (91.2 / 91.8 %; 90.9 / 91.7 %,
-    z std 1.03-1.07, its mean biased where the loop leaves the data); v and δ stay
-    conservative there (99.2 / 98.6 %; 100 / 98.1 %: their latent variance alone covers
-    more than 95 %, see lane_change/simulate.py). (Before MpcSettings.qp_ric_alg the PyPI
-    build's closed loops chattered: 92.3 / 95.3 / 94.9 / 93.3 % held out, 97.5 / 94.9 /
-    96.5 / 98.2 % on the closed loop.) With the noise held at the
-    earlier bound 1e-6, β and ω on the held-out run were 98.0 / 96.9 % (98.3 / 97.4 %) and
-    99.1 / 98.1 % on the closed loop (over the upper bounds here). Fig. 6's claim on every
-    seed: no boundary violation."""
+    noise as Σ_w, the lengthscale prior ℓ/r ~ Gamma(3, 6)) are calibrated on a held-out
+    identification run (v / β / ω / δ 92.8 / 95.3 / 95.8 / 94.4 % on PyPI acados, 92.7 /
+    95.9 / 95.7 / 93.9 % on acados 0.6) and, for β, ω and δ, near nominal along the
+    zoGPMPC closed loop (91.0 / 91.7 / 92.7 %; 91.7 / 91.8 / 91.3 %, z std 1.01-1.11);
+    v stays conservative there (99.1 %; 99.5 %: the loop runs faster than the
+    identification data, its latent variance alone covers 98.6 %, lane_change/simulate.py).
+    Without the prior (the marginal likelihood alone) δ was conservative too: 98.6 / 98.1 %
+    on the closed loop (over the upper bound here). With the noise held at the earlier
+    bound 1e-6, β and ω on the held-out run were 98.0 / 96.9 % (98.3 / 97.4 %) and
+    99.1 / 98.1 % on the closed loop. Fig. 6's claim on every seed: no boundary
+    violation."""
     from l4acados.examples.lane_change.experiment import HELD_OUT_SUFFIX
     from l4acados.examples.lane_change.simulate import label
 
@@ -553,7 +609,7 @@ def test_excited_data_row_is_calibrated_over_five_seeds(five_seeds):
     for name, c in closed["outputs"].items():
         assert 0.88 <= c["coverage"]["95"], (name, c)
         assert 0.95 <= c["coverage"]["99"], (name, c)
-        if name in ("beta", "omega"):
+        if name in ("beta", "omega", "delta"):
             assert c["coverage"]["95"] <= 0.975 and 0.85 < c["std"] < 1.2, (name, c)
     runs = five_seeds["robustness"][row]
     assert len(runs) == 5

@@ -88,7 +88,7 @@ def run_experiment(*, quick: bool = False, features: tuple[str, ...] = ("paper+r
                    excitation: float = 0.05, seeds: tuple[int, ...] | None = None,
                    n_points: int = 136, probability: float = 0.95,
                    gp_iterations: int = 200, min_noise: float = MIN_NOISE,
-                   gp_noise: str = "learned",
+                   gp_noise: str = "learned", lengthscale_prior: str | None = "range-gamma",
                    exact_reference: bool | None = None, cache_dir: str | os.PathLike | None = None,
                    progress: bool = False) -> dict[str, Any]:
     """Run the controllers; returns ``{"logs": [...], "metrics": {...}, "gp": {...}, ...}``.
@@ -106,6 +106,9 @@ def run_experiment(*, quick: bool = False, features: tuple[str, ...] = ("paper+r
     controller's process noise, :math:`Σ_w` = :meth:`.gp.FittedResidualGP.process_noise`,
     and the calibration's prediction is latent + that noise; ``"latent"`` the earlier
     setup: :math:`Σ_w = 0` and the latent variance alone (the noise dropped).
+
+    ``lengthscale_prior``: the GP lengthscales' hyperprior, one of
+    :data:`.gp.LENGTHSCALE_PRIORS` (default ``"range-gamma"``, see :mod:`.gp`).
     """
     if gp_noise not in GP_NOISE_MODES:
         raise ValueError(f"gp_noise: expected one of {GP_NOISE_MODES}, got {gp_noise!r}")
@@ -175,7 +178,7 @@ def run_experiment(*, quick: bool = False, features: tuple[str, ...] = ("paper+r
     z0 = np.concatenate([x0, [0.0, 0.0, settings.v_ref]])
     gp_info: dict[str, Any] = {
         "data_points": n_points, "excitation": excitation, "seeds": list(seeds),
-        "min_noise": min_noise, "gp_noise": gp_noise,
+        "min_noise": min_noise, "gp_noise": gp_noise, "lengthscale_prior": lengthscale_prior,
         "spectral_radius_at_start": {"true model": spectral_radius(truth, z0, settings.dt),
                                      "nominal model": spectral_radius(nominal, z0,
                                                                       settings.dt)}}
@@ -187,7 +190,8 @@ def run_experiment(*, quick: bool = False, features: tuple[str, ...] = ("paper+r
         for f in features:
             key = f"{f}/{d}" + ("" if seed is None else f"/seed{seed}")
             fit = fit_residual_gp(Z, Y, iterations=gp_iterations, min_noise=min_noise,
-                                  feature_indices=GP_FEATURE_SETS[f])
+                                  feature_indices=GP_FEATURE_SETS[f],
+                                  lengthscale_prior=lengthscale_prior)
             names = [(STATE_NAMES + INPUT_NAMES)[i] for i in GP_FEATURE_SETS[f]]
             rho = spectral_radius(nominal, z0, settings.dt, fit)
             gp_info[key] = {
@@ -195,6 +199,7 @@ def run_experiment(*, quick: bool = False, features: tuple[str, ...] = ("paper+r
                 "final_loss": fit.final_loss, "hyperparameters": fit.hyperparameters,
                 "feature_scale": fit.feature_scale.tolist(),
                 "target_scale": fit.target_scale.tolist(),
+                "input_range": fit.input_range.tolist(),
                 "process_noise_std": np.sqrt(np.diag(fit.process_noise())[3:7]).tolist(),
                 "linear_r2_of_targets": linear_explained_variance(
                     Z, Y, GP_FEATURE_SETS[f]).tolist(),

@@ -14,7 +14,22 @@ kernel with output scale, Gaussian likelihood, one per residual state) see unit-
 inputs and outputs; the stationary kernel makes subtracting the feature means unnecessary,
 and the output scaling lives in the residual map ``B = B_d diag(s_y)`` handed to the
 controller (the predictive covariance is mapped by the same ``B``). Hyperparameters by
-maximizing the exact marginal likelihood (Adam).
+maximizing the exact marginal likelihood (Adam), by default with a hyperprior on the
+lengthscales tied to the data's extent (``lengthscale_prior``, :data:`LENGTHSCALE_PRIORS`):
+
+.. math::
+   \ell_{j,i} \sim \operatorname{Gamma}\big(a, b / r_i\big),\qquad
+   r_i = \max_d f_{d,i} - \min_d f_{d,i},\qquad (a, b) = (3, 6),
+
+i.e. :math:`\ell_{j,i}/r_i \sim \operatorname{Gamma}(3, 6)` (mode a third, mean half of the
+training inputs' range :math:`r_i` in input ``i``; BoTorch's former ``SingleTaskGP`` default
+for inputs normalized to the unit cube), maximized as
+:math:`\log p(y \mid θ) + \sum_{j,i} \log p(\ell_{j,i})` (MAP). Why (issue 22, numbers in
+:mod:`.simulate`): on data of one noise-free closed-loop run the marginal likelihood alone
+is degenerate, :math:`σ_n^2 \to 0` and :math:`\ell, σ_f^2 \to \infty` together (a
+near-polynomial interpolant), so the GP extrapolates confidently where the zoGPMPC loop
+leaves the data. ``"range-bound"``: the hard bound :math:`\ell_{j,i} \le r_i` instead (the
+alternative measured against it); ``None``: marginal likelihood alone.
 """
 
 from __future__ import annotations
@@ -32,12 +47,39 @@ from l4acados.examples.lane_change.model import (
     vehicle_step_function,
 )
 
-__all__ = ["MIN_NOISE", "FittedResidualGP", "fit_residual_gp", "linear_explained_variance",
-           "spectral_radius"]
+__all__ = ["LENGTHSCALE_GAMMA", "LENGTHSCALE_PRIORS", "MIN_NOISE", "FittedResidualGP",
+           "fit_residual_gp", "input_range", "lengthscale_log_prior",
+           "linear_explained_variance", "spectral_radius"]
 
 #: the default lower bound of the standardized likelihood noise: a numerical guard below
 #: the maximum-likelihood noise of every output (see :mod:`.simulate`)
 MIN_NOISE = 1e-9
+
+#: ``(a, b)`` of the lengthscale hyperprior ``ℓ / r ~ Gamma(a, b)`` (rate ``b``; module
+#: docstring)
+LENGTHSCALE_GAMMA = (3.0, 6.0)
+#: the choices of ``fit_residual_gp(lengthscale_prior=...)`` (module docstring)
+LENGTHSCALE_PRIORS = ("range-gamma", "range-bound", None)
+
+
+def input_range(F: np.ndarray) -> np.ndarray:
+    """Per input: ``max - min`` of ``F (D, nf)`` over the data (1 where the input is
+    constant): the span ``r`` the lengthscale prior is scaled by."""
+    F = np.asarray(F, dtype=float)
+    r = F.max(axis=0) - F.min(axis=0)
+    return np.where(r > 1e-12, r, 1.0)
+
+
+def lengthscale_log_prior(lengthscale, span, gamma: tuple[float, float] = LENGTHSCALE_GAMMA):
+    r"""``Σ log p(ℓ)`` of lengthscales ``(..., nf)`` under
+    :math:`\ell_i \sim \operatorname{Gamma}(a, b / r_i)` (shape ``a``, rate ``b / r_i``),
+    ``span`` :math:`r` ``(nf,)``; torch tensors in, a scalar tensor out (differentiable)."""
+    import torch
+
+    a, b = gamma
+    rate = b / torch.as_tensor(span, dtype=lengthscale.dtype)
+    return torch.distributions.Gamma(torch.as_tensor(a, dtype=lengthscale.dtype),
+                                     rate).log_prob(lengthscale).sum()
 
 
 @dataclass
@@ -51,6 +93,9 @@ class FittedResidualGP:
     train_seconds: float
     final_loss: float
     hyperparameters: dict[str, list]
+    #: r (nf,): the training inputs' range per GP input (standardized units), the span of
+    #: the lengthscale prior
+    input_range: np.ndarray | None = None
 
     def process_noise(self) -> np.ndarray:
         r"""The learned noise as the controller's process noise, ``Σ_w`` (nx, nx).
@@ -71,10 +116,12 @@ class FittedResidualGP:
 def fit_residual_gp(Z: np.ndarray, Y: np.ndarray, *, iterations: int = 200, lr: float = 0.1,
                     min_noise: float = MIN_NOISE, seed: int = 0,
                     feature_indices: np.ndarray | None = None,
-                    mean: str = "constant") -> FittedResidualGP:
+                    mean: str = "constant",
+                    lengthscale_prior: str | None = "range-gamma") -> FittedResidualGP:
     """Fit the GPs on ``Z (D, nz)``, ``Y (D, 4)``; ``min_noise`` bounds the standardized
     noise variance from below. ``feature_indices``: indices into ``z`` (default: the
-    paper's six GP inputs)."""
+    paper's six GP inputs). ``lengthscale_prior``: one of :data:`LENGTHSCALE_PRIORS`
+    (module docstring)."""
     import time
 
     import gpytorch
@@ -88,6 +135,9 @@ def fit_residual_gp(Z: np.ndarray, Y: np.ndarray, *, iterations: int = 200, lr: 
     if Z.ndim != 2 or Z.shape[1] != nz or Y.shape != (Z.shape[0], ng):
         raise ValueError(f"Z, Y: expected shapes (D, {nz}) and (D, {ng}), got {Z.shape} and "
                          f"{Y.shape}")
+    if lengthscale_prior not in LENGTHSCALE_PRIORS:
+        raise ValueError(f"lengthscale_prior: expected one of {LENGTHSCALE_PRIORS}, got "
+                         f"{lengthscale_prior!r}")
     idx = gp_input_indices() if feature_indices is None else np.asarray(feature_indices)
     s_f = Z[:, idx].std(axis=0)
     s_f = np.where(s_f > 1e-12, s_f, 1.0)
@@ -98,6 +148,7 @@ def fit_residual_gp(Z: np.ndarray, Y: np.ndarray, *, iterations: int = 200, lr: 
     torch.manual_seed(seed)
     batch = torch.Size([ng])
     train_x = torch.as_tensor(Z @ S.T, dtype=torch.float64)
+    span = input_range(Z @ S.T)
     train_y = torch.as_tensor((Y / s_y).T.copy(), dtype=torch.float64)  # (ng, D)
 
     class _BatchGP(gpytorch.models.ExactGP):
@@ -106,8 +157,10 @@ def fit_residual_gp(Z: np.ndarray, Y: np.ndarray, *, iterations: int = 200, lr: 
             self.mean_module = (gpytorch.means.ConstantMean(batch_shape=batch)
                                 if mean == "constant"
                                 else gpytorch.means.ZeroMean(batch_shape=batch))
+            bound = ({"lengthscale_constraint": gpytorch.constraints.Interval(
+                1e-4, torch.as_tensor(span))} if lengthscale_prior == "range-bound" else {})
             self.covar_module = gpytorch.kernels.ScaleKernel(
-                gpytorch.kernels.RBFKernel(ard_num_dims=idx.size, batch_shape=batch),
+                gpytorch.kernels.RBFKernel(ard_num_dims=idx.size, batch_shape=batch, **bound),
                 batch_shape=batch)
 
         def forward(self, x):
@@ -132,6 +185,9 @@ def fit_residual_gp(Z: np.ndarray, Y: np.ndarray, *, iterations: int = 200, lr: 
     for _ in range(iterations):
         opt.zero_grad()
         loss = -mll(gp(xb), train_y).sum()
+        if lengthscale_prior == "range-gamma":  # the MLL is per data point: so the prior
+            loss = loss - lengthscale_log_prior(
+                gp.covar_module.base_kernel.lengthscale, span) / train_y.shape[1]
         loss.backward()
         opt.step()
     seconds = time.perf_counter() - t0
@@ -146,7 +202,7 @@ def fit_residual_gp(Z: np.ndarray, Y: np.ndarray, *, iterations: int = 200, lr: 
     }
     model = GPyTorchResidualModel(gp, likelihood, feature_selector=FeatureSelector.from_matrix(S))
     B = residual_matrix() * s_y[None, :]
-    return FittedResidualGP(model, B, s_f, s_y, seconds, float(loss.detach()), hyper)
+    return FittedResidualGP(model, B, s_f, s_y, seconds, float(loss.detach()), hyper, span)
 
 
 def linear_explained_variance(Z: np.ndarray, Y: np.ndarray,

@@ -73,13 +73,15 @@ def experiment_task(settings: dict[str, Any], inputs: dict[str, Any]) -> dict[st
 def study_tasks(*, quick: bool, features: tuple[str, ...], datasets: tuple[str, ...],
                 seeds: Sequence[int], excitation: float, n_points: int, probability: float,
                 gp_iterations: int, min_noise: float, exact_reference: bool | None,
-                threads: int, gp_noise: str = "learned") -> list[Task]:
+                threads: int, gp_noise: str = "learned",
+                lengthscale_prior: str | None = "range-gamma") -> list[Task]:
     """``base`` and one ``excited/seed<s>`` task per seed (module docstring)."""
     from l4acados.examples.lane_change.experiment import label
 
     common = {"quick": quick, "features": list(features), "excitation": excitation,
               "n_points": n_points, "probability": probability,
-              "gp_iterations": gp_iterations, "min_noise": min_noise, "gp_noise": gp_noise}
+              "gp_iterations": gp_iterations, "min_noise": min_noise, "gp_noise": gp_noise,
+              "lengthscale_prior": lengthscale_prior}
     plain = ["plain"] if "plain" in datasets else []
     tasks = [Task("base", experiment_task, {
         "experiment": {**common, "datasets": plain, "exact_reference": exact_reference},
