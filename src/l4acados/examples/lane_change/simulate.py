@@ -50,7 +50,16 @@ Eq. 3. It is the controller's process noise, :math:`Σ_w = B_d\operatorname{diag
 with the latent variance plus this noise: counted once, as the controller propagates it
 (``--gp-noise latent``: Σ_w = 0 and the latent variance alone, the earlier setup).
 
-Measured (``--quick --seeds 5``, pooled, coverage of the 95 % interval for v / β / ω / δ;
+The GP lengthscales carry a hyperprior tied to the data's extent (:mod:`.gp`,
+``--lengthscale-prior``): :math:`\ell_{j,i}/r_i \sim \operatorname{Gamma}(3, 6)`, with
+:math:`r_i` the training inputs' range in input ``i`` (BoTorch's former default for inputs
+scaled to the unit cube: mode a third, mean half of the range), maximized with the marginal
+likelihood (MAP); ``none``: the marginal likelihood alone (the earlier setup),
+``range-bound``: :math:`\ell \le r`. The paper fits its GPs by the marginal likelihood
+after "basic data preprocessing" and states no hyperprior or bound.
+
+Measured (``--quick --seeds 5``, pooled, coverage of the 95 % interval for v / β / ω / δ,
+PyPI acados unless said; acados 0.6 within 1.4 points (docs/zero-order-gpmpc.md);
 ``results.md`` has the tables, with the *variance decomposition*
 (:func:`.closed_loop.variance_decomposition`): the mean squared one-step error against the
 latent and the noise part, and what each part alone covers):
@@ -76,7 +85,32 @@ latent and the noise part, and what each part alone covers):
   98.3 % (was 100 / 95.0 / 94.9 / 98.2 %): β, ω there slightly under-covered, with
   z std 1.06 / 1.05 and z mean +0.20 / +0.27 (the mean's bias where the loop leaves the
   data, not the variance's size).
-- *v and δ stay conservative on the closed loop*: 97.5 / 98.2 % (z std 0.70 / 0.75;
+- *The lengthscale prior* (this round; the bullets below it were measured without it).
+  Why: on the nominal-data row, one noise-free run, the marginal likelihood is degenerate:
+  with 1000 instead of 200 Adam steps its noise goes to the 1e-9 guard on all four outputs
+  while lengthscales and outputscales grow together (the δ GP's ℓ up to 42, σ_f² up to 59,
+  standardized; at 200 steps ℓ/r up to 3.4): a near-polynomial interpolant. Its closed loop
+  leaves the data (faster than the nominal run; 1.3 training standard deviations off along
+  the data's fifth principal direction) while every closed-loop point lies within 0.02-0.18
+  lengthscales of a training point, so the latent variance stays small (δ: mean latent
+  variance 0.16× the mean squared error). With the prior, 5 seeds: held-out identification
+  run 92.8 / 95.3 / 95.8 / 94.4 % (was 93.6 / 95.1 / 95.7 / 94.7), **closed loop 99.1 /
+  91.0 / 91.7 / 92.7 %** (was 99.2 / 91.2 / 91.8 / 98.6: δ now near nominal), nominal-data
+  row **97.2 / 87.2 / 75.4 / 43.8 %** (was 84.2 / 84.6 / 70.9 / 40.0; δ z mean -0.77, std
+  2.16: its mean is biased where its one run does not reach); 0 boundary violations on
+  every run, both builds. Compared, chosen by this evidence: ``range-bound`` (closed loop
+  96.8 / 98.7 / 96.1 / 95.3 %, nominal-data row 100 / 89.1 / 81.5 / 64.0 %, but every
+  lengthscale at the bound, and the nominal-data row's closed loop left the corridor on 14
+  cycles, e_c RMS 0.187 m); inputs whitened by the data's covariance (nominal-data row 98 /
+  91 / 88 / 81 % on its earlier closed loop, but its own closed loop and one of five excited
+  seeds did not reach the end); block cross-validation of the hyperparameters (5 and 10
+  contiguous blocks: nominal-data β or δ down to 37 / 33 %); the noise prior Gamma(1.1,
+  0.05) on top (no change); the outputscale fixed at the targets' variance (held-out β, ω
+  86 %); 1000 Adam steps with the prior (nominal-data δ 48 %, its noise at the guard).
+  (Whitening's closed loops aside, these last five were evaluated on the earlier fits'
+  closed loops and the held-out runs, not with closed loops of their own.)
+- *v stays conservative on the closed loop* (99.1 % with the prior; before it v and δ:
+  97.5 / 98.2 % (z std 0.70 / 0.75;
   held-out identification run 92.3 / 93.3 %, z std 1.07 / 1.05). The decomposition bounds
   it: on the closed loop the latent variance *alone* already covers 96.5 / 96.7 % (mean
   latent variance 2.1× / 0.96× the mean squared error), the noise adds the rest (noise
@@ -104,19 +138,22 @@ latent and the noise part, and what each part alone covers):
   %). Earlier rounds: leave-one-out hyperparameters, a linear mean, an affine fit plus GP,
   the second data round with the old bound (β, ω 100 %; 136 closed-loop points alone: β, ω
   75-80 %), half the excitation (``--excitation 0.025``, 3 seeds: δ 75 %, β 100 %).
-- The row with data from the nominal run is not calibrated (v / β / ω / δ 84.2 / 84.6 /
-  70.9 / 40.0 % on both builds, δ z std 2.41; 92.4 / 99.9 / 98.1 / 69.4 % on the PyPI
-  build's chattering loop): its noise-free
-  data are nearly collinear, one run that the GP interpolates (its fitted noise for β, ω
-  ~7e-9), and the nominal run is far from the zoGPMPC closed loop. The old bound 1e-6
+- The row with data from the nominal run is not calibrated (without the prior: v / β / ω /
+  δ 84.2 / 84.6 / 70.9 / 40.0 % on both builds, δ z std 2.41; with it 97.2 / 87.2 / 75.4 /
+  43.8 %, δ z std 2.16; 92.4 / 99.9 / 98.1 / 69.4 % on the PyPI build's chattering loop):
+  its noise-free data are nearly collinear, one run that the GP interpolates (its fitted
+  noise for β, ω ~7e-9), and the nominal run is far from the zoGPMPC closed loop. The old bound 1e-6
   held three of its four noises and made it less over-confident (PyPI 93.9 / 100 / 100 /
   72.6 %, acados 0.6 100 / 100 / 100 / 86.5 %); a bound is no remedy for data that do not
-  cover the closed loop.
+  cover the closed loop. A heteroscedastic noise would not change v's figure (its latent
+  variance alone covers 98.6 % of the closed loop with the prior) and would lower β, ω, δ
+  (the closed loop's small input rates, noise share only 0.04-0.22 there): not built.
 
 What the paper states (constraint satisfaction at p = 95 %, the improvement over the
 nominal MPC) holds for every seed: 0 boundary violations, e_c RMS 0.135 ± 0.002 m against
-0.310 m for the nominal MPC. The paper leaves open how its GP's uncertainty compares with
-the realized residual, how the noise hyperparameter is bounded, and how its
+0.309 m for the nominal MPC (with the prior: 0.128-0.139 m, nominal-data row 0.148 m). The
+paper leaves open how its GP's uncertainty compares with the realized residual, how the
+noise and lengthscale hyperparameters are bounded or given priors, and how its
 identification data relate to the closed loop's operating range.
 
 ``--quick`` (the test suite's mode) skips the exact-model reference (one solver build
@@ -338,6 +375,11 @@ def main(argv: list[str] | None = None) -> int:
                              "results.md adds mean ± std [95%% CI] over seeds")
     parser.add_argument("--min-noise", type=float, default=MIN_NOISE,
                         help="lower bound of the GP noise variance (standardized targets)")
+    parser.add_argument("--lengthscale-prior", default="range-gamma",
+                        choices=("range-gamma", "range-bound", "none"),
+                        help="GP lengthscales: range-gamma (default): hyperprior l / r ~ "
+                             "Gamma(3, 6), r the training inputs' range; range-bound: l <= r; "
+                             "none: marginal likelihood alone")
     parser.add_argument("--data-points", type=int, default=136, help="GP data points D")
     parser.add_argument("--probability", type=float, default=0.95,
                         help="satisfaction probability of the track constraint")
@@ -382,7 +424,9 @@ def main(argv: list[str] | None = None) -> int:
                         excitation=args.excitation, n_points=args.data_points,
                         probability=args.probability, gp_iterations=args.gp_iterations,
                         min_noise=args.min_noise, exact_reference=args.exact_reference,
-                        threads=args.threads, gp_noise=args.gp_noise)
+                        threads=args.threads, gp_noise=args.gp_noise,
+                        lengthscale_prior=(None if args.lengthscale_prior == "none"
+                                           else args.lengthscale_prior))
     run = run_tasks(tasks, out=args.out, progress=not args.no_progress, desc="lane change",
                     **runner_options(args))
     if not run.records["base"].ok:
