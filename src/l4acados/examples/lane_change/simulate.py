@@ -106,7 +106,12 @@ latent and the noise part, and what each part alone covers):
   seeds did not reach the end); block cross-validation of the hyperparameters (5 and 10
   contiguous blocks: nominal-data β or δ down to 37 / 33 %); the noise prior Gamma(1.1,
   0.05) on top (no change); the outputscale fixed at the targets' variance (held-out β, ω
-  86 %); 1000 Adam steps with the prior (nominal-data δ 48 %, its noise at the guard).
+  86 %); 1000 Adam steps with the prior (nominal-data δ 48 %, its noise at the guard); a
+  noise floor at the simulator's own unexplained level (the effect of the input's variation
+  within a model step, the nominal model on 20 ms steps with the applied against the mean
+  input: on the zoGPMPC closed loop 1e-7 to 1e-5 standardized, at most 1 % of the
+  nominal-data row's mean squared one-step error there, δ 1.2e-3; the integrator's error
+  is deterministic, no noise): no remedy.
   (Whitening's closed loops aside, these last five were evaluated on the earlier fits'
   closed loops and the held-out runs, not with closed loops of their own.)
 - *v stays conservative on the closed loop* (99.1 % with the prior; before it v and δ:
