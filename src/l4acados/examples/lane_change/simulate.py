@@ -97,7 +97,9 @@ latent and the noise part, and what each part alone covers):
   run 92.8 / 95.3 / 95.8 / 94.4 % (was 93.6 / 95.1 / 95.7 / 94.7), **closed loop 99.1 /
   91.0 / 91.7 / 92.7 %** (was 99.2 / 91.2 / 91.8 / 98.6: δ now near nominal), nominal-data
   row **97.2 / 87.2 / 75.4 / 43.8 %** (was 84.2 / 84.6 / 70.9 / 40.0; δ z mean -0.77, std
-  2.16: its mean is biased where its one run does not reach); 0 boundary violations on
+  2.16: its mean is biased where its one run does not reach: the nominal run steers, |δ|
+  above 30 % of its maximum, at v = 7.19-8.06 m/s, 5-95 %, the zoGPMPC loop at 8.30-8.36
+  m/s, every manoeuvre an extrapolation in v); 0 boundary violations on
   every run, both builds. Compared, chosen by this evidence: ``range-bound`` (closed loop
   96.8 / 98.7 / 96.1 / 95.3 %, nominal-data row 100 / 89.1 / 81.5 / 64.0 %, but every
   lengthscale at the bound, and the nominal-data row's closed loop left the corridor on 14
