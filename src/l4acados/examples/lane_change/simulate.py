@@ -100,7 +100,9 @@ latent and the noise part, and what each part alone covers):
   2.16: its mean is biased where its one run does not reach: the nominal run steers, |δ|
   above 30 % of its maximum, at v = 7.19-8.06 m/s, 5-95 %, the zoGPMPC loop at 8.30-8.36
   m/s, every manoeuvre an extrapolation in v); 0 boundary violations on
-  every run, both builds. Compared, chosen by this evidence: ``range-bound`` (closed loop
+  every run, both builds. The rate 6 is BoTorch's, not tuned: 3 or 12 (evaluated on the
+  earlier closed loops) give the nominal-data δ 41 or 60 %, the excited closed-loop δ 96.6
+  or 92.5 % (β 91.9 or 97.1 %). Compared, chosen by this evidence: ``range-bound`` (closed loop
   96.8 / 98.7 / 96.1 / 95.3 %, nominal-data row 100 / 89.1 / 81.5 / 64.0 %, but every
   lengthscale at the bound, and the nominal-data row's closed loop left the corridor on 14
   cycles, e_c RMS 0.187 m); inputs whitened by the data's covariance (nominal-data row 98 /
