@@ -18,6 +18,7 @@ from _ci_strict import (  # noqa: F401 - hooks of the CI mode
     pytest_make_collect_report,
     pytest_runtest_makereport,
 )
+from _schedule import pytest_xdist_make_scheduler  # noqa: F401 - the costliest files first
 
 REPO = Path(__file__).resolve().parents[1]
 TEST_CACHE = REPO / ".cache" / "test-solvers"
