@@ -44,7 +44,9 @@ def test_quick_mode(tmp_path):
 
 @pytest.fixture(scope="module")
 def long_and_tail():
-    return example.PlainMPC(example.N_LONG), example.PlainMPC(example.N_TAIL)
+    # ctypes, as in quick mode: test_quick_mode's builds (the same C solver as with Cython)
+    return (example.PlainMPC(example.N_LONG, use_cython=False),
+            example.PlainMPC(example.N_TAIL, use_cython=False))
 
 
 def test_label_is_the_optimal_cost_of_the_tail_horizon(long_and_tail):

@@ -69,7 +69,8 @@ What limits it:
 
 Run: ``l4acados learned-terminal-cost [--quick] [--out DIR]`` (or
 ``python -m l4acados.examples.learned_terminal_cost.main``). Quick mode (CI) trains on a few
-dozen samples and shows the pipeline, not the claim.
+dozen samples and shows the pipeline, not the claim (its plain acados solvers use the ctypes
+interface: the same C solvers, built in a fifth of the time).
 """
 
 from __future__ import annotations
@@ -129,11 +130,15 @@ class Settings:
 
 
 class PlainMPC:
-    """An acados SQP solver as a controller: ``step(x) -> (u, ok)``, warm-started."""
+    """An acados SQP solver as a controller: ``step(x) -> (u, ok)``, warm-started.
 
-    def __init__(self, N: int):
+    ``use_cython``: acados' Cython interface (the full mode's timings: ~1 µs per
+    ``get``/``set``) or its ctypes one (quick mode: a fifth of the build time, the same C
+    solver)."""
+
+    def __init__(self, N: int, *, use_cython: bool = True):
         self.N = N
-        self.solver, _ = build_ocp_solver(swingup_ocp(N), use_cython=True)
+        self.solver, _ = build_ocp_solver(swingup_ocp(N), use_cython=use_cython)
 
     def reset(self, x: np.ndarray) -> None:
         for k in range(self.N + 1):
@@ -164,7 +169,7 @@ class PlainMPC:
             return int(self.solver.solve())
 
     def sqp_iter(self) -> int:
-        return int(self.solver.get_stats("sqp_iter"))
+        return int(np.ravel(self.solver.get_stats("sqp_iter"))[0])  # ctypes: shape (1,)
 
     def solver_seconds(self) -> float:
         """acados' own time of the last solve (``time_tot``)."""
@@ -264,7 +269,9 @@ def run(settings: Settings, out: Path | None = None, *, progress: bool = True) -
 
 def _run(settings: Settings, out: Path | None, tqdm) -> dict:
     s = settings
-    long_mpc, tail = PlainMPC(N_LONG), PlainMPC(N_TAIL)
+    # quick mode (CI) times nothing it claims: ctypes solvers, built in a fifth of the time
+    cython = not s.quick
+    long_mpc, tail = PlainMPC(N_LONG, use_cython=cython), PlainMPC(N_TAIL, use_cython=cython)
     rng = np.random.default_rng(s.seed)
     starts = [_train_start(rng) for _ in range(s.trajectories)]
     X: list[np.ndarray] = []
@@ -316,7 +323,7 @@ def _run(settings: Settings, out: Path | None, tqdm) -> dict:
             bar.update(1)
 
     if s.explore:
-        short = PlainMPC(N_SHORT)
+        short = PlainMPC(N_SHORT, use_cython=cython)
         bar = tqdm(total=len(starts) * s.sample_steps,
                    desc="aggregation along the short horizon alone") if tqdm else None
         for x0 in starts:
@@ -355,7 +362,7 @@ def _run(settings: Settings, out: Path | None, tqdm) -> dict:
                samples_teacher=int((src == 0).sum()), samples_perturbed=int((src == 1).sum()),
                samples_aggregated=int((src == 2).sum()))
     controllers = {f"short N={N_SHORT} + learned V": LearnedTerminalMPC(N_SHORT, net),
-                   f"short N={N_SHORT}": PlainMPC(N_SHORT),
+                   f"short N={N_SHORT}": PlainMPC(N_SHORT, use_cython=cython),
                    f"long N={N_LONG}": long_mpc}
     rng = np.random.default_rng(s.seed + 1000)
     tests = [X_HANGING + rng.uniform([-0.3, -0.3, -0.3, -0.5], [0.3, 0.3, 0.3, 0.5])
