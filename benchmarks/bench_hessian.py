@@ -52,7 +52,8 @@ CASES = ("terminal_value", "dynamics")
 
 def _parse(argv):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--quick", action="store_true", help="one timed solve per row")
+    p.add_argument("--quick", action="store_true",
+                   help="one timed solve per row, the MLP fitted to 400 samples")
     p.add_argument("--repeats", type=int, default=None, help="solves per row (default 5)")
     p.add_argument("--out", type=Path, default=None, help="JSON path (PNG beside it)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: on a "
@@ -139,9 +140,9 @@ def _samples(case, n, seed):
     return Z, FUN[case][0](Z)[:, 0]
 
 
-def _fit_mlp(case, steps):
+def _fit_mlp(case, steps, samples=2000):
     torch.manual_seed(0)
-    Z, y = _samples(case, 2000, 1)
+    Z, y = _samples(case, samples, 1)
     net = torch.nn.Sequential(torch.nn.Linear(Z.shape[1], 32), torch.nn.Tanh(),
                               torch.nn.Linear(32, 32), torch.nn.Tanh(),
                               torch.nn.Linear(32, 1)).double()
@@ -194,7 +195,9 @@ def make_model(kind, case, quick):
     if kind == "callable":
         return CallableResidualModel(fun, jac, hessian=hess, input_dim=d, output_dim=1), None
     if kind == "pytorch":
-        net, rel = _fit_mlp(case, 1500)
+        # quick mode (the test): the fit on a fifth of the samples (it was most of the run
+        # time; the claim rests on the analytic model, the MLP's rows report their fit)
+        net, rel = _fit_mlp(case, 1500, samples=400 if quick else 2000)
         return PyTorchResidualModel(net), rel
     if kind == "jax":
         return JAXResidualModel(_jax_fun(case), input_dim=d, output_dim=1), None
