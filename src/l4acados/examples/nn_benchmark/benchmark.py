@@ -82,6 +82,9 @@ class BenchmarkOptions:
     statistic: str = "median"  #: "median", "mean" or "min" per iteration (targets, speedups)
     block: int = 1  #: closed-loop steps a tool runs before the next tool's turn
     weights: str = "zero"  #: the network's weights: "zero" (the paper's) or "random"
+    #: the L4CasADi tool's acados OCP solver through Cython (its timings; ``--quick``: ctypes,
+    #: the same C solver in a fifth of the build time)
+    l4casadi_cython: bool = True
     progress: bool = True
     skipped: dict[str, str] = field(default_factory=dict)  #: tool -> why it did not run
 
@@ -118,7 +121,8 @@ def _build_tools(problem, L: int, device: str, opts: BenchmarkOptions) -> list[A
                 opts.skipped.setdefault(f"l4casadi@{device}", reason)
                 continue
             tools.append(L4CasADiTool(problem, L, hidden_size=opts.hidden_size, device=device,
-                                      cache_dir=opts.cache_dir))
+                                      cache_dir=opts.cache_dir,
+                                      use_cython=opts.l4casadi_cython))
         elif name == "original-paper":
             from .original_paper import OriginalPaperTool, original_paper_available
 
@@ -340,7 +344,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="output folder (default: ./outputs/nn_benchmark)")
     p.add_argument("--quick", action="store_true",
                    help=f"CI grid: L in {QUICK_LAYERS}, N in {QUICK_HORIZONS}, one thread, "
-                        "30 steps after 5 warm-up steps (options given explicitly win)")
+                        "30 steps after 5 warm-up steps, the L4CasADi tool's solver through "
+                        "ctypes (options given explicitly win)")
     p.add_argument("--layers", type=int, nargs="+", help=f"#hidden layers (default {FULL_LAYERS})")
     p.add_argument("--horizons", type=int, nargs="+", help=f"N (default {FULL_HORIZONS})")
     p.add_argument("--threads", type=int, nargs="+", help="torch CPU threads (default 1 2)")
@@ -415,7 +420,7 @@ def options_from_args(args: argparse.Namespace) -> BenchmarkOptions:
         floor_repeats=args.floor_repeats if args.floor_repeats else (10 if quick else 50),
         cache_dir=args.cache_dir, original_path=args.original_path,
         statistic=args.statistic, block=args.block, weights=args.weights,
-        progress=not args.no_progress)
+        l4casadi_cython=not quick, progress=not args.no_progress)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -115,7 +115,7 @@ class L4CasADiTool:
 
     def __init__(self, problem: DoubleIntegratorProblem, hidden_layers: int, *,
                  hidden_size: int = 512, device: str = "cpu",
-                 cache_dir: str | os.PathLike | None = None):
+                 cache_dir: str | os.PathLike | None = None, use_cython: bool = True):
         reason = l4casadi_available()
         if reason is not None:
             raise PeerMissingError(reason)
@@ -124,7 +124,7 @@ class L4CasADiTool:
                                  problem.weights)
         ocp = double_integrator_ocp(problem, name=f"di_l4c{hidden_layers}",
                                     learned=fun, external_lib=(fun.shared_lib_dir, fun.name))
-        self.solver, self.build_info = build_ocp_solver(ocp, use_cython=True,
+        self.solver, self.build_info = build_ocp_solver(ocp, use_cython=use_cython,
                                                         cache_dir=cache_dir)
 
     def reset(self) -> None:
