@@ -10,7 +10,7 @@ workers finish close together. Which tests run, and in which process each file r
 (one file, one worker), is as before; only the order of the files changes.
 
 :data:`COST` holds the seconds a file took in a suite run (PyPI acados, cold build cache, 2
-workers; the order is what counts, not the values). A file missing from it is scheduled as
+workers, files of 5 s and more; the order is what counts, not the values). A file missing from it is scheduled as
 xdist does; refresh the table from ``--durations=0`` when a file's cost changes much.
 """
 
@@ -20,38 +20,38 @@ import pytest
 
 #: seconds per test file (setup + call + teardown of its tests, summed), costliest first
 COST: dict[str, float] = {
-    "tests/examples/test_lane_change.py": 279.0,
-    "tests/examples/test_race_car.py": 233.0,
-    "tests/test_equivalence.py": 121.0,
-    "tests/examples/test_race_car_study.py": 119.0,
-    "tests/test_learned_fronts.py": 118.0,
-    "tests/test_exact_hessian_terms.py": 114.0,
-    "tests/test_ocp_features.py": 108.0,
-    "tests/examples/test_nn_benchmark.py": 87.0,
-    "tests/test_sqp_equivalence.py": 84.0,
-    "tests/test_build_cache.py": 80.0,
-    "tests/examples/test_learned_terminal_cost.py": 70.0,
-    "tests/test_pip_install.py": 65.0,
-    "tests/test_docs.py": 64.0,
-    "tests/test_hessian_benchmark.py": 52.0,
-    "tests/test_acados_install.py": 49.0,
-    "tests/test_exact_hessian.py": 47.0,
-    "tests/test_closed_loop_gp.py": 40.0,
-    "tests/test_learned_terms.py": 37.0,
-    "tests/test_batch_residual_learning_mpc.py": 31.0,
-    "tests/test_cli.py": 29.0,
-    "tests/test_pendulum_demo.py": 29.0,
-    "tests/examples/test_race_car_calibration.py": 28.0,
-    "tests/test_readme.py": 28.0,
-    "tests/study/test_runner.py": 28.0,
-    "tests/models/test_pytorch_compiled.py": 25.0,
-    "tests/models/test_hessian.py": 20.0,
-    "tests/test_zogpmpc_learned_constraint.py": 18.0,
-    "tests/test_glue_benchmark.py": 18.0,
-    "tests/examples/test_learned_constraint.py": 16.0,
-    "tests/examples/test_race_and_lane_imports.py": 16.0,
-    "tests/test_batch_benchmark.py": 15.0,
-    "tests/test_engine_terms.py": 14.0,
+    "tests/examples/test_lane_change.py": 109.0,
+    "tests/examples/test_race_car.py": 101.0,
+    "tests/test_exact_hessian_terms.py": 77.0,
+    "tests/test_equivalence.py": 63.0,
+    "tests/test_learned_fronts.py": 52.0,
+    "tests/test_ocp_features.py": 43.0,
+    "tests/examples/test_race_car_study.py": 41.0,
+    "tests/test_sqp_equivalence.py": 37.0,
+    "tests/test_pip_install.py": 37.0,
+    "tests/test_build_cache.py": 29.0,
+    "tests/examples/test_learned_terminal_cost.py": 29.0,
+    "tests/examples/test_nn_benchmark.py": 24.0,
+    "tests/test_docs.py": 23.0,
+    "tests/test_acados_install.py": 21.0,
+    "tests/test_hessian_benchmark.py": 20.0,
+    "tests/test_pendulum_demo.py": 16.0,
+    "tests/study/test_runner.py": 14.0,
+    "tests/test_exact_hessian.py": 14.0,
+    "tests/test_cli.py": 12.0,
+    "tests/test_learned_terms.py": 11.0,
+    "tests/models/test_pytorch_compiled.py": 10.0,
+    "tests/models/test_hessian.py": 9.0,
+    "tests/test_readme.py": 9.0,
+    "tests/test_batch_benchmark.py": 9.0,
+    "tests/test_glue_benchmark.py": 9.0,
+    "tests/test_closed_loop_gp.py": 8.0,
+    "tests/test_batch_residual_learning_mpc.py": 8.0,
+    "tests/examples/test_learned_constraint.py": 8.0,
+    "tests/examples/test_batch_montecarlo.py": 7.0,
+    "tests/test_zogpmpc_qp_bounds.py": 6.0,
+    "tests/test_zogpmpc_learned_constraint.py": 5.0,
+    "tests/models/test_gp_online_drift.py": 5.0,
 }
 
 
