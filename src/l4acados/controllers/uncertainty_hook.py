@@ -162,7 +162,7 @@ class UncertaintyHook:
     # ------------------------------------------------------------ the hook
     def after_preparation(self, batch: Any, active: np.ndarray, Z: np.ndarray,
                           evaluation: ResidualEvaluation | None) -> None:
-        if self.covariance_update != "zero-order" and not self._fresh:
+        if not self._wants_update():
             return
         self._fresh = False
         # the quick way (one instance, C backend, a float64 array covariance of the expected
@@ -179,7 +179,7 @@ class UncertaintyHook:
                     self._configure(0)
                 row = self._rows[0]
                 row[1] = 1.0
-                (self._calls if self._calls_for is self.solvers else self._update_calls())[0]()
+                self._update_calls()[0]()
                 if row[1] != 0.0:
                     self._check(row, 0, "update")
                 self._last_backend[0] = "c"
@@ -205,8 +205,7 @@ class UncertaintyHook:
         if self._var_maps and active.size:
             self._learned_variances(batch.last_evaluations, active)
         c = self.backend == "c"
-        calls = (self._calls if self._calls_for is self.solvers else self._update_calls()) \
-            if c else ()
+        calls = self._update_calls() if c else ()
         for a, i in enumerate(active.tolist()):
             if c:
                 if self._dirty[i]:
@@ -228,6 +227,8 @@ class UncertaintyHook:
         """Per instance, its solver's custom update on its update row as a call without
         arguments (:func:`~l4acados.controllers.backends.exchange_call`), made once for
         these solvers and this layout."""
+        if self._calls_for is self.solvers:
+            return self._calls
         self._calls = tuple(exchange_call(s, row) for s, row in zip(self.solvers, self._rows,
                                                                     strict=True))
         self._calls_for = self.solvers
