@@ -359,10 +359,29 @@ def _fused_or_skip():
     return _native
 
 
-def test_compiled_exp_matches_numpy_to_two_ulp():
-    """The prediction's vectorized ``exp`` (``_native.l4a_vexp``) against numpy's: at most
-    2 ulp over the whole normal range, exactly 0 below -708, NaN kept, -inf to 0."""
+@pytest.fixture(params=["avx2", "portable"])
+def exp_loop(request):
+    """``l4a_vexp`` on one of its two loops (``l4a_vexp_select``): the AVX2 + FMA one
+    (skipped where the build or the CPU has none) or the portable one; the choice by the
+    CPU restored afterwards."""
     native = _fused_or_skip()
+    lib = native.library()
+    lib.l4a_vexp_select(1 if request.param == "avx2" else 0)
+    taken = lib.l4a_vexp_select(-1)
+    lib.l4a_vexp_select(taken)
+    try:
+        if request.param == "avx2" and taken != 1:
+            pytest.skip("no AVX2 + FMA loop on this build or CPU")
+        yield native
+    finally:
+        lib.l4a_vexp_select(-1)
+
+
+def test_compiled_exp_matches_numpy_to_two_ulp(exp_loop):
+    """The prediction's vectorized ``exp`` (``_native.l4a_vexp``, each of its loops)
+    against numpy's: at most 2 ulp over the whole normal range, exactly 0 below -708, NaN
+    kept, -inf to 0, +inf above 709, in every lane of a vector and in the tail."""
+    native = exp_loop
     rng = np.random.default_rng(11)
     x = np.concatenate([np.linspace(-707.9, 709.0, 400_001), rng.uniform(-40, 3, 200_000),
                         -rng.exponential(1e-3, 1000), [0.0, -0.0, 1.0, -1.0]])
@@ -370,10 +389,37 @@ def test_compiled_exp_matches_numpy_to_two_ulp():
     native.library().l4a_vexp(native.address(e), e.size)
     ref = np.exp(x)
     assert np.max(np.abs(e - ref) / ref) <= 2.0 * np.finfo(float).eps
-    special = np.array([np.nan, -np.inf, -708.5, -1e5, 709.5, np.inf])
-    native.library().l4a_vexp(native.address(special), special.size)
-    assert np.isnan(special[0])
-    np.testing.assert_array_equal(special[1:], [0.0, 0.0, 0.0, np.inf, np.inf])
+    for shift in range(5):  # each special value in each lane, and in the scalar tail
+        special = np.roll(np.repeat([np.nan, -np.inf, -708.5, -1e5, 709.5, np.inf], 4),
+                          shift)[: 24 - shift]
+        want = np.where(np.isnan(special), np.nan,
+                        np.where(special > 709, np.inf, 0.0))
+        native.library().l4a_vexp(native.address(special), special.size)
+        np.testing.assert_array_equal(special, want)
+    for m in range(1, 9):  # short arrays: the tail alone, one vector and a tail
+        e = np.linspace(-3.0, 2.0, m)
+        native.library().l4a_vexp(native.address(e), m)
+        np.testing.assert_allclose(e, np.exp(np.linspace(-3.0, 2.0, m)), rtol=3e-16)
+
+
+def test_the_two_exp_loops_agree_to_two_ulp():
+    """The AVX2 + FMA loop differs from the portable one only in the rounding of its
+    fused operations (the same reduction, table and polynomial)."""
+    native = _fused_or_skip()
+    lib = native.library()
+    x = np.random.default_rng(4).uniform(-700.0, 700.0, 100_003)
+    out = []
+    try:
+        for kind in (0, 1):
+            lib.l4a_vexp_select(kind)
+            if kind == 1 and lib.l4a_vexp_select(1) != 1:
+                pytest.skip("no AVX2 + FMA loop on this build or CPU")
+            e = x.copy()
+            lib.l4a_vexp(native.address(e), e.size)
+            out.append(e)
+    finally:
+        lib.l4a_vexp_select(-1)
+    assert np.max(np.abs(out[0] - out[1]) / out[0]) <= 2.0 * np.finfo(float).eps
 
 
 @pytest.mark.parametrize("kind", ["cols", "index"])

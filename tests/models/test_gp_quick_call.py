@@ -8,6 +8,8 @@ and non-finite output to the full way's checks and errors.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from threadpoolctl import threadpool_info, threadpool_limits
@@ -19,6 +21,7 @@ pytest.importorskip("gpytorch")
 
 import _gp_factories as F  # noqa: E402
 
+from l4acados.models.base import ResidualEvaluation  # noqa: E402
 from l4acados.models.features import FeatureSelector  # noqa: E402
 from l4acados.models.gp import _native  # noqa: E402
 from l4acados.models.gp._threads import ThreadLimit  # noqa: E402
@@ -88,8 +91,16 @@ def test_quick_call_equals_the_full_way(noise, selector, monkeypatch):
             _same(out, _full(gp, z, jacobian=jac, covariance=cov))
     assert len(seen) == 4  # all four went the quick way
     a, b = gp.evaluate(z, covariance=True), gp.evaluate(z, covariance=True)
-    assert a.value is not b.value and not np.shares_memory(a.value, b.value)  # fresh arrays
-    assert a.value.base is a.jacobian.base is a.covariance.base
+    assert type(a) is ResidualEvaluation and a.hessian is None
+    for x, y in ((a.value, b.value), (a.jacobian, b.jacobian), (a.covariance, b.covariance)):
+        # fresh arrays of their own: neither the next call's nor the plan's buffer
+        assert x.flags.owndata and x.flags.c_contiguous and x.flags.writeable
+        assert x.dtype == np.float64 and not np.shares_memory(x, y)
+        assert not np.shares_memory(x, quick.plan.obuf)
+    with pytest.raises(dataclasses.FrozenInstanceError):  # as one __init__ makes
+        a.value = b.value
+    a.value[...] = np.nan  # the caller's to change: the next call is not affected
+    _same(gp.evaluate(z, covariance=True), b)
 
 
 def test_quick_call_reads_the_stage_inputs_of_each_call(monkeypatch):
@@ -109,7 +120,8 @@ def test_quick_call_reads_the_stage_inputs_of_each_call(monkeypatch):
             z[-1] += 0.25
         out = gp.evaluate(z, covariance=True)
         _same(out, _full(gp, z, covariance=True))
-        assert not np.shares_memory(out.value.base, quick.zbuf)
+        for x in (out.value, out.jacobian, out.covariance):
+            assert not np.shares_memory(x, quick.zbuf)
         assert not np.shares_memory(z, quick.zbuf)
     assert len(seen) == 3  # all went the quick way
 

@@ -768,7 +768,8 @@ class _QuickCall:
     - the thread limit only where it changes a number (``ThreadLimit.settled``);
     - the finiteness of ``z`` and of the outputs, tested by the compiled call itself
       (its return value), and
-    - one copy of the output buffer, handed out as views (as ``Plan._outputs``).
+    - a copy of each output asked for, from views of the output buffer made once, in a
+      :class:`ResidualEvaluation` made without its ``__init__`` (:func:`_evaluation`).
 
     ``z`` is copied into the call's own input buffer, so that the compiled function is
     called with arguments made once per flags (ctypes objects, no conversion and no
@@ -777,7 +778,7 @@ class _QuickCall:
     ``__call__`` returns ``None`` where any of this does not hold: the caller then takes
     the full way (input check, change detection, its errors)."""
 
-    __slots__ = ("model", "post", "plan", "fused", "obuf", "entries", "views", "zbuf")
+    __slots__ = ("model", "post", "plan", "fused", "entries", "views", "zbuf")
 
     def __init__(self, model: GPyTorchResidualModel, post: ExactPosterior, plan: Any):
         self.model, self.post, self.plan = model, post, plan
@@ -785,13 +786,15 @@ class _QuickCall:
         self.fused = ctypes.CFUNCTYPE(ctypes.c_int)(
             ctypes.cast(plan.fused, ctypes.c_void_p).value)
         self.fused.argtypes = None
-        self.obuf = plan.obuf
         #: per flags: (its arguments as ctypes objects, the arrays they point to) or None
         self.entries: dict[tuple[bool, bool], tuple | None] = {}
         ng, N, nz = post.mean.shape[0], plan.N, plan.imap.nz
         self.zbuf = np.empty((N, nz))  # the stage inputs, copied in for the call
-        nv, nj = N * ng, N * ng * nz
-        self.views = (nv, nv + nj, (N, ng), (N, ng, nz), (N, ng, ng))
+        nv, nj, ob = N * ng, N * ng * nz, plan.obuf
+        #: value (N, ng), Jacobian (N, ng, nz), covariance (N, ng, ng): views of the
+        #: plan's output buffer (as ``Plan._outputs`` lays it out)
+        self.views = (ob[:nv].reshape(N, ng), ob[nv:nv + nj].reshape(N, ng, nz),
+                      ob[nv + nj:].reshape(N, ng, ng))
 
     @classmethod
     def make(cls, model: GPyTorchResidualModel, shape: tuple[int, int]) -> _QuickCall | None:
@@ -841,11 +844,24 @@ class _QuickCall:
                 bad = self.fused(a, f, zp)
         if bad:
             return None  # the full way finds what is not finite and says where
-        nv, nvj, sv, sj, sc = self.views
-        out = self.obuf.copy()
-        return _FastEvaluation(out[:nv].reshape(sv),
-                               out[nv:nvj].reshape(sj) if jacobian else None,
-                               out[nvj:].reshape(sc) if covariance else None)
+        value, jac, cov = self.views
+        return _evaluation(value.copy(), jac.copy() if jacobian else None,
+                           cov.copy() if covariance else None)
+
+
+_new_object = object.__new__
+
+
+def _evaluation(value: np.ndarray, jacobian: np.ndarray | None,
+                covariance: np.ndarray | None) -> ResidualEvaluation:
+    """``ResidualEvaluation(value, jacobian, covariance)`` without the frozen dataclass'
+    ``__init__`` (its ``object.__setattr__`` per field: about a microsecond of the quick
+    call): the fields written into the new instance's ``__dict__``, ``hessian`` left at
+    its class default ``None``; equal to the instance ``__init__`` makes."""
+    out = _new_object(ResidualEvaluation)
+    d = out.__dict__
+    d["value"], d["jacobian"], d["covariance"] = value, jacobian, covariance
+    return out
 
 
 class _Editor(TrainingSetEditor):

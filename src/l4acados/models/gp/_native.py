@@ -67,6 +67,13 @@ SOURCE = r"""
 #define L4A_CLONES
 #endif
 
+/* an AVX2 + FMA version of the exp loop written with intrinsics (GCC and clang on
+   x86-64), taken at run time where the CPU has both (__builtin_cpu_supports) */
+#if defined(__GNUC__) && defined(__x86_64__)
+#define L4A_VEXP_AVX2 1
+#include <immintrin.h>
+#endif
+
 /* dst = c src + s x, x = c x - s src (dst lies before src: no overlap) */
 static void rotate(double *restrict dst, const double *restrict src, double *restrict x,
                    int len, double c, double s)
@@ -328,6 +335,73 @@ static void vexp_loop(double *restrict e, long long m, const double *restrict T)
     }
 }
 
+#ifdef L4A_VEXP_AVX2
+/* vexp_loop on four entries at a time: the same reduction, table and bounds; the
+   polynomial by Estrin's scheme with fused multiply-adds ((1 + r) + r^2 ((1/2 + r/6) +
+   r^2 (1/24 + r/120)): a dependency chain of three instead of ten operations, which the
+   loop's speed is bound by), the table read as one gather; results within an ulp of
+   vexp_loop's (rounding of the fused operations), the same about 2 ulp from exp.
+   NaN stays NaN: the clamps take the constant as their first operand (max/min return
+   the second one where either is NaN) and only x < -708 (false for NaN) sets 0. */
+__attribute__((target("avx2,fma")))
+static void vexp_avx2(double *restrict e, long long m, const double *restrict T)
+{
+    const __m256d c64 = _mm256_set1_pd(92.332482616893656877);
+    const __m256d shift = _mm256_set1_pd(6755399441055744.0);
+    const __m256d l2hi = _mm256_set1_pd(6.93147180369123816490e-01 / 64.0);
+    const __m256d l2lo = _mm256_set1_pd(1.90821492927058770002e-10 / 64.0);
+    const __m256d lo = _mm256_set1_pd(-708.0), hi = _mm256_set1_pd(709.0);
+    const __m256d one = _mm256_set1_pd(1.0), c2 = _mm256_set1_pd(0.5);
+    const __m256d c3 = _mm256_set1_pd(1.0 / 6.0), c4 = _mm256_set1_pd(1.0 / 24.0);
+    const __m256d c5 = _mm256_set1_pd(1.0 / 120.0), inf = _mm256_set1_pd(INFINITY);
+    const __m256i shift_bits = _mm256_set1_epi64x(0x4338000000000000LL);
+    const __m256i low6 = _mm256_set1_epi64x(63), bias = _mm256_set1_epi64x(1023LL * 64);
+    long long i;
+    for (i = 0; i + 4 <= m; i += 4) {
+        __m256d x = _mm256_loadu_pd(e + i);
+        __m256d xc = _mm256_min_pd(hi, _mm256_max_pd(lo, x));
+        __m256d t = _mm256_fmadd_pd(xc, c64, shift);
+        __m256d k = _mm256_sub_pd(t, shift);
+        __m256d r = _mm256_fnmadd_pd(k, l2lo, _mm256_fnmadd_pd(k, l2hi, xc));
+        __m256i ki = _mm256_sub_epi64(_mm256_castpd_si256(t), shift_bits);
+        __m256d r2 = _mm256_mul_pd(r, r);
+        __m256d q = _mm256_fmadd_pd(r2, _mm256_fmadd_pd(r, c5, c4), _mm256_fmadd_pd(r, c3, c2));
+        __m256d p = _mm256_fmadd_pd(r2, q, _mm256_add_pd(r, one));
+        __m256d tab = _mm256_i64gather_pd(T, _mm256_and_si256(ki, low6), 8);
+        /* 2^(k >> 6) as (k + 1023 64) >> 6 in the exponent bits: k >= -65371 here, so
+           the shift is of a positive number (AVX2 has no arithmetic 64-bit shift) */
+        __m256i ex = _mm256_slli_epi64(_mm256_srli_epi64(_mm256_add_epi64(ki, bias), 6), 52);
+        __m256d y = _mm256_mul_pd(_mm256_mul_pd(p, tab), _mm256_castsi256_pd(ex));
+        y = _mm256_blendv_pd(y, inf, _mm256_cmp_pd(x, hi, _CMP_GT_OQ));
+        y = _mm256_andnot_pd(_mm256_cmp_pd(x, lo, _CMP_LT_OQ), y);
+        _mm256_storeu_pd(e + i, y);
+    }
+    if (i < m)
+        vexp_loop(e + i, m - i, T);
+}
+#endif
+
+/* 1: vexp_avx2, 0: vexp_loop, -1: not decided yet (the CPU's features at the first call) */
+static volatile int l4a_vexp_kind = -1;
+
+/* the exp loop l4a_vexp takes: 1 the AVX2 + FMA one (where compiled in and the CPU has
+   both), 0 the portable one, -1 decided by the CPU; returns the one taken before (for
+   tests comparing the two; -1 before the first call) */
+int l4a_vexp_select(int kind)
+{
+    int old = l4a_vexp_kind;
+#ifdef L4A_VEXP_AVX2
+    __builtin_cpu_init();
+    if (kind > 0 && !(__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")))
+        kind = 0;
+#else
+    if (kind > 0)
+        kind = 0;
+#endif
+    l4a_vexp_kind = kind;
+    return old;
+}
+
 void l4a_vexp(double *e, long long m)
 {
     if (!l4a_exp2_ready) {
@@ -336,6 +410,20 @@ void l4a_vexp(double *e, long long m)
             l4a_exp2_64[j] = exp2(j / 64.0);
         l4a_exp2_ready = 1;
     }
+    if (l4a_vexp_kind < 0) {
+#ifdef L4A_VEXP_AVX2
+        __builtin_cpu_init();
+        l4a_vexp_kind = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+#else
+        l4a_vexp_kind = 0;
+#endif
+    }
+#ifdef L4A_VEXP_AVX2
+    if (l4a_vexp_kind) {
+        vexp_avx2(e, m, l4a_exp2_64);
+        return;
+    }
+#endif
     vexp_loop(e, m, l4a_exp2_64);
 }
 
@@ -456,13 +544,20 @@ int l4a_gp_replace_point(const long long *a, const double *xnew, const double *y
    21 out (value N ng, Jacobian N ng nz, covariance N ng ng), 22 dgemm, 23 dtrsm,
    24 u2 (ng x n x n or 0: no second solve), 25 c2 (ng);
    f: 0 min_var. z: (N, nz) stage inputs. Returns 0. */
-/* q[i] = sum_m e[m N + i]^2: the squared column norms of an (n, N) row-major block */
-static void column_squares(const double *e, int n, int N, double *q)
+/* q[i] = sum_m e[m N + i]^2: the squared column norms of an (n, N) row-major block, four
+   rows per pass over q (one pass per row made the loop wait on q's loads and stores) */
+L4A_CLONES
+static void column_squares(const double *restrict e, int n, int N, double *restrict q)
 {
     int i, m;
     for (i = 0; i < N; i++)
         q[i] = 0.0;
-    for (m = 0; m < n; m++) {
+    for (m = 0; m + 4 <= n; m += 4) {
+        const double *r0 = e + (size_t)m * N, *r1 = r0 + N, *r2 = r1 + N, *r3 = r2 + N;
+        for (i = 0; i < N; i++)
+            q[i] += (r0[i] * r0[i] + r1[i] * r1[i]) + (r2[i] * r2[i] + r3[i] * r3[i]);
+    }
+    for (; m < n; m++) {
         const double *row = e + (size_t)m * N;
         for (i = 0; i < N; i++)
             q[i] += row[i] * row[i];
@@ -610,6 +705,8 @@ def library() -> ctypes.CDLL | None:
         lib.l4a_gp_assemble.restype = None
         lib.l4a_vexp.argtypes = [p, ctypes.c_longlong]
         lib.l4a_vexp.restype = None
+        lib.l4a_vexp_select.argtypes = [i]
+        lib.l4a_vexp_select.restype = i
         lib.l4a_gp_predict.argtypes = [p, p, p]
         lib.l4a_gp_predict.restype = i
         lib.l4a_gp_replace_point.argtypes = [p, p, p]
