@@ -129,24 +129,53 @@ int l4a_chol_delete(int nb, int n, int i, double *U, double *w, double *work)
 /* Delete point i, then append the new point as the last one: k (nb x n) are its
    cross-covariances with the *old* points (entry i is skipped), kappa (nb) its prior
    variance plus noise, rnew (nb) its target minus the prior mean. Returns 0, or 1 + b
-   when the Schur complement of output b is not positive (U is then left changed). */
+   when the Schur complement of output b is not positive (U is then left changed).
+
+   One pass over each factor: row j of U' is final as soon as the delete has made it (the
+   shift of a row above i, the rotation of a row from i on), and the forward substitution
+   U'^T u = k (row-wise: u_j = t_j / U'_jj, t_l -= u_j U'_jl for l > j) takes it right
+   then, in the same loop over its columns. The same operations in the same order as the
+   delete (delete_one) followed by the substitution, so the same results, with the rows
+   read once instead of twice (the factors of D = 1000 do not fit in the caches). */
 int l4a_chol_replace(int nb, int n, int i, double *U, const double *k,
                      const double *kappa, double *w, const double *rnew, double *work)
 {
-    int b, j, l;
+    int b, j, l, r;
     for (b = 0; b < nb; b++) {
         double *Ub = U + (size_t)b * n * n, *wb = w + (size_t)b * n;
         const double *kb = k + (size_t)b * n;
-        double *t = work, d2, dot;
-        delete_one(n, i, Ub, wb, work);
+        double *t = work, *x = work + n, d2, dot, rho = wb[i];
+        int m = n - 1 - i;
         for (j = 0; j < n - 1; j++)
             t[j] = kb[j < i ? j : j + 1];
-        for (j = 0; j < n - 1; j++) {     /* U'^T u = k, row-wise */
-            const double *row = Ub + (size_t)j * n;
-            double uj = t[j] / row[j];
-            t[j] = uj;
-            for (l = j + 1; l < n - 1; l++)
-                t[l] -= uj * row[l];
+        for (j = 0; j < m; j++)
+            x[j] = Ub[(size_t)i * n + i + 1 + j];
+        for (r = 0; r < i; r++) {  /* rows above i: columns right of i one to the left */
+            double *row = Ub + (size_t)r * n, ur;
+            memmove(row + i, row + i + 1, (size_t)m * sizeof(double));
+            ur = t[r] / row[r];
+            t[r] = ur;
+            for (l = r + 1; l < n - 1; l++)
+                t[l] -= ur * row[l];
+        }
+        for (r = i; r < n - 1; r++) {  /* rows from i on: rotation r with the old row i */
+            double *dst = Ub + (size_t)r * n + r;              /* new row r from column r */
+            const double *src = Ub + (size_t)(r + 1) * n + r + 1;  /* old row r + 1 */
+            double *xr = x + (r - i), *tr = t + r;
+            int len = n - 1 - r;
+            double a = src[0], bb = xr[0];
+            double h = hypot(a, bb);
+            double c = a / h, s = bb / h, ur = tr[0] / h, wr = wb[r + 1];
+            dst[0] = h;
+            tr[0] = ur;
+            for (l = 1; l < len; l++) {
+                double uj = src[l], xj = xr[l], dj = c * uj + s * xj;
+                dst[l] = dj;
+                xr[l] = c * xj - s * uj;
+                tr[l] -= ur * dj;
+            }
+            wb[r] = c * wr + s * rho;
+            rho = c * rho - s * wr;
         }
         d2 = kappa[b];
         dot = 0.0;
@@ -483,7 +512,7 @@ static int chol_append(int nb, int n, double *U, double *k, const double *kappa,
    new alpha and terms of l4a_gp_changed. a: int64 arguments, addresses as integers:
    0 ng, 1 n, 2 d, 3 i, 4 U, 5 w, 6 alpha, 7 xb, 8 yb, 9 qt, 10 abt, 11 old centre (d),
    12 new centre (d), 13 wts, 14 logs2, 15 kappa (ng), 16 mean (ng), 17 k (ng n),
-   18 rnew (ng), 19 work (n). Returns 0, or 1 + b as l4a_chol_replace (then U is
+   18 rnew (ng), 19 work (2 n). Returns 0, or 1 + b as l4a_chol_replace (then U is
    changed, the points are not). i = -1: append the point instead, as point n of n + 1
    (chol_append; on failure nothing is changed; U, w, the buffers must hold n + 1). */
 int l4a_gp_replace_point(const long long *a, const double *xnew, const double *ynew)
@@ -758,7 +787,7 @@ class Scratch:
 
     ``ub, xb, qt, abt``: the posterior's flat factor, input, term buffers (contiguous,
     capacity-sized); own buffers for ``w`` and ``alpha`` ``(B, n)``, a new point's
-    cross-covariances ``k (B, n)``, ``kappa, r_new (B,)``, the ``centre (d,)`` and ``n``
+    cross-covariances ``k (B, n)``, ``kappa, r_new (B,)``, the ``centre (d,)`` and ``2 n``
     doubles of work.
     """
 
@@ -772,7 +801,9 @@ class Scratch:
         cap1 = max(cap, 1)
         self.wb, self.ab, self.kb = (np.zeros(nb * cap1) for _ in range(3))
         self.small = np.zeros(2 * nb + d)  # kappa, r_new, centre
-        self.work = np.empty(max(cap1, nb))  # (also the Schur complements of an append)
+        # 2 n: the replace's substitution and rotation rows (also the Schur complements
+        # of an append)
+        self.work = np.empty(max(2 * cap1, nb))
         self.a_ub, self.a_xb, self.a_qt, self.a_abt = map(_addr, (ub, xb, qt, abt))
         self.a_wb, self.a_ab, self.a_kb, self.a_work = map(
             _addr, (self.wb, self.ab, self.kb, self.work))
