@@ -137,6 +137,7 @@ int l4a_chol_delete(int nb, int n, int i, double *U, double *w, double *work)
    then, in the same loop over its columns. The same operations in the same order as the
    delete (delete_one) followed by the substitution, so the same results, with the rows
    read once instead of twice (the factors of D = 1000 do not fit in the caches). */
+L4A_CLONES
 int l4a_chol_replace(int nb, int n, int i, double *U, const double *k,
                      const double *kappa, double *w, const double *rnew, double *work)
 {
@@ -197,6 +198,7 @@ int l4a_chol_replace(int nb, int n, int i, double *U, const double *k,
 }
 
 /* a . b with four partial sums (no loop-carried latency chain) */
+L4A_CLONES
 static double dot(const double *restrict a, const double *restrict b, int n)
 {
     double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
