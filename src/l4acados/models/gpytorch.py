@@ -595,6 +595,14 @@ class GPyTorchResidualModel(ResidualModel):
         if self._inducing is None:
             self._inducing = trajectory_points(feats, self._approx.num_inducing)
         if self._sor is None or self._sor.z is not self._inducing:
+            sor = self._sor  # (reset at every change of data or hyperparameters)
+            if sor is not None:
+                try:
+                    if sor.refit(self._inducing):  # in place, compiled
+                        return sor
+                except np.linalg.LinAlgError:
+                    self._sor = None  # partly overwritten
+                    raise
             cf = self._cf
             x, y = self._xy()
             if self._x_terms is None or self._x_terms[0] is not x or \

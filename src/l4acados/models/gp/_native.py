@@ -693,6 +693,191 @@ int l4a_gp_predict(const long long *a, const double *f, const double *z)
     return any_nonfinite(z, (size_t)N * nz) | any_nonfinite(out, nv + (jac ? nj : 0)) |
         any_nonfinite(cov, (size_t)N * ng * ng);
 }
+
+/* ---- subset of regressors: a refit for new inducing inputs in one call ------------- */
+
+/* a (m x m, row-major) <- its lower Cholesky factor, zeros above the diagonal (as
+   numpy.linalg.cholesky); 1 where a pivot is not positive */
+static int chol_lower(double *a, int m)
+{
+    int i, j, k;
+    for (j = 0; j < m; j++) {
+        double s = a[(size_t)j * m + j], d;
+        for (k = 0; k < j; k++)
+            s -= a[(size_t)j * m + k] * a[(size_t)j * m + k];
+        if (!(s > 0.0))
+            return 1;
+        d = sqrt(s);
+        a[(size_t)j * m + j] = d;
+        for (i = j + 1; i < m; i++) {
+            double t = a[(size_t)i * m + j];
+            for (k = 0; k < j; k++)
+                t -= a[(size_t)i * m + k] * a[(size_t)j * m + k];
+            a[(size_t)i * m + j] = t / d;
+        }
+    }
+    for (i = 0; i < m; i++)
+        for (j = i + 1; j < m; j++)
+            a[(size_t)i * m + j] = 0.0;
+    return 0;
+}
+
+/* dst (m x m) = src^T */
+static void transpose(double *restrict dst, const double *restrict src, int m)
+{
+    int i, j;
+    for (i = 0; i < m; i++)
+        for (j = 0; j < m; j++)
+            dst[(size_t)i * m + j] = src[(size_t)j * m + i];
+}
+
+/* The subset-of-regressors posterior (l4acados.models.gp._posterior.SoRPosterior.fit) for
+   new inducing inputs z, the same training set, RBF kernel and variance form, into the
+   posterior's own buffers. Per output g, with K the kernel (output scale s2, inverse
+   squared lengthscales wts):
+     L_Z = chol(K_ZZ + jitter s2 I);  V = L_Z^{-1} K_ZX (rows of K_ZX, forward);
+     fitc: Lambda = max(s2 - colsum(V^2), 0) + noise, B = I + V Lambda^{-1} V^T,
+           c = K_ZX Lambda^{-1} r = L_Z (V Lambda^{-1} r);
+     sor, dtc: B = noise I + V V^T, c = L_Z (V r);
+     L_B = chol(B), R = L_Z L_B, w = R^{-1} c, then alpha = R^{-T} w and the prediction
+   terms by l4a_gp_changed on U = R^T. Kernel values from the differences themselves
+   (exp through l4a_vexp). a: int64 arguments, addresses as integers:
+   0 ng, 1 n, 2 M, 3 d, 4 variance (0 sor, 1 dtc, 2 fitc), 5 z (M x d), 6 x^T (d x n),
+   7 r (ng x n: targets minus the prior mean), 8 wts (ng x d), 9 s2, 10 logs2, 11 noise
+   (ng), 12 lz, 13 lb, 14 rr (ng x M x M lower, out), 15 u (ng x M x M upper, out: R^T for
+   sor, L_Z^T otherwise), 16 u2 (ng x M x M upper, out: L_B^T; 0 for sor), 17 rt (ng x M x
+   M scratch), 18 w (ng x M scratch), 19 alpha (ng x M out), 20 centre (d out), 21 qt
+   (ng M x (2d+1) out), 22 abt (ng x (1+d) x M out), 23 kzx (M x n scratch), 24 lam (n
+   scratch), 25 cv (M scratch); f: 0 jitter. Returns 0, 1 + g if K_ZZ of output g is not
+   positive definite, 1 + ng + g if its B is not (the outputs then partly written). */
+L4A_CLONES
+int l4a_sor_refit(const long long *a, const double *f)
+{
+    int ng = (int)a[0], n = (int)a[1], M = (int)a[2], d = (int)a[3], var = (int)a[4];
+    const double *z = (const double *)(intptr_t)a[5], *x = (const double *)(intptr_t)a[6];
+    const double *ry = (const double *)(intptr_t)a[7];
+    const double *wts = (const double *)(intptr_t)a[8];
+    const double *s2 = (const double *)(intptr_t)a[9];
+    const double *logs2 = (const double *)(intptr_t)a[10];
+    const double *noise = (const double *)(intptr_t)a[11];
+    double *lz = (double *)(intptr_t)a[12], *lb = (double *)(intptr_t)a[13];
+    double *rr = (double *)(intptr_t)a[14], *u = (double *)(intptr_t)a[15];
+    double *u2 = (double *)(intptr_t)a[16], *rt = (double *)(intptr_t)a[17];
+    double *w = (double *)(intptr_t)a[18], *alpha = (double *)(intptr_t)a[19];
+    double *centre = (double *)(intptr_t)a[20], *qt = (double *)(intptr_t)a[21];
+    double *abt = (double *)(intptr_t)a[22], *kzx = (double *)(intptr_t)a[23];
+    double *lam = (double *)(intptr_t)a[24], *cv = (double *)(intptr_t)a[25];
+    double jitter = f[0];
+    int g, i, j, k, l;
+    size_t mm = (size_t)M * M;
+    for (g = 0; g < ng; g++) {
+        const double *wg = wts + (size_t)g * d, *rg = ry + (size_t)g * n;
+        double *Lz = lz + g * mm, *Lb = lb + g * mm, *R = rr + g * mm, *wv = w + (size_t)g * M;
+        double s2g = s2[g], ng2 = noise[g];
+        for (i = 0; i < M; i++) {  /* K_ZZ + jitter s2 I, lower part */
+            for (j = 0; j < i; j++) {
+                double s = 0.0;
+                for (k = 0; k < d; k++) {
+                    double t = z[(size_t)i * d + k] - z[(size_t)j * d + k];
+                    s += wg[k] * t * t;
+                }
+                Lz[(size_t)i * M + j] = -0.5 * s;
+            }
+        }
+        for (i = 0; i < M; i++) {
+            for (j = 0; j < i; j++)
+                Lz[(size_t)i * M + j] = s2g * exp(Lz[(size_t)i * M + j]);
+            Lz[(size_t)i * M + i] = s2g + jitter * s2g;
+        }
+        if (chol_lower(Lz, M))
+            return 1 + g;
+        for (i = 0; i < M; i++) {  /* K_ZX rows: exponents (over the points), then exp */
+            double *row = kzx + (size_t)i * n;
+            const double *zi = z + (size_t)i * d;
+            for (j = 0; j < n; j++)
+                row[j] = 0.0;
+            for (k = 0; k < d; k++) {
+                const double *xk = x + (size_t)k * n;
+                double zk = zi[k], wk = -0.5 * wg[k];
+                for (j = 0; j < n; j++) {
+                    double t = zk - xk[j];
+                    row[j] += wk * (t * t);
+                }
+            }
+            for (j = 0; j < n; j++)
+                row[j] += logs2[g];
+        }
+        l4a_vexp(kzx, (long long)M * n);
+        for (i = 0; i < M; i++) {  /* V = L_Z^{-1} K_ZX, in place, row by row */
+            double *row = kzx + (size_t)i * n, inv = 1.0 / Lz[(size_t)i * M + i];
+            for (k = 0; k < i; k++) {
+                const double *rk = kzx + (size_t)k * n;
+                double lik = Lz[(size_t)i * M + k];
+                for (j = 0; j < n; j++)
+                    row[j] -= lik * rk[j];
+            }
+            for (j = 0; j < n; j++)
+                row[j] *= inv;
+        }
+        /* fitc: the rows of V and r scaled by Lambda^{-1/2} (B = I + V_s V_s^T,
+           V Lambda^{-1} r = V_s r_s); sor, dtc: unscaled (B = noise I + V V^T) */
+        if (var == 2) {
+            for (j = 0; j < n; j++)
+                lam[j] = 0.0;
+            for (i = 0; i < M; i++) {
+                const double *row = kzx + (size_t)i * n;
+                for (j = 0; j < n; j++)
+                    lam[j] += row[j] * row[j];
+            }
+            for (j = 0; j < n; j++) {
+                double q = s2g - lam[j];
+                lam[j] = 1.0 / sqrt((q > 0.0 ? q : 0.0) + ng2);  /* Lambda^{-1/2} */
+            }
+            for (i = 0; i < M; i++) {
+                double *row = kzx + (size_t)i * n;
+                for (j = 0; j < n; j++)
+                    row[j] *= lam[j];
+            }
+            for (j = 0; j < n; j++)
+                lam[j] *= rg[j];
+        } else {
+            memcpy(lam, rg, (size_t)n * sizeof(double));
+        }
+        for (i = 0; i < M; i++) {  /* B (lower part) and cv = V_s r_s */
+            const double *vi = kzx + (size_t)i * n;
+            cv[i] = dot(vi, lam, n);
+            for (k = 0; k <= i; k++)
+                Lb[(size_t)i * M + k] = dot(vi, kzx + (size_t)k * n, n);
+            Lb[(size_t)i * M + i] += var == 2 ? 1.0 : ng2;
+        }
+        if (chol_lower(Lb, M))
+            return 1 + ng + g;
+        for (i = 0; i < M; i++) {  /* R = L_Z L_B (lower), c = L_Z cv, w = R^{-1} c */
+            double c = 0.0;
+            for (k = 0; k <= i; k++)
+                c += Lz[(size_t)i * M + k] * cv[k];
+            for (j = 0; j < M; j++) {
+                double t = 0.0;
+                if (j <= i)
+                    for (l = j; l <= i; l++)
+                        t += Lz[(size_t)i * M + l] * Lb[(size_t)l * M + j];
+                R[(size_t)i * M + j] = t;
+            }
+            for (k = 0; k < i; k++)
+                c -= R[(size_t)i * M + k] * wv[k];
+            wv[i] = c / R[(size_t)i * M + i];
+        }
+        transpose(rt + g * mm, R, M);
+        if (var == 0) {
+            memcpy(u + g * mm, rt + g * mm, mm * sizeof(double));
+        } else {
+            transpose(u + g * mm, Lz, M);
+            transpose(u2 + g * mm, Lb, M);
+        }
+    }
+    l4a_gp_changed(ng, M, d, rt, w, alpha, z, wts, logs2, centre, qt, abt);
+    return 0;
+}
 """
 
 # -fno-trapping-math: the comparisons of the exp loop become selects (vectorized); no
@@ -742,6 +927,8 @@ def library() -> ctypes.CDLL | None:
         lib.l4a_gp_predict.restype = i
         lib.l4a_gp_replace_point.argtypes = [p, p, p]
         lib.l4a_gp_replace_point.restype = i
+        lib.l4a_sor_refit.argtypes = [p, p]
+        lib.l4a_sor_refit.restype = i
     _state["lib"] = lib
     return lib
 

@@ -89,6 +89,7 @@ straightforward maths (squared distances, triangular solves), output-major
 
 from __future__ import annotations
 
+import functools
 import warnings
 from typing import Literal
 
@@ -168,6 +169,8 @@ class _Predicting:
         # deepcopy) would hold copies of them instead, so plans are rebuilt after a copy
         state = self.__dict__.copy()
         state["_plans"], state["_workspace"] = {}, {}
+        if "_refit_call" in state:  # (SoRPosterior: addresses of this instance's buffers)
+            state["_refit_call"] = None
         if state.get("_scratch") is not False:  # the addresses of this instance's buffers
             state.pop("_scratch", None)
         return state
@@ -543,20 +546,31 @@ class SoRPosterior(_Predicting):
         if variance != "sor" and (lz is None or lb is None):
             raise ValueError(f"variance={variance!r}: expected the factors lz and lb, got None")
         self.kernel, self.mean, self.noise, self.z = kernel, mean, noise, z
-        self.r, self.alpha, self.min_variance = r, alpha, float(min_variance)
-        self.variance, self.lz, self.lb = variance, lz, lb
-        ng = mean.shape[0]
+        # own C-contiguous arrays: refit() writes the new values into them
+        c64 = np.ascontiguousarray
+        self.r, self.alpha, self.min_variance = c64(r, np.float64).copy(), \
+            c64(alpha, np.float64).copy(), float(min_variance)
+        self.variance = variance
+        self.lz = None if lz is None else c64(lz, np.float64).copy()
+        self.lb = None if lb is None else c64(lb, np.float64).copy()
+        ng, m = mean.shape[0], z.shape[0]
+        d = kernel.lengthscale.shape[1]
         za = z if kernel.active_dims is None else z[:, kernel.active_dims]
+        qt, abt = np.empty(ng * m * (2 * d + 1)), np.empty(ng * (1 + d) * m)
         if variance == "sor":
-            self._t = build_terms(kernel.family, za, kernel.lengthscale, kernel.outputscale,
-                                  alpha, np.ascontiguousarray(r.transpose(0, 2, 1)),
-                                  np.zeros(ng), noise, mean)
+            u, u2, c0, c1, c2 = c64(self.r.transpose(0, 2, 1)), None, np.zeros(ng), noise, None
         else:  # k** - ||L_Z^{-1} k||^2 + c2 ||L_B^{-1} L_Z^{-1} k||^2
-            self._t = build_terms(kernel.family, za, kernel.lengthscale, kernel.outputscale,
-                                  alpha, np.ascontiguousarray(lz.transpose(0, 2, 1)),
-                                  kernel.outputscale, -np.ones(ng), mean,
-                                  u2=np.ascontiguousarray(lb.transpose(0, 2, 1)),
-                                  c2=self._c2())
+            u, u2 = c64(self.lz.transpose(0, 2, 1)), c64(self.lb.transpose(0, 2, 1))
+            c0, c1, c2 = kernel.outputscale, -np.ones(ng), self._c2()
+        #: where the terms live: a refit writes new values there, so the plans take them
+        self._layout = ("sor", m, id(qt), id(abt), id(u), id(u2))
+        self._t = build_terms(kernel.family, za, kernel.lengthscale, kernel.outputscale,
+                              self.alpha, u, c0, c1, mean, qt_out=qt, abt_out=abt,
+                              layout=self._layout, u2=u2, c2=c2)
+        #: (training inputs transposed (nf, n), targets minus the mean (ng, n), jitter) of
+        #: the fit, for refit()
+        self._refit_from: tuple[np.ndarray, np.ndarray, float] | None = None
+        self._refit_call: tuple | None = None
         self._init_plans()
 
     def _c2(self) -> np.ndarray:
@@ -601,8 +615,80 @@ class SoRPosterior(_Predicting):
         r = lz @ lb
         rinv = _inverse_triangular(r)
         alpha = np.einsum("gkm,gk->gm", rinv, np.einsum("gmk,gk->gm", rinv, c))
-        return cls(kernel, mean, noise, z, r, alpha, min_variance, variance=variance,
+        post = cls(kernel, mean, noise, z, r, alpha, min_variance, variance=variance,
                    lz=lz, lb=lb)
+        if x.shape[0]:
+            post._refit_from = (np.ascontiguousarray(x.T, np.float64),
+                                np.ascontiguousarray(y.T - mean[:, None], np.float64),
+                                float(jitter))
+        return post
+
+    def refit(self, z: np.ndarray) -> bool:
+        """:meth:`fit` again for new inducing inputs ``z: (M, nf)`` (the same ``M``,
+        training set, kernel, noise, jitter and variance form), in place: one compiled
+        call (``_native.l4a_sor_refit``; kernel values from the differences themselves,
+        the factors' products and solves without LAPACK) writes the factors, ``alpha``
+        and the prediction terms into this posterior's buffers, so that its plans take
+        the new terms without a rebuild (:meth:`Plan.adopt`). About 20 numpy and LAPACK
+        calls and a plan rebuild less per sampling time where the inducing points follow
+        the trajectory.
+
+        Returns ``False`` (nothing changed) where it does not apply: no C compiler, a
+        Matérn kernel, active dimensions, a posterior without training data or another
+        ``M``; the caller fits anew then. Raises ``numpy.linalg.LinAlgError`` as
+        :meth:`fit` does (a kernel matrix not positive definite); this posterior is
+        then partly overwritten and must not be used."""
+        src, kern = self._refit_from, self.kernel
+        if src is None or kern.family != "rbf" or kern.active_dims is not None or \
+                z.shape != self.z.shape:
+            return False
+        call = self._refit_call
+        if call is None:
+            lib = _native.library()
+            if lib is None:
+                return False
+            call = self._refit_call = self._refit_arguments(lib, src)
+        lib, args, f, zbuf, centre = call[0], call[1], call[2], call[3], call[4]
+        zbuf[...] = z
+        status = lib.l4a_sor_refit(_native.address(args), _native.address(f))
+        if status:
+            ng = self.mean.shape[0]
+            which = "K_ZZ + jitter I" if status <= ng else "B"
+            raise np.linalg.LinAlgError(
+                f"subset of regressors refit: expected a positive definite {which} for "
+                f"output {(status - 1) % ng}, got a non-positive pivot (coinciding inducing "
+                "points with zero jitter?)")
+        self.z = z
+        t = self._t
+        self._t = Terms(t.family, t.n, centre.copy(), t.w, t.s2, t.qt, t.abt, t.u, t.c0,
+                        t.c1, t.mean, t.version + 1, t.layout, t.u2, t.c2)
+        return True
+
+    def _refit_arguments(self, lib, src: tuple[np.ndarray, np.ndarray, float]) -> tuple:
+        """The compiled refit's arguments on this posterior's buffers (made once)."""
+        a = _native.address
+        x, ry, jitter = src  # x: (nf, n)
+        kern, t = self.kernel, self._t
+        ng, m, d, n = self.mean.shape[0], self.z.shape[0], kern.lengthscale.shape[1], \
+            x.shape[1]
+        wts = np.ascontiguousarray(1.0 / (kern.lengthscale * kern.lengthscale), np.float64)
+        s2 = np.ascontiguousarray(kern.outputscale, np.float64)
+        with np.errstate(divide="ignore"):
+            logs2 = np.log(s2)
+        noise = np.ascontiguousarray(self.noise, np.float64)
+        zbuf, rt, w = np.empty((m, d)), np.empty((ng, m, m)), np.empty((ng, m))
+        centre, kzx, lam, cv = np.empty(d), np.empty((m, n)), np.empty(n), np.empty(m)
+        if self.lz is None or self.lb is None:  # (fit() always keeps both)
+            self.lz, self.lb = np.empty((ng, m, m)), np.empty((ng, m, m))
+        kind = {"sor": 0, "dtc": 1, "fitc": 2}[self.variance]
+        args = np.array([ng, n, m, d, kind, a(zbuf), a(x), a(ry), a(wts), a(s2), a(logs2),
+                         a(noise), a(self.lz), a(self.lb), a(self.r), a(t.u),
+                         0 if t.u2 is None else a(t.u2), a(rt), a(w), a(self.alpha),
+                         a(centre), a(t.qt), a(t.abt), a(kzx), a(lam), a(cv)],
+                        dtype=np.int64)
+        f = np.array([jitter])
+        keep = (x, ry, wts, s2, logs2, noise, rt, w, kzx, lam, cv)
+        return lib, args, f, zbuf, centre, keep
 
     def predict_reference(self, xs: np.ndarray, *, jacobian: bool, variance: bool
                           ) -> Prediction:
@@ -633,8 +719,21 @@ def trajectory_points(features: np.ndarray, m: int) -> np.ndarray:
     n = features.shape[0]
     if m == 1:
         return features[[n // 2]].copy()
+    lo, hi, frac = _trajectory_weights(n, m)
+    out = features[hi] - features[lo]
+    out *= frac
+    out += features[lo]
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _trajectory_weights(n: int, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The stages ``lo``, ``hi: (m,)`` and weights ``frac: (m, 1)`` of
+    :func:`trajectory_points` (they depend on ``n`` and ``m`` only; read-only arrays)."""
     s = np.linspace(0.0, n - 1.0, m)
     lo = np.minimum(np.floor(s).astype(np.intp), n - 1)
     hi = np.minimum(lo + 1, n - 1)
     frac = (s - lo)[:, None]
-    return features[lo] + frac * (features[hi] - features[lo])
+    for a in (lo, hi, frac):
+        a.setflags(write=False)
+    return lo, hi, frac
