@@ -42,7 +42,10 @@ Rasmussen 2005) with ``M`` inducing inputs :math:`Z`: with
 :math:`L_Z L_Z^\top = K_{ZZ} + \epsilon\sigma_f^2 I` and
 :math:`L_B L_B^\top = \sigma^2 I + V V^\top`, :math:`V = L_Z^{-1} K_{ZX}`
 (:math:`O(M^2 n)`; the small jitter :math:`\epsilon` keeps coinciding inducing points
-harmless).
+harmless). Moving the inducing points (at every sampling time, along the last predicted
+trajectory) refits in place: :meth:`SoRPosterior.refit` computes all of this for the new
+:math:`Z` in one compiled call on the posterior's own buffers (RBF kernels), so the
+prediction's buffers and argument lists stay valid.
 
 **Deterministic training conditional** (DTC; Quiñonero-Candela & Rasmussen 2005, Sec. 5;
 ``variance="dtc"``): the same mean, and the variance of the SoR mean's own prior
