@@ -422,18 +422,20 @@ def test_the_two_exp_loops_agree_to_two_ulp():
     assert np.max(np.abs(out[0] - out[1]) / out[0]) <= 2.0 * np.finfo(float).eps
 
 
+@pytest.mark.parametrize("family", ["rbf", "matern12", "matern32", "matern52"])
 @pytest.mark.parametrize("kind", ["cols", "index"])
 @pytest.mark.parametrize("variance", ["exact", "sor", "dtc", "fitc"])
-def test_fused_prediction_equals_the_numpy_prediction(kind, variance):
-    """The whole RBF prediction in one compiled call (inputs, BLAS through scipy's
-    entry points, ``exp``, mean, Jacobian, variance with the optional second solve)
-    gives what the numpy prediction gives, for the exact and the inducing-point
+def test_fused_prediction_equals_the_numpy_prediction(kind, variance, family):
+    """The whole prediction in one compiled call (inputs, BLAS through scipy's entry
+    points, the kernel (RBF: ``exp``; Matérn: ``sqrt``, ``exp`` and its polynomial, with
+    its gradient factor), mean, Jacobian, variance with the optional second solve) gives
+    what the numpy prediction gives, for every kernel, the exact and the inducing-point
     posteriors, index and column maps, with and without Jacobian, variance and noise."""
     _fused_or_skip()
     from l4acados.models.gp._predict import InputMap
 
     rng = np.random.default_rng(5)
-    kern = StationaryKernel("rbf", rng.uniform(0.5, 1.5, (3, 4)), rng.uniform(0.5, 2.0, 3))
+    kern = StationaryKernel(family, rng.uniform(0.5, 1.5, (3, 4)), rng.uniform(0.5, 2.0, 3))
     x = rng.uniform(-2, 2, (60, 4))
     mean, noise = np.array([0.1, -0.3, 0.0]), np.array([1e-3, 1e-2, 1e-1])
     if variance == "exact":

@@ -566,15 +566,65 @@ int l4a_gp_replace_point(const long long *a, const double *xnew, const double *y
     return 0;
 }
 
-/* The RBF prediction of l4acados.models.gp._predict.Plan.run in one call. a: int64
+/* The prediction of l4acados.models.gp._predict.Plan.run in one call (RBF and Matern
+   kernels). a: int64
    arguments, addresses as integers:
    0 ng, 1 n, 2 N, 3 d, 4 nz, 5 jacobian, 6 variance, 7 index (d, int64), 8 centre (d),
    9 xht ((2d+1) x N, last row ones), 10 qt (ng n x (2d+1)), 11 e (ng n x N),
    12 abt (ng x (1+d) x n), 13 h (ng x (1+d) x N), 14 u (ng x n x n, upper),
    15 w (ng x d), 16 mean (ng), 17 c0, 18 c1 (ng), 19 noise (ng, or 0), 20 q (2 N),
    21 out (value N ng, Jacobian N ng nz, covariance N ng ng), 22 dgemm, 23 dtrsm,
-   24 u2 (ng x n x n or 0: no second solve), 25 c2 (ng);
+   24 u2 (ng x n x n or 0: no second solve), 25 c2 (ng), 26 kernel (0 RBF, 1 Matern 1/2,
+   2 Matern 3/2, 3 Matern 5/2), 27 phi (ng n x N: k'(r)/r, Matern with Jacobian, else 0),
+   28 hphi (ng x (1+d) x N, the same), 29 s2 (ng, the output scales; Matern);
    f: 0 min_var. z: (N, nz) stage inputs. Returns 0. */
+/* The Matern kernels from e = -r^2/2 (ng blocks of m entries, output scales s2), as
+   l4acados.models.gp._predict.Plan._kernel_matern: e <- k(r), phi <- k'(r)/r (if grad),
+   with c = 1, sqrt 3, sqrt 5 and E = s2 exp(-c r):
+     1/2: k = E, phi = -E/r (0 at r = 0: not differentiable there);
+     3/2: k = (1 + c r) E, phi = -3 E;
+     5/2: k = (1 + c r + 5/3 r^2) E, phi = -5/3 (1 + c r) E.
+   phi holds -c r for the exp first (its buffer is needed anyway for the gradient). */
+L4A_CLONES
+static void matern_kernel(double *restrict e, double *restrict phi, int ng, size_t m,
+                          int fam, const double *s2, int grad)
+{
+    const double c = fam == 1 ? 1.0 : fam == 2 ? 1.7320508075688772935 : 2.2360679774997896964;
+    size_t i, all = (size_t)ng * m;
+    int g;
+    for (i = 0; i < all; i++) {
+        double r2 = -2.0 * e[i], r;
+        r2 = r2 > 0.0 ? r2 : 0.0;
+        r = sqrt(r2);
+        e[i] = r;
+        phi[i] = -c * r;
+    }
+    l4a_vexp(phi, (long long)all);
+    for (g = 0; g < ng; g++) {
+        double *eg = e + (size_t)g * m, *pg = phi + (size_t)g * m, sg = s2[g];
+        if (fam == 1) {
+            for (i = 0; i < m; i++) {
+                double r = eg[i], ex = sg * pg[i];
+                eg[i] = ex;
+                pg[i] = r > 0.0 ? -ex / r : 0.0;
+            }
+        } else if (fam == 2) {
+            for (i = 0; i < m; i++) {
+                double r = eg[i], ex = sg * pg[i];
+                eg[i] = (1.0 + c * r) * ex;
+                pg[i] = -3.0 * ex;
+            }
+        } else {
+            for (i = 0; i < m; i++) {
+                double r = eg[i], ex = sg * pg[i], p = 1.0 + c * r;
+                eg[i] = (p + (5.0 / 3.0) * (r * r)) * ex;
+                pg[i] = (-5.0 / 3.0) * p * ex;
+            }
+        }
+    }
+    (void)grad;
+}
+
 /* q[i] = sum_m e[m N + i]^2: the squared column norms of an (n, N) row-major block, four
    rows per pass over q (one pass per row made the loop wait on q's loads and stores) */
 L4A_CLONES
@@ -635,6 +685,9 @@ int l4a_gp_predict(const long long *a, const double *f, const double *z)
     l4a_dtrsm_t trsm = (l4a_dtrsm_t)(intptr_t)a[23];
     double *u2 = (double *)(intptr_t)a[24];
     const double *c2 = (const double *)(intptr_t)a[25];
+    int fam = (int)a[26];
+    double *phi = (double *)(intptr_t)a[27], *hphi = (double *)(intptr_t)a[28];
+    const double *s2 = (const double *)(intptr_t)a[29];
     double one = 1.0, zero = 0.0, min_var = f[0];
     char cn = 'N', cr = 'R', cl = 'L', ct = 'T';
     int q1 = 2 * d + 1, ngn = ng * n, d1 = 1 + d, g, i, k;
@@ -651,21 +704,33 @@ int l4a_gp_predict(const long long *a, const double *f, const double *z)
         }
     }
     gemm(&cn, &cn, &N, &ngn, &q1, &one, xht, &N, qt, &q1, &zero, e, &N);
-    l4a_vexp(e, (long long)ngn * N);
+    if (fam == 0)
+        l4a_vexp(e, (long long)ngn * N);
+    else
+        matern_kernel(e, phi, ng, (size_t)n * N, fam, s2, jac);
     for (g = 0; g < ng; g++)
         gemm(&cn, &cn, &N, &d1, &n, &one, e + (size_t)g * n * N, &N,
              abt + (size_t)g * d1 * n, &n, &zero, h + (size_t)g * d1 * N, &N);
+    if (fam != 0 && jac)  /* the Matern mean gradient: phi blocks times the same terms */
+        for (g = 0; g < ng; g++)
+            gemm(&cn, &cn, &N, &d1, &n, &one, phi + (size_t)g * n * N, &N,
+                 abt + (size_t)g * d1 * n, &n, &zero, hphi + (size_t)g * d1 * N, &N);
     for (g = 0; g < ng; g++) {
         const double *h0 = h + (size_t)g * d1 * N;
         for (i = 0; i < N; i++)
             value[(size_t)i * ng + g] = h0[i] + mean[g];
-        if (jac) {
+        if (jac) {  /* RBF: w (H[1:] - x~ H[0]); Matern: -w (Hphi[1:] - x~ Hphi[0]) */
+            const double *hg = fam == 0 ? h0 : hphi + (size_t)g * d1 * N;
             for (k = 0; k < d; k++) {
-                const double *gk = h0 + (size_t)(1 + k) * N, *xk = xht + (size_t)k * N;
+                const double *gk = hg + (size_t)(1 + k) * N, *xk = xht + (size_t)k * N;
                 double wk = w[(size_t)g * d + k];
                 double *jg = jk + (size_t)g * nz + index[k];
-                for (i = 0; i < N; i++)
-                    jg[(size_t)i * ng * nz] = wk * (gk[i] - xk[i] * h0[i]);
+                if (fam == 0)
+                    for (i = 0; i < N; i++)
+                        jg[(size_t)i * ng * nz] = wk * (gk[i] - xk[i] * hg[i]);
+                else
+                    for (i = 0; i < N; i++)
+                        jg[(size_t)i * ng * nz] = wk * (xk[i] * hg[i] - gk[i]);
             }
         }
     }
@@ -881,8 +946,9 @@ int l4a_sor_refit(const long long *a, const double *f)
 """
 
 # -fno-trapping-math: the comparisons of the exp loop become selects (vectorized); no
-# traps are enabled, results are unchanged
-_FLAGS = ["-O3", "-fno-trapping-math", "-fPIC", "-shared", "-std=c99"]
+# traps are enabled, results are unchanged. -fno-math-errno: sqrt without the errno branch
+# (the Matérn kernel's loop vectorizes); errno is never read, results are unchanged
+_FLAGS = ["-O3", "-fno-trapping-math", "-fno-math-errno", "-fPIC", "-shared", "-std=c99"]
 _state: dict[str, object] = {}
 
 

@@ -61,6 +61,8 @@ __all__ = ["InputMap", "Plan", "Terms", "build_terms", "cross_one"]
 
 _SQRT3 = float(np.sqrt(3.0))
 _SQRT5 = float(np.sqrt(5.0))
+#: the kernels of the compiled whole prediction (``_native.l4a_gp_predict``), by its code
+_FUSED_FAMILY = {"rbf": 0, "matern12": 1, "matern32": 2, "matern52": 3}
 
 
 @dataclass(frozen=True)
@@ -236,7 +238,7 @@ class Plan:
     #: (:meth:`_setup_compiled`; instance attributes, not fields): ``None`` before,
     #: ``False`` for the numpy assembly
     asm = None
-    #: the compiled whole prediction (RBF, index maps; ``_native.l4a_gp_predict``) or
+    #: the compiled whole prediction (RBF, Matérn; index maps; ``_native.l4a_gp_predict``) or
     #: ``None``; its argument arrays per (jacobian, variance, clamp, noise) in the instance
     #: attribute ``fused_args``
     fused = None
@@ -289,13 +291,13 @@ class Plan:
 
         terms, imap, N = self.terms, self.imap, self.N
         ng = terms.mean.shape[0]
-        # index maps only; the whole RBF prediction in one call where scipy's BLAS
+        # index maps only; the whole prediction in one call where scipy's BLAS
         # entry points are at hand (``fused``), else the assembly after the BLAS calls,
         # for the variance c0 + c1 |V|^2 only (a variance with more terms, e.g. a second
         # solve ``terms.u2``, keeps the numpy assembly)
         plain_variance = getattr(terms, "u2", None) is None
         lib = _native.library() if imap.matrix is None else None
-        blas = _native.blas_pointers() if lib is not None and terms.family == "rbf" \
+        blas = _native.blas_pointers() if lib is not None and terms.family in _FUSED_FAMILY \
             else None
         self.fused = None
         if lib is None or (blas is None and not plain_variance):
@@ -346,7 +348,10 @@ class Plan:
                          a(self.h), 0 if u is None else a(u), a(self.w3), a(mean), a(self.c0),
                          a(self.c1), 0 if noise_c is None else a(noise_c), a(self.fused_q),
                          a(self.obuf), gemm, trsm, 0 if u2 is None else a(u2),
-                         0 if c2 is None else a(c2)], dtype=np.int64)
+                         0 if c2 is None else a(c2), _FUSED_FAMILY[t.family],
+                         0 if self.phi is None else a(self.phi),
+                         0 if self.hphi is None else a(self.hphi), a(self.s2)],
+                        dtype=np.int64)
         f = np.array([float(min_variance)])
         return (a(args), a(f)), (args, f, noise_c, c2)
 
