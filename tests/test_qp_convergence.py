@@ -256,7 +256,7 @@ def test_without_a_pointer_the_status_comes_from_get_stats(built, monkeypatch):
     mpc = _ours("SQP_RTI")
     monkeypatch.setattr(_compat, "rti_stat_view", lambda solver: None)
     mpc._qp_bind(0)
-    assert not isinstance(mpc._qp_tab1, np.ndarray)
+    assert not isinstance(mpc._qp_tables[0], np.ndarray)
     _qp_tol(mpc, TIGHT)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", QPNotConvergedWarning)
@@ -282,7 +282,7 @@ def test_the_cython_interface_counts_through_get_stats():
                                  output_dim=4)
     mpc = ResidualLearningMPC(cartpole_ocp(nlp_solver_type="SQP_RTI"), residual_model=zero,
                               use_cython=True)  # (test_equivalence's Cython build)
-    assert not isinstance(mpc._qp_tab1, np.ndarray)
+    assert not isinstance(mpc._qp_tables[0], np.ndarray)
     _qp_tol(mpc, TIGHT)
     with warnings.catch_warnings(record=True) as record:
         warnings.simplefilter("always")
@@ -300,12 +300,12 @@ def test_a_recreated_solver_memory_is_read_anew(built):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", QPNotConvergedWarning)
         mpc.solve_for_x0(X0)
-        old = _address(mpc._qp_tab1)
+        old = _address(mpc._qp_tables[0])
         mpc.solver.update_qp_solver_cond_N(N // 2)
         _qp_tol(mpc, TIGHT)
         mpc.solve_for_x0(X0)
     view, index = _compat.rti_stat_view(mpc.solver)
-    assert _address(mpc._qp_tab1) == _address(view) + 8 * index != old
+    assert _address(mpc._qp_tables[0]) == _address(view) + 8 * index != old
     assert mpc.get_stats()["qp_status"].tolist() == [QP_MAXITER]
     assert mpc.qp_unconverged_total == 2
 
@@ -324,3 +324,28 @@ def test_checks_can_be_switched_off(built):
         mpc.check_qp_convergence = 1
     with pytest.raises(KeyError, match="unknown field 'qp_unconverge'"):
         mpc.get_stats("qp_unconverge")
+
+
+@pytest.mark.parametrize("use_cython", [False, True], ids=["ctypes", "cython"])
+def test_the_exchange_hands_the_qp_status_with_the_feedback(built, use_cython):
+    """The C exchange's feedback writes the QP's (qp_status, qp_iter) from acados' table and
+    flags a QP status != 0 in the status slot: what the single controller counts (without a
+    Python read of the table), on either interface; the status itself stays acados'."""
+    from l4acados._exchange import QP_UNCONVERGED
+
+    mpc = ResidualLearningMPC(discrete_nominal_ocp("SQP_RTI"), B=B_RES, residual_model=_model(),
+                              use_cython=use_cython)
+    be = mpc._be
+    for tol, flagged in ((TIGHT, True), (1e-8, False)):
+        _qp_tol(mpc, tol)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", QPNotConvergedWarning)
+            mpc.preparation()
+            raw = be.feedback1()
+        S = mpc.solver.get_stats("statistics")
+        np.testing.assert_array_equal(be.last_qp, S[1:3, -1])
+        assert bool(be.last_qp[0] == QP_MAXITER) is flagged and be.last_qp[1] >= 1
+        assert raw == (QP_UNCONVERGED if flagged else 0)
+        mpc._prepared[0] = mpc._any_prepared = False
+    mpc.preparation()
+    assert mpc.feedback() == 0 and mpc.get_stats("qp_unconverged") == 0

@@ -9,9 +9,15 @@ passes its memory without copying):
 
 - ``buffer[0] = 10``: read the iterate, ``buffer[2:2 + N nz + nx] = [x_0, u_0, ..., x_{N-1},
   u_{N-1}, x_N]`` (so that ``Z (N, nz)``, ``X (N+1, nx)`` and ``U (N, nu)`` are views of it);
+  ``buffer[1] = 2`` (:data:`READ_NONFINITE`) when an entry of ``Z`` (the first ``N nz``) is
+  not finite (NaN, ±inf: a bit test, so also under ``-ffast-math``), else 0;
 - ``buffer[0] = 11`` (``12``): set the parameters of stages ``k < N`` (``k <= N``) from
   ``buffer[2 + k np : 2 + (k+1) np]``;
 - ``buffer[0] = 21`` (``22``): ``rti_phase`` 1 (2) and ``solve``; ``buffer[1]`` = its status;
+  after ``22``, with ``len >= 4``, also the QP's ``(qp_status, qp_iter)`` in ``buffer[2:4]``
+  (acados' statistics table, what ``get_stats("statistics")[1:3, -1]`` gives after an RTI
+  step), and :data:`QP_UNCONVERGED` is added to ``buffer[1]`` when that QP's status is not
+  0: one read of ``buffer[1] == 0`` then says "status 0 and the QP converged";
 - ``buffer[0] = 31`` (``32``): 11 (12), then 21: parameters and preparation in one call;
 - ``buffer[0] = 13``: fix the initial state, ``lbx = ubx = buffer[2:2 + nx]`` at stage 0 (what
   ``solver.set(0, "lbx", x0)`` and ``set(0, "ubx", x0)`` do); ``buffer[1] = -2`` when stage
@@ -36,7 +42,8 @@ from __future__ import annotations
 
 __all__ = ["CMD_FEEDBACK", "CMD_GET_U0", "CMD_PREPARE", "CMD_READ_ITERATE", "CMD_SET_PARAMS",
            "CMD_SET_PARAMS_PREPARE", "CMD_SET_X0", "EXCHANGE_HEADER", "EXCHANGE_SOURCE",
-           "MODEL_NAME_PLACEHOLDER", "MODEL_NAME_UPPER_PLACEHOLDER", "exchange_sources"]
+           "MODEL_NAME_PLACEHOLDER", "MODEL_NAME_UPPER_PLACEHOLDER", "QP_UNCONVERGED",
+           "READ_NONFINITE", "exchange_sources"]
 
 MODEL_NAME_PLACEHOLDER = "@L4A_MODEL_NAME@"
 MODEL_NAME_UPPER_PLACEHOLDER = "@L4A_MODEL_NAME_UPPER@"
@@ -49,6 +56,8 @@ CMD_GET_U0 = 14.0  #: u_0 into the buffer
 CMD_PREPARE = 21.0  #: rti_phase 1 and solve
 CMD_FEEDBACK = 22.0  #: rti_phase 2 and solve
 CMD_SET_PARAMS_PREPARE = 31.0  #: stages k < N, then 21; + 1.0: k <= N
+READ_NONFINITE = 2.0  #: buffer[1] after 10: an entry of Z is NaN or infinite
+QP_UNCONVERGED = 1000.0  #: added to buffer[1] after 22 when the QP's status is not 0
 
 _HEADER = """\
 /* l4acados: batched iterate/parameter exchange (declarations). */
@@ -71,6 +80,8 @@ _SOURCE = """\
 #include "acados_c/ocp_nlp_interface.h"
 #include "acados_solver_@L4A_MODEL_NAME@.h"
 #include "l4a_acados_compat.h"
+#include <stdint.h>
+#include <string.h>
 {inner_include}
 #undef custom_update_init_function
 #undef custom_update_function
@@ -102,6 +113,35 @@ static int l4a_phase(@L4A_MODEL_NAME@_solver_capsule *capsule, int phase)
     return @L4A_MODEL_NAME@_acados_solve(capsule);
 }}
 
+/* 1 if some of the n doubles is NaN or infinite (all exponent bits set) */
+static int l4a_nonfinite(const double *x, int n)
+{{
+    int bad = 0;
+    for (int j = 0; j < n; j++)
+    {{
+        uint64_t b;
+        memcpy(&b, x + j, sizeof b);
+        bad |= (b & 0x7ff0000000000000ULL) == 0x7ff0000000000000ULL;
+    }}
+    return bad;
+}}
+
+/* the last QP's (qp_status, qp_iter) from acados' statistics table into data[0:2];
+   returns that status (0 when there is no table) */
+static double l4a_last_qp(@L4A_MODEL_NAME@_solver_capsule *capsule, double *data)
+{{
+    int m = 0, n = 0;
+    double *stat = NULL;
+    L4A_NLP_GET(capsule->nlp_config, capsule->nlp_solver, "stat_m", &m);
+    L4A_NLP_GET(capsule->nlp_config, capsule->nlp_solver, "stat_n", &n);
+    L4A_NLP_GET(capsule->nlp_config, capsule->nlp_solver, "stat", &stat);
+    if (stat == NULL || m < 1 || n < 2) {{ data[0] = data[1] = 0.0; return 0.0; }}
+    const double *row = stat + n * ((m < 2 ? m : 2) - 1);
+    data[0] = row[0];
+    data[1] = row[1];
+    return row[0];
+}}
+
 int l4a_exchange_update(@L4A_MODEL_NAME@_solver_capsule *capsule, double *data, int data_len)
 {{
     const int cmd = (int) data[0];
@@ -117,7 +157,7 @@ int l4a_exchange_update(@L4A_MODEL_NAME@_solver_capsule *capsule, double *data, 
         }}
         ocp_nlp_out_get(capsule->nlp_config, capsule->nlp_dims, capsule->nlp_out, L4A_X_N, "x",
                         data + 2 + L4A_X_N * L4A_X_NZ);
-        data[1] = 0;
+        data[1] = l4a_nonfinite(data + 2, L4A_X_N * L4A_X_NZ) ? 2.0 : 0.0;
         return 0;
     }}
     if (cmd == 11 || cmd == 12 || cmd == 31 || cmd == 32)
@@ -151,6 +191,8 @@ int l4a_exchange_update(@L4A_MODEL_NAME@_solver_capsule *capsule, double *data, 
     if (cmd == 21 || cmd == 22)
     {{
         data[1] = (double) l4a_phase(capsule, cmd - 20);
+        if (cmd == 22 && data_len >= 4 && l4a_last_qp(capsule, data + 2) != 0.0)
+            data[1] += 1000.0;
         return 0;
     }}
 {inner_update}

@@ -32,7 +32,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["SOURCE", "caller_type", "compile_once", "compiler"]
+__all__ = ["SOURCE", "caller_type", "compile_once", "compiler", "finite_f64"]
 
 _log = logging.getLogger(__name__)
 
@@ -40,6 +40,7 @@ SOURCE = r"""
 /* l4acados: call int f(void *capsule, double *data, int len) with prebuilt arguments. */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <string.h>
 
 typedef int (*l4a_fn)(void *, double *, int);
 
@@ -101,7 +102,63 @@ static PyTypeObject CallerType = {
     .tp_call = Caller_call,
 };
 
-static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "l4a_native_call", NULL, -1, NULL};
+/* finite_f64(a, shape_a, b, shape_b, ...): True iff every a (None: skipped) exports a
+   C-contiguous buffer of native doubles ("d") of exactly that shape (a tuple of ints) and
+   every entry is finite (a bit test: all exponent bits set is NaN or inf); else False. */
+static PyObject *finite_f64(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void) self;
+    if (nargs % 2) {
+        PyErr_SetString(PyExc_TypeError, "finite_f64: expected (array, shape) pairs");
+        return NULL;
+    }
+    for (Py_ssize_t i = 0; i < nargs; i += 2) {
+        PyObject *a = args[i], *shape = args[i + 1];
+        if (a == Py_None)
+            continue;
+        if (!PyTuple_Check(shape)) {
+            PyErr_SetString(PyExc_TypeError, "finite_f64: a shape must be a tuple");
+            return NULL;
+        }
+        Py_buffer v;
+        if (PyObject_GetBuffer(a, &v, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
+            PyErr_Clear();
+            Py_RETURN_FALSE;
+        }
+        int ok = v.itemsize == 8 && v.format != NULL && v.format[0] == 'd' && !v.format[1]
+                 && v.ndim == PyTuple_GET_SIZE(shape);
+        for (int d = 0; ok && d < v.ndim; d++) {
+            Py_ssize_t n = PyLong_AsSsize_t(PyTuple_GET_ITEM(shape, d));
+            if (n == -1 && PyErr_Occurred()) {
+                PyBuffer_Release(&v);
+                return NULL;
+            }
+            ok = v.shape[d] == n;
+        }
+        const unsigned char *p = (const unsigned char *) v.buf;
+        Py_ssize_t count = ok ? v.len / 8 : 0;
+        for (Py_ssize_t j = 0; j < count; j++) {
+            unsigned long long bits;
+            memcpy(&bits, p + 8 * j, 8);
+            if ((bits & 0x7ff0000000000000ULL) == 0x7ff0000000000000ULL) {
+                ok = 0;
+                break;
+            }
+        }
+        PyBuffer_Release(&v);
+        if (!ok)
+            Py_RETURN_FALSE;
+    }
+    Py_RETURN_TRUE;
+}
+
+static PyMethodDef methods[] = {
+    {"finite_f64", (PyCFunction) (void (*)(void)) finite_f64, METH_FASTCALL,
+     "finite_f64(a, shape_a, ...): C-contiguous float64 arrays of those shapes, all finite"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "l4a_native_call", NULL, -1, methods};
 
 PyMODINIT_FUNC PyInit_l4a_native_call(void)
 {
@@ -169,6 +226,14 @@ def compile_once(source: str, filename: str, cc: str, args: list[str],
     return lib
 
 
+def finite_f64() -> Any:
+    """The compiled ``finite_f64(a, shape_a, b, shape_b, ...) -> bool`` (``True`` iff each
+    ``a`` that is not ``None`` is a C-contiguous native float64 buffer of exactly
+    ``shape_a`` with every entry finite), or ``None`` where the extension is unavailable
+    (as :func:`caller_type`)."""
+    return None if caller_type() is None else _state["finite_f64"]
+
+
 def caller_type() -> type | None:
     """The ``Caller`` type (built at the first call), or ``None`` (logged once): no
     compiler, no ``Python.h``, a failed build, or ``L4ACADOS_NATIVE_CALL=0``."""
@@ -192,6 +257,7 @@ def caller_type() -> type | None:
         module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
         result = module.Caller
+        _state["finite_f64"] = module.finite_f64
     except Exception as exc:  # any failure: the ctypes call instead
         _log.info("exchange calls through ctypes (the native caller is unavailable: %s: %s)",
                   type(exc).__name__, exc)

@@ -41,6 +41,8 @@ from l4acados._exchange import (
     CMD_SET_PARAMS,
     CMD_SET_PARAMS_PREPARE,
     CMD_SET_X0,
+    QP_UNCONVERGED,
+    READ_NONFINITE,
 )
 from l4acados._native_call import caller_type
 from l4acados._output import capture
@@ -100,7 +102,7 @@ class ListBackend:
         self._zbuf = np.zeros((n, 2 + L))
         self._zbuf[:, 0] = CMD_READ_ITERATE
         self._pbuf = np.zeros((n, 2 + (N + 1) * np_total))
-        self._fbuf = np.zeros((n, 2))
+        self._fbuf = np.zeros((n, 4))  # [cmd, status, qp_status, qp_iter] (after 22)
         self._fbuf[:, 0] = CMD_FEEDBACK
         self._x0buf = np.zeros((n, 2 + max(nx, nu)))
         self.iterate = self._zbuf[:, 2:]
@@ -122,7 +124,7 @@ class ListBackend:
             row = zb[i]
             row[1] = 1.0
             calls[i]()
-            if row[1] != 0.0:
+            if row[1] != 0.0 and row[1] != READ_NONFINITE:  # (non-finite: the model's check)
                 raise _fail(i, "read iterate", row[1])
 
     def prepare(self, active: np.ndarray | None, terminal: bool) -> np.ndarray:
@@ -145,9 +147,10 @@ class ListBackend:
                 row = buf[i]
                 row[0], row[1] = cmd, -9.0
                 calls[i]()
-                if row[1] < 0.0:
-                    raise _fail(i, f"command {cmd}", row[1])
-                out.append(int(row[1]))
+                st = row[1]
+                if st < 0.0:
+                    raise _fail(i, f"command {cmd}", st)
+                out.append(int(st - QP_UNCONVERGED if st >= QP_UNCONVERGED else st))
         finally:
             capture.end()
         status = np.array(out, dtype=int)
@@ -218,22 +221,31 @@ class SingleBackend(ListBackend):
         super().__init__([solver], N, nx, nu, np_total)
         self.solver = solver
         self._z1, self._p1, self._f1 = self._zbuf[0], self._pbuf[0], self._fbuf[0]
+        #: ``(qp_status, qp_iter)`` of the last feedback's QP (written by the exchange)
+        self.last_qp = self._f1[2:4]
         self._read_call = self._calls[id(self._zbuf)][0]
         self._prepare_call = self._calls[id(self._pbuf)][0]
         self._feedback_call = self._calls[id(self._fbuf)][0]
         self._cmd = (self._command(False), self._command(True))
 
-    def read1(self) -> None:
+    def read1(self) -> bool:
+        """The iterate into ``iterate``; whether every entry of ``Z`` is finite."""
         b = self._z1
         b[1] = 1.0
         self._read_call()
-        if b[1] != 0.0:
-            raise _fail(0, "read iterate", b[1])
+        r = b[1]
+        if r == 0.0:
+            return True
+        if r != READ_NONFINITE:
+            raise _fail(0, "read iterate", r)
+        return False
 
     def prepare1(self, terminal: bool) -> int:
         return self._phase1(self._p1, self._cmd[terminal], self._prepare_call)
 
     def feedback1(self) -> int:
+        """The QP phase: acados' status, plus ``QP_UNCONVERGED`` when the QP's status (in
+        :attr:`last_qp`) is not 0."""
         return self._phase1(self._f1, CMD_FEEDBACK, self._feedback_call)
 
     def phase_calls(self, terminal: bool) -> tuple[Callable[[], int], Callable[[], int]]:
@@ -256,7 +268,8 @@ class SingleBackend(ListBackend):
             return 0
         if status < 0.0:
             raise _fail(0, f"command {cmd}", status)
-        capture.poll()
+        if status != QP_UNCONVERGED:  # (acados' status is not 0)
+            capture.poll()
         return int(status)
 
     def read(self, active: np.ndarray | None) -> None:
@@ -277,7 +290,9 @@ class SingleBackend(ListBackend):
         return np.array([self.prepare1(terminal)], dtype=int)
 
     def feedback(self, active: np.ndarray | None) -> np.ndarray:
-        return np.array([self.feedback1()], dtype=int)
+        status = self.feedback1()
+        return np.array([status - int(QP_UNCONVERGED) if status >= QP_UNCONVERGED else status],
+                        dtype=int)
 
 
 class BatchSolverBackend:

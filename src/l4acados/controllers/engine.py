@@ -21,11 +21,13 @@ SQP termination (:mod:`l4acados.controllers._sqp_options`: strict ``res < tol``,
 
 **Unconverged QPs.** acados applies the step of a QP that stopped at ``qp_solver_iter_max``
 (QP status 2) and reports status 0, in SQP-RTI as in SQP; the statuses here stay acados'.
-After every QP the engine reads that QP's status from acados' statistics table in the
-solver's memory (a numpy view bound once per solver, :func:`l4acados._compat.rti_stat_view`:
-no C call, ~0.3 µs per step under load; the Cython interface has no pointer to it and pays
-``get_stats("statistics")``, ~5-7 µs) and counts each QP whose status is not 0, per
-instance: in the last solve (``get_stats()["qp_unconverged"]``) and in total
+After every QP the engine takes that QP's status from acados' statistics table: for one
+controller the C exchange reads it as part of the feedback call and flags a status != 0 in
+the status it returns (:mod:`l4acados._exchange`: nothing read from Python, on either
+interface); for several instances from the table in the solver's memory (a numpy view bound
+once per solver, :func:`l4acados._compat.rti_stat_view`: no C call; the Cython interface has
+no pointer to it and pays ``get_stats("statistics")``, ~5-7 µs). It counts each QP whose
+status is not 0, per instance: in the last solve (``get_stats()["qp_unconverged"]``) and in total
 (:attr:`Engine.qp_unconverged_total`, reset by :meth:`Engine.reset_qp_unconverged`). A QP
 whose step acados applied (its call's status 0) starts a run of them, which gets one
 :class:`~l4acados.errors.QPNotConvergedWarning` (a QP that failed, status 4, is counted, not
@@ -53,7 +55,13 @@ import numpy as np
 from l4acados import _compat
 from l4acados._acados import acados_template, quiet
 from l4acados._compat import horizon
-from l4acados._exchange import EXCHANGE_HEADER, EXCHANGE_SOURCE, exchange_sources
+from l4acados._exchange import (
+    EXCHANGE_HEADER,
+    EXCHANGE_SOURCE,
+    QP_UNCONVERGED,
+    exchange_sources,
+)
+from l4acados._native_call import finite_f64
 from l4acados.build import BuildInfo, build_ocp_solver
 from l4acados.controllers._sqp_options import (
     TOL_NAMES,
@@ -90,6 +98,7 @@ logger = logging.getLogger(__name__)
 
 _NAN = int(AcadosStatus.NAN_DETECTED)
 _MAXITER = int(AcadosStatus.MAXITER)
+_QP_FLAG = int(QP_UNCONVERGED)
 _F64 = np.dtype(np.float64)
 _vdot = np.vdot  # (flattens both arguments: one call for a whole array)
 #: ``tol_X`` / ``qp_tol_X`` -> (is the NLP tolerance, index in TOL_NAMES)
@@ -343,14 +352,15 @@ class Engine:
                                is not base or "on_new_sampling_time" in getattr(m, "__dict__", ()))
         # n = 1 and the dynamics residual the only term, with a model: the lean path, the
         # model's own _evaluate with its wrapper's checks done here at a lower price
-        # (finiteness of Z, value and Jacobian by one dot product each: a NaN or inf
-        # entry makes it non-finite, numpy may warn of the product then; what is not
-        # plainly right, overflow included, goes through the wrapper's check, for its
+        # (finiteness of Z tested by the C exchange as it reads it; shapes, C order and
+        # finiteness of value and Jacobian in one compiled call, l4acados._native_call,
+        # or numpy; what is not plainly right goes through the wrapper's check, for its
         # conversion or its error)
         model, ng = self._dyn.model, self.ng
         self._single = isinstance(self._be, SingleBackend)
         if self._single:
             self._prepare1, self._feedback1 = self._be.phase_calls(self._terminal)
+            self._last_qp = self._be.last_qp
         lean = (self._single and model is not None and self._packed == (self._dyn,)
                 and len(self._groups) == 1 and not self._dyn.needs_hessian()
                 and type(model).evaluate is ResidualModel.evaluate
@@ -561,30 +571,26 @@ class Engine:
         N, nz, ng, dyn, P, X, U = self.N, self.nz, self.ng, self._dyn, self._P, self._X, self._U
         model, st, prepared, every = dyn.model, self.stats, self._prepared, self._all
         read1, prepare1, raw, pack = self._be.read1, self._prepare1, model._evaluate, dyn.pack
-        prepare_all, clock, F64, vdot = self._prepare_all, time.perf_counter, _F64, _vdot
+        prepare_all, clock, F64 = self._prepare_all, time.perf_counter, _F64
         Z1 = self._Z[0]
-        zdot = Z1.reshape(-1).dot
-        ones_z, ones_v, ones_j = np.ones(N * nz), np.ones(N * ng), np.ones(N * ng * nz)
         sv, sj, ndarray = (N, ng), (N, ng, nz), np.ndarray
+        finite = finite_f64() or _finite_f64_numpy
 
         def prepare_one(active: np.ndarray | None = None) -> None:
             for h in self.hooks:
                 if h.needs_covariance:
                     return prepare_all(active)
             t0 = clock()
-            read1()
-            if not isfinite(zdot(ones_z)):
+            if not read1():  # (the exchange tests Z's finiteness)
                 return prepare_all(active)  # the wrapper's error, or the status (batch)
             Z = Z1.copy()
             t1 = clock()
             ev = raw(Z, jacobian=True, covariance=False)
             v = ev.value if isinstance(ev, ResidualEvaluation) else None
             J = ev.jacobian if v is not None else None
-            if not (type(v) is ndarray and v.dtype is F64 and v.shape == sv
-                    and v.flags.c_contiguous and isfinite(vdot(v, ones_v))
-                    and (J is None or (type(J) is ndarray and J.dtype is F64
-                                       and J.shape == sj and J.flags.c_contiguous
-                                       and isfinite(vdot(J, ones_j))))):
+            if not (type(v) is ndarray and v.dtype is F64
+                    and (J is None or (type(J) is ndarray and J.dtype is F64))
+                    and finite(v, sv, J, sj)):  # shapes, C order, finiteness
                 # the wrapper's check: converts, or raises its error
                 ev = validated(ev, N, nz, model.output_dim, True, False, type(model).__name__)
                 self._check_dynamics(ev, N)
@@ -709,11 +715,15 @@ class Engine:
         """:meth:`_feedback` of the one instance (single backend); its status."""
         t0 = time.perf_counter()
         status = self._feedback1()
+        q = 0.0
+        if status >= _QP_FLAG:  # the exchange read a QP status != 0 from acados' table
+            status -= _QP_FLAG
+            if self._qp_check:
+                q = self._last_qp[0]
         self.status[0] = status
         self._sqp_iter[0] += 1
         self._prepared[0] = self._any_prepared = False
         self.stats.time_feedback += time.perf_counter() - t0
-        q = self._qp_tab1[0]  # the QP's status in acados' table (zeros when not checked)
         if q or self._qp_run:
             self._qp_record((0,), (q,), (status,))
         return status
@@ -727,8 +737,6 @@ class Engine:
         t = _compat.rti_stat_view(s)
         self._qp_tables[i] = (_LastQpStats(s) if t is None else
                               np.frombuffer(t[0], dtype=np.float64, count=2, offset=8 * t[1]))
-        if i == 0:
-            self._qp_tab1 = _NO_QP if self.n > 1 or not self._qp_check else self._qp_tables[0]
 
     def _qp_record(self, idx: Sequence[int], qp_status: Sequence[float],
                    status: Sequence[int]) -> None:
@@ -778,7 +786,6 @@ class Engine:
         if not isinstance(value, (bool, np.bool_)):
             raise TypeError(f"check_qp_convergence: expected a bool, got {type(value).__name__}")
         self._qp_check = bool(value)
-        self._qp_tab1 = _NO_QP if self.n > 1 or not value else self._qp_tables[0]
         self._qp_warned.fill(False)  # (a run ends; after switching on, the next one warns)
         self._qp_run = False
 
@@ -955,9 +962,6 @@ class Engine:
 _HERE = os.path.dirname(os.path.abspath(__file__)) + os.sep
 
 
-#: the single path's row when nothing is read: (qp_status, qp_iter) = (0, 0)
-_NO_QP = np.zeros(2)
-
 
 class _LastQpStats:
     """``[0]``: qp_status, ``[1]``: qp_iter of the solver's last QP through acados'
@@ -989,6 +993,17 @@ def _on_new_memory(solver: Any, engine: Engine, i: int) -> None:
         return out
 
     solver.update_qp_solver_cond_N = update_qp_solver_cond_N
+
+
+def _finite_f64_numpy(*pairs: Any) -> bool:
+    """:func:`l4acados._native_call.finite_f64` for float64 arrays, in numpy (where the
+    extension is unavailable): C-contiguous, of those shapes, finite (by one dot product
+    each: a NaN or inf entry, or an overflow, makes it non-finite; numpy may warn then)."""
+    for a, shape in zip(pairs[::2], pairs[1::2], strict=True):
+        if a is not None and not (a.shape == shape and a.flags.c_contiguous
+                                  and isfinite(_vdot(a, np.ones(a.size)))):
+            return False
+    return True
 
 
 def _rows(ev: ResidualEvaluation, rows: Any) -> ResidualEvaluation:
