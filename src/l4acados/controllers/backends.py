@@ -226,7 +226,9 @@ class SingleBackend(ListBackend):
         self._read_call = self._calls[id(self._zbuf)][0]
         self._prepare_call = self._calls[id(self._pbuf)][0]
         self._feedback_call = self._calls[id(self._fbuf)][0]
-        self._cmd = (self._command(False), self._command(True))
+        fb = self._phase_call(self._f1, CMD_FEEDBACK, self._feedback_call)
+        self._phases = tuple((self._phase_call(self._p1, self._command(t), self._prepare_call),
+                              fb) for t in (False, True))
 
     def read1(self) -> bool:
         """The iterate into ``iterate``; whether every entry of ``Z`` is finite."""
@@ -241,36 +243,41 @@ class SingleBackend(ListBackend):
         return False
 
     def prepare1(self, terminal: bool) -> int:
-        return self._phase1(self._p1, self._cmd[terminal], self._prepare_call)
+        return self._phases[terminal][0]()
 
     def feedback1(self) -> int:
         """The QP phase: acados' status, plus ``QP_UNCONVERGED`` when the QP's status (in
         :attr:`last_qp`) is not 0."""
-        return self._phase1(self._f1, CMD_FEEDBACK, self._feedback_call)
+        return self._phases[False][1]()
 
     def phase_calls(self, terminal: bool) -> tuple[Callable[[], int], Callable[[], int]]:
-        """``prepare1(terminal)`` and ``feedback1()`` as calls without arguments (one
-        Python frame less per phase)."""
-        return (functools.partial(self._phase1, self._p1, self._cmd[terminal],
-                                  self._prepare_call),
-                functools.partial(self._phase1, self._f1, CMD_FEEDBACK, self._feedback_call))
+        """``prepare1(terminal)`` and ``feedback1()`` as calls without arguments (no
+        Python frame between the caller and the phase)."""
+        return self._phases[terminal]
 
-    def _phase1(self, b: np.ndarray, cmd: float, call: Callable[[], int]) -> int:
-        """The one place where this backend runs solver phases (through the exchange)."""
-        b[0], b[1] = cmd, -9.0
-        capture.begin()  # acados' C output -> l4acados._output
-        try:
-            call()
-        finally:
-            capture.end()
-        status = b[1]
-        if status == 0.0:
-            return 0
-        if status < 0.0:
-            raise _fail(0, f"command {cmd}", status)
-        if status != QP_UNCONVERGED:  # (acados' status is not 0)
-            capture.poll()
-        return int(status)
+    def _phase_call(self, b: np.ndarray, cmd: float, call: Callable[[], int]
+                    ) -> Callable[[], int]:
+        """The one place where this backend runs solver phases (through the exchange): a
+        call without arguments that runs command ``cmd`` on ``b`` and returns its status
+        (0 at once when it is 0)."""
+
+        def phase() -> int:
+            b[0], b[1] = cmd, -9.0
+            capture.begin()  # acados' C output -> l4acados._output
+            try:
+                call()
+            finally:
+                capture.end()
+            status = b[1]
+            if status == 0.0:
+                return 0
+            if status < 0.0:
+                raise _fail(0, f"command {cmd}", status)
+            if status != QP_UNCONVERGED:  # (acados' status is not 0)
+                capture.poll()
+            return int(status)
+
+        return phase
 
     def read(self, active: np.ndarray | None) -> None:
         self.read1()

@@ -30,7 +30,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 from l4acados import _compat
-from l4acados.controllers.engine import Engine, check_choice, stats_field
+from l4acados.controllers.engine import Engine, check_choice
 from l4acados.controllers.terms import Term
 from l4acados.errors import AcadosStatus, BatchSolverError, NonFiniteError, ShapeError
 from l4acados.models.base import ResidualEvaluation, ResidualModel
@@ -331,10 +331,9 @@ class BatchResidualLearningMPC(Engine):
         ``qp_unconverged_total`` ``(n_batch,)`` (since construction or
         :meth:`reset_qp_unconverged`); both ``None`` with ``check_qp_convergence =
         False``. With ``field_`` (as acados' ``get_stats(field)``) that entry alone."""
-        if field_ == "qp_unconverged":  # (cheap: every step may ask)
-            return self._qp_unconverged()
-        if field_ == "qp_unconverged_total":
-            return self.qp_unconverged_total
+        return self._get_stats(field_)
+
+    def _stats_dict(self) -> dict[str, Any]:
         st = self.stats
         d: dict[str, Any] = {k: getattr(st, k) for k in _TIMES}
         d["sqp_iter"] = st.sqp_iter
@@ -345,6 +344,4 @@ class BatchResidualLearningMPC(Engine):
         d["status"] = self.status.copy()
         d["sqp_iter_per_instance"] = self._sqp_iter.copy()
         d["qp_per_instance"] = [np.array(q, dtype=int).reshape(-1, 2) for q in st.qp]
-        d["qp_unconverged"] = self._qp_unconverged()
-        d["qp_unconverged_total"] = self.qp_unconverged_total
-        return d if field_ is None else stats_field(d, field_)
+        return d

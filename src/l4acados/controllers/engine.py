@@ -360,7 +360,7 @@ class Engine:
         self._single = isinstance(self._be, SingleBackend)
         if self._single:
             self._prepare1, self._feedback1 = self._be.phase_calls(self._terminal)
-            self._last_qp = self._be.last_qp
+            self._feedback_one = self._single_feedback()
         lean = (self._single and model is not None and self._packed == (self._dyn,)
                 and len(self._groups) == 1 and not self._dyn.needs_hessian()
                 and type(model).evaluate is ResidualModel.evaluate
@@ -575,6 +575,7 @@ class Engine:
         Z1 = self._Z[0]
         sv, sj, ndarray = (N, ng), (N, ng, nz), np.ndarray
         finite = finite_f64() or _finite_f64_numpy
+        pack1 = dyn.pack_one(P)  # (embedded mode: views made once)
 
         def prepare_one(active: np.ndarray | None = None) -> None:
             for h in self.hooks:
@@ -595,9 +596,13 @@ class Engine:
                 ev = validated(ev, N, nz, model.output_dim, True, False, type(model).__name__)
                 self._check_dynamics(ev, N)
             t2 = clock()
-            tn0 = dyn.time_nominal
-            pack(P, X, U, Z, ev)
-            tn = dyn.time_nominal - tn0
+            if pack1 is not None:
+                pack1(Z, ev.value, ev.jacobian)
+                tn = 0.0
+            else:
+                tn0 = dyn.time_nominal
+                pack(P, X, U, Z, ev)
+                tn = dyn.time_nominal - tn0
             t3 = clock()
             nan = prepare1() == _NAN  # (as in _prepare_all)
             t4 = clock()
@@ -711,22 +716,30 @@ class Engine:
             if self._qp_run or any(qs):
                 self._qp_record(idx, qs, status)
 
-    def _feedback_one(self) -> int:
-        """:meth:`_feedback` of the one instance (single backend); its status."""
-        t0 = time.perf_counter()
-        status = self._feedback1()
-        q = 0.0
-        if status >= _QP_FLAG:  # the exchange read a QP status != 0 from acados' table
-            status -= _QP_FLAG
-            if self._qp_check:
-                q = self._last_qp[0]
-        self.status[0] = status
-        self._sqp_iter[0] += 1
-        self._prepared[0] = self._any_prepared = False
-        self.stats.time_feedback += time.perf_counter() - t0
-        if q or self._qp_run:
-            self._qp_record((0,), (q,), (status,))
-        return status
+    def _single_feedback(self) -> Any:
+        """:meth:`_feedback` of the one instance (single backend) as a call without
+        arguments returning its status (:meth:`_plan` binds it as ``_feedback_one``; a
+        closure: locals cost less than attribute lookups right after acados)."""
+        feedback1, last_qp, clock = self._feedback1, self._be.last_qp, time.perf_counter
+        status_, sqp_iter, prepared, st = self.status, self._sqp_iter, self._prepared, self.stats
+
+        def feedback_one() -> int:
+            t0 = clock()
+            status = feedback1()
+            q = 0.0
+            if status >= _QP_FLAG:  # the exchange read a QP status != 0 from acados' table
+                status -= _QP_FLAG
+                if self._qp_check:
+                    q = last_qp[0]
+            status_[0] = status
+            sqp_iter[0] += 1
+            prepared[0] = self._any_prepared = False
+            st.time_feedback += clock() - t0
+            if q or self._qp_run:
+                self._qp_record((0,), (q,), (status,))
+            return status
+
+        return feedback_one
 
     # ------------------------------------------------------------ QP convergence
     def _qp_bind(self, i: int) -> None:
@@ -804,6 +817,22 @@ class Engine:
         self._qp_total.fill(0)
         self._qp_warned.fill(False)
         self._qp_run = False
+
+    def _get_stats(self, field_: str | None) -> Any:
+        """The fronts' ``get_stats(field_)``: their :meth:`_stats_dict` with the QP counts,
+        or one entry (the counts without building the rest: every step may ask)."""
+        if field_ == "qp_unconverged":
+            return self._qp_unconverged()
+        if field_ == "qp_unconverged_total":
+            return self.qp_unconverged_total
+        d = self._stats_dict()
+        d["qp_unconverged"] = self._qp_unconverged()
+        d["qp_unconverged_total"] = self.qp_unconverged_total
+        return d if field_ is None else stats_field(d, field_)
+
+    def _stats_dict(self) -> dict[str, Any]:
+        """The front's statistics of the last solve, without the QP counts."""
+        raise NotImplementedError
 
     def _qp_unconverged(self) -> int | np.ndarray | None:
         """``qp_unconverged`` of ``get_stats``: the last solve's unconverged QPs (an ``int``,

@@ -19,7 +19,7 @@ from typing import Any, Literal, Protocol
 
 import numpy as np
 
-from l4acados.controllers.engine import Engine, check_evaluation_shapes, stats_field
+from l4acados.controllers.engine import Engine, check_evaluation_shapes
 from l4acados.controllers.terms import Term
 from l4acados.errors import ShapeError, SolverError
 from l4acados.models.base import ResidualEvaluation, ResidualModel
@@ -238,19 +238,16 @@ class ResidualLearningMPC(Engine):
         QP status != 0, although ``status`` may be 0: see :class:`SolverStats`),
         ``qp_unconverged_total``, ``statistics`` (acados' SQP table) and the time split
         [s]. With ``field_`` (as acados' ``get_stats(field)``) that entry alone."""
-        if field_ == "qp_unconverged":  # (cheap: every step may ask)
-            return self._qp_unconverged()
-        if field_ == "qp_unconverged_total":
-            return self.qp_unconverged_total
+        return self._get_stats(field_)
+
+    def _stats_dict(self) -> dict[str, Any]:
         e, qp = self.stats, self.stats.qp[0]
         if self._nlp_solver_type == "SQP_RTI" and self._sqp_iter[0] == 1 and not qp:
             qp.append(self._last_qp_info(0))  # the one QP of this RTI iteration
-        d = SolverStats(int(self._sqp_iter[0]), int(self.status[0]),
-                        [r[0] for r in e.residuals], [q[0] for q in qp], [q[1] for q in qp],
-                        self._sqp.step_length, **{k: getattr(e, k) for k in _TIMES},
-                        qp_unconverged=self._qp_unconverged(),
-                        qp_unconverged_total=self.qp_unconverged_total).as_dict()
-        return d if field_ is None else stats_field(d, field_)
+        return SolverStats(int(self._sqp_iter[0]), int(self.status[0]),
+                           [r[0] for r in e.residuals], [q[0] for q in qp], [q[1] for q in qp],
+                           self._sqp.step_length, **{k: getattr(e, k) for k in _TIMES}
+                           ).as_dict()
 
     def reset_stats(self) -> None:
         """Clear the statistics and the status of the last solve (``qp_unconverged`` too;

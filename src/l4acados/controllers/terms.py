@@ -263,6 +263,23 @@ class ResidualDynamics(Term):
                 G[...] = 0.0 if J is None else J.reshape(G.shape)
                 zhat[...] = inputs.reshape(zhat.shape)
 
+    def pack_one(self, P: np.ndarray) -> Any:
+        """Embedded mode, one instance: :meth:`pack` of an evaluation into ``P (1, N+1,
+        np_total)`` as a call ``(Z, value, jacobian)`` on views made once; ``None`` in
+        external mode or without a model."""
+        if self._external or not self.ng:
+            return None
+        if P is not self._P:
+            self._make_views(P)
+        g, G, zhat = self._views
+
+        def pack(Z: np.ndarray, v: np.ndarray, J: np.ndarray | None) -> None:
+            g[...] = v
+            G[...] = 0.0 if J is None else J
+            zhat[...] = Z
+
+        return pack
+
     def pack_external(self, P, Z, evaluation) -> None:
         n, N, nx = P.shape[0], self.N, self.nx
         t0 = time.perf_counter()

@@ -114,7 +114,6 @@ class UncertaintyHook:
 
     def attach(self, solvers) -> None:
         self.solvers = tuple(solvers)
-        self._calls_for = None
         if self.backend == "c":
             for i in range(self.n):
                 self._configure(i)

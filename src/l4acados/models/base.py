@@ -43,6 +43,14 @@ class ResidualEvaluation:
     covariance: np.ndarray | None = None
     hessian: np.ndarray | None = None
 
+    def __init__(self, value: np.ndarray, jacobian: np.ndarray | None = None,
+                 covariance: np.ndarray | None = None, hessian: np.ndarray | None = None):
+        # the generated __init__ of a frozen dataclass, without its object.__setattr__ per
+        # field (every model call builds one: ~0.5 µs less)
+        d = self.__dict__
+        d["value"], d["jacobian"], d["covariance"], d["hessian"] = (value, jacobian,
+                                                                     covariance, hessian)
+
 
 @dataclass(frozen=True)
 class _PrecheckedEvaluation(ResidualEvaluation):
