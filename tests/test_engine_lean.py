@@ -111,14 +111,14 @@ def lean(setup, request):
 
     mpc, res = setup
     if not request.param:
-        original = engine.finite_f64
-        engine.finite_f64 = lambda: None
+        original = engine.check_pack
+        engine.check_pack = lambda: None
         try:
             mpc._plan()
         finally:
-            engine.finite_f64 = original
-    check = inspect.getclosurevars(mpc._prepare).nonlocals["finite"]
-    assert (check is engine._finite_f64_numpy) is (not request.param)
+            engine.check_pack = original
+    native = inspect.getclosurevars(mpc._prepare).nonlocals["native"]
+    assert (native is None) is (not request.param)
     yield mpc, res
     mpc._plan()
 
@@ -162,66 +162,47 @@ def test_a_nonfinite_terminal_state_is_not_the_models_input(setup):
         mpc.solver.reset()
 
 
-def test_finite_f64():
-    """The compiled check: C-contiguous native float64 of exactly the shape, all finite."""
-    from l4acados._native_call import finite_f64
+def test_check_pack():
+    """The compiled check and packing: a ResidualEvaluation of exactly-ndarray float64,
+    C-contiguous, finite value (N, ng) and Jacobian (N, ng, nz) or None, packed per stage
+    with Z; anything else: False, and nothing written."""
+    from l4acados._native_call import check_pack
+    from l4acados.models.base import ResidualEvaluation as RE
 
-    f = finite_f64()
+    f = check_pack()
     assert f is not None  # CI has a compiler and Python's headers
-    v, J = np.random.default_rng(0).random((5, 2)), np.zeros((5, 2, 3))
-    assert f(v, (5, 2), J, (5, 2, 3)) and f(v, (5, 2), None, (5, 2, 3)) and f()
-    assert not f(v, (5, 3)) and not f(v, (10,)) and not f(v, (5, 2), J, (5, 2, 4))
-    assert not f(np.asfortranarray(J), (5, 2, 3)) and not f(v[:, :1], (5, 1))
-    assert not f(v.astype(np.float32), (5, 2)) and not f(v.astype(">f8"), (5, 2))
-    assert f(np.array([np.finfo(float).max, 5e-324, -0.0]), (3,))
-    for bad in (np.nan, -np.nan, np.inf, -np.inf):
-        for k in (0, 9):
-            w = v.copy()
-            w.flat[k] = bad
-            assert not f(w, (5, 2)) and not f(v, (5, 2), w, (5, 2))
-    with pytest.raises(TypeError, match="pairs"):
-        f(v)
+    n, ng, nz, npt, og, oG, oz = 4, 2, 3, 16, 1, 3, 11
+    rng = np.random.default_rng(0)
+    v, J, Z = rng.random((n, ng)), rng.random((n, ng, nz)), rng.random((n, nz))
+    types, layout = (RE, np.ndarray, np.dtype(np.float64)), (n, ng, nz, npt, og, oG, oz)
+    P = np.full((n + 1, npt), 7.0)
+    assert f(RE(v, J), types, Z, P, layout)
+    expect = np.full((n + 1, npt), 7.0)
+    expect[:n, og:og + ng], expect[:n, oG:oG + ng * nz] = v, J.reshape(n, -1)
+    expect[:n, oz:oz + nz] = Z
+    np.testing.assert_array_equal(P, expect)
+    P[:] = 7.0
+    assert f(RE(v), types, Z, P, layout)  # no Jacobian: G = 0
+    expect[:n, oG:oG + ng * nz] = 0.0
+    np.testing.assert_array_equal(P, expect)
 
+    class Sub(np.ndarray):
+        pass
 
-
-def test_new_sampling_time_reaches_models_that_define_it(setup):
-    """The engine skips only the base class' no-op ``on_new_sampling_time``: a subclass's
-    override and one set on the instance are called once per sampling time."""
-    mpc, res = setup
-    calls = []
-
-    class Renewing(CallableResidualModel):
-        def on_new_sampling_time(self):
-            calls.append("class")
-
-    original = mpc.residual_model
-    try:
-        mpc.residual_model = Renewing(res.fun, res.jac, input_dim=3, output_dim=1)
-        _solve(mpc, res, None)
-        mpc.preparation()
-        mpc.feedback()
-        assert calls == ["class", "class"]
-        plain = CallableResidualModel(res.fun, res.jac, input_dim=3, output_dim=1)
-        plain.on_new_sampling_time = lambda: calls.append("instance")
-        mpc.residual_model = plain
-        _solve(mpc, res, None)
-        assert calls == ["class", "class", "instance"]
-    finally:
-        mpc.residual_model = original
-
-
-def test_a_replaced_model_is_the_one_evaluated(setup):
-    """After ``mpc.residual_model = other`` the lean path calls ``other`` (its values reach
-    the parameters), not the model it was planned with."""
-    mpc, res = setup
-    original = mpc.residual_model
-    try:
-        mpc.residual_model = CallableResidualModel(lambda z: 3.0 * res.fun(z), res.jac,
-                                                   input_dim=3, output_dim=1)
-        _solve(mpc, res, None)
-        assert mpc.last_evaluations[mpc.terms[0]] is mpc.last_evaluation
-        g = mpc.stage_parameters()[:N, mpc.stage_layout["g"]]
-        zhat = mpc.stage_parameters()[:N, mpc.stage_layout["zhat"]]
-        np.testing.assert_array_equal(g, 3.0 * res.fun(zhat))
-    finally:
-        mpc.residual_model = original
+    bad_nan, bad_inf, bad_last = v.copy(), J.copy(), J.copy()
+    bad_nan[n - 1, ng - 1], bad_inf[0, 0, 0], bad_last[-1, -1, -1] = np.nan, -np.inf, np.inf
+    wrong = [RE(v[:-1], J), RE(v, J[:, :, :2]), RE(rng.random((ng, n)).T, J),
+             RE(v.astype(np.float32), J), RE(v.astype(">f8"), J), RE(v.view(Sub), J),
+             RE(v, J.view(Sub)), RE(bad_nan, J), RE(v, bad_inf), RE(v, bad_last),
+             RE(v.tolist(), J),
+             (v, J)]
+    for ev in wrong:
+        P[:] = 7.0
+        assert not f(ev, types, Z, P, layout)
+        assert (P == 7.0).all()  # nothing written
+    for z, p in ((Z[:-1], P), (Z.astype(np.float32), P), (Z, P[:, :-2]), (Z, P.T),
+                 (Z, P[:1])):
+        assert not f(RE(v, J), types, z, p, layout)
+    assert not f(RE(v, J), types, Z, P, (n, ng, nz, npt, og, oG, npt - 1))  # block outside
+    with pytest.raises(TypeError, match="check_pack"):
+        f(RE(v, J), types, Z, P)

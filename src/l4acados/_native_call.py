@@ -32,7 +32,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["SOURCE", "caller_type", "compile_once", "compiler", "finite_f64"]
+__all__ = ["SOURCE", "caller_type", "check_pack", "compile_once", "compiler"]
 
 _log = logging.getLogger(__name__)
 
@@ -102,59 +102,143 @@ static PyTypeObject CallerType = {
     .tp_call = Caller_call,
 };
 
-/* finite_f64(a, shape_a, b, shape_b, ...): True iff every a (None: skipped) exports a
-   C-contiguous buffer of native doubles ("d") of exactly that shape (a tuple of ints) and
-   every entry is finite (a bit test: all exponent bits set is NaN or inf); else False. */
-static PyObject *finite_f64(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+/* 1 if some of the n doubles at p is NaN or infinite (all exponent bits set) */
+static int nonfinite(const double *p, Py_ssize_t n)
+{
+    for (Py_ssize_t j = 0; j < n; j++) {
+        unsigned long long bits;
+        memcpy(&bits, p + j, 8);
+        if ((bits & 0x7ff0000000000000ULL) == 0x7ff0000000000000ULL)
+            return 1;
+    }
+    return 0;
+}
+
+/* a's C-contiguous buffer of native doubles of shape (d0, d1[, d2]) (d2 < 0: 2-D) into
+   *v; 1 on success, 0 (nothing held, no error set) otherwise; -1 on an error. With
+   ndarray/f64 given: a must be exactly an ndarray with exactly that dtype object. */
+static int f64_view(PyObject *a, PyObject *ndarray, PyObject *f64, Py_ssize_t d0,
+                    Py_ssize_t d1, Py_ssize_t d2, int writable, Py_buffer *v)
+{
+    if (ndarray != NULL) {
+        if ((PyObject *) Py_TYPE(a) != ndarray)
+            return 0;
+        PyObject *dt = PyObject_GetAttrString(a, "dtype");
+        if (dt == NULL)
+            return -1;
+        int same = dt == f64;
+        Py_DECREF(dt);
+        if (!same)
+            return 0;
+    }
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(a, v, flags) < 0) {
+        PyErr_Clear();
+        return 0;
+    }
+    int nd = d2 < 0 ? 2 : 3;
+    int ok = v->itemsize == 8 && v->format != NULL && v->format[0] == 'd' && !v->format[1]
+             && v->ndim == nd && v->shape[0] == d0 && v->shape[1] == d1
+             && (nd == 2 || v->shape[2] == d2);
+    if (!ok)
+        PyBuffer_Release(v);
+    return ok;
+}
+
+/* check_pack(ev, types, Z, P, layout) -> bool: the lean path's check and packing of one
+   dynamics residual evaluation (l4acados.controllers.engine).
+   types = (ResidualEvaluation, numpy.ndarray, numpy.dtype(float64)),
+   layout = (N, ng, nz, np_total, offset of g, offset of G, offset of zhat).
+   True: ev is a ResidualEvaluation whose value is exactly an ndarray of that dtype,
+   C-contiguous, (N, ng), finite, and whose jacobian is None or the same with (N, ng, nz);
+   then for every stage k < N: P[k, g] = value[k], P[k, G] = jacobian[k] (row-major; 0
+   without one), P[k, zhat] = Z[k], with P (>= N, np_total) and Z (N, nz) C-contiguous
+   float64. False: something is not plainly right, and nothing was written. */
+static PyObject *check_pack(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     (void) self;
-    if (nargs % 2) {
-        PyErr_SetString(PyExc_TypeError, "finite_f64: expected (array, shape) pairs");
+    Py_ssize_t L[7];
+    if (nargs != 5 || !PyTuple_Check(args[1]) || PyTuple_GET_SIZE(args[1]) != 3
+        || !PyTuple_Check(args[4]) || PyTuple_GET_SIZE(args[4]) != 7) {
+        PyErr_SetString(PyExc_TypeError,
+                        "check_pack(ev, (cls, ndarray, float64), Z, P, layout of 7 ints)");
         return NULL;
     }
-    for (Py_ssize_t i = 0; i < nargs; i += 2) {
-        PyObject *a = args[i], *shape = args[i + 1];
-        if (a == Py_None)
-            continue;
-        if (!PyTuple_Check(shape)) {
-            PyErr_SetString(PyExc_TypeError, "finite_f64: a shape must be a tuple");
+    for (int i = 0; i < 7; i++) {
+        L[i] = PyLong_AsSsize_t(PyTuple_GET_ITEM(args[4], i));
+        if (L[i] == -1 && PyErr_Occurred())
             return NULL;
-        }
-        Py_buffer v;
-        if (PyObject_GetBuffer(a, &v, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
-            PyErr_Clear();
-            Py_RETURN_FALSE;
-        }
-        int ok = v.itemsize == 8 && v.format != NULL && v.format[0] == 'd' && !v.format[1]
-                 && v.ndim == PyTuple_GET_SIZE(shape);
-        for (int d = 0; ok && d < v.ndim; d++) {
-            Py_ssize_t n = PyLong_AsSsize_t(PyTuple_GET_ITEM(shape, d));
-            if (n == -1 && PyErr_Occurred()) {
-                PyBuffer_Release(&v);
-                return NULL;
-            }
-            ok = v.shape[d] == n;
-        }
-        const unsigned char *p = (const unsigned char *) v.buf;
-        Py_ssize_t count = ok ? v.len / 8 : 0;
-        for (Py_ssize_t j = 0; j < count; j++) {
-            unsigned long long bits;
-            memcpy(&bits, p + 8 * j, 8);
-            if ((bits & 0x7ff0000000000000ULL) == 0x7ff0000000000000ULL) {
-                ok = 0;
-                break;
-            }
-        }
-        PyBuffer_Release(&v);
-        if (!ok)
-            Py_RETURN_FALSE;
     }
-    Py_RETURN_TRUE;
+    const Py_ssize_t N = L[0], ng = L[1], nz = L[2], np_ = L[3];
+    PyObject *cls = PyTuple_GET_ITEM(args[1], 0), *nd = PyTuple_GET_ITEM(args[1], 1),
+             *f64 = PyTuple_GET_ITEM(args[1], 2);
+    int isinst = PyObject_IsInstance(args[0], cls);
+    if (isinst <= 0)
+        return isinst < 0 ? NULL : Py_NewRef(Py_False);
+    PyObject *val = PyObject_GetAttrString(args[0], "value");
+    if (val == NULL)
+        return NULL;
+    PyObject *jac = PyObject_GetAttrString(args[0], "jacobian");
+    if (jac == NULL) {
+        Py_DECREF(val);
+        return NULL;
+    }
+    Py_buffer bv, bj, bz, bp;
+    int have_v = 0, have_j = 0, have_z = 0, have_p = 0, ok = 0, r;
+    PyObject *result = NULL;
+    if ((r = f64_view(val, nd, f64, N, ng, -1, 0, &bv)) <= 0)
+        goto done;
+    have_v = 1;
+    if (jac != Py_None) {
+        if ((r = f64_view(jac, nd, f64, N, ng, nz, 0, &bj)) <= 0)
+            goto done;
+        have_j = 1;
+    }
+    if ((r = f64_view(args[2], NULL, NULL, N, nz, -1, 0, &bz)) <= 0)
+        goto done;
+    have_z = 1;
+    if (PyObject_GetBuffer(args[3], &bp, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_WRITABLE) < 0) {
+        PyErr_Clear();
+        r = 0;
+        goto done;
+    }
+    have_p = 1;
+    r = 1;
+    if (bp.itemsize != 8 || bp.format == NULL || bp.format[0] != 'd' || bp.format[1]
+        || bp.len < (Py_ssize_t) sizeof(double) * N * np_ || L[4] < 0 || L[5] < 0 || L[6] < 0
+        || L[4] + ng > np_ || L[5] + ng * nz > np_ || L[6] + nz > np_)
+        goto done;
+    const double *v = (const double *) bv.buf, *z = (const double *) bz.buf;
+    const double *J = have_j ? (const double *) bj.buf : NULL;
+    if (nonfinite(v, N * ng) || (J != NULL && nonfinite(J, N * ng * nz)))
+        goto done;
+    double *P = (double *) bp.buf;
+    for (Py_ssize_t k = 0; k < N; k++) {
+        double *row = P + k * np_;
+        memcpy(row + L[4], v + k * ng, sizeof(double) * ng);
+        if (J != NULL)
+            memcpy(row + L[5], J + k * ng * nz, sizeof(double) * ng * nz);
+        else
+            memset(row + L[5], 0, sizeof(double) * ng * nz);
+        memcpy(row + L[6], z + k * nz, sizeof(double) * nz);
+    }
+    ok = 1;
+done:
+    if (have_v) PyBuffer_Release(&bv);
+    if (have_j) PyBuffer_Release(&bj);
+    if (have_z) PyBuffer_Release(&bz);
+    if (have_p) PyBuffer_Release(&bp);
+    Py_DECREF(val);
+    Py_DECREF(jac);
+    if (r < 0)
+        return NULL;
+    result = ok ? Py_True : Py_False;
+    return Py_NewRef(result);
 }
 
 static PyMethodDef methods[] = {
-    {"finite_f64", (PyCFunction) (void (*)(void)) finite_f64, METH_FASTCALL,
-     "finite_f64(a, shape_a, ...): C-contiguous float64 arrays of those shapes, all finite"},
+    {"check_pack", (PyCFunction) (void (*)(void)) check_pack, METH_FASTCALL,
+     "check_pack(ev, types, Z, P, layout) -> bool: check a residual evaluation, pack it"},
     {NULL, NULL, 0, NULL},
 };
 
@@ -226,12 +310,13 @@ def compile_once(source: str, filename: str, cc: str, args: list[str],
     return lib
 
 
-def finite_f64() -> Any:
-    """The compiled ``finite_f64(a, shape_a, b, shape_b, ...) -> bool`` (``True`` iff each
-    ``a`` that is not ``None`` is a C-contiguous native float64 buffer of exactly
-    ``shape_a`` with every entry finite), or ``None`` where the extension is unavailable
-    (as :func:`caller_type`)."""
-    return None if caller_type() is None else _state["finite_f64"]
+def check_pack() -> Any:
+    """The compiled ``check_pack(ev, types, Z, P, layout) -> bool`` of the single
+    controller's lean path (the check of a dynamics residual evaluation and its packing into
+    the stage parameters in one call; the C source's comment says what it checks and
+    writes, :meth:`l4acados.controllers.engine.Engine._lean_preparation` how it is used),
+    or ``None`` where the extension is unavailable (as :func:`caller_type`)."""
+    return None if caller_type() is None else _state["check_pack"]
 
 
 def caller_type() -> type | None:
@@ -257,7 +342,7 @@ def caller_type() -> type | None:
         module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
         result = module.Caller
-        _state["finite_f64"] = module.finite_f64
+        _state["check_pack"] = module.check_pack
     except Exception as exc:  # any failure: the ctypes call instead
         _log.info("exchange calls through ctypes (the native caller is unavailable: %s: %s)",
                   type(exc).__name__, exc)

@@ -61,7 +61,7 @@ from l4acados._exchange import (
     QP_UNCONVERGED,
     exchange_sources,
 )
-from l4acados._native_call import finite_f64
+from l4acados._native_call import check_pack
 from l4acados.build import BuildInfo, build_ocp_solver
 from l4acados.controllers._sqp_options import (
     TOL_NAMES,
@@ -574,8 +574,21 @@ class Engine:
         prepare_all, clock, F64 = self._prepare_all, time.perf_counter, _F64
         Z1 = self._Z[0]
         sv, sj, ndarray = (N, ng), (N, ng, nz), np.ndarray
-        finite = finite_f64() or _finite_f64_numpy
         pack1 = dyn.pack_one(P)  # (embedded mode: views made once)
+
+        def checked(ev: Any) -> ResidualEvaluation:
+            """The wrapper's check: converts, or raises its error."""
+            ev = validated(ev, N, nz, model.output_dim, True, False, type(model).__name__)
+            self._check_dynamics(ev, N)
+            return ev
+
+        # embedded mode, compiled: the checks of value and Jacobian and their packing
+        # (with Z as zhat) in one call; else the same in numpy
+        native = check_pack() if pack1 is not None else None
+        lay, types, P0 = self.stage_layout, (ResidualEvaluation, ndarray, F64), P[0]
+        blocks = () if native is None else tuple(
+            int(x) for x in (N, ng, nz, lay.np_total, lay["g"].start, lay["G"].start,
+                             lay["zhat"].start))
 
         def prepare_one(active: np.ndarray | None = None) -> None:
             for h in self.hooks:
@@ -587,22 +600,25 @@ class Engine:
             Z = Z1.copy()
             t1 = clock()
             ev = raw(Z, jacobian=True, covariance=False)
-            v = ev.value if isinstance(ev, ResidualEvaluation) else None
-            J = ev.jacobian if v is not None else None
-            if not (type(v) is ndarray and v.dtype is F64
-                    and (J is None or (type(J) is ndarray and J.dtype is F64))
-                    and finite(v, sv, J, sj)):  # shapes, C order, finiteness
-                # the wrapper's check: converts, or raises its error
-                ev = validated(ev, N, nz, model.output_dim, True, False, type(model).__name__)
-                self._check_dynamics(ev, N)
             t2 = clock()
-            if pack1 is not None:
-                pack1(Z, ev.value, ev.jacobian)
-                tn = 0.0
+            tn = 0.0
+            if native is not None:
+                if not native(ev, types, Z, P0, blocks):
+                    ev = checked(ev)
+                    pack1(Z, ev.value, ev.jacobian)
             else:
-                tn0 = dyn.time_nominal
-                pack(P, X, U, Z, ev)
-                tn = dyn.time_nominal - tn0
+                v = ev.value if isinstance(ev, ResidualEvaluation) else None
+                J = ev.jacobian if v is not None else None
+                if not (type(v) is ndarray and v.dtype is F64
+                        and (J is None or (type(J) is ndarray and J.dtype is F64))
+                        and _finite_f64_numpy(v, sv, J, sj)):  # shapes, C order, finite
+                    ev = checked(ev)
+                if pack1 is not None:
+                    pack1(Z, ev.value, ev.jacobian)
+                else:
+                    tn0 = dyn.time_nominal
+                    pack(P, X, U, Z, ev)
+                    tn = dyn.time_nominal - tn0
             t3 = clock()
             nan = prepare1() == _NAN  # (as in _prepare_all)
             t4 = clock()
@@ -1025,9 +1041,9 @@ def _on_new_memory(solver: Any, engine: Engine, i: int) -> None:
 
 
 def _finite_f64_numpy(*pairs: Any) -> bool:
-    """:func:`l4acados._native_call.finite_f64` for float64 arrays, in numpy (where the
-    extension is unavailable): C-contiguous, of those shapes, finite (by one dot product
-    each: a NaN or inf entry, or an overflow, makes it non-finite; numpy may warn then)."""
+    """Whether every float64 array ``a`` of the ``(a, shape)`` pairs (``None``: skipped)
+    is C-contiguous, of that shape and finite (by one dot product each: a NaN or inf
+    entry, or an overflow, makes it non-finite; numpy may warn then)."""
     for a, shape in zip(pairs[::2], pairs[1::2], strict=True):
         if a is not None and not (a.shape == shape and a.flags.c_contiguous
                                   and isfinite(_vdot(a, np.ones(a.size)))):
