@@ -129,7 +129,7 @@ class EngineStats:
         if self.residuals:
             self.residuals = []
         if len(self.qp) != n or any(self.qp):
-            self.qp = [[] for _ in range(n)]
+            self.qp = [[]] if n == 1 else [[] for _ in range(n)]
 
 
 def check_evaluation_shapes(ev: ResidualEvaluation, rows: int, ng: int, nz: int,
@@ -311,6 +311,10 @@ class Engine:
         self._sqp_iter = np.zeros(n, dtype=int)
         self._prepared = np.zeros(n, dtype=bool)
         self._any_prepared = False  # == self._prepared.any(), kept as a Python bool
+        # instance 0's status, SQP iterations and prepared flag as memoryviews of those
+        # arrays (the single path's writes: half the cost of numpy's item assignment)
+        self._mv0 = (memoryview(self.status), memoryview(self._sqp_iter),
+                     memoryview(self._prepared))
         self._all = np.arange(n)
         self._in_sqp = False
         self.stats = EngineStats()
@@ -496,8 +500,9 @@ class Engine:
         if self._qp_any:
             self._qp_bad.fill(0)
             self._qp_any = False
-        if self.n == 1:  # (a numpy scalar write is cheaper than a fill)
-            self.status[0] = self._sqp_iter[0] = 0
+        if self.n == 1:  # (a scalar write is cheaper than a fill)
+            mv = self._mv0
+            mv[0][0] = mv[1][0] = 0
         else:
             self.status.fill(0)
             self._sqp_iter.fill(0)
@@ -569,7 +574,7 @@ class Engine:
         goes to :meth:`_prepare_all`. A closure over what it touches: right after acados'
         C code the caches are cold, and locals cost less than attribute lookups then."""
         N, nz, ng, dyn, P, X, U = self.N, self.nz, self.ng, self._dyn, self._P, self._X, self._U
-        model, st, prepared, every = dyn.model, self.stats, self._prepared, self._all
+        model, st, prepared, every = dyn.model, self.stats, self._mv0[2], self._all
         read1, prepare1, raw, pack = self._be.read1, self._prepare1, model._evaluate, dyn.pack
         prepare_all, clock, F64 = self._prepare_all, time.perf_counter, _F64
         Z1 = self._Z[0]
@@ -737,7 +742,7 @@ class Engine:
         arguments returning its status (:meth:`_plan` binds it as ``_feedback_one``; a
         closure: locals cost less than attribute lookups right after acados)."""
         feedback1, last_qp, clock = self._feedback1, self._be.last_qp, time.perf_counter
-        status_, sqp_iter, prepared, st = self.status, self._sqp_iter, self._prepared, self.stats
+        (status_, sqp_iter, prepared), st = self._mv0, self.stats
 
         def feedback_one() -> int:
             t0 = clock()

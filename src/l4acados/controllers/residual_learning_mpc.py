@@ -176,7 +176,7 @@ class ResidualLearningMPC(Engine):
         self._hooked(hooks)
 
     def _status(self, raise_on_failure: bool, where: str) -> int:
-        status = int(self.status[0])
+        status = self._mv0[0][0]
         if status != 0 and raise_on_failure:
             raise SolverError(status, where=where)
         return status
@@ -184,7 +184,11 @@ class ResidualLearningMPC(Engine):
     # --------------------------------------------------------------- iteration
     def feedback(self, *, raise_on_failure: bool = True) -> int:
         """QP solve and step (``rti_phase 2``); returns the acados status."""
-        status = self._feedback_prepared()
+        if self._any_prepared:  # (_feedback_prepared's single path, one frame less)
+            status = self._feedback_one()
+            self.stats.sqp_iter += 1
+        else:
+            status = self._feedback_prepared()
         if status and raise_on_failure:
             raise SolverError(status, where="feedback")
         return status
