@@ -28,7 +28,8 @@ passes its memory without copying):
   compiled into the same translation unit.
 
 ``buffer[1]`` receives the status: negative for the exchange (-1 buffer too short, -3
-unknown command), the acados status (``>= 0``) after a phase. The sources carry the
+unknown command), the acados status (``>= 0``) after a phase (plus :data:`QP_UNCONVERGED`
+after 22 as above; :data:`READ_NONFINITE` after 10). The sources carry the
 placeholders ``@L4A_MODEL_NAME@`` and ``@L4A_MODEL_NAME_UPPER@`` (the name in upper case, as
 acados' ``<NAME>_NBX0`` macro spells it), substituted by :mod:`l4acados.build` when the model
 name (which contains the cache key) is known.

@@ -7,13 +7,16 @@ ctypes interface, calling it through :mod:`ctypes` costs ~2 µs more per solver 
 Cython interface's call (libffi; measured under load, ~4 % of an SQP-RTI iteration at
 N = 25), so the call goes through this small CPython extension instead: a ``Caller`` type
 that holds the function address, the capsule and a buffer (and a reference to it), and whose
-call runs the C function with the GIL held, as Cython's ``custom_update`` does.
+call runs the C function with the GIL held, as Cython's ``custom_update`` does. The same
+extension has :func:`check_pack`: the single controller's check of a residual evaluation
+(type, dtype, shapes, C order, finiteness) and its packing into the stage parameters in one
+call, where numpy needs about ten.
 
 The extension is built at the first use into ``<cache>/native/<hash>/`` (hash of the source,
 compiler, flags, Python headers and extension suffix; file lock, atomic rename; never cwd or
 site-packages). No compiler, no Python headers, a failed build or
-``L4ACADOS_NATIVE_CALL=0``: :func:`caller_type` returns ``None`` (logged once) and the
-callers use :mod:`ctypes`.
+``L4ACADOS_NATIVE_CALL=0``: :func:`caller_type` (and :func:`check_pack`) return ``None``
+(logged once) and the callers use :mod:`ctypes` (and numpy).
 """
 
 from __future__ import annotations
@@ -314,7 +317,7 @@ def check_pack() -> Any:
     """The compiled ``check_pack(ev, types, Z, P, layout) -> bool`` of the single
     controller's lean path (the check of a dynamics residual evaluation and its packing into
     the stage parameters in one call; the C source's comment says what it checks and
-    writes, :meth:`l4acados.controllers.engine.Engine._lean_preparation` how it is used),
+    writes, the engine's ``_lean_preparation`` how it is used),
     or ``None`` where the extension is unavailable (as :func:`caller_type`)."""
     return None if caller_type() is None else _state["check_pack"]
 

@@ -221,6 +221,7 @@ class SingleBackend(ListBackend):
         super().__init__([solver], N, nx, nu, np_total)
         self.solver = solver
         self._z1, self._p1, self._f1 = self._zbuf[0], self._pbuf[0], self._fbuf[0]
+        self._z1mv = memoryview(self._z1)
         #: ``(qp_status, qp_iter)`` of the last feedback's QP (written by the exchange)
         self.last_qp = self._f1[2:4]
         self._read_call = self._calls[id(self._zbuf)][0]
@@ -232,7 +233,7 @@ class SingleBackend(ListBackend):
 
     def read1(self) -> bool:
         """The iterate into ``iterate``; whether every entry of ``Z`` is finite."""
-        b = self._z1
+        b = self._z1mv
         b[1] = 1.0
         self._read_call()
         r = b[1]
@@ -260,6 +261,7 @@ class SingleBackend(ListBackend):
         """The one place where this backend runs solver phases (through the exchange): a
         call without arguments that runs command ``cmd`` on ``b`` and returns its status
         (0 at once when it is 0)."""
+        b = memoryview(b)  # (its items: Python floats, cheaper than numpy's scalars)
 
         def phase() -> int:
             b[0], b[1] = cmd, -9.0
