@@ -21,11 +21,13 @@ SQP termination (:mod:`l4acados.controllers._sqp_options`: strict ``res < tol``,
 
 **Unconverged QPs.** acados applies the step of a QP that stopped at ``qp_solver_iter_max``
 (QP status 2) and reports status 0, in SQP-RTI as in SQP; the statuses here stay acados'.
-After every QP the engine reads that QP's status from acados' statistics table in the
-solver's memory (a numpy view bound once per solver, :func:`l4acados._compat.rti_stat_view`:
-no C call, ~0.3 µs per step under load; the Cython interface has no pointer to it and pays
-``get_stats("statistics")``, ~5-7 µs) and counts each QP whose status is not 0, per
-instance: in the last solve (``get_stats()["qp_unconverged"]``) and in total
+After every QP the engine takes that QP's status from acados' statistics table: for one
+controller the C exchange reads it as part of the feedback call and flags a status != 0 in
+the status it returns (:mod:`l4acados._exchange`: nothing read from Python, on either
+interface); for several instances from the table in the solver's memory (a numpy view bound
+once per solver, :func:`l4acados._compat.rti_stat_view`: no C call; the Cython interface has
+no pointer to it and pays ``get_stats("statistics")``, ~5-7 µs). It counts each QP whose
+status is not 0, per instance: in the last solve (``get_stats()["qp_unconverged"]``) and in total
 (:attr:`Engine.qp_unconverged_total`, reset by :meth:`Engine.reset_qp_unconverged`). A QP
 whose step acados applied (its call's status 0) starts a run of them, which gets one
 :class:`~l4acados.errors.QPNotConvergedWarning` (a QP that failed, status 4, is counted, not
@@ -53,7 +55,13 @@ import numpy as np
 from l4acados import _compat
 from l4acados._acados import acados_template, quiet
 from l4acados._compat import horizon
-from l4acados._exchange import EXCHANGE_HEADER, EXCHANGE_SOURCE, exchange_sources
+from l4acados._exchange import (
+    EXCHANGE_HEADER,
+    EXCHANGE_SOURCE,
+    QP_UNCONVERGED,
+    exchange_sources,
+)
+from l4acados._native_call import check_pack
 from l4acados.build import BuildInfo, build_ocp_solver
 from l4acados.controllers._sqp_options import (
     TOL_NAMES,
@@ -90,6 +98,7 @@ logger = logging.getLogger(__name__)
 
 _NAN = int(AcadosStatus.NAN_DETECTED)
 _MAXITER = int(AcadosStatus.MAXITER)
+_QP_FLAG = int(QP_UNCONVERGED)
 _F64 = np.dtype(np.float64)
 _vdot = np.vdot  # (flattens both arguments: one call for a whole array)
 #: ``tol_X`` / ``qp_tol_X`` -> (is the NLP tolerance, index in TOL_NAMES)
@@ -120,7 +129,7 @@ class EngineStats:
         if self.residuals:
             self.residuals = []
         if len(self.qp) != n or any(self.qp):
-            self.qp = [[] for _ in range(n)]
+            self.qp = [[]] if n == 1 else [[] for _ in range(n)]
 
 
 def check_evaluation_shapes(ev: ResidualEvaluation, rows: int, ng: int, nz: int,
@@ -302,6 +311,10 @@ class Engine:
         self._sqp_iter = np.zeros(n, dtype=int)
         self._prepared = np.zeros(n, dtype=bool)
         self._any_prepared = False  # == self._prepared.any(), kept as a Python bool
+        # instance 0's status, SQP iterations and prepared flag as memoryviews of those
+        # arrays (the single path's writes: half the cost of numpy's item assignment)
+        self._mv0 = (memoryview(self.status), memoryview(self._sqp_iter),
+                     memoryview(self._prepared))
         self._all = np.arange(n)
         self._in_sqp = False
         self.stats = EngineStats()
@@ -343,14 +356,15 @@ class Engine:
                                is not base or "on_new_sampling_time" in getattr(m, "__dict__", ()))
         # n = 1 and the dynamics residual the only term, with a model: the lean path, the
         # model's own _evaluate with its wrapper's checks done here at a lower price
-        # (finiteness of Z, value and Jacobian by one dot product each: a NaN or inf
-        # entry makes it non-finite, numpy may warn of the product then; what is not
-        # plainly right, overflow included, goes through the wrapper's check, for its
+        # (finiteness of Z tested by the C exchange as it reads it; shapes, C order and
+        # finiteness of value and Jacobian in one compiled call, l4acados._native_call,
+        # or numpy; what is not plainly right goes through the wrapper's check, for its
         # conversion or its error)
         model, ng = self._dyn.model, self.ng
         self._single = isinstance(self._be, SingleBackend)
         if self._single:
             self._prepare1, self._feedback1 = self._be.phase_calls(self._terminal)
+            self._feedback_one = self._single_feedback()
         lean = (self._single and model is not None and self._packed == (self._dyn,)
                 and len(self._groups) == 1 and not self._dyn.needs_hessian()
                 and type(model).evaluate is ResidualModel.evaluate
@@ -486,8 +500,9 @@ class Engine:
         if self._qp_any:
             self._qp_bad.fill(0)
             self._qp_any = False
-        if self.n == 1:  # (a numpy scalar write is cheaper than a fill)
-            self.status[0] = self._sqp_iter[0] = 0
+        if self.n == 1:  # (a scalar write is cheaper than a fill)
+            mv = self._mv0
+            mv[0][0] = mv[1][0] = 0
         else:
             self.status.fill(0)
             self._sqp_iter.fill(0)
@@ -559,39 +574,56 @@ class Engine:
         goes to :meth:`_prepare_all`. A closure over what it touches: right after acados'
         C code the caches are cold, and locals cost less than attribute lookups then."""
         N, nz, ng, dyn, P, X, U = self.N, self.nz, self.ng, self._dyn, self._P, self._X, self._U
-        model, st, prepared, every = dyn.model, self.stats, self._prepared, self._all
+        model, st, prepared, every = dyn.model, self.stats, self._mv0[2], self._all
         read1, prepare1, raw, pack = self._be.read1, self._prepare1, model._evaluate, dyn.pack
-        prepare_all, clock, F64, vdot = self._prepare_all, time.perf_counter, _F64, _vdot
+        prepare_all, clock, F64 = self._prepare_all, time.perf_counter, _F64
         Z1 = self._Z[0]
-        zdot = Z1.reshape(-1).dot
-        ones_z, ones_v, ones_j = np.ones(N * nz), np.ones(N * ng), np.ones(N * ng * nz)
         sv, sj, ndarray = (N, ng), (N, ng, nz), np.ndarray
+        pack1 = dyn.pack_one(P)  # (embedded mode: views made once)
+
+        def checked(ev: Any) -> ResidualEvaluation:
+            """The wrapper's check: converts, or raises its error."""
+            ev = validated(ev, N, nz, model.output_dim, True, False, type(model).__name__)
+            self._check_dynamics(ev, N)
+            return ev
+
+        # embedded mode, compiled: the checks of value and Jacobian and their packing
+        # (with Z as zhat) in one call; else the same in numpy
+        native = check_pack() if pack1 is not None else None
+        lay, types, P0 = self.stage_layout, (ResidualEvaluation, ndarray, F64), P[0]
+        blocks = () if native is None else tuple(
+            int(x) for x in (N, ng, nz, lay.np_total, lay["g"].start, lay["G"].start,
+                             lay["zhat"].start))
 
         def prepare_one(active: np.ndarray | None = None) -> None:
             for h in self.hooks:
                 if h.needs_covariance:
                     return prepare_all(active)
             t0 = clock()
-            read1()
-            if not isfinite(zdot(ones_z)):
+            if not read1():  # (the exchange tests Z's finiteness)
                 return prepare_all(active)  # the wrapper's error, or the status (batch)
             Z = Z1.copy()
             t1 = clock()
             ev = raw(Z, jacobian=True, covariance=False)
-            v = ev.value if isinstance(ev, ResidualEvaluation) else None
-            J = ev.jacobian if v is not None else None
-            if not (type(v) is ndarray and v.dtype is F64 and v.shape == sv
-                    and v.flags.c_contiguous and isfinite(vdot(v, ones_v))
-                    and (J is None or (type(J) is ndarray and J.dtype is F64
-                                       and J.shape == sj and J.flags.c_contiguous
-                                       and isfinite(vdot(J, ones_j))))):
-                # the wrapper's check: converts, or raises its error
-                ev = validated(ev, N, nz, model.output_dim, True, False, type(model).__name__)
-                self._check_dynamics(ev, N)
             t2 = clock()
-            tn0 = dyn.time_nominal
-            pack(P, X, U, Z, ev)
-            tn = dyn.time_nominal - tn0
+            tn = 0.0
+            if native is not None:
+                if not native(ev, types, Z, P0, blocks):
+                    ev = checked(ev)
+                    pack1(Z, ev.value, ev.jacobian)
+            else:
+                v = ev.value if isinstance(ev, ResidualEvaluation) else None
+                J = ev.jacobian if v is not None else None
+                if not (type(v) is ndarray and v.dtype is F64
+                        and (J is None or (type(J) is ndarray and J.dtype is F64))
+                        and _finite_f64_numpy(v, sv, J, sj)):  # shapes, C order, finite
+                    ev = checked(ev)
+                if pack1 is not None:
+                    pack1(Z, ev.value, ev.jacobian)
+                else:
+                    tn0 = dyn.time_nominal
+                    pack(P, X, U, Z, ev)
+                    tn = dyn.time_nominal - tn0
             t3 = clock()
             nan = prepare1() == _NAN  # (as in _prepare_all)
             t4 = clock()
@@ -705,18 +737,30 @@ class Engine:
             if self._qp_run or any(qs):
                 self._qp_record(idx, qs, status)
 
-    def _feedback_one(self) -> int:
-        """:meth:`_feedback` of the one instance (single backend); its status."""
-        t0 = time.perf_counter()
-        status = self._feedback1()
-        self.status[0] = status
-        self._sqp_iter[0] += 1
-        self._prepared[0] = self._any_prepared = False
-        self.stats.time_feedback += time.perf_counter() - t0
-        q = self._qp_tab1[0]  # the QP's status in acados' table (zeros when not checked)
-        if q or self._qp_run:
-            self._qp_record((0,), (q,), (status,))
-        return status
+    def _single_feedback(self) -> Any:
+        """:meth:`_feedback` of the one instance (single backend) as a call without
+        arguments returning its status (:meth:`_plan` binds it as ``_feedback_one``; a
+        closure: locals cost less than attribute lookups right after acados)."""
+        feedback1, last_qp, clock = self._feedback1, self._be.last_qp, time.perf_counter
+        (status_, sqp_iter, prepared), st = self._mv0, self.stats
+
+        def feedback_one() -> int:
+            t0 = clock()
+            status = feedback1()
+            q = 0.0
+            if status >= _QP_FLAG:  # the exchange read a QP status != 0 from acados' table
+                status -= _QP_FLAG
+                if self._qp_check:
+                    q = last_qp[0]
+            status_[0] = status
+            sqp_iter[0] += 1
+            prepared[0] = self._any_prepared = False
+            st.time_feedback += clock() - t0
+            if q or self._qp_run:
+                self._qp_record((0,), (q,), (status,))
+            return status
+
+        return feedback_one
 
     # ------------------------------------------------------------ QP convergence
     def _qp_bind(self, i: int) -> None:
@@ -727,8 +771,6 @@ class Engine:
         t = _compat.rti_stat_view(s)
         self._qp_tables[i] = (_LastQpStats(s) if t is None else
                               np.frombuffer(t[0], dtype=np.float64, count=2, offset=8 * t[1]))
-        if i == 0:
-            self._qp_tab1 = _NO_QP if self.n > 1 or not self._qp_check else self._qp_tables[0]
 
     def _qp_record(self, idx: Sequence[int], qp_status: Sequence[float],
                    status: Sequence[int]) -> None:
@@ -778,7 +820,6 @@ class Engine:
         if not isinstance(value, (bool, np.bool_)):
             raise TypeError(f"check_qp_convergence: expected a bool, got {type(value).__name__}")
         self._qp_check = bool(value)
-        self._qp_tab1 = _NO_QP if self.n > 1 or not value else self._qp_tables[0]
         self._qp_warned.fill(False)  # (a run ends; after switching on, the next one warns)
         self._qp_run = False
 
@@ -797,6 +838,22 @@ class Engine:
         self._qp_total.fill(0)
         self._qp_warned.fill(False)
         self._qp_run = False
+
+    def _get_stats(self, field_: str | None) -> Any:
+        """The fronts' ``get_stats(field_)``: their :meth:`_stats_dict` with the QP counts,
+        or one entry (the counts without building the rest: every step may ask)."""
+        if field_ == "qp_unconverged":
+            return self._qp_unconverged()
+        if field_ == "qp_unconverged_total":
+            return self.qp_unconverged_total
+        d = self._stats_dict()
+        d["qp_unconverged"] = self._qp_unconverged()
+        d["qp_unconverged_total"] = self.qp_unconverged_total
+        return d if field_ is None else stats_field(d, field_)
+
+    def _stats_dict(self) -> dict[str, Any]:
+        """The front's statistics of the last solve, without the QP counts."""
+        raise NotImplementedError
 
     def _qp_unconverged(self) -> int | np.ndarray | None:
         """``qp_unconverged`` of ``get_stats``: the last solve's unconverged QPs (an ``int``,
@@ -955,9 +1012,6 @@ class Engine:
 _HERE = os.path.dirname(os.path.abspath(__file__)) + os.sep
 
 
-#: the single path's row when nothing is read: (qp_status, qp_iter) = (0, 0)
-_NO_QP = np.zeros(2)
-
 
 class _LastQpStats:
     """``[0]``: qp_status, ``[1]``: qp_iter of the solver's last QP through acados'
@@ -989,6 +1043,17 @@ def _on_new_memory(solver: Any, engine: Engine, i: int) -> None:
         return out
 
     solver.update_qp_solver_cond_N = update_qp_solver_cond_N
+
+
+def _finite_f64_numpy(*pairs: Any) -> bool:
+    """Whether every float64 array ``a`` of the ``(a, shape)`` pairs (``None``: skipped)
+    is C-contiguous, of that shape and finite (by one dot product each: a NaN or inf
+    entry, or an overflow, makes it non-finite; numpy may warn then)."""
+    for a, shape in zip(pairs[::2], pairs[1::2], strict=True):
+        if a is not None and not (a.shape == shape and a.flags.c_contiguous
+                                  and isfinite(_vdot(a, np.ones(a.size)))):
+            return False
+    return True
 
 
 def _rows(ev: ResidualEvaluation, rows: Any) -> ResidualEvaluation:
