@@ -777,7 +777,7 @@ class _QuickCall:
     - the finiteness of ``z`` and of the outputs, tested by the compiled call itself
       (its return value), and
     - a copy of each output asked for, from views of the output buffer made once, in a
-      :class:`ResidualEvaluation` made without its ``__init__`` (:func:`_evaluation`).
+      :class:`ResidualEvaluation`.
 
     ``z`` is copied into the call's own input buffer, so that the compiled function is
     called with arguments made once per flags (ctypes objects, no conversion and no
@@ -853,23 +853,8 @@ class _QuickCall:
         if bad:
             return None  # the full way finds what is not finite and says where
         value, jac, cov = self.views
-        return _evaluation(value.copy(), jac.copy() if jacobian else None,
-                           cov.copy() if covariance else None)
-
-
-_new_object = object.__new__
-
-
-def _evaluation(value: np.ndarray, jacobian: np.ndarray | None,
-                covariance: np.ndarray | None) -> ResidualEvaluation:
-    """``ResidualEvaluation(value, jacobian, covariance)`` without the frozen dataclass'
-    ``__init__`` (its ``object.__setattr__`` per field: about a microsecond of the quick
-    call): the fields written into the new instance's ``__dict__``, ``hessian`` left at
-    its class default ``None``; equal to the instance ``__init__`` makes."""
-    out = _new_object(ResidualEvaluation)
-    d = out.__dict__
-    d["value"], d["jacobian"], d["covariance"] = value, jacobian, covariance
-    return out
+        return ResidualEvaluation(value.copy(), jac.copy() if jacobian else None,
+                                  cov.copy() if covariance else None)
 
 
 class _Editor(TrainingSetEditor):
