@@ -31,6 +31,11 @@ Targets are judged on both.
 
     python benchmarks/bench_gp.py            # full: D in {100, 400, 1000, 2000}, N in {10, 30, 100}
     python benchmarks/bench_gp.py --quick    # D in {100, 400}, N in {10, 30}
+    python benchmarks/bench_gp.py --quick --only blas --kernel matern52  # Matérn 5/2
+
+With ``--kernel matern52`` the BLAS work also counts the mean gradient's GEMMs (one per
+output on the kernel's derivative factor), and "+ exp" is numpy's Matérn elementwise work
+(``sqrt``, ``exp`` and the polynomial) instead of the compiled ``exp``.
 """
 
 from __future__ import annotations
@@ -52,6 +57,9 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--quick", action="store_true", help="small sizes, few repetitions")
     p.add_argument("--threads", type=int, default=1, help="BLAS / torch threads (default 1)")
     p.add_argument("--layout", choices=["multitask", "batch"], default="multitask")
+    p.add_argument("--kernel", choices=["rbf", "matern52"], default="rbf",
+                   help="the GPs' kernel (ARD, scaled; default rbf; results go to "
+                        "bench_gp[...]_matern52.json for Matérn 5/2)")
     p.add_argument("--min-time", type=float, default=None,
                    help="seconds of repetitions per measurement (default 0.3, quick 0.1)")
     p.add_argument("--only", nargs="+", choices=["exact", "blas", "online", "inducing"],
@@ -68,7 +76,7 @@ def _set_threads(n: int) -> None:
         os.environ[var] = str(n)
 
 
-def _model(d: int, layout: str, seed: int = 0):
+def _model(d: int, layout: str, seed: int = 0, kernel: str = "rbf"):
     import gpytorch
     import numpy as np
     import torch
@@ -83,9 +91,10 @@ def _model(d: int, layout: str, seed: int = 0):
         def __init__(self, x, y, lik):
             super().__init__(x, y, lik)
             self.mean_module = gpytorch.means.ConstantMean(batch_shape=batch)
-            self.covar_module = gpytorch.kernels.ScaleKernel(
-                gpytorch.kernels.RBFKernel(batch_shape=batch, ard_num_dims=NF),
-                batch_shape=batch)
+            base = gpytorch.kernels.RBFKernel(batch_shape=batch, ard_num_dims=NF) \
+                if kernel == "rbf" else \
+                gpytorch.kernels.MaternKernel(nu=2.5, batch_shape=batch, ard_num_dims=NF)
+            self.covar_module = gpytorch.kernels.ScaleKernel(base, batch_shape=batch)
 
         def forward(self, x):
             mvn = gpytorch.distributions.MultivariateNormal(self.mean_module(x),
@@ -185,10 +194,16 @@ def _blas_work(gp, n: int):
         dgemm(*plan.gemm_e)
         for args in plan.gemm_h:
             dgemm(*args)
+        for args in plan.gemm_hphi:  # (Matérn: the mean gradient's GEMMs)
+            dgemm(*args)
         for args in plan.trsm:
             dtrsm(*args)
 
-    if getattr(plan, "fused", None) is not None:  # the fused call's compiled exp
+    if plan.terms.family != "rbf":  # the Matérn kernel's elementwise work, numpy's
+
+        def kernel_exp():
+            plan._kernel_matern(True)
+    elif getattr(plan, "fused", None) is not None:  # the fused call's compiled exp
         from l4acados.models.gp import _native
 
         lib, a_e, m_e = _native.library(), _native.address(plan.e), plan.e.size
@@ -202,6 +217,8 @@ def _blas_work(gp, n: int):
         dgemm(*plan.gemm_e)
         kernel_exp()
         for args in plan.gemm_h:
+            dgemm(*args)
+        for args in plan.gemm_hphi:
             dgemm(*args)
         for args in plan.trsm:
             dtrsm(*args)
@@ -244,7 +261,7 @@ def run(args: argparse.Namespace) -> dict:
     sections = set(args.only or ["exact", "blas", "online", "inducing"])
 
     for d in tqdm(ds if "exact" in sections else [], desc="exact GP", file=sys.stderr):
-        model, lik = _model(d, args.layout)
+        model, lik = _model(d, args.layout, kernel=args.kernel)
         fast = GPyTorchResidualModel(model, lik, path="fast")
         generic = GPyTorchResidualModel(model, lik, path="generic")
         for n in ns:
@@ -264,7 +281,7 @@ def run(args: argparse.Namespace) -> dict:
 
     for d in tqdm([100, 400, 1000] if "blas" in sections else [], desc="GP vs its BLAS",
                   file=sys.stderr):
-        model, lik = _model(d, args.layout)
+        model, lik = _model(d, args.layout, kernel=args.kernel)
         fast = GPyTorchResidualModel(model, lik, path="fast", threads=args.threads)
         z = _z(30)
         fast.evaluate(z, covariance=True)
@@ -285,7 +302,7 @@ def run(args: argparse.Namespace) -> dict:
             if version == "numpy":
                 os.environ["L4ACADOS_GP_NATIVE"] = "0"
             try:
-                model, lik = _model(d, args.layout, seed=2)
+                model, lik = _model(d, args.layout, seed=2, kernel=args.kernel)
                 gp = GPyTorchResidualModel(model, lik,
                                            data_strategy=OnlineLearningStrategy(d, seed=0))
                 gp.evaluate(_z(30), covariance=True)  # factors (and the version) chosen here
@@ -318,7 +335,7 @@ def run(args: argparse.Namespace) -> dict:
 
     if "inducing" not in sections:
         return out
-    model, lik = _model(400, args.layout, seed=4)
+    model, lik = _model(400, args.layout, seed=4, kernel=args.kernel)
     exact = GPyTorchResidualModel(model, lik)
     sor = GPyTorchResidualModel(model, lik, approximation=SubsetOfRegressors(num_inducing=10))
     z = _z(30)
@@ -374,7 +391,8 @@ def _ms(r: dict, key: str, digits: int = 2) -> str:
 
 def _markdown(res: dict) -> str:
     meta = res.get("meta", {})
-    lines = [f"Times in ms, `wall \\| cpu` (median; {meta.get('threads', 1)} thread(s), load "
+    lines = [f"Kernel: {meta.get('kernel', 'rbf')} (ARD, scaled). "
+             f"Times in ms, `wall \\| cpu` (median; {meta.get('threads', 1)} thread(s), load "
              f"average at the end {meta.get('load_average', ['?'])[0]:.1f} on "
              f"{meta.get('cpu_count', '?')} cores).", "",
              "### Exact GP, one call (value + Jacobian + covariance)", "",
@@ -467,6 +485,7 @@ def main(argv: list[str] | None = None) -> int:
 
     res = run(args)
     res["meta"] = {"quick": args.quick, "threads": args.threads, "layout": args.layout,
+                   "kernel": args.kernel,
                    "nf": NF, "ng": NG, "python": platform.python_version(),
                    "numpy": np.__version__, "torch": torch.__version__,
                    "machine": platform.machine(), "processor": platform.processor(),
@@ -475,7 +494,7 @@ def main(argv: list[str] | None = None) -> int:
     res["targets"] = [{"target": n, "measured_wall_cpu": m, "pass_wall": bool(w),
                        "pass_cpu": bool(c)} for n, m, w, c in _targets(res)]
     name = "bench_gp" + ("_" + "_".join(args.only) if args.only else "") + \
-        ("_quick" if args.quick else "")
+        ("_quick" if args.quick else "") + ("" if args.kernel == "rbf" else f"_{args.kernel}")
     out = args.out or RESULTS / f"{name}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2))
