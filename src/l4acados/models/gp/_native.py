@@ -584,10 +584,11 @@ int l4a_gp_replace_point(const long long *a, const double *xnew, const double *y
      1/2: k = E, phi = -E/r (0 at r = 0: not differentiable there);
      3/2: k = (1 + c r) E, phi = -3 E;
      5/2: k = (1 + c r + 5/3 r^2) E, phi = -5/3 (1 + c r) E.
-   phi holds -c r for the exp first (its buffer is needed anyway for the gradient). */
+   phi holds -c r for the exp first; it is written with or without a Jacobian (the
+   caller's phi buffer is there for every Matern plan). */
 L4A_CLONES
 static void matern_kernel(double *restrict e, double *restrict phi, int ng, size_t m,
-                          int fam, const double *s2, int grad)
+                          int fam, const double *s2)
 {
     const double c = fam == 1 ? 1.0 : fam == 2 ? 1.7320508075688772935 : 2.2360679774997896964;
     size_t i, all = (size_t)ng * m;
@@ -622,7 +623,6 @@ static void matern_kernel(double *restrict e, double *restrict phi, int ng, size
             }
         }
     }
-    (void)grad;
 }
 
 /* q[i] = sum_m e[m N + i]^2: the squared column norms of an (n, N) row-major block, four
@@ -707,7 +707,7 @@ int l4a_gp_predict(const long long *a, const double *f, const double *z)
     if (fam == 0)
         l4a_vexp(e, (long long)ngn * N);
     else
-        matern_kernel(e, phi, ng, (size_t)n * N, fam, s2, jac);
+        matern_kernel(e, phi, ng, (size_t)n * N, fam, s2);
     for (g = 0; g < ng; g++)
         gemm(&cn, &cn, &N, &d1, &n, &one, e + (size_t)g * n * N, &N,
              abt + (size_t)g * d1 * n, &n, &zero, h + (size_t)g * d1 * N, &N);

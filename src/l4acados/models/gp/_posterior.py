@@ -651,7 +651,7 @@ class SoRPosterior(_Predicting):
             if lib is None:
                 return False
             call = self._refit_call = self._refit_arguments(lib, src)
-        lib, args, f, zbuf, centre = call[0], call[1], call[2], call[3], call[4]
+        lib, args, f, zbuf, centre, _ = call
         zbuf[...] = z
         status = lib.l4a_sor_refit(_native.address(args), _native.address(f))
         if status:
@@ -681,8 +681,6 @@ class SoRPosterior(_Predicting):
         noise = np.ascontiguousarray(self.noise, np.float64)
         zbuf, rt, w = np.empty((m, d)), np.empty((ng, m, m)), np.empty((ng, m))
         centre, kzx, lam, cv = np.empty(d), np.empty((m, n)), np.empty(n), np.empty(m)
-        if self.lz is None or self.lb is None:  # (fit() always keeps both)
-            self.lz, self.lb = np.empty((ng, m, m)), np.empty((ng, m, m))
         kind = {"sor": 0, "dtc": 1, "fitc": 2}[self.variance]
         args = np.array([ng, n, m, d, kind, a(zbuf), a(x), a(ry), a(wts), a(s2), a(logs2),
                          a(noise), a(self.lz), a(self.lb), a(self.r), a(t.u),
