@@ -164,6 +164,20 @@ class _Predicting:
         self._workspace: dict[str, np.ndarray] = {}
         self._imaps: dict[int, InputMap] = {}
 
+    def _kernel_constants(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """``1 / lengthscale^2 (ng, d)`` and ``log outputscale (ng,)`` (RBF; Matérn:
+        ``None``), computed once per kernel."""
+        kc = self.__dict__.get("_kc")
+        if kc is None or kc[0] is not self.kernel:
+            kern = self.kernel
+            logs2 = None
+            if kern.family == "rbf":
+                with np.errstate(divide="ignore"):
+                    logs2 = np.ascontiguousarray(np.log(kern.outputscale), dtype=np.float64)
+            wts = np.ascontiguousarray(1.0 / (kern.lengthscale * kern.lengthscale))
+            kc = self._kc = (kern, wts, logs2)
+        return kc[1], kc[2]
+
     def _terms(self) -> Terms:
         raise NotImplementedError
 
@@ -329,20 +343,6 @@ class ExactPosterior(_Predicting):
         self._t = Terms(kern.family, n, centre, wts, kern.outputscale, qt, abt, self.u,
                         kern.outputscale, self._c1, self.mean, self._version,
                         (n, id(self._ubuf), id(self._qt), id(self._abt)))
-
-    def _kernel_constants(self) -> tuple[np.ndarray, np.ndarray | None]:
-        """``1 / lengthscale^2 (ng, d)`` and ``log outputscale (ng,)`` (RBF; Matérn:
-        ``None``), computed once per kernel."""
-        kc = self.__dict__.get("_kc")
-        if kc is None or kc[0] is not self.kernel:
-            kern = self.kernel
-            logs2 = None
-            if kern.family == "rbf":
-                with np.errstate(divide="ignore"):
-                    logs2 = np.ascontiguousarray(np.log(kern.outputscale), dtype=np.float64)
-            wts = np.ascontiguousarray(1.0 / (kern.lengthscale * kern.lengthscale))
-            kc = self._kc = (kern, wts, logs2)
-        return kc[1], kc[2]
 
     def _terms(self) -> Terms:
         return self._t
@@ -565,11 +565,12 @@ class SoRPosterior(_Predicting):
         else:  # k** - ||L_Z^{-1} k||^2 + c2 ||L_B^{-1} L_Z^{-1} k||^2
             u, u2 = c64(self.lz.transpose(0, 2, 1)), c64(self.lb.transpose(0, 2, 1))
             c0, c1, c2 = kernel.outputscale, -np.ones(ng), self._c2()
-        #: where the terms live: a refit writes new values there, so the plans take them
-        self._layout = ("sor", m, id(qt), id(abt), id(u), id(u2))
+        # layout: where the terms live; a refit writes new values there, so the plans
+        # take them (Plan.adopt)
         self._t = build_terms(kernel.family, za, kernel.lengthscale, kernel.outputscale,
                               self.alpha, u, c0, c1, mean, qt_out=qt, abt_out=abt,
-                              layout=self._layout, u2=u2, c2=c2)
+                              layout=("sor", m, id(qt), id(abt), id(u), id(u2)), u2=u2,
+                              c2=c2)
         #: (training inputs transposed (nf, n), targets minus the mean (ng, n), jitter) of
         #: the fit, for refit()
         self._refit_from: tuple[np.ndarray, np.ndarray, float] | None = None
@@ -674,10 +675,8 @@ class SoRPosterior(_Predicting):
         kern, t = self.kernel, self._t
         ng, m, d, n = self.mean.shape[0], self.z.shape[0], kern.lengthscale.shape[1], \
             x.shape[1]
-        wts = np.ascontiguousarray(1.0 / (kern.lengthscale * kern.lengthscale), np.float64)
+        wts, logs2 = self._kernel_constants()  # (RBF: logs2 is not None)
         s2 = np.ascontiguousarray(kern.outputscale, np.float64)
-        with np.errstate(divide="ignore"):
-            logs2 = np.log(s2)
         noise = np.ascontiguousarray(self.noise, np.float64)
         zbuf, rt, w = np.empty((m, d)), np.empty((ng, m, m)), np.empty((ng, m))
         centre, kzx, lam, cv = np.empty(d), np.empty((m, n)), np.empty(n), np.empty(m)
