@@ -9,9 +9,21 @@ the QP iterations; and the residual model's call alone (its ``evaluate`` timed i
 step). Medians over the steps, in microseconds (wall clock of the calling thread, one
 BLAS/torch thread).
 
+``--floor``: what bounds a row (exact and online GP on the compiled whole prediction):
+before every model call inside the step, the call's own BLAS work (the GEMMs and
+triangular solves of ``benchmarks/bench_gp.py``'s ``_blas_work``, on the call's own
+buffers) runs once, timed (``blas_cold``: with the caches as acados' phases and the rest
+of the step left them), then the call itself (``gp_call``, now after its factors were
+just read). ``floor`` is the row's step with the call replaced by its BLAS work, over the
+nominal step: ``(step_cpu - gp_call) / nominal step_cpu`` (the BLAS work stays in), the
+step time the row would have if everything but its BLAS calls cost nothing; ``actual``
+the row's step without the extra BLAS work, ``(step_cpu - blas_cold) / nominal``. Both
+from the same run.
+
 Writes ``benchmarks/results/bench_gp_race_profile.json``.
 
     python benchmarks/bench_gp_race_profile.py --steps 120 --rows exact:400 online:100
+    python benchmarks/bench_gp_race_profile.py --floor --rows exact:400 --rounds 3
 """
 
 from __future__ import annotations
@@ -37,6 +49,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--parts", action="store_true",
                    help="also time the parts of an online point change (targets, the "
                         "posterior's change, its compiled parts, the GPyTorch write-back)")
+    p.add_argument("--floor", action="store_true",
+                   help="also time the GP call's own BLAS work, cold, in the step: the "
+                        "floor of the row (module docstring)")
     args = p.parse_args(argv)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
@@ -44,6 +59,7 @@ def main(argv: list[str] | None = None) -> int:
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import bench_gp_scaling as bs
+    from bench_gp import _blas_work
 
     from l4acados.examples.race_car import gp
     from l4acados.examples.race_car.closed_loop import run_closed_loop
@@ -66,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         mpc, model, params = study._controller(row)
         recs: list[dict] = []
         acc = dict.fromkeys(("preparation", "feedback", "gp_call", "hook", "hook_custom_update",
-                             "online_update"),
+                             "online_update", "blas_cold"),
                             0.0)
 
         def timed(name, fn):
@@ -79,8 +95,25 @@ def main(argv: list[str] | None = None) -> int:
             return wrapper
         mpc.preparation = timed("preparation", mpc.preparation)
         mpc.feedback = timed("feedback", mpc.feedback)
-        if model is not None:
+        if model is not None and args.floor and row.gp in ("exact", "exact/online"):
+            call, blas_of = timed("gp_call", model.evaluate), {}
+
+            def with_blas(z, **kw):
+                # the call's BLAS work on its plan's buffers, cold, before the call (which
+                # then computes everything again from z); none before the plan exists
+                post = model._exact
+                plan = None if post is None else post._plans.get(z.shape[0])
+                if plan is not None and getattr(plan, "fused", None) is not None:
+                    if blas_of.get("plan") is not plan:
+                        blas_of["plan"], blas_of["fn"] = plan, _blas_work(model, z.shape[0])[0]
+                    c0 = time.thread_time()
+                    blas_of["fn"]()
+                    acc["blas_cold"] += time.thread_time() - c0
+                return call(z, **kw)
+            model.evaluate = with_blas
+        elif model is not None:
             model.evaluate = timed("gp_call", model.evaluate)
+        if model is not None:
             hook = mpc._hook
             # the engine calls its bound hook calls (bound at construction): time those
             mpc._hook_calls = tuple(timed("hook", h) for h in mpc._hook_calls)
@@ -128,6 +161,13 @@ def main(argv: list[str] | None = None) -> int:
         med = {k: (v if k == "qp_iter" else 1e6 * v) for k, v in med.items()}
         med["step_cpu"] = 1e6 * float(np.median(res.time_total_cpu))
         med["step_wall"] = 1e6 * float(np.median(res.time_total))
+        if args.floor:
+            m = min(len(recs), len(res.time_total_cpu))  # (one record per step)
+            steps = 1e6 * np.asarray(res.time_total_cpu[5:m])
+            call = 1e6 * np.array([r["gp_call"] for r in recs[5:m]])
+            blas = 1e6 * np.array([r["blas_cold"] for r in recs[5:m]])
+            med["floor_step"] = float(np.median(steps - call))
+            med["actual_step"] = float(np.median(steps - blas))
         return med
 
     with single_thread(gp=True):
@@ -152,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
                 out["rows"].setdefault(key, []).append(profile(key, row, None))
     cols = ["step_cpu", "step_wall", "preparation", "gp_call", "hook", "hook_custom_update",
             "feedback", "online_update",
-            *PARTS, "qp_iter"]
+            *PARTS, "qp_iter"] + (["blas_cold"] if args.floor else [])
     print("| row | " + " | ".join(c.replace("time_", "") for c in cols) + " |")
     print("|---" * (len(cols) + 1) + "|")
     parts = sorted({k for r in out["rows"].values() for m in r for k in m
@@ -168,12 +208,34 @@ def main(argv: list[str] | None = None) -> int:
         for m in rounds:
             print(f"| {key} | " + " | ".join(f"{m.get(c, float('nan')):.0f}" for c in cols)
                   + " |")
+    if args.floor:
+        _print_floor(out)
     out["load_average"] = list(os.getloadavg())
     RESULTS.mkdir(parents=True, exist_ok=True)
     path = RESULTS / "bench_gp_race_profile.json"
     path.write_text(json.dumps(out, indent=2))
     print(f"\nresults: {path} (load average {out['load_average'][0]:.1f})")
     return 0
+
+
+def _print_floor(out: dict) -> None:
+    """Per GP row and round: the row's step and its floor over that round's nominal step."""
+    nominal = out["rows"].get("nominal", [])
+    print("\n| row | round | nominal step | step (actual) | / nominal | floor step (call -> its "
+          "BLAS work) | floor / nominal | GP call | its BLAS work, cold |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    floors = out.setdefault("floor", {})
+    for key, rounds in out["rows"].items():
+        for j, m in enumerate(rounds):
+            if "floor_step" not in m or not m.get("blas_cold") or j >= len(nominal):
+                continue
+            nom = nominal[j]["step_cpu"]
+            f = floors.setdefault(key, [])
+            f.append({"round": j, "nominal": nom, "actual_ratio": m["actual_step"] / nom,
+                      "floor_ratio": m["floor_step"] / nom})
+            print(f"| {key} | {j} | {nom:.0f} | {m['actual_step']:.0f} | "
+                  f"{m['actual_step'] / nom:.2f} | {m['floor_step']:.0f} | "
+                  f"{m['floor_step'] / nom:.2f} | {m['gp_call']:.0f} | {m['blas_cold']:.0f} |")
 
 
 if __name__ == "__main__":

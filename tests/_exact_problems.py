@@ -49,10 +49,11 @@ def l_con(z):
 
 class CasadiModel(CallableResidualModel):
     """``ℓ(z)`` with its Jacobian and Hessian from CasADi, row by row; counts the Hessian
-    requests; ``hess_scale`` / ``hess_fault`` corrupt the Hessian (for the tests that show
-    the curvature matters)."""
+    requests; ``hess_scale`` corrupts the Hessian (for the tests that show the curvature
+    matters); ``hess_skew`` adds ``hess_skew (E - Eᵀ)`` to every output's Hessian, ``E`` the
+    strictly upper triangle of ones: a part the Taylor term ``½ Δzᵀ Ĥ Δz`` does not see."""
 
-    def __init__(self, expr, d: int, hess_scale: float = 1.0):
+    def __init__(self, expr, d: int, hess_scale: float = 1.0, hess_skew: float = 0.0):
         z = ca.SX.sym("z", d)
         e = expr(z)
         m = int(e.shape[0])
@@ -66,10 +67,13 @@ class CasadiModel(CallableResidualModel):
         def jac(Z):
             return np.array([np.asarray(self._f(r)[1]) for r in Z])
 
+        E = np.triu(np.ones((d, d)), 1)
+        skew = hess_skew * (E - E.T)
+
         def hess(Z):
             self.hessian_calls += 1
             out = np.array([np.asarray(self._f(r)[2]).reshape(m, d, d) for r in Z])
-            return self.hess_scale * out
+            return self.hess_scale * out + skew
 
         super().__init__(fun, jac, hessian=hess, input_dim=d, output_dim=m)
 
@@ -166,8 +170,8 @@ def external_nominal(ocp):
     m.cost_expr_ext_cost_custom_hess_e = ca.hessian(m.cost_expr_ext_cost_e, m.x)[0]
 
 
-def external_terms(scale=1.0):
-    return [LearnedCost(CasadiModel(lambda z: l_path(z)[0], 3, scale)),
+def external_terms(scale=1.0, skew=0.0):
+    return [LearnedCost(CasadiModel(lambda z: l_path(z)[0], 3, scale, skew)),
             LearnedCost(mlp_model(NET_VALUE), stage="terminal")]
 
 

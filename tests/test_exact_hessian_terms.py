@@ -24,6 +24,7 @@ from _exact_problems import (
     X0,
     CasadiModel,
     N,
+    external_terms,
     nominal_ocp,
     plant_step,
     reference_ocp,
@@ -208,6 +209,18 @@ def test_corrupted_curvature_is_caught(name):
         a, b = iterate(mpc.get), iterate(ref.get)
         diff = max(diff, max(float(np.abs(p - q).max()) for p, q in zip(a, b, strict=True)))
     assert diff > 1e-5
+
+
+def test_skew_part_of_a_model_hessian_is_dropped():
+    """A model Hessian that is not symmetric (e.g. from finite differences): the Taylor
+    term ``½ Δzᵀ Ĥ Δz`` has the curvature of its symmetric part, and so must the user's
+    custom Hessian the term adds to (EXTERNAL cost): the iterates stay acados'."""
+    ref = build_ocp_solver(reference_ocp("external", "SQP_RTI"), use_cython=False)[0]
+    terms = external_terms(skew=0.7)
+    mpc = ResidualLearningMPC(nominal_ocp("external", "SQP_RTI"), terms=terms,
+                              use_cython=False)
+    closed_loop(mpc, ref, "SQP_RTI", x0=START.get("external", X0))
+    assert _hessian_calls(terms) > 0
 
 
 def test_conl_adds_no_hessian():

@@ -57,7 +57,8 @@ NET_CON = mlp(4, 1, seed=4, scale=0.5)
 def nls_terms():
     return [LearnedCost(path_model(), rows=[1, 3]),
             LearnedCost(mlp_model(NET_INIT), rows=[0], stage="initial"),
-            LearnedCost(mlp_model(NET_TERM), rows=[0, 1], stage="terminal")]
+            # rows out of order: output 0 goes to row 1, output 1 to row 0
+            LearnedCost(mlp_model(NET_TERM), rows=[1, 0], stage="terminal")]
 
 
 def nls_reference(ocp):
@@ -67,7 +68,7 @@ def nls_reference(ocp):
     m.cost_y_expr = y
     c.cost_type_0, c.W_0, c.yref_0 = "NONLINEAR_LS", c.W, c.yref
     m.cost_y_expr_0 = add_rows(y, [0], mlp_ca(NET_INIT, ca.vertcat(x, u)))
-    m.cost_y_expr_e = add_rows(m.cost_y_expr_e, [0, 1], mlp_ca(NET_TERM, x))
+    m.cost_y_expr_e = add_rows(m.cost_y_expr_e, [1, 0], mlp_ca(NET_TERM, x))
 
 
 def conl_ocp(typ="SQP_RTI"):
