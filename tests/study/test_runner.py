@@ -247,6 +247,23 @@ def test_summary_confidence_interval():
     assert rate.ci_low == 0.0 and rate.ci_high > rate.mean
 
 
+def test_calibration_known_values():
+    """z = (-2, -1, 0, 1, 3): mean 0.2, sample std sqrt(14.8 / 4), rms sqrt(3); inside
+    |z| <= 1.96: 3 of 5, inside |z| <= 2.576: 4 of 5 (-2 is inside the second only, 3
+    inside neither); non-finite scores left out; z-scores from y, mean and variance."""
+    from l4acados.study.stats import calibration, z_scores
+
+    c = calibration(np.array([-2.0, -1.0, 0.0, 1.0, 3.0, np.nan, np.inf]))
+    assert c["n"] == 5 and c["mean"] == pytest.approx(0.2)
+    assert c["std"] == pytest.approx(np.sqrt(14.8 / 4)) and c["rms"] == pytest.approx(np.sqrt(3))
+    assert c["coverage"] == pytest.approx({"95": 0.6, "99": 0.8})
+    assert c["coverage_se"]["95"] == pytest.approx(np.sqrt(0.95 * 0.05 / 5))
+    z = z_scores(np.array([1.0, 4.0]), np.array([0.0, 1.0]), np.array([4.0, 9.0]))
+    np.testing.assert_allclose(z, [0.5, 1.0])
+    with pytest.raises(ValueError, match="positive variance"):
+        z_scores(np.ones(2), np.zeros(2), np.array([1.0, 0.0]))
+
+
 def test_cli_options_and_the_missing_ray_message(request):
     import argparse
 
