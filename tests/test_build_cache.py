@@ -89,6 +89,77 @@ def test_same_model_name_different_problems_do_not_collide():
         np.testing.assert_allclose(x1, cartpole_rk4(x0, u0, 0.05, par), atol=1e-7)
 
 
+def test_key_covers_interface_and_extra_sources(monkeypatch):
+    """The key changes with the interface, the acados installation and every extra
+    source's name and text (a custom update or the C exchange edited must rebuild, not
+    reuse a stale library), and not with the order the sources are given in."""
+    ocp = cartpole_ocp(name="keyed", with_nonlinear_constraint=False)
+
+    def key(interface="ctypes", extra=None):
+        return problem_key(ocp, kind="ocp", interface=interface, extra=extra)
+
+    base = key(extra={"a.c": "int a;", "b.h": "int b;"})
+    assert base == key(extra={"b.h": "int b;", "a.c": "int a;"})
+    others = [key("cython", {"a.c": "int a;", "b.h": "int b;"}),
+              key(extra={"a.c": "int a; ", "b.h": "int b;"}),
+              key(extra={"a2.c": "int a;", "b.h": "int b;"}),
+              key(extra={"a.c": "int a;"}), key()]
+    # another acados installation (its fingerprint) gives another key too
+    import dataclasses
+
+    import l4acados.build as build
+
+    real = build.acados
+    monkeypatch.setattr(build, "acados",
+                        lambda: dataclasses.replace(real(), fingerprint="another acados"))
+    others.append(key(extra={"a.c": "int a;", "b.h": "int b;"}))
+    assert len({base, *others}) == 1 + len(others)
+
+
+DAMAGE = textwrap.dedent("""
+    import json, sys, warnings
+    import numpy as np
+    from l4acados.build import build_ocp_solver
+    from l4acados.examples.pendulum.model import cartpole_ocp
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        solver, info = build_ocp_solver(cartpole_ocp(name="damaged", N=5), use_cython=False)
+    solver.set(0, "lbx", np.array([0.0, 0.3, 0.0, 0.0]))
+    solver.set(0, "ubx", np.array([0.0, 0.3, 0.0, 0.0]))
+    print(json.dumps({"cached": info.cached, "dir": str(info.directory),
+                      "status": solver.solve(), "warnings": [str(x.message) for x in w]}))
+""")
+
+
+@pytest.mark.parametrize("damage", ["library size", "key"])
+def test_damaged_cache_entry_is_rebuilt(tmp_path, damage):
+    """A cache entry whose marker does not match (a library of another size than built, as
+    a truncated copy would be; another key) is not loaded: it is rebuilt, with a warning
+    that says why. (Each build in its own process: a library loaded here must not be
+    rebuilt under it.)"""
+    def run():
+        env = dict(os.environ, L4ACADOS_CACHE_DIR=str(tmp_path / "cache"))
+        out = subprocess.run([sys.executable, "-c", DAMAGE], cwd=tmp_path, env=env,
+                             capture_output=True, text=True, timeout=600)
+        assert out.returncode == 0, out.stderr
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    first = run()
+    assert not first["cached"] and first["status"] == 0
+    marker = Path(first["dir"]) / "l4acados_build.json"
+    meta = json.loads(marker.read_text())
+    if damage == "key":
+        meta["key"] = "0" * 64
+    else:
+        lib = next(iter(meta["libraries"]))
+        meta["libraries"][lib] += 1
+    marker.write_text(json.dumps(meta))
+    second = run()
+    assert second["dir"] == first["dir"] and not second["cached"] and second["status"] == 0
+    assert any("removing and rebuilding" in m for m in second["warnings"]), second["warnings"]
+    assert run()["cached"]  # the rebuilt entry is used again
+
+
 def test_user_ocp_is_not_modified():
     ocp = cartpole_ocp(name="untouched")
     before = (ocp.model.name, ocp.code_export_directory, ocp.solver_options.integrator_type)

@@ -203,6 +203,9 @@ def test_check_pack():
     for z, p in ((Z[:-1], P), (Z.astype(np.float32), P), (Z, P[:, :-2]), (Z, P.T),
                  (Z, P[:1])):
         assert not f(RE(v, J), types, z, p, layout)
-    assert not f(RE(v, J), types, Z, P, (n, ng, nz, npt, og, oG, npt - 1))  # block outside
+    P[:] = 7.0
+    for bad in ((og, oG, npt - 1), (npt - 1, oG, oz), (og, npt - 2, oz), (-1, oG, oz)):
+        assert not f(RE(v, J), types, Z, P, (n, ng, nz, npt, *bad))  # a block outside
+        assert (P == 7.0).all()
     with pytest.raises(TypeError, match="check_pack"):
         f(RE(v, J), types, Z, P)
