@@ -222,6 +222,29 @@ def test_metrics_of_a_straight_offset_run(course):
     assert 0.25 < m["lateral_error_rms_m"] < 0.31  # ~0.3 in the lanes, less in the changes
 
 
+def test_violation_rate_counts_cycles_on_the_course(course):
+    """On the path centre: no violation; 5 m beside it: every cycle on the course
+    (0 <= p_x <= length) violates; cycles before and after the course do not count."""
+    from l4acados.examples.lane_change.tasks import violation_rate
+
+    n = 300
+    X = np.zeros((n, NX))
+    X[:, IX["px"]] = np.linspace(-10.0, course.length + 10.0, n)
+    on = int(np.sum((X[:, IX["px"]] >= 0.0) & (X[:, IX["px"]] <= course.length)))
+    centre = np.asarray(course.evaluate(X[:, IX["px"]])["y_c"])
+    for shift, count in ((0.0, 0), (5.0, on)):
+        X[:, IX["py"]] = centre + shift
+        log = ClosedLoopLog("v", 0.02, X.copy(), np.zeros((n, NU)), np.zeros(n),
+                            np.zeros(n, dtype=int), np.zeros(0, dtype=int), np.zeros((0, 21, NX)))
+        assert violation_rate(log, course) == {"count": count, "cycles": on,
+                                               "rate": count / on}
+    X[:, IX["px"]] = -1.0  # never on the course
+    log = ClosedLoopLog("v", 0.02, X, np.zeros((n, NU)), np.zeros(n), np.zeros(n, dtype=int),
+                        np.zeros(0, dtype=int), np.zeros((0, 21, NX)))
+    r = violation_rate(log, course)
+    assert r["cycles"] == 0 and np.isnan(r["rate"])
+
+
 def test_start_state_on_lane_one(course):
     x0 = start_state(course, V_REF)
     assert x0[IX["py"]] == pytest.approx(course.lane_widths[0] / 2)

@@ -179,6 +179,17 @@ def test_dependencies_are_run_first():
     assert _needed(["exact-sqp"]) == ["exact-sqp"]
 
 
+def test_track_violations_count_each_side_after_the_initial_state():
+    from l4acados.examples.race_car.tasks import track_violations
+
+    # the initial state (outside, 0.9) is not counted; 0.5 is on the bound (inside)
+    v = track_violations(np.array([0.9, 0.1, 0.6, 0.5, -0.7, -0.2, 0.55, -0.5]), 0.5)
+    assert v["upper"] == {"count": 2, "steps": 7, "rate": 2 / 7}
+    assert v["lower"] == {"count": 1, "steps": 7, "rate": 1 / 7}
+    empty = track_violations(np.array([0.0]), 0.5)
+    assert empty["upper"]["steps"] == 0 and np.isnan(empty["upper"]["rate"])
+
+
 def test_time_targets_are_ratios_of_the_rows_measured():
     from types import SimpleNamespace
 

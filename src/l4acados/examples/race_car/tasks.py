@@ -32,7 +32,8 @@ import numpy as np
 from l4acados.study import StudyRun, Task, from_jsonable, summarize, to_jsonable
 
 __all__ = ["aggregate", "calibration_markdown", "calibration_over_seeds",
-           "hyperparameters_task", "row_task", "study_tasks", "table_markdown_seeds"]
+           "hyperparameters_task", "row_task", "study_tasks", "table_markdown_seeds",
+           "track_violations"]
 
 #: summary fields averaged over seeds (the first element of [mean, std] pairs)
 _METRICS = ("time_total_ms", "time_prep_ms", "time_fbk_ms", "cost", "laps", "max_abs_dist",
@@ -134,10 +135,7 @@ def row_task(settings: dict[str, Any], inputs: dict[str, Any]) -> dict[str, Any]
             _seed_torch(cfg.seed)
         res = study.run(row, x0=initial_state(track, cfg.seed, settings["x0_spread"]))
     r = mpcc.track_bound(track)
-    ec = res.dist[1:]
-    viol = {side: {"count": int(np.sum(mask)), "steps": int(ec.size),
-                   "rate": float(np.mean(mask)) if ec.size else float("nan")}
-            for side, mask in (("upper", ec > r), ("lower", ec < -r))}
+    viol = track_violations(res.dist, r)
     from scipy.stats import norm
 
     out: dict[str, Any] = {"summary": res.summary(), "violations": viol, "bound": r,
@@ -146,6 +144,17 @@ def row_task(settings: dict[str, Any], inputs: dict[str, Any]) -> dict[str, Any]
     if settings["trajectory"]:
         out["trajectory"] = to_jsonable(res)
     return out
+
+
+def track_violations(dist: np.ndarray, bound: float) -> dict[str, dict[str, Any]]:
+    """The steps at which the car was outside the tightened track constraint
+    ``|e_c| <= bound``: ``dist (n + 1,)`` the lateral error per closed-loop state (the
+    initial state first, not counted: no controller chose it); per side (``"upper"``:
+    ``e_c > bound``, ``"lower"``: ``e_c < -bound``) ``{"count", "steps", "rate"}``."""
+    ec = np.asarray(dist, dtype=float)[1:]
+    return {side: {"count": int(np.sum(mask)), "steps": int(ec.size),
+                   "rate": float(np.mean(mask)) if ec.size else float("nan")}
+            for side, mask in (("upper", ec > bound), ("lower", ec < -bound))}
 
 
 def _task_id(key: str, seed: int) -> str:
