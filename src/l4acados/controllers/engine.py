@@ -991,7 +991,7 @@ class Engine:
         if sqp and field_ == "initialize_t_slacks" and value:
             raise UnsupportedOcpError("initialize_t_slacks is not supported in SQP mode: the "
                                       "loop does not initialize the slacks t at each solve")
-        if field_ == "step_length":
+        if field_ in ("step_length", "globalization_fixed_step_length"):  # (acados < / >= 0.4)
             opts.step_length = float(value)
         for s in self.solvers:
             s.options_set(field_, value)
