@@ -214,6 +214,13 @@ def load_cython_solver(module: Any, obj: Any, kind: Kind, name: str) -> Any:
     return module.AcadosSimSolverCython(name)
 
 
+def solver_ocp(solver: Any) -> Any:
+    """The ``AcadosOcp`` a ctypes ``AcadosOcpSolver`` was made from: ``solver.ocp`` since
+    acados 0.5.5 (``acados_ocp`` warns there, deprecated), ``solver.acados_ocp`` before."""
+    ocp = getattr(type(solver), "ocp", None)
+    return solver.ocp if ocp is not None else solver.acados_ocp
+
+
 def load_ctypes_solver(obj: Any, kind: Kind, json_file: Path) -> Any:
     """The ctypes solver object of ``obj``, built already in its export directory.
 
@@ -324,7 +331,7 @@ def install_fast_setters(solver: Any) -> None:
     config, dims, nlp_in, nlp_out = (ctypes.cast(p, vp).value for p in (
         solver.nlp_config, solver.nlp_dims, solver.nlp_in, solver.nlp_out))
     N = int(getattr(solver, "N", None) if getattr(solver, "N", None) is not None
-            else solver.acados_ocp.dims.N)
+            else solver_ocp(solver).dims.N)
     dims_of = {m: fn(f"ocp_nlp_{m}_dims_get_from_attr", vp, vp, vp, ci, ctypes.c_char_p,
                      ctypes.POINTER(ci)) for m in ("constraint", "cost")}
     if with_out:
@@ -427,7 +434,7 @@ def load_batch_solver(solver: Any, n_batch: int, num_threads: int) -> Any:
     at = acados_template()
     with quiet(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return at.AcadosOcpBatchSolver(solver.acados_ocp, int(n_batch),
+        return at.AcadosOcpBatchSolver(solver_ocp(solver), int(n_batch),
                                        num_threads_in_batch_solve=int(num_threads),
                                        build=False, generate=False, verbose=False,
                                        check_code_reuse_possible=False)

@@ -489,7 +489,7 @@ class Engine:
         if not isinstance(s0, acados_template().AcadosOcpSolver):  # the Cython interface
             with quiet():
                 return type(s0)(self.build_info.model_name, "SQP_RTI", self.N)
-        return _compat.load_ctypes_solver(s0.acados_ocp, "ocp",
+        return _compat.load_ctypes_solver(_compat.solver_ocp(s0), "ocp",
                                           self.build_info.directory / "acados_ocp.json")
 
     # --------------------------------------------------------------- iteration
