@@ -253,8 +253,10 @@ def test_cython_and_ctypes_controllers_agree():
 
 
 def test_x0_of_a_partially_bounded_stage_0_goes_through_acados_set():
-    """Stage 0 bounding only some states (``nbx_0 != nx``): the exchange refuses, and
-    ``solve_for_x0`` gets acados' own dimension error from ``set``, as before."""
+    """Stage 0 bounding only some states (``nbx_0 != nx``): ``solve_for_x0`` refuses with
+    a clear error before acados (whose ``set`` would raise its dimension error)."""
+    from l4acados.errors import UnsupportedOcpError
+
     ocp = cartpole_ocp(CartPoleParameters(), name="cp_partial_x0")
     c = ocp.constraints
     if hasattr(type(c), "has_x0"):  # acados >= 0.4: drop x0 (nbx_0 = nx) first
@@ -264,7 +266,7 @@ def test_x0_of_a_partially_bounded_stage_0_goes_through_acados_set():
     if hasattr(c, "idxbxe_0"):
         c.idxbxe_0 = np.array([0, 1])
     mpc = _controller(False, ocp=ocp)
-    with pytest.raises(Exception, match="mismatching dimension"):
+    with pytest.raises(UnsupportedOcpError, match=r"bounds the states \[0, 1\].*not all 4"):
         mpc.solve_for_x0(np.zeros(4))
 
 

@@ -36,7 +36,7 @@ from _hidden_systems import (
     quad_true_step,
 )
 from _pair import solve_both
-from l4acados import ResidualLearningMPC, acados_template
+from l4acados import BatchResidualLearningMPC, ResidualLearningMPC, acados_template
 from l4acados.build import build_ocp_solver
 from l4acados.errors import ResidualShapeError, ShapeError, UnsupportedOcpError
 
@@ -239,6 +239,58 @@ def test_mixer_equals_plain_acados(N, cost, typ, mode):
         active |= bool(np.isclose(np.abs(Ur), MX_UMAX, atol=1e-8).any())
         x = mixer_true_step(x, Ur[0])
     assert active  # an input bound is active in the compared plans
+
+
+def free_x0_ocp(typ: str, name: str, truth: bool):
+    """The mixer (N 2) whose stage 0 fixes only x_1 (x_0 is optimized), with its own
+    parameters ``p (2,)`` in the cost (``y = (x - p, ...)``) and in a nonlinear constraint
+    ``x_0 p_1 + u_0² <= 0.6`` (active)."""
+    import casadi as ca
+
+    o = mixer_ocp(typ, name, N=2, residual_in_dynamics=truth)
+    m, c = o.model, o.constraints
+    p = ca.SX.sym("p", 2)
+    m.p = p
+    o.parameter_values = np.array([0.1, 0.5])
+    m.cost_y_expr = ca.vertcat(m.x - p, m.u, m.x[0] * m.u[2])
+    m.con_h_expr = m.x[0] * p[1] + m.u[0] ** 2
+    c.lh, c.uh = np.array([-1.0]), np.array([0.6])
+    if hasattr(c, "remove_x0_elimination"):  # acados 0.6 keeps mixer_ocp's x0 otherwise
+        c.remove_x0_elimination()
+    c.idxbx_0, c.lbx_0, c.ubx_0 = np.array([1]), np.array([-0.2]), np.array([-0.2])
+    if hasattr(c, "idxbxe_0"):
+        c.idxbxe_0 = np.array([0])
+    return o
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("typ", TYPES)
+def test_free_initial_state_and_parameters_in_cost_and_constraints(typ, mode):
+    """Stage 0 bounds one of the two states: ``solve()`` equals plain acados (the free
+    initial state is optimized, h active at stage 1), with per-stage ``p`` changing between
+    solves; ``solve_for_x0`` (one controller, a batch) is refused with a clear error before
+    acados."""
+    ref = build_ocp_solver(free_x0_ocp(typ, f"hx0_ref_{typ.lower()}", True),
+                           use_cython=False)[0]
+    mpc = _ours(free_x0_ocp(typ, "hx0", False), mode, CasadiResidual(mixer_g, 5))
+    for step in range(3):
+        P = np.array([[0.1 + 0.1 * k + 0.05 * step, 0.5 - 0.1 * k] for k in range(3)])
+        for k in range(3):
+            ref.set(k, "p", P[k])
+            mpc.set(k, "p", P[k])
+        assert (ref.solve(), mpc.solve()) == (0, 0)
+        Xr, Ur = compare(ref, mpc, 2, 3, typ)
+        assert Xr[0, 1] == -0.2 and abs(Xr[0, 0]) > 0.5  # x_1 fixed, x_0 chosen
+    if typ == "SQP":
+        # (acados >= 0.4 has no h at stage 0 without con_h_expr_0: stage 1 is common)
+        np.testing.assert_allclose(Xr[1, 0] * P[1, 1] + Ur[1, 0] ** 2, 0.6, atol=1e-8)
+    with pytest.raises(UnsupportedOcpError, match=r"stage 0 bounds the states \[1\]"):
+        mpc.solve_for_x0(np.zeros(2))
+    if typ == "SQP_RTI" and mode == "embedded":
+        batch = BatchResidualLearningMPC(free_x0_ocp(typ, "hx0", False), 2, None,
+                                         CasadiResidual(mixer_g, 5), backend="list")
+        with pytest.raises(UnsupportedOcpError, match="not all 2"):
+            batch.solve_for_x0(np.zeros((2, 2)))
 
 
 # ----------------------------------------------------------------------------- bad input

@@ -208,8 +208,10 @@ class BatchResidualLearningMPC(Engine):
     def solve_for_x0(self, X0: np.ndarray, *, raise_on_failure: bool = True) -> np.ndarray:
         """Fix the initial states ``X0 (n_batch, nx)``, solve all instances, return
         ``U0 (n_batch, nu)`` (for failed instances their current ``u_0``: check
-        ``status`` / ``last_result`` when ``raise_on_failure=False``)."""
+        ``status`` / ``last_result`` when ``raise_on_failure=False``). Stage 0 must bound
+        every state (``constraints.x0``), else :class:`~l4acados.errors.UnsupportedOcpError`."""
         X0 = self.check_batch(X0, self.nx, "X0")
+        self._check_x0_fixable()
         self._be.set_x0(X0)
         self.solve(raise_on_failure=raise_on_failure)
         return self._be.get(0, "u").reshape(self.n_batch, self.nu)

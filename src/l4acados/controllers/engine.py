@@ -242,6 +242,8 @@ class Engine:
             raise UnsupportedOcpError(f"a horizon N >= 1 expected (solver_options.N_horizon "
                                       f"or dims.N), got {N}")
         self.n, self.N, self.nx, self.nu, self.nz = n, N, nx, nu, nx + nu
+        #: the states stage 0 bounds (``constraints.idxbx_0``): ``solve_for_x0`` needs all
+        self._idxbx_0 = np.asarray(getattr(ocp.constraints, "idxbx_0", ()), dtype=int).ravel()
         self.B = check_B(B, nx, residual_model)
         self.ng = 0 if self.B is None else self.B.shape[1]
         check_model_dimensions(residual_model, self.nz, self.ng)  # before anything is built
@@ -995,6 +997,16 @@ class Engine:
             opts.step_length = float(value)
         for s in self.solvers:
             s.options_set(field_, value)
+
+    def _check_x0_fixable(self) -> None:
+        """``solve_for_x0`` sets ``lbx = ubx = x0`` at stage 0, which needs stage 0 to bound
+        every state (as acados' own ``solve_for_x0``): a clear error instead of acados'."""
+        if self._idxbx_0.size != self.nx:
+            raise UnsupportedOcpError(
+                f"solve_for_x0: stage 0 bounds the states {self._idxbx_0.tolist()} "
+                f"(constraints.idxbx_0), not all {self.nx}: expected constraints.x0 to be "
+                f"set; or set the stage-0 bounds with set(0, 'lbx'/'ubx', ...) (shape "
+                f"({self._idxbx_0.size},)) and call solve()")
 
     def _set_user_params(self, i: int, stage: int, value, what: str) -> None:
         """The user's parameters ``(np,)`` of instance ``i`` at ``stage``."""
