@@ -1,10 +1,11 @@
 """Systems of the issue-17 hidden checks (``test_hidden_*``): OCPs none of the other tests use.
 
-- a planar quadrotor ``x = (p_y, p_z, φ, v_y, v_z, ω)``, ``u = (T_1, T_2)`` (nx 6, nu 2, thrusts in units of the hover thrust) with
-  a wind force as the OCP's own stage parameter ``p``; LINEAR_LS cost, input bounds, a
-  state bound, polytopic ``C x + D u`` rows, a slacked nonlinear tilt constraint
-  (``con_h_expr``, ``idxsh``, L1 and L2 slack costs) and a terminal nonlinear constraint
-  (``con_h_expr_e``, ``p_y + 0.2 p_z² <= 1.3`` where the cost pulls to 1.5); ERK (or IRK) nominal model, ``N = 40``;
+- a planar quadrotor ``x = (p_y, p_z, φ, v_y, v_z, ω)``, ``u = (T_1, T_2)`` (nx 6, nu 2,
+  thrusts in units of the hover thrust) with a wind force as the OCP's own stage parameter
+  ``p``; LINEAR_LS cost, input bounds, a state bound, polytopic ``C x + D u`` rows, a
+  slacked nonlinear tilt constraint (``con_h_expr``, ``idxsh``, L1 and L2 slack costs) and
+  a terminal nonlinear constraint (``con_h_expr_e``, ``p_y + 0.2 p_z² <= 1.3`` where the
+  cost pulls to 1.5); ERK (or IRK) nominal model, ``N = 40``;
 - a "mixer" with more inputs than states (nx 2, nu 3), DISCRETE dynamics, NONLINEAR_LS or
   EXTERNAL cost, ``N`` of 1 or 2.
 
@@ -111,8 +112,9 @@ def quad_ocp(typ: str, name: str, *, integrator: str = "ERK", residual_in_dynami
     so.qp_solver = "PARTIAL_CONDENSING_HPIPM"
     so.hessian_approx = "GAUSS_NEWTON"
     so.sim_method_num_stages, so.sim_method_num_steps = 4, 1
-    if integrator == "IRK":
-        so.sim_method_newton_iter = 8
+    # (IRK: Newton to round-off; set for ERK too, so that the external-mode solvers of
+    # both, dynamics from parameters, are one build)
+    so.sim_method_newton_iter = 8
     so.nlp_solver_type = typ
     so.nlp_solver_max_iter = 100
     so.qp_solver_iter_max = 200
@@ -209,16 +211,15 @@ def mixer_true_step(x, u):
 # --------------------------------------------------------------- the residual model
 class CasadiResidual(CallableResidualModel):
     """``g(z)`` and its Jacobian from one CasADi expression, mapped over the rows; an
-    optional covariance ``cov(z) (rows, ng, ng)`` (numpy), a fault ``scale`` on the
-    Jacobian (for the tests that must fail) and NaN rows where ``nan_if(Z)`` holds."""
+    optional covariance ``cov(z) (rows, ng, ng)`` (numpy); NaN values on the rows where
+    ``nan_if(Z)`` holds; the shapes of the calls in ``calls``."""
 
-    def __init__(self, expr, nz: int, *, cov=None, jac_scale: float = 1.0):
+    def __init__(self, expr, nz: int, *, cov=None):
         z = ca.SX.sym("z", nz)
         e = expr(z)
         self.ng = int(e.shape[0])
         self._f = ca.Function("g", [z], [e, ca.jacobian(e, z)])
         self._maps: dict[int, ca.Function] = {}
-        self.jac_scale = jac_scale
         self.nan_if = None
         self.calls: list[tuple[int, ...]] = []
         super().__init__(self._g_value, self._g_jac, covariance=cov, input_dim=nz,
@@ -240,4 +241,4 @@ class CasadiResidual(CallableResidualModel):
         return v
 
     def _g_jac(self, Z):
-        return self.jac_scale * self._eval(Z)[1]
+        return self._eval(Z)[1]

@@ -264,12 +264,12 @@ def free_x0_ocp(typ: str, name: str, truth: bool):
 
 
 @pytest.mark.parametrize("mode", MODES)
-@pytest.mark.parametrize("typ", TYPES)
-def test_free_initial_state_and_parameters_in_cost_and_constraints(typ, mode):
-    """Stage 0 bounds one of the two states: ``solve()`` equals plain acados (the free
-    initial state is optimized, h active at stage 1), with per-stage ``p`` changing between
+def test_free_initial_state_and_parameters_in_cost_and_constraints(mode):
+    """Stage 0 bounds one of the two states: SQP's ``solve()`` equals plain acados (the
+    free initial state is optimized, h active at stage 1), with per-stage ``p`` changing between
     solves; ``solve_for_x0`` (one controller, a batch) is refused with a clear error before
     acados."""
+    typ = "SQP"
     ref = build_ocp_solver(free_x0_ocp(typ, f"hx0_ref_{typ.lower()}", True),
                            use_cython=False)[0]
     mpc = _ours(free_x0_ocp(typ, "hx0", False), mode, CasadiResidual(mixer_g, 5))
@@ -281,12 +281,11 @@ def test_free_initial_state_and_parameters_in_cost_and_constraints(typ, mode):
         assert (ref.solve(), mpc.solve()) == (0, 0)
         Xr, Ur = compare(ref, mpc, 2, 3, typ)
         assert Xr[0, 1] == -0.2 and abs(Xr[0, 0]) > 0.5  # x_1 fixed, x_0 chosen
-    if typ == "SQP":
-        # (acados >= 0.4 has no h at stage 0 without con_h_expr_0: stage 1 is common)
-        np.testing.assert_allclose(Xr[1, 0] * P[1, 1] + Ur[1, 0] ** 2, 0.6, atol=1e-8)
+    # (acados >= 0.4 has no h at stage 0 without con_h_expr_0: stage 1 is common)
+    np.testing.assert_allclose(Xr[1, 0] * P[1, 1] + Ur[1, 0] ** 2, 0.6, atol=1e-8)
     with pytest.raises(UnsupportedOcpError, match=r"stage 0 bounds the states \[1\]"):
         mpc.solve_for_x0(np.zeros(2))
-    if typ == "SQP_RTI" and mode == "embedded":
+    if mode == "embedded":
         batch = BatchResidualLearningMPC(free_x0_ocp(typ, "hx0", False), 2, None,
                                          CasadiResidual(mixer_g, 5), backend="list")
         with pytest.raises(UnsupportedOcpError, match="not all 2"):

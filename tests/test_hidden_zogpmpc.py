@@ -22,8 +22,8 @@ import numpy as np
 import pytest
 
 from _hidden_systems import (
-    QDT,
     Q_B,
+    QDT,
     QN,
     TMAX,
     CasadiResidual,
