@@ -242,3 +242,13 @@ class CasadiResidual(CallableResidualModel):
 
     def _g_jac(self, Z):
         return self._eval(Z)[1]
+
+
+def solve_single_and_compare(single, x0, X, U, U0, tol: float) -> None:
+    """Solve ``single`` (a front of one instance) from ``x0`` and hold a batch instance's
+    ``X (N+1, nx)``, ``U (N, nu)``, ``U0 (nu,)`` to it (``tol`` absolute)."""
+    u0 = single.solve_for_x0(x0)
+    Xs, Us = single.get_solution()
+    np.testing.assert_allclose(X, Xs, atol=tol, rtol=0)
+    np.testing.assert_allclose(U, Us, atol=tol, rtol=0)
+    np.testing.assert_allclose(U0, u0, atol=tol, rtol=0)

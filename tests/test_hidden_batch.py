@@ -16,7 +16,17 @@ import warnings
 import numpy as np
 import pytest
 
-from _hidden_systems import Q_B, QN, TMAX, VYMAX, CasadiResidual, quad_g, quad_ocp, quad_true_step
+from _hidden_systems import (
+    Q_B,
+    QN,
+    TMAX,
+    VYMAX,
+    CasadiResidual,
+    quad_g,
+    quad_ocp,
+    quad_true_step,
+    solve_single_and_compare,
+)
 from l4acados import BatchResidualLearningMPC, ResidualLearningMPC, _compat
 from l4acados.errors import BatchSolverError, NonFiniteError, ShapeError
 
@@ -93,11 +103,7 @@ def test_instances_follow_their_single_controllers(typ, n, backend):
         stats = batch.get_stats()
         np.testing.assert_array_equal(batch.status, 0)
         for i, s in enumerate(singles):
-            u0 = s.solve_for_x0(X0[i])
-            Xs, Us = s.get_solution()
-            np.testing.assert_allclose(X[i], Xs, atol=TOL, rtol=0)
-            np.testing.assert_allclose(U[i], Us, atol=TOL, rtol=0)
-            np.testing.assert_allclose(U0[i], u0, atol=TOL, rtol=0)
+            solve_single_and_compare(s, X0[i], X[i], U[i], U0[i], TOL)
             if typ == "SQP":
                 ss = s.get_stats()
                 assert stats["sqp_iter_per_instance"][i] == ss["sqp_iter"]

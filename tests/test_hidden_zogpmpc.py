@@ -31,6 +31,7 @@ from _hidden_systems import (
     quad_ocp,
     quad_ode,
     quad_true_step,
+    solve_single_and_compare,
 )
 from l4acados import BatchZeroOrderGPMPC, ZeroOrderGPMPC, _compat, acados_template
 from l4acados.errors import ShapeError
@@ -224,11 +225,7 @@ def test_batch_instances_equal_single_zero_order_gpmpc(backend):
         U0 = batch.solve_for_x0(X0)
         X, U = batch.get_solution()
         for i, s in enumerate(singles):
-            u = s.solve_for_x0(X0[i])
-            Xs, Us = s.get_solution()
-            np.testing.assert_allclose(X[i], Xs, atol=TOL, rtol=0)
-            np.testing.assert_allclose(U[i], Us, atol=TOL, rtol=0)
-            np.testing.assert_allclose(U0[i], u, atol=TOL, rtol=0)
+            solve_single_and_compare(s, X0[i], X[i], U[i], U0[i], TOL)
             np.testing.assert_allclose(batch.get_covariances(i), s.get_covariances(),
                                        atol=1e-16, rtol=1e-12)
             for key, v in s.get_backoffs().items():
