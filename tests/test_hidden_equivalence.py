@@ -167,10 +167,30 @@ def test_user_options_as_acados(quad, mode):
         s.options_set("qp_tol_comp", 1e-11)
         s.options_set("qp_warm_start", 1)
         s.options_set(STEP_LENGTH, 0.7)
+        if NEW_ACADOS:  # a Levenberg-Marquardt term on the Hessian (acados >= 0.4)
+            s.options_set("levenberg_marquardt", 1e-3)
     quad_loop(ref, mpc, "SQP", steps=2)
     assert ref.get_stats("sqp_iter") > 15
     S, Sr = mpc.get_stats()["statistics"], ref.get_stats("statistics")
     np.testing.assert_array_equal(S[5:8, 1:], Sr[5:8, 1:])  # QP statuses, iterations, alpha
+
+
+@pytest.mark.parametrize("typ", TYPES)
+def test_refused_options_are_refused_at_run_time_too(quad, typ):
+    """What ``solver_options`` may not hold (the loop cannot reproduce it) is refused by
+    ``options_set`` as well, before acados sees it (acados 0.6 would take it)."""
+    _, mpc = quad(typ, "embedded")
+    with pytest.raises(UnsupportedOcpError, match="advanced-step RTI"):
+        mpc.options_set("as_rti_level", 1)
+    if NEW_ACADOS:
+        mpc.options_set("as_rti_level", 4)  # the default passes
+    if typ == "SQP":
+        with pytest.raises(UnsupportedOcpError, match="Levenberg-Marquardt"):
+            mpc.options_set("with_adaptive_levenberg_marquardt", True)
+        with pytest.raises(UnsupportedOcpError, match="from the NLP iterate"):
+            mpc.options_set("warm_start_first_qp_from_nlp", True)
+        with pytest.raises(UnsupportedOcpError, match="FIXED_STEP"):
+            mpc.options_set("globalization", "MERIT_BACKTRACKING")
 
 
 def test_maxiter_as_acados(quad):

@@ -24,8 +24,11 @@ table of every option for users: the docs, *Concepts*, "When the iterates are ac
 
 ``options_set`` on the controller: ``tol_X`` (NLP and QP tolerance, as acados), ``qp_tol_X``
 (QP only), ``max_iter`` / ``nlp_solver_max_iter``, ``qp_warm_start``; tolerances must be
-positive finite numbers. acados' ``ocp_nlp_sqp`` also tests a cost value against
-``tol_unbounded`` (-1e10), which ``FIXED_STEP`` never updates; the loop does not.
+positive finite numbers; the run-time names of refused options (acados 0.6's
+``as_rti_level``, ``with_adaptive_levenberg_marquardt``, ``warm_start_first_qp_from_nlp``)
+are refused there too (:func:`check_runtime_option`). acados' ``ocp_nlp_sqp`` also tests a
+cost value against ``tol_unbounded`` (-1e10), which ``FIXED_STEP`` never updates; the loop
+does not.
 
 Everything here is pure: no acados call, nothing built.
 """
@@ -40,8 +43,8 @@ import numpy as np
 
 from l4acados.errors import UnsupportedOcpError
 
-__all__ = ["TOL_NAMES", "SqpOptions", "check_loop_options", "check_max_iter", "check_tolerance",
-           "check_warm_start", "sqp_options"]
+__all__ = ["TOL_NAMES", "SqpOptions", "check_loop_options", "check_max_iter",
+           "check_runtime_option", "check_tolerance", "check_warm_start", "sqp_options"]
 
 #: residual / tolerance order of acados: stationarity, equalities, inequalities, complementarity
 TOL_NAMES = ("stat", "eq", "ineq", "comp")
@@ -153,6 +156,27 @@ def check_loop_options(so, nlp_solver_type: str) -> None:
         if not is_default(value):
             raise UnsupportedOcpError(
                 f"solver_options.{name} = {value!r} is not supported by ResidualLearningMPC "
+                f"({nlp_solver_type}): acados would do {what}, which the rti_phase loop cannot "
+                f"reproduce; leave it at its default")
+
+
+#: ``options_set`` names (acados >= 0.4) of refused ``solver_options`` -> their names there
+_RUNTIME_NAMES = {"as_rti_level": "as_rti_level",
+                  "with_adaptive_levenberg_marquardt": "with_adaptive_levenberg_marquardt",
+                  "warm_start_first_qp_from_nlp": "nlp_solver_warm_start_first_qp_from_nlp"}
+
+
+def check_runtime_option(field_: str, value: Any, nlp_solver_type: str) -> None:
+    """Refuse at ``options_set`` what :func:`check_loop_options` refuses in
+    ``solver_options`` (:class:`UnsupportedOcpError`); other fields pass."""
+    name = _RUNTIME_NAMES.get(field_)
+    if name is None:
+        return
+    table = _REFUSED_BOTH + (_REFUSED_SQP if nlp_solver_type == "SQP" else ())
+    for option, is_default, what in table:
+        if option == name and not is_default(value):
+            raise UnsupportedOcpError(
+                f"options_set({field_!r}, {value!r}) is not supported by ResidualLearningMPC "
                 f"({nlp_solver_type}): acados would do {what}, which the rti_phase loop cannot "
                 f"reproduce; leave it at its default")
 

@@ -68,6 +68,7 @@ from l4acados.controllers._sqp_options import (
     QpWarmStart,
     apply_qp_tolerances,
     check_max_iter,
+    check_runtime_option,
     check_tolerance,
     check_warm_start,
     sqp_options,
@@ -955,6 +956,7 @@ class Engine:
         if field_ == "rti_phase":
             raise ValueError(f"rti_phase is managed by {type(self).__name__}: call "
                              f"preparation() and feedback()")
+        check_runtime_option(field_, value, self._nlp_solver_type)
         sqp, opts = self._nlp_solver_type == "SQP", self._sqp
         if field_ in _TOL_FIELDS:
             v = check_tolerance(field_, value)

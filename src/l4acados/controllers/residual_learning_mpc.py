@@ -203,17 +203,13 @@ class ResidualLearningMPC(Engine):
         return self._status(raise_on_failure, self._solve())
 
     def solve_for_x0(self, x0: np.ndarray, *, raise_on_failure: bool = True) -> np.ndarray:
-        """Fix the initial state to ``x0`` (nx,), solve, and return ``u0`` (nu,).
-
-        Stage 0 must bound every state (``constraints.x0``), else
-        :class:`~l4acados.errors.UnsupportedOcpError` (set the stage-0 bounds and call
-        :meth:`solve`)."""
+        """Fix the initial state to ``x0`` (nx,), solve, and return ``u0`` (nu,)."""
         x0 = np.asarray(x0, dtype=float).ravel()
         if x0.shape != (self.nx,):
             raise ShapeError(f"x0: expected shape ({self.nx},), got {x0.shape}")
         if not np.all(np.isfinite(x0)):
             raise ShapeError(f"x0: expected finite values, got {x0}")
-        if self._idxbx_0.size != self.nx:
+        if self._idxbx_0.size != self.nx:  # stage 0 must bound every state (constraints.x0)
             self._check_x0_fixable()
         self._be.set_x0(x0[None])  # through the C exchange (acados' set where it cannot)
         self.solve(raise_on_failure=raise_on_failure)
