@@ -245,6 +245,7 @@ class Engine:
         self.n, self.N, self.nx, self.nu, self.nz = n, N, nx, nu, nx + nu
         #: the states stage 0 bounds (``constraints.idxbx_0``): ``solve_for_x0`` needs all
         self._idxbx_0 = np.asarray(getattr(ocp.constraints, "idxbx_0", ()), dtype=int).ravel()
+        self._x0_all = self._idxbx_0.size == nx
         self.B = check_B(B, nx, residual_model)
         self.ng = 0 if self.B is None else self.B.shape[1]
         check_model_dimensions(residual_model, self.nz, self.ng)  # before anything is built
@@ -1003,7 +1004,7 @@ class Engine:
     def _check_x0_fixable(self) -> None:
         """``solve_for_x0`` sets ``lbx = ubx = x0`` at stage 0, which needs stage 0 to bound
         every state (as acados' own ``solve_for_x0``): a clear error instead of acados'."""
-        if self._idxbx_0.size != self.nx:
+        if not self._x0_all:
             raise UnsupportedOcpError(
                 f"solve_for_x0: stage 0 bounds the states {self._idxbx_0.tolist()} "
                 f"(constraints.idxbx_0), not all {self.nx}: expected constraints.x0 to be "

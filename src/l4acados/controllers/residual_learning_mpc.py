@@ -209,7 +209,7 @@ class ResidualLearningMPC(Engine):
             raise ShapeError(f"x0: expected shape ({self.nx},), got {x0.shape}")
         if not np.all(np.isfinite(x0)):
             raise ShapeError(f"x0: expected finite values, got {x0}")
-        if self._idxbx_0.size != self.nx:  # stage 0 must bound every state (constraints.x0)
+        if not self._x0_all:  # stage 0 must bound every state (constraints.x0)
             self._check_x0_fixable()
         self._be.set_x0(x0[None])  # through the C exchange (acados' set where it cannot)
         self.solve(raise_on_failure=raise_on_failure)
