@@ -12,7 +12,8 @@ constraint (both sides) and the terminal nonlinear constraint. Checked:
   constraint rows ``C_j + D_j K``), not read from the solver;
 - the QP obeys the bounds tightened in between (on the PyPI acados too);
 - :class:`BatchZeroOrderGPMPC` instance ``i`` (own ``P0``, initial state, thrust bound)
-  equals its own :class:`ZeroOrderGPMPC` to 1e-10 (list backend, acados' batch solver).
+  equals its own :class:`ZeroOrderGPMPC` to 1e-10 (list backend, acados' batch solver),
+  also while another instance fails (NaN from the GP: status 1), C and numpy backends.
 """
 
 from __future__ import annotations
@@ -234,6 +235,33 @@ def test_batch_instances_equal_single_zero_order_gpmpc(backend):
         X0 = np.array([quad_true_step(X0[i], U0[i]) for i in range(n)])
     b0, b2 = batch.get_backoffs(0)["ubu"], batch.get_backoffs(2)["ubu"]
     assert not np.allclose(b0[:QN], b2[:QN])  # the instances' own P0 show
+
+
+@pytest.mark.parametrize("uncertainty_backend", ["c", "numpy"])
+def test_batch_failure_is_isolated(uncertainty_backend):
+    """Instance 1's GP returns NaN (its guess is far out): it fails alone (status 1) and the
+    propagation and tightening of the others equal their single controllers'."""
+    n, model = 3, gp()
+    batch = BatchZeroOrderGPMPC(zo_ocp(), n, Q_B, model, probability=P_SAT, backend="list",
+                                uncertainty_backend=uncertainty_backend)
+    singles = [ZeroOrderGPMPC(zo_ocp(), Q_B, gp(), probability=P_SAT,
+                              backend=uncertainty_backend) for _ in range(n)]
+    for s in singles:
+        start(s)
+    Xg = np.zeros((n, QN + 1, 6))
+    Xg[1, :, 0] = 6.0
+    batch.set_iterate(Xg, np.ones((n, QN, 2)))
+    model.nan_if = lambda Z: Z[:, 0] > 5.0
+    X0 = np.zeros((n, 6))
+    X0[2, 0] = 0.1
+    for _ in range(2):
+        U0 = batch.solve_for_x0(X0, raise_on_failure=False)
+        np.testing.assert_array_equal(batch.status, [0, 1, 0])
+        X, U = batch.get_solution()
+        for i in (0, 2):
+            solve_single_and_compare(singles[i], X0[i], X[i], U[i], U0[i], TOL)
+            np.testing.assert_allclose(batch.get_covariances(i), singles[i].get_covariances(),
+                                       atol=1e-16, rtol=1e-12)
 
 
 def test_bad_zoro_input():
