@@ -68,6 +68,7 @@ from l4acados.controllers._sqp_options import (
     QpWarmStart,
     apply_qp_tolerances,
     check_max_iter,
+    check_runtime_option,
     check_tolerance,
     check_warm_start,
     sqp_options,
@@ -242,6 +243,9 @@ class Engine:
             raise UnsupportedOcpError(f"a horizon N >= 1 expected (solver_options.N_horizon "
                                       f"or dims.N), got {N}")
         self.n, self.N, self.nx, self.nu, self.nz = n, N, nx, nu, nx + nu
+        #: the states stage 0 bounds (``constraints.idxbx_0``): ``solve_for_x0`` needs all
+        self._idxbx_0 = np.asarray(getattr(ocp.constraints, "idxbx_0", ()), dtype=int).ravel()
+        self._x0_all = self._idxbx_0.size == nx
         self.B = check_B(B, nx, residual_model)
         self.ng = 0 if self.B is None else self.B.shape[1]
         check_model_dimensions(residual_model, self.nz, self.ng)  # before anything is built
@@ -489,7 +493,7 @@ class Engine:
         if not isinstance(s0, acados_template().AcadosOcpSolver):  # the Cython interface
             with quiet():
                 return type(s0)(self.build_info.model_name, "SQP_RTI", self.N)
-        return _compat.load_ctypes_solver(s0.acados_ocp, "ocp",
+        return _compat.load_ctypes_solver(_compat.solver_ocp(s0), "ocp",
                                           self.build_info.directory / "acados_ocp.json")
 
     # --------------------------------------------------------------- iteration
@@ -953,6 +957,7 @@ class Engine:
         if field_ == "rti_phase":
             raise ValueError(f"rti_phase is managed by {type(self).__name__}: call "
                              f"preparation() and feedback()")
+        check_runtime_option(field_, value, self._nlp_solver_type)
         sqp, opts = self._nlp_solver_type == "SQP", self._sqp
         if field_ in _TOL_FIELDS:
             v = check_tolerance(field_, value)
@@ -991,10 +996,20 @@ class Engine:
         if sqp and field_ == "initialize_t_slacks" and value:
             raise UnsupportedOcpError("initialize_t_slacks is not supported in SQP mode: the "
                                       "loop does not initialize the slacks t at each solve")
-        if field_ == "step_length":
+        if field_ in ("step_length", "globalization_fixed_step_length"):  # (acados < / >= 0.4)
             opts.step_length = float(value)
         for s in self.solvers:
             s.options_set(field_, value)
+
+    def _check_x0_fixable(self) -> None:
+        """``solve_for_x0`` sets ``lbx = ubx = x0`` at stage 0, which needs stage 0 to bound
+        every state (as acados' own ``solve_for_x0``): a clear error instead of acados'."""
+        if not self._x0_all:
+            raise UnsupportedOcpError(
+                f"solve_for_x0: stage 0 bounds the states {self._idxbx_0.tolist()} "
+                f"(constraints.idxbx_0), not all {self.nx}: expected constraints.x0 to be "
+                f"set; or set the stage-0 bounds with set(0, 'lbx'/'ubx', ...) (shape "
+                f"({self._idxbx_0.size},)) and call solve()")
 
     def _set_user_params(self, i: int, stage: int, value, what: str) -> None:
         """The user's parameters ``(np,)`` of instance ``i`` at ``stage``."""
