@@ -323,7 +323,7 @@ def test_cython_and_ctypes_controllers_agree():
     assert abs(x[1]) < np.pi / 6  # the loop did something
 
 
-def test_x0_of_a_partially_bounded_stage_0_goes_through_acados_set():
+def test_solve_for_x0_refuses_a_partially_bounded_stage_0():
     """Stage 0 bounding only some states (``nbx_0 != nx``): ``solve_for_x0`` refuses with
     a clear error before acados (whose ``set`` would raise its dimension error)."""
     from l4acados.errors import UnsupportedOcpError
