@@ -585,21 +585,55 @@ int l4a_gp_replace_point(const long long *a, const double *xnew, const double *y
      3/2: k = (1 + c r) E, phi = -3 E;
      5/2: k = (1 + c r + 5/3 r^2) E, phi = -5/3 (1 + c r) E.
    phi holds -c r for the exp first; it is written with or without a Jacobian (the
-   caller's phi buffer is there for every Matern plan). */
+   caller's phi buffer is there for every Matern plan).
+   Matern 1/2 near a kernel point (r^2 < L4A_NEAR2 from the GEMM, whose r^2 has an
+   absolute error of a few ulp of |x~|^2 w, i.e. r wrong by ~1e-8 there): r is computed
+   again from the differences (near_r, from xht and qt), and phi is 0 there (r = 0: not
+   differentiable; 0 < r <= sqrt(L4A_NEAR2): that point's gradient term is added from
+   the differences by near_jacobian, not through the GEMM, where 1/r would cancel).
+   Returns whether any entry was near (Matern 1/2 only, else 0). */
+#define L4A_NEAR2 1e-6
+
+/* r = |x~_s - x~_m|_w of stage s and kernel point m (row m of qt: [w x~_m, -w/2, .]),
+   0 where the points are the same up to rounding (r^2 <= L4A_SAME2 (1 + |x~_s|_w^2):
+   there the direction of the difference is noise) */
+#define L4A_SAME2 1e-24
+static double near_r(const double *xht, const double *qt, int N, int d, size_t m, size_t s)
+{
+    const double *qm = qt + m * (size_t)(2 * d + 1);
+    double r2 = 0.0, x2 = 0.0;
+    int k;
+    for (k = 0; k < d; k++) {
+        double w = -2.0 * qm[d + k], x = xht[(size_t)k * N + s], t = x - qm[k] / w;
+        r2 += w * (t * t);
+        x2 += w * (x * x);
+    }
+    return r2 <= L4A_SAME2 * (1.0 + x2) ? 0.0 : sqrt(r2);
+}
+
 L4A_CLONES
-static void matern_kernel(double *restrict e, double *restrict phi, int ng, size_t m,
-                          int fam, const double *s2)
+static int matern_kernel(double *restrict e, double *restrict phi, int ng, size_t m,
+                         int fam, const double *s2, const double *xht, const double *qt,
+                         int N, int d)
 {
     const double c = fam == 1 ? 1.0 : fam == 2 ? 1.7320508075688772935 : 2.2360679774997896964;
     size_t i, all = (size_t)ng * m;
-    int g;
+    int g, near = 0;
     for (i = 0; i < all; i++) {
         double r2 = -2.0 * e[i], r;
+        near |= r2 < L4A_NEAR2;
         r2 = r2 > 0.0 ? r2 : 0.0;
         r = sqrt(r2);
         e[i] = r;
         phi[i] = -c * r;
     }
+    near = near && fam == 1;
+    if (near)
+        for (i = 0; i < all; i++)
+            if (e[i] * e[i] < L4A_NEAR2) {
+                e[i] = near_r(xht, qt, N, d, i / (size_t)N, i % (size_t)N);
+                phi[i] = -e[i];
+            }
     l4a_vexp(phi, (long long)all);
     for (g = 0; g < ng; g++) {
         double *eg = e + (size_t)g * m, *pg = phi + (size_t)g * m, sg = s2[g];
@@ -607,7 +641,7 @@ static void matern_kernel(double *restrict e, double *restrict phi, int ng, size
             for (i = 0; i < m; i++) {
                 double r = eg[i], ex = sg * pg[i];
                 eg[i] = ex;
-                pg[i] = r > 0.0 ? -ex / r : 0.0;
+                pg[i] = r * r >= L4A_NEAR2 ? -ex / r : 0.0;
             }
         } else if (fam == 2) {
             for (i = 0; i < m; i++) {
@@ -620,6 +654,33 @@ static void matern_kernel(double *restrict e, double *restrict phi, int ng, size
                 double r = eg[i], ex = sg * pg[i], p = 1.0 + c * r;
                 eg[i] = (p + (5.0 / 3.0) * (r * r)) * ex;
                 pg[i] = (-5.0 / 3.0) * p * ex;
+            }
+        }
+    }
+    return near;
+}
+
+/* Matern 1/2: the mean gradient's terms of the kernel points near a stage (those whose phi
+   matern_kernel set to 0), w (k/r)... from the differences: jac[s, g, index[k]] +=
+   w_gk phi alpha_gm (x~_sk - x~_mk), phi = -k/r (0 at r = 0); e holds the kernel values */
+static void near_jacobian(const double *e, const double *xht, const double *qt,
+                          const double *abt, const double *w, const long long *index,
+                          int ng, int n, int N, int d, int nz, double *jk)
+{
+    size_t m, s, q1 = (size_t)(2 * d + 1);
+    int k;
+    for (m = 0; m < (size_t)ng * n; m++) {
+        size_t g = m / (size_t)n;
+        double alpha = abt[g * (size_t)(1 + d) * n + m % (size_t)n];
+        for (s = 0; s < (size_t)N; s++) {
+            double r = near_r(xht, qt, N, d, m, s), f;
+            if (!(r * r < L4A_NEAR2) || r == 0.0)
+                continue;
+            f = -e[m * N + s] / r * alpha;
+            for (k = 0; k < d; k++) {
+                double wk = w[g * d + k];
+                double t = xht[(size_t)k * N + s] - qt[m * q1 + k] / wk;
+                jk[(s * ng + g) * nz + index[k]] += wk * f * t;
             }
         }
     }
@@ -690,7 +751,7 @@ int l4a_gp_predict(const long long *a, const double *f, const double *z)
     const double *s2 = (const double *)(intptr_t)a[29];
     double one = 1.0, zero = 0.0, min_var = f[0];
     char cn = 'N', cr = 'R', cl = 'L', ct = 'T';
-    int q1 = 2 * d + 1, ngn = ng * n, d1 = 1 + d, g, i, k;
+    int q1 = 2 * d + 1, ngn = ng * n, d1 = 1 + d, g, i, k, near = 0;
     size_t nv = (size_t)N * ng, nj = (size_t)N * ng * nz;
     double *value = out, *jk = out + nv, *cov = out + nv + nj;
 
@@ -707,7 +768,7 @@ int l4a_gp_predict(const long long *a, const double *f, const double *z)
     if (fam == 0)
         l4a_vexp(e, (long long)ngn * N);
     else
-        matern_kernel(e, phi, ng, (size_t)n * N, fam, s2);
+        near = matern_kernel(e, phi, ng, (size_t)n * N, fam, s2, xht, qt, N, d);
     for (g = 0; g < ng; g++)
         gemm(&cn, &cn, &N, &d1, &n, &one, e + (size_t)g * n * N, &N,
              abt + (size_t)g * d1 * n, &n, &zero, h + (size_t)g * d1 * N, &N);
@@ -734,6 +795,8 @@ int l4a_gp_predict(const long long *a, const double *f, const double *z)
             }
         }
     }
+    if (near && jac)
+        near_jacobian(e, xht, qt, abt, w, index, ng, n, N, d, nz, jk);
     if (!var)
         return any_nonfinite(z, (size_t)N * nz) | any_nonfinite(out, nv + (jac ? nj : 0));
     for (g = 0; g < ng; g++) {

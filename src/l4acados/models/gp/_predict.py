@@ -63,6 +63,12 @@ _SQRT3 = float(np.sqrt(3.0))
 _SQRT5 = float(np.sqrt(5.0))
 #: the kernels of the compiled whole prediction (``_native.l4a_gp_predict``), by its code
 _FUSED_FAMILY = {"rbf": 0, "matern12": 1, "matern32": 2, "matern52": 3}
+#: Matérn 1/2: below this ``r^2`` (the GEMM's) ``r`` is taken from the differences
+#: (``L4A_NEAR2`` of ``_native.l4a_gp_predict``)
+NEAR_R2 = 1e-6
+#: ... and ``r = 0`` (the same point up to rounding) where the differences give
+#: ``r^2 <= SAME_R2 (1 + |x~|^2_w)`` (``L4A_SAME2``)
+SAME_R2 = 1e-24
 
 
 @dataclass(frozen=True)
@@ -411,6 +417,7 @@ class Plan:
         s2 = self.s2[:, :, None]
         e3, p3 = e.reshape(ng, n, -1), phi.reshape(ng, n, -1)
         if fam == "matern12":
+            near = self._near_matern12(e, r)
             np.negative(r, out=e)
             np.exp(e, out=e)
             e3 *= s2
@@ -418,7 +425,8 @@ class Plan:
                 with np.errstate(divide="ignore", invalid="ignore"):
                     np.divide(e, r, out=phi)
                 phi *= -1.0
-                phi[r == 0.0] = 0.0  # not differentiable at r = 0: zero gradient there
+                if near is not None:  # their terms from the differences (run)
+                    phi[near] = 0.0
             return
         c = _SQRT3 if fam == "matern32" else _SQRT5
         np.multiply(r, -c, out=phi)
@@ -440,6 +448,43 @@ class Plan:
         if gradient:
             phi *= r
             phi *= -5.0 / 3.0
+
+    #: Matérn 1/2: the entries of ``e`` near a kernel point at the last kernel evaluation,
+    #: ``(rows, stages, r)`` (:meth:`_near_matern12`), or ``None``
+    near = None
+
+    def _near_matern12(self, r2: np.ndarray, r: np.ndarray) -> tuple | None:
+        r"""Matérn 1/2 near a kernel point: ``r`` again from the differences where the
+        GEMM's ``r2 (ng*n, N)`` is below ``NEAR_R2`` (its few-ulp error of
+        :math:`|\tilde x|^2 w` moves ``r`` by ~1e-8 there; the kernel is ``e^{-r}``); the
+        entries found (:attr:`near`), whose gradient terms :meth:`_near_jacobian` adds."""
+        self.near = None
+        rows, cols = np.nonzero(r2 < NEAR_R2)
+        if rows.size == 0:
+            return None
+        t, d = self.terms, self.imap.d
+        w = -2.0 * t.qt[rows, d:2 * d]  # (k, d)
+        xs = self.xht[:d, cols].T
+        diff = xs - t.qt[rows, :d] / w
+        rr = np.einsum("kd,kd->k", w * diff, diff)
+        rr[rr <= SAME_R2 * (1.0 + np.einsum("kd,kd->k", w * xs, xs))] = 0.0  # the same point
+        r[rows, cols] = np.sqrt(rr)
+        self.near = (rows, cols, diff)
+        return rows, cols
+
+    def _near_jacobian(self, jac: np.ndarray, k: np.ndarray) -> None:
+        r"""Add the gradient terms :math:`\phi\,\alpha_m (\tilde x_* - \tilde x_m)`
+        (times ``w``, through the input map) of the entries in :attr:`near` (their kernel
+        values ``k``) to ``jac`` (``phi = -k/r``, 0 at ``r = 0``)."""
+        rows, cols, diff = self.near
+        t = self.terms
+        ng, n = t.mean.shape[0], t.n
+        r = self.r[rows, cols]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            f = np.where(r > 0.0, -k / r, 0.0) * t.abt[rows // n, 0, rows % n]
+        tmp = np.zeros((ng, self.imap.d, self.N))
+        np.add.at(tmp, (rows // n, slice(None), cols), f[:, None] * diff)
+        jac += self._jacobian(tmp, np.zeros_like(jac))
 
     def run(self, z: np.ndarray, *, jacobian: bool, variance: bool, min_variance: float,
             noise: np.ndarray | None = None
@@ -471,7 +516,12 @@ class Plan:
         for args in self.gemm_h:
             _dgemm(*args)
         if asm is not False:
-            return self._run_compiled(jacobian, variance, min_variance, noise)
+            if rbf or self.near is None or not jacobian:
+                return self._run_compiled(jacobian, variance, min_variance, noise)
+            k_near = self.e[self.near[0], self.near[1]]  # (the solve overwrites e)
+            value, jac, cov = self._run_compiled(jacobian, variance, min_variance, noise)
+            self._near_jacobian(jac, k_near)
+            return value, jac, cov
         buf = np.zeros(nv + nj + (N * ng * ng if variance else 0))
         value = buf[:nv].reshape(N, ng)
         np.add(h[:, 0, :].T, t.mean, out=value)
@@ -490,6 +540,8 @@ class Plan:
             else:
                 np.subtract(tmp, hg[:, 1:, :], out=tmp)
             jac = self._jacobian(tmp, buf[nv:nv + nj].reshape(N, ng, nz))
+            if not rbf and self.near is not None:
+                self._near_jacobian(jac, self.e[self.near[0], self.near[1]])
         cov = None
         if variance:
             for args in self.trsm:
