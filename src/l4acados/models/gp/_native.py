@@ -661,19 +661,25 @@ static int matern_kernel(double *restrict e, double *restrict phi, int ng, size_
 }
 
 /* Matern 1/2: the mean gradient's terms of the kernel points near a stage (those whose phi
-   matern_kernel set to 0), w (k/r)... from the differences: jac[s, g, index[k]] +=
-   w_gk phi alpha_gm (x~_sk - x~_mk), phi = -k/r (0 at r = 0); e holds the kernel values */
+   matern_kernel set to 0) from the differences: jac[s, g, index[k]] +=
+   w_gk phi alpha_gm (x~_sk - x~_mk), phi = -k/r (0 at r = 0); e holds the kernel values
+   k = s2 exp(-r), so only entries with k >= s2 exp(-sqrt(L4A_NEAR2)) (one comparison)
+   are looked at */
 static void near_jacobian(const double *e, const double *xht, const double *qt,
                           const double *abt, const double *w, const long long *index,
-                          int ng, int n, int N, int d, int nz, double *jk)
+                          const double *s2, int ng, int n, int N, int d, int nz, double *jk)
 {
     size_t m, s, q1 = (size_t)(2 * d + 1);
     int k;
     for (m = 0; m < (size_t)ng * n; m++) {
         size_t g = m / (size_t)n;
         double alpha = abt[g * (size_t)(1 + d) * n + m % (size_t)n];
+        double kmin = 0.9989 * s2[g];  /* < exp(-1e-3) */
         for (s = 0; s < (size_t)N; s++) {
-            double r = near_r(xht, qt, N, d, m, s), f;
+            double r, f;
+            if (!(e[m * N + s] >= kmin))
+                continue;
+            r = near_r(xht, qt, N, d, m, s);
             if (!(r * r < L4A_NEAR2) || r == 0.0)
                 continue;
             f = -e[m * N + s] / r * alpha;
@@ -796,7 +802,7 @@ int l4a_gp_predict(const long long *a, const double *f, const double *z)
         }
     }
     if (near && jac)
-        near_jacobian(e, xht, qt, abt, w, index, ng, n, N, d, nz, jk);
+        near_jacobian(e, xht, qt, abt, w, index, s2, ng, n, N, d, nz, jk);
     if (!var)
         return any_nonfinite(z, (size_t)N * nz) | any_nonfinite(out, nv + (jac ? nj : 0));
     for (g = 0; g < ng; g++) {
