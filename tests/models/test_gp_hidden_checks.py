@@ -245,3 +245,73 @@ def test_online_from_more_points_than_max_equals_a_fresh_model():
     assert _rel(ev.value, mu) < 1e-9
     assert _rel(np.diagonal(ev.covariance, axis1=1, axis2=2), var) < 1e-9
     assert _rel(ev.jacobian, jac) < 1e-9
+
+
+# --- outputs coupled by the likelihood or the kernel (the generic path) ---------------------
+
+
+def _coupled_model(kind: str):
+    """Three outputs coupled by a rank-1 task noise (``"rank1"``, a from_batch_mvn model)
+    or by a multitask kernel (``"lcm"``, interleaved ``MultitaskMultivariateNormal``)."""
+    rng = np.random.default_rng(6)
+    x = torch.from_numpy(rng.uniform(-2, 2, (15, 3)))
+    y = torch.from_numpy(np.sin(x.numpy() @ rng.standard_normal((3, 3))))
+    lik = gpytorch.likelihoods.MultitaskGaussianLikelihood(num_tasks=3, rank=1).double()
+    lik.task_noise_covar_factor.data = torch.tensor([[0.1], [0.05], [-0.08]],
+                                                    dtype=torch.float64)
+    if kind == "rank1":
+        model, _ = F.make_gp("multitask", "rbf", n=15, ng=3)
+        model.likelihood = lik
+        model.set_train_data(x, y, strict=False)
+    else:
+        class LCM(gpytorch.models.ExactGP):
+            def __init__(self):
+                super().__init__(x, y, lik)
+                self.mean_module = gpytorch.means.MultitaskMean(
+                    gpytorch.means.ConstantMean(), num_tasks=3)
+                self.covar_module = gpytorch.kernels.MultitaskKernel(
+                    gpytorch.kernels.RBFKernel(), num_tasks=3, rank=1)
+
+            def forward(self, x):
+                return gpytorch.distributions.MultitaskMultivariateNormal(
+                    self.mean_module(x), self.covar_module(x))
+
+        model = LCM().double()
+    model.eval()
+    lik.eval()
+    return model, lik
+
+
+@pytest.mark.parametrize("kind", ["rank1", "lcm"])
+def test_coupled_outputs_give_gpytorch_full_output_covariance(kind):
+    """The covariance of the outputs at each stage is GPyTorch's ``ng x ng`` block,
+    off-diagonal entries included (it was the diagonal only: 0.002-0.01 dropped)."""
+    model, lik = _coupled_model(kind)
+    z = np.random.default_rng(1).uniform(-2, 2, (4, 3))
+    for noise in (False, True):
+        gp = GPyTorchResidualModel(model, lik, include_likelihood_noise=noise)
+        ev = gp.evaluate(z, covariance=True)
+        assert gp.path == "generic"
+        with torch.no_grad(), gpytorch.settings.fast_pred_var(False):
+            out = model(torch.from_numpy(z))
+            cov = (lik(out) if noise else out).covariance_matrix.numpy()
+        blocks = np.stack([cov[3 * i:3 * i + 3, 3 * i:3 * i + 3] for i in range(4)])
+        assert np.max(np.abs(blocks - np.einsum("nii->ni", blocks)[:, :, None] * np.eye(3))) \
+            > 1e-3  # the case it is for
+        np.testing.assert_allclose(ev.covariance, blocks, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(ev.value, out.mean.numpy(), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("interleaved", [True, False])
+def test_task_blocks_of_both_multitask_layouts(interleaved):
+    from l4acados.models.gp._structure import _task_blocks
+
+    n, g = 4, 3
+    a = torch.from_numpy(np.random.default_rng(2).standard_normal((n * g, n * g)))
+    cov = a @ a.T + torch.eye(n * g, dtype=torch.float64)
+    dist = gpytorch.distributions.MultitaskMultivariateNormal(
+        torch.zeros(n, g, dtype=torch.float64), cov, interleaved=interleaved)
+    c = cov.numpy()
+    want = np.stack([c[i * g:(i + 1) * g, i * g:(i + 1) * g] if interleaved
+                     else c[i::n, i::n] for i in range(n)])
+    np.testing.assert_array_equal(_task_blocks(dist).numpy(), want)

@@ -15,8 +15,9 @@ One call returns, for all ``N`` stages at once,
 
 - ``value (N, ng)``: the posterior mean :math:`\mu_j(f_k)`;
 - ``jacobian (N, ng, nz)``: the Jacobian of the posterior mean;
-- ``covariance (N, ng, ng)``: the predictive covariance, diagonal (independent outputs).
-  By default this is the posterior covariance of the *latent* :math:`g` (the paper's
+- ``covariance (N, ng, ng)``: the predictive covariance, diagonal (independent outputs;
+  on the generic path a multitask model whose likelihood (``rank > 0``) or kernel couples
+  the outputs gives GPyTorch's full ``ng x ng`` block at each stage). By default this is the posterior covariance of the *latent* :math:`g` (the paper's
   :math:`\Sigma^d` in zoGPMPC); ``include_likelihood_noise=True`` adds the likelihood
   noise :math:`\sigma_{n,j}^2`, i.e. the covariance of a noisy measurement of ``g``.
 
@@ -560,7 +561,9 @@ class GPyTorchResidualModel(ResidualModel):
         if jacobian:
             jac = self._selector.chain(jac_f) if self._selector is not None else jac_f
         cov = None
-        if covariance:
+        if covariance and var.ndim == 3:  # multitask: GPyTorch's blocks (N, ng, ng)
+            cov = np.ascontiguousarray(var)
+        elif covariance:
             cov = np.zeros((n, ng, ng))
             cov.reshape(n, ng * ng)[:, ::ng + 1] = var
         return ResidualEvaluation(mean, jac, cov)

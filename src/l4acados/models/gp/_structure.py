@@ -452,7 +452,11 @@ class GPyTorchGP:
     def posterior(self, feats: np.ndarray, *, jacobian: bool, variance: bool,
                   include_noise: bool, max_cholesky_size: int
                   ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-        """Mean ``(N, ng)``, mean Jacobian ``(N, ng, nf)``, variance ``(N, ng)``, float64.
+        """Mean ``(N, ng)``, mean Jacobian ``(N, ng, nf)``, variance ``(N, ng)``, float64;
+        for the ``multitask`` layout the variance is the full covariance of the outputs
+        at each point, ``(N, ng, ng)`` (a likelihood with ``rank > 0`` or a kernel that
+        couples the tasks gives off-diagonal entries; the other layouts are independent
+        models).
 
         Values, variances and GPyTorch's caches come from a pass without autograd: with
         inputs that require grad GPyTorch does not zero the self-distances on the kernel
@@ -469,7 +473,8 @@ class GPyTorchGP:
                     means.append(self._columns(out.mean))
                     if variance:
                         dist = lik(out) if include_noise else out
-                        variances.append(self._columns(dist.variance))
+                        variances.append(_task_blocks(dist) if self.layout == "multitask"
+                                         else self._columns(dist.variance))
                 if jacobian:
                     with torch.enable_grad(), gpytorch.settings.skip_posterior_variances(True):
                         x = torch.tensor(feats, dtype=self.dtype, requires_grad=True)
@@ -484,7 +489,7 @@ class GPyTorchGP:
             return torch.cat(parts, dim=1).detach().to(torch.float64).numpy()
 
         return (cat(means), cat(jacs) if jacobian else None,
-                cat(variances) if variance else None)
+                cat(variances) if variance else None)  # (multitask: one model, (N, ng, ng))
 
     def _model_input(self, m: ExactGP, x: torch.Tensor) -> torch.Tensor:
         if self.layout == "batch" and m.train_inputs is not None and m.train_inputs[0].dim() == 3:
@@ -498,6 +503,18 @@ class GPyTorchGP:
         if self.layout == "batch":
             return t.reshape(self.ng, -1).T
         return t.reshape(-1, 1)
+
+
+def _task_blocks(dist: Any) -> torch.Tensor:
+    """The ``(N, ng, ng)`` covariance of the tasks at each of the ``N`` points of a
+    ``MultitaskMultivariateNormal`` (interleaved or not)."""
+    n, g = dist.mean.shape[-2], dist.mean.shape[-1]
+    cov = dist.covariance_matrix
+    if getattr(dist, "_interleaved", True):
+        blocks = cov.reshape(n, g, n, g).diagonal(dim1=0, dim2=2)  # (g, g, N)
+    else:
+        blocks = cov.reshape(g, n, g, n).diagonal(dim1=1, dim2=3)
+    return blocks.permute(2, 0, 1).contiguous()
 
 
 class _Snapshot:
