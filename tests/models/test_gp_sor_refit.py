@@ -133,7 +133,7 @@ def test_model_moves_its_inducing_points_in_place(variance):
     zs = [rng.uniform(-2, 2, (8, 3)) for _ in range(4)]
     gp.evaluate(zs[0])
     post = gp._sor
-    for z_prev, z in zip(zs, zs[1:]):
+    for z_prev, z in zip(zs, zs[1:], strict=False):
         gp.evaluate(z_prev, covariance=True)
         gp.on_new_sampling_time()  # the inducing points move along z_prev
         got = gp.evaluate(z, covariance=True)

@@ -17,8 +17,9 @@ One call returns, for all ``N`` stages at once,
 - ``jacobian (N, ng, nz)``: the Jacobian of the posterior mean;
 - ``covariance (N, ng, ng)``: the predictive covariance, diagonal (independent outputs;
   on the generic path a multitask model whose likelihood (``rank > 0``) or kernel couples
-  the outputs gives GPyTorch's full ``ng x ng`` block at each stage). By default this is the posterior covariance of the *latent* :math:`g` (the paper's
-  :math:`\Sigma^d` in zoGPMPC); ``include_likelihood_noise=True`` adds the likelihood
+  the outputs gives GPyTorch's full ``ng x ng`` block at each stage). By default this is
+  the posterior covariance of the *latent* :math:`g` (the paper's :math:`\Sigma^d` in
+  zoGPMPC); ``include_likelihood_noise=True`` adds the likelihood
   noise :math:`\sigma_{n,j}^2`, i.e. the covariance of a noisy measurement of ``g``.
 
 **Paths.** ``path="fast"``: closed-form mean, analytic mean Jacobian and variance in
