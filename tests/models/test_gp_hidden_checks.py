@@ -63,13 +63,19 @@ def _matern12_direct(model, lik, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return mu, jac
 
 
-@pytest.mark.parametrize("native", [True, False], ids=["compiled", "numpy"])
-def test_matern12_at_and_near_training_points(native, monkeypatch):
+@pytest.mark.parametrize("version", ["compiled", "assembly", "numpy"])
+def test_matern12_at_and_near_training_points(version, monkeypatch):
     """At a training point (r = 0) and 1e-7 / 1e-4 away from one: value and variance equal
     GPyTorch's to 1e-12 (they were 1e-8 off), the Jacobian equals the textbook one from
-    the differences to 1e-9 (it was off by up to its size at 1e-12, 5e-4 at 1e-7)."""
-    if not native:
+    the differences to 1e-9 (it was off by up to its size at 1e-12, 5e-4 at 1e-7).
+    ``compiled``: the whole prediction in C; ``assembly``: without scipy's BLAS entry
+    points (numpy kernel, compiled assembly); ``numpy``: ``L4ACADOS_GP_NATIVE=0``."""
+    if version == "numpy":
         monkeypatch.setenv("L4ACADOS_GP_NATIVE", "0")
+    elif _native.library() is None:
+        pytest.skip("no C compiler: only the numpy version")
+    elif version == "assembly":
+        monkeypatch.setitem(_native._state, "blas", None)
     model, lik = F.make_gp("multitask", "matern12", n=12, ng=2)
     x = model.train_inputs[0].numpy()
     z = np.concatenate([x[:3], x[3:5] + 1e-7, x[5:7] - 1e-4, [[0.3, -0.2, 0.1]]])
@@ -79,7 +85,9 @@ def test_matern12_at_and_near_training_points(native, monkeypatch):
     gp = GPyTorchResidualModel(model, lik, path="fast")
     for _call in ("first", "quick"):
         ev = gp.evaluate(z, covariance=True)
-        assert gp.path == "fast"
+        plan = gp._exact._plans[z.shape[0]]
+        assert gp.path == "fast" and (plan.fused is not None) == (version == "compiled")
+        assert (plan.asm is not False) == (version != "numpy")
         assert _rel(ev.value, mu_ref) < 1e-12
         assert _rel(np.diagonal(ev.covariance, axis1=1, axis2=2), var_ref) < 1e-12
         assert _rel(ev.jacobian, jac_direct) < 1e-9
