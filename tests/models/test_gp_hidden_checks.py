@@ -323,3 +323,49 @@ def test_task_blocks_of_both_multitask_layouts(interleaved):
     want = np.stack([c[i * g:(i + 1) * g, i * g:(i + 1) * g] if interleaved
                      else c[i::n, i::n] for i in range(n)])
     np.testing.assert_array_equal(_task_blocks(dist).numpy(), want)
+
+
+# --- the closed form's probe at small output scales -----------------------------------------
+
+
+def _scaled_forward_model(outputscale: float, factor: float, dtype=torch.float64):
+    """A batch GP whose forward multiplies the prior covariance by ``factor`` (not the
+    closed form unless ``factor == 1``), with a small output scale."""
+    model, lik = F.make_gp("batch", "rbf", n=10, ng=2)
+    model.covar_module.outputscale = torch.full((2,), outputscale, dtype=torch.float64)
+    cls = type(model)
+
+    class Scaled(cls):
+        def forward(self, x):
+            mvn = super().forward(x)
+            return gpytorch.distributions.MultivariateNormal(
+                mvn.mean, mvn.lazy_covariance_matrix * factor)
+
+    model.__class__ = Scaled
+    return model.to(dtype), lik.to(dtype)
+
+
+def test_probe_sees_a_changed_forward_at_a_small_output_scale():
+    """With an output scale of 1e-6 a forward that scales the prior covariance by 1.0001
+    passed the probe (an absolute floor of 1e-9 in its tolerance) and the fast path was
+    1e-4 off GPyTorch's variance: now the generic path, equal to GPyTorch."""
+    model, lik = _scaled_forward_model(1e-6, 1.0001)
+    z = np.random.default_rng(1).uniform(-2, 2, (4, 3))
+    gp = GPyTorchResidualModel(model, lik)
+    ev = gp.evaluate(z, covariance=True)
+    assert gp.path == "generic"
+    mu, var = F.gpytorch_predict(model, lik, z)
+    assert _rel(ev.value, mu) < 1e-12
+    assert _rel(np.diagonal(ev.covariance, axis1=1, axis2=2), var) < 1e-12
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["f64", "f32"])
+def test_probe_keeps_the_fast_path_for_tiny_output_scales(dtype):
+    """A plain model with an output scale of 1e-8 (below float32's min_variance, which
+    clamps GPyTorch's ``.variance``: the noise is read from the covariances' diagonals)
+    stays on the fast path."""
+    model, lik = _scaled_forward_model(1e-8, 1.0, dtype)
+    lik.noise = torch.full_like(lik.noise, 3e-4)  # (min_variance 1e-6 is not small to it)
+    gp = GPyTorchResidualModel(model, lik)
+    gp.evaluate(np.zeros((2, 3)), covariance=True)
+    assert gp.path == "fast"

@@ -404,9 +404,17 @@ class GPyTorchGP:
         cov = cf.kernel.gram(x)
         mean = np.repeat(cf.mean[:, None], x.shape[0], axis=1)
         tol = 1e-9 if self.dtype == torch.float64 else 1e-4
-        scale = max(1.0, float(np.max(np.abs(cov))), float(np.max(np.abs(mean))))
-        for what, ours, theirs in (("prior mean", mean, mean_g), ("prior covariance", cov, cov_g),
-                                   ("likelihood noise", cf.noise, noise_g)):
+
+        def size(a: np.ndarray) -> float:
+            return float(np.max(np.abs(a))) if a.size else 0.0
+
+        # relative to each quantity's own size (an absolute floor let a forward that scales
+        # a small prior covariance pass); the noise, read as a difference of variances, to
+        # the prior's size too
+        for what, ours, theirs, scale in (
+                ("prior mean", mean, mean_g, size(mean_g)),
+                ("prior covariance", cov, cov_g, size(cov_g)),
+                ("likelihood noise", cf.noise, noise_g, max(size(noise_g), size(cov_g)))):
             if ours.shape != theirs.shape or not np.allclose(ours, theirs, rtol=tol,
                                                              atol=tol * scale):
                 raise Unsupported(f"GPyTorch's {what} differs from the closed form (the "
@@ -421,7 +429,9 @@ class GPyTorchGP:
                 noisy = lik(prior)
                 mean = prior.mean.to(torch.float64)
                 cov = prior.covariance_matrix.to(torch.float64)
-                dvar = (noisy.variance - prior.variance).to(torch.float64)
+                # (the covariances' diagonals: .variance is clamped at GPyTorch's
+                # min_variance, which a small prior variance would read as less noise)
+                dvar = (_diagonal(noisy) - _diagonal(prior)).to(torch.float64)
                 p = x.shape[0]
                 if self.layout == "multitask":
                     g = self.ng
@@ -503,6 +513,18 @@ class GPyTorchGP:
         if self.layout == "batch":
             return t.reshape(self.ng, -1).T
         return t.reshape(-1, 1)
+
+
+def _diagonal(dist: Any) -> torch.Tensor:
+    """The unclamped variances of a distribution, shaped as its mean (``(P, g)`` for a
+    ``MultitaskMultivariateNormal``, interleaved or not)."""
+    diag = dist.covariance_matrix.diagonal(dim1=-2, dim2=-1)
+    if isinstance(dist, gpytorch.distributions.MultitaskMultivariateNormal):
+        p, g = dist.mean.shape[-2], dist.mean.shape[-1]
+        if getattr(dist, "_interleaved", True):
+            return diag.reshape(p, g)
+        return diag.reshape(g, p).T
+    return diag.reshape(dist.mean.shape)
 
 
 def _task_blocks(dist: Any) -> torch.Tensor:
