@@ -404,9 +404,17 @@ class GPyTorchGP:
         cov = cf.kernel.gram(x)
         mean = np.repeat(cf.mean[:, None], x.shape[0], axis=1)
         tol = 1e-9 if self.dtype == torch.float64 else 1e-4
-        scale = max(1.0, float(np.max(np.abs(cov))), float(np.max(np.abs(mean))))
-        for what, ours, theirs in (("prior mean", mean, mean_g), ("prior covariance", cov, cov_g),
-                                   ("likelihood noise", cf.noise, noise_g)):
+
+        def size(a: np.ndarray) -> float:
+            return float(np.max(np.abs(a))) if a.size else 0.0
+
+        # relative to each quantity's own size (an absolute floor let a forward that scales
+        # a small prior covariance pass); the noise, read as a difference of variances, to
+        # the prior's size too
+        for what, ours, theirs, scale in (
+                ("prior mean", mean, mean_g, size(mean_g)),
+                ("prior covariance", cov, cov_g, size(cov_g)),
+                ("likelihood noise", cf.noise, noise_g, max(size(noise_g), size(cov_g)))):
             if ours.shape != theirs.shape or not np.allclose(ours, theirs, rtol=tol,
                                                              atol=tol * scale):
                 raise Unsupported(f"GPyTorch's {what} differs from the closed form (the "
@@ -421,7 +429,9 @@ class GPyTorchGP:
                 noisy = lik(prior)
                 mean = prior.mean.to(torch.float64)
                 cov = prior.covariance_matrix.to(torch.float64)
-                dvar = (noisy.variance - prior.variance).to(torch.float64)
+                # (the covariances' diagonals: .variance is clamped at GPyTorch's
+                # min_variance, which a small prior variance would read as less noise)
+                dvar = (_diagonal(noisy) - _diagonal(prior)).to(torch.float64)
                 p = x.shape[0]
                 if self.layout == "multitask":
                     g = self.ng
@@ -452,7 +462,11 @@ class GPyTorchGP:
     def posterior(self, feats: np.ndarray, *, jacobian: bool, variance: bool,
                   include_noise: bool, max_cholesky_size: int
                   ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-        """Mean ``(N, ng)``, mean Jacobian ``(N, ng, nf)``, variance ``(N, ng)``, float64.
+        """Mean ``(N, ng)``, mean Jacobian ``(N, ng, nf)``, variance ``(N, ng)``, float64;
+        for the ``multitask`` layout the variance is the full covariance of the outputs
+        at each point, ``(N, ng, ng)`` (a likelihood with ``rank > 0`` or a kernel that
+        couples the tasks gives off-diagonal entries; the other layouts are independent
+        models).
 
         Values, variances and GPyTorch's caches come from a pass without autograd: with
         inputs that require grad GPyTorch does not zero the self-distances on the kernel
@@ -469,7 +483,8 @@ class GPyTorchGP:
                     means.append(self._columns(out.mean))
                     if variance:
                         dist = lik(out) if include_noise else out
-                        variances.append(self._columns(dist.variance))
+                        variances.append(_task_blocks(dist) if self.layout == "multitask"
+                                         else self._columns(dist.variance))
                 if jacobian:
                     with torch.enable_grad(), gpytorch.settings.skip_posterior_variances(True):
                         x = torch.tensor(feats, dtype=self.dtype, requires_grad=True)
@@ -484,7 +499,7 @@ class GPyTorchGP:
             return torch.cat(parts, dim=1).detach().to(torch.float64).numpy()
 
         return (cat(means), cat(jacs) if jacobian else None,
-                cat(variances) if variance else None)
+                cat(variances) if variance else None)  # (multitask: one model, (N, ng, ng))
 
     def _model_input(self, m: ExactGP, x: torch.Tensor) -> torch.Tensor:
         if self.layout == "batch" and m.train_inputs is not None and m.train_inputs[0].dim() == 3:
@@ -498,6 +513,30 @@ class GPyTorchGP:
         if self.layout == "batch":
             return t.reshape(self.ng, -1).T
         return t.reshape(-1, 1)
+
+
+def _diagonal(dist: Any) -> torch.Tensor:
+    """The unclamped variances of a distribution, shaped as its mean (``(P, g)`` for a
+    ``MultitaskMultivariateNormal``, interleaved or not)."""
+    diag = dist.covariance_matrix.diagonal(dim1=-2, dim2=-1)
+    if isinstance(dist, gpytorch.distributions.MultitaskMultivariateNormal):
+        p, g = dist.mean.shape[-2], dist.mean.shape[-1]
+        if getattr(dist, "_interleaved", True):
+            return diag.reshape(p, g)
+        return diag.reshape(g, p).T
+    return diag.reshape(dist.mean.shape)
+
+
+def _task_blocks(dist: Any) -> torch.Tensor:
+    """The ``(N, ng, ng)`` covariance of the tasks at each of the ``N`` points of a
+    ``MultitaskMultivariateNormal`` (interleaved or not)."""
+    n, g = dist.mean.shape[-2], dist.mean.shape[-1]
+    cov = dist.covariance_matrix
+    if getattr(dist, "_interleaved", True):
+        blocks = cov.reshape(n, g, n, g).diagonal(dim1=0, dim2=2)  # (g, g, N)
+    else:
+        blocks = cov.reshape(g, n, g, n).diagonal(dim1=1, dim2=3)
+    return blocks.permute(2, 0, 1).contiguous()
 
 
 class _Snapshot:
