@@ -16,9 +16,10 @@ buffers) runs once, timed (``blas_cold``: with the caches as acados' phases and 
 of the step left them), then the call itself (``gp_call``, now after its factors were
 just read). ``floor`` is the row's step with the call replaced by its BLAS work, over the
 nominal step: ``(step_cpu - gp_call) / nominal step_cpu`` (the BLAS work stays in), the
-step time the row would have if everything but its BLAS calls cost nothing; ``actual``
-the row's step without the extra BLAS work, ``(step_cpu - blas_cold) / nominal``. Both
-from the same run.
+step time the row would have if the GP call cost only its own BLAS calls, the rest of the
+step (acados, hook, packing) as measured; ``actual`` the row's step without the extra
+BLAS work, ``(step_cpu - blas_cold) / nominal``. Medians over the steps, per round against
+that round's nominal row.
 
 Writes ``benchmarks/results/bench_gp_race_profile.json``.
 
