@@ -517,14 +517,10 @@ class GPyTorchGP:
 
 def _diagonal(dist: Any) -> torch.Tensor:
     """The unclamped variances of a distribution, shaped as its mean (``(P, g)`` for a
-    ``MultitaskMultivariateNormal``, interleaved or not)."""
-    diag = dist.covariance_matrix.diagonal(dim1=-2, dim2=-1)
+    ``MultitaskMultivariateNormal``: the diagonals of :func:`_task_blocks`)."""
     if isinstance(dist, gpytorch.distributions.MultitaskMultivariateNormal):
-        p, g = dist.mean.shape[-2], dist.mean.shape[-1]
-        if getattr(dist, "_interleaved", True):
-            return diag.reshape(p, g)
-        return diag.reshape(g, p).T
-    return diag.reshape(dist.mean.shape)
+        return _task_blocks(dist).diagonal(dim1=-2, dim2=-1)
+    return dist.covariance_matrix.diagonal(dim1=-2, dim2=-1).reshape(dist.mean.shape)
 
 
 def _task_blocks(dist: Any) -> torch.Tensor:
