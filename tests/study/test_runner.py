@@ -254,7 +254,7 @@ def test_calibration_known_values():
     from l4acados.study.stats import calibration, z_scores
 
     c = calibration(np.array([-2.0, -1.0, 0.0, 1.0, 3.0, np.nan, np.inf]))
-    assert c["n"] == 5 and c["mean"] == pytest.approx(0.2)
+    assert c["n"] == 5 and c["n_nonfinite"] == 2 and c["mean"] == pytest.approx(0.2)
     assert c["std"] == pytest.approx(np.sqrt(14.8 / 4)) and c["rms"] == pytest.approx(np.sqrt(3))
     assert c["coverage"] == pytest.approx({"95": 0.6, "99": 0.8})
     assert c["coverage_se"]["95"] == pytest.approx(np.sqrt(0.95 * 0.05 / 5))

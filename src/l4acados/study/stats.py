@@ -104,14 +104,15 @@ def calibration(z: np.ndarray, levels: Sequence[float] = (0.95, 0.99)) -> dict[s
     """Calibration of the z-scores ``z: (n,)`` (module docstring): ``n``, ``mean``,
     ``std`` (sample), ``rms``, and per level ``c`` (keys ``"95"``, ``"99"``, ...) the
     ``coverage`` of ``|z| <= Φ⁻¹((1+c)/2)`` with its binomial ``coverage_se``.
-    Non-finite scores are left out."""
+    Non-finite scores are left out of all of these and counted in ``n_nonfinite``."""
     from scipy.stats import norm
 
     zz = np.asarray(z, dtype=float).ravel()
-    zz = zz[np.isfinite(zz)]
+    finite = np.isfinite(zz)
+    zz = zz[finite]
     n = int(zz.size)
     out: dict[str, Any] = {
-        "n": n, "mean": float(np.mean(zz)) if n else math.nan,
+        "n": n, "n_nonfinite": int(finite.size - n), "mean": float(np.mean(zz)) if n else math.nan,
         "std": float(np.std(zz, ddof=1)) if n > 1 else math.nan,
         "rms": float(np.sqrt(np.mean(zz ** 2))) if n else math.nan,
         "coverage": {}, "coverage_se": {}}
