@@ -389,11 +389,13 @@ class Engine:
 
     @residual_model.setter
     def residual_model(self, model: ResidualModel | None) -> None:
+        check_model(model)
         if (model is None) != (self._dyn.model is None):
             raise ValueError("residual_model: a controller built with (without) a model "
                              "takes another model (None) only")
-        if model is not None:
+        if model is not None:  # as at construction: widths against z and B
             check_B(self.B, self.nx, model)
+            check_model_dimensions(model, self.nz, self.ng)
         self._dyn.model = model
         self._plan()
 
