@@ -144,7 +144,15 @@ latent and the noise part, and what each part alone covers):
   δ 99.9 %: the converged lengthscales give δ more latent variance); a second data round
   with the new bound (68 identification + 68 zoGPMPC points, seeds 0 and 1: on the next
   closed loop ω 97.6 / 99.7 %, δ 99.1 %; on the held-out identification run β, ω, δ 70-81
-  %). Earlier rounds: leave-one-out hyperparameters, a linear mean, an affine fit plus GP,
+  %); outputscale and noise of each output scaled together by the maximum of the
+  block cross-validation likelihood over that common scale (5 contiguous blocks of the
+  data, the posterior mean unchanged, GPML Sec. 5.4.2's closed form for left-out blocks;
+  tried 2026-12-25, 5 seeds): factors 0.36-2.1 on the nominal-data row, whose closed loop
+  went to v / β / ω / δ 75.9 / 73.4 / 52.0 / 75.5 % (was 97.2 / 87.2 / 75.4 / 43.8: δ
+  better, the others worse, as the data's own blocks say the GP is over-dispersed in
+  v, β, ω where the closed loop finds it over-confident), the excited rows 0.70-1.33,
+  their coverage within 2.4 points of before. Earlier rounds: leave-one-out
+  hyperparameters, a linear mean, an affine fit plus GP,
   the second data round with the old bound (β, ω 100 %; 136 closed-loop points alone: β, ω
   75-80 %), half the excitation (``--excitation 0.025``, 3 seeds: δ 75 %, β 100 %).
 - The row with data from the nominal run is not calibrated (without the prior: v / β / ω /
