@@ -10,8 +10,6 @@ inverse factor is carried along instead of recomputed.
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
 from threadpoolctl import threadpool_info, threadpool_limits
@@ -361,23 +359,19 @@ def _fused_or_skip():
     return _native
 
 
-EXP_LOOPS = {"avx2-table-free": 2, "avx2": 1, "portable": 0}  #: l4a_vexp_select's kinds
-
-
-@pytest.fixture(params=list(EXP_LOOPS))
+@pytest.fixture(params=["avx2", "portable"])
 def exp_loop(request):
-    """``l4a_vexp`` on one of its loops (``l4a_vexp_select``): the AVX2 + FMA ones (table
-    and gather, or table-free; skipped where the build or the CPU has none) or the portable
-    one; the choice by the CPU restored afterwards."""
+    """``l4a_vexp`` on one of its two loops (``l4a_vexp_select``): the AVX2 + FMA one
+    (skipped where the build or the CPU has none) or the portable one; the choice by the
+    CPU restored afterwards."""
     native = _fused_or_skip()
     lib = native.library()
-    kind = EXP_LOOPS[request.param]
-    lib.l4a_vexp_select(kind)
+    lib.l4a_vexp_select(1 if request.param == "avx2" else 0)
     taken = lib.l4a_vexp_select(-1)
     lib.l4a_vexp_select(taken)
     try:
-        if taken != kind:
-            pytest.skip(f"no {request.param} exp loop on this build or CPU")
+        if request.param == "avx2" and taken != 1:
+            pytest.skip("no AVX2 + FMA loop on this build or CPU")
         yield native
     finally:
         lib.l4a_vexp_select(-1)
@@ -408,36 +402,24 @@ def test_compiled_exp_matches_numpy_to_two_ulp(exp_loop):
         np.testing.assert_allclose(e, np.exp(np.linspace(-3.0, 2.0, m)), rtol=3e-16)
 
 
-def test_the_exp_loops_agree_to_four_ulp_and_the_cpu_chooses_one():
-    """The AVX2 + FMA table loop differs from the portable one only in the rounding of its
-    fused operations (the same reduction, table and polynomial); the table-free loop is
-    within 2 ulp of exp as they are. Without a selection the CPU chooses (the table-free
-    loop on AMD CPUs with AVX2 + FMA), the same loop at every call."""
+def test_the_two_exp_loops_agree_to_two_ulp():
+    """The AVX2 + FMA loop differs from the portable one only in the rounding of its
+    fused operations (the same reduction, table and polynomial)."""
     native = _fused_or_skip()
     lib = native.library()
     x = np.random.default_rng(4).uniform(-700.0, 700.0, 100_003)
-    out = {}
+    out = []
     try:
-        for kind in (0, 1, 2):
+        for kind in (0, 1):
             lib.l4a_vexp_select(kind)
-            if lib.l4a_vexp_select(kind) != kind:
-                continue  # not on this build or CPU
+            if kind == 1 and lib.l4a_vexp_select(1) != 1:
+                pytest.skip("no AVX2 + FMA loop on this build or CPU")
             e = x.copy()
             lib.l4a_vexp(native.address(e), e.size)
-            out[kind] = e
-        lib.l4a_vexp_select(-1)
-        chosen = lib.l4a_vexp_select(-1)
+            out.append(e)
     finally:
         lib.l4a_vexp_select(-1)
-    eps = np.finfo(float).eps
-    for kind, e in out.items():
-        assert np.max(np.abs(e - out[0]) / out[0]) <= (2.0 if kind == 1 else 4.0) * eps, kind
-    if len(out) == 3 and os.path.exists("/proc/cpuinfo"):  # (Linux: the vendor read here)
-        with open("/proc/cpuinfo") as fh:
-            amd = "AuthenticAMD" in fh.read()
-        assert chosen == (2 if amd else 1)
-    elif len(out) < 3:
-        assert chosen == max(out)
+    assert np.max(np.abs(out[0] - out[1]) / out[0]) <= 2.0 * np.finfo(float).eps
 
 
 @pytest.mark.parametrize("family", ["rbf", "matern12", "matern32", "matern52"])

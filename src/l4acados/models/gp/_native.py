@@ -410,82 +410,14 @@ static void vexp_avx2(double *restrict e, long long m, const double *restrict T)
     if (i < m)
         vexp_loop(e + i, m - i, T);
 }
-
-/* vexp_loop's bounds on four entries at a time without a table: k = round(x / ln2)
-   (Cody-Waite, ln2 in two parts, |r| <= ln2/2), exp(x) = 2^k exp(r), exp(r) by its Taylor
-   polynomial of degree 13 (truncation below 5e-18 relative) by Estrin's scheme; about
-   2 ulp from exp, as the table loops. Twice the multiply-adds of vexp_avx2 and no gather:
-   faster where a gather is slow (AMD Zen 3: 15-18 % less time per exp than vexp_avx2,
-   measured); not measured on other CPUs, which keep vexp_avx2 (l4a_vexp takes this loop
-   on AMD CPUs only: a choice by the CPU, not by timing, so that a machine always gets
-   the same loop and the same bits). */
-__attribute__((target("avx2,fma")))
-static void vexp_poly_avx2(double *restrict e, long long m, const double *restrict T)
-{
-    const __m256d l2e = _mm256_set1_pd(1.4426950408889634074);
-    const __m256d shift = _mm256_set1_pd(6755399441055744.0);
-    const __m256d l2hi = _mm256_set1_pd(6.93147180369123816490e-01);
-    const __m256d l2lo = _mm256_set1_pd(1.90821492927058770002e-10);
-    const __m256d lo = _mm256_set1_pd(-708.0), hi = _mm256_set1_pd(709.0);
-    const __m256d one = _mm256_set1_pd(1.0), inf = _mm256_set1_pd(INFINITY);
-    const __m256d c2 = _mm256_set1_pd(1.0 / 2), c3 = _mm256_set1_pd(1.0 / 6);
-    const __m256d c4 = _mm256_set1_pd(1.0 / 24), c5 = _mm256_set1_pd(1.0 / 120);
-    const __m256d c6 = _mm256_set1_pd(1.0 / 720), c7 = _mm256_set1_pd(1.0 / 5040);
-    const __m256d c8 = _mm256_set1_pd(1.0 / 40320), c9 = _mm256_set1_pd(1.0 / 362880);
-    const __m256d c10 = _mm256_set1_pd(1.0 / 3628800), c11 = _mm256_set1_pd(1.0 / 39916800);
-    const __m256d c12 = _mm256_set1_pd(1.0 / 479001600);
-    const __m256d c13 = _mm256_set1_pd(1.0 / 6227020800);
-    const __m256i shift_bits = _mm256_set1_epi64x(0x4338000000000000LL);
-    const __m256i bias = _mm256_set1_epi64x(1023LL);
-    long long i;
-    for (i = 0; i + 4 <= m; i += 4) {
-        __m256d x = _mm256_loadu_pd(e + i);
-        __m256d xc = _mm256_min_pd(hi, _mm256_max_pd(lo, x));
-        __m256d t = _mm256_fmadd_pd(xc, l2e, shift);
-        __m256d k = _mm256_sub_pd(t, shift);
-        __m256d r = _mm256_fnmadd_pd(k, l2lo, _mm256_fnmadd_pd(k, l2hi, xc));
-        __m256i ki = _mm256_sub_epi64(_mm256_castpd_si256(t), shift_bits);
-        __m256d r2 = _mm256_mul_pd(r, r), r4 = _mm256_mul_pd(r2, r2);
-        __m256d r8 = _mm256_mul_pd(r4, r4);
-        __m256d p01 = _mm256_add_pd(r, one), p23 = _mm256_fmadd_pd(r, c3, c2);
-        __m256d p45 = _mm256_fmadd_pd(r, c5, c4), p67 = _mm256_fmadd_pd(r, c7, c6);
-        __m256d p89 = _mm256_fmadd_pd(r, c9, c8), pab = _mm256_fmadd_pd(r, c11, c10);
-        __m256d pcd = _mm256_fmadd_pd(r, c13, c12);
-        __m256d q0 = _mm256_fmadd_pd(r2, p23, p01), q1 = _mm256_fmadd_pd(r2, p67, p45);
-        __m256d q2 = _mm256_fmadd_pd(r2, pab, p89);
-        __m256d s0 = _mm256_fmadd_pd(r4, q1, q0), s1 = _mm256_fmadd_pd(r4, pcd, q2);
-        __m256d p = _mm256_fmadd_pd(r8, s1, s0);
-        /* 2^k in the exponent bits: k >= -1022 here (x >= -708), so k + 1023 >= 1 */
-        __m256i ex = _mm256_slli_epi64(_mm256_add_epi64(ki, bias), 52);
-        __m256d y = _mm256_mul_pd(p, _mm256_castsi256_pd(ex));
-        y = _mm256_blendv_pd(y, inf, _mm256_cmp_pd(x, hi, _CMP_GT_OQ));
-        y = _mm256_andnot_pd(_mm256_cmp_pd(x, lo, _CMP_LT_OQ), y);
-        _mm256_storeu_pd(e + i, y);
-    }
-    if (i < m)
-        vexp_loop(e + i, m - i, T);
-}
 #endif
 
-/* the loop l4a_vexp takes: 2 vexp_poly_avx2, 1 vexp_avx2, 0 vexp_loop, -1 not decided yet
-   (at the first call: 2 on AMD CPUs with AVX2 + FMA, 1 on other such CPUs, else 0) */
+/* 1: vexp_avx2, 0: vexp_loop, -1: not decided yet (the CPU's features at the first call) */
 static volatile int l4a_vexp_kind = -1;
 
-static int vexp_choice(void)
-{
-#ifdef L4A_VEXP_AVX2
-    __builtin_cpu_init();
-    if (!(__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")))
-        return 0;
-    return __builtin_cpu_is("amd") ? 2 : 1;
-#else
-    return 0;
-#endif
-}
-
-/* select the exp loop (kind as above; one this build or CPU lacks becomes 0, -1 the CPU's
-   choice); returns the one taken before (for tests comparing the loops; -1 before the
-   first call) */
+/* the exp loop l4a_vexp takes: 1 the AVX2 + FMA one (where compiled in and the CPU has
+   both), 0 the portable one, -1 decided by the CPU; returns the one taken before (for
+   tests comparing the two; -1 before the first call) */
 int l4a_vexp_select(int kind)
 {
     int old = l4a_vexp_kind;
@@ -497,9 +429,7 @@ int l4a_vexp_select(int kind)
     if (kind > 0)
         kind = 0;
 #endif
-    if (kind > 2)
-        kind = 0;
-    l4a_vexp_kind = kind < 0 ? vexp_choice() : kind;
+    l4a_vexp_kind = kind;
     return old;
 }
 
@@ -511,14 +441,16 @@ void l4a_vexp(double *e, long long m)
             l4a_exp2_64[j] = exp2(j / 64.0);
         l4a_exp2_ready = 1;
     }
-    if (l4a_vexp_kind < 0)
-        l4a_vexp_kind = vexp_choice();
+    if (l4a_vexp_kind < 0) {
 #ifdef L4A_VEXP_AVX2
-    if (l4a_vexp_kind == 2) {
-        vexp_poly_avx2(e, m, l4a_exp2_64);
-        return;
+        __builtin_cpu_init();
+        l4a_vexp_kind = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+#else
+        l4a_vexp_kind = 0;
+#endif
     }
-    if (l4a_vexp_kind == 1) {
+#ifdef L4A_VEXP_AVX2
+    if (l4a_vexp_kind) {
         vexp_avx2(e, m, l4a_exp2_64);
         return;
     }
