@@ -18,6 +18,10 @@ GPyTorch form, or ``--layout batch``), for
 3. at ``D = 400``: subset of regressors with ``M = 10`` inducing points (redistribution at
    every sampling time + one evaluation) vs the exact GP (one evaluation).
 
+The call is timed with ``watch_changes=True`` (the default: every call tests the GPyTorch
+model for changes) and, as its own line, with ``watch_changes=False`` (the model taken as
+frozen between calls).
+
 Targets: fast call <= 1.3 x its BLAS work at D = 100, 400, 1000, N = 30; online
 update cost growing as D^2 (fitted slope <= 2.3); inducing not slower than exact.
 Prints a markdown table with ratios and the targets (PASS/MISS), writes
@@ -155,26 +159,30 @@ def _time_pair(f, g, min_time: float, max_reps: int = 400
     return (float(m[0]), float(m[1])), (float(m[2]), float(m[3]))
 
 
-def _time_three(f, g, h, min_time: float, max_reps: int = 600
-                ) -> tuple[tuple[float, float], ...]:
-    """Minimum (wall, cpu) seconds of ``f``, ``g`` and ``h``, called in turn (same load;
-    the minimum over repeats is the least disturbed call on a shared machine)."""
+def _time_in_turn(fns, min_time: float, max_reps: int = 600) -> list[tuple[float, float]]:
+    """Minimum (wall, cpu) seconds of each of ``fns``, called in turn (same load; the
+    minimum over repeats is the least disturbed call on a shared machine)."""
     import numpy as np
 
-    for fn in (f, g, h):
+    for fn in fns:
         fn()
     rows: list[list[float]] = []
     start = time.perf_counter()
     while len(rows) < 9 or (time.perf_counter() - start < min_time and len(rows) < max_reps):
         row = []
-        for fn in (f, g, h):
+        for fn in fns:
             t0, c0 = time.perf_counter(), time.thread_time()
             fn()
             row += [time.perf_counter() - t0, time.thread_time() - c0]
         rows.append(row)
-    m = np.min(np.array(rows), axis=0)
-    m = [float(v) for v in m]
-    return (m[0], m[1]), (m[2], m[3]), (m[4], m[5])
+    m = [float(v) for v in np.min(np.array(rows), axis=0)]
+    return [(m[2 * i], m[2 * i + 1]) for i in range(len(fns))]
+
+
+def _time_three(f, g, h, min_time: float, max_reps: int = 600
+                ) -> tuple[tuple[float, float], ...]:
+    """:func:`_time_in_turn` of three functions."""
+    return tuple(_time_in_turn((f, g, h), min_time, max_reps))
 
 
 def _blas_work(gp, n: int):
@@ -286,11 +294,20 @@ def run(args: argparse.Namespace) -> dict:
         z = _z(30)
         fast.evaluate(z, covariance=True)
         blas, blas_exp = _blas_work(fast, 30)
+
+        def call(watch: bool, m=fast, z=z):
+            # the same model, buffers and plan with and without change detection (what
+            # watch_changes=False gives a model built so; set here, not rebuilt, so that
+            # both calls read the same factors)
+            m._watch_changes = watch
+            return m.evaluate(z, covariance=True)
+
         with fast._threads:
-            (t_gp, c_gp), (t_blas, c_blas), (t_bexp, c_bexp) = _time_three(
-                lambda m=fast, z=z: m.evaluate(z, covariance=True), blas, blas_exp,
-                2 * min_time)
-        out["blas"].append({"D": d, "N": 30, "gp_s": t_gp, "gp_cpu_s": c_gp, "blas_s": t_blas,
+            (t_gp, c_gp), (t_fr, c_fr), (t_blas, c_blas), (t_bexp, c_bexp) = _time_in_turn(
+                (lambda: call(True), lambda: call(False), blas, blas_exp), 2 * min_time)
+        fast._watch_changes = True
+        out["blas"].append({"D": d, "N": 30, "gp_s": t_gp, "gp_cpu_s": c_gp,
+                            "gp_frozen_s": t_fr, "gp_frozen_cpu_s": c_fr, "blas_s": t_blas,
                             "blas_cpu_s": c_blas, "blas_exp_s": t_bexp,
                             "blas_exp_cpu_s": c_bexp})
 
@@ -359,6 +376,12 @@ def _targets(res: dict) -> list[tuple[str, str, bool, bool]]:
         rw, rc = b["gp_s"] / b["blas_s"], b["gp_cpu_s"] / b["blas_cpu_s"]
         rows.append((f"GP call <= 1.3x its BLAS work (D={b['D']}, N={b['N']})",
                      f"{rw:.2f}x \\| {rc:.2f}x", rw <= 1.3, rc <= 1.3))
+    for b in res["blas"]:
+        if "gp_frozen_s" not in b:
+            continue
+        rw, rc = b["gp_frozen_s"] / b["blas_s"], b["gp_frozen_cpu_s"] / b["blas_cpu_s"]
+        rows.append((f"GP call, watch_changes=False, <= 1.3x its BLAS work (D={b['D']}, "
+                     f"N={b['N']})", f"{rw:.2f}x \\| {rc:.2f}x", rw <= 1.3, rc <= 1.3))
     e = next((r for r in res["exact"] if r["D"] == 400 and r["N"] == 30), None)
     if e is not None:
         rw, rc = e["generic_s"] / e["fast_s"], e["generic_cpu_s"] / e["fast_cpu_s"]
@@ -406,15 +429,19 @@ def _markdown(res: dict) -> str:
     lines += ["", "### Fast GP call vs its own BLAS work (same run, timed alternately)", "",
               "BLAS work: the call's own GEMMs and triangular solves on its own buffers "
               "(minimum over repeats, timed in turn); + exp: the same plus the kernel's "
-              "elementwise exp.", "",
-              "| D | N | GP call | its BLAS work | BLAS + exp | GP / BLAS (wall, cpu) | "
-              "GP / (BLAS + exp) (wall, cpu) |",
-              "|---:|---:|---:|---:|---:|---:|---:|"]
+              "elementwise exp; frozen: the same GP with `watch_changes=False` (no test "
+              "of the GPyTorch model for changes per call).", "",
+              "| D | N | GP call | GP call, frozen | its BLAS work | BLAS + exp | "
+              "GP / BLAS (wall, cpu) | frozen / BLAS | GP / (BLAS + exp) (wall, cpu) |",
+              "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in res["blas"]:
-        lines.append(f"| {r['D']} | {r['N']} | {_ms(r, 'gp', 3)} | {_ms(r, 'blas', 3)} | "
-                     f"{_ms(r, 'blas_exp', 3)} | "
+        fr = (f"{_ms(r, 'gp_frozen', 3)}", f"{r['gp_frozen_s'] / r['blas_s']:.2f}, "
+              f"{r['gp_frozen_cpu_s'] / r['blas_cpu_s']:.2f}") if "gp_frozen_s" in r \
+            else ("-", "-")
+        lines.append(f"| {r['D']} | {r['N']} | {_ms(r, 'gp', 3)} | {fr[0]} | "
+                     f"{_ms(r, 'blas', 3)} | {_ms(r, 'blas_exp', 3)} | "
                      f"{r['gp_s'] / r['blas_s']:.2f}, {r['gp_cpu_s'] / r['blas_cpu_s']:.2f} | "
-                     f"{r['gp_s'] / r['blas_exp_s']:.2f}, "
+                     f"{fr[1]} | {r['gp_s'] / r['blas_exp_s']:.2f}, "
                      f"{r['gp_cpu_s'] / r['blas_exp_cpu_s']:.2f} |")
     lines += ["", "### Online exact GP at capacity D (one new point replaces a random one; "
               "N = 30)", "", "update: compiled point changes (`l4acados.models.gp._native`); "
@@ -447,31 +474,53 @@ def _markdown(res: dict) -> str:
 
 
 def _plot(res: dict, path: Path) -> None:
+    """One panel per section that ran: exact GP (fast vs generic), the call against its
+    BLAS work (with and without change detection, the 1.3x target), online GP, inducing."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
-    ns = sorted({r["N"] for r in res["exact"]})
-    for n in ns:
-        rows = [r for r in res["exact"] if r["N"] == n]
-        d = [r["D"] for r in rows]
-        axes[0].loglog(d, [1e3 * r["fast_s"] for r in rows], "o-", label=f"fast, N={n}")
-        axes[0].loglog(d, [1e3 * r["generic_s"] for r in rows], "s--", label=f"generic, N={n}")
-    axes[0].set(xlabel="training points D", ylabel="ms per call", title="exact GP")
-    axes[0].legend(fontsize=7)
-    d = [r["D"] for r in res["online"]]
-    axes[1].loglog(d, [1e3 * r["update_s"] for r in res["online"]], "o-", label="update")
-    axes[1].loglog(d, [1e3 * r["update_and_eval_s"] for r in res["online"]], "s-",
-                   label="update + evaluation (N=30)")
-    axes[1].axhline(33.0, color="k", lw=0.8, ls=":", label="33 ms")
-    axes[1].set(xlabel="capacity D", ylabel="ms per sampling time", title="online GP")
-    axes[1].legend(fontsize=7)
-    ind = res["inducing"]
-    axes[2].bar(["exact", f"inducing M={ind['M']}"],
-                [1e3 * ind["exact_s"], 1e3 * ind["inducing_s"]])
-    axes[2].set(ylabel="ms per sampling time", title=f"D={ind['D']}, N={ind['N']}")
+    panels = [k for k in ("exact", "blas", "online", "inducing") if res.get(k)]
+    if not panels:
+        return
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.7 * len(panels), 4), squeeze=False)
+    for ax, key in zip(axes[0], panels, strict=True):
+        if key == "exact":
+            for n in sorted({r["N"] for r in res["exact"]}):
+                rows = [r for r in res["exact"] if r["N"] == n]
+                d = [r["D"] for r in rows]
+                ax.loglog(d, [1e3 * r["fast_s"] for r in rows], "o-", label=f"fast, N={n}")
+                ax.loglog(d, [1e3 * r["generic_s"] for r in rows], "s--",
+                          label=f"generic, N={n}")
+            ax.set(xlabel="training points D", ylabel="ms per call", title="exact GP")
+        elif key == "blas":
+            rows = res["blas"]
+            d = [r["D"] for r in rows]
+            ax.semilogx(d, [r["gp_s"] / r["blas_s"] for r in rows], "o-",
+                        label="GP call (watch_changes=True)")
+            if all("gp_frozen_s" in r for r in rows):
+                ax.semilogx(d, [r["gp_frozen_s"] / r["blas_s"] for r in rows], "s-",
+                            label="GP call (watch_changes=False)")
+            ax.semilogx(d, [r["blas_exp_s"] / r["blas_s"] for r in rows], "^--",
+                        label="BLAS + exp")
+            ax.axhline(1.3, color="k", lw=0.8, ls=":", label="target 1.3x")
+            ax.set(xlabel="training points D", ylabel="time / the call's BLAS work",
+                   title=f"GP call vs its BLAS work (N={rows[0]['N']})")
+        elif key == "online":
+            d = [r["D"] for r in res["online"]]
+            ax.loglog(d, [1e3 * r["update_s"] for r in res["online"]], "o-", label="update")
+            ax.loglog(d, [1e3 * r["update_and_eval_s"] for r in res["online"]], "s-",
+                      label="update + evaluation (N=30)")
+            ax.axhline(33.0, color="k", lw=0.8, ls=":", label="33 ms")
+            ax.set(xlabel="capacity D", ylabel="ms per sampling time", title="online GP")
+        else:
+            ind = res["inducing"]
+            ax.bar(["exact", f"inducing M={ind['M']}"],
+                   [1e3 * ind["exact_s"], 1e3 * ind["inducing_s"]])
+            ax.set(ylabel="ms per sampling time", title=f"D={ind['D']}, N={ind['N']}")
+        if key != "inducing":
+            ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -500,7 +549,7 @@ def main(argv: list[str] | None = None) -> int:
     out.write_text(json.dumps(res, indent=2))
     print(_markdown(res))
     print(f"\nresults: {out}")
-    if not args.no_plot and not args.only:
+    if not args.no_plot:
         _plot(res, out.with_suffix(".png"))
         print(f"plot: {out.with_suffix('.png')}")
     return 0

@@ -246,6 +246,18 @@ class GPyTorchResidualModel(ResidualModel):
         restored on exit (all BLAS libraries loaded at the model's first call: numpy's
         and scipy's). ``None`` (default): leave the process' settings alone. One thread
         is usually fastest for the small solves of MPC on a shared machine.
+    watch_changes:
+        ``True`` (default): every call tests whether the GPyTorch model changed since the
+        last one (its training tensors' identity, storage, version counter and shape; the
+        bytes of every hyperparameter: 3-5 µs per call at ``D = 100``) and refits if so.
+        ``False``: the GPyTorch model is taken as frozen between calls (as a deployed
+        controller's GP is): changes made through this object (:meth:`process`,
+        :meth:`record_datapoint`, the data strategies, :meth:`training_set`,
+        :meth:`redistribute_inducing_points`) are seen as always, changes made to the
+        GPyTorch modules directly (more training, ``set_train_data``, assigned
+        hyperparameters) only after :meth:`reset_cache`; until then the predictions are
+        those of the model as it was (GPyTorch's own prediction cache in ``eval()`` mode
+        behaves alike).
     """
 
     def __init__(self, gp_model: Any, likelihood: Any = None, *,
@@ -253,7 +265,10 @@ class GPyTorchResidualModel(ResidualModel):
                  approximation: SubsetOfRegressors | None = None,
                  data_strategy: DataStrategy | Sequence[DataStrategy] = VOID_DATA_STRATEGY,
                  include_likelihood_noise: bool = False, max_cholesky_size: int = 10**9,
-                 input_dim: int | None = None, threads: int | None = None):
+                 input_dim: int | None = None, threads: int | None = None,
+                 watch_changes: bool = True):
+        if not isinstance(watch_changes, (bool, np.bool_)):
+            raise TypeError(f"watch_changes: expected a bool, got {type(watch_changes).__name__}")
         if feature_selector is not None and not isinstance(feature_selector, FeatureSelector):
             raise TypeError("feature_selector: expected a FeatureSelector or None, got "
                             f"{type(feature_selector).__name__}")
@@ -285,6 +300,7 @@ class GPyTorchResidualModel(ResidualModel):
         self._input_dim = feature_selector.nz if feature_selector is not None else input_dim
         self._editor = _Editor(self)
         self._threads = ThreadLimit(threads)
+        self._watch_changes = bool(watch_changes)
         # state, rebuilt by _refresh when the GPyTorch model changes
         self._params: Any = None  # the hyperparameters' snapshot (_structure._Snapshot)
         self._fingerprint: tuple | None = None
@@ -379,8 +395,17 @@ class GPyTorchResidualModel(ResidualModel):
         except Unsupported:
             return None
 
+    @property
+    def watch_changes(self) -> bool:
+        """Whether every call tests the GPyTorch model for changes (the constructor's
+        ``watch_changes``)."""
+        return self._watch_changes
+
     def _refresh(self, nf: int | None) -> None:
-        """Rebuild the state if hyperparameters or training data changed since last time."""
+        """Rebuild the state if hyperparameters or training data changed since last time
+        (with ``watch_changes=False``: only after :meth:`reset_cache`)."""
+        if not self._watch_changes and self._params is not None and self._nf is not None:
+            return
         if self._watch is not None and self._nf is not None and \
                 self._gp.data_unchanged(self._watch) and \
                 self._gp.parameters_equal(self._params):
@@ -571,7 +596,10 @@ class GPyTorchResidualModel(ResidualModel):
 
     def _fresh(self) -> bool:
         """Whether the cached state still describes the GPyTorch model (module docstring:
-        training tensors' identity, storage and version; hyperparameter values)."""
+        training tensors' identity, storage and version; hyperparameter values); without
+        ``watch_changes``: whether there is a state (none after :meth:`reset_cache`)."""
+        if not self._watch_changes:
+            return self._params is not None
         return self._fingerprint == self._gp.data_fingerprint() and \
             self._gp.parameters_equal(self._params)
 
@@ -776,7 +804,8 @@ class _QuickCall:
     - the state test: the same exact posterior, its terms those of the plan (or new values
       on the same buffers, :meth:`~l4acados.models.gp._predict.Plan.adopt`), training
       tensors unchanged (``GPyTorchGP.data_unchanged``, against the model's last
-      fingerprint), hyperparameters unchanged (their bytes, as ``_fresh``);
+      fingerprint), hyperparameters unchanged (their bytes, as ``_fresh``); the last two
+      only with ``watch_changes``;
     - the thread limit only where it changes a number (``ThreadLimit.settled``);
     - the finiteness of ``z`` and of the outputs, tested by the compiled call itself
       (its return value), and
@@ -838,8 +867,9 @@ class _QuickCall:
     def __call__(self, z: np.ndarray, jacobian: bool, covariance: bool
                  ) -> ResidualEvaluation | None:
         m, post, plan = self.model, self.post, self.plan
-        if m._exact is not post or m._path != "fast" or not plan.adopt(post._terms()) or \
-                not m._gp.data_unchanged(m._watch) or not m._gp.parameters_equal(m._params):
+        if m._exact is not post or m._path != "fast" or not plan.adopt(post._terms()) or (
+                m._watch_changes and (not m._gp.data_unchanged(m._watch)
+                                      or not m._gp.parameters_equal(m._params))):
             return None
         entry = self.entries.get((jacobian, covariance), False)
         if entry is False:
