@@ -227,8 +227,10 @@ def residual_model(hyper: GPHyperparameters, features: np.ndarray | None = None,
                                                  variance=inducing_variance)
     if online is not None:
         kw["data_strategy"] = OnlineLearningStrategy(int(online), "random", seed=seed)
+    # the GPyTorch model is changed only through l4acados (the online row's process): no
+    # test for changes made behind its back at every call (bit for bit the same answers)
     return GPyTorchResidualModel(model, lik, feature_selector=feature_selector(),
-                                 threads=threads, **kw)
+                                 threads=threads, watch_changes=False, **kw)
 
 
 def one_step_prediction(model, z: np.ndarray, twin=None) -> tuple[np.ndarray, np.ndarray]:
