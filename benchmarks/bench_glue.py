@@ -1,6 +1,6 @@
 r"""Framework glue of :class:`~l4acados.ResidualLearningMPC` per iteration, vs the original loop.
 
-``python benchmarks/bench_glue.py [--horizons 1 10 30 100] [--steps 200] [--out DIR]``
+``python benchmarks/bench_glue.py [--horizons 1 10 30 100] [--steps 200] [--out DIR] [--no-plot]``
 
 Problem: the double integrator of :mod:`l4acados.examples.nn_benchmark.problem` with a
 cheap analytic residual :math:`g(z) = a \sin(s)`, ``(N, 3) -> (N, 1)``, Jacobian
@@ -26,7 +26,9 @@ iteration, :math:`b` the cost per stage. Targets (issue 12) for the default conf
 printed for comparison (external mode adds the assembly of :math:`A, B, c` in numpy, the
 original loop ≈ 45–50 µs per stage in the paper's profile). The ctypes replica of the
 paper's per-stage loop (:mod:`l4acados.examples.nn_benchmark.original`) runs in the same
-closed loops, interleaved step by step. Writes ``glue.json`` into ``--out``.
+closed loops, interleaved step by step. Writes ``glue.json`` and ``glue.png`` (the glue per
+iteration over the horizons with each tool's fit and the target line, and the fitted
+:math:`a` and :math:`b` per tool against their targets; ``--no-plot``: none) into ``--out``.
 """
 
 from __future__ import annotations
@@ -206,6 +208,63 @@ def format_rows(result: dict) -> str:
     return "\n".join(lines)
 
 
+def _plot(result: dict, path: Path) -> None:
+    """``glue(N)`` per tool (medians, the issue's definition) with its fit ``a + b N`` and the
+    target line of the default configuration; the fitted ``a`` and ``b`` per tool against
+    their targets."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax0, ax1, ax2) = plt.subplots(1, 3, figsize=(15, 4.5),
+                                        gridspec_kw={"width_ratios": [1.6, 1, 1]})
+    fits = result["fits"]
+    tools = list(fits)
+    colors = {t: f"C{i}" for i, t in enumerate(tools)}
+    Nmax = max(r["N"] for r in result["rows"])
+    grid = np.geomspace(min(r["N"] for r in result["rows"]), Nmax, 100)
+    for tool in tools:
+        pts = sorted((r["N"], r["glue_beyond_raw_model_median_us"]) for r in result["rows"]
+                     if r["tool"] == tool)
+        ax0.plot([p[0] for p in pts], [p[1] for p in pts], "o", color=colors[tool])
+        a, b = fits[tool]["fixed_us"], fits[tool]["per_stage_us"]
+        label = f"{tool}: a = {a:.1f} µs, b = {b:.2f} µs"
+        if b == b:
+            ax0.plot(grid, a + b * grid, "-", color=colors[tool], label=label)
+        else:
+            ax0.plot([], [], "o", color=colors[tool], label=label)
+    ax0.plot(grid, FIXED_TARGET_US + PER_STAGE_TARGET_US * grid, "k:",
+             label=f"target ({TARGET_TOOL}): a ≤ {FIXED_TARGET_US:.0f} µs, "
+                   f"b ≤ {PER_STAGE_TARGET_US:.0f} µs")
+    ax0.set_xscale("log")
+    ax0.set_yscale("log")
+    ax0.set(xlabel="horizon N [stages]", ylabel="glue per RTI iteration [µs] (median)",
+            title="glue = wall − acados − the model's raw arithmetic")
+    ax0.legend(fontsize=7)
+    x = np.arange(len(tools))
+    for ax, key, target, what in ((ax1, "fixed_us", FIXED_TARGET_US, "fixed cost a"),
+                                  (ax2, "per_stage_us", PER_STAGE_TARGET_US,
+                                   "per-stage cost b")):
+        v = [fits[t][key] for t in tools]
+        ax.bar(x, [max(y, 1e-3) if y == y else 0.0 for y in v],
+               color=[colors[t] for t in tools])
+        for xi, y in zip(x, v):
+            ax.annotate("n/a" if y != y else f"{y:.2f}", (xi, max(y, 1e-3) if y == y else 1e-3),
+                        ha="center", va="bottom", fontsize=7)
+        ax.axhline(target, color="k", ls=":", lw=1, label=f"target ≤ {target:.0f} µs "
+                                                         f"({TARGET_TOOL})")
+        ax.set_yscale("log")
+        ax.set_xticks(x, tools, rotation=20, ha="right", fontsize=7)
+        ax.set(ylabel=f"{what} [µs]", title=f"fitted {what} per tool")
+        ax.legend(fontsize=7)
+    fig.suptitle(f"framework glue per RTI iteration ({result['steps']} steps per horizon)",
+                 fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--horizons", type=int, nargs="+", default=[1, 10, 30, 100])
@@ -213,6 +272,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--warmup", type=int, default=20)
     p.add_argument("--out", type=Path, default=Path("outputs") / "bench_glue")
     p.add_argument("--cache-dir", default=None)
+    p.add_argument("--no-plot", action="store_true", help="write no PNG")
     args = p.parse_args(argv)
     result = run(args.horizons, args.steps, args.warmup, args.cache_dir)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -220,6 +280,9 @@ def main(argv: list[str] | None = None) -> int:
     path.write_text(json.dumps(result, indent=1))
     print(format_rows(result))
     print(f"wrote {path}")
+    if not args.no_plot:
+        _plot(result, path.with_suffix(".png"))
+        print(f"wrote {path.with_suffix('.png')}")
     return 0
 
 

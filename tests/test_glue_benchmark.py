@@ -1,8 +1,9 @@
 """benchmarks/bench_glue.py: time split and framework glue per stage vs the original loop.
 
-Short run (N = 10, a few steps): asserts the structure of the result and the one timing
-relation that holds with a wide margin even on a loaded machine (ours spends far less glue
-per stage than the original per-stage loop, which makes ~9 ctypes calls per stage).
+Short run (N = 10, a few steps): asserts the structure of the result, the PNG next to the
+JSON, and the one timing relation that holds with a wide margin even on a loaded machine
+(ours spends far less glue per stage than the original per-stage loop, which makes ~9
+ctypes calls per stage).
 """
 
 from __future__ import annotations
@@ -28,6 +29,9 @@ def test_glue_split_and_json(bench_glue, tmp_path):
     assert bench_glue.main(["--horizons", "2", "10", "--steps", "30", "--warmup", "3",
                             "--out", str(tmp_path)]) == 0
     result = json.loads((tmp_path / "glue.json").read_text())
+    # the figure next to the JSON (glue over N with the fits and the target line)
+    assert (tmp_path / "glue.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (tmp_path / "glue.png").stat().st_size > 10_000
     rows = {r["tool"]: r for r in result["rows"] if r["N"] == 10}
     assert set(rows) == {"ours-embedded", "ours-external", "ours-external-casadi",
                          "original-replica"}
