@@ -247,11 +247,11 @@ def _plot(result: dict, path: Path) -> None:
                                   (ax2, "per_stage_us", PER_STAGE_TARGET_US,
                                    "per-stage cost b")):
         v = [fits[t][key] for t in tools]
-        ax.bar(x, [max(y, 1e-3) if y == y else 0.0 for y in v],
-               color=[colors[t] for t in tools])
-        for xi, y in zip(x, v):
-            ax.annotate("n/a" if y != y else f"{y:.2f}", (xi, max(y, 1e-3) if y == y else 1e-3),
-                        ha="center", va="bottom", fontsize=7)
+        h = [max(y, 1e-3) if y == y else 1e-3 for y in v]  # (log axis: a fit may be <= 0)
+        ax.bar(x, h, color=[colors[t] for t in tools])
+        for xi, y, hi in zip(x, v, h, strict=True):
+            ax.annotate("n/a" if y != y else f"{y:.2f}", (xi, hi), ha="center", va="bottom",
+                        fontsize=7)
         ax.axhline(target, color="k", ls=":", lw=1, label=f"target ≤ {target:.0f} µs "
                                                          f"({TARGET_TOOL})")
         ax.set_yscale("log")
