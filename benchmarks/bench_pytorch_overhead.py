@@ -1,6 +1,6 @@
 r"""What :meth:`PyTorchResidualModel.evaluate` costs beyond the torch arithmetic.
 
-``python benchmarks/bench_pytorch_overhead.py [--layers 1 20] [--batch 1 10 30 100]``
+``python benchmarks/bench_pytorch_overhead.py [--layers 1 20] [--batch 1 10 30 100] [--no-plot]``
 
 Network: the NN benchmark's MLP (:func:`~l4acados.examples.nn_benchmark.problem.ZeroMLP`,
 512 tanh neurons per hidden layer, random weights here) on the features ``x = z[:, :2]`` of
@@ -20,7 +20,8 @@ row by row with ``torch.autograd.functional.jacobian`` (``check`` in the JSON: l
 deviations relative to the largest entry). Overhead of ``evaluate`` = ``evaluate - raw``
 (target <= 30 µs, issue 12) and, stricter, ``evaluate - graph`` (everything that is not the
 graph's own work). Writes
-``overhead.json`` into ``--out``.
+``overhead.json`` and ``overhead.png`` (the four calls' times and the two overheads per
+batch size against the target; ``--no-plot``: no PNG) into ``--out``.
 """
 
 from __future__ import annotations
@@ -147,12 +148,48 @@ def format_rows(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _plot(rows: list[dict], path: Path) -> None:
+    """Per network depth over the batch size: the four timed calls, and the overhead of
+    ``evaluate`` (over the raw torch work and over the graph) against its target."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(12, 4.5))
+    for j, L in enumerate(dict.fromkeys(r["L"] for r in rows)):
+        sel = sorted((r for r in rows if r["L"] == L), key=lambda r: r["N"])
+        Ns = [r["N"] for r in sel]
+        for k, mk in (("raw", "o"), ("graph", "^"), ("evaluate", "s"), ("eager", "x")):
+            ax0.plot(Ns, [r[f"{k}_us"] for r in sel], f"{mk}-", color=f"C{j}",
+                     alpha=1.0 if k == "evaluate" else 0.6, label=f"{k}, L={L}")
+        for k, mk, what in (("overhead_vs_raw_us", "o-", "evaluate − raw"),
+                            ("overhead_vs_graph_us", "s--", "evaluate − graph")):
+            ax1.plot(Ns, [r[k] for r in sel], mk, color=f"C{j}", label=f"{what}, L={L}")
+    ax1.axhline(OVERHEAD_TARGET_US, color="k", ls=":", lw=1,
+                label=f"target ≤ {OVERHEAD_TARGET_US:.0f} µs")
+    ax0.set(xscale="log", yscale="log", xlabel="batch size N [stages]",
+            ylabel="time per call [µs] (median)", title="value + Jacobian per call")
+    ax1.set_yscale("symlog", linthresh=10.0)  # differences of noisy medians: either sign
+    ax1.set(xscale="log", xlabel="batch size N [stages]",
+            ylabel="overhead per call [µs] (symlog)",
+            title="overhead of PyTorchResidualModel.evaluate")
+    ax0.legend(fontsize=7, ncol=2)
+    ax1.legend(fontsize=7)
+    fig.suptitle("PyTorchResidualModel: MLP of L hidden layers (512 tanh), one torch thread",
+                 fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--layers", type=int, nargs="+", default=[1, 20])
     p.add_argument("--batch", "-N", type=int, nargs="+", default=[1, 10, 30, 100])
     p.add_argument("--repeats", type=int, default=300)
     p.add_argument("--out", type=Path, default=Path("outputs") / "bench_pytorch_overhead")
+    p.add_argument("--no-plot", action="store_true", help="write no PNG")
     args = p.parse_args(argv)
     rows = run(args.layers, args.batch, args.repeats)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -162,6 +199,9 @@ def main(argv: list[str] | None = None) -> int:
                                 "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}, indent=1))
     print(format_rows(rows))
     print(f"wrote {path}")
+    if not args.no_plot:
+        _plot(rows, path.with_suffix(".png"))
+        print(f"wrote {path.with_suffix('.png')}")
     return 0
 
 

@@ -1,6 +1,7 @@
-"""benchmarks/bench_pytorch_overhead.py: structure of a tiny run, and the timed calls
-reproduce the module's value and Jacobian (timings are not asserted: a loaded machine makes
-them noisy; the benchmark prints PASS/MISS itself)."""
+"""benchmarks/bench_pytorch_overhead.py: structure of a tiny run, the timed calls
+reproduce the module's value and Jacobian, the PNG next to the JSON (none with
+``--no-plot``); timings are not asserted: a loaded machine makes them noisy, the benchmark
+prints PASS/MISS itself."""
 
 from __future__ import annotations
 
@@ -21,6 +22,9 @@ def test_overhead_rows_and_json(tmp_path, capsys):
     assert module.main(["--layers", "1", "--batch", "1", "3", "--repeats", "5",
                         "--out", str(tmp_path)]) == 0
     rows = json.loads((tmp_path / "overhead.json").read_text())["rows"]
+    # the figure next to the JSON (times and overheads per batch size, target line)
+    assert (tmp_path / "overhead.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (tmp_path / "overhead.png").stat().st_size > 10_000
     assert [(r["L"], r["N"]) for r in rows] == [(1, 1), (1, 3)]
     for r in rows:
         assert min(r["raw_us"], r["graph_us"], r["evaluate_us"], r["eager_us"]) > 0
@@ -31,3 +35,12 @@ def test_overhead_rows_and_json(tmp_path, capsys):
             assert err["value"] <= 1e-6 and err["jacobian"] <= 1e-6, (what, err)
     out = capsys.readouterr().out
     assert "evaluate - raw, L=1, N=3" in out and ("[PASS]" in out or "[MISS]" in out)
+
+
+def test_overhead_no_plot(tmp_path):
+    spec = importlib.util.spec_from_file_location("bench_pytorch_overhead", BENCH)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.main(["--layers", "1", "--batch", "2", "--repeats", "3", "--no-plot",
+                        "--out", str(tmp_path)]) == 0
+    assert (tmp_path / "overhead.json").exists() and not (tmp_path / "overhead.png").exists()
