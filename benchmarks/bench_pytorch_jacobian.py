@@ -5,10 +5,13 @@ MLP with ``--width`` neurons per hidden layer (tanh), ``--layers`` hidden layers
 input 3, output 2, batches of N stages; torch runs on ``--threads`` threads. Each
 configuration is timed over ``--repeats`` calls after ``--warmup`` calls; the table
 shows the median and the best time per call. Results go to
-``benchmarks/results/bench_pytorch_jacobian-<time>.json`` (git-ignored).
+``benchmarks/results/bench_pytorch_jacobian-<time>.json`` and the figure (per depth, the
+modes' median and best time per call over the batch size) to the ``.png`` of the same
+name (``--out`` elsewhere, ``--no-plot`` none; ``benchmarks/results`` is git-ignored).
 
     python benchmarks/bench_pytorch_jacobian.py            # layers 1,10,20 x N 10,30,100
     python benchmarks/bench_pytorch_jacobian.py --quick    # a few seconds
+    python benchmarks/bench_pytorch_jacobian.py --quick --out DIR --no-plot
 """
 
 from __future__ import annotations
@@ -48,6 +51,41 @@ def time_calls(model: PyTorchResidualModel, z: np.ndarray, warmup: int,
     return times
 
 
+def _plot(rows: list[dict], meta: dict, path: Path) -> None:
+    """One panel per depth: median (line) and best (open marker) time per call of each mode
+    over the batch size."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    depths = list(dict.fromkeys(r["layers"] for r in rows))
+    fig, axes = plt.subplots(1, len(depths), figsize=(4.5 * len(depths) + 1, 4.2),
+                             squeeze=False, sharey=True)
+    for ax, layers in zip(axes[0], depths, strict=True):
+        for j, mode in enumerate(dict.fromkeys(r["mode"] for r in rows)):
+            sel = sorted((r for r in rows if r["layers"] == layers and r["mode"] == mode),
+                         key=lambda r: r["N"])
+            Ns = [r["N"] for r in sel]
+            ax.plot(Ns, [1e3 * r["median_s"] for r in sel], "o-", color=f"C{j}",
+                    label=f"{mode} (median)")
+            ax.plot(Ns, [1e3 * r["best_s"] for r in sel], "o", mfc="none", color=f"C{j}",
+                    label=f"{mode} (best)")
+        ax.set(xscale="log", yscale="log", xlabel="batch size N [stages]",
+               title=f"{layers} hidden layer(s) × {meta['width']}")
+        Ns = sorted({r["N"] for r in rows})
+        ax.set_xticks(Ns, [str(n) for n in Ns])
+        ax.set_xticks([], minor=True)
+    axes[0][0].set_ylabel("value + Jacobian per call [ms]")
+    axes[0][0].legend(fontsize=7, ncol=2)
+    fig.suptitle(f"PyTorchResidualModel Jacobian modes: torch {meta['torch']}, "
+                 f"{meta['device']}, {meta['dtype']}, {meta['threads']} thread(s), "
+                 f"{meta['repeats']} calls", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--layers", type=int, nargs="+", default=[1, 10, 20])
@@ -65,6 +103,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="layers 1 and 10, N 10 and 30, 5 repeats")
     parser.add_argument("--out", type=Path,
                         default=Path(__file__).resolve().parent / "results")
+    parser.add_argument("--no-plot", action="store_true", help="write no PNG")
     args = parser.parse_args(argv)
     if args.quick:
         args.layers, args.batch, args.warmup, args.repeats = [1, 10], [10, 30], 1, 5
@@ -100,6 +139,9 @@ def main(argv: list[str] | None = None) -> int:
             "machine": platform.platform(), "processor": platform.processor()}
     path.write_text(json.dumps({"meta": meta, "results": rows}, indent=2))
     print(f"wrote {path}")
+    if not args.no_plot:
+        _plot(rows, meta, path.with_suffix(".png"))
+        print(f"wrote {path.with_suffix('.png')}")
     return 0
 
 
