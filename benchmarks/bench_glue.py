@@ -238,6 +238,9 @@ def _plot(result: dict, path: Path) -> None:
              label=f"target ({TARGET_TOOL}): a ≤ {FIXED_TARGET_US:.0f} µs, "
                    f"b ≤ {PER_STAGE_TARGET_US:.0f} µs")
     ax0.set_xscale("log")
+    horizons = sorted({r["N"] for r in result["rows"]})
+    ax0.set_xticks(horizons, [str(n) for n in horizons])
+    ax0.set_xticks([], minor=True)
     ax0.set_yscale("log")
     ax0.set(xlabel="horizon N [stages]", ylabel="glue per RTI iteration [µs] (median)",
             title="glue = wall − acados − the model's raw arithmetic")

@@ -174,6 +174,10 @@ def _plot(rows: list[dict], path: Path) -> None:
     ax1.set(xscale="log", xlabel="batch size N [stages]",
             ylabel="overhead per call [µs] (symlog)",
             title="overhead of PyTorchResidualModel.evaluate")
+    Ns = sorted({r["N"] for r in rows})
+    for ax in (ax0, ax1):
+        ax.set_xticks(Ns, [str(n) for n in Ns])
+        ax.set_xticks([], minor=True)
     ax0.legend(fontsize=7, ncol=2)
     ax1.legend(fontsize=7)
     fig.suptitle("PyTorchResidualModel: MLP of L hidden layers (512 tanh), one torch thread",
