@@ -11,9 +11,12 @@ mean-residual plant, and the time of the tightening (``time_hooks`` of ``get_sta
 of the whole iteration (``time_total``) are recorded. Targets: numpy / C >= 10x and the C
 share of the iteration <= 5 %.
 
-    python benchmarks/bench_zogpmpc.py [--quick] [--horizons 10 30 100] [--steps 300]
+    python benchmarks/bench_zogpmpc.py [--quick] [--horizons 10 30 100] [--steps 300] [--no-plot]
 
-Writes ``benchmarks/results/bench_zogpmpc.{json,md}`` (or ``--out``).
+Writes ``benchmarks/results/bench_zogpmpc.{json,md,png}`` (or into ``--out``; the figure:
+per horizon the tightening's time with the C and the numpy backend, the ratio numpy / C
+against its 10x target and the C share of the iteration against its 5 % target;
+``--no-plot``: no PNG).
 """
 
 from __future__ import annotations
@@ -166,6 +169,52 @@ def numpy_math_only(N: int, repeats: int) -> float:
     return float(np.median(ts))
 
 
+def _plot(rows: list[dict], steps: int, path: Path) -> None:
+    """Per horizon: the tightening's median time per iteration, C vs numpy (and the bare
+    numpy maths, the whole C iteration for scale); the ratio numpy / C against its target;
+    the C share of the iteration against its target."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax0, ax1, ax2) = plt.subplots(1, 3, figsize=(14, 4.2))
+    Ns = [r["N"] for r in rows]
+    x = np.arange(len(rows))
+    bars = (("c_us", "C (BLASFEO custom update)", "tab:blue"),
+            ("numpy_us", "numpy backend", "tab:orange"),
+            ("numpy_math_only_us", "numpy maths only (no acados get/set)", "tab:purple"),
+            ("iteration_c_us", "whole iteration (C backend)", "tab:gray"))
+    for j, (key, label, color) in enumerate(bars):
+        ax0.bar(x + (j - 1.5) * 0.2, [r[key] for r in rows], 0.2, label=label, color=color)
+    ax0.set_yscale("log")
+    top = max(max(r[k] for k, _, _ in bars) for r in rows)
+    ax0.set_ylim(top=30 * top)  # room for the legend
+    ax0.set(ylabel="time per SQP-RTI iteration [µs] (median)",
+            title="covariance propagation + tightening")
+    ax0.legend(fontsize=7, loc="upper left")
+    ax1.bar(x, [r["ratio"] for r in rows], 0.5,
+            color=["tab:green" if r["pass_ratio"] else "tab:red" for r in rows])
+    ax1.axhline(10.0, color="k", ls=":", lw=1, label="target ≥ 10x")
+    ax1.set_ylim(0, 1.2 * max(10.0, *(r["ratio"] for r in rows)))
+    ax1.set(ylabel="numpy / C [-]", title="speed-up of the C backend")
+    ax1.legend(fontsize=7)
+    ax2.bar(x, [100 * r["share_c"] for r in rows], 0.5,
+            color=["tab:green" if r["pass_share"] else "tab:red" for r in rows])
+    ax2.axhline(5.0, color="k", ls=":", lw=1, label="target ≤ 5 %")
+    ax2.set_ylim(0, 1.3 * max(5.0, *(100 * r["share_c"] for r in rows)))
+    ax2.set(ylabel="C tightening / whole iteration [%]", title="share of the iteration (C)")
+    ax2.legend(fontsize=7)
+    for ax in (ax0, ax1, ax2):
+        ax.set_xticks(x, [str(n) for n in Ns])
+        ax.set_xlabel("horizon N [stages]")
+    fig.suptitle(f"zero-order GP-MPC, nx={NX}, nu={NU}, nd={ND}: medians over {steps} "
+                 "iterations (green: target met, red: missed)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short loops (smoke mode)")
@@ -173,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=300, help="measured RTI iterations")
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
     ap.add_argument("--cache-dir", type=Path, default=None, help="solver build cache")
+    ap.add_argument("--no-plot", action="store_true", help="write no PNG")
     args = ap.parse_args(argv)
     steps = 30 if args.quick else args.steps
     warmup = 5 if args.quick else 20
@@ -217,6 +267,9 @@ def main(argv: list[str] | None = None) -> int:
     (args.out / "bench_zogpmpc.json").write_text(json.dumps(
         {"quick": args.quick, "python": platform.python_version(), "rows": rows}, indent=2))
     print(f"wrote {args.out / 'bench_zogpmpc.md'} and bench_zogpmpc.json")
+    if not args.no_plot:
+        _plot(rows, steps, args.out / "bench_zogpmpc.png")
+        print(f"wrote {args.out / 'bench_zogpmpc.png'}")
     return 0
 
 
