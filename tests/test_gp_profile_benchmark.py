@@ -1,0 +1,50 @@
+"""benchmarks/bench_gp_profile.py in its quick mode (D = 100 and 400): every part of the
+call is profiled, the derived columns are the differences they are said to be, and the
+figure is written next to the JSON; ``--no-plot`` writes none. Timings are not asserted.
+
+Runs the script in a process of its own, as users run it (torch after acados' libraries in
+the test process can crash: see tests/test_batch_benchmark.py).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("gpytorch")
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_gp_profile.py"
+
+
+def _run(out: Path, *extra: str) -> subprocess.CompletedProcess:
+    proc = subprocess.run([sys.executable, str(BENCH), "--quick", "--out", str(out), *extra],
+                          capture_output=True, text=True, env=dict(os.environ),
+                          cwd=out.parent, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc
+
+
+def test_gp_profile_quick_json_and_png(tmp_path):
+    out = tmp_path / "profile.json"
+    proc = _run(out)
+    res = json.loads(out.read_text())
+    assert set(res["rows"]) == {"100", "400"}
+    for b in res["rows"].values():
+        assert set(b) == {"call", "checks", "fresh", "threads", "run", "blas", "exp",
+                          "numpy_in_run", "layers"}
+        assert min(b["call"], b["run"], b["blas"], b["exp"]) > 0
+        assert b["numpy_in_run"] == pytest.approx(b["run"] - b["blas"] - b["exp"])
+        assert b["layers"] == pytest.approx(b["call"] - b["run"])
+    png = out.with_suffix(".png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    assert f"plot: {png}" in proc.stdout and "| 400 |" in proc.stdout
+
+
+def test_gp_profile_no_plot(tmp_path):
+    out = tmp_path / "profile.json"
+    _run(out, "--no-plot")
+    assert out.exists() and not out.with_suffix(".png").exists()
