@@ -21,7 +21,11 @@ step (acados, hook, packing) as measured; ``actual`` the row's step without the 
 BLAS work, ``(step_cpu - blas_cold) / nominal``. Medians over the steps, per round against
 that round's nominal row.
 
-Writes ``benchmarks/results/bench_gp_race_profile.json``.
+Writes ``benchmarks/results/bench_gp_race_profile.json`` (or ``--out``) and the ``.png`` of
+the same name: per row (medians over the rounds) the step's split stacked, against the
+nominal row's step and with ``bench_gp_scaling.py``'s targets for exact D=400 (1.6x) and
+online D=100 (1.5x); with ``--floor`` also each GP row's actual step and its floor over
+nominal per round (``--no-plot``: no PNG).
 
     python benchmarks/bench_gp_race_profile.py --steps 120 --rows exact:400 online:100
     python benchmarks/bench_gp_race_profile.py --floor --rows exact:400 --rounds 3
@@ -39,6 +43,8 @@ from pathlib import Path
 RESULTS = Path(__file__).resolve().parent / "results"
 PARTS = ("time_residual_model", "time_parameters", "time_preparation", "time_hooks",
          "time_feedback")
+#: ``bench_gp_scaling.py``'s targets: a row's step over the nominal step (CPU, median)
+SCALING_TARGETS = {"exact-400": 1.6, "online-100": 1.5}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -53,6 +59,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--floor", action="store_true",
                    help="also time the GP call's own BLAS work, cold, in the step: the "
                         "floor of the row (module docstring)")
+    p.add_argument("--out", type=Path, default=RESULTS / "bench_gp_race_profile.json",
+                   help="the JSON (the PNG next to it)")
+    p.add_argument("--no-plot", action="store_true", help="write no PNG")
     args = p.parse_args(argv)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
@@ -212,11 +221,95 @@ def main(argv: list[str] | None = None) -> int:
     if args.floor:
         _print_floor(out)
     out["load_average"] = list(os.getloadavg())
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    path = RESULTS / "bench_gp_race_profile.json"
+    path = args.out
+    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=2))
     print(f"\nresults: {path} (load average {out['load_average'][0]:.1f})")
+    if not args.no_plot:
+        _plot(out, path.with_suffix(".png"))
+        print(f"plot: {path.with_suffix('.png')}")
     return 0
+
+
+def _plot(out: dict, path: Path) -> None:
+    """Left: per row the medians over the rounds of the step's parts (the controller's
+    ``get_stats`` split and the online update) stacked, the whole step (CPU) as a marker,
+    the nominal step as a line and the targets of ``bench_gp_scaling.py`` where a row has
+    one. Right (with ``--floor``): per GP row and round, the actual step and the floor over
+    that round's nominal step."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    floors = out.get("floor") or {}
+    fig, axes = plt.subplots(1, 2 if floors else 1, figsize=(14 if floors else 9, 4.8),
+                             squeeze=False, gridspec_kw={"width_ratios": [1.6, 1]}
+                             if floors else None)
+    ax = axes[0][0]
+    keys = list(out["rows"])
+    med = {k: {c: float(np.median([m.get(c, 0.0) for m in out["rows"][k]]))
+               for c in (*PARTS, "online_update", "step_cpu", "step_wall")} for k in keys}
+    x = np.arange(len(keys))
+    bottom = np.zeros(len(keys))
+    for j, (c, label) in enumerate((("time_residual_model", "residual model call"),
+                                    ("time_parameters", "parameters (iterates, packing)"),
+                                    ("time_preparation", "acados preparation"),
+                                    ("time_hooks", "zoGPMPC hook (tightening)"),
+                                    ("time_feedback", "acados feedback (QP)"),
+                                    ("online_update", "online update (on_step)"))):
+        v = np.array([med[k][c] for k in keys]) / 1e3
+        ax.bar(x, v, 0.6, bottom=bottom, label=label, color=f"C{j}")
+        bottom += v
+    step = np.array([med[k]["step_cpu"] for k in keys]) / 1e3
+    ax.plot(x, step, "k_", ms=24, mew=2, label="whole step (CPU)")
+    nominal = med["nominal"]["step_cpu"] / 1e3 if "nominal" in med else None
+    if nominal:
+        ax.axhline(nominal, color="gray", ls="--", lw=1, label="nominal step")
+        for xi, st in zip(x, step, strict=True):
+            ax.annotate(f"{st / nominal:.2f}× nominal", (xi, max(st, 0.0)), ha="center",
+                        va="bottom", fontsize=8, xytext=(0, 6), textcoords="offset points")
+        for k, bound in SCALING_TARGETS.items():
+            if k in keys:
+                i = keys.index(k)
+                ax.plot([i - 0.35, i + 0.35], [bound * nominal] * 2, "r:", lw=1.5,
+                        label="target (bench_gp_scaling.py)" if i == min(
+                            keys.index(t) for t in SCALING_TARGETS if t in keys) else None)
+    ax.set_xticks(x, keys)
+    ax.set_ylim(0, 1.6 * max(float(bottom.max()), float(step.max())))  # room for the legend
+    ax.set(ylabel="time per step [ms] (median over the steps)",
+           title=f"race car SQP-RTI step per row (medians over {len(out['rows'][keys[0]])} "
+                 "round(s))")
+    ax.legend(fontsize=7, loc="upper left", ncol=2)
+    if floors:
+        ax = axes[0][1]
+        fk = list(floors)
+        for i, k in enumerate(fk):
+            n = len(floors[k])
+            w = 0.8 / (2 * n)
+            for j, f in enumerate(floors[k]):  # per round: actual and floor side by side
+                c = i - 0.4 + (2 * j + 1) * w
+                for dx, key, color, label in ((-w / 2, "actual_ratio", "tab:blue",
+                                               "actual step / nominal"),
+                                              (w / 2, "floor_ratio", "tab:orange",
+                                               "floor (call → its BLAS work) / nominal")):
+                    ax.bar(c + dx, f[key], w, color=color, label=label)
+                    ax.annotate(f"{f[key]:.2f}", (c + dx, f[key]), ha="center", va="bottom",
+                                fontsize=7)
+            if k in SCALING_TARGETS:
+                ax.plot([i - 0.4, i + 0.4], [SCALING_TARGETS[k]] * 2, "r:", lw=1.5,
+                        label="target (bench_gp_scaling.py)")
+        ax.axhline(1.0, color="gray", ls="--", lw=1, label="nominal")
+        ax.set_xticks(range(len(fk)), fk)
+        ax.set(ylabel="step / nominal step [-] (CPU, median)",
+               title="floor vs actual (one pair of bars per round)")
+        handles, labels = ax.get_legend_handles_labels()
+        uniq = dict(zip(labels, handles, strict=True))
+        ax.legend(uniq.values(), uniq.keys(), fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def _print_floor(out: dict) -> None:
