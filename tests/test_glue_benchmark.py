@@ -8,21 +8,16 @@ ctypes calls per stage).
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_glue.py"
+from _bench import assert_png, load
 
 
 @pytest.fixture(scope="module")
 def bench_glue():
-    spec = importlib.util.spec_from_file_location("bench_glue", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load("bench_glue")
 
 
 def test_glue_split_and_json(bench_glue, tmp_path):
@@ -30,8 +25,7 @@ def test_glue_split_and_json(bench_glue, tmp_path):
                             "--out", str(tmp_path)]) == 0
     result = json.loads((tmp_path / "glue.json").read_text())
     # the figure next to the JSON (glue over N with the fits and the target line)
-    assert (tmp_path / "glue.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert (tmp_path / "glue.png").stat().st_size > 10_000
+    assert_png(tmp_path / "glue.png")
     rows = {r["tool"]: r for r in result["rows"] if r["N"] == 10}
     assert set(rows) == {"ours-embedded", "ours-external", "ours-external-casadi",
                          "original-replica"}

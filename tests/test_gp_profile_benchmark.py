@@ -9,23 +9,17 @@ the test process can crash: see tests/test_batch_benchmark.py).
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
+from _bench import assert_png, run
+
 pytest.importorskip("gpytorch")
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_gp_profile.py"
 
 
-def _run(out: Path, *extra: str) -> subprocess.CompletedProcess:
-    proc = subprocess.run([sys.executable, str(BENCH), "--quick", "--out", str(out), *extra],
-                          capture_output=True, text=True, env=dict(os.environ),
-                          cwd=out.parent, timeout=300)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    return proc
+def _run(out: Path, *extra: str):
+    return run("bench_gp_profile", "--quick", "--out", str(out), *extra, cwd=out.parent)
 
 
 def test_gp_profile_quick_json_and_png(tmp_path):
@@ -40,7 +34,7 @@ def test_gp_profile_quick_json_and_png(tmp_path):
         assert b["numpy_in_run"] == pytest.approx(b["run"] - b["blas"] - b["exp"])
         assert b["layers"] == pytest.approx(b["call"] - b["run"])
     png = out.with_suffix(".png")
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    assert_png(png)
     assert f"plot: {png}" in proc.stdout and "| 400 |" in proc.stdout
 
 

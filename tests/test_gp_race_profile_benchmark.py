@@ -10,23 +10,18 @@ the test process can crash: see tests/test_batch_benchmark.py).
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 
+from _bench import assert_png, run
+
 pytest.importorskip("gpytorch")
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_gp_race_profile.py"
 
 
 def test_race_profile_floor_json_and_png(tmp_path):
     out = tmp_path / "race.json"
-    proc = subprocess.run([sys.executable, str(BENCH), "--steps", "12", "--rows", "exact:30",
-                           "online:20", "--floor", "--out", str(out)], capture_output=True,
-                          text=True, env=dict(os.environ), cwd=tmp_path, timeout=600)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    proc = run("bench_gp_race_profile", "--steps", "12", "--rows", "exact:30", "online:20",
+               "--floor", "--out", str(out), cwd=tmp_path)
     res = json.loads(out.read_text())
     assert list(res["rows"]) == ["nominal", "exact-30", "online-20"]
     for key, rounds in res["rows"].items():
@@ -42,5 +37,5 @@ def test_race_profile_floor_json_and_png(tmp_path):
         assert f["actual_ratio"] == pytest.approx(m["actual_step"] / nominal)
         assert f["floor_ratio"] == pytest.approx(m["floor_step"] / nominal)
     png = out.with_suffix(".png")
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    assert_png(png)
     assert f"plot: {png}" in proc.stdout

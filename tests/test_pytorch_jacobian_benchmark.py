@@ -9,25 +9,19 @@ the test process can crash: see tests/test_batch_benchmark.py).
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
+from _bench import assert_png, run
+
 pytest.importorskip("torch")
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_pytorch_jacobian.py"
-PNG = b"\x89PNG\r\n\x1a\n"
 
 
-def _run(out: Path, *extra: str) -> subprocess.CompletedProcess:
-    proc = subprocess.run([sys.executable, str(BENCH), "--layers", "1", "2", "--batch", "2",
-                           "5", "--width", "8", "--warmup", "1", "--repeats", "2",
-                           "--out", str(out), *extra], capture_output=True, text=True,
-                          env=dict(os.environ), cwd=out.parent, timeout=300)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    return proc
+def _run(out: Path, *extra: str):
+    return run("bench_pytorch_jacobian", "--layers", "1", "2", "--batch", "2", "5", "--width",
+               "8", "--warmup", "1", "--repeats", "2", "--out", str(out), *extra,
+               cwd=out.parent)
 
 
 def test_jacobian_rows_json_and_png(tmp_path):
@@ -41,7 +35,7 @@ def test_jacobian_rows_json_and_png(tmp_path):
         assert len(r["times_s"]) == 2 and 0 < r["best_s"] <= r["median_s"]
     assert doc["meta"]["width"] == 8 and doc["meta"]["repeats"] == 2
     png = path.with_suffix(".png")
-    assert png.read_bytes()[:8] == PNG and png.stat().st_size > 10_000
+    assert_png(png)
     assert f"wrote {path}" in proc.stdout and f"wrote {png}" in proc.stdout
 
 

@@ -5,26 +5,22 @@ prints PASS/MISS itself."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
+from _bench import assert_png, load
+
 pytest.importorskip("torch")
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_pytorch_overhead.py"
 
 
 def test_overhead_rows_and_json(tmp_path, capsys):
-    spec = importlib.util.spec_from_file_location("bench_pytorch_overhead", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load("bench_pytorch_overhead")
     assert module.main(["--layers", "1", "--batch", "1", "3", "--repeats", "5",
                         "--out", str(tmp_path)]) == 0
     rows = json.loads((tmp_path / "overhead.json").read_text())["rows"]
     # the figure next to the JSON (times and overheads per batch size, target line)
-    assert (tmp_path / "overhead.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert (tmp_path / "overhead.png").stat().st_size > 10_000
+    assert_png(tmp_path / "overhead.png")
     assert [(r["L"], r["N"]) for r in rows] == [(1, 1), (1, 3)]
     for r in rows:
         assert min(r["raw_us"], r["graph_us"], r["evaluate_us"], r["eager_us"]) > 0
@@ -38,9 +34,7 @@ def test_overhead_rows_and_json(tmp_path, capsys):
 
 
 def test_overhead_no_plot(tmp_path):
-    spec = importlib.util.spec_from_file_location("bench_pytorch_overhead", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load("bench_pytorch_overhead")
     assert module.main(["--layers", "1", "--batch", "2", "--repeats", "3", "--no-plot",
                         "--out", str(tmp_path)]) == 0
     assert (tmp_path / "overhead.json").exists() and not (tmp_path / "overhead.png").exists()

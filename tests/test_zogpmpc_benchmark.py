@@ -4,21 +4,16 @@ asserted: a loaded machine makes them noisy; the benchmark judges its targets it
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_zogpmpc.py"
+from _bench import assert_png, load
 
 
 @pytest.fixture(scope="module")
 def bench_zogpmpc():
-    spec = importlib.util.spec_from_file_location("bench_zogpmpc", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load("bench_zogpmpc")
 
 
 def test_zogpmpc_quick_json_md_png(bench_zogpmpc, tmp_path, capsys):
@@ -37,7 +32,7 @@ def test_zogpmpc_quick_json_md_png(bench_zogpmpc, tmp_path, capsys):
     verdicts = ("PASS" if row["pass_ratio"] else "MISS", "PASS" if row["pass_share"] else "MISS")
     assert md.splitlines()[-1].endswith(f"| {verdicts[0]} | {verdicts[1]} |")
     png = tmp_path / "bench_zogpmpc.png"
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    assert_png(png)
     assert f"wrote {png}" in capsys.readouterr().out
 
 
