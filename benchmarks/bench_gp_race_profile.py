@@ -233,7 +233,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _plot(out: dict, path: Path) -> None:
     """Left: per row the medians over the rounds of the step's parts (the controller's
-    ``get_stats`` split and the online update) stacked, the whole step (CPU) as a marker,
+    ``get_stats`` split and the online update; with ``--floor`` without the extra BLAS
+    work in the model call) stacked, the whole step (CPU; ``actual_step``) as a marker,
     the nominal step as a line and the targets of ``bench_gp_scaling.py`` where a row has
     one. Right (with ``--floor``): per GP row and round, the actual step and the floor over
     that round's nominal step."""
@@ -249,26 +250,32 @@ def _plot(out: dict, path: Path) -> None:
                              if floors else None)
     ax = axes[0][0]
     keys = list(out["rows"])
-    med = {k: {c: float(np.median([m.get(c, 0.0) for m in out["rows"][k]]))
-               for c in (*PARTS, "online_update", "step_cpu", "step_wall")} for k in keys}
+
+    def median(k, fn):
+        return float(np.median([fn(m) for m in out["rows"][k]])) / 1e3  # ms
+
+    # with --floor, the extra BLAS work runs inside the model call: left out of the bars
+    # and of the step (``actual_step``), as in the ratios of the floor table
+    parts = (("residual model call", lambda m: max(m["time_residual_model"]
+                                                   - m.get("blas_cold", 0.0), 0.0)),
+             ("parameters (iterates, packing)", lambda m: m["time_parameters"]),
+             ("acados preparation", lambda m: m["time_preparation"]),
+             ("zoGPMPC hook (tightening)", lambda m: m["time_hooks"]),
+             ("acados feedback (QP)", lambda m: m["time_feedback"]),
+             ("online update (on_step)", lambda m: m.get("online_update", 0.0)))
     x = np.arange(len(keys))
     bottom = np.zeros(len(keys))
-    for j, (c, label) in enumerate((("time_residual_model", "residual model call"),
-                                    ("time_parameters", "parameters (iterates, packing)"),
-                                    ("time_preparation", "acados preparation"),
-                                    ("time_hooks", "zoGPMPC hook (tightening)"),
-                                    ("time_feedback", "acados feedback (QP)"),
-                                    ("online_update", "online update (on_step)"))):
-        v = np.array([med[k][c] for k in keys]) / 1e3
+    for j, (label, fn) in enumerate(parts):
+        v = np.array([median(k, fn) for k in keys])
         ax.bar(x, v, 0.6, bottom=bottom, label=label, color=f"C{j}")
         bottom += v
-    step = np.array([med[k]["step_cpu"] for k in keys]) / 1e3
+    step = np.array([median(k, lambda m: m.get("actual_step", m["step_cpu"])) for k in keys])
     ax.plot(x, step, "k_", ms=24, mew=2, label="whole step (CPU)")
-    nominal = med["nominal"]["step_cpu"] / 1e3 if "nominal" in med else None
+    nominal = step[keys.index("nominal")] if "nominal" in keys else None
     if nominal:
         ax.axhline(nominal, color="gray", ls="--", lw=1, label="nominal step")
-        for xi, st in zip(x, step, strict=True):
-            ax.annotate(f"{st / nominal:.2f}× nominal", (xi, max(st, 0.0)), ha="center",
+        for xi, st, top in zip(x, step, bottom, strict=True):
+            ax.annotate(f"{st / nominal:.2f}× nominal", (xi, max(st, top)), ha="center",
                         va="bottom", fontsize=8, xytext=(0, 6), textcoords="offset points")
         for k, bound in SCALING_TARGETS.items():
             if k in keys:
@@ -280,7 +287,7 @@ def _plot(out: dict, path: Path) -> None:
     ax.set_ylim(0, 1.6 * max(float(bottom.max()), float(step.max())))  # room for the legend
     ax.set(ylabel="time per step [ms] (median over the steps)",
            title=f"race car SQP-RTI step per row (medians over {len(out['rows'][keys[0]])} "
-                 "round(s))")
+                 "round(s))" + ("; without --floor's extra BLAS work" if floors else ""))
     ax.legend(fontsize=7, loc="upper left", ncol=2)
     if floors:
         ax = axes[0][1]
@@ -302,11 +309,13 @@ def _plot(out: dict, path: Path) -> None:
                         label="target (bench_gp_scaling.py)")
         ax.axhline(1.0, color="gray", ls="--", lw=1, label="nominal")
         ax.set_xticks(range(len(fk)), fk)
+        top = max(max(f["actual_ratio"], f["floor_ratio"]) for v in floors.values() for f in v)
+        ax.set_ylim(0, 1.35 * max(top, *SCALING_TARGETS.values()))  # room for the legend
         ax.set(ylabel="step / nominal step [-] (CPU, median)",
                title="floor vs actual (one pair of bars per round)")
         handles, labels = ax.get_legend_handles_labels()
         uniq = dict(zip(labels, handles, strict=True))
-        ax.legend(uniq.values(), uniq.keys(), fontsize=7, loc="lower right")
+        ax.legend(uniq.values(), uniq.keys(), fontsize=7, loc="upper left", ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
