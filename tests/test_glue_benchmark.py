@@ -1,33 +1,31 @@
 """benchmarks/bench_glue.py: time split and framework glue per stage vs the original loop.
 
-Short run (N = 10, a few steps): asserts the structure of the result and the one timing
-relation that holds with a wide margin even on a loaded machine (ours spends far less glue
-per stage than the original per-stage loop, which makes ~9 ctypes calls per stage).
+Short run (N = 10, a few steps): asserts the structure of the result, the PNG next to the
+JSON, and the one timing relation that holds with a wide margin even on a loaded machine
+(ours spends far less glue per stage than the original per-stage loop, which makes ~9
+ctypes calls per stage).
 """
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_glue.py"
+from _bench import assert_png, load
 
 
 @pytest.fixture(scope="module")
 def bench_glue():
-    spec = importlib.util.spec_from_file_location("bench_glue", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load("bench_glue")
 
 
 def test_glue_split_and_json(bench_glue, tmp_path):
     assert bench_glue.main(["--horizons", "2", "10", "--steps", "30", "--warmup", "3",
                             "--out", str(tmp_path)]) == 0
     result = json.loads((tmp_path / "glue.json").read_text())
+    # the figure next to the JSON (glue over N with the fits and the target line)
+    assert_png(tmp_path / "glue.png")
     rows = {r["tool"]: r for r in result["rows"] if r["N"] == 10}
     assert set(rows) == {"ours-embedded", "ours-external", "ours-external-casadi",
                          "original-replica"}
