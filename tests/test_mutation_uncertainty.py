@@ -19,19 +19,32 @@ from l4acados import ZeroOrderGPMPC, acados_template
 from l4acados.errors import ZoroDescriptionError
 from l4acados.learned import LearnedConstraint
 from l4acados.models import CallableResidualModel
-from l4acados.uncertainty import tightening_layout
+from l4acados.uncertainty import gamma_from_probability, tightening_layout
 from l4acados.uncertainty.tightening import LearnedRows, check_matrix, noise_matrix
-from test_uncertainty_custom_update import B_D, NU, NX, N
+from test_uncertainty_custom_update import (
+    B_D,
+    NU,
+    NX,
+    TIGHTENED,
+    N,
+    independent_reference,
+    random_ocp,
+    random_settings,
+)
 from test_zogpmpc_learned_constraint import (
     NZ,
     PROB,
     dyn_model,
     ell_a,
     ell_a_jac,
+    ell_b,
+    ell_b_jac,
     ocp_,
     set_iterate,
 )
 from test_zogpmpc_learned_constraint import terms as learned_terms
+from test_zogpmpc_qp_bounds import build as build_random
+from test_zogpmpc_qp_bounds import nominal_vectors, qp_bounds_in_nlp_terms
 
 #: the learned variance of row 1 of h: far below zero, so that the total is negative
 NEG = -5.0
@@ -112,3 +125,122 @@ def test_round_off_below_zero_is_accepted():
     np.testing.assert_array_equal(check_matrix(M, (2, 2), "P0_mat", psd=True), M)
     np.testing.assert_array_equal(noise_matrix(M, None, 2), M)
 
+
+
+# ------------------------------------------------------------------ nominal bounds at run time
+@pytest.fixture(scope="module")
+def zo_random(cache_dir):
+    return build_random(cache_dir)  # the solver of test_zogpmpc_qp_bounds, cached
+
+
+def set_settings(mpc, st):
+    mpc.set_initial_covariance(st["P0"])
+    mpc.set_process_noise(st["W"], st["G"])
+    mpc.set_feedback_gain(st["K"])
+    mpc.set_backoff_scaling(probability=st["p"])
+
+
+@pytest.mark.parametrize("backend", ["c", "numpy"])
+def test_a_new_nominal_bound_reaches_the_qp(zo_random, backend):
+    """``constraints_set`` of a tightened field after the update was configured (input
+    bound at stage 2: that field starts at stage 0; terminal state bound): the QP holds
+    the new nominal bound ∓ β, read back from acados' QP after the solve (the PyPI acados
+    shows the QP's bound vectors of the step before between the two phases), and the new
+    input bound, made active, holds in the QP's solution."""
+    mpc = zo_random
+    mpc.backend = backend
+    rng = np.random.default_rng(40 + (backend == "c"))
+    st = random_settings(rng, with_K=True)
+    set_settings(mpc, st)
+    X0, U0 = 0.5 * rng.standard_normal((N + 1, NX)), 0.5 * rng.standard_normal((N, NU))
+
+    def step():
+        for k in range(N + 1):
+            mpc.set(k, "x", X0[k])
+        for k in range(N):
+            mpc.set(k, "u", U0[k])
+        mpc.preparation()
+
+    nominal = nominal_vectors(random_ocp())
+    step()  # configured (and tightened) with the OCP's nominal bounds
+    mpc.feedback(raise_on_failure=False)
+    new_ubu = np.array([-2.0, -2.5])  # active: the inputs of the iterate are ~N(0, 0.25)
+    new_lbx_e = nominal["lbx_e"] + np.array([0.3, 0.6])
+    mpc.constraints_set(2, "ubu", new_ubu)
+    mpc.constraints_set(N, "lbx", new_lbx_e)
+    try:
+        step()
+        X, U = mpc.get_solution()
+        _, beta = independent_reference(mpc, st)
+        mpc.feedback(raise_on_failure=False)
+        got = qp_bounds_in_nlp_terms(mpc.solver, X, U)
+        _, U_qp = mpc.get_solution()
+    finally:
+        mpc.constraints_set(2, "ubu", nominal["ubu"])
+        mpc.constraints_set(N, "lbx", nominal["lbx_e"])
+        mpc.backend = "c"
+    want_ubu = np.tile(nominal["ubu"], (N, 1))
+    want_ubu[2] = new_ubu
+    want_ubu[:, TIGHTENED["ubu"]] -= np.array([beta["ubu"][k] for k in range(N)])
+    np.testing.assert_allclose(got["ubu"], want_ubu, rtol=0, atol=1e-10)
+    want_lbx_e = new_lbx_e.copy()
+    want_lbx_e[TIGHTENED["lbx_e"]] += beta["lbx_e"]
+    np.testing.assert_allclose(got["lbx_e"], want_lbx_e, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(U_qp[2], want_ubu[2], rtol=0, atol=1e-8)
+
+
+# ------------------------------------------------------------------ a two-output learned row
+PROB_TWO = {k: PROB[k] for k in ("lh", "uh", "lh_e")}  # no learned terminal row here
+
+
+def cov_two(z):
+    """Both outputs' variances differ from the off-diagonal entries."""
+    c = np.zeros((z.shape[0], 2, 2))
+    c[:, 0, 0] = 0.02 + 0.01 * z[:, 2] ** 2
+    c[:, 1, 1] = 0.05 + 0.01 * np.tanh(z[:, 4])
+    c[:, 0, 1] = c[:, 1, 0] = 0.004
+    return c
+
+
+@pytest.fixture(scope="module")
+def zo_two(cache_dir):
+    mb = CallableResidualModel(ell_b, ell_b_jac, covariance=cov_two, input_dim=NZ,
+                               output_dim=2)
+    return ZeroOrderGPMPC(ocp_("zo_learned_two"), B_D, dyn_model(), cache_dir=cache_dir,
+                          terms=[LearnedConstraint(mb, lower=[-3.0, -3.0], upper=[3.0, 2.0],
+                                                   tighten=True)],
+                          probability=PROB_TWO)
+
+
+@pytest.mark.parametrize("backend", ["c", "numpy"])
+def test_each_output_of_a_learned_model_adds_its_own_variance(zo_two, backend):
+    """A two-output model with both rows tightened: row ``j`` adds ``Σ_ℓ[j, j]`` (not an
+    off-diagonal entry). Checked as ``(β/γ)² − (C + D K) Σ (C + D K)ᵀ`` with ``C, D`` from
+    acados' QP and ``Σ`` from the controller (both tested elsewhere)."""
+    mpc = zo_two
+    mpc.backend = backend
+    K = 0.2 * np.ones((NU, NX))
+    mpc.set_feedback_gain(K)
+    set_iterate(mpc.set, np.random.default_rng(8))
+    mpc.preparation()
+    X, U = mpc.get_solution()
+    Sigma, beta = mpc.get_covariances(), mpc.get_backoffs()
+    mpc.feedback(raise_on_failure=False)
+    mpc.backend = "c"
+    lay = mpc.tightening
+    Z = np.hstack([X[:N], U])
+    checked = 0
+    for key in ("lh", "uh"):
+        f = lay.field(key)
+        gam = gamma_from_probability(PROB_TWO[key])
+        for out, row in enumerate((2, 3)):
+            j = f.idx.index(row)
+            for k in range(1, N):
+                C = mpc.solver.get_from_qp_in(k, "C")[row]
+                D = mpc.solver.get_from_qp_in(k, "D")[row]
+                c = C + D @ K
+                s2 = (beta[key][k, j] / gam) ** 2 - c @ Sigma[k] @ c
+                np.testing.assert_allclose(s2, cov_two(Z[k:k + 1])[0, out, out], rtol=1e-8,
+                                           atol=1e-12, err_msg=f"{key} row {row} stage {k}")
+                checked += 1
+    assert checked == 2 * 2 * (N - 1)

@@ -1,0 +1,102 @@
+"""Faults in the SQP loop's rules that the equivalence tests let through (found by mutation).
+
+- The convergence test is strict, as acados' (``res < tol``): an iterate whose residual
+  *equals* the tolerance is not converged. The loop's iterates do not depend on the NLP
+  tolerance when the QP tolerances are held fixed, so a solve with ``tol`` set to the
+  residuals of a converged iterate must take one more iteration.
+- ``solver_options`` that only acados' ``SQP`` has are refused for ``SQP`` and accepted for
+  ``SQP_RTI`` (whose acados solver ignores them too).
+- The step length of ``solver_options`` reaches the loop's settings under the name this
+  acados has.
+- ``max_iter = 0`` is valid: no QP, status 2 (MAXITER), the iterate untouched.
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from l4acados import ResidualLearningMPC, acados_template
+from l4acados.controllers._sqp_options import TOL_NAMES, check_loop_options, sqp_options
+from l4acados.errors import UnsupportedOcpError
+from test_sqp_equivalence import X0, bounds_ocp
+
+TOL = 1e-8
+
+
+@pytest.fixture(scope="module")
+def mpc_sqp():
+    return ResidualLearningMPC(bounds_ocp("SQP"))  # the build of test_sqp_equivalence
+
+
+def cold_solve(mpc, tol, qp_tol=TOL, max_iter=200):
+    """From a zero iterate (multipliers too) at ``X0``: residuals per iterate, sqp_iter,
+    status."""
+    for k in range(mpc.N + 1):
+        mpc.set(k, "x", np.zeros(4))
+        mpc.set(k, "lam", np.zeros_like(mpc.get(k, "lam")))
+    for k in range(mpc.N):
+        mpc.set(k, "u", np.zeros(1))
+        mpc.set(k, "pi", np.zeros(4))
+    for name, t in zip(TOL_NAMES, np.broadcast_to(tol, (4,)), strict=True):
+        mpc.options_set(f"tol_{name}", float(t))
+        mpc.options_set(f"qp_tol_{name}", qp_tol)  # the QPs do not follow tol
+    mpc.options_set("max_iter", max_iter)
+    mpc.set(0, "lbx", X0)
+    mpc.set(0, "ubx", X0)
+    status = mpc.solve(raise_on_failure=False)
+    st = mpc.get_stats()
+    return st["residuals"].copy(), int(st["sqp_iter"]), status
+
+
+def test_a_residual_equal_to_the_tolerance_is_not_converged(mpc_sqp):
+    R, m, status = cold_solve(mpc_sqp, TOL)
+    assert status == 0 and m >= 2 and R.shape[0] == m + 1
+    last = R[m]
+    assert np.all(last < TOL) and not np.all(R[m - 1] < TOL)
+    # tol = the converged iterate's residuals (zero entries: TOL; any earlier iterate has
+    # some residual >= TOL > that entry of `last`, so none of them converges either)
+    tol = np.where(last > 0.0, last, TOL)
+    # at most one QP more: strict, iterate m is not converged, so the solve runs into
+    # max_iter (status 2); with res <= tol it would stop at iterate m with status 0
+    R2, m2, status2 = cold_solve(mpc_sqp, tol, max_iter=m + 1)
+    # the same iterates (the first residual row may differ in the last bit: acados' slacks
+    # of the previous solve; the cold-started QPs do not see them)
+    np.testing.assert_array_equal(R2[1:m + 1], R[1:])
+    assert (status2, m2) == (2, m + 1), \
+        "an iterate with res == tol was taken as converged (expected res < tol)"
+
+
+def test_max_iter_zero_solves_no_qp(mpc_sqp):
+    cold_solve(mpc_sqp, TOL)
+    X, U = mpc_sqp.get_solution()
+    mpc_sqp.options_set("max_iter", 0)
+    try:
+        assert mpc_sqp.solve(raise_on_failure=False) == 2
+        st = mpc_sqp.get_stats()
+        assert st["sqp_iter"] == 0 and st["residuals"].shape == (0, 4)
+        X2, U2 = mpc_sqp.get_solution()
+        np.testing.assert_array_equal(X2, X)
+        np.testing.assert_array_equal(U2, U)
+    finally:
+        mpc_sqp.options_set("max_iter", 200)
+
+
+@pytest.mark.parametrize(("name", "value"), [("nlp_solver_tol_min_step_norm", 1e-12),
+                                           ("store_iterates", True),
+                                           ("nlp_solver_warm_start_first_qp", True)])
+def test_sqp_only_options_are_refused_for_sqp_only(name, value):
+    so = SimpleNamespace(**{name: value})  # the check reads the options by name
+    check_loop_options(so, "SQP_RTI")  # acados' SQP_RTI ignores it: accepted
+    with pytest.raises(UnsupportedOcpError, match=name):
+        check_loop_options(so, "SQP")
+
+
+def test_the_step_length_reaches_the_settings():
+    so = acados_template().AcadosOcp().solver_options
+    name = ("globalization_fixed_step_length" if hasattr(so, "globalization_fixed_step_length")
+            else "nlp_solver_step_length")
+    setattr(so, name, 0.7)
+    assert sqp_options(so).step_length == 0.7
