@@ -8,6 +8,8 @@
   ``SQP_RTI`` (whose acados solver ignores them too).
 - The step length of ``solver_options`` reaches the loop's settings under the name this
   acados has.
+- A NaN residual at an iterate stops the solve with status 1 (NAN_DETECTED), as acados'
+  SQP; it must not end as converged (status 0) or at MAXITER.
 - ``max_iter = 0`` is valid: no QP, status 2 (MAXITER), the iterate untouched.
 """
 
@@ -15,12 +17,14 @@ from __future__ import annotations
 
 from types import SimpleNamespace
 
+import casadi as ca
 import numpy as np
 import pytest
 
 from l4acados import ResidualLearningMPC, acados_template
+from l4acados.build import build_ocp_solver
 from l4acados.controllers._sqp_options import TOL_NAMES, check_loop_options, sqp_options
-from l4acados.errors import UnsupportedOcpError
+from l4acados.errors import SolverError, UnsupportedOcpError
 from test_sqp_equivalence import X0, bounds_ocp
 
 TOL = 1e-8
@@ -100,3 +104,69 @@ def test_the_step_length_reaches_the_settings():
             else "nlp_solver_step_length")
     setattr(so, name, 0.7)
     assert sqp_options(so).step_length == 0.7
+
+
+def zero_iterate(s, N):
+    for k in range(N + 1):
+        s.set(k, "x", np.zeros(4))
+        s.set(k, "lam", np.zeros_like(s.get(k, "lam")))
+    for k in range(N):
+        s.set(k, "u", np.zeros(1))
+        s.set(k, "pi", np.zeros(4))
+
+
+def test_qp_warm_start_switched_off_again_as_acados(mpc_sqp):
+    """qp_warm_start 2 (hot) for a solve, then 0: from then on every QP is cold-started again, as
+    in acados (the setting the QP solver still holds from the warm solve must not stay)."""
+    ref = build_ocp_solver(bounds_ocp("SQP"), use_cython=False)[0]
+    mpc = mpc_sqp
+    mpc.options_set("max_iter", 200)
+    for warm in (2, 0):
+        for s in (ref, mpc):
+            for name in TOL_NAMES:
+                s.options_set(f"tol_{name}", 1e-10)
+            s.options_set("qp_warm_start", warm)
+            zero_iterate(s, mpc.N)
+            s.set(0, "lbx", X0)
+            s.set(0, "ubx", X0)
+        assert ref.solve() == 0 and mpc.solve(raise_on_failure=False) == 0
+        S = ref.get_stats("statistics")
+        np.testing.assert_array_equal(mpc.get_stats()["qp_iter"], S[6, 1:], err_msg=f"{warm}")
+
+
+def nan_ocp():
+    """x⁺ has sqrt(x_0 + 1): NaN at an iterate with x_0 < -1."""
+    ocp = acados_template().AcadosOcp()
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
+    ocp.model.name = "mut_nan_sqrt"
+    ocp.model.x, ocp.model.u = x, u
+    ocp.model.disc_dyn_expr = ca.vertcat(x[0] + 0.1 * x[1],
+                                         x[1] + 0.1 * (u[0] + ca.sqrt(x[0] + 1.0)))
+    ocp.dims.N = 5
+    c = ocp.cost
+    c.cost_type = c.cost_type_e = "LINEAR_LS"
+    c.W, c.W_e = np.eye(3), np.eye(2)
+    c.Vx, c.Vu = np.vstack([np.eye(2), np.zeros((1, 2))]), np.array([[0.0], [0.0], [1.0]])
+    c.Vx_e, c.yref, c.yref_e = np.eye(2), np.zeros(3), np.zeros(2)
+    ocp.constraints.x0 = np.zeros(2)
+    so = ocp.solver_options
+    so.tf, so.integrator_type, so.nlp_solver_type = 0.5, "DISCRETE", "SQP"
+    so.qp_solver, so.hessian_approx = "PARTIAL_CONDENSING_HPIPM", "GAUSS_NEWTON"
+    return ocp
+
+
+def test_a_nan_residual_gives_status_1_as_acados(cache_dir):
+    ref = build_ocp_solver(nan_ocp(), use_cython=False, cache_dir=cache_dir)[0]
+    mpc = ResidualLearningMPC(nan_ocp(), cache_dir=cache_dir)
+    for s in (ref, mpc):
+        for k in range(6):
+            s.set(k, "x", np.array([-3.0, 0.0]))
+    status_ref = ref.solve()
+    assert status_ref == 1
+    assert mpc.solve(raise_on_failure=False) == status_ref
+    assert np.isnan(mpc.get_stats()["residuals"][0]).any()
+    for k in range(6):
+        mpc.set(k, "x", np.array([-3.0, 0.0]))
+    with pytest.raises(SolverError) as err:
+        mpc.solve()
+    assert err.value.status == 1
