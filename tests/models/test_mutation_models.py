@@ -8,6 +8,7 @@
   ``TypeError``, not a silent ``None``.
 - A square feature matrix (``nf == nz``) that is not the identity: the JAX and PyTorch
   models apply the chain rule ``J_f S`` all the same.
+- The Hessian's chain rule through a selection that repeats an input sums, not scatters.
 """
 
 from __future__ import annotations
@@ -110,3 +111,18 @@ def test_pytorch_square_selector_applies_the_chain_rule(jacobian, compile_):
     value, jac = _square_reference(z)
     np.testing.assert_allclose(ev.value, value, rtol=1e-12)
     np.testing.assert_allclose(ev.jacobian, jac, rtol=1e-11, atol=1e-13)
+
+
+def test_chain_hessian_with_repeated_indices_adds_the_blocks():
+    """A selection that repeats an input (``f = (z0, z0, z2)``): ``Sᵀ H S`` sums the
+    entries of the repeated feature (a scatter would overwrite them)."""
+    from l4acados.models._hessian import chain_hessian
+
+    sel = FeatureSelector.from_indices([0, 0, 2], nz=4)
+    L = RNG.standard_normal((5, 2, 3, 3))
+    H = L + L.swapaxes(-1, -2)  # symmetric (N, ng, nf, nf)
+    S = sel.matrix
+    want = np.einsum("pa,...pq,qb->...ab", S, H, S)
+    got = chain_hessian(sel, H)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(got[..., 0, 0], H[..., :2, :2].sum(axis=(-1, -2)), atol=1e-14)
