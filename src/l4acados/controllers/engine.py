@@ -430,6 +430,12 @@ class Engine:
         if self._nlp_solver_type == "SQP_RTI":
             if not self._any_prepared:
                 self.preparation()
+            elif not self._single:
+                # instances reset since the preparation (status 0, not prepared) get
+                # theirs now: one iteration for every instance that has not failed
+                todo = np.flatnonzero(~self._prepared & (self.status == 0))
+                if todo.size:
+                    self._prepare(todo)
             self._feedback_prepared()
             return "feedback"
         if not self._any_prepared:
