@@ -35,15 +35,20 @@ def mpc_sqp():
     return ResidualLearningMPC(bounds_ocp("SQP"))  # the build of test_sqp_equivalence
 
 
+def zero_iterate(s, N):
+    """Zero states, inputs and multipliers of the cart-pole solver ``s``."""
+    for k in range(N + 1):
+        s.set(k, "x", np.zeros(4))
+        s.set(k, "lam", np.zeros_like(s.get(k, "lam")))
+    for k in range(N):
+        s.set(k, "u", np.zeros(1))
+        s.set(k, "pi", np.zeros(4))
+
+
 def cold_solve(mpc, tol, qp_tol=TOL, max_iter=200):
     """From a zero iterate (multipliers too) at ``X0``: residuals per iterate, sqp_iter,
     status."""
-    for k in range(mpc.N + 1):
-        mpc.set(k, "x", np.zeros(4))
-        mpc.set(k, "lam", np.zeros_like(mpc.get(k, "lam")))
-    for k in range(mpc.N):
-        mpc.set(k, "u", np.zeros(1))
-        mpc.set(k, "pi", np.zeros(4))
+    zero_iterate(mpc, mpc.N)
     for name, t in zip(TOL_NAMES, np.broadcast_to(tol, (4,)), strict=True):
         mpc.options_set(f"tol_{name}", float(t))
         mpc.options_set(f"qp_tol_{name}", qp_tol)  # the QPs do not follow tol
@@ -104,15 +109,6 @@ def test_the_step_length_reaches_the_settings():
             else "nlp_solver_step_length")
     setattr(so, name, 0.7)
     assert sqp_options(so).step_length == 0.7
-
-
-def zero_iterate(s, N):
-    for k in range(N + 1):
-        s.set(k, "x", np.zeros(4))
-        s.set(k, "lam", np.zeros_like(s.get(k, "lam")))
-    for k in range(N):
-        s.set(k, "u", np.zeros(1))
-        s.set(k, "pi", np.zeros(4))
 
 
 def test_qp_warm_start_switched_off_again_as_acados(mpc_sqp):
