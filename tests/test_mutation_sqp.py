@@ -10,6 +10,8 @@
   acados has.
 - A NaN residual at an iterate stops the solve with status 1 (NAN_DETECTED), as acados'
   SQP; it must not end as converged (status 0) or at MAXITER.
+- The statistics table's rows of iteration numbers, QP statuses, QP iterations and step
+  lengths equal acados' (only its residual rows were compared).
 - ``max_iter = 0`` is valid: no QP, status 2 (MAXITER), the iterate untouched.
 """
 
@@ -166,3 +168,25 @@ def test_a_nan_residual_gives_status_1_as_acados(cache_dir):
     with pytest.raises(SolverError) as err:
         mpc.solve()
     assert err.value.status == 1
+
+
+def test_the_statistics_table_equals_acados(mpc_sqp):
+    """``get_stats()["statistics"]`` row by row as acados' ``get_stats("statistics")``:
+    iteration numbers, QP statuses and iterations, step lengths (the residual rows are
+    compared in test_sqp_equivalence)."""
+    ref = build_ocp_solver(bounds_ocp("SQP"), use_cython=False)[0]
+    mpc = mpc_sqp
+    mpc.options_set("max_iter", 200)
+    for s in (ref, mpc):
+        for name in TOL_NAMES:
+            s.options_set(f"tol_{name}", 1e-8)
+            s.options_set(f"qp_tol_{name}", 1e-8)
+        s.options_set("qp_warm_start", 0)
+        zero_iterate(s, mpc.N)
+        s.set(0, "lbx", X0)
+        s.set(0, "ubx", X0)
+    assert ref.solve() == 0 and mpc.solve(raise_on_failure=False) == 0
+    S, ours = ref.get_stats("statistics"), mpc.get_stats()["statistics"]
+    assert ours.shape == S.shape and S.shape[1] >= 3
+    for row in (0, 5, 6, 7):
+        np.testing.assert_array_equal(ours[row], S[row], err_msg=f"row {row}")
