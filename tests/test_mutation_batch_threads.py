@@ -82,7 +82,7 @@ def test_two_threads_equal_one(typ):
     two, _ = make(typ, 2)
     a, b = closed_loop(one), closed_loop(two)
     assert_same(a, b)
-    for X, U, status, _, _ in b:
+    for *_, status, _, _ in b:
         np.testing.assert_array_equal(status, 0)
     assert np.abs(b[0][1][0] - b[0][1][-1]).max() > 1e-2  # the instances really differ
 
