@@ -7,6 +7,9 @@
   its place and still gains the variance (module docstring of
   :mod:`l4acados.uncertainty.tightening`).
 - ``P0``/``W`` with a small negative eigenvalue (not round-off) are refused.
+- A nominal bound set at run time reaches the QP (C backend: the update is configured
+  again); each output of a two-output learned row adds its own variance;
+  ``set_backoff_scaling`` keeps the fields it does not name.
 """
 
 from __future__ import annotations
@@ -244,3 +247,35 @@ def test_each_output_of_a_learned_model_adds_its_own_variance(zo_two, backend):
                                            atol=1e-12, err_msg=f"{key} row {row} stage {k}")
                 checked += 1
     assert checked == 2 * 2 * (N - 1)
+
+
+def test_set_backoff_scaling_keeps_the_fields_it_does_not_name(zo_random):
+    """``set_backoff_scaling(probability={"ubx": p})`` changes γ of ``ubx`` only, and a call
+    naming nothing changes nothing (the back-offs of the same iterate show it)."""
+    mpc = zo_random
+    rng = np.random.default_rng(50)
+    st = random_settings(rng, with_K=True)
+    set_settings(mpc, st)
+    X0, U0 = 0.5 * rng.standard_normal((N + 1, NX)), 0.5 * rng.standard_normal((N, NU))
+
+    def backoffs():
+        for k in range(N + 1):
+            mpc.set(k, "x", X0[k])
+        for k in range(N):
+            mpc.set(k, "u", U0[k])
+        mpc.preparation()
+        b = mpc.get_backoffs()
+        mpc.feedback(raise_on_failure=False)
+        return b
+
+    b1 = backoffs()
+    mpc.set_backoff_scaling(probability={"ubx": 0.9})
+    b2 = backoffs()
+    mpc.set_backoff_scaling()
+    b3 = backoffs()
+    scale = gamma_from_probability(0.9) / gamma_from_probability(st["p"]["ubx"])
+    np.testing.assert_allclose(b2["ubx"][1:N], b1["ubx"][1:N] * scale, rtol=1e-12)
+    for key in TIGHTENED:
+        if key != "ubx":
+            np.testing.assert_allclose(b2[key], b1[key], rtol=1e-12, err_msg=key)
+        np.testing.assert_allclose(b3[key], b2[key], rtol=1e-12, err_msg=key)
