@@ -136,11 +136,25 @@ def zo_random(cache_dir):
     return build_random(cache_dir)  # the solver of test_zogpmpc_qp_bounds, cached
 
 
-def set_settings(mpc, st):
+def random_start(mpc, seed):
+    """Random settings (applied) and a random iterate; returns the settings and
+    ``step()``: that iterate set again, then a preparation."""
+    rng = np.random.default_rng(seed)
+    st = random_settings(rng, with_K=True)
     mpc.set_initial_covariance(st["P0"])
     mpc.set_process_noise(st["W"], st["G"])
     mpc.set_feedback_gain(st["K"])
     mpc.set_backoff_scaling(probability=st["p"])
+    X0, U0 = 0.5 * rng.standard_normal((N + 1, NX)), 0.5 * rng.standard_normal((N, NU))
+
+    def step():
+        for k in range(N + 1):
+            mpc.set(k, "x", X0[k])
+        for k in range(N):
+            mpc.set(k, "u", U0[k])
+        mpc.preparation()
+
+    return st, step
 
 
 @pytest.mark.parametrize("backend", ["c", "numpy"])
@@ -152,18 +166,7 @@ def test_a_new_nominal_bound_reaches_the_qp(zo_random, backend):
     input bound, made active, holds in the QP's solution."""
     mpc = zo_random
     mpc.backend = backend
-    rng = np.random.default_rng(40 + (backend == "c"))
-    st = random_settings(rng, with_K=True)
-    set_settings(mpc, st)
-    X0, U0 = 0.5 * rng.standard_normal((N + 1, NX)), 0.5 * rng.standard_normal((N, NU))
-
-    def step():
-        for k in range(N + 1):
-            mpc.set(k, "x", X0[k])
-        for k in range(N):
-            mpc.set(k, "u", U0[k])
-        mpc.preparation()
-
+    st, step = random_start(mpc, 40 + (backend == "c"))
     nominal = nominal_vectors(random_ocp())
     step()  # configured (and tightened) with the OCP's nominal bounds
     mpc.feedback(raise_on_failure=False)
@@ -253,17 +256,10 @@ def test_set_backoff_scaling_keeps_the_fields_it_does_not_name(zo_random):
     """``set_backoff_scaling(probability={"ubx": p})`` changes γ of ``ubx`` only, and a call
     naming nothing changes nothing (the back-offs of the same iterate show it)."""
     mpc = zo_random
-    rng = np.random.default_rng(50)
-    st = random_settings(rng, with_K=True)
-    set_settings(mpc, st)
-    X0, U0 = 0.5 * rng.standard_normal((N + 1, NX)), 0.5 * rng.standard_normal((N, NU))
+    st, step = random_start(mpc, 50)
 
     def backoffs():
-        for k in range(N + 1):
-            mpc.set(k, "x", X0[k])
-        for k in range(N):
-            mpc.set(k, "u", U0[k])
-        mpc.preparation()
+        step()
         b = mpc.get_backoffs()
         mpc.feedback(raise_on_failure=False)
         return b
