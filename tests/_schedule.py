@@ -10,8 +10,9 @@ workers finish close together. Which tests run, and in which process each file r
 (one file, one worker), is as before; only the order of the files changes.
 
 :data:`COST` holds the seconds a file took in a suite run (PyPI acados, cold build cache, 2
-workers, files of 5 s and more; the order is what counts, not the values). A file missing from it is scheduled as
-xdist does; refresh the table from ``--durations=0`` when a file's cost changes much.
+workers, files of 5 s and more; the order is what counts, not the values). A file missing
+from it is scheduled as xdist does; refresh the table from ``--durations=0`` when a file's
+cost changes much.
 """
 
 from __future__ import annotations

@@ -145,11 +145,17 @@ def test_a_controller_without_a_model_takes_none_only():
 
 def test_zero_order_gpmpc_propagates_the_swapped_models_covariance(cache_dir):
     """The tube after a swap is the new model's: Σ_k in closed form with its Σ^d."""
-    from test_zero_order_gpmpc import B_D, K_FB, P_SAT, ConstantCovariance, closed_form, fresh
-    from test_zero_order_gpmpc import N as ZN
-    from test_zero_order_gpmpc import linear_ocp
-
     from l4acados import ZeroOrderGPMPC
+    from test_zero_order_gpmpc import (
+        B_D,
+        K_FB,
+        P_SAT,
+        ConstantCovariance,
+        closed_form,
+        fresh,
+        linear_ocp,
+    )
+    from test_zero_order_gpmpc import N as ZN
 
     zo = ZeroOrderGPMPC(linear_ocp(), B_D, ConstantCovariance(4e-3).model,
                         probability=P_SAT, cache_dir=cache_dir)
