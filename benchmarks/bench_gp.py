@@ -179,12 +179,6 @@ def _time_in_turn(fns, min_time: float, max_reps: int = 600) -> list[tuple[float
     return [(m[2 * i], m[2 * i + 1]) for i in range(len(fns))]
 
 
-def _time_three(f, g, h, min_time: float, max_reps: int = 600
-                ) -> tuple[tuple[float, float], ...]:
-    """:func:`_time_in_turn` of three functions."""
-    return tuple(_time_in_turn((f, g, h), min_time, max_reps))
-
-
 def _blas_work(gp, n: int):
     """The fast call's own BLAS work: ``(blas, blas_exp)``.
 
@@ -342,9 +336,9 @@ def run(args: argparse.Namespace) -> dict:
             gp.process(x_new, np.sin(x_new[:NG]))
 
         t_step, c_step = _time(step, min_time, max_reps=50)
-        (t_update, c_update), (t_np, c_np), _ = _time_three(
-            lambda m=models: update(m["compiled"]), lambda m=models: update(m["numpy"]),
-            lambda: None, min_time, max_reps=50 if d < 1000 else 15)
+        (t_update, c_update), (t_np, c_np) = _time_in_turn(
+            (lambda m=models: update(m["compiled"]), lambda m=models: update(m["numpy"])),
+            min_time, max_reps=50 if d < 1000 else 15)
         out["online"].append({"D": d, "N": 30, "update_and_eval_s": t_step,
                               "update_s": t_update, "update_and_eval_cpu_s": c_step,
                               "update_cpu_s": c_update, "update_numpy_s": t_np,
