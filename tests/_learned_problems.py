@@ -10,8 +10,8 @@ import torch
 
 from l4acados._compat import horizon
 from l4acados.build import build_ocp_solver
-from l4acados.controllers.terms import ParameterBuilder, split_rows
 from l4acados.models import CallableResidualModel, PyTorchResidualModel
+from l4acados.terms import ParameterBuilder, split_rows
 from l4acados.transform import transform_ocp
 
 NX, NU = 4, 1

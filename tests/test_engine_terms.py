@@ -17,9 +17,9 @@ import pytest
 
 from _analytic_residual import B_, B_RES, C_, g_jac, g_numpy
 from l4acados import BatchResidualLearningMPC, ResidualLearningMPC
-from l4acados.controllers.terms import Term
 from l4acados.examples.pendulum.model import CartPoleParameters, cartpole_ocp, cartpole_rk4
 from l4acados.models import CallableResidualModel
+from l4acados.terms import Term
 
 PAR = CartPoleParameters()
 N = 15

@@ -229,7 +229,7 @@ def test_conl_adds_no_hessian():
     acados cannot run this OCP with EXACT, see ``NAMES``)."""
     import copy
 
-    from l4acados.controllers.terms import ParameterBuilder
+    from l4acados.terms import ParameterBuilder
 
     ocp = nominal_ocp("conl", "SQP")
     (term,) = PROBLEMS["conl"][1]()

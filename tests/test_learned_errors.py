@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 
 from _learned_problems import path_model, terminal_model
-from l4acados.controllers.terms import ParameterBuilder
 from l4acados.errors import NonFiniteError, ShapeError, TermError, UnsupportedOcpError
 from l4acados.examples.pendulum.model import cartpole_ocp
 from l4acados.learned import LearnedConstraint, LearnedCost
 from l4acados.models import CallableResidualModel
 from l4acados.models.base import ResidualEvaluation
+from l4acados.terms import ParameterBuilder
 
 N = 6
 

@@ -18,7 +18,7 @@ import pytest
 from _hidden_systems import CasadiResidual, mixer_g
 from l4acados import acados_template
 from l4acados.build import build_ocp_solver
-from l4acados.controllers.terms import TimeStep
+from l4acados.terms import TimeStep
 from l4acados.transform import dynamics_terms, nominal_model
 from test_hidden_equivalence import MODES, _ours, compare, free_x0_ocp, solution
 

@@ -82,9 +82,9 @@ import casadi as ca
 import numpy as np
 
 from l4acados._compat import horizon
-from l4acados.controllers.terms import ParameterBuilder, StageLayout, Term
 from l4acados.errors import NonFiniteError, ShapeError, TermError, UnsupportedOcpError
 from l4acados.models.base import ResidualEvaluation, ResidualModel
+from l4acados.terms import ParameterBuilder, StageLayout, Term
 
 __all__ = ["LearnedConstraint", "LearnedCost", "LearnedTerm"]
 

@@ -1,6 +1,6 @@
 r"""The nominal model's sensitivities outside acados (``linearization="external"``).
 
-In external mode the dynamics term (:class:`~l4acados.controllers.terms.ResidualDynamics`)
+In external mode the dynamics term (:class:`~l4acados.terms.ResidualDynamics`)
 writes :math:`x^+ = \hat A x + \hat B u + \hat c` from the nominal step :math:`F(z_k, p_k)`
 and its Jacobian :math:`\partial F / \partial z` at every row of the stacked iterate. This
 module makes the function that gives them,

@@ -19,7 +19,7 @@ parameters ``[p, vec(Â) (nx·nx), vec(B̂) (nx·nu), ĉ (nx)]`` (row-major), wi
 :math:`\hat c = F(\hat x,\hat u) + B_d g - \hat A \hat x - \hat B \hat u` (Eq. 11).
 
 Non-uniform time steps add the step ``dt`` as one more parameter. Both are *terms*
-(:mod:`l4acados.controllers.terms`: :class:`ResidualDynamics`, :class:`TimeStep`);
+(:mod:`l4acados.terms`: :class:`ResidualDynamics`, :class:`TimeStep`);
 :func:`parametric_ocp` applies any list of terms (the built-in ones, then the user's) through
 one :class:`ParameterBuilder`. Nothing here touches the disk or acados' C side; the result
 is built by :mod:`l4acados.build`.
@@ -36,19 +36,17 @@ import casadi as ca
 import numpy as np
 
 from l4acados._compat import horizon
-from l4acados.controllers.exact_hessian import (
+from l4acados.errors import ShapeError, UnsupportedOcpError
+from l4acados.terms import (
     ExactResidualDynamics,
-    check_exact_hessian,
-    wants_dynamics_hessian,
-)
-from l4acados.controllers.terms import (
     ParameterBuilder,
     ResidualDynamics,
     StageLayout,
     Term,
     TimeStep,
+    check_exact_hessian,
+    wants_dynamics_hessian,
 )
-from l4acados.errors import ShapeError, UnsupportedOcpError
 
 __all__ = ["Linearization", "NominalModel", "ParameterLayout", "butcher_tableau",
            "dynamics_terms", "erk_step", "parameter_layout", "parametric_ocp", "transform_ocp"]

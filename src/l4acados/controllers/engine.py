@@ -1,7 +1,7 @@
 r"""The SQP / SQP-RTI engine: ``n >= 1`` instances of one residual-learning OCP.
 
 Dynamics :math:`x_{k+1} = F(x_k, u_k) + B_d\, g(x_k, u_k)` (:class:`ResidualDynamics`)
-and any further terms (:mod:`l4acados.controllers.terms`) enter acados only through stage
+and any further terms (:mod:`l4acados.terms`) enter acados only through stage
 parameters. One SQP iteration of the active instances (paper, Fig. 1):
 
 1. read the iterates ``X (n, N+1, nx)``, ``U (n, N, nu)``, ``Z = [x_k, u_k]_{k<N}``
@@ -74,7 +74,6 @@ from l4acados.controllers._sqp_options import (
     sqp_options,
 )
 from l4acados.controllers.backends import BatchSolverBackend, ListBackend, SingleBackend
-from l4acados.controllers.terms import ResidualDynamics, Term, split_rows
 from l4acados.errors import (
     AcadosStatus,
     NonFiniteError,
@@ -91,6 +90,7 @@ from l4acados.models.base import (
     validated,
 )
 from l4acados.nominal_sensitivities import nominal_sensitivities as sensitivities_of
+from l4acados.terms import ResidualDynamics, Term, split_rows
 from l4acados.transform import dynamics_terms, parameter_layout, parametric_ocp
 
 __all__ = ["Engine", "EngineStats", "check_evaluation_shapes", "stats_field"]

@@ -20,7 +20,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 from l4acados.controllers.engine import Engine, check_evaluation_shapes
-from l4acados.controllers.terms import Term
+from l4acados.terms import Term
 from l4acados.errors import ShapeError, SolverError
 from l4acados.models.base import ResidualEvaluation, ResidualModel
 from l4acados.transform import Linearization
@@ -144,7 +144,7 @@ class ResidualLearningMPC(Engine):
         all stages: one call per iteration; ERK and DISCRETE models). DISCRETE models
         always use the CasADi path.
     terms:
-        Further :class:`~l4acados.controllers.terms.Term` objects (e.g. learned cost or
+        Further :class:`~l4acados.terms.Term` objects (e.g. learned cost or
         constraint terms), transformed after the built-in ones and evaluated and packed
         every iteration.
 

@@ -59,7 +59,7 @@ from l4acados._acados import acados_template
 from l4acados._compat import without_zoro_description
 from l4acados.controllers.engine import check_B, check_choice, check_model
 from l4acados.controllers.residual_learning_mpc import PreparationHook, ResidualLearningMPC
-from l4acados.controllers.terms import Term
+from l4acados.terms import Term
 from l4acados.controllers.uncertainty_hook import UncertaintyHook
 from l4acados.errors import PropagationError
 from l4acados.learned import LearnedConstraint
