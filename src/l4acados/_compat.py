@@ -46,7 +46,8 @@ from l4acados._acados import acados, acados_template, quiet
 __all__ = [
     "C_COMPAT_HEADER", "c_compat_header", "generate", "has_batch_solver",
     "horizon", "load_batch_solver", "load_cython_solver", "load_ctypes_solver",
-    "custom_update_symbol", "fast_custom_update", "install_fast_setters", "make_consistent",
+    "custom_update_symbol", "fast_custom_update", "install_fast_setters", "last_qp_stats",
+    "make_consistent", "on_new_memory",
     "set_batch_functionality",
     "problem_description", "qp_bounds_set_in_preparation", "rti_stat_view", "set_acados_paths",
     "set_export_paths", "set_horizon",
@@ -301,6 +302,44 @@ def rti_stat_view(solver: Any) -> tuple[memoryview, int] | None:
         return None
     table = (ctypes.c_double * (m.value * n.value)).from_address(ptr.value)
     return memoryview(table).cast("B").cast("d"), n.value * (min(m.value, 2) - 1)
+
+
+class _LastQpStats:
+    """``[0]``: qp_status, ``[1]``: qp_iter of the solver's last QP through acados'
+    ``get_stats("statistics")`` (the Cython interface, ~5-7 µs a read)."""
+
+    def __init__(self, solver: Any):
+        self._solver = solver
+
+    def __getitem__(self, k: int) -> float:
+        return float(self._solver.get_stats("statistics")[1 + k, -1])
+
+
+def last_qp_stats(solver: Any) -> Any:
+    """``(qp_status, qp_iter)`` of the solver's last QP as a 2-element float64 numpy view of
+    acados' statistics table in place (:func:`rti_stat_view`; valid until acados re-creates
+    the memory: :func:`on_new_memory`), or, for the Cython interface, an object indexed the
+    same way that reads ``get_stats``."""
+    t = rti_stat_view(solver)
+    if t is None:
+        return _LastQpStats(solver)
+    return np.frombuffer(t[0], dtype=np.float64, count=2, offset=8 * t[1])
+
+
+def on_new_memory(solver: Any, callback: Any) -> None:
+    """Call ``callback()`` after acados re-created ``solver``'s C memory: in
+    ``update_qp_solver_cond_N``, the only method that does (wrapped on the instance)."""
+    orig = getattr(solver, "update_qp_solver_cond_N", None)
+    if orig is None:
+        return
+
+    @functools.wraps(orig)
+    def update_qp_solver_cond_N(*args, **kwargs):
+        out = orig(*args, **kwargs)
+        callback()
+        return out
+
+    solver.update_qp_solver_cond_N = update_qp_solver_cond_N
 
 
 #: the fields acados' ``AcadosOcpSolver.set`` hands to its constraint and cost modules

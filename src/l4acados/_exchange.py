@@ -35,16 +35,28 @@ acados' ``<NAME>_NBX0`` macro spells it), substituted by :mod:`l4acados.build` w
 name (which contains the cache key) is known.
 
 The engine calls the exchange directly on the solver library's custom update symbol
-(:func:`l4acados.controllers.backends.exchange_call`), whichever Python interface the solver
+(:func:`exchange_call`), whichever Python interface the solver
 has, so that the OCP solver needs no compiled Cython wrapper.
 """
 
 from __future__ import annotations
 
+import ctypes
+import functools
+import os
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from l4acados import _compat
+from l4acados._native_call import caller_type
+from l4acados.errors import UnsupportedOcpError
+
 __all__ = ["CMD_FEEDBACK", "CMD_GET_U0", "CMD_PREPARE", "CMD_READ_ITERATE", "CMD_SET_PARAMS",
            "CMD_SET_PARAMS_PREPARE", "CMD_SET_X0", "EXCHANGE_HEADER", "EXCHANGE_SOURCE",
            "MODEL_NAME_PLACEHOLDER", "MODEL_NAME_UPPER_PLACEHOLDER", "QP_UNCONVERGED",
-           "READ_NONFINITE", "exchange_sources"]
+           "READ_NONFINITE", "exchange_call", "exchange_sources", "install_exchange"]
 
 MODEL_NAME_PLACEHOLDER = "@L4A_MODEL_NAME@"
 MODEL_NAME_UPPER_PLACEHOLDER = "@L4A_MODEL_NAME_UPPER@"
@@ -226,3 +238,63 @@ def exchange_sources(*, N: int, nx: int, nu: int, np_: int,
                             inner_include=inc, inner_init=init, inner_free=free,
                             inner_update=upd)
     return {EXCHANGE_SOURCE: source, EXCHANGE_HEADER: _HEADER}
+
+
+def install_exchange(ocp, N: int, nx: int, nu: int, np_total: int,
+                     files: dict[str, str]) -> dict[str, str]:
+    """Install the exchange as ``ocp``'s custom update (``files`` gets its sources; a custom
+    update the OCP already has, e.g. zero-order GP-MPC's, becomes the inner one)."""
+    so = ocp.solver_options
+    inner = None
+    if so.custom_update_filename:
+        src, hdr = so.custom_update_filename, so.custom_update_header_filename
+        if not hdr:
+            raise UnsupportedOcpError("a custom update needs custom_update_header_filename too")
+        for fname in (src, hdr):
+            base = os.path.basename(fname)
+            if base not in files:
+                if not os.path.isfile(fname):
+                    raise UnsupportedOcpError(
+                        f"custom update file {fname!r}: expected it in extra_files or on disk")
+                with open(fname) as fh:
+                    files[base] = fh.read()
+        inner = (os.path.basename(src), os.path.basename(hdr))
+    files.update(exchange_sources(N=N, nx=nx, nu=nu, np_=np_total, inner=inner))
+    so.custom_update_filename = EXCHANGE_SOURCE
+    so.custom_update_header_filename = EXCHANGE_HEADER
+    so.custom_update_copy = False
+    return files
+
+
+#: ``int f(void *capsule, double *data, int len)``; the arguments are passed as ctypes
+#: objects built once, so no conversion happens per call
+_CUSTOM_UPDATE = ctypes.CFUNCTYPE(ctypes.c_int)
+
+
+def exchange_call(solver: Any, buffer: np.ndarray) -> Callable[[], int]:
+    """A call without arguments that runs ``solver``'s custom update on ``buffer`` (1-D,
+    C-contiguous float64, kept alive by the caller): ``solver.custom_update(buffer)``
+    without its per-call argument handling.
+
+    For acados' ctypes ``AcadosOcpSolver`` (it has ``shared_lib`` and ``capsule``), the
+    library symbol ``<name>_acados_custom_update`` called with the capsule, the buffer's
+    address and its length, prebuilt: by the compiled caller of :mod:`l4acados._native_call`
+    (GIL held, as Cython), else through :mod:`ctypes` (~1 µs more per call); for a Cython
+    solver its bound ``custom_update`` on ``buffer``. Returns the C function's status.
+    """
+    if buffer.ndim != 1 or buffer.dtype != np.float64 or not buffer.flags.c_contiguous:
+        raise ValueError("exchange buffer: expected a 1-D C-contiguous float64 array")
+    lib = getattr(solver, "shared_lib", None)
+    if lib is None:  # the Cython interface
+        return functools.partial(solver.custom_update, buffer)
+    address = ctypes.cast(_compat.custom_update_symbol(solver), ctypes.c_void_p).value
+    capsule = solver.capsule
+    capsule = capsule if isinstance(capsule, int) else ctypes.cast(capsule,
+                                                                   ctypes.c_void_p).value
+    caller = caller_type()
+    if caller is not None:  # the compiled caller: as cheap as Cython's call
+        return caller(address, capsule, buffer.ctypes.data, buffer.shape[0], buffer)
+    fn = _CUSTOM_UPDATE(address)
+    fn.argtypes = None  # the arguments below are ctypes objects already
+    return functools.partial(fn, ctypes.c_void_p(capsule), ctypes.c_void_p(buffer.ctypes.data),
+                             ctypes.c_int(buffer.shape[0]))

@@ -1,36 +1,22 @@
 r"""What acados' own SQP hands to its QP solver, and which ``solver_options`` our loop honours.
 
-:class:`~l4acados.controllers.residual_learning_mpc.ResidualLearningMPC` drives an
-``SQP_RTI`` solver through ``rti_phase`` 1/2 in a Python loop. acados' ``SQP`` does more than
-repeat that pair: read from its C source (``ocp_nlp_sqp.c`` and ``ocp_nlp_common.c`` of the
-PyPI build's era and of v0.6.0), per solve it
+The engine drives an ``SQP_RTI`` solver through ``rti_phase`` 1/2; acados' ``SQP`` (read
+from ``ocp_nlp_sqp.c`` / ``ocp_nlp_common.c`` of the PyPI build's era and of v0.6.0) does
+more per solve, which the loop repeats (:func:`sqp_options`):
 
-- gives the QP solver the NLP tolerances: ``qp_tol_X = tol_X`` at creation and at every
-  ``options_set("tol_X")``, then the explicit ``qp_solver_tol_X`` where one is given (and
-  later ``options_set("qp_tol_X")``), for ``X`` in stat, eq, ineq, comp;
-- cold-starts the first QP of a solve and warm-starts the QPs of iterations ``i ≥ 1`` with
-  ``qp_solver_warm_start``;
-- tests convergence at the start of iteration ``i`` (after linearizing at the iterate
-  :math:`w_i`): status 0 when ``res_stat < tol_stat``, ``res_eq < tol_eq``,
-  ``res_ineq < tol_ineq`` and ``res_comp < tol_comp`` (strict), status 1 on a NaN residual;
-  after ``max_iter`` QPs it stops with status 2 without linearizing again (unless
-  ``eval_residual_at_max_iter``); a QP status other than 0 (success) or 2 (QP maximum
-  iterations) stops with status 4, the failed QP counted in ``sqp_iter``.
+- QP tolerances ``qp_tol_X = tol_X`` (at creation and at every ``options_set("tol_X")``),
+  then the explicit ``qp_solver_tol_X`` or a later ``options_set("qp_tol_X")``, for ``X``
+  in stat, eq, ineq, comp;
+- a cold first QP per solve, ``qp_solver_warm_start`` for iterations ``i ≥ 1``;
+- the test at the start of iteration ``i`` (at :math:`w_i`): status 0 when every
+  ``res_X < tol_X`` (strict), 1 on a NaN residual; status 2 after ``max_iter`` QPs without
+  linearizing again (unless ``eval_residual_at_max_iter``); 4 when a QP's status is
+  neither 0 nor 2, the failed QP counted in ``sqp_iter``.
 
-The SQP_RTI solver we drive gets none of the SQP-only settings from its generated code, so the
-loop applies them itself (:func:`sqp_options`); what it cannot reproduce is refused
-(:func:`check_loop_options`, the tables ``_REFUSED_SQP`` and ``_REFUSED_BOTH`` below; the
-table of every option for users: the docs, *Concepts*, "When the iterates are acados'").
-
-``options_set`` on the controller: ``tol_X`` (NLP and QP tolerance, as acados), ``qp_tol_X``
-(QP only), ``max_iter`` / ``nlp_solver_max_iter``, ``qp_warm_start``; tolerances must be
-positive finite numbers; the run-time names of refused options (acados 0.6's
-``as_rti_level``, ``with_adaptive_levenberg_marquardt``, ``warm_start_first_qp_from_nlp``)
-are refused there too (:func:`check_runtime_option`). acados' ``ocp_nlp_sqp`` also tests a
-cost value against ``tol_unbounded`` (-1e10), which ``FIXED_STEP`` never updates; the loop
-does not.
-
-Everything here is pure: no acados call, nothing built.
+What the loop cannot reproduce is refused, in ``solver_options`` and at ``options_set``
+(the tables ``_REFUSED_SQP`` and ``_REFUSED_BOTH``; for users: the docs, *Concepts*, "When
+the iterates are acados'"). acados' cost test against ``tol_unbounded``, which
+``FIXED_STEP`` never updates, is not repeated. Everything here is pure: no acados call.
 """
 
 from __future__ import annotations
@@ -146,18 +132,24 @@ _REFUSED_BOTH: tuple[tuple[str, Any, str], ...] = (
 )
 
 
+def _refuse(name: str, value: Any, nlp_solver_type: str, where: str) -> None:
+    """:class:`UnsupportedOcpError` when option ``name`` is in the tables with a value
+    other than its default (``where``: how the user set it)."""
+    table = _REFUSED_BOTH + (_REFUSED_SQP if nlp_solver_type == "SQP" else ())
+    for option, is_default, what in table:
+        if option == name and not is_default(value):
+            raise UnsupportedOcpError(
+                f"{where} is not supported by ResidualLearningMPC ({nlp_solver_type}): acados "
+                f"would do {what}, which the rti_phase loop cannot reproduce; leave it at its "
+                f"default")
+
+
 def check_loop_options(so, nlp_solver_type: str) -> None:
     """Refuse ``solver_options`` the loop cannot honour (:class:`UnsupportedOcpError`)."""
-    table = _REFUSED_BOTH + (_REFUSED_SQP if nlp_solver_type == "SQP" else ())
-    for name, is_default, what in table:
+    for name, _, _ in _REFUSED_BOTH + _REFUSED_SQP:
         value = getattr(so, name, _MISSING)
-        if value is _MISSING:  # this acados has no such option
-            continue
-        if not is_default(value):
-            raise UnsupportedOcpError(
-                f"solver_options.{name} = {value!r} is not supported by ResidualLearningMPC "
-                f"({nlp_solver_type}): acados would do {what}, which the rti_phase loop cannot "
-                f"reproduce; leave it at its default")
+        if value is not _MISSING:  # (an acados without the option: nothing to refuse)
+            _refuse(name, value, nlp_solver_type, f"solver_options.{name} = {value!r}")
 
 
 #: ``options_set`` names (acados >= 0.4) of refused ``solver_options`` -> their names there
@@ -170,15 +162,8 @@ def check_runtime_option(field_: str, value: Any, nlp_solver_type: str) -> None:
     """Refuse at ``options_set`` what :func:`check_loop_options` refuses in
     ``solver_options`` (:class:`UnsupportedOcpError`); other fields pass."""
     name = _RUNTIME_NAMES.get(field_)
-    if name is None:
-        return
-    table = _REFUSED_BOTH + (_REFUSED_SQP if nlp_solver_type == "SQP" else ())
-    for option, is_default, what in table:
-        if option == name and not is_default(value):
-            raise UnsupportedOcpError(
-                f"options_set({field_!r}, {value!r}) is not supported by ResidualLearningMPC "
-                f"({nlp_solver_type}): acados would do {what}, which the rti_phase loop cannot "
-                f"reproduce; leave it at its default")
+    if name is not None:
+        _refuse(name, value, nlp_solver_type, f"options_set({field_!r}, {value!r})")
 
 
 def sqp_options(so) -> SqpOptions:

@@ -20,19 +20,17 @@ iteration. :class:`ListBackend` (any acados): the same per instance, on a list o
 and one batched ``solve`` per phase for all instances (OpenMP over ``num_threads``); subsets
 run their own solvers one by one, so an inactive instance is never stepped.
 
-Every exchange call goes through :func:`exchange_call` (a direct call of the C function).
+Every exchange call goes through :func:`l4acados._exchange.exchange_call` (a direct call
+of the C function).
 """
 
 from __future__ import annotations
 
-import ctypes
-import functools
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from l4acados import _compat
 from l4acados._exchange import (
     CMD_FEEDBACK,
     CMD_GET_U0,
@@ -43,46 +41,12 @@ from l4acados._exchange import (
     CMD_SET_X0,
     QP_UNCONVERGED,
     READ_NONFINITE,
+    exchange_call,
 )
-from l4acados._native_call import caller_type
 from l4acados._output import capture
 from l4acados.errors import ExchangeError
 
-__all__ = ["BatchSolverBackend", "ListBackend", "SingleBackend", "exchange_call"]
-
-#: ``int f(void *capsule, double *data, int len)``; the arguments are passed as ctypes
-#: objects built once, so no conversion happens per call
-_CUSTOM_UPDATE = ctypes.CFUNCTYPE(ctypes.c_int)
-
-
-def exchange_call(solver: Any, buffer: np.ndarray) -> Callable[[], int]:
-    """A call without arguments that runs ``solver``'s custom update on ``buffer`` (1-D,
-    C-contiguous float64, kept alive by the caller): ``solver.custom_update(buffer)``
-    without its per-call argument handling.
-
-    For acados' ctypes ``AcadosOcpSolver`` (it has ``shared_lib`` and ``capsule``), the
-    library symbol ``<name>_acados_custom_update`` called with the capsule, the buffer's
-    address and its length, prebuilt: by the compiled caller of :mod:`l4acados._native_call`
-    (GIL held, as Cython), else through :mod:`ctypes` (~1 µs more per call); for a Cython
-    solver its bound ``custom_update`` on ``buffer``. Returns the C function's status.
-    """
-    if buffer.ndim != 1 or buffer.dtype != np.float64 or not buffer.flags.c_contiguous:
-        raise ValueError("exchange buffer: expected a 1-D C-contiguous float64 array")
-    lib = getattr(solver, "shared_lib", None)
-    if lib is None:  # the Cython interface
-        return functools.partial(solver.custom_update, buffer)
-    address = ctypes.cast(_compat.custom_update_symbol(solver), ctypes.c_void_p).value
-    capsule = solver.capsule
-    capsule = capsule if isinstance(capsule, int) else ctypes.cast(capsule,
-                                                                   ctypes.c_void_p).value
-    caller = caller_type()
-    if caller is not None:  # the compiled caller: as cheap as Cython's call
-        return caller(address, capsule, buffer.ctypes.data, buffer.shape[0], buffer)
-    fn = _CUSTOM_UPDATE(address)
-    fn.argtypes = None  # the arguments below are ctypes objects already
-    return functools.partial(fn, ctypes.c_void_p(capsule), ctypes.c_void_p(buffer.ctypes.data),
-                             ctypes.c_int(buffer.shape[0]))
-
+__all__ = ["BatchSolverBackend", "ListBackend", "SingleBackend"]
 
 def _fail(i: int, what: str, status: float) -> ExchangeError:
     return ExchangeError(f"l4acados exchange ({what}) of instance {i} failed with status "

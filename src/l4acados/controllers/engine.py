@@ -19,20 +19,13 @@ SQP termination (:mod:`l4acados.controllers._sqp_options`: strict ``res < tol``,
 0/1/2/4); instances that stop drop out, the others go on. Backends:
 :mod:`l4acados.controllers.backends`.
 
-**Unconverged QPs.** acados applies the step of a QP that stopped at ``qp_solver_iter_max``
-(QP status 2) and reports status 0, in SQP-RTI as in SQP; the statuses here stay acados'.
-After every QP the engine takes that QP's status from acados' statistics table: for one
-controller the C exchange reads it as part of the feedback call and flags a status != 0 in
-the status it returns (:mod:`l4acados._exchange`: nothing read from Python, on either
-interface); for several instances from the table in the solver's memory (a numpy view bound
-once per solver, :func:`l4acados._compat.rti_stat_view`: no C call; the Cython interface has
-no pointer to it and pays ``get_stats("statistics")``, ~5-7 µs). It counts each QP whose
-status is not 0, per instance: in the last solve (``get_stats()["qp_unconverged"]``) and in total
-(:attr:`Engine.qp_unconverged_total`, reset by :meth:`Engine.reset_qp_unconverged`). A QP
-whose step acados applied (its call's status 0) starts a run of them, which gets one
-:class:`~l4acados.errors.QPNotConvergedWarning` (a QP that failed, status 4, is counted, not
-warned about: the status says it); the run ends at the instance's next converged QP.
-``check_qp_convergence = False`` turns the reads off (the counts read ``None`` then).
+**Unconverged QPs** (the docs, *Concepts*): statuses stay acados' (0 for a QP stopped at
+``qp_solver_iter_max``). After every QP its status is read from acados' statistics table
+(for one instance by the C exchange with the feedback; else from a view of the table,
+:func:`l4acados._compat.last_qp_stats`) and each QP status != 0 is counted per instance,
+in the last solve and in :attr:`Engine.qp_unconverged_total`; a run of them whose step
+acados applied gets one :class:`~l4acados.errors.QPNotConvergedWarning`.
+``check_qp_convergence = False`` turns the reads off.
 """
 
 from __future__ import annotations
@@ -55,12 +48,7 @@ import numpy as np
 from l4acados import _compat
 from l4acados._acados import acados_template, quiet
 from l4acados._compat import horizon
-from l4acados._exchange import (
-    EXCHANGE_HEADER,
-    EXCHANGE_SOURCE,
-    QP_UNCONVERGED,
-    exchange_sources,
-)
+from l4acados._exchange import QP_UNCONVERGED, install_exchange
 from l4acados._native_call import check_pack
 from l4acados.build import BuildInfo, build_ocp_solver
 from l4acados.controllers._sqp_options import (
@@ -86,6 +74,8 @@ from l4acados.errors import (
 from l4acados.models.base import (
     ResidualEvaluation,
     ResidualModel,
+    check_evaluation_shapes,
+    check_model,
     check_model_dimensions,
     validated,
 )
@@ -133,19 +123,6 @@ class EngineStats:
             self.qp = [[]] if n == 1 else [[] for _ in range(n)]
 
 
-def check_evaluation_shapes(ev: ResidualEvaluation, rows: int, ng: int, nz: int,
-                            model_name: str, rows_label: str) -> None:
-    """Check ``value (rows, ng)``, ``jacobian (rows, ng, nz)`` and ``covariance
-    (rows, ng, ng)`` (where given); :class:`ResidualShapeError` names the first mismatch."""
-    expected = {"value": (rows, ng), "jacobian": (rows, ng, nz), "covariance": (rows, ng, ng)}
-    for what, shape in expected.items():
-        got = getattr(ev, what)
-        if got is not None and got.shape != shape:
-            raise ResidualShapeError(f"{model_name}: {what} expected shape {shape} "
-                                     f"({rows_label} = {rows}, ng = {ng} = B.shape[1]), "
-                                     f"got {got.shape}")
-
-
 def stats_field(stats: dict[str, Any], field_: str) -> Any:
     """``stats[field_]`` of a front's ``get_stats()``, or a ``KeyError`` naming the fields
     there are."""
@@ -154,13 +131,6 @@ def stats_field(stats: dict[str, Any], field_: str) -> Any:
     except KeyError:
         raise KeyError(f"get_stats: unknown field {field_!r}; expected one of "
                        f"{', '.join(sorted(stats))}") from None
-
-
-def check_model(model: Any) -> None:
-    """``model`` is a :class:`ResidualModel` or ``None`` (``TypeError``)."""
-    if model is not None and not isinstance(model, ResidualModel):
-        raise TypeError(f"residual_model: expected a l4acados ResidualModel or None, got "
-                        f"{type(model).__name__}")
 
 
 def check_B(B, nx: int, model: ResidualModel | None, ng: str = "ng") -> np.ndarray | None:
@@ -264,7 +234,7 @@ class Engine:
         npt = self.stage_layout.np_total
         if callable(extra_files):  # sources that depend on the transformed OCP
             extra_files = extra_files(new_ocp)
-        files = _with_exchange(new_ocp, N, nx, nu, npt, dict(extra_files or {}))
+        files = install_exchange(new_ocp, N, nx, nu, npt, dict(extra_files or {}))
         if backend == "batch":
             _compat.set_batch_functionality(new_ocp)
             use_cython = False
@@ -327,10 +297,16 @@ class Engine:
         # and whether a run of them was warned about; Python bools mirror .any()
         self._qp_check = True
         self._qp_tables: list[Any] = [None] * n
+        ref = weakref.ref(self)  # (the solvers do not keep the engine alive)
+
+        def rebind(i: int) -> None:
+            if (eng := ref()) is not None:
+                eng._qp_bind(i)
+
         for i, s in enumerate(self.solvers):
             self._qp_bind(i)
-            if isinstance(self._qp_tables[i], np.ndarray):  # (a view: the Cython one has none)
-                _on_new_memory(s, self, i)
+            if isinstance(self._qp_tables[i], np.ndarray):  # a view: bound again on new memory
+                _compat.on_new_memory(s, functools.partial(rebind, i))
         self._qp_bad = np.zeros(n, dtype=int)
         self._qp_total = np.zeros(n, dtype=int)
         self._qp_warned = np.zeros(n, dtype=bool)
@@ -776,13 +752,8 @@ class Engine:
 
     # ------------------------------------------------------------ QP convergence
     def _qp_bind(self, i: int) -> None:
-        """Instance ``i``'s last ``(qp_status, qp_iter)``: a 2-element numpy view of acados'
-        statistics table in place (bound again after acados re-created the solver memory:
-        :func:`_on_new_memory`), or (the Cython interface) :class:`_LastQpStats`."""
-        s = self.solvers[i]
-        t = _compat.rti_stat_view(s)
-        self._qp_tables[i] = (_LastQpStats(s) if t is None else
-                              np.frombuffer(t[0], dtype=np.float64, count=2, offset=8 * t[1]))
+        """Instance ``i``'s last ``(qp_status, qp_iter)`` (:func:`_compat.last_qp_stats`)."""
+        self._qp_tables[i] = _compat.last_qp_stats(self.solvers[i])
 
     def _qp_record(self, idx: Sequence[int], qp_status: Sequence[float],
                    status: Sequence[int]) -> None:
@@ -1036,38 +1007,6 @@ _HERE = os.path.dirname(os.path.abspath(__file__)) + os.sep
 
 
 
-class _LastQpStats:
-    """``[0]``: qp_status, ``[1]``: qp_iter of the solver's last QP through acados'
-    ``get_stats("statistics")`` (for the Cython interface, which has no pointer to the
-    table; ~5-7 µs a read)."""
-
-    def __init__(self, solver: Any):
-        self._solver = solver
-
-    def __getitem__(self, k: int) -> float:
-        return float(self._solver.get_stats("statistics")[1 + k, -1])
-
-
-def _on_new_memory(solver: Any, engine: Engine, i: int) -> None:
-    """acados re-creates a solver's C memory in ``update_qp_solver_cond_N`` (the only
-    method that does): wrap the solver's method so that the engine binds instance ``i``'s
-    statistics view again (a weak reference: the solver does not keep the engine alive)."""
-    orig = getattr(solver, "update_qp_solver_cond_N", None)
-    if orig is None:
-        return
-    ref = weakref.ref(engine)
-
-    @functools.wraps(orig)
-    def update_qp_solver_cond_N(*args, **kwargs):
-        out = orig(*args, **kwargs)
-        eng = ref()
-        if eng is not None:
-            eng._qp_bind(i)
-        return out
-
-    solver.update_qp_solver_cond_N = update_qp_solver_cond_N
-
-
 def _finite_f64_numpy(*pairs: Any) -> bool:
     """Whether every float64 array ``a`` of the ``(a, shape)`` pairs (``None``: skipped)
     is C-contiguous, of that shape and finite (by one dot product each: a NaN or inf
@@ -1088,29 +1027,3 @@ def _rows(ev: ResidualEvaluation, rows: Any) -> ResidualEvaluation:
 def _take(ev: ResidualEvaluation, keep: np.ndarray) -> ResidualEvaluation:
     """The rows of the kept instances (``keep`` a boolean mask over instances)."""
     return _rows(ev, np.repeat(keep, ev.value.shape[0] // keep.size))
-
-
-def _with_exchange(ocp, N: int, nx: int, nu: int, np_total: int,
-                   files: dict[str, str]) -> dict[str, str]:
-    """Install the C exchange as the solver's custom update, forwarding to a custom update
-    the OCP already has (e.g. zero-order GP-MPC's)."""
-    so = ocp.solver_options
-    inner = None
-    if so.custom_update_filename:
-        src, hdr = so.custom_update_filename, so.custom_update_header_filename
-        if not hdr:
-            raise UnsupportedOcpError("a custom update needs custom_update_header_filename too")
-        for fname in (src, hdr):
-            base = os.path.basename(fname)
-            if base not in files:
-                if not os.path.isfile(fname):
-                    raise UnsupportedOcpError(
-                        f"custom update file {fname!r}: expected it in extra_files or on disk")
-                with open(fname) as fh:
-                    files[base] = fh.read()
-        inner = (os.path.basename(src), os.path.basename(hdr))
-    files.update(exchange_sources(N=N, nx=nx, nu=nu, np_=np_total, inner=inner))
-    so.custom_update_filename = EXCHANGE_SOURCE
-    so.custom_update_header_filename = EXCHANGE_HEADER
-    so.custom_update_copy = False
-    return files

@@ -31,7 +31,8 @@ import numpy as np
 
 from l4acados.errors import NonFiniteError, ResidualDtypeError, ResidualShapeError
 
-__all__ = ["ResidualEvaluation", "ResidualModel", "as_batch", "check_model_dimensions"]
+__all__ = ["ResidualEvaluation", "ResidualModel", "as_batch", "check_evaluation_shapes",
+           "check_model", "check_model_dimensions"]
 
 
 @dataclass(frozen=True)
@@ -227,6 +228,26 @@ def _module_widths(module) -> tuple[int | None, int | None]:
     first, last = layers[0].in_features, layers[-1].out_features
     return (first if isinstance(first, int) else None,
             last if isinstance(last, int) else None)
+
+
+def check_evaluation_shapes(ev: ResidualEvaluation, rows: int, ng: int, nz: int,
+                            model_name: str, rows_label: str) -> None:
+    """Check ``value (rows, ng)``, ``jacobian (rows, ng, nz)`` and ``covariance
+    (rows, ng, ng)`` (where given); :class:`ResidualShapeError` names the first mismatch."""
+    expected = {"value": (rows, ng), "jacobian": (rows, ng, nz), "covariance": (rows, ng, ng)}
+    for what, shape in expected.items():
+        got = getattr(ev, what)
+        if got is not None and got.shape != shape:
+            raise ResidualShapeError(f"{model_name}: {what} expected shape {shape} "
+                                     f"({rows_label} = {rows}, ng = {ng} = B.shape[1]), "
+                                     f"got {got.shape}")
+
+
+def check_model(model: object) -> None:
+    """``model`` is a :class:`ResidualModel` or ``None`` (``TypeError``)."""
+    if model is not None and not isinstance(model, ResidualModel):
+        raise TypeError(f"residual_model: expected a l4acados ResidualModel or None, got "
+                        f"{type(model).__name__}")
 
 
 def check_model_dimensions(model: ResidualModel | None, nz: int, ng: int) -> None:
