@@ -48,6 +48,7 @@ from l4acados.errors import ExchangeError
 
 __all__ = ["BatchSolverBackend", "ListBackend", "SingleBackend"]
 
+
 def _fail(i: int, what: str, status: float) -> ExchangeError:
     return ExchangeError(f"l4acados exchange ({what}) of instance {i} failed with status "
                          f"{status}")
@@ -177,7 +178,9 @@ class ListBackend:
 
 
 class SingleBackend(ListBackend):
-    """One solver: the exchange calls of :class:`ListBackend` on 1-D buffers, no loops."""
+    """One solver: the exchange calls of :class:`ListBackend` on 1-D buffers, no loops (the
+    engine's single path calls :meth:`read1`, :meth:`phase_calls` and reads
+    :attr:`last_qp`)."""
 
     name = "single"
 
@@ -207,17 +210,15 @@ class SingleBackend(ListBackend):
             raise _fail(0, "read iterate", r)
         return False
 
-    def prepare1(self, terminal: bool) -> int:
-        return self._phases[terminal][0]()
-
     def feedback1(self) -> int:
         """The QP phase: acados' status, plus ``QP_UNCONVERGED`` when the QP's status (in
         :attr:`last_qp`) is not 0."""
         return self._phases[False][1]()
 
     def phase_calls(self, terminal: bool) -> tuple[Callable[[], int], Callable[[], int]]:
-        """``prepare1(terminal)`` and ``feedback1()`` as calls without arguments (no
-        Python frame between the caller and the phase)."""
+        """Parameters + preparation (stages ``k <= N`` with ``terminal``) and
+        :meth:`feedback1` as calls without arguments returning the status (the engine's
+        single path; no Python frame between the caller and the phase)."""
         return self._phases[terminal]
 
     def _phase_call(self, b: np.ndarray, cmd: float, call: Callable[[], int]
@@ -245,9 +246,6 @@ class SingleBackend(ListBackend):
 
         return phase
 
-    def read(self, active: np.ndarray | None) -> None:
-        self.read1()
-
     def set_x0(self, X0: np.ndarray) -> None:
         if not self._x0_exchange[0]:
             super().set_x0(X0)
@@ -258,14 +256,6 @@ class SingleBackend(ListBackend):
         self._calls[id(self._x0buf)][0]()
         if b[1] != 0.0:
             super().set_x0(X0)  # nbx_0 != nx: acados' set (or the exchange's error)
-
-    def prepare(self, active: np.ndarray | None, terminal: bool) -> np.ndarray:
-        return np.array([self.prepare1(terminal)], dtype=int)
-
-    def feedback(self, active: np.ndarray | None) -> np.ndarray:
-        status = self.feedback1()
-        return np.array([status - int(QP_UNCONVERGED) if status >= QP_UNCONVERGED else status],
-                        dtype=int)
 
 
 class BatchSolverBackend:
