@@ -33,7 +33,8 @@ from l4acados.errors import UnsupportedOcpError
 from l4acados.models.base import ResidualEvaluation, ResidualModel
 
 __all__ = ["ExactResidualDynamics", "ParameterBuilder", "ResidualDynamics", "StageLayout",
-           "Term", "TimeStep", "check_exact_hessian", "split_rows", "wants_dynamics_hessian"]
+           "Term", "TimeStep", "check_exact_hessian", "check_terms", "split_rows",
+           "wants_dynamics_hessian"]
 
 
 @dataclass(frozen=True)
@@ -141,6 +142,23 @@ class Term(abc.ABC):
              evaluation: ResidualEvaluation | None) -> None:
         """Write the term's blocks into ``P (n, N+1, np_total)`` in place, from the model's
         ``evaluation`` of ``inputs`` (value ``(M, m)``, jacobian ``(M, m, d)``)."""
+
+
+def check_terms(terms: Sequence[Term], N: int) -> tuple[Term, ...]:
+    """``terms`` as a tuple of :class:`Term` objects with models (or ``None``) and stages in
+    ``[0, N]`` (``TypeError`` / ``ValueError`` naming the first that is not)."""
+    out = tuple(terms)
+    for t in out:
+        if not isinstance(t, Term):
+            raise TypeError(f"terms: expected l4acados Term objects, got {type(t).__name__}")
+        if t.model is not None and not isinstance(t.model, ResidualModel):
+            raise TypeError(f"term {type(t).__name__}: model expected a ResidualModel or None, "
+                            f"got {type(t.model).__name__}")
+        bad = [k for k in t.stages if not 0 <= int(k) <= N]
+        if bad:
+            raise ValueError(f"term {type(t).__name__}: stages expected in [0, N] = [0, {N}], "
+                             f"got {bad}")
+    return out
 
 
 def split_rows(counts: Sequence[int]) -> list[slice]:

@@ -80,7 +80,7 @@ from l4acados.models.base import (
     validated,
 )
 from l4acados.nominal_sensitivities import nominal_sensitivities as sensitivities_of
-from l4acados.terms import ResidualDynamics, Term, split_rows
+from l4acados.terms import ResidualDynamics, Term, check_terms, split_rows
 from l4acados.transform import dynamics_terms, parameter_layout, parametric_ocp
 
 __all__ = ["Engine", "EngineStats", "check_evaluation_shapes", "stats_field"]
@@ -168,21 +168,6 @@ def takes_evaluations(hook: Any) -> bool:
         return False
 
 
-def _check_terms(terms: Sequence[Term], N: int) -> tuple[Term, ...]:
-    out = tuple(terms)
-    for t in out:
-        if not isinstance(t, Term):
-            raise TypeError(f"terms: expected l4acados Term objects, got {type(t).__name__}")
-        if t.model is not None and not isinstance(t.model, ResidualModel):
-            raise TypeError(f"term {type(t).__name__}: model expected a ResidualModel or None, "
-                            f"got {type(t.model).__name__}")
-        bad = [k for k in t.stages if not 0 <= int(k) <= N]
-        if bad:
-            raise ValueError(f"term {type(t).__name__}: stages expected in [0, N] = [0, {N}], "
-                             f"got {bad}")
-    return out
-
-
 class Engine:
     """The loop of the module docstring for ``n`` instances (the fronts subclass it).
 
@@ -220,7 +205,7 @@ class Engine:
         self.ng = 0 if self.B is None else self.B.shape[1]
         check_model_dimensions(residual_model, self.nz, self.ng)  # before anything is built
         self.linearization = linearization
-        user_terms = _check_terms(terms, N)
+        user_terms = check_terms(terms, N)
         so = ocp.solver_options
         self._nlp_solver_type = so.nlp_solver_type
         self._sqp = sqp_options(so)  # refuses what the loop cannot honour, before building
