@@ -1,7 +1,7 @@
-"""The zero-order GP-MPC hook's quick way (one instance, C backend) against its general way
-and against the numpy backend: same update data bit for bit, the same covariances and
-back-offs as the numpy reference (1e-12), settings changes configured, new solvers called,
-a failed C status raised."""
+"""The zero-order GP-MPC hook's quick way (one instance: Σ^d straight into its row) against
+its general way and against the numpy backend: same update data bit for bit, the same
+covariances and back-offs as the numpy reference (1e-12), settings changes configured, new
+solvers called, a failed C status raised."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 
 from l4acados import ZeroOrderGPMPC
 from l4acados.controllers.zero_order_gpmpc import PropagationError
-from l4acados.models import CallableResidualModel
+from l4acados.models import CallableResidualModel, ResidualEvaluation
 from test_zero_order_gpmpc import A_LIN, B_D, B_LIN, K_FB, P_SAT, linear_ocp
 
 
@@ -58,26 +58,28 @@ def _steps(zo, n=5):
         x = A_LIN @ x + B_LIN @ u
 
 
-def test_quick_way_equals_general_way_and_numpy(zo, monkeypatch):
+class _NotPlain(np.ndarray):
+    """A covariance that is not a plain ``ndarray``: the hook writes it the general way."""
+
+
+def test_quick_way_equals_general_way_and_numpy(zo):
     hook = zo._hook
-    general = hook._after_preparation
-    taken = []
-    monkeypatch.setattr(hook, "_after_preparation",
-                        lambda *a: (taken.append(1), general(*a))[1])
     rng = np.random.default_rng(3)
     for step in _steps(zo, 6):
         del step
-        assert not taken  # the preparation took the quick way
         quick = hook._upd[0].copy()
         S_c, beta_c = zo.get_covariances(), zo.get_backoffs()
-        # the general way on the same evaluation: the same update data bit for bit
-        general(zo, np.array([0]), zo.last_evaluation)
+        # the general way (the fancy-indexed write of any instances) on the same
+        # evaluation: the same update data bit for bit
+        ev = zo.last_evaluation
+        general = ResidualEvaluation(ev.value, ev.jacobian, ev.covariance.view(_NotPlain))
+        hook._upd[0, hook._sd_sl] = np.nan
+        hook.after_preparation(zo, np.array([0]), None, general)  # (Z unused)
         np.testing.assert_array_equal(hook._upd[0], quick)
         # the numpy backend at the same iterate (same QP, same covariance evaluation)
         zo.backend = "numpy"
         zo.preparation()
         zo.backend = "c"
-        taken.clear()
         np.testing.assert_allclose(zo.get_covariances(), S_c, rtol=0, atol=1e-12)
         for key, b in zo.get_backoffs().items():
             np.testing.assert_allclose(b, beta_c[key], rtol=0, atol=1e-12)
@@ -105,4 +107,4 @@ def test_quick_way_calls_the_solvers_attached_and_raises_their_status(zo):
     finally:
         hook.attach([solver])
     zo.preparation()  # the real solver again
-    assert hook._calls_for is hook.solvers and hook.solvers[0] is solver
+    assert hook.solvers[0] is solver and len(hook._calls) == 1

@@ -26,19 +26,25 @@ so :math:`\beta_j = \gamma_j \sqrt{(K \Sigma_k K^\top)_{ii}}`.
 Shapes: ``A (N, nx, nx)``, ``B (N, nx, nu)``, ``K (nu, nx)``, ``Sigma_d (N, ng, ng)``,
 ``B_d (nx, ng)``, ``W (nw, nw)``, ``G (nx, nw)``, ``P0 (nx, nx)``; result ``(N+1, nx, nx)``.
 The compiled BLASFEO implementation (:mod:`l4acados.uncertainty.custom_update`) computes
-the same numbers inside the acados solver; tests hold both to 1e-10.
+the same numbers inside the acados solver; tests hold both to 1e-10. :func:`update_numpy`
+is its numpy twin: the same update command on the same data array.
 """
 
 from __future__ import annotations
 
+import functools
 from statistics import NormalDist
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from l4acados.errors import ShapeError
 
+if TYPE_CHECKING:
+    from l4acados.uncertainty.tightening import TighteningLayout, UncertaintySettings
+
 __all__ = ["constraint_backoffs", "gamma_from_probability", "propagate_covariances",
-           "process_noise_covariance"]
+           "process_noise_covariance", "update_numpy"]
 
 
 def _mat(a, shape: tuple[int, ...], name: str) -> np.ndarray:
@@ -120,3 +126,43 @@ def constraint_backoffs(Sigma, C, D=None, K=None, gamma=1.0, variance=None) -> n
     if variance is not None:
         var = var + np.asarray(variance, dtype=float)
     return np.asarray(gamma, dtype=float) * np.sqrt(np.maximum(var, 0.0))
+
+
+def update_numpy(layout: TighteningLayout, settings: UncertaintySettings, solver: Any,
+                 data: np.ndarray) -> np.ndarray:
+    r"""The compiled update's command on its update array ``data`` (the protocol of
+    :mod:`l4acados.uncertainty.tightening`), in numpy: the QP's :math:`A_k, B_k, C_k, D_k`
+    read with ``solver.get_from_qp_in``, :math:`\Sigma^d` and :math:`\sigma^2_\ell` from
+    ``data``, every :math:`\beta_j` written into ``data`` and the tightened bounds into
+    the solver with ``constraints_set``. Returns :math:`\Sigma_0..\Sigma_N`
+    ``(N+1, nx, nx)``."""
+    lay, st = layout, settings
+    N, nx, nu, nd = lay.N, lay.nx, lay.nu, lay.nd
+    get = functools.cache(solver.get_from_qp_in)
+    A = np.array([get(k, "A") for k in range(N)]).reshape(N, nx, nx)
+    B = np.array([get(k, "B") for k in range(N)]).reshape(N, nx, nu)
+    Sd = data[lay.upd_Sd:lay.upd_var].reshape(N, nd, nd) if nd else None
+    Sigma = propagate_covariances(A, B, st.K, Sd, st.B_d if nd else None, st.W, None, st.P0)
+    for f in lay.fields:
+        if not f.stages:
+            continue
+        # the bound's rows as C x + D u (unit rows for x and u), u = û + K (x − x̂)
+        rows, m, S = list(f.rows), f.n, len(f.stages)
+        C, D = np.zeros((S, m, nx)), np.zeros((S, m, nu))
+        if f.kind in ("x", "u"):
+            (C if f.kind == "x" else D)[:, range(m), rows] = 1.0
+        else:
+            for s, k in enumerate(f.stages):
+                C[s] = get(k, "C")[rows]
+                if k < N:
+                    D[s] = get(k, "D")[rows]
+        s2 = None
+        if f.learned:  # learned rows: + the model's variance
+            v0 = lay.upd_var + f.var_offset
+            s2 = data[v0:v0 + S * m].reshape(S, m)
+        lay.beta(data, f)[...] = constraint_backoffs(Sigma[list(f.stages)], C, D, st.K,
+                                                     st.gamma[f.key], s2)
+        for k, vec in zip(f.stages, st.moved(lay, data, f), strict=True):
+            solver.constraints_set(int(k), f.field, vec)
+    data[1] = 0.0
+    return Sigma

@@ -226,6 +226,40 @@ class TighteningLayout:
                 return f.key
         return None
 
+    def beta(self, data: np.ndarray, f: TightenedField) -> np.ndarray:
+        """The back-offs of field ``f`` in an update array ``data``: a view
+        ``(len(f.stages), f.n)``."""
+        o = self.upd_beta + f.beta_offset
+        return data[o:o + len(f.stages) * f.n].reshape(len(f.stages), f.n)
+
+    def by_stage(self, f: TightenedField, V: np.ndarray) -> np.ndarray:
+        """Rows ``V (len(f.stages), w)`` of field ``f`` as the results give them: a terminal
+        field's ``(w,)``, a path field's ``(N+1, w)`` with NaN at the stages not tightened."""
+        if f.key.endswith("_e"):
+            return V[0].copy()
+        out = np.full((self.N + 1, V.shape[1]), np.nan)
+        out[list(f.stages)] = V
+        return out
+
+    def variance_maps(self) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+        """Per learned row set ``s``: ``(dst, src)`` index arrays, ``dst`` into the σ² block
+        of the update array, ``src`` into the term's per-instance variances ``(S·m,)``
+        (stage position in the term's stages times ``m`` plus the model output)."""
+        dst: list[list[int]] = [[] for _ in self.learned]
+        src: list[list[int]] = [[] for _ in self.learned]
+        for f in self.fields:
+            if not f.learned:
+                continue
+            for s, k in enumerate(f.stages):
+                for j, (s_, out) in enumerate(f.var_src):
+                    if s_ < 0:
+                        continue
+                    lr = self.learned[s_]
+                    dst[s_].append(f.var_offset + s * f.n + j)
+                    src[s_].append(lr.stages.index(k) * lr.m + out)
+        return tuple((np.asarray(a, dtype=int), np.asarray(b, dtype=int))
+                     for a, b in zip(dst, src, strict=True))
+
     def tag(self) -> str:
         """Short hash of the structure (symbol suffix of the compiled update)."""
         desc = {k: v for k, v in self.__dict__.items() if k not in ("fields", "learned")}
@@ -259,6 +293,14 @@ class UncertaintySettings:
             n0 = layout.cfg_nominal + f.nominal_offset
             data[n0:n0 + len(f.stages) * f.size] = self.nominal[f.key].ravel()
         return data
+
+    def moved(self, layout: TighteningLayout, data: np.ndarray, f: TightenedField
+              ) -> np.ndarray:
+        """The nominal bounds of field ``f`` moved in by the back-offs in the update array
+        ``data``, ``(len(f.stages), f.size)``."""
+        V = self.nominal[f.key].copy()
+        V[:, list(f.idx)] += (1.0 if f.lower else -1.0) * layout.beta(data, f)
+        return V
 
 
 # --------------------------------------------------------------------------- reading
