@@ -65,8 +65,7 @@ class BatchZeroOrderGPMPC(ZoroFront, BatchResidualLearningMPC):
                          num_threads=num_threads, use_cython=use_cython, cache_dir=cache_dir,
                          backend=backend, hooks=(self._hook, *hooks), extra_files=sources,
                          terms=terms)
-        self.tightening = self._hook.tightening
-        self._hook.attach(self.solvers)
+        self._attach()
 
     batch = property(lambda self: self, doc="the controller itself (formerly an inner one)")
     settings = property(lambda self: self._hook.settings, doc="per instance settings")

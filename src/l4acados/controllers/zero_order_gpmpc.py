@@ -4,8 +4,8 @@ Dynamics :math:`x_{k+1} = F(x_k, u_k) + B_d\, g(x_k, u_k) + G w_k` with a residu
 whose prediction is Gaussian, :math:`g \sim \mathcal N(\mu^d, \Sigma^d)`, and
 :math:`w_k \sim \mathcal N(0, \Sigma_w)`. Between the linearization (acados' preparation
 phase) and the QP of every SQP iteration the state covariances along the current iterate
-are propagated (paper, Eq. 5, with an optional ancillary feedback
-:math:`u = \hat u + K (x - \hat x)`),
+are propagated (paper, Eq. 5, with an ancillary feedback :math:`u = \hat u + K (x - \hat x)`:
+:math:`A + BK`, acados' zoRO template uses :math:`A - BK`),
 
 .. math::
    \Sigma_0 = P_0,\qquad
@@ -16,47 +16,28 @@ with :math:`A_k, B_k` the QP's dynamics Jacobians (nominal plus :math:`B_d \hat 
 :math:`\Sigma^d(\hat z_k)` ``(N, nd, nd)`` from the same batched residual call that gives the
 mean and Jacobian, and each selected constraint is tightened by (Eq. 6)
 
-.. math:: \beta_j = \gamma_j \sqrt{(C_j + D_j K)\,\Sigma_k\,(C_j + D_j K)^\top},
-          \qquad \gamma_j = \Phi^{-1}(p_j).
+.. math:: \beta_j = \gamma_j \sqrt{(C_j + D_j K)\,\Sigma_k\,(C_j + D_j K)^\top
+          + \sigma^2_{\ell,j}(\hat z_k)},\qquad \gamma_j = \Phi^{-1}(p_j),
 
-The uncertainty is described by an acados ``ZoroDescription`` on the nominal OCP
-(``ocp.zoro_description``: ``P0_mat``, ``W_mat``, ``unc_jac_G_mat``, ``fdbk_K_mat``,
-``backoff_scaling_gamma``, the ``idx_*_t`` lists; the table is in the docs' zero-order
-GP-MPC page). Sign convention :math:`u = \hat u + K (x - \hat x)`, i.e. :math:`A + BK`:
-acados' own zoRO template propagates with :math:`A - BK`, so negate a gain taken from there.
-
-The propagation and tightening are the preparation hook
-:class:`~l4acados.controllers.uncertainty_hook.UncertaintyHook` (shared with
-:class:`~l4acados.controllers.batch_zero_order_gpmpc.BatchZeroOrderGPMPC`; its backends:
-``"c"``, the default, compiled into the solver as acados custom update, and ``"numpy"``).
-
-Variants (Table I of the paper): ``covariance_update="zero-order"`` re-tightens at every SQP
-iteration; ``"fixed"`` (cautious GP-MPC) computes covariances and tightenings once per
-:meth:`ZeroOrderGPMPC.solve`, at the initial iterate (the previous sampling time's
-prediction), and keeps them while the OCP is solved to convergence. For SQP-RTI the two
-coincide.
-
-Learned constraints (``terms=[LearnedConstraint(gp, ..., tighten=True)]``) whose model
-gives a predictive variance are tightened by
-:math:`\gamma_j \sqrt{(C_j + D_j K)\Sigma_k(C_j + D_j K)^\top + \sigma^2_{\ell,j}(\hat z_k)}`
-(:class:`~l4acados.learned.LearnedConstraint`); their rows join the ``lh``/``uh`` fields
-(``lh_e``/``uh_e``), so the tightening is laid out on the OCP the terms transformed.
-
-After each update :meth:`~ZeroOrderGPMPC.get_covariances` ``(N+1, nx, nx)`` and
-:meth:`~ZeroOrderGPMPC.get_backoffs` return what was used (with the C backend the
-covariances stay in the solver's custom-update memory until asked for).
+:math:`\sigma^2_{\ell,j}` the predictive variance of a learned constraint row
+(:class:`~l4acados.learned.LearnedConstraint` with ``tighten=``; zero for every other row).
+The numbers come from acados' ``ZoroDescription`` on the nominal OCP (the docs' zero-order
+GP-MPC page has the table); the propagation is the preparation hook
+:class:`~l4acados.controllers.uncertainty_hook.UncertaintyHook`.
+``covariance_update="fixed"`` (cautious GP-MPC, Table I of the paper) propagates once per
+:meth:`ZeroOrderGPMPC.solve`, at the initial iterate; ``"zero-order"`` at every SQP
+iteration. :meth:`~ZeroOrderGPMPC.get_covariances` ``(N+1, nx, nx)`` and
+:meth:`~ZeroOrderGPMPC.get_backoffs` return what the last update used.
 """
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
 import numpy as np
 
 from l4acados._acados import acados_template
-from l4acados._compat import without_zoro_description
 from l4acados.controllers.engine import check_B, check_choice, check_model
 from l4acados.controllers.residual_learning_mpc import PreparationHook, ResidualLearningMPC
 from l4acados.controllers.terms import Term
@@ -65,19 +46,14 @@ from l4acados.errors import PropagationError
 from l4acados.learned import LearnedConstraint
 from l4acados.models.base import ResidualModel
 from l4acados.transform import Linearization
-from l4acados.uncertainty.custom_update import (
-    CUSTOM_UPDATE_FILENAME,
-    CUSTOM_UPDATE_HEADER_FILENAME,
-    render_custom_update,
-)
+from l4acados.uncertainty.custom_update import render_custom_update, with_custom_update
 from l4acados.uncertainty.tightening import (
     LearnedRows,
     ZoroDescriptionError,
     check_matrix,
-    gammas,
     noise_matrix,
-    tightening_layout,
-    uncertainty_settings,
+    updated_gammas,
+    zoro_tightening,
 )
 
 __all__ = ["PropagationError", "ZeroOrderGPMPC", "zoro_setup"]
@@ -108,10 +84,9 @@ def zoro_setup(ocp, B, residual_model, *, probability, backoff_scaling_gamma,
                                    "the tightened constraints), got none")
     if ocp.model.x is None or ocp.model.u is None:
         raise ZoroDescriptionError("ocp.model.x and ocp.model.u must be set")
-    nx = int(ocp.model.x.shape[0])
     check_model(residual_model)
-    Bd = check_B(B, nx, residual_model, "nd")
-    use_cov = bool(use_residual_covariance) and residual_model is not None
+    Bd = check_B(B, int(ocp.model.x.shape[0]), residual_model, "nd")
+    Bd_cov = Bd if use_residual_covariance and residual_model is not None else None
     learned = [t for t in terms if isinstance(t, LearnedConstraint) and t.tightens]
     hook = UncertaintyHook(None, None, n, covariance_update, backend, learned)
 
@@ -120,20 +95,12 @@ def zoro_setup(ocp, B, residual_model, *, probability, backoff_scaling_gamma,
                             rows=tuple(r for r, _ in t.tightened_rows),
                             outputs=tuple(o for _, o in t.tightened_rows),
                             stages=t.stages, m=t.m) for t in learned]
-        tightening = tightening_layout(transformed, desc, Bd.shape[1] if use_cov else 0, rows)
-        settings = uncertainty_settings(transformed, desc, tightening, Bd if use_cov else None,
-                                        probability=probability,
-                                        backoff_scaling_gamma=backoff_scaling_gamma)
-        hook.set_layout(tightening, settings)
-        return render_custom_update(tightening)
+        hook.set_layout(*zoro_tightening(transformed, desc, Bd_cov, rows,
+                                         probability=probability,
+                                         backoff_scaling_gamma=backoff_scaling_gamma))
+        return render_custom_update(hook.tightening)
 
-    inner = without_zoro_description(ocp)
-    inner.solver_options = copy.deepcopy(ocp.solver_options)
-    so = inner.solver_options
-    so.custom_update_filename = CUSTOM_UPDATE_FILENAME
-    so.custom_update_header_filename = CUSTOM_UPDATE_HEADER_FILENAME
-    so.custom_update_copy = False
-    return inner, Bd, sources, hook
+    return with_custom_update(ocp), Bd, sources, hook
 
 
 class ZoroFront:
@@ -168,6 +135,11 @@ class ZoroFront:
         self._hook.new_solve()
         return super().solve(raise_on_failure=raise_on_failure)
 
+    def _attach(self) -> None:
+        """After the build: the layout, and the solvers handed to the hook."""
+        self.tightening = self._hook.tightening
+        self._hook.attach(self.solvers)
+
     def _nominal(self, i: int, stage: int, field_: str, value) -> np.ndarray | None:
         """A tightened field's bound: recorded as instance ``i``'s nominal one, returned
         tightened (``None``: not a tightened field)."""
@@ -191,16 +163,9 @@ class ZoroFront:
     def set_backoff_scaling(self, gamma: float | None = None, *, probability=None) -> None:
         """New :math:`\\gamma_j` of every instance: a common ``gamma`` for all fields and/or
         ``probability`` (as in the constructor); fields named in neither keep their values."""
-        if gamma is not None and probability is not None and not isinstance(probability,
-                                                                             Mapping):
-            raise ZoroDescriptionError("give either gamma or a single probability, not both")
-        new = gammas(self.tightening, 1.0 if gamma is None else float(gamma), probability)
-        if gamma is None and isinstance(probability, Mapping):
-            old = self._hook.settings[0].gamma
-            new = {k: (new[k] if k in probability else v) for k, v in old.items()}
-        elif gamma is None and probability is None:
-            return
-        self._hook.set_common(gamma=new)
+        new = updated_gammas(self.tightening, self._hook.settings[0].gamma, gamma, probability)
+        if new is not None:
+            self._hook.set_common(gamma=new)
 
 
 class ZeroOrderGPMPC(ZoroFront, ResidualLearningMPC):
@@ -271,8 +236,7 @@ class ZeroOrderGPMPC(ZoroFront, ResidualLearningMPC):
                          use_cython=use_cython, cache_dir=cache_dir,
                          hooks=(self._hook, *hooks), extra_files=sources,
                          terms=terms)
-        self.tightening = self._hook.tightening
-        self._hook.attach([self.solver])
+        self._attach()
 
     mpc = property(lambda self: self, doc="the controller itself (formerly an inner one)")
     settings = property(lambda self: self._hook.settings[0],

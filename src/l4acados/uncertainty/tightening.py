@@ -69,7 +69,7 @@ from l4acados.uncertainty.propagate import gamma_from_probability, process_noise
 __all__ = ["CMD_CONFIGURE", "CMD_READ", "CMD_UPDATE", "FIELD_KEYS", "LearnedRows",
            "TightenedField",
            "TighteningLayout", "UncertaintySettings", "ZoroDescriptionError",
-           "tightening_layout", "uncertainty_settings"]
+           "tightening_layout", "uncertainty_settings", "updated_gammas", "zoro_tightening"]
 
 #: bounds at least this large are infinite (acados' ACADOS_INFTY): not tightened
 _INFINITY = 1e10
@@ -494,6 +494,22 @@ def gammas(layout: TighteningLayout, common: float,
     return out
 
 
+def updated_gammas(layout: TighteningLayout, old: dict[str, np.ndarray],
+                   gamma: float | None = None, probability=None) -> dict[str, np.ndarray] | None:
+    r"""New :math:`\gamma_j`: a common ``gamma`` for all fields and/or ``probability`` (as
+    :func:`gammas`); with a mapping alone the fields it does not name keep ``old``. ``None``
+    when neither is given."""
+    single = probability is not None and not isinstance(probability, Mapping)
+    if gamma is not None and single:
+        raise ZoroDescriptionError("give either gamma or a single probability, not both")
+    if gamma is None and probability is None:
+        return None
+    new = gammas(layout, 1.0 if gamma is None else float(gamma), probability)
+    if gamma is None and not single:
+        return {k: (new[k] if k in probability else v) for k, v in old.items()}
+    return new
+
+
 def nominal_bounds(ocp, layout: TighteningLayout) -> dict[str, np.ndarray]:
     """Nominal bound vectors of every tightened field at its stages, ``(stages, size)``."""
     c = ocp.constraints
@@ -534,3 +550,14 @@ def uncertainty_settings(ocp, description: Any, layout: TighteningLayout,
     g = gammas(layout, common, probability)
     return UncertaintySettings(K=K, W=W, B_d=Bd, P0=P0, gamma=g,
                                nominal=nominal_bounds(ocp, layout))
+
+
+def zoro_tightening(ocp, description: Any, B_d: np.ndarray | None,
+                    learned: Sequence[LearnedRows] = (), *, probability=None,
+                    backoff_scaling_gamma: float | None = None
+                    ) -> tuple[TighteningLayout, UncertaintySettings]:
+    """The layout (:func:`tightening_layout`) and the settings (:func:`uncertainty_settings`)
+    of ``ocp`` and ``description``; ``B_d (nx, nd)``, ``None``: no residual covariance."""
+    layout = tightening_layout(ocp, description, 0 if B_d is None else B_d.shape[1], learned)
+    return layout, uncertainty_settings(ocp, description, layout, B_d, probability=probability,
+                                        backoff_scaling_gamma=backoff_scaling_gamma)

@@ -31,13 +31,17 @@ model-specific capsule type: the sources do not depend on the (hash-derived) mod
 from __future__ import annotations
 
 import contextlib
+import copy
 from collections.abc import Iterator
 from importlib import resources
+from typing import Any
 
+from l4acados._compat import without_zoro_description
 from l4acados.uncertainty.tightening import TighteningLayout
 
 __all__ = ["CUSTOM_UPDATE_FILENAME", "CUSTOM_UPDATE_HEADER_FILENAME", "TEMPLATE_NAMES",
-           "packaged_template", "render_custom_update", "template_override"]
+           "packaged_template", "render_custom_update", "template_override",
+           "with_custom_update"]
 
 CUSTOM_UPDATE_FILENAME = "l4a_zogpmpc_update.c"
 CUSTOM_UPDATE_HEADER_FILENAME = "l4a_zogpmpc_update.h"
@@ -114,3 +118,15 @@ def render_custom_update(layout: TighteningLayout) -> dict[str, str]:
         CUSTOM_UPDATE_FILENAME: env.from_string(_template("zogpmpc.in.c")).render(**ctx),
         CUSTOM_UPDATE_HEADER_FILENAME: env.from_string(_template("zogpmpc.in.h")).render(**ctx),
     }
+
+
+def with_custom_update(ocp: Any) -> Any:
+    """A copy of ``ocp`` (shallow; its solver options deep) whose solver compiles the
+    rendered update as its custom update, without acados' own zoRO update (no
+    ``zoro_description``)."""
+    out = without_zoro_description(ocp)
+    out.solver_options = so = copy.deepcopy(ocp.solver_options)
+    so.custom_update_filename = CUSTOM_UPDATE_FILENAME
+    so.custom_update_header_filename = CUSTOM_UPDATE_HEADER_FILENAME
+    so.custom_update_copy = False
+    return out
