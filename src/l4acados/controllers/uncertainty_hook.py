@@ -55,8 +55,8 @@ class UncertaintyHook:
 
     per_instance = True  #: called as a batch hook by one controller too (``active = [0]``)
 
-    def __init__(self, tightening: TighteningLayout | None, settings: UncertaintySettings | None,
-                 n: int, covariance_update: str, backend: str, learned: Sequence[Any] = ()):
+    def __init__(self, n: int, covariance_update: str, backend: str,
+                 learned: Sequence[Any] = ()):
         self.n = n
         self.covariance_update, self.backend = covariance_update, backend
         self._fresh = True
@@ -66,10 +66,8 @@ class UncertaintyHook:
         self.learned_terms: tuple[Any, ...] = tuple(learned)
         for t in self.learned_terms:
             t.claim_tightening(self._wants_update)
-        self.tightening: TighteningLayout | None = None
+        self.tightening: TighteningLayout | None = None  #: from :meth:`set_layout`
         self.settings: list[UncertaintySettings] = []
-        if tightening is not None and settings is not None:
-            self.set_layout(tightening, settings)
 
     def set_layout(self, tightening: TighteningLayout, settings: UncertaintySettings) -> None:
         """The structure and numbers (``tightening.learned[s]`` belongs to
@@ -136,17 +134,10 @@ class UncertaintyHook:
     def record_nominal(self, i: int, stage: int, field_: str, value) -> np.ndarray | None:
         """For a tightened ``field_`` at ``stage``: the nominal bound vector of instance
         ``i`` (checked, recorded, tightened at the next update); else ``None``."""
-        key = self.tightening.key_at(stage, field_)
-        if key is None:
-            return None
-        f = self.tightening.field(key)
-        v = np.asarray(value, dtype=float).ravel()
-        if v.shape != (f.size,):
-            who = "" if self.n == 1 else f" of instance {i}"
-            raise ShapeError(f"{field_}{who} at stage {stage}: expected shape ({f.size},), got "
-                             f"{v.shape}")
-        self.settings[i].nominal[key][stage - f.stages[0]] = v
-        self._dirty[i] = True
+        v = self.settings[i].set_nominal(self.tightening, stage, field_, value,
+                                         "" if self.n == 1 else f" of instance {i}")
+        if v is not None:
+            self._dirty[i] = True
         return v
 
     # ------------------------------------------------------------ the hook

@@ -53,6 +53,7 @@ from l4acados.uncertainty.tightening import (
     check_matrix,
     noise_matrix,
     updated_gammas,
+    zoro_description_of,
     zoro_tightening,
 )
 
@@ -76,19 +77,14 @@ def zoro_setup(ocp, B, residual_model, *, probability, backoff_scaling_gamma,
         raise TypeError(f"ocp: expected an acados_template.AcadosOcp, got {type(ocp).__name__}")
     check_choice("covariance_update", covariance_update, ("zero-order", "fixed"))
     check_choice("backend", backend, ("c", "numpy"))
-    desc = zoro_description if zoro_description is not None else getattr(
-        ocp, "zoro_description", None)
-    if desc is None:
-        raise ZoroDescriptionError("expected ocp.zoro_description (an acados "
-                                   "ZoroDescription with W_mat, P0_mat and the indices of "
-                                   "the tightened constraints), got none")
+    desc = zoro_description_of(ocp, zoro_description)
     if ocp.model.x is None or ocp.model.u is None:
         raise ZoroDescriptionError("ocp.model.x and ocp.model.u must be set")
     check_model(residual_model)
     Bd = check_B(B, int(ocp.model.x.shape[0]), residual_model, "nd")
     Bd_cov = Bd if use_residual_covariance and residual_model is not None else None
     learned = [t for t in terms if isinstance(t, LearnedConstraint) and t.tightens]
-    hook = UncertaintyHook(None, None, n, covariance_update, backend, learned)
+    hook = UncertaintyHook(n, covariance_update, backend, learned)
 
     def sources(transformed) -> dict[str, str]:
         rows = [LearnedRows(terminal=t.stage == "terminal",

@@ -69,7 +69,8 @@ from l4acados.uncertainty.propagate import gamma_from_probability, process_noise
 __all__ = ["CMD_CONFIGURE", "CMD_READ", "CMD_UPDATE", "FIELD_KEYS", "LearnedRows",
            "TightenedField",
            "TighteningLayout", "UncertaintySettings", "ZoroDescriptionError",
-           "tightening_layout", "uncertainty_settings", "updated_gammas", "zoro_tightening"]
+           "tightening_layout", "uncertainty_settings", "updated_gammas",
+           "zoro_description_of", "zoro_tightening"]
 
 #: bounds at least this large are infinite (acados' ACADOS_INFTY): not tightened
 _INFINITY = 1e10
@@ -294,6 +295,21 @@ class UncertaintySettings:
             data[n0:n0 + len(f.stages) * f.size] = self.nominal[f.key].ravel()
         return data
 
+    def set_nominal(self, layout: TighteningLayout, stage: int, acados_field: str, value,
+                    who: str = "") -> np.ndarray | None:
+        """For a tightened field at ``stage``: record ``value`` as its nominal bound vector
+        (checked; ``who`` names the instance in the error) and return it; else ``None``."""
+        key = layout.key_at(stage, acados_field)
+        if key is None:
+            return None
+        f = layout.field(key)
+        v = np.asarray(value, dtype=float).ravel()
+        if v.shape != (f.size,):
+            raise ShapeError(f"{acados_field}{who} at stage {stage}: expected shape "
+                             f"({f.size},), got {v.shape}")
+        self.nominal[key][stage - f.stages[0]] = v
+        return v
+
     def moved(self, layout: TighteningLayout, data: np.ndarray, f: TightenedField
               ) -> np.ndarray:
         """The nominal bounds of field ``f`` moved in by the back-offs in the update array
@@ -308,6 +324,17 @@ def _get(desc: Any, name: str, default=None):
     if isinstance(desc, Mapping):
         return desc.get(name, default)
     return getattr(desc, name, default)
+
+
+def zoro_description_of(ocp, override: Any = None) -> Any:
+    """``override``, else ``ocp.zoro_description`` (an acados ``ZoroDescription`` or the dict
+    ``process_zoro_description`` returns); ``ZoroDescriptionError`` when neither is given."""
+    desc = override if override is not None else getattr(ocp, "zoro_description", None)
+    if desc is None:
+        raise ZoroDescriptionError("expected ocp.zoro_description (an acados "
+                                   "ZoroDescription with W_mat, P0_mat and the indices of "
+                                   "the tightened constraints), got none")
+    return desc
 
 
 def _arr(obj, name: str) -> np.ndarray:
