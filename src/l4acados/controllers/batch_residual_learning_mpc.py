@@ -11,13 +11,9 @@ Instances are independent problems: instance ``i`` follows exactly the iterates 
 data. A failed instance (QP failure, NaN in its linearization or residual, no convergence)
 only gets its status; the others go on. ``raise_on_failure=True`` raises
 :class:`~l4acados.errors.BatchSolverError` *after* all instances were solved, naming the
-failed ones; its ``.result`` carries the statuses.
-
-Backends (``backend=``): ``"list"`` keeps one compiled solver instance per problem and one
-exchange call per instance (works on every acados); ``"batch"`` uses acados'
-``AcadosOcpBatchSolver`` (acados >= 0.5 built with OpenMP) so that the exchange and both
-solver phases are one C call each for all instances, parallel over ``num_threads``;
-``"auto"`` picks ``"batch"`` where it exists and ``n_batch > 1``.
+failed ones; its ``.result`` carries the statuses. Backends (``backend=``): ``"list"``, a
+solver per instance (every acados), ``"batch"``, acados' ``AcadosOcpBatchSolver`` (one C
+call for all instances; acados >= 0.5 with OpenMP), ``"auto"`` (docs: *Many controllers*).
 """
 
 from __future__ import annotations
@@ -43,6 +39,9 @@ Backend = Literal["auto", "list", "batch"]
 _COST_FIELDS = ("yref", "y_ref", "W", "zl", "zu", "Zl", "Zu", "ext_cost_num_hess")
 _CONSTRAINT_FIELDS = ("lbx", "ubx", "lbu", "ubu", "lg", "ug", "lh", "uh", "lphi", "uphi",
                       "C", "D", "lsbx", "usbx")
+#: the acados setter :meth:`BatchResidualLearningMPC.set` forwards a field to (else ``set``)
+_SETTER = {**dict.fromkeys(_COST_FIELDS, "cost_set"),
+           **dict.fromkeys(_CONSTRAINT_FIELDS, "constraints_set")}
 _TIMES = ("time_residual_model", "time_nominal", "time_preparation", "time_hooks",
           "time_feedback", "time_residuals")
 
@@ -240,21 +239,19 @@ class BatchResidualLearningMPC(Engine):
     def _at(self, i, stage) -> tuple[int, int]:
         return check_index(i, self.n_batch), self._check_stage(stage)
 
+    def _forward(self, setter: str, i, stage, field_: str, value) -> None:
+        """Instance ``i``'s acados ``setter`` (``"set"``, ``"cost_set"``, ...) at ``stage``."""
+        i, stage = self._at(i, stage)
+        getattr(self.solvers[i], setter)(stage, field_, np.asarray(value, dtype=float))
+
     def set(self, i: int, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.set`` for instance ``i``; ``"p"`` sets the user's own
         parameters ``(np,)`` only; constraint and cost fields go to the respective module."""
-        i, stage = self._at(i, stage)
         if field_ == "p":
+            i, stage = self._at(i, stage)
             self._set_user_params(i, stage, value, f"of instance {i} ")
-            return
-        s = self.solvers[i]
-        v = np.asarray(value, dtype=float)
-        if field_ in _CONSTRAINT_FIELDS:
-            s.constraints_set(stage, field_, v)
-        elif field_ in _COST_FIELDS:
-            s.cost_set(stage, field_, v)
         else:
-            s.set(stage, field_, v)
+            self._forward(_SETTER.get(field_, "set"), i, stage, field_, value)
 
     def set_all(self, stage: int, field_: str, values) -> None:
         """``values (n_batch, dim)``: row ``i`` goes to instance ``i`` (see :meth:`set`)."""
@@ -292,13 +289,11 @@ class BatchResidualLearningMPC(Engine):
 
     def cost_set(self, i: int, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.cost_set`` for instance ``i`` at ``stage``."""
-        i, stage = self._at(i, stage)
-        self.solvers[i].cost_set(stage, field_, np.asarray(value, dtype=float))
+        self._forward("cost_set", i, stage, field_, value)
 
     def constraints_set(self, i: int, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.constraints_set`` for instance ``i`` at ``stage``."""
-        i, stage = self._at(i, stage)
-        self.solvers[i].constraints_set(stage, field_, np.asarray(value, dtype=float))
+        self._forward("constraints_set", i, stage, field_, value)
 
     def set_iterate(self, X: np.ndarray, U: np.ndarray) -> None:
         """Initial guesses ``X (n_batch, N+1, nx)``, ``U (n_batch, N, nu)``."""

@@ -124,14 +124,10 @@ class ResidualLearningMPC(Engine):
         sensitivities from an acados integrator per stage).
     use_cython:
         acados' Python interface of the built solvers: ``True`` Cython, ``False`` ctypes,
-        ``None`` (default) automatic: ctypes for the OCP solver (the controller drives it
-        through its own C exchange, so the interface only carries a few calls per solve, and
-        the ctypes build skips compiling acados' Cython wrapper, ~5-10x faster to build) and
-        Cython for the integrators of ``linearization="external"`` (called from Python for
-        every stage). Pass ``True`` when your own code calls the solver's methods often:
-        about 1 µs per call with Cython; with ctypes the plain vector cases of
-        ``constraints_set``/``cost_set``/``set`` (bounds, ``yref``) take about 2 µs,
-        acados' other ctypes calls (``get``, matrices) 10-15 µs.
+        ``None`` (default): ctypes for the OCP solver (driven through the C exchange; no
+        Cython wrapper to compile) and Cython for the integrators of
+        ``linearization="external"`` (called per stage). Pass ``True`` when your own code
+        calls the solver's methods often (the README has the cost per call).
     cache_dir:
         Where generated code and builds go; default per user, or ``$L4ACADOS_CACHE_DIR``.
     hooks:
@@ -153,11 +149,10 @@ class ResidualLearningMPC(Engine):
     ``terms``, ``nominal``, ``solver``, ``build_info``, ``build_infos``, ``hooks``,
     ``last_evaluation`` (the dynamics residual's) and ``last_evaluations`` (per term).
 
-    Unconverged QPs: statuses are acados', so a QP that stopped at ``qp_solver_iter_max``
-    still gives status 0 (SQP-RTI and SQP). Every QP's status is read (from acados' table
-    in place) and the unconverged ones are counted, ``get_stats("qp_unconverged")`` for the
-    last solve and :attr:`qp_unconverged_total` (reset by :meth:`reset_qp_unconverged`);
-    the first of a run warns with :class:`~l4acados.errors.QPNotConvergedWarning`.
+    Unconverged QPs: a QP stopped at ``qp_solver_iter_max`` still gives acados' status 0;
+    they are counted, ``get_stats("qp_unconverged")`` for the last solve and
+    :attr:`qp_unconverged_total` (reset by :meth:`reset_qp_unconverged`), the first of a run
+    warns with :class:`~l4acados.errors.QPNotConvergedWarning`;
     ``check_qp_convergence = False`` switches this off (the engine's module docstring).
     """
 
