@@ -29,7 +29,6 @@ from l4acados.controllers.terms import Term
 from l4acados.controllers.zero_order_gpmpc import CovarianceUpdate, ZoroFront, zoro_setup
 from l4acados.models.base import ResidualModel
 from l4acados.transform import Linearization
-from l4acados.uncertainty.tightening import check_matrix
 
 __all__ = ["BatchZeroOrderGPMPC"]
 
@@ -73,7 +72,7 @@ class BatchZeroOrderGPMPC(ZoroFront, BatchResidualLearningMPC):
     def set(self, i: int, stage: int, field_: str, value) -> None:
         """As :meth:`BatchResidualLearningMPC.set`; tightened bound fields set the instance's
         nominal bounds (tightened at its next update)."""
-        v = self._nominal(check_index(i, self.n_batch), stage, field_, value)
+        v = self._hook.record_nominal(check_index(i, self.n_batch), stage, field_, value)
         if v is None:
             super().set(i, stage, field_, value)
         else:
@@ -89,9 +88,7 @@ class BatchZeroOrderGPMPC(ZoroFront, BatchResidualLearningMPC):
     # ------------------------------------------------------------ uncertainty settings
     def set_initial_covariance(self, i: int, P0: np.ndarray) -> None:
         """:math:`\\Sigma^i_0` ``(nx, nx)`` of instance ``i``."""
-        i = check_index(i, self.n_batch)
-        self._hook.set_initial_covariance(i, check_matrix(P0, (self.nx, self.nx), "P0",
-                                                          psd=True))
+        self._hook.set_initial_covariance(check_index(i, self.n_batch), P0)
 
     # ------------------------------------------------------------ results
     def get_covariances(self, i: int) -> np.ndarray:

@@ -37,10 +37,12 @@ from l4acados.uncertainty.tightening import (
     CMD_UPDATE,
     TighteningLayout,
     UncertaintySettings,
+    check_matrix,
 )
 
 __all__ = ["UncertaintyHook"]
 
+_BOUND_FIELDS = ("lbx", "ubx", "lbu", "ubu", "lg", "ug", "lh", "uh")
 _STATUS = {-1: "data array of the wrong length", -2: "update before configuration",
            -3: "unknown command", -4: "the solver has no QP memory"}
 
@@ -120,8 +122,9 @@ class UncertaintyHook:
         return self.tightening.nd > 0 and self._wants_update()
 
     def set_initial_covariance(self, i: int, P0: np.ndarray) -> None:
+        """Instance ``i``'s :math:`\\Sigma_0` ``(nx, nx)`` (checked: symmetric PSD)."""
         lay = self.tightening
-        self.settings[i].P0 = P0
+        self.settings[i].P0 = P0 = check_matrix(P0, (lay.nx, lay.nx), "P0", psd=True)
         self._upd[i, lay.upd_P0:lay.upd_Sd] = P0.ravel()
 
     def set_common(self, **values: Any) -> None:
@@ -134,6 +137,8 @@ class UncertaintyHook:
     def record_nominal(self, i: int, stage: int, field_: str, value) -> np.ndarray | None:
         """For a tightened ``field_`` at ``stage``: the nominal bound vector of instance
         ``i`` (checked, recorded, tightened at the next update); else ``None``."""
+        if field_ not in _BOUND_FIELDS:  # (quick: not a bound)
+            return None
         v = self.settings[i].set_nominal(self.tightening, stage, field_, value,
                                          "" if self.n == 1 else f" of instance {i}")
         if v is not None:

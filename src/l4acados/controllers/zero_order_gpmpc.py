@@ -61,7 +61,6 @@ __all__ = ["PropagationError", "ZeroOrderGPMPC", "zoro_setup"]
 
 CovarianceUpdate = Literal["zero-order", "fixed"]
 Backend = Literal["c", "numpy"]
-BOUND_FIELDS = ("lbx", "ubx", "lbu", "ubu", "lg", "ug", "lh", "uh")
 
 
 def zoro_setup(ocp, B, residual_model, *, probability, backoff_scaling_gamma,
@@ -135,13 +134,6 @@ class ZoroFront:
         """After the build: the layout, and the solvers handed to the hook."""
         self.tightening = self._hook.tightening
         self._hook.attach(self.solvers)
-
-    def _nominal(self, i: int, stage: int, field_: str, value) -> np.ndarray | None:
-        """A tightened field's bound: recorded as instance ``i``'s nominal one, returned
-        tightened (``None``: not a tightened field)."""
-        if field_ not in BOUND_FIELDS:
-            return None
-        return self._hook.record_nominal(i, stage, field_, value)
 
     # ------------------------------------------------------------ uncertainty settings
     def set_feedback_gain(self, K: np.ndarray | None) -> None:
@@ -250,7 +242,7 @@ class ZeroOrderGPMPC(ZoroFront, ResidualLearningMPC):
     def set(self, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.set``; bounds of tightened fields become the new nominal
         bounds (tightened again at the next update)."""
-        v = self._nominal(0, stage, field_, value)
+        v = self._hook.record_nominal(0, stage, field_, value)
         if v is None:
             super().set(stage, field_, value)
         else:
@@ -259,14 +251,13 @@ class ZeroOrderGPMPC(ZoroFront, ResidualLearningMPC):
     def constraints_set(self, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.constraints_set``; for tightened fields ``value`` is the
         *nominal* bound vector (tightened at the next update)."""
-        v = self._nominal(0, stage, field_, value)
+        v = self._hook.record_nominal(0, stage, field_, value)
         super().constraints_set(stage, field_, value if v is None else v)
 
     # ------------------------------------------------------------ uncertainty settings
     def set_initial_covariance(self, P0: np.ndarray) -> None:
         """:math:`\\Sigma_0` ``(nx, nx)`` for the next updates (e.g. from an estimator)."""
-        self._hook.set_initial_covariance(0, check_matrix(P0, (self.nx, self.nx), "P0",
-                                                          psd=True))
+        self._hook.set_initial_covariance(0, P0)
 
     # ------------------------------------------------------------ results
     def get_covariances(self) -> np.ndarray:
