@@ -31,6 +31,7 @@ from l4acados._output import capture
 from l4acados.controllers.backends import exchange_call
 from l4acados.errors import PropagationError, ShapeError
 from l4acados.models.base import ResidualEvaluation
+from l4acados.uncertainty.custom_update import STATUS_MESSAGES
 from l4acados.uncertainty.propagate import update_numpy
 from l4acados.uncertainty.tightening import (
     CMD_READ,
@@ -43,8 +44,6 @@ from l4acados.uncertainty.tightening import (
 __all__ = ["UncertaintyHook"]
 
 _BOUND_FIELDS = ("lbx", "ubx", "lbu", "ubu", "lg", "ug", "lh", "uh")
-_STATUS = {-1: "data array of the wrong length", -2: "update before configuration",
-           -3: "unknown command", -4: "the solver has no QP memory"}
 
 
 class UncertaintyHook:
@@ -222,8 +221,9 @@ class UncertaintyHook:
     def _check(self, data: np.ndarray, i: int, what: str) -> None:
         status = int(data[1])
         if status != 0:
+            why = STATUS_MESSAGES.get(status, "unknown")
             raise PropagationError(f"{self._who(i)}custom update ({what}) failed with status "
-                                   f"{status} ({_STATUS.get(status, 'unknown')}); expected 0")
+                                   f"{status} ({why}); expected 0")
 
     def _configure(self, i: int) -> None:
         self.settings[i].pack_configure(self.tightening, out=self._cfg[i])

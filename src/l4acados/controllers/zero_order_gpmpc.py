@@ -197,24 +197,19 @@ class ZeroOrderGPMPC(ZoroFront, ResidualLearningMPC):
     ``settings`` (the current ``K``, ``G Σ_w Gᵀ``, ``B_d``, ``P0``, ``γ`` and nominal
     bounds). Change the numbers with :meth:`set_initial_covariance`, :meth:`set_process_noise`,
     :meth:`set_feedback_gain`, :meth:`set_backoff_scaling` and nominal bounds with
-    :meth:`constraints_set`; none of them recompiles. Unconverged QPs are counted and
-    warned about as for :class:`ResidualLearningMPC` (``get_stats("qp_unconverged")``,
-    :attr:`qp_unconverged_total`).
+    :meth:`constraints_set`; none of them recompiles. Unconverged QPs are counted as
+    there (``get_stats("qp_unconverged")``, :attr:`qp_unconverged_total`).
     """
 
     def __init__(self, ocp, B: np.ndarray | None = None,
                  residual_model: ResidualModel | None = None, *,
                  probability: float | Mapping[str, float | Sequence[float]] | None = None,
                  backoff_scaling_gamma: float | None = None,
-                 covariance_update: CovarianceUpdate = "zero-order",
-                 backend: Backend = "c",
+                 covariance_update: CovarianceUpdate = "zero-order", backend: Backend = "c",
                  use_residual_covariance: bool = True,
-                 linearization: Linearization = "embedded",
-                 use_cython: bool | None = None,
-                 cache_dir=None,
-                 hooks: Sequence[PreparationHook] = (),
-                 zoro_description: Any = None,
-                 terms: Sequence[Term] = ()):
+                 linearization: Linearization = "embedded", use_cython: bool | None = None,
+                 cache_dir=None, hooks: Sequence[PreparationHook] = (),
+                 zoro_description: Any = None, terms: Sequence[Term] = ()):
         inner, Bd, sources, self._hook = zoro_setup(
             ocp, B, residual_model, probability=probability,
             backoff_scaling_gamma=backoff_scaling_gamma, covariance_update=covariance_update,

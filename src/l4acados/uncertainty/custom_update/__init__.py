@@ -39,7 +39,8 @@ from typing import Any
 from l4acados._compat import without_zoro_description
 from l4acados.uncertainty.tightening import TighteningLayout
 
-__all__ = ["CUSTOM_UPDATE_FILENAME", "CUSTOM_UPDATE_HEADER_FILENAME", "TEMPLATE_NAMES",
+__all__ = ["CUSTOM_UPDATE_FILENAME", "CUSTOM_UPDATE_HEADER_FILENAME", "STATUS_MESSAGES",
+           "TEMPLATE_NAMES",
            "packaged_template", "render_custom_update", "template_override",
            "with_custom_update"]
 
@@ -47,6 +48,9 @@ CUSTOM_UPDATE_FILENAME = "l4a_zogpmpc_update.c"
 CUSTOM_UPDATE_HEADER_FILENAME = "l4a_zogpmpc_update.h"
 #: the jinja2 templates: C source, header
 TEMPLATE_NAMES = ("zogpmpc.in.c", "zogpmpc.in.h")
+#: the update's status (``data[1]``, 0: ok) -> what went wrong
+STATUS_MESSAGES = {-1: "data array of the wrong length", -2: "update before configuration",
+                   -3: "unknown command", -4: "the solver has no QP memory"}
 
 _overrides: dict[str, str] = {}
 
