@@ -322,12 +322,10 @@ class BatchResidualLearningMPC(Engine):
     def get_stats(self, field_: str | None = None) -> Any:
         """Batched iterations, time split [s] of the last solve (all instances), statuses
         and SQP iterations per instance, per instance the ``(qp_status, qp_iter)`` of
-        every QP of the SQP loop (``qp_per_instance``), ``qp_unconverged`` ``(n_batch,)``:
-        per instance the QPs of the last solve that stopped unconverged (QP status != 0,
-        e.g. 2 at ``qp_solver_iter_max``, with acados' status possibly 0), and
-        ``qp_unconverged_total`` ``(n_batch,)`` (since construction or
-        :meth:`reset_qp_unconverged`); both ``None`` with ``check_qp_convergence =
-        False``. With ``field_`` (as acados' ``get_stats(field)``) that entry alone."""
+        every QP of the SQP loop (``qp_per_instance``), ``qp_unconverged`` and
+        ``qp_unconverged_total`` ``(n_batch,)`` (QPs with status != 0, acados' status
+        possibly 0: class docstring; ``None`` with ``check_qp_convergence = False``). With
+        ``field_`` (as acados' ``get_stats(field)``) that entry alone."""
         return self._get_stats(field_)
 
     def _stats_dict(self) -> dict[str, Any]:
