@@ -16,6 +16,8 @@ from l4acados.uncertainty import (
     propagate_covariances,
     tightening_layout,
 )
+from l4acados.uncertainty.propagate import update_numpy
+from l4acados.uncertainty.tightening import CMD_UPDATE, zoro_tightening
 
 
 def random_problem(rng, N=7, nx=4, nu=2, nd=3, nw=2):
@@ -151,3 +153,63 @@ def test_layout_validation():
         tightening_layout(ocp_with_bounds(), {"idx_ubx_t": [0.5]}, nd=0)
     with pytest.raises(ZoroDescriptionError, match=r"\[0, 1\)"):
         tightening_layout(ocp_with_bounds(), {"idx_ubx_e_t": [1]}, nd=0)
+
+
+class _FakeQP:
+    """A solver seen by ``update_numpy``: ``get_from_qp_in`` from given per-stage matrices,
+    ``constraints_set`` recorded."""
+
+    def __init__(self, mats):
+        self.mats, self.written = mats, {}
+
+    def get_from_qp_in(self, k, name):
+        return self.mats[name][k]
+
+    def constraints_set(self, k, field_, value):
+        self.written[(k, field_)] = np.array(value)
+
+
+def test_update_numpy_runs_the_update_command_on_its_array():
+    """The numpy twin of the compiled update: Σ as propagate_covariances, every β as
+    constraint_backoffs of its row (state, input, linear constraint, terminal) written into
+    the update array, the moved bounds into the solver, the status cleared."""
+    rng = np.random.default_rng(11)
+    ocp = ocp_with_bounds()
+    c = ocp.constraints
+    c.C, c.D = rng.standard_normal((1, 3)), rng.standard_normal((1, 1))
+    c.lg, c.ug = -np.ones(1), np.ones(1)
+    K = rng.standard_normal((1, 3)) / 3
+    desc = {"idx_ubx_t": [1], "idx_lbu_t": [0], "idx_ug_t": [0], "idx_ubx_e_t": [0],
+            "W_mat": 0.1 * np.eye(3), "P0_mat": 0.01 * np.eye(3), "fdbk_K_mat": K}
+    B_d = rng.standard_normal((3, 2))
+    lay, st = zoro_tightening(ocp, desc, B_d, probability=0.9)
+    N = lay.N
+    L = rng.standard_normal((N, 2, 2))
+    Sd = L @ L.transpose(0, 2, 1)
+    mats = {"A": rng.standard_normal((N, 3, 3)) / 2, "B": rng.standard_normal((N, 3, 1)),
+            "C": rng.standard_normal((N + 1, 1, 3)), "D": rng.standard_normal((N, 1, 1))}
+    data = np.zeros(lay.update_len)
+    data[0], data[1] = CMD_UPDATE, 1.0
+    data[lay.upd_P0:lay.upd_Sd] = st.P0.ravel()
+    data[lay.upd_Sd:lay.upd_var] = Sd.ravel()
+    qp = _FakeQP(mats)
+    Sigma = update_numpy(lay, st, qp, data)
+    ref = propagate_covariances(mats["A"], mats["B"], K, Sd, B_d, st.W, None, st.P0)
+    np.testing.assert_array_equal(Sigma, ref)
+    gamma = gamma_from_probability(0.9)
+    CK = mats["C"][:N] + mats["D"] @ K
+    rows = {"ubx": (range(1, N), lambda k: Sigma[k, 0, 0]),  # idxbx[1] = 0
+            "lbu": (range(N), lambda k: (K @ Sigma[k] @ K.T)[0, 0]),
+            "ug": (range(1, N), lambda k: (CK[k] @ Sigma[k] @ CK[k].T)[0, 0]),
+            "ubx_e": (range(N, N + 1), lambda k: Sigma[k, 1, 1])}  # idxbx_e[0] = 1
+    for key, (stages, var) in rows.items():
+        f = lay.field(key)
+        beta = gamma * np.sqrt([var(k) for k in stages])
+        np.testing.assert_allclose(lay.beta(data, f)[:, 0], beta, rtol=1e-12, atol=0)
+        nominal = st.nominal[key][0]
+        for s, k in enumerate(stages):
+            moved = nominal.copy()
+            moved[list(f.idx)] += (1.0 if f.lower else -1.0) * beta[s]
+            np.testing.assert_allclose(qp.written[(k, f.field)], moved, rtol=1e-15, atol=1e-15)
+    # ubx and ug at 1..N-1, lbu at 0..N-1, ubx (as ubx_e) at N
+    assert len(qp.written) == 3 * N - 1 and data[1] == 0.0
