@@ -170,12 +170,6 @@ class ResidualLearningMPC(Engine):
                     num_threads=1, isolate=False)
         self._hooked(hooks)
 
-    def _status(self, raise_on_failure: bool, where: str) -> int:
-        status = self._mv0[0][0]
-        if status != 0 and raise_on_failure:
-            raise SolverError(status, where=where)
-        return status
-
     # --------------------------------------------------------------- iteration
     def feedback(self, *, raise_on_failure: bool = True) -> int:
         """QP solve and step (``rti_phase 2``); returns the acados status."""
@@ -195,7 +189,11 @@ class ResidualLearningMPC(Engine):
         below tolerance, 2 (MAXITER) after ``nlp_solver_max_iter`` QPs, 4 (QP_FAILURE) when
         a QP fails, 1 on a NaN residual.
         """
-        return self._status(raise_on_failure, self._solve())
+        where = self._solve()
+        status = self._mv0[0][0]
+        if status != 0 and raise_on_failure:
+            raise SolverError(status, where=where)
+        return status
 
     def solve_for_x0(self, x0: np.ndarray, *, raise_on_failure: bool = True) -> np.ndarray:
         """Fix the initial state to ``x0`` (nx,), solve, and return ``u0`` (nu,)."""
