@@ -124,14 +124,10 @@ class ResidualLearningMPC(Engine):
         sensitivities from an acados integrator per stage).
     use_cython:
         acados' Python interface of the built solvers: ``True`` Cython, ``False`` ctypes,
-        ``None`` (default) automatic: ctypes for the OCP solver (the controller drives it
-        through its own C exchange, so the interface only carries a few calls per solve, and
-        the ctypes build skips compiling acados' Cython wrapper, ~5-10x faster to build) and
-        Cython for the integrators of ``linearization="external"`` (called from Python for
-        every stage). Pass ``True`` when your own code calls the solver's methods often:
-        about 1 µs per call with Cython; with ctypes the plain vector cases of
-        ``constraints_set``/``cost_set``/``set`` (bounds, ``yref``) take about 2 µs,
-        acados' other ctypes calls (``get``, matrices) 10-15 µs.
+        ``None`` (default): ctypes for the OCP solver (driven through the C exchange; no
+        Cython wrapper to compile) and Cython for the integrators of
+        ``linearization="external"`` (called per stage). Pass ``True`` when your own code
+        calls the solver's methods often (the README has the cost per call).
     cache_dir:
         Where generated code and builds go; default per user, or ``$L4ACADOS_CACHE_DIR``.
     hooks:
@@ -153,11 +149,10 @@ class ResidualLearningMPC(Engine):
     ``terms``, ``nominal``, ``solver``, ``build_info``, ``build_infos``, ``hooks``,
     ``last_evaluation`` (the dynamics residual's) and ``last_evaluations`` (per term).
 
-    Unconverged QPs: statuses are acados', so a QP that stopped at ``qp_solver_iter_max``
-    still gives status 0 (SQP-RTI and SQP). Every QP's status is read (from acados' table
-    in place) and the unconverged ones are counted, ``get_stats("qp_unconverged")`` for the
-    last solve and :attr:`qp_unconverged_total` (reset by :meth:`reset_qp_unconverged`);
-    the first of a run warns with :class:`~l4acados.errors.QPNotConvergedWarning`.
+    Unconverged QPs: a QP stopped at ``qp_solver_iter_max`` still gives acados' status 0;
+    they are counted, ``get_stats("qp_unconverged")`` for the last solve and
+    :attr:`qp_unconverged_total` (reset by :meth:`reset_qp_unconverged`), the first of a run
+    warns with :class:`~l4acados.errors.QPNotConvergedWarning`;
     ``check_qp_convergence = False`` switches this off (the engine's module docstring).
     """
 
@@ -174,12 +169,6 @@ class ResidualLearningMPC(Engine):
                     nominal_sensitivities=nominal_sensitivities, backend="single",
                     num_threads=1, isolate=False)
         self._hooked(hooks)
-
-    def _status(self, raise_on_failure: bool, where: str) -> int:
-        status = self._mv0[0][0]
-        if status != 0 and raise_on_failure:
-            raise SolverError(status, where=where)
-        return status
 
     # --------------------------------------------------------------- iteration
     def feedback(self, *, raise_on_failure: bool = True) -> int:
@@ -200,7 +189,11 @@ class ResidualLearningMPC(Engine):
         below tolerance, 2 (MAXITER) after ``nlp_solver_max_iter`` QPs, 4 (QP_FAILURE) when
         a QP fails, 1 on a NaN residual.
         """
-        return self._status(raise_on_failure, self._solve())
+        where = self._solve()
+        status = self._mv0[0][0]
+        if status != 0 and raise_on_failure:
+            raise SolverError(status, where=where)
+        return status
 
     def solve_for_x0(self, x0: np.ndarray, *, raise_on_failure: bool = True) -> np.ndarray:
         """Fix the initial state to ``x0`` (nx,), solve, and return ``u0`` (nu,)."""

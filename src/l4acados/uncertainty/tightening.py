@@ -69,7 +69,8 @@ from l4acados.uncertainty.propagate import gamma_from_probability, process_noise
 __all__ = ["CMD_CONFIGURE", "CMD_READ", "CMD_UPDATE", "FIELD_KEYS", "LearnedRows",
            "TightenedField",
            "TighteningLayout", "UncertaintySettings", "ZoroDescriptionError",
-           "tightening_layout", "uncertainty_settings"]
+           "tightening_layout", "uncertainty_settings", "updated_gammas",
+           "zoro_description_of", "zoro_tightening"]
 
 #: bounds at least this large are infinite (acados' ACADOS_INFTY): not tightened
 _INFINITY = 1e10
@@ -226,6 +227,40 @@ class TighteningLayout:
                 return f.key
         return None
 
+    def beta(self, data: np.ndarray, f: TightenedField) -> np.ndarray:
+        """The back-offs of field ``f`` in an update array ``data``: a view
+        ``(len(f.stages), f.n)``."""
+        o = self.upd_beta + f.beta_offset
+        return data[o:o + len(f.stages) * f.n].reshape(len(f.stages), f.n)
+
+    def by_stage(self, f: TightenedField, V: np.ndarray) -> np.ndarray:
+        """Rows ``V (len(f.stages), w)`` of field ``f`` as the results give them: a terminal
+        field's ``(w,)``, a path field's ``(N+1, w)`` with NaN at the stages not tightened."""
+        if f.key.endswith("_e"):
+            return V[0].copy()
+        out = np.full((self.N + 1, V.shape[1]), np.nan)
+        out[list(f.stages)] = V
+        return out
+
+    def variance_maps(self) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+        """Per learned row set ``s``: ``(dst, src)`` index arrays, ``dst`` into the σ² block
+        of the update array, ``src`` into the term's per-instance variances ``(S·m,)``
+        (stage position in the term's stages times ``m`` plus the model output)."""
+        dst: list[list[int]] = [[] for _ in self.learned]
+        src: list[list[int]] = [[] for _ in self.learned]
+        for f in self.fields:
+            if not f.learned:
+                continue
+            for s, k in enumerate(f.stages):
+                for j, (s_, out) in enumerate(f.var_src):
+                    if s_ < 0:
+                        continue
+                    lr = self.learned[s_]
+                    dst[s_].append(f.var_offset + s * f.n + j)
+                    src[s_].append(lr.stages.index(k) * lr.m + out)
+        return tuple((np.asarray(a, dtype=int), np.asarray(b, dtype=int))
+                     for a, b in zip(dst, src, strict=True))
+
     def tag(self) -> str:
         """Short hash of the structure (symbol suffix of the compiled update)."""
         desc = {k: v for k, v in self.__dict__.items() if k not in ("fields", "learned")}
@@ -260,12 +295,46 @@ class UncertaintySettings:
             data[n0:n0 + len(f.stages) * f.size] = self.nominal[f.key].ravel()
         return data
 
+    def set_nominal(self, layout: TighteningLayout, stage: int, acados_field: str, value,
+                    who: str = "") -> np.ndarray | None:
+        """For a tightened field at ``stage``: record ``value`` as its nominal bound vector
+        (checked; ``who`` names the instance in the error) and return it; else ``None``."""
+        key = layout.key_at(stage, acados_field)
+        if key is None:
+            return None
+        f = layout.field(key)
+        v = np.asarray(value, dtype=float).ravel()
+        if v.shape != (f.size,):
+            raise ShapeError(f"{acados_field}{who} at stage {stage}: expected shape "
+                             f"({f.size},), got {v.shape}")
+        self.nominal[key][stage - f.stages[0]] = v
+        return v
+
+    def moved(self, layout: TighteningLayout, data: np.ndarray, f: TightenedField
+              ) -> np.ndarray:
+        """The nominal bounds of field ``f`` moved in by the back-offs in the update array
+        ``data``, ``(len(f.stages), f.size)``."""
+        V = self.nominal[f.key].copy()
+        V[:, list(f.idx)] += (1.0 if f.lower else -1.0) * layout.beta(data, f)
+        return V
+
 
 # --------------------------------------------------------------------------- reading
 def _get(desc: Any, name: str, default=None):
     if isinstance(desc, Mapping):
         return desc.get(name, default)
     return getattr(desc, name, default)
+
+
+def zoro_description_of(ocp, override: Any = None) -> Any:
+    """``override``, else ``ocp.zoro_description`` (an acados ``ZoroDescription`` or the dict
+    ``process_zoro_description`` returns); ``ZoroDescriptionError`` when neither is given."""
+    desc = override if override is not None else getattr(ocp, "zoro_description", None)
+    if desc is None:
+        raise ZoroDescriptionError("expected ocp.zoro_description (an acados "
+                                   "ZoroDescription with W_mat, P0_mat and the indices of "
+                                   "the tightened constraints), got none")
+    return desc
 
 
 def _arr(obj, name: str) -> np.ndarray:
@@ -452,6 +521,22 @@ def gammas(layout: TighteningLayout, common: float,
     return out
 
 
+def updated_gammas(layout: TighteningLayout, old: dict[str, np.ndarray],
+                   gamma: float | None = None, probability=None) -> dict[str, np.ndarray] | None:
+    r"""New :math:`\gamma_j`: a common ``gamma`` for all fields and/or ``probability`` (as
+    :func:`gammas`); with a mapping alone the fields it does not name keep ``old``. ``None``
+    when neither is given."""
+    single = probability is not None and not isinstance(probability, Mapping)
+    if gamma is not None and single:
+        raise ZoroDescriptionError("give either gamma or a single probability, not both")
+    if gamma is None and probability is None:
+        return None
+    new = gammas(layout, 1.0 if gamma is None else float(gamma), probability)
+    if gamma is None and not single:
+        return {k: (new[k] if k in probability else v) for k, v in old.items()}
+    return new
+
+
 def nominal_bounds(ocp, layout: TighteningLayout) -> dict[str, np.ndarray]:
     """Nominal bound vectors of every tightened field at its stages, ``(stages, size)``."""
     c = ocp.constraints
@@ -492,3 +577,14 @@ def uncertainty_settings(ocp, description: Any, layout: TighteningLayout,
     g = gammas(layout, common, probability)
     return UncertaintySettings(K=K, W=W, B_d=Bd, P0=P0, gamma=g,
                                nominal=nominal_bounds(ocp, layout))
+
+
+def zoro_tightening(ocp, description: Any, B_d: np.ndarray | None,
+                    learned: Sequence[LearnedRows] = (), *, probability=None,
+                    backoff_scaling_gamma: float | None = None
+                    ) -> tuple[TighteningLayout, UncertaintySettings]:
+    """The layout (:func:`tightening_layout`) and the settings (:func:`uncertainty_settings`)
+    of ``ocp`` and ``description``; ``B_d (nx, nd)``, ``None``: no residual covariance."""
+    layout = tightening_layout(ocp, description, 0 if B_d is None else B_d.shape[1], learned)
+    return layout, uncertainty_settings(ocp, description, layout, B_d, probability=probability,
+                                        backoff_scaling_gamma=backoff_scaling_gamma)
