@@ -27,9 +27,9 @@ import numpy as np
 
 from l4acados import _compat
 from l4acados.controllers.engine import Engine, check_choice
-from l4acados.terms import Term
 from l4acados.errors import AcadosStatus, BatchSolverError, NonFiniteError, ShapeError
 from l4acados.models.base import ResidualEvaluation, ResidualModel
+from l4acados.terms import Term
 from l4acados.transform import Linearization
 
 __all__ = ["BatchPreparationHook", "BatchResidualLearningMPC", "BatchSolveResult",

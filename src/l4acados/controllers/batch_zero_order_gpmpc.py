@@ -25,9 +25,9 @@ from l4acados.controllers.batch_residual_learning_mpc import (
     check_index,
     choose_backend,
 )
-from l4acados.terms import Term
 from l4acados.controllers.zero_order_gpmpc import CovarianceUpdate, ZoroFront, zoro_setup
 from l4acados.models.base import ResidualModel
+from l4acados.terms import Term
 from l4acados.transform import Linearization
 
 __all__ = ["BatchZeroOrderGPMPC"]

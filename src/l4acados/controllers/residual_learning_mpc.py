@@ -20,9 +20,9 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 from l4acados.controllers.engine import Engine, check_evaluation_shapes
-from l4acados.terms import Term
 from l4acados.errors import ShapeError, SolverError
 from l4acados.models.base import ResidualEvaluation, ResidualModel
+from l4acados.terms import Term
 from l4acados.transform import Linearization
 
 __all__ = ["PreparationHook", "ResidualLearningMPC", "SolverStats", "check_evaluation_shapes"]

@@ -27,8 +27,8 @@ from typing import Any
 import numpy as np
 
 from l4acados._compat import qp_bounds_set_in_preparation
+from l4acados._exchange import exchange_call
 from l4acados._output import capture
-from l4acados.controllers.backends import exchange_call
 from l4acados.errors import PropagationError, ShapeError
 from l4acados.models.base import ResidualEvaluation
 from l4acados.uncertainty.custom_update import STATUS_MESSAGES

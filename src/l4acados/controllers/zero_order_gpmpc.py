@@ -40,11 +40,11 @@ import numpy as np
 from l4acados._acados import acados_template
 from l4acados.controllers.engine import check_B, check_choice, check_model
 from l4acados.controllers.residual_learning_mpc import PreparationHook, ResidualLearningMPC
-from l4acados.terms import Term
 from l4acados.controllers.uncertainty_hook import UncertaintyHook
 from l4acados.errors import PropagationError
 from l4acados.learned import LearnedConstraint
 from l4acados.models.base import ResidualModel
+from l4acados.terms import Term
 from l4acados.transform import Linearization
 from l4acados.uncertainty.custom_update import render_custom_update, with_custom_update
 from l4acados.uncertainty.tightening import (
