@@ -111,3 +111,55 @@ def test_backoff_scaling_is_set_for_every_instance():
         ok = np.isfinite(b0)
         assert ok.any() and np.all(b0[ok] > 0)
         np.testing.assert_allclose(b1[ok], b0[ok] * 2.0 / 1.6448536269514722, rtol=1e-12)
+
+
+def test_set_all_checks_widths_and_records_nominal_bounds():
+    """``set_all`` of the zoGPMPC batch: widths checked as the base front does (``x`` at
+    stage 0 is ``(n_batch, nx)``), and the rows of a tightened field are each instance's
+    nominal bound, as ``set(i, ...)`` per instance."""
+    rows = BatchZeroOrderGPMPC(linear_ocp("SQP_RTI"), 2, B_D, model(), probability=0.95,
+                               backend="list")
+    each = BatchZeroOrderGPMPC(linear_ocp("SQP_RTI"), 2, B_D, model(), probability=0.95,
+                               backend="list")
+    from l4acados.errors import ShapeError
+
+    with pytest.raises(ShapeError, match="x at stage 0"):
+        rows.set_all(0, "x", np.zeros((2, 3)))
+    ub = np.array([[0.6], [0.7]])
+    for k in range(1, rows.N):
+        rows.set_all(k, "ubx", ub)
+        for i in range(2):
+            each.set(i, k, "ubx", ub[i])
+    U0 = rows.solve_for_x0(X0[:2])
+    np.testing.assert_allclose(U0, each.solve_for_x0(X0[:2]), atol=TOL, rtol=0)
+    for i in range(2):
+        tb, bo = rows.get_tightened_bounds(i)["ubx"], rows.get_backoffs(i)["ubx"]
+        k = np.arange(1, rows.N)
+        assert np.all(bo[k] > 0)
+        np.testing.assert_allclose(tb[k], ub[i] - bo[k], atol=1e-14, rtol=0)
+        np.testing.assert_allclose(tb, each.get_tightened_bounds(i)["ubx"], atol=TOL, rtol=0)
+
+
+def test_uncertainty_backend_switches_between_solves():
+    """``uncertainty_backend`` (the single front's ``backend``): numpy and C give the same
+    covariances at the same iterate; anything else is refused."""
+    batch = BatchZeroOrderGPMPC(linear_ocp("SQP_RTI"), 2, B_D, model(), probability=0.95,
+                                backend="list")
+    batch.set_feedback_gain(K_FB)
+    batch.solve_for_x0(X0[:2])
+    X, U = batch.get_solution()
+
+    def covariances_at_the_iterate():
+        batch.set_iterate(X, U)
+        batch.preparation()
+        return [batch.get_covariances(i) for i in range(2)]
+
+    c = covariances_at_the_iterate()
+    batch.uncertainty_backend = "numpy"
+    assert batch.uncertainty_backend == "numpy"
+    numpy_ = covariances_at_the_iterate()
+    for a, b in zip(c, numpy_, strict=True):
+        assert np.abs(a).max() > 1e-6
+        np.testing.assert_allclose(b, a, atol=TOL, rtol=0)
+    with pytest.raises(ValueError, match="uncertainty_backend"):
+        batch.uncertainty_backend = "cuda"

@@ -288,7 +288,7 @@ def build_ocp_solver(ocp: Any, *, use_cython: bool | None = True,
     ``use_cython``: ``True`` the Cython interface (compiles acados' Cython wrapper, ~5-10x the
     build time of the rest; ~1 µs per ``get``/``set``), ``False`` ctypes (2-15 µs per call);
     ``None`` means ctypes, the interface of a solver driven through a custom update (the
-    controllers' exchange: :func:`l4acados.controllers.backends.exchange_call` calls it as
+    controllers' exchange: :func:`l4acados._exchange.exchange_call` calls it as
     cheaply as Cython does).
     """
     use_cython = bool(use_cython)  # None: ctypes

@@ -25,6 +25,7 @@ from l4acados.controllers.batch_residual_learning_mpc import (
     check_index,
     choose_backend,
 )
+from l4acados.controllers.engine import check_choice
 from l4acados.controllers.zero_order_gpmpc import CovarianceUpdate, ZoroFront, zoro_setup
 from l4acados.models.base import ResidualModel
 from l4acados.terms import Term
@@ -81,9 +82,23 @@ class BatchZeroOrderGPMPC(ZoroFront, BatchResidualLearningMPC):
     constraints_set = set
 
     def set_all(self, stage: int, field_: str, values) -> None:
+        """As :meth:`BatchResidualLearningMPC.set_all`; the rows of a tightened bound field
+        set the instances' nominal bounds (tightened at their next update)."""
+        if self.tightening.key_at(stage, field_) is None:
+            super().set_all(stage, field_, values)
+            return
         v = self.check_batch(values, None, f"{field_} at stage {stage}")
         for i in range(self.n_batch):
             self.set(i, stage, field_, v[i])
+
+    @property
+    def uncertainty_backend(self) -> str:
+        """``"c"`` or ``"numpy"``; may be switched between solves."""
+        return self._hook.backend
+
+    @uncertainty_backend.setter
+    def uncertainty_backend(self, value: str) -> None:
+        self._hook.backend = check_choice("uncertainty_backend", value, ("c", "numpy"))
 
     # ------------------------------------------------------------ uncertainty settings
     def set_initial_covariance(self, i: int, P0: np.ndarray) -> None:
@@ -98,3 +113,8 @@ class BatchZeroOrderGPMPC(ZoroFront, BatchResidualLearningMPC):
     def get_backoffs(self, i: int) -> dict[str, np.ndarray]:
         """Back-offs of instance ``i``, as :meth:`ZeroOrderGPMPC.get_backoffs`."""
         return self._hook.backoffs(check_index(i, self.n_batch))
+
+    def get_tightened_bounds(self, i: int) -> dict[str, np.ndarray]:
+        """Bound vectors of instance ``i``'s last update, as
+        :meth:`ZeroOrderGPMPC.get_tightened_bounds`."""
+        return self._hook.tightened_bounds(check_index(i, self.n_batch))

@@ -100,7 +100,7 @@ class UncertaintyHook:
 
     def attach(self, solvers) -> None:
         """The instances' solvers; per instance its custom update on its update row, as a
-        call without arguments (:func:`~l4acados.controllers.backends.exchange_call`)."""
+        call without arguments (:func:`~l4acados._exchange.exchange_call`)."""
         self.solvers = tuple(solvers)
         self._calls = tuple(exchange_call(s, row) for s, row in zip(self.solvers, self._rows,
                                                                     strict=True))
