@@ -128,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
             # the engine calls its bound hook calls (bound at construction): time those
             mpc._hook_calls = tuple(timed("hook", h) for h in mpc._hook_calls)
             # the C part of the hook: its prebuilt calls of the solver's custom update
-            hook._calls = tuple(timed("hook_custom_update", c) for c in hook._update_calls())
+            hook._calls = tuple(timed("hook_custom_update", c) for c in hook._calls)
         if args.parts and row.gp == "exact/online":
             from l4acados.models import gpytorch as gpt
             from l4acados.models.gp import data as gp_data
