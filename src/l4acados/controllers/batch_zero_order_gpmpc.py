@@ -25,8 +25,12 @@ from l4acados.controllers.batch_residual_learning_mpc import (
     check_index,
     choose_backend,
 )
-from l4acados.controllers.engine import check_choice
-from l4acados.controllers.zero_order_gpmpc import CovarianceUpdate, ZoroFront, zoro_setup
+from l4acados.controllers.zero_order_gpmpc import (
+    CovarianceUpdate,
+    ZoroFront,
+    backend_property,
+    zoro_setup,
+)
 from l4acados.models.base import ResidualModel
 from l4acados.terms import Term
 from l4acados.transform import Linearization
@@ -91,14 +95,7 @@ class BatchZeroOrderGPMPC(ZoroFront, BatchResidualLearningMPC):
         for i in range(self.n_batch):
             self.set(i, stage, field_, v[i])
 
-    @property
-    def uncertainty_backend(self) -> str:
-        """``"c"`` or ``"numpy"``; may be switched between solves."""
-        return self._hook.backend
-
-    @uncertainty_backend.setter
-    def uncertainty_backend(self, value: str) -> None:
-        self._hook.backend = check_choice("uncertainty_backend", value, ("c", "numpy"))
+    uncertainty_backend = backend_property("uncertainty_backend")
 
     # ------------------------------------------------------------ uncertainty settings
     def set_initial_covariance(self, i: int, P0: np.ndarray) -> None:

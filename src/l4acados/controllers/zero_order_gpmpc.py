@@ -98,6 +98,16 @@ def zoro_setup(ocp, B, residual_model, *, probability, backoff_scaling_gamma,
     return with_custom_update(ocp), Bd, sources, hook
 
 
+def backend_property(name: str) -> property:
+    """The property ``name`` of a zoGPMPC front: its hook's backend, ``"c"`` or ``"numpy"``."""
+
+    def set_(self, value: str) -> None:
+        self._hook.backend = check_choice(name, value, ("c", "numpy"))
+
+    return property(lambda self: self._hook.backend, set_,
+                    doc='``"c"`` or ``"numpy"``; may be switched between solves.')
+
+
 class ZoroFront:
     """What the two zoGPMPC fronts share: the hook (``self._hook``, an
     :class:`UncertaintyHook`) run before every solve, the nominal bounds and the settings
@@ -225,14 +235,7 @@ class ZeroOrderGPMPC(ZoroFront, ResidualLearningMPC):
     settings = property(lambda self: self._hook.settings[0],
                         doc="the uncertainty settings (K, W, B_d, P0, gamma, nominal bounds)")
 
-    @property
-    def backend(self) -> str:
-        """``"c"`` or ``"numpy"``; may be switched between solves."""
-        return self._hook.backend
-
-    @backend.setter
-    def backend(self, value: str) -> None:
-        self._hook.backend = check_choice("backend", value, ("c", "numpy"))
+    backend = backend_property("backend")
 
     def set(self, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.set``; bounds of tightened fields become the new nominal
