@@ -40,8 +40,7 @@ from l4acados._compat import without_zoro_description
 from l4acados.uncertainty.tightening import TighteningLayout
 
 __all__ = ["CUSTOM_UPDATE_FILENAME", "CUSTOM_UPDATE_HEADER_FILENAME", "STATUS_MESSAGES",
-           "TEMPLATE_NAMES",
-           "packaged_template", "render_custom_update", "template_override",
+           "TEMPLATE_NAMES", "packaged_template", "render_custom_update", "template_override",
            "with_custom_update"]
 
 CUSTOM_UPDATE_FILENAME = "l4a_zogpmpc_update.c"
