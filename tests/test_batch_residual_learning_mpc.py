@@ -229,7 +229,7 @@ def test_bad_input_gets_clear_errors(rti_embedded):
         batch.get(-1, 0, "x")
     with pytest.raises(IndexError, match=r"stage: expected an int in \[0, N\]"):
         batch.set(0, 21, "x", np.zeros(4))
-    with pytest.raises(ShapeError, match=r"yref at stage 0: expected shape \(n_batch, dim\)"):
+    with pytest.raises(ShapeError, match=r"yref at stage 0: expected shape \(n_batch, 5\)"):
         batch.set_all(0, "yref", np.zeros((2, 5)))
     with pytest.raises(ShapeError, match=r"x at stage 2: expected shape \(n_batch, 4\) = "
                                          r"\(3, 4\), got \(3, 5\)"):
@@ -242,6 +242,18 @@ def test_bad_input_gets_clear_errors(rti_embedded):
         batch.set_iterate(np.zeros((3, 21, 4)), np.zeros((3, 21, 1)))
     with pytest.raises(ValueError, match="rti_phase"):
         batch.options_set("rti_phase", 1)
+
+
+def test_set_all_checks_widths_before_acados(rti_embedded):
+    """acados' batched setters end the process on a wrong width: every field set_all hands
+    them is checked against acados' dimensions first (lbu: one input bound; u: none at N)."""
+    batch = rti_embedded
+    with pytest.raises(ShapeError, match=r"lbu at stage 3: expected shape \(n_batch, 1\) = "
+                                         r"\(3, 1\), got \(3, 2\)"):
+        batch.set_all(3, "lbu", np.zeros((3, 2)))
+    with pytest.raises(ShapeError, match=r"u at stage 20: expected shape \(n_batch, 0\)"):
+        batch.set_all(batch.N, "u", np.zeros((3, 1)))
+    batch.set_all(3, "lbu", np.full((3, 1), -40.0))  # the right width goes through
 
 
 def test_backend_choice():

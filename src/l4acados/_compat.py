@@ -46,7 +46,8 @@ from l4acados._acados import acados, acados_template, quiet
 __all__ = [
     "C_COMPAT_HEADER", "c_compat_header", "generate", "has_batch_solver",
     "horizon", "load_batch_solver", "load_cython_solver", "load_ctypes_solver",
-    "custom_update_symbol", "fast_custom_update", "install_fast_setters", "last_qp_stats",
+    "custom_update_symbol", "fast_custom_update", "field_width", "install_fast_setters",
+    "last_qp_stats",
     "make_consistent", "on_new_memory",
     "set_batch_functionality",
     "problem_description", "qp_bounds_set_in_preparation", "rti_stat_view", "set_acados_paths",
@@ -441,6 +442,39 @@ def install_fast_setters(solver: Any) -> None:
                     (set_, "set")):
         f.__name__, f.__doc__ = name, getattr(type(solver), name).__doc__
         setattr(solver, name, f)
+
+
+#: vector fields :func:`field_width` knows -> the acados module that holds their size
+_WIDTH_MODULE = {**dict.fromkeys(("lbx", "ubx", "lbu", "ubu", "lg", "ug", "lh", "uh"),
+                                 "constraint"),
+                 **dict.fromkeys(("yref", "y_ref"), "cost"),
+                 **dict.fromkeys(("x", "u", "pi", "lam", "sl", "su"), "")}
+
+
+def field_width(solver: Any, stage: int, field: str) -> int | None:
+    """The length of the vector ``field`` at ``stage`` in a ctypes ``AcadosOcpSolver``
+    (acados' ``ocp_nlp_*dims_get_from_attr``); ``None`` for other fields and for the
+    Cython interface (whose setters check it themselves)."""
+    import ctypes
+
+    module = _WIDTH_MODULE.get(field)
+    lib = getattr(solver, "shared_lib", None)
+    if module is None or lib is None:
+        return None
+    if field == "pi" and stage == horizon(solver_ocp(solver)):
+        return 0  # (no dynamics after the last stage)
+    vp, ci, cs = ctypes.c_void_p, ctypes.c_int, ctypes.c_char_p
+    args = [ctypes.cast(p, vp).value for p in (solver.nlp_config, solver.nlp_dims,
+                                               solver.nlp_out)]
+    name = f"ocp_nlp_{module}_dims_get_from_attr" if module else "ocp_nlp_dims_get_from_attr"
+    address = ctypes.cast(getattr(lib, name), vp).value  # (a prototype of our own)
+    if not module:
+        return int(ctypes.CFUNCTYPE(ci, vp, vp, vp, ci, cs)(address)(*args, stage,
+                                                                  field.encode()))
+    out = (ci * 2)(0, 0)
+    ctypes.CFUNCTYPE(None, vp, vp, vp, ci, cs, ctypes.POINTER(ci))(address)(
+        *args, stage, field.encode(), out)
+    return int(out[0])
 
 
 def without_zoro_description(ocp: Any) -> Any:

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from l4acados._compat import field_width
 from l4acados._exchange import (
     CMD_FEEDBACK,
     CMD_GET_U0,
@@ -172,6 +173,11 @@ class ListBackend:
         if stage == 0 and field == "u" and self.nu:
             return self.u0()  # the exchange (same values as acados' get)
         return np.array([s.get(stage, field) for s in self.solvers])
+
+    def width(self, stage: int, field: str) -> int | None:
+        """The length acados gives the vector ``field`` at ``stage`` (``None``: unknown
+        here, acados' setters check it)."""
+        return field_width(self.solvers[0], stage, field)
 
     def set_batched(self, stage: int, field: str, values: np.ndarray) -> bool:
         return False  # the controller sets instance by instance
@@ -325,6 +331,8 @@ class BatchSolverBackend:
 
     def get(self, stage: int, field: str) -> np.ndarray:
         return self.batch_solver.get(stage, field, self.n)
+
+    width = ListBackend.width  # (acados' batched setters end the process on a wrong one)
 
     def set_batched(self, stage: int, field: str, values: np.ndarray) -> bool:
         if field in _BATCH_CONSTRAINT_FIELDS:

@@ -256,9 +256,13 @@ class BatchResidualLearningMPC(Engine):
     def set_all(self, stage: int, field_: str, values) -> None:
         """``values (n_batch, dim)``: row ``i`` goes to instance ``i`` (see :meth:`set`)."""
         stage = self._check_stage(stage)
-        dim = {"x": self.nx, "u": self.nu, "p": self.layout.np_user}.get(field_)
-        if field_ in ("lbx", "ubx") and stage == 0:
-            dim = self.nx
+        # the widths: acados' (its batched setters end the process on a wrong one), else
+        # those known here; other fields are checked by acados' setters
+        dim = self.layout.np_user if field_ == "p" else self._be.width(stage, field_)
+        if dim is None:
+            dim = {"x": self.nx, "u": self.nu if stage < self.N else 0}.get(field_)
+        if dim is None and field_ in ("lbx", "ubx") and stage == 0:
+            dim = self._idxbx_0.size
         v = self.check_batch(values, dim, f"{field_} at stage {stage}")
         if field_ != "p" and self._be.set_batched(stage, field_, v):  # one C call
             return
