@@ -98,6 +98,19 @@ def test_bad_x0(mpc_and_fun):
         mpc.solve_for_x0(np.array([0.0, np.nan, 0.0, 0.0]))
 
 
+@pytest.mark.parametrize("stage", [-1, 21, 2.0, True])
+@pytest.mark.parametrize("call", ["get", "set", "cost_set", "constraints_set", "p"])
+def test_bad_stage_is_refused_before_acados(mpc_and_fun, call, stage):
+    """A stage outside [0, N]: an IndexError (the PyPI acados' cost_set and constraints_set
+    crash the process on one; a negative p stage was numpy's last stage)."""
+    mpc, _ = mpc_and_fun
+    args = {"get": ("x",), "set": ("x", np.zeros(4)), "cost_set": ("yref", np.zeros(5)),
+            "constraints_set": ("lbu", np.zeros(1)), "p": ("p", np.zeros(0))}[call]
+    with pytest.raises(IndexError, match=r"stage: expected an int in \[0, N\] = \[0, 20\]"):
+        getattr(mpc, "set" if call == "p" else call)(stage, *args)
+    mpc.get(np.int64(20), "x")  # (numpy ints are stages too)
+
+
 def test_bad_user_parameter_shape(mpc_and_fun):
     mpc, _ = mpc_and_fun
     with pytest.raises(ShapeError, match=r"expected shape \(0,\), got \(2,\)"):

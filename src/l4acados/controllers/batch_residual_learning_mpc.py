@@ -230,12 +230,6 @@ class BatchResidualLearningMPC(Engine):
             raise NonFiniteError(f"X0: expected finite values, got non-finite rows {bad.tolist()}")
         return np.ascontiguousarray(v)
 
-    def _check_stage(self, stage) -> int:
-        if isinstance(stage, bool) or not isinstance(stage, (int, np.integer)) \
-                or not 0 <= int(stage) <= self.N:
-            raise IndexError(f"stage: expected an int in [0, N] = [0, {self.N}], got {stage!r}")
-        return int(stage)
-
     def _at(self, i, stage) -> tuple[int, int]:
         return check_index(i, self.n_batch), self._check_stage(stage)
 

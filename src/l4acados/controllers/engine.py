@@ -975,6 +975,16 @@ class Engine:
                 f"set; or set the stage-0 bounds with set(0, 'lbx'/'ubx', ...) (shape "
                 f"({self._idxbx_0.size},)) and call solve()")
 
+    def _check_stage(self, stage) -> int:
+        """``stage`` as an int in ``[0, N]`` (``IndexError``; acados' setters of the PyPI
+        build do not check it and crash)."""
+        if type(stage) is int and 0 <= stage <= self.N:
+            return stage
+        if isinstance(stage, bool) or not isinstance(stage, (int, np.integer)) \
+                or not 0 <= int(stage) <= self.N:
+            raise IndexError(f"stage: expected an int in [0, N] = [0, {self.N}], got {stage!r}")
+        return int(stage)
+
     def _set_user_params(self, i: int, stage: int, value, what: str) -> None:
         """The user's parameters ``(np,)`` of instance ``i`` at ``stage``."""
         v = np.asarray(value, dtype=float).ravel()

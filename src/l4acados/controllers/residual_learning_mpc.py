@@ -210,13 +210,16 @@ class ResidualLearningMPC(Engine):
 
     # ------------------------------------------------------------ pass-through
     def get(self, stage: int, field_: str) -> np.ndarray:
-        """Like ``AcadosOcpSolver.get``; ``"p"`` returns the user's own parameters."""
+        """Like ``AcadosOcpSolver.get``; ``"p"`` returns the user's own parameters.
+        ``stage`` in ``[0, N]`` (else ``IndexError``), as for the setters."""
+        stage = self._check_stage(stage)
         if field_ == "p":
             return self._P[0, stage, self.layout.user].copy()
         return self.solver.get(stage, field_)
 
     def set(self, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.set``; ``"p"`` sets the user's own parameters only."""
+        stage = self._check_stage(stage)
         if field_ == "p":
             self._set_user_params(0, stage, value, "")
             return
@@ -224,11 +227,11 @@ class ResidualLearningMPC(Engine):
 
     def cost_set(self, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.cost_set`` (``yref``, ``W``, ...) at ``stage``."""
-        self.solver.cost_set(stage, field_, value)
+        self.solver.cost_set(self._check_stage(stage), field_, value)
 
     def constraints_set(self, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.constraints_set`` (``lbx``, ``ubu``, ...) at ``stage``."""
-        self.solver.constraints_set(stage, field_, value)
+        self.solver.constraints_set(self._check_stage(stage), field_, value)
 
     def get_stats(self, field_: str | None = None) -> Any:
         """Statistics of the last solve (or preparation + feedback): ``sqp_iter``,
