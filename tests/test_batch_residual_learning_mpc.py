@@ -254,6 +254,12 @@ def test_set_all_checks_widths_before_acados(rti_embedded):
     with pytest.raises(ShapeError, match=r"u at stage 20: expected shape \(n_batch, 0\)"):
         batch.set_all(batch.N, "u", np.zeros((3, 1)))
     batch.set_all(3, "lbu", np.full((3, 1), -40.0))  # the right width goes through
+    with pytest.raises(ValueError, match="constraints_set: unknown field 'lsbx'"):
+        batch.constraints_set(1, 3, "lsbx", np.zeros(1))  # (acados: exit)
+    with pytest.raises(ValueError, match="cost_set: unknown field 'Q'"):
+        batch.cost_set(1, 3, "Q", np.eye(4))
+    with pytest.raises(IndexError, match=r"stage: expected an int in \[0, N\]"):
+        batch.cost_set(1, -1, "yref", np.zeros(5))
 
 
 def test_backend_choice():

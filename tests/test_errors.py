@@ -111,6 +111,23 @@ def test_bad_stage_is_refused_before_acados(mpc_and_fun, call, stage):
     mpc.get(np.int64(20), "x")  # (numpy ints are stages too)
 
 
+def test_unknown_setter_field_is_refused_and_lists_are_values(mpc_and_fun):
+    """acados ends the process (``exit``) on a field its cost or constraint module does not
+    know: refused first, naming the fields. Values may be lists, as numpy would take them."""
+    mpc, _ = mpc_and_fun
+    with pytest.raises(ValueError, match=r"cost_set: unknown field 'Q'; expected one of "
+                                         r"yref, y_ref, W"):
+        mpc.cost_set(3, "Q", np.eye(4))
+    with pytest.raises(ValueError, match=r"constraints_set: unknown field 'lsbx'; expected "
+                                         r"one of lbx, ubx"):
+        mpc.constraints_set(3, "lsbx", np.zeros(1))
+    mpc.set(3, "x", [0.0, 0.1, 0.0, 0.0])
+    mpc.cost_set(3, "yref", [0, 0, 0, 0, 0])
+    mpc.constraints_set(3, "lbu", [-30])
+    np.testing.assert_array_equal(mpc.get(3, "x"), [0.0, 0.1, 0.0, 0.0])
+    mpc.constraints_set(3, "lbu", [-40.0])  # (the fixture's bound, cartpole_ocp's fmax)
+
+
 def test_bad_user_parameter_shape(mpc_and_fun):
     mpc, _ = mpc_and_fun
     with pytest.raises(ShapeError, match=r"expected shape \(0,\), got \(2,\)"):

@@ -44,7 +44,8 @@ import numpy as np
 from l4acados._acados import acados, acados_template, quiet
 
 __all__ = [
-    "C_COMPAT_HEADER", "c_compat_header", "generate", "has_batch_solver",
+    "C_COMPAT_HEADER", "SETTER_FIELDS", "c_compat_header", "check_setter_field", "generate",
+    "has_batch_solver",
     "horizon", "load_batch_solver", "load_cython_solver", "load_ctypes_solver",
     "custom_update_symbol", "fast_custom_update", "field_width", "install_fast_setters",
     "last_qp_stats",
@@ -475,6 +476,25 @@ def field_width(solver: Any, stage: int, field: str) -> int | None:
     ctypes.CFUNCTYPE(None, vp, vp, vp, ci, cs, ctypes.POINTER(ci))(address)(
         *args, stage, field.encode(), out)
     return int(out[0])
+
+
+#: the fields acados' ``cost_set`` / ``constraints_set`` know (acados ends the process on
+#: another: its ``ocp_nlp_{cost,constraint}_dims_get_from_attr`` calls ``exit``)
+SETTER_FIELDS = {
+    "cost_set": ("yref", "y_ref", "W", "Vx", "Vu", "Vz", "zl", "zu", "Zl", "Zu",
+                 "ext_cost_num_hess", "scaling"),
+    "constraints_set": ("lbx", "ubx", "lbu", "ubu", "lg", "ug", "lh", "uh", "uphi", "C",
+                        "D"),
+}
+
+
+def check_setter_field(setter: str, field: str) -> None:
+    """A ``ValueError`` naming the fields when acados' ``setter`` (``"cost_set"``,
+    ``"constraints_set"``) does not know ``field``."""
+    known = SETTER_FIELDS[setter]
+    if field not in known:
+        raise ValueError(f"{setter}: unknown field {field!r}; expected one of "
+                         f"{', '.join(known)}")
 
 
 def without_zoro_description(ocp: Any) -> Any:

@@ -36,12 +36,8 @@ __all__ = ["BatchPreparationHook", "BatchResidualLearningMPC", "BatchSolveResult
            "check_index"]
 
 Backend = Literal["auto", "list", "batch"]
-_COST_FIELDS = ("yref", "y_ref", "W", "zl", "zu", "Zl", "Zu", "ext_cost_num_hess")
-_CONSTRAINT_FIELDS = ("lbx", "ubx", "lbu", "ubu", "lg", "ug", "lh", "uh", "lphi", "uphi",
-                      "C", "D", "lsbx", "usbx")
 #: the acados setter :meth:`BatchResidualLearningMPC.set` forwards a field to (else ``set``)
-_SETTER = {**dict.fromkeys(_COST_FIELDS, "cost_set"),
-           **dict.fromkeys(_CONSTRAINT_FIELDS, "constraints_set")}
+_SETTER = {f: setter for setter, fields in _compat.SETTER_FIELDS.items() for f in fields}
 _TIMES = ("time_residual_model", "time_nominal", "time_preparation", "time_hooks",
           "time_feedback", "time_residuals")
 
@@ -233,11 +229,6 @@ class BatchResidualLearningMPC(Engine):
     def _at(self, i, stage) -> tuple[int, int]:
         return check_index(i, self.n_batch), self._check_stage(stage)
 
-    def _forward(self, setter: str, i, stage, field_: str, value) -> None:
-        """Instance ``i``'s acados ``setter`` (``"set"``, ``"cost_set"``, ...) at ``stage``."""
-        i, stage = self._at(i, stage)
-        getattr(self.solvers[i], setter)(stage, field_, np.asarray(value, dtype=float))
-
     def set(self, i: int, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.set`` for instance ``i``; ``"p"`` sets the user's own
         parameters ``(np,)`` only; constraint and cost fields go to the respective module."""
@@ -245,7 +236,8 @@ class BatchResidualLearningMPC(Engine):
             i, stage = self._at(i, stage)
             self._set_user_params(i, stage, value, f"of instance {i} ")
         else:
-            self._forward(_SETTER.get(field_, "set"), i, stage, field_, value)
+            self._forward(check_index(i, self.n_batch), _SETTER.get(field_, "set"), stage,
+                          field_, value)
 
     def set_all(self, stage: int, field_: str, values) -> None:
         """``values (n_batch, dim)``: row ``i`` goes to instance ``i`` (see :meth:`set`)."""
@@ -287,11 +279,11 @@ class BatchResidualLearningMPC(Engine):
 
     def cost_set(self, i: int, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.cost_set`` for instance ``i`` at ``stage``."""
-        self._forward("cost_set", i, stage, field_, value)
+        self._forward(check_index(i, self.n_batch), "cost_set", stage, field_, value)
 
     def constraints_set(self, i: int, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.constraints_set`` for instance ``i`` at ``stage``."""
-        self._forward("constraints_set", i, stage, field_, value)
+        self._forward(check_index(i, self.n_batch), "constraints_set", stage, field_, value)
 
     def set_iterate(self, X: np.ndarray, U: np.ndarray) -> None:
         """Initial guesses ``X (n_batch, N+1, nx)``, ``U (n_batch, N, nu)``."""

@@ -985,6 +985,15 @@ class Engine:
             raise IndexError(f"stage: expected an int in [0, N] = [0, {self.N}], got {stage!r}")
         return int(stage)
 
+    def _forward(self, i: int, setter: str, stage, field_: str, value) -> None:
+        """Instance ``i``'s acados ``setter`` (``"set"``, ``"cost_set"``,
+        ``"constraints_set"``) at ``stage`` (checked), ``value`` as a float array, a field
+        the setter knows (:func:`~l4acados._compat.check_setter_field`)."""
+        stage = self._check_stage(stage)
+        if setter != "set":  # (acados' set refuses an unknown field itself)
+            _compat.check_setter_field(setter, field_)
+        getattr(self.solvers[i], setter)(stage, field_, np.asarray(value, dtype=float))
+
     def _set_user_params(self, i: int, stage: int, value, what: str) -> None:
         """The user's parameters ``(np,)`` of instance ``i`` at ``stage``."""
         v = np.asarray(value, dtype=float).ravel()

@@ -219,19 +219,18 @@ class ResidualLearningMPC(Engine):
 
     def set(self, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.set``; ``"p"`` sets the user's own parameters only."""
-        stage = self._check_stage(stage)
         if field_ == "p":
-            self._set_user_params(0, stage, value, "")
+            self._set_user_params(0, self._check_stage(stage), value, "")
             return
-        self.solver.set(stage, field_, value)
+        self._forward(0, "set", stage, field_, value)
 
     def cost_set(self, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.cost_set`` (``yref``, ``W``, ...) at ``stage``."""
-        self.solver.cost_set(self._check_stage(stage), field_, value)
+        self._forward(0, "cost_set", stage, field_, value)
 
     def constraints_set(self, stage: int, field_: str, value) -> None:
         """Like ``AcadosOcpSolver.constraints_set`` (``lbx``, ``ubu``, ...) at ``stage``."""
-        self.solver.constraints_set(self._check_stage(stage), field_, value)
+        self._forward(0, "constraints_set", stage, field_, value)
 
     def get_stats(self, field_: str | None = None) -> Any:
         """Statistics of the last solve (or preparation + feedback): ``sqp_iter``,
