@@ -128,6 +128,13 @@ def test_unknown_setter_field_is_refused_and_lists_are_values(mpc_and_fun):
     mpc.constraints_set(3, "lbu", [-40.0])  # (the fixture's bound, cartpole_ocp's fmax)
 
 
+def test_negative_print_level_is_refused(mpc_and_fun):
+    mpc, _ = mpc_and_fun
+    with pytest.raises(ValueError, match="print_level: expected a non-negative integer, got -1"):
+        mpc.options_set("print_level", -1)  # (acados: exit)
+    mpc.options_set("print_level", 0)
+
+
 def test_bad_user_parameter_shape(mpc_and_fun):
     mpc, _ = mpc_and_fun
     with pytest.raises(ShapeError, match=r"expected shape \(0,\), got \(2,\)"):

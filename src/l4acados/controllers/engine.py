@@ -938,6 +938,8 @@ class Engine:
         if field_ in ("max_iter", "nlp_solver_max_iter"):
             opts.max_iter = check_max_iter(field_, value)
             return
+        if field_ == "print_level":  # (acados ends the process on a negative one)
+            value = check_max_iter(field_, value)
         if field_ == "qp_warm_start":
             w = check_warm_start(field_, value)
             opts.qp_warm_start = w
