@@ -91,7 +91,7 @@ class BatchZeroOrderGPMPC(ZoroFront, BatchResidualLearningMPC):
         if self.tightening.key_at(stage, field_) is None:
             super().set_all(stage, field_, values)
             return
-        v = self.check_batch(values, None, f"{field_} at stage {stage}")
+        v = self.check_batch(values, self._be.width(stage, field_), f"{field_} at stage {stage}")
         for i in range(self.n_batch):
             self.set(i, stage, field_, v[i])
 
