@@ -175,6 +175,28 @@ def test_user_options_as_acados(quad, mode):
     np.testing.assert_array_equal(S[5:8, 1:], Sr[5:8, 1:])  # QP statuses, iterations, alpha
 
 
+@pytest.mark.parametrize("mode", MODES)
+def test_rti_tolerances_set_at_run_time_as_acados(quad, mode):
+    """SQP_RTI with ``tol_X`` set at run time: acados (>= 0.4) hands it to the QP solver too,
+    so a loose one changes the QP iterations and the plans; the PyPI acados ends the process
+    on ``tol_X`` in SQP_RTI, there the reference gets the QP tolerances that acados >= 0.4
+    would set."""
+    ref, mpc = quad("SQP_RTI", mode)
+    _tols(mpc, 1e-3)
+    if NEW_ACADOS:
+        _tols(ref, 1e-3)
+    else:
+        for f in ("qp_tol_stat", "qp_tol_eq", "qp_tol_ineq", "qp_tol_comp"):
+            ref.options_set(f, 1e-3)
+    np.testing.assert_array_equal(mpc.sqp_settings.qp_tol, [1e-3] * 4)
+    qp_iter = []
+    for _ in range(2):
+        quad_loop(ref, mpc, "SQP_RTI", steps=2)
+        qp_iter.append(int(ref.get_stats("qp_iter")[-1]))  # (acados': a leading 0)
+        assert mpc.get_stats("qp_iter").tolist() == qp_iter[-1:]
+    assert min(qp_iter) > 0
+
+
 @pytest.mark.parametrize("typ", TYPES)
 def test_refused_options_are_refused_at_run_time_too(quad, typ):
     """What ``solver_options`` may not hold (the loop cannot reproduce it) is refused by

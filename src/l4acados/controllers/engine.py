@@ -915,8 +915,9 @@ class Engine:
         """acados options for every instance; in SQP mode ``tol_*``, ``qp_tol_*``,
         ``max_iter`` and ``qp_warm_start`` act on the loop as they act on acados' SQP.
 
-        ``tol_X`` sets the NLP tolerance and, as in acados, the QP tolerance ``X``;
-        ``qp_tol_X`` the QP tolerance only. Tolerances must be positive finite numbers.
+        ``tol_X`` sets the NLP tolerance and, as in acados, the QP tolerance ``X`` (in
+        SQP_RTI too, as acados >= 0.4 does); ``qp_tol_X`` the QP tolerance only. Tolerances
+        must be positive finite numbers.
         """
         if field_ == "rti_phase":
             raise ValueError(f"rti_phase is managed by {type(self).__name__}: call "
@@ -928,12 +929,12 @@ class Engine:
             nlp, i = _TOL_FIELDS[field_]
             if nlp:
                 opts.tol[i] = v
+            opts.qp_tol[i] = v
             if sqp:
-                opts.qp_tol[i] = v
-                opts.changed_qp_tol = True
-            elif not nlp:
+                opts.changed_qp_tol = True  # (handed to the QP solvers at the next solve)
+            else:  # SQP_RTI: the QP's, as acados >= 0.4 sets it (the PyPI build exits)
                 for s in self.solvers:
-                    s.options_set(field_, v)
+                    s.options_set(f"qp_tol_{TOL_NAMES[i]}", v)
             return
         if field_ in ("max_iter", "nlp_solver_max_iter"):
             opts.max_iter = check_max_iter(field_, value)
