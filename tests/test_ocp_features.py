@@ -106,11 +106,20 @@ def test_erk_stage_counts_match_acados():
         compare(ocp, "embedded", steps=2)
 
 
+def _global_parameter_in_dynamics(ocp):
+    import casadi as ca
+
+    pg = ca.SX.sym("pg", 1)
+    ocp.model.p_global = pg  # (an attribute acados >= 0.5 knows; the check reads it anyway)
+    ocp.model.f_expl_expr = ocp.model.f_expl_expr * pg
+
+
 @pytest.mark.parametrize("change,match", [
     (lambda o: setattr(o.model, "z", __import__("casadi").SX.sym("z", 1)), "algebraic"),
     (lambda o: setattr(o.solver_options, "integrator_type", "LIFTED_IRK"), "integrator_type"),
     (lambda o: setattr(o.solver_options, "globalization", "MERIT_BACKTRACKING"), "FIXED_STEP"),
     (lambda o: setattr(o.solver_options, "sim_method_num_stages", 5), "num_stages"),
+    (lambda o: _global_parameter_in_dynamics(o), "f_expl_expr depends on model.p_global"),
 ])
 def test_unsupported_ocp_is_refused(change, match):
     ocp = cartpole_ocp(PAR)

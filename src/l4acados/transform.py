@@ -164,6 +164,15 @@ def nominal_model(ocp) -> NominalModel:
     ns, nsteps = int(so.sim_method_num_stages), int(so.sim_method_num_steps)
     if not _empty(getattr(model, "z", None)):
         raise UnsupportedOcpError("algebraic states (model.z) are not supported")
+    pg = getattr(model, "p_global", None)
+    dyn = {"DISCRETE": "disc_dyn_expr", "ERK": "f_expl_expr"}.get(integrator, "f_impl_expr")
+    if not _empty(pg) and not _empty(getattr(model, dyn, None)) \
+            and ca.depends_on(getattr(model, dyn), pg):
+        raise UnsupportedOcpError(
+            f"model.{dyn} depends on model.p_global: global parameters in the dynamics are "
+            f"not supported (the nominal model is a function of x, u and the stage "
+            f"parameters p); expected them in the cost or constraints only, or pass them "
+            f"as stage parameters (model.p)")
     F = None
     if integrator == "DISCRETE":
         if _empty(model.disc_dyn_expr):
