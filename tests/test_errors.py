@@ -96,6 +96,8 @@ def test_bad_x0(mpc_and_fun):
         mpc.solve_for_x0(np.zeros(3))
     with pytest.raises(ShapeError, match="finite"):
         mpc.solve_for_x0(np.array([0.0, np.nan, 0.0, 0.0]))
+    with pytest.raises(TypeError, match=r"x0: expected an array of shape \(4,\), got None"):
+        mpc.solve_for_x0(None)
 
 
 @pytest.mark.parametrize("stage", [-1, 21, 2.0, True])

@@ -323,3 +323,8 @@ def test_argument_validation():
         ZeroOrderGPMPC("ocp", B_D, ConstantCovariance().model)
     with pytest.raises(ValueError, match="B given without"):
         ZeroOrderGPMPC(linear_ocp(), B_D, None)
+    mean_only = CallableResidualModel(lambda z: np.zeros((z.shape[0], 1)), input_dim=3,
+                                      output_dim=1)
+    with pytest.raises(PropagationError, match="gives no predictive covariance.*"
+                                               "use_residual_covariance=False"):
+        ZeroOrderGPMPC(linear_ocp(), B_D, mean_only)  # (before: at the first solve)

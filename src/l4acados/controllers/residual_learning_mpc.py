@@ -197,6 +197,8 @@ class ResidualLearningMPC(Engine):
 
     def solve_for_x0(self, x0: np.ndarray, *, raise_on_failure: bool = True) -> np.ndarray:
         """Fix the initial state to ``x0`` (nx,), solve, and return ``u0`` (nu,)."""
+        if x0 is None:  # (numpy would make it a NaN)
+            raise TypeError(f"x0: expected an array of shape ({self.nx},), got None")
         x0 = np.asarray(x0, dtype=float).ravel()
         if x0.shape != (self.nx,):
             raise ShapeError(f"x0: expected shape ({self.nx},), got {x0.shape}")

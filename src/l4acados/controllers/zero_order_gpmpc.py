@@ -82,6 +82,11 @@ def zoro_setup(ocp, B, residual_model, *, probability, backoff_scaling_gamma,
     check_model(residual_model)
     Bd = check_B(B, int(ocp.model.x.shape[0]), residual_model, "nd")
     Bd_cov = Bd if use_residual_covariance and residual_model is not None else None
+    if Bd_cov is not None and residual_model.provides_covariance is False:
+        raise PropagationError(f"residual_model: {type(residual_model).__name__} gives no "
+                               "predictive covariance Σ^d to propagate: expected a model with "
+                               "one (e.g. GPyTorchResidualModel), or use_residual_covariance="
+                               "False")
     learned = [t for t in terms if isinstance(t, LearnedConstraint) and t.tightens]
     hook = UncertaintyHook(n, covariance_update, backend, learned)
 
