@@ -240,6 +240,13 @@ def test_bad_input_gets_clear_errors(rti_embedded):
         batch.set_params(np.zeros((3, 21, 1)))
     with pytest.raises(ShapeError, match="X, U"):
         batch.set_iterate(np.zeros((3, 21, 4)), np.zeros((3, 21, 1)))
+    with pytest.raises(NonFiniteError, match=r"U: expected no NaN entries, got NaN at index "
+                                             r"\[\[1, 4, 0\]\]"):
+        U_nan = np.zeros((3, 20, 1))
+        U_nan[1, 4, 0] = np.nan
+        batch.set_iterate(np.zeros((3, 21, 4)), U_nan)
+    with pytest.raises(NonFiniteError, match="lbu at stage 2: expected no NaN"):
+        batch.constraints_set(0, 2, "lbu", [np.nan])
     with pytest.raises(ValueError, match="rti_phase"):
         batch.options_set("rti_phase", 1)
 

@@ -130,6 +130,20 @@ def test_unknown_setter_field_is_refused_and_lists_are_values(mpc_and_fun):
     mpc.constraints_set(3, "lbu", [-40.0])  # (the fixture's bound, cartpole_ocp's fmax)
 
 
+@pytest.mark.parametrize("call,args", [
+    ("set", ("x", [0.0, np.nan, 0.0, 0.0])), ("cost_set", ("yref", np.full(5, np.nan))),
+    ("constraints_set", ("lbu", [np.nan]))])
+def test_nan_values_are_refused_before_acados(mpc_and_fun, call, args):
+    """acados takes NaN values and fails in the next solve: refused at once; an infinite
+    bound (an unbounded side) passes."""
+    mpc, _ = mpc_and_fun
+    with pytest.raises(NonFiniteError, match=rf"{args[0]} at stage 3: expected no NaN "
+                                             r"entries, got NaN at index \[\["):
+        getattr(mpc, call)(3, *args)
+    mpc.constraints_set(3, "ubu", [np.inf])
+    mpc.constraints_set(3, "ubu", [40.0])  # (the fixture's bound again)
+
+
 def test_negative_print_level_is_refused(mpc_and_fun):
     mpc, _ = mpc_and_fun
     with pytest.raises(ValueError, match="print_level: expected a non-negative integer, got -1"):

@@ -26,7 +26,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 from l4acados import _compat
-from l4acados.controllers.engine import Engine, check_choice
+from l4acados.controllers.engine import Engine, check_choice, check_no_nan
 from l4acados.errors import AcadosStatus, BatchSolverError, NonFiniteError, ShapeError
 from l4acados.models.base import ResidualEvaluation, ResidualModel
 from l4acados.terms import Term
@@ -262,7 +262,7 @@ class BatchResidualLearningMPC(Engine):
         if P.shape != (self.n_batch, self.N + 1, npu):
             raise ShapeError(f"P: expected shape (n_batch, N+1, np) = ({self.n_batch}, "
                              f"{self.N + 1}, {npu}), got {P.shape}")
-        self._P[:, :, self.layout.user] = P
+        self._P[:, :, self.layout.user] = check_no_nan(P, "P")
         for i in range(self.n_batch):
             self._be.write_params(i)
 
@@ -292,6 +292,8 @@ class BatchResidualLearningMPC(Engine):
         if X.shape != (self.n_batch, N + 1, self.nx) or U.shape != (self.n_batch, N, self.nu):
             raise ShapeError(f"X, U: expected shapes ({self.n_batch}, {N + 1}, {self.nx}) and "
                              f"({self.n_batch}, {N}, {self.nu}), got {X.shape}, {U.shape}")
+        check_no_nan(X, "X")
+        check_no_nan(U, "U")
         for i, s in enumerate(self.solvers):
             for k in range(N + 1):
                 s.set(k, "x", X[i, k])

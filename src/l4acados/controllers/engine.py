@@ -83,7 +83,7 @@ from l4acados.nominal_sensitivities import nominal_sensitivities as sensitivitie
 from l4acados.terms import ResidualDynamics, Term, check_terms, split_rows
 from l4acados.transform import dynamics_terms, parameter_layout, parametric_ocp
 
-__all__ = ["Engine", "EngineStats", "check_evaluation_shapes", "stats_field"]
+__all__ = ["Engine", "EngineStats", "check_evaluation_shapes", "check_no_nan", "stats_field"]
 
 logger = logging.getLogger(__name__)
 
@@ -149,6 +149,15 @@ def check_B(B, nx: int, model: ResidualModel | None, ng: str = "ng") -> np.ndarr
         raise ResidualShapeError(f"residual_model has {model.output_dim} outputs, but B has "
                                  f"{B.shape[1]} columns: expected them equal")
     return B
+
+
+def check_no_nan(v: np.ndarray, what: str) -> np.ndarray:
+    """``v`` (float) if no entry is NaN, else a :class:`NonFiniteError` (acados would take it
+    and fail in the next solve); infinite entries pass (unbounded sides)."""
+    if v.size and np.isnan(_vdot(v, v)):  # (a sum of squares: NaN only from a NaN)
+        raise NonFiniteError(f"{what}: expected no NaN entries, got NaN at index "
+                             f"{np.argwhere(np.isnan(v)).tolist()}")
+    return v
 
 
 def check_choice(what: str, value: Any, choices: Sequence[str]) -> str:
@@ -995,7 +1004,8 @@ class Engine:
         stage = self._check_stage(stage)
         if setter != "set":  # (acados' set refuses an unknown field itself)
             _compat.check_setter_field(setter, field_)
-        getattr(self.solvers[i], setter)(stage, field_, np.asarray(value, dtype=float))
+        v = check_no_nan(np.asarray(value, dtype=float), f"{field_} at stage {stage}")
+        getattr(self.solvers[i], setter)(stage, field_, v)
 
     def _set_user_params(self, i: int, stage: int, value, what: str) -> None:
         """The user's parameters ``(np,)`` of instance ``i`` at ``stage``."""
@@ -1003,7 +1013,7 @@ class Engine:
         npu = self.layout.np_user
         if v.shape != (npu,):
             raise ShapeError(f"p {what}at stage {stage}: expected shape ({npu},), got {v.shape}")
-        self._P[i, stage, : npu] = v
+        self._P[i, stage, : npu] = check_no_nan(v, f"p {what}at stage {stage}")
         self.solvers[i].set(stage, "p", self._P[i, stage])
 
     def _residuals_of(self, i: int) -> np.ndarray:
