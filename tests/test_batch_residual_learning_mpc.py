@@ -261,6 +261,12 @@ def test_set_all_checks_widths_before_acados(rti_embedded):
     with pytest.raises(ShapeError, match=r"u at stage 20: expected shape \(n_batch, 0\)"):
         batch.set_all(batch.N, "u", np.zeros((3, 1)))
     batch.set_all(3, "lbu", np.full((3, 1), -40.0))  # the right width goes through
+    W = ocp_for("SQP_RTI").cost.W
+    batch.set_all(3, "W", np.array([W * (1 + i) for i in range(3)]))  # (instance by instance)
+    with pytest.raises(ShapeError, match=r"W at stage 3: expected shape \(n_batch, rows, "
+                                         r"cols\) with n_batch = 3, got \(2, 5, 5\)"):
+        batch.set_all(3, "W", np.array([W, W]))
+    batch.set_all(3, "W", np.array([W] * 3))  # (the fixture's weights again)
     with pytest.raises(ValueError, match="constraints_set: unknown field 'lsbx'"):
         batch.constraints_set(1, 3, "lsbx", np.zeros(1))  # (acados: exit)
     with pytest.raises(ValueError, match="cost_set: unknown field 'Q'"):

@@ -38,6 +38,7 @@ __all__ = ["BatchPreparationHook", "BatchResidualLearningMPC", "BatchSolveResult
 Backend = Literal["auto", "list", "batch"]
 #: the acados setter :meth:`BatchResidualLearningMPC.set` forwards a field to (else ``set``)
 _SETTER = {f: setter for setter, fields in _compat.SETTER_FIELDS.items() for f in fields}
+_MATRIX_FIELDS = ("W", "Vx", "Vu", "Vz", "ext_cost_num_hess", "C", "D")
 _TIMES = ("time_residual_model", "time_nominal", "time_preparation", "time_hooks",
           "time_feedback", "time_residuals")
 
@@ -240,8 +241,17 @@ class BatchResidualLearningMPC(Engine):
                           field_, value)
 
     def set_all(self, stage: int, field_: str, values) -> None:
-        """``values (n_batch, dim)``: row ``i`` goes to instance ``i`` (see :meth:`set`)."""
+        """``values (n_batch, dim)``: row ``i`` goes to instance ``i`` (see :meth:`set`); a
+        matrix field (``W``, ``C``, ``D``, ...) takes ``(n_batch, rows, cols)``."""
         stage = self._check_stage(stage)
+        M = np.asarray(values, dtype=float)
+        if M.ndim == 3 and field_ in _MATRIX_FIELDS:  # instance by instance
+            if M.shape[0] != self.n_batch:
+                raise ShapeError(f"{field_} at stage {stage}: expected shape (n_batch, rows, "
+                                 f"cols) with n_batch = {self.n_batch}, got {M.shape}")
+            for i in range(self.n_batch):
+                self.set(i, stage, field_, M[i])
+            return
         # the widths: acados' (its batched setters end the process on a wrong one), else
         # those known here; other fields are checked by acados' setters
         dim = self.layout.np_user if field_ == "p" else self._be.width(stage, field_)
