@@ -240,7 +240,7 @@ def test_bad_input_gets_clear_errors(rti_embedded):
         batch.set_params(np.zeros((3, 21, 1)))
     with pytest.raises(ShapeError, match="X, U"):
         batch.set_iterate(np.zeros((3, 21, 4)), np.zeros((3, 21, 1)))
-    with pytest.raises(NonFiniteError, match=r"U: expected no NaN entries, got NaN at index "
+    with pytest.raises(NonFiniteError, match=r"U: expected finite values, got non-finite at index "
                                              r"\[\[1, 4, 0\]\]"):
         U_nan = np.zeros((3, 20, 1))
         U_nan[1, 4, 0] = np.nan
@@ -269,6 +269,15 @@ def test_set_all_checks_widths_before_acados(rti_embedded):
     batch.set_all(3, "W", np.array([W] * 3))  # (the fixture's weights again)
     with pytest.raises(ValueError, match="constraints_set: unknown field 'lsbx'"):
         batch.constraints_set(1, 3, "lsbx", np.zeros(1))  # (acados: exit)
+    with pytest.raises(NonFiniteError, match="ubu at stage 3: expected no NaN"):
+        batch.set_all(3, "ubu", np.full((3, 1), np.nan))  # (batch solver: no check in C)
+    with pytest.raises(NonFiniteError, match="x at stage 3: expected finite values"):
+        batch.set_all(3, "x", np.full((3, 4), np.inf))
+    with pytest.raises(ValueError, match="pi at stage 20: expected a stage < N"):
+        batch.set_all(batch.N, "pi", np.ones((3, 0)))  # (acados' batch set: exit)
+    for bad in (0, 10**6, True):
+        with pytest.raises(ValueError, match=r"num_threads: expected an int in \[1, 1024\]"):
+            batch.num_threads = bad  # (10**6 OpenMP threads: a segmentation fault)
     with pytest.raises(ValueError, match="cost_set: unknown field 'Q'"):
         batch.cost_set(1, 3, "Q", np.eye(4))
     with pytest.raises(IndexError, match=r"stage: expected an int in \[0, N\]"):

@@ -136,7 +136,8 @@ def test_nonfinite_iterate_never_reaches_the_model(setup, stage, field, bad):
     the last stage's ``u``): the wrapper's error, the model never called on it."""
     mpc, res = setup
     _solve(mpc, res, None)
-    mpc.set(stage, field, np.array([bad, 0.0][: mpc.nx if field == "x" else mpc.nu]))
+    # (planted in acados' iterate, as a diverging solve leaves it: the front's set refuses it)
+    mpc.solver.set(stage, field, np.array([bad, 0.0][: mpc.nx if field == "x" else mpc.nu]))
     res.saw_nonfinite_input = False
     with pytest.raises(NonFiniteError, match="residual model input z"):
         mpc.preparation()
@@ -149,7 +150,7 @@ def test_a_nonfinite_terminal_state_is_not_the_models_input(setup):
     wrapper; the exchange's finiteness test stops at ``Z``."""
     mpc, res = setup
     _solve(mpc, res, None)
-    mpc.set(N, "x", np.array([np.nan, 0.0]))
+    mpc.solver.set(N, "x", np.array([np.nan, 0.0]))  # (below the front, which refuses it)
     res.saw_nonfinite_input = False
     try:
         with contextlib.suppress(SolverError):  # (acados' own status on the NaN: not ours)

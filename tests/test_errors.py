@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from l4acados import ResidualLearningMPC
+from l4acados import ResidualLearningMPC, _compat
 from l4acados.errors import (
     AcadosStatus,
     L4acadosError,
@@ -14,6 +14,7 @@ from l4acados.errors import (
     ResidualShapeError,
     ShapeError,
     SolverError,
+    UnsupportedOcpError,
 )
 from l4acados.examples.pendulum.model import cartpole_ocp
 from l4acados.models import CallableResidualModel
@@ -137,8 +138,9 @@ def test_nan_values_are_refused_before_acados(mpc_and_fun, call, args):
     """acados takes NaN values and fails in the next solve: refused at once; an infinite
     bound (an unbounded side) passes."""
     mpc, _ = mpc_and_fun
-    with pytest.raises(NonFiniteError, match=rf"{args[0]} at stage 3: expected no NaN "
-                                             r"entries, got NaN at index \[\["):
+    expect = "finite values, got non-finite" if call == "set" else "no NaN entries, got NaN"
+    with pytest.raises(NonFiniteError, match=rf"{args[0]} at stage 3: expected {expect} at "
+                                             r"index \[\["):
         getattr(mpc, call)(3, *args)
     mpc.constraints_set(3, "ubu", [np.inf])
     mpc.constraints_set(3, "ubu", [40.0])  # (the fixture's bound again)
@@ -146,7 +148,7 @@ def test_nan_values_are_refused_before_acados(mpc_and_fun, call, args):
 
 def test_negative_print_level_is_refused(mpc_and_fun):
     mpc, _ = mpc_and_fun
-    with pytest.raises(ValueError, match="print_level: expected a non-negative integer, got -1"):
+    with pytest.raises(ValueError, match="print_level: expected a non-negative integer.*got -1"):
         mpc.options_set("print_level", -1)  # (acados: exit)
     mpc.options_set("print_level", 0)
 
@@ -188,3 +190,67 @@ def test_feedback_before_preparation():
     mpc = ResidualLearningMPC(cartpole_ocp())
     with pytest.raises(RuntimeError, match="before preparation"):
         mpc.feedback()
+
+
+# ---------------------------------------------------------------- calls acados would crash on
+def test_setter_values_and_fields_are_checked_before_acados(mpc_and_fun):
+    """What acados' setters crash on or take wrongly (found by fuzzing the fronts): a field
+    that is not a str, None, complex values, a matrix for a vector field, ``pi`` at the last
+    stage (acados writes past its memory), an infinite iterate; a scalar is one entry."""
+    mpc, _ = mpc_and_fun
+    with pytest.raises(TypeError, match="set: field expected a str, got NoneType"):
+        mpc.set(3, None, np.zeros(4))
+    with pytest.raises(TypeError, match="x at stage 3: expected real numbers, got None"):
+        mpc.set(3, "x", None)
+    with pytest.raises(TypeError, match="expected real numbers, got complex values"):
+        mpc.set(3, "x", np.zeros(4) + 1j)
+    with pytest.raises(ShapeError, match=r"yref at stage 0: expected a vector, got shape "
+                                         r"\(3, 3\)"):
+        mpc.set(0, "yref", np.ones((3, 3)))
+    with pytest.raises(ValueError, match="pi at stage 20: expected a stage < N = 20"):
+        mpc.set(20, "pi", np.ones(1))
+    with pytest.raises(NonFiniteError, match="x at stage 3: expected finite values"):
+        mpc.set(3, "x", [0.0, np.inf, 0.0, 0.0])
+    with pytest.raises(ValueError, match="constraints_set: unknown field 'uphi'"):
+        mpc.constraints_set(3, "uphi", [1.0])  # (BGH constraints: acados exits on it)
+    if not _compat.has_solver_option("cost_scaling"):  # (the PyPI acados: exit on it)
+        with pytest.raises(ValueError, match="cost_set: unknown field 'scaling'"):
+            mpc.cost_set(3, "scaling", 0.1)
+    mpc.constraints_set(3, "lbu", -40.0)  # (a scalar: one entry)
+
+
+@pytest.mark.parametrize("field,value,match", [
+    ("print_level", 2**31, "print_level: expected a non-negative integer <= 2147483647"),
+    ("step_length", float("inf"), "step_length: expected a finite number, got inf"),
+    ("globalization_fixed_step_length", -1.5, r"expected a number in \[0, 1\]"),
+    ("globalization_fixed_step_length", 1.5, r"expected a number in \[0, 1\], got 1.5"),
+    ("qp_mu0", float("nan"), "qp_mu0: expected a finite number, got nan"),
+])
+def test_options_acados_crashes_on_are_refused(mpc_and_fun, field, value, match):
+    mpc, _ = mpc_and_fun
+    with pytest.raises(ValueError, match=match):
+        mpc.options_set(field, value)
+
+
+def test_initialize_t_slacks_where_acados_has_none(mpc_and_fun):
+    """The PyPI acados' interface lists the option, its C library ends the process on it."""
+    mpc, _ = mpc_and_fun
+    if _compat.has_solver_option("initialize_t_slacks"):
+        mpc.options_set("initialize_t_slacks", 0)  # (SQP: the default passes)
+    else:
+        with pytest.raises(UnsupportedOcpError, match="this acados has no such option"):
+            mpc.options_set("initialize_t_slacks", 0)
+
+
+def test_solver_phase_and_arguments_are_checked(mpc_and_fun, tmp_path):
+    mpc, _ = mpc_and_fun
+    for bad in (True, 3, np.array([]), np.ones((2, 2)), 1.0):
+        with pytest.raises(ValueError, match="rti_phase: expected 1 or 2"):
+            mpc.solver_phase(bad)
+    with pytest.raises(TypeError, match="hooks: expected objects with after_preparation"):
+        ResidualLearningMPC(cartpole_ocp(), hooks=[object()], cache_dir=tmp_path)
+    with pytest.raises(TypeError, match="hooks: expected a sequence of preparation hooks"):
+        ResidualLearningMPC(cartpole_ocp(), hooks="ab", cache_dir=tmp_path)
+    with pytest.raises(TypeError, match="use_cython: expected True, False or None"):
+        ResidualLearningMPC(cartpole_ocp(), use_cython="yes", cache_dir=tmp_path)
+    assert not any(tmp_path.rglob("*")), "something was built before the refusal"

@@ -1,8 +1,9 @@
 """Faults in the tightening that the other uncertainty tests let through (found by mutation).
 
-- A learned model's predictive variance below zero (a GP's round-off) makes the total
-  under the root negative: both backends must clamp it to zero (``max(·, 0)``), the C
-  update included, so that the back-off is zero and the two backends agree at 1e-10.
+- A learned model's predictive variance a little below zero (a GP's round-off) makes the
+  total under the root negative where nothing else adds to it: both backends must clamp it
+  to zero (``max(·, 0)``), the C update included, so that the back-off is zero and the two
+  backends agree at 1e-10. A variance clearly below zero (a model's bug) is refused.
 - A learned ``h`` row that ``idx_lh_t`` lists although its lower bound is infinite keeps
   its place and still gains the variance (module docstring of
   :mod:`l4acados.uncertainty.tightening`).
@@ -19,7 +20,7 @@ import numpy as np
 import pytest
 
 from l4acados import ZeroOrderGPMPC, acados_template
-from l4acados.errors import ZoroDescriptionError
+from l4acados.errors import PropagationError, ZoroDescriptionError
 from l4acados.learned import LearnedConstraint
 from l4acados.models import CallableResidualModel
 from l4acados.uncertainty import gamma_from_probability, tightening_layout
@@ -35,6 +36,7 @@ from test_uncertainty_custom_update import (
     random_settings,
 )
 from test_zogpmpc_learned_constraint import (
+    ND,
     NZ,
     PROB,
     dyn_model,
@@ -42,6 +44,8 @@ from test_zogpmpc_learned_constraint import (
     ell_a_jac,
     ell_b,
     ell_b_jac,
+    g,
+    g_jac,
     ocp_,
     set_iterate,
 )
@@ -49,25 +53,33 @@ from test_zogpmpc_learned_constraint import terms as learned_terms
 from test_zogpmpc_qp_bounds import build as build_random
 from test_zogpmpc_qp_bounds import nominal_vectors, qp_bounds_in_nlp_terms
 
-#: the learned variance of row 1 of h: far below zero, so that the total is negative
-NEG = -5.0
+#: the learned variance of row 1 of h: round-off below zero, with nothing else in the total
+NEG = -1e-12
 
 
-def negative_var(z):
-    return np.full((z.shape[0], 1, 1), NEG)
+def negative_var(z, neg=NEG):
+    return np.full((z.shape[0], 1, 1), neg)
+
+
+def _mpc_with_negative_variance(cache_dir, neg):
+    ma = CallableResidualModel(ell_a, ell_a_jac, covariance=lambda z: negative_var(z, neg),
+                               input_dim=NZ, output_dim=1)
+    t = learned_terms()
+    t[0] = LearnedConstraint(ma, rows=[1], tighten=True)
+    no_cov = CallableResidualModel(g, g_jac, covariance=lambda z: np.zeros((z.shape[0], ND, ND)),
+                                   input_dim=NZ, output_dim=ND)
+    # the same OCP and layout as test_zogpmpc_learned_constraint: its solver, cached; Σ_k = 0
+    # (P0 = W = 0, Σ^d = 0), so row 1's total is the learned variance alone
+    mpc = ZeroOrderGPMPC(ocp_("zo_learned_con"), B_D, no_cov, terms=t, probability=PROB,
+                         cache_dir=cache_dir)
+    mpc.set_initial_covariance(np.zeros((NX, NX)))
+    mpc.set_process_noise(np.zeros((NX, NX)))
+    mpc.set_feedback_gain(0.2 * np.ones((NU, NX)))
+    return mpc
 
 
 def test_a_negative_total_variance_gives_a_zero_backoff_in_both_backends(cache_dir):
-    ma = CallableResidualModel(ell_a, ell_a_jac, covariance=negative_var, input_dim=NZ,
-                               output_dim=1)
-    t = learned_terms()
-    t[0] = LearnedConstraint(ma, rows=[1], tighten=True)
-    # the same OCP and layout as test_zogpmpc_learned_constraint: its solver, cached
-    mpc = ZeroOrderGPMPC(ocp_("zo_learned_con"), B_D, dyn_model(), terms=t,
-                         probability=PROB, cache_dir=cache_dir)
-    mpc.set_initial_covariance(1e-3 * np.eye(NX))
-    mpc.set_process_noise(1e-3 * np.eye(NX))
-    mpc.set_feedback_gain(0.2 * np.ones((NU, NX)))
+    mpc = _mpc_with_negative_variance(cache_dir, NEG)
     got = {}
     for backend in ("c", "numpy"):
         mpc.backend = backend
@@ -83,10 +95,19 @@ def test_a_negative_total_variance_gives_a_zero_backoff_in_both_backends(cache_d
             assert np.all(np.isfinite(b[key][1:N]))
         # the other learned row (positive variance) is not zero
         j2 = lay.field(key).idx.index(2)
-        assert np.all(got["c"][key][1:N, j2] > 1e-3)
+        assert np.all(got["c"][key][1:N, j2] > 0.0)
     for key in got["c"]:
         np.testing.assert_allclose(got["c"][key], got["numpy"][key], rtol=0, atol=1e-10,
                                    err_msg=key)
+
+
+def test_a_clearly_negative_learned_variance_is_refused(cache_dir):
+    mpc = _mpc_with_negative_variance(cache_dir, -5.0)
+    for backend in ("c", "numpy"):
+        mpc.backend = backend
+        set_iterate(mpc.set, np.random.default_rng(4))
+        with pytest.raises(PropagationError, match=r"the model's variance -5 < 0"):
+            mpc.preparation()
 
 
 def h_ocp():

@@ -44,8 +44,8 @@ import numpy as np
 from l4acados._acados import acados, acados_template, quiet
 
 __all__ = [
-    "C_COMPAT_HEADER", "SETTER_FIELDS", "c_compat_header", "check_setter_field", "generate",
-    "has_batch_solver",
+    "C_COMPAT_HEADER", "SETTER_FIELDS", "c_compat_header", "generate", "has_batch_solver",
+    "has_solver_option", "setter_fields",
     "horizon", "load_batch_solver", "load_cython_solver", "load_ctypes_solver",
     "custom_update_symbol", "fast_custom_update", "field_width", "install_fast_setters",
     "last_qp_stats",
@@ -479,22 +479,29 @@ def field_width(solver: Any, stage: int, field: str) -> int | None:
 
 
 #: the fields acados' ``cost_set`` / ``constraints_set`` know (acados ends the process on
-#: another: its ``ocp_nlp_{cost,constraint}_dims_get_from_attr`` calls ``exit``)
+#: another: its ``ocp_nlp_{cost,constraint}_dims_get_from_attr`` calls ``exit``); the cost
+#: ``scaling`` (acados >= 0.4) and ``uphi`` (BGP constraints) only where they exist
 SETTER_FIELDS = {
     "cost_set": ("yref", "y_ref", "W", "Vx", "Vu", "Vz", "zl", "zu", "Zl", "Zu",
-                 "ext_cost_num_hess", "scaling"),
-    "constraints_set": ("lbx", "ubx", "lbu", "ubu", "lg", "ug", "lh", "uh", "uphi", "C",
-                        "D"),
+                 "ext_cost_num_hess"),
+    "constraints_set": ("lbx", "ubx", "lbu", "ubu", "lg", "ug", "lh", "uh", "C", "D"),
 }
 
 
-def check_setter_field(setter: str, field: str) -> None:
-    """A ``ValueError`` naming the fields when acados' ``setter`` (``"cost_set"``,
-    ``"constraints_set"``) does not know ``field``."""
-    known = SETTER_FIELDS[setter]
-    if field not in known:
-        raise ValueError(f"{setter}: unknown field {field!r}; expected one of "
-                         f"{', '.join(known)}")
+@functools.cache
+def has_solver_option(name: str) -> bool:
+    """Whether this acados' ``AcadosOcpOptions`` has the option ``name`` (its C library
+    knows the option then; an older one ends the process on it in ``options_set``)."""
+    return hasattr(acados_template().AcadosOcpOptions(), name)
+
+
+def setter_fields(ocp: Any) -> dict[str, tuple[str, ...]]:
+    """:data:`SETTER_FIELDS` for ``ocp`` on this acados."""
+    c = ocp.constraints
+    bgp = any(getattr(c, f"constr_type{s}", "BGH") == "BGP" for s in ("", "_0", "_e"))
+    return {"cost_set": SETTER_FIELDS["cost_set"] + (
+                ("scaling",) if has_solver_option("cost_scaling") else ()),
+            "constraints_set": SETTER_FIELDS["constraints_set"] + (("uphi",) if bgp else ())}
 
 
 def without_zoro_description(ocp: Any) -> Any:

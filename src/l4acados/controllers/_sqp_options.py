@@ -30,7 +30,8 @@ import numpy as np
 from l4acados.errors import UnsupportedOcpError
 
 __all__ = ["TOL_NAMES", "SqpOptions", "check_loop_options", "check_max_iter",
-           "check_runtime_option", "check_tolerance", "check_warm_start", "sqp_options"]
+           "check_runtime_option", "check_step_length", "check_tolerance", "check_warm_start",
+           "sqp_options"]
 
 #: residual / tolerance order of acados: stationarity, equalities, inequalities, complementarity
 TOL_NAMES = ("stat", "eq", "ineq", "comp")
@@ -49,10 +50,24 @@ def check_tolerance(name: str, value: Any) -> float:
     return v
 
 
-def check_max_iter(name: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
-        raise ValueError(f"{name}: expected a non-negative integer, got {value!r}")
+def check_max_iter(name: str, value: Any, upper: int | None = None) -> int:
+    """``value`` as an int in ``[0, upper]`` (``ValueError``)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0 \
+            or (upper is not None and value > upper):
+        limit = "" if upper is None else f" <= {upper}"
+        raise ValueError(f"{name}: expected a non-negative integer{limit}, got {value!r}")
     return int(value)
+
+
+def check_step_length(name: str, value: Any) -> float:
+    """``value`` as a float in ``[0, 1]`` (acados >= 0.4 ends the process on another)."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        v = math.nan
+    if isinstance(value, bool) or not 0.0 <= v <= 1.0:
+        raise ValueError(f"{name}: expected a number in [0, 1], got {value!r}")
+    return v
 
 
 def check_warm_start(name: str, value: Any) -> int:

@@ -26,7 +26,13 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 from l4acados import _compat
-from l4acados.controllers.engine import Engine, check_choice, check_no_nan
+from l4acados.controllers.engine import (
+    ITERATE_FIELDS,
+    Engine,
+    check_choice,
+    check_hooks,
+    check_no_nan,
+)
 from l4acados.errors import AcadosStatus, BatchSolverError, NonFiniteError, ShapeError
 from l4acados.models.base import ResidualEvaluation, ResidualModel
 from l4acados.terms import Term
@@ -109,10 +115,15 @@ def choose_backend(backend: str, n_batch) -> str:
     return "batch" if use_batch else ("single" if int(n_batch) == 1 else "list")
 
 
+#: the most OpenMP threads a batch solver is given (far more crash OpenMP's thread start)
+MAX_THREADS = 1024
+
+
 def _check_threads(num_threads) -> int:
     if isinstance(num_threads, bool) or not isinstance(num_threads, (int, np.integer)) \
-            or num_threads < 1:
-        raise ValueError(f"num_threads: expected an int >= 1, got {num_threads!r}")
+            or not 1 <= num_threads <= MAX_THREADS:
+        raise ValueError(f"num_threads: expected an int in [1, {MAX_THREADS}], got "
+                         f"{num_threads!r}")
     return int(num_threads)
 
 
@@ -131,8 +142,8 @@ class BatchResidualLearningMPC(Engine):
         As for :class:`ResidualLearningMPC`; the model is called once per iteration on
         ``Z (n_batch·N, nz)``, instance-major.
     num_threads:
-        OpenMP threads of the batch solver (``backend="batch"``); the list backend runs
-        the instances one after another and ignores it.
+        OpenMP threads of the batch solver (``backend="batch"``, 1 to 1024); the list
+        backend runs the instances one after another and ignores it.
     backend:
         ``"auto"``, ``"list"`` or ``"batch"`` (see module docstring).
     hooks:
@@ -162,6 +173,7 @@ class BatchResidualLearningMPC(Engine):
                  terms: Sequence[Term] = ()):
         be = choose_backend(backend, n_batch)
         num_threads = _check_threads(num_threads)
+        hooks = check_hooks(hooks)
         self._build(ocp, int(n_batch), B, residual_model, linearization=linearization,
                     terms=terms, use_cython=use_cython, cache_dir=cache_dir,
                     extra_files=extra_files, nominal_sensitivities=nominal_sensitivities,
@@ -259,8 +271,10 @@ class BatchResidualLearningMPC(Engine):
             dim = {"x": self.nx, "u": self.nu if stage < self.N else 0}.get(field_)
         if dim is None and field_ in ("lbx", "ubx") and stage == 0:
             dim = self._idxbx_0.size
-        v = self.check_batch(values, dim, f"{field_} at stage {stage}")
-        if field_ != "p" and self._be.set_batched(stage, field_, v):  # one C call
+        what = f"{field_} at stage {stage}"
+        v = check_no_nan(self.check_batch(values, dim, what), what, field_ in ITERATE_FIELDS)
+        if field_ != "p" and self._be.set_batched(self._check_field("set", stage, field_),
+                                                  field_, v):  # one C call
             return
         for i in range(self.n_batch):
             self.set(i, stage, field_, v[i])
@@ -302,8 +316,8 @@ class BatchResidualLearningMPC(Engine):
         if X.shape != (self.n_batch, N + 1, self.nx) or U.shape != (self.n_batch, N, self.nu):
             raise ShapeError(f"X, U: expected shapes ({self.n_batch}, {N + 1}, {self.nx}) and "
                              f"({self.n_batch}, {N}, {self.nu}), got {X.shape}, {U.shape}")
-        check_no_nan(X, "X")
-        check_no_nan(U, "U")
+        check_no_nan(X, "X", finite=True)
+        check_no_nan(U, "U", finite=True)
         for i, s in enumerate(self.solvers):
             for k in range(N + 1):
                 s.set(k, "x", X[i, k])

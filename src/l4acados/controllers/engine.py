@@ -57,6 +57,7 @@ from l4acados.controllers._sqp_options import (
     apply_qp_tolerances,
     check_max_iter,
     check_runtime_option,
+    check_step_length,
     check_tolerance,
     check_warm_start,
     sqp_options,
@@ -83,7 +84,8 @@ from l4acados.nominal_sensitivities import nominal_sensitivities as sensitivitie
 from l4acados.terms import ResidualDynamics, Term, check_terms, split_rows
 from l4acados.transform import dynamics_terms, parameter_layout, parametric_ocp
 
-__all__ = ["Engine", "EngineStats", "check_evaluation_shapes", "check_no_nan", "stats_field"]
+__all__ = ["Engine", "EngineStats", "check_evaluation_shapes", "check_hooks", "check_no_nan",
+           "check_value", "stats_field"]
 
 logger = logging.getLogger(__name__)
 
@@ -151,13 +153,55 @@ def check_B(B, nx: int, model: ResidualModel | None, ng: str = "ng") -> np.ndarr
     return B
 
 
-def check_no_nan(v: np.ndarray, what: str) -> np.ndarray:
-    """``v`` (float) if no entry is NaN, else a :class:`NonFiniteError` (acados would take it
-    and fail in the next solve); infinite entries pass (unbounded sides)."""
-    if v.size and np.isnan(_vdot(v, v)):  # (a sum of squares: NaN only from a NaN)
-        raise NonFiniteError(f"{what}: expected no NaN entries, got NaN at index "
-                             f"{np.argwhere(np.isnan(v)).tolist()}")
+#: acados fields that are matrices (the others are vectors)
+MATRIX_FIELDS = frozenset(("W", "Vx", "Vu", "Vz", "ext_cost_num_hess", "C", "D"))
+#: fields of the iterate: finite values only (bounds and references may be infinite)
+ITERATE_FIELDS = frozenset(("x", "u", "z", "pi", "lam", "t", "sl", "su", "xdot_guess",
+                            "z_guess"))
+
+
+def check_no_nan(v: np.ndarray, what: str, finite: bool = False) -> np.ndarray:
+    """``v`` (float) if no entry is NaN (with ``finite``: none infinite either), else a
+    :class:`NonFiniteError` (acados would take it and fail in the next solve); infinite
+    bounds are unbounded sides."""
+    if finite:
+        bad = v.size and not np.isfinite(v).all()
+    else:
+        bad = v.size and np.isnan(_vdot(v, v))  # (a sum of squares: NaN only from a NaN)
+    if bad:
+        wrong = np.argwhere(~np.isfinite(v) if finite else np.isnan(v)).tolist()
+        raise NonFiniteError(f"{what}: expected {'finite values' if finite else 'no NaN entries'}"
+                             f", got {'non-finite' if finite else 'NaN'} at index {wrong}")
     return v
+
+
+def check_value(value: Any, field_: str, what: str) -> np.ndarray:
+    """A value for acados' setters: a real float array, a vector (a scalar as one entry) or
+    for :data:`MATRIX_FIELDS` a matrix, without NaN (finite for :data:`ITERATE_FIELDS`)."""
+    if value is None or np.iscomplexobj(value):
+        raise TypeError(f"{what}: expected real numbers, got "
+                        f"{'None' if value is None else 'complex values'}")
+    v = np.asarray(value, dtype=float)
+    if v.ndim == 0:
+        v = v.reshape(1)
+    elif v.ndim > 1 and field_ not in MATRIX_FIELDS:
+        raise ShapeError(f"{what}: expected a vector, got shape {v.shape}")
+    return check_no_nan(v, what, field_ in ITERATE_FIELDS)
+
+
+def check_hooks(hooks: Any) -> tuple[Any, ...]:
+    """``hooks`` as a tuple of preparation hooks (``after_preparation`` and
+    ``needs_covariance``), checked before anything is built."""
+    if isinstance(hooks, (str, bytes)) or not isinstance(hooks, Sequence):
+        raise TypeError(f"hooks: expected a sequence of preparation hooks, got "
+                        f"{type(hooks).__name__}")
+    for h in hooks:
+        if not callable(getattr(h, "after_preparation", None)) or not (
+                hasattr(type(h), "needs_covariance")  # (a property may need the build)
+                or "needs_covariance" in getattr(h, "__dict__", ())):
+            raise TypeError(f"hooks: expected objects with after_preparation(...) and "
+                            f"needs_covariance, got {type(h).__name__}")
+    return tuple(hooks)
 
 
 def check_choice(what: str, value: Any, choices: Sequence[str]) -> str:
@@ -196,6 +240,8 @@ class Engine:
         if not isinstance(ocp, at.AcadosOcp):
             raise TypeError(f"ocp: expected an acados_template.AcadosOcp, got {type(ocp).__name__}")
         check_model(residual_model)
+        if use_cython is not None and not isinstance(use_cython, (bool, np.bool_)):
+            raise TypeError(f"use_cython: expected True, False or None, got {use_cython!r}")
         if ocp.model.x is None or ocp.model.u is None:
             raise UnsupportedOcpError("ocp.model.x and ocp.model.u must be set")
         nx, nu = int(ocp.model.x.shape[0]), int(ocp.model.u.shape[0])
@@ -232,6 +278,7 @@ class Engine:
         if backend == "batch":
             _compat.set_batch_functionality(new_ocp)
             use_cython = False
+        self._setter_fields = _compat.setter_fields(new_ocp)
         self.solver, self.build_info = build_ocp_solver(
             new_ocp, use_cython=use_cython, cache_dir=cache_dir, extra_files=files)
         self.build_infos: list[BuildInfo] = [self.build_info]
@@ -460,9 +507,10 @@ class Engine:
     def solver_phase(self, rti_phase: int) -> np.ndarray:
         """acados' phase ``rti_phase`` (1 or 2) of every instance alone (no model, no
         parameters: the floor the benchmarks compare against); statuses ``(n,)``."""
-        if rti_phase not in (1, 2):
+        if isinstance(rti_phase, bool) or not isinstance(rti_phase, (int, np.integer)) \
+                or rti_phase not in (1, 2):
             raise ValueError(f"rti_phase: expected 1 or 2, got {rti_phase!r}")
-        return self._be.phase(None, rti_phase)
+        return self._be.phase(None, int(rti_phase))
 
     # ------------------------------------------------------------------ setup
     def _clone_solver(self) -> Any:
@@ -932,6 +980,9 @@ class Engine:
             raise ValueError(f"rti_phase is managed by {type(self).__name__}: call "
                              f"preparation() and feedback()")
         check_runtime_option(field_, value, self._nlp_solver_type)
+        if isinstance(value, (float, np.floating)) and not isfinite(value) \
+                and field_ not in _TOL_FIELDS:  # (tolerances: their own message)
+            raise ValueError(f"{field_}: expected a finite number, got {value!r}")
         sqp, opts = self._nlp_solver_type == "SQP", self._sqp
         if field_ in _TOL_FIELDS:
             v = check_tolerance(field_, value)
@@ -948,8 +999,8 @@ class Engine:
         if field_ in ("max_iter", "nlp_solver_max_iter"):
             opts.max_iter = check_max_iter(field_, value)
             return
-        if field_ == "print_level":  # (acados ends the process on a negative one)
-            value = check_max_iter(field_, value)
+        if field_ == "print_level":  # (acados ends the process on a negative C int)
+            value = check_max_iter(field_, value, 2**31 - 1)
         if field_ == "qp_warm_start":
             w = check_warm_start(field_, value)
             opts.qp_warm_start = w
@@ -972,8 +1023,11 @@ class Engine:
         if sqp and field_ == "initialize_t_slacks" and value:
             raise UnsupportedOcpError("initialize_t_slacks is not supported in SQP mode: the "
                                       "loop does not initialize the slacks t at each solve")
+        if field_ == "initialize_t_slacks" and not _compat.has_solver_option(field_):
+            raise UnsupportedOcpError("initialize_t_slacks: this acados has no such option "
+                                      "(its C library ends the process on it)")
         if field_ in ("step_length", "globalization_fixed_step_length"):  # (acados < / >= 0.4)
-            opts.step_length = float(value)
+            opts.step_length = check_step_length(field_, value)
         for s in self.solvers:
             s.options_set(field_, value)
 
@@ -1001,11 +1055,23 @@ class Engine:
         """Instance ``i``'s acados ``setter`` (``"set"``, ``"cost_set"``,
         ``"constraints_set"``) at ``stage`` (checked), ``value`` as a float array, a field
         the setter knows (:func:`~l4acados._compat.check_setter_field`)."""
-        stage = self._check_stage(stage)
-        if setter != "set":  # (acados' set refuses an unknown field itself)
-            _compat.check_setter_field(setter, field_)
-        v = check_no_nan(np.asarray(value, dtype=float), f"{field_} at stage {stage}")
-        getattr(self.solvers[i], setter)(stage, field_, v)
+        stage = self._check_field(setter, self._check_stage(stage), field_)
+        getattr(self.solvers[i], setter)(stage, field_,
+                                         check_value(value, field_, f"{field_} at stage {stage}"))
+
+    def _check_field(self, setter: str, stage: int, field_: str) -> int:
+        """``stage`` if acados' ``setter`` knows ``field_`` there (``TypeError`` /
+        ``ValueError``: acados ends the process on an unknown cost or constraint field and
+        writes past ``pi``'s memory at stage ``N``)."""
+        if type(field_) is not str:
+            raise TypeError(f"{setter}: field expected a str, got {type(field_).__name__}")
+        if setter != "set" and field_ not in self._setter_fields[setter]:
+            raise ValueError(f"{setter}: unknown field {field_!r}; expected one of "
+                             f"{', '.join(self._setter_fields[setter])}")
+        if field_ == "pi" and stage == self.N:
+            raise ValueError(f"pi at stage {stage}: expected a stage < N = {self.N} (the "
+                             f"multipliers of the dynamics; none after the last stage)")
+        return stage
 
     def _set_user_params(self, i: int, stage: int, value, what: str) -> None:
         """The user's parameters ``(np,)`` of instance ``i`` at ``stage``."""

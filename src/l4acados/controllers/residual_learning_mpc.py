@@ -19,7 +19,7 @@ from typing import Any, Literal, Protocol
 
 import numpy as np
 
-from l4acados.controllers.engine import Engine, check_evaluation_shapes
+from l4acados.controllers.engine import Engine, check_evaluation_shapes, check_hooks
 from l4acados.errors import ShapeError, SolverError
 from l4acados.models.base import ResidualEvaluation, ResidualModel
 from l4acados.terms import Term
@@ -164,6 +164,7 @@ class ResidualLearningMPC(Engine):
                  extra_files: Mapping[str, str] | None = None,
                  nominal_sensitivities: Literal["integrator", "casadi"] = "integrator",
                  terms: Sequence[Term] = ()):
+        hooks = check_hooks(hooks)
         self._build(ocp, 1, B, residual_model, linearization=linearization, terms=terms,
                     use_cython=use_cython, cache_dir=cache_dir, extra_files=extra_files,
                     nominal_sensitivities=nominal_sensitivities, backend="single",

@@ -46,6 +46,12 @@ __all__ = ["UncertaintyHook"]
 _BOUND_FIELDS = ("lbx", "ubx", "lbu", "ubu", "lg", "ug", "lh", "uh")
 
 
+def negative(variances: np.ndarray) -> bool:
+    """Whether some of ``variances`` are negative beyond round-off (``-1e-9`` relative to
+    the largest; a GP's predictive variance may be a little below 0 at its data)."""
+    return bool(variances.min() < -1e-9 * max(1.0, float(np.abs(variances).max())))
+
+
 class UncertaintyHook:
     """Propagation and tightening of ``n`` instances (a batch preparation hook).
 
@@ -93,6 +99,9 @@ class UncertaintyHook:
         self._sd_sl = slice(lay.upd_Sd, lay.upd_var)
         self._sd0 = self._upd[0, self._sd_sl]
         self._sd_size = lay.N * lay.nd * lay.nd
+        #: the variances of Σ^d in every instance's row, (n, N, nd) views
+        self._variances = self._upd[:, self._sd_sl].reshape(n, lay.N, lay.nd * lay.nd)[
+            :, :, :: lay.nd + 1] if lay.nd else None
         for i in range(n):
             self.set_initial_covariance(i, settings.P0)
         if self.solvers:  # a new layout: new rows to call the updates on
@@ -162,6 +171,10 @@ class UncertaintyHook:
                                        "construct with use_residual_covariance=False)")
             Sd = cov.reshape(active.size, lay.N, lay.nd, lay.nd)
             upd[active, self._sd_sl] = Sd.reshape(active.size, -1)
+        if lay.nd:
+            V = self._variances if active.size == self.n else self._variances[active]
+            if V.min(initial=0.0) < 0.0 and negative(V):
+                self._negative_variance(active)  # (the propagation would clip it to 0)
         if self._var_maps and active.size:
             self._learned_variances(batch.last_evaluations, active)
         if self.backend == "c":
@@ -182,6 +195,13 @@ class UncertaintyHook:
                 self._last_backend[i] = "numpy"
         self.updates += 1
 
+    def _negative_variance(self, active: np.ndarray) -> None:
+        V = self._variances[active]
+        a, k, j = np.argwhere(V == V.min())[0]
+        raise PropagationError(f"{self._who(int(active[a]))}the residual model's covariance "
+                               f"Σ^d at stage {k} has the variance {V[a, k, j]:.3g} < 0 (output "
+                               f"{j}): expected positive semi-definite matrices")
+
     def _learned_variances(self, evaluations: Mapping[Any, ResidualEvaluation],
                            active: np.ndarray) -> None:
         """σ²_ℓ of the learned rows of the active instances into their update arrays, from
@@ -200,6 +220,9 @@ class UncertaintyHook:
                 raise ShapeError(f"{t!r}: the model's covariance expected shape "
                                  f"({M}, {t.m}, {t.m}), got {cov.shape}")
             var = np.diagonal(cov, axis1=1, axis2=2).reshape(active.size, -1)  # (n, S m)
+            if var.min(initial=0.0) < 0.0 and negative(var):
+                raise PropagationError(f"{t!r}: the model's variance {var.min():.3g} < 0: "
+                                       f"expected positive semi-definite covariances")
             self._upd[active[:, None], o + dst[None, :]] = var[:, src]
 
     def _prepare_again(self, i: int) -> None:

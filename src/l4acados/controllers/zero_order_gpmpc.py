@@ -75,6 +75,9 @@ def zoro_setup(ocp, B, residual_model, *, probability, backoff_scaling_gamma,
     if not isinstance(ocp, at.AcadosOcp):
         raise TypeError(f"ocp: expected an acados_template.AcadosOcp, got {type(ocp).__name__}")
     check_choice("covariance_update", covariance_update, ("zero-order", "fixed"))
+    if not isinstance(use_residual_covariance, (bool, np.bool_)):
+        raise TypeError(f"use_residual_covariance: expected a bool, got "
+                        f"{use_residual_covariance!r}")
     check_choice("backend", backend, ("c", "numpy"))
     desc = zoro_description_of(ocp, zoro_description)
     if ocp.model.x is None or ocp.model.u is None:

@@ -493,7 +493,8 @@ def gammas(layout: TighteningLayout, common: float,
            ) -> dict[str, np.ndarray]:
     r"""Per-field :math:`\gamma_j`: from ``probability`` (:math:`\Phi^{-1}(p_j)`) where given,
     ``common`` elsewhere."""
-    if not np.isfinite(common):
+    if isinstance(common, (bool, np.bool_)) or not isinstance(
+            common, (int, float, np.integer, np.floating)) or not np.isfinite(common):
         raise ZoroDescriptionError(f"backoff_scaling_gamma: expected a finite number, got "
                                    f"{common!r}")
     out = {f.key: np.full(f.n, float(common)) for f in layout.fields}
@@ -531,7 +532,7 @@ def updated_gammas(layout: TighteningLayout, old: dict[str, np.ndarray],
         raise ZoroDescriptionError("give either gamma or a single probability, not both")
     if gamma is None and probability is None:
         return None
-    new = gammas(layout, 1.0 if gamma is None else float(gamma), probability)
+    new = gammas(layout, 1.0 if gamma is None else gamma, probability)
     if gamma is None and not single:
         return {k: (new[k] if k in probability else v) for k, v in old.items()}
     return new
@@ -570,6 +571,8 @@ def uncertainty_settings(ocp, description: Any, layout: TighteningLayout,
                                    "not both (a mapping of probabilities per field may be "
                                    "combined with backoff_scaling_gamma for the other fields)")
     try:
+        if isinstance(common, (bool, np.bool_)):
+            raise TypeError("a bool")
         common = float(common)
     except (TypeError, ValueError) as exc:
         raise ZoroDescriptionError(f"backoff_scaling_gamma: expected a number, got "
