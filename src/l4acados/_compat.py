@@ -44,11 +44,9 @@ import numpy as np
 from l4acados._acados import acados, acados_template, quiet
 
 __all__ = [
-    "C_COMPAT_HEADER", "SETTER_FIELDS", "c_compat_header", "generate", "has_batch_solver",
-    "has_solver_option", "setter_fields",
+    "C_COMPAT_HEADER", "c_compat_header", "generate", "has_batch_solver", "has_solver_option",
     "horizon", "load_batch_solver", "load_cython_solver", "load_ctypes_solver",
-    "custom_update_symbol", "fast_custom_update", "field_width", "install_fast_setters",
-    "last_qp_stats",
+    "custom_update_symbol", "fast_custom_update", "install_fast_setters", "last_qp_stats",
     "make_consistent", "on_new_memory",
     "set_batch_functionality",
     "problem_description", "qp_bounds_set_in_preparation", "rti_stat_view", "set_acados_paths",
@@ -445,63 +443,11 @@ def install_fast_setters(solver: Any) -> None:
         setattr(solver, name, f)
 
 
-#: vector fields :func:`field_width` knows -> the acados module that holds their size
-_WIDTH_MODULE = {**dict.fromkeys(("lbx", "ubx", "lbu", "ubu", "lg", "ug", "lh", "uh"),
-                                 "constraint"),
-                 **dict.fromkeys(("yref", "y_ref"), "cost"),
-                 **dict.fromkeys(("x", "u", "pi", "lam", "sl", "su"), "")}
-
-
-def field_width(solver: Any, stage: int, field: str) -> int | None:
-    """The length of the vector ``field`` at ``stage`` in a ctypes ``AcadosOcpSolver``
-    (acados' ``ocp_nlp_*dims_get_from_attr``); ``None`` for other fields and for the
-    Cython interface (whose setters check it themselves)."""
-    import ctypes
-
-    module = _WIDTH_MODULE.get(field)
-    lib = getattr(solver, "shared_lib", None)
-    if module is None or lib is None:
-        return None
-    if field == "pi" and stage == horizon(solver_ocp(solver)):
-        return 0  # (no dynamics after the last stage)
-    vp, ci, cs = ctypes.c_void_p, ctypes.c_int, ctypes.c_char_p
-    args = [ctypes.cast(p, vp).value for p in (solver.nlp_config, solver.nlp_dims,
-                                               solver.nlp_out)]
-    name = f"ocp_nlp_{module}_dims_get_from_attr" if module else "ocp_nlp_dims_get_from_attr"
-    address = ctypes.cast(getattr(lib, name), vp).value  # (a prototype of our own)
-    if not module:
-        return int(ctypes.CFUNCTYPE(ci, vp, vp, vp, ci, cs)(address)(*args, stage,
-                                                                  field.encode()))
-    out = (ci * 2)(0, 0)
-    ctypes.CFUNCTYPE(None, vp, vp, vp, ci, cs, ctypes.POINTER(ci))(address)(
-        *args, stage, field.encode(), out)
-    return int(out[0])
-
-
-#: the fields acados' ``cost_set`` / ``constraints_set`` know (acados ends the process on
-#: another: its ``ocp_nlp_{cost,constraint}_dims_get_from_attr`` calls ``exit``); the cost
-#: ``scaling`` (acados >= 0.4) and ``uphi`` (BGP constraints) only where they exist
-SETTER_FIELDS = {
-    "cost_set": ("yref", "y_ref", "W", "Vx", "Vu", "Vz", "zl", "zu", "Zl", "Zu",
-                 "ext_cost_num_hess"),
-    "constraints_set": ("lbx", "ubx", "lbu", "ubu", "lg", "ug", "lh", "uh", "C", "D"),
-}
-
-
 @functools.cache
 def has_solver_option(name: str) -> bool:
     """Whether this acados' ``AcadosOcpOptions`` has the option ``name`` (its C library
     knows the option then; an older one ends the process on it in ``options_set``)."""
     return hasattr(acados_template().AcadosOcpOptions(), name)
-
-
-def setter_fields(ocp: Any) -> dict[str, tuple[str, ...]]:
-    """:data:`SETTER_FIELDS` for ``ocp`` on this acados."""
-    c = ocp.constraints
-    bgp = any(getattr(c, f"constr_type{s}", "BGH") == "BGP" for s in ("", "_0", "_e"))
-    return {"cost_set": SETTER_FIELDS["cost_set"] + (
-                ("scaling",) if has_solver_option("cost_scaling") else ()),
-            "constraints_set": SETTER_FIELDS["constraints_set"] + (("uphi",) if bgp else ())}
 
 
 def without_zoro_description(ocp: Any) -> Any:

@@ -31,7 +31,6 @@ from typing import Any
 
 import numpy as np
 
-from l4acados._compat import field_width
 from l4acados._exchange import (
     CMD_FEEDBACK,
     CMD_GET_U0,
@@ -45,6 +44,7 @@ from l4acados._exchange import (
     exchange_call,
 )
 from l4acados._output import capture
+from l4acados._setters import field_width
 from l4acados.errors import ExchangeError
 
 __all__ = ["BatchSolverBackend", "ListBackend", "SingleBackend"]

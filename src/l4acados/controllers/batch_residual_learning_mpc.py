@@ -26,13 +26,8 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 from l4acados import _compat
-from l4acados.controllers.engine import (
-    ITERATE_FIELDS,
-    Engine,
-    check_choice,
-    check_hooks,
-    check_no_nan,
-)
+from l4acados._setters import ITERATE_FIELDS, MATRIX_FIELDS, SETTER_FIELDS, check_no_nan
+from l4acados.controllers.engine import Engine, check_choice, check_hooks
 from l4acados.errors import AcadosStatus, BatchSolverError, NonFiniteError, ShapeError
 from l4acados.models.base import ResidualEvaluation, ResidualModel
 from l4acados.terms import Term
@@ -43,8 +38,7 @@ __all__ = ["BatchPreparationHook", "BatchResidualLearningMPC", "BatchSolveResult
 
 Backend = Literal["auto", "list", "batch"]
 #: the acados setter :meth:`BatchResidualLearningMPC.set` forwards a field to (else ``set``)
-_SETTER = {f: setter for setter, fields in _compat.SETTER_FIELDS.items() for f in fields}
-_MATRIX_FIELDS = ("W", "Vx", "Vu", "Vz", "ext_cost_num_hess", "C", "D")
+_SETTER = {f: setter for setter, fields in SETTER_FIELDS.items() for f in fields}
 _TIMES = ("time_residual_model", "time_nominal", "time_preparation", "time_hooks",
           "time_feedback", "time_residuals")
 
@@ -257,7 +251,7 @@ class BatchResidualLearningMPC(Engine):
         matrix field (``W``, ``C``, ``D``, ...) takes ``(n_batch, rows, cols)``."""
         stage = self._check_stage(stage)
         M = np.asarray(values, dtype=float)
-        if M.ndim == 3 and field_ in _MATRIX_FIELDS:  # instance by instance
+        if M.ndim == 3 and field_ in MATRIX_FIELDS:  # instance by instance
             if M.shape[0] != self.n_batch:
                 raise ShapeError(f"{field_} at stage {stage}: expected shape (n_batch, rows, "
                                  f"cols) with n_batch = {self.n_batch}, got {M.shape}")

@@ -50,6 +50,7 @@ from l4acados._acados import acados_template, quiet
 from l4acados._compat import horizon
 from l4acados._exchange import QP_UNCONVERGED, install_exchange
 from l4acados._native_call import check_pack
+from l4acados._setters import check_field, check_no_nan, check_value, setter_fields
 from l4acados.build import BuildInfo, build_ocp_solver
 from l4acados.controllers._sqp_options import (
     TOL_NAMES,
@@ -84,8 +85,7 @@ from l4acados.nominal_sensitivities import nominal_sensitivities as sensitivitie
 from l4acados.terms import ResidualDynamics, Term, check_terms, split_rows
 from l4acados.transform import dynamics_terms, parameter_layout, parametric_ocp
 
-__all__ = ["Engine", "EngineStats", "check_evaluation_shapes", "check_hooks", "check_no_nan",
-           "check_value", "stats_field"]
+__all__ = ["Engine", "EngineStats", "check_evaluation_shapes", "check_hooks", "stats_field"]
 
 logger = logging.getLogger(__name__)
 
@@ -151,42 +151,6 @@ def check_B(B, nx: int, model: ResidualModel | None, ng: str = "ng") -> np.ndarr
         raise ResidualShapeError(f"residual_model has {model.output_dim} outputs, but B has "
                                  f"{B.shape[1]} columns: expected them equal")
     return B
-
-
-#: acados fields that are matrices (the others are vectors)
-MATRIX_FIELDS = frozenset(("W", "Vx", "Vu", "Vz", "ext_cost_num_hess", "C", "D"))
-#: fields of the iterate: finite values only (bounds and references may be infinite)
-ITERATE_FIELDS = frozenset(("x", "u", "z", "pi", "lam", "t", "sl", "su", "xdot_guess",
-                            "z_guess"))
-
-
-def check_no_nan(v: np.ndarray, what: str, finite: bool = False) -> np.ndarray:
-    """``v`` (float) if no entry is NaN (with ``finite``: none infinite either), else a
-    :class:`NonFiniteError` (acados would take it and fail in the next solve); infinite
-    bounds are unbounded sides."""
-    if finite:
-        bad = v.size and not np.isfinite(v).all()
-    else:
-        bad = v.size and np.isnan(_vdot(v, v))  # (a sum of squares: NaN only from a NaN)
-    if bad:
-        wrong = np.argwhere(~np.isfinite(v) if finite else np.isnan(v)).tolist()
-        raise NonFiniteError(f"{what}: expected {'finite values' if finite else 'no NaN entries'}"
-                             f", got {'non-finite' if finite else 'NaN'} at index {wrong}")
-    return v
-
-
-def check_value(value: Any, field_: str, what: str) -> np.ndarray:
-    """A value for acados' setters: a real float array, a vector (a scalar as one entry) or
-    for :data:`MATRIX_FIELDS` a matrix, without NaN (finite for :data:`ITERATE_FIELDS`)."""
-    if value is None or np.iscomplexobj(value):
-        raise TypeError(f"{what}: expected real numbers, got "
-                        f"{'None' if value is None else 'complex values'}")
-    v = np.asarray(value, dtype=float)
-    if v.ndim == 0:
-        v = v.reshape(1)
-    elif v.ndim > 1 and field_ not in MATRIX_FIELDS:
-        raise ShapeError(f"{what}: expected a vector, got shape {v.shape}")
-    return check_no_nan(v, what, field_ in ITERATE_FIELDS)
 
 
 def check_hooks(hooks: Any) -> tuple[Any, ...]:
@@ -278,7 +242,7 @@ class Engine:
         if backend == "batch":
             _compat.set_batch_functionality(new_ocp)
             use_cython = False
-        self._setter_fields = _compat.setter_fields(new_ocp)
+        self._setter_fields = setter_fields(new_ocp)
         self.solver, self.build_info = build_ocp_solver(
             new_ocp, use_cython=use_cython, cache_dir=cache_dir, extra_files=files)
         self.build_infos: list[BuildInfo] = [self.build_info]
@@ -1060,18 +1024,9 @@ class Engine:
                                          check_value(value, field_, f"{field_} at stage {stage}"))
 
     def _check_field(self, setter: str, stage: int, field_: str) -> int:
-        """``stage`` if acados' ``setter`` knows ``field_`` there (``TypeError`` /
-        ``ValueError``: acados ends the process on an unknown cost or constraint field and
-        writes past ``pi``'s memory at stage ``N``)."""
-        if type(field_) is not str:
-            raise TypeError(f"{setter}: field expected a str, got {type(field_).__name__}")
-        if setter != "set" and field_ not in self._setter_fields[setter]:
-            raise ValueError(f"{setter}: unknown field {field_!r}; expected one of "
-                             f"{', '.join(self._setter_fields[setter])}")
-        if field_ == "pi" and stage == self.N:
-            raise ValueError(f"pi at stage {stage}: expected a stage < N = {self.N} (the "
-                             f"multipliers of the dynamics; none after the last stage)")
-        return stage
+        """``stage`` if acados' ``setter`` knows ``field_`` there
+        (:func:`l4acados._setters.check_field`)."""
+        return check_field(self._setter_fields, setter, stage, field_, self.N)
 
     def _set_user_params(self, i: int, stage: int, value, what: str) -> None:
         """The user's parameters ``(np,)`` of instance ``i`` at ``stage``."""
