@@ -278,6 +278,24 @@ def test_quick_call_after_the_training_set_emptied_gives_the_prior():
     _same(gp.evaluate(z, covariance=True), _full(gp, z, covariance=True))
 
 
+def test_training_set_edits_refuse_bad_points():
+    """A NaN target would spoil every later prediction (the next evaluate raised); a bool or
+    float index was taken as an int: refused at the edit, the training set unchanged."""
+    model, lik = F.make_gp("multitask", "rbf", n=3)
+    gp = GPyTorchResidualModel(model, lik)
+    n = gp.training_set.size
+    x = np.array([0.1, -0.2, 0.3])
+    with pytest.raises(NonFiniteError, match="training set targets: expected finite"):
+        gp.training_set.append(x, np.array([np.nan, 0.0]))
+    with pytest.raises(TypeError, match="training set features: expected real numbers"):
+        gp.training_set.append(None, np.zeros(2))
+    for bad in (True, 1.5, np.inf):
+        with pytest.raises(TypeError, match="training set index: expected an int"):
+            gp.training_set.remove(bad)
+    assert gp.training_set.size == n
+    gp.evaluate(_z(), covariance=True)  # (still a good model)
+
+
 def test_quick_call_is_made_again_for_a_new_plan(monkeypatch):
     """Appends beyond the buffers (they grow by doubling: new plans) and a hyperparameter
     change (a new posterior): the next calls take the quick way again."""

@@ -904,13 +904,14 @@ class _Editor(TrainingSetEditor):
         return 0 if m._x is None else m._x.shape[0]
 
     def append(self, features: np.ndarray, targets: np.ndarray) -> None:
-        self._model._edit("append", None, _row(features), _row(targets))
+        self._model._edit("append", None, _row(features, "features"), _row(targets, "targets"))
 
     def remove(self, index: int) -> None:
-        self._model._edit("remove", int(index), None, None)
+        self._model._edit("remove", _index(index), None, None)
 
     def replace(self, index: int, features: np.ndarray, targets: np.ndarray) -> None:
-        self._model._edit("replace", int(index), _row(features), _row(targets))
+        self._model._edit("replace", _index(index), _row(features, "features"),
+                          _row(targets, "targets"))
 
 
 def _edit_posterior(post: ExactPosterior, op: str, index: int | None,
@@ -925,5 +926,19 @@ def _edit_posterior(post: ExactPosterior, op: str, index: int | None,
         post.replace(index, feats, targets)
 
 
-def _row(a: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(a, dtype=np.float64).reshape(-1)
+def _row(a: np.ndarray, what: str) -> np.ndarray:
+    """A data point's ``features`` or ``targets`` as a flat float64 row, finite (a NaN in
+    the training set spoils every later prediction)."""
+    if a is None or np.iscomplexobj(a):
+        raise TypeError(f"training set {what}: expected real numbers, got "
+                        f"{'None' if a is None else 'complex values'}")
+    v = np.ascontiguousarray(a, dtype=np.float64).reshape(-1)
+    if not np.isfinite(v).all():
+        raise NonFiniteError(f"training set {what}: expected finite values, got {v}")
+    return v
+
+
+def _index(i: Any) -> int:
+    if isinstance(i, (bool, np.bool_)) or not isinstance(i, (int, np.integer)):
+        raise TypeError(f"training set index: expected an int, got {i!r}")
+    return int(i)
