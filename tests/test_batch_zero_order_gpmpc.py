@@ -91,25 +91,6 @@ def test_errors():
         BatchZeroOrderGPMPC(linear_ocp("SQP_RTI"), 0, B_D, model())
 
 
-def test_negative_variance_of_one_instance_is_refused():
-    """Σ^d with a negative variance on instance 1's rows only: refused, naming it."""
-    def cov(z):
-        c = (2e-3 * (1.0 + z[:, 0] ** 2))[:, None, None]
-        c[z[:, 0] > 0.25] *= -1.0  # (instance 1 starts at x = 0.3)
-        return c
-
-    m = CallableResidualModel(lambda z: np.zeros((z.shape[0], 1)),
-                              lambda z: np.zeros((z.shape[0], 1, 3)), covariance=cov,
-                              input_dim=3, output_dim=1)
-    batch = BatchZeroOrderGPMPC(linear_ocp("SQP_RTI"), N_BATCH, B_D, m, backend="list")
-    X = np.zeros((N_BATCH, batch.N + 1, 2))
-    X[1, :, 0] = 0.3
-    batch.set_iterate(X, np.zeros((N_BATCH, batch.N, 1)))
-    with pytest.raises(PropagationError, match="instance 1: the residual model's covariance "
-                                               "Σ\\^d at stage 0 has the variance -0.00218"):
-        batch.solve_for_x0(X0)
-
-
 def test_backoff_scaling_is_set_for_every_instance():
     """``set_backoff_scaling`` (shared with the single front): at the same iterate every
     instance's back-offs scale by the new γ over the old one, Φ⁻¹(0.95)."""

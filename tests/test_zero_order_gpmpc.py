@@ -336,17 +336,7 @@ def test_argument_validation():
                        backoff_scaling_gamma=True)
 
 
-def test_negative_variance_and_bool_gamma_are_refused(zo, residual):
-    """A model's Σ^d with a negative variance: refused (the propagation would clip the
-    back-off to 0 silently); γ = True is not 1."""
+def test_bool_gamma_is_refused(zo):
+    """γ = True is not 1."""
     with pytest.raises(ZoroDescriptionError, match="backoff_scaling_gamma: expected a finite"):
         zo.set_backoff_scaling(True)
-    s2 = residual.s2
-    residual.s2 = -1e-3
-    try:
-        with pytest.raises(PropagationError, match="Σ\\^d at stage 0 has the variance -0.001 "
-                                                   "< 0 \\(output 0\\)"):
-            zo.solve_for_x0(np.zeros(2))
-    finally:
-        residual.s2 = s2
-        zo.solve_for_x0(np.zeros(2))

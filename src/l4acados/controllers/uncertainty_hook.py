@@ -99,9 +99,6 @@ class UncertaintyHook:
         self._sd_sl = slice(lay.upd_Sd, lay.upd_var)
         self._sd0 = self._upd[0, self._sd_sl]
         self._sd_size = lay.N * lay.nd * lay.nd
-        #: the variances of Σ^d in every instance's row, (n, N, nd) views
-        self._variances = self._upd[:, self._sd_sl].reshape(n, lay.N, lay.nd * lay.nd)[
-            :, :, :: lay.nd + 1] if lay.nd else None
         for i in range(n):
             self.set_initial_covariance(i, settings.P0)
         if self.solvers:  # a new layout: new rows to call the updates on
@@ -171,10 +168,6 @@ class UncertaintyHook:
                                        "construct with use_residual_covariance=False)")
             Sd = cov.reshape(active.size, lay.N, lay.nd, lay.nd)
             upd[active, self._sd_sl] = Sd.reshape(active.size, -1)
-        if lay.nd:
-            V = self._variances if active.size == self.n else self._variances[active]
-            if V.min(initial=0.0) < 0.0 and negative(V):
-                self._negative_variance(active)  # (the propagation would clip it to 0)
         if self._var_maps and active.size:
             self._learned_variances(batch.last_evaluations, active)
         if self.backend == "c":
@@ -194,13 +187,6 @@ class UncertaintyHook:
                     self._prepare_again(i)
                 self._last_backend[i] = "numpy"
         self.updates += 1
-
-    def _negative_variance(self, active: np.ndarray) -> None:
-        V = self._variances[active]
-        a, k, j = np.argwhere(V == V.min())[0]
-        raise PropagationError(f"{self._who(int(active[a]))}the residual model's covariance "
-                               f"Σ^d at stage {k} has the variance {V[a, k, j]:.3g} < 0 (output "
-                               f"{j}): expected positive semi-definite matrices")
 
     def _learned_variances(self, evaluations: Mapping[Any, ResidualEvaluation],
                            active: np.ndarray) -> None:
