@@ -1017,8 +1017,8 @@ class Engine:
 
     def _forward(self, i: int, setter: str, stage, field_: str, value) -> None:
         """Instance ``i``'s acados ``setter`` (``"set"``, ``"cost_set"``,
-        ``"constraints_set"``) at ``stage`` (checked), ``value`` as a float array, a field
-        the setter knows (:func:`~l4acados._compat.check_setter_field`)."""
+        ``"constraints_set"``) at ``stage``, field and value checked first
+        (:mod:`l4acados._setters`: acados ends the process on much that is wrong)."""
         stage = self._check_field(setter, self._check_stage(stage), field_)
         getattr(self.solvers[i], setter)(stage, field_,
                                          check_value(value, field_, f"{field_} at stage {stage}"))
