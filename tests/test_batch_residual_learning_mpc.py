@@ -273,6 +273,11 @@ def test_set_all_checks_widths_before_acados(rti_embedded):
         batch.set_all(3, "ubu", np.full((3, 1), np.nan))  # (batch solver: no check in C)
     with pytest.raises(NonFiniteError, match="x at stage 3: expected finite values"):
         batch.set_all(3, "x", np.full((3, 4), np.inf))
+    for call in (lambda: batch.set_all(3, "x", np.zeros((3, 4)) + 1j),
+                 lambda: batch.set_iterate(np.zeros((3, 21, 4)) + 1j, np.zeros((3, 20, 1))),
+                 lambda: batch.solve_for_x0(np.zeros((3, 4)) + 1j)):
+        with pytest.raises(TypeError, match="expected real numbers, got complex values"):
+            call()  # (numpy dropped the imaginary part with a warning)
     with pytest.raises(ValueError, match="pi at stage 20: expected a stage < N"):
         batch.set_all(batch.N, "pi", np.ones((3, 0)))  # (acados' batch set: exit)
     for bad in (0, 10**6, True):

@@ -20,8 +20,8 @@ import numpy as np
 from l4acados._compat import has_solver_option, horizon, solver_ocp
 from l4acados.errors import NonFiniteError, ShapeError
 
-__all__ = ["ITERATE_FIELDS", "MATRIX_FIELDS", "SETTER_FIELDS", "check_field", "check_no_nan",
-           "check_value", "field_width", "setter_fields"]
+__all__ = ["ITERATE_FIELDS", "MATRIX_FIELDS", "SETTER_FIELDS", "as_real", "check_field",
+           "check_no_nan", "check_value", "field_width", "setter_fields"]
 
 #: the fields acados' ``cost_set`` / ``constraints_set`` know on every version and OCP
 #: (:func:`setter_fields` adds the cost ``scaling`` of acados >= 0.4 and ``uphi`` of BGP
@@ -82,13 +82,19 @@ def check_no_nan(v: np.ndarray, what: str, finite: bool = False) -> np.ndarray:
     return v
 
 
-def check_value(value: Any, field: str, what: str) -> np.ndarray:
-    """A value for acados' setters: a real float array, a vector (a scalar as one entry) or
-    for :data:`MATRIX_FIELDS` a matrix, without NaN (finite for :data:`ITERATE_FIELDS`)."""
+def as_real(value: Any, what: str) -> np.ndarray:
+    """``value`` as a float array; ``None`` and complex values are a ``TypeError`` (numpy
+    makes ``None`` a NaN and drops imaginary parts with a warning)."""
     if value is None or np.iscomplexobj(value):
         raise TypeError(f"{what}: expected real numbers, got "
                         f"{'None' if value is None else 'complex values'}")
-    v = np.asarray(value, dtype=float)
+    return np.asarray(value, dtype=float)
+
+
+def check_value(value: Any, field: str, what: str) -> np.ndarray:
+    """A value for acados' setters: a real float array, a vector (a scalar as one entry) or
+    for :data:`MATRIX_FIELDS` a matrix, without NaN (finite for :data:`ITERATE_FIELDS`)."""
+    v = as_real(value, what)
     if v.ndim == 0:
         v = v.reshape(1)
     elif v.ndim > 1 and field not in MATRIX_FIELDS:

@@ -26,7 +26,13 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 from l4acados import _compat
-from l4acados._setters import ITERATE_FIELDS, MATRIX_FIELDS, SETTER_FIELDS, check_no_nan
+from l4acados._setters import (
+    ITERATE_FIELDS,
+    MATRIX_FIELDS,
+    SETTER_FIELDS,
+    as_real,
+    check_no_nan,
+)
 from l4acados.controllers.engine import Engine, check_choice, check_hooks
 from l4acados.errors import AcadosStatus, BatchSolverError, NonFiniteError, ShapeError
 from l4acados.models.base import ResidualEvaluation, ResidualModel
@@ -221,7 +227,7 @@ class BatchResidualLearningMPC(Engine):
     # ------------------------------------------------------------ setters/getters
     def check_batch(self, values, dim: int | None, what: str) -> np.ndarray:
         """``values`` as a C-contiguous float array ``(n_batch, dim)`` (ShapeError)."""
-        v = np.asarray(values, dtype=float)
+        v = as_real(values, what)
         if v.ndim == 1 and dim == 1 and v.shape[0] == self.n_batch:
             v = v[:, None]
         if v.ndim != 2 or v.shape[0] != self.n_batch or (dim is not None and v.shape[1] != dim):
@@ -250,7 +256,8 @@ class BatchResidualLearningMPC(Engine):
         """``values (n_batch, dim)``: row ``i`` goes to instance ``i`` (see :meth:`set`); a
         matrix field (``W``, ``C``, ``D``, ...) takes ``(n_batch, rows, cols)``."""
         stage = self._check_stage(stage)
-        M = np.asarray(values, dtype=float)
+        what = f"{field_} at stage {stage}"
+        M = as_real(values, what)
         if M.ndim == 3 and field_ in MATRIX_FIELDS:  # instance by instance
             if M.shape[0] != self.n_batch:
                 raise ShapeError(f"{field_} at stage {stage}: expected shape (n_batch, rows, "
@@ -265,8 +272,7 @@ class BatchResidualLearningMPC(Engine):
             dim = {"x": self.nx, "u": self.nu if stage < self.N else 0}.get(field_)
         if dim is None and field_ in ("lbx", "ubx") and stage == 0:
             dim = self._idxbx_0.size
-        what = f"{field_} at stage {stage}"
-        v = check_no_nan(self.check_batch(values, dim, what), what, field_ in ITERATE_FIELDS)
+        v = check_no_nan(self.check_batch(M, dim, what), what, field_ in ITERATE_FIELDS)
         if field_ != "p" and self._be.set_batched(self._check_field("set", stage, field_),
                                                   field_, v):  # one C call
             return
@@ -276,7 +282,7 @@ class BatchResidualLearningMPC(Engine):
     def set_params(self, P: np.ndarray) -> None:
         """The user's parameters of all instances and stages, ``P (n_batch, N+1, np)``."""
         npu = self.layout.np_user
-        P = np.asarray(P, dtype=float)
+        P = as_real(P, "P")
         if P.shape != (self.n_batch, self.N + 1, npu):
             raise ShapeError(f"P: expected shape (n_batch, N+1, np) = ({self.n_batch}, "
                              f"{self.N + 1}, {npu}), got {P.shape}")
@@ -305,7 +311,7 @@ class BatchResidualLearningMPC(Engine):
 
     def set_iterate(self, X: np.ndarray, U: np.ndarray) -> None:
         """Initial guesses ``X (n_batch, N+1, nx)``, ``U (n_batch, N, nu)``."""
-        X, U = np.asarray(X, dtype=float), np.asarray(U, dtype=float)
+        X, U = as_real(X, "X"), as_real(U, "U")
         N = self.N
         if X.shape != (self.n_batch, N + 1, self.nx) or U.shape != (self.n_batch, N, self.nu):
             raise ShapeError(f"X, U: expected shapes ({self.n_batch}, {N + 1}, {self.nx}) and "

@@ -50,7 +50,7 @@ from l4acados._acados import acados_template, quiet
 from l4acados._compat import horizon
 from l4acados._exchange import QP_UNCONVERGED, install_exchange
 from l4acados._native_call import check_pack
-from l4acados._setters import check_field, check_no_nan, check_value, setter_fields
+from l4acados._setters import as_real, check_field, check_no_nan, check_value, setter_fields
 from l4acados.build import BuildInfo, build_ocp_solver
 from l4acados.controllers._sqp_options import (
     TOL_NAMES,
@@ -1030,7 +1030,7 @@ class Engine:
 
     def _set_user_params(self, i: int, stage: int, value, what: str) -> None:
         """The user's parameters ``(np,)`` of instance ``i`` at ``stage``."""
-        v = np.asarray(value, dtype=float).ravel()
+        v = as_real(value, f"p {what}at stage {stage}").ravel()
         npu = self.layout.np_user
         if v.shape != (npu,):
             raise ShapeError(f"p {what}at stage {stage}: expected shape ({npu},), got {v.shape}")

@@ -19,6 +19,7 @@ from typing import Any, Literal, Protocol
 
 import numpy as np
 
+from l4acados._setters import as_real
 from l4acados.controllers.engine import Engine, check_evaluation_shapes, check_hooks
 from l4acados.errors import ShapeError, SolverError
 from l4acados.models.base import ResidualEvaluation, ResidualModel
@@ -200,7 +201,7 @@ class ResidualLearningMPC(Engine):
         """Fix the initial state to ``x0`` (nx,), solve, and return ``u0`` (nu,)."""
         if x0 is None:  # (numpy would make it a NaN)
             raise TypeError(f"x0: expected an array of shape ({self.nx},), got None")
-        x0 = np.asarray(x0, dtype=float).ravel()
+        x0 = as_real(x0, "x0").ravel()
         if x0.shape != (self.nx,):
             raise ShapeError(f"x0: expected shape ({self.nx},), got {x0.shape}")
         if not np.all(np.isfinite(x0)):
